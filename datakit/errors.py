@@ -1,0 +1,68 @@
+"""Every error datakit raises on purpose: one module, each subclassing a builtin.
+
+Messages say what was expected, what was found and where, e.g.
+``measurements/000123.json: speed must be finite, got NaN``.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "DatakitError",
+    "ConfigError",
+    "SchemaError",
+    "InputNotFoundError",
+    "FormatDetectionError",
+    "OutputNotWritableError",
+    "StrictModeError",
+    "ShardCorruptError",
+    "IndexMismatchError",
+    "MissingKeyError",
+    "LoaderError",
+]
+
+
+class DatakitError(Exception):
+    """Base class: the CLI prints these as one line and exits non-zero."""
+
+
+class ConfigError(DatakitError, ValueError):
+    """A stage config has an invalid option; the message names the option."""
+
+
+class SchemaError(DatakitError, ValueError):
+    """A record does not match its schema; the message lists every problem found."""
+
+
+class InputNotFoundError(DatakitError, FileNotFoundError):
+    """An input path is missing or holds nothing datakit can read."""
+
+
+class FormatDetectionError(DatakitError, ValueError):
+    """No raw-log reader recognised the input; the message lists what was looked for."""
+
+
+class OutputNotWritableError(DatakitError, PermissionError):
+    """The output location cannot be created or written."""
+
+
+class StrictModeError(DatakitError, RuntimeError):
+    """``--strict`` was given and at least one frame or episode was quarantined."""
+
+
+class ShardCorruptError(DatakitError, IOError):
+    """A shard is truncated, unreadable or disagrees with its index entry."""
+
+
+class IndexMismatchError(DatakitError, ValueError):
+    """A dataset's files disagree with its ``index.json`` (counts, sizes, hashes)."""
+
+
+class MissingKeyError(DatakitError, KeyError):
+    """A sample key is absent from a side store (e.g. the embedding cache)."""
+
+    def __str__(self) -> str:  # KeyError quotes its argument; keep the message readable
+        return str(self.args[0]) if self.args else ""
+
+
+class LoaderError(DatakitError, RuntimeError):
+    """The loader cannot produce the requested epoch (e.g. too few shards for the workers)."""

@@ -1,0 +1,1 @@
+"""The synthetic town: a small driving simulator that writes rollouts in the native layout."""

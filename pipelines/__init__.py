@@ -1,0 +1,1 @@
+"""Stages that train, cache, evaluate and analyse, built from datakit and models."""
