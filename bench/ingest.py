@@ -1,0 +1,173 @@
+"""Benchmark of `datakit ingest` (issue 3 §6); prints one JSON object.
+
+On synthetic data (default 4 episodes × 250 frames, four 256×256 cameras + front segmentation):
+
+- ``decode_limit_s``: one process reading and decoding every image once with OpenCV;
+- ``ingest_1_worker_s`` / ``ingest_2_workers_s`` and frames/s: the whole ingest (validation,
+  targets, shards, index files), in-process call, warm page cache;
+- ``ratio_to_decode_limit`` = ingest with 1 worker / decode limit (target ≤ 1.5);
+- ``speedup_2_workers`` = 1-worker time / 2-worker time (target ≥ 1.7);
+- ``rss_growth`` = peak RSS of the ingest process tree (a ``datakit ingest`` subprocess and its
+  workers, sampled every 20 ms) at ~8× the frames / at ~1× (target ≤ 1.2). The larger input
+  repeats the episodes under new ids (hard links), so the work per frame is the same.
+
+``--quick`` (< 1 min) uses 2 episodes × 100 frames and prints only the three target keys.
+Usage: ``.venv/bin/python bench/ingest.py [--quick] [--episodes N --frames M --size PX]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import psutil
+
+from datakit.ingest import IngestConfig, ingest
+from datakit.schema import EPISODE_FILE
+
+_ROOT = Path(__file__).resolve().parent.parent
+_IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+def _synth(out: Path, episodes: int, frames: int, size: int) -> str:
+    """Write the raw logs with `datakit synth`; falls back to the test factory if synth is absent."""
+    cmd = [sys.executable, "-m", "datakit.cli", "synth", "--out", str(out), "--episodes", str(episodes),
+           "--frames", str(frames), "--size", str(size), "--seed", "0"]
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=_ROOT)
+    if done.returncode == 0:
+        return "datakit synth"
+    sys.path.insert(0, str(_ROOT))
+    from tests.datakit.factories import write_native_episode
+
+    for i in range(episodes):
+        write_native_episode(out, f"ep{i:04d}", frames=frames, size=size, seed=i)
+    return f"tests.datakit.factories (datakit synth failed: {done.stderr.strip().splitlines()[-1:]})"
+
+
+def _replicate(raw: Path, out: Path, copies: int) -> None:
+    """``copies`` copies of every episode under new ids (hard links; episode.json rewritten)."""
+    for ep in sorted(p for p in raw.iterdir() if p.is_dir()):
+        for k in range(copies):
+            dst = out / f"{ep.name}r{k}"
+            shutil.copytree(ep, dst, copy_function=os.link)
+            meta = json.loads((ep / EPISODE_FILE).read_text())
+            meta["episode_id"] = dst.name
+            (dst / EPISODE_FILE).unlink()
+            (dst / EPISODE_FILE).write_text(json.dumps(meta))
+
+
+def _cpu() -> float:
+    """CPU seconds of this process and its reaped children (pool workers), user + system."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def _decode_limit(raw: Path, repeats: int) -> tuple[float, float, int]:
+    """Best wall and CPU seconds of one process reading + decoding every image once."""
+    files = sorted(p for p in raw.rglob("*") if p.suffix.lower() in _IMAGE_SUFFIXES)
+    for p in files:                    # warm the page cache, as ingest runs see it
+        p.read_bytes()
+    wall, cpu = float("inf"), float("inf")
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), _cpu()
+        for p in files:
+            img = cv2.imdecode(np.frombuffer(p.read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
+            assert img is not None, p
+        wall, cpu = min(wall, time.perf_counter() - t0), min(cpu, _cpu() - c0)
+    return wall, cpu, len(files)
+
+
+def _ingest_time(raw: Path, out: Path, workers: int, repeats: int) -> tuple[float, float, int]:
+    """Best wall and CPU seconds (all processes) of an in-process ingest run."""
+    wall, cpu, frames = float("inf"), float("inf"), 0
+    for _ in range(repeats):
+        shutil.rmtree(out, ignore_errors=True)
+        c0 = _cpu()
+        summary = ingest(IngestConfig(raw=raw, out=out, workers=workers))
+        wall, cpu = min(wall, summary.seconds), min(cpu, _cpu() - c0)
+        frames = summary.frames_ingested
+    return wall, cpu, frames
+
+
+def _peak_rss(raw: Path, out: Path, workers: int) -> int:
+    """Peak summed RSS (bytes) of a `datakit ingest` subprocess and its children."""
+    shutil.rmtree(out, ignore_errors=True)
+    cmd = [sys.executable, "-m", "datakit.cli", "ingest", str(raw), "--out", str(out),
+           "--workers", str(workers), "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=_ROOT)
+    ps = psutil.Process(proc.pid)
+    peak = 0
+    while proc.poll() is None:
+        try:
+            procs = [ps, *ps.children(recursive=True)]
+            peak = max(peak, sum(p.memory_info().rss for p in procs if p.is_running()))
+        except psutil.Error:
+            pass
+        time.sleep(0.02)
+    if proc.returncode != 0:
+        raise RuntimeError(f"ingest failed: {proc.stderr.read().decode()}")
+    return peak
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="< 1 min; print only the three target keys")
+    ap.add_argument("--episodes", type=int, default=None)
+    ap.add_argument("--frames", type=int, default=None)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--copies", type=int, default=8, help="replication factor of the large RSS run")
+    ap.add_argument("--repeats", type=int, default=None, help="timing repeats (best of)")
+    args = ap.parse_args()
+    episodes = args.episodes or (2 if args.quick else 4)
+    frames = args.frames or (100 if args.quick else 250)
+    repeats = args.repeats or (1 if args.quick else 3)
+
+    work = Path(tempfile.mkdtemp(prefix="bench_ingest_"))
+    try:
+        raw, big = work / "raw", work / "raw_big"
+        t0 = time.perf_counter()
+        source = _synth(raw, episodes, frames, args.size)
+        synth_s = time.perf_counter() - t0
+        decode_s, decode_cpu, images = _decode_limit(raw, repeats)
+        t1, c1, n = _ingest_time(raw, work / "out1", 1, repeats)
+        t2, c2, _ = _ingest_time(raw, work / "out2", 2, repeats)
+        _replicate(raw, big, args.copies)
+        rss_small = _peak_rss(raw, work / "rss1", 2)
+        rss_big = _peak_rss(big, work / "rss8", 2)
+        result = {
+            "ratio_to_decode_limit": round(t1 / decode_s, 3),
+            "speedup_2_workers": round(t1 / t2, 3),
+            "rss_growth": round(rss_big / rss_small, 3),
+        }
+        if not args.quick:
+            result.update({
+                "data": source, "episodes": episodes, "frames": n, "size_px": args.size,
+                "images": images, "synth_s": round(synth_s, 2), "repeats": repeats,
+                "decode_limit_s": round(decode_s, 3), "decode_limit_frames_per_s": round(n / decode_s, 1),
+                "ingest_1_worker_s": round(t1, 3), "frames_per_s_1_worker": round(n / t1, 1),
+                "ingest_2_workers_s": round(t2, 3), "frames_per_s_2_workers": round(n / t2, 1),
+                # CPU seconds are far less sensitive than wall time to other jobs on the machine
+                "decode_limit_cpu_s": round(decode_cpu, 3), "ingest_1_worker_cpu_s": round(c1, 3),
+                "ingest_2_workers_cpu_s": round(c2, 3), "cpu_ratio_to_decode_limit": round(c1 / decode_cpu, 3),
+                "rss_frames_small": n, "rss_frames_large": n * args.copies,
+                "peak_rss_small_mb": round(rss_small / 2**20, 1),
+                "peak_rss_large_mb": round(rss_big / 2**20, 1),
+                "cpus": os.cpu_count(), "load_avg_1min": round(os.getloadavg()[0], 2),
+            })
+        print(json.dumps(result))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

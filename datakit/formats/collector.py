@@ -1,0 +1,530 @@
+"""Reader of the paper's CARLA collector output: WebDataset shards ``{Town}_{Weather}_{behavior}_{NNNNNN}.tar``.
+
+Layout (issue 5 §2, ``docs/formats.md``)::
+
+    root/[{navigation_type}/]{Town}_{Weather}_{behavior}_{NNNNNN}.tar   plain or gzip tar (by content)
+    root/[{navigation_type}/]{Town}_configuration.json                 optional collector settings
+      sampleNNNNNN.jpeg | .front.jpeg .back.jpeg .left.jpeg .right.jpeg
+      sampleNNNNNN.json  plain JSON or jsonpickle (numpy arrays/scalars), CARLA (left-handed) frame
+
+The data has no episode boundaries; :func:`segment` cuts a shard series into episodes at shard-name
+series changes, shard-number gaps, sample-key gaps, collision resets and location jumps, and records
+which rule fired in ``RawEpisode.boundaries``. Measurements are mapped to the native schema
+(right-handed: ``y → −y``, ``yaw → −yaw``; the routing command to RoadOption); validation,
+quarantine and targets are ingest's job.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import json
+import math
+import re
+import tarfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO, Iterator
+
+import cv2
+import numpy as np
+
+from datakit.errors import ConfigError, InputNotFoundError
+from datakit.formats.base import Detection, ImageRef, RawEpisode, RawFrame
+from datakit.formats.carla import (COLLECTOR_KEYS, CONVENTIONS, collector_to_native, command_value, decide_convention,
+                                   estimate_geo_reference, image_shape, missing_of, nominal_camera, rotate_image, seg_list_png, truthy)
+from datakit.formats.jsondecode import (GZIP_MAGIC, JSONDecodeProblem, decode_jsonpickle, load_json_bytes,
+                                        loads_lenient)
+from datakit.schema import CAMERAS, RAW_SCHEMA_VERSION, SEG_MEMBER
+
+__all__ = ["CollectorConfig", "CollectorReader", "SHARD_NAME", "parse_shard_name", "segment", "iter_shard_samples"]
+
+NAME = "collector"
+SHARD_NAME = re.compile(r"^(?P<town>Town[0-9A-Za-z]+)_(?P<weather>[0-9A-Za-z]+)_(?P<behavior>[0-9A-Za-z]+)"
+                        r"_(?P<index>\d{6})\.tar$")
+_SAMPLE_KEY = re.compile(r"^sample(?P<tick>\d+)$")
+_CONFIG_SUFFIX = "_configuration.json"
+
+# Tar member suffix → schema member. The single-camera variant logs only ``jpeg`` (front).
+_IMAGE_MEMBERS = {"jpeg": "rgb_front", "jpg": "rgb_front", "png": "rgb_front",
+                  "front.jpeg": "rgb_front", "left.jpeg": "rgb_left", "right.jpeg": "rgb_right",
+                  "back.jpeg": "rgb_rear", "front.jpg": "rgb_front", "left.jpg": "rgb_left",
+                  "right.jpg": "rgb_right", "back.jpg": "rgb_rear", "front.png": "rgb_front",
+                  "left.png": "rgb_left", "right.png": "rgb_right", "back.png": "rgb_rear"}
+_JSON = "json"
+
+
+
+@dataclass
+class CollectorConfig:
+    """How to read collector shards (``datakit ingest --format collector``)."""
+
+    jump_m: float = 20.0            # m, a location jump larger than this between samples starts an episode
+    split_on_collision: bool = True  # start a new episode after a sample whose ``collision`` is set
+    rotate_images: int = 0          # deg counter-clockwise applied to every image and the segmentation to
+                                    # undo a rolled camera (camera rolled −90° → 90); 0, 90, 180 or 270
+    command_convention: str = "auto"  # "auto" | "roadoption" | "carla08" (2 follow 3 left 4 right 5 straight)
+    tick_s: float = 0.1             # s per simulator tick (``fixed_delta_seconds`` in the configuration wins)
+    ticks_per_sample: int = 3       # ticks between samples (``ticks_per_sample`` in the configuration wins)
+    fov_deg: float = 90.0           # deg, camera FOV when the configuration has none (CARLA's default)
+
+    def __post_init__(self) -> None:
+        if not (self.jump_m > 0 and math.isfinite(self.jump_m)):
+            raise ConfigError(f"jump_m must be a positive number of metres, got {self.jump_m!r}")
+        if self.rotate_images not in (0, 90, 180, 270):
+            raise ConfigError(f"rotate_images must be 0, 90, 180 or 270 (deg counter-clockwise), "
+                              f"got {self.rotate_images!r}")
+        if self.command_convention not in CONVENTIONS:
+            raise ConfigError(f"command_convention must be one of {', '.join(CONVENTIONS)}, "
+                              f"got {self.command_convention!r}")
+        if not self.tick_s > 0:
+            raise ConfigError(f"tick_s must be > 0 s, got {self.tick_s!r}")
+        if not (isinstance(self.ticks_per_sample, int) and self.ticks_per_sample >= 1):
+            raise ConfigError(f"ticks_per_sample must be an integer >= 1, got {self.ticks_per_sample!r}")
+        if not 0 < self.fov_deg <= 180:
+            raise ConfigError(f"fov_deg must be in (0, 180] deg, got {self.fov_deg!r}")
+
+
+def parse_shard_name(name: str) -> dict[str, Any] | None:
+    """Town, weather, behaviour and shard number from ``{Town}_{Weather}_{behavior}_{NNNNNN}.tar``, or None."""
+    m = SHARD_NAME.match(name)
+    if not m:
+        return None
+    return {"town": m["town"], "weather": m["weather"], "behavior": m["behavior"], "index": int(m["index"])}
+
+
+@dataclass
+class _Series:
+    """Consecutive shards of one (navigation type, town, weather, behaviour)."""
+
+    sid: str                          # series id, used as the episode-id prefix
+    folder: Path
+    name: dict[str, Any]              # town, weather, behavior (index dropped)
+    navigation_type: str | None
+    shards: list[Path] = field(default_factory=list)
+    configuration: dict[str, Any] | None = None
+    configuration_problem: str | None = None
+
+
+def _sanitise(s: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_-]+", "-", s).strip("-") or "x"
+
+
+def _find_series(root: Path) -> list[_Series]:
+    series: dict[str, _Series] = {}
+    for path in sorted(root.rglob("*.tar")):
+        parsed = parse_shard_name(path.name)
+        if parsed is None:
+            continue
+        rel = path.parent.relative_to(root)
+        nav = None if rel == Path(".") else rel.as_posix()
+        parts = ([_sanitise(nav)] if nav else []) + [parsed["town"], parsed["weather"], parsed["behavior"]]
+        sid = "_".join(parts)
+        s = series.get(sid)
+        if s is None:
+            s = series[sid] = _Series(sid, path.parent, {k: parsed[k] for k in ("town", "weather", "behavior")}, nav)
+            cfg_path = path.parent / f"{parsed['town']}{_CONFIG_SUFFIX}"
+            if cfg_path.exists():
+                s.configuration, s.configuration_problem = _load_configuration(cfg_path)
+        s.shards.append(path)
+    for s in series.values():
+        s.shards.sort(key=lambda p: parse_shard_name(p.name)["index"])  # type: ignore[index]
+    return list(series.values())
+
+
+def _load_configuration(path: Path) -> tuple[dict[str, Any] | None, str | None]:
+    """``{Town}_configuration.json``: the settings, or a problem (which quarantines the series' episodes)."""
+    try:
+        value, _ = loads_lenient(path.read_text(), path.name)
+    except (JSONDecodeProblem, UnicodeDecodeError) as e:
+        return None, f"{path.name}: {e}"
+    if not isinstance(value, dict):
+        return None, f"{path.name}: expected a JSON object, got {type(value).__name__}"
+    ticks, tick_s = value.get("ticks_per_sample", 1), value.get("fixed_delta_seconds", 1.0)
+    if isinstance(ticks, bool) or not isinstance(ticks, int) or ticks < 1:
+        return None, f"{path.name}: ticks_per_sample must be an integer >= 1, got {ticks!r}"
+    if isinstance(tick_s, bool) or not isinstance(tick_s, (int, float)) or not (tick_s > 0 and math.isfinite(tick_s)):
+        return None, f"{path.name}: fixed_delta_seconds must be a positive number of seconds, got {tick_s!r}"
+    return value, None
+
+
+def _is_gzip(path: Path) -> bool:
+    with open(path, "rb") as f:
+        return f.read(2) == GZIP_MAGIC
+
+
+def _open_maybe_gzip(path: Path) -> BinaryIO:
+    """Open a shard, decompressing when its first bytes are the gzip magic (names lie: ``.tar`` may be gzip)."""
+    return gzip.open(path, "rb") if _is_gzip(path) else open(path, "rb")  # type: ignore[return-value]
+
+
+def iter_shard_samples(fileobj: BinaryIO, name: str
+                       ) -> Iterator[tuple[str, dict[str, bytes], tuple[int, int], str | None]]:
+    """Stream the samples of a tar stream: ``(key, {suffix: bytes}, (start, end), error)``.
+
+    Members sharing the part of the file name before its first dot form one sample (WebDataset's
+    rule); ``(start, end)`` is the sample's byte span in the (decompressed) tar stream, headers
+    included, so it can be re-read alone. A read error ends the stream with a last item
+    ``("", {}, (0, 0), message)``.
+    """
+    key, members, start, end = None, {}, 0, 0
+    try:
+        with tarfile.open(fileobj=fileobj, mode="r|") as tar:
+            for info in tar:
+                if not info.isfile():
+                    continue
+                k, _, suffix = info.name.rsplit("/", 1)[-1].partition(".")
+                if k != key:
+                    if key is not None:
+                        yield key, members, (start, end), None
+                    key, members, start = k, {}, info.offset
+                fobj = tar.extractfile(info)
+                members[suffix] = fobj.read() if fobj is not None else b""
+                end = info.offset_data + -(-info.size // tarfile.BLOCKSIZE) * tarfile.BLOCKSIZE
+    except (tarfile.TarError, OSError, EOFError, gzip.BadGzipFile) as e:
+        if key is not None:
+            yield key, members, (start, end), None
+        yield "", {}, (0, 0), f"{name}: unreadable after sample {key or '(start)'}: {type(e).__name__}: {e}"
+        return
+    if key is not None:
+        yield key, members, (start, end), None
+
+
+@dataclass
+class _Sample:
+    """One shard sample with its JSON decoded (CARLA frame), before segmentation and mapping."""
+
+    shard: Path
+    key: str
+    tick: int | None
+    raw: dict[str, Any] | None
+    members: dict[str, bytes]
+    problems: list[str]
+    span: tuple[int, int] | None = None   # byte span in the (decompressed) tar; None for an unreadable tail
+
+    @property
+    def source(self) -> str:
+        return f"{self.shard.name}:{self.key}"
+
+
+# Segmentation needs only ``location`` and ``collision``; pulling them out of the JSON text avoids
+# decoding the large ``semseg`` list twice. Anything the patterns do not match exactly once is
+# decoded in full instead.
+_PEEK = {k: re.compile(rb'"' + k.encode() + rb'"\s*:\s*(\[[^\[\]{}]*\]|\{[^{}]*\}|true|false|null|-?[0-9][0-9.eE+-]*)')
+         for k in ("location", "collision")}
+
+
+def _peek(data: bytes) -> dict[str, Any] | None:
+    """``{location, collision}`` of a JSON member (those present), or None when it does not decode."""
+    if data[:2] != GZIP_MAGIC:
+        out: dict[str, Any] = {}
+        try:
+            for k, pattern in _PEEK.items():
+                found = pattern.findall(data)
+                if len(found) > 1 or (not found and k.encode() in data):   # ambiguous, or non-strict quoting
+                    raise ValueError(k)
+                if found:
+                    out[k] = decode_jsonpickle(json.loads(found[0]))
+            return out
+        except (ValueError, JSONDecodeProblem):
+            pass
+    try:
+        value, _ = load_json_bytes(data, "")
+    except JSONDecodeProblem:
+        return None
+    return value if isinstance(value, dict) else None
+
+
+def _load_sample(shard: Path, key: str, members: dict[str, bytes]) -> _Sample:
+    m = _SAMPLE_KEY.match(key)
+    problems = [] if m else [f"{shard.name}:{key}: sample key does not match sampleNNNNNN"]
+    raw = None
+    if _JSON not in members:
+        problems.append(f"{shard.name}:{key}: sample has no json member")
+    else:
+        try:
+            value, _ = load_json_bytes(members[_JSON], f"{shard.name}:{key}.json")
+            if isinstance(value, dict):
+                raw = value
+            else:
+                problems.append(f"{shard.name}:{key}.json: expected a JSON object, got {type(value).__name__}")
+        except JSONDecodeProblem as e:
+            problems.append(str(e))
+    return _Sample(shard, key, int(m["tick"]) if m else None, raw, members, problems)
+
+
+def _xyz(raw: dict[str, Any] | None) -> np.ndarray | None:
+    if raw is None or "location" not in raw:
+        return None
+    try:
+        v = np.asarray(raw["location"], dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    return v[:3] if v.size >= 3 and np.all(np.isfinite(v[:3])) else None
+
+
+def _boundary(prev: _Sample | None, cur: _Sample, prev_index: int | None, cur_index: int,
+              step: int, cfg: CollectorConfig) -> list[dict[str, Any]]:
+    """Why ``cur`` starts a new episode (empty list: it continues ``prev``'s)."""
+    if prev is None:
+        return [{"rule": "series_start"}]
+    found: list[dict[str, Any]] = []
+    if prev.shard != cur.shard and prev_index is not None and cur_index != prev_index + 1:
+        found.append({"rule": "shard_gap", "from": prev.shard.name, "to": cur.shard.name})
+    if prev.tick is not None and cur.tick is not None and cur.tick - prev.tick != step:
+        found.append({"rule": "key_gap", "from": prev.key, "to": cur.key, "expected_step": step})
+    if cfg.split_on_collision and prev.raw is not None and truthy(prev.raw.get("collision", False)):
+        found.append({"rule": "collision_reset", "after": prev.source})
+    a, b = _xyz(prev.raw), _xyz(cur.raw)
+    if a is not None and b is not None:
+        jump = float(np.linalg.norm(b[:2] - a[:2]))
+        if jump > cfg.jump_m:
+            found.append({"rule": "location_jump", "distance_m": round(jump, 3), "threshold_m": cfg.jump_m})
+    return found
+
+
+def segment(samples: Iterator[tuple[_Sample, int]], step: int,
+            cfg: CollectorConfig) -> Iterator[tuple[list[dict[str, Any]], list[_Sample]]]:
+    """Cut one series' sample stream into episodes.
+
+    Args:
+        samples: ``(sample, shard_number)`` in shard then tar order.
+        step: expected tick difference between consecutive samples.
+        cfg: the reader config (``jump_m``, ``split_on_collision``).
+
+    Yields:
+        ``(start_boundary, samples)`` per episode; ``start_boundary`` lists every rule that fired.
+    """
+    prev: _Sample | None = None
+    prev_index: int | None = None
+    current: list[_Sample] = []
+    start: list[dict[str, Any]] = []
+    for s, index in samples:
+        found = _boundary(prev, s, prev_index, index, step, cfg)
+        if found:
+            if current:
+                yield start, current
+            current, start = [], found
+        for b in found:
+            b.setdefault("at", s.source)
+        current.append(s)
+        prev, prev_index = s, index
+    if current:
+        yield start, current
+
+
+@dataclass
+class _Plan:
+    """Where one episode's samples are: byte spans of shards (or the error of an unreadable tail)."""
+
+    episode: str
+    series: _Series
+    start: list[dict[str, Any]]                     # the boundary rules that started it
+    items: list[tuple[Path, Any]]                   # (shard, (start, end)) spans or (shard, error message)
+    samples: int                                    # number of samples (frames)
+    end: dict[str, Any] = field(default_factory=lambda: {"rule": "series_end"})
+
+
+class CollectorReader:
+    """:class:`~datakit.formats.base.Reader` for collector WebDataset shards."""
+
+    name = NAME
+
+    def __init__(self, config: CollectorConfig | None = None) -> None:
+        self.config = config or CollectorConfig()
+        self._plan_cache: dict[Path, dict[str, _Plan]] = {}
+        self._gz_cache: tuple[Path | None, bytes] = (None, b"")
+
+    def detect(self, root: Path) -> Detection:
+        """Matches when ``root`` holds at least one ``{Town}_{Weather}_{behavior}_{NNNNNN}.tar``."""
+        root = Path(root)
+        if not root.is_dir():
+            return Detection(NAME, False, f"{root} is not a directory")
+        series = _find_series(root)
+        if not series:
+            return Detection(NAME, False, "no {Town}_{Weather}_{behavior}_{NNNNNN}.tar shard found (searched recursively)")
+        shards = [p for s in series for p in s.shards]
+        gz = sum(1 for p in shards if _is_gzip(p))
+        return Detection(NAME, True, f"{len(shards)} collector shard(s) named {{Town}}_{{Weather}}_{{behavior}}_"
+                                     f"{{NNNNNN}}.tar in {len(series)} series ({gz} gzip-compressed), "
+                                     f"e.g. {shards[0].relative_to(root)}")
+
+    def _step(self, s: _Series) -> tuple[int, float]:
+        cfg = s.configuration or {}
+        ticks = cfg.get("ticks_per_sample", self.config.ticks_per_sample)
+        tick_s = cfg.get("fixed_delta_seconds", self.config.tick_s)
+        return int(ticks), float(tick_s)
+
+    def _plan_series(self, s: _Series) -> list[_Plan]:
+        """Segment one series (one pass over its shards, JSON peeked, not decoded)."""
+        step, _ = self._step(s)
+
+        def stream() -> Iterator[tuple[_Sample, int]]:
+            for shard in s.shards:
+                index = parse_shard_name(shard.name)["index"]  # type: ignore[index]
+                with _open_maybe_gzip(shard) as f:
+                    for key, members, span, error in iter_shard_samples(f, shard.name):
+                        if error is not None:
+                            yield _Sample(shard, f"unreadable-after-{key or 'start'}", None, None, {}, [error]), index
+                            continue
+                        m = _SAMPLE_KEY.match(key)
+                        raw = _peek(members[_JSON]) if _JSON in members else None
+                        yield _Sample(shard, key, int(m["tick"]) if m else None, raw, {}, [], span), index
+
+        plans = []
+        for n, (start, samples) in enumerate(segment(stream(), step, self.config)):
+            items: list[tuple[Path, Any]] = []
+            for smp in samples:
+                last = items[-1] if items else None
+                if smp.span is None:
+                    items.append((smp.shard, smp.problems[0]))
+                elif last is not None and last[0] == smp.shard and isinstance(last[1], tuple) \
+                        and last[1][1] == smp.span[0]:
+                    items[-1] = (smp.shard, (last[1][0], smp.span[1]))
+                else:
+                    items.append((smp.shard, smp.span))
+            plans.append(_Plan(f"{s.sid}_e{n:04d}", s, start, items, len(samples)))
+        for a, b in zip(plans, plans[1:]):
+            a.end = {"rule": "next_episode", "next": b.episode}
+        return plans
+
+    def _plans(self, root: Path) -> dict[str, _Plan]:
+        root = Path(root)
+        if root not in self._plan_cache:
+            series = _find_series(root)
+            if not series:
+                raise InputNotFoundError(f"{root}: no collector shard {{Town}}_{{Weather}}_{{behavior}}_{{NNNNNN}}.tar")
+            self._plan_cache[root] = {p.episode: p for s in series for p in self._plan_series(s)}
+        return self._plan_cache[root]
+
+    def _span(self, shard: Path, start: int, end: int) -> bytes:
+        if not _is_gzip(shard):
+            with open(shard, "rb") as f:
+                f.seek(start)
+                return f.read(end - start)
+        if self._gz_cache[0] != shard:        # gzip cannot seek: keep the last decompressed shard
+            with gzip.open(shard, "rb") as f:
+                self._gz_cache = (shard, f.read())
+        return self._gz_cache[1][start:end]
+
+    def _samples(self, plan: _Plan) -> list[_Sample]:
+        out = []
+        for shard, item in plan.items:
+            if isinstance(item, str):
+                out.append(_Sample(shard, "unreadable-tail", None, None, {}, [item]))
+                continue
+            for key, members, _, error in iter_shard_samples(io.BytesIO(self._span(shard, *item)), shard.name):
+                if error is not None:   # the bytes changed since segmentation
+                    out.append(_Sample(shard, "unreadable-span", None, None, {}, [error]))
+                else:
+                    out.append(_load_sample(shard, key, members))
+        if len(out) != plan.samples:
+            out.append(_Sample(plan.series.shards[0], "changed", None, None, {},
+                               [f"{plan.series.sid}: shards changed since they were listed "
+                                f"({plan.samples} samples expected, {len(out)} read)"]))
+        return out
+
+    def _episode(self, plan: _Plan, samples: list[_Sample], step: int, tick_s: float, convention: str,
+                 conv_reason: str) -> RawEpisode:
+        s, ep_id = plan.series, plan.episode
+        shape: dict[str, tuple[int, int] | None] = {}
+        k = self.config.rotate_images // 90
+        frames: list[RawFrame] = []
+        heading: list[float] = []
+        unmapped: set[str] = set()
+        for i, smp in enumerate(samples):
+            where = smp.source
+            frame = RawFrame(ep_id, i, where, None, problems=list(smp.problems))
+            for suffix, data in smp.members.items():
+                member = _IMAGE_MEMBERS.get(suffix)
+                if member is None:
+                    if suffix != _JSON:
+                        unmapped.add(suffix)
+                    continue
+                if member not in shape:
+                    shape[member] = image_shape(data)
+                ext = "png" if suffix.endswith("png") else "jpg"
+                if k:
+                    try:
+                        frame.images[member] = ImageRef("png", data=rotate_image(data, k, cv2.IMREAD_UNCHANGED),
+                                                        source=f"{where}.{suffix}")
+                    except ValueError:
+                        frame.problems.append(f"{where}.{suffix}: image does not decode, cannot rotate it")
+                else:
+                    frame.images[member] = ImageRef(ext, data=data, source=f"{where}.{suffix}")
+            if smp.raw is not None and smp.tick is not None:
+                frame.measurement, probs = collector_to_native(smp.raw, i, smp.tick, tick_s, convention, where, heading)
+                frame.problems += probs
+                unmapped.update(set(smp.raw) - COLLECTOR_KEYS)
+                if "semseg" in smp.raw:
+                    png, prob = seg_list_png(smp.raw["semseg"], shape.get("rgb_front"), k, where)
+                    if prob:
+                        frame.problems.append(prob)
+                    else:
+                        frame.images[SEG_MEMBER] = ImageRef("png", data=png, source=f"{where}.json:semseg")
+            frames.append(frame)
+        return RawEpisode(ep_id, self._meta(s, ep_id, len(frames), step, tick_s, convention, conv_reason,
+                                            shape, frames, unmapped), s.sid, frames,
+                          missing=missing_of(frames), boundaries=[{"side": "start", "found": plan.start},
+                                                                                 {"side": "end", **plan.end}],
+                          problems=[s.configuration_problem] if s.configuration_problem else [])
+
+    def _meta(self, s: _Series, ep_id: str, n: int, step: int, tick_s: float, convention: str, reason: str,
+              shape: dict[str, tuple[int, int] | None], frames: list[RawFrame], unmapped: set[str]) -> dict[str, Any]:
+        cfg = s.configuration or {}
+        rot = self.config.rotate_images in (90, 270)
+        cameras = {}
+        for cam in CAMERAS:
+            hw = shape.get(cam)
+            if hw is None or not any(cam in f.images for f in frames):
+                continue
+            h, w = (hw[1], hw[0]) if rot else hw
+            cameras[cam] = nominal_camera(cam, w, h, float(cfg.get("fov", self.config.fov_deg)))
+        meta: dict[str, Any] = {
+            "schema_version": RAW_SCHEMA_VERSION, "episode_id": ep_id, **s.name, "dt": round(step * tick_s, 9),
+            "cameras": cameras, "collector": {"name": "paper-collector-webdataset", "version": "unknown"},
+            "frames": n, "source_format": NAME, "shards": sorted({f.source.split(":")[0] for f in frames}),
+            "command_convention": {"name": convention, "reason": reason},
+            "rotate_images": self.config.rotate_images, "camera_mount": "nominal (not logged)",
+        }
+        if s.navigation_type:
+            meta["navigation_type"] = s.navigation_type
+        if s.configuration is not None:
+            meta["configuration"] = s.configuration
+        if unmapped:
+            meta["unmapped_keys"] = sorted(unmapped)
+        geo = cfg.get("geo_reference") or estimate_geo_reference(frames)
+        if geo is not None:
+            meta["geo_reference"] = geo
+        return meta
+
+    def list_episodes(self, root: Path) -> list[str]:
+        """Episode ids after segmentation (one pass over every shard; cached per root).
+
+        Raises:
+            InputNotFoundError: ``root`` holds no collector shard.
+        """
+        return list(self._plans(root))
+
+    def read_episode(self, root: Path, episode: str) -> RawEpisode:
+        """Read one episode: only the byte spans of its samples are re-read and decoded.
+
+        Raises:
+            InputNotFoundError: no such episode (ids come from :meth:`list_episodes`).
+        """
+        plan = self._plans(root).get(episode)
+        if plan is None:
+            raise InputNotFoundError(f"{root}: no collector episode {episode!r} (see `datakit inspect {root}`)")
+        s = plan.series
+        step, tick_s = self._step(s)
+        samples = self._samples(plan)
+        convention = self.config.command_convention
+        conv_reason = "set by the reader option command_convention"
+        if convention == "auto":
+            convention, conv_reason = decide_convention([command_value(x.raw) for x in samples if x.raw is not None])
+        return self._episode(plan, samples, step, tick_s, convention, conv_reason)
+
+    def iter_episodes(self, root: Path) -> Iterator[RawEpisode]:
+        """All episodes, series by series, one in memory at a time."""
+        for episode in self.list_episodes(root):
+            yield self.read_episode(root, episode)

@@ -1,0 +1,137 @@
+"""Choosing the reader of a raw-log root: the reader registry and format auto-detection.
+
+Every reader judges the root with ``detect(root) -> Detection``; auto-detection picks the single
+matching format and says why, or raises :class:`~datakit.errors.FormatDetectionError` listing what
+each reader looked for. A folder with ``measurements/`` matches both the native reader and the
+TransFuser reader; it is native only when its episodes carry ``episode.json``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping
+
+from datakit.errors import ConfigError, FormatDetectionError, InputNotFoundError
+from datakit.formats import READERS
+from datakit.formats import get_reader as _default_reader
+from datakit.formats.base import Detection, Reader
+from datakit.formats.collector import CollectorConfig
+from datakit.formats.transfuser import TransfuserConfig
+from datakit.schema import EPISODE_FILE
+
+__all__ = ["FORMATS", "AUTO", "make_reader", "reader_config", "detect_format", "detect_all"]
+
+AUTO = "auto"
+FORMATS: tuple[str, ...] = tuple(READERS)  # native, collector, transfuser (datakit.formats.READERS)
+_CONFIG_TYPES: dict[str, type] = {"collector": CollectorConfig, "transfuser": TransfuserConfig}
+
+
+def make_reader(name: str, config: Any = None) -> Reader:
+    """The reader of one format, with its config.
+
+    Args:
+        name: one of :data:`FORMATS`.
+        config: that reader's config (``CollectorConfig``, ``TransfuserConfig``); None for defaults.
+            The native reader takes none.
+
+    Raises:
+        ConfigError: unknown format name, or a config of the wrong type.
+    """
+    if name not in FORMATS:
+        raise ConfigError(f"format must be one of {', '.join((AUTO, *FORMATS))}, got {name!r}")
+    if config is None:
+        return _default_reader(name)
+    expected = _CONFIG_TYPES.get(name)
+    if expected is None or not isinstance(config, expected):
+        want = expected.__name__ if expected else "no config"
+        raise ConfigError(f"format {name!r} takes {want}, got {type(config).__name__}")
+    return type(_default_reader(name))(config)  # type: ignore[call-arg]
+
+
+def reader_config(name: str, options: Mapping[str, Any] | None) -> Any:
+    """Build a reader's config from plain options (e.g. ``{"rotate_images": 90}`` for the collector).
+
+    Args:
+        name: one of :data:`FORMATS`.
+        options: the config's fields by name; None or empty for the defaults.
+
+    Returns:
+        The config object, or None for defaults / a reader without options.
+
+    Raises:
+        ConfigError: unknown format, an option the reader does not have, or an invalid value.
+    """
+    if name not in FORMATS:
+        raise ConfigError(f"reader options: format must be one of {', '.join(FORMATS)}, got {name!r}")
+    if not options:
+        return None
+    cls = _CONFIG_TYPES.get(name)
+    if cls is None:
+        raise ConfigError(f"reader options: format {name!r} takes none, got {', '.join(sorted(options))}")
+    known = set(cls.__dataclass_fields__)
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ConfigError(f"reader options: {name} has no option {', '.join(unknown)} "
+                          f"(known: {', '.join(sorted(known))})")
+    return cls(**options)
+
+
+def detect_all(root: Path, configs: Mapping[str, Any] | None = None) -> list[tuple[Reader, Detection]]:
+    """Every reader's verdict on ``root``, in :data:`FORMATS` order."""
+    configs = configs or {}
+    readers = [make_reader(name, configs.get(name)) for name in FORMATS]
+    return [(r, r.detect(root)) for r in readers]
+
+
+def _has_episode_json(root: Path, native: Reader) -> bool:
+    return (root / EPISODE_FILE).exists() or any((root / ep / EPISODE_FILE).exists() for ep in native.list_episodes(root))
+
+
+def detect_format(root: Path, requested: str = AUTO,
+                  configs: Mapping[str, Any] | None = None) -> tuple[Reader, Detection]:
+    """Pick the reader for a raw-log root.
+
+    Args:
+        root: the raw-log folder (``datakit ingest RAW`` / ``datakit inspect RAW``).
+        requested: ``"auto"`` or one of :data:`FORMATS` (``--format``).
+        configs: optional reader configs by format name, e.g. ``{"collector": CollectorConfig(jump_m=10)}``.
+
+    Returns:
+        ``(reader, detection)``; ``detection.reason`` says what was found and, for auto, why this
+        format was chosen.
+
+    Raises:
+        InputNotFoundError: ``root`` does not exist or is not a folder.
+        FormatDetectionError: the requested format does not match, or auto found no format or
+            several; the message lists what each reader looked for.
+        ConfigError: unknown ``requested`` name.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise InputNotFoundError(f"{root}: raw-log folder not found (expected a folder of episodes or shards)")
+    if requested != AUTO:
+        reader = make_reader(requested, (configs or {}).get(requested))
+        d = reader.detect(root)
+        if not d.matched:
+            raise FormatDetectionError(f"{root}: --format {requested} given, but {d.reason}")
+        return reader, Detection(d.format, True, f"--format {requested}: {d.reason}")
+    verdicts = detect_all(root, configs)
+    matched = {d.format: (r, d) for r, d in verdicts if d.matched}
+    ruled_out: list[str] = []
+    if "native" in matched and "transfuser" in matched:
+        # Both accept measurements/ folders. Route folders (the transfuser match) lack episode.json by
+        # definition, so with no episode.json anywhere it is TransFuser; with some it is a mixed root.
+        if not _has_episode_json(root, matched["native"][0]):
+            matched.pop("native")
+            ruled_out.append("native (its measurements/ folders have no episode.json)")
+    looked = "; ".join(f"{d.format}: {d.reason}" for _, d in verdicts)
+    if not matched:
+        raise FormatDetectionError(f"{root}: no raw-log format recognised ({looked}). "
+                                   "Pass --format native|collector|transfuser if the layout is known.")
+    if len(matched) > 1:
+        raise FormatDetectionError(f"{root}: several formats match ({'; '.join(d.format + ': ' + d.reason for _, d in matched.values())}); "
+                                   "split the folder by format or pass --format")
+    (reader, d), = matched.values()
+    others = ", ".join(ruled_out + [f"{v.format} (no: {v.reason})" for _, v in verdicts if not v.matched])
+    return reader, Detection(d.format, True, f"auto-detected {d.format}: {d.reason}" + (f"; ruled out {others}" if others else ""))
+

@@ -1,0 +1,282 @@
+"""Reader of TransFuser / LBC-style route folders: per-sensor image folders plus ``measurements/NNNN.json[.gz]``.
+
+Layout (issue 5 §3, ``docs/formats.md``)::
+
+    root/**/<route>/                   any folder holding measurements/ (and no episode.json: that is native)
+      rgb/ | rgb_front/ rgb_left/ rgb_right/ rgb_rear/   NNNN.png|.jpg, sizes vary, not always square
+      seg_front/ | semantics/          NNNN.png CARLA tags (single channel, or the tag in the red channel)
+      topdown/ lidar/ depth*/ ...      not mapped (listed in the episode's ``unmapped_sensors``)
+      measurements/NNNN.json           or .json.gz (gzip by content); non-strict JSON tolerated
+
+Positions follow TransFuser/LBC: ``x``/``y`` are GPS-derived metres (x north, y east) and ``theta`` the
+compass (rad, clockwise from north) — ``xy_frame="gps"``; datasets that log CARLA world coordinates
+and CARLA yaw in radians use ``xy_frame="carla"``. Both are mapped to the native right-handed frame.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import cv2
+import numpy as np
+
+from datakit.errors import ConfigError, InputNotFoundError
+from datakit.formats.base import Detection, ImageRef, RawEpisode, RawFrame
+from datakit.formats.carla import missing_of, nominal_camera
+from datakit.formats.jsondecode import JSONDecodeProblem, load_json_bytes
+from datakit.schema import CAMERAS, EPISODE_FILE, MEASUREMENTS_DIR, F, RAW_SCHEMA_VERSION, ROAD_OPTION, SEG_MEMBER
+
+__all__ = ["TransfuserConfig", "TransfuserReader", "SENSOR_FOLDERS", "to_native", "find_routes"]
+
+NAME = "transfuser"
+# Source folder → schema member (first folder found wins for a member).
+SENSOR_FOLDERS = {"rgb": "rgb_front", "rgb_front": "rgb_front", "rgb_left": "rgb_left",
+                  "rgb_right": "rgb_right", "rgb_rear": "rgb_rear", "rgb_back": "rgb_rear",
+                  "seg_front": SEG_MEMBER, "semantics": SEG_MEMBER, "semantics_front": SEG_MEMBER}
+_IMAGE_EXT = {".png": "png", ".jpg": "jpg", ".jpeg": "jpg"}
+_KNOWN_KEYS = frozenset({"x", "y", "theta", "speed", "steer", "throttle", "brake", "command", "light_hazard"})
+_FRAMES = ("gps", "carla")
+_PNG_GRAY = 0   # IHDR colour type of a single-channel PNG
+
+
+@dataclass
+class TransfuserConfig:
+    """How to read TransFuser/LBC route folders (``datakit ingest --format transfuser``)."""
+
+    dt: float = 0.5          # s between saved frames (TransFuser: every 10th tick of a 20 Hz simulation)
+    xy_frame: str = "gps"    # "gps": x north, y east, theta compass; "carla": CARLA x, y, yaw (rad)
+    fov_deg: float = 90.0    # deg, camera FOV recorded in the episode metadata (not logged by the format)
+    town: str = ""           # town when the route folder name has no "townNN"; empty: "unknown"
+    weather: str = ""        # weather when the folder name has no "_wNN"; empty: "unknown"
+
+    def __post_init__(self) -> None:
+        if not (self.dt > 0 and math.isfinite(self.dt)):
+            raise ConfigError(f"dt must be a positive number of seconds, got {self.dt!r}")
+        if self.xy_frame not in _FRAMES:
+            raise ConfigError(f"xy_frame must be one of {', '.join(_FRAMES)}, got {self.xy_frame!r}")
+        if not 0 < self.fov_deg <= 180:
+            raise ConfigError(f"fov_deg must be in (0, 180] deg, got {self.fov_deg!r}")
+
+
+def _stem(name: str) -> int | None:
+    head = name.split(".", 1)[0]
+    return int(head) if head.isdigit() else None
+
+
+def _is_measurement(p: Path) -> bool:
+    return p.is_file() and (p.name.endswith(".json") or p.name.endswith(".json.gz")) and _stem(p.name) is not None
+
+
+def find_routes(root: Path) -> list[Path]:
+    """Route folders under ``root`` (``root`` itself included): folders with measurement files and no episode.json."""
+    root = Path(root)
+    found = []
+    for meas in sorted([root / MEASUREMENTS_DIR, *root.rglob(MEASUREMENTS_DIR)]):
+        route = meas.parent
+        if meas.is_dir() and not (route / EPISODE_FILE).exists() and route not in found \
+                and any(_is_measurement(p) for p in meas.iterdir()):
+            found.append(route)
+    return found
+
+
+def _episode_id(root: Path, route: Path) -> str:
+    rel = route.relative_to(root).as_posix() if route != root else route.name
+    return re.sub(r"[^A-Za-z0-9_-]+", "_", rel).strip("_") or "route"
+
+
+def _num(m: dict[str, Any], key: str, where: str, p: list[str]) -> float | None:
+    if key not in m:
+        return None
+    v = m[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        p.append(f"{where}: {key} must be a number, got {v!r}")
+        return None
+    return float(v)
+
+
+def to_native(src: dict[str, Any], frame: int, dt: float, xy_frame: str, where: str) -> tuple[dict[str, Any], list[str]]:
+    """Map one TransFuser/LBC measurement record to a native measurement (right-handed, SI).
+
+    Args:
+        src: the decoded measurement file.
+        frame: frame index (the file stem).
+        dt: s between frames (timestamp = frame × dt).
+        xy_frame: "gps" (x north, y east, theta compass) or "carla" (CARLA x, y, yaw rad).
+        where: file name for problems.
+
+    Returns:
+        ``(measurement, problems)``; fields absent from ``src`` stay absent.
+    """
+    p: list[str] = []
+    m: dict[str, Any] = {F.FRAME: frame, F.TIMESTAMP: round(frame * dt, 9)}
+    x, y, theta = (_num(src, k, where, p) for k in ("x", "y", "theta"))
+    if x is not None and y is not None:
+        m[F.LOCATION] = [y, x, 0.0] if xy_frame == "gps" else [x, -y, 0.0]
+    if theta is not None:
+        if not math.isfinite(theta):
+            p.append(f"{where}: theta must be finite, got {theta}")
+        else:
+            yaw = 90.0 - math.degrees(theta) if xy_frame == "gps" else -math.degrees(theta)
+            m[F.ROTATION] = {"roll": 0.0, "pitch": 0.0, "yaw": (yaw + 180.0) % 360.0 - 180.0}
+    speed = _num(src, "speed", where, p)
+    if speed is not None:
+        m[F.SPEED] = speed
+    control = {k: v for k in ("steer", "throttle", "brake") if (v := _num(src, k, where, p)) is not None}
+    if control:
+        m[F.CONTROL] = control
+    if "command" in src:
+        c = src["command"]
+        if isinstance(c, bool) or not isinstance(c, (int, float)) or not float(c).is_integer() \
+                or int(c) not in ROAD_OPTION.values():
+            p.append(f"{where}: command must be a RoadOption value (-1, 1..6), got {c!r}")
+        else:
+            m[F.COMMAND] = int(c)
+    if "light_hazard" in src:
+        hazard = bool(src["light_hazard"])
+        # TransFuser's light_hazard is "a red or yellow light stops the ego"; "red" stands for both.
+        m[F.TRAFFIC_LIGHT] = {"state": "red" if hazard else "none", "affects_ego": hazard}
+    return m, p
+
+
+def _png_gray(data: bytes) -> bool:
+    return data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 25 and data[25] == _PNG_GRAY
+
+
+def _seg_ref(path: Path, where: str) -> tuple[ImageRef | None, str | None]:
+    """Single-channel PNGs are kept as logged; otherwise the red channel (the CARLA tag) is re-encoded."""
+    data = path.read_bytes()
+    if _png_gray(data):
+        return ImageRef("png", path=path, source=where), None
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        return None, f"{where}: segmentation image does not decode"
+    tags = img if img.ndim == 2 else img[:, :, 2]              # BGR(A): index 2 is red
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(tags))
+    assert ok
+    return ImageRef("png", data=buf.tobytes(), source=where), None
+
+
+class TransfuserReader:
+    """:class:`~datakit.formats.base.Reader` for TransFuser/LBC-style route folders."""
+
+    name = NAME
+
+    def __init__(self, config: TransfuserConfig | None = None) -> None:
+        self.config = config or TransfuserConfig()
+
+    def detect(self, root: Path) -> Detection:
+        """Matches when some folder under ``root`` has ``measurements/NNNN.json[.gz]`` and no episode.json."""
+        root = Path(root)
+        if not root.is_dir():
+            return Detection(NAME, False, f"{root} is not a directory")
+        routes = find_routes(root)
+        if not routes:
+            return Detection(NAME, False, "no route folder with measurements/NNNN.json or .json.gz "
+                                          "(and without episode.json) found")
+        sensors = sorted({d.name for r in routes for d in r.iterdir() if d.is_dir() and d.name in SENSOR_FOLDERS})
+        return Detection(NAME, True, f"{len(routes)} route folder(s) with measurements/NNNN.json[.gz] and no "
+                                     f"episode.json; sensor folders {sensors or 'none'}, "
+                                     f"e.g. {_episode_id(root, routes[0])}")
+
+    def list_episodes(self, root: Path) -> list[str]:
+        """One episode per route folder, ids from the folder path relative to ``root``."""
+        root = Path(root)
+        routes = find_routes(root)
+        if not routes:
+            raise InputNotFoundError(f"{root}: no route folder with measurements/NNNN.json[.gz]")
+        return [_episode_id(root, r) for r in routes]
+
+    def read_episode(self, root: Path, episode: str) -> RawEpisode:
+        """Read one route folder: every measurement file becomes a frame; images matched by number."""
+        root = Path(root)
+        for route in find_routes(root):
+            if _episode_id(root, route) == episode:
+                return self._read(route, episode)
+        raise InputNotFoundError(f"{root}: no route folder for episode {episode!r}")
+
+    def iter_episodes(self, root: Path) -> Iterator[RawEpisode]:
+        """All route folders in sorted order."""
+        root = Path(root)
+        for ep in self.list_episodes(root):
+            yield self.read_episode(root, ep)
+
+    def _sensors(self, route: Path) -> tuple[dict[str, dict[int, Path]], list[str]]:
+        sensors: dict[str, dict[int, Path]] = {}
+        unmapped = []
+        for d in sorted(p for p in route.iterdir() if p.is_dir() and p.name != MEASUREMENTS_DIR):
+            member = SENSOR_FOLDERS.get(d.name)
+            if member is None:
+                unmapped.append(d.name)
+            elif member not in sensors:
+                sensors[member] = {n: f for f in d.iterdir()
+                                   if f.suffix.lower() in _IMAGE_EXT and (n := _stem(f.name)) is not None}
+        return sensors, unmapped
+
+    def _read(self, route: Path, episode: str) -> RawEpisode:
+        sensors, unmapped_sensors = self._sensors(route)
+        files = sorted((n, f) for f in (route / MEASUREMENTS_DIR).iterdir()
+                       if _is_measurement(f) and (n := _stem(f.name)) is not None)
+        frames, unmapped_keys, notes = [], set(), set()
+        for n, path in files:
+            where = f"{route.name}/{MEASUREMENTS_DIR}/{path.name}"
+            frame = RawFrame(episode, n, where, None)
+            try:
+                src, how = load_json_bytes(path.read_bytes(), where)
+                notes.update(how)
+                if not isinstance(src, dict):
+                    raise JSONDecodeProblem(f"{where}: expected a JSON object, got {type(src).__name__}")
+                frame.measurement, frame.problems = to_native(src, n, self.config.dt, self.config.xy_frame, where)
+                unmapped_keys.update(set(src) - _KNOWN_KEYS)
+            except JSONDecodeProblem as e:
+                frame.problems.append(str(e))
+            for member, by_frame in sensors.items():
+                img = by_frame.get(n)
+                if img is None:
+                    continue
+                src_name = f"{route.name}/{img.parent.name}/{img.name}"
+                if member == SEG_MEMBER:
+                    ref, prob = _seg_ref(img, src_name)
+                    if prob:
+                        frame.problems.append(prob)
+                    if ref is not None:
+                        frame.images[member] = ref
+                else:
+                    frame.images[member] = ImageRef(_IMAGE_EXT[img.suffix.lower()], path=img, source=src_name)
+            frames.append(frame)
+        meta = self._meta(route, episode, frames, unmapped_sensors, unmapped_keys, notes)
+        return RawEpisode(episode, meta, str(route), frames, missing=missing_of(frames),
+                          problems=[] if frames else [f"{route}: measurements/ holds no readable frame"],
+                          boundaries=[{"side": "start", "found": [{"rule": "route_folder", "at": str(route)}]}])
+
+    def _meta(self, route: Path, episode: str, frames: list[RawFrame], unmapped_sensors: list[str],
+              unmapped_keys: set[str], notes: set[str]) -> dict[str, Any]:
+        town = re.search(r"town(\d+[A-Za-z]*)", f"{route.parent.name}/{route.name}", re.IGNORECASE)
+        weather = re.search(r"_w(\d+)(?:_|$)", route.name)
+        cameras = {}
+        for cam in CAMERAS:
+            ref = next((f.images[cam] for f in frames if cam in f.images), None)
+            if ref is None:
+                continue
+            img = cv2.imdecode(np.frombuffer(ref.read(), np.uint8), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                continue
+            cameras[cam] = nominal_camera(cam, int(img.shape[1]), int(img.shape[0]), self.config.fov_deg)
+        meta: dict[str, Any] = {
+            "schema_version": RAW_SCHEMA_VERSION, "episode_id": episode,
+            "town": f"Town{town.group(1)}" if town else (self.config.town or "unknown"),
+            "weather": f"w{weather.group(1)}" if weather else (self.config.weather or "unknown"),
+            "dt": self.config.dt, "cameras": cameras, "collector": {"name": "transfuser-lbc", "version": "unknown"},
+            "frames": len(frames), "source_format": NAME, "xy_frame": self.config.xy_frame,
+            "camera_mount": "nominal (not logged)",
+        }
+        if unmapped_sensors:
+            meta["unmapped_sensors"] = unmapped_sensors
+        if unmapped_keys:
+            meta["unmapped_keys"] = sorted(unmapped_keys)
+        if notes:
+            meta["decoding"] = sorted(notes)
+        return meta

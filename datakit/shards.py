@@ -1,0 +1,439 @@
+"""WebDataset shard files: deterministic tar writing, the offsets sidecar, and offset-based reads.
+
+A shard is a plain POSIX (ustar) tar in which each sample is a run of members sharing a key
+(``{key}.rgb_front.jpg``, …, ``{key}.json``; ``docs/dataset-format.md``). Headers are
+deterministic (mtime 0, uid/gid 0, empty uname/gname, mode 0o644), so equal samples give
+byte-identical shards. Beside each ``name.tar`` sits ``name.offsets.json`` with the byte offset and
+size of every member's data, so a reader can ``mmap`` a shard and slice one member out of it
+without walking the tar (:class:`ShardReader`, :func:`read_member`, :func:`read_sample`).
+
+Writing is crash-safe: a shard and its sidecar are written under a temporary name
+(``*.partial``) and renamed only when complete, so a killed run never leaves a partial shard
+under its final name.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import mmap
+import os
+import tarfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Mapping, Sequence
+
+from datakit.errors import ShardCorruptError
+
+__all__ = [
+    "BLOCK",
+    "PARTIAL_SUFFIX",
+    "OFFSETS_SUFFIX",
+    "ShardInfo",
+    "EncodedSample",
+    "encode_sample",
+    "tar_header",
+    "offsets_path",
+    "ShardWriter",
+    "write_shard",
+    "read_shard",
+    "load_offsets",
+    "ShardReader",
+    "read_member",
+    "read_sample",
+]
+
+BLOCK = 512                          # tar block size, bytes
+_END_OF_ARCHIVE = b"\0" * (2 * BLOCK)  # two zero blocks close a tar
+PARTIAL_SUFFIX = ".partial"          # temporary name of a shard (or sidecar) being written
+OFFSETS_SUFFIX = ".offsets.json"     # sidecar: shards/train-000000.tar → train-000000.offsets.json
+
+# Fixed parts of a ustar header, byte-identical to tarfile.TarInfo.tobuf(USTAR_FORMAT) for a
+# regular file with mode 0o644, uid/gid 0, mtime 0 and empty uname/gname.
+_MODE_UID_GID = b"0000644\0" + b"0000000\0" + b"0000000\0"            # 24 bytes
+_MTIME = b"00000000000\0"                                              # 12 bytes
+_TAIL = (b"0" + b"\0" * 100 + b"ustar\x0000" + b"\0" * 32 + b"\0" * 32
+         + b"\0" * 16 + b"\0" * 155 + b"\0" * 12)  # typeflag … dev numbers (empty), prefix, pad
+_CHKSUM_BLANK = b" " * 8
+_FIXED_SUM = sum(_MODE_UID_GID) + sum(_MTIME) + sum(_CHKSUM_BLANK) + sum(_TAIL)
+_MAX_NAME = 100
+_MAX_SIZE = 8**11 - 1                # largest size an 11-digit octal field holds (8 GiB)
+
+
+def tar_header(name: str, size: int) -> bytes:
+    """The deterministic 512-byte ustar header of a regular file member.
+
+    Args:
+        name: member name (ASCII, at most 100 bytes; sample keys are far shorter).
+        size: data size in bytes.
+
+    Returns:
+        The header block, identical to what ``tarfile`` writes for the same member with
+        mode 0o644, uid/gid 0, mtime 0 and empty owner names.
+
+    Raises:
+        ValueError: the name is too long or not ASCII, or the size does not fit a ustar header.
+    """
+    raw = name.encode("ascii")
+    if len(raw) > _MAX_NAME:
+        raise ValueError(f"tar member name {name!r} is longer than {_MAX_NAME} bytes")
+    if not 0 <= size <= _MAX_SIZE:
+        raise ValueError(f"tar member {name!r}: size {size} does not fit a ustar header")
+    name_field = raw.ljust(_MAX_NAME, b"\0")
+    size_field = b"%011o\0" % size
+    chksum = _FIXED_SUM + sum(name_field) + sum(size_field)
+    return b"".join((name_field, _MODE_UID_GID, size_field, _MTIME,
+                     b"%06o\0 " % chksum, _TAIL))
+
+
+def _padding(size: int) -> bytes:
+    return b"\0" * (-size % BLOCK)
+
+
+@dataclass(frozen=True)
+class EncodedSample:
+    """One sample already laid out as tar bytes (headers + data + padding of every member).
+
+    ``members`` maps each member's suffix (``"rgb_front.jpg"``, ``"json"``) to the
+    ``(offset, size)`` of its data *relative to the start of this blob*. Building the blob is the
+    expensive part of writing and can happen in a worker process; the writer only appends it.
+    """
+
+    key: str
+    blob: bytes
+    members: dict[str, tuple[int, int]]
+
+
+def encode_sample(key: str, members: Sequence[tuple[str, bytes]]) -> EncodedSample:
+    """Lay out one sample's members as tar bytes, in the order given.
+
+    Args:
+        key: the sample key (no dots).
+        members: ``(suffix, data)`` pairs, e.g. ``("rgb_front.jpg", jpeg_bytes)``; the member is
+            named ``{key}.{suffix}``.
+
+    Returns:
+        The encoded sample.
+
+    Raises:
+        ValueError: the key contains a dot, or a suffix repeats.
+    """
+    if "." in key:
+        raise ValueError(f"sample key {key!r} must not contain '.'")
+    parts: list[bytes] = []
+    offsets: dict[str, tuple[int, int]] = {}
+    pos = 0
+    for suffix, data in members:
+        if suffix in offsets:
+            raise ValueError(f"sample {key!r}: member {suffix!r} given twice")
+        size = len(data)
+        parts.append(tar_header(f"{key}.{suffix}", size))
+        parts.append(data)
+        pad = _padding(size)
+        parts.append(pad)
+        offsets[suffix] = (pos + BLOCK, size)
+        pos += BLOCK + size + len(pad)
+    return EncodedSample(key=key, blob=b"".join(parts), members=offsets)
+
+
+def offsets_path(shard: Path) -> Path:
+    """The offsets sidecar of a shard: ``train-000000.tar`` → ``train-000000.offsets.json``."""
+    return shard.with_name(shard.name.removesuffix(".tar") + OFFSETS_SUFFIX)
+
+
+@dataclass
+class ShardInfo:
+    """What a finished shard holds; ``path``/``offsets`` are relative to the dataset root when
+    the writer was given one, else absolute."""
+
+    path: str
+    split: str
+    samples: int
+    bytes: int
+    sha256: str
+    episodes: list[str]
+    offsets: str
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``index.json`` ``shards`` entry."""
+        return {"path": self.path, "split": self.split, "samples": self.samples,
+                "bytes": self.bytes, "sha256": self.sha256, "episodes": list(self.episodes),
+                "offsets": self.offsets}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "ShardInfo":
+        """Inverse of :meth:`to_dict`."""
+        return cls(path=d["path"], split=d["split"], samples=int(d["samples"]),
+                   bytes=int(d["bytes"]), sha256=d["sha256"], episodes=list(d["episodes"]),
+                   offsets=d["offsets"])
+
+
+def _fsync_rename(tmp: Path, final: Path) -> None:
+    os.replace(tmp, final)
+    try:  # make the rename durable; not every filesystem lets us open a directory
+        fd = os.open(final.parent, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@dataclass
+class ShardWriter:
+    """Append encoded samples to one shard; :meth:`close` makes it appear under its final name.
+
+    The tar is written to ``{path}.partial`` while its sha256 is computed on the fly; on close the
+    end-of-archive blocks are added, the offsets sidecar is written (also via a temporary name),
+    the tar is fsynced and renamed. :meth:`abort` removes the temporary files.
+    """
+
+    path: Path                        # final shard path, e.g. dataset/shards/train-000000.tar
+    split: str = ""                   # recorded in ShardInfo
+    root: Path | None = None          # make ShardInfo paths relative to this directory
+    fsync: bool = True                # fsync the tar before renaming (crash safety)
+    _file: Any = field(init=False, repr=False)
+    _sha: Any = field(init=False, repr=False)
+    _pos: int = field(init=False, default=0)
+    _samples: list[dict[str, Any]] = field(init=False, default_factory=list)
+    _episodes: list[str] = field(init=False, default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.path = Path(self.path)
+        self._tmp = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
+        self._file = open(self._tmp, "wb")
+        self._sha = hashlib.sha256()
+
+    @property
+    def samples(self) -> int:
+        """Samples written so far."""
+        return len(self._samples)
+
+    @property
+    def bytes(self) -> int:
+        """Bytes written so far (without the end-of-archive blocks)."""
+        return self._pos
+
+    def add(self, sample: EncodedSample, episode: str | None = None) -> None:
+        """Append one encoded sample; ``episode`` is recorded in the shard's episode list."""
+        self._file.write(sample.blob)
+        self._sha.update(sample.blob)
+        base = self._pos
+        self._samples.append({"key": sample.key, "members": {
+            suffix: [base + off, size] for suffix, (off, size) in sample.members.items()}})
+        self._pos += len(sample.blob)
+        if episode is not None and (not self._episodes or self._episodes[-1] != episode):
+            self._episodes.append(episode)
+
+    def close(self) -> ShardInfo:
+        """Finish the shard: end blocks, sidecar, fsync, rename. Returns its index entry."""
+        self._file.write(_END_OF_ARCHIVE)
+        self._sha.update(_END_OF_ARCHIVE)
+        size = self._pos + len(_END_OF_ARCHIVE)
+        self._file.flush()
+        if self.fsync:
+            os.fsync(self._file.fileno())
+        self._file.close()
+        side = offsets_path(self.path)
+        side_tmp = side.with_name(side.name + PARTIAL_SUFFIX)
+        side_tmp.write_text(json.dumps({"shard": self.path.name, "samples": self._samples},
+                                       separators=(",", ":")) + "\n")
+        os.replace(side_tmp, side)     # sidecar first: a shard under its final name has one
+        _fsync_rename(self._tmp, self.path)
+
+        def rel(p: Path) -> str:
+            return p.relative_to(self.root).as_posix() if self.root is not None else str(p)
+
+        return ShardInfo(path=rel(self.path), split=self.split, samples=len(self._samples),
+                         bytes=size, sha256=self._sha.hexdigest(), episodes=list(self._episodes),
+                         offsets=rel(side))
+
+    def abort(self) -> None:
+        """Drop the shard being written (removes the temporary file)."""
+        if not self._file.closed:
+            self._file.close()
+        self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> "ShardWriter":
+        return self
+
+    def __exit__(self, exc_type: Any, *_: Any) -> None:
+        if exc_type is not None:
+            self.abort()
+        elif not self._file.closed:
+            self.close()
+
+
+def write_shard(path: Path, samples: Iterable[tuple[str, Sequence[tuple[str, bytes]]]],
+                split: str = "") -> ShardInfo:
+    """Write one whole shard from ``(key, [(suffix, data), ...])`` samples, in order.
+
+    Args:
+        path: final shard path (``*.tar``); its sidecar is written beside it.
+        samples: the samples; members keep the order given.
+        split: recorded in the returned info.
+
+    Returns:
+        The shard's index entry (absolute paths).
+    """
+    with ShardWriter(Path(path), split=split) as w:
+        for key, members in samples:
+            w.add(encode_sample(key, members))
+        return w.close()
+
+
+def read_shard(path: Path) -> Iterator[tuple[str, dict[str, bytes]]]:
+    """Walk a shard with ``tarfile`` and yield ``(key, {suffix: data})`` per sample, in order.
+
+    This is the sequential reader (it needs no sidecar); for random access use
+    :class:`ShardReader`.
+
+    Raises:
+        ShardCorruptError: the tar is truncated or unreadable, or holds a non-file member.
+    """
+    path = Path(path)
+    key: str | None = None
+    members: dict[str, bytes] = {}
+    try:
+        with open(path, "rb") as raw, tarfile.open(fileobj=raw, mode="r:") as tar:
+            for info in tar:
+                if not info.isfile():
+                    raise ShardCorruptError(f"{path}: member {info.name!r} is not a regular file")
+                k, _, suffix = info.name.partition(".")
+                if k != key:
+                    if key is not None:
+                        yield key, members
+                    key, members = k, {}
+                f = tar.extractfile(info)
+                assert f is not None  # regular file, checked above
+                data = f.read()
+                if len(data) != info.size:
+                    raise tarfile.ReadError(f"member {info.name!r} has {len(data)} of {info.size} bytes")
+                members[suffix] = data
+            # tarfile stops quietly at end of file; a complete tar ends with two zero blocks
+            raw.seek(tar.offset)
+            if raw.read(len(_END_OF_ARCHIVE)) != _END_OF_ARCHIVE:
+                raise tarfile.ReadError(f"no end-of-archive blocks after byte {tar.offset}")
+    except (tarfile.TarError, OSError, EOFError) as e:
+        raise ShardCorruptError(f"{path}: unreadable tar ({e}); re-run `datakit ingest` "
+                                f"or `datakit verify` to find the damaged shard") from e
+    if key is not None:
+        yield key, members
+
+
+def load_offsets(shard: Path) -> list[dict[str, Any]]:
+    """Read a shard's offsets sidecar: ``[{"key": k, "members": {suffix: [offset, size]}}]``.
+
+    Raises:
+        ShardCorruptError: the sidecar is missing or not valid JSON of the documented shape.
+    """
+    side = offsets_path(Path(shard))
+    try:
+        doc = json.loads(side.read_text())
+        samples = doc["samples"]
+        if not isinstance(samples, list):
+            raise TypeError("'samples' is not a list")
+        return samples
+    except FileNotFoundError as e:
+        raise ShardCorruptError(f"{side}: offsets sidecar missing for shard {Path(shard).name}") from e
+    except (ValueError, KeyError, TypeError) as e:
+        raise ShardCorruptError(f"{side}: malformed offsets sidecar ({e})") from e
+
+
+class ShardReader:
+    """Random access to one shard through its offsets sidecar and an ``mmap`` of the tar.
+
+    ``reader[i]`` or ``reader.sample(key)`` returns ``{suffix: bytes}``;
+    ``reader.member(key, "json")`` slices one member. Use as a context manager or call
+    :meth:`close`.
+    """
+
+    def __init__(self, path: Path, offsets: list[dict[str, Any]] | None = None) -> None:
+        self.path = Path(path)
+        self.samples = offsets if offsets is not None else load_offsets(self.path)
+        self._position = {s["key"]: i for i, s in enumerate(self.samples)}
+        try:
+            self._f = open(self.path, "rb")
+        except OSError as e:
+            raise ShardCorruptError(f"{self.path}: cannot open shard ({e})") from e
+        size = os.fstat(self._f.fileno()).st_size
+        self._map = mmap.mmap(self._f.fileno(), 0, access=mmap.ACCESS_READ) if size else None
+        self._size = size
+
+    @property
+    def keys(self) -> list[str]:
+        """Sample keys in shard order."""
+        return [s["key"] for s in self.samples]
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def position(self, key: str) -> int:
+        """Index of a key inside the shard. Raises KeyError when absent."""
+        return self._position[key]
+
+    def _slice(self, offset: int, size: int, what: str) -> bytes:
+        if self._map is None or offset < 0 or offset + size > self._size:
+            raise ShardCorruptError(f"{self.path}: {what} at [{offset}, {offset + size}) lies "
+                                    f"outside the {self._size}-byte shard (truncated?)")
+        return self._map[offset:offset + size]
+
+    def __getitem__(self, i: int) -> dict[str, bytes]:
+        entry = self.samples[i]
+        return {s: self._slice(o, n, f"{entry['key']}.{s}") for s, (o, n) in entry["members"].items()}
+
+    def sample(self, key: str) -> dict[str, bytes]:
+        """All members of one sample by key."""
+        return self[self._position[key]]
+
+    def member(self, key: str, suffix: str) -> bytes:
+        """One member of one sample, e.g. ``member(k, "json")``. Raises KeyError when absent."""
+        o, n = self.samples[self._position[key]]["members"][suffix]
+        return self._slice(o, n, f"{key}.{suffix}")
+
+    def __iter__(self) -> Iterator[tuple[str, dict[str, bytes]]]:
+        for i, entry in enumerate(self.samples):
+            yield entry["key"], self[i]
+
+    def close(self) -> None:
+        """Release the mapping and the file."""
+        if self._map is not None:
+            self._map.close()
+            self._map = None
+        self._f.close()
+
+    def __enter__(self) -> "ShardReader":
+        return self
+
+    def __exit__(self, *_: Any) -> None:
+        self.close()
+
+
+def read_member(shard: Path, offset: int, size: int) -> bytes:
+    """Read ``size`` bytes at ``offset`` of a shard (one member's data) with a single ``pread``.
+
+    Raises:
+        ShardCorruptError: the range lies outside the file.
+    """
+    with open(shard, "rb") as f:
+        data = os.pread(f.fileno(), size, offset)
+    if len(data) != size:
+        raise ShardCorruptError(f"{shard}: member at [{offset}, {offset + size}) lies outside "
+                                f"the shard (truncated?)")
+    return data
+
+
+def read_sample(shard: Path, entry: Mapping[str, Any]) -> dict[str, bytes]:
+    """Read every member of one sidecar entry (``{"key", "members": {suffix: [off, size]}}``)."""
+    with open(shard, "rb") as f:
+        out: dict[str, bytes] = {}
+        for suffix, (offset, size) in entry["members"].items():
+            data = os.pread(f.fileno(), size, offset)
+            if len(data) != size:
+                raise ShardCorruptError(f"{shard}: {entry['key']}.{suffix} at [{offset}, "
+                                        f"{offset + size}) lies outside the shard (truncated?)")
+            out[suffix] = data
+    return out

@@ -1,0 +1,94 @@
+"""The scripted autopilot: pure-pursuit steering along the route and IDM speed control.
+
+It is one controller of the :class:`~datakit.synth.world.World` (privileged: it reads the route,
+the light ahead and the lead vehicle from the world, like CARLA's BasicAgent); a trained policy
+replaces it in closed-loop evaluation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from datakit.errors import ConfigError
+from datakit.synth.vehicle import Control
+from datakit.synth.world import World
+
+__all__ = ["AutopilotConfig", "Autopilot"]
+
+
+@dataclass
+class AutopilotConfig:
+    """Driving style of the autopilot."""
+
+    cruise_speed: float = 8.0        # m/s on straight roads
+    max_lateral_accel: float = 2.0   # m/s², bounds the speed in curves: v ≤ sqrt(a / κ)
+    comfort_decel: float = 3.0       # m/s², IDM comfortable braking
+    max_accel: float = 2.0           # m/s², IDM acceleration
+    min_gap: float = 3.0             # m, standstill gap to the lead vehicle / the stop line margin
+    headway: float = 1.2             # s, desired time gap to the lead vehicle
+    lookahead_min: float = 3.0       # m, pure-pursuit lookahead at standstill
+    lookahead_gain: float = 0.6      # s, lookahead grows by this × speed
+    stop_for_yellow: bool = True     # brake for yellow when the stop line can still be reached comfortably
+
+    def __post_init__(self) -> None:
+        for name in ("cruise_speed", "max_lateral_accel", "comfort_decel", "max_accel", "lookahead_min"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"AutopilotConfig.{name} must be > 0, got {getattr(self, name)!r}")
+
+
+class Autopilot:
+    """Follows the world's route, stops at red lights and keeps its distance to the lead vehicle."""
+
+    def __init__(self, cfg: AutopilotConfig | None = None) -> None:
+        self.cfg = cfg or AutopilotConfig()
+
+    def __call__(self, world: World) -> Control:
+        """The control for the world's current frame."""
+        return self.run_step(world)
+
+    def target_accel(self, world: World) -> float:
+        """Desired longitudinal acceleration (m/s²) from the IDM with lights and the lead as obstacles."""
+        cfg, e, p = self.cfg, world.ego, world.params
+        v = e.speed
+        s_front = world.route_s + p.length / 2
+        horizon = max(15.0, v * 3.0)
+        curvature = world.route.max_curvature(world.route_s, world.route_s + horizon)
+        v0 = min(cfg.cruise_speed, math.sqrt(cfg.max_lateral_accel / max(curvature, 1e-4)))
+        remaining = world.route.length - s_front
+        obstacles: list[tuple[float, float]] = [(remaining + cfg.min_gap, 0.0)]  # stop at the route end
+        crossing, dist, state = world.light_ahead(s_front)
+        if crossing is not None and (state == "red" or (state == "yellow" and cfg.stop_for_yellow)):
+            can_stop = dist > v * v / (2 * 6.0)  # otherwise (late yellow) go through
+            if state == "red" or can_stop:
+                obstacles.append((dist - 0.5 + cfg.min_gap, 0.0))  # the stop point is 0.5 m before the line
+        lead, gap = world.lead()
+        if lead is not None and gap is not None:
+            obstacles.append((gap, lead.speed))
+        acc = cfg.max_accel * (1 - (v / max(v0, 0.1)) ** 4)
+        for gap_m, v_lead in obstacles:
+            s_star = cfg.min_gap + v * cfg.headway + v * (v - v_lead) / (2 * math.sqrt(cfg.max_accel * cfg.comfort_decel))
+            acc -= cfg.max_accel * (max(s_star, 0.0) / max(gap_m, 0.05)) ** 2
+        return acc
+
+    def run_step(self, world: World) -> Control:
+        """Steering by pure pursuit from the rear axle; throttle/brake invert the vehicle's speed model."""
+        cfg, e, p = self.cfg, world.ego, world.params
+        lookahead = cfg.lookahead_min + cfg.lookahead_gain * e.speed
+        tx, ty = world.route.point_at(world.route_s + lookahead)
+        rx = e.x - p.cg_to_rear * math.cos(e.yaw)
+        ry = e.y - p.cg_to_rear * math.sin(e.yaw)
+        alpha = math.atan2(ty - ry, tx - rx) - e.yaw
+        ld = max(math.hypot(tx - rx, ty - ry), 1e-3)
+        wheel = math.atan2(2 * p.wheelbase * math.sin(alpha), ld)
+        steer = max(-1.0, min(1.0, wheel / math.radians(p.max_steer_deg)))
+        acc = self.target_accel(world)
+        coast = world.model.longitudinal_accel(Control(), e.speed)  # drag + rolling resistance
+        if e.speed < 0.3 and acc < 0.3:
+            return Control(steer=steer, throttle=0.0, brake=1.0 if acc < 0 else 0.3)
+        if acc >= coast:
+            full = world.model.longitudinal_accel(Control(throttle=1.0), e.speed) - coast
+            throttle = (acc - coast) / max(full, 1e-3)
+            return Control(steer=steer, throttle=min(max(throttle, 0.0), 1.0), brake=0.0)
+        brake = (coast - acc) / p.max_decel
+        return Control(steer=steer, throttle=0.0, brake=min(max(brake, 0.0), 1.0))

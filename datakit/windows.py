@@ -1,0 +1,243 @@
+"""The window index of a split (from ``frames.parquet`` + ``index.json``) and the per-epoch window order.
+
+A *window* is ``history + future`` consecutive ingested frames of one episode. Windows are
+numbered ``0 … N-1`` episode by episode (episodes sorted by id, frames in order), so
+``N = Σ_episodes max(0, frames − window_len + 1)``. A window is located by frame *rows* (one row
+per ingested frame, in shard order), and every row knows its shard and its position inside it, so
+an episode that continues into the next shard loses no window: the reader fetches each frame by
+offsets from whichever shard holds it (``docs/loader.md``).
+
+The order of one epoch (:func:`epoch_order`) is fixed by ``(seed, epoch)`` alone:
+
+1. windows are grouped into *chunks* of at most ``chunk_windows`` consecutive windows of one
+   episode, and the chunks are permuted (the episode-chunk-order shuffle);
+2. the resulting sequence is cut into ``world_size`` equal contiguous parts, one per rank, padded
+   by repeating windows from the start of the sequence (``uneven="pad"``) or truncated to
+   ``N // world_size`` (``uneven="drop"``), so every rank has the same number of windows;
+3. each rank's part is cut into blocks of ``shuffle_buffer`` windows (rounded up to whole
+   batches) and each block is permuted (the sample shuffle buffer, seeded by
+   ``(seed, epoch, rank, block)``).
+
+Batch ``j`` of a rank is ``order[j * batch_size:(j + 1) * batch_size]``. Everything here is
+integer arithmetic over the index; no image is touched.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from datakit.dataset import load_frames, load_index
+from datakit.errors import IndexMismatchError, LoaderError
+from datakit.schema import sample_key
+
+__all__ = ["UNEVEN", "FrameTable", "WindowIndex", "OrderConfig", "load_frame_table", "epoch_order",
+           "rank_windows", "num_batches"]
+
+UNEVEN: tuple[str, ...] = ("pad", "drop")
+
+
+@dataclass(frozen=True)
+class FrameTable:
+    """The ingested frames of one split, one row per frame, episodes sorted by id, frames in order."""
+
+    split: str
+    episodes: tuple[str, ...]     # episode ids, in row order
+    episode_start: np.ndarray     # (E + 1,) int64: rows of episode e are [start[e], start[e + 1])
+    frame: np.ndarray             # (N,) int64 frame number inside its episode
+    shard: np.ndarray             # (N,) int32 index into ``shards``
+    position: np.ndarray          # (N,) int64 sample index inside its shard
+    shards: tuple[str, ...]       # shard paths relative to the dataset root, index order
+    shard_samples: tuple[int, ...]  # samples per shard (index.json)
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+    @property
+    def episode_of_row(self) -> np.ndarray:
+        """(N,) int64 episode number of each row."""
+        return np.repeat(np.arange(len(self.episodes)), np.diff(self.episode_start))
+
+    def key(self, row: int) -> str:
+        """The sample key of one row."""
+        e = int(np.searchsorted(self.episode_start, row, side="right")) - 1
+        return sample_key(self.episodes[e], int(self.frame[row]))
+
+
+def load_frame_table(root: Path, split: str, index: Mapping[str, Any] | None = None) -> FrameTable:
+    """Build the frame table of one split from ``frames.parquet``, checked against ``index.json``.
+
+    Args:
+        root: a local dataset directory.
+        split: e.g. ``"train"``.
+        index: the parsed ``index.json`` when the caller has it already.
+
+    Returns:
+        The split's frames in episode/frame order with their shard and position.
+
+    Raises:
+        LoaderError: the split does not exist in the dataset.
+        IndexMismatchError: ``frames.parquet`` disagrees with ``index.json`` (frame counts, shard
+            names, positions) or repeats a frame.
+    """
+    index = load_index(root) if index is None else index
+    frames_path = Path(root) / "frames.parquet"
+    splits = index.get("splits", {})
+    if split not in splits:
+        raise LoaderError(f"{root}: no split {split!r} (splits: {', '.join(sorted(splits)) or 'none'})")
+    shards = [s for s in index["shards"] if s["split"] == split]
+    shard_paths = tuple(s["path"] for s in shards)
+    lookup = {p: i for i, p in enumerate(shard_paths)}
+    lookup.update({Path(p).name: i for i, p in enumerate(shard_paths)})
+
+    table = load_frames(root)
+    table = table.filter(_eq(table.column("split"), split))
+    episode = np.asarray(table.column("episode").to_pylist(), dtype=object)
+    frame = table.column("frame").to_numpy().astype(np.int64)
+    position = table.column("position").to_numpy().astype(np.int64)
+    shard_names = table.column("shard").to_pylist()
+    unknown = sorted({s for s in shard_names if s not in lookup})
+    if unknown:
+        raise IndexMismatchError(f"{frames_path}: shard(s) {', '.join(unknown[:3])} of split {split!r} "
+                                 f"are not in index.json; re-run `datakit ingest`")
+    shard = np.fromiter((lookup[s] for s in shard_names), dtype=np.int32, count=len(shard_names))
+    expected = int(splits[split].get("frames", len(frame)))
+    if len(frame) != expected:
+        raise IndexMismatchError(f"{frames_path}: {len(frame)} rows for split {split!r}, index.json "
+                                 f"says {expected} frames; re-run `datakit ingest`")
+
+    order = np.lexsort((frame, episode.astype(str))) if len(frame) else np.zeros(0, np.int64)
+    episode, frame, shard, position = episode[order], frame[order], shard[order], position[order]
+    new_episode = np.ones(len(frame), dtype=bool)
+    new_episode[1:] = episode[1:] != episode[:-1]
+    same = ~new_episode[1:]
+    if np.any(same & (frame[1:] <= frame[:-1])):
+        i = int(np.flatnonzero(same & (frame[1:] <= frame[:-1]))[0]) + 1
+        raise IndexMismatchError(f"{frames_path}: frame {frame[i]} of episode {episode[i]} appears twice")
+    samples = tuple(int(s["samples"]) for s in shards)
+    bad = np.flatnonzero((position < 0) | (position >= np.asarray(samples, np.int64)[shard])) if len(frame) else []
+    if len(bad):
+        i = int(bad[0])
+        raise IndexMismatchError(f"{frames_path}: position {position[i]} of {episode[i]} frame {frame[i]} "
+                                 f"lies outside shard {shard_paths[shard[i]]} ({samples[shard[i]]} samples)")
+    starts = np.flatnonzero(new_episode)
+    return FrameTable(split=split, episodes=tuple(str(e) for e in episode[starts]),
+                      episode_start=np.append(starts, len(frame)).astype(np.int64),
+                      frame=frame, shard=shard, position=position, shards=shard_paths,
+                      shard_samples=samples)
+
+
+def _eq(column: Any, value: str) -> Any:
+    import pyarrow.compute as pc
+
+    return pc.equal(column, value)
+
+
+class WindowIndex:
+    """Windows of ``length`` consecutive frames of one episode over a :class:`FrameTable`.
+
+    Window ids are ``0 … len-1``, episode by episode; :meth:`rows` maps ids to frame rows.
+    Memory is O(episodes): nothing per window is stored.
+    """
+
+    def __init__(self, table: FrameTable, length: int) -> None:
+        if length < 1:
+            raise ValueError(f"window length must be ≥ 1, got {length}")
+        self.table = table
+        self.length = length
+        frames = np.diff(table.episode_start)
+        self.per_episode = np.maximum(frames - length + 1, 0)          # (E,) windows per episode
+        self.offset = np.concatenate([[0], np.cumsum(self.per_episode)]).astype(np.int64)  # (E + 1,)
+
+    def __len__(self) -> int:
+        return int(self.offset[-1])
+
+    def episode(self, ids: np.ndarray) -> np.ndarray:
+        """(n,) episode number of each window id."""
+        return np.searchsorted(self.offset, np.asarray(ids, np.int64), side="right") - 1
+
+    def rows(self, ids: np.ndarray) -> np.ndarray:
+        """(n, length) frame rows of each window, oldest first."""
+        ids = np.asarray(ids, np.int64)
+        e = self.episode(ids)
+        first = self.table.episode_start[e] + (ids - self.offset[e])
+        return first[:, None] + np.arange(self.length, dtype=np.int64)[None, :]
+
+    def chunks(self, chunk_windows: int) -> np.ndarray:
+        """(C, 2) ``[begin, end)`` window-id ranges: runs of ≤ ``chunk_windows`` windows of one episode."""
+        out = []
+        for e in np.flatnonzero(self.per_episode):
+            begin, end = int(self.offset[e]), int(self.offset[e + 1])
+            starts = np.arange(begin, end, chunk_windows, dtype=np.int64)
+            out.append(np.stack([starts, np.minimum(starts + chunk_windows, end)], axis=1))
+        return np.concatenate(out) if out else np.zeros((0, 2), np.int64)
+
+
+@dataclass(frozen=True)
+class OrderConfig:
+    """The options that fix an epoch's window order (a view of ``LoaderConfig``)."""
+
+    batch_size: int = 64          # windows per batch
+    shuffle: bool = True          # permute chunks and shuffle inside blocks
+    seed: int = 0                 # with the epoch, seeds every permutation
+    chunk_windows: int = 16       # windows per episode chunk (unit of the chunk-order shuffle)
+    shuffle_buffer: int = 1024    # windows per shuffle block (rounded up to whole batches)
+    uneven: str = "pad"           # "pad" | "drop": how ranks are made equal
+    drop_last: bool = False       # drop each rank's final partial batch
+
+
+def rank_windows(total: int, world_size: int, uneven: str) -> int:
+    """Windows each rank yields per epoch: ``ceil(total / world)`` (pad) or ``total // world`` (drop)."""
+    return -(-total // world_size) if uneven == "pad" else total // world_size
+
+
+def num_batches(total: int, cfg: OrderConfig, world_size: int) -> int:
+    """Batches each rank yields per epoch (the loader's ``len()``)."""
+    n = rank_windows(total, world_size, cfg.uneven)
+    return n // cfg.batch_size if cfg.drop_last else -(-n // cfg.batch_size)
+
+
+def epoch_order(windows: WindowIndex, cfg: OrderConfig, epoch: int, rank: int = 0,
+                world_size: int = 1) -> np.ndarray:
+    """The window ids one rank yields in one epoch, in order (batch ``j`` is the ``j``-th slice).
+
+    Args:
+        windows: the split's window index.
+        cfg: the ordering options.
+        epoch: the epoch number (with ``cfg.seed`` it seeds every permutation).
+        rank: this process's rank in ``[0, world_size)``.
+        world_size: number of ranks.
+
+    Returns:
+        (num_batches · batch_size or fewer,) int64 window ids; equal length on every rank.
+
+    Raises:
+        LoaderError: there are no windows, or fewer windows than ranks with ``uneven="drop"``.
+    """
+    total = len(windows)
+    if total == 0:
+        raise LoaderError(f"split {windows.table.split!r} has no window of {windows.length} frames "
+                          f"(episodes are shorter); lower history/future")
+    per_rank = rank_windows(total, world_size, cfg.uneven)
+    if per_rank == 0:
+        raise LoaderError(f"split {windows.table.split!r} has {total} windows for {world_size} ranks "
+                          f"with uneven='drop'; use uneven='pad' or fewer ranks")
+    if cfg.shuffle:
+        chunks = windows.chunks(cfg.chunk_windows)
+        chunks = chunks[np.random.default_rng([cfg.seed, epoch]).permutation(len(chunks))]
+        seq = np.concatenate([np.arange(b, e, dtype=np.int64) for b, e in chunks])
+    else:
+        seq = np.arange(total, dtype=np.int64)
+    begin = rank * per_rank
+    part = np.take(seq, np.arange(begin, begin + per_rank) % total)     # pad wraps to the start
+    used = num_batches(total, cfg, world_size) * cfg.batch_size
+    if cfg.shuffle:
+        block = max(1, math.ceil(cfg.shuffle_buffer / cfg.batch_size)) * cfg.batch_size
+        for b, start in enumerate(range(0, len(part), block)):
+            rng = np.random.default_rng([cfg.seed, epoch, rank, b])
+            part[start:start + block] = rng.permutation(part[start:start + block])
+    return part[:used]

@@ -1,0 +1,256 @@
+"""The Action Prediction Network: four command branches, each FC → h0 → GRU predicting K waypoint offsets."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from models.encoder import _from_dict
+
+__all__ = ["APNConfig", "APN", "waypoint_l1"]
+
+# Shape legend: B batch, D latent width (α_t), N branches, H GRU hidden, K waypoints.
+# Branch order (paper; datakit.schema.BRANCHES): 0 follow lane, 1 straight, 2 left, 3 right.
+
+
+@dataclass
+class APNConfig:
+    """Shape of the APN (paper, "Action Prediction"); waypoints are in the ego frame, x forward, y left, m."""
+
+    in_dim: int = 128  # D, width of α_t
+    hidden: int = 64  # H, GRU hidden size; the branch FC layers end in h0 of this width
+    num_branches: int = 4  # N: follow lane, straight, left, right
+    num_waypoints: int = 2  # K: w_near (5 m) and w_far (10 m)
+    fc_sizes: tuple[int, ...] = (256, 128)  # hidden FC widths of each branch before h0 (ReLU between)
+    speed_head: bool = False  # add a per-branch target-speed output (m/s) for the controller
+    speed_weight: float = 0.1  # weight of the speed L1 term in APN.loss (only with speed_head)
+
+    def __post_init__(self) -> None:
+        for name in ("in_dim", "hidden", "num_branches", "num_waypoints"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"APNConfig.{name}: expected a positive integer, got {getattr(self, name)}")
+        self.fc_sizes = tuple(int(w) for w in self.fc_sizes)
+        if any(w < 1 for w in self.fc_sizes):
+            raise ValueError(f"APNConfig.fc_sizes: expected positive widths, got {self.fc_sizes}")
+        if not (math.isfinite(self.speed_weight) and self.speed_weight >= 0):
+            raise ValueError(f"APNConfig.speed_weight: expected a finite weight >= 0, got {self.speed_weight}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict for config.json."""
+        d = asdict(self)
+        d["fc_sizes"] = list(self.fc_sizes)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "APNConfig":
+        """Inverse of `to_dict`; unknown keys raise ValueError naming them."""
+        return _from_dict(cls, d)
+
+
+# ---- helpers -----------------------------------------------------------------------------------
+
+
+def waypoint_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean L1 error over the valid waypoints (both coordinates), m.
+
+    Args:
+        pred: (B, K, 2) predicted waypoints.
+        target: (B, K, 2) target waypoints.
+        valid: (B, K) bool, False where the target does not exist (e.g. the episode ends before 10 m);
+            None = all valid.
+
+    Returns:
+        A scalar; 0 (still attached to the graph) when no waypoint is valid.
+
+    Raises:
+        ValueError: the shapes disagree.
+    """
+    if pred.shape != target.shape or pred.ndim != 3 or pred.shape[-1] != 2:
+        raise ValueError(f"waypoint_l1: expected pred and target of equal shape (B, K, 2), got "
+                         f"{tuple(pred.shape)} and {tuple(target.shape)}")
+    if valid is None:
+        return (pred - target).abs().mean()
+    if tuple(valid.shape) != tuple(pred.shape[:2]):
+        raise ValueError(f"waypoint_l1: expected valid of shape {tuple(pred.shape[:2])}, got {tuple(valid.shape)}")
+    mask = valid.to(pred.dtype).unsqueeze(-1)  # (B, K, 1)
+    # masked targets may hold NaN placeholders: select, don't multiply, so NaN never reaches the sum
+    err = torch.where(mask.bool(), (pred - target).abs(), torch.zeros_like(pred))  # (B, K, 2)
+    return err.sum() / (mask.sum() * 2).clamp(min=1.0)
+
+
+# ---- blocks ------------------------------------------------------------------------------------
+
+
+class _BranchLinear(nn.Module):
+    """N independent linear layers applied in one batched matmul: (B, I) or (N, B, I) → (N, B, O)."""
+
+    def __init__(self, num_branches: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(num_branches, in_features, out_features))  # (N, I, O)
+        self.bias = nn.Parameter(torch.empty(num_branches, 1, out_features))  # (N, 1, O)
+        bound = 1.0 / math.sqrt(in_features)  # nn.Linear's default init, per branch
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.ndim == 2:  # the same input for every branch
+            return torch.einsum("bi,nio->nbo", x, self.weight) + self.bias  # (N, B, O)
+        return torch.baddbmm(self.bias, x, self.weight)  # (N, B, I) @ (N, I, O) -> (N, B, O)
+
+    def select(self, branch: int, x: torch.Tensor) -> torch.Tensor:
+        """One branch only: (B, I) → (B, O)."""
+        return torch.addmm(self.bias[branch], x, self.weight[branch])
+
+
+class _BranchGRUCell(nn.Module):
+    """N GRU cells (torch.nn.GRUCell's equations), all branches in one batched matmul per gate group."""
+
+    def __init__(self, num_branches: int, input_size: int, hidden_size: int) -> None:
+        super().__init__()
+        self.hidden_size = hidden_size
+        self.input_gates = _BranchLinear(num_branches, input_size, 3 * hidden_size)  # W_i{r,z,n}
+        self.hidden_gates = _BranchLinear(num_branches, hidden_size, 3 * hidden_size)  # W_h{r,z,n}
+        bound = 1.0 / math.sqrt(hidden_size)  # GRUCell's default init
+        for p in self.parameters():
+            nn.init.uniform_(p, -bound, bound)
+
+    @staticmethod
+    def _cell(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        i_r, i_z, i_n = gi.chunk(3, dim=-1)  # (..., H) each
+        h_r, h_z, h_n = gh.chunk(3, dim=-1)
+        r = torch.sigmoid(i_r + h_r)
+        z = torch.sigmoid(i_z + h_z)
+        n = torch.tanh(i_n + r * h_n)
+        return (1 - z) * n + z * h
+
+    def forward(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        return self._cell(self.input_gates(x), self.hidden_gates(h), h)  # (N, B, H)
+
+    def select(self, branch: int, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        return self._cell(self.input_gates.select(branch, x), self.hidden_gates.select(branch, h), h)  # (B, H)
+
+
+# ---- network -----------------------------------------------------------------------------------
+
+
+class APN(nn.Module):
+    """α_t + command → K waypoints, as cumulative offsets predicted by the command's branch.
+
+    Every branch runs on the whole batch in one batched op and the command's branch is gathered per
+    sample, so the cost does not depend on the mix of commands and there is no Python loop over samples.
+    """
+
+    def __init__(self, cfg: APNConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        n, widths = cfg.num_branches, (cfg.in_dim, *cfg.fc_sizes)
+        self.fc = nn.ModuleList(_BranchLinear(n, a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.to_h0 = _BranchLinear(n, widths[-1], cfg.hidden)
+        self.gru = _BranchGRUCell(n, 2, cfg.hidden)  # input: the previous waypoint (x, y)
+        self.to_delta = _BranchLinear(n, cfg.hidden, 2)  # output: Δw_i (x, y), m
+        self.to_speed = _BranchLinear(n, widths[-1], 1) if cfg.speed_head else None
+
+    def _check(self, alpha: torch.Tensor, command: torch.Tensor) -> None:
+        if alpha.ndim != 2 or alpha.shape[1] != self.cfg.in_dim:
+            raise ValueError(f"APN: expected alpha of shape (B, {self.cfg.in_dim}), got {tuple(alpha.shape)}")
+        if command.shape != alpha.shape[:1] or command.dtype.is_floating_point or command.dtype == torch.bool:
+            raise ValueError(f"APN: expected command as integer branch indices of shape ({alpha.shape[0]},), "
+                             f"got {command.dtype} {tuple(command.shape)}")
+        if command.numel() and (int(command.min()) < 0 or int(command.max()) >= self.cfg.num_branches):
+            raise ValueError(f"APN: command must be a branch index in 0..{self.cfg.num_branches - 1}, "
+                             f"got values {sorted(set(command.tolist()))}")
+
+    def forward(self, alpha: torch.Tensor, command: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Predict the waypoints of each sample's command branch.
+
+        Args:
+            alpha: (B, D) merged embedding α_t.
+            command: (B,) integer branch index, 0 follow lane, 1 straight, 2 left, 3 right.
+
+        Returns:
+            ``waypoints`` (B, K, 2) w_1..w_K in the ego frame (m), ``deltas`` (B, K, 2) the offsets
+            Δw_i = w_i − w_{i−1} (w_0 = (0, 0)), and ``speed`` (B,) target speed (m/s) with ``speed_head``.
+
+        Raises:
+            ValueError: wrong shapes, or a command outside 0..N−1.
+        """
+        self._check(alpha, command)
+        b = alpha.shape[0]
+        x = alpha
+        for layer in self.fc:
+            x = torch.relu(layer(x))  # (N, B, F)
+        h = torch.tanh(self.to_h0(x))  # h0 in the GRU state's range (−1, 1): (N, B, H)
+        w = alpha.new_zeros(self.cfg.num_branches, b, 2)  # w_0 = (0, 0), (N, B, 2)
+        steps = []
+        for _ in range(self.cfg.num_waypoints):  # K steps of the GRU, not a loop over samples
+            h = self.gru(w, h)  # (N, B, H)
+            delta = self.to_delta(h)  # (N, B, 2)
+            w = w + delta
+            steps.append(delta)
+        all_deltas = torch.stack(steps, dim=2)  # (N, B, K, 2)
+        rows = torch.arange(b, device=alpha.device)
+        deltas = all_deltas[command, rows]  # gather each sample's branch: (B, K, 2)
+        out = {"waypoints": deltas.cumsum(dim=1), "deltas": deltas}  # (B, K, 2) each
+        if self.to_speed is not None:
+            out["speed"] = self.to_speed(x)[command, rows, 0]  # (N, B, 1) -> (B,)
+        return out
+
+    def forward_branch(self, alpha: torch.Tensor, branch: int) -> dict[str, torch.Tensor]:
+        """Run one branch on every sample, e.g. to compare what each command would do for one input.
+
+        Args:
+            alpha: (B, D) merged embedding α_t.
+            branch: the branch index, 0..N−1.
+
+        Returns:
+            The same keys and shapes as :meth:`forward`.
+        """
+        if not 0 <= int(branch) < self.cfg.num_branches:
+            raise ValueError(f"APN.forward_branch: branch must be in 0..{self.cfg.num_branches - 1}, got {branch}")
+        x = alpha
+        for layer in self.fc:
+            x = torch.relu(layer.select(branch, x))  # (B, F)
+        h = torch.tanh(self.to_h0.select(branch, x))  # (B, H)
+        w = alpha.new_zeros(alpha.shape[0], 2)  # (B, 2)
+        steps = []
+        for _ in range(self.cfg.num_waypoints):
+            h = self.gru.select(branch, w, h)  # (B, H)
+            delta = self.to_delta.select(branch, h)  # (B, 2)
+            w = w + delta
+            steps.append(delta)
+        stacked = torch.stack(steps, dim=1)  # (B, K, 2)
+        out = {"waypoints": stacked.cumsum(dim=1), "deltas": stacked}
+        if self.to_speed is not None:
+            out["speed"] = self.to_speed.select(branch, x)[:, 0]  # (B,)
+        return out
+
+    def loss(
+        self,
+        out: dict[str, torch.Tensor],
+        waypoints: torch.Tensor,
+        valid: torch.Tensor | None = None,
+        speed: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Combine the heads by name: L1 on valid waypoints + ``speed_weight`` × L1 on speed.
+
+        Args:
+            out: the dict returned by :meth:`forward`.
+            waypoints: (B, K, 2) target waypoints (m).
+            valid: (B, K) bool validity mask of the targets; None = all valid.
+            speed: (B,) target speed (m/s); required when the config has ``speed_head``.
+
+        Returns:
+            ``total``, ``waypoint`` and, with the speed head, ``speed`` (unweighted), scalars.
+        """
+        terms = {"waypoint": waypoint_l1(out["waypoints"], waypoints, valid)}
+        total = terms["waypoint"]
+        if self.to_speed is not None:
+            if speed is None:
+                raise ValueError("APN.loss: the config has speed_head=True, so a target speed (B,) is required")
+            terms["speed"] = (out["speed"] - speed).abs().mean()
+            total = total + self.cfg.speed_weight * terms["speed"]
+        return {"total": total, **terms}

@@ -1,0 +1,246 @@
+"""The ensemble: frozen MPN/DPN latents + the trainable BRN, merged into α_t, then the APN's waypoints.
+
+Any of the paper's combinations: BRN; MPN+BRN; DPN+BRN; MPN+DPN+BRN, with any merge kind. The embeddings are
+stacked in the fixed order ℓ_t, ℓ_{t+1}, η_t, δ_t (those enabled), so index p of ``embeddings`` always means
+the same vector for a given config (the ablation zeroes them one at a time).
+
+Inputs: ``images`` (B, T, C, H, W), the last frame being frame t. The MPN reads all T frames with the ego state
+(B, T, S); the DPN reads frame t; the BRN reads the last ``brn.in_channels / C`` frames stacked as channels
+(just frame t when ``brn.in_channels == C``). Instead of recomputing the frozen networks, a dict may carry
+their precomputed outputs (``latent_t``, ``latent_next``, ``dpn_latent``, e.g. from the embedding cache)
+beside ``images``; the result is the same as computing them.
+
+Shape legend: B batch, T time, C channels, H, W, S ego-state size, P embeddings, D latent, K waypoints.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Iterator
+
+import torch
+from torch import nn
+
+from models.apn import APN, APNConfig
+from models.brn import BRN, BRNConfig
+from models.dpn import DPN, DPNConfig
+from models.encoder import _from_dict
+from models.merge import MERGE_KINDS, Merge, MergeConfig
+from models.mpn import MPN, MPNConfig
+
+__all__ = ["EMBEDDINGS", "PRECOMPUTED", "EnsembleConfig", "Ensemble"]
+
+#: Names of the embeddings in their stacking order: ℓ_t, ℓ_{t+1} (MPN), η_t (BRN), δ_t (DPN).
+EMBEDDINGS: tuple[str, ...] = ("latent_t", "latent_next", "eta", "dpn_latent")
+#: Keys a forward-input dict may carry instead of recomputing a frozen network, per network.
+PRECOMPUTED: dict[str, tuple[str, ...]] = {"mpn": ("latent_t", "latent_next"), "dpn": ("dpn_latent",)}
+IMAGES = "images"  # the key of the image window in a forward-input dict
+
+
+@dataclass
+class EnsembleConfig:
+    """Which networks take part, how their embeddings merge, and every sub-network's config."""
+
+    use_mpn: bool = True  # add ℓ_t and ℓ_{t+1} from the frozen MPN
+    use_dpn: bool = True  # add δ_t from the frozen DPN (the BRN's η_t is always used)
+    image_channels: int = 1  # C, channels of one frame (1 grayscale as in the paper, 3 RGB)
+    merge_kind: str = "conv"  # one of MERGE_KINDS
+    merge_stack_hidden: tuple[int, int] | None = None  # stack merge: first two FC widths (None: MergeConfig's rule)
+    merge_attention_dim: int | None = None  # attention merge: query/key width (None: D)
+    mpn: MPNConfig = field(default_factory=MPNConfig)
+    dpn: DPNConfig = field(default_factory=DPNConfig)
+    brn: BRNConfig = field(default_factory=BRNConfig)
+    apn: APNConfig = field(default_factory=APNConfig)
+
+    def __post_init__(self) -> None:
+        for name, cls in (("mpn", MPNConfig), ("dpn", DPNConfig), ("brn", BRNConfig), ("apn", APNConfig)):
+            value = getattr(self, name)
+            if isinstance(value, dict):  # from config.json
+                setattr(self, name, cls.from_dict(value))
+            elif not isinstance(value, cls):
+                raise ValueError(f"EnsembleConfig.{name} must be a {cls.__name__}, got {type(value).__name__}")
+        if self.merge_kind not in MERGE_KINDS:
+            raise ValueError(
+                f"EnsembleConfig.merge_kind: expected one of {', '.join(MERGE_KINDS)}, got {self.merge_kind!r}"
+            )
+        d = self.apn.in_dim
+        dims = {"brn.embed_dim": self.brn.embed_dim}
+        if self.use_mpn:
+            dims["mpn.encoder.latent_dim"] = self.mpn.encoder.latent_dim
+        if self.use_dpn:
+            dims["dpn.encoder.latent_dim"] = self.dpn.encoder.latent_dim
+        for name, value in dims.items():
+            if value != d:
+                raise ValueError(f"EnsembleConfig.{name}: every embedding must have the APN's width apn.in_dim = {d} "
+                                 f"to be merged, got {value}")
+        if isinstance(self.image_channels, bool) or not isinstance(self.image_channels, int) or self.image_channels < 1:
+            raise ValueError(f"EnsembleConfig.image_channels must be a positive int, got {self.image_channels!r}")
+        c = self.image_channels
+        for name in ("mpn", "dpn"):
+            if getattr(self, f"use_{name}") and getattr(self, name).encoder.in_channels != c:
+                raise ValueError(f"EnsembleConfig.{name}.encoder.in_channels: the encoder reads frames of "
+                                 f"image_channels = {c} channel(s), got {getattr(self, name).encoder.in_channels}")
+        if self.use_mpn and self.use_dpn and self.mpn.encoder.image_hw != self.dpn.encoder.image_hw:
+            raise ValueError(
+                f"EnsembleConfig.dpn.encoder: the MPN and DPN read the same images, so their sizes must agree; "
+                f"mpn has {self.mpn.encoder.image_hw}, dpn has {self.dpn.encoder.image_hw} (H, W) px"
+            )
+        if self.merge_stack_hidden is not None:
+            self.merge_stack_hidden = tuple(self.merge_stack_hidden)  # type: ignore[assignment]  # JSON lists
+        if self.brn.in_channels % c:
+            raise ValueError(f"EnsembleConfig.brn.in_channels: the BRN stacks whole frames of {c} channel(s), so "
+                             f"in_channels must be a multiple of {c}, got {self.brn.in_channels}")
+        try:
+            self.merge_config()
+        except ValueError as e:
+            raise ValueError(f"EnsembleConfig.merge_*: {e}") from e
+
+    @property
+    def brn_frames(self) -> int:
+        """How many of the last frames the BRN stacks as channels."""
+        return self.brn.in_channels // self.image_channels
+
+    @property
+    def embeddings(self) -> tuple[str, ...]:
+        """The enabled embeddings' names, in stacking order (a subsequence of ``EMBEDDINGS``)."""
+        used = {"latent_t": self.use_mpn, "latent_next": self.use_mpn, "eta": True, "dpn_latent": self.use_dpn}
+        return tuple(name for name in EMBEDDINGS if used[name])
+
+    def merge_config(self) -> MergeConfig:
+        """The merge's config: this kind over P = len(embeddings) embeddings of width D."""
+        return MergeConfig(kind=self.merge_kind, num_embeddings=len(self.embeddings), dim=self.apn.in_dim,
+                           stack_hidden=self.merge_stack_hidden, attention_dim=self.merge_attention_dim)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict for config.json."""
+        d = {name: getattr(self, name) for name in self.__dataclass_fields__}
+        for name in ("mpn", "dpn", "brn", "apn"):
+            d[name] = d[name].to_dict()
+        if d["merge_stack_hidden"] is not None:
+            d["merge_stack_hidden"] = list(d["merge_stack_hidden"])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "EnsembleConfig":
+        """Inverse of `to_dict`; unknown keys raise ValueError naming them."""
+        return _from_dict(cls, d)
+
+
+class Ensemble(nn.Module):
+    """Frozen MPN/DPN + trainable BRN → embeddings (B, P, D) → merge → α_t (B, D) → APN → waypoints (B, K, 2)
+
+    The MPN and DPN have ``requires_grad`` False and stay in eval mode (batch-norm statistics frozen) even
+    after ``.train()``; load their trained weights with ``ensemble.mpn.load_state_dict(...)``.
+    """
+
+    def __init__(self, cfg: EnsembleConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.mpn = _freeze(MPN(cfg.mpn)) if cfg.use_mpn else None
+        self.dpn = _freeze(DPN(cfg.dpn)) if cfg.use_dpn else None
+        self.brn = BRN(cfg.brn)
+        self.merge = Merge(cfg.merge_config())
+        self.apn = APN(cfg.apn)
+
+    @property
+    def embedding_names(self) -> tuple[str, ...]:
+        """Names of the P stacked embeddings, in order (index p of ``embeddings``)."""
+        return self.cfg.embeddings
+
+    def train(self, mode: bool = True) -> "Ensemble":
+        """Set the trainable parts' mode; the frozen MPN/DPN always stay in eval mode."""
+        super().train(mode)
+        for frozen in (self.mpn, self.dpn):
+            if frozen is not None:
+                frozen.eval()
+        return self
+
+    def trainable_parameters(self) -> Iterator[nn.Parameter]:
+        """The parameters an optimiser should get: BRN, merge and APN."""
+        return (p for p in self.parameters() if p.requires_grad)
+
+    def forward(
+        self,
+        images: torch.Tensor | dict[str, torch.Tensor],
+        ego: torch.Tensor | None,
+        command: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        """Predict waypoints.
+
+        Args:
+            images: (B, T, C, H, W) frames in [0, 1] with frame t last; or a dict with ``images`` and any of the
+                precomputed frozen outputs ``latent_t`` and ``latent_next`` (both or neither, (B, D)) and
+                ``dpn_latent`` (B, D); missing ones are computed from the images.
+            ego: (B, T, S) filtered ego state, needed only when the MPN latents are computed here.
+            command: (B,) integer branch index (0 follow, 1 straight, 2 left, 3 right).
+
+        Returns:
+            ``waypoints`` (B, K, 2), ``deltas`` (B, K, 2), ``speed`` (B,) with the APN speed head, ``alpha``
+            (B, D), ``embeddings`` (B, P, D), and each embedding by its name in ``embedding_names``.
+
+        Raises:
+            ValueError: a missing or misshapen input, or a precomputed latent of a network this config
+                does not use.
+        """
+        vectors = self.embed(images, ego)
+        embeddings = torch.stack([vectors[name] for name in self.embedding_names], dim=1)  # P × (B, D) -> (B, P, D)
+        return {**vectors, "embeddings": embeddings, **self.decide(embeddings, command)}
+
+    def embed(
+        self, images: torch.Tensor | dict[str, torch.Tensor], ego: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Every enabled embedding by name, each (B, D); the frozen ones without gradients. Args as `forward`."""
+        given = dict(images) if isinstance(images, dict) else {IMAGES: images}
+        frames = self._check_given(given)
+        b, d = frames.shape[0], self.cfg.apn.in_dim
+        out: dict[str, torch.Tensor] = {}
+        if self.mpn is not None:
+            if "latent_t" in given:
+                out["latent_t"], out["latent_next"] = given["latent_t"], given["latent_next"]
+            else:
+                if ego is None:
+                    raise ValueError("Ensemble: the MPN latents are not precomputed, so ego (B, T, S) is required")
+                out.update(self.mpn.embed(frames, ego))  # latent_t, latent_next: (B, D)
+        if self.dpn is not None:
+            out["dpn_latent"] = given["dpn_latent"] if "dpn_latent" in given else self.dpn.embed(frames[:, -1])
+        n = self.cfg.brn_frames
+        out["eta"] = self.brn(frames[:, -n:].flatten(1, 2))  # (B, n, C, H, W) -> (B, n·C, H, W) -> (B, D)
+        for name, vector in out.items():
+            if tuple(vector.shape) != (b, d):
+                raise ValueError(f"Ensemble: {name} must have shape ({b}, {d}), got {tuple(vector.shape)}")
+            out[name] = vector.to(frames.dtype)  # cached latents are stored as fp16
+        return out
+
+    def decide(self, embeddings: torch.Tensor, command: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Merge stacked embeddings (B, P, D) and predict: ``alpha`` (B, D) plus the APN's outputs.
+
+        The ablation calls this directly with one embedding zeroed.
+        """
+        alpha = self.merge(embeddings)  # (B, P, D) -> (B, D)
+        return {"alpha": alpha, **self.apn(alpha, command)}
+
+    def _check_given(self, given: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Validate a forward-input dict; returns the images (B, T, C, H, W)."""
+        allowed = {IMAGES}
+        if self.mpn is not None:
+            allowed.update(PRECOMPUTED["mpn"])
+        if self.dpn is not None:
+            allowed.update(PRECOMPUTED["dpn"])
+        unexpected = sorted(set(given) - allowed)
+        if unexpected:
+            raise ValueError(f"Ensemble: unexpected input(s) {unexpected} for embeddings {list(self.embedding_names)}; "
+                             f"allowed: {sorted(allowed)}")
+        if IMAGES not in given:
+            raise ValueError("Ensemble: the input dict needs 'images' (B, T, C, H, W): the BRN always reads them")
+        if ("latent_t" in given) != ("latent_next" in given):
+            raise ValueError("Ensemble: give both precomputed MPN latents 'latent_t' and 'latent_next', or neither")
+        frames = given[IMAGES]
+        c, n = self.cfg.image_channels, self.cfg.brn_frames
+        if frames.dim() != 5 or frames.shape[2] != c or frames.shape[1] < n:
+            raise ValueError(f"Ensemble: images must have shape (B, T ≥ {n}, {c}, H, W), got {tuple(frames.shape)}")
+        return frames
+
+
+def _freeze(module: nn.Module) -> nn.Module:
+    module.requires_grad_(False)
+    return module.eval()

@@ -1,0 +1,298 @@
+"""Collector WebDataset shards: name parsing, gzip by content, jsonpickle, segmentation, rotation, mapping."""
+
+from __future__ import annotations
+
+import gzip
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from datakit.errors import ConfigError, InputNotFoundError
+from datakit.formats.carla import decide_convention
+from datakit.formats.collector import CollectorConfig, CollectorReader, parse_shard_name
+from datakit.schema import F, ROAD_OPTION, SEG_MEMBER
+from datakit.validation import check_episode_meta, check_measurement, validate_episode
+from tests.datakit.formats.writers import (CollectorSample, collector_record, make_image, rotate_stored,
+                                           write_collector_series)
+
+H = W = 16
+
+
+def _jpeg(img: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".jpg", img)
+    assert ok
+    return buf.tobytes()
+
+
+def _seg(seed: int) -> np.ndarray:
+    return (make_image(H, W, seed, channels=1) % 23).astype(np.uint8)
+
+
+def _drive(ticks: list[int], x0: float, *, direction: int = 4, collision_at: int | None = None,
+           rolled: bool = False, four_cameras: bool = False, drop: tuple[str, ...] = ()) -> list[CollectorSample]:
+    """Samples of a car driving north-east at 5 m/s in CARLA's frame (yaw −30° there)."""
+    out = []
+    for j, tick in enumerate(ticks):
+        seg = _seg(tick)
+        rec = collector_record(tick, x0 + 1.5 * j, 2.0 - 0.8 * j, -30.0, 5.0, direction=direction,
+                               seg=rotate_stored(seg) if rolled else seg, collision=(tick == collision_at),
+                               light="red" if j % 2 else -1, dist_to_vehicle=12.5 if j % 2 else -1.0, drop=drop)
+        img = make_image(H, W, tick)
+        img = rotate_stored(img) if rolled else img
+        if four_cameras:
+            images = {f"{c}.jpeg": _jpeg(make_image(H, W, tick + k)) for k, c in enumerate(("front", "left", "right", "back"))}
+        else:
+            images = {"jpeg": _jpeg(img)}
+        out.append(CollectorSample(tick, rec, images))
+    return out
+
+
+@pytest.fixture
+def series_a(tmp_path: Path) -> tuple[Path, list[CollectorSample]]:
+    """navigation/Town01_ClearNoon_normal_*: 4 episodes (jump, key gap, collision reset), gzip shards."""
+    samples = (_drive([0, 3, 6, 9], 0.0)                                   # e0
+               + _drive([12, 15, 18], 100.0)                               # e1: location jump ~98 m
+               + _drive([27, 30, 33], 104.5, collision_at=33)              # e2: key gap 18 → 27
+               + _drive([36, 39], 109.0))                                  # e3: collision reset after 33
+    root = tmp_path / "raw"
+    first, *_ = write_collector_series(root / "navigation", "Town01_ClearNoon_normal", samples, per_shard=5,
+                                       gzip_compress=True)
+    first.write_bytes(gzip.decompress(first.read_bytes()))                   # mixed: one plain, two gzip
+    return root, samples
+
+
+def test_parse_shard_name() -> None:
+    assert parse_shard_name("Town10HD_WetCloudySunset_aggressive_000012.tar") == {
+        "town": "Town10HD", "weather": "WetCloudySunset", "behavior": "aggressive", "index": 12}
+    assert parse_shard_name("Town01_ClearNoon_normal.tar") is None
+
+
+def test_detect_counts_gzip_by_content(series_a: tuple[Path, list]) -> None:
+    root, _ = series_a
+    d = CollectorReader().detect(root)
+    assert d.matched and "3 collector shard(s)" in d.reason and "2 gzip-compressed" in d.reason
+    miss = CollectorReader().detect(root / "navigation" / "nothing")
+    assert not miss.matched
+
+
+def test_segmentation_records_each_rule(series_a: tuple[Path, list]) -> None:
+    root, _ = series_a
+    reader = CollectorReader()
+    eps = list(reader.iter_episodes(root))
+    assert [len(e.frames) for e in eps] == [4, 3, 3, 2]
+    assert [e.episode for e in eps] == reader.list_episodes(root) == [
+        f"navigation_Town01_ClearNoon_normal_e{i:04d}" for i in range(4)]
+    rules = [[b["rule"] for b in e.boundaries[0]["found"]] for e in eps]
+    assert rules[0] == ["series_start"]
+    assert rules[1] == ["location_jump"]
+    assert rules[2] == ["key_gap"]
+    assert rules[3] == ["collision_reset"]
+    assert eps[1].boundaries[0]["found"][0]["distance_m"] > 20
+    assert eps[2].boundaries[0]["found"][0] == {"rule": "key_gap", "from": "sample000018", "to": "sample000027",
+                                                "expected_step": 3, "at": "Town01_ClearNoon_normal_000001.tar:sample000027"}
+    assert eps[-1].boundaries[-1] == {"side": "end", "rule": "series_end"}
+    # jump threshold is an option: 200 m keeps e0 and e1 together
+    assert len(list(CollectorReader(CollectorConfig(jump_m=200.0)).iter_episodes(root))) == 3
+
+
+def test_fields_mapped_to_native_frame(series_a: tuple[Path, list]) -> None:
+    root, samples = series_a
+    eps = list(CollectorReader().iter_episodes(root))
+    frames = [f for e in eps for f in e.frames]
+    assert len(frames) == len(samples)
+    for f, s in zip(frames, samples):
+        r, m = s.record, f.measurement
+        assert f.problems == [] and check_measurement(m) == []
+        assert m[F.TIMESTAMP] == pytest.approx(s.tick * 0.1)
+        assert m[F.LOCATION] == pytest.approx([r["location"][0], -r["location"][1], r["location"][2]])
+        assert m[F.ROTATION]["yaw"] == pytest.approx(30.0)                       # CARLA yaw −30° → +30°
+        assert m[F.SPEED] == pytest.approx(float(r["speed"]))
+        assert m[F.VELOCITY] == pytest.approx([r["velocity"][0], -r["velocity"][1], r["velocity"][2]])
+        assert m[F.CONTROL] == pytest.approx({"steer": float(r["steer"]), "throttle": 0.5, "brake": 0.0})
+        assert m[F.COMMAND] == ROAD_OPTION["LANEFOLLOW"]
+        assert m[F.ROUTE][0] == pytest.approx([r["waypoints"][0][0], -r["waypoints"][0][1], 0.5])
+        red = r["traffic_light_state"] == "red"
+        assert m[F.TRAFFIC_LIGHT] == {"state": "red" if red else "none", "affects_ego": red}
+        assert m[F.LEAD_VEHICLE] == {"distance": 12.5 if r["dist_to_vehicle"] > 0 else None}
+        assert m[F.EVENTS] == {"collision": bool(r["collision"])}
+        ax, ay, az, gx, gy, gz, compass = r["imu"]
+        assert m[F.IMU]["accelerometer"] == pytest.approx([ax, -ay, az])
+        assert m[F.IMU]["gyroscope"] == pytest.approx([-gx, gy, -gz])
+        assert m[F.IMU]["compass"] == pytest.approx(compass)
+        assert m[F.GNSS] == pytest.approx(dict(zip(("lat", "lon", "alt"), r["gnss"])))
+        assert f.images["rgb_front"].read() == s.images["jpeg"]                   # bytes as logged
+        seg = cv2.imdecode(np.frombuffer(f.images[SEG_MEMBER].read(), np.uint8), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(seg, np.asarray(r["semseg"], np.uint8).reshape(H, W))
+    meta = eps[0].meta
+    assert check_episode_meta(meta) == []
+    assert (meta["town"], meta["weather"], meta["behavior"], meta["navigation_type"]) == (
+        "Town01", "ClearNoon", "normal", "navigation")
+    assert meta["dt"] == pytest.approx(0.3) and meta["cameras"]["rgb_front"]["width"] == W
+    assert meta["unmapped_keys"] == ["acceleration", "dist_to_walker", "obstacle", "vehicle_state", "walker_state"]
+    assert eps[0].missing == ["rgb_left", "rgb_right", "rgb_rear"]
+    assert validate_episode(eps[0]).frames_ok == 4
+
+
+def test_rotation_undone_on_images_and_segmentation(tmp_path: Path) -> None:
+    samples = _drive([0, 3, 6], 0.0, rolled=True)
+    write_collector_series(tmp_path, "Town03_ClearNoon_normal", samples, per_shard=10)
+    ep, = CollectorReader(CollectorConfig(rotate_images=90)).iter_episodes(tmp_path)
+    for f, s in zip(ep.frames, samples):
+        img = cv2.imdecode(np.frombuffer(f.images["rgb_front"].read(), np.uint8), cv2.IMREAD_UNCHANGED)
+        stored = cv2.imdecode(np.frombuffer(s.images["jpeg"], np.uint8), cv2.IMREAD_UNCHANGED)
+        assert f.images["rgb_front"].ext == "png"
+        np.testing.assert_array_equal(img, np.rot90(stored, 1))                  # exactly the stored pixels, upright
+        seg = cv2.imdecode(np.frombuffer(f.images[SEG_MEMBER].read(), np.uint8), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(seg, _seg(s.tick))                          # the upright segmentation
+    assert ep.meta["rotate_images"] == 90
+
+
+def test_four_cameras_old_version_carla08_commands(tmp_path: Path) -> None:
+    old = ("imu", "gnss", "semseg", "traffic_light_state", "affected_by_traffic_light", "velocity")
+    samples = _drive([0, 3, 6, 9, 12], 0.0, direction=2, four_cameras=True, drop=old)
+    samples[3].record["modified_direction"] = 3.0                                 # one left turn (0.8: 3 = left)
+    write_collector_series(tmp_path / "straight", "Town02_WetNoon_cautious", samples, per_shard=10)
+    ep, = CollectorReader().iter_episodes(tmp_path)
+    assert ep.meta["command_convention"]["name"] == "carla08"
+    assert [f.measurement[F.COMMAND] for f in ep.frames] == [4, 4, 4, 1, 4]
+    assert all(sorted(f.images) == ["rgb_front", "rgb_left", "rgb_rear", "rgb_right"] for f in ep.frames)
+    assert ep.frames[0].images["rgb_rear"].read() == samples[0].images["back.jpeg"]
+    assert ep.missing == [SEG_MEMBER, F.VELOCITY, F.IMU, F.GNSS, F.TRAFFIC_LIGHT]
+    assert all(F.IMU not in f.measurement for f in ep.frames)
+    forced = CollectorReader(CollectorConfig(command_convention="roadoption"))
+    assert [f.measurement[F.COMMAND] for f in next(forced.iter_episodes(tmp_path)).frames] == [2, 2, 2, 3, 2]
+
+
+def test_decide_convention() -> None:
+    assert decide_convention([4, 4, 1])[0] == "roadoption"
+    assert decide_convention([2, 2, 5, 0])[0] == "carla08"
+    assert decide_convention([2, 2, 2, 3])[0] == "carla08"
+    assert decide_convention([4, 4, 4, 2, 3])[0] == "roadoption"
+
+
+def test_bad_samples_become_frame_problems(tmp_path: Path) -> None:
+    samples = _drive([0, 3, 6, 9], 0.0)
+    samples[1].json_text = "{'speed': 1.0, "                                     # not JSON in any variant
+    samples[2].record["location"] = {"py/object": "subprocess.Popen", "args": ["rm"]}
+    write_collector_series(tmp_path, "Town01_ClearNoon_normal", samples, per_shard=10)
+    ep, = CollectorReader().iter_episodes(tmp_path)
+    assert ep.frames[0].problems == [] and ep.frames[3].problems == []
+    assert ep.frames[1].measurement is None
+    assert "Town01_ClearNoon_normal_000000.tar:sample000003.json: not valid JSON" in ep.frames[1].problems[0]
+    assert "unsupported jsonpickle object 'subprocess.Popen'" in ep.frames[2].problems[0]
+    v = validate_episode(ep)
+    assert [f.ok for f in v.frames] == [True, False, False, True]
+
+
+def test_truncated_shard_reported_not_dropped(tmp_path: Path) -> None:
+    path, = write_collector_series(tmp_path, "Town01_ClearNoon_normal", _drive([0, 3, 6], 0.0), per_shard=10)
+    data = path.read_bytes()
+    path.write_bytes(data[:len(data) // 2])                                      # cut inside the second sample
+    ep, = CollectorReader().iter_episodes(tmp_path)
+    assert any("unreadable after sample" in p for f in ep.frames for p in f.problems)
+
+
+def test_configuration_sets_sample_spacing(tmp_path: Path) -> None:
+    write_collector_series(tmp_path, "Town01_ClearNoon_normal", _drive([0, 5, 10], 0.0), per_shard=10)
+    (tmp_path / "Town01_configuration.json").write_text('{"fixed_delta_seconds": 0.05, "ticks_per_sample": 5,}')
+    ep, = CollectorReader().iter_episodes(tmp_path)
+    assert ep.meta["dt"] == pytest.approx(0.25)
+    assert [f.measurement[F.TIMESTAMP] for f in ep.frames] == pytest.approx([0.0, 0.25, 0.5])
+    assert ep.meta["configuration"]["ticks_per_sample"] == 5
+
+
+def test_config_errors_and_missing_input(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="rotate_images must be 0, 90, 180 or 270"):
+        CollectorConfig(rotate_images=45)
+    with pytest.raises(ConfigError, match="jump_m must be a positive"):
+        CollectorConfig(jump_m=-1)
+    with pytest.raises(InputNotFoundError, match="no collector shard"):
+        CollectorReader().list_episodes(tmp_path)
+
+
+def test_geo_reference_estimate_matches_native_projection(series_a: tuple[Path, list]) -> None:
+    ep = next(CollectorReader().iter_episodes(series_a[0]))
+    geo, m = ep.meta["geo_reference"], ep.frames[0].measurement
+    lat = geo["lat"] + math.degrees(m[F.LOCATION][1] / 6378137.0)
+    assert lat == pytest.approx(m[F.GNSS]["lat"])
+
+
+def test_read_episode_alone_equals_streamed(series_a: tuple[Path, list]) -> None:
+    root, _ = series_a
+    streamed = list(CollectorReader().iter_episodes(root))
+    alone = CollectorReader().read_episode(root, streamed[2].episode)          # fresh reader: plans, then reads
+    assert [f.measurement for f in alone.frames] == [f.measurement for f in streamed[2].frames]
+    assert [f.images["rgb_front"].read() for f in alone.frames] == [f.images["rgb_front"].read() for f in streamed[2].frames]
+    with pytest.raises(InputNotFoundError, match="no collector episode 'nope_e0000'"):
+        CollectorReader().read_episode(root, "nope_e0000")
+
+
+def test_non_strict_json_members_segment_like_strict(tmp_path: Path) -> None:
+    from tests.datakit.formats.writers import nonstrict_dumps
+
+    samples = _drive([0, 3, 6], 0.0) + _drive([9, 12], 300.0)
+    for s in samples:
+        rec = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in s.record.items()}
+        s.json_text = nonstrict_dumps(rec)
+    write_collector_series(tmp_path, "Town01_ClearNoon_normal", samples, per_shard=10)
+    eps = list(CollectorReader().iter_episodes(tmp_path))
+    assert [len(e.frames) for e in eps] == [3, 2]
+    assert eps[1].boundaries[0]["found"][0]["rule"] == "location_jump"
+    assert all(f.problems == [] for e in eps for f in e.frames)
+
+
+def _dataset_samples(out: Path) -> dict[str, dict[str, bytes]]:
+    """The ingested dataset's samples read with plain tarfile (independent of datakit.shards)."""
+    import json
+    import tarfile
+
+    samples: dict[str, dict[str, bytes]] = {}
+    for entry in json.loads((out / "index.json").read_text())["shards"]:
+        with tarfile.open(out / entry["path"]) as tar:
+            for info in tar:
+                key, _, suffix = info.name.partition(".")
+                samples.setdefault(key, {})[suffix] = tar.extractfile(info).read()
+    return samples
+
+
+def test_ingest_end_to_end_field_by_field(series_a: tuple[Path, list], tmp_path: Path) -> None:
+    import json
+
+    from datakit.ingest import IngestConfig, ingest
+
+    root, written = series_a
+    written[5].record["speed"] = -3.0                                          # one bad value → quarantined
+    write_collector_series(root / "navigation", "Town01_ClearNoon_normal", written, per_shard=5)
+    out = tmp_path / "dataset"
+    summary = ingest(IngestConfig(raw=root, out=out, format="collector", val_fraction=0.0, fsync=False))
+    assert "quarantined 1" in summary.line()
+    quarantine = [json.loads(x) for x in (out / "quarantine.jsonl").read_text().splitlines()]
+    assert quarantine[0]["file"] == "Town01_ClearNoon_normal_000001.tar:sample000015"
+    assert "speed must be >= 0" in quarantine[0]["reason"]
+    samples = _dataset_samples(out)
+    assert len(samples) == len(written) - 1
+    by_tick = {s.tick: s for s in written}
+    for key, members in samples.items():
+        doc = json.loads(members["json"])
+        m = doc["measurement"]
+        s = by_tick[round(m[F.TIMESTAMP] / 0.1)]
+        assert m[F.LOCATION] == pytest.approx([s.record["location"][0], -s.record["location"][1], 0.5])
+        assert m[F.SPEED] == pytest.approx(float(s.record["speed"]))
+        assert m[F.COMMAND] == ROAD_OPTION["LANEFOLLOW"] and doc["targets"]["branch"] == 0
+        assert members["rgb_front.jpg"] == s.images["jpeg"]
+        seg = cv2.imdecode(np.frombuffer(members["seg_front.png"], np.uint8), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(seg, _seg(s.tick))
+    index = json.loads((out / "index.json").read_text())
+    assert sorted(index["episodes"]) == [f"navigation_Town01_ClearNoon_normal_e{i:04d}" for i in range(4)]
+    assert index["episodes"]["navigation_Town01_ClearNoon_normal_e0000"]["town"] == "Town01"
+
+
+def test_bad_configuration_quarantines_its_series(tmp_path: Path) -> None:
+    write_collector_series(tmp_path, "Town01_ClearNoon_normal", _drive([0, 3], 0.0), per_shard=10)
+    (tmp_path / "Town01_configuration.json").write_text('{"ticks_per_sample": 0}')
+    ep, = CollectorReader().iter_episodes(tmp_path)
+    assert ep.problems == ["Town01_configuration.json: ticks_per_sample must be an integer >= 1, got 0"]
+    assert validate_episode(ep).problems[0] == ep.problems[0]

@@ -1,0 +1,99 @@
+"""Format auto-detection: each layout is recognised, the reason is reported, failures list what was looked for."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from datakit.errors import ConfigError, FormatDetectionError, InputNotFoundError
+from datakit.formats.collector import CollectorConfig, CollectorReader
+from datakit.formats.detect import FORMATS, detect_format, make_reader
+from datakit.formats.native import NativeReader
+from datakit.formats.transfuser import TransfuserReader
+from tests.datakit.factories import write_native_episode
+from tests.datakit.formats.writers import CollectorSample, collector_record, write_collector_shard, write_transfuser_route
+
+
+def _collector(root: Path) -> None:
+    samples = [CollectorSample(t, collector_record(t, 0.5 * t, 0.0, 0.0, 5.0)) for t in (0, 3, 6)]
+    write_collector_shard(root / "Town01_ClearNoon_normal_000000.tar", samples, gzip_compress=True)
+
+
+def test_registry_lists_the_three_formats() -> None:
+    assert FORMATS == ("native", "collector", "transfuser")
+    assert isinstance(make_reader("collector", CollectorConfig(jump_m=5.0)), CollectorReader)
+    assert make_reader("collector", CollectorConfig(jump_m=5.0)).config.jump_m == 5.0
+    with pytest.raises(ConfigError, match="format must be one of auto, native, collector, transfuser, got 'hdf5'"):
+        make_reader("hdf5")
+    with pytest.raises(ConfigError, match="format 'native' takes no config, got CollectorConfig"):
+        make_reader("native", CollectorConfig())
+
+
+@pytest.mark.parametrize("layout, expected, reader_type, says", [
+    ("native", "native", NativeReader, "episode folder"),
+    ("collector", "collector", CollectorReader, "1 gzip-compressed"),
+    ("transfuser", "transfuser", TransfuserReader, "measurements/NNNN.json[.gz] and no episode.json"),
+])
+def test_auto_detects_each_layout(tmp_path: Path, layout: str, expected: str, reader_type: type, says: str) -> None:
+    if layout == "native":
+        write_native_episode(tmp_path, "ep0", frames=2, size=16)
+    elif layout == "collector":
+        _collector(tmp_path)
+    else:
+        write_transfuser_route(tmp_path / "route0", 2)
+    reader, d = detect_format(tmp_path)
+    assert isinstance(reader, reader_type) and d.format == expected and d.matched
+    assert d.reason.startswith(f"auto-detected {expected}: ") and says in d.reason
+    assert "ruled out" in d.reason
+    reader2, d2 = detect_format(tmp_path, expected)
+    assert isinstance(reader2, reader_type) and d2.reason.startswith(f"--format {expected}: ")
+
+
+def test_nothing_recognised_lists_what_was_looked_for(tmp_path: Path) -> None:
+    (tmp_path / "notes.txt").write_text("hello")
+    with pytest.raises(FormatDetectionError) as e:
+        detect_format(tmp_path)
+    msg = str(e.value)
+    assert "no raw-log format recognised" in msg
+    assert "native: no episode.json or measurements/" in msg
+    assert "collector: no {Town}_{Weather}_{behavior}_{NNNNNN}.tar shard found" in msg
+    assert "transfuser: no route folder with measurements/" in msg
+    assert "Pass --format" in msg
+
+
+def test_mixed_root_is_refused(tmp_path: Path) -> None:
+    write_native_episode(tmp_path, "ep0", frames=2, size=16)
+    _collector(tmp_path)
+    with pytest.raises(FormatDetectionError, match="several formats match .*native.*collector.*pass --format"):
+        detect_format(tmp_path)
+
+
+def test_requested_format_that_does_not_match(tmp_path: Path) -> None:
+    write_transfuser_route(tmp_path / "route0", 2)
+    with pytest.raises(FormatDetectionError, match="--format collector given, but no .*tar shard found"):
+        detect_format(tmp_path, "collector")
+
+
+def test_missing_root(tmp_path: Path) -> None:
+    with pytest.raises(InputNotFoundError, match="raw-log folder not found"):
+        detect_format(tmp_path / "nope")
+
+
+def test_configs_reach_the_chosen_reader(tmp_path: Path) -> None:
+    _collector(tmp_path)
+    reader, _ = detect_format(tmp_path, configs={"collector": CollectorConfig(rotate_images=180)})
+    assert reader.config.rotate_images == 180
+
+
+def test_reader_config_from_options() -> None:
+    from datakit.formats.detect import reader_config
+
+    assert reader_config("collector", {"rotate_images": 90}).rotate_images == 90
+    assert reader_config("native", {}) is None
+    with pytest.raises(ConfigError, match="collector has no option rotate"):
+        reader_config("collector", {"rotate": 90})
+    with pytest.raises(ConfigError, match="format 'native' takes none, got jump_m"):
+        reader_config("native", {"jump_m": 3.0})
+    with pytest.raises(ConfigError, match="rotate_images must be 0, 90, 180 or 270"):
+        reader_config("collector", {"rotate_images": 45})

@@ -1,0 +1,130 @@
+"""TransFuser/LBC route folders: sensors by folder, .json.gz, non-strict JSON, missing sensors, frame mapping."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from datakit.errors import ConfigError, InputNotFoundError
+from datakit.formats.transfuser import TransfuserConfig, TransfuserReader
+from datakit.schema import F, SEG_MEMBER
+from datakit.validation import check_episode_meta, check_measurement, validate_episode
+from tests.datakit.formats.writers import write_transfuser_route
+
+
+def _decode(data: bytes) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+
+
+def test_route_read_field_by_field(tmp_path: Path) -> None:
+    route = tmp_path / "Town05_tiny" / "routes_town05_tiny_w3_01_14_10"
+    recs = write_transfuser_route(route, 6, gz_frames=(2,), nonstrict_frames=(4,), size=(48, 64))
+    reader = TransfuserReader()
+    assert reader.list_episodes(tmp_path) == ["Town05_tiny_routes_town05_tiny_w3_01_14_10"]
+    ep, = reader.iter_episodes(tmp_path)
+    assert len(ep.frames) == 6
+    for f, r in zip(ep.frames, recs):
+        m = f.measurement
+        assert f.problems == [] and check_measurement(m) == []
+        assert m[F.LOCATION] == pytest.approx([r["y"], r["x"], 0.0])              # x north, y east → east, north
+        assert m[F.ROTATION]["yaw"] == pytest.approx(90.0 - math.degrees(r["theta"]))
+        assert m[F.SPEED] == r["speed"] and m[F.COMMAND] == r["command"]
+        assert m[F.CONTROL] == {"steer": 0.05, "throttle": 0.6, "brake": 0.0}
+        assert m[F.TIMESTAMP] == pytest.approx(0.5 * f.frame)
+        assert m[F.TRAFFIC_LIGHT] == {"state": "none", "affects_ego": False}
+    f0 = ep.frames[0]
+    assert f0.images["rgb_front"].read() == (route / "rgb_front" / "0000.png").read_bytes()
+    assert f0.images[SEG_MEMBER].read() == (route / "semantics" / "0000.png").read_bytes()   # kept as logged
+    meta = ep.meta
+    assert check_episode_meta(meta) == []
+    assert (meta["town"], meta["weather"]) == ("Town05", "w3")
+    assert meta["cameras"]["rgb_front"]["width"] == 64 and meta["cameras"]["rgb_front"]["height"] == 48
+    assert meta["unmapped_sensors"] == ["topdown"]
+    assert meta["unmapped_keys"] == ["target_speed", "vehicle_hazard", "waypoints", "x_command", "y_command"]
+    assert sorted(meta["decoding"]) == ["gzip", "non-strict JSON"]
+    assert ep.missing == ["rgb_right", "rgb_rear", F.VELOCITY, F.IMU, F.GNSS, F.ROUTE, F.LEAD_VEHICLE, F.EVENTS]
+    v = validate_episode(ep)
+    assert v.ok and v.frames_ok == 6
+
+
+def test_lbc_rgb_folder_red_channel_seg_no_light(tmp_path: Path) -> None:
+    route = tmp_path / "route_00"
+    write_transfuser_route(route, 3, cameras=("rgb",), seg_folder="seg_front", seg_channels=3,
+                           light_hazard=None, extra_folders=(), digits=6)
+    ep, = TransfuserReader(TransfuserConfig(town="Town02")).iter_episodes(tmp_path)
+    assert ep.meta["town"] == "Town02" and ep.meta["weather"] == "unknown"
+    assert sorted(ep.frames[0].images) == ["rgb_front", SEG_MEMBER]
+    seg = _decode(ep.frames[1].images[SEG_MEMBER].read())
+    logged = _decode((route / "seg_front" / "000001.png").read_bytes())
+    assert seg.ndim == 2
+    np.testing.assert_array_equal(seg, logged[:, :, 2])
+    assert F.TRAFFIC_LIGHT in ep.missing and "rgb_left" in ep.missing
+
+
+def test_broken_measurement_names_the_file(tmp_path: Path) -> None:
+    route = tmp_path / "r1"
+    write_transfuser_route(route, 4, broken_frames=(2,))
+    ep, = TransfuserReader().iter_episodes(tmp_path)
+    bad = ep.frames[2]
+    assert bad.measurement is None
+    assert bad.problems[0].startswith("r1/measurements/0002.json: not valid JSON")
+    assert [f.ok for f in validate_episode(ep).frames] == [True, True, False, True]
+
+
+def test_nan_theta_is_a_problem(tmp_path: Path) -> None:
+    route = tmp_path / "r1"
+    write_transfuser_route(route, 2)
+    (route / "measurements" / "0001.json").write_text('{"x": 1, "y": 2, "theta": NaN, "speed": 1, "steer": 0, '
+                                                      '"throttle": 0, "brake": 0, "command": 4}')
+    ep, = TransfuserReader().iter_episodes(tmp_path)
+    assert ep.frames[1].problems == ["r1/measurements/0001.json: theta must be finite, got nan"]
+
+
+def test_carla_frame_option(tmp_path: Path) -> None:
+    write_transfuser_route(tmp_path / "r", 2)
+    ep, = TransfuserReader(TransfuserConfig(xy_frame="carla")).iter_episodes(tmp_path)
+    m = ep.frames[1].measurement
+    assert m[F.LOCATION] == pytest.approx([12.0, 4.5, 0.0])
+    assert m[F.ROTATION]["yaw"] == pytest.approx(-math.degrees(0.1))
+
+
+def test_errors(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="xy_frame must be one of gps, carla"):
+        TransfuserConfig(xy_frame="utm")
+    with pytest.raises(InputNotFoundError, match="no route folder"):
+        TransfuserReader().list_episodes(tmp_path)
+    assert not TransfuserReader().detect(tmp_path).matched
+
+
+def test_ingest_end_to_end_field_by_field(tmp_path: Path) -> None:
+    import json
+    import tarfile
+
+    from datakit.ingest import IngestConfig, ingest
+
+    route = tmp_path / "raw" / "routes_town01_w2"
+    recs = write_transfuser_route(route, 5, gz_frames=(1,), nonstrict_frames=(3,), broken_frames=(4,))
+    out = tmp_path / "dataset"
+    ingest(IngestConfig(raw=tmp_path / "raw", out=out, format="transfuser", val_fraction=0.0, fsync=False))
+    q = [json.loads(x) for x in (out / "quarantine.jsonl").read_text().splitlines()]
+    assert [r["file"] for r in q] == ["routes_town01_w2/measurements/0004.json"]
+    index = json.loads((out / "index.json").read_text())
+    got = {}
+    with tarfile.open(out / index["shards"][0]["path"]) as tar:
+        for info in tar:
+            key, _, suffix = info.name.partition(".")
+            got.setdefault(key, {})[suffix] = tar.extractfile(info).read()
+    assert sorted(got) == [f"routes_town01_w2_{i:06d}" for i in range(4)]
+    for i in range(4):
+        members, r = got[f"routes_town01_w2_{i:06d}"], recs[i]
+        m = json.loads(members["json"])["measurement"]
+        assert m[F.LOCATION] == pytest.approx([r["y"], r["x"], 0.0]) and m[F.SPEED] == r["speed"]
+        assert m[F.COMMAND] == r["command"]
+        assert members["rgb_front.png"] == (route / "rgb_front" / f"{i:04d}.png").read_bytes()
+        assert members["rgb_left.png"] == (route / "rgb_left" / f"{i:04d}.png").read_bytes()
+        assert members["seg_front.png"] == (route / "semantics" / f"{i:04d}.png").read_bytes()
+    assert index["episodes"]["routes_town01_w2"]["town"] == "Town01"

@@ -1,0 +1,134 @@
+"""synthesize(): native layout, schema validity of every record, determinism, workers, output errors."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import jsonschema
+import numpy as np
+import pytest
+
+from datakit.errors import ConfigError, OutputNotWritableError
+from datakit.schema import CAMERAS, F, NUM_SEG_CLASSES, ROAD_OPTION, SEG_MEMBER, load_json_schema
+from datakit.synth import SynthConfig, episode_id, synthesize
+
+SIZE, FRAMES = 64, 30
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def synth_run(tmp_path_factory) -> tuple[Path, object]:
+    out = tmp_path_factory.mktemp("synth") / "raw"
+    summary = synthesize(SynthConfig(out=out, episodes=2, frames=FRAMES, size=SIZE, seed=7))
+    return out, summary
+
+
+def _finite(value) -> bool:
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return True
+    if isinstance(value, (int, float)):
+        return math.isfinite(value)
+    if isinstance(value, list):
+        return all(_finite(v) for v in value)
+    return all(_finite(v) for v in value.values())
+
+
+def test_layout_files_and_images(synth_run) -> None:
+    out, summary = synth_run
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == [episode_id(7, 0), episode_id(7, 1)]
+    assert not any(p.name.startswith(".") for p in out.iterdir())  # no partial episodes left
+    for ep in summary.episodes:
+        root = out / ep.episode_id
+        stems = [f"{t:06d}" for t in range(FRAMES)]
+        for cam in CAMERAS:
+            assert sorted(p.stem for p in (root / cam).iterdir()) == stems
+            img = cv2.imdecode(np.frombuffer((root / cam / "000003.jpg").read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
+            assert img.shape == (SIZE, SIZE, 3) and img.dtype == np.uint8
+        for stem in stems:
+            seg = cv2.imread(str(root / SEG_MEMBER / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+            assert seg.shape == (SIZE, SIZE) and seg.dtype == np.uint8
+            assert int(seg.max()) < NUM_SEG_CLASSES
+        assert sorted(p.stem for p in (root / "measurements").iterdir()) == stems
+
+
+def test_episode_json_validates(synth_run) -> None:
+    out, summary = synth_run
+    schema = load_json_schema("episode")
+    for ep in summary.episodes:
+        meta = json.loads((out / ep.episode_id / "episode.json").read_text())
+        jsonschema.validate(meta, schema)
+        assert meta["episode_id"] == ep.episode_id and "." not in ep.episode_id
+        assert set(meta["cameras"]) == set(CAMERAS)
+        assert meta["cameras"]["rgb_front"]["width"] == SIZE and meta["frames"] == FRAMES
+        assert meta["dt"] == pytest.approx(1 / meta["fps"])
+
+
+def test_every_measurement_validates(synth_run) -> None:
+    out, summary = synth_run
+    schema = load_json_schema("measurement")
+    commands = set(ROAD_OPTION.values())
+    for ep in summary.episodes:
+        stamps = []
+        for t in range(FRAMES):
+            rec = json.loads((out / ep.episode_id / "measurements" / f"{t:06d}.json").read_text())
+            jsonschema.validate(rec, schema)
+            assert all(name in rec for name in F.REQUIRED)
+            assert set(rec) <= set(F.REQUIRED) | set(F.OPTIONAL)
+            assert _finite(rec), f"{ep.episode_id}/{t}: non-finite value"
+            assert rec[F.FRAME] == t and rec[F.COMMAND] in commands
+            assert 1 <= len(rec[F.ROUTE]) <= 20
+            gaps = np.linalg.norm(np.diff(np.array(rec[F.ROUTE])[:, :2], axis=0), axis=1)
+            assert np.all(gaps <= 2.0 + 1e-6)
+            assert rec[F.TRAFFIC_LIGHT]["state"] in ("red", "yellow", "green", "none")
+            stamps.append(rec[F.TIMESTAMP])
+        assert all(b > a for a, b in zip(stamps, stamps[1:]))
+
+
+def test_same_seed_same_bytes_other_seed_differs(synth_run, tmp_path) -> None:
+    out, _ = synth_run
+    again = tmp_path / "again"
+    synthesize(SynthConfig(out=again, episodes=2, frames=FRAMES, size=SIZE, seed=7, workers=2))
+    a, b = _tree(out), _tree(again)
+    a.pop("config.json"), b.pop("config.json")  # records out and workers
+    assert a == b
+    other = tmp_path / "other"
+    synthesize(SynthConfig(out=other, episodes=1, frames=FRAMES, size=SIZE, seed=8))
+    ep7, ep8 = _tree(out / episode_id(7, 0)), _tree(other / episode_id(8, 0))
+    assert ep7["measurements/000010.json"] != ep8["measurements/000010.json"]
+    assert ep7["rgb_front/000010.jpg"] != ep8["rgb_front/000010.jpg"]
+
+
+def test_existing_episodes_need_overwrite(synth_run) -> None:
+    out, _ = synth_run
+    with pytest.raises(OutputNotWritableError, match="already holds 2 of these episodes.*--overwrite"):
+        synthesize(SynthConfig(out=out, episodes=2, frames=FRAMES, size=SIZE, seed=7))
+
+
+def test_out_is_a_file(tmp_path) -> None:
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(OutputNotWritableError, match="is a file"):
+        synthesize(SynthConfig(out=f, episodes=1, frames=2, size=SIZE))
+
+
+@pytest.mark.parametrize(("option", "value", "message"), [
+    ("episodes", 0, "episodes must be ≥ 1"), ("size", 8, "size must be in 16..2048"),
+    ("jpeg_quality", 0, "jpeg_quality must be in 1..100"), ("image_format", "bmp", "image_format must be"),
+    ("fps", float("nan"), "fps must be > 0"), ("seed", -1, "seed must be ≥ 0"),
+])
+def test_config_validation_names_the_option(tmp_path, option, value, message) -> None:
+    with pytest.raises(ConfigError, match=message):
+        SynthConfig(out=tmp_path, **{option: value})
+
+
+def test_png_format(tmp_path) -> None:
+    summary = synthesize(SynthConfig(out=tmp_path, episodes=1, frames=2, size=32, image_format="png"))
+    root = tmp_path / summary.episodes[0].episode_id
+    img = cv2.imread(str(root / "rgb_rear" / "000001.png"), cv2.IMREAD_UNCHANGED)
+    assert img.shape == (32, 32, 3)

@@ -1,0 +1,159 @@
+"""Tests for models/apn.py: shapes, cumulative waypoints, batched branch selection, the loss, an overfit check."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from models.apn import APN, APNConfig, waypoint_l1
+
+D = 32
+
+
+def _apn(speed_head: bool = False, seed: int = 0) -> APN:
+    torch.manual_seed(seed)
+    return APN(APNConfig(in_dim=D, fc_sizes=(48, 32), speed_head=speed_head))
+
+
+@pytest.mark.parametrize("speed_head", [False, True])
+def test_apn_smoke(speed_head: bool) -> None:
+    apn = _apn(speed_head)
+    alpha = torch.randn(6, D, requires_grad=True)
+    command = torch.tensor([0, 1, 2, 3, 0, 2])
+    out = apn(alpha, command)
+    assert set(out) == {"waypoints", "deltas"} | ({"speed"} if speed_head else set())
+    assert out["waypoints"].shape == (6, 2, 2) and out["deltas"].shape == (6, 2, 2)
+    if speed_head:
+        assert out["speed"].shape == (6,)
+    assert all(torch.isfinite(v).all() for v in out.values())
+    sum(v.square().sum() for v in out.values()).backward()
+    assert alpha.grad is not None and alpha.grad.abs().sum() > 0
+
+
+def test_waypoints_are_cumulative_offsets() -> None:
+    apn = APN(APNConfig(in_dim=D, num_waypoints=3))
+    out = apn(torch.randn(4, D), torch.tensor([0, 1, 2, 3]))
+    w, d = out["waypoints"], out["deltas"]
+    torch.testing.assert_close(w[:, 0], d[:, 0])  # w_1 = w_0 + Δw_1 with w_0 = (0, 0)
+    torch.testing.assert_close(w[:, 1], w[:, 0] + d[:, 1])
+    torch.testing.assert_close(w[:, 2], w[:, 1] + d[:, 2])
+
+
+def test_batched_selection_equals_running_each_sample_through_its_branch() -> None:
+    apn = _apn(speed_head=True)
+    alpha = torch.randn(9, D)
+    command = torch.tensor([3, 0, 2, 1, 1, 0, 3, 2, 0])
+    out = apn(alpha, command)
+    for i, c in enumerate(command.tolist()):
+        single = apn.forward_branch(alpha[i : i + 1], c)
+        for key in out:
+            torch.testing.assert_close(out[key][i : i + 1], single[key], rtol=1e-5, atol=1e-6)
+
+
+_APN = APN(APNConfig(in_dim=8, hidden=16, fc_sizes=(16,)))  # shared by the property test's examples
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.integers(0, 3), min_size=1, max_size=12), st.integers(0, 2**16))
+def test_batched_selection_matches_per_branch_for_any_commands(commands: list[int], seed: int) -> None:
+    alpha = torch.randn(len(commands), 8, generator=torch.Generator().manual_seed(seed))
+    command = torch.tensor(commands)
+    with torch.no_grad():
+        out = _APN(alpha, command)["waypoints"]
+        for b in set(commands):
+            rows = command == b
+            torch.testing.assert_close(out[rows], _APN.forward_branch(alpha[rows], b)["waypoints"],
+                                       rtol=1e-5, atol=1e-6)
+
+
+def test_changing_one_command_changes_only_that_sample() -> None:
+    apn = _apn(speed_head=True)
+    alpha = torch.randn(5, D)
+    command = torch.tensor([0, 1, 2, 3, 0])
+    before = apn(alpha, command)
+    changed = command.clone()
+    changed[2] = 3
+    after = apn(alpha, changed)
+    for key in before:
+        others = [0, 1, 3, 4]
+        torch.testing.assert_close(after[key][others], before[key][others], rtol=0, atol=0)
+        assert not torch.allclose(after[key][2], before[key][2])
+
+
+def test_branches_have_independent_weights() -> None:
+    apn = _apn()
+    alpha = torch.randn(1, D).expand(4, D)  # one input, every branch
+    w = apn(alpha, torch.arange(4))["waypoints"]
+    assert all(not torch.allclose(w[i], w[j]) for i in range(4) for j in range(i + 1, 4))
+
+
+def test_apn_overfits_one_batch() -> None:
+    torch.manual_seed(1)
+    apn = APN(APNConfig(in_dim=D, fc_sizes=(64, 64), speed_head=True))
+    alpha = torch.randn(16, D)
+    command = torch.arange(16) % 4
+    # targets a driver could produce: 5 m and 10 m ahead, bending with the command
+    bend = torch.tensor([0.0, 0.0, 1.5, -1.5])[command] + 0.3 * alpha[:, 0]
+    target = torch.stack([torch.stack([torch.full((16,), 5.0), bend], -1),
+                          torch.stack([torch.full((16,), 10.0), 4 * bend], -1)], dim=1)  # (B, K, 2)
+    speed = 6.0 + alpha[:, 1]
+    opt = torch.optim.Adam(apn.parameters(), lr=3e-3)
+    first = None
+    for _ in range(400):
+        opt.zero_grad()
+        losses = apn.loss(apn(alpha, command), target, None, speed)
+        losses["total"].backward()
+        opt.step()
+        first = first if first is not None else losses["waypoint"].item()
+    with torch.no_grad():
+        out = apn(alpha, command)
+    assert first > 2.0
+    assert float(waypoint_l1(out["waypoints"], target)) < 0.1  # m
+    assert float((out["speed"] - speed).abs().mean()) < 0.2  # m/s
+
+
+def test_waypoint_l1_ignores_invalid_targets_even_if_nan() -> None:
+    pred = torch.zeros(2, 2, 2, requires_grad=True)
+    target = torch.tensor([[[1.0, 1.0], [float("nan"), float("nan")]], [[2.0, 0.0], [4.0, 0.0]]])
+    valid = torch.tensor([[True, False], [True, True]])
+    loss = waypoint_l1(pred, target, valid)
+    torch.testing.assert_close(loss.detach(), torch.tensor((1 + 1 + 2 + 4) / 6))
+    loss.backward()
+    assert torch.isfinite(pred.grad).all() and (pred.grad[0, 1] == 0).all()
+    none_valid = waypoint_l1(pred, target, torch.zeros(2, 2, dtype=torch.bool))
+    assert none_valid.item() == 0.0 and none_valid.requires_grad
+
+
+def test_loss_requires_speed_with_speed_head() -> None:
+    apn = _apn(speed_head=True)
+    out = apn(torch.randn(2, D), torch.tensor([0, 1]))
+    with pytest.raises(ValueError, match="speed_head=True, so a target speed"):
+        apn.loss(out, torch.zeros(2, 2, 2))
+
+
+@pytest.mark.parametrize(
+    ("alpha_shape", "command", "message"),
+    [
+        ((3, D), torch.tensor([0, 1, 4]), r"command must be a branch index in 0..3, got values \[0, 1, 4\]"),
+        ((3, D), torch.tensor([0, -1, 2]), r"command must be a branch index in 0..3"),
+        ((3, D), torch.tensor([0.0, 1.0, 2.0]), r"expected command as integer branch indices of shape \(3,\)"),
+        ((3, D), torch.tensor([0, 1]), r"expected command as integer branch indices of shape \(3,\)"),
+        ((3, D + 1), torch.tensor([0, 1, 2]), rf"expected alpha of shape \(B, {D}\), got \(3, {D + 1}\)"),
+    ],
+)
+def test_bad_inputs_are_named(alpha_shape: tuple, command: torch.Tensor, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        _apn()(torch.zeros(alpha_shape), command)
+
+
+def test_config_validation_and_round_trip() -> None:
+    with pytest.raises(ValueError, match="APNConfig.hidden: expected a positive integer, got 0"):
+        APNConfig(hidden=0)
+    with pytest.raises(ValueError, match=r"APNConfig.fc_sizes: expected positive widths, got \(64, 0\)"):
+        APNConfig(fc_sizes=(64, 0))
+    with pytest.raises(ValueError, match="APNConfig.speed_weight"):
+        APNConfig(speed_weight=float("nan"))
+    cfg = APNConfig(fc_sizes=(10, 20), speed_head=True)
+    assert APNConfig.from_dict(cfg.to_dict()) == cfg
