@@ -7,11 +7,14 @@ On synthetic data (default 4 episodes × 250 frames, four 256×256 cameras + fro
   targets, shards, index files), in-process call, warm page cache;
 - ``ratio_to_decode_limit`` = ingest with 1 worker / decode limit (target ≤ 1.5);
 - ``speedup_2_workers`` = 1-worker time / 2-worker time (target ≥ 1.7);
+- ``decode_speedup_2_processes``: the same decode loop split over 2 processes vs 1 — what the
+  machine gives two processes at that moment (≈ 2 when idle; lower when other jobs share the
+  cores), the ceiling for ``speedup_2_workers``;
 - ``rss_growth`` = peak RSS of the ingest process tree (a ``datakit ingest`` subprocess and its
   workers, sampled every 20 ms) at ~8× the frames / at ~1× (target ≤ 1.2). The larger input
   repeats the episodes under new ids (hard links), so the work per frame is the same.
 
-``--quick`` (< 1 min) uses 2 episodes × 100 frames and prints only the three target keys.
+``--quick`` (< 1 min) uses 4 episodes × 60 frames and prints only the three target keys.
 Usage: ``.venv/bin/python bench/ingest.py [--quick] [--episodes N --frames M --size PX]``.
 """
 
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import os
 import resource
 import shutil
@@ -31,6 +35,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import psutil
+import pyarrow.parquet  # noqa: F401  (imported up front: import time is not ingest time)
 
 from datakit.ingest import IngestConfig, ingest
 from datakit.schema import EPISODE_FILE
@@ -72,31 +77,45 @@ def _cpu() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def _decode_limit(raw: Path, repeats: int) -> tuple[float, float, int]:
-    """Best wall and CPU seconds of one process reading + decoding every image once."""
-    files = sorted(p for p in raw.rglob("*") if p.suffix.lower() in _IMAGE_SUFFIXES)
-    for p in files:                    # warm the page cache, as ingest runs see it
-        p.read_bytes()
-    wall, cpu = float("inf"), float("inf")
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), _cpu()
-        for p in files:
-            img = cv2.imdecode(np.frombuffer(p.read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
-            assert img is not None, p
-        wall, cpu = min(wall, time.perf_counter() - t0), min(cpu, _cpu() - c0)
-    return wall, cpu, len(files)
+def _decode_limit(files: list[Path]) -> tuple[float, float]:
+    """Wall and CPU seconds of one process reading + decoding every image once."""
+    t0, c0 = time.perf_counter(), _cpu()
+    for p in files:
+        img = cv2.imdecode(np.frombuffer(p.read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
+        assert img is not None, p
+    return time.perf_counter() - t0, _cpu() - c0
 
 
-def _ingest_time(raw: Path, out: Path, workers: int, repeats: int) -> tuple[float, float, int]:
-    """Best wall and CPU seconds (all processes) of an in-process ingest run."""
-    wall, cpu, frames = float("inf"), float("inf"), 0
-    for _ in range(repeats):
-        shutil.rmtree(out, ignore_errors=True)
-        c0 = _cpu()
-        summary = ingest(IngestConfig(raw=raw, out=out, workers=workers))
-        wall, cpu = min(wall, summary.seconds), min(cpu, _cpu() - c0)
-        frames = summary.frames_ingested
-    return wall, cpu, frames
+def _decode_part(args: tuple[list[str], int]) -> None:
+    files, part = args
+    for p in files[part::2]:
+        cv2.imdecode(np.frombuffer(Path(p).read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
+
+
+def _decode_speedup_2_processes(raw: Path) -> float:
+    """What the machine gives two processes right now: the decode loop, halves in 2 processes vs 1.
+
+    On an idle 2-core machine this is ~2; when other jobs share the cores it is lower, and it
+    bounds what ``speedup_2_workers`` can show at that moment.
+    """
+    files = [str(p) for p in sorted(raw.rglob("*")) if p.suffix.lower() in _IMAGE_SUFFIXES]
+    t0 = time.perf_counter()
+    _decode_part((files, 0))
+    _decode_part((files, 1))
+    one = time.perf_counter() - t0
+    with mp.get_context("fork").Pool(2) as pool:
+        t0 = time.perf_counter()
+        pool.map(_decode_part, [(files, 0), (files, 1)])
+        two = time.perf_counter() - t0
+    return one / two
+
+
+def _ingest_time(raw: Path, out: Path, workers: int) -> tuple[float, float, int]:
+    """Wall and CPU seconds (all processes) of an in-process ingest run, and its frame count."""
+    shutil.rmtree(out, ignore_errors=True)
+    c0 = _cpu()
+    summary = ingest(IngestConfig(raw=raw, out=out, workers=workers))
+    return summary.seconds, _cpu() - c0, summary.frames_ingested
 
 
 def _peak_rss(raw: Path, out: Path, workers: int) -> int:
@@ -128,9 +147,9 @@ def main() -> None:
     ap.add_argument("--copies", type=int, default=8, help="replication factor of the large RSS run")
     ap.add_argument("--repeats", type=int, default=None, help="timing repeats (best of)")
     args = ap.parse_args()
-    episodes = args.episodes or (2 if args.quick else 4)
-    frames = args.frames or (100 if args.quick else 250)
-    repeats = args.repeats or (1 if args.quick else 3)
+    episodes = args.episodes or 4
+    frames = args.frames or (60 if args.quick else 250)
+    repeats = args.repeats or (3 if args.quick else 5)
 
     work = Path(tempfile.mkdtemp(prefix="bench_ingest_"))
     try:
@@ -138,9 +157,19 @@ def main() -> None:
         t0 = time.perf_counter()
         source = _synth(raw, episodes, frames, args.size)
         synth_s = time.perf_counter() - t0
-        decode_s, decode_cpu, images = _decode_limit(raw, repeats)
-        t1, c1, n = _ingest_time(raw, work / "out1", 1, repeats)
-        t2, c2, _ = _ingest_time(raw, work / "out2", 2, repeats)
+        files = sorted(p for p in raw.rglob("*") if p.suffix.lower() in _IMAGE_SUFFIXES)
+        for p in files:                # warm the page cache, as every run below sees it
+            p.read_bytes()
+        runs: dict[str, list[tuple[float, float]]] = {"decode": [], "w1": [], "w2": []}
+        for _ in range(repeats):       # interleaved, best of each: other jobs on the machine hit all alike
+            runs["decode"].append(_decode_limit(files))
+            *w1, n = _ingest_time(raw, work / "out1", 1)
+            runs["w1"].append(tuple(w1))
+            runs["w2"].append(tuple(_ingest_time(raw, work / "out2", 2)[:2]))
+        (decode_s, decode_cpu), (t1, c1), (t2, c2) = (
+            (min(w for w, _ in runs[k]), min(c for _, c in runs[k])) for k in ("decode", "w1", "w2"))
+        images = len(files)
+        ceiling = _decode_speedup_2_processes(raw) if not args.quick else None
         _replicate(raw, big, args.copies)
         rss_small = _peak_rss(raw, work / "rss1", 2)
         rss_big = _peak_rss(big, work / "rss8", 2)
@@ -159,6 +188,7 @@ def main() -> None:
                 # CPU seconds are far less sensitive than wall time to other jobs on the machine
                 "decode_limit_cpu_s": round(decode_cpu, 3), "ingest_1_worker_cpu_s": round(c1, 3),
                 "ingest_2_workers_cpu_s": round(c2, 3), "cpu_ratio_to_decode_limit": round(c1 / decode_cpu, 3),
+                "decode_speedup_2_processes": round(ceiling, 3),
                 "rss_frames_small": n, "rss_frames_large": n * args.copies,
                 "peak_rss_small_mb": round(rss_small / 2**20, 1),
                 "peak_rss_large_mb": round(rss_big / 2**20, 1),

@@ -6,14 +6,18 @@ sample JSON (one measurement field and two targets):
 
 - ``decode_limit_sps[P]``: P processes, each decoding its share of exactly those members
   (``cv2.imdecode`` to RGB / unchanged, ``json.loads``) from bytes already in memory, no pipeline;
-- ``loader_sps[W]``: one full epoch of :class:`datakit.loader.Loader` with W workers (shuffled,
-  worker start-up included);
+- ``loader_sps[W]``: a full shuffled epoch of :class:`datakit.loader.Loader` with W persistent
+  workers, the best epoch after the first (steady training rate); ``loader_first_epoch_sps[W]``
+  is the first epoch, worker start-up included;
 - ``per_file_sps[W]``: a straightforward per-file ``torch.utils.data.Dataset`` over the raw native
   layout (``cv2.imread`` of each image and ``json.load`` of each measurement file per sample,
-  default collate), same members, W workers, shuffled;
+  default collate), same members, W persistent workers, shuffled, best epoch after the first;
 - ``ratio_to_decode_limit[W]`` = loader / decode limit with W = P (target ≥ 0.85);
   ``speedup_2_workers`` = loader 2 workers / 1 worker (target ≥ 1.7);
   ``vs_per_file[W]`` = loader / per-file (target ≥ 1);
+- ``cpu_ratio_to_decode_limit[W]`` = decode-limit CPU ms per sample / loader CPU ms per sample
+  (main process + workers): the same efficiency measured in CPU time, which other jobs on a shared
+  machine disturb far less than wall-clock rates (``load_average`` is reported beside it);
 - ``rss_growth``: peak RSS of the loading process tree (a subprocess and its 2 workers, sampled
   every 20 ms, one full epoch) on a dataset with 8× the frames / on the 1× dataset (target ≤ 1.2).
   The 8× raw input repeats the episodes under new ids (hard links), then is ingested normally.
@@ -28,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing as mp
 import os
 import shutil
@@ -119,7 +124,7 @@ def _decode_share(args: tuple[str, int, int, Any, Any]) -> tuple[int, float]:
                     f.seek(off)
                     blobs.append((suffix, f.read(size)))
     barrier.wait()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for suffix, data in blobs:
         if suffix == JSON_MEMBER:
             json.loads(data)
@@ -127,27 +132,42 @@ def _decode_share(args: tuple[str, int, int, Any, Any]) -> tuple[int, float]:
             cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         else:
             cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
-    return sum(1 for s, _ in blobs if s == JSON_MEMBER), time.perf_counter() - t0
+    return sum(1 for s, _ in blobs if s == JSON_MEMBER), time.perf_counter() - t0, time.process_time() - c0
 
 
-def decode_limit(ds: Path, processes: int) -> float:
-    """Samples/s of plain OpenCV decoding of the same members in ``processes`` processes."""
+def decode_limit(ds: Path, processes: int) -> tuple[float, float]:
+    """Plain OpenCV decoding of the same members in ``processes`` processes: (samples/s, CPU ms/sample)."""
     ctx = mp.get_context("fork")
     with ctx.Manager() as manager:
         barrier = manager.Barrier(processes)
         with ctx.Pool(processes) as pool:
             out = pool.map(_decode_share, [(str(ds), p, processes, barrier, None) for p in range(processes)])
-    return sum(n for n, _ in out) / max(t for _, t in out)
+    n = sum(o[0] for o in out)
+    return n / max(o[1] for o in out), sum(o[2] for o in out) / n * 1e3
+
+
+def _tree_cpu() -> float:
+    me = psutil.Process()
+    times = [me.cpu_times()] + [c.cpu_times() for c in me.children(recursive=True)]
+    return sum(t.user + t.system for t in times)
 
 
 # ---- the loader and the per-file baseline --------------------------------------------------------
 
-def loader_rate(ds: Path, workers: int) -> tuple[float, int]:
-    """Samples/s of one full shuffled epoch of the loader (worker start included)."""
+def loader_rate(ds: Path, workers: int, epochs: int = 2) -> tuple[float, float, float]:
+    """Samples/s of the loader: (first epoch, worker start-up included; best later epoch) and the
+    CPU ms per sample of the whole process tree (main + workers) in the best later epoch.
+
+    Workers are persistent (the default), so later epochs show the steady rate of training.
+    """
     loader = Loader(_loader_cfg(ds, workers))
-    t0 = time.perf_counter()
-    n = sum(len(b["key"]) for b in loader)
-    return n / (time.perf_counter() - t0), n
+    rates, cpu = [], []
+    for _ in range(epochs):
+        t0, c0 = time.perf_counter(), _tree_cpu()
+        n = sum(len(b["key"]) for b in loader)
+        rates.append(n / (time.perf_counter() - t0))
+        cpu.append((_tree_cpu() - c0) / n * 1e3)
+    return rates[0], max(rates[1:] or rates), min(cpu[1:] or cpu)
 
 
 class PerFileDataset(Dataset):
@@ -178,14 +198,18 @@ def _per_file_init(_: int) -> None:
     torch.set_num_threads(1)
 
 
-def per_file_rate(raw: Path, workers: int) -> float:
-    """Samples/s of one shuffled epoch of the per-file Dataset with ``workers`` DataLoader workers."""
+def per_file_rate(raw: Path, workers: int, epochs: int = 2) -> float:
+    """Samples/s of the per-file Dataset (persistent workers, best epoch after the first), shuffled."""
     cv2.setNumThreads(1)
     dl = DataLoader(PerFileDataset(raw), batch_size=BATCH, shuffle=True, num_workers=workers,
-                    worker_init_fn=_per_file_init, multiprocessing_context="fork" if workers else None)
-    t0 = time.perf_counter()
-    n = sum(len(b["speed"]) for b in dl)
-    return n / (time.perf_counter() - t0)
+                    worker_init_fn=_per_file_init, multiprocessing_context="fork" if workers else None,
+                    persistent_workers=workers > 0)
+    rates = []
+    for _ in range(epochs):
+        t0 = time.perf_counter()
+        n = sum(len(b["speed"]) for b in dl)
+        rates.append(n / (time.perf_counter() - t0))
+    return max(rates[1:] or rates)
 
 
 # ---- memory --------------------------------------------------------------------------------------
@@ -236,11 +260,17 @@ def main(argv: list[str] | None = None) -> int:
     # disturbed by other processes (for every contender alike).
     limit: dict[int, float] = {1: 0.0, 2: 0.0}
     loader: dict[int, float] = {1: 0.0, 2: 0.0}
+    first_epoch: dict[int, float] = {1: 0.0, 2: 0.0}
     per_file: dict[int, float] = {1: 0.0, 2: 0.0}
+    limit_cpu: dict[int, float] = {1: math.inf, 2: math.inf}
+    loader_cpu: dict[int, float] = {1: math.inf, 2: math.inf}
     for _ in range(args.repeats):
         for w in (1, 2):
-            limit[w] = max(limit[w], decode_limit(ds, w))
-            loader[w] = max(loader[w], loader_rate(ds, w)[0])
+            rate, cpu = decode_limit(ds, w)
+            limit[w], limit_cpu[w] = max(limit[w], rate), min(limit_cpu[w], cpu)
+            first, steady, cpu = loader_rate(ds, w)
+            loader[w], first_epoch[w] = max(loader[w], steady), max(first_epoch[w], first)
+            loader_cpu[w] = min(loader_cpu[w], cpu)
             per_file[w] = max(per_file[w], per_file_rate(raw, w))
     rss_small, rss_big = peak_rss_mb(ds), peak_rss_mb(big)
     result = {
@@ -250,9 +280,15 @@ def main(argv: list[str] | None = None) -> int:
         "machine": f"{os.cpu_count()} cores, CPU",
         "decode_limit_sps": {w: round(v, 1) for w, v in limit.items()},
         "loader_sps": {w: round(v, 1) for w, v in loader.items()},
+        "loader_first_epoch_sps": {w: round(v, 1) for w, v in first_epoch.items()},
         "per_file_sps": {w: round(v, 1) for w, v in per_file.items()},
         "ratio_to_decode_limit": {w: round(loader[w] / limit[w], 3) for w in (1, 2)},
         "speedup_2_workers": round(loader[2] / loader[1], 3),
+        "decode_limit_speedup_2_processes": round(limit[2] / limit[1], 3),
+        "cpu_ms_per_sample": {"decode_limit": {w: round(v, 3) for w, v in limit_cpu.items()},
+                              "loader": {w: round(v, 3) for w, v in loader_cpu.items()}},
+        "cpu_ratio_to_decode_limit": {w: round(limit_cpu[w] / loader_cpu[w], 3) for w in (1, 2)},
+        "load_average": round(os.getloadavg()[0], 2),
         "vs_per_file": {w: round(loader[w] / per_file[w], 3) for w in (1, 2)},
         "rss_peak_mb": {"1x": round(rss_small, 1), "8x": round(rss_big, 1)},
         "rss_growth": round(rss_big / rss_small, 3),

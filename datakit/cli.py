@@ -71,6 +71,8 @@ def _synth(
     image_format: _SynthAnnotated[_ImageFormat, typer.Option("--format", help="Encoding of the rgb cameras.")]
     = _ImageFormat.jpg,
     workers: _SynthAnnotated[int, typer.Option("--workers", "-j", help="Processes over episodes.")] = 1,
+    steer_noise: _SynthAnnotated[float, typer.Option(
+        help="Steering perturbations per second (recovery data; the logged control stays the autopilot's).")] = 0.0,
     overwrite: _SynthAnnotated[bool, typer.Option("--overwrite", help="Replace episodes already in --out.")] = False,
     progress: _SynthAnnotated[bool, typer.Option(help="Show a progress bar on stderr.")] = True,
 ) -> None:
@@ -82,7 +84,8 @@ def _synth(
 
     cfg = run_command(lambda: SynthConfig(
         out=out, episodes=episodes, frames=frames, size=size, seed=seed, fps=fps, towns=towns,
-        jpeg_quality=jpeg_quality, image_format=image_format.value, workers=workers, overwrite=overwrite))
+        jpeg_quality=jpeg_quality, image_format=image_format.value, workers=workers, steer_noise=steer_noise,
+        overwrite=overwrite))
     bar = Progress(TextColumn("synth"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
                    TextColumn("{task.fields[rate]:,.0f} frames/s"), TimeElapsedColumn(),
                    console=Console(stderr=True), disable=not progress)
@@ -121,7 +124,12 @@ class _WaypointMode(str, _IngestEnum):
 def _ingest(
     raw: _IngestAnnotated[_IngestPath, typer.Argument(help="Raw-log root: a folder of episode folders (or one).")],
     out: _IngestAnnotated[_IngestPath, typer.Option("--out", "-o", help="Dataset directory to write.")],
-    fmt: _IngestAnnotated[str, typer.Option("--format", help="Raw layout (datakit.formats.READERS).")] = "native",
+    fmt: _IngestAnnotated[str, typer.Option("--format", help="Raw layout: auto, native, collector or transfuser.")] = "auto",
+    rotate_images: _IngestAnnotated[int | None, typer.Option(help="collector: deg CCW to undo a rolled camera.")] = None,
+    jump_m: _IngestAnnotated[float | None, typer.Option(help="collector: location jump (m) starting an episode.")] = None,
+    command_convention: _IngestAnnotated[str | None, typer.Option(help="collector: auto, roadoption, carla08.")] = None,
+    xy_frame: _IngestAnnotated[str | None, typer.Option(help="transfuser: gps (x north, y east) or carla.")] = None,
+    frame_dt: _IngestAnnotated[float | None, typer.Option(help="transfuser: s between saved frames.")] = None,
     workers: _IngestAnnotated[int, typer.Option("--workers", "-j", help="Processes over episodes.")] = 1,
     shard_samples: _IngestAnnotated[int, typer.Option(help="Samples per shard, at most.")] = 1000,
     shard_bytes: _IngestAnnotated[str, typer.Option(help="Bytes per shard, about (e.g. 512M, 1G).")] = "512M",
@@ -147,7 +155,8 @@ def _ingest(
         raw=raw, out=out, format=fmt, workers=workers, shard_samples=shard_samples,
         shard_bytes=parse_bytes(shard_bytes), val_fraction=val_fraction, split_seed=split_seed,
         split_by=split_by.value if split_by else None, holdout=holdout, strict=strict, resume=resume,
-        overwrite=overwrite, targets=TargetsConfig(mode=waypoints.value)))
+        overwrite=overwrite, targets=TargetsConfig(mode=waypoints.value),
+        reader_options=reader_options(rotate_images, jump_m, command_convention, xy_frame, frame_dt)))
     bar = Progress(TextColumn("ingest"), BarColumn(), MofNCompleteColumn(), TextColumn("episodes"),
                    TextColumn("{task.fields[frames]:,} frames"), TextColumn("{task.fields[rate]:,.0f} frames/s"),
                    TimeElapsedColumn(), console=Console(stderr=True), disable=not progress)
@@ -248,15 +257,14 @@ from typing import Annotated as _FmtAnnotated  # noqa: E402
 from typing import Any as _FmtAny  # noqa: E402
 
 
-def reader_configs(rotate_images: int = 0, jump_m: float = 20.0, command_convention: str = "auto",
-                   xy_frame: str = "gps", frame_dt: float | None = None) -> dict[str, _FmtAny]:
-    """Reader configs by format name from the raw-format CLI options (shared by inspect and ingest)."""
-    from datakit.formats.collector import CollectorConfig
-    from datakit.formats.transfuser import TransfuserConfig
-
-    tf = TransfuserConfig(xy_frame=xy_frame) if frame_dt is None else TransfuserConfig(xy_frame=xy_frame, dt=frame_dt)
-    return {"collector": CollectorConfig(rotate_images=rotate_images, jump_m=jump_m,
-                                         command_convention=command_convention), "transfuser": tf}
+def reader_options(rotate_images: int | None = None, jump_m: float | None = None,
+                   command_convention: str | None = None, xy_frame: str | None = None,
+                   frame_dt: float | None = None) -> dict[str, dict[str, _FmtAny]]:
+    """Raw-reader options by format from the CLI flags that were given (shared by inspect and ingest)."""
+    collector = {k: v for k, v in (("rotate_images", rotate_images), ("jump_m", jump_m),
+                                   ("command_convention", command_convention)) if v is not None}
+    transfuser = {k: v for k, v in (("xy_frame", xy_frame), ("dt", frame_dt)) if v is not None}
+    return {name: opts for name, opts in (("collector", collector), ("transfuser", transfuser)) if opts}
 
 
 @app.command("inspect")
@@ -266,21 +274,23 @@ def _inspect(
     validate: _FmtAnnotated[int, typer.Option(help="Episodes run through the shared validator.")] = 3,
     max_problems: _FmtAnnotated[int, typer.Option(help="Problems listed (all are counted).")] = 10,
     max_episodes: _FmtAnnotated[int | None, typer.Option(help="Read at most this many episodes.")] = None,
-    rotate_images: _FmtAnnotated[int, typer.Option(help="collector: deg CCW to undo a rolled camera (0/90/180/270).")] = 0,
-    jump_m: _FmtAnnotated[float, typer.Option(help="collector: location jump (m) that starts an episode.")] = 20.0,
-    command_convention: _FmtAnnotated[str, typer.Option(help="collector: auto, roadoption or carla08.")] = "auto",
-    xy_frame: _FmtAnnotated[str, typer.Option(help="transfuser: gps (x north, y east) or carla.")] = "gps",
-    frame_dt: _FmtAnnotated[float | None, typer.Option(help="transfuser: s between saved frames (default 0.5).")] = None,
+    rotate_images: _FmtAnnotated[int | None, typer.Option(help="collector: deg CCW to undo a rolled camera (0/90/180/270).")] = None,
+    jump_m: _FmtAnnotated[float | None, typer.Option(help="collector: location jump (m) that starts an episode (20).")] = None,
+    command_convention: _FmtAnnotated[str | None, typer.Option(help="collector: auto, roadoption or carla08.")] = None,
+    xy_frame: _FmtAnnotated[str | None, typer.Option(help="transfuser: gps (x north, y east) or carla.")] = None,
+    frame_dt: _FmtAnnotated[float | None, typer.Option(help="transfuser: s between saved frames (0.5).")] = None,
     as_json: _FmtAnnotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
 ) -> None:
     """Show the detected format and why, episodes, frames, sensors present/missing and first problems; writes nothing."""
     import json as _json
 
+    from datakit.formats.detect import reader_config
     from datakit.inspect import InspectConfig, inspect_raw
 
     cfg = run_command(lambda: InspectConfig(format=fmt, validate=validate, max_problems=max_problems,
                                             max_episodes=max_episodes))
-    configs = run_command(reader_configs, rotate_images, jump_m, command_convention, xy_frame, frame_dt)
+    options = reader_options(rotate_images, jump_m, command_convention, xy_frame, frame_dt)
+    configs = run_command(lambda: {name: reader_config(name, opts) for name, opts in options.items()})
     report = run_command(inspect_raw, raw, cfg, configs)
     typer.echo(_json.dumps(report.to_dict(), indent=1) if as_json else report.to_text())
 

@@ -114,7 +114,7 @@ class DatasetPaths:
     def outputs(self) -> list[Path]:
         """Every file an ingest run writes (existing ones only), shards included."""
         fixed = [self.index, self.frames, self.stats, self.quarantine, self.config, self.journal]
-        found = [p for p in fixed if p.exists()]
+        found = [p for p in fixed if p.exists()] + sorted(self.root.glob("*" + PARTIAL_SUFFIX))
         if self.shards.is_dir():
             found += sorted(self.shards.iterdir())
         return found
@@ -166,21 +166,43 @@ def shard_entries(index: Mapping[str, Any], split: str | None = None) -> list[Sh
     return [ShardInfo.from_dict(s) for s in index["shards"] if split is None or s["split"] == split]
 
 
-def write_frames(path: Path, rows: Iterable[Mapping[str, Any]]) -> None:
-    """Write ``frames.parquet`` (columns :data:`FRAME_COLUMNS`) atomically."""
+_ROWS_PER_GROUP = 65_536   # frames.parquet row-group size (fixed, so the file is a function of the rows)
+
+
+def write_frames(path: Path, rows: Iterable[Mapping[str, Any]]) -> int:
+    """Stream rows (columns :data:`FRAME_COLUMNS`) into ``frames.parquet``, atomically.
+
+    Memory stays bounded by one row group whatever the number of rows.
+
+    Returns:
+        The number of rows written.
+    """
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    rows = list(rows)
     schema = pa.schema([("key", pa.string()), ("episode", pa.string()), ("frame", pa.int64()),
                         ("split", pa.string()), ("town", pa.string()), ("weather", pa.string()),
                         ("command", pa.int64()), ("branch", pa.int64()), ("speed", pa.float64()),
                         ("light", pa.int64()), ("lead_class", pa.int64()), ("shard", pa.string()),
                         ("position", pa.int64())])
-    table = pa.table({c: [r.get(c) for r in rows] for c in FRAME_COLUMNS}, schema=schema)
     tmp = path.with_name(path.name + PARTIAL_SUFFIX)
-    pq.write_table(table, tmp)
+    n = 0
+    with pq.ParquetWriter(tmp, schema) as writer:
+        batch: list[Mapping[str, Any]] = []
+
+        def flush() -> None:
+            writer.write_table(pa.table({c: [r.get(c) for r in batch] for c in FRAME_COLUMNS}, schema=schema))
+            batch.clear()
+
+        for row in rows:
+            batch.append(row)
+            n += 1
+            if len(batch) == _ROWS_PER_GROUP:
+                flush()
+        if batch or n == 0:
+            flush()
     os.replace(tmp, path)
+    return n
 
 
 def load_frames(root: Path) -> Any:
@@ -198,14 +220,18 @@ def load_frames(root: Path) -> Any:
 
 
 class Quarantine:
-    """The quarantine records of one run, in episode/frame order; :meth:`write` saves them.
+    """Writer of ``quarantine.jsonl``: records are appended under a temporary name, renamed on close.
 
     Frame record: ``{"episode", "frame", "file", "reason", "problems"}``. Episode record (the whole
     episode unusable): the same with ``frame`` null and ``frames`` = how many frames it had.
     """
 
-    def __init__(self) -> None:
-        self.records: list[dict[str, Any]] = []
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._tmp = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
+        self._file = open(self._tmp, "w")
+        self.records = 0           # lines written
+        self.frames = 0            # frames quarantined (an episode record counts all its frames)
 
     @staticmethod
     def frame_record(episode: str, frame: int, file: str, reason: str, problems: list[str]) -> dict[str, Any]:
@@ -220,21 +246,26 @@ class Quarantine:
         return {"episode": episode, "frame": None, "file": file, "reason": reason,
                 "problems": list(problems), "frames": frames}
 
-    def extend(self, records: Iterable[dict[str, Any]]) -> None:
-        self.records.extend(records)
+    def add(self, record: Mapping[str, Any]) -> None:
+        """Append one record (as one compact JSON line)."""
+        self._file.write(json.dumps(record, separators=(",", ":"), allow_nan=False) + "\n")
+        self.records += 1
+        self.frames += record["frames"] if record["frame"] is None else 1
 
-    @property
-    def frames(self) -> int:
-        """Frames quarantined (episode records count all their frames)."""
-        return sum(r["frames"] if r["frame"] is None else 1 for r in self.records)
+    def close(self) -> None:
+        """Make the file appear under its final name (empty when nothing was quarantined)."""
+        self._file.close()
+        os.replace(self._tmp, self.path)
 
-    def write(self, path: Path) -> None:
-        """Write ``quarantine.jsonl`` atomically (an empty file when nothing was quarantined)."""
-        tmp = path.with_name(path.name + PARTIAL_SUFFIX)
-        with open(tmp, "w") as f:
-            for r in self.records:
-                f.write(json.dumps(r, separators=(",", ":"), allow_nan=False) + "\n")
-        os.replace(tmp, path)
+    def __enter__(self) -> "Quarantine":
+        return self
+
+    def __exit__(self, exc_type: Any, *_: Any) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self._file.close()
+            self._tmp.unlink(missing_ok=True)
 
 
 def load_quarantine(root: Path) -> Iterator[dict[str, Any]]:

@@ -18,6 +18,7 @@ __all__ = [
     "IndexMismatchError",
     "MissingKeyError",
     "LoaderError",
+    "WorkerCrashError",
 ]
 
 
@@ -66,3 +67,7 @@ class MissingKeyError(DatakitError, KeyError):
 
 class LoaderError(DatakitError, RuntimeError):
     """The loader cannot produce the requested epoch (e.g. too few shards for the workers)."""
+
+
+class WorkerCrashError(DatakitError, RuntimeError):
+    """A worker process died (killed, out of memory); the run can be resumed."""

@@ -21,16 +21,17 @@ incomplete shard of any split, and ends with exactly the output of an uninterrup
 
 from __future__ import annotations
 
-import hashlib
 import json
 import multiprocessing as mp
 import os
 import time
 from bisect import bisect_right
 from collections import deque
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, Iterator
 
 from datakit.dataset import (
     DatasetPaths,
@@ -48,12 +49,14 @@ from datakit.errors import (
     OutputNotWritableError,
     SchemaError,
     StrictModeError,
+    WorkerCrashError,
 )
-from datakit.formats import READERS, get_reader
+from datakit.formats import READERS
+from datakit.formats.detect import AUTO, build_reader, detect_format, reader_config
 from datakit.formats.base import Reader, RawEpisode
+from datakit.journal import Journal, ResumePlan, clean_shards_dir, iter_journal, plan_resume, restart_journal
 from datakit.schema import CAMERAS, DATASET_SCHEMA_VERSION, JSON_MEMBER, SEG_MEMBER, F, T, sample_key
 from datakit.shards import (
-    OFFSETS_SUFFIX,
     PARTIAL_SUFFIX,
     EncodedSample,
     ShardInfo,
@@ -79,7 +82,7 @@ class IngestConfig:
 
     raw: Path                            # raw-log root (a folder of episode folders, or one episode)
     out: Path                            # dataset directory to write
-    format: str = "native"               # raw layout, a key of datakit.formats.READERS
+    format: str = "native"               # raw layout, a key of datakit.formats.READERS, or "auto" (detect)
     workers: int = 1                     # processes reading/validating episodes (1 = in-process)
     prefetch: int = 2                    # episodes in flight per worker (bounds memory)
     shard_samples: int = 1000            # samples per shard, at most
@@ -94,6 +97,8 @@ class IngestConfig:
     fsync: bool = True                   # fsync each shard before renaming it (crash safety)
     validation: ValidationConfig = field(default_factory=ValidationConfig)
     targets: TargetsConfig = field(default_factory=TargetsConfig)
+    # options of the raw reader by format, e.g. {"collector": {"rotate_images": 90}} (docs/formats.md)
+    reader_options: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.raw, self.out = Path(self.raw), Path(self.out)
@@ -104,8 +109,10 @@ class IngestConfig:
         if isinstance(self.holdout, str):
             self.holdout = tuple(v.strip() for v in self.holdout.split(",") if v.strip())
         self.holdout = tuple(str(v) for v in self.holdout)
-        if self.format not in READERS:
-            raise ConfigError(f"format must be one of {', '.join(sorted(READERS))}, got {self.format!r}")
+        if self.format != AUTO and self.format not in READERS:
+            raise ConfigError(f"format must be one of {AUTO}, {', '.join(sorted(READERS))}, got {self.format!r}")
+        for name, options in self.reader_options.items():
+            reader_config(name, options)   # raises ConfigError naming a bad option
         for name in ("workers", "prefetch", "shard_samples", "shard_bytes"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -178,6 +185,9 @@ class EpisodeResult:
     quarantine: list[dict[str, Any]]      # frame records, or one episode record
     stats: dict[str, Any]                 # StatsAccumulator state of the valid frames
     problems: list[str] = field(default_factory=list)   # episode-level: quarantined whole
+    missing: list[str] = field(default_factory=list)    # sensors the source lacks (RawEpisode.missing)
+    spill: tuple[str, list[tuple[str, int, int, dict[str, tuple[int, int]]]]] | None = None
+    # ^ set by a worker: the samples' bytes are in this file, (key, offset, size, members) each
 
 
 # ---- one episode (runs in a worker) -------------------------------------------------------------
@@ -263,45 +273,85 @@ def process_episode(reader: Reader, root: Path, episode: str, validation: Valida
         rows.append({"key": key, "episode": episode, "frame": raw.frame, "speed": tgt[T.SPEED], **classes})
         stats.add(sample_numeric_fields(m, tgt), classes)
     return EpisodeResult(episode=episode, source=ep.source, meta=meta, frames_seen=verdict.frames_seen,
-                         samples=samples, rows=rows, quarantine=quarantine, stats=stats.to_state())
+                         samples=samples, rows=rows, quarantine=quarantine, stats=stats.to_state(),
+                         missing=list(ep.missing))
 
 
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(fmt: str, root: Path, validation: ValidationConfig, targets_cfg: TargetsConfig) -> None:
-    _WORKER.update(reader=get_reader(fmt), root=root, validation=validation, targets=targets_cfg)
+def _init_worker(reader: Reader, root: Path, validation: ValidationConfig, targets_cfg: TargetsConfig,
+                 spill_dir: Path) -> None:
+    _WORKER.update(reader=reader, root=root, validation=validation, targets=targets_cfg,
+                   spill_dir=spill_dir)
 
 
 def _work(episode: str) -> EpisodeResult:
+    """One episode in a worker. The sample bytes travel through a spill file, not the result
+    pipe: one write here and one read in the main process cost far less CPU than pickling
+    megabytes through a 64 KiB pipe, and the main process is the serial part of the run."""
     w = _WORKER
-    return process_episode(w["reader"], w["root"], episode, w["validation"], w["targets"])
+    res = process_episode(w["reader"], w["root"], episode, w["validation"], w["targets"])
+    if res.samples:
+        path = w["spill_dir"] / f".spill-{os.getpid()}-{episode}{PARTIAL_SUFFIX}"
+        index, offset = [], 0
+        with open(path, "wb") as f:
+            for sample in res.samples:
+                f.write(sample.blob)
+                index.append((sample.key, offset, len(sample.blob), sample.members))
+                offset += len(sample.blob)
+        res.samples, res.spill = [], (str(path), index)
+    return res
 
 
-def _results(cfg: IngestConfig, validation: ValidationConfig, episodes: list[str]) -> Iterator[EpisodeResult]:
-    """Episode results in the order given; with workers, at most workers × prefetch in flight."""
+def _unspill(res: EpisodeResult) -> EpisodeResult:
+    """Load a worker's spill file back into ``res.samples`` (views into one buffer) and delete it."""
+    if res.spill is not None:
+        path, index = res.spill
+        data = memoryview(Path(path).read_bytes())
+        os.unlink(path)
+        res.samples = [EncodedSample(key, data[o:o + n], members) for key, o, n, members in index]
+        res.spill = None
+    return res
+
+
+def _results(cfg: IngestConfig, validation: ValidationConfig, episodes: list[str],
+             spill_dir: Path) -> Iterator[EpisodeResult]:
+    """Episode results in the order given; with workers, at most workers × prefetch in flight
+    (their spill files, ``*.partial`` in ``spill_dir``, are removed as they are consumed)."""
     if cfg.workers == 1 or len(episodes) <= 1:
-        reader = get_reader(cfg.format)
+        reader = build_reader(cfg.format, cfg.reader_options)
         for e in episodes:
             yield process_episode(reader, cfg.raw, e, validation, cfg.targets)
         return
     methods = mp.get_all_start_methods()
     ctx = mp.get_context("fork" if "fork" in methods else "spawn")
-    with ctx.Pool(cfg.workers, initializer=_init_worker,
-                  initargs=(cfg.format, cfg.raw, validation, cfg.targets)) as pool:
+    # ProcessPoolExecutor rather than Pool: a worker that dies (OOM killer) breaks the pool with an
+    # error instead of leaving the run waiting forever for its result
+    pool = ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker,
+                               initargs=(build_reader(cfg.format, cfg.reader_options), cfg.raw, validation,
+                                         cfg.targets, spill_dir))
+    try:
         todo = iter(episodes)
-        pending: deque[Any] = deque()
+        pending: deque[tuple[str, Future[EpisodeResult]]] = deque()
         for e in todo:
-            pending.append(pool.apply_async(_work, (e,)))
+            pending.append((e, pool.submit(_work, e)))
             if len(pending) >= cfg.workers * cfg.prefetch:
                 break
         import pyarrow.parquet  # noqa: F401  (needed at the end; imported while the workers start)
         while pending:
-            result = pending.popleft().get()
+            episode, future = pending.popleft()
+            try:
+                result = _unspill(future.result())
+            except BrokenProcessPool as e:
+                raise WorkerCrashError(f"a worker process died while reading episode {episode!r} (killed, or "
+                                       f"out of memory: try fewer --workers); continue with --resume") from e
             nxt = next(todo, None)
             if nxt is not None:
-                pending.append(pool.apply_async(_work, (nxt,)))
+                pending.append((nxt, pool.submit(_work, nxt)))
             yield result
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 # ---- shards of one split ------------------------------------------------------------------------
@@ -352,83 +402,7 @@ class _SplitShards:
             self.on_done(info)
 
 
-# ---- journal and resume -------------------------------------------------------------------------
-
-@dataclass
-class _Plan:
-    """Where a run starts: episode index, journal records kept, complete shards per split."""
-
-    start: int = 0
-    episodes: list[dict[str, Any]] = field(default_factory=list)
-    shards: dict[str, list[ShardInfo]] = field(default_factory=lambda: {s: [] for s in SPLITS})
-
-
-def _read_journal(path: Path) -> tuple[list[dict[str, Any]], list[ShardInfo]]:
-    episodes, shards = [], []
-    with open(path) as f:
-        for line in f:
-            try:
-                rec = json.loads(line)
-            except ValueError:
-                break   # a line cut by the crash: everything before it is intact
-            if rec.get("kind") == "episode":
-                episodes.append(rec)
-            elif rec.get("kind") == "shard":
-                shards.append(ShardInfo.from_dict(rec["shard"]))
-    return episodes, shards
-
-
-def _intact(root: Path, s: ShardInfo) -> bool:
-    """A journaled shard is still what was written: same size and sha256, sidecar present."""
-    tar = root / s.path
-    if not tar.is_file() or tar.stat().st_size != s.bytes or not (root / s.offsets).is_file():
-        return False
-    with open(tar, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest() == s.sha256
-
-
-def _plan_resume(paths: DatasetPaths, order: list[str]) -> _Plan:
-    """Work out what an interrupted run finished (see the module docstring)."""
-    journaled, shard_recs = _read_journal(paths.journal)
-    for i, rec in enumerate(journaled):
-        if i >= len(order) or rec["episode"] != order[i]:
-            now = order[i] if i < len(order) else "nothing"
-            raise ConfigError(f"cannot resume {paths.root}: the raw input changed since the interrupted "
-                              f"run (episode {i} was {rec['episode']!r}, now {now!r}); use --overwrite")
-    plan = _Plan()
-    for split in SPLITS:   # keep the leading run of shards that are numbered in order and intact
-        for s in (s for s in shard_recs if s.split == split):
-            expected = paths.shard(split, len(plan.shards[split])).relative_to(paths.root).as_posix()
-            if s.path != expected or not _intact(paths.root, s):
-                break
-            plan.shards[split].append(s)
-    # restart at the first episode not wholly inside complete shards, over every split
-    start = len(journaled)
-    for split in SPLITS:
-        done = sum(s.samples for s in plan.shards[split])
-        end = 0
-        for i, rec in enumerate(journaled):
-            if rec["split"] != split:
-                continue
-            end += rec["samples"]
-            if end > done:
-                start = min(start, i)
-                break
-    plan.start = start
-    plan.episodes = journaled[:start]
-    return plan
-
-
-def _clean_shards_dir(paths: DatasetPaths, keep: Iterable[ShardInfo]) -> None:
-    """Remove temporary files and shards (with sidecars) that are not among the complete ones."""
-    names = {Path(p).name for s in keep for p in (s.path, s.offsets)}
-    for p in paths.shards.iterdir():
-        if p.name.endswith(PARTIAL_SUFFIX) or (p.name not in names and
-                                               (p.name.endswith(".tar") or p.name.endswith(OFFSETS_SUFFIX))):
-            p.unlink()
-
-
-def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) -> _Plan:
+def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) -> ResumePlan:
     """Create (or check, or clear) the output directory; returns the resume plan."""
     out = cfg.out
     if out.exists() and not out.is_dir():
@@ -446,7 +420,7 @@ def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) ->
         for p in existing:
             p.unlink()
         existing = []
-    plan = _Plan()
+    plan = ResumePlan()
     if cfg.resume and paths.journal.exists():
         stored = json.loads(paths.config.read_text()) if paths.config.exists() else None
         now = cfg.to_dict(runtime=False)
@@ -454,7 +428,7 @@ def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) ->
             changed = sorted(k for k in now if stored is None or stored.get(k) != now[k])
             raise ConfigError(f"cannot resume {out}: options differ from the interrupted run "
                               f"({', '.join(changed)}); rerun with the same options or use --overwrite")
-        plan = _plan_resume(paths, order)
+        plan = plan_resume(paths, order)
     elif cfg.resume:   # nothing to resume (killed before the journal existed): start afresh
         for p in existing:
             p.unlink()
@@ -462,7 +436,7 @@ def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) ->
         what = "an unfinished ingest run" if paths.journal.exists() else "a dataset"
         raise OutputNotWritableError(f"{out}: already holds {what}; pass --resume to continue it "
                                      f"or --overwrite to replace it")
-    _clean_shards_dir(paths, [s for v in plan.shards.values() for s in v])
+    clean_shards_dir(paths, [s for v in plan.shards.values() for s in v])
     return plan
 
 
@@ -503,7 +477,9 @@ def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
     t0 = time.perf_counter()
     if not cfg.raw.exists():
         raise InputNotFoundError(f"{cfg.raw}: raw-log folder does not exist")
-    reader = get_reader(cfg.format)
+    if cfg.format == AUTO:   # resolved before config.json is written, so a resume compares formats
+        cfg.format = detect_format(cfg.raw, AUTO)[1].format
+    reader = build_reader(cfg.format, cfg.reader_options)
     order = reader.list_episodes(cfg.raw)
     if not order:
         raise InputNotFoundError(f"{cfg.raw}: no episodes found for format {cfg.format!r} "
@@ -515,38 +491,26 @@ def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
     by_fraction = split_by_fraction(order, cfg.val_fraction, cfg.split_seed) if cfg.split_by is None else {}
     write_json(paths.config, cfg.to_dict())
 
-    # state restored from the journal (resume), then grown episode by episode
-    quarantine = Quarantine()
-    rows: list[dict[str, Any]] = []
+    # in memory only what stays small per episode; frame rows and quarantine records go to the
+    # journal and are streamed into frames.parquet / quarantine.jsonl at the end
     episodes: dict[str, dict[str, Any]] = {}
     stats = {"all": StatsAccumulator(), **{s: StatsAccumulator() for s in SPLITS}}
     cursor = {s: 0 for s in SPLITS}
 
     def absorb(rec: dict[str, Any]) -> None:
-        quarantine.extend(rec["quarantine"])
-        rows.extend(rec["rows"])
         episodes[rec["episode"]] = rec["entry"]
         part = StatsAccumulator.from_state(rec["stats"])
         stats["all"].merge(part)
-        if rec["split"] in stats:
-            stats[rec["split"]].merge(part)
+        stats[rec["split"]].merge(part)
         cursor[rec["split"]] += rec["samples"]
 
     for rec in plan.episodes:
         absorb(rec)
-    # the journal restarts with what is kept; written aside and renamed, so a crash here loses nothing
-    tmp = paths.journal.with_name(paths.journal.name + PARTIAL_SUFFIX)
-    with open(tmp, "w") as f:
-        for s in (s for v in plan.shards.values() for s in v):
-            f.write(json.dumps({"kind": "shard", "shard": s.to_dict()}) + "\n")
-        for rec in plan.episodes:
-            f.write(json.dumps(rec, allow_nan=False) + "\n")
-    os.replace(tmp, paths.journal)
-    journal = open(paths.journal, "a")
+    restart_journal(paths, plan)
+    journal = Journal(paths.journal)
 
     def shard_done(info: ShardInfo) -> None:
-        journal.write(json.dumps({"kind": "shard", "shard": info.to_dict()}) + "\n")
-        journal.flush()
+        journal.shard(info)
         if on_shard is not None:
             on_shard(info)
 
@@ -556,25 +520,24 @@ def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
     if progress is not None:
         progress(frames_done, len(plan.episodes), len(order))
     try:
-        for n, res in enumerate(_results(cfg, validation, order[plan.start:]), plan.start + 1):
+        for n, res in enumerate(_results(cfg, validation, order[plan.start:], paths.shards), plan.start + 1):
             split = (split_by_field(res.meta, cfg.split_by, cfg.holdout) if cfg.split_by is not None
                      else by_fraction[res.episode])
             town, weather = res.meta.get("town"), res.meta.get("weather")
-            ep_rows = []
+            rows = []
             for sample, row in zip(res.samples, res.rows):
                 shard, position = writers[split].add(sample, res.episode)
-                ep_rows.append({**row, "split": split, "town": town, "weather": weather,
-                                "shard": shard, "position": position})
+                rows.append({**row, "split": split, "town": town, "weather": weather,
+                             "shard": shard, "position": position})
             ingested = len(res.samples)
             entry = {"split": split, "town": town, "weather": weather, "source": res.source,
                      "frames_seen": res.frames_seen, "frames_ingested": ingested,
                      "frames_quarantined": res.frames_seen - ingested,
-                     "quarantined": "; ".join(res.problems) or None}
-            rec = {"kind": "episode", "episode": res.episode, "split": split, "samples": ingested,
-                   "entry": entry, "rows": ep_rows, "quarantine": res.quarantine, "stats": res.stats}
+                     "quarantined": "; ".join(res.problems) or None, "missing": res.missing}
+            rec = {"episode": res.episode, "split": split, "samples": ingested,
+                   "entry": entry, "stats": res.stats, "rows": rows, "quarantine": res.quarantine}
+            journal.episode(rec)
             absorb(rec)
-            journal.write(json.dumps(rec, allow_nan=False) + "\n")
-            journal.flush()
             frames_done += res.frames_seen
             if progress is not None:
                 progress(frames_done, n, len(order))
@@ -583,30 +546,35 @@ def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
     finally:
         journal.close()
 
-    shards = [s for split in SPLITS for s in writers[split].shards]
+    # stream the journal (episode order) into quarantine.jsonl and frames.parquet
+    with Quarantine(paths.quarantine) as quarantine:
+        def frame_rows() -> Iterator[dict[str, Any]]:
+            for _, rec in iter_journal(paths.journal):
+                if rec.get("kind") == "episode":
+                    for q in rec["quarantine"]:
+                        quarantine.add(q)
+                    yield from rec["rows"]
+        ingested = write_frames(paths.frames, frame_rows())
     seen = sum(e["frames_seen"] for e in episodes.values())
-    ingested = len(rows)
     assert seen == ingested + quarantine.frames, (seen, ingested, quarantine.frames)
+    assert ingested == sum(e["frames_ingested"] for e in episodes.values())
+    shards = [s for split in SPLITS for s in writers[split].shards]
     splits = {s: {"episodes": sum(1 for e in episodes.values() if e["split"] == s),
                   "frames": sum(e["frames_ingested"] for e in episodes.values() if e["split"] == s)}
               for s in SPLITS}
-    warnings = _holdout_warnings(cfg, episodes)
-
-    quarantine.write(paths.quarantine)
-    write_frames(paths.frames, rows)
     write_json(paths.stats, {"schema_version": DATASET_SCHEMA_VERSION, **stats["all"].summary(),
                              "splits": {s: stats[s].summary() for s in SPLITS}})
     index = {"schema_version": DATASET_SCHEMA_VERSION, "config": cfg.to_dict(runtime=False),
              "frames_seen": seen, "frames_ingested": ingested, "frames_quarantined": quarantine.frames,
              "episodes": episodes, "splits": splits, "shards": [s.to_dict() for s in shards]}
-    write_json(paths.index, index)
+    write_json(paths.index, index)   # last: its presence marks a complete dataset
     paths.journal.unlink()
 
     summary = _summary_from_index(cfg.out, index, time.perf_counter() - t0)
     summary.resumed_from = plan.start if cfg.resume else None
-    summary.warnings = warnings
+    summary.warnings = _holdout_warnings(cfg, episodes)
     if cfg.strict and quarantine.records:
-        whole = sum(1 for r in quarantine.records if r["frame"] is None)
+        whole = sum(1 for e in episodes.values() if e["quarantined"])
         raise StrictModeError(f"--strict: {quarantine.frames:,} frame(s) quarantined ({whole} whole "
                               f"episode(s)); see {paths.quarantine}")
     return summary

@@ -63,18 +63,20 @@ class InspectReport:
 
     def to_text(self) -> str:
         """The human-readable report printed by ``datakit inspect``."""
+        read = f" ({self.episodes_read:,} read)" if self.episodes_read < self.episodes else ""
         lines = [f"{self.root}: format {self.format}", f"  why: {self.reason}",
-                 f"  episodes: {self.episodes:,}" + (f" ({self.episodes_read:,} read)" if self.episodes_read < self.episodes else ""),
-                 f"  frames: {self.frames:,}"]
+                 f"  episodes: {self.episodes:,}{read}", f"  frames: {self.frames:,}"]
         if self.boundaries:
             lines.append("  episode boundaries: " + ", ".join(f"{k} {v}" for k, v in sorted(self.boundaries.items())))
-        lines.append("  sensors present: " + (", ".join(f"{k} ({v} ep)" for k, v in self.sensors_present.items()) or "none"))
+        present = ", ".join(f"{k} ({v} ep)" for k, v in self.sensors_present.items())
+        lines.append("  sensors present: " + (present or "none"))
         lines.append("  missing: " + (", ".join(f"{k} ({v}/{self.episodes_read} ep)" for k, v in self.missing.items())
                                       or "nothing"))
         if self.episodes_validated:
             lines.append(f"  validated {self.episodes_validated} episode(s): {self.frames_ok:,}/{self.frames_validated:,} "
                          "frames valid")
-        lines.append(f"  problems: {self.problems_total:,}" + (" (first shown)" if self.problems_total > len(self.problems) else ""))
+        more = " (first shown)" if self.problems_total > len(self.problems) else ""
+        lines.append(f"  problems: {self.problems_total:,}{more}")
         lines += [f"    {p}" for p in self.problems]
         return "\n".join(lines)
 

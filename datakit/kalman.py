@@ -31,7 +31,7 @@ import numpy as np
 from datakit.errors import ConfigError, SchemaError
 from datakit.schema import F
 
-__all__ = ["EKFConfig", "EARTH_RADIUS_M", "geodetic_to_local", "wrap_angle", "filter_episode"]
+__all__ = ["EKFConfig", "EARTH_RADIUS_M", "geodetic_to_local", "wrap_angle", "pose_arrays", "filter_episode"]
 
 EARTH_RADIUS_M = 6378137.0  # WGS84 equatorial radius, the projection of docs/raw-log-format.md
 
@@ -101,9 +101,38 @@ class _Inputs:
     speed: np.ndarray      # (N,) m/s, logged speed
 
 
-def _extract(measurements: Sequence[dict[str, Any]], geo_reference: dict[str, Any] | None) -> _Inputs:
+def pose_arrays(measurements: Sequence[dict[str, Any]],
+                user: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The logged pose of every record as arrays: the fields both the EKF and the targets read.
+
+    Args:
+        measurements: raw measurement records in frame order.
+        user: who needs them, for the error message (``"the EKF"``, ``"targets"``).
+
+    Returns:
+        ``(t (N,) s, location xy (N, 2) m, rotation.yaw (N,) deg, speed (N,) m/s)``.
+
+    Raises:
+        SchemaError: a record lacks one of those fields (names the frame and the fields).
+    """
     n = len(measurements)
-    t = np.empty(n)
+    t, xy, yaw, speed = np.empty(n), np.empty((n, 2)), np.empty(n), np.empty(n)
+    for i, m in enumerate(measurements):
+        try:
+            t[i] = m[F.TIMESTAMP]
+            xy[i] = m[F.LOCATION][:2]
+            yaw[i] = m[F.ROTATION]["yaw"]
+            speed[i] = m[F.SPEED]
+        except (KeyError, TypeError, IndexError, ValueError) as e:
+            raise SchemaError(f"frame {m.get(F.FRAME, i) if isinstance(m, dict) else i}: {F.TIMESTAMP}, "
+                              f"{F.LOCATION}, {F.ROTATION}.yaw and {F.SPEED} are required by {user}, "
+                              f"got {e!r}") from e
+    return t, xy, yaw, speed
+
+
+def _extract(measurements: Sequence[dict[str, Any]], geo_reference: dict[str, Any] | None) -> _Inputs:
+    t, loc, rot_yaw, speed = pose_arrays(measurements, "the EKF")
+    n = len(measurements)
     has_imu = np.zeros(n, dtype=bool)
     gyro_z = np.zeros(n)
     accel_x = np.zeros(n)
@@ -111,18 +140,7 @@ def _extract(measurements: Sequence[dict[str, Any]], geo_reference: dict[str, An
     has_gnss = np.zeros(n, dtype=bool)
     lat = np.zeros(n)
     lon = np.zeros(n)
-    loc = np.empty((n, 2))
-    rot_yaw = np.empty(n)
-    speed = np.empty(n)
     for i, m in enumerate(measurements):
-        try:
-            t[i] = m[F.TIMESTAMP]
-            loc[i] = m[F.LOCATION][:2]
-            rot_yaw[i] = m[F.ROTATION]["yaw"]
-            speed[i] = m[F.SPEED]
-        except (KeyError, TypeError, IndexError, ValueError) as e:
-            raise SchemaError(f"frame {m.get(F.FRAME, i) if isinstance(m, dict) else i}: the EKF needs "
-                              f"{F.TIMESTAMP}, {F.LOCATION}, {F.ROTATION}.yaw and {F.SPEED}: {e!r}") from e
         imu = m.get(F.IMU)
         if imu is not None:
             has_imu[i] = True

@@ -5,9 +5,9 @@ Every training and caching stage reads data through :class:`Loader`, configured 
 ``(seed, epoch, rank)`` (:mod:`datakit.windows`); batch ``j`` of a rank is built by DataLoader
 worker ``(j - first) % workers``, and PyTorch hands batches back round-robin, so a rank's batch
 sequence is the same whatever the number of workers, and resuming at batch ``k`` needs nothing
-but ``(epoch, k)``. Each frame's members are read by the offsets recorded at ingest
-(:func:`datakit.shards.read_member`), from whichever shard holds them, and only the members asked
-for are decoded (:mod:`datakit.preprocess`).
+but ``(epoch, k)``. Each frame's members are read with one ``pread`` each at the offsets the
+shard sidecars record, from whichever shard holds them, and only the members asked for are
+decoded (:mod:`datakit.preprocess`), straight into reused shared-memory batch buffers.
 
 Batch keys (``B`` windows, ``L = history + future`` frames per window, oldest first)::
 
@@ -24,15 +24,12 @@ Batch keys (``B`` windows, ``L = history + future`` frames per window, oldest fi
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import multiprocessing as mp
-import os
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Iterator, Mapping, Protocol, Sequence
 
 import cv2
@@ -41,12 +38,11 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from datakit.dataset import INDEX_FILE, FRAMES_FILE, STATS_FILE, load_index, load_stats
-from datakit.errors import (ConfigError, DatakitError, IndexMismatchError, LoaderError, MissingKeyError,
-                            SchemaError, ShardCorruptError)
+from datakit.errors import ConfigError, DatakitError, LoaderError, MissingKeyError, SchemaError, ShardCorruptError
 from datakit.preprocess import Preprocess
-from datakit.schema import CAMERAS, JSON_MEMBER, SEG_MEMBER, T, sample_key
-from datakit.shards import load_offsets, read_member
-from datakit.windows import UNEVEN, OrderConfig, WindowIndex, epoch_order, load_frame_table, num_batches
+from datakit.schema import CAMERAS, JSON_MEMBER, SEG_MEMBER, T
+from datakit.windows import (UNEVEN, DatasetSource, OrderConfig, ShardFiles, WindowIndex, epoch_order,
+                             load_frame_table, member_offsets, num_batches)
 
 __all__ = ["KEY", "INDEX", "FRAME", "MEASUREMENT_PREFIX", "TARGET_PREFIX", "IGNORE_INDEX", "TARGETS",
            "LoaderConfig", "SideData", "ArraySideData", "Loader"]
@@ -96,6 +92,7 @@ class LoaderConfig:
     rank: int | None = None                         # None → torch.distributed's rank (0 when not initialised)
     world_size: int | None = None                   # None → torch.distributed's world size (1 when not)
     pin_memory: bool = False                        # pin batches (for CUDA training)
+    persistent_workers: bool = True                 # keep worker processes from epoch to epoch
     start_method: str = ""                          # worker start: "fork" | "spawn" | "forkserver";
     #                                                 "" → fork where the OS has it (starts in ms, even
     #                                                 inside torch.multiprocessing.spawn'ed ranks)
@@ -205,54 +202,6 @@ class ArraySideData:
                                   f"({len(self._row)} keys stored)") from None
 
 
-# ---- the dataset behind a path or URL ---------------------------------------------------------------
-
-def _is_local(url: str) -> bool:
-    return "://" not in url or url.startswith("file://")
-
-
-class _Source:
-    """Where a dataset's files are: a local directory, or a local mirror of a remote URL.
-
-    A remote dataset's small files (index, frames, stats, offsets) are copied at init; each shard
-    is fetched into the mirror on its first read (atomically), then read by offsets like a local one.
-    """
-
-    def __init__(self, url: str, cache_dir: str) -> None:
-        self.url = url.rstrip("/")
-        if _is_local(url):
-            self.root = Path(url.removeprefix("file://"))
-            self.remote = False
-            return
-        base = Path(cache_dir or Path.home() / ".cache" / "datakit" / "remote")
-        self.root = base / hashlib.sha256(self.url.encode()).hexdigest()[:16]
-        self.remote = True
-
-    def _fs(self) -> Any:
-        import fsspec
-
-        return fsspec.core.url_to_fs(self.url)
-
-    def fetch(self, rel: str) -> Path:
-        """Local path of a dataset file, copying it from the remote URL first if needed."""
-        local = self.root / rel
-        if self.remote and not local.exists():
-            fs, base = self._fs()
-            local.parent.mkdir(parents=True, exist_ok=True)
-            tmp = local.with_name(f"{local.name}.{os.getpid()}.partial")
-            try:
-                fs.get_file(f"{base.rstrip('/')}/{rel}", str(tmp))
-            except (OSError, ValueError) as e:
-                tmp.unlink(missing_ok=True)
-                raise ShardCorruptError(f"{self.url}/{rel}: cannot fetch ({e})") from e
-            os.replace(tmp, local)
-        return local
-
-    def where(self, rel: str) -> str:
-        """The URL (or path) of a dataset file, for messages."""
-        return f"{self.url}/{rel}"
-
-
 # ---- members and their offsets ------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -268,49 +217,7 @@ class _Members:
         return (*self.images, *((JSON_MEMBER,) if self.json else ()))
 
 
-def _member_offsets(source: _Source, index: Mapping[str, Any], table: Any, names: Sequence[str]) -> dict[str, np.ndarray]:
-    """Offsets of the wanted members of every frame row, from the shards' sidecars (checked against the keys)."""
-    out = {m: np.full((len(table), 2), -1, np.int64) for m in names}
-    entries = {s["path"]: s for s in index["shards"]}
-    missing: dict[str, list[str]] = {m: [] for m in names}
-    for s, rel in enumerate(table.shards):
-        rows = np.flatnonzero(table.shard == s)
-        if not len(rows):
-            continue
-        source.fetch(entries[rel]["offsets"])
-        samples = load_offsets(source.root / rel)
-        episode_of = np.searchsorted(table.episode_start, rows, side="right") - 1
-        for row, e in zip(rows, episode_of):
-            pos = int(table.position[row])
-            key = sample_key(table.episodes[e], int(table.frame[row]))
-            entry = samples[pos] if pos < len(samples) else None
-            if entry is None or entry.get("key") != key:
-                found = None if entry is None else entry.get("key")
-                raise IndexMismatchError(f"{source.where(rel)}: sample {pos} is {found!r}, frames.parquet "
-                                         f"says {key!r}; the index is stale, re-run `datakit ingest`")
-            for m in names:
-                hit = _find_member(entry["members"], m)
-                if hit is None:
-                    missing[m].append(key)
-                else:
-                    out[m][row] = hit
-    bad = {m: ks for m, ks in missing.items() if ks}
-    if bad:
-        raise LoaderError("; ".join(f"member {m} is missing in {len(ks)} of {len(table)} {table.split} samples "
-                                    f"(first {ks[0]})" for m, ks in bad.items())
-                          + "; ask only for members the dataset has")
-    return out
-
-
-def _find_member(members: Mapping[str, Any], name: str) -> tuple[int, int] | None:
-    if name == JSON_MEMBER:
-        hit = members.get(JSON_MEMBER)
-    else:
-        hit = next((v for k, v in members.items() if k.partition(".")[0] == name), None)
-    return None if hit is None else (int(hit[0]), int(hit[1]))
-
-
-def _measurement_widths(source: _Source, paths: Sequence[str]) -> dict[str, int]:
+def _measurement_widths(source: DatasetSource, paths: Sequence[str]) -> dict[str, int]:
     """Vector width of each requested measurement field, from the numeric leaves in ``stats.json``."""
     if not paths:
         return {}
@@ -348,7 +255,7 @@ class _Plan:
     """Everything a worker needs to build its batches (picklable; shared by fork)."""
 
     cfg: LoaderConfig
-    source: _Source
+    source: DatasetSource
     windows: WindowIndex
     members: _Members
     widths: dict[str, int]
@@ -356,6 +263,7 @@ class _Plan:
     side: dict[str, SideData]
     rank: int
     world_size: int
+    files: ShardFiles
 
     @property
     def batches(self) -> int:
@@ -370,7 +278,7 @@ class _Plan:
         rel = table.shards[table.shard[row]]
         offset, size = self.members.offsets[member][row]
         try:
-            return read_member(self.source.fetch(rel), int(offset), int(size))
+            return self.files.read(int(table.shard[row]), int(offset), int(size))
         except (ShardCorruptError, OSError) as e:
             raise ShardCorruptError(f"{self.source.where(rel)}: sample {self.key(row)} member {member}: "
                                     f"{e}; run `datakit verify`") from e
@@ -481,27 +389,6 @@ def _load_frame(plan: _Plan, row: int) -> dict[str, Any]:
     return out
 
 
-def _load(jobs: Iterator[_Job], plan: _Plan, cache: _FrameCache
-          ) -> Iterator[tuple[_Job, dict[int, dict[str, Any]], dict[int, str]]]:
-    """Stage: decode every frame a batch needs once (in row order), reusing cached frames."""
-    for job in jobs:
-        frames: dict[int, dict[str, Any]] = {}
-        bad: dict[int, str] = {}
-        for row in np.unique(job.rows).tolist():
-            frame = cache.get(row)
-            if frame is None:
-                try:
-                    frame = _load_frame(plan, row)
-                except ShardCorruptError as e:
-                    if not plan.cfg.skip_corrupt:
-                        raise
-                    bad[row] = str(e)
-                    continue
-                cache.put(row, frame)
-            frames[row] = frame
-        yield job, frames, bad
-
-
 def _empty(shape: tuple[int, ...], dtype: torch.dtype, shared: bool) -> torch.Tensor:
     # In a worker, build the batch straight in shared memory, so handing it to the main process
     # copies nothing (what torch's default_collate does too).
@@ -539,9 +426,10 @@ class _Pool:
             self.flags.share_memory_()
         self._held: list[int] = []
 
-    def reset(self) -> None:
-        """Forget slots left half-filled by workers of a finished iteration."""
-        f = self.flags.numpy()
+    def reset(self, worker: int) -> None:
+        """Worker side, when an iteration starts: free this worker's slots left filling by an
+        abandoned one (the DataLoader dropped those batches; no tensor refers to them)."""
+        f = self.flags.numpy()[worker * self.slots:(worker + 1) * self.slots]
         f[f == _FILLING] = _FREE
 
     def acquire(self, worker: int) -> int | None:
@@ -579,58 +467,92 @@ class _Pool:
 _SLOT, _ROWS_N = "__slot__", "__n__"    # batch entries naming the pool slot of a worker's batch
 
 
-def _collate(stream: Iterator[tuple[_Job, dict[int, dict[str, Any]], dict[int, str]]], plan: _Plan,
-             pool: _Pool, worker: int, shared: bool) -> Iterator[tuple[np.ndarray, dict[str, Any]]]:
-    """Stage: stack the frames of each window into ``(B, L, ...)`` tensors; drop windows with a bad frame."""
+def _place(dst: np.ndarray, img: np.ndarray) -> None:
+    """Copy one decoded image into its batch cell: ``(C, H, W)`` from HWC, or ``(H, W)``."""
+    if img.ndim == 2 or img.shape[2] == 1:
+        dst.reshape(img.shape[:2])[...] = img.reshape(img.shape[:2])
+    else:   # HWC → CHW: cv2.split writes each plane in place, ~5× faster than a strided copy
+        cv2.split(img, list(dst))
+
+
+def _fill(jobs: Iterator[_Job], plan: _Plan, pool: _Pool, worker: int, shared: bool,
+          cache: _FrameCache) -> Iterator[tuple[np.ndarray, dict[str, Any]]]:
+    """Stage: decode every frame a batch needs once, in row order, straight into the batch buffers.
+
+    Each decoded image is copied into its cell(s) at once and dropped, so the decoder's output
+    memory stays hot; windows with an unreadable frame are dropped (skip mode) or raise.
+    """
     pre, history = plan.cfg.preprocess, plan.cfg.history
     scratch: dict[str, np.ndarray] = {}        # uint8 staging of normalised cameras, reused
-    for job, frames, bad in stream:
-        keep = [i for i, rows in enumerate(job.rows.tolist()) if not any(r in bad for r in rows)]
-        skipped = [(plan.key(int(job.rows[i, history - 1])), next(bad[r] for r in job.rows[i].tolist() if r in bad))
-                   for i in range(len(job.ids)) if i not in set(keep)]
-        if not keep:
-            raise ShardCorruptError(f"every window of batch {job.batch} (epoch {job.epoch}) is unreadable; "
-                                    f"first: {skipped[0][1]}")
-        rows = job.rows[keep]                                            # (B, L)
-        n = len(rows)
-        table = plan.windows.table
-        batch: dict[str, Any] = {KEY: [plan.key(int(r)) for r in rows[:, history - 1]],
-                                 INDEX: torch.from_numpy(job.ids[keep].copy()),
-                                 FRAME: torch.from_numpy(table.frame[rows])}
+    field_specs = {**{MEASUREMENT_PREFIX + p: ((w,), np.float32) for p, w in plan.widths.items()},
+                   **{TARGET_PREFIX + t: (shape, TARGETS[t][0]) for t, shape in plan.target_shapes.items()}}
+    for job in jobs:
+        n, length = job.rows.shape
         slot = pool.acquire(worker)
         images = pool.tensors(slot, n, shared)
-        for m in plan.members.images:
-            target = images[m].numpy()                                   # (B, L, C, H, W) or (B, L, H, W)
-            normalise = m != SEG_MEMBER and pre.normalised
-            if normalise:
-                if m not in scratch or len(scratch[m]) < n:
-                    scratch[m] = np.empty((plan.cfg.batch_size, *target.shape[1:]), np.uint8)
-                arr = scratch[m][:n]
+        cells: dict[str, np.ndarray] = {}
+        for m, tensor in images.items():
+            if m != SEG_MEMBER and pre.normalised:
+                if m not in scratch:
+                    scratch[m] = np.empty((plan.cfg.batch_size, *tensor.shape[1:]), np.uint8)
+                cells[m] = scratch[m][:n]
             else:
-                arr = target
-            want = arr.shape[2:] if m == SEG_MEMBER else (*arr.shape[3:], arr.shape[2])
-            for i, window in enumerate(rows.tolist()):
-                for t, r in enumerate(window):
-                    img = frames[r][m]
-                    if img.shape != want:
-                        raise SchemaError(f"sample {plan.key(r)}: {m} is {img.shape[1]}×{img.shape[0]} px, "
-                                          f"sample {plan.key(0)} {want[1]}×{want[0]}; set preprocess.resize "
-                                          f"to load mixed sizes")
-                    if m == SEG_MEMBER or img.shape[2] == 1:
-                        arr[i, t].reshape(img.shape[:2])[...] = img.reshape(img.shape[:2])
-                    else:   # HWC → CHW: cv2.split writes each plane in place, ~10× a strided copy
-                        cv2.split(img, list(arr[i, t]))
-            if normalise:
-                pre.normalise(arr, out=target)
+                cells[m] = tensor.numpy()
+        fields = {k: np.empty((n, length, *shape), dtype) for k, (shape, dtype) in field_specs.items()}
+        unique, inverse = np.unique(job.rows, return_inverse=True)
+        inverse = inverse.reshape(job.rows.shape)
+        bad: dict[int, str] = {}
+        for u, row in enumerate(unique.tolist()):
+            frame = cache.get(row)
+            if frame is None:
+                try:
+                    frame = _load_frame(plan, row)
+                except ShardCorruptError as e:
+                    if not plan.cfg.skip_corrupt:
+                        raise
+                    bad[row] = str(e)
+                    continue
+                cache.put(row, frame)
+            for i, t in zip(*np.nonzero(inverse == u)):
+                for m, arr in cells.items():
+                    img = frame[m]
+                    want = arr.shape[2:] if m == SEG_MEMBER else (*arr.shape[3:], arr.shape[2])
+                    if img.shape[:2] != want[:2] or (img.ndim == 3 and img.shape[2] != want[2]):
+                        raise SchemaError(f"sample {plan.key(row)}: {m} is {img.shape[1]}×{img.shape[0]} px, "
+                                          f"the first frame {want[1]}×{want[0]}; set preprocess.resize to "
+                                          f"load mixed sizes")
+                    _place(arr[i, t], img)
+                for k, arr in fields.items():
+                    arr[i, t] = frame[k]
+        keep = np.ones(n, bool)
+        skipped: list[tuple[str, str]] = []
+        if bad:
+            for i, window in enumerate(job.rows.tolist()):
+                reason = next((bad[r] for r in window if r in bad), None)
+                if reason is not None:
+                    keep[i] = False
+                    skipped.append((plan.key(window[history - 1]), reason))
+            if not keep.any():
+                raise ShardCorruptError(f"every window of batch {job.batch} (epoch {job.epoch}) is "
+                                        f"unreadable; first: {skipped[0][1]}")
+            k = int(keep.sum())
+            for arr in (*cells.values(), *fields.values()):
+                arr[:k] = arr[keep]                          # compact the survivors to the front
+            cells = {m: a[:k] for m, a in cells.items()}
+            fields = {name: a[:k] for name, a in fields.items()}
+        rows = job.rows[keep]                                # (B, L)
+        k = len(rows)
+        for m, tensor in images.items():
+            if m != SEG_MEMBER and pre.normalised:
+                pre.normalise(cells[m], out=tensor.numpy()[:k])
+        batch: dict[str, Any] = {KEY: [plan.key(int(r)) for r in rows[:, history - 1]],
+                                 INDEX: job.ids[keep].copy(),
+                                 FRAME: plan.windows.table.frame[rows]}
         if slot is None:
-            batch.update(images)
+            batch.update({m: t[:k] for m, t in images.items()})
         else:
-            batch[_SLOT], batch[_ROWS_N] = slot, n
-        if plan.members.json:
-            for name in frames[int(rows[0, 0])]:
-                if name.startswith((MEASUREMENT_PREFIX, TARGET_PREFIX)):
-                    batch[name] = torch.from_numpy(np.stack([np.stack([frames[r][name] for r in w])
-                                                             for w in rows.tolist()]))
+            batch[_SLOT], batch[_ROWS_N] = slot, k
+        batch.update(fields)            # small arrays travel pickled by value; tensors made in _as_tensors
         batch[_SKIPPED] = skipped
         yield rows, batch
 
@@ -648,30 +570,43 @@ def _attach_side(stream: Iterator[tuple[np.ndarray, dict[str, Any]]], plan: _Pla
                 if vectors.ndim < 1 or len(vectors) != len(keys):
                     raise LoaderError(f"side data {name!r}: get() returned shape {vectors.shape} "
                                       f"for {len(keys)} keys")
-                batch[name] = torch.from_numpy(np.ascontiguousarray(vectors.reshape(*rows.shape, -1)))
+                batch[name] = np.ascontiguousarray(vectors.reshape(*rows.shape, -1))
         yield batch
 
 
 class _Stream(IterableDataset):
-    """One rank's batches from ``(epoch, first)`` on; inside a DataLoader each worker builds its share."""
+    """One rank's batches from the position in ``start`` on; in a DataLoader each worker builds its share.
 
-    def __init__(self, plan: _Plan, epoch: int, first: int, pool: _Pool) -> None:
-        self.plan, self.epoch, self.first, self.pool = plan, epoch, first, pool
+    ``start`` is a shared ``[epoch, first batch]`` tensor set by the main process before each
+    iteration, so persistent workers pick up the new position without being restarted.
+    """
+
+    def __init__(self, plan: _Plan, pool: _Pool) -> None:
+        self.plan, self.pool = plan, pool
+        self.start = torch.zeros(2, dtype=torch.int64).share_memory_()
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         info = get_worker_info()
         worker, workers = (0, 1) if info is None else (info.id, info.num_workers)
-        plan = self.plan
+        plan, (epoch, first) = self.plan, self.start.tolist()
+        self.pool.reset(worker)
         cache = _FrameCache(plan.cfg.cache_mb * 2**20 if plan.cfg.window > 1 else 0)
-        jobs = _jobs(plan, self.epoch, self.first, worker, workers)   # this worker's batches, in order
-        frames = _load(jobs, plan, cache)                              # decoded members of their frames
-        batches = _collate(frames, plan, self.pool, worker,            # (B, L, ...) tensors, in pool slots
-                           shared=info is not None)
+        jobs = _jobs(plan, epoch, first, worker, workers)             # this worker's batches, in order
+        batches = _fill(jobs, plan, self.pool, worker,                 # decoded into (B, L, ...) pool buffers
+                        shared=info is not None, cache=cache)
         batches = _attach_side(batches, plan)                          # vectors of side stores, by key
         try:
             yield from batches
         except DatakitError as e:       # hand the error itself to the main process (clean message)
             yield {_ERROR: e}
+
+
+def _as_tensors(batch: dict[str, Any]) -> None:
+    # Small per-batch arrays cross the process boundary as numpy (pickled by value): as tensors
+    # each would cost a shared-memory segment and a file-descriptor hand-over.
+    for name, value in batch.items():
+        if isinstance(value, np.ndarray):
+            batch[name] = torch.from_numpy(value)
 
 
 def _identity(batch: Any) -> Any:
@@ -754,7 +689,7 @@ class Loader:
 
     def __init__(self, cfg: LoaderConfig, side: Mapping[str, SideData] | None = None) -> None:
         self.cfg = cfg
-        source = _Source(cfg.dataset, cfg.cache_dir)
+        source = DatasetSource(cfg.dataset, cfg.cache_dir)
         for rel in (INDEX_FILE, FRAMES_FILE):
             source.fetch(rel)
         index = load_index(source.root)
@@ -763,7 +698,7 @@ class Loader:
         images = (*cfg.cameras, *((SEG_MEMBER,) if cfg.seg else ()))
         wants_json = bool(cfg.measurements or cfg.targets)
         names = (*images, *((JSON_MEMBER,) if wants_json else ()))
-        members = _Members(images, wants_json, _member_offsets(source, index, table, names))
+        members = _Members(images, wants_json, member_offsets(source, index, table, names))
         rank, world = _distributed(cfg)
         side = dict(side or {})
         taken = {KEY, INDEX, FRAME, *images}
@@ -772,11 +707,12 @@ class Loader:
             raise ConfigError(f"side: name(s) {', '.join(clash)} clash with batch keys; rename them")
         self._plan = _Plan(cfg=cfg, source=source, windows=windows, members=members,
                            widths=_measurement_widths(source, cfg.measurements), target_shapes={},
-                           side=side, rank=rank, world_size=world)
+                           side=side, rank=rank, world_size=world, files=ShardFiles(source, table.shards))
         self._plan.target_shapes = _target_shapes(self._plan) if len(table) else {}
         self._images = _image_layout(self._plan) if len(table) and images else {}
-        self._pool: _Pool | None = None
-        self._pool_busy = False
+        self._stream: _Stream | None = None
+        self._dl: DataLoader | None = None
+        self._busy = False
         epoch_order(windows, dataclasses.replace(cfg.order(), shuffle=False), 0, rank, world)  # fail early
         self._epoch, self._batch = cfg.epoch, 0
         self.skipped: dict[int, list[tuple[str, str]]] = {}   # epoch → [(sample key, reason)] (skip mode)
@@ -842,38 +778,45 @@ class Loader:
         self._epoch, self._batch = int(state["epoch"]), batch
 
     # -- iteration --
-    def _take_pool(self) -> tuple[_Pool, bool]:
-        workers = max(self.cfg.workers, 1)
-        if self._pool_busy:          # a second live iteration gets its own buffers
-            return self._new_pool(workers), False
-        if self._pool is None or len(self._pool.buffers) != workers * self._pool.slots:
-            self._pool = self._new_pool(workers)
-        self._pool.reset()
-        self._pool_busy = True
-        return self._pool, True
+    def _take_stream(self) -> tuple[_Stream, Any, bool]:
+        """The stream (and DataLoader) of the next iteration; reused while no other iteration runs."""
+        cfg = self.cfg
+        if self._busy:                        # a second live iteration gets its own buffers and workers
+            stream = _Stream(self._plan, self._new_pool())
+            return stream, self._dataloader(stream, persistent=False), False
+        if self._stream is None:
+            self._stream = _Stream(self._plan, self._new_pool())
+            self._dl = self._dataloader(self._stream, persistent=cfg.persistent_workers) if cfg.workers else None
+        self._busy = True
+        return self._stream, self._dl, True
 
-    def _new_pool(self, workers: int) -> _Pool:
+    def _new_pool(self) -> _Pool:
         slots = self.cfg.prefetch + 3 if self.cfg.workers else 3   # in flight + the two the caller may hold + spare
-        return _Pool(self._images, self.cfg.batch_size, workers, slots, shared=self.cfg.workers > 0)
+        return _Pool(self._images, self.cfg.batch_size, max(self.cfg.workers, 1), slots, shared=self.cfg.workers > 0)
+
+    def _dataloader(self, stream: _Stream, persistent: bool) -> DataLoader | None:
+        cfg = self.cfg
+        if not cfg.workers:
+            return None
+        return DataLoader(stream, batch_size=None, num_workers=cfg.workers, collate_fn=_identity,
+                          prefetch_factor=cfg.prefetch, worker_init_fn=_init_worker, pin_memory=cfg.pin_memory,
+                          multiprocessing_context=_context(cfg), persistent_workers=persistent)
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         if self._batch >= len(self):
             self._epoch, self._batch = self._epoch + 1, 0
-        pool, owned = self._take_pool()
-        stream = _Stream(self._plan, self._epoch, self._batch, pool)
-        cfg = self.cfg
-        if cfg.workers == 0:
-            batches: Iterator[dict[str, Any]] = iter(stream)
-        else:
-            batches = iter(DataLoader(stream, batch_size=None, num_workers=cfg.workers, collate_fn=_identity,
-                                      prefetch_factor=cfg.prefetch, worker_init_fn=_init_worker,
-                                      pin_memory=cfg.pin_memory, multiprocessing_context=_context(cfg)))
+        stream, dl, owned = self._take_stream()
+        stream.start[0], stream.start[1] = self._epoch, self._batch
+        pool = stream.pool
+        pool.release()                  # batches of the last pass dropped since: their slots are free
+        batches: Iterator[dict[str, Any]] = iter(stream) if dl is None else iter(dl)
         try:
             for batch in batches:
                 if _ERROR in batch:
                     raise batch[_ERROR]
                 if _SLOT in batch:
                     batch.update(pool.received(batch.pop(_SLOT), batch.pop(_ROWS_N)))
+                _as_tensors(batch)
                 skipped = batch.pop(_SKIPPED)
                 if skipped:
                     self.skipped.setdefault(self._epoch, []).extend(skipped)
@@ -886,7 +829,7 @@ class Loader:
             # traceback, its workers can wait seconds for a result queue that is already gone.
             del batches
             if owned:
-                self._pool_busy = False
+                self._busy = False
 
     def _end_epoch(self) -> None:
         skipped = self.skipped.get(self._epoch, [])

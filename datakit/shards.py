@@ -100,7 +100,7 @@ class EncodedSample:
     """
 
     key: str
-    blob: bytes
+    blob: bytes | memoryview            # memoryview when sliced out of a larger buffer
     members: dict[str, tuple[int, int]]
 
 

@@ -191,19 +191,19 @@ def render_sample(members: Mapping[str, bytes], index: Mapping[str, Any]) -> np.
 
     Raises:
         ShardCorruptError: the JSON member is missing or does not parse, or the front image does
-            not decode.
+            not decode (the message ends in "run `datakit verify`").
     """
     raw = members.get(JSON_MEMBER)
     try:
         doc = json.loads(raw) if raw is not None else None
     except ValueError as e:
-        raise ShardCorruptError(f"sample JSON does not parse ({e})") from e
+        raise ShardCorruptError(f"the {JSON_MEMBER} member does not parse ({e}); run `datakit verify`") from e
     if not isinstance(doc, dict):
-        raise ShardCorruptError("sample has no JSON member; run `datakit verify`")
+        raise ShardCorruptError(f"the {JSON_MEMBER} member is missing or not a JSON object; run `datakit verify`")
     key = str(doc.get("key", ""))
     front = _decode(_member(members, CAMERAS[0]), cv2.IMREAD_COLOR)
     if front is None:
-        raise ShardCorruptError(f"{key}: front camera image missing or undecodable; run `datakit verify`")
+        raise ShardCorruptError(f"the {CAMERAS[0]} image is missing or undecodable; run `datakit verify`")
     h, w = front.shape[:2]
     episode = doc.get("episode") or parse_sample_key(key)[0]
     camera, mount_known = _front_camera(index, episode)
@@ -264,10 +264,14 @@ def show_frame(dataset: Path | str, key: str, out: Path | str) -> tuple[int, int
     Raises:
         MissingKeyError: the dataset has no sample ``key``.
         InputNotFoundError: ``dataset`` is not a dataset (no index.json or frames.parquet).
+        ShardCorruptError: the sample's shard or members are damaged (names the dataset and key).
         OutputNotWritableError: the image cannot be written.
     """
     members, index = load_sample(dataset, key)
-    img = render_sample(members, index)
+    try:
+        img = render_sample(members, index)
+    except ShardCorruptError as e:  # say which dataset and sample, so the fix can be found
+        raise ShardCorruptError(f"{dataset}: sample {key}: {e} {dataset}") from e
     out = Path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

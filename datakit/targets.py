@@ -14,7 +14,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from datakit.errors import ConfigError, SchemaError
-from datakit.kalman import EKFConfig, filter_episode
+from datakit.kalman import EKFConfig, filter_episode, pose_arrays
 from datakit.schema import BRANCH_OF_ROAD_OPTION, F, LEAD_BINS_M, NUM_LEAD_CLASSES, T
 
 __all__ = [
@@ -225,29 +225,19 @@ def compute_targets(measurements: Sequence[dict[str, Any]], dt: float, cfg: Targ
     n = len(measurements)
     if n == 0:
         return []
-    xy = np.empty((n, 2))
-    yaw = np.empty(n)
-    t = np.empty(n)
-    for i, m in enumerate(measurements):
-        try:
-            xy[i] = m[F.LOCATION][:2]
-            yaw[i] = m[F.ROTATION]["yaw"]
-            t[i] = m[F.TIMESTAMP]
-        except (KeyError, TypeError, IndexError, ValueError) as e:
-            raise SchemaError(f"frame {m.get(F.FRAME, i) if isinstance(m, dict) else i}: targets need "
-                              f"{F.LOCATION}, {F.ROTATION}.yaw and {F.TIMESTAMP}: {e!r}") from e
+    t, xy, yaw, speed = pose_arrays(measurements, "the targets")
     waypoints, valid = future_waypoints(xy, np.radians(yaw), t, cfg.horizons, cfg.mode,
                                         max_gap_s=cfg.max_gap_frames * dt)
     ego_state = normalise_ego_state(filter_episode(measurements, geo_reference, cfg.ekf), cfg)
 
-    wp_list, valid_list, ego_list = waypoints.tolist(), valid.tolist(), ego_state.tolist()
+    wp_list, valid_list, ego_list, speed_list = waypoints.tolist(), valid.tolist(), ego_state.tolist(), speed.tolist()
     out = []
     for i, m in enumerate(measurements):
         targets: dict[str, Any] = {
             T.WAYPOINTS: wp_list[i],
             T.WAYPOINTS_VALID: valid_list[i],
             T.BRANCH: branch_of(m.get(F.COMMAND)),
-            T.SPEED: float(m[F.SPEED]),
+            T.SPEED: speed_list[i],
             T.EGO_STATE: ego_list[i],
         }
         if m.get(F.LEAD_VEHICLE) is not None:

@@ -7,9 +7,9 @@ e.g. ``ep_0001/measurements/000123.json: speed must be finite, got NaN``.
 
 Checks (``docs/raw-log-format.md`` § Validation defines them precisely):
 
-- measurement record against ``schemas/measurement.schema.json`` by a checker compiled from the
-  schema file itself (fast closures, no jsonschema per frame), plus finiteness of every number,
-  ``frame`` equal to the file stem, and ``speed <= max_speed_mps``;
+- measurement record against ``schemas/measurement.schema.json`` by the checker of
+  :mod:`datakit.schemacheck` (compiled from the schema file itself), which also requires every
+  number to be finite; plus ``frame`` equal to the file stem and ``speed <= max_speed_mps``;
 - every image decoded exactly once with ``cv2.imdecode(IMREAD_UNCHANGED)``: 0-byte, content not
   matching the extension, truncated (JPEG without the FFD9 end-of-image marker, PNG without its
   IEND chunk; OpenCV decodes a truncated JPEG partially without error), undecodable, wrong
@@ -22,9 +22,8 @@ Checks (``docs/raw-log-format.md`` § Validation defines them precisely):
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator
+from typing import Any, Iterator
 
 import cv2
 import numpy as np
@@ -37,8 +36,8 @@ from datakit.schema import (
     NUM_SEG_CLASSES,
     SEG_MEMBER,
     F,
-    load_json_schema,
 )
+from datakit.schemacheck import check_episode_meta, check_measurement, format_value, is_json_type
 
 __all__ = [
     "ValidationConfig",
@@ -74,15 +73,32 @@ class ValidationConfig:
         self.required_members = tuple(self.required_members)
         for m in self.required_members:
             if m not in MEMBERS:
-                raise ConfigError(f"required_members: unknown member {m!r}, expected some of {', '.join(MEMBERS)}")
+                raise ConfigError(f"ValidationConfig.required_members: unknown member {m!r}, "
+                                  f"expected some of {', '.join(MEMBERS)}")
         for name in ("max_speed_mps", "min_timestamp_step_s", "duplicate_location_tol_m"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-                raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+                raise ConfigError(f"ValidationConfig.{name} must be a finite number >= 0, got {value!r}")
+
+
+class _Verdict:
+    """``ok`` and ``reason`` of a verdict that holds its problems in ``problems``."""
+
+    problems: list[str]
+
+    @property
+    def ok(self) -> bool:
+        """True when there is no problem (for an episode: the episode itself is usable, frames may be bad)."""
+        return not self.problems
+
+    @property
+    def reason(self) -> str:
+        """Every problem joined by ``"; "`` (empty when ok)."""
+        return "; ".join(self.problems)
 
 
 @dataclass
-class FrameValidation:
+class FrameValidation(_Verdict):
     """The verdict on one frame.
 
     ``problems[i]`` is a full message ``"<file>: <what>"`` and ``files[i]`` the file it is about
@@ -99,16 +115,6 @@ class FrameValidation:
     segmentation: np.ndarray | None = None        # (H, W) uint8 tags (cfg.keep_segmentation, when valid)
 
     @property
-    def ok(self) -> bool:
-        """True when the frame has no problem."""
-        return not self.problems
-
-    @property
-    def reason(self) -> str:
-        """Every problem joined by ``"; "`` (empty when ok)."""
-        return "; ".join(self.problems)
-
-    @property
     def file(self) -> str:
         """The offending file: the file of the first problem (the measurement file when ok)."""
         return self.files[0] if self.files else self.source
@@ -120,7 +126,7 @@ class FrameValidation:
 
 
 @dataclass
-class EpisodeValidation:
+class EpisodeValidation(_Verdict):
     """The verdict on one episode.
 
     When ``problems`` is non-empty the whole episode is unusable: quarantine it once with
@@ -136,371 +142,9 @@ class EpisodeValidation:
     frames: list[FrameValidation] = field(default_factory=list)
 
     @property
-    def ok(self) -> bool:
-        """True when the episode itself is usable (individual frames may still be bad)."""
-        return not self.problems
-
-    @property
-    def reason(self) -> str:
-        """Every episode-level problem joined by ``"; "``."""
-        return "; ".join(self.problems)
-
-    @property
     def frames_ok(self) -> int:
         """Number of frames without any problem."""
         return sum(1 for f in self.frames if f.ok)
-
-
-# ---- a fast checker compiled from the JSON Schema files ----------------------------------------
-
-# problems of a checked value are (field path, what) pairs; the caller prefixes the file
-Check = Callable[[Any, str, list], None]
-_ANNOTATIONS = {"$schema", "$id", "title", "description", "$comment", "default", "examples", "$defs"}
-_JSON_TYPE = {dict: "object", list: "array", str: "string", bool: "boolean", int: "integer",
-              float: "number", type(None): "null"}
-
-
-def _fmt(value: Any) -> str:
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "NaN"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
-    if isinstance(value, (dict, list)):
-        return _JSON_TYPE[type(value)]
-    text = repr(value)
-    return text if len(text) <= 40 else text[:37] + "..."
-
-
-def _got(value: Any) -> str:
-    if type(value) is float and not math.isfinite(value):
-        return _fmt(value)  # "got NaN" says it all
-    kind = _JSON_TYPE.get(type(value), type(value).__name__)
-    return kind if isinstance(value, (dict, list)) else f"{kind} {_fmt(value)}"
-
-
-def _is_type(value: Any, name: str) -> bool:
-    t = type(value)
-    if name == "number":
-        return t is float or t is int
-    if name == "integer":
-        return t is int or (t is float and value.is_integer())
-    return _JSON_TYPE.get(t) == name or (name == "null" and value is None)
-
-
-def _field(path: str, key: str) -> str:
-    return f"{path}.{key}" if path else key
-
-
-def _all_finite(v: Any) -> bool:
-    """True when no number anywhere inside ``v`` is NaN or infinite (fields the schema leaves open)."""
-    t = type(v)
-    if t is float:
-        return math.isfinite(v)
-    if t is list:
-        return all(_all_finite(x) for x in v)
-    if t is dict:
-        return all(_all_finite(x) for x in v.values())
-    return True
-
-
-def _explain_finite(v: Any, path: str, out: list) -> None:
-    t = type(v)
-    if t is float and not math.isfinite(v):
-        out.append((path, f"must be finite, got {_fmt(v)}"))
-    elif t is list:
-        for i, x in enumerate(v):
-            _explain_finite(x, f"{path}[{i}]", out)
-    elif t is dict:
-        for k, x in v.items():
-            _explain_finite(x, _field(path, k), out)
-
-
-def _compile(node: dict[str, Any], root: dict[str, Any]) -> Check:
-    """Turn one schema node into a closure; unknown keywords are an error, so schema and checker agree."""
-    node = dict(node)
-    if "$ref" in node:
-        ref = node.pop("$ref")
-        assert ref.startswith("#/$defs/"), f"unsupported $ref {ref}"
-        node = {**root["$defs"][ref.removeprefix("#/$defs/")], **node}
-    unknown = set(node) - _ANNOTATIONS - {
-        "type", "properties", "required", "additionalProperties", "minProperties", "items",
-        "prefixItems", "minItems", "maxItems", "minimum", "maximum", "exclusiveMinimum", "enum",
-        "const", "pattern", "anyOf"}
-    assert not unknown, f"schema keywords not supported by the checker: {sorted(unknown)}"
-    checks: list[Check] = []                  # value checks (enum, const, pattern)
-    by_kind: dict[type, Check] = {}           # container checks, run when the value is a dict / list
-
-    types = node.get("type")
-    types = [types] if isinstance(types, str) else types
-    if types:
-        allowed = " or ".join("a number" if t == "number" else f"an {t}" if t[0] in "aeio" else f"a {t}"
-                              for t in types)
-
-        def check_type(v: Any, path: str, out: list, types: list = types, allowed: str = allowed) -> bool:
-            for t in types:
-                if _is_type(v, t):
-                    return True
-            out.append((path, f"must be {allowed}, got {_got(v)}"))
-            return False
-    else:
-        check_type = None  # type: ignore[assignment]
-
-    lo, hi, xlo = node.get("minimum"), node.get("maximum"), node.get("exclusiveMinimum")
-    if lo is not None and hi is not None:
-        bound, ok_range = f"in [{lo}, {hi}]", (lambda v: lo <= v <= hi)
-    elif lo is not None:
-        bound, ok_range = f">= {lo}", (lambda v: v >= lo)
-    elif xlo is not None:
-        bound, ok_range = (f"> {xlo}" + (f" and <= {hi}" if hi is not None else ""),
-                           (lambda v: v > xlo and (hi is None or v <= hi)))
-    elif hi is not None:
-        bound, ok_range = f"<= {hi}", (lambda v: v <= hi)
-    else:
-        bound, ok_range = "", None
-
-    def check_number(v: Any, path: str, out: list) -> None:
-        # every number must be finite (JSON has no NaN, Python's json parser accepts it)
-        if type(v) is float and not math.isfinite(v):
-            out.append((path, f"must be finite, got {_fmt(v)}"))
-        elif ok_range is not None and not ok_range(v):
-            out.append((path, f"must be {bound}, got {_fmt(v)}"))
-
-    if "enum" in node:
-        options = node["enum"]
-        listed = ", ".join(_fmt(o) for o in options)
-
-        def check_enum(v: Any, path: str, out: list) -> None:
-            if type(v) is float and not math.isfinite(v):
-                return  # check_number said so
-            if not any(v == o and type(v) is not bool for o in options):
-                out.append((path, f"must be one of {listed}, got {_fmt(v)}"))
-        checks.append(check_enum)
-    if "const" in node:
-        const = node["const"]
-
-        def check_const(v: Any, path: str, out: list) -> None:
-            if v != const or type(v) is not type(const):
-                out.append((path, f"must be {_fmt(const)}, got {_got(v)}"))
-        checks.append(check_const)
-    if "pattern" in node:
-        regex = re.compile(node["pattern"])
-
-        def check_pattern(v: Any, path: str, out: list) -> None:
-            if not regex.search(v):
-                out.append((path, f"must match {regex.pattern}, got {_fmt(v)}"))
-        checks.append(check_pattern)
-
-    props = {k: _compile(v, root) for k, v in node.get("properties", {}).items()}
-    required = tuple(node.get("required", ()))
-    extra = node.get("additionalProperties", True)
-    extra_check = _compile(extra, root) if isinstance(extra, dict) else None
-    min_props = node.get("minProperties")
-    any_required = [tuple(alt["required"]) for alt in node.get("anyOf", ())]
-    assert all(set(alt) == {"required"} for alt in node.get("anyOf", ())), "anyOf supports only required"
-    if props or required or extra is not True or min_props or any_required:
-        def check_object(v: dict, path: str, out: list) -> None:
-            for key in required:
-                if key not in v:
-                    out.append((_field(path, key), "is required but missing"))
-            if any_required and not any(all(k in v for k in alt) for alt in any_required):
-                out.append((path, f"needs {' or '.join('+'.join(alt) for alt in any_required)}, found none of them"))
-            if min_props and len(v) < min_props:
-                entries = "entry" if min_props == 1 else "entries"
-                out.append((path, f"must have at least {min_props} {entries}, got {len(v)}"))
-            for key, value in v.items():
-                sub = props.get(key)
-                if sub is not None:
-                    sub(value, _field(path, key), out)
-                elif extra is False:
-                    out.append((_field(path, key), "is not a known field"))
-                elif extra_check is not None:
-                    extra_check(value, _field(path, key), out)
-                else:
-                    _explain_finite(value, _field(path, key), out)
-        by_kind[dict] = check_object
-
-    prefix = [_compile(p, root) for p in node.get("prefixItems", ())]
-    items = _compile(node["items"], root) if "items" in node else None
-    n_min, n_max = node.get("minItems"), node.get("maxItems")
-    if prefix or items or n_min is not None or n_max is not None:
-        count = (f"exactly {n_min}" if n_min == n_max else
-                 f"at least {n_min}" if n_max is None else f"{n_min} to {n_max}")
-
-        def check_array(v: list, path: str, out: list) -> None:
-            n = len(v)
-            if (n_min is not None and n < n_min) or (n_max is not None and n > n_max):
-                out.append((path, f"must have {count} items, got {n}"))
-            for i, value in enumerate(v):
-                sub = prefix[i] if i < len(prefix) else items
-                if sub is not None:
-                    sub(value, f"{path}[{i}]", out)
-                else:
-                    _explain_finite(value, f"{path}[{i}]", out)
-        by_kind[list] = check_array
-
-    def check(v: Any, path: str, out: list) -> None:
-        if check_type is not None and not check_type(v, path, out):
-            return
-        t = type(v)
-        if t is float or t is int:
-            check_number(v, path, out)
-        for c in checks:
-            c(v, path, out)
-        container = by_kind.get(t)
-        if container is not None:
-            container(v, path, out)
-    return check
-
-
-def _compile_valid(node: dict[str, Any], root: dict[str, Any]) -> Callable[[Any], bool]:
-    """The same schema node as a bare predicate: the fast path taken for every frame.
-
-    Only a record it rejects goes through the explaining checker of :func:`_compile`; the
-    property tests hold the two to the same verdict.
-    """
-    if "$ref" in node:
-        node = {**root["$defs"][node["$ref"].removeprefix("#/$defs/")],
-                **{k: v for k, v in node.items() if k != "$ref"}}
-    preds: list[Callable[[Any], bool]] = []
-    types = node.get("type")
-    types = [types] if isinstance(types, str) else (types or [])
-    nullable = "null" in types
-    types = [t for t in types if t != "null"]
-    lo, hi, xlo = node.get("minimum"), node.get("maximum"), node.get("exclusiveMinimum")
-    lo = -math.inf if lo is None else lo
-    hi = math.inf if hi is None else hi
-    xlo = -math.inf if xlo is None else xlo
-    isfinite = math.isfinite
-
-    def number(v: Any) -> bool:
-        t = type(v)
-        if t is float:
-            return isfinite(v) and lo <= v <= hi and v > xlo
-        return t is int and lo <= v <= hi and v > xlo
-
-    if types == ["number"]:
-        preds.append(number)
-    elif types == ["integer"]:
-        preds.append(lambda v: number(v) and (type(v) is int or v.is_integer()))
-    elif types:
-        pytypes = {"string": (str,), "boolean": (bool,), "object": (dict,), "array": (list,)}
-        allowed = tuple(t for name in types for t in pytypes[name])
-        assert len(allowed) == len(types), f"type combination not supported by the fast path: {types}"
-        preds.append(lambda v: type(v) in allowed)
-    if "enum" in node:
-        options = tuple(node["enum"])
-        preds.append(lambda v: type(v) is not bool and v in options)  # NaN is in no tuple
-    if "const" in node:
-        const = node["const"]
-        preds.append(lambda v: v == const and type(v) is type(const))
-    if "pattern" in node:
-        search = re.compile(node["pattern"]).search
-        preds.append(lambda v: search(v) is not None)
-    if "properties" in node or "required" in node or "additionalProperties" in node \
-            or "minProperties" in node or "anyOf" in node:
-        props = tuple((k, _compile_valid(v, root)) for k, v in node.get("properties", {}).items())
-        known = {k for k, _ in props}
-        required = tuple(node.get("required", ()))
-        extra = node.get("additionalProperties", True)
-        extra_pred = _compile_valid(extra, root) if isinstance(extra, dict) else None
-        min_props = node.get("minProperties", 0)
-        alts = tuple(tuple(alt["required"]) for alt in node.get("anyOf", ()))
-        missing = object()
-
-        def obj(v: Any) -> bool:
-            if type(v) is not dict or len(v) < min_props:
-                return False
-            for k in required:
-                if k not in v:
-                    return False
-            if alts and not any(all(k in v for k in alt) for alt in alts):
-                return False
-            for k, pred in props:
-                x = v.get(k, missing)
-                if x is not missing and not pred(x):
-                    return False
-            for k, x in v.items():
-                if k not in known:
-                    if extra is True:
-                        if not _all_finite(x):
-                            return False
-                    elif extra is False or not extra_pred(x):  # type: ignore[misc]
-                        return False
-            return True
-        preds.append(obj)
-    if "prefixItems" in node or "items" in node or "minItems" in node or "maxItems" in node:
-        prefix = tuple(_compile_valid(p, root) for p in node.get("prefixItems", ()))
-        items = _compile_valid(node["items"], root) if "items" in node else None
-        n_min, n_max = node.get("minItems", 0), node.get("maxItems", math.inf)
-
-        def arr(v: Any) -> bool:
-            if type(v) is not list or not n_min <= len(v) <= n_max:
-                return False
-            for pred, x in zip(prefix, v):
-                if not pred(x):
-                    return False
-            rest = items or _all_finite
-            for x in v[len(prefix):]:
-                if not rest(x):
-                    return False
-            return True
-        preds.append(arr)
-
-    if len(preds) > 1 and types in (["object"], ["array"]):
-        preds = preds[1:]  # the object/array predicate checks the container type itself
-    if not preds:
-        # no constraint but still: every number anywhere must be finite
-        return lambda v: not (type(v) is float and not isfinite(v))
-    if len(preds) == 1:
-        (only,) = preds
-    elif len(preds) == 2:
-        first, second = preds
-        only = lambda v: first(v) and second(v)  # noqa: E731
-    else:
-        chain = tuple(preds)
-        only = lambda v: all(p(v) for p in chain)  # noqa: E731
-    return (lambda v: v is None or only(v)) if nullable else only
-
-
-_CHECKERS: dict[str, tuple[Callable[[Any], bool], Check]] = {}
-
-
-def _checker(name: str) -> tuple[Callable[[Any], bool], Check]:
-    if name not in _CHECKERS:
-        schema = load_json_schema(name)
-        _CHECKERS[name] = (_compile_valid(schema, schema), _compile(schema, schema))
-    return _CHECKERS[name]
-
-
-def _run(name: str, record: Any) -> list[str]:
-    if type(record) is not dict:
-        return [f"record must be an object, got {_got(record)}"]
-    valid, explain = _checker(name)
-    if valid(record):
-        return []
-    out: list[tuple[str, str]] = []
-    explain(record, "", out)
-    return [f"{path} {what}" if path else what for path, what in out]
-
-
-def check_measurement(record: Any) -> list[str]:
-    """Check a measurement record against ``schemas/measurement.schema.json``.
-
-    Args:
-        record: the parsed measurement (any JSON value).
-
-    Returns:
-        Every problem, each naming its field, e.g. ``"control.steer must be in [-1, 1], got 1.5"``
-        (no file prefix); empty when the record is valid. Numbers must also be finite.
-    """
-    return _run("measurement", record)
-
-
-def check_episode_meta(meta: Any) -> list[str]:
-    """Check episode metadata against ``schemas/episode.schema.json`` (same message style)."""
-    return _run("episode", meta)
 
 
 # ---- images -------------------------------------------------------------------------------------
@@ -589,7 +233,7 @@ def _sizes(meta: dict[str, Any]) -> dict[str, tuple[int, int]]:
         return sizes
     for member in MEMBERS:
         cam = cams.get(member) or cams.get(_camera_of(member))
-        if isinstance(cam, dict) and _is_type(cam.get("width"), "integer") and _is_type(cam.get("height"), "integer"):
+        if isinstance(cam, dict) and all(is_json_type(cam.get(k), "integer") for k in ("width", "height")):
             sizes[member] = (int(cam["width"]), int(cam["height"]))
     return sizes
 
@@ -676,11 +320,11 @@ def _check_sequence(raw: RawFrame, m: dict[str, Any], prev: Any, v: FrameValidat
                     cfg: ValidationConfig) -> Any:
     """Frame index, plausibility, monotonic timestamps and duplicates; returns the new 'previous'."""
     idx = m.get(F.FRAME)
-    if _is_type(idx, "integer") and idx != raw.frame:
-        v.add(raw.source, f"frame must equal the file stem {raw.frame}, got {_fmt(idx)}")
+    if is_json_type(idx, "integer") and idx != raw.frame:
+        v.add(raw.source, f"frame must equal the file stem {raw.frame}, got {format_value(idx)}")
     speed = m.get(F.SPEED)
     if type(speed) in (int, float) and math.isfinite(speed) and speed > cfg.max_speed_mps:
-        v.add(raw.source, f"speed must be <= {cfg.max_speed_mps} m/s (max_speed_mps), got {_fmt(speed)}")
+        v.add(raw.source, f"speed must be <= {cfg.max_speed_mps} m/s (max_speed_mps), got {format_value(speed)}")
     t = m.get(F.TIMESTAMP)
     if type(t) not in (int, float) or not math.isfinite(t):
         return prev  # reported by the schema check; the next frame compares with the last good one
@@ -689,10 +333,11 @@ def _check_sequence(raw: RawFrame, m: dict[str, Any], prev: Any, v: FrameValidat
         p_frame, p_t, p_loc, p_rec = prev
         if t == p_t and loc is not None and p_loc is not None and _same_place(loc, p_loc, cfg.duplicate_location_tol_m):
             same = {k: x for k, x in m.items() if k != F.FRAME} == {k: x for k, x in p_rec.items() if k != F.FRAME}
-            what = "identical measurement" if same else f"same timestamp {_fmt(t)} s and location"
+            what = "identical measurement" if same else f"same timestamp {format_value(t)} s and location"
             v.add(raw.source, f"duplicate of frame {p_frame:06d} ({what})")
         elif not t > p_t + cfg.min_timestamp_step_s:
-            v.add(raw.source, f"timestamp must increase, got {_fmt(t)} s after {_fmt(p_t)} s at frame {p_frame:06d}")
+            v.add(raw.source, f"timestamp must increase, got {format_value(t)} s after {format_value(p_t)} s "
+                              f"at frame {p_frame:06d}")
     return raw.frame, t, loc, m
 
 

@@ -3,7 +3,8 @@
 Every shard listed in ``index.json`` is read once, sequentially, while its sha256 and byte count are
 computed on the fly; each sample's members are checked against the contract of
 ``docs/architecture.md`` (member names and order, the JSON parses and names its key, every image
-decodes with OpenCV, segmentation tags in range) and against the offsets sidecar. Dataset-level
+passes ingest's own check :func:`datakit.validation.check_image`: type by magic bytes, not truncated,
+decodes with OpenCV, channels, segmentation tags in range) and against the offsets sidecar. Dataset-level
 counts (``frames_ingested``, per-split frames, ``frames.parquet`` rows and their shard/position)
 are checked too. Problems are collected, never raised one at a time, so one run names every
 corrupt or missing shard.
@@ -20,13 +21,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterator
 
-import cv2
-import numpy as np
-
 from datakit.dataset import FRAMES_FILE, DatasetPaths, load_frames, load_index
 from datakit.errors import ConfigError, ShardCorruptError
-from datakit.schema import CAMERAS, JSON_MEMBER, NUM_SEG_CLASSES, SEG_MEMBER, parse_sample_key
+from datakit.schema import CAMERAS, JSON_MEMBER, SEG_MEMBER, parse_sample_key
 from datakit.shards import OFFSETS_SUFFIX, PARTIAL_SUFFIX, offsets_path
+from datakit.validation import check_image
 
 __all__ = ["VerifyProblem", "VerifyReport", "ShardCheck", "verify_dataset", "verify_shard"]
 
@@ -128,19 +127,11 @@ class ShardCheck:
 
 
 def _check_image(name: str, suffix: str, data: bytes, problems: list[str]) -> bool:
-    try:
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-    except cv2.error:
-        img = None
-    if img is None:
-        problems.append(f"{name}: image does not decode ({len(data)} bytes)")
-        return False
-    if suffix.startswith(SEG_MEMBER):
-        if img.ndim != 2 or img.dtype != np.uint8:
-            problems.append(f"{name}: segmentation must be single-channel uint8, got shape {img.shape} {img.dtype}")
-        elif img.size and int(img.max()) >= NUM_SEG_CLASSES:
-            problems.append(f"{name}: segmentation tag {int(img.max())} out of range 0..{NUM_SEG_CLASSES - 1}")
-    return True
+    """The ingest validator's image check (magic bytes, truncation, decode, channels, tag range); True if decoded."""
+    member, _, ext = suffix.partition(".")
+    found, img = check_image(data, ext.lower(), member, None)
+    problems.extend(f"{name}: {what}" for what in found)
+    return img is not None
 
 
 def _check_json(name: str, key: str, data: bytes, problems: list[str]) -> None:
@@ -309,8 +300,8 @@ def verify_dataset(path: Path | str, workers: int = 1,
         IndexMismatchError: ``index.json`` is not valid JSON of the documented shape.
         SchemaError: the dataset was written with another schema version.
     """
-    if workers < 1:
-        raise ConfigError(f"verify: workers must be >= 1, got {workers}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ConfigError(f"verify: workers (--workers) must be an integer >= 1, got {workers!r}")
     root = Path(path)
     index = load_index(root)
     report = VerifyReport(dataset=str(root))

@@ -1,4 +1,7 @@
-"""The window index of a split (from ``frames.parquet`` + ``index.json``) and the per-epoch window order.
+"""The window index of a split (``frames.parquet`` + ``index.json``), its member offsets, and the epoch order.
+
+Also where a dataset's files are (:class:`DatasetSource`: a directory, or a local mirror of an
+fsspec URL) and how members are read by the offsets of the shard sidecars (:class:`ShardFiles`).
 
 A *window* is ``history + future`` consecutive ingested frames of one episode. Windows are
 numbered ``0 … N-1`` episode by episode (episodes sorted by id, frames in order), so
@@ -24,19 +27,23 @@ integer arithmetic over the index; no image is touched.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from datakit.dataset import load_frames, load_index
-from datakit.errors import IndexMismatchError, LoaderError
-from datakit.schema import sample_key
+from datakit.dataset import DatasetPaths, load_frames, load_index
+from datakit.errors import IndexMismatchError, LoaderError, ShardCorruptError
+from datakit.schema import JSON_MEMBER, sample_key
+from datakit.shards import load_offsets
 
-__all__ = ["UNEVEN", "FrameTable", "WindowIndex", "OrderConfig", "load_frame_table", "epoch_order",
-           "rank_windows", "num_batches"]
+__all__ = ["UNEVEN", "FrameTable", "WindowIndex", "OrderConfig", "DatasetSource", "ShardFiles",
+           "load_frame_table", "member_offsets", "epoch_order", "rank_windows", "num_batches"]
 
 UNEVEN: tuple[str, ...] = ("pad", "drop")
 
@@ -85,7 +92,7 @@ def load_frame_table(root: Path, split: str, index: Mapping[str, Any] | None = N
             names, positions) or repeats a frame.
     """
     index = load_index(root) if index is None else index
-    frames_path = Path(root) / "frames.parquet"
+    frames_path = DatasetPaths(Path(root)).frames
     splits = index.get("splits", {})
     if split not in splits:
         raise LoaderError(f"{root}: no split {split!r} (splits: {', '.join(sorted(splits)) or 'none'})")
@@ -241,3 +248,151 @@ def epoch_order(windows: WindowIndex, cfg: OrderConfig, epoch: int, rank: int = 
             rng = np.random.default_rng([cfg.seed, epoch, rank, b])
             part[start:start + block] = rng.permutation(part[start:start + block])
     return part[:used]
+
+
+# ---- where the files are ---------------------------------------------------------------------------
+
+def _is_local(url: str) -> bool:
+    return "://" not in url or url.startswith("file://")
+
+
+class DatasetSource:
+    """Where a dataset's files are: a local directory, or a local mirror of a remote URL.
+
+    A remote dataset's small files (index, frames, stats, offsets) are copied at init; each shard
+    is fetched into the mirror on its first read (atomically), then read by offsets like a local one.
+    """
+
+    def __init__(self, url: str, cache_dir: str) -> None:
+        self.url = url.rstrip("/")
+        if _is_local(url):
+            self.root = Path(url.removeprefix("file://"))
+            self.remote = False
+            return
+        base = Path(cache_dir or Path.home() / ".cache" / "datakit" / "remote")
+        self.root = base / hashlib.sha256(self.url.encode()).hexdigest()[:16]
+        self.remote = True
+
+    def _fs(self) -> Any:
+        import fsspec
+
+        return fsspec.core.url_to_fs(self.url)
+
+    def fetch(self, rel: str) -> Path:
+        """Local path of a dataset file, copying it from the remote URL first if needed."""
+        local = self.root / rel
+        if self.remote and not local.exists():
+            fs, base = self._fs()
+            local.parent.mkdir(parents=True, exist_ok=True)
+            tmp = local.with_name(f"{local.name}.{os.getpid()}.partial")
+            try:
+                fs.get_file(f"{base.rstrip('/')}/{rel}", str(tmp))
+            except (OSError, ValueError) as e:
+                tmp.unlink(missing_ok=True)
+                raise ShardCorruptError(f"{self.url}/{rel}: cannot fetch ({e})") from e
+            os.replace(tmp, local)
+        return local
+
+    def where(self, rel: str) -> str:
+        """The URL (or path) of a dataset file, for messages."""
+        return f"{self.url}/{rel}"
+
+
+def member_offsets(source: DatasetSource, index: Mapping[str, Any], table: Any, names: Sequence[str]) -> dict[str, np.ndarray]:
+    """Data offsets of the wanted members of every frame row, from the split's shard sidecars.
+
+    Args:
+        source: where the dataset's files are.
+        index: the parsed ``index.json``.
+        table: the split's :class:`FrameTable`.
+        names: member names (``rgb_front``, ``seg_front``, ``json``; extensions are matched).
+
+    Returns:
+        member → (N, 2) int64 ``[offset, size]`` per frame row.
+
+    Raises:
+        IndexMismatchError: a sidecar's key at a row's position is not the row's sample key.
+        LoaderError: a member is missing in some samples (count and first key named).
+    """
+    out = {m: np.full((len(table), 2), -1, np.int64) for m in names}
+    entries = {s["path"]: s for s in index["shards"]}
+    missing: dict[str, list[str]] = {m: [] for m in names}
+    for s, rel in enumerate(table.shards):
+        rows = np.flatnonzero(table.shard == s)
+        if not len(rows):
+            continue
+        source.fetch(entries[rel]["offsets"])
+        samples = load_offsets(source.root / rel)
+        episode_of = np.searchsorted(table.episode_start, rows, side="right") - 1
+        for row, e in zip(rows, episode_of):
+            pos = int(table.position[row])
+            key = sample_key(table.episodes[e], int(table.frame[row]))
+            entry = samples[pos] if pos < len(samples) else None
+            if entry is None or entry.get("key") != key:
+                found = None if entry is None else entry.get("key")
+                raise IndexMismatchError(f"{source.where(rel)}: sample {pos} is {found!r}, frames.parquet "
+                                         f"says {key!r}; the index is stale, re-run `datakit ingest`")
+            for m in names:
+                hit = _find_member(entry["members"], m)
+                if hit is None:
+                    missing[m].append(key)
+                else:
+                    out[m][row] = hit
+    bad = {m: ks for m, ks in missing.items() if ks}
+    if bad:
+        raise LoaderError("; ".join(f"member {m} is missing in {len(ks)} of {len(table)} {table.split} samples "
+                                    f"(first {ks[0]})" for m, ks in bad.items())
+                          + "; ask only for members the dataset has")
+    return out
+
+
+def _find_member(members: Mapping[str, Any], name: str) -> tuple[int, int] | None:
+    if name == JSON_MEMBER:
+        hit = members.get(JSON_MEMBER)
+    else:
+        hit = next((v for k, v in members.items() if k.partition(".")[0] == name), None)
+    return None if hit is None else (int(hit[0]), int(hit[1]))
+
+
+class ShardFiles:
+    """The shard files one process reads, kept open and read by ``(offset, size)`` with ``pread``.
+
+    ``pread`` has no file position, so descriptors inherited through fork are safe to share;
+    at most ``max_open`` stay open (least recently used are closed). Offsets come from the
+    sidecars (:func:`datakit.shards.load_offsets`); no tar header is parsed here.
+    """
+
+    def __init__(self, source: DatasetSource, shards: Sequence[str], max_open: int = 256) -> None:
+        self.source, self.shards, self.max_open = source, tuple(shards), max_open
+        self._fds: OrderedDict[int, int] = OrderedDict()
+
+    def __getstate__(self) -> dict[str, Any]:      # a spawned worker opens its own descriptors
+        return {**self.__dict__, "_fds": OrderedDict()}
+
+    def _open(self, shard: int) -> int:
+        path = self.source.fetch(self.shards[shard])
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except OSError as e:
+            raise ShardCorruptError(f"cannot open shard ({e.strerror})") from e
+        self._fds[shard] = fd
+        while len(self._fds) > self.max_open:
+            os.close(self._fds.popitem(last=False)[1])
+        return fd
+
+    def read(self, shard: int, offset: int, size: int) -> bytes:
+        """``size`` bytes at ``offset`` of a shard.
+
+        Raises:
+            ShardCorruptError: the shard cannot be opened or the range lies outside it.
+        """
+        fd = self._fds.get(shard)
+        if fd is None:
+            fd = self._open(shard)
+        else:
+            self._fds.move_to_end(shard)
+        data = os.pread(fd, size, offset)
+        if len(data) != size:
+            raise ShardCorruptError(f"member at [{offset}, {offset + size}) lies outside the "
+                                    f"{os.fstat(fd).st_size}-byte shard (truncated?)")
+        return data

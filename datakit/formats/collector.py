@@ -31,8 +31,9 @@ import numpy as np
 
 from datakit.errors import ConfigError, InputNotFoundError
 from datakit.formats.base import Detection, ImageRef, RawEpisode, RawFrame
-from datakit.formats.carla import (COLLECTOR_KEYS, CONVENTIONS, collector_to_native, command_value, decide_convention,
-                                   estimate_geo_reference, image_shape, missing_of, nominal_camera, rotate_image, seg_list_png, truthy)
+from datakit.formats.carla import (COLLECTOR_KEYS, CONVENTIONS, collector_to_native, command_value,
+                                   decide_convention, estimate_geo_reference, image_shape, missing_of,
+                                   nominal_camera, rotate_image, seg_list_png, truthy)
 from datakit.formats.jsondecode import (GZIP_MAGIC, JSONDecodeProblem, decode_jsonpickle, load_json_bytes,
                                         loads_lenient)
 from datakit.schema import CAMERAS, RAW_SCHEMA_VERSION, SEG_MEMBER
@@ -52,7 +53,6 @@ _IMAGE_MEMBERS = {"jpeg": "rgb_front", "jpg": "rgb_front", "png": "rgb_front",
                   "right.jpg": "rgb_right", "back.jpg": "rgb_rear", "front.png": "rgb_front",
                   "left.png": "rgb_left", "right.png": "rgb_right", "back.png": "rgb_rear"}
 _JSON = "json"
-
 
 
 @dataclass
@@ -325,6 +325,14 @@ class _Plan:
     end: dict[str, Any] = field(default_factory=lambda: {"rule": "series_end"})
 
 
+def _config_files(s: _Series) -> list[Path]:
+    path = s.folder / f"{s.name['town']}{_CONFIG_SUFFIX}"
+    return [path] if path.exists() else []
+
+
+_SHARED_PLANS: dict[tuple[Any, ...], dict[str, _Plan]] = {}
+
+
 class CollectorReader:
     """:class:`~datakit.formats.base.Reader` for collector WebDataset shards."""
 
@@ -389,12 +397,22 @@ class CollectorReader:
         return plans
 
     def _plans(self, root: Path) -> dict[str, _Plan]:
+        """The segmentation of ``root``, computed once per process for the same shards and config.
+
+        The process-wide cache is keyed by every shard's path, size and mtime and by the config, so
+        ingest's per-episode readers (and forked workers, which inherit it) never segment twice.
+        """
         root = Path(root)
         if root not in self._plan_cache:
             series = _find_series(root)
             if not series:
                 raise InputNotFoundError(f"{root}: no collector shard {{Town}}_{{Weather}}_{{behavior}}_{{NNNNNN}}.tar")
-            self._plan_cache[root] = {p.episode: p for s in series for p in self._plan_series(s)}
+            key = (repr(self.config), tuple((str(p.resolve()), p.stat().st_size, p.stat().st_mtime_ns)
+                                            for s in series for p in [*s.shards, *_config_files(s)]))
+            if key not in _SHARED_PLANS:
+                _SHARED_PLANS.clear()     # one root at a time: bounded memory
+                _SHARED_PLANS[key] = {p.episode: p for s in series for p in self._plan_series(s)}
+            self._plan_cache[root] = _SHARED_PLANS[key]
         return self._plan_cache[root]
 
     def _span(self, shard: Path, start: int, end: int) -> bytes:

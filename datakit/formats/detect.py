@@ -19,7 +19,7 @@ from datakit.formats.collector import CollectorConfig
 from datakit.formats.transfuser import TransfuserConfig
 from datakit.schema import EPISODE_FILE
 
-__all__ = ["FORMATS", "AUTO", "make_reader", "reader_config", "detect_format", "detect_all"]
+__all__ = ["FORMATS", "AUTO", "make_reader", "reader_config", "build_reader", "detect_format", "detect_all"]
 
 AUTO = "auto"
 FORMATS: tuple[str, ...] = tuple(READERS)  # native, collector, transfuser (datakit.formats.READERS)
@@ -76,6 +76,24 @@ def reader_config(name: str, options: Mapping[str, Any] | None) -> Any:
     return cls(**options)
 
 
+def build_reader(name: str, options: Mapping[str, Mapping[str, Any]] | None = None) -> Reader:
+    """The reader of ``name`` configured from plain options by format (``IngestConfig.reader_options``).
+
+    Args:
+        name: the (resolved, not "auto") format.
+        options: ``{format: {option: value}}``, e.g. ``{"collector": {"rotate_images": 90}}``.
+
+    Raises:
+        ConfigError: options given for another format than ``name`` (they would be ignored), or invalid.
+    """
+    options = options or {}
+    others = sorted(f for f, opts in options.items() if opts and f != name)
+    if others:
+        raise ConfigError(f"reader options for {', '.join(others)} given, but the input is read as {name}: "
+                          "drop them or pass the matching --format")
+    return make_reader(name, reader_config(name, options.get(name)))
+
+
 def detect_all(root: Path, configs: Mapping[str, Any] | None = None) -> list[tuple[Reader, Detection]]:
     """Every reader's verdict on ``root``, in :data:`FORMATS` order."""
     configs = configs or {}
@@ -126,12 +144,13 @@ def detect_format(root: Path, requested: str = AUTO,
             ruled_out.append("native (its measurements/ folders have no episode.json)")
     looked = "; ".join(f"{d.format}: {d.reason}" for _, d in verdicts)
     if not matched:
-        raise FormatDetectionError(f"{root}: no raw-log format recognised ({looked}). "
+        raise FormatDetectionError(f"{root}: no episodes found, no raw-log format recognised ({looked}). "
                                    "Pass --format native|collector|transfuser if the layout is known.")
     if len(matched) > 1:
-        raise FormatDetectionError(f"{root}: several formats match ({'; '.join(d.format + ': ' + d.reason for _, d in matched.values())}); "
-                                   "split the folder by format or pass --format")
+        found = "; ".join(f"{d.format}: {d.reason}" for _, d in matched.values())
+        raise FormatDetectionError(f"{root}: several formats match ({found}); split the folder by format or pass --format")
     (reader, d), = matched.values()
     others = ", ".join(ruled_out + [f"{v.format} (no: {v.reason})" for _, v in verdicts if not v.matched])
-    return reader, Detection(d.format, True, f"auto-detected {d.format}: {d.reason}" + (f"; ruled out {others}" if others else ""))
+    why = f"auto-detected {d.format}: {d.reason}" + (f"; ruled out {others}" if others else "")
+    return reader, Detection(d.format, True, why)
 

@@ -5,7 +5,7 @@ lead vehicles; ``Autopilot`` is one controller for it; ``Renderer`` draws the fo
 front segmentation; ``synthesize(SynthConfig)`` drives episodes and writes them (docs/synth.md).
 """
 
-from datakit.synth.autopilot import Autopilot, AutopilotConfig
+from datakit.synth.autopilot import Autopilot, AutopilotConfig, SteerNoise
 from datakit.synth.render import WEATHERS, CameraSpec, Renderer, Weather, default_cameras
 from datakit.synth.route import Crossing, Route, random_route, route_through
 from datakit.synth.town import TAG, Town, build_town, town_name
@@ -15,7 +15,7 @@ from datakit.synth.writer import (BEHAVIORS, EpisodeSummary, SynthConfig, SynthS
                                   synthesize)
 
 __all__ = [
-    "Autopilot", "AutopilotConfig",
+    "Autopilot", "AutopilotConfig", "SteerNoise",
     "CameraSpec", "Renderer", "Weather", "WEATHERS", "default_cameras",
     "Crossing", "Route", "random_route", "route_through",
     "TAG", "Town", "build_town", "town_name",

@@ -14,7 +14,7 @@ from datakit.errors import ConfigError
 from datakit.synth.vehicle import Control
 from datakit.synth.world import World
 
-__all__ = ["AutopilotConfig", "Autopilot"]
+__all__ = ["AutopilotConfig", "Autopilot", "SteerNoise"]
 
 
 @dataclass
@@ -29,7 +29,8 @@ class AutopilotConfig:
     headway: float = 1.2             # s, desired time gap to the lead vehicle
     lookahead_min: float = 3.0       # m, pure-pursuit lookahead at standstill
     lookahead_gain: float = 0.6      # s, lookahead grows by this × speed
-    stop_for_yellow: bool = True     # brake for yellow when the stop line can still be reached comfortably
+    stop_for_yellow: bool = True     # brake for yellow whenever that is comfortable (False: go when
+                                     # moving > 4 m/s and the stop line is less than 1 s away)
 
     def __post_init__(self) -> None:
         for name in ("cruise_speed", "max_lateral_accel", "comfort_decel", "max_accel", "lookahead_min"):
@@ -58,9 +59,12 @@ class Autopilot:
         remaining = world.route.length - s_front
         obstacles: list[tuple[float, float]] = [(remaining + cfg.min_gap, 0.0)]  # stop at the route end
         crossing, dist, state = world.light_ahead(s_front)
-        if crossing is not None and (state == "red" or (state == "yellow" and cfg.stop_for_yellow)):
-            can_stop = dist > v * v / (2 * 6.0)  # otherwise (late yellow) go through
-            if state == "red" or can_stop:
+        if crossing is not None and state in ("red", "yellow"):
+            # yellow: stop when that is still comfortable; an aggressive driver goes when it is
+            # moving and reaches the line within a second (well inside the yellow phase)
+            hurry = not cfg.stop_for_yellow and v > 4.0 and dist < v * 1.0
+            stop = state == "red" or (dist > v * v / (2 * 6.0) and not hurry)
+            if stop:
                 obstacles.append((dist - 0.5 + cfg.min_gap, 0.0))  # the stop point is 0.5 m before the line
         lead, gap = world.lead()
         if lead is not None and gap is not None:
@@ -92,3 +96,33 @@ class Autopilot:
             return Control(steer=steer, throttle=min(max(throttle, 0.0), 1.0), brake=0.0)
         brake = (coast - acc) / p.max_decel
         return Control(steer=steer, throttle=0.0, brake=min(max(brake, 0.0), 1.0))
+
+
+class SteerNoise:
+    """Triangular steering perturbations for recovery data (Codevilla et al., CIL 2018, §V-A).
+
+    Perturbations start at random (``rate`` per second on average), last 0.5-1.5 s and peak at up
+    to ±``amplitude`` steer. The writer applies ``control.steer + noise`` to the vehicle but logs
+    the autopilot's own control, so a dataset shows how to recover from the drift.
+
+    Args:
+        rate: 1/s, mean number of perturbations started per second (0 disables).
+        rng: random generator (its own stream, so the rest of the episode's draws stay put).
+        amplitude: largest peak, in steer units.
+    """
+
+    def __init__(self, rate: float, rng, amplitude: float = 0.35) -> None:
+        if rate < 0:
+            raise ConfigError(f"steer noise rate must be ≥ 0 per second, got {rate!r}")
+        self.rate, self.rng, self.amplitude = rate, rng, amplitude
+        self._start, self._length, self._peak = -1.0, 0.0, 0.0
+
+    def __call__(self, t: float, dt: float) -> float:
+        """The perturbation (steer units) to add at time ``t`` (s) for a step of ``dt`` (s)."""
+        if self.rate == 0:
+            return 0.0
+        if t >= self._start + self._length and self.rng.random() < self.rate * dt:
+            self._start, self._length = t, float(self.rng.uniform(0.5, 1.5))
+            self._peak = float(self.rng.uniform(-self.amplitude, self.amplitude))
+        phase = (t - self._start) / self._length if self._length > 0 else 1.0
+        return self._peak * (1.0 - abs(2.0 * phase - 1.0)) if 0.0 <= phase <= 1.0 else 0.0

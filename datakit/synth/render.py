@@ -4,8 +4,9 @@ Each camera warps the town's textured colour map (and, for segmentation, its lab
 nearest-neighbour sampling) through the ground-plane homography of its current pose
 (``cv2.warpPerspective`` with ``WARP_INVERSE_MAP``), blends distance fog and a sky gradient that
 are fixed per camera (the town is flat and the mounts are rigid), and then paints 3D quads
-(buildings, vehicles, traffic lights, stop bars) far to near with ``cv2.fillPoly``. The same
-geometry paints CARLA tags into the segmentation. The ego's own body is not drawn.
+(buildings and their windows, vehicles, pedestrians, lights, signs, stop bars) far to near with
+``cv2.fillConvexPoly``. The same geometry paints CARLA tags into the segmentation. The ego's own
+body is not drawn.
 
 Camera axes: the mount pose is given in the vehicle body frame (x forward, y left, z up; yaw
 counter-clockwise, pitch positive looking up, as CARLA); images use OpenCV's pinhole convention.
@@ -28,7 +29,9 @@ __all__ = ["CameraSpec", "Weather", "WEATHERS", "default_cameras", "Renderer"]
 _NEAR = 0.15          # m, near clipping plane
 _OBJECT_RANGE = 90.0  # m, objects farther from the ego are not drawn
 _LIGHT_RANGE = 70.0   # m, traffic lights of farther junctions are not drawn
+_RESELECT_M = 8.0     # m the ego moves before the static quads near it are selected again
 _SKY_DIST = 400.0     # m, rays hitting the ground farther than this show sky
+_DECAL_RANGE = 60.0   # m, windows and lamps of farther objects are not drawn (a pixel or less)
 _FAR_SPLIT = 35.0     # m, ground farther than this is sampled from the half-resolution map
 # map pixel → half-resolution map pixel (pixel centres at integer coordinates)
 _HALF = np.array([[0.5, 0.0, -0.25], [0.0, 0.5, -0.25], [0.0, 0.0, 1.0]])
@@ -154,18 +157,30 @@ class _QuadArrays:
     light: np.ndarray    # (N,) index into the renderer's light list, -1 = not part of a light
     lamp: np.ndarray     # (N,) -1, or 0/1/2 red/yellow/green lamp, 3 = stop bar
     decal: np.ndarray    # (N,) bool: lies on a face of its object (lamp, window), painted after the faces
+    sphere: np.ndarray | None = None  # (N, 4) bounding sphere centre x, y, z and radius (m), see with_spheres
+
+    def with_spheres(self) -> "_QuadArrays":
+        centre = self.v.mean(axis=1)
+        radius = np.linalg.norm(self.v - centre[:, None], axis=2).max(axis=1)
+        self.sphere = np.column_stack([centre, radius])
+        return self
 
     @property
     def centre(self) -> np.ndarray:
         return self.v[:, :, :2].mean(axis=1)
 
     def select(self, mask: np.ndarray) -> "_QuadArrays":
-        return _QuadArrays(*(getattr(self, f)[mask] for f in ("v", "color", "tag", "obj", "ground", "light", "lamp", "decal")))
+        out = _QuadArrays(*(getattr(self, f)[mask] for f in ("v", "color", "tag", "obj", "ground", "light", "lamp", "decal")))
+        out.sphere = None if self.sphere is None else self.sphere[mask]
+        return out
 
     @staticmethod
     def concat(parts: list["_QuadArrays"]) -> "_QuadArrays":
-        return _QuadArrays(*(np.concatenate([getattr(p, f) for p in parts])
-                             for f in ("v", "color", "tag", "obj", "ground", "light", "lamp", "decal")))
+        out = _QuadArrays(*(np.concatenate([getattr(p, f) for p in parts])
+                            for f in ("v", "color", "tag", "obj", "ground", "light", "lamp", "decal")))
+        if all(p.sphere is not None for p in parts):
+            out.sphere = np.concatenate([p.sphere for p in parts])
+        return out
 
 
 # Box template: 4 sides (CCW footprint order, outward winding) and the top, in unit coordinates.
@@ -226,22 +241,43 @@ class _Quads:
         return _QuadArrays(*(np.concatenate(parts) for parts in zip(*self.chunks)))
 
 
-def _clip_near(poly: np.ndarray) -> np.ndarray:
-    """Sutherland-Hodgman clip of a camera-frame polygon (k, 3) against z ≥ near."""
-    out = []
-    for i in range(len(poly)):
-        a, b = poly[i], poly[(i + 1) % len(poly)]
-        ina, inb = a[2] >= _NEAR, b[2] >= _NEAR
-        if ina:
-            out.append(a)
-        if ina != inb:
-            t = (_NEAR - a[2]) / (b[2] - a[2])
-            out.append(a + (b - a) * t)
-    return np.array(out).reshape(-1, 3)
+def _runs(key: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) index ranges of the runs of equal consecutive values of ``key``."""
+    if len(key) == 0:
+        return []
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    return list(zip(starts.tolist(), np.r_[starts[1:], len(key)].tolist()))
+
+
+def _project(polys: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame points (..., 3) → fixed-point (4 fractional bits) pixel coordinates (..., 2) int32."""
+    uv = polys[..., :2] / polys[..., 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    return np.round(np.clip(np.nan_to_num(uv), -1e6, 1e6) * 16).astype(np.int32)
+
+
+def _clip_near(polys: np.ndarray, K: np.ndarray) -> list[np.ndarray | None]:
+    """Sutherland-Hodgman clip of camera-frame quads (n, 4, 3) against z ≥ near, projected; None if empty."""
+    if len(polys) == 0:
+        return []
+    a, b = polys, np.roll(polys, -1, axis=1)
+    ina, inb = a[..., 2] >= _NEAR, b[..., 2] >= _NEAR
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(ina != inb, (_NEAR - a[..., 2]) / (b[..., 2] - a[..., 2]), 0.0)
+    cut = a + (b - a) * t[..., None]
+    points = np.stack([a, cut], axis=2).reshape(len(polys), 8, 3)   # each edge: its start if inside, the cut
+    keep = np.stack([ina, ina != inb], axis=2).reshape(len(polys), 8)
+    out: list[np.ndarray | None] = []
+    f, c = K[[0, 1], [0, 1]], K[[0, 1], [2, 2]]
+    for p, k in zip(points, keep):
+        q = p[k]
+        out.append(np.round((q[:, :2] / q[:, 2:3] * f + c) * 16).astype(np.int32) if len(q) >= 3 else None)
+    return out
 
 
 _LAMP_COLORS = {"red": (40, 40, 255), "yellow": (30, 210, 255), "green": (90, 240, 60)}
 _GLASS = (88, 74, 62)
+_TYRES = (28, 28, 30)
+_CABIN = (70, 60, 55)
 _PED_COLORS = ((40, 40, 170), (150, 90, 30), (60, 140, 60), (180, 180, 180), (30, 120, 200), (110, 40, 110))
 _LAMP_DIM = {"red": (30, 30, 80), "yellow": (30, 70, 90), "green": (40, 80, 40)}
 
@@ -269,8 +305,9 @@ class Renderer:
         self.border_color = tuple(int(c) for c in np.median(town.colors[:8, :8].reshape(-1, 3), axis=0))
         self.fog = np.array(weather.horizon, np.float64)
         self.lights: list[tuple[int, int]] = []      # (junction node, approach direction) per light
-        self._static = self._static_quads()
+        self._static = self._static_quads().with_spheres()
         self._static_centre = self._static.centre
+        self._near: tuple[float, float, _QuadArrays] | None = None   # cached static selection around (x, y)
         self._lamp_lit = np.array([_LAMP_COLORS[n] for n in ("red", "yellow", "green")], np.float64)
         self._lamp_dim = np.array([_LAMP_DIM[n] for n in ("red", "yellow", "green")], np.float64)
 
@@ -361,21 +398,24 @@ class Renderer:
         q.boxes(head, skin, skin, TAG["pedestrian"], objs)
 
     def _vehicles(self, world: World) -> _QuadArrays:
+        """Other vehicles (tyres, body, cabin, shadow, tail lights) and pedestrians near the ego."""
         q, ego = _Quads(self.sun), world.ego
+        geo, colors, tops, objs = [], [], [], []
         for obj, n in enumerate(world.npcs, start=1_000_000):
             x, y, yaw = world.npc_pose(n)
             if math.hypot(x - ego.x, y - ego.y) > _OBJECT_RANGE:
                 continue
             c, s = math.cos(yaw), math.sin(yaw)
+            geo += [[x, y, yaw, n.length - 0.3, n.width - 0.1, 0.0, 0.35], [x, y, yaw, n.length, n.width, 0.35, 1.0],
+                    [x - c * 0.35, y - s * 0.35, yaw, n.length * 0.5, n.width * 0.86, 1.0, n.height]]
+            colors += [_TYRES, n.color, _CABIN]
+            tops += [_TYRES, n.color, n.color]
+            objs += [obj] * 3
             rot = np.array([[c, -s], [s, c]])
             shadow = (np.array([[n.length / 2 + 0.2, n.width / 2 + 0.15], [-n.length / 2 - 0.3, n.width / 2 + 0.15],
                                 [-n.length / 2 - 0.3, -n.width / 2 - 0.15], [n.length / 2 + 0.2, -n.width / 2 - 0.15]])
                       @ rot.T + [x, y])
             q.add(np.column_stack([shadow, np.full(4, 0.02)]), (25, 25, 25), -1, obj, ground=True)
-            q.box(x, y, yaw, n.length - 0.3, n.width - 0.1, 0.0, 0.35, (28, 28, 30), TAG["vehicle"], obj)
-            q.box(x, y, yaw, n.length, n.width, 0.35, 1.0, n.color, TAG["vehicle"], obj)
-            q.box(x - c * 0.35, y - s * 0.35, yaw, n.length * 0.5, n.width * 0.86, 1.0, n.height, (70, 60, 55),
-                  TAG["vehicle"], obj, top_color=n.color)
             # tail lights on the rear face, bright while braking (the lead's brake lights are a cue)
             tail = (40, 40, 255) if n.braking else (30, 30, 120)
             rear = np.array([x, y]) - np.array([c, s]) * (n.length / 2 + 0.02)
@@ -385,6 +425,9 @@ class Renderer:
                 a, b = o + left * 0.18, o - left * 0.18   # winding: faces backwards
                 q.add([[a[0], a[1], 0.65], [b[0], b[1], 0.65], [b[0], b[1], 0.9], [a[0], a[1], 0.9]],
                       tail, TAG["vehicle"], obj, decal=True)
+        if geo:
+            q.boxes(np.array(geo), np.array(colors, np.float64), np.array(tops, np.float64), TAG["vehicle"],
+                    np.array(objs))
         self._pedestrians(world, q)
         return q.arrays()
 
@@ -392,13 +435,20 @@ class Renderer:
         """Every quad near the ego with this frame's lamp colours."""
         e = world.ego
         st = self._static
-        dist = np.hypot(self._static_centre[:, 0] - e.x, self._static_centre[:, 1] - e.y)
-        scene = st.select(np.where(st.light < 0, dist < _OBJECT_RANGE, dist < _LIGHT_RANGE))
+        if self._near is None or math.hypot(e.x - self._near[0], e.y - self._near[1]) > _RESELECT_M:
+            # the static selection is reused until the ego has moved _RESELECT_M (ranges have that margin)
+            dist = np.hypot(self._static_centre[:, 0] - e.x, self._static_centre[:, 1] - e.y) - _RESELECT_M
+            self._near = (e.x, e.y, st.select(np.where(st.light < 0, dist < _OBJECT_RANGE, dist < _LIGHT_RANGE)))
+        near = self._near[2]
+        scene = _QuadArrays(near.v, near.color, near.tag, near.obj, near.ground, near.light, near.lamp, near.decal,
+                            near.sphere)
         lit = scene.light >= 0
         if lit.any():
             index = {"red": 0, "yellow": 1, "green": 2}
-            states = {i: index[world.lights.state(*self.lights[i], world.time)] for i in np.unique(scene.light[lit])}
-            state = np.array([states.get(i, -1) for i in scene.light])
+            table = np.full(len(self.lights) + 1, -1)       # light index → state index (last: no light)
+            for i in np.unique(scene.light[lit]).tolist():
+                table[i] = index[world.lights.state(*self.lights[i], world.time)]
+            state = table[scene.light]
             lamp = scene.lamp
             colors = scene.color.copy()
             is_lamp = (lamp >= 0) & (lamp <= 2)
@@ -407,7 +457,7 @@ class Renderer:
             bar = lamp == 3
             colors[bar] = self._lamp_lit[state[bar]]
             scene.color = colors
-        return _QuadArrays.concat([scene, self._vehicles(world)])
+        return _QuadArrays.concat([scene, self._vehicles(world).with_spheres()])
 
     # ---- drawing -----------------------------------------------------------------------------
     def render(self, world: World) -> dict[str, np.ndarray]:
@@ -455,44 +505,68 @@ class Renderer:
         """Cull, sort (ground first, then far objects before near ones) and fill the quads."""
         if len(scene.v) == 0:
             return
+        hx = cam.spec.width / (2 * cam.K[0, 0]) * 1.05
+        hy = cam.spec.height / (2 * cam.K[1, 1]) * 1.05
+        # coarse cull on bounding spheres first: most quads lie behind or beside this camera
+        centre = (scene.sphere[:, :3] - C) @ R.T                                # (N, 3) camera frame
+        r = scene.sphere[:, 3]
+        inside = centre[:, 2] + r > _NEAR
+        for axis, half in ((0, hx), (1, hy)):
+            norm = math.sqrt(1 + half * half)
+            inside &= (centre[:, axis] - half * centre[:, 2]) / norm < r
+            inside &= (-centre[:, axis] - half * centre[:, 2]) / norm < r
+        scene = scene.select(inside)
+        if len(scene.v) == 0:
+            return
         pc = ((scene.v.reshape(-1, 3) - C) @ R.T).reshape(-1, 4, 3)            # (N, 4, 3) camera frame
         z = pc[..., 2]
         zpos = np.maximum(z, 1e-6)
-        hx = cam.spec.width / (2 * cam.K[0, 0]) * 1.05
-        hy = cam.spec.height / (2 * cam.K[1, 1]) * 1.05
         ahead = (z > 0).all(axis=1)
         outside = ((pc[..., 0] > hx * zpos).all(axis=1) | (pc[..., 0] < -hx * zpos).all(axis=1)
                    | (pc[..., 1] > hy * zpos).all(axis=1) | (pc[..., 1] < -hy * zpos).all(axis=1)) & ahead
         normal = np.cross(pc[:, 1] - pc[:, 0], pc[:, 3] - pc[:, 0])
         facing = np.einsum("ij,ij->i", normal, pc[:, 0]) < 0
-        idx = np.nonzero((z.max(axis=1) > _NEAR) & ~outside & (facing | scene.ground))[0]
+        depth = np.linalg.norm(pc.mean(axis=1), axis=1)
+        keep = (z.max(axis=1) > _NEAR) & ~outside & (facing | scene.ground) & ~(scene.decal & (depth > _DECAL_RANGE))
+        idx = np.nonzero(keep)[0]
         if len(idx) == 0:
             return
-        depth = np.linalg.norm(pc[idx].mean(axis=1), axis=1)
+        depth = depth[idx]
         _, inverse = np.unique(scene.obj[idx], return_inverse=True)
         od = np.zeros(inverse.max() + 1)
         np.maximum.at(od, inverse, depth)
         # last key sorts first: ground, then objects far to near, within one its faces far to near, decals last
-        order = np.lexsort((-depth, scene.decal[idx], -od[inverse], ~scene.ground[idx]))
+        # (decals keep their insertion order, facade by facade, so a facade's windows form one fill run)
+        face_key = np.where(scene.decal[idx], 0.0, -depth)
+        order = np.lexsort((face_key, scene.decal[idx], -od[inverse], ~scene.ground[idx]))
         idx, depth = idx[order], depth[order]
-        fog = np.exp(-depth / self.weather.fog_m)[:, None]
-        colors = scene.color[idx] * self.gain * fog + self.fog * (1 - fog)
-        K = cam.K
+        fog = np.exp(-od[inverse][order] / self.weather.fog_m)[:, None]  # per object: one colour per face kind
+        colors = np.round(scene.color[idx] * self.gain * fog + self.fog * (1 - fog)).astype(np.int64)
         polys = pc[idx]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = polys[..., :2] / polys[..., 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
         clipped = (polys[..., 2] < _NEAR).any(axis=1)
-        pts_all = np.round(np.clip(np.nan_to_num(uv), -1e6, 1e6) * 16).astype(np.int32)  # clipped rows redone below
-        tags = scene.tag[idx]
-        for j in range(len(idx)):
-            if clipped[j]:
-                poly = _clip_near(polys[j])
-                if len(poly) < 3:
-                    continue
-                pts = np.round((poly[:, :2] / poly[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]) * 16)
-                pts = pts.astype(np.int32)[None]
-            else:
-                pts = pts_all[j][None]
-            cv2.fillPoly(img, pts, colors[j].tolist(), cv2.LINE_AA, 4)
-            if seg is not None and tags[j] >= 0:
-                cv2.fillPoly(seg, pts, int(tags[j]), cv2.LINE_8, 4)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pts_all = _project(polys, cam.K)
+        clipped_pts = dict(zip(np.nonzero(clipped)[0].tolist(), _clip_near(polys[clipped], cam.K)))
+        tags, decal = scene.tag[idx], scene.decal[idx]
+        pts_list: list[np.ndarray | None] = list(pts_all)
+        for j, p in clipped_pts.items():
+            pts_list[j] = p
+        # Consecutive decals of one colour (the windows of a facade) do not overlap: one fillPoly call
+        # fills them all (fillPoly's even-odd rule would cut holes where polygons of one call overlap).
+        # Everything else is one convex quad per call.
+        colour_list = colors.tolist()
+        decal_list = decal.tolist()
+        runs = _runs(np.where(decal, colors @ np.array([1, 256, 65536]), -1 - np.arange(len(idx))))
+        for a, b in runs:
+            if b - a > 1:
+                group = [p for p in pts_list[a:b] if p is not None]
+                if group:
+                    cv2.fillPoly(img, group, colour_list[a], cv2.LINE_AA, 4)
+            elif pts_list[a] is not None:
+                cv2.fillConvexPoly(img, pts_list[a], colour_list[a], cv2.LINE_AA, 4)
+        if seg is None:
+            return
+        tag_list = tags.tolist()
+        for j, p in enumerate(pts_list):
+            if p is not None and tag_list[j] >= 0 and not decal_list[j]:   # decals carry their parent's label
+                cv2.fillConvexPoly(seg, p, tag_list[j], cv2.LINE_8, 4)

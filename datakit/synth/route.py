@@ -19,6 +19,7 @@ __all__ = ["Crossing", "Route", "random_route", "route_through"]
 
 PATH_STEP = 0.25       # m between dense path points
 _LANE_OFFSET = LANE_WIDTH / 2
+_LEFT_HANDLE = 0.45    # Bézier handle of left turns (0.5523 would be a quarter circle)
 
 
 @dataclass(frozen=True)
@@ -34,8 +35,10 @@ class Crossing:
     exit_dir: int = -1     # direction index of travel when leaving
 
 
-def _bezier(p0: np.ndarray, d0: np.ndarray, p3: np.ndarray, d3: np.ndarray, radius: float) -> np.ndarray:
-    k = 0.5523 * radius
+def _bezier(p0: np.ndarray, d0: np.ndarray, p3: np.ndarray, d3: np.ndarray, radius: float,
+            handle: float = 0.5523) -> np.ndarray:
+    """Cubic Bézier from p0 (heading d0) to p3 (heading d3); handle 0.5523 ≈ a quarter circle of radius."""
+    k = handle * radius
     p1, p2 = p0 + d0 * k, p3 - d3 * k
     n = max(int(np.ceil(radius * 1.6 / PATH_STEP)), 4)
     t = np.linspace(0.0, 1.0, n + 1)[1:, None]
@@ -93,8 +96,11 @@ class Route:
                 if k2 == k:
                     pts.append(_segment(end, exit_))
                 else:
-                    radius = JUNCTION_HALF + (_LANE_OFFSET if k2 == (k + 1) % 4 else -_LANE_OFFSET)
-                    pts.append(_bezier(end, d, exit_, d2, radius))
+                    left = k2 == (k + 1) % 4
+                    radius = JUNCTION_HALF + (_LANE_OFFSET if left else -_LANE_OFFSET)
+                    # left turns cut slightly inside the quarter circle: the car's outer front corner
+                    # sweeps wide of its centre and would clip the far corner's curb
+                    pts.append(_bezier(end, d, exit_, d2, radius, handle=_LEFT_HANDLE if left else 0.5523))
                 node = nodes[i + 1]
                 cmd = _turn_command(k, k2) if town.is_junction(node) else ROAD_OPTION["LANEFOLLOW"]
                 crossings.append((node, k, entry_idx, sum(len(p) for p in pts) - 1, cmd, k2))
@@ -191,10 +197,6 @@ class Route:
         return float(self.curvature[i0:i1].max()) if i1 > i0 else 0.0
 
 
-def _directions(town: Town, node: int) -> dict[int, int]:
-    return town.neighbors[node]
-
-
 def random_route(town: Town, rng: np.random.Generator, length_m: float, command_lookahead: float = 15.0) -> Route:
     """Plan a route of at least ``length_m`` metres: a random walk over the road graph without U-turns.
 
@@ -211,12 +213,12 @@ def random_route(town: Town, rng: np.random.Generator, length_m: float, command_
         The planned route.
     """
     a = int(rng.integers(len(town.nodes)))
-    k = int(rng.choice(sorted(_directions(town, a))))
+    k = int(rng.choice(sorted(town.neighbors[a])))
     nodes = [a, town.neighbors[a][k]]
     total = float(np.linalg.norm(town.nodes[nodes[1]] - town.nodes[a]))
     while total < length_m + 2 * JUNCTION_HALF:
         here = nodes[-1]
-        options = sorted(d for d in _directions(town, here) if d != (k + 2) % 4)
+        options = sorted(d for d in town.neighbors[here] if d != (k + 2) % 4)
         k = int(rng.choice(options))
         nxt = town.neighbors[here][k]
         total += float(np.linalg.norm(town.nodes[nxt] - town.nodes[here]))

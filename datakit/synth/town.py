@@ -113,6 +113,7 @@ class Town:
 
     @property
     def junctions(self) -> list[int]:
+        """Indices of the junction nodes, ascending."""
         return [n for n in range(len(self.nodes)) if self.is_junction(n)]
 
     def map_from_world(self) -> np.ndarray:

@@ -107,6 +107,7 @@ class NPC:
     braking: bool = False            # brake lights on (decelerating)
     varies_pace: bool = True         # now and then picks a new cruise speed (incl. brief stops)
     oncoming: bool = False           # drives the route backwards in the opposite lane (s decreases)
+    stop_until: float = -1.0         # s, world time until which a brief stop lasts
 
 
 @dataclass(frozen=True)
@@ -282,8 +283,9 @@ class World:
             control: driver inputs (clamped to their ranges).
 
         Returns:
-            The observation of the new frame (its ``control`` is the one just applied until the
-            caller sets the next one).
+            The observation of the new frame. The previous frame's observation gets ``control`` as
+            the control applied from it; the new one holds zeros until the caller sets the control
+            it applies next (the writer does, so each record carries the control applied at it).
         """
         dt = self.cfg.dt
         before = self.ego
@@ -310,8 +312,8 @@ class World:
         oncoming = sorted((n for n in self.npcs if n.oncoming), key=lambda n: -n.s)
         for group, sign in ((leads, 1.0), (oncoming, -1.0)):
             for i, n in enumerate(group):
-                if n.varies_pace and self.rng.random() < 0.004 * dt / 0.1:
-                    n.cruise = float(self.rng.choice([0.0, self.rng.uniform(3.0, 9.0)], p=[0.2, 0.8]))
+                if n.varies_pace:
+                    self._vary_pace(n, dt)
                 obstacles = []
                 front = n.s + sign * n.length / 2
                 dist, state = self._light_for(front, sign)
@@ -330,6 +332,18 @@ class World:
                                               else n.s > max(1.0, self.route_s - 60.0))]
         self.npcs.sort(key=lambda n: n.s)
         self._spawn_oncoming(dt)
+
+    def _vary_pace(self, n: NPC, dt: float) -> None:
+        """About every 25 s pick a new cruise speed; one change in five is a brief stop (2-6 s)."""
+        if n.stop_until >= 0.0:
+            if self.time >= n.stop_until:
+                n.stop_until, n.cruise = -1.0, float(self.rng.uniform(4.5, 8.5))
+            return
+        if self.rng.random() < 0.004 * dt / 0.1:
+            if self.rng.random() < 0.2:
+                n.cruise, n.stop_until = 0.0, self.time + float(self.rng.uniform(2.0, 6.0))
+            else:
+                n.cruise = float(self.rng.uniform(4.5, 8.5))
 
     def _light_for(self, front: float, sign: float) -> tuple[float, str]:
         """Distance to and state of the next light for traffic at ``front`` driving with ``sign``."""
@@ -461,14 +475,14 @@ class World:
 
 
 def default_npcs(route: Route, rng: np.random.Generator, start_s: float) -> list[NPC]:
-    """0-2 vehicles ahead of the ego on its route, slower than it so it catches up and follows."""
+    """0-2 vehicles ahead of the ego on its route, mostly slower than it so it catches up and follows."""
     count = int(rng.choice([0, 1, 1, 2]))
     out, s = [], start_s
     for _ in range(count):
         s += float(rng.uniform(12.0, 45.0))
         if s > route.length - 20:
             break
-        cruise = float(rng.uniform(3.0, 7.5))
+        cruise = float(rng.uniform(4.5, 8.5))
         tone = rng.integers(30, 230, 3)
         out.append(NPC(s=s, cruise=cruise, speed=cruise * float(rng.uniform(0.5, 1.0)),
                        color=(int(tone[0]), int(tone[1]), int(tone[2]))))

@@ -34,10 +34,11 @@ import numpy as np
 import datakit
 from datakit.errors import ConfigError, OutputNotWritableError
 from datakit.schema import CAMERAS, EPISODE_FILE, F, MEASUREMENTS_DIR, RAW_SCHEMA_VERSION, SEG_MEMBER
-from datakit.synth.autopilot import Autopilot, AutopilotConfig
+from datakit.synth.autopilot import Autopilot, AutopilotConfig, SteerNoise
 from datakit.synth.render import WEATHERS, Renderer, default_cameras
 from datakit.synth.route import random_route
 from datakit.synth.town import build_town
+from datakit.synth.vehicle import Control
 from datakit.synth.world import GEO_REFERENCE, World, WorldConfig, default_npcs
 
 __all__ = ["SynthConfig", "EpisodeSummary", "SynthSummary", "episode_id", "make_episode", "synthesize",
@@ -66,6 +67,7 @@ class SynthConfig:
     jpeg_quality: int = 90            # 1..100, for image_format "jpg"
     image_format: str = "jpg"         # "jpg" | "png" for the rgb_* cameras (segmentation is always PNG)
     workers: int = 1                  # processes over episodes (output does not depend on it)
+    steer_noise: float = 0.0          # 1/s, steering perturbations injected (logged control stays clean); 0 off
     overwrite: bool = False           # replace episode folders that already exist
 
     def __post_init__(self) -> None:
@@ -75,7 +77,8 @@ class SynthConfig:
                   ("fps", math.isfinite(self.fps) and self.fps > 0, "> 0"), ("towns", self.towns >= 1, "≥ 1"),
                   ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "in 1..100"),
                   ("image_format", self.image_format in ("jpg", "png"), "'jpg' or 'png'"),
-                  ("workers", self.workers >= 1, "≥ 1")]
+                  ("workers", self.workers >= 1, "≥ 1"),
+                  ("steer_noise", math.isfinite(self.steer_noise) and 0 <= self.steer_noise <= 2, "in 0..2 per s")]
         for name, ok, expected in checks:
             if not ok:
                 raise ConfigError(f"synth option {name} must be {expected}, got {getattr(self, name)!r}")
@@ -134,7 +137,7 @@ class SynthSummary:
         inf = sum(infractions.values())
         return (f"synthesised {self.frames:,} frames in {len(self.episodes)} episodes to {self.out} "
                 f"({self.frames_per_s:.0f} frames/s; commands {dict(sorted(commands.items()))}; "
-                f"{inf} autopilot infractions)")
+                f"autopilot infractions: {inf})")
 
 
 def episode_id(seed: int, index: int) -> str:
@@ -208,27 +211,33 @@ def _write_episode_single_thread(cfg: SynthConfig, index: int,
     commands: Counter[int] = Counter()
     lights: Counter[str] = Counter()
     lead_frames = 0
+    noise = SteerNoise(cfg.steer_noise, np.random.default_rng([cfg.seed, index, 1]))
     for t in range(cfg.frames):
         control = pilot(world)
         obs = world.observation
-        obs.control = control.clipped()
+        applied = control.clipped()
+        perturbation = noise(world.time, cfg.dt)
+        if perturbation:
+            applied = Control(applied.steer + perturbation, applied.throttle, applied.brake).clipped()
         images = renderer.render(world)
         stem = f"{t:06d}"
         for cam in CAMERAS:
             (tmp / cam / f"{stem}.{cfg.image_format}").write_bytes(_encode(images[cam], cfg.image_format,
                                                                             cfg.jpeg_quality))
         (tmp / SEG_MEMBER / f"{stem}.png").write_bytes(_encode(images[SEG_MEMBER], "png", 0))
+        obs.control = control.clipped()
         record = obs.to_measurement()
         (tmp / MEASUREMENTS_DIR / f"{stem}.json").write_text(json.dumps(record, separators=(",", ":")))
         commands[record[F.COMMAND]] += 1
         lights[obs.light_state] += 1
         lead_frames += obs.lead_distance is not None
         if t + 1 < cfg.frames:
-            world.step(control)
+            world.step(applied)   # the log above keeps the autopilot's own control (recovery targets)
         if progress is not None:
             progress(1)
-    meta["synth"] = {"seed": cfg.seed, "episode_index": index, "route_length_m": round(world.route.length, 3),
-                     "route_completion": round(world.completion, 6), "infractions": world.infractions.to_dict()}
+    meta["synth"] = {"seed": cfg.seed, "episode_index": index, "steer_noise": cfg.steer_noise,
+                     "route_length_m": round(world.route.length, 3), "route_completion": round(world.completion, 6),
+                     "infractions": world.infractions.to_dict()}
     (tmp / EPISODE_FILE).write_text(json.dumps(meta, indent=2) + "\n")
     if final.exists():
         shutil.rmtree(final)

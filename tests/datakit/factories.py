@@ -1,23 +1,40 @@
-"""Small, fast writers of native-layout episodes (and their corruptions) for tests.
+"""Small, fast writers of test data: native-layout episodes, their corruptions, a processed dataset.
 
-Independent of ``datakit synth``: plain numpy + OpenCV, deterministic for a seed, tiny by
-default. ``write_native_episode`` writes one valid episode; ``corrupt_frame`` damages one frame
-in a named way and returns the text its quarantine reason must contain.
+Independent of ``datakit synth`` and of ingest: plain numpy + OpenCV (+ tarfile/pyarrow for the
+dataset), deterministic for a seed, tiny by default. ``write_native_episode`` writes one valid
+episode and ``write_native_root`` a root of them; ``corrupt_frame`` damages one frame in a named way
+and returns the text its quarantine reason must contain; ``write_processed_dataset`` writes a
+dataset by the contract of ``docs/architecture.md`` for the verify/stats/show tests.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import math
+import tarfile
 from pathlib import Path
 from typing import Any, Callable
 
 import cv2
 import numpy as np
 
-from datakit.schema import CAMERAS, EPISODE_FILE, MEASUREMENTS_DIR, SEG_MEMBER, F
+from datakit.schema import (
+    CAMERAS,
+    DATASET_SCHEMA_VERSION,
+    EPISODE_FILE,
+    JSON_MEMBER,
+    MEASUREMENTS_DIR,
+    SEG_MEMBER,
+    F,
+    T,
+    sample_key,
+)
 
-__all__ = ["write_native_episode", "make_episode_meta", "make_measurement", "corrupt_frame", "CORRUPTIONS"]
+__all__ = ["write_native_episode", "write_native_root", "steady_light_and_lead", "make_episode_meta",
+           "make_measurement", "corrupt_frame", "CORRUPTIONS", "write_processed_dataset", "DATASET_SIZE",
+           "DATASET_FRONT_CAMERA"]
 
 DT_S = 0.1  # s between frames
 
@@ -136,6 +153,25 @@ def write_native_episode(root: Path, episode_id: str, frames: int = 10, size: in
     return folder
 
 
+def write_native_root(root: Path, episodes: int = 2, frames: int = 6, **kwargs: Any) -> Path:
+    """Write a raw-logs root of ``episodes`` valid episodes ``ep00``, ``ep01``, ... and return ``root``.
+
+    Episode ``e`` has ``town = Town0{e+1}`` and ``seed = e``; ``kwargs`` go to :func:`write_native_episode`
+    (e.g. ``size=``, ``mutate=``).
+    """
+    for e in range(episodes):
+        write_native_episode(root, f"ep{e:02d}", frames, seed=e, town=f"Town0{e + 1}", **kwargs)
+    return Path(root)
+
+
+def steady_light_and_lead(state: str = "green", distance: float | None = 25.0) -> Callable[[int, dict[str, Any]], None]:
+    """A ``mutate`` for the writers that replaces the random light and lead of every record by fixed ones."""
+    def mutate(frame: int, record: dict[str, Any]) -> None:
+        record[F.TRAFFIC_LIGHT] = {"state": state, "affects_ego": True}
+        record[F.LEAD_VEHICLE] = {"distance": distance}
+    return mutate
+
+
 # ---- corruptions: each damages one frame and returns the text its reason must contain ----------
 
 
@@ -227,3 +263,108 @@ def corrupt_frame(folder: Path, frame: int, kind: str) -> str:
     damage, expected = CORRUPTIONS[kind]
     damage(Path(folder), frame)
     return expected
+
+
+DATASET_SIZE = 32  # px, image side of write_processed_dataset
+DATASET_FRONT_CAMERA = {"width": DATASET_SIZE, "height": DATASET_SIZE, "fov": 90.0,
+                "mount": {"x": 1.3, "y": 0.0, "z": 2.3, "roll": 0.0, "pitch": 0.0, "yaw": 0.0}}
+
+
+# ---- a processed dataset written by hand, following docs/architecture.md -------------------------
+
+def _dataset_measurement(frame: int, x: float, light: str | None, lead: float | None) -> dict[str, Any]:
+    m: dict[str, Any] = {F.FRAME: frame, F.TIMESTAMP: frame * DT_S, F.LOCATION: [x, 0.0, 0.0],
+                         F.ROTATION: {"roll": 0.0, "pitch": 0.0, "yaw": 0.0}, F.SPEED: 10.0,
+                         F.CONTROL: {"steer": 0.0, "throttle": 0.5, "brake": 0.0}, F.COMMAND: 4,
+                         F.LEAD_VEHICLE: {"distance": lead}}
+    if light is not None:
+        m[F.TRAFFIC_LIGHT] = {"state": light, "affects_ego": True}
+    return m
+
+
+def _noise_image(seed: int, ext: str) -> bytes:
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 255, (DATASET_SIZE, DATASET_SIZE, 3), dtype=np.uint8)
+    return cv2.imencode(f".{ext}", img)[1].tobytes()
+
+
+def _striped_seg(seed: int) -> bytes:
+    seg = np.full((DATASET_SIZE, DATASET_SIZE), 7, np.uint8)
+    seg[: DATASET_SIZE // 2] = 13
+    seg[seed % DATASET_SIZE, :] = 10
+    return cv2.imencode(".png", seg)[1].tobytes()
+
+
+def _add_member(tar: tarfile.TarFile, name: str, data: bytes) -> None:
+    info = tarfile.TarInfo(name)
+    info.size, info.mtime, info.mode, info.uid, info.gid, info.uname, info.gname = len(data), 0, 0o644, 0, 0, "", ""
+    tar.addfile(info, io.BytesIO(data))
+
+
+def write_processed_dataset(root: Path, shard_samples: int = 3) -> Path:
+    """Write a contract-conformant dataset by hand (plain tarfile/json/pyarrow, ``docs/architecture.md``).
+
+    2 train episodes × 4 frames, 1 val episode × 3 frames; ep0 red light + lead at 5 m, ep1 green + no lead
+    vehicle, ep2 no light logged + lead at 35 m; ``index.json`` counts one quarantined frame. Independent of
+    ingest, so verify/stats/show are tested against the contract rather than against ingest's own output.
+    """
+    import pyarrow as pa  # lazy: only this writer needs pyarrow and the processed-dataset modules
+    import pyarrow.parquet as pq
+
+    from datakit.dataset import FRAME_COLUMNS
+    from datakit.targets import compute_targets
+
+    episodes = {"ep0": ("train", "Town01", "ClearNoon", 4), "ep1": ("train", "Town02", "WetSunset", 4),
+                "ep2": ("val", "Town01", "ClearNoon", 3)}
+    (root / "shards").mkdir(parents=True)
+    samples: dict[str, list[tuple[str, str, list[tuple[str, bytes]], dict[str, Any]]]] = {"train": [], "val": []}
+    for e, (ep, (split, town, weather, n)) in enumerate(episodes.items()):
+        ms = [_dataset_measurement(i, 10.0 * i, ("red", "green", None)[e], (5.0, None, 35.0)[e]) for i in range(n)]
+        for m, tg in zip(ms, compute_targets(ms, DT_S)):
+            key = sample_key(ep, m[F.FRAME])
+            doc = {"schema_version": DATASET_SCHEMA_VERSION, "key": key, "episode": ep, "frame": m[F.FRAME],
+                   "measurement": m, "targets": tg}
+            seed = 100 * e + m[F.FRAME]
+            members = [(f"{cam}.jpg", _noise_image(seed + 7 * c, "jpg")) for c, cam in enumerate(CAMERAS)]
+            members += [(f"{SEG_MEMBER}.png", _striped_seg(seed)), (JSON_MEMBER, json.dumps(doc).encode())]
+            row = {"key": key, "episode": ep, "frame": m[F.FRAME], "split": split, "town": town,
+                   "weather": weather, "command": m[F.COMMAND], "branch": tg[T.BRANCH], "speed": tg[T.SPEED],
+                   "light": tg.get(T.LIGHT), "lead_class": tg.get(T.LEAD_CLASS)}
+            samples[split].append((key, ep, members, row))
+    shards, rows = [], []
+    for split, items in samples.items():
+        for s in range(math.ceil(len(items) / shard_samples)):
+            chunk = items[s * shard_samples:(s + 1) * shard_samples]
+            rel = f"shards/{split}-{s:06d}.tar"
+            with tarfile.open(root / rel, "w", format=tarfile.USTAR_FORMAT) as tar:
+                for key, _, members, _ in chunk:
+                    for suffix, data in members:
+                        _add_member(tar, f"{key}.{suffix}", data)
+            with tarfile.open(root / rel) as tar:   # offsets of the member data, read back
+                offsets: dict[str, dict[str, list[int]]] = {}
+                for info in tar:
+                    k, _, suffix = info.name.partition(".")
+                    offsets.setdefault(k, {})[suffix] = [info.offset_data, info.size]
+            side = rel.removesuffix(".tar") + ".offsets.json"
+            (root / side).write_text(json.dumps({"shard": Path(rel).name, "samples": [
+                {"key": k, "members": v} for k, v in offsets.items()]}))
+            data = (root / rel).read_bytes()
+            shards.append({"path": rel, "split": split, "samples": len(chunk), "bytes": len(data),
+                           "sha256": hashlib.sha256(data).hexdigest(),
+                           "episodes": list(dict.fromkeys(ep for _, ep, _, _ in chunk)), "offsets": side})
+            rows += [{**row, "shard": rel, "position": p} for p, (_, _, _, row) in enumerate(chunk)]
+    total = len(rows)
+    index = {"schema_version": DATASET_SCHEMA_VERSION, "config": {}, "frames_seen": total + 1,
+             "frames_ingested": total, "frames_quarantined": 1,
+             "episodes": {ep: {"split": sp, "town": t, "weather": w, "frames": n,
+                               "cameras": {CAMERAS[0]: DATASET_FRONT_CAMERA}}
+                          for ep, (sp, t, w, n) in episodes.items()},
+             "splits": {sp: {"episodes": sorted(ep for ep, v in episodes.items() if v[0] == sp),
+                             "frames": sum(1 for r in rows if r["split"] == sp)} for sp in samples},
+             "shards": shards}
+    (root / "index.json").write_text(json.dumps(index, indent=1))
+    types = {"frame": pa.int64(), "command": pa.int64(), "branch": pa.int64(), "speed": pa.float64(),
+             "light": pa.int64(), "lead_class": pa.int64(), "position": pa.int64()}
+    table = pa.table({c: pa.array([r[c] for r in rows], type=types.get(c, pa.string())) for c in FRAME_COLUMNS})
+    pq.write_table(table, root / "frames.parquet")
+    return root

@@ -71,14 +71,29 @@ def test_frames_round_trip_with_nulls(tmp_path: Path) -> None:
 
 
 def test_quarantine_records_and_counts(tmp_path: Path) -> None:
-    q = Quarantine()
-    q.extend([Quarantine.frame_record("e", 3, "e/rgb_front/000003.jpg", "why", ["why"]),
-              Quarantine.episode_record("f", "f/episode.json", "gone", ["gone"], frames=7)])
-    assert q.frames == 8
-    q.write(tmp_path / "quarantine.jsonl")
-    assert list(load_quarantine(tmp_path)) == q.records
-    Quarantine().write(tmp_path / "quarantine.jsonl")
+    records = [Quarantine.frame_record("e", 3, "e/rgb_front/000003.jpg", "why", ["why"]),
+               Quarantine.episode_record("f", "f/episode.json", "gone", ["gone"], frames=7)]
+    with Quarantine(tmp_path / "quarantine.jsonl") as q:
+        for r in records:
+            q.add(r)
+        assert not (tmp_path / "quarantine.jsonl").exists()   # temporary name until closed
+    assert (q.records, q.frames) == (2, 8)
+    assert list(load_quarantine(tmp_path)) == records
+    with Quarantine(tmp_path / "quarantine.jsonl"):
+        pass
     assert (tmp_path / "quarantine.jsonl").read_text() == ""
+
+
+def test_frames_are_streamed_in_row_groups(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import datakit.dataset as dataset
+
+    monkeypatch.setattr(dataset, "_ROWS_PER_GROUP", 4)
+    rows = [{c: None for c in FRAME_COLUMNS} | {"key": f"e_{i:06d}", "frame": i} for i in range(10)]
+    assert write_frames(tmp_path / "frames.parquet", iter(rows)) == 10
+    f = pq.ParquetFile(tmp_path / "frames.parquet")
+    assert f.metadata.num_row_groups == 3 and f.read().to_pylist() == rows
+    assert write_frames(tmp_path / "empty.parquet", []) == 0
+    assert pq.read_table(tmp_path / "empty.parquet").column_names == list(FRAME_COLUMNS)
 
 
 def test_numeric_fields_skip_identifiers_and_invalid_waypoints() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import tarfile
 from pathlib import Path
@@ -15,7 +16,13 @@ from typer.testing import CliRunner
 
 from datakit.cli import app
 from datakit.dataset import JOURNAL_FILE, load_index
-from datakit.errors import ConfigError, InputNotFoundError, OutputNotWritableError, StrictModeError
+from datakit.errors import (
+    ConfigError,
+    InputNotFoundError,
+    OutputNotWritableError,
+    StrictModeError,
+    WorkerCrashError,
+)
 from datakit.ingest import IngestConfig, ingest, parse_bytes
 from datakit.schema import CAMERAS, DATASET_SCHEMA_VERSION, SEG_MEMBER, sample_key
 from datakit.shards import PARTIAL_SUFFIX, ShardReader
@@ -406,3 +413,38 @@ def test_sample_json_matches_its_json_schema(raw: Path, tmp_path: Path) -> None:
     for key, s in _tar_samples(out).items():
         errors = [e.message for e in validator.iter_errors(json.loads(s["json"]))]
         assert not errors, (key, errors[:3])
+
+
+def test_absent_sensor_is_reported_not_fabricated(tmp_path: Path) -> None:
+    write_native_episode(tmp_path / "raw", "noseg", frames=4, size=SIZE, seg=False)
+    out = tmp_path / "ds"
+    ingest(_cfg(tmp_path / "raw", out, val_fraction=0.0))
+    assert load_index(out)["episodes"]["noseg"]["missing"] == [SEG_MEMBER]
+    assert all(list(s) == [f"{c}.jpg" for c in CAMERAS] + ["json"] for s in _tar_samples(out).values())
+
+
+def test_auto_format_resolves_to_native(raw: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    ingest(_cfg(raw, out, format="auto"))
+    assert load_index(out)["config"]["format"] == "native"
+    ref = tmp_path / "ref"
+    ingest(_cfg(raw, ref, format="native"))
+    assert _tar_samples(out) == _tar_samples(ref)
+
+
+def _die(episode: str) -> None:   # stands in for datakit.ingest._work in a forked worker
+    os._exit(3)
+
+
+def test_dead_worker_is_an_error_and_resumable(raw: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import datakit.ingest as ingest_module
+
+    out = tmp_path / "ds"
+    with monkeypatch.context() as m:
+        m.setattr(ingest_module, "_work", _die)
+        with pytest.raises(WorkerCrashError, match="a worker process died while reading episode 'ep_a'.*--resume"):
+            ingest(_cfg(raw, out, workers=2))
+    ingest(_cfg(raw, out, workers=2, resume=True))
+    ref = tmp_path / "ref"
+    ingest(_cfg(raw, ref, workers=2))
+    assert _files(out) == _files(ref)

@@ -124,7 +124,8 @@ def test_non_increasing_timestamps_and_missing_fields() -> None:
         filter_episode(ms, GEO)
     ms, _ = trajectory("straight", 5)
     del ms[2][F.SPEED]
-    with pytest.raises(SchemaError, match="frame 2: the EKF needs timestamp, location, rotation.yaw and speed"):
+    with pytest.raises(SchemaError, match=r"frame 2: timestamp, location, rotation.yaw and speed are required "
+                                          r"by the EKF, got KeyError\('speed'\)"):
         filter_episode(ms, GEO)
     assert filter_episode([], GEO).shape == (0, 4)
 

@@ -98,17 +98,18 @@ def test_contents_match_raw_files_and_tar(dataset):
 
 
 def test_only_requested_members_are_read(dataset, monkeypatch):
-    import datakit.loader as loader_mod
+    from datakit.windows import ShardFiles
 
     reads = []
-    real = loader_mod.read_member
-    monkeypatch.setattr(loader_mod, "read_member", lambda p, o, n: reads.append((p.name, o)) or real(p, o, n))
+    real = ShardFiles.read
+    monkeypatch.setattr(ShardFiles, "read",
+                        lambda self, shard, o, n: reads.append((shard, o)) or real(self, shard, o, n))
     loader = Loader(_cfg(dataset, cameras=(CAMERAS[1],)))
     reads.clear()                                             # init probes one frame for the batch shapes
     list(loader)
-    wanted = {(Path(rel).name, int(o)) for s, rel in enumerate(loader._plan.windows.table.shards)
-              for o in loader._plan.members.offsets[CAMERAS[1]][loader._plan.windows.table.shard == s][:, 0]}
-    assert set(reads) == wanted and len(reads) == len(wanted)
+    table = loader._plan.windows.table
+    wanted = {(int(s), int(o)) for s, o in zip(table.shard, loader._plan.members.offsets[CAMERAS[1]][:, 0])}
+    assert set(reads) == wanted and len(reads) == len(wanted) == 150
 
 
 def test_epoch_order_seed_and_workers(dataset):
@@ -123,6 +124,24 @@ def test_epoch_order_seed_and_workers(dataset):
     assert _same(list(two), first)                            # the workers change nothing but speed
     assert _indices(list(Loader(_cfg(dataset, seed=1)))) != _indices(first)
     assert len(a) == len(first) == 19
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_reused_buffers_never_change_a_batch_still_referenced(dataset, workers):
+    cfg = _cfg(dataset, cameras=(CAMERAS[0],), seg=True, workers=workers)
+    held = list(Loader(cfg))                                  # every batch kept: no buffer is reused
+    loader = Loader(cfg)
+    kept_view = None
+    streamed = []
+    for n, b in enumerate(loader):                            # batches dropped as we go: buffers recycle
+        if n == 1:
+            kept_view = b[CAMERAS[0]][:, 0]                   # a view outlives its batch
+            kept_copy = kept_view.clone()
+        streamed.append({k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in b.items()})
+    assert _same(streamed, held)
+    assert torch.equal(kept_view, kept_copy)
+    assert _same([{k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in b.items()} for b in loader],
+                 list(Loader(_cfg(dataset, cameras=(CAMERAS[0],), seg=True, epoch=1))))
 
 
 def test_resume_mid_epoch_equals_uninterrupted(dataset):

@@ -24,6 +24,7 @@ from datakit.schema import (
     parse_sample_key,
     sample_key,
 )
+from datakit.schemacheck import check_measurement
 from datakit.targets import compute_targets
 from tests.datakit.factories import make_measurement, write_native_episode
 
@@ -97,6 +98,7 @@ def test_schema_rejects_what_validation_rejects():
                 {k: v for k, v in record.items() if k != F.TIMESTAMP}):
         with pytest.raises(jsonschema.ValidationError):
             jsonschema.validate(bad, measurement)
+        assert check_measurement(bad), bad  # the compiled checker ingest runs rejects it too
 
 
 def test_a_sample_built_from_factory_data_validates():

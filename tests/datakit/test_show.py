@@ -11,10 +11,23 @@ import pytest
 from typer.testing import CliRunner
 
 from datakit.cli import app
-from datakit.errors import MissingKeyError
+from datakit.errors import MissingKeyError, ShardCorruptError
 from datakit.schema import CAMERAS, SEG_MEMBER
-from datakit.show import CARLA_PALETTE, DEFAULT_FRONT_CAMERA, load_sample, project_ground_points, render_sample, show_frame
-from tests.datakit.test_verify import FRONT_CAMERA, SIZE, build_dataset
+from datakit.show import (
+    CARLA_PALETTE,
+    DEFAULT_FRONT_CAMERA,
+    load_sample,
+    project_ground_points,
+    render_sample,
+    show_frame,
+)
+from tests.datakit.factories import (
+    DATASET_FRONT_CAMERA as FRONT_CAMERA,
+    DATASET_SIZE as SIZE,
+    steady_light_and_lead,
+    write_native_root,
+    write_processed_dataset,
+)
 
 W = H = 64
 CAM = {"fov": 90.0, "mount": {"x": 1.3, "y": 0.0, "z": 2.3, "roll": 0.0, "pitch": 0.0, "yaw": 0.0}}
@@ -22,7 +35,7 @@ CAM = {"fov": 90.0, "mount": {"x": 1.3, "y": 0.0, "z": 2.3, "roll": 0.0, "pitch"
 
 @pytest.fixture
 def dataset(tmp_path: Path) -> Path:
-    return build_dataset(tmp_path / "ds")
+    return write_processed_dataset(tmp_path / "ds")
 
 
 def test_projection_of_ground_points() -> None:
@@ -70,6 +83,19 @@ def test_show_frame_writes_png(dataset: Path, tmp_path: Path) -> None:
         show_frame(dataset, "ep9_000000", out)
 
 
+def test_damaged_sample_names_dataset_key_and_fix(dataset: Path, tmp_path: Path) -> None:
+    side = json.loads((dataset / "shards/train-000000.offsets.json").read_text())
+    offset, _ = side["samples"][1]["members"]["json"]
+    shard = dataset / "shards/train-000000.tar"
+    data = bytearray(shard.read_bytes())
+    data[offset] = ord("!")                                         # the JSON's '{' becomes garbage
+    shard.write_bytes(bytes(data))
+    with pytest.raises(ShardCorruptError, match=rf"^{dataset}: sample ep0_000001: the json member does not parse "
+                                                rf"\(.*\); run `datakit verify` {dataset}$"):
+        show_frame(dataset, "ep0_000001", tmp_path / "f.png")
+    assert not (tmp_path / "f.png").exists()
+
+
 def test_cli_show(dataset: Path, tmp_path: Path) -> None:
     runner = CliRunner()
     out = tmp_path / "f.png"
@@ -85,10 +111,10 @@ def test_cli_show(dataset: Path, tmp_path: Path) -> None:
 def test_show_and_stats_on_real_ingest_output(tmp_path: Path) -> None:
     from datakit.ingest import IngestConfig, ingest
     from datakit.stats import dataset_stats
-    from tests.datakit.test_verify import write_raw_native
 
     out = tmp_path / "ds"
-    ingest(IngestConfig(raw=write_raw_native(tmp_path / "raw"), out=out, shard_samples=4, fsync=False))
+    raw = write_native_root(tmp_path / "raw", 2, 6, size=SIZE, mutate=steady_light_and_lead("green", 25.0))
+    ingest(IngestConfig(raw=raw, out=out, shard_samples=4, fsync=False))
     assert show_frame(out, "ep01_000002", tmp_path / "f.png") == (3 * SIZE, 2 * SIZE)
     stats = dataset_stats(out)
     assert stats["frames"] == 12 and stats["counts"]["town"] == {"Town01": 6, "Town02": 6}

@@ -11,12 +11,12 @@ from typer.testing import CliRunner
 from datakit.cli import app
 from datakit.errors import InputNotFoundError
 from datakit.stats import dataset_stats
-from tests.datakit.test_verify import build_dataset
+from tests.datakit.factories import write_processed_dataset
 
 
 @pytest.fixture
 def dataset(tmp_path: Path) -> Path:
-    return build_dataset(tmp_path / "ds")
+    return write_processed_dataset(tmp_path / "ds")
 
 
 def test_counts_and_balance(dataset: Path) -> None:

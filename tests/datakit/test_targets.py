@@ -182,7 +182,8 @@ def test_bad_input_errors() -> None:
         compute_targets(episode([(0.0, 0.0)]), 0)
     broken = episode([(0.0, 0.0), (1.0, 0.0)])
     del broken[1][F.LOCATION]
-    with pytest.raises(SchemaError, match="frame 1: targets need location"):
+    with pytest.raises(SchemaError, match=r"frame 1: timestamp, location, rotation.yaw and speed are required "
+                                          r"by the targets, got KeyError\('location'\)"):
         compute_targets(broken, DT)
 
 

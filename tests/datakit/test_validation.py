@@ -19,9 +19,9 @@ from datakit.errors import ConfigError
 from datakit.formats.base import ImageRef, RawEpisode, RawFrame
 from datakit.formats.native import NativeReader
 from datakit.schema import CAMERAS, F, LIGHT_STATES, ROAD_OPTION, SEG_MEMBER, load_json_schema
+from datakit.schemacheck import _checker
 from datakit.validation import (
     ValidationConfig,
-    _checker,
     check_episode_meta,
     check_image,
     check_measurement,
@@ -440,9 +440,10 @@ def test_unreadable_image_ref_is_a_problem():
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"required_members": ("rgb_top",)}, "required_members: unknown member 'rgb_top'"),
-    ({"max_speed_mps": -1.0}, "max_speed_mps must be a finite number >= 0, got -1.0"),
-    ({"duplicate_location_tol_m": float("nan")}, "duplicate_location_tol_m must be a finite number >= 0, got nan"),
+    ({"required_members": ("rgb_top",)}, "ValidationConfig.required_members: unknown member 'rgb_top'"),
+    ({"max_speed_mps": -1.0}, "ValidationConfig.max_speed_mps must be a finite number >= 0, got -1.0"),
+    ({"duplicate_location_tol_m": float("nan")},
+     "ValidationConfig.duplicate_location_tol_m must be a finite number >= 0, got nan"),
 ])
 def test_config_errors_name_the_option(kwargs, message):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)").replace(".", r"\.")):

@@ -1,126 +1,27 @@
-"""Tests of datakit/verify.py (and the contract dataset factory the show/stats tests share)."""
+"""Tests of datakit/verify.py against a hand-written contract dataset and against real ingest output."""
 
 from __future__ import annotations
 
 import hashlib
-import io
 import json
-import math
-import tarfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
-import cv2
-import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
 from datakit.cli import app
-from datakit.dataset import FRAME_COLUMNS
-from datakit.errors import InputNotFoundError, ShardCorruptError
-from datakit.schema import CAMERAS, DATASET_SCHEMA_VERSION, JSON_MEMBER, SEG_MEMBER, F, T, sample_key
-from datakit.targets import compute_targets
+from datakit.errors import ConfigError, InputNotFoundError, ShardCorruptError
+from datakit.schema import JSON_MEMBER
 from datakit.verify import verify_dataset
-
-SIZE = 32
-DT = 0.1
-FRONT_CAMERA = {"width": SIZE, "height": SIZE, "fov": 90.0,
-                "mount": {"x": 1.3, "y": 0.0, "z": 2.3, "roll": 0.0, "pitch": 0.0, "yaw": 0.0}}
-
-
-# ---- a tiny dataset written with plain tarfile/json/pyarrow, following docs/architecture.md ------
-
-def _measurement(frame: int, x: float, light: str | None, lead: float | None) -> dict[str, Any]:
-    m: dict[str, Any] = {F.FRAME: frame, F.TIMESTAMP: frame * DT, F.LOCATION: [x, 0.0, 0.0],
-                         F.ROTATION: {"roll": 0.0, "pitch": 0.0, "yaw": 0.0}, F.SPEED: 10.0,
-                         F.CONTROL: {"steer": 0.0, "throttle": 0.5, "brake": 0.0}, F.COMMAND: 4,
-                         F.LEAD_VEHICLE: {"distance": lead}}
-    if light is not None:
-        m[F.TRAFFIC_LIGHT] = {"state": light, "affects_ego": True}
-    return m
-
-
-def _image(seed: int, ext: str) -> bytes:
-    rng = np.random.default_rng(seed)
-    img = rng.integers(0, 255, (SIZE, SIZE, 3), dtype=np.uint8)
-    return cv2.imencode(f".{ext}", img)[1].tobytes()
-
-
-def _seg(seed: int) -> bytes:
-    seg = np.full((SIZE, SIZE), 7, np.uint8)
-    seg[: SIZE // 2] = 13
-    seg[seed % SIZE, :] = 10
-    return cv2.imencode(".png", seg)[1].tobytes()
-
-
-def _add(tar: tarfile.TarFile, name: str, data: bytes) -> None:
-    info = tarfile.TarInfo(name)
-    info.size, info.mtime, info.mode, info.uid, info.gid, info.uname, info.gname = len(data), 0, 0o644, 0, 0, "", ""
-    tar.addfile(info, io.BytesIO(data))
-
-
-def build_dataset(root: Path, shard_samples: int = 3) -> Path:
-    """Write a contract-conformant dataset: 2 train episodes × 4 frames, 1 val episode × 3 frames."""
-    episodes = {"ep0": ("train", "Town01", "ClearNoon", 4), "ep1": ("train", "Town02", "WetSunset", 4),
-                "ep2": ("val", "Town01", "ClearNoon", 3)}
-    (root / "shards").mkdir(parents=True)
-    samples: dict[str, list[tuple[str, str, list[tuple[str, bytes]], dict[str, Any]]]] = {"train": [], "val": []}
-    for e, (ep, (split, town, weather, n)) in enumerate(episodes.items()):
-        ms = [_measurement(i, 10.0 * i, ("red", "green", None)[e], (5.0, None, 35.0)[e]) for i in range(n)]
-        for m, tg in zip(ms, compute_targets(ms, DT)):
-            key = sample_key(ep, m[F.FRAME])
-            doc = {"schema_version": DATASET_SCHEMA_VERSION, "key": key, "episode": ep, "frame": m[F.FRAME],
-                   "measurement": m, "targets": tg}
-            seed = 100 * e + m[F.FRAME]
-            members = [(f"{cam}.jpg", _image(seed + 7 * c, "jpg")) for c, cam in enumerate(CAMERAS)]
-            members += [(f"{SEG_MEMBER}.png", _seg(seed)), (JSON_MEMBER, json.dumps(doc).encode())]
-            row = {"key": key, "episode": ep, "frame": m[F.FRAME], "split": split, "town": town,
-                   "weather": weather, "command": m[F.COMMAND], "branch": tg[T.BRANCH], "speed": tg[T.SPEED],
-                   "light": tg.get(T.LIGHT), "lead_class": tg.get(T.LEAD_CLASS)}
-            samples[split].append((key, ep, members, row))
-    shards, rows = [], []
-    for split, items in samples.items():
-        for s in range(math.ceil(len(items) / shard_samples)):
-            chunk = items[s * shard_samples:(s + 1) * shard_samples]
-            rel = f"shards/{split}-{s:06d}.tar"
-            with tarfile.open(root / rel, "w", format=tarfile.USTAR_FORMAT) as tar:
-                for key, _, members, _ in chunk:
-                    for suffix, data in members:
-                        _add(tar, f"{key}.{suffix}", data)
-            with tarfile.open(root / rel) as tar:   # offsets of the member data, read back
-                offsets: dict[str, dict[str, list[int]]] = {}
-                for info in tar:
-                    k, _, suffix = info.name.partition(".")
-                    offsets.setdefault(k, {})[suffix] = [info.offset_data, info.size]
-            side = rel.removesuffix(".tar") + ".offsets.json"
-            (root / side).write_text(json.dumps({"shard": Path(rel).name, "samples": [
-                {"key": k, "members": v} for k, v in offsets.items()]}))
-            data = (root / rel).read_bytes()
-            shards.append({"path": rel, "split": split, "samples": len(chunk), "bytes": len(data),
-                           "sha256": hashlib.sha256(data).hexdigest(),
-                           "episodes": list(dict.fromkeys(ep for _, ep, _, _ in chunk)), "offsets": side})
-            rows += [{**row, "shard": rel, "position": p} for p, (_, _, _, row) in enumerate(chunk)]
-    total = len(rows)
-    index = {"schema_version": DATASET_SCHEMA_VERSION, "config": {}, "frames_seen": total + 1,
-             "frames_ingested": total, "frames_quarantined": 1,
-             "episodes": {ep: {"split": sp, "town": t, "weather": w, "frames": n, "cameras": {CAMERAS[0]: FRONT_CAMERA}}
-                          for ep, (sp, t, w, n) in episodes.items()},
-             "splits": {sp: {"episodes": sorted(ep for ep, v in episodes.items() if v[0] == sp),
-                             "frames": sum(1 for r in rows if r["split"] == sp)} for sp in samples},
-             "shards": shards}
-    (root / "index.json").write_text(json.dumps(index, indent=1))
-    types = {"frame": pa.int64(), "command": pa.int64(), "branch": pa.int64(), "speed": pa.float64(),
-             "light": pa.int64(), "lead_class": pa.int64(), "position": pa.int64()}
-    table = pa.table({c: pa.array([r[c] for r in rows], type=types.get(c, pa.string())) for c in FRAME_COLUMNS})
-    pq.write_table(table, root / "frames.parquet")
-    return root
+from tests.datakit.factories import write_native_root, write_processed_dataset
 
 
 @pytest.fixture
 def dataset(tmp_path: Path) -> Path:
-    return build_dataset(tmp_path / "ds")
+    return write_processed_dataset(tmp_path / "ds")
 
 
 def _index(root: Path) -> dict[str, Any]:
@@ -167,20 +68,38 @@ def test_truncated_and_missing_shards_are_all_reported(dataset: Path) -> None:
         report.raise_if_failed()
 
 
-def test_undecodable_image_with_consistent_hash(dataset: Path) -> None:
-    rel = "shards/val-000000.tar"
+def _damage_member_keeping_hash(dataset: Path, rel: str, sample: int, member: str,
+                                damage: Callable[[bytes], bytes]) -> int:
+    """Replace one member's bytes in place (same size) and re-hash the shard, so only decoding can tell."""
     shard = dataset / rel
     data = bytearray(shard.read_bytes())
-    side = json.loads((dataset / "shards/val-000000.offsets.json").read_text())
-    offset, size = side["samples"][1]["members"]["rgb_left.jpg"]
-    data[offset:offset + size] = b"\0" * size   # same size, no longer a JPEG
+    side = json.loads(shard.with_suffix(".offsets.json").read_text())
+    offset, size = side["samples"][sample]["members"][member]
+    data[offset:offset + size] = damage(bytes(data[offset:offset + size]))
+    assert len(data) == shard.stat().st_size
     shard.write_bytes(bytes(data))
     index = _index(dataset)
-    entry = next(e for e in index["shards"] if e["path"] == rel)
-    entry["sha256"] = hashlib.sha256(bytes(data)).hexdigest()   # hash matches: only decoding can tell
+    next(e for e in index["shards"] if e["path"] == rel)["sha256"] = hashlib.sha256(bytes(data)).hexdigest()
     (dataset / "index.json").write_text(json.dumps(index))
+    return size
+
+
+def test_undecodable_image_with_consistent_hash(dataset: Path) -> None:
+    rel = "shards/val-000000.tar"
+    _damage_member_keeping_hash(dataset, rel, 1, "rgb_left.jpg", lambda b: b"\0" * len(b))  # no longer a JPEG
     report = verify_dataset(dataset)
-    assert [str(p) for p in report.problems] == [f"{rel}: ep2_000001.rgb_left.jpg: image does not decode ({size} bytes)"]
+    assert [str(p) for p in report.problems] == [
+        f"{rel}: ep2_000001.rgb_left.jpg: is not a JPEG file (starts with {'00' * 8})"]
+
+
+def test_truncated_image_with_consistent_hash(dataset: Path) -> None:
+    """OpenCV decodes a truncated JPEG partially without error: verify must still name it (the ingest check)."""
+    rel = "shards/val-000000.tar"
+    size = _damage_member_keeping_hash(dataset, rel, 0, "rgb_front.jpg", lambda b: b[:-2] + b"\0\1")  # no FFD9
+    report = verify_dataset(dataset)
+    assert [str(p) for p in report.problems] == [
+        f"{rel}: ep2_000000.rgb_front.jpg: truncated JPEG: no end-of-image marker FFD9 ({size} bytes)"]
+    assert report.images_decoded == 11 * 5 - 1
 
 
 def test_count_sidecar_and_stray_problems(dataset: Path) -> None:
@@ -216,9 +135,11 @@ def test_parallel_equals_serial(dataset: Path) -> None:
     assert serial.problems == parallel.problems and serial.samples_read == parallel.samples_read
 
 
-def test_not_a_dataset(tmp_path: Path) -> None:
+def test_not_a_dataset_and_bad_workers(tmp_path: Path, dataset: Path) -> None:
     with pytest.raises(InputNotFoundError, match="no index.json"):
         verify_dataset(tmp_path)
+    with pytest.raises(ConfigError, match=r"verify: workers \(--workers\) must be an integer >= 1, got 0"):
+        verify_dataset(dataset, workers=0)
 
 
 def test_cli_exit_codes(dataset: Path, tmp_path: Path) -> None:
@@ -243,36 +164,10 @@ def test_cli_exit_codes(dataset: Path, tmp_path: Path) -> None:
 
 # ---- against the real ingest output -------------------------------------------------------------
 
-def write_raw_native(root: Path, episodes: int = 2, frames: int = 6) -> Path:
-    """A tiny raw-log root in the native layout (docs/raw-log-format.md), written by hand."""
-    geo = {"lat": 48.0, "lon": 11.0, "alt": 0.0}
-    for e in range(episodes):
-        ep = root / f"ep{e:02d}"
-        for d in (*CAMERAS, SEG_MEMBER, "measurements"):
-            (ep / d).mkdir(parents=True)
-        meta = {"schema_version": "1.0", "episode_id": ep.name, "town": f"Town0{e + 1}", "weather": "ClearNoon",
-                "dt": DT, "geo_reference": geo, "collector": {"name": "test", "version": "0"},
-                "cameras": {cam: {**FRONT_CAMERA, "mount": {**FRONT_CAMERA["mount"], "yaw": yaw}}
-                            for cam, yaw in zip(CAMERAS, (0.0, 60.0, -60.0, 180.0))}}
-        (ep / "episode.json").write_text(json.dumps(meta))
-        for i in range(frames):
-            x = 10.0 * i * DT * 10
-            lat = geo["lat"]
-            lon = geo["lon"] + x / (6378137.0 * math.cos(math.radians(lat))) * 180.0 / math.pi
-            m = _measurement(i, x, "green", 25.0)
-            m[F.IMU] = {"accelerometer": [0.0, 0.0, 9.81], "gyroscope": [0.0, 0.0, 0.0], "compass": math.pi / 2}
-            m[F.GNSS] = {"lat": lat, "lon": lon, "alt": 0.0}
-            (ep / "measurements" / f"{i:06d}.json").write_text(json.dumps(m))
-            for c, cam in enumerate(CAMERAS):
-                (ep / cam / f"{i:06d}.jpg").write_bytes(_image(100 * e + 10 * i + c, "jpg"))
-            (ep / SEG_MEMBER / f"{i:06d}.png").write_bytes(_seg(i))
-    return root
-
-
 def test_verify_real_ingest_output(tmp_path: Path) -> None:
     from datakit.ingest import IngestConfig, ingest
 
-    raw = write_raw_native(tmp_path / "raw")
+    raw = write_native_root(tmp_path / "raw", 2, 6)
     out = tmp_path / "ds"
     ingest(IngestConfig(raw=raw, out=out, shard_samples=4, val_fraction=0.5, fsync=False))
     report = verify_dataset(out)

@@ -52,6 +52,14 @@ def test_prediction_is_causal():
     a, b = model(frames, ego), model(changed, ego)
     assert torch.allclose(a["latents_next"][:, :2], b["latents_next"][:, :2])
     assert not torch.allclose(a["latent_next"], b["latent_next"])
+    # the ego state of frame i is fused into the GRU input of step i: it moves ℓ_{j+1|j} for j ≥ i only
+    ego_changed = ego.clone()
+    ego_changed[:, 1] += 1.0
+    c = model(frames, ego_changed)
+    assert torch.equal(a["latents"], c["latents"])  # the encoder does not see the ego state
+    assert torch.allclose(a["latents_next"][:, :1], c["latents_next"][:, :1])
+    assert not torch.allclose(a["latents_next"][:, 1], c["latents_next"][:, 1])
+    assert not torch.allclose(a["latents_next"][:, 2], c["latents_next"][:, 2])  # carried by the GRU state
 
 
 def test_embed_matches_forward_without_gradients():

@@ -296,3 +296,51 @@ def test_bad_configuration_quarantines_its_series(tmp_path: Path) -> None:
     ep, = CollectorReader().iter_episodes(tmp_path)
     assert ep.problems == ["Town01_configuration.json: ticks_per_sample must be an integer >= 1, got 0"]
     assert validate_episode(ep).problems[0] == ep.problems[0]
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-179.0, 179.0), st.floats(-500, 500), st.floats(-500, 500), st.floats(0.5, 30))
+def test_handedness_conversion_is_consistent(yaw_carla: float, x: float, y: float, speed: float) -> None:
+    """After conversion, heading, velocity and CARLA's compass agree with the native conventions."""
+    from datakit.formats.carla import collector_to_native
+    from datakit.formats.jsondecode import decode_jsonpickle
+    from tests.datakit.formats.writers import encode_jsonpickle
+
+    raw = decode_jsonpickle(encode_jsonpickle(collector_record(3, x, y, yaw_carla, speed)))
+    m, problems = collector_to_native(raw, 0, 3, 0.1, "roadoption", "t")
+    assert problems == [] and check_measurement(m) == []
+    yaw = math.radians(m[F.ROTATION]["yaw"])
+    vx, vy, _ = m[F.VELOCITY]
+    assert math.atan2(vy, vx) == pytest.approx(yaw, abs=1e-9)                      # moving along the heading
+    diff = m[F.IMU]["compass"] - (math.pi / 2 - yaw)
+    assert abs(math.remainder(diff, 2 * math.pi)) < 1e-9                           # same angle, mod 2π
+    assert m[F.LOCATION][:2] == pytest.approx([x, -y])
+
+
+def test_cli_ingest_auto_detects_and_passes_reader_options(tmp_path: Path) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    from datakit.cli import app
+
+    samples = _drive([0, 3, 6], 0.0, rolled=True) + _drive([9, 12, 15], 400.0, rolled=True)
+    write_collector_series(tmp_path / "raw", "Town04_SoftRainNoon_aggressive", samples, per_shard=2, gzip_compress=True)
+    out = tmp_path / "ds"
+    res = CliRunner().invoke(app, ["ingest", str(tmp_path / "raw"), "--out", str(out), "--no-progress",
+                                   "--rotate-images", "90", "--workers", "2", "--val-fraction", "0"])
+    assert res.exit_code == 0, res.output
+    config = json.loads((out / "config.json").read_text())
+    assert config["format"] == "collector" and config["reader_options"] == {"collector": {"rotate_images": 90}}
+    got = _dataset_samples(out)
+    assert len(got) == 6
+    seg = cv2.imdecode(np.frombuffer(got["Town04_SoftRainNoon_aggressive_e0001_000001"]["seg_front.png"], np.uint8),
+                       cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(seg, _seg(12))                                  # upright after the worker read it
+    res = CliRunner().invoke(app, ["ingest", str(tmp_path / "raw"), "--out", str(tmp_path / "ds2"), "--no-progress",
+                                   "--xy-frame", "carla"])
+    assert res.exit_code == 1 and "reader options for transfuser given, but the input is read as collector" in res.output

@@ -97,3 +97,12 @@ def test_reader_config_from_options() -> None:
         reader_config("native", {"jump_m": 3.0})
     with pytest.raises(ConfigError, match="rotate_images must be 0, 90, 180 or 270"):
         reader_config("collector", {"rotate_images": 45})
+
+
+def test_build_reader_refuses_options_of_another_format() -> None:
+    from datakit.formats.detect import build_reader
+
+    assert build_reader("collector", {"collector": {"jump_m": 7.0}}).config.jump_m == 7.0
+    assert isinstance(build_reader("native", {}), NativeReader)
+    with pytest.raises(ConfigError, match="reader options for collector given, but the input is read as transfuser"):
+        build_reader("transfuser", {"collector": {"rotate_images": 90}})

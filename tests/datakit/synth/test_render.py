@@ -66,3 +66,13 @@ def test_lead_vehicle_size_tracks_its_distance(town, renderer) -> None:
 
     near, far, none = vehicle_pixels(6.0), vehicle_pixels(25.0), vehicle_pixels(None)
     assert none == 0 and near > 3 * far > 0
+
+
+def test_vehicle_mask_is_solid(town, renderer) -> None:
+    """Overlapping faces of one box must not cancel out (fill rule) in the segmentation."""
+    world = _world(town, back_from_stop=40.0)
+    world = _world(town, [NPC(s=world.route_s + 10.0, cruise=0.0)], back_from_stop=40.0)
+    mask = renderer.render(world)[SEG_MEMBER] == TAG["vehicle"]
+    ys, xs = np.nonzero(mask)
+    box = mask[ys.min(): ys.max() + 1, xs.min(): xs.max() + 1]
+    assert box.mean() > 0.8

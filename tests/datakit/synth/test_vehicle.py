@@ -54,3 +54,17 @@ def test_any_control_sequence_keeps_the_state_physical(controls) -> None:
         assert s.speed >= 0 and abs(s.wheel_angle) <= math.radians(p.max_steer_deg) + 1e-9
         assert -math.pi <= s.yaw <= math.pi
         assert abs(math.hypot(s.vx, s.vy) - s.speed) < 1e-9
+
+
+def test_steer_noise_is_bounded_triangular_and_off_at_zero_rate() -> None:
+    import numpy as np
+
+    from datakit.synth.autopilot import SteerNoise
+
+    off = SteerNoise(0.0, np.random.default_rng(0))
+    assert all(off(t * 0.1, 0.1) == 0.0 for t in range(100))
+    noise = SteerNoise(0.5, np.random.default_rng(0), amplitude=0.3)
+    values = [noise(t * 0.1, 0.1) for t in range(3000)]
+    assert max(abs(v) for v in values) <= 0.3
+    active = np.mean([v != 0.0 for v in values])
+    assert 0.2 < active < 0.6  # ≈ rate × mean duration (1 s), minus overlaps

@@ -132,3 +132,17 @@ def test_png_format(tmp_path) -> None:
     root = tmp_path / summary.episodes[0].episode_id
     img = cv2.imread(str(root / "rgb_rear" / "000001.png"), cv2.IMREAD_UNCHANGED)
     assert img.shape == (32, 32, 3)
+
+
+def test_steer_noise_perturbs_the_drive_not_the_logged_control(tmp_path) -> None:
+    def run(name: str, noise: float) -> dict[str, bytes]:
+        synthesize(SynthConfig(out=tmp_path / name, episodes=1, frames=60, size=16, seed=3, steer_noise=noise))
+        return _tree(tmp_path / name / episode_id(3, 0))
+
+    clean, noisy, again = run("clean", 0.0), run("noisy", 1.5), run("again", 1.5)
+    assert noisy == again
+    loc = [json.loads(noisy[f"measurements/{t:06d}.json"])["location"] for t in range(60)]
+    ref = [json.loads(clean[f"measurements/{t:06d}.json"])["location"] for t in range(60)]
+    assert max(np.hypot(a[0] - b[0], a[1] - b[1]) for a, b in zip(loc, ref)) > 0.05
+    steer = [json.loads(noisy[f"measurements/{t:06d}.json"])["control"]["steer"] for t in range(60)]
+    assert max(abs(s) for s in steer) <= 1.0
