@@ -18,13 +18,15 @@ sample JSON (one measurement field and two targets):
 - ``cpu_ratio_to_decode_limit[W]`` = decode-limit CPU ms per sample / loader CPU ms per sample
   (main process + workers): the same efficiency measured in CPU time, which other jobs on a shared
   machine disturb far less than wall-clock rates (``load_average`` is reported beside it);
+  ``cpu_vs_per_file[W]`` likewise against the per-file Dataset;
 - ``rss_growth``: peak RSS of the loading process tree (a subprocess and its 2 workers, sampled
   every 20 ms, one full epoch) on a dataset with 8× the frames / on the 1× dataset (target ≤ 1.2).
   The 8× raw input repeats the episodes under new ids (hard links), then is ingested normally.
 
 Each rate is the best of ``--repeats`` interleaved runs (the machine is shared).
 ``--quick`` (< 1 min once ``--data`` holds the generated data; the first run also synthesises and
-ingests it) uses 4 episodes × 150 frames and 2 repeats. Data is generated once into ``--data`` (default ``/tmp/datakit-bench-loader``) and reused.
+ingests it) uses 4 episodes × 150 frames and 2 repeats. Data is generated once into ``--data``
+(default ``/tmp/datakit-bench-loader``) and reused.
 Usage: ``.venv/bin/python bench/loader.py [--quick] [--episodes N --frames M --size PX]``.
 """
 
@@ -198,18 +200,20 @@ def _per_file_init(_: int) -> None:
     torch.set_num_threads(1)
 
 
-def per_file_rate(raw: Path, workers: int, epochs: int = 2) -> float:
-    """Samples/s of the per-file Dataset (persistent workers, best epoch after the first), shuffled."""
+def per_file_rate(raw: Path, workers: int, epochs: int = 2) -> tuple[float, float]:
+    """Per-file Dataset (persistent workers, shuffled): best samples/s after the first epoch and
+    the lowest CPU ms per sample of the process tree."""
     cv2.setNumThreads(1)
     dl = DataLoader(PerFileDataset(raw), batch_size=BATCH, shuffle=True, num_workers=workers,
                     worker_init_fn=_per_file_init, multiprocessing_context="fork" if workers else None,
                     persistent_workers=workers > 0)
-    rates = []
+    rates, cpu = [], []
     for _ in range(epochs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _tree_cpu()
         n = sum(len(b["speed"]) for b in dl)
         rates.append(n / (time.perf_counter() - t0))
-    return max(rates[1:] or rates)
+        cpu.append((_tree_cpu() - c0) / n * 1e3)
+    return max(rates[1:] or rates), min(cpu[1:] or cpu)
 
 
 # ---- memory --------------------------------------------------------------------------------------
@@ -264,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     per_file: dict[int, float] = {1: 0.0, 2: 0.0}
     limit_cpu: dict[int, float] = {1: math.inf, 2: math.inf}
     loader_cpu: dict[int, float] = {1: math.inf, 2: math.inf}
+    per_file_cpu: dict[int, float] = {1: math.inf, 2: math.inf}
     for _ in range(args.repeats):
         for w in (1, 2):
             rate, cpu = decode_limit(ds, w)
@@ -271,7 +276,8 @@ def main(argv: list[str] | None = None) -> int:
             first, steady, cpu = loader_rate(ds, w)
             loader[w], first_epoch[w] = max(loader[w], steady), max(first_epoch[w], first)
             loader_cpu[w] = min(loader_cpu[w], cpu)
-            per_file[w] = max(per_file[w], per_file_rate(raw, w))
+            rate, cpu = per_file_rate(raw, w)
+            per_file[w], per_file_cpu[w] = max(per_file[w], rate), min(per_file_cpu[w], cpu)
     rss_small, rss_big = peak_rss_mb(ds), peak_rss_mb(big)
     result = {
         "frames": Loader(_loader_cfg(ds, 0)).windows,
@@ -286,10 +292,12 @@ def main(argv: list[str] | None = None) -> int:
         "speedup_2_workers": round(loader[2] / loader[1], 3),
         "decode_limit_speedup_2_processes": round(limit[2] / limit[1], 3),
         "cpu_ms_per_sample": {"decode_limit": {w: round(v, 3) for w, v in limit_cpu.items()},
-                              "loader": {w: round(v, 3) for w, v in loader_cpu.items()}},
+                              "loader": {w: round(v, 3) for w, v in loader_cpu.items()},
+                              "per_file": {w: round(v, 3) for w, v in per_file_cpu.items()}},
         "cpu_ratio_to_decode_limit": {w: round(limit_cpu[w] / loader_cpu[w], 3) for w in (1, 2)},
         "load_average": round(os.getloadavg()[0], 2),
         "vs_per_file": {w: round(loader[w] / per_file[w], 3) for w in (1, 2)},
+        "cpu_vs_per_file": {w: round(per_file_cpu[w] / loader_cpu[w], 3) for w in (1, 2)},
         "rss_peak_mb": {"1x": round(rss_small, 1), "8x": round(rss_big, 1)},
         "rss_growth": round(rss_big / rss_small, 3),
         "prepare_s": round(prepared, 1),

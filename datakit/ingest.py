@@ -533,7 +533,11 @@ def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
             entry = {"split": split, "town": town, "weather": weather, "source": res.source,
                      "frames_seen": res.frames_seen, "frames_ingested": ingested,
                      "frames_quarantined": res.frames_seen - ingested,
-                     "quarantined": "; ".join(res.problems) or None, "missing": res.missing}
+                     "quarantined": "; ".join(res.problems) or None, "missing": res.missing,
+                     # what later stages need from episode.json: camera intrinsics/mounts (show,
+                     # closed-loop eval), frame period and the GNSS origin (EKF)
+                     "cameras": res.meta.get("cameras"), "dt": res.meta.get("dt"),
+                     "geo_reference": res.meta.get("geo_reference")}
             rec = {"episode": res.episode, "split": split, "samples": ingested,
                    "entry": entry, "stats": res.stats, "rows": rows, "quarantine": res.quarantine}
             journal.episode(rec)

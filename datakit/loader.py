@@ -824,12 +824,40 @@ class Loader:
                 if self._batch == len(self):
                     self._end_epoch()
                 yield batch
+        except GeneratorExit:           # the caller stopped early: keep the workers for the next pass
+            raise
+        except BaseException:           # an error: stop the workers now, not in the cycle collector
+            if owned:
+                self.close()
+            raise
         finally:
             # Release the DataLoader (and its workers) now: left to the garbage collector behind a
             # traceback, its workers can wait seconds for a result queue that is already gone.
             del batches
             if owned:
                 self._busy = False
+
+    def close(self) -> None:
+        """Stop the persistent worker processes (also done when the loader is garbage-collected)."""
+        dl, self._dl, self._stream = self._dl, None, None
+        it = getattr(dl, "_iterator", None)
+        if it is not None:
+            # DataLoader and its iterator refer to each other; left to the cycle collector, the
+            # workers' queues may be finalised first and the shutdown waits seconds per worker.
+            it._shutdown_workers()
+            dl._iterator = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # pragma: no cover - interpreter shutdown
+            pass
+
+    def __enter__(self) -> "Loader":
+        return self
+
+    def __exit__(self, *_: Any) -> None:
+        self.close()
 
     def _end_epoch(self) -> None:
         skipped = self.skipped.get(self._epoch, [])

@@ -110,6 +110,6 @@ def test_any_accepted_size_round_trips_its_shape(h, w, bottleneck):
     except ValueError as e:
         assert str(e).startswith("EncoderConfig.")
         return
-    x = torch.rand(1, 1, h, w)
+    x = torch.rand(2, 1, h, w)  # batch 2: train-mode batch norm needs > 1 value per channel at a 1×1 bottleneck
     assert Decoder(cfg)(Encoder(cfg)(x)).shape == x.shape
     assert bottleneck <= min(cfg.bottleneck_hw) < 2 * bottleneck
