@@ -5,9 +5,10 @@ Every training and caching stage reads data through :class:`Loader`, configured 
 ``(seed, epoch, rank)`` (:mod:`datakit.windows`); batch ``j`` of a rank is built by DataLoader
 worker ``(j - first) % workers``, and PyTorch hands batches back round-robin, so a rank's batch
 sequence is the same whatever the number of workers, and resuming at batch ``k`` needs nothing
-but ``(epoch, k)``. Each frame's members are read with one ``pread`` each at the offsets the
-shard sidecars record, from whichever shard holds them, and only the members asked for are
-decoded (:mod:`datakit.preprocess`), straight into reused shared-memory batch buffers.
+but ``(epoch, k)``. Inside each worker :mod:`datakit.batch` reads every frame by the offsets the
+shard sidecars record (one ``pread`` for its run of members), from whichever shard holds it, and
+decodes only the members asked for (:mod:`datakit.preprocess`) straight into reused
+shared-memory batch buffers.
 
 Batch keys (``B`` windows, ``L = history + future`` frames per window, oldest first)::
 
@@ -28,37 +29,28 @@ import json
 import math
 import multiprocessing as mp
 import warnings
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Iterator, Mapping, Protocol, Sequence
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from datakit.batch import (FRAME, IGNORE_INDEX, INDEX, KEY, MEASUREMENT_PREFIX, ROWS_N, SKIPPED, SLOT,
+                           TARGET_PREFIX, TARGETS, BufferPool, FrameCache, Job, Members, Plan, attach_side,
+                           fill_batches, image_layout, target_shapes)
 from datakit.dataset import INDEX_FILE, FRAMES_FILE, STATS_FILE, load_index, load_stats
-from datakit.errors import ConfigError, DatakitError, LoaderError, MissingKeyError, SchemaError, ShardCorruptError
+from datakit.errors import ConfigError, DatakitError, LoaderError, MissingKeyError
 from datakit.preprocess import Preprocess
-from datakit.schema import CAMERAS, JSON_MEMBER, SEG_MEMBER, T
-from datakit.windows import (UNEVEN, DatasetSource, OrderConfig, ShardFiles, WindowIndex, epoch_order,
-                             load_frame_table, member_offsets, num_batches)
+from datakit.schema import CAMERAS, JSON_MEMBER, SEG_MEMBER
+from datakit.shards import ShardCache
+from datakit.windows import (UNEVEN, DatasetSource, OrderConfig, WindowIndex, epoch_order, load_frame_table,
+                             member_offsets)
 
 __all__ = ["KEY", "INDEX", "FRAME", "MEASUREMENT_PREFIX", "TARGET_PREFIX", "IGNORE_INDEX", "TARGETS",
            "LoaderConfig", "SideData", "ArraySideData", "Loader"]
 
-KEY, INDEX, FRAME = "key", "index", "frame"     # batch keys of the window bookkeeping
-MEASUREMENT_PREFIX = "measurement."             # batch key of a measurement field: "measurement.speed"
-TARGET_PREFIX = "targets."                      # batch key of a target: "targets.waypoints"
-IGNORE_INDEX = -100                             # absent class label (torch cross_entropy's default)
-# Derived targets the loader can batch: name → (dtype, fill when absent).
-TARGETS: dict[str, tuple[Any, Any]] = {
-    T.WAYPOINTS: (np.float32, np.nan), T.WAYPOINTS_VALID: (np.bool_, False),
-    T.LEAD_CLASS: (np.int64, IGNORE_INDEX), T.LIGHT: (np.int64, IGNORE_INDEX),
-    T.BRANCH: (np.int64, IGNORE_INDEX), T.EGO_STATE: (np.float32, np.nan), T.SPEED: (np.float32, np.nan),
-}
 _MIN_CHUNKS_PER_BLOCK = 8      # fewer episode chunks per shuffle block leave batches correlated
-_SKIPPED = "__skipped__"        # batch entry carrying skipped samples from a worker to the main process
 _ERROR = "__error__"            # item carrying a worker's DatakitError to the main process
 
 
@@ -202,20 +194,7 @@ class ArraySideData:
                                   f"({len(self._row)} keys stored)") from None
 
 
-# ---- members and their offsets ------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class _Members:
-    """Which members a loader reads, and their data offsets per frame row."""
-
-    images: tuple[str, ...]                 # cameras, then seg_front when asked for
-    json: bool                              # measurements or targets asked for
-    offsets: dict[str, np.ndarray]          # member → (N, 2) int64 [offset, size] per frame row
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        return (*self.images, *((JSON_MEMBER,) if self.json else ()))
-
+# ---- what to read, and in which order ---------------------------------------------------------
 
 def _measurement_widths(source: DatasetSource, paths: Sequence[str]) -> dict[str, int]:
     """Vector width of each requested measurement field, from the numeric leaves in ``stats.json``."""
@@ -239,60 +218,7 @@ def _measurement_widths(source: DatasetSource, paths: Sequence[str]) -> dict[str
     return widths
 
 
-def _field(record: Mapping[str, Any], path: str) -> Any:
-    value: Any = record
-    for part in path.split("."):
-        if not isinstance(value, Mapping) or part not in value:
-            return None
-        value = value[part]
-    return value
-
-
-# ---- the worker-side pipeline -------------------------------------------------------------------
-
-@dataclass
-class _Plan:
-    """Everything a worker needs to build its batches (picklable; shared by fork)."""
-
-    cfg: LoaderConfig
-    source: DatasetSource
-    windows: WindowIndex
-    members: _Members
-    widths: dict[str, int]
-    target_shapes: dict[str, tuple[int, ...]]
-    side: dict[str, SideData]
-    rank: int
-    world_size: int
-    files: ShardFiles
-
-    @property
-    def batches(self) -> int:
-        return num_batches(len(self.windows), self.cfg.order(), self.world_size)
-
-    def key(self, row: int) -> str:
-        return self.windows.table.key(row)
-
-    def read(self, row: int, member: str) -> bytes:
-        """One member's bytes of one frame row; errors name the shard URL and the sample."""
-        table = self.windows.table
-        rel = table.shards[table.shard[row]]
-        offset, size = self.members.offsets[member][row]
-        try:
-            return self.files.read(int(table.shard[row]), int(offset), int(size))
-        except (ShardCorruptError, OSError) as e:
-            raise ShardCorruptError(f"{self.source.where(rel)}: sample {self.key(row)} member {member}: "
-                                    f"{e}; run `datakit verify`") from e
-
-
-@dataclass
-class _Job:
-    epoch: int
-    batch: int                  # batch number inside the epoch
-    ids: np.ndarray             # (n,) window ids
-    rows: np.ndarray            # (n, L) frame rows
-
-
-def _jobs(plan: _Plan, epoch: int, first: int, worker: int, workers: int) -> Iterator[_Job]:
+def _jobs(plan: Plan, epoch: int, first: int, worker: int, workers: int) -> Iterator[Job]:
     """The batches this worker builds: stream positions ``worker, worker + workers, …`` from batch
     ``first`` of ``epoch`` (the stream runs on into later epochs when ``infinite``)."""
     bs, nb = plan.cfg.batch_size, plan.batches
@@ -304,274 +230,8 @@ def _jobs(plan: _Plan, epoch: int, first: int, worker: int, workers: int) -> Ite
             current = epoch + e
             order = epoch_order(plan.windows, plan.cfg.order(), current, plan.rank, plan.world_size)
         ids = order[j * bs:(j + 1) * bs]
-        yield _Job(current, j, ids, plan.windows.rows(ids))
+        yield Job(current, j, ids, plan.windows.rows(ids))
         p += workers
-
-
-class _FrameCache:
-    """LRU of decoded frames by row, bounded in bytes (0 disables it); windows that overlap share frames."""
-
-    def __init__(self, budget: float) -> None:
-        self.budget = budget
-        self.used = 0
-        self._items: OrderedDict[int, tuple[dict[str, Any], int]] = OrderedDict()
-
-    def get(self, row: int) -> dict[str, Any] | None:
-        hit = self._items.get(row)
-        if hit is None:
-            return None
-        self._items.move_to_end(row)
-        return hit[0]
-
-    def put(self, row: int, frame: dict[str, Any]) -> None:
-        if self.budget <= 0:
-            return
-        size = sum(v.nbytes for v in frame.values() if isinstance(v, np.ndarray))
-        self._items[row] = (frame, size)
-        self.used += size
-        while self.used > self.budget and self._items:
-            _, (_, dropped) = self._items.popitem(last=False)
-            self.used -= dropped
-
-
-_LIST_TARGETS = (T.WAYPOINTS, T.WAYPOINTS_VALID, T.EGO_STATE)
-
-
-def _json_fields(plan: _Plan, doc: Any, key: str) -> dict[str, np.ndarray]:
-    """The requested measurement fields and targets of one sample JSON, as fixed-shape arrays."""
-    out: dict[str, np.ndarray] = {}
-    try:
-        measurement, targets = doc["measurement"], doc["targets"]
-    except (KeyError, TypeError) as e:
-        raise SchemaError(f"sample {key}: JSON lacks 'measurement'/'targets' ({e!r})") from None
-    for path, width in plan.widths.items():
-        value = _field(measurement, path)
-        vec = np.full(width, np.nan, np.float32)
-        if value is not None:
-            flat = np.asarray(value, np.float32).reshape(-1)
-            if len(flat) != width:
-                raise SchemaError(f"sample {key}: measurement {path} has {len(flat)} values, expected {width}")
-            vec[:] = flat
-        out[MEASUREMENT_PREFIX + path] = vec
-    for name, shape in plan.target_shapes.items():
-        dtype, fill = TARGETS[name]
-        value = targets.get(name)
-        arr = np.full(shape, fill, dtype)
-        if value is not None:
-            got = np.asarray(value, dtype)
-            if got.shape != shape:
-                raise SchemaError(f"sample {key}: target {name} has shape {got.shape}, expected {shape}")
-            arr[...] = got
-        out[TARGET_PREFIX + name] = arr
-    return out
-
-
-def _load_frame(plan: _Plan, row: int) -> dict[str, Any]:
-    """Read and decode the wanted members of one frame row."""
-    pre, out = plan.cfg.preprocess, {}
-    for m in plan.members.images:
-        data = plan.read(row, m)
-        try:
-            out[m] = pre.seg(data) if m == SEG_MEMBER else pre.image(data)
-        except ValueError as e:
-            rel = plan.windows.table.shards[plan.windows.table.shard[row]]
-            raise ShardCorruptError(f"{plan.source.where(rel)}: sample {plan.key(row)} member {m}: {e}; "
-                                    f"run `datakit verify`") from e
-    if plan.members.json:
-        data = plan.read(row, JSON_MEMBER)
-        try:
-            doc = json.loads(data)
-        except ValueError as e:
-            rel = plan.windows.table.shards[plan.windows.table.shard[row]]
-            raise ShardCorruptError(f"{plan.source.where(rel)}: sample {plan.key(row)} member json: "
-                                    f"not valid JSON ({e}); run `datakit verify`") from e
-        out.update(_json_fields(plan, doc, plan.key(row)))
-    return out
-
-
-def _empty(shape: tuple[int, ...], dtype: torch.dtype, shared: bool) -> torch.Tensor:
-    # In a worker, build the batch straight in shared memory, so handing it to the main process
-    # copies nothing (what torch's default_collate does too).
-    if not shared:
-        return torch.empty(shape, dtype=dtype)
-    proto = torch.empty(0, dtype=dtype)
-    storage = proto._typed_storage()._new_shared(math.prod(shape))
-    return proto.new(storage).resize_(*shape)
-
-
-_FREE, _FILLING, _HELD = 0, 1, 2        # states of a pool slot
-_use_count = getattr(torch._C, "_storage_Use_Count", None)
-
-
-class _Pool:
-    """Image batch buffers reused from batch to batch (shared with the workers, allocated once).
-
-    Fresh memory costs a page fault per 4 KiB on first touch, which for 256×256 images costs as
-    much as decoding them (``docs/loader.md``); so each worker owns ``slots`` buffers, fills a
-    free one and sends only its number. The main process hands out views of the slot and marks it
-    free again once no tensor refers to its storage any more (storage use count). A worker that
-    finds none of its slots free allocates a fresh buffer instead, so holding on to batches is
-    always safe and never blocks.
-    """
-
-    def __init__(self, layout: Mapping[str, tuple[tuple[int, ...], torch.dtype]], batch: int, workers: int,
-                 slots: int, shared: bool) -> None:
-        self.layout, self.slots = dict(layout), slots
-        count = workers * slots if _use_count is not None else 0
-        self.buffers = [{m: _empty((batch, *shape), dtype, shared) for m, (shape, dtype) in layout.items()}
-                        for _ in range(count)]
-        self.base = [{m: _use_count(t.untyped_storage()._cdata) for m, t in b.items()} for b in self.buffers]
-        self.flags = torch.zeros(max(count, 1), dtype=torch.int32)
-        if shared:
-            self.flags.share_memory_()
-        self._held: list[int] = []
-
-    def reset(self, worker: int) -> None:
-        """Worker side, when an iteration starts: free this worker's slots left filling by an
-        abandoned one (the DataLoader dropped those batches; no tensor refers to them)."""
-        f = self.flags.numpy()[worker * self.slots:(worker + 1) * self.slots]
-        f[f == _FILLING] = _FREE
-
-    def acquire(self, worker: int) -> int | None:
-        """Worker side: take a free slot of this worker (or None: allocate fresh)."""
-        f = self.flags.numpy()
-        for slot in range(worker * self.slots, min((worker + 1) * self.slots, len(self.buffers))):
-            if f[slot] == _FREE:
-                f[slot] = _FILLING
-                return slot
-        return None
-
-    def tensors(self, slot: int | None, n: int, shared: bool) -> dict[str, torch.Tensor]:
-        """The image tensors of a batch of ``n`` windows: slot views, or fresh tensors."""
-        if slot is None:
-            return {m: _empty((n, *shape), dtype, shared) for m, (shape, dtype) in self.layout.items()}
-        return {m: t[:n] for m, t in self.buffers[slot].items()}
-
-    def received(self, slot: int, n: int) -> dict[str, torch.Tensor]:
-        """Main side: the views of a filled slot, now held by the caller until its tensors die."""
-        self.release()
-        self.flags.numpy()[slot] = _HELD
-        self._held.append(slot)
-        return {m: t[:n] for m, t in self.buffers[slot].items()}
-
-    def release(self) -> None:
-        """Main side: free every held slot whose storage nothing refers to any more."""
-        f = self.flags.numpy()
-        for slot in list(self._held):
-            if all(_use_count(t.untyped_storage()._cdata) <= self.base[slot][m]
-                   for m, t in self.buffers[slot].items()):
-                f[slot] = _FREE
-                self._held.remove(slot)
-
-
-_SLOT, _ROWS_N = "__slot__", "__n__"    # batch entries naming the pool slot of a worker's batch
-
-
-def _place(dst: np.ndarray, img: np.ndarray) -> None:
-    """Copy one decoded image into its batch cell: ``(C, H, W)`` from HWC, or ``(H, W)``."""
-    if img.ndim == 2 or img.shape[2] == 1:
-        dst.reshape(img.shape[:2])[...] = img.reshape(img.shape[:2])
-    else:   # HWC → CHW: cv2.split writes each plane in place, ~5× faster than a strided copy
-        cv2.split(img, list(dst))
-
-
-def _fill(jobs: Iterator[_Job], plan: _Plan, pool: _Pool, worker: int, shared: bool,
-          cache: _FrameCache) -> Iterator[tuple[np.ndarray, dict[str, Any]]]:
-    """Stage: decode every frame a batch needs once, in row order, straight into the batch buffers.
-
-    Each decoded image is copied into its cell(s) at once and dropped, so the decoder's output
-    memory stays hot; windows with an unreadable frame are dropped (skip mode) or raise.
-    """
-    pre, history = plan.cfg.preprocess, plan.cfg.history
-    scratch: dict[str, np.ndarray] = {}        # uint8 staging of normalised cameras, reused
-    field_specs = {**{MEASUREMENT_PREFIX + p: ((w,), np.float32) for p, w in plan.widths.items()},
-                   **{TARGET_PREFIX + t: (shape, TARGETS[t][0]) for t, shape in plan.target_shapes.items()}}
-    for job in jobs:
-        n, length = job.rows.shape
-        slot = pool.acquire(worker)
-        images = pool.tensors(slot, n, shared)
-        cells: dict[str, np.ndarray] = {}
-        for m, tensor in images.items():
-            if m != SEG_MEMBER and pre.normalised:
-                if m not in scratch:
-                    scratch[m] = np.empty((plan.cfg.batch_size, *tensor.shape[1:]), np.uint8)
-                cells[m] = scratch[m][:n]
-            else:
-                cells[m] = tensor.numpy()
-        fields = {k: np.empty((n, length, *shape), dtype) for k, (shape, dtype) in field_specs.items()}
-        unique, inverse = np.unique(job.rows, return_inverse=True)
-        inverse = inverse.reshape(job.rows.shape)
-        bad: dict[int, str] = {}
-        for u, row in enumerate(unique.tolist()):
-            frame = cache.get(row)
-            if frame is None:
-                try:
-                    frame = _load_frame(plan, row)
-                except ShardCorruptError as e:
-                    if not plan.cfg.skip_corrupt:
-                        raise
-                    bad[row] = str(e)
-                    continue
-                cache.put(row, frame)
-            for i, t in zip(*np.nonzero(inverse == u)):
-                for m, arr in cells.items():
-                    img = frame[m]
-                    want = arr.shape[2:] if m == SEG_MEMBER else (*arr.shape[3:], arr.shape[2])
-                    if img.shape[:2] != want[:2] or (img.ndim == 3 and img.shape[2] != want[2]):
-                        raise SchemaError(f"sample {plan.key(row)}: {m} is {img.shape[1]}×{img.shape[0]} px, "
-                                          f"the first frame {want[1]}×{want[0]}; set preprocess.resize to "
-                                          f"load mixed sizes")
-                    _place(arr[i, t], img)
-                for k, arr in fields.items():
-                    arr[i, t] = frame[k]
-        keep = np.ones(n, bool)
-        skipped: list[tuple[str, str]] = []
-        if bad:
-            for i, window in enumerate(job.rows.tolist()):
-                reason = next((bad[r] for r in window if r in bad), None)
-                if reason is not None:
-                    keep[i] = False
-                    skipped.append((plan.key(window[history - 1]), reason))
-            if not keep.any():
-                raise ShardCorruptError(f"every window of batch {job.batch} (epoch {job.epoch}) is "
-                                        f"unreadable; first: {skipped[0][1]}")
-            k = int(keep.sum())
-            for arr in (*cells.values(), *fields.values()):
-                arr[:k] = arr[keep]                          # compact the survivors to the front
-            cells = {m: a[:k] for m, a in cells.items()}
-            fields = {name: a[:k] for name, a in fields.items()}
-        rows = job.rows[keep]                                # (B, L)
-        k = len(rows)
-        for m, tensor in images.items():
-            if m != SEG_MEMBER and pre.normalised:
-                pre.normalise(cells[m], out=tensor.numpy()[:k])
-        batch: dict[str, Any] = {KEY: [plan.key(int(r)) for r in rows[:, history - 1]],
-                                 INDEX: job.ids[keep].copy(),
-                                 FRAME: plan.windows.table.frame[rows]}
-        if slot is None:
-            batch.update({m: t[:k] for m, t in images.items()})
-        else:
-            batch[_SLOT], batch[_ROWS_N] = slot, k
-        batch.update(fields)            # small arrays travel pickled by value; tensors made in _as_tensors
-        batch[_SKIPPED] = skipped
-        yield rows, batch
-
-
-def _attach_side(stream: Iterator[tuple[np.ndarray, dict[str, Any]]], plan: _Plan) -> Iterator[dict[str, Any]]:
-    """Stage: join each frame's vectors from every side store, by sample key → ``(B, L, D)``."""
-    for rows, batch in stream:
-        if plan.side:
-            keys = [plan.key(int(r)) for r in rows.reshape(-1)]
-            for name, store in plan.side.items():
-                try:
-                    vectors = np.asarray(store.get(keys))
-                except MissingKeyError as e:
-                    raise MissingKeyError(f"side data {name!r}: {e}") from None
-                if vectors.ndim < 1 or len(vectors) != len(keys):
-                    raise LoaderError(f"side data {name!r}: get() returned shape {vectors.shape} "
-                                      f"for {len(keys)} keys")
-                batch[name] = np.ascontiguousarray(vectors.reshape(*rows.shape, -1))
-        yield batch
 
 
 class _Stream(IterableDataset):
@@ -581,7 +241,7 @@ class _Stream(IterableDataset):
     iteration, so persistent workers pick up the new position without being restarted.
     """
 
-    def __init__(self, plan: _Plan, pool: _Pool) -> None:
+    def __init__(self, plan: Plan, pool: BufferPool) -> None:
         self.plan, self.pool = plan, pool
         self.start = torch.zeros(2, dtype=torch.int64).share_memory_()
 
@@ -590,11 +250,11 @@ class _Stream(IterableDataset):
         worker, workers = (0, 1) if info is None else (info.id, info.num_workers)
         plan, (epoch, first) = self.plan, self.start.tolist()
         self.pool.reset(worker)
-        cache = _FrameCache(plan.cfg.cache_mb * 2**20 if plan.cfg.window > 1 else 0)
+        cache = FrameCache(plan.cfg.cache_mb * 2**20 if plan.cfg.window > 1 else 0)
         jobs = _jobs(plan, epoch, first, worker, workers)             # this worker's batches, in order
-        batches = _fill(jobs, plan, self.pool, worker,                 # decoded into (B, L, ...) pool buffers
-                        shared=info is not None, cache=cache)
-        batches = _attach_side(batches, plan)                          # vectors of side stores, by key
+        batches = fill_batches(jobs, plan, self.pool, worker,         # decoded into (B, L, ...) pool buffers
+                               shared=info is not None, cache=cache)
+        batches = attach_side(batches, plan)                           # vectors of side stores, by key
         try:
             yield from batches
         except DatakitError as e:       # hand the error itself to the main process (clean message)
@@ -632,40 +292,6 @@ def _distributed(cfg: LoaderConfig) -> tuple[int, int]:
     return 0, 1
 
 
-def _image_layout(plan: _Plan) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
-    """Per-window shape and dtype of each image member, from the first readable frame."""
-    pre, length = plan.cfg.preprocess, plan.cfg.window
-    for row in range(len(plan.windows.table)):
-        try:
-            frame = {m: pre.seg(plan.read(row, m)) if m == SEG_MEMBER else pre.image(plan.read(row, m))
-                     for m in plan.members.images}
-        except (ShardCorruptError, ValueError):
-            if plan.cfg.skip_corrupt:
-                continue
-            raise
-        return {m: ((length, *img.shape), torch.uint8) if m == SEG_MEMBER else
-                ((length, img.shape[2], *img.shape[:2]), torch.float32 if pre.normalised else torch.uint8)
-                for m, img in frame.items()}
-    raise ShardCorruptError(f"{plan.source.url}: no readable frame in split {plan.cfg.split!r}")
-
-
-def _target_shapes(plan: _Plan) -> dict[str, tuple[int, ...]]:
-    """Shapes of the requested targets: scalars, or list targets as found in the first sample."""
-    if not plan.cfg.targets:
-        return {}
-    doc = json.loads(plan.read(0, JSON_MEMBER))
-    shapes = {}
-    for name in plan.cfg.targets:
-        if name not in _LIST_TARGETS:
-            shapes[name] = ()
-            continue
-        value = doc.get("targets", {}).get(name)
-        if value is None:
-            raise SchemaError(f"sample {plan.key(0)}: target {name} is absent; cannot size it")
-        shapes[name] = np.asarray(value).shape
-    return shapes
-
-
 # ---- the loader ---------------------------------------------------------------------------------
 
 class Loader:
@@ -698,18 +324,18 @@ class Loader:
         images = (*cfg.cameras, *((SEG_MEMBER,) if cfg.seg else ()))
         wants_json = bool(cfg.measurements or cfg.targets)
         names = (*images, *((JSON_MEMBER,) if wants_json else ()))
-        members = _Members(images, wants_json, member_offsets(source, index, table, names))
+        members = Members.build(images, wants_json, member_offsets(source, index, table, names))
         rank, world = _distributed(cfg)
         side = dict(side or {})
         taken = {KEY, INDEX, FRAME, *images}
         clash = sorted(n for n in side if n in taken or n.startswith((MEASUREMENT_PREFIX, TARGET_PREFIX, "__")))
         if clash:
             raise ConfigError(f"side: name(s) {', '.join(clash)} clash with batch keys; rename them")
-        self._plan = _Plan(cfg=cfg, source=source, windows=windows, members=members,
+        self._plan = Plan(cfg=cfg, source=source, windows=windows, members=members,
                            widths=_measurement_widths(source, cfg.measurements), target_shapes={},
-                           side=side, rank=rank, world_size=world, files=ShardFiles(source, table.shards))
-        self._plan.target_shapes = _target_shapes(self._plan) if len(table) else {}
-        self._images = _image_layout(self._plan) if len(table) and images else {}
+                           side=side, rank=rank, world_size=world, files=ShardCache(source.open_shard))
+        self._plan.target_shapes = target_shapes(self._plan) if len(table) else {}
+        self._images = image_layout(self._plan) if len(table) and images else {}
         self._stream: _Stream | None = None
         self._dl: DataLoader | None = None
         self._busy = False
@@ -790,9 +416,9 @@ class Loader:
         self._busy = True
         return self._stream, self._dl, True
 
-    def _new_pool(self) -> _Pool:
+    def _new_pool(self) -> BufferPool:
         slots = self.cfg.prefetch + 3 if self.cfg.workers else 3   # in flight + the two the caller may hold + spare
-        return _Pool(self._images, self.cfg.batch_size, max(self.cfg.workers, 1), slots, shared=self.cfg.workers > 0)
+        return BufferPool(self._images, self.cfg.batch_size, max(self.cfg.workers, 1), slots, shared=self.cfg.workers > 0)
 
     def _dataloader(self, stream: _Stream, persistent: bool) -> DataLoader | None:
         cfg = self.cfg
@@ -814,10 +440,10 @@ class Loader:
             for batch in batches:
                 if _ERROR in batch:
                     raise batch[_ERROR]
-                if _SLOT in batch:
-                    batch.update(pool.received(batch.pop(_SLOT), batch.pop(_ROWS_N)))
+                if SLOT in batch:
+                    batch.update(pool.received(batch.pop(SLOT), batch.pop(ROWS_N)))
                 _as_tensors(batch)
-                skipped = batch.pop(_SKIPPED)
+                skipped = batch.pop(SKIPPED)
                 if skipped:
                     self.skipped.setdefault(self._epoch, []).extend(skipped)
                 self._batch += 1

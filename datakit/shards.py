@@ -4,8 +4,9 @@ A shard is a plain POSIX (ustar) tar in which each sample is a run of members sh
 (``{key}.rgb_front.jpg``, …, ``{key}.json``; ``docs/dataset-format.md``). Headers are
 deterministic (mtime 0, uid/gid 0, empty uname/gname, mode 0o644), so equal samples give
 byte-identical shards. Beside each ``name.tar`` sits ``name.offsets.json`` with the byte offset and
-size of every member's data, so a reader can ``mmap`` a shard and slice one member out of it
-without walking the tar (:class:`ShardReader`, :func:`read_member`, :func:`read_sample`).
+size of every member's data, so a reader can ``pread`` one member (or one sample's contiguous
+members) without walking the tar (:class:`ShardFile`, :class:`ShardCache`); :func:`read_shard` is
+the plain sequential ``tarfile`` walk, the independent reader of verification and tests.
 
 Writing is crash-safe: a shard and its sidecar are written under a temporary name
 (``*.partial``) and renamed only when complete, so a killed run never leaves a partial shard
@@ -16,12 +17,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import mmap
 import os
 import tarfile
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 from datakit.errors import ShardCorruptError
 
@@ -38,9 +39,8 @@ __all__ = [
     "write_shard",
     "read_shard",
     "load_offsets",
-    "ShardReader",
-    "read_member",
-    "read_sample",
+    "ShardFile",
+    "ShardCache",
 ]
 
 BLOCK = 512                          # tar block size, bytes
@@ -289,7 +289,7 @@ def read_shard(path: Path) -> Iterator[tuple[str, dict[str, bytes]]]:
     """Walk a shard with ``tarfile`` and yield ``(key, {suffix: data})`` per sample, in order.
 
     This is the sequential reader (it needs no sidecar); for random access use
-    :class:`ShardReader`.
+    :class:`ShardFile`.
 
     Raises:
         ShardCorruptError: the tar is truncated or unreadable, or holds a non-file member.
@@ -343,25 +343,34 @@ def load_offsets(shard: Path) -> list[dict[str, Any]]:
         raise ShardCorruptError(f"{side}: malformed offsets sidecar ({e})") from e
 
 
-class ShardReader:
-    """Random access to one shard through its offsets sidecar and an ``mmap`` of the tar.
+class ShardFile:
+    """Random access to one shard: an open descriptor read with ``os.pread`` at the sidecar offsets.
 
-    ``reader[i]`` or ``reader.sample(key)`` returns ``{suffix: bytes}``;
-    ``reader.member(key, "json")`` slices one member. Use as a context manager or call
-    :meth:`close`.
+    ``pread`` has no file position, so a descriptor inherited through ``fork`` is safe to share,
+    and nothing is mapped (page-cache pages are not counted in the process's RSS, unlike
+    ``mmap``). :meth:`read` takes a raw ``(offset, size)`` range (the loader's hot path, offsets
+    precomputed per frame); :meth:`read_member`/:meth:`read_sample` look a key up in the offsets
+    sidecar, loaded on first use. Errors are :class:`ShardCorruptError` naming the shard (``name``,
+    e.g. its URL) and the sample. Use as a context manager or call :meth:`close`.
     """
 
-    def __init__(self, path: Path, offsets: list[dict[str, Any]] | None = None) -> None:
+    def __init__(self, path: Path, offsets: list[dict[str, Any]] | None = None, name: str = "") -> None:
         self.path = Path(path)
-        self.samples = offsets if offsets is not None else load_offsets(self.path)
-        self._position = {s["key"]: i for i, s in enumerate(self.samples)}
+        self.name = name or str(self.path)
+        self._samples = offsets
+        self._position: dict[str, int] | None = None
         try:
-            self._f = open(self.path, "rb")
+            self._fd = os.open(self.path, os.O_RDONLY)
         except OSError as e:
-            raise ShardCorruptError(f"{self.path}: cannot open shard ({e})") from e
-        size = os.fstat(self._f.fileno()).st_size
-        self._map = mmap.mmap(self._f.fileno(), 0, access=mmap.ACCESS_READ) if size else None
-        self._size = size
+            raise ShardCorruptError(f"{self.name}: cannot open shard ({e.strerror})") from e
+        self.size = os.fstat(self._fd).st_size        # bytes, for messages
+
+    @property
+    def samples(self) -> list[dict[str, Any]]:
+        """The sidecar entries ``[{"key", "members": {suffix: [offset, size]}}]``, in shard order."""
+        if self._samples is None:
+            self._samples = load_offsets(self.path)
+        return self._samples
 
     @property
     def keys(self) -> list[str]:
@@ -373,67 +382,95 @@ class ShardReader:
 
     def position(self, key: str) -> int:
         """Index of a key inside the shard. Raises KeyError when absent."""
+        if self._position is None:
+            self._position = {s["key"]: i for i, s in enumerate(self.samples)}
         return self._position[key]
 
-    def _slice(self, offset: int, size: int, what: str) -> bytes:
-        if self._map is None or offset < 0 or offset + size > self._size:
-            raise ShardCorruptError(f"{self.path}: {what} at [{offset}, {offset + size}) lies "
-                                    f"outside the {self._size}-byte shard (truncated?)")
-        return self._map[offset:offset + size]
+    def read(self, offset: int, size: int, what: str = "data") -> bytes:
+        """``size`` bytes at ``offset`` with one ``pread``; ``what`` names them in the error.
+
+        Raises:
+            ShardCorruptError: the range lies (partly) outside the file, e.g. a truncated shard.
+        """
+        data = os.pread(self._fd, size, offset) if offset >= 0 else b""
+        if len(data) != size:
+            raise ShardCorruptError(f"{self.name}: {what} at [{offset}, {offset + size}) lies outside "
+                                    f"the {self.size}-byte shard (truncated?); run `datakit verify`")
+        return data
+
+    def read_member(self, key: str, member: str) -> bytes:
+        """One member of one sample, e.g. ``read_member(k, "json")``. Raises KeyError when absent."""
+        o, n = self.samples[self.position(key)]["members"][member]
+        return self.read(o, n, f"sample {key} member {member}")
+
+    def _entry(self, entry: Mapping[str, Any]) -> dict[str, bytes]:
+        # One pread spanning every member (they are contiguous in a shard: headers and padding
+        # between them), sliced by the sidecar offsets.
+        members = entry["members"]
+        if not members:
+            return {}
+        begin = min(o for o, _ in members.values())
+        end = max(o + n for o, n in members.values())
+        blob = self.read(begin, end - begin, f"sample {entry['key']}")
+        return {s: blob[o - begin:o - begin + n] for s, (o, n) in members.items()}
+
+    def read_sample(self, key: str) -> dict[str, bytes]:
+        """All members of one sample by key, ``{suffix: bytes}``. Raises KeyError when absent."""
+        return self._entry(self.samples[self.position(key)])
 
     def __getitem__(self, i: int) -> dict[str, bytes]:
-        entry = self.samples[i]
-        return {s: self._slice(o, n, f"{entry['key']}.{s}") for s, (o, n) in entry["members"].items()}
-
-    def sample(self, key: str) -> dict[str, bytes]:
-        """All members of one sample by key."""
-        return self[self._position[key]]
-
-    def member(self, key: str, suffix: str) -> bytes:
-        """One member of one sample, e.g. ``member(k, "json")``. Raises KeyError when absent."""
-        o, n = self.samples[self._position[key]]["members"][suffix]
-        return self._slice(o, n, f"{key}.{suffix}")
+        return self._entry(self.samples[i])
 
     def __iter__(self) -> Iterator[tuple[str, dict[str, bytes]]]:
-        for i, entry in enumerate(self.samples):
-            yield entry["key"], self[i]
+        for entry in self.samples:
+            yield entry["key"], self._entry(entry)
 
     def close(self) -> None:
-        """Release the mapping and the file."""
-        if self._map is not None:
-            self._map.close()
-            self._map = None
-        self._f.close()
+        """Close the descriptor (idempotent)."""
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
 
-    def __enter__(self) -> "ShardReader":
+    def __enter__(self) -> "ShardFile":
         return self
 
     def __exit__(self, *_: Any) -> None:
         self.close()
 
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except (OSError, AttributeError):  # pragma: no cover - half-built object, interpreter exit
+            pass
 
-def read_member(shard: Path, offset: int, size: int) -> bytes:
-    """Read ``size`` bytes at ``offset`` of a shard (one member's data) with a single ``pread``.
 
-    Raises:
-        ShardCorruptError: the range lies outside the file.
+class ShardCache:
+    """The shards one process reads, kept open as :class:`ShardFile` (at most ``max_open``, LRU).
+
+    ``open_shard(name)`` opens a shard (e.g. fetching a remote one first). Pickling drops the open
+    files, so a spawned worker opens its own; forked workers share the inherited descriptors,
+    which ``pread`` makes safe.
     """
-    with open(shard, "rb") as f:
-        data = os.pread(f.fileno(), size, offset)
-    if len(data) != size:
-        raise ShardCorruptError(f"{shard}: member at [{offset}, {offset + size}) lies outside "
-                                f"the shard (truncated?)")
-    return data
 
+    def __init__(self, open_shard: Callable[[str], ShardFile] = ShardFile, max_open: int = 256) -> None:
+        self.open_shard, self.max_open = open_shard, max_open
+        self._files: OrderedDict[str, ShardFile] = OrderedDict()
 
-def read_sample(shard: Path, entry: Mapping[str, Any]) -> dict[str, bytes]:
-    """Read every member of one sidecar entry (``{"key", "members": {suffix: [off, size]}}``)."""
-    with open(shard, "rb") as f:
-        out: dict[str, bytes] = {}
-        for suffix, (offset, size) in entry["members"].items():
-            data = os.pread(f.fileno(), size, offset)
-            if len(data) != size:
-                raise ShardCorruptError(f"{shard}: {entry['key']}.{suffix} at [{offset}, "
-                                        f"{offset + size}) lies outside the shard (truncated?)")
-            out[suffix] = data
-    return out
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_files": OrderedDict()}
+
+    def get(self, name: str) -> ShardFile:
+        """The open shard ``name``, opening it (and closing the least recently used) if needed."""
+        f = self._files.get(name)
+        if f is not None:
+            self._files.move_to_end(name)
+            return f
+        f = self._files[name] = self.open_shard(name)
+        while len(self._files) > self.max_open:
+            self._files.popitem(last=False)[1].close()
+        return f
+
+    def close(self) -> None:
+        """Close every open shard."""
+        while self._files:
+            self._files.popitem()[1].close()

@@ -29,7 +29,7 @@ import pyarrow.compute as pc
 from datakit.dataset import load_frames, load_index
 from datakit.errors import MissingKeyError, OutputNotWritableError, ShardCorruptError
 from datakit.schema import BRANCHES, CAMERAS, JSON_MEMBER, NUM_SEG_CLASSES, SEG_MEMBER, F, T, parse_sample_key
-from datakit.shards import ShardReader
+from datakit.shards import ShardFile
 from datakit.stats import COMMAND_NAMES, LEAD_CLASS_NAMES
 
 __all__ = ["CARLA_PALETTE", "DEFAULT_FRONT_CAMERA", "load_sample", "project_ground_points",
@@ -82,9 +82,9 @@ def load_sample(dataset: Path | str, key: str) -> tuple[dict[str, bytes], dict[s
                  None)
     if entry is None:
         raise ShardCorruptError(f"{root}: frames.parquet puts {key} in shard {shard!r}, which index.json does not list")
-    with ShardReader(root / entry["path"]) as reader:
+    with ShardFile(root / entry["path"]) as shard:
         try:
-            return reader.sample(key), index
+            return shard.read_sample(key), index
         except KeyError:
             raise ShardCorruptError(f"{entry['path']}: offsets sidecar lacks {key}; run `datakit verify {root}`") from None
 

@@ -1,11 +1,15 @@
 """The window index of a split (``frames.parquet`` + ``index.json``), its member offsets, and the epoch order.
 
 Also where a dataset's files are (:class:`DatasetSource`: a directory, or a local mirror of an
-fsspec URL) and how members are read by the offsets of the shard sidecars (:class:`ShardFiles`).
+fsspec URL, whose shards it opens as :class:`datakit.shards.ShardFile`) and where each frame's
+members lie in them (:func:`member_offsets`, from the shard sidecars).
 
-A *window* is ``history + future`` consecutive ingested frames of one episode. Windows are
-numbered ``0 … N-1`` episode by episode (episodes sorted by id, frames in order), so
-``N = Σ_episodes max(0, frames − window_len + 1)``. A window is located by frame *rows* (one row
+A *window* is ``history + future`` consecutive frames of one episode: consecutive frame numbers,
+so a window never spans a frame quarantined inside the episode. Each episode is cut into
+*segments* (runs of consecutive frame numbers; one segment when nothing was quarantined) and
+windows are numbered ``0 … N-1`` segment by segment (episodes sorted by id, frames in order), so
+``N = Σ_segments max(0, frames − window_len + 1)`` — equal to ``Σ_episodes`` when no frame of the
+split was quarantined. A window is located by frame *rows* (one row
 per ingested frame, in shard order), and every row knows its shard and its position inside it, so
 an episode that continues into the next shard loses no window: the reader fetches each frame by
 offsets from whichever shard holds it (``docs/loader.md``).
@@ -30,7 +34,6 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -40,9 +43,9 @@ import numpy as np
 from datakit.dataset import DatasetPaths, load_frames, load_index
 from datakit.errors import IndexMismatchError, LoaderError, ShardCorruptError
 from datakit.schema import JSON_MEMBER, sample_key
-from datakit.shards import load_offsets
+from datakit.shards import ShardFile, load_offsets
 
-__all__ = ["UNEVEN", "FrameTable", "WindowIndex", "OrderConfig", "DatasetSource", "ShardFiles",
+__all__ = ["UNEVEN", "FrameTable", "WindowIndex", "OrderConfig", "DatasetSource",
            "load_frame_table", "member_offsets", "epoch_order", "rank_windows", "num_batches"]
 
 UNEVEN: tuple[str, ...] = ("pad", "drop")
@@ -147,8 +150,10 @@ def _eq(column: Any, value: str) -> Any:
 class WindowIndex:
     """Windows of ``length`` consecutive frames of one episode over a :class:`FrameTable`.
 
-    Window ids are ``0 … len-1``, episode by episode; :meth:`rows` maps ids to frame rows.
-    Memory is O(episodes): nothing per window is stored.
+    An episode is first cut into *segments*: runs of rows whose frame numbers follow each other
+    (a frame quarantined inside an episode is absent from the table and ends a segment). Windows
+    lie inside one segment, so none spans a hole; window ids are ``0 … len-1``, segment by
+    segment, and :meth:`rows` maps ids to frame rows. Memory is O(segments): nothing per window.
     """
 
     def __init__(self, table: FrameTable, length: int) -> None:
@@ -156,29 +161,35 @@ class WindowIndex:
             raise ValueError(f"window length must be ≥ 1, got {length}")
         self.table = table
         self.length = length
-        frames = np.diff(table.episode_start)
-        self.per_episode = np.maximum(frames - length + 1, 0)          # (E,) windows per episode
-        self.offset = np.concatenate([[0], np.cumsum(self.per_episode)]).astype(np.int64)  # (E + 1,)
+        n = len(table)
+        new = np.zeros(n, dtype=bool)                                   # (N,) a segment starts here
+        new[table.episode_start[:-1][np.diff(table.episode_start) > 0]] = True
+        if n:
+            new[1:] |= table.frame[1:] != table.frame[:-1] + 1
+        self.segment_start = np.append(np.flatnonzero(new), n).astype(np.int64)   # (S + 1,) first rows
+        frames = np.diff(self.segment_start)
+        self.per_segment = np.maximum(frames - length + 1, 0)             # (S,) windows per segment
+        self.offset = np.concatenate([[0], np.cumsum(self.per_segment)]).astype(np.int64)  # (S + 1,)
 
     def __len__(self) -> int:
         return int(self.offset[-1])
 
-    def episode(self, ids: np.ndarray) -> np.ndarray:
-        """(n,) episode number of each window id."""
+    def segment(self, ids: np.ndarray) -> np.ndarray:
+        """(n,) segment number of each window id."""
         return np.searchsorted(self.offset, np.asarray(ids, np.int64), side="right") - 1
 
     def rows(self, ids: np.ndarray) -> np.ndarray:
         """(n, length) frame rows of each window, oldest first."""
         ids = np.asarray(ids, np.int64)
-        e = self.episode(ids)
-        first = self.table.episode_start[e] + (ids - self.offset[e])
+        s = self.segment(ids)
+        first = self.segment_start[s] + (ids - self.offset[s])
         return first[:, None] + np.arange(self.length, dtype=np.int64)[None, :]
 
     def chunks(self, chunk_windows: int) -> np.ndarray:
-        """(C, 2) ``[begin, end)`` window-id ranges: runs of ≤ ``chunk_windows`` windows of one episode."""
+        """(C, 2) ``[begin, end)`` window-id ranges: runs of ≤ ``chunk_windows`` windows of one segment."""
         out = []
-        for e in np.flatnonzero(self.per_episode):
-            begin, end = int(self.offset[e]), int(self.offset[e + 1])
+        for s in np.flatnonzero(self.per_segment):
+            begin, end = int(self.offset[s]), int(self.offset[s + 1])
             starts = np.arange(begin, end, chunk_windows, dtype=np.int64)
             out.append(np.stack([starts, np.minimum(starts + chunk_windows, end)], axis=1))
         return np.concatenate(out) if out else np.zeros((0, 2), np.int64)
@@ -297,6 +308,10 @@ class DatasetSource:
         """The URL (or path) of a dataset file, for messages."""
         return f"{self.url}/{rel}"
 
+    def open_shard(self, rel: str) -> ShardFile:
+        """Open a shard for reads by offsets (fetched first when remote); errors name its URL."""
+        return ShardFile(self.fetch(rel), name=self.where(rel))
+
 
 def member_offsets(source: DatasetSource, index: Mapping[str, Any], table: Any, names: Sequence[str]) -> dict[str, np.ndarray]:
     """Data offsets of the wanted members of every frame row, from the split's shard sidecars.
@@ -352,47 +367,3 @@ def _find_member(members: Mapping[str, Any], name: str) -> tuple[int, int] | Non
     else:
         hit = next((v for k, v in members.items() if k.partition(".")[0] == name), None)
     return None if hit is None else (int(hit[0]), int(hit[1]))
-
-
-class ShardFiles:
-    """The shard files one process reads, kept open and read by ``(offset, size)`` with ``pread``.
-
-    ``pread`` has no file position, so descriptors inherited through fork are safe to share;
-    at most ``max_open`` stay open (least recently used are closed). Offsets come from the
-    sidecars (:func:`datakit.shards.load_offsets`); no tar header is parsed here.
-    """
-
-    def __init__(self, source: DatasetSource, shards: Sequence[str], max_open: int = 256) -> None:
-        self.source, self.shards, self.max_open = source, tuple(shards), max_open
-        self._fds: OrderedDict[int, int] = OrderedDict()
-
-    def __getstate__(self) -> dict[str, Any]:      # a spawned worker opens its own descriptors
-        return {**self.__dict__, "_fds": OrderedDict()}
-
-    def _open(self, shard: int) -> int:
-        path = self.source.fetch(self.shards[shard])
-        try:
-            fd = os.open(path, os.O_RDONLY)
-        except OSError as e:
-            raise ShardCorruptError(f"cannot open shard ({e.strerror})") from e
-        self._fds[shard] = fd
-        while len(self._fds) > self.max_open:
-            os.close(self._fds.popitem(last=False)[1])
-        return fd
-
-    def read(self, shard: int, offset: int, size: int) -> bytes:
-        """``size`` bytes at ``offset`` of a shard.
-
-        Raises:
-            ShardCorruptError: the shard cannot be opened or the range lies outside it.
-        """
-        fd = self._fds.get(shard)
-        if fd is None:
-            fd = self._open(shard)
-        else:
-            self._fds.move_to_end(shard)
-        data = os.pread(fd, size, offset)
-        if len(data) != size:
-            raise ShardCorruptError(f"member at [{offset}, {offset + size}) lies outside the "
-                                    f"{os.fstat(fd).st_size}-byte shard (truncated?)")
-        return data

@@ -14,7 +14,7 @@ Layout (zarr format 3, consolidated metadata; ``docs/formats.md``)::
         measurement.<path>  (N, ...) float64   numeric leaves (NaN: null or absent); bools as int8 (-1 absent)
         targets.<name>      (N, ...)           derived targets, same rules
 
-The export reads the dataset only through ``index.json`` and :class:`datakit.shards.ShardReader`.
+The export reads the dataset only through ``index.json`` and :class:`datakit.shards.ShardFile`.
 Numbers are stored as float64 so every value equals the one in the shard's JSON exactly.
 """
 
@@ -36,7 +36,7 @@ from datakit.dataset import load_index, shard_entries
 from datakit.errors import ConfigError, IndexMismatchError, InputNotFoundError, MissingKeyError, OutputNotWritableError
 from datakit.preprocess import decode_image, decode_seg
 from datakit.schema import CAMERAS, DATASET_SCHEMA_VERSION, JSON_MEMBER, SEG_MEMBER, parse_sample_key
-from datakit.shards import ShardReader
+from datakit.shards import ShardFile
 
 __all__ = ["ZarrExportConfig", "ZarrExportSummary", "export_zarr", "ZarrFrames", "ZARR_FORMAT_NAME",
            "flatten_numeric"]
@@ -186,8 +186,8 @@ def _iter_samples(root: Path, index: Mapping[str, Any], splits: tuple[str, ...])
     for info in shard_entries(index):
         if splits and info.split not in splits:
             continue
-        with ShardReader(root / info.path) as reader:
-            yield from iter(reader)
+        with ShardFile(root / info.path) as shard:
+            yield from iter(shard)
 
 
 def _decoded(member: str, data: bytes) -> np.ndarray:
