@@ -11,7 +11,7 @@ needs — the front RGB image (H×W×3 uint8), the segmentation (H×W uint8) and
 - ``datakit_samples_per_s``: the ingested dataset's shards (``datakit.shards.read_shard``), decoding
   the JPEG, the segmentation PNG and the small sample JSON;
 - ``datakit_random_samples_per_s``: the same frames in random order by the shards' offsets sidecars
-  (``datakit.shards.read_sample``), decoded;
+  (``datakit.shards.ShardFile``), decoded;
 - ``zarr_random_samples_per_s``: single frames in random order from ``datakit export-zarr``'s store
   (``ZarrFrames(window=1)``), stored decoded (``--chunk-frames`` frames per image chunk);
 - ``ratio_datakit_to_collector`` = datakit / collector (tarfile).
@@ -41,7 +41,7 @@ sys.path.insert(0, str(_ROOT))
 from datakit.dataset import load_index  # noqa: E402
 from datakit.ingest import IngestConfig, ingest  # noqa: E402
 from datakit.preprocess import decode_image, decode_seg  # noqa: E402
-from datakit.shards import load_offsets, read_sample, read_shard  # noqa: E402
+from datakit.shards import ShardFile, load_offsets, read_shard  # noqa: E402
 from datakit.zarrstore import ZarrExportConfig, ZarrFrames, export_zarr  # noqa: E402
 from tests.datakit.formats.writers import CollectorSample, collector_record, write_collector_series  # noqa: E402
 
@@ -119,7 +119,8 @@ def _read_datakit_random(dataset: Path) -> int:
     entries = [(dataset / e["path"], s) for e in load_index(dataset)["shards"] for s in load_offsets(dataset / e["path"])]
     random.Random(0).shuffle(entries)
     for shard, entry in entries:
-        members = read_sample(shard, entry)
+        with ShardFile(shard, offsets=[entry]) as f:   # opened per sample, as random access would
+            members = f[0]
         doc = json.loads(members["json"])
         img, seg = decode_image(members["rgb_front.jpg"]), decode_seg(members["seg_front.png"])
         assert img.shape[:2] == seg.shape and "speed" in doc["measurement"]

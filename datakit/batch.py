@@ -96,6 +96,8 @@ class Plan:
     def __post_init__(self) -> None:
         # JSON → fixed arrays without re-parsing paths per frame: (batch key, path parts, width)
         self.measurement_paths = [(MEASUREMENT_PREFIX + p, tuple(p.split(".")), w) for p, w in self.widths.items()]
+        names = self.members.names
+        self.span_text = f"member{'s' if len(names) > 1 else ''} {', '.join(names)}"   # for messages
 
     @property
     def batches(self) -> int:
@@ -121,7 +123,7 @@ class Plan:
         shard = self._shard(row)
         if m.merged[row]:       # one pread for the run of members (issue 4: per-sample overhead)
             begin, size = m.span[row].tolist()
-            blob = memoryview(shard.read(begin, size, f"sample {self.key(row)}"))
+            blob = memoryview(shard.read(begin, size, f"sample {self.key(row)} {self.span_text}"))
             return [blob[o - begin:o - begin + n] for o, n in where]
         return [shard.read(o, n, f"sample {self.key(row)} member {name}") for name, (o, n) in zip(m.names, where)]
 

@@ -85,7 +85,7 @@ class Autopilot:
         alpha = math.atan2(ty - ry, tx - rx) - e.yaw
         ld = max(math.hypot(tx - rx, ty - ry), 1e-3)
         wheel = math.atan2(2 * p.wheelbase * math.sin(alpha), ld)
-        steer = max(-1.0, min(1.0, wheel / math.radians(p.max_steer_deg)))
+        steer = max(-1.0, min(1.0, -wheel / math.radians(p.max_steer_deg)))  # CARLA's sign: right is positive
         acc = self.target_accel(world)
         coast = world.model.longitudinal_accel(Control(), e.speed)  # drag + rolling resistance
         if e.speed < 0.3 and acc < 0.3:

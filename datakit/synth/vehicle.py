@@ -12,7 +12,7 @@ __all__ = ["Control", "VehicleParams", "VehicleState", "KinematicBicycle"]
 class Control:
     """Driver inputs, CARLA's VehicleControl ranges."""
 
-    steer: float = 0.0      # [-1, 1], positive turns left (counter-clockwise)
+    steer: float = 0.0      # [-1, 1], positive turns right (clockwise): CARLA's sign, as logged
     throttle: float = 0.0   # [0, 1]
     brake: float = 0.0      # [0, 1]
 
@@ -80,7 +80,7 @@ class KinematicBicycle:
         p, c = self.p, control.clipped()
         h = dt / self.substeps
         x, y, yaw, v, delta = state.x, state.y, state.yaw, state.speed, state.wheel_angle
-        target = c.steer * math.radians(p.max_steer_deg)
+        target = -c.steer * math.radians(p.max_steer_deg)  # wheel angle is CCW-positive, steer CARLA's (right +)
         alpha = 1.0 - math.exp(-h / p.steer_time_const)
         yaw0 = yaw
         for _ in range(self.substeps):

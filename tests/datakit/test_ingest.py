@@ -25,7 +25,7 @@ from datakit.errors import (
 )
 from datakit.ingest import IngestConfig, ingest, parse_bytes
 from datakit.schema import CAMERAS, DATASET_SCHEMA_VERSION, SEG_MEMBER, sample_key
-from datakit.shards import PARTIAL_SUFFIX, ShardReader
+from datakit.shards import PARTIAL_SUFFIX, ShardFile
 from datakit.targets import TargetsConfig, compute_targets
 from tests.datakit.factories import CORRUPTIONS, corrupt_frame, write_native_episode
 
@@ -114,7 +114,7 @@ def test_round_trip_exact_bytes_and_values(raw: Path, tmp_path: Path) -> None:
     frames = pq.read_table(out / "frames.parquet").to_pylist()
     assert len(frames) == n - 1
     for row in frames:
-        with ShardReader(out / row["shard"]) as r:
+        with ShardFile(out / row["shard"]) as r:
             assert r.keys[row["position"]] == row["key"]
         assert row["split"] == index["episodes"][row["episode"]]["split"]
         assert row["branch"] == json.loads(samples[row["key"]]["json"])["targets"]["branch"]
@@ -274,7 +274,7 @@ def test_shard_limits(raw: Path, tmp_path: Path) -> None:
 def _split_of_samples(out: Path) -> dict[str, set[str]]:
     found: dict[str, set[str]] = {}
     for s in load_index(out)["shards"]:
-        with ShardReader(out / s["path"]) as r:
+        with ShardFile(out / s["path"]) as r:
             found.setdefault(s["split"], set()).update(k.rpartition("_")[0] for k in r.keys)
     return found
 

@@ -98,18 +98,37 @@ def test_contents_match_raw_files_and_tar(dataset):
 
 
 def test_only_requested_members_are_read(dataset, monkeypatch):
-    from datakit.windows import ShardFiles
+    from datakit.shards import ShardFile
 
     reads = []
-    real = ShardFiles.read
-    monkeypatch.setattr(ShardFiles, "read",
-                        lambda self, shard, o, n: reads.append((shard, o)) or real(self, shard, o, n))
+    real = ShardFile.read
+    monkeypatch.setattr(ShardFile, "read",
+                        lambda self, o, n, what="data": reads.append((self.name, o, n)) or real(self, o, n, what))
     loader = Loader(_cfg(dataset, cameras=(CAMERAS[1],)))
     reads.clear()                                             # init probes one frame for the batch shapes
     list(loader)
-    table = loader._plan.windows.table
-    wanted = {(int(s), int(o)) for s, o in zip(table.shard, loader._plan.members.offsets[CAMERAS[1]][:, 0])}
+    plan = loader._plan
+    wanted = {(plan.where(row), o, n) for row, (o, n) in enumerate(plan.members.offset(CAMERAS[1]).tolist())}
     assert set(reads) == wanted and len(reads) == len(wanted) == 150
+
+
+def test_one_read_per_frame_spans_its_members(dataset, monkeypatch):
+    from datakit.shards import ShardFile
+
+    cfg = _cfg(dataset, cameras=CAMERAS, seg=True, measurements=("speed",), shuffle=False)
+    reads = []
+    real = ShardFile.read
+    monkeypatch.setattr(ShardFile, "read",
+                        lambda self, o, n, what="data": reads.append(what) or real(self, o, n, what))
+    loader = Loader(cfg)
+    reads.clear()
+    batches = list(loader)
+    assert len(reads) == 150 and all(w.endswith(f"members {', '.join(CAMERAS)}, seg_front, json") for w in reads)
+    raw = dataset.parent / "raw"
+    b = batches[-1]
+    episode, frame = b["key"][-1].rsplit("_", 1)
+    img = cv2.cvtColor(cv2.imread(str(raw / episode / CAMERAS[3] / f"{frame}.jpg")), cv2.COLOR_BGR2RGB)
+    assert np.array_equal(b[CAMERAS[3]][-1, 0].numpy(), img.transpose(2, 0, 1))
 
 
 def test_epoch_order_seed_and_workers(dataset):
@@ -226,7 +245,9 @@ def test_truncated_shard_names_shard_and_sample(dataset, tmp_path):
     shutil.copytree(dataset, ds)
     shard = ds / "shards" / "train-000003.tar"
     shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
-    with pytest.raises(ShardCorruptError, match=r"shards/train-000003\.tar: sample ep\d\d_\d{6} member rgb_front"):
+    with pytest.raises(ShardCorruptError, match=r"shards/train-000003\.tar: sample ep\d\d_\d{6} member rgb_front "
+                                                r"at \[\d+, \d+\) lies outside the \d+-byte shard \(truncated\?\); "
+                                                r"run `datakit verify`"):
         list(Loader(_cfg(ds, workers=2)))
     skipping = Loader(_cfg(ds, skip_corrupt=True, shuffle=False))
     with pytest.warns(UserWarning, match=r"skipped \d+ unreadable sample\(s\)"):

@@ -16,13 +16,12 @@ from hypothesis import strategies as st
 from datakit.errors import ShardCorruptError
 from datakit.shards import (
     PARTIAL_SUFFIX,
-    ShardReader,
+    ShardCache,
+    ShardFile,
     ShardWriter,
     encode_sample,
     load_offsets,
     offsets_path,
-    read_member,
-    read_sample,
     read_shard,
     tar_header,
     write_shard,
@@ -88,16 +87,40 @@ def test_round_trip_tarfile_webdataset_and_offsets(tmp_path: Path) -> None:
         for suffix, payload in ms:
             assert s[suffix] == payload
 
-    # our readers: sequential, mmap, pread
+    # our readers: sequential (tarfile walk) and by offsets (pread)
     assert [(k, m) for k, m in read_shard(path)] == [(k, dict(ms)) for k, ms in samples]
-    with ShardReader(path) as r:
+    with ShardFile(path) as r:
         assert len(r) == 5 and r.keys == [k for k, _ in samples]
-        assert r.member("ep_000003", "json") == b'{"i": 3}'
-        assert r[2] == dict(samples[2][1]) == r.sample("ep_000002")
+        assert r.read_member("ep_000003", "json") == b'{"i": 3}'
+        assert r[2] == dict(samples[2][1]) == r.read_sample("ep_000002")
         assert r.position("ep_000004") == 4
-    o, n = offsets[1]["members"]["rgb_front.jpg"]
-    assert read_member(path, o, n) == samples[1][1][0][1]
-    assert read_sample(path, offsets[4]) == dict(samples[4][1])
+        o, n = offsets[1]["members"]["rgb_front.jpg"]
+        assert r.read(o, n) == samples[1][1][0][1]
+        assert list(r) == [(k, dict(ms)) for k, ms in samples]
+        with pytest.raises(KeyError):
+            r.read_sample("ep_000009")
+
+
+def test_shard_cache_keeps_at_most_max_open(tmp_path: Path) -> None:
+    paths = [tmp_path / f"c{i}.tar" for i in range(3)]
+    for i, p in enumerate(paths):
+        write_shard(p, _samples(i + 1))
+    opened: list[str] = []
+    cache = ShardCache(lambda name: opened.append(name) or ShardFile(Path(name)), max_open=2)
+    first = cache.get(str(paths[0]))
+    assert cache.get(str(paths[0])) is first and len(cache._files) == 1
+    cache.get(str(paths[1]))
+    cache.get(str(paths[0]))                   # most recently used: paths[1] is now the oldest
+    cache.get(str(paths[2]))
+    assert list(cache._files) == [str(paths[0]), str(paths[2])] and first._fd >= 0
+    cache.get(str(paths[1]))
+    assert opened == [str(paths[0]), str(paths[1]), str(paths[2]), str(paths[1])]
+    assert cache.get(str(paths[1])).read_sample("ep_000001") == dict(_samples(2)[1][1])
+    import pickle
+
+    assert pickle.loads(pickle.dumps(ShardCache(max_open=3)))._files == {}
+    cache.close()
+    assert not cache._files and first._fd == -1
 
 
 def test_shards_are_byte_identical(tmp_path: Path) -> None:
@@ -142,12 +165,13 @@ def test_truncated_shard_is_reported(tmp_path: Path, where: str) -> None:
         list(read_shard(path))
     if where == "end_blocks":
         return
-    with ShardReader(path) as r:
-        with pytest.raises(ShardCorruptError, match="lies outside the .*truncated"):
-            r.member("ep_000004", "rgb_front.jpg")
-    entry = load_offsets(path)[4]
-    with pytest.raises(ShardCorruptError, match="truncated"):
-        read_sample(path, entry)
+    with ShardFile(path) as r:
+        with pytest.raises(ShardCorruptError,
+                           match=r"t\.tar: sample ep_000004 member rgb_front\.jpg at \[\d+, \d+\) lies outside the "
+                                 r"\d+-byte shard \(truncated\?\)"):
+            r.read_member("ep_000004", "rgb_front.jpg")
+        with pytest.raises(ShardCorruptError, match=r"t\.tar: sample ep_000004 at .*truncated"):
+            r.read_sample("ep_000004")
 
 
 def test_missing_or_bad_sidecar_is_reported(tmp_path: Path) -> None:
@@ -158,7 +182,9 @@ def test_missing_or_bad_sidecar_is_reported(tmp_path: Path) -> None:
         load_offsets(path)
     offsets_path(path).unlink()
     with pytest.raises(ShardCorruptError, match="offsets sidecar missing for shard s.tar"):
-        ShardReader(path)
+        ShardFile(path).read_sample("ep_000000")
+    with pytest.raises(ShardCorruptError, match=r"gone\.tar: cannot open shard \(No such file"):
+        ShardFile(tmp_path / "gone.tar")
 
 
 def test_webdataset_reads_in_memory_stream(tmp_path: Path) -> None:

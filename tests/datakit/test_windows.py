@@ -10,9 +10,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from datakit.dataset import load_index
 from datakit.errors import LoaderError
+from datakit.ingest import IngestConfig, ingest
+from datakit.loader import Loader, LoaderConfig
 from datakit.windows import (FrameTable, OrderConfig, WindowIndex, epoch_order, load_frame_table,
                              num_batches, rank_windows)
+from tests.datakit.factories import corrupt_frame, write_native_episode
 from tests.datakit.test_loader import dataset  # noqa: F401  (session fixture: a tiny ingested dataset)
 
 
@@ -52,6 +56,69 @@ def test_windows_stay_in_one_episode_and_cross_shards(dataset):  # noqa: F811
 def test_split_check(dataset):  # noqa: F811
     with pytest.raises(LoaderError, match="no split 'nope'"):
         load_frame_table(dataset, "nope")
+
+
+def _segments(frames):
+    """Lengths of the runs of consecutive frame numbers in a sorted list."""
+    runs = []
+    for i, f in enumerate(frames):
+        if i and f == frames[i - 1] + 1:
+            runs[-1] += 1
+        else:
+            runs.append(1)
+    return runs
+
+
+def test_windows_never_span_a_quarantined_frame(tmp_path):
+    raw = tmp_path / "raw"
+    damaged = write_native_episode(raw, "ep00", frames=12, size=32, seed=0)
+    write_native_episode(raw, "ep01", frames=5, size=32, seed=1)
+    corrupt_frame(damaged, 5, "garbage_jpg")
+    ds = tmp_path / "ds"
+    ingest(IngestConfig(raw=raw, out=ds, shard_samples=4, val_fraction=0.0, fsync=False))
+    assert load_index(ds)["episodes"]["ep00"]["frames_quarantined"] == 1
+    table = load_frame_table(ds, "train")
+    by_episode = {e: table.frame[table.episode_start[i]:table.episode_start[i + 1]].tolist()
+                  for i, e in enumerate(table.episodes)}
+    assert by_episode == {"ep00": [0, 1, 2, 3, 4, 6, 7, 8, 9, 10, 11], "ep01": [0, 1, 2, 3, 4]}
+    for length in (1, 3, 5, 6, 7):
+        win = WindowIndex(table, length)
+        segments = [n for frames in by_episode.values() for n in _segments(frames)]   # [5, 6, 5]
+        assert len(win) == sum(max(0, n - length + 1) for n in segments)
+        for window in win.rows(np.arange(len(win))):
+            episode = {table.key(int(r)).rsplit("_", 1)[0] for r in window}
+            frames = table.frame[window].tolist()
+            assert len(episode) == 1 and frames == list(range(frames[0], frames[0] + length))
+    assert len(WindowIndex(table, 3)) == 3 + 4 + 3 < sum(n - 3 + 1 for n in (11, 5))   # not Σ over episodes
+    loader = Loader(LoaderConfig(dataset=str(ds), history=2, future=1, batch_size=4, shuffle_buffer=64,
+                                 chunk_windows=2))
+    frames = [f for b in loader for f in b["frame"].tolist()]
+    assert len(frames) == loader.windows == 10
+    assert all(f == list(range(f[0], f[0] + 3)) for f in frames)
+
+
+@settings(max_examples=40, deadline=None)
+@given(frames=st.lists(st.lists(st.integers(0, 40), max_size=25, unique=True), min_size=1, max_size=4),
+       length=st.integers(1, 5), chunk=st.integers(1, 4))
+def test_windows_with_holes_count_and_stay_consecutive(frames, length, chunk):
+    frames = [sorted(f) for f in frames if f] or [[0]]
+    starts = np.concatenate([[0], np.cumsum([len(f) for f in frames])]).astype(np.int64)
+    n = int(starts[-1])
+    table = FrameTable(split="train", episodes=tuple(f"e{i}" for i in range(len(frames))), episode_start=starts,
+                       frame=np.concatenate(frames).astype(np.int64), shard=np.zeros(n, np.int32),
+                       position=np.arange(n, dtype=np.int64), shards=("s.tar",), shard_samples=(n,))
+    win = WindowIndex(table, length)
+    assert len(win) == sum(max(0, k - length + 1) for f in frames for k in _segments(f))
+    rows = win.rows(np.arange(len(win)))
+    episode = np.searchsorted(starts, rows, side="right") - 1
+    assert (episode == episode[:, :1]).all()
+    assert (np.diff(table.frame[rows], axis=1) == 1).all()
+    assert len({tuple(r) for r in rows.tolist()}) == len(win)                  # every window once
+    chunks = win.chunks(chunk)
+    assert (chunks[:, 1] - chunks[:, 0] <= chunk).all() and (chunks[:, 1] - chunks[:, 0]).sum() == len(win)
+    for b, e in chunks.tolist():                                               # a chunk stays in one segment
+        r = win.rows(np.arange(b, e))
+        assert (np.diff(table.frame[r[:, 0]]) == 1).all() and len(set(episode[b:e, 0].tolist())) == 1
 
 
 def _table(lengths):

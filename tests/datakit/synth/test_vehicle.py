@@ -32,7 +32,7 @@ def test_steady_turn_radius_matches_geometry() -> None:
     model = KinematicBicycle(p)
     s = KinematicBicycle.at_rest(0.0, 0.0, 0.0, speed=5.0)
     for _ in range(30):  # let the steering actuator settle
-        s = model.step(s, Control(steer=0.5, throttle=0.2), 0.05)
+        s = model.step(s, Control(steer=-0.5, throttle=0.2), 0.05)  # CARLA's sign: negative steers left
     delta = 0.5 * math.radians(p.max_steer_deg)
     beta = math.atan(p.cg_to_rear * math.tan(delta) / p.wheelbase)
     expected_rate = s.speed * math.sin(beta) / p.cg_to_rear

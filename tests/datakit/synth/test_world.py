@@ -15,7 +15,7 @@ from .conftest import make_world, straight_route, turn_route
 
 def test_steering_off_the_road_is_detected(town) -> None:
     world = make_world(town, straight_route(town))
-    events = [world.step(Control(steer=1.0, throttle=0.6)).events for _ in range(60)]
+    events = [world.step(Control(steer=-1.0, throttle=0.6)).events for _ in range(60)]  # full left (CARLA sign)
     assert any(e.lane_invasion for e in events)
     assert any(e.off_road for e in events)
     assert world.infractions.off_road >= 1
@@ -166,3 +166,23 @@ def test_metrics_report_infractions_per_km(town) -> None:
     m = world.metrics()
     assert m["off_road"] == world.infractions.off_road >= 1
     assert m["infractions_per_km"] == m["infractions"] / m["distance_km"] and 0 <= m["route_completion"] < 1
+
+
+def test_logged_steer_has_carlas_sign_right_is_positive(town) -> None:
+    # the native format logs control.steer with CARLA's sign (positive = right), as real CARLA logs
+    # do; the PID controller (models/pid.py) uses the same sign, so closed-loop driving agrees
+    for turn, sign in (("right", 1.0), ("left", -1.0)):
+        route = turn_route(town, turn)
+        world = make_world(town, route)
+        for n in route.crossings:
+            world.lights.fix(n.node, "green")
+        pilot = Autopilot()
+        yaw0 = world.ego.yaw
+        steers = []
+        while world.route_s < route.crossings[0].s_exit:
+            c = pilot(world)
+            world.step(c)
+            steers.append(c.steer)
+        turned = math.remainder(world.ego.yaw - yaw0, math.tau)  # CCW-positive: a left turn is > 0
+        assert -sign * turned > math.radians(60)
+        assert sign * sum(steers) > 0
