@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import weakref
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Iterator, Mapping
@@ -114,25 +115,27 @@ class Plan:
     def read(self, row: int, member: str) -> bytes:
         """One member's bytes of one frame row; errors name the shard URL and the sample."""
         offset, size = self.members.offset(member)[row].tolist()
-        return self._shard(row).read(offset, size, f"sample {self.key(row)} member {member}")
+        key = self.key(row)
+        return self._shard(row, key).read(offset, size, f"sample {key} member {member}")
 
-    def read_frame(self, row: int) -> list[Any]:
-        """The wanted members of one frame row in ``members.names`` order (bytes or memoryviews)."""
+    def read_frame(self, row: int, key: str) -> list[Any]:
+        """The wanted members of frame row ``row`` (sample ``key``) in ``members.names`` order
+        (bytes or memoryviews)."""
         m = self.members
         where = m.offsets[row].tolist()
-        shard = self._shard(row)
+        shard = self._shard(row, key)
         if m.merged[row]:       # one pread for the run of members (issue 4: per-sample overhead)
             begin, size = m.span[row].tolist()
-            blob = memoryview(shard.read(begin, size, f"sample {self.key(row)} {self.span_text}"))
+            blob = memoryview(shard.read(begin, size, f"sample {key} {self.span_text}"))
             return [blob[o - begin:o - begin + n] for o, n in where]
-        return [shard.read(o, n, f"sample {self.key(row)} member {name}") for name, (o, n) in zip(m.names, where)]
+        return [shard.read(o, n, f"sample {key} member {name}") for name, (o, n) in zip(m.names, where)]
 
-    def _shard(self, row: int) -> Any:
+    def _shard(self, row: int, key: str | None = None) -> Any:
         table = self.windows.table
         try:
             return self.files.get(table.shards[table.shard[row]])
         except ShardCorruptError as e:
-            raise ShardCorruptError(f"{e}; needed for sample {self.key(row)}") from e
+            raise ShardCorruptError(f"{e}; needed for sample {key or self.key(row)}") from e
 
 
 # ---- one frame ----------------------------------------------------------------------------------
@@ -146,9 +149,10 @@ def _field(record: Mapping[str, Any], parts: tuple[str, ...]) -> Any:
     return value
 
 
-def _json_fields(plan: Plan, doc: Any, key: str) -> dict[str, np.ndarray]:
-    """The requested measurement fields and targets of one sample JSON, as fixed-shape arrays."""
-    out: dict[str, np.ndarray] = {}
+def _json_fields(plan: Plan, doc: Any, key: str) -> dict[str, Any]:
+    """The requested measurement fields and targets of one sample JSON: values that fill their
+    fixed-shape batch cells (a plain number for a scalar cell, else an array of the cell's shape)."""
+    out: dict[str, Any] = {}
     try:
         measurement, targets = doc["measurement"], doc["targets"]
     except (KeyError, TypeError) as e:
@@ -156,22 +160,26 @@ def _json_fields(plan: Plan, doc: Any, key: str) -> dict[str, np.ndarray]:
     for name, parts, width in plan.measurement_paths:
         value = _field(measurement, parts)
         if value is None:
-            out[name] = np.full(width, np.nan, np.float32)
-            continue
-        vec = np.asarray(value, np.float32).reshape(-1)
-        if len(vec) != width:
-            raise SchemaError(f"sample {key}: {name} has {len(vec)} values, expected {width}")
-        out[name] = vec
+            out[name] = np.nan
+        elif width == 1 and isinstance(value, (int, float)):   # the common case: no array built
+            out[name] = value
+        else:
+            vec = np.asarray(value, np.float32).reshape(-1)
+            if len(vec) != width:
+                raise SchemaError(f"sample {key}: {name} has {len(vec)} values, expected {width}")
+            out[name] = vec
     for name, shape in plan.target_shapes.items():
         dtype, fill = TARGETS[name]
         value = targets.get(name)
         if value is None:
-            out[TARGET_PREFIX + name] = np.full(shape, fill, dtype)
-            continue
-        arr = np.asarray(value, dtype)
-        if arr.shape != shape:
-            raise SchemaError(f"sample {key}: target {name} has shape {arr.shape}, expected {shape}")
-        out[TARGET_PREFIX + name] = arr
+            out[TARGET_PREFIX + name] = fill
+        elif not shape and isinstance(value, (int, float)):
+            out[TARGET_PREFIX + name] = value
+        else:
+            arr = np.asarray(value, dtype)
+            if arr.shape != shape:
+                raise SchemaError(f"sample {key}: target {name} has shape {arr.shape}, expected {shape}")
+            out[TARGET_PREFIX + name] = arr
     return out
 
 
@@ -181,21 +189,21 @@ def load_frame(plan: Plan, row: int) -> dict[str, Any]:
     Raises:
         ShardCorruptError: a member cannot be read or decoded (names the shard URL and the sample).
     """
-    pre, out = plan.cfg.preprocess, {}
-    data = plan.read_frame(row)
+    pre, out, key = plan.cfg.preprocess, {}, plan.key(row)
+    data = plan.read_frame(row, key)
     for m, blob in zip(plan.members.images, data):
         try:
             out[m] = pre.seg(blob) if m == SEG_MEMBER else pre.image(blob)
         except ValueError as e:
-            raise ShardCorruptError(f"{plan.where(row)}: sample {plan.key(row)} member {m}: {e}; "
+            raise ShardCorruptError(f"{plan.where(row)}: sample {key} member {m}: {e}; "
                                     f"run `datakit verify`") from e
     if plan.members.json:
         try:
             doc = json.loads(bytes(data[-1]))
         except ValueError as e:
-            raise ShardCorruptError(f"{plan.where(row)}: sample {plan.key(row)} member json: "
+            raise ShardCorruptError(f"{plan.where(row)}: sample {key} member json: "
                                     f"not valid JSON ({e}); run `datakit verify`") from e
-        out.update(_json_fields(plan, doc, plan.key(row)))
+        out.update(_json_fields(plan, doc, key))
     return out
 
 
@@ -229,7 +237,9 @@ class FrameCache:
 
 def _empty(shape: tuple[int, ...], dtype: torch.dtype, shared: bool) -> torch.Tensor:
     # In a worker, build the batch straight in shared memory, so handing it to the main process
-    # copies nothing (what torch's default_collate does too).
+    # copies nothing. `_new_shared` is private but is what torch's default_collate calls for the
+    # same purpose; the public `share_memory_()` copies into a new segment, touching every page
+    # (docs/loader.md, "PyTorch APIs the loader relies on").
     if not shared:
         return torch.empty(shape, dtype=dtype)
     proto = torch.empty(0, dtype=dtype)
@@ -238,7 +248,6 @@ def _empty(shape: tuple[int, ...], dtype: torch.dtype, shared: bool) -> torch.Te
 
 
 _FREE, _FILLING, _HELD = 0, 1, 2        # states of a pool slot
-_use_count = getattr(torch._C, "_storage_Use_Count", None)
 
 
 class BufferPool:
@@ -246,23 +255,26 @@ class BufferPool:
 
     Fresh memory costs a page fault per 4 KiB on first touch, which for 256×256 images costs as
     much as decoding them (``docs/loader.md``); so each worker owns ``slots`` buffers, fills a
-    free one and sends only its number. The main process hands out views of the slot and marks it
-    free again once no tensor refers to its storage any more (storage use count). A worker that
-    finds none of its slots free allocates a fresh buffer instead, so holding on to batches is
-    always safe and never blocks.
+    free one and sends only its number. The main process hands the caller tensors made with
+    ``torch.from_numpy`` of fresh numpy views of the slot: every tensor or view derived from them
+    shares that storage, which keeps the numpy view alive, so a weak reference to the view tells
+    when nothing refers to the batch any more and the slot is free again. A worker that finds
+    none of its slots free allocates a fresh buffer instead, so holding on to batches is always
+    safe and never blocks.
     """
 
     def __init__(self, layout: Mapping[str, tuple[tuple[int, ...], torch.dtype]], batch: int, workers: int,
                  slots: int, shared: bool) -> None:
         self.layout, self.slots = dict(layout), slots
-        count = workers * slots if _use_count is not None else 0
         self.buffers = [{m: _empty((batch, *shape), dtype, shared) for m, (shape, dtype) in layout.items()}
-                        for _ in range(count)]
-        self.base = [{m: _use_count(t.untyped_storage()._cdata) for m, t in b.items()} for b in self.buffers]
-        self.flags = torch.zeros(max(count, 1), dtype=torch.int32)
+                        for _ in range(workers * slots)]
+        self.flags = torch.zeros(max(workers * slots, 1), dtype=torch.int32)
         if shared:
             self.flags.share_memory_()
-        self._held: list[int] = []
+        self._held: dict[int, list[weakref.ref]] = {}     # main side: slot → views handed out
+
+    def __getstate__(self) -> dict[str, Any]:              # workers never hold the main side's views
+        return {**self.__dict__, "_held": {}}
 
     def reset(self, worker: int) -> None:
         """Worker side, when an iteration starts: free this worker's slots left filling by an
@@ -286,20 +298,20 @@ class BufferPool:
         return {m: t[:n] for m, t in self.buffers[slot].items()}
 
     def received(self, slot: int, n: int) -> dict[str, torch.Tensor]:
-        """Main side: the views of a filled slot, now held by the caller until its tensors die."""
+        """Main side: tensors over a filled slot, now held by the caller until they all die."""
         self.release()
         self.flags.numpy()[slot] = _HELD
-        self._held.append(slot)
-        return {m: t[:n] for m, t in self.buffers[slot].items()}
+        views = {m: t.numpy()[:n] for m, t in self.buffers[slot].items()}
+        self._held[slot] = [weakref.ref(v) for v in views.values()]
+        return {m: torch.from_numpy(v) for m, v in views.items()}
 
     def release(self) -> None:
-        """Main side: free every held slot whose storage nothing refers to any more."""
+        """Main side: free every held slot whose views nothing refers to any more."""
         f = self.flags.numpy()
-        for slot in list(self._held):
-            if all(_use_count(t.untyped_storage()._cdata) <= self.base[slot][m]
-                   for m, t in self.buffers[slot].items()):
+        for slot, refs in list(self._held.items()):
+            if all(r() is None for r in refs):
                 f[slot] = _FREE
-                self._held.remove(slot)
+                del self._held[slot]
 
 
 def _place(dst: np.ndarray, img: np.ndarray) -> None:
@@ -366,15 +378,16 @@ def fill_batches(jobs: Iterator[Job], plan: Plan, pool: BufferPool, worker: int,
                     bad[row] = str(e)
                     continue
                 cache.put(row, frame)
+            for m, want in wants.items():
+                img = frame[m]
+                if img.shape[:2] != want[:2] or (img.ndim == 3 and img.shape[2] != want[2]):
+                    raise SchemaError(f"sample {plan.key(row)}: {m} is {img.shape[1]}×{img.shape[0]} px, "
+                                      f"the first frame {want[1]}×{want[0]}; set preprocess.resize to "
+                                      f"load mixed sizes")
             for c in range(bounds[u], bounds[u + 1]):
                 i, t = cell_i[c], cell_t[c]
                 for m, arr in cells.items():
-                    img, want = frame[m], wants[m]
-                    if img.shape[:2] != want[:2] or (img.ndim == 3 and img.shape[2] != want[2]):
-                        raise SchemaError(f"sample {plan.key(row)}: {m} is {img.shape[1]}×{img.shape[0]} px, "
-                                          f"the first frame {want[1]}×{want[0]}; set preprocess.resize to "
-                                          f"load mixed sizes")
-                    _place(arr[i, t], img)
+                    _place(arr[i, t], frame[m])
                 for k, arr in fields.items():
                     arr[i, t] = frame[k]
         keep = np.ones(n, bool)

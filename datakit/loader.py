@@ -332,8 +332,8 @@ class Loader:
         if clash:
             raise ConfigError(f"side: name(s) {', '.join(clash)} clash with batch keys; rename them")
         self._plan = Plan(cfg=cfg, source=source, windows=windows, members=members,
-                           widths=_measurement_widths(source, cfg.measurements), target_shapes={},
-                           side=side, rank=rank, world_size=world, files=ShardCache(source.open_shard))
+                          widths=_measurement_widths(source, cfg.measurements), target_shapes={},
+                          side=side, rank=rank, world_size=world, files=ShardCache(source.open_shard))
         self._plan.target_shapes = target_shapes(self._plan) if len(table) else {}
         self._images = image_layout(self._plan) if len(table) and images else {}
         self._stream: _Stream | None = None
@@ -346,7 +346,7 @@ class Loader:
     # -- size and position --
     @property
     def windows(self) -> int:
-        """Windows in the split (Σ over episodes of frames − window + 1)."""
+        """Windows in the split: Σ over segments (runs of consecutive frames) of frames − window + 1."""
         return len(self._plan.windows)
 
     @property
@@ -457,21 +457,20 @@ class Loader:
                 self.close()
             raise
         finally:
-            # Release the DataLoader (and its workers) now: left to the garbage collector behind a
+            # Release the DataLoader (and its workers) now: kept alive by this frame behind a
             # traceback, its workers can wait seconds for a result queue that is already gone.
-            del batches
+            del batches, dl
             if owned:
                 self._busy = False
 
     def close(self) -> None:
-        """Stop the persistent worker processes (also done when the loader is garbage-collected)."""
-        dl, self._dl, self._stream = self._dl, None, None
-        it = getattr(dl, "_iterator", None)
-        if it is not None:
-            # DataLoader and its iterator refer to each other; left to the cycle collector, the
-            # workers' queues may be finalised first and the shutdown waits seconds per worker.
-            it._shutdown_workers()
-            dl._iterator = None
+        """Stop the persistent worker processes (also done when the loader is garbage-collected).
+
+        Dropping the last reference to the DataLoader frees its iterator, whose finaliser stops
+        the workers at once (the iterator holds no reference back to the DataLoader, so no cycle
+        collector is involved); a live iteration's own references go when it ends.
+        """
+        self._dl = self._stream = None
 
     def __del__(self) -> None:
         try:

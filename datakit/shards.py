@@ -390,9 +390,13 @@ class ShardFile:
         """``size`` bytes at ``offset`` with one ``pread``; ``what`` names them in the error.
 
         Raises:
-            ShardCorruptError: the range lies (partly) outside the file, e.g. a truncated shard.
+            ShardCorruptError: the range lies (partly) outside the file, e.g. a truncated shard,
+                or the read fails.
         """
-        data = os.pread(self._fd, size, offset) if offset >= 0 else b""
+        try:
+            data = os.pread(self._fd, size, offset) if offset >= 0 else b""
+        except OSError as e:
+            raise ShardCorruptError(f"{self.name}: cannot read {what} ({e.strerror}); run `datakit verify`") from e
         if len(data) != size:
             raise ShardCorruptError(f"{self.name}: {what} at [{offset}, {offset + size}) lies outside "
                                     f"the {self.size}-byte shard (truncated?); run `datakit verify`")

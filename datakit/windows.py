@@ -64,18 +64,22 @@ class FrameTable:
     shards: tuple[str, ...]       # shard paths relative to the dataset root, index order
     shard_samples: tuple[int, ...]  # samples per shard (index.json)
 
+    def __post_init__(self) -> None:
+        # (N,) int32 episode number of each row, so a key costs no search (4 bytes per frame)
+        episode = np.repeat(np.arange(len(self.episodes), dtype=np.int32), np.diff(self.episode_start))
+        object.__setattr__(self, "_episode", episode)
+
     def __len__(self) -> int:
         return len(self.frame)
 
     @property
     def episode_of_row(self) -> np.ndarray:
-        """(N,) int64 episode number of each row."""
-        return np.repeat(np.arange(len(self.episodes)), np.diff(self.episode_start))
+        """(N,) episode number of each row."""
+        return self._episode
 
     def key(self, row: int) -> str:
         """The sample key of one row."""
-        e = int(np.searchsorted(self.episode_start, row, side="right")) - 1
-        return sample_key(self.episodes[e], int(self.frame[row]))
+        return sample_key(self.episodes[self._episode[row]], int(self.frame[row]))
 
 
 def load_frame_table(root: Path, split: str, index: Mapping[str, Any] | None = None) -> FrameTable:
