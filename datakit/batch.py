@@ -14,7 +14,7 @@ import math
 import weakref
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Iterator, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping
 
 import cv2
 import numpy as np
@@ -130,6 +130,12 @@ class Plan:
             return [blob[o - begin:o - begin + n] for o, n in where]
         return [shard.read(o, n, f"sample {key} member {name}") for name, (o, n) in zip(m.names, where)]
 
+    def decoders(self) -> list[tuple[str, Callable[[Any], np.ndarray]]]:
+        """``(member, decode)`` of each image member (:meth:`Preprocess.decoder`), made where used:
+        the fast ones are closures, which do not pickle."""
+        pre = self.cfg.preprocess
+        return [(m, pre.decoder(seg=m == SEG_MEMBER)) for m in self.members.images]
+
     def _shard(self, row: int, key: str | None = None) -> Any:
         table = self.windows.table
         try:
@@ -140,6 +146,8 @@ class Plan:
 
 # ---- one frame ----------------------------------------------------------------------------------
 
+_JSON = json.JSONDecoder()      # its decode() on str: json.loads without the bytes encoding sniffing
+
 def _field(record: Mapping[str, Any], parts: tuple[str, ...]) -> Any:
     value: Any = record
     for part in parts:
@@ -149,14 +157,15 @@ def _field(record: Mapping[str, Any], parts: tuple[str, ...]) -> Any:
     return value
 
 
-def _json_fields(plan: Plan, doc: Any, key: str) -> dict[str, Any]:
-    """The requested measurement fields and targets of one sample JSON: values that fill their
-    fixed-shape batch cells (a plain number for a scalar cell, else an array of the cell's shape)."""
+def _json_fields(plan: Plan, doc: Any, row: int) -> dict[str, Any]:
+    """The requested measurement fields and targets of one sample JSON (frame row ``row``): values
+    that fill their fixed-shape batch cells (a plain number for a scalar cell, else an array of
+    the cell's shape)."""
     out: dict[str, Any] = {}
     try:
         measurement, targets = doc["measurement"], doc["targets"]
     except (KeyError, TypeError) as e:
-        raise SchemaError(f"sample {key}: JSON lacks 'measurement'/'targets' ({e!r})") from None
+        raise SchemaError(f"sample {plan.key(row)}: JSON lacks 'measurement'/'targets' ({e!r})") from None
     for name, parts, width in plan.measurement_paths:
         value = _field(measurement, parts)
         if value is None:
@@ -166,7 +175,7 @@ def _json_fields(plan: Plan, doc: Any, key: str) -> dict[str, Any]:
         else:
             vec = np.asarray(value, np.float32).reshape(-1)
             if len(vec) != width:
-                raise SchemaError(f"sample {key}: {name} has {len(vec)} values, expected {width}")
+                raise SchemaError(f"sample {plan.key(row)}: {name} has {len(vec)} values, expected {width}")
             out[name] = vec
     for name, shape in plan.target_shapes.items():
         dtype, fill = TARGETS[name]
@@ -178,32 +187,35 @@ def _json_fields(plan: Plan, doc: Any, key: str) -> dict[str, Any]:
         else:
             arr = np.asarray(value, dtype)
             if arr.shape != shape:
-                raise SchemaError(f"sample {key}: target {name} has shape {arr.shape}, expected {shape}")
+                raise SchemaError(f"sample {plan.key(row)}: target {name} has shape {arr.shape}, "
+                                  f"expected {shape}")
             out[TARGET_PREFIX + name] = arr
     return out
 
 
-def load_frame(plan: Plan, row: int) -> dict[str, Any]:
-    """Read and decode the wanted members of one frame row.
+def load_frame(plan: Plan, row: int, decoders: list[tuple[str, Callable[[Any], np.ndarray]]] | None = None
+               ) -> dict[str, Any]:
+    """Read and decode the wanted members of one frame row (``decoders``: :meth:`Plan.decoders`).
 
     Raises:
         ShardCorruptError: a member cannot be read or decoded (names the shard URL and the sample).
     """
-    pre, out, key = plan.cfg.preprocess, {}, plan.key(row)
+    out: dict[str, Any] = {}
+    key = plan.key(row)
     data = plan.read_frame(row, key)
-    for m, blob in zip(plan.members.images, data):
+    for (m, decode), blob in zip(decoders if decoders is not None else plan.decoders(), data):
         try:
-            out[m] = pre.seg(blob) if m == SEG_MEMBER else pre.image(blob)
+            out[m] = decode(blob)
         except ValueError as e:
             raise ShardCorruptError(f"{plan.where(row)}: sample {key} member {m}: {e}; "
                                     f"run `datakit verify`") from e
     if plan.members.json:
-        try:
-            doc = json.loads(bytes(data[-1]))
+        try:    # written as UTF-8 by ingest (str.encode); a bad byte is a UnicodeDecodeError (a ValueError)
+            doc = _JSON.decode(str(data[-1], "utf-8"))
         except ValueError as e:
             raise ShardCorruptError(f"{plan.where(row)}: sample {key} member json: "
                                     f"not valid JSON ({e}); run `datakit verify`") from e
-        out.update(_json_fields(plan, doc, key))
+        out.update(_json_fields(plan, doc, row))
     return out
 
 
@@ -314,14 +326,6 @@ class BufferPool:
                 del self._held[slot]
 
 
-def _place(dst: np.ndarray, img: np.ndarray) -> None:
-    """Copy one decoded image into its batch cell: ``(C, H, W)`` from HWC, or ``(H, W)``."""
-    if img.ndim == 2 or img.shape[2] == 1:
-        dst.reshape(img.shape[:2])[...] = img.reshape(img.shape[:2])
-    else:   # HWC → CHW: cv2.split writes each plane in place, ~5× faster than a strided copy
-        cv2.split(img, list(dst))
-
-
 # ---- the stages ---------------------------------------------------------------------------------
 
 @dataclass
@@ -344,7 +348,9 @@ def fill_batches(jobs: Iterator[Job], plan: Plan, pool: BufferPool, worker: int,
     instead of its image tensors.
     """
     pre, history = plan.cfg.preprocess, plan.cfg.history
+    decoders, caching, split = plan.decoders(), cache.budget > 0, cv2.split
     scratch: dict[str, np.ndarray] = {}        # uint8 staging of normalised cameras, reused
+    planes: dict[tuple[str, int], list[list[list[np.ndarray]]]] = {}    # (member, slot) → [i][t] planes
     field_specs = {**{MEASUREMENT_PREFIX + p: ((w,), np.float32) for p, w in plan.widths.items()},
                    **{TARGET_PREFIX + t: (shape, TARGETS[t][0]) for t, shape in plan.target_shapes.items()}}
     for job in jobs:
@@ -359,7 +365,23 @@ def fill_batches(jobs: Iterator[Job], plan: Plan, pool: BufferPool, worker: int,
                 cells[m] = scratch[m][:n]
             else:
                 cells[m] = tensor.numpy()
-        wants = {m: arr.shape[2:] if m == SEG_MEMBER else (*arr.shape[3:], arr.shape[2]) for m, arr in cells.items()}
+        wants = [(m, arr.shape[2:] if m == SEG_MEMBER else (*arr.shape[3:], arr.shape[2])) for m, arr in cells.items()]
+        # Where each decoded image goes: the (C, H, W) cell's planes, written by cv2.split (HWC → CHW
+        # ~5× faster than a strided copy, as fast as a plain copy); the plane views of a pool slot
+        # or of the scratch are made once and reused. Single-plane images are copied into the cell.
+        places = []
+        for m, arr in cells.items():
+            if arr.ndim == 5 and arr.shape[2] > 1:
+                base = -1 if m in scratch else slot
+                if base is None:
+                    places.append((m, None, [[list(c) for c in w] for w in arr]))
+                    continue
+                if (m, base) not in planes:
+                    full = scratch[m] if base == -1 else pool.buffers[base][m].numpy()
+                    planes[m, base] = [[list(c) for c in w] for w in full]
+                places.append((m, None, planes[m, base]))
+            else:
+                places.append((m, arr if arr.ndim == 4 else arr[:, :, 0], None))     # (n, L, H, W) view
         fields = {k: np.empty((n, length, *shape), dtype) for k, (shape, dtype) in field_specs.items()}
         unique, inverse = np.unique(job.rows, return_inverse=True)
         flat = np.argsort(inverse.reshape(-1), kind="stable")           # cells grouped by unique row
@@ -368,26 +390,30 @@ def fill_batches(jobs: Iterator[Job], plan: Plan, pool: BufferPool, worker: int,
         cell_i, cell_t = cell_i.tolist(), cell_t.tolist()
         bad: dict[int, str] = {}
         for u, row in enumerate(unique.tolist()):
-            frame = cache.get(row)
+            frame = cache.get(row) if caching else None
             if frame is None:
                 try:
-                    frame = load_frame(plan, row)
+                    frame = load_frame(plan, row, decoders)
                 except ShardCorruptError as e:
                     if not plan.cfg.skip_corrupt:
                         raise
                     bad[row] = str(e)
                     continue
-                cache.put(row, frame)
-            for m, want in wants.items():
+                if caching:
+                    cache.put(row, frame)
+            for m, want in wants:
                 img = frame[m]
-                if img.shape[:2] != want[:2] or (img.ndim == 3 and img.shape[2] != want[2]):
+                if img.shape != want:
                     raise SchemaError(f"sample {plan.key(row)}: {m} is {img.shape[1]}×{img.shape[0]} px, "
                                       f"the first frame {want[1]}×{want[0]}; set preprocess.resize to "
                                       f"load mixed sizes")
             for c in range(bounds[u], bounds[u + 1]):
                 i, t = cell_i[c], cell_t[c]
-                for m, arr in cells.items():
-                    _place(arr[i, t], frame[m])
+                for m, flat, plane in places:
+                    if flat is None:
+                        split(frame[m], plane[i][t])
+                    else:
+                        flat[i, t] = frame[m].reshape(flat.shape[2:])      # (H, W) or (H, W, 1)
                 for k, arr in fields.items():
                     arr[i, t] = frame[k]
         keep = np.ones(n, bool)

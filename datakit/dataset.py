@@ -123,7 +123,11 @@ class DatasetPaths:
 def write_json(path: Path, obj: Any, indent: int | None = 1) -> None:
     """Write JSON atomically (temporary name, then rename); NaN/inf are refused."""
     tmp = path.with_name(path.name + PARTIAL_SUFFIX)
-    tmp.write_text(json.dumps(obj, indent=indent, allow_nan=False) + "\n")
+    try:
+        text = json.dumps(obj, indent=indent, allow_nan=False)
+    except ValueError as e:   # json's own message names neither the file nor the cause
+        raise ValueError(f"{path}: not written, a value is NaN or infinite, which JSON cannot hold ({e})") from e
+    tmp.write_text(text + "\n")
     os.replace(tmp, path)
 
 

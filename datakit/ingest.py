@@ -55,7 +55,7 @@ from datakit.formats import READERS
 from datakit.formats.detect import AUTO, build_reader, detect_format, reader_config
 from datakit.formats.base import Reader, RawEpisode
 from datakit.journal import Journal, ResumePlan, clean_shards_dir, iter_journal, plan_resume, restart_journal
-from datakit.schema import CAMERAS, DATASET_SCHEMA_VERSION, JSON_MEMBER, SEG_MEMBER, F, T, sample_key
+from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, F, T, sample_key
 from datakit.shards import (
     PARTIAL_SUFFIX,
     EncodedSample,
@@ -69,11 +69,12 @@ from datakit.validation import ValidationConfig, validate_episode
 
 __all__ = ["IngestConfig", "IngestSummary", "EpisodeResult", "process_episode", "ingest", "parse_bytes"]
 
-_MEMBERS: tuple[str, ...] = (*CAMERAS, SEG_MEMBER)   # image members of a sample, in tar order
 # Options that change how a run goes, not what it writes: left out of index.json's config.
 _RUNTIME_FIELDS = ("workers", "prefetch", "fsync", "strict", "resume", "overwrite")
 _ACTION_FIELDS = ("resume", "overwrite")             # not even recorded in config.json
 _SAMPLE_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False)   # compact, NaN refused
+# Reader metadata listing source content that has no place in the dataset (docs/formats.md).
+NOT_READ_KEYS = ("unmapped_sensors", "unmapped_keys", "ignored_files")
 
 
 @dataclass
@@ -263,7 +264,7 @@ def process_episode(reader: Reader, root: Path, episode: str, validation: Valida
     for (key, raw, v), tgt in zip(valid, targets):
         m = raw.measurement
         members = [(f"{name}.{raw.images[name].ext.lower().replace('jpeg', 'jpg')}", v.data[name])
-                   for name in _MEMBERS if name in v.data]
+                   for name in IMAGE_MEMBERS if name in v.data]
         doc = {"schema_version": DATASET_SCHEMA_VERSION, "key": key, "episode": episode,
                "frame": raw.frame, "measurement": m, "targets": tgt}
         members.append((JSON_MEMBER, _SAMPLE_JSON.encode(doc).encode()))
@@ -537,7 +538,9 @@ def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
                      # what later stages need from episode.json: camera intrinsics/mounts (show,
                      # closed-loop eval), frame period and the GNSS origin (EKF)
                      "cameras": res.meta.get("cameras"), "dt": res.meta.get("dt"),
-                     "geo_reference": res.meta.get("geo_reference")}
+                     "geo_reference": res.meta.get("geo_reference"),
+                     # what the reader found but could not use (issue 5: say exactly what was not used)
+                     "not_read": {k: res.meta[k] for k in NOT_READ_KEYS if res.meta.get(k)}}
             rec = {"episode": res.episode, "split": split, "samples": ingested,
                    "entry": entry, "stats": res.stats, "rows": rows, "quarantine": res.quarantine}
             journal.episode(rec)
@@ -611,6 +614,6 @@ def parse_bytes(text: str | int) -> int:
         value = float(number) * _UNITS[unit]
     except ValueError:
         value = -1.0
-    if not value >= 1 or value != value:
+    if not 1 <= value < float("inf"):   # also refuses NaN and "inf", which int() cannot hold
         raise ConfigError(f"shard_bytes must be a positive size like 512M, 1G or 300000, got {text!r}")
     return int(value)

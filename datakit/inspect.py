@@ -15,6 +15,7 @@ from typing import Any, Mapping
 
 from datakit.errors import ConfigError
 from datakit.formats.detect import AUTO, detect_format
+from datakit.ingest import NOT_READ_KEYS
 from datakit.validation import validate_episode
 
 __all__ = ["InspectConfig", "InspectReport", "inspect_raw"]
@@ -56,6 +57,7 @@ class InspectReport:
     problems_total: int = 0
     problems: list[str] = field(default_factory=list)        # the first ``max_problems``
     boundaries: dict[str, int] = field(default_factory=dict)  # segmentation rule → episodes it started
+    not_read: dict[str, list[str]] = field(default_factory=dict)  # unmapped_sensors/keys, ignored_files → names
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (``datakit inspect --json``)."""
@@ -70,6 +72,9 @@ class InspectReport:
             lines.append("  episode boundaries: " + ", ".join(f"{k} {v}" for k, v in sorted(self.boundaries.items())))
         present = ", ".join(f"{k} ({v} ep)" for k, v in self.sensors_present.items())
         lines.append("  sensors present: " + (present or "none"))
+        for kind, names in self.not_read.items():
+            shown = ", ".join(names[:5]) + (f", … ({len(names)} in all)" if len(names) > 5 else "")
+            lines.append(f"  not read ({kind}): {shown}")
         lines.append("  missing: " + (", ".join(f"{k} ({v}/{self.episodes_read} ep)" for k, v in self.missing.items())
                                       or "nothing"))
         if self.episodes_validated:
@@ -104,12 +109,15 @@ def inspect_raw(root: Path, cfg: InspectConfig | None = None, configs: Mapping[s
     missing: Counter[str] = Counter()
     rules: Counter[str] = Counter()
     problems: list[str] = []
+    not_read: dict[str, set[str]] = {}
     for n, episode in enumerate(episodes[:cfg.max_episodes] if cfg.max_episodes else episodes):
         ep = reader.read_episode(Path(root), episode)
         report.episodes_read += 1
         report.frames += len(ep.frames)
         present.update({m for f in ep.frames for m in f.images})
         missing.update(ep.missing)
+        for kind in NOT_READ_KEYS:
+            not_read.setdefault(kind, set()).update(ep.meta.get(kind, ()) if isinstance(ep.meta, dict) else ())
         for b in ep.boundaries:
             rules.update(r["rule"] for r in b.get("found", []))
         if n < cfg.validate:
@@ -125,6 +133,7 @@ def inspect_raw(root: Path, cfg: InspectConfig | None = None, configs: Mapping[s
     report.sensors_present = dict(sorted(present.items()))
     report.missing = dict(missing)
     report.boundaries = dict(rules)
+    report.not_read = {kind: sorted(names) for kind, names in not_read.items() if names}
     report.problems_total = len(problems)
     report.problems = problems[:cfg.max_problems]
     return report

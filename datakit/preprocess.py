@@ -17,7 +17,7 @@ import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import cv2
 import numpy as np
@@ -196,6 +196,34 @@ class Preprocess:
             ValueError: the bytes are not a decodable image, or the crop does not fit.
         """
         return self.geometry(decode_seg(data), nearest=True)
+
+    def decoder(self, seg: bool = False) -> Callable[[Any], np.ndarray]:
+        """The function :meth:`seg` (``seg=True``) or :meth:`image` is, as one callable.
+
+        Without crop, resize or rotation it decodes straight to the same array with no further
+        steps: the loader calls it once per member and frame, where each Python call counts
+        (issue 4's per-sample overhead).
+        """
+        if self.crop is not None or self.resize is not None or self.rotate % 360.0:
+            return self.seg if seg else self.image
+        _single_thread_cv()
+        imdecode, frombuffer, u8 = cv2.imdecode, np.frombuffer, np.uint8
+        if seg:
+            def decode(data: Any) -> np.ndarray:
+                img = imdecode(frombuffer(data, u8), cv2.IMREAD_UNCHANGED) if len(data) else None
+                if img is None or img.ndim != 2 or img.dtype != u8:
+                    return decode_seg(data)        # raises the precise ValueError
+                return img
+        elif self.color == "rgb":
+            def decode(data: Any) -> np.ndarray:
+                img = imdecode(frombuffer(data, u8), cv2.IMREAD_COLOR_RGB) if len(data) else None
+                if img is None:
+                    raise ValueError(f"not a decodable image ({len(data)} bytes)")
+                return img
+        else:
+            def decode(data: Any) -> np.ndarray:
+                return self.image(data)
+        return decode
 
     def normalise(self, batch: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``(x / 255 - mean) / std`` over a ``(..., C, H, W)`` ``uint8`` batch → float32.

@@ -16,6 +16,7 @@ __all__ = [
     "DATASET_SCHEMA_VERSION",
     "CAMERAS",
     "SEG_MEMBER",
+    "IMAGE_MEMBERS",
     "JSON_MEMBER",
     "NUM_SEG_CLASSES",
     "ROAD_OPTION",
@@ -37,6 +38,8 @@ DATASET_SCHEMA_VERSION = "1.0"  # schemas/sample.schema.json, index.json layout
 # Camera folder names in the native layout == member names in the shards (extension appended).
 CAMERAS: tuple[str, ...] = ("rgb_front", "rgb_left", "rgb_right", "rgb_rear")
 SEG_MEMBER = "seg_front"        # uint8 PNG of CARLA semantic tags
+# Every image member of a frame, in sample order: native folder names == shard member names.
+IMAGE_MEMBERS: tuple[str, ...] = (*CAMERAS, SEG_MEMBER)
 JSON_MEMBER = "json"            # normalised measurement + derived targets
 MEASUREMENTS_DIR = "measurements"
 EPISODE_FILE = "episode.json"

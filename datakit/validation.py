@@ -33,6 +33,7 @@ from datakit.formats.base import ImageRef, RawEpisode, RawFrame
 from datakit.schema import (
     CAMERAS,
     EPISODE_FILE,
+    IMAGE_MEMBERS,
     NUM_SEG_CLASSES,
     SEG_MEMBER,
     F,
@@ -50,8 +51,6 @@ __all__ = [
     "check_episode_meta",
     "check_image",
 ]
-
-MEMBERS: tuple[str, ...] = (*CAMERAS, SEG_MEMBER)
 
 
 @dataclass
@@ -72,9 +71,9 @@ class ValidationConfig:
     def __post_init__(self) -> None:
         self.required_members = tuple(self.required_members)
         for m in self.required_members:
-            if m not in MEMBERS:
+            if m not in IMAGE_MEMBERS:
                 raise ConfigError(f"ValidationConfig.required_members: unknown member {m!r}, "
-                                  f"expected some of {', '.join(MEMBERS)}")
+                                  f"expected some of {', '.join(IMAGE_MEMBERS)}")
         for name in ("max_speed_mps", "min_timestamp_step_s", "duplicate_location_tol_m"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
@@ -231,7 +230,7 @@ def _sizes(meta: dict[str, Any]) -> dict[str, tuple[int, int]]:
     sizes: dict[str, tuple[int, int]] = {}
     if not isinstance(cams, dict):
         return sizes
-    for member in MEMBERS:
+    for member in IMAGE_MEMBERS:
         cam = cams.get(member) or cams.get(_camera_of(member))
         if isinstance(cam, dict) and all(is_json_type(cam.get(k), "integer") for k in ("width", "height")):
             sizes[member] = (int(cam["width"]), int(cam["height"]))
@@ -240,7 +239,7 @@ def _sizes(meta: dict[str, Any]) -> dict[str, tuple[int, int]]:
 
 def _members(ep: RawEpisode) -> list[str]:
     present = {m for f in ep.frames for m in f.images}
-    return [m for m in MEMBERS if m in present] + sorted(present - set(MEMBERS))
+    return [m for m in IMAGE_MEMBERS if m in present] + sorted(present - set(IMAGE_MEMBERS))
 
 
 def check_episode(ep: RawEpisode, cfg: ValidationConfig) -> list[str]:
@@ -267,7 +266,7 @@ def check_episode(ep: RawEpisode, cfg: ValidationConfig) -> list[str]:
     cams = ep.meta.get("cameras") if isinstance(ep.meta, dict) else None
     if isinstance(cams, dict):
         for cam in cams:
-            if cam in MEMBERS and cam not in present:
+            if cam in IMAGE_MEMBERS and cam not in present:
                 problems.append(f"{ep.episode}/{cam}/: camera declared in {EPISODE_FILE} has no image in any frame")
     return problems
 

@@ -26,7 +26,7 @@ import shutil
 import time
 import warnings
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
@@ -35,7 +35,7 @@ import numpy as np
 from datakit.dataset import load_index, shard_entries
 from datakit.errors import ConfigError, IndexMismatchError, InputNotFoundError, MissingKeyError, OutputNotWritableError
 from datakit.preprocess import decode_image, decode_seg
-from datakit.schema import CAMERAS, DATASET_SCHEMA_VERSION, JSON_MEMBER, SEG_MEMBER, parse_sample_key
+from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, SEG_MEMBER, parse_sample_key
 from datakit.shards import ShardFile
 
 __all__ = ["ZarrExportConfig", "ZarrExportSummary", "export_zarr", "ZarrFrames", "ZARR_FORMAT_NAME",
@@ -86,11 +86,14 @@ class ZarrExportSummary:
     frames: int
     bytes: int
     seconds: float
+    skipped: list[str] = field(default_factory=list)   # "episode: field: why" not stored as an array
 
     def line(self) -> str:
         """The one-line summary the CLI prints."""
+        note = (f"; {len(self.skipped)} field(s) not stored as arrays, kept in the json array "
+                f"(e.g. {self.skipped[0]})" if self.skipped else "")
         return (f"exported {self.frames:,} frames in {self.episodes:,} episodes to {self.out} "
-                f"({self.bytes / 2**20:,.1f} MiB, {self.seconds:.1f} s)")
+                f"({self.bytes / 2**20:,.1f} MiB, {self.seconds:.1f} s){note}")
 
 
 # ---- numeric leaves ------------------------------------------------------------------------
@@ -208,6 +211,7 @@ class _EpisodeWriter:
         self.images: dict[str, Any] = {}
         self.buffers: dict[str, list[np.ndarray]] = {}
         self.counts: dict[str, int] = {}
+        self.skipped: list[str] = []     # numeric leaves flatten_numeric could not stack (set by close)
 
     def add(self, key: str, sample: Mapping[str, bytes]) -> None:
         doc_text = sample[JSON_MEMBER].decode()
@@ -217,8 +221,11 @@ class _EpisodeWriter:
         pos = len(self.keys) - 1
         for suffix, data in sample.items():
             member = suffix.split(".", 1)[0]
-            if member not in (*CAMERAS, SEG_MEMBER):
+            if member == JSON_MEMBER:
                 continue
+            if member not in IMAGE_MEMBERS:   # ingest writes no other member: refuse rather than drop it
+                raise IndexMismatchError(f"{key}: unexpected member {suffix!r} (a datakit sample holds "
+                                         f"{', '.join(IMAGE_MEMBERS)} and {JSON_MEMBER}); run `datakit verify`")
             img = _decoded(member, data)
             if member not in self.images:
                 if pos != 0:
@@ -256,6 +263,7 @@ class _EpisodeWriter:
         for name, arr in arrays.items():
             self._put(name, arr, chunk + arr.shape[1:])
         self.group.attrs.update({"members": list(self.images), **info, "skipped": skipped})
+        self.skipped = skipped
 
     def _put(self, name: str, arr: np.ndarray, chunks: tuple[int, ...], dtype: Any = None) -> None:
         a = self.group.create_array(name, shape=arr.shape, dtype=dtype or arr.dtype, chunks=chunks,
@@ -305,11 +313,13 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -
     listed: list[dict[str, Any]] = []
     writer: _EpisodeWriter | None = None
     frames = 0
+    skipped: list[str] = []
     for key, sample in _iter_samples(dataset, index, cfg.splits):
         episode, _ = parse_sample_key(key)
         if writer is None or episode != listed[-1]["episode"]:
             if writer is not None:
                 writer.close()
+                skipped += [f"{writer.group.attrs['episode']}: {s}" for s in writer.skipped]
             entry = index["episodes"].get(episode, {})
             n = int(entry.get("frames_ingested", 0))
             writer = _EpisodeWriter(episodes_group, episode, n, entry, cfg, compressor)
@@ -318,6 +328,7 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -
         frames += 1
     if writer is not None:
         writer.close()
+        skipped += [f"{writer.group.attrs['episode']}: {s}" for s in writer.skipped]
     root.attrs.update({"format": ZARR_FORMAT_NAME, "version": ZARR_LAYOUT_VERSION,
                        "dataset_schema_version": index.get("schema_version", DATASET_SCHEMA_VERSION),
                        "source": str(dataset.resolve()), "episodes": listed})
@@ -326,7 +337,7 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -
     if out.exists():
         shutil.rmtree(out)
     os.replace(tmp, out)
-    return ZarrExportSummary(str(out), len(listed), frames, _dir_bytes(out), time.perf_counter() - t0)
+    return ZarrExportSummary(str(out), len(listed), frames, _dir_bytes(out), time.perf_counter() - t0, skipped)
 
 
 # ---- the map-style Dataset ----------------------------------------------------------------

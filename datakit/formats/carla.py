@@ -16,15 +16,15 @@ import cv2
 import numpy as np
 
 from datakit.formats.base import RawFrame
-from datakit.schema import CAMERAS, F, ROAD_OPTION, SEG_MEMBER
+from datakit.schema import CAMERAS, IMAGE_MEMBERS, F, ROAD_OPTION
 
 __all__ = ["CARLA08_TO_ROAD_OPTION", "CONVENTIONS", "COLLECTOR_KEYS", "decide_convention", "command_of",
            "collector_to_native", "truthy", "rotate_image", "image_shape", "seg_list_png",
-           "estimate_geo_reference", "missing_of", "nominal_camera", "EARTH_R", "NOMINAL_CAMERA_YAW"]
+           "estimate_geo_reference", "missing_of", "nominal_camera", "number_field", "EARTH_R", "NOMINAL_CAMERA_YAW"]
 
 EARTH_R = 6378137.0   # m, as in docs/raw-log-format.md
 # Camera yaw in the body frame (deg, counter-clockwise) recorded when a format logs no mount (nominal).
-NOMINAL_CAMERA_YAW = {"rgb_front": 0.0, "rgb_left": 90.0, "rgb_right": -90.0, "rgb_rear": 180.0}
+NOMINAL_CAMERA_YAW = dict(zip(CAMERAS, (0.0, 90.0, -90.0, 180.0)))   # front, left, right, rear
 
 # CARLA 0.8 planner directions (2 follow, 3 left, 4 right, 5 straight, 0 reach goal) → RoadOption.
 CARLA08_TO_ROAD_OPTION = {0: ROAD_OPTION["VOID"], 2: ROAD_OPTION["LANEFOLLOW"], 3: ROAD_OPTION["LEFT"],
@@ -102,7 +102,8 @@ def _vec(raw: dict[str, Any], key: str, n: int, where: str, problems: list[str])
     return [float(x) for x in v[:n]]
 
 
-def _num(raw: dict[str, Any], key: str, where: str, problems: list[str]) -> float | None:
+def number_field(raw: dict[str, Any], key: str, where: str, problems: list[str]) -> float | None:
+    """``raw[key]`` as a float; None when absent, or (with a problem naming ``where``) when not a number."""
     if key not in raw:
         return None
     v = raw[key]
@@ -147,13 +148,13 @@ def collector_to_native(raw: dict[str, Any], frame: int, tick: int, tick_s: floa
             m[F.ROTATION] = {"roll": 0.0, "pitch": 0.0, "yaw": heading[0]}
         else:
             p.append(f"{where}: moving_direction is zero and no earlier heading: yaw unknown")
-    speed = _num(raw, "speed", where, p)
+    speed = number_field(raw, "speed", where, p)
     if speed is not None:
         m[F.SPEED] = speed
     vel = _vec(raw, "velocity", 3, where, p)
     if vel is not None:
         m[F.VELOCITY] = [vel[0], -vel[1], vel[2]]
-    control = {k: v for k in ("steer", "throttle", "brake") if (v := _num(raw, k, where, p)) is not None}
+    control = {k: v for k in ("steer", "throttle", "brake") if (v := number_field(raw, k, where, p)) is not None}
     if control:
         m[F.CONTROL] = control
     cmd = command_value(raw)
@@ -178,7 +179,7 @@ def collector_to_native(raw: dict[str, Any], frame: int, tick: int, tick_s: floa
             affects = raw.get("affected_by_traffic_light", state != "none")
             m[F.TRAFFIC_LIGHT] = {"state": state, "affects_ego": truthy(affects)}
     if "dist_to_vehicle" in raw:
-        d = _num(raw, "dist_to_vehicle", where, p)
+        d = number_field(raw, "dist_to_vehicle", where, p)
         if d is not None:
             m[F.LEAD_VEHICLE] = {"distance": None if d < 0 else d}
     if "collision" in raw:
@@ -259,7 +260,7 @@ def estimate_geo_reference(frames: list[RawFrame]) -> dict[str, float] | None:
 
 def missing_of(frames: list[RawFrame]) -> list[str]:
     """Sensors and optional fields no frame of the episode has (reported once per episode)."""
-    missing = [m for m in (*CAMERAS, SEG_MEMBER) if not any(m in f.images for f in frames)]
+    missing = [m for m in IMAGE_MEMBERS if not any(m in f.images for f in frames)]
     missing += [k for k in F.OPTIONAL if not any(k in (f.measurement or {}) for f in frames)]
     return missing
 

@@ -47,11 +47,11 @@ _SAMPLE_KEY = re.compile(r"^sample(?P<tick>\d+)$")
 _CONFIG_SUFFIX = "_configuration.json"
 
 # Tar member suffix → schema member. The single-camera variant logs only ``jpeg`` (front).
-_IMAGE_MEMBERS = {"jpeg": "rgb_front", "jpg": "rgb_front", "png": "rgb_front",
-                  "front.jpeg": "rgb_front", "left.jpeg": "rgb_left", "right.jpeg": "rgb_right",
-                  "back.jpeg": "rgb_rear", "front.jpg": "rgb_front", "left.jpg": "rgb_left",
-                  "right.jpg": "rgb_right", "back.jpg": "rgb_rear", "front.png": "rgb_front",
-                  "left.png": "rgb_left", "right.png": "rgb_right", "back.png": "rgb_rear"}
+_FRONT, _LEFT, _RIGHT, _REAR = CAMERAS
+_IMAGE_MEMBERS = {**{ext: _FRONT for ext in ("jpeg", "jpg", "png")},
+                  **{f"{view}.{ext}": member
+                     for view, member in (("front", _FRONT), ("left", _LEFT), ("right", _RIGHT), ("back", _REAR))
+                     for ext in ("jpeg", "jpg", "png")}}
 _JSON = "json"
 
 
@@ -353,9 +353,14 @@ class CollectorReader:
             return Detection(NAME, False, "no {Town}_{Weather}_{behavior}_{NNNNNN}.tar shard found (searched recursively)")
         shards = [p for s in series for p in s.shards]
         gz = sum(1 for p in shards if _is_gzip(p))
+        # a .tar not named like a shard carries no town/weather/behaviour and is not read: say so
+        others = sorted(p.relative_to(root).as_posix() for p in root.rglob("*.tar")
+                        if parse_shard_name(p.name) is None)
+        ignored = (f"; {len(others)} other .tar file(s) not named like a shard are NOT read, e.g. {others[0]}"
+                   if others else "")
         return Detection(NAME, True, f"{len(shards)} collector shard(s) named {{Town}}_{{Weather}}_{{behavior}}_"
                                      f"{{NNNNNN}}.tar in {len(series)} series ({gz} gzip-compressed), "
-                                     f"e.g. {shards[0].relative_to(root)}")
+                                     f"e.g. {shards[0].relative_to(root)}{ignored}")
 
     def _step(self, s: _Series) -> tuple[int, float]:
         cfg = s.configuration or {}
@@ -475,7 +480,7 @@ class CollectorReader:
                 frame.problems += probs
                 unmapped.update(set(smp.raw) - COLLECTOR_KEYS)
                 if "semseg" in smp.raw:
-                    png, prob = seg_list_png(smp.raw["semseg"], shape.get("rgb_front"), k, where)
+                    png, prob = seg_list_png(smp.raw["semseg"], shape.get(_FRONT), k, where)
                     if prob:
                         frame.problems.append(prob)
                     else:

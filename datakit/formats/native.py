@@ -25,11 +25,10 @@ from typing import Any, Iterator
 
 from datakit.errors import InputNotFoundError
 from datakit.formats.base import Detection, ImageRef, RawEpisode, RawFrame
-from datakit.schema import CAMERAS, EPISODE_FILE, MEASUREMENTS_DIR, SEG_MEMBER
+from datakit.schema import EPISODE_FILE, IMAGE_MEMBERS, MEASUREMENTS_DIR
 
 __all__ = ["NativeReader"]
 
-MEMBERS: tuple[str, ...] = (*CAMERAS, SEG_MEMBER)
 _IMAGE_NAME = re.compile(r"^(\d{6,})\.(jpg|jpeg|png)$", re.IGNORECASE)
 _MEASUREMENT_NAME = re.compile(r"^(\d{6,})\.json$")
 
@@ -150,12 +149,16 @@ class NativeReader:
             problems.append(f"{episode}/{MEASUREMENTS_DIR}/: missing folder (one JSON record per frame)")
         images: dict[str, dict[int, list[str]]] = {}
         missing: list[str] = []
-        for member in MEMBERS:
+        for member in IMAGE_MEMBERS:
             if (folder / member).is_dir():
                 images[member] = _scan(folder / member, _IMAGE_NAME, f"{episode}/{member}", problems)
             else:
                 missing.append(member)
 
+        others = sorted(p.name for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")
+                        and p.name not in (MEASUREMENTS_DIR, *IMAGE_MEMBERS))
+        if others:  # e.g. seg_left/, depth/: not part of a sample in this version; reported, not dropped silently
+            meta = {**meta, "unmapped_sensors": others}
         ep = RawEpisode(episode=episode, meta=meta, source=str(folder), missing=missing, problems=problems)
         stems = set(measurements).union(*images.values())
         for index in sorted(stems):

@@ -26,7 +26,7 @@ import numpy as np
 
 from datakit.errors import ConfigError, InputNotFoundError
 from datakit.formats.base import Detection, ImageRef, RawEpisode, RawFrame
-from datakit.formats.carla import missing_of, nominal_camera
+from datakit.formats.carla import missing_of, nominal_camera, number_field
 from datakit.formats.jsondecode import JSONDecodeProblem, load_json_bytes
 from datakit.schema import CAMERAS, EPISODE_FILE, MEASUREMENTS_DIR, F, RAW_SCHEMA_VERSION, ROAD_OPTION, SEG_MEMBER
 
@@ -34,8 +34,9 @@ __all__ = ["TransfuserConfig", "TransfuserReader", "SENSOR_FOLDERS", "to_native"
 
 NAME = "transfuser"
 # Source folder → schema member (first folder found wins for a member).
-SENSOR_FOLDERS = {"rgb": "rgb_front", "rgb_front": "rgb_front", "rgb_left": "rgb_left",
-                  "rgb_right": "rgb_right", "rgb_rear": "rgb_rear", "rgb_back": "rgb_rear",
+_FRONT, _LEFT, _RIGHT, _REAR = CAMERAS
+SENSOR_FOLDERS = {"rgb": _FRONT, "rgb_front": _FRONT, "rgb_left": _LEFT, "rgb_right": _RIGHT,
+                  "rgb_rear": _REAR, "rgb_back": _REAR,
                   "seg_front": SEG_MEMBER, "semantics": SEG_MEMBER, "semantics_front": SEG_MEMBER}
 _IMAGE_EXT = {".png": "png", ".jpg": "jpg", ".jpeg": "jpg"}
 _KNOWN_KEYS = frozenset({"x", "y", "theta", "speed", "steer", "throttle", "brake", "command", "light_hazard"})
@@ -88,16 +89,6 @@ def _episode_id(root: Path, route: Path) -> str:
     return re.sub(r"[^A-Za-z0-9_-]+", "_", rel).strip("_") or "route"
 
 
-def _num(m: dict[str, Any], key: str, where: str, p: list[str]) -> float | None:
-    if key not in m:
-        return None
-    v = m[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        p.append(f"{where}: {key} must be a number, got {v!r}")
-        return None
-    return float(v)
-
-
 def to_native(src: dict[str, Any], frame: int, dt: float, xy_frame: str, where: str) -> tuple[dict[str, Any], list[str]]:
     """Map one TransFuser/LBC measurement record to a native measurement (right-handed, SI).
 
@@ -113,7 +104,7 @@ def to_native(src: dict[str, Any], frame: int, dt: float, xy_frame: str, where: 
     """
     p: list[str] = []
     m: dict[str, Any] = {F.FRAME: frame, F.TIMESTAMP: round(frame * dt, 9)}
-    x, y, theta = (_num(src, k, where, p) for k in ("x", "y", "theta"))
+    x, y, theta = (number_field(src, k, where, p) for k in ("x", "y", "theta"))
     if x is not None and y is not None:
         m[F.LOCATION] = [y, x, 0.0] if xy_frame == "gps" else [x, -y, 0.0]
     if theta is not None:
@@ -122,10 +113,10 @@ def to_native(src: dict[str, Any], frame: int, dt: float, xy_frame: str, where: 
         else:
             yaw = 90.0 - math.degrees(theta) if xy_frame == "gps" else -math.degrees(theta)
             m[F.ROTATION] = {"roll": 0.0, "pitch": 0.0, "yaw": (yaw + 180.0) % 360.0 - 180.0}
-    speed = _num(src, "speed", where, p)
+    speed = number_field(src, "speed", where, p)
     if speed is not None:
         m[F.SPEED] = speed
-    control = {k: v for k in ("steer", "throttle", "brake") if (v := _num(src, k, where, p)) is not None}
+    control = {k: v for k in ("steer", "throttle", "brake") if (v := number_field(src, k, where, p)) is not None}
     if control:
         m[F.CONTROL] = control
     if "command" in src:
@@ -211,28 +202,50 @@ class TransfuserReader:
             member = SENSOR_FOLDERS.get(d.name)
             if member is None:
                 unmapped.append(d.name)
-            elif member not in sensors:
+            elif member in sensors:
+                unmapped.append(f"{d.name} (a second {member} folder; the first one found is used)")
+            else:
                 sensors[member] = {n: f for f in d.iterdir()
                                    if f.suffix.lower() in _IMAGE_EXT and (n := _stem(f.name)) is not None}
         return sensors, unmapped
+
+    @staticmethod
+    def _ignored(route: Path) -> list[str]:
+        """Files in ``measurements/`` and the sensor folders not named like a frame (reported in the metadata)."""
+        ignored = [f for f in (route / MEASUREMENTS_DIR).iterdir() if not _is_measurement(f)]
+        for d in (p for p in route.iterdir() if p.is_dir() and p.name in SENSOR_FOLDERS):
+            ignored += [f for f in d.iterdir() if f.suffix.lower() not in _IMAGE_EXT or _stem(f.name) is None]
+        return sorted(f"{route.name}/{f.parent.name}/{f.name}" for f in ignored if not f.name.startswith("."))
 
     def _read(self, route: Path, episode: str) -> RawEpisode:
         sensors, unmapped_sensors = self._sensors(route)
         files = sorted((n, f) for f in (route / MEASUREMENTS_DIR).iterdir()
                        if _is_measurement(f) and (n := _stem(f.name)) is not None)
         frames, unmapped_keys, notes = [], set(), set()
-        for n, path in files:
-            where = f"{route.name}/{MEASUREMENTS_DIR}/{path.name}"
-            frame = RawFrame(episode, n, where, None)
-            try:
-                src, how = load_json_bytes(path.read_bytes(), where)
-                notes.update(how)
-                if not isinstance(src, dict):
-                    raise JSONDecodeProblem(f"{where}: expected a JSON object, got {type(src).__name__}")
-                frame.measurement, frame.problems = to_native(src, n, self.config.dt, self.config.xy_frame, where)
-                unmapped_keys.update(set(src) - _KNOWN_KEYS)
-            except JSONDecodeProblem as e:
-                frame.problems.append(str(e))
+        # Images whose number has no measurement file are frames too (quarantined with a reason below),
+        # so every input file is accounted for rather than dropped.
+        measured = {n for n, _ in files}
+        orphans = sorted({n for by_frame in sensors.values() for n in by_frame} - measured)
+        entries = sorted([(n, path) for n, path in files] + [(n, None) for n in orphans],
+                         key=lambda e: (e[0], e[1] is None, str(e[1])))
+        for n, path in entries:
+            if path is None:
+                where = f"{route.name}/{MEASUREMENTS_DIR}/{n:04d}.json"
+                frame = RawFrame(episode, n, where, None)
+                frame.problems.append(f"{where}: missing file (images numbered {n} exist without a measurement)")
+            else:
+                where = f"{route.name}/{MEASUREMENTS_DIR}/{path.name}"
+                frame = RawFrame(episode, n, where, None)
+                try:
+                    src, how = load_json_bytes(path.read_bytes(), where)
+                    notes.update(how)
+                    if not isinstance(src, dict):
+                        raise JSONDecodeProblem(f"{where}: expected a JSON object, got {type(src).__name__}")
+                    frame.measurement, frame.problems = to_native(src, n, self.config.dt, self.config.xy_frame,
+                                                                  where)
+                    unmapped_keys.update(set(src) - _KNOWN_KEYS)
+                except JSONDecodeProblem as e:
+                    frame.problems.append(str(e))
             for member, by_frame in sensors.items():
                 img = by_frame.get(n)
                 if img is None:
@@ -277,6 +290,8 @@ class TransfuserReader:
             meta["unmapped_sensors"] = unmapped_sensors
         if unmapped_keys:
             meta["unmapped_keys"] = sorted(unmapped_keys)
+        if ignored := self._ignored(route):
+            meta["ignored_files"] = ignored
         if notes:
             meta["decoding"] = sorted(notes)
         return meta

@@ -53,7 +53,7 @@ def test_load_index_errors_say_what_and_where(tmp_path: Path) -> None:
 
 
 def test_write_json_refuses_nan(tmp_path: Path) -> None:
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"x\.json: not written, a value is NaN or infinite"):
         write_json(tmp_path / "x.json", {"a": float("nan")})
     assert not (tmp_path / "x.json").exists()
 

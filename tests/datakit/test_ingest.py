@@ -324,6 +324,17 @@ def test_config_errors_name_the_option(tmp_path: Path, kw: dict[str, Any], messa
         IngestConfig(raw=tmp_path, out=tmp_path / "o", **kw)
 
 
+@pytest.mark.parametrize("text", ["inf", "nan", "0", "-5M", "", "12X"])
+def test_parse_bytes_refuses_non_sizes(text: str) -> None:
+    with pytest.raises(ConfigError, match=f"shard_bytes must be a positive size like 512M, 1G or 300000, got '{text}'"):
+        parse_bytes(text)
+
+
+def test_parse_bytes_units() -> None:
+    assert (parse_bytes("300K"), parse_bytes("1.5M"), parse_bytes("2GiB"), parse_bytes(4096)) == \
+        (300 * 2**10, 3 * 2**19, 2 * 2**30, 4096)
+
+
 def test_input_errors(tmp_path: Path) -> None:
     with pytest.raises(InputNotFoundError, match="raw-log folder does not exist"):
         ingest(_cfg(tmp_path / "missing", tmp_path / "o"))

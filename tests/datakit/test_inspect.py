@@ -36,6 +36,8 @@ def test_transfuser_report_lists_missing_and_problems(tmp_path: Path) -> None:
     text = rep.to_text()
     assert "format transfuser" in text and "missing: " in text and "seg_front (1/2 ep)" in text
     assert "validated 2 episode(s): 6/7 frames valid" in text
+    assert rep.not_read["unmapped_sensors"] == ["topdown"]
+    assert "  not read (unmapped_sensors): topdown" in text.splitlines()
 
 
 def test_native_validator_problems_and_limits(tmp_path: Path) -> None:

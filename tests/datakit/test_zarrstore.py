@@ -118,7 +118,7 @@ def test_frames_windows_by_index_and_key(store: Path) -> None:
         ds.index_of("ep_a_000006")
     with pytest.raises(MissingKeyError, match="no such sample key"):
         ds["ep_z_000000"]
-    with pytest.raises(IndexError):
+    with pytest.raises(IndexError, match=f"window {len(ds)} out of range for {len(ds)} windows"):
         ds[len(ds)]
     assert ds[-1]["keys"][-1] == "ep_b_000005"
     only = ZarrFrames(store, window=1, members=["rgb_left"], fields=["measurement.speed"])
@@ -155,3 +155,25 @@ def test_errors(dataset: Path, store: Path, tmp_path: Path) -> None:
         ZarrFrames(store, window=0)
     with pytest.raises(InputNotFoundError, match="not a zarr store"):
         ZarrFrames(tmp_path)
+
+
+def test_unknown_member_is_refused_not_dropped() -> None:
+    from datakit.errors import IndexMismatchError
+    from datakit.zarrstore import _EpisodeWriter
+
+    group = zarr.group(store=zarr.storage.MemoryStore())
+    w = _EpisodeWriter(group, "e", 1, {"split": "train"}, ZarrExportConfig(), None)
+    with pytest.raises(IndexMismatchError, match="e_000000: unexpected member 'depth.png'"):
+        w.add("e_000000", {"json": b'{"frame": 0}', "depth.png": b"x"})
+
+
+def test_summary_line_reports_fields_not_stored_as_arrays(store: Path) -> None:
+    from datakit.zarrstore import ZarrExportSummary
+
+    clean = ZarrExportSummary("d.zarr", 2, 14, 2**20, 1.0)
+    assert clean.line() == "exported 14 frames in 2 episodes to d.zarr (1.0 MiB, 1.0 s)"
+    s = ZarrExportSummary("d.zarr", 2, 14, 2**20, 1.0, ["ep_a: measurement.x: rows of different shapes"])
+    assert s.line().endswith("; 1 field(s) not stored as arrays, kept in the json array "
+                             "(e.g. ep_a: measurement.x: rows of different shapes)")
+    group = zarr.open_group(str(store), mode="r")
+    assert all(group[f"episodes/{e}"].attrs["skipped"] == [] for e in ("ep_a", "ep_b"))

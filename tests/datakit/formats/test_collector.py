@@ -74,8 +74,17 @@ def test_detect_counts_gzip_by_content(series_a: tuple[Path, list]) -> None:
     root, _ = series_a
     d = CollectorReader().detect(root)
     assert d.matched and "3 collector shard(s)" in d.reason and "2 gzip-compressed" in d.reason
+    assert "not named like a shard" not in d.reason
     miss = CollectorReader().detect(root / "navigation" / "nothing")
     assert not miss.matched
+
+
+def test_detect_names_tar_files_it_will_not_read(series_a: tuple[Path, list]) -> None:
+    root, _ = series_a
+    (root / "navigation" / "backup.tar").write_bytes(b"")
+    d = CollectorReader().detect(root)
+    assert d.matched
+    assert "1 other .tar file(s) not named like a shard are NOT read, e.g. navigation/backup.tar" in d.reason
 
 
 def test_segmentation_records_each_rule(series_a: tuple[Path, list]) -> None:

@@ -155,6 +155,14 @@ def test_missing_measurements_folder_and_stray_files(raw):
     assert len(ep.frames) == 3 and all(f.measurement is None for f in ep.frames)
 
 
+def test_unknown_sensor_folder_is_reported_not_dropped_silently(raw):
+    (raw / "ep_b/seg_left").mkdir()
+    (raw / "ep_b/.cache").mkdir()   # hidden: not part of the log
+    ep = READER.read_episode(raw, "ep_b")
+    assert ep.meta["unmapped_sensors"] == ["seg_left"] and ep.problems == []
+    assert "unmapped_sensors" not in READER.read_episode(raw, "ep_a").meta
+
+
 def test_two_images_for_one_frame(raw):
     (raw / "ep_b/rgb_front/000001.png").write_bytes(b"x")
     f1 = READER.read_episode(raw, "ep_b").frames[1]

@@ -128,3 +128,23 @@ def test_ingest_end_to_end_field_by_field(tmp_path: Path) -> None:
         assert members["rgb_left.png"] == (route / "rgb_left" / f"{i:04d}.png").read_bytes()
         assert members["seg_front.png"] == (route / "semantics" / f"{i:04d}.png").read_bytes()
     assert index["episodes"]["routes_town01_w2"]["town"] == "Town01"
+    assert index["episodes"]["routes_town01_w2"]["not_read"] == {
+        "unmapped_sensors": ["topdown"],
+        "unmapped_keys": ["target_speed", "vehicle_hazard", "waypoints", "x_command", "y_command"]}
+
+
+def test_image_without_measurement_is_a_frame_and_stray_files_are_reported(tmp_path: Path) -> None:
+    route = tmp_path / "route_00"
+    write_transfuser_route(route, 3, cameras=("rgb_front",), extra_folders=())
+    (route / "measurements" / "0002.json").unlink()
+    (route / "measurements" / "notes.txt").write_text("x")
+    (route / "rgb_front" / "preview.png").write_bytes((route / "rgb_front" / "0000.png").read_bytes())
+    ep, = TransfuserReader().iter_episodes(tmp_path)
+    assert [f.frame for f in ep.frames] == [0, 1, 2]
+    orphan = ep.frames[2]
+    assert orphan.measurement is None and "rgb_front" in orphan.images
+    assert orphan.problems == ["route_00/measurements/0002.json: missing file "
+                               "(images numbered 2 exist without a measurement)"]
+    assert ep.meta["ignored_files"] == ["route_00/measurements/notes.txt", "route_00/rgb_front/preview.png"]
+    v = validate_episode(ep)
+    assert v.frames_seen == 3 and v.frames_ok == 2
