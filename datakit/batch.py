@@ -146,6 +146,7 @@ class Plan:
 
 # ---- one frame ----------------------------------------------------------------------------------
 
+
 _JSON = json.JSONDecoder()      # its decode() on str: json.loads without the bytes encoding sniffing
 
 def _field(record: Mapping[str, Any], parts: tuple[str, ...]) -> Any:

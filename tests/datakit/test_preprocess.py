@@ -104,3 +104,22 @@ def test_decoders_reject_garbage():
         decode_seg(rgb_png)
     with pytest.raises(ValueError, match="crop \\(0, 0, 8, 8\\) does not fit a 4×4 image"):
         Preprocess(crop=(0, 0, 8, 8)).image(rgb_png)
+
+
+@pytest.mark.parametrize("pre", [Preprocess(), Preprocess(color="gray"), Preprocess(rotate=360.0),
+                                 Preprocess(crop=(1, 2, 10, 12), resize=(8, 6), rotate=90.0)])
+def test_decoder_equals_image_and_seg(pre):
+    rng = np.random.default_rng(0)
+    jpg = cv2.imencode(".jpg", rng.integers(0, 255, (16, 20, 3), dtype=np.uint8))[1].tobytes()
+    png = cv2.imencode(".png", rng.integers(0, 23, (16, 20), dtype=np.uint8))[1].tobytes()
+    image, seg = pre.decoder(), pre.decoder(seg=True)
+    for data in (jpg, memoryview(jpg)):
+        out = image(data)
+        assert out.dtype == np.uint8 and np.array_equal(out, pre.image(jpg)) and out.shape == pre.image(jpg).shape
+    assert np.array_equal(seg(memoryview(png)), pre.seg(png)) and seg(png).shape == pre.seg(png).shape
+    with pytest.raises(ValueError, match="not a decodable image"):
+        image(b"\x00garbage" * 20)
+    with pytest.raises(ValueError, match="not a decodable image \\(0 bytes\\)"):
+        seg(memoryview(b""))
+    with pytest.raises(ValueError, match="segmentation must be single-channel uint8"):
+        seg(jpg)
