@@ -42,6 +42,8 @@ class ProgressBar:
         return self
 
     def __exit__(self, kind: type[BaseException] | None, err: BaseException | None, tb: TracebackType | None) -> None:
+        if kind is not None:  # a failed command ends on its one-line error, not on a half-drawn bar
+            self._progress.update(self._task, visible=False)
         self._progress.__exit__(kind, err, tb)
 
     def update(self, completed: int | None = None, total: int | None = None, **counters: int) -> None:
