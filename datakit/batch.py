@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from datakit.errors import LoaderError, MissingKeyError, SchemaError, ShardCorruptError
-from datakit.schema import JSON_MEMBER, SEG_MEMBER, T
+from datakit.schema import JSON_MEMBER, SEG_MEMBER, S, T
 from datakit.shards import ShardCache
 from datakit.windows import DatasetSource, WindowIndex, num_batches
 
@@ -164,7 +164,7 @@ def _json_fields(plan: Plan, doc: Any, row: int) -> dict[str, Any]:
     the cell's shape)."""
     out: dict[str, Any] = {}
     try:
-        measurement, targets = doc["measurement"], doc["targets"]
+        measurement, targets = doc[S.MEASUREMENT], doc[S.TARGETS]
     except (KeyError, TypeError) as e:
         raise SchemaError(f"sample {plan.key(row)}: JSON lacks 'measurement'/'targets' ({e!r})") from None
     for name, parts, width in plan.measurement_paths:
@@ -496,7 +496,7 @@ def target_shapes(plan: Plan) -> dict[str, tuple[int, ...]]:
         if name not in LIST_TARGETS:
             shapes[name] = ()
             continue
-        value = doc.get("targets", {}).get(name)
+        value = doc.get(S.TARGETS, {}).get(name)
         if value is None:
             raise SchemaError(f"sample {plan.key(0)}: target {name} is absent; cannot size it")
         shapes[name] = np.asarray(value).shape

@@ -55,7 +55,7 @@ from datakit.formats import READERS
 from datakit.formats.detect import AUTO, build_reader, detect_format, reader_config
 from datakit.formats.base import Reader, RawEpisode
 from datakit.journal import Journal, ResumePlan, clean_shards_dir, iter_journal, plan_resume, restart_journal
-from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, F, T, sample_key
+from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, F, S, T, sample_key
 from datakit.shards import (
     PARTIAL_SUFFIX,
     EncodedSample,
@@ -265,8 +265,8 @@ def process_episode(reader: Reader, root: Path, episode: str, validation: Valida
         m = raw.measurement
         members = [(f"{name}.{raw.images[name].ext.lower().replace('jpeg', 'jpg')}", v.data[name])
                    for name in IMAGE_MEMBERS if name in v.data]
-        doc = {"schema_version": DATASET_SCHEMA_VERSION, "key": key, "episode": episode,
-               "frame": raw.frame, "measurement": m, "targets": tgt}
+        doc = {S.SCHEMA_VERSION: DATASET_SCHEMA_VERSION, S.KEY: key, S.EPISODE: episode,
+               S.FRAME: raw.frame, S.MEASUREMENT: m, S.TARGETS: tgt}
         members.append((JSON_MEMBER, _SAMPLE_JSON.encode(doc).encode()))
         samples.append(encode_sample(key, members))
         classes = {"branch": tgt[T.BRANCH], "command": m[F.COMMAND], "light": tgt.get(T.LIGHT),

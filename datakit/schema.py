@@ -26,6 +26,7 @@ __all__ = [
     "LEAD_BINS_M",
     "NUM_LEAD_CLASSES",
     "F",
+    "S",
     "T",
     "load_json_schema",
     "sample_key",
@@ -79,6 +80,17 @@ class F:
 
     REQUIRED = (FRAME, TIMESTAMP, LOCATION, ROTATION, SPEED, CONTROL, COMMAND)
     OPTIONAL = (VELOCITY, IMU, GNSS, ROUTE, TRAFFIC_LIGHT, LEAD_VEHICLE, EVENTS)
+
+
+class S:
+    """Top-level fields of a processed sample's ``{key}.json`` (``schemas/sample.schema.json``)."""
+
+    SCHEMA_VERSION = "schema_version"  # DATASET_SCHEMA_VERSION
+    KEY = "key"                        # sample key, ``sample_key(episode, frame)``
+    EPISODE = "episode"                # episode id
+    FRAME = "frame"                    # frame index within the episode
+    MEASUREMENT = "measurement"        # the raw measurement record (F names), as validated
+    TARGETS = "targets"                # derived targets (T names)
 
 
 class T:

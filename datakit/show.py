@@ -28,7 +28,7 @@ import pyarrow.compute as pc
 
 from datakit.dataset import load_frames, load_index
 from datakit.errors import MissingKeyError, OutputNotWritableError, ShardCorruptError
-from datakit.schema import BRANCHES, CAMERAS, JSON_MEMBER, NUM_SEG_CLASSES, SEG_MEMBER, F, T, parse_sample_key
+from datakit.schema import BRANCHES, CAMERAS, JSON_MEMBER, NUM_SEG_CLASSES, SEG_MEMBER, F, S, T, parse_sample_key
 from datakit.shards import ShardFile
 from datakit.stats import COMMAND_NAMES, LEAD_CLASS_NAMES
 
@@ -156,7 +156,7 @@ def _tile(img: np.ndarray | None, name: str, w: int, h: int) -> np.ndarray:
 
 
 def _text_lines(doc: Mapping[str, Any], mount_known: bool) -> list[str]:
-    m, t = doc.get("measurement", {}), doc.get("targets", {})
+    m, t = doc.get(S.MEASUREMENT, {}), doc.get(S.TARGETS, {})
     cmd = m.get(F.COMMAND)
     branch = t.get(T.BRANCH)
     lines = [str(doc.get("key", "")),
@@ -210,7 +210,7 @@ def render_sample(members: Mapping[str, bytes], index: Mapping[str, Any]) -> np.
 
     # Front view with the target waypoints projected onto the ground.
     view = front.copy()
-    t = doc.get("targets", {})
+    t = doc.get(S.TARGETS, {})
     wps = np.asarray(t.get(T.WAYPOINTS, []), dtype=np.float64).reshape(-1, 2)
     valid = list(t.get(T.WAYPOINTS_VALID, [True] * len(wps)))
     uv = project_ground_points(wps, camera, w, h)

@@ -23,7 +23,7 @@ from typing import Any, BinaryIO, Callable, Iterator
 
 from datakit.dataset import FRAMES_FILE, DatasetPaths, load_frames, load_index
 from datakit.errors import ConfigError, ShardCorruptError
-from datakit.schema import CAMERAS, JSON_MEMBER, SEG_MEMBER, parse_sample_key
+from datakit.schema import CAMERAS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
 from datakit.shards import OFFSETS_SUFFIX, PARTIAL_SUFFIX, offsets_path
 from datakit.validation import check_image
 
@@ -32,7 +32,7 @@ __all__ = ["VerifyProblem", "VerifyReport", "ShardCheck", "verify_dataset", "ver
 _IMAGE_EXTS = ("jpg", "png")
 _MEMBER_ORDER = {**{f"{cam}.{ext}": i for i, cam in enumerate(CAMERAS) for ext in _IMAGE_EXTS},
                  f"{SEG_MEMBER}.png": len(CAMERAS), JSON_MEMBER: len(CAMERAS) + 1}
-_SAMPLE_KEYS = ("schema_version", "key", "episode", "frame", "measurement", "targets")
+_SAMPLE_KEYS = (S.SCHEMA_VERSION, S.KEY, S.EPISODE, S.FRAME, S.MEASUREMENT, S.TARGETS)
 _CHUNK = 1 << 20
 
 

@@ -35,7 +35,7 @@ import numpy as np
 from datakit.dataset import load_index, shard_entries
 from datakit.errors import ConfigError, IndexMismatchError, InputNotFoundError, MissingKeyError, OutputNotWritableError
 from datakit.preprocess import decode_image, decode_seg
-from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, SEG_MEMBER, parse_sample_key
+from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
 from datakit.shards import ShardFile
 
 __all__ = ["ZarrExportConfig", "ZarrExportSummary", "export_zarr", "ZarrFrames", "ZARR_FORMAT_NAME",
@@ -45,7 +45,7 @@ ZARR_FORMAT_NAME = "datakit-zarr"
 ZARR_LAYOUT_VERSION = 1
 EPISODES_GROUP = "episodes"
 KEYS, FRAME = "keys", "frame"
-_SECTIONS = ("measurement", "targets")
+_SECTIONS = (S.MEASUREMENT, S.TARGETS)
 _BOOL_ABSENT = -1
 
 
