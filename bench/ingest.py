@@ -34,9 +34,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import psutil
 import pyarrow.parquet  # noqa: F401  (imported up front: import time is not ingest time)
 
+from _rss import peak_rss
 from datakit.ingest import IngestConfig, ingest
 from datakit.schema import EPISODE_FILE
 
@@ -123,19 +123,7 @@ def _peak_rss(raw: Path, out: Path, workers: int) -> int:
     shutil.rmtree(out, ignore_errors=True)
     cmd = [sys.executable, "-m", "datakit.cli", "ingest", str(raw), "--out", str(out),
            "--workers", str(workers), "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=_ROOT)
-    ps = psutil.Process(proc.pid)
-    peak = 0
-    while proc.poll() is None:
-        try:
-            procs = [ps, *ps.children(recursive=True)]
-            peak = max(peak, sum(p.memory_info().rss for p in procs if p.is_running()))
-        except psutil.Error:
-            pass
-        time.sleep(0.02)
-    if proc.returncode != 0:
-        raise RuntimeError(f"ingest failed: {proc.stderr.read().decode()}")
-    return peak
+    return peak_rss(cmd, cwd=_ROOT)
 
 
 def main() -> None:

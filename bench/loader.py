@@ -50,6 +50,7 @@ import psutil
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from _rss import peak_rss
 from datakit.dataset import load_index
 from datakit.ingest import IngestConfig, ingest
 from datakit.loader import Loader, LoaderConfig
@@ -221,18 +222,7 @@ def per_file_rate(raw: Path, workers: int, epochs: int = 2) -> tuple[float, floa
 def peak_rss_mb(ds: Path) -> float:
     """Peak RSS (MiB) of a subprocess (+ its 2 workers) reading one full epoch of ``ds``."""
     cmd = [sys.executable, __file__, "--rss-child", str(ds)]
-    proc = psutil.Popen(cmd, stdout=subprocess.DEVNULL)
-    peak = 0
-    while proc.poll() is None:
-        try:
-            tree = [proc, *proc.children(recursive=True)]
-            peak = max(peak, sum(p.memory_info().rss for p in tree if p.is_running()))
-        except psutil.Error:
-            pass
-        time.sleep(0.02)
-    if proc.returncode:
-        raise RuntimeError(f"{cmd} failed with exit code {proc.returncode}")
-    return peak / 2**20
+    return peak_rss(cmd) / 2**20
 
 
 def _rss_child(ds: str) -> None:

@@ -19,15 +19,10 @@ __all__ = ["run_demo"]
 
 def _run(args: list[str]) -> None:
     print(f"\n$ datakit {shlex.join(args)}", flush=True)
-    try:
-        app(args, standalone_mode=False)
-    except SystemExit as e:  # typer.Exit inside standalone_mode=False still surfaces as an exit code
-        if e.code:
-            raise
-    except Exception as e:  # click.exceptions.Exit carries the code too
-        code = getattr(e, "exit_code", 1)
-        if code:
-            raise SystemExit(f"demo step failed: datakit {shlex.join(args)}") from e
+    # standalone_mode=False: click returns a command's exit code instead of exiting; user errors
+    # were already printed as one line by the command
+    if app(args, standalone_mode=False):
+        raise SystemExit(f"demo step failed: datakit {shlex.join(args)}")
 
 
 def run_demo(out: Path, episodes: int = 4, frames: int = 100, size: int = 256, seed: int = 0) -> Path:

@@ -24,7 +24,7 @@ from typing import Any, BinaryIO, Callable, Iterator
 from datakit.dataset import FRAMES_FILE, DatasetPaths, load_frames, load_index
 from datakit.errors import ConfigError, ShardCorruptError
 from datakit.schema import CAMERAS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
-from datakit.shards import OFFSETS_SUFFIX, PARTIAL_SUFFIX, offsets_path
+from datakit.shards import OFFSETS_SUFFIX, PARTIAL_SUFFIX, load_offsets, offsets_path
 from datakit.validation import check_image
 
 __all__ = ["VerifyProblem", "VerifyReport", "ShardCheck", "verify_dataset", "verify_shard"]
@@ -190,11 +190,10 @@ def verify_shard(path: Path, entry: dict[str, Any]) -> ShardCheck:
     side_path = offsets_path(path)
     sidecar: list[dict[str, Any]] | None = None
     try:
-        sidecar = json.loads(side_path.read_text())["samples"]
-    except FileNotFoundError:
-        res.problems.append(f"offsets sidecar {side_path.name} missing")
-    except (ValueError, KeyError, TypeError) as e:
-        res.problems.append(f"offsets sidecar {side_path.name} malformed ({e})")
+        sidecar = load_offsets(path)
+    except ShardCorruptError as e:
+        what = f"malformed ({e.__cause__})" if side_path.exists() else "missing"
+        res.problems.append(f"offsets sidecar {side_path.name} {what}")
 
     seen: set[str] = set()
     with open(path, "rb") as raw:

@@ -196,3 +196,10 @@ def test_synth_ingest_verify_round_trip(tmp_path: Path) -> None:
     bad = verify_dataset(out)
     assert bad.bad_shards == [victim]
     assert any("size is" in p.message for p in bad.problems)
+
+
+def test_malformed_sidecar_is_named(dataset: Path) -> None:
+    (dataset / "shards/train-000001.offsets.json").write_text('{"samples": 3}')
+    messages = [str(p) for p in verify_dataset(dataset).problems]
+    assert ("shards/train-000001.tar: offsets sidecar train-000001.offsets.json malformed "
+            "('samples' is not a list)") in messages
