@@ -18,7 +18,7 @@ $(VENV)/.installed: pyproject.toml
 venv: $(VENV)/.installed
 
 demo: venv
-	$(PY) -m datakit.demo --out $(DEMO)
+	$(PY) -m pipelines.demo --out $(DEMO)
 
 test: venv
 	$(PY) -m pytest -n 2 tests

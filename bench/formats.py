@@ -8,10 +8,10 @@ needs — the front RGB image (H×W×3 uint8), the segmentation (H×W uint8) and
   reshape the list to an array, ``cv2.imdecode`` the JPEG;
 - ``collector_webdataset_samples_per_s``: the same through ``webdataset.WebDataset`` (its tar reader,
   our decoding), the authors' loader library;
-- ``datakit_samples_per_s``: the ingested dataset's shards (``datakit.shards.read_shard``), decoding
+- ``datakit_samples_per_s``: the ingested dataset's shards (``datakit.store.shards.read_shard``), decoding
   the JPEG, the segmentation PNG and the small sample JSON;
 - ``datakit_random_samples_per_s``: the same frames in random order by the shards' offsets sidecars
-  (``datakit.shards.ShardFile``), decoded;
+  (``datakit.store.shards.ShardFile``), decoded;
 - ``zarr_random_samples_per_s``: single frames in random order from ``datakit export-zarr``'s store
   (``ZarrFrames(window=1)``), stored decoded (``--chunk-frames`` frames per image chunk);
 - ``ratio_datakit_to_collector`` = datakit / collector (tarfile).
@@ -38,11 +38,11 @@ import numpy as np
 _ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(_ROOT))
 
-from datakit.dataset import load_index  # noqa: E402
+from datakit.store.index import load_index  # noqa: E402
 from datakit.ingest import IngestConfig, ingest  # noqa: E402
-from datakit.preprocess import decode_image, decode_seg  # noqa: E402
-from datakit.shards import ShardFile, load_offsets, read_shard  # noqa: E402
-from datakit.zarrstore import ZarrExportConfig, ZarrFrames, export_zarr  # noqa: E402
+from datakit.media import decode_image, decode_seg  # noqa: E402
+from datakit.store.shards import ShardFile, load_offsets, read_shard  # noqa: E402
+from datakit.store.zarrstore import ZarrExportConfig, ZarrFrames, export_zarr  # noqa: E402
 from tests.datakit.formats.writers import CollectorSample, collector_record, write_collector_series  # noqa: E402
 
 

@@ -1,4 +1,4 @@
-"""Benchmark of ``datakit.loader`` (issue 4); prints one JSON object.
+"""Benchmark of ``datakit.load.loader`` (issue 4); prints one JSON object.
 
 On synthetic data (``datakit synth``: four 256×256 cameras + front segmentation; default
 8 episodes × 250 = 2,000 frames), batch 64, members = the four cameras, the segmentation and the
@@ -6,7 +6,7 @@ sample JSON (one measurement field and two targets):
 
 - ``decode_limit_sps[P]``: P processes, each decoding its share of exactly those members
   (``cv2.imdecode`` to RGB / unchanged, ``json.loads``) from bytes already in memory, no pipeline;
-- ``loader_sps[W]``: a full shuffled epoch of :class:`datakit.loader.Loader` with W persistent
+- ``loader_sps[W]``: a full shuffled epoch of :class:`datakit.load.loader.Loader` with W persistent
   workers, the best epoch after the first (steady training rate); ``loader_first_epoch_sps[W]``
   is the first epoch, worker start-up included;
 - ``per_file_sps[W]``: a straightforward per-file ``torch.utils.data.Dataset`` over the raw native
@@ -38,7 +38,6 @@ import math
 import multiprocessing as mp
 import os
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -51,11 +50,12 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from _rss import peak_rss
-from datakit.dataset import load_index
+from datakit.store.index import load_index
 from datakit.ingest import IngestConfig, ingest
-from datakit.loader import Loader, LoaderConfig
+from datakit.load.config import LoaderConfig
+from datakit.load.loader import Loader
 from datakit.schema import CAMERAS, EPISODE_FILE, JSON_MEMBER, MEASUREMENTS_DIR, SEG_MEMBER, F, T
-from datakit.shards import load_offsets
+from datakit.store.shards import load_offsets
 from datakit.synth import SynthConfig, synthesize
 
 BATCH = 64

@@ -25,6 +25,9 @@ __all__ = [
     "LIGHT_STATES",
     "LEAD_BINS_M",
     "NUM_LEAD_CLASSES",
+    "COMMAND_NAMES",
+    "LIGHT_NAMES",
+    "LEAD_CLASS_NAMES",
     "F",
     "S",
     "T",
@@ -58,6 +61,11 @@ LIGHT_STATES: tuple[str, ...] = ("red", "yellow", "green", "none")
 # Lead-vehicle distance classes (paper): [0,10) [10,20) [20,30) [30,40) [40,100] m; none → last.
 LEAD_BINS_M: tuple[float, ...] = (10.0, 20.0, 30.0, 40.0)
 NUM_LEAD_CLASSES = 5
+
+# Readable names of class values (stats tables, `datakit show`, reports).
+COMMAND_NAMES = {v: k for k, v in ROAD_OPTION.items()}             # RoadOption int → name
+LIGHT_NAMES: tuple[str, ...] = ("red/yellow", "green/none")        # light target 0, 1
+LEAD_CLASS_NAMES: tuple[str, ...] = ("0-10 m", "10-20 m", "20-30 m", "30-40 m", "40-100 m/none")  # lead_class 0..4
 
 
 class F:

@@ -6,7 +6,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Protocol
 
-__all__ = ["ImageRef", "RawFrame", "RawEpisode", "Detection", "Reader"]
+__all__ = ["NOT_READ_KEYS", "ImageRef", "RawFrame", "RawEpisode", "Detection", "Reader"]
+
+# Keys of RawEpisode.meta listing source content that has no place in the dataset (docs/formats.md);
+# ingest records them per episode in index.json ("not_read"), inspect prints them.
+NOT_READ_KEYS: tuple[str, ...] = ("unmapped_sensors", "unmapped_keys", "ignored_files")
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ raw_logs/<episode_id>/
 A frame is the set of files sharing a stem, taken from the union of stems over
 ``measurements/`` and the member folders, so no file is dropped: a stem with images but no
 measurement becomes a frame with ``measurement=None`` and a problem, and a frame missing an image
-that other frames have is reported by :mod:`datakit.validation`. Images are :class:`ImageRef`
+that other frames have is reported by :mod:`datakit.ingest.validation`. Images are :class:`ImageRef`
 paths, read lazily (validation reads each once). The reader never raises for bad content: it
 records problems (per frame, or per episode for a missing/invalid ``episode.json``).
 """

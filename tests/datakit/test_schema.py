@@ -24,8 +24,8 @@ from datakit.schema import (
     parse_sample_key,
     sample_key,
 )
-from datakit.schemacheck import check_measurement
-from datakit.targets import compute_targets
+from datakit.ingest.schemacheck import check_measurement
+from datakit.ingest.targets import compute_targets
 from tests.datakit.factories import make_measurement, write_native_episode
 
 NAMES = ("episode", "measurement", "sample")

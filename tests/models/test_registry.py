@@ -9,7 +9,7 @@ import torch
 from typer.testing import CliRunner
 
 import models
-from datakit.cli import app
+from pipelines.cli import app
 from models.registry import NETWORKS, build, config_class, summary
 
 SIZE = 64

@@ -14,7 +14,7 @@ from datakit.errors import ConfigError, InputNotFoundError
 from datakit.formats.carla import decide_convention
 from datakit.formats.collector import CollectorConfig, CollectorReader, parse_shard_name
 from datakit.schema import F, ROAD_OPTION, SEG_MEMBER
-from datakit.validation import check_episode_meta, check_measurement, validate_episode
+from datakit.ingest.validation import check_episode_meta, check_measurement, validate_episode
 from tests.datakit.formats.writers import (CollectorSample, collector_record, make_image, rotate_stored,
                                            write_collector_series)
 
@@ -254,7 +254,7 @@ def test_non_strict_json_members_segment_like_strict(tmp_path: Path) -> None:
 
 
 def _dataset_samples(out: Path) -> dict[str, dict[str, bytes]]:
-    """The ingested dataset's samples read with plain tarfile (independent of datakit.shards)."""
+    """The ingested dataset's samples read with plain tarfile (independent of datakit.store.shards)."""
     import json
     import tarfile
 
@@ -335,7 +335,7 @@ def test_cli_ingest_auto_detects_and_passes_reader_options(tmp_path: Path) -> No
 
     from typer.testing import CliRunner
 
-    from datakit.cli import app
+    from pipelines.cli import app
 
     samples = _drive([0, 3, 6], 0.0, rolled=True) + _drive([9, 12, 15], 400.0, rolled=True)
     write_collector_series(tmp_path / "raw", "Town04_SoftRainNoon_aggressive", samples, per_shard=2, gzip_compress=True)

@@ -11,7 +11,7 @@ from datakit.errors import InputNotFoundError
 from datakit.formats.base import Reader
 from datakit.formats.native import NativeReader
 from datakit.schema import CAMERAS, SEG_MEMBER
-from datakit.validation import validate_episode
+from datakit.ingest.validation import validate_episode
 from tests.datakit.factories import write_native_episode
 
 READER = NativeReader()

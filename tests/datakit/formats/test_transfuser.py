@@ -12,7 +12,7 @@ import pytest
 from datakit.errors import ConfigError, InputNotFoundError
 from datakit.formats.transfuser import TransfuserConfig, TransfuserReader
 from datakit.schema import F, SEG_MEMBER
-from datakit.validation import check_episode_meta, check_measurement, validate_episode
+from datakit.ingest.validation import check_episode_meta, check_measurement, validate_episode
 from tests.datakit.formats.writers import write_transfuser_route
 
 

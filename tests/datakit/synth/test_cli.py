@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typer.testing import CliRunner
 
-from datakit.cli import app
+from pipelines.cli import app
 
 
 def test_synth_writes_and_summarises(tmp_path) -> None:

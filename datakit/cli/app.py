@@ -1,0 +1,218 @@
+"""The data commands of ``datakit``: synth, ingest, verify, stats, show, inspect, export-zarr.
+
+Each is thin: it parses its options, builds the stage's config, calls one library function inside
+:func:`~datakit.cli.common.run_command` and prints a one-line summary; long work shows a
+:class:`~datakit.cli.progress.ProgressBar`. Library modules are imported inside the commands so
+``datakit --help`` stays fast. The full ``datakit`` command (these plus models, training,
+caching, evaluation, study) is assembled in :mod:`pipelines.cli`.
+"""
+
+from __future__ import annotations
+
+import json
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from datakit.cli.common import (ConventionOpt, DatasetArg, FormatOpt, FrameDtOpt, JsonOpt, JumpOpt, OverwriteOpt,
+                                ProgressOpt, RotateOpt, XYFrameOpt, reader_options, run_command)
+from datakit.cli.progress import ProgressBar
+
+__all__ = ["app"]
+
+app = typer.Typer(add_completion=False)
+
+
+# ---- synth ---------------------------------------------------------------------------------
+
+
+class ImageFormat(str, Enum):
+    jpg = "jpg"
+    png = "png"
+
+
+@app.command("synth")
+def synth(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder to write episode folders into.")],
+    episodes: Annotated[int, typer.Option(help="Number of episodes.")] = 4,
+    frames: Annotated[int, typer.Option(help="Frames per episode.")] = 100,
+    size: Annotated[int, typer.Option(help="Camera image width = height, px.")] = 256,
+    seed: Annotated[int, typer.Option(help="Seed (≥ 0); same arguments give byte-identical files.")] = 0,
+    fps: Annotated[float, typer.Option(help="Frames per second of the log.")] = 10.0,
+    towns: Annotated[int, typer.Option(help="Distinct town layouts; episode e uses layout e % towns.")] = 2,
+    jpeg_quality: Annotated[int, typer.Option(help="JPEG quality 1..100 of the rgb cameras.")] = 90,
+    image_format: Annotated[ImageFormat, typer.Option("--format", help="Encoding of the rgb cameras.")]
+    = ImageFormat.jpg,
+    steer_noise: Annotated[float, typer.Option(
+        help="Steering perturbations per second (recovery data; the logged control stays the autopilot's).")] = 0.0,
+    workers: Annotated[int, typer.Option("--workers", "-j", help="Processes over episodes.")] = 1,
+    overwrite: OverwriteOpt = False,
+    progress: ProgressOpt = True,
+) -> None:
+    """Drive the autopilot through the synthetic town and write rollouts in the native layout."""
+    from datakit.synth import SynthConfig, synthesize
+
+    cfg = run_command(lambda: SynthConfig(
+        out=out, episodes=episodes, frames=frames, size=size, seed=seed, fps=fps, towns=towns,
+        jpeg_quality=jpeg_quality, image_format=image_format.value, steer_noise=steer_noise,
+        workers=workers, overwrite=overwrite))
+    with ProgressBar("synth", "frames", enabled=progress) as bar:
+        bar.update(completed=0, total=cfg.episodes * cfg.frames)
+        summary = run_command(synthesize, cfg, progress=bar.advance)
+    typer.echo(summary.line())
+
+
+# ---- ingest --------------------------------------------------------------------------------
+
+
+class SplitField(str, Enum):
+    town = "town"
+    weather = "weather"
+
+
+class WaypointMode(str, Enum):
+    distance = "distance"
+    time = "time"
+
+
+@app.command("ingest")
+def ingest(
+    raw: Annotated[Path, typer.Argument(help="Raw-log root: a folder of episode folders (or one).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset directory to write.")],
+    fmt: FormatOpt = "auto",
+    rotate_images: RotateOpt = None,
+    jump_m: JumpOpt = None,
+    command_convention: ConventionOpt = None,
+    xy_frame: XYFrameOpt = None,
+    frame_dt: FrameDtOpt = None,
+    workers: Annotated[int, typer.Option("--workers", "-j", help="Processes over episodes.")] = 1,
+    shard_samples: Annotated[int, typer.Option(help="Samples per shard, at most.")] = 1000,
+    shard_bytes: Annotated[str, typer.Option(help="Bytes per shard, about (e.g. 512M, 1G).")] = "512M",
+    val_fraction: Annotated[float, typer.Option(help="Share of episodes held out as val, by seeded hash.")] = 0.1,
+    split_seed: Annotated[int, typer.Option(help="Seed of the fraction split.")] = 0,
+    split_by: Annotated[SplitField | None, typer.Option(help="Hold out episodes by this episode.json field.")] = None,
+    holdout: Annotated[str, typer.Option(help="Comma-separated values of --split-by that go to val.")] = "",
+    waypoints: Annotated[WaypointMode, typer.Option(help="Waypoint horizons: arc length (m) or time (s).")]
+    = WaypointMode.distance,
+    strict: Annotated[bool, typer.Option("--strict", help="Fail (exit 1) if anything is quarantined.")] = False,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run in --out.")] = False,
+    overwrite: OverwriteOpt = False,
+    progress: ProgressOpt = True,
+) -> None:
+    """Validate raw logs, quarantine bad frames, derive targets and write WebDataset shards + index."""
+    from datakit.ingest import IngestConfig, ingest as run_ingest, parse_bytes
+    from datakit.ingest.targets import TargetsConfig
+
+    cfg = run_command(lambda: IngestConfig(
+        raw=raw, out=out, format=fmt, workers=workers, shard_samples=shard_samples,
+        shard_bytes=parse_bytes(shard_bytes), val_fraction=val_fraction, split_seed=split_seed,
+        split_by=split_by.value if split_by else None, holdout=holdout, strict=strict, resume=resume,
+        overwrite=overwrite, targets=TargetsConfig(mode=waypoints.value),
+        reader_options=reader_options(rotate_images, jump_m, command_convention, xy_frame, frame_dt)))
+    with ProgressBar("ingest", "episodes", rate_of="frames", enabled=progress, frames=0) as bar:
+        summary = run_command(run_ingest, cfg, progress=lambda frames, done, total: bar.update(done, total,
+                                                                                           frames=frames))
+    for w in summary.warnings:
+        typer.echo(f"warning: {w}", err=True)
+    typer.echo(summary.line())
+
+
+# ---- verify / stats / show -----------------------------------------------------------------
+
+
+@app.command("verify")
+def verify(
+    dataset: DatasetArg,
+    workers: Annotated[int, typer.Option("--workers", "-j", min=1, help="Processes checking shards.")] = 1,
+    as_json: JsonOpt = False,
+    progress: ProgressOpt = True,
+) -> None:
+    """Recompute sha256, sizes and counts against index.json and decode every sample; exit 1 naming each bad shard."""
+    from datakit.store.verify import verify_dataset
+
+    with ProgressBar("verify", "shards", rate_of="samples", enabled=progress, samples=0) as bar:
+        report = run_command(verify_dataset, dataset, workers=workers,
+                             progress=lambda done, total, samples: bar.update(done, total, samples=samples))
+    if as_json:
+        typer.echo(json.dumps(report.to_dict(), indent=1))
+    else:
+        for w in report.warnings:
+            typer.echo(f"warning: {w}", err=True)
+        for p in report.problems:
+            typer.echo(f"corrupt: {p}", err=True)
+        typer.echo(report.summary(), err=not report.ok)
+    if not report.ok:
+        raise typer.Exit(code=1)
+
+
+@app.command("stats")
+def stats(dataset: DatasetArg, as_json: JsonOpt = False) -> None:
+    """Counts per split/town/weather/command and class balance (light, lead class) from frames.parquet."""
+    from datakit.store.stats import dataset_stats, print_stats
+
+    result = run_command(dataset_stats, dataset)
+    if as_json:
+        typer.echo(json.dumps(result, indent=1))
+    else:
+        print_stats(result)
+
+
+@app.command("show")
+def show(
+    dataset: DatasetArg,
+    key: Annotated[str, typer.Option("--key", "-k", help="Sample key {episode}_{frame:06d}.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output image (.png).")] = Path("frame.png"),
+) -> None:
+    """Render one frame: four cameras, segmentation overlay, projected waypoints, command/light/lead/speed."""
+    from datakit.store.show import show_frame
+
+    width, height = run_command(show_frame, dataset, key, out)
+    typer.echo(f"wrote {out} ({width}x{height})")
+
+
+# ---- inspect / export-zarr -----------------------------------------------------------------
+
+
+@app.command("inspect")
+def inspect(
+    raw: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Raw-log root to look at.")],
+    fmt: FormatOpt = "auto",
+    validate: Annotated[int, typer.Option(help="Episodes run through the shared validator.")] = 3,
+    max_problems: Annotated[int, typer.Option(help="Problems listed (all are counted).")] = 10,
+    max_episodes: Annotated[int | None, typer.Option(help="Read at most this many episodes.")] = None,
+    rotate_images: RotateOpt = None,
+    jump_m: JumpOpt = None,
+    command_convention: ConventionOpt = None,
+    xy_frame: XYFrameOpt = None,
+    frame_dt: FrameDtOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Show the detected format and why, episodes, frames, sensors present/missing and first problems; writes nothing."""
+    from datakit.formats.detect import reader_config
+    from datakit.ingest.inspect import InspectConfig, inspect_raw
+
+    cfg = run_command(lambda: InspectConfig(format=fmt, validate=validate, max_problems=max_problems,
+                                            max_episodes=max_episodes))
+    options = reader_options(rotate_images, jump_m, command_convention, xy_frame, frame_dt)
+    configs = run_command(lambda: {name: reader_config(name, opts) for name, opts in options.items()})
+    report = run_command(inspect_raw, raw, cfg, configs)
+    typer.echo(json.dumps(report.to_dict(), indent=1) if as_json else report.to_text())
+
+
+@app.command("export-zarr")
+def export_zarr(
+    dataset: DatasetArg,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Zarr store to create, e.g. dataset.zarr.")],
+    chunk_frames: Annotated[int, typer.Option(help="Frames per image chunk.")] = 8,
+    zstd_level: Annotated[int, typer.Option(help="zstd level, 1..22.")] = 3,
+    splits: Annotated[str, typer.Option("--splits", help="Comma-separated splits to export (default all).")] = "",
+    overwrite: OverwriteOpt = False,
+) -> None:
+    """Write a zarr v3 store (one group per episode, decoded images, numeric fields) for random access."""
+    from datakit.store.zarrstore import ZarrExportConfig, export_zarr as run_export
+
+    cfg = run_command(lambda: ZarrExportConfig(chunk_frames=chunk_frames, zstd_level=zstd_level, overwrite=overwrite,
+                                               splits=tuple(x.strip() for x in splits.split(",") if x.strip())))
+    typer.echo(run_command(run_export, dataset, out, cfg).line())

@@ -1,0 +1,74 @@
+"""What every command shares: the error boundary, the ``--verbose`` state and the option types.
+
+A command parses its options, builds the stage's config and calls one library function inside
+:func:`run_command`: a user error (:class:`~datakit.errors.DatakitError`) becomes one line on
+stderr and exit code 1; any other exception is a bug in datakit and also becomes one line (what
+failed, and how to report it) with exit code 1; ``--verbose`` adds the traceback to either.
+"""
+
+from __future__ import annotations
+
+import traceback
+from pathlib import Path
+from typing import Annotated, Any, Callable, TypeVar
+
+import typer
+
+from datakit.errors import DatakitError
+
+__all__ = ["run_command", "set_verbose", "reader_options", "DatasetArg", "ProgressOpt", "JsonOpt", "OverwriteOpt",
+           "FormatOpt", "RotateOpt", "JumpOpt", "ConventionOpt", "XYFrameOpt", "FrameDtOpt"]
+
+_STATE = {"verbose": False}
+R = TypeVar("R")
+
+# Option types shared by several commands.
+DatasetArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Processed dataset directory.")]
+ProgressOpt = Annotated[bool, typer.Option(help="Show a progress bar on stderr.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of text.")]
+OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="Replace what is already at the output.")]
+FormatOpt = Annotated[str, typer.Option("--format", help="Raw layout: auto, native, collector or transfuser.")]
+# Raw-reader flags shared by `inspect` and `ingest`; each applies to one format.
+RotateOpt = Annotated[int | None, typer.Option(help="collector: deg CCW to undo a rolled camera (0/90/180/270).")]
+JumpOpt = Annotated[float | None, typer.Option(help="collector: location jump (m) that starts an episode (20).")]
+ConventionOpt = Annotated[str | None, typer.Option(help="collector: command convention auto, roadoption or carla08.")]
+XYFrameOpt = Annotated[str | None, typer.Option(help="transfuser: gps (x north, y east) or carla.")]
+FrameDtOpt = Annotated[float | None, typer.Option(help="transfuser: s between saved frames (0.5).")]
+
+
+def set_verbose(verbose: bool) -> None:
+    """Show tracebacks with errors (the root ``--verbose`` flag)."""
+    _STATE["verbose"] = verbose
+
+
+def run_command(fn: Callable[..., R], *args: Any, **kwargs: Any) -> R:
+    """Call a library function; turn any failure into one line on stderr and exit code 1.
+
+    A :class:`~datakit.errors.DatakitError` is the user's to fix and is printed as it is; any other
+    exception is a datakit bug, printed with its type and a request to report it. ``--verbose``
+    adds the traceback.
+    """
+    try:
+        return fn(*args, **kwargs)
+    except DatakitError as e:
+        if _STATE["verbose"]:
+            traceback.print_exc()
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(code=1) from e
+    except Exception as e:  # the boundary: never a bare traceback on a user's terminal
+        if _STATE["verbose"]:
+            traceback.print_exc()
+        what = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
+        typer.echo(f"error: unexpected {type(e).__name__}{': ' + what if what else ''} — this is a datakit bug; "
+                   f"please report it with the output of the same command run with `datakit -v`", err=True)
+        raise typer.Exit(code=1) from e
+
+
+def reader_options(rotate_images: int | None = None, jump_m: float | None = None,
+                   command_convention: str | None = None, xy_frame: str | None = None,
+                   frame_dt: float | None = None) -> dict[str, dict[str, Any]]:
+    """Raw-reader options by format from the CLI flags that were given (shared by inspect and ingest)."""
+    collector = {k: v for k, v in (("rotate_images", rotate_images), ("jump_m", jump_m),
+                                   ("command_convention", command_convention)) if v is not None}
+    transfuser = {k: v for k, v in (("xy_frame", xy_frame), ("dt", frame_dt)) if v is not None}
+    return {name: opts for name, opts in (("collector", collector), ("transfuser", transfuser)) if opts}

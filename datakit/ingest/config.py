@@ -1,0 +1,115 @@
+"""Options of one ingest run (``datakit ingest RAW --out DATASET``) and the byte-size parser of its flags."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from datakit.errors import ConfigError
+from datakit.formats import READERS
+from datakit.formats.detect import AUTO, reader_config
+from datakit.ingest.splits import SPLIT_FIELDS
+from datakit.ingest.targets import TargetsConfig
+from datakit.ingest.validation import ValidationConfig
+
+__all__ = ["IngestConfig", "parse_bytes"]
+
+# Options that change how a run goes, not what it writes: left out of index.json's config.
+_RUNTIME_FIELDS = ("workers", "prefetch", "fsync", "strict", "resume", "overwrite")
+_ACTION_FIELDS = ("resume", "overwrite")             # not even recorded in config.json
+
+
+@dataclass
+class IngestConfig:
+    """Options of one ingest run (``datakit ingest RAW --out DATASET``)."""
+
+    raw: Path                            # raw-log root (a folder of episode folders, or one episode)
+    out: Path                            # dataset directory to write
+    format: str = "native"               # raw layout, a key of datakit.formats.READERS, or "auto" (detect)
+    workers: int = 1                     # processes reading/validating episodes (1 = in-process)
+    prefetch: int = 2                    # episodes in flight per worker (bounds memory)
+    shard_samples: int = 1000            # samples per shard, at most
+    shard_bytes: int = 512 * 2**20       # bytes per shard, about (a sample never straddles shards)
+    val_fraction: float = 0.1            # share of episodes in val (seeded hash rank), in [0, 1)
+    split_seed: int = 0                  # seed of the fraction split
+    split_by: str | None = None          # "town" | "weather": hold out episodes by this episode.json field
+    holdout: tuple[str, ...] = ()        # values of split_by that go to val
+    strict: bool = False                 # any quarantine makes the run fail (after writing everything)
+    resume: bool = False                 # continue an interrupted run in `out`
+    overwrite: bool = False              # replace an existing dataset in `out`
+    fsync: bool = True                   # fsync each shard before renaming it (crash safety)
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
+    targets: TargetsConfig = field(default_factory=TargetsConfig)
+    # options of the raw reader by format, e.g. {"collector": {"rotate_images": 90}} (docs/formats.md)
+    reader_options: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.raw, self.out = Path(self.raw), Path(self.out)
+        if isinstance(self.validation, dict):
+            self.validation = ValidationConfig(**self.validation)
+        if isinstance(self.targets, dict):
+            self.targets = TargetsConfig(**self.targets)
+        if isinstance(self.holdout, str):
+            self.holdout = tuple(v.strip() for v in self.holdout.split(",") if v.strip())
+        self.holdout = tuple(str(v) for v in self.holdout)
+        if self.format != AUTO and self.format not in READERS:
+            raise ConfigError(f"format must be one of {AUTO}, {', '.join(sorted(READERS))}, got {self.format!r}")
+        for name, options in self.reader_options.items():
+            reader_config(name, options)   # raises ConfigError naming a bad option
+        for name in ("workers", "prefetch", "shard_samples", "shard_bytes"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
+        if not (isinstance(self.val_fraction, (int, float)) and 0 <= self.val_fraction < 1):
+            raise ConfigError(f"val_fraction must be a number in [0, 1), got {self.val_fraction!r}")
+        if not isinstance(self.split_seed, int) or isinstance(self.split_seed, bool):
+            raise ConfigError(f"split_seed must be an integer, got {self.split_seed!r}")
+        if self.split_by is not None and self.split_by not in SPLIT_FIELDS:
+            raise ConfigError(f"split_by must be one of {', '.join(SPLIT_FIELDS)}, got {self.split_by!r}")
+        if self.split_by is not None and not self.holdout:
+            raise ConfigError(f"split_by={self.split_by!r} needs holdout values (e.g. --holdout Town02)")
+        if self.holdout and self.split_by is None:
+            raise ConfigError("holdout needs split_by (town or weather) to say which field it names")
+        if self.resume and self.overwrite:
+            raise ConfigError("resume and overwrite exclude each other: continue a run, or replace it")
+
+    def to_dict(self, runtime: bool = True) -> dict[str, Any]:
+        """The resolved config as JSON-ready data; ``runtime=False`` keeps only what shapes the output."""
+        d: dict[str, Any] = {}
+        for f in fields(self):
+            if f.name in _ACTION_FIELDS or (not runtime and f.name in _RUNTIME_FIELDS) or f.name == "out":
+                continue
+            value = getattr(self, f.name)
+            if f.name == "raw":
+                value = str(value.resolve())
+            elif f.name == "validation":
+                value = {k: v for k, v in asdict(value).items() if k not in ("keep_bytes", "keep_segmentation")}
+            elif f.name == "targets":
+                value = value.to_dict()
+            d[f.name] = value
+        return json.loads(json.dumps(d))   # tuples → lists, exactly as it reads back
+
+
+_UNITS = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
+
+
+def parse_bytes(text: str | int) -> int:
+    """A byte count from ``"512M"``, ``"1G"``, ``"300K"`` or a plain integer (binary units).
+
+    Raises:
+        ConfigError: the text is not a positive size.
+    """
+    if isinstance(text, int):
+        return text
+    s = str(text).strip().upper().removesuffix("IB").removesuffix("B")
+    unit = s[-1:] if s[-1:] in _UNITS and s[-1:] else ""
+    number = s[: len(s) - len(unit)]
+    try:
+        value = float(number) * _UNITS[unit]
+    except ValueError:
+        value = -1.0
+    if not 1 <= value < float("inf"):   # also refuses NaN and "inf", which int() cannot hold
+        raise ConfigError(f"shard_bytes must be a positive size like 512M, 1G or 300000, got {text!r}")
+    return int(value)

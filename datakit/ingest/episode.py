@@ -1,0 +1,227 @@
+"""One episode of an ingest run: read, validate, label and encode it (in a worker process or in place).
+
+:func:`process_episode` is pure (same input → same result); :func:`episode_results` yields the
+results of many episodes in order, from a process pool when there is more than one worker.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+from collections import deque
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+from datakit.errors import ConfigError, DatakitError, SchemaError, WorkerCrashError
+from datakit.formats.base import RawEpisode, Reader
+from datakit.ingest.targets import TargetsConfig, compute_targets
+from datakit.ingest.validation import ValidationConfig, validate_episode
+from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, F, S, T, sample_key
+from datakit.store.quarantine import Quarantine
+from datakit.store.shards import PARTIAL_SUFFIX, EncodedSample, encode_sample
+from datakit.store.stats import StatsAccumulator, sample_numeric_fields
+
+__all__ = ["EpisodeResult", "process_episode", "episode_results"]
+
+_SAMPLE_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False)   # compact, NaN refused
+
+
+@dataclass
+class EpisodeResult:
+    """One episode ready to be written: samples in frame order plus everything recorded about it."""
+
+    episode: str
+    source: str
+    meta: dict[str, Any]
+    frames_seen: int
+    samples: list[EncodedSample]          # valid frames, laid out as tar bytes
+    rows: list[dict[str, Any]]            # frames.parquet fields known here, aligned with samples
+    quarantine: list[dict[str, Any]]      # frame records, or one episode record
+    stats: dict[str, Any]                 # StatsAccumulator state of the valid frames
+    problems: list[str] = field(default_factory=list)   # episode-level: quarantined whole
+    missing: list[str] = field(default_factory=list)    # sensors the source lacks (RawEpisode.missing)
+    spill: tuple[str, list[tuple[str, int, int, dict[str, tuple[int, int]]]]] | None = None
+    # ^ set by a worker: the samples' bytes are in this file, (key, offset, size, members) each
+
+
+# ---- one episode (runs in a worker) -------------------------------------------------------------
+
+def _episode_dt(meta: dict[str, Any]) -> float:
+    dt = meta.get("dt")
+    if dt is None and meta.get("fps"):
+        dt = 1.0 / float(meta["fps"])
+    return dt  # type: ignore[return-value]  # validated by compute_targets
+
+
+def _quarantined_episode(episode: str, source: str, meta: dict[str, Any], frames: int,
+                         problems: list[str]) -> EpisodeResult:
+    record = Quarantine.episode_record(episode, source, "; ".join(problems), problems, frames)
+    return EpisodeResult(episode=episode, source=source, meta=meta, frames_seen=frames, samples=[],
+                         rows=[], quarantine=[record], stats=StatsAccumulator().to_state(),
+                         problems=problems)
+
+
+def process_episode(reader: Reader, root: Path, episode: str, validation: ValidationConfig,
+                    targets_cfg: TargetsConfig) -> EpisodeResult:
+    """Read, validate, label and encode one episode (pure: same input → same result).
+
+    Targets are computed over the sequence of *valid* frames in frame order: a quarantined frame
+    in the middle of an episode simply is not a point of the future path; a timestamp gap longer
+    than ``targets_cfg.max_gap_frames`` frame periods ends the path there (waypoints beyond it are
+    masked invalid), and time-based waypoints use the logged timestamps, so gaps are exact.
+
+    Args:
+        reader: the raw-format reader.
+        root: the raw root given to ``reader.list_episodes``.
+        episode: the episode id.
+        validation: validation options (``keep_bytes`` is forced on: the bytes validated are the
+            bytes written).
+        targets_cfg: how targets are derived.
+
+    Returns:
+        The episode's samples, frame rows, quarantine records and statistics.
+    """
+    if "." in episode:
+        return _quarantined_episode(episode, str(Path(root) / episode), {}, 0,
+                                    [f"{episode}: episode id must not contain '.' (WebDataset splits keys at dots)"])
+    try:
+        ep: RawEpisode = reader.read_episode(root, episode)
+    except (DatakitError, OSError) as e:
+        return _quarantined_episode(episode, str(Path(root) / episode), {}, 0,
+                                    [f"{episode}: cannot be read ({e})"])
+    meta = ep.meta if isinstance(ep.meta, dict) else {}
+    verdict = validate_episode(ep, validation)
+    if not verdict.ok:
+        return _quarantined_episode(episode, ep.source, meta, verdict.frames_seen, verdict.problems)
+
+    quarantine: list[dict[str, Any]] = []
+    valid = []
+    keys: set[str] = set()
+    for raw, v in zip(ep.frames, verdict.frames):
+        key = sample_key(episode, raw.frame)
+        if v.ok and key in keys:   # the reader yields one frame per index; guard the tar anyway
+            v.add(raw.source, f"frame index {raw.frame} occurs twice in the episode")
+        if not v.ok:
+            quarantine.append(Quarantine.frame_record(episode, raw.frame, v.file, v.reason, v.problems))
+            continue
+        keys.add(key)
+        valid.append((key, raw, v))
+    try:
+        targets = compute_targets([raw.measurement for _, raw, _ in valid], _episode_dt(meta),
+                                  targets_cfg, meta.get("geo_reference"))
+    except (SchemaError, ConfigError) as e:
+        return _quarantined_episode(episode, ep.source, meta, verdict.frames_seen,
+                                    [f"{ep.source}: targets cannot be derived ({e})"])
+
+    samples, rows, stats = [], [], StatsAccumulator()
+    for (key, raw, v), tgt in zip(valid, targets):
+        m = raw.measurement
+        members = [(f"{name}.{raw.images[name].ext.lower().replace('jpeg', 'jpg')}", v.data[name])
+                   for name in IMAGE_MEMBERS if name in v.data]
+        doc = {S.SCHEMA_VERSION: DATASET_SCHEMA_VERSION, S.KEY: key, S.EPISODE: episode,
+               S.FRAME: raw.frame, S.MEASUREMENT: m, S.TARGETS: tgt}
+        members.append((JSON_MEMBER, _SAMPLE_JSON.encode(doc).encode()))
+        samples.append(encode_sample(key, members))
+        classes = {"branch": tgt[T.BRANCH], "command": m[F.COMMAND], "light": tgt.get(T.LIGHT),
+                   "lead_class": tgt.get(T.LEAD_CLASS)}
+        rows.append({"key": key, "episode": episode, "frame": raw.frame, "speed": tgt[T.SPEED], **classes})
+        stats.add(sample_numeric_fields(m, tgt), classes)
+    return EpisodeResult(episode=episode, source=ep.source, meta=meta, frames_seen=verdict.frames_seen,
+                         samples=samples, rows=rows, quarantine=quarantine, stats=stats.to_state(),
+                         missing=list(ep.missing))
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(reader: Reader, root: Path, validation: ValidationConfig, targets_cfg: TargetsConfig,
+                 spill_dir: Path) -> None:
+    _WORKER.update(reader=reader, root=root, validation=validation, targets=targets_cfg,
+                   spill_dir=spill_dir)
+
+
+def _work(episode: str) -> EpisodeResult:
+    """One episode in a worker. The sample bytes travel through a spill file, not the result
+    pipe: one write here and one read in the main process cost far less CPU than pickling
+    megabytes through a 64 KiB pipe, and the main process is the serial part of the run."""
+    w = _WORKER
+    res = process_episode(w["reader"], w["root"], episode, w["validation"], w["targets"])
+    if res.samples:
+        path = w["spill_dir"] / f".spill-{os.getpid()}-{episode}{PARTIAL_SUFFIX}"
+        index, offset = [], 0
+        with open(path, "wb") as f:
+            for sample in res.samples:
+                f.write(sample.blob)
+                index.append((sample.key, offset, len(sample.blob), sample.members))
+                offset += len(sample.blob)
+        res.samples, res.spill = [], (str(path), index)
+    return res
+
+
+def _unspill(res: EpisodeResult) -> EpisodeResult:
+    """Load a worker's spill file back into ``res.samples`` (views into one buffer) and delete it."""
+    if res.spill is not None:
+        path, index = res.spill
+        data = memoryview(Path(path).read_bytes())
+        os.unlink(path)
+        res.samples = [EncodedSample(key, data[o:o + n], members) for key, o, n, members in index]
+        res.spill = None
+    return res
+
+
+def episode_results(make_reader: Callable[[], Reader], root: Path, episodes: list[str],
+                    validation: ValidationConfig, targets_cfg: TargetsConfig, workers: int = 1,
+                    prefetch: int = 2, spill_dir: Path | None = None) -> Iterator[EpisodeResult]:
+    """Stage: the result of each episode, in the order given.
+
+    Args:
+        make_reader: builds the raw-format reader (called once here, or once for the pool).
+        root: the raw root.
+        episodes: episode ids, in output order.
+        validation: validation options (``keep_bytes`` on: the bytes validated are the bytes written).
+        targets_cfg: how targets are derived.
+        workers: processes; 1 reads in this process.
+        prefetch: episodes in flight per worker (bounds memory).
+        spill_dir: where workers leave each result's sample bytes (``.spill-*.partial`` files,
+            removed as they are consumed); required with more than one worker.
+
+    Raises:
+        WorkerCrashError: a worker process died (killed, out of memory).
+    """
+    if workers == 1 or len(episodes) <= 1:
+        reader = make_reader()
+        for e in episodes:
+            yield process_episode(reader, root, e, validation, targets_cfg)
+        return
+    assert spill_dir is not None, "workers need a spill directory"
+    methods = mp.get_all_start_methods()
+    ctx = mp.get_context("fork" if "fork" in methods else "spawn")
+    # ProcessPoolExecutor rather than Pool: a worker that dies (OOM killer) breaks the pool with an
+    # error instead of leaving the run waiting forever for its result
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                               initargs=(make_reader(), root, validation, targets_cfg, spill_dir))
+    try:
+        todo = iter(episodes)
+        pending: deque[tuple[str, Future[EpisodeResult]]] = deque()
+        for e in todo:
+            pending.append((e, pool.submit(_work, e)))
+            if len(pending) >= workers * prefetch:
+                break
+        import pyarrow.parquet  # noqa: F401  (needed at the end; imported while the workers start)
+        while pending:
+            episode, future = pending.popleft()
+            try:
+                result = _unspill(future.result())
+            except BrokenProcessPool as e:
+                raise WorkerCrashError(f"a worker process died while reading episode {episode!r} (killed, or "
+                                       f"out of memory: try fewer --workers); continue with --resume") from e
+            nxt = next(todo, None)
+            if nxt is not None:
+                pending.append((nxt, pool.submit(_work, nxt)))
+            yield result
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)

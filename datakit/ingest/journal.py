@@ -1,0 +1,143 @@
+"""The ingest journal: what an unfinished `datakit ingest` run has finished, and where a resume starts.
+
+``DATASET/.ingest-journal.jsonl`` holds one JSON line per finished shard
+(``{"kind": "shard", "shard": <index entry>}``) and per finished episode
+(``{"kind": "episode", "episode", "split", "samples", "entry", "stats", "rows", "quarantine"}``),
+appended and flushed as the run goes. A resume keeps the complete shards whose files are intact,
+restarts from the earliest episode not wholly inside them, and rewrites the journal with only what
+it keeps (``docs/dataset-format.md`` § Crash safety).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Mapping
+
+from datakit.store.index import DatasetPaths
+from datakit.errors import ConfigError
+from datakit.store.shards import OFFSETS_SUFFIX, PARTIAL_SUFFIX, ShardInfo
+from datakit.ingest.splits import SPLITS
+
+__all__ = ["Journal", "ResumePlan", "iter_journal", "shard_intact", "plan_resume", "restart_journal",
+           "clean_shards_dir"]
+
+
+class Journal:
+    """Append-only writer of the journal; every line is flushed as soon as it is written."""
+
+    def __init__(self, path: Path) -> None:
+        self._file = open(path, "a")
+
+    def shard(self, info: ShardInfo) -> None:
+        """Record a shard that is complete under its final name."""
+        self._write({"kind": "shard", "shard": info.to_dict()})
+
+    def episode(self, record: Mapping[str, Any]) -> None:
+        """Record a finished episode (``kind`` is set here)."""
+        self._write({"kind": "episode", **record})
+
+    def _write(self, record: Mapping[str, Any]) -> None:
+        self._file.write(json.dumps(record, allow_nan=False) + "\n")
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+@dataclass
+class ResumePlan:
+    """Where a run starts: episode index, what is kept of the journal, complete shards per split.
+
+    ``episodes`` holds the kept episodes' light records (split, sample count, index entry,
+    statistics); their frame rows and quarantine records stay in the journal.
+    """
+
+    start: int = 0
+    episodes: list[dict[str, Any]] = field(default_factory=list)
+    shards: dict[str, list[ShardInfo]] = field(default_factory=lambda: {s: [] for s in SPLITS})
+
+
+def iter_journal(path: Path) -> Iterator[tuple[str, dict[str, Any]]]:
+    """``(line, record)`` of each intact journal line, in order."""
+    with open(path) as f:
+        for line in f:
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                return   # a line cut by the crash: everything before it is intact
+            yield line, rec
+
+
+def shard_intact(root: Path, s: ShardInfo) -> bool:
+    """A journaled shard is still what was written: same size and sha256, sidecar present."""
+    tar = root / s.path
+    if not tar.is_file() or tar.stat().st_size != s.bytes or not (root / s.offsets).is_file():
+        return False
+    with open(tar, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest() == s.sha256
+
+
+def plan_resume(paths: DatasetPaths, order: list[str]) -> ResumePlan:
+    """Work out what an interrupted run finished (see the module docstring)."""
+    journaled: list[dict[str, Any]] = []
+    shard_recs: list[ShardInfo] = []
+    for _, rec in iter_journal(paths.journal):
+        if rec.get("kind") == "shard":
+            shard_recs.append(ShardInfo.from_dict(rec["shard"]))
+        elif rec.get("kind") == "episode":
+            i = len(journaled)
+            if i >= len(order) or rec["episode"] != order[i]:
+                now = order[i] if i < len(order) else "nothing"
+                raise ConfigError(f"cannot resume {paths.root}: the raw input changed since the interrupted "
+                                  f"run (episode {i} was {rec['episode']!r}, now {now!r}); use --overwrite")
+            journaled.append({k: rec[k] for k in ("episode", "split", "samples", "entry", "stats")})
+    plan = ResumePlan()
+    for split in SPLITS:   # keep the leading run of shards that are numbered in order and intact
+        for s in (s for s in shard_recs if s.split == split):
+            expected = paths.shard(split, len(plan.shards[split])).relative_to(paths.root).as_posix()
+            if s.path != expected or not shard_intact(paths.root, s):
+                break
+            plan.shards[split].append(s)
+    # restart at the first episode not wholly inside complete shards, over every split
+    start = len(journaled)
+    for split in SPLITS:
+        done = sum(s.samples for s in plan.shards[split])
+        end = 0
+        for i, rec in enumerate(journaled):
+            if rec["split"] != split:
+                continue
+            end += rec["samples"]
+            if end > done:
+                start = min(start, i)
+                break
+    plan.start = start
+    plan.episodes = journaled[:start]
+    return plan
+
+
+def restart_journal(paths: DatasetPaths, plan: ResumePlan) -> None:
+    """Rewrite the journal with only what the plan keeps (aside, then renamed: a crash loses nothing)."""
+    tmp = paths.journal.with_name(paths.journal.name + PARTIAL_SUFFIX)
+    with open(tmp, "w") as out:
+        for s in (s for v in plan.shards.values() for s in v):
+            out.write(json.dumps({"kind": "shard", "shard": s.to_dict()}) + "\n")
+        if plan.start and paths.journal.exists():
+            kept = 0
+            for line, rec in iter_journal(paths.journal):
+                if rec.get("kind") == "episode" and kept < plan.start:
+                    out.write(line)
+                    kept += 1
+    os.replace(tmp, paths.journal)
+
+
+def clean_shards_dir(paths: DatasetPaths, keep: Iterable[ShardInfo]) -> None:
+    """Remove temporary files and shards (with sidecars) that are not among the complete ones."""
+    names = {Path(p).name for s in keep for p in (s.path, s.offsets)}
+    for p in paths.shards.iterdir():
+        if p.name.endswith(PARTIAL_SUFFIX) or (p.name not in names and
+                                               (p.name.endswith(".tar") or p.name.endswith(OFFSETS_SUFFIX))):
+            p.unlink()

@@ -1,0 +1,348 @@
+"""`datakit ingest`: raw logs → validated frames, quarantine, derived targets, WebDataset shards and index.
+
+The run, top-down (``docs/dataset-format.md`` describes the output):
+
+1. list the episodes of the raw root with a :class:`~datakit.formats.base.Reader`, assign each to
+   train or val (:mod:`datakit.ingest.splits`) — whole episodes, never split;
+2. per episode, possibly in a worker process (:func:`process_episode`): read it, validate every
+   frame (:func:`datakit.ingest.validation.validate_episode`), quarantine the bad frames (or the whole
+   episode), derive targets from the valid frames in order (:func:`datakit.ingest.targets.compute_targets`),
+   and lay each sample out as tar bytes (:func:`datakit.store.shards.encode_sample`);
+3. in the main process, in episode order: append samples to the split's shard, rolling to a new
+   shard at ``shard_samples`` samples or about ``shard_bytes`` bytes, and journal progress;
+4. write ``quarantine.jsonl``, ``frames.parquet``, ``stats.json`` and, last, ``index.json``.
+
+Because episodes are consumed in a fixed order and every byte of a sample is a function of the
+input, shards are byte-identical whatever ``workers`` is. Shards appear under their final name
+only when complete; the journal (``.ingest-journal.jsonl``) records finished episodes and shards,
+so ``resume`` keeps every complete shard, restarts from the episode that began the first
+incomplete shard of any split, and ends with exactly the output of an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from bisect import bisect_right
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+from datakit.errors import ConfigError, InputNotFoundError, OutputNotWritableError, StrictModeError
+from datakit.formats.base import NOT_READ_KEYS
+from datakit.formats.detect import AUTO, build_reader, detect_format
+from datakit.ingest.config import IngestConfig
+from datakit.ingest.episode import EpisodeResult, episode_results
+from datakit.ingest.journal import Journal, ResumePlan, clean_shards_dir, iter_journal, plan_resume, restart_journal
+from datakit.ingest.splits import SPLITS, split_by_field, split_by_fraction
+from datakit.ingest.validation import ValidationConfig
+from datakit.schema import DATASET_SCHEMA_VERSION
+from datakit.store.frames import write_frames
+from datakit.store.index import DatasetPaths, EpisodeEntry, load_index, write_json
+from datakit.store.quarantine import Quarantine
+from datakit.store.shards import PARTIAL_SUFFIX, EncodedSample, ShardInfo, ShardWriter
+from datakit.store.stats import StatsAccumulator
+
+__all__ = ["IngestSummary", "ingest"]
+
+ProgressFn = Callable[[int, int, int], None]   # (frames seen so far, episodes done, episodes total)
+
+
+@dataclass
+class IngestSummary:
+    """What one ingest run produced."""
+
+    out: Path
+    frames_seen: int
+    frames_ingested: int
+    frames_quarantined: int
+    episodes: int
+    episodes_quarantined: int            # whole episodes quarantined
+    shards: int
+    splits: dict[str, dict[str, int]]    # split → {"episodes", "frames"}
+    seconds: float
+    resumed_from: int | None = None      # episode index a resumed run restarted at
+    warnings: list[str] = field(default_factory=list)
+
+    def line(self) -> str:
+        """The one-line summary the CLI prints."""
+        q = self.frames_quarantined
+        where = f" (see {self.out / 'quarantine.jsonl'})" if q else ""
+        return (f"ingested {self.frames_ingested:,} frames, quarantined {q:,}{where}; "
+                f"seen {self.frames_seen:,} = {self.frames_ingested:,} + {q:,} in {self.episodes:,} "
+                f"episodes, {self.shards:,} shards → {self.out}")
+
+
+# ---- shards of one split ------------------------------------------------------------------------
+
+class _SplitShards:
+    """The shard sequence of one split: skips samples already in complete shards (resume), writes
+    the rest, rolls to a new shard at the limits, and journals every finished shard."""
+
+    def __init__(self, paths: DatasetPaths, split: str, completed: list[ShardInfo], cursor: int,
+                 on_done: Callable[[ShardInfo], None], max_samples: int, max_bytes: int, fsync: bool) -> None:
+        self.paths, self.split, self.on_done = paths, split, on_done
+        self.max_samples, self.max_bytes, self.fsync = max_samples, max_bytes, fsync
+        self.shards = list(completed)
+        self._starts = [0]
+        for s in completed:
+            self._starts.append(self._starts[-1] + s.samples)
+        self.cursor = cursor               # samples of this split seen so far (written or skipped)
+        self._writer: ShardWriter | None = None
+        self._current = ""
+
+    def add(self, sample: EncodedSample, episode: str) -> tuple[str, int]:
+        """Append a sample; returns (shard path relative to the dataset, position in the shard)."""
+        if self.cursor < self._starts[-1]:           # already in a complete shard (resume)
+            j = bisect_right(self._starts, self.cursor) - 1
+            self.cursor += 1
+            return self.shards[j].path, self.cursor - 1 - self._starts[j]
+        w = self._writer
+        if w is not None and w.samples and w.bytes + len(sample.blob) > self.max_bytes:
+            self.finish()
+            w = None
+        if w is None:
+            path = self.paths.shard(self.split, len(self.shards))
+            w = self._writer = ShardWriter(path, split=self.split, root=self.paths.root, fsync=self.fsync)
+            self._current = path.relative_to(self.paths.root).as_posix()
+        position = w.samples
+        w.add(sample, episode)
+        self.cursor += 1
+        current = self._current
+        if w.samples >= self.max_samples:
+            self.finish()
+        return current, position
+
+    def finish(self) -> None:
+        """Close the open shard, if any."""
+        if self._writer is not None:
+            info = self._writer.close()
+            self._writer = None
+            self.shards.append(info)
+            self.on_done(info)
+
+
+def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) -> ResumePlan:
+    """Create (or check, or clear) the output directory; returns the resume plan."""
+    out = cfg.out
+    if out.exists() and not out.is_dir():
+        raise OutputNotWritableError(f"{out}: exists and is not a directory; choose another --out")
+    try:
+        paths.shards.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test{PARTIAL_SUFFIX}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise OutputNotWritableError(f"{out}: cannot write the dataset here ({e.strerror or e}); "
+                                     f"choose a writable --out") from e
+    existing = paths.outputs()
+    if cfg.overwrite:
+        for p in existing:
+            p.unlink()
+        existing = []
+    plan = ResumePlan()
+    if cfg.resume and paths.journal.exists():
+        stored = json.loads(paths.config.read_text()) if paths.config.exists() else None
+        now = cfg.to_dict(runtime=False)
+        if stored is None or {k: stored.get(k) for k in now} != now:
+            changed = sorted(k for k in now if stored is None or stored.get(k) != now[k])
+            raise ConfigError(f"cannot resume {out}: options differ from the interrupted run "
+                              f"({', '.join(changed)}); rerun with the same options or use --overwrite")
+        plan = plan_resume(paths, order)
+    elif cfg.resume:   # nothing to resume (killed before the journal existed): start afresh
+        for p in existing:
+            p.unlink()
+    elif existing:
+        what = "an unfinished ingest run" if paths.journal.exists() else "a dataset"
+        raise OutputNotWritableError(f"{out}: already holds {what}; pass --resume to continue it "
+                                     f"or --overwrite to replace it")
+    clean_shards_dir(paths, [s for v in plan.shards.values() for s in v])
+    return plan
+
+
+# ---- the run ------------------------------------------------------------------------------------
+
+class _Run:
+    """The state of one run: the journal, each split's shard sequence, per-episode entries, statistics.
+
+    In memory only what stays small per episode; frame rows and quarantine records go to the
+    journal and are streamed into ``frames.parquet`` / ``quarantine.jsonl`` by :meth:`finalise`.
+    """
+
+    def __init__(self, cfg: IngestConfig, paths: DatasetPaths, plan: ResumePlan,
+                 on_shard: Callable[[ShardInfo], None] | None) -> None:
+        self.cfg, self.paths, self.on_shard = cfg, paths, on_shard
+        self.episodes: dict[str, EpisodeEntry] = {}
+        self.stats = {"all": StatsAccumulator(), **{s: StatsAccumulator() for s in SPLITS}}
+        cursor = {s: 0 for s in SPLITS}
+        for rec in plan.episodes:          # what a resumed run keeps
+            self._absorb(rec)
+            cursor[rec["split"]] += rec["samples"]
+        restart_journal(paths, plan)
+        self.journal = Journal(paths.journal)
+        self.writers = {s: _SplitShards(paths, s, plan.shards[s], cursor[s], self._shard_done,
+                                        cfg.shard_samples, cfg.shard_bytes, cfg.fsync) for s in SPLITS}
+        self.frames_seen = sum(e.frames_seen for e in self.episodes.values())
+
+    def _absorb(self, rec: dict[str, Any]) -> None:
+        self.episodes[rec["episode"]] = EpisodeEntry.from_dict(rec["entry"])
+        part = StatsAccumulator.from_state(rec["stats"])
+        self.stats["all"].merge(part)
+        self.stats[rec["split"]].merge(part)
+
+    def _shard_done(self, info: ShardInfo) -> None:
+        self.journal.shard(info)
+        if self.on_shard is not None:
+            self.on_shard(info)
+
+    def write_episode(self, res: EpisodeResult, split: str) -> None:
+        """Append one episode's samples to its split's shards and journal it."""
+        town, weather = res.meta.get("town"), res.meta.get("weather")
+        rows = []
+        for sample, row in zip(res.samples, res.rows):
+            shard, position = self.writers[split].add(sample, res.episode)
+            rows.append({**row, "split": split, "town": town, "weather": weather,
+                         "shard": shard, "position": position})
+        entry = EpisodeEntry(split=split, town=town, weather=weather, source=res.source,
+                             frames_seen=res.frames_seen, frames_ingested=len(res.samples),
+                             quarantined="; ".join(res.problems) or None, missing=res.missing,
+                             cameras=res.meta.get("cameras"), dt=res.meta.get("dt"),
+                             geo_reference=res.meta.get("geo_reference"),
+                             # issue 5: say exactly what was not used
+                             not_read={k: res.meta[k] for k in NOT_READ_KEYS if res.meta.get(k)})
+        rec = {"episode": res.episode, "split": split, "samples": len(res.samples),
+               "entry": entry.to_dict(), "stats": res.stats, "rows": rows, "quarantine": res.quarantine}
+        self.journal.episode(rec)
+        self._absorb(rec)
+        self.frames_seen += res.frames_seen
+
+    def close_shards(self) -> None:
+        """Finish every split's open shard and close the journal (also after a failure)."""
+        try:
+            for w in self.writers.values():
+                w.finish()
+        finally:
+            self.journal.close()
+
+    def finalise(self) -> tuple[dict[str, Any], int]:
+        """Write quarantine.jsonl, frames.parquet, stats.json and, last, index.json; drop the journal.
+
+        Returns:
+            The index, and the number of quarantine records.
+        """
+        paths = self.paths
+        with Quarantine(paths.quarantine) as quarantine:    # streamed from the journal, episode order
+            def frame_rows() -> Iterator[dict[str, Any]]:
+                for _, rec in iter_journal(paths.journal):
+                    if rec.get("kind") == "episode":
+                        for q in rec["quarantine"]:
+                            quarantine.add(q)
+                        yield from rec["rows"]
+            ingested = write_frames(paths.frames, frame_rows())
+        entries = self.episodes.values()
+        seen = sum(e.frames_seen for e in entries)
+        assert seen == ingested + quarantine.frames, (seen, ingested, quarantine.frames)
+        assert ingested == sum(e.frames_ingested for e in entries)
+        shards = [s for split in SPLITS for s in self.writers[split].shards]
+        splits = {s: {"episodes": sum(1 for e in entries if e.split == s),
+                      "frames": sum(e.frames_ingested for e in entries if e.split == s)} for s in SPLITS}
+        write_json(paths.stats, {"schema_version": DATASET_SCHEMA_VERSION, **self.stats["all"].summary(),
+                                 "splits": {s: self.stats[s].summary() for s in SPLITS}})
+        index = {"schema_version": DATASET_SCHEMA_VERSION, "config": self.cfg.to_dict(runtime=False),
+                 "frames_seen": seen, "frames_ingested": ingested, "frames_quarantined": quarantine.frames,
+                 "episodes": {k: e.to_dict() for k, e in self.episodes.items()}, "splits": splits,
+                 "shards": [s.to_dict() for s in shards]}
+        write_json(paths.index, index)   # last: its presence marks a complete dataset
+        paths.journal.unlink()
+        return index, quarantine.records
+
+
+def _summary_from_index(out: Path, index: dict[str, Any], seconds: float) -> IngestSummary:
+    eps = index["episodes"]
+    return IngestSummary(out=out, frames_seen=index["frames_seen"], frames_ingested=index["frames_ingested"],
+                         frames_quarantined=index["frames_quarantined"], episodes=len(eps),
+                         episodes_quarantined=sum(1 for e in eps.values() if e["quarantined"]),
+                         shards=len(index["shards"]), splits=index["splits"], seconds=seconds)
+
+
+def _episode_order(cfg: IngestConfig) -> list[str]:
+    """Resolve ``format=auto`` and list the episodes of the raw root, in output order."""
+    if not cfg.raw.exists():
+        raise InputNotFoundError(f"{cfg.raw}: raw-log folder does not exist")
+    if cfg.format == AUTO:   # resolved before config.json is written, so a resume compares formats
+        cfg.format = detect_format(cfg.raw, AUTO)[1].format
+    reader = build_reader(cfg.format, cfg.reader_options)
+    order = reader.list_episodes(cfg.raw)
+    if not order:
+        raise InputNotFoundError(f"{cfg.raw}: no episodes found for format {cfg.format!r} "
+                                 f"({reader.detect(cfg.raw).reason})")
+    return order
+
+
+def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
+           on_shard: Callable[[ShardInfo], None] | None = None) -> IngestSummary:
+    """Run ingest: raw logs in ``cfg.raw`` → a dataset directory in ``cfg.out``.
+
+    Args:
+        cfg: the run's options.
+        progress: called once at the start (with what a resume restored) and after each episode,
+            with (frames seen, episodes done, episodes total).
+        on_shard: called after each shard is complete under its final name.
+
+    Returns:
+        The counts of the run (also stored in ``index.json``).
+
+    Raises:
+        InputNotFoundError: ``cfg.raw`` is missing or holds no episode.
+        OutputNotWritableError: ``cfg.out`` cannot be written, or already holds a dataset
+            (without ``resume``/``overwrite``).
+        ConfigError: ``resume`` with options or input different from the interrupted run.
+        StrictModeError: ``cfg.strict`` and something was quarantined (the dataset and its
+            quarantine file are written first).
+    """
+    t0 = time.perf_counter()
+    order = _episode_order(cfg)
+    paths = DatasetPaths(cfg.out)
+    if cfg.resume and paths.index.exists() and not paths.journal.exists():   # finished already
+        return _summary_from_index(cfg.out, load_index(cfg.out), time.perf_counter() - t0)
+
+    # open the run: output checked (or cleared, or resumed), config written, journal restarted
+    plan = _prepare_output(cfg, paths, order)
+    write_json(paths.config, cfg.to_dict())
+    run = _Run(cfg, paths, plan, on_shard)
+    by_fraction = split_by_fraction(order, cfg.val_fraction, cfg.split_seed) if cfg.split_by is None else {}
+    if progress is not None:
+        progress(run.frames_seen, plan.start, len(order))
+
+    # write the episodes, in order, as the readers (maybe in workers) finish them
+    validation = ValidationConfig(**{**asdict(cfg.validation), "keep_bytes": True})
+    results = episode_results(lambda: build_reader(cfg.format, cfg.reader_options), cfg.raw, order[plan.start:],
+                              validation, cfg.targets, cfg.workers, cfg.prefetch, paths.shards)
+    try:
+        for n, res in enumerate(results, plan.start + 1):
+            split = (split_by_field(res.meta, cfg.split_by, cfg.holdout) if cfg.split_by is not None
+                     else by_fraction[res.episode])
+            run.write_episode(res, split)
+            if progress is not None:
+                progress(run.frames_seen, n, len(order))
+    finally:
+        run.close_shards()
+
+    # finalise: frames, quarantine, stats, then the index that marks the dataset complete
+    index, quarantined = run.finalise()
+    summary = _summary_from_index(cfg.out, index, time.perf_counter() - t0)
+    summary.resumed_from = plan.start if cfg.resume else None
+    summary.warnings = _holdout_warnings(cfg, index["episodes"])
+    if cfg.strict and quarantined:
+        raise StrictModeError(f"--strict: {index['frames_quarantined']:,} frame(s) quarantined "
+                              f"({summary.episodes_quarantined} whole episode(s)); see {paths.quarantine}")
+    return summary
+
+
+def _holdout_warnings(cfg: IngestConfig, episodes: dict[str, dict[str, Any]]) -> list[str]:
+    """Held-out values that matched no episode (likely a typo: val would miss them)."""
+    if cfg.split_by is None:
+        return []
+    seen = {str(e[cfg.split_by]) for e in episodes.values() if e.get(cfg.split_by) is not None}
+    return [f"--holdout {v!r} matched no episode's {cfg.split_by} (found: {', '.join(sorted(seen))})"
+            for v in cfg.holdout if v not in seen]

@@ -1,0 +1,248 @@
+"""Derived training targets of one episode: ego-frame waypoints, lead class, light, branch, EKF ego state.
+
+Ingest calls :func:`compute_targets` once per episode, after validation, on the episode's valid
+measurement records in frame order; the result is the ``targets`` dict of every sample JSON
+(``schema.T``). Conventions and constants are documented in ``docs/targets.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from datakit.errors import ConfigError, SchemaError
+from datakit.ingest.kalman import EKFConfig, filter_episode, pose_arrays
+from datakit.schema import BRANCH_OF_ROAD_OPTION, F, LEAD_BINS_M, NUM_LEAD_CLASSES, T
+
+__all__ = [
+    "TargetsConfig",
+    "WAYPOINT_MODES",
+    "compute_targets",
+    "future_waypoints",
+    "lead_class_of",
+    "light_of",
+    "branch_of",
+    "normalise_ego_state",
+]
+
+WAYPOINT_MODES = ("distance", "time")
+_RED_STATES = ("red", "yellow")   # paper: 0 = red/yellow, 1 = green/none
+_LENGTH_TOL_M = 1e-9              # round-off slack when the future path is exactly as long as asked
+
+
+@dataclass
+class TargetsConfig:
+    """How the derived targets are computed (``docs/targets.md``)."""
+
+    mode: str = "distance"             # "distance": horizons are arc lengths (m) along the driven path; "time": s ahead
+    waypoint_distances: tuple[float, ...] = (5.0, 10.0)  # m along the future path (mode "distance"), near → far
+    waypoint_times: tuple[float, ...] = (0.5, 1.0)       # s ahead (mode "time"), near → far
+    max_gap_frames: float = 5.0        # frame periods (dt); a timestamp gap longer than this (quarantined frames)
+                                       # cuts the future path: waypoints beyond it are masked, not interpolated
+    position_scale_m: float = 100.0    # m, ego_state px, py = (position − episode start) / this
+    velocity_scale_mps: float = 10.0   # m/s, ego_state vx, vy = velocity / this
+    ekf: EKFConfig = field(default_factory=EKFConfig)  # noise parameters of the ego-state filter
+
+    def __post_init__(self) -> None:
+        if isinstance(self.ekf, dict):
+            try:
+                self.ekf = EKFConfig(**self.ekf)
+            except TypeError as e:
+                raise ConfigError(f"TargetsConfig.ekf: {e} (options: {sorted(EKFConfig().to_dict())})") from e
+        for name in ("waypoint_distances", "waypoint_times"):
+            value = getattr(self, name)
+            if not isinstance(value, (list, tuple)):
+                raise ConfigError(f"TargetsConfig.{name} must be a tuple of numbers, got {value!r}")
+            setattr(self, name, tuple(value))
+        if self.mode not in WAYPOINT_MODES:
+            raise ConfigError(f"TargetsConfig.mode must be one of {WAYPOINT_MODES}, got {self.mode!r}")
+        for name in ("waypoint_distances", "waypoint_times"):
+            hs = getattr(self, name)
+            if (not hs or not all(isinstance(h, (int, float)) and math.isfinite(h) and h > 0 for h in hs)
+                    or any(b <= a for a, b in zip(hs, hs[1:]))):
+                raise ConfigError(f"TargetsConfig.{name} must be a non-empty, strictly increasing tuple of "
+                                  f"finite numbers > 0, got {hs!r}")
+        for name in ("max_gap_frames", "position_scale_m", "velocity_scale_mps"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"TargetsConfig.{name} must be a finite number > 0, got {value!r}")
+
+    @property
+    def horizons(self) -> tuple[float, ...]:
+        """The waypoint horizons of the active mode (m or s)."""
+        return self.waypoint_distances if self.mode == "distance" else self.waypoint_times
+
+    def to_dict(self) -> dict[str, Any]:
+        """The config as a JSON-ready dict (part of the resolved ingest config)."""
+        d = asdict(self)
+        d["waypoint_distances"] = list(self.waypoint_distances)
+        d["waypoint_times"] = list(self.waypoint_times)
+        return d
+
+
+# ---- per-frame classes --------------------------------------------------------------------------
+
+def lead_class_of(lead_vehicle: dict[str, Any]) -> int:
+    """Lead-distance class: paper bins [0,10) [10,20) [20,30) [30,40) [40,100] m; no lead → farthest (4).
+
+    Distances beyond 100 m also fall into the farthest bin.
+    """
+    distance = lead_vehicle.get("distance")
+    if distance is None:
+        return NUM_LEAD_CLASSES - 1
+    return int(np.searchsorted(LEAD_BINS_M, float(distance), side="right"))
+
+
+def light_of(traffic_light: dict[str, Any]) -> int:
+    """Traffic-light binary: 0 red/yellow, 1 green/none (the light state as logged)."""
+    return 0 if traffic_light.get("state") in _RED_STATES else 1
+
+
+def branch_of(command: int) -> int:
+    """APN branch index of a CARLA RoadOption (``schema.BRANCH_OF_ROAD_OPTION``).
+
+    Raises:
+        SchemaError: the command is not a RoadOption value.
+    """
+    try:
+        return BRANCH_OF_ROAD_OPTION[int(command)]
+    except (KeyError, TypeError, ValueError) as e:
+        raise SchemaError(f"{F.COMMAND} must be one of {sorted(BRANCH_OF_ROAD_OPTION)}, got {command!r}") from e
+
+
+# ---- waypoints ----------------------------------------------------------------------------------
+
+def _path_ends(t: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """Index of the last frame reachable from each frame without crossing a timestamp gap > max_gap_s."""
+    n = len(t)
+    gap = np.diff(t) > max_gap_s                      # (N-1,) gap between k and k+1
+    run = np.concatenate([[0], np.cumsum(gap)])       # (N,) id of the contiguous run of each frame
+    return np.searchsorted(run, run, side="right") - 1 if n else np.zeros(0, dtype=np.int64)
+
+
+def future_waypoints(xy: np.ndarray, yaw_rad: np.ndarray, t: np.ndarray, horizons: Sequence[float],
+                     mode: str = "distance", max_gap_s: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
+    """Ego-frame waypoints along each frame's future driven path, vectorised over the episode.
+
+    In mode ``"distance"`` the waypoint for horizon h is the point at arc length h (m) along the
+    polyline of future positions, linearly interpolated inside the segment that reaches it;
+    zero-length segments (a stationary vehicle) add no length, so a vehicle waiting at a light
+    gets the waypoints of the path it drives once it moves again. In mode ``"time"`` it is the
+    position at ``t + h`` (s), interpolated between frames.
+
+    Args:
+        xy: (N, 2) world positions in m (x east, y north).
+        yaw_rad: (N,) heading in rad, counter-clockwise from +x.
+        t: (N,) timestamps in s, strictly increasing.
+        horizons: K horizons, in m (distance) or s (time).
+        mode: ``"distance"`` or ``"time"``.
+        max_gap_s: the future path ends at the first timestamp gap longer than this.
+
+    Returns:
+        ``(waypoints (N, K, 2) m in the ego frame (x forward, y left), valid (N, K) bool)``;
+        waypoints whose future path is too short are 0.0 and invalid.
+    """
+    n, hs = len(xy), np.asarray(horizons, dtype=np.float64)          # (K,)
+    if n == 0:
+        return np.zeros((0, len(hs), 2)), np.zeros((0, len(hs)), dtype=bool)
+    end = _path_ends(t, max_gap_s)                                     # (N,)
+    if mode == "distance":
+        seg = np.hypot(*np.diff(xy, axis=0).T)                        # (N-1,) segment lengths
+        axis = np.concatenate([[0.0], np.cumsum(seg)])               # (N,) arc length s
+    elif mode == "time":
+        axis = t - t[0]
+    else:
+        raise ConfigError(f"waypoint mode must be one of {WAYPOINT_MODES}, got {mode!r}")
+    target = axis[:, None] + hs[None, :]                             # (N, K)
+    reach = axis[end][:, None]                                       # (N, 1) how far each future path goes
+    valid = target <= reach + _LENGTH_TOL_M                          # (N, K)
+    target = np.minimum(target, reach)
+    # First index whose axis value reaches the target: the segment (j-1, j) has positive length.
+    j = np.clip(np.searchsorted(axis, target, side="left"), 1, n - 1)  # (N, K)
+    lo, hi = axis[j - 1], axis[j]
+    frac = np.where(hi > lo, (target - lo) / np.where(hi > lo, hi - lo, 1.0), 1.0)[..., None]  # (N, K, 1)
+    world = xy[j - 1] + frac * (xy[j] - xy[j - 1])                  # (N, K, 2)
+    d = world - xy[:, None, :]                                       # (N, K, 2)
+    c, s = np.cos(yaw_rad)[:, None], np.sin(yaw_rad)[:, None]        # (N, 1)
+    ego = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)  # (N, K, 2)
+    ego[~valid] = 0.0
+    return ego, valid
+
+
+# ---- ego state ----------------------------------------------------------------------------------
+
+def normalise_ego_state(state: np.ndarray, cfg: TargetsConfig) -> np.ndarray:
+    """KARNet sensor input from the EKF state: ``[px, py, vx, vy, cos yaw, sin yaw]``.
+
+    ``px, py`` = (position − first filtered position of the episode) / ``position_scale_m``;
+    ``vx, vy`` = world-frame velocity ``v (cos yaw, sin yaw)`` / ``velocity_scale_mps``.
+
+    Args:
+        state: (N, 4) ``[x, y, yaw, v]`` from :func:`datakit.ingest.kalman.filter_episode`.
+        cfg: the normalisation constants.
+
+    Returns:
+        (N, 6) float64.
+    """
+    if len(state) == 0:
+        return np.zeros((0, 6))
+    pos = (state[:, :2] - state[:1, :2]) / cfg.position_scale_m      # (N, 2)
+    c, s = np.cos(state[:, 2]), np.sin(state[:, 2])                  # (N,)
+    vel = state[:, 3:4] * np.stack([c, s], axis=1) / cfg.velocity_scale_mps  # (N, 2)
+    return np.concatenate([pos, vel, c[:, None], s[:, None]], axis=1)
+
+
+# ---- the episode --------------------------------------------------------------------------------
+
+def compute_targets(measurements: Sequence[dict[str, Any]], dt: float, cfg: TargetsConfig | None = None,
+                    geo_reference: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """Derive the ``targets`` dict of every frame of one episode.
+
+    Args:
+        measurements: the episode's valid raw measurement records, in frame order
+            (``schemas/measurement.schema.json``; timestamps strictly increasing).
+        dt: nominal frame period in s (``episode.json: dt`` or 1/fps); gaps longer than
+            ``cfg.max_gap_frames · dt`` (left by quarantined frames) end the future path.
+        cfg: targets config; defaults to ``TargetsConfig()``.
+        geo_reference: ``episode.json: geo_reference`` for the GNSS projection of the EKF.
+
+    Returns:
+        One dict per input record with the keys of ``schema.T``: ``waypoints`` (K × [x, y] m,
+        ego frame, 0.0 where invalid), ``waypoints_valid``, ``branch``, ``speed``, ``ego_state``,
+        and ``lead_class`` / ``light`` only when the record has ``lead_vehicle`` /
+        ``traffic_light`` (absent otherwise, never guessed).
+
+    Raises:
+        ConfigError: ``dt`` is not a positive finite number.
+        SchemaError: a record lacks a required field or has an unknown command.
+    """
+    cfg = cfg or TargetsConfig()
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+        raise ConfigError(f"compute_targets: dt must be a finite number of seconds > 0, got {dt!r}")
+    n = len(measurements)
+    if n == 0:
+        return []
+    t, xy, yaw, speed = pose_arrays(measurements, "the targets")
+    waypoints, valid = future_waypoints(xy, np.radians(yaw), t, cfg.horizons, cfg.mode,
+                                        max_gap_s=cfg.max_gap_frames * dt)
+    ego_state = normalise_ego_state(filter_episode(measurements, geo_reference, cfg.ekf), cfg)
+
+    wp_list, valid_list, ego_list, speed_list = waypoints.tolist(), valid.tolist(), ego_state.tolist(), speed.tolist()
+    out = []
+    for i, m in enumerate(measurements):
+        targets: dict[str, Any] = {
+            T.WAYPOINTS: wp_list[i],
+            T.WAYPOINTS_VALID: valid_list[i],
+            T.BRANCH: branch_of(m.get(F.COMMAND)),
+            T.SPEED: speed_list[i],
+            T.EGO_STATE: ego_list[i],
+        }
+        if m.get(F.LEAD_VEHICLE) is not None:
+            targets[T.LEAD_CLASS] = lead_class_of(m[F.LEAD_VEHICLE])
+        if m.get(F.TRAFFIC_LIGHT) is not None:
+            targets[T.LIGHT] = light_of(m[F.TRAFFIC_LIGHT])
+        out.append(targets)
+    return out

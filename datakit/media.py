@@ -1,0 +1,117 @@
+"""Image bytes as logged: decoding (to RGB, gray or segmentation tags) and the checks ingest and verify share.
+
+Every stage that turns JPEG/PNG bytes into arrays goes through this module, so an image is judged
+the same way at ingest (:func:`check_image`), in ``datakit verify`` and in the loader.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from datakit.schema import NUM_SEG_CLASSES
+
+__all__ = ["check_image", "decode_image", "decode_seg", "single_thread_cv"]
+
+_CV_THREADS_SET = False
+
+
+_MAGIC = {"jpg": b"\xff\xd8\xff", "png": b"\x89PNG\r\n\x1a\n"}
+_KIND = {"jpg": "JPEG", "png": "PNG"}
+_PNG_IEND = b"IEND\xaeB`\x82"          # IEND chunk type + its fixed CRC: the last 8 bytes of a PNG
+_JPEG_EOI = b"\xff\xd9"
+
+
+def check_image(data: bytes, ext: str, member: str,
+                size: tuple[int, int] | None) -> tuple[list[str], np.ndarray | None]:
+    """Decode one encoded image once and check it.
+
+    Args:
+        data: the encoded bytes as logged.
+        ext: ``"jpg"`` or ``"png"`` (what the file name claims).
+        member: ``rgb_*`` (must be 3-channel uint8) or ``seg_*`` (single-channel uint8 PNG, ids
+            0..22).
+        size: expected ``(width, height)`` in px, or None to skip the size check.
+
+    Returns:
+        ``(problems, array)``: problems without file prefix, and the decoded array (None when it
+        could not be decoded or the bytes are not what the extension says).
+    """
+    if not data:
+        return ["file is empty (0 bytes)"], None
+    magic = _MAGIC.get(ext)
+    if magic is None:
+        return [f"unsupported image type .{ext}, expected .jpg or .png"], None
+    if not data.startswith(magic):
+        return [f"is not a {_KIND[ext]} file (starts with {data[:8].hex()})"], None
+    is_seg = member.startswith("seg_")
+    if is_seg and ext != "png":
+        return ["segmentation must be a PNG (lossless), got a JPEG"], None
+    if ext == "jpg":
+        # OpenCV decodes a truncated JPEG partially without error: require the end-of-image marker
+        # (it cannot occur inside entropy-coded data thanks to 0xFF byte stuffing)
+        if not (data.endswith(_JPEG_EOI) or data.rstrip(b"\x00").endswith(_JPEG_EOI)):
+            return [f"truncated JPEG: no end-of-image marker FFD9 ({len(data)} bytes)"], None
+    elif not data.endswith(_PNG_IEND):
+        return [f"truncated PNG: no IEND chunk at the end ({len(data)} bytes)"], None
+    try:
+        arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as e:
+        return [f"cannot be decoded by OpenCV ({str(e).strip().splitlines()[-1]})"], None
+    if arr is None:
+        return [f"cannot be decoded by OpenCV ({len(data)} bytes)"], None
+    problems = []
+    channels = 1 if arr.ndim == 2 else arr.shape[2]
+    if is_seg:
+        if channels != 1:
+            problems.append(f"segmentation must be single-channel, got {channels} channels")
+    elif channels != 3:
+        problems.append(f"must have 3 channels (BGR), got {channels}")
+    if arr.dtype != np.uint8:
+        problems.append(f"must be 8-bit (uint8), got {arr.dtype}")
+    if size is not None and (arr.shape[1], arr.shape[0]) != size:
+        problems.append(f"size must be {size[0]}x{size[1]} (episode.json cameras), got {arr.shape[1]}x{arr.shape[0]}")
+    if is_seg and channels == 1 and arr.dtype == np.uint8:
+        top = int(arr.max())
+        if top >= NUM_SEG_CLASSES:
+            bad = np.unique(arr[arr >= NUM_SEG_CLASSES])
+            problems.append(f"segmentation ids must be in 0..{NUM_SEG_CLASSES - 1} (CARLA tags), "
+                            f"got {', '.join(str(int(b)) for b in bad[:5])}{' ...' if len(bad) > 5 else ''}")
+    return problems, arr
+
+
+def single_thread_cv() -> None:
+    # Loader workers are processes; OpenCV's own thread pool would oversubscribe the cores.
+    global _CV_THREADS_SET
+    if not _CV_THREADS_SET:
+        cv2.setNumThreads(1)
+        _CV_THREADS_SET = True
+
+
+def decode_image(data: bytes, color: str = "rgb") -> np.ndarray:
+    """Decode JPEG/PNG bytes to ``(H, W, 3)`` RGB or ``(H, W)`` grayscale ``uint8``.
+
+    Raises:
+        ValueError: the bytes are empty or not a decodable image.
+    """
+    single_thread_cv()
+    flag = cv2.IMREAD_COLOR_RGB if color == "rgb" else cv2.IMREAD_GRAYSCALE
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flag) if data else None
+    if img is None:
+        raise ValueError(f"not a decodable image ({len(data)} bytes)")
+    return img
+
+
+def decode_seg(data: bytes) -> np.ndarray:
+    """Decode a single-channel segmentation PNG to ``(H, W)`` ``uint8`` tags, unchanged.
+
+    Raises:
+        ValueError: the bytes are not a decodable image or not single-channel 8-bit.
+    """
+    single_thread_cv()
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    if img is None:
+        raise ValueError(f"not a decodable image ({len(data)} bytes)")
+    if img.ndim != 2 or img.dtype != np.uint8:
+        raise ValueError(f"segmentation must be single-channel uint8, got shape {img.shape} {img.dtype}")
+    return img

@@ -1,0 +1,69 @@
+"""``frames.parquet``: one row per ingested frame, its column names defined once (``docs/dataset-format.md``)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+from datakit.errors import InputNotFoundError
+from datakit.store.index import DatasetPaths
+from datakit.store.shards import PARTIAL_SUFFIX
+
+__all__ = ["FRAME_COLUMNS", "write_frames", "load_frames"]
+
+# frames.parquet columns, in order; light and lead_class are null when the source lacks them.
+FRAME_COLUMNS: tuple[str, ...] = ("key", "episode", "frame", "split", "town", "weather", "command",
+                                  "branch", "speed", "light", "lead_class", "shard", "position")
+
+_ROWS_PER_GROUP = 65_536   # frames.parquet row-group size (fixed, so the file is a function of the rows)
+
+
+def write_frames(path: Path, rows: Iterable[Mapping[str, Any]]) -> int:
+    """Stream rows (columns :data:`FRAME_COLUMNS`) into ``frames.parquet``, atomically.
+
+    Memory stays bounded by one row group whatever the number of rows.
+
+    Returns:
+        The number of rows written.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    schema = pa.schema([("key", pa.string()), ("episode", pa.string()), ("frame", pa.int64()),
+                        ("split", pa.string()), ("town", pa.string()), ("weather", pa.string()),
+                        ("command", pa.int64()), ("branch", pa.int64()), ("speed", pa.float64()),
+                        ("light", pa.int64()), ("lead_class", pa.int64()), ("shard", pa.string()),
+                        ("position", pa.int64())])
+    tmp = path.with_name(path.name + PARTIAL_SUFFIX)
+    n = 0
+    with pq.ParquetWriter(tmp, schema) as writer:
+        batch: list[Mapping[str, Any]] = []
+
+        def flush() -> None:
+            writer.write_table(pa.table({c: [r.get(c) for r in batch] for c in FRAME_COLUMNS}, schema=schema))
+            batch.clear()
+
+        for row in rows:
+            batch.append(row)
+            n += 1
+            if len(batch) == _ROWS_PER_GROUP:
+                flush()
+        if batch or n == 0:
+            flush()
+    os.replace(tmp, path)
+    return n
+
+
+def load_frames(root: Path) -> Any:
+    """Read ``frames.parquet`` of a dataset as a ``pyarrow.Table``.
+
+    Raises:
+        InputNotFoundError: the file is missing.
+    """
+    import pyarrow.parquet as pq
+
+    path = DatasetPaths(Path(root)).frames
+    if not path.exists():
+        raise InputNotFoundError(f"{path}: missing; re-run `datakit ingest`")
+    return pq.read_table(path)

@@ -1,0 +1,190 @@
+"""The processed dataset directory: where its files are, and ``index.json``.
+
+Layout (``docs/dataset-format.md``)::
+
+    dataset/
+      shards/{split}-{NNNNNN}.tar           WebDataset shards (``datakit.store.shards``)
+      shards/{split}-{NNNNNN}.offsets.json  member offsets of every sample
+      index.json                            schema version, config, counts, episodes, splits, shards
+      frames.parquet                        one row per ingested frame
+      stats.json                            per-field mean/std/min/max, class histograms
+      quarantine.jsonl                      one JSON line per quarantined frame or episode
+      config.json                           the resolved IngestConfig
+
+``index.json`` is written last, so its presence marks a complete dataset.
+"""
+
+from __future__ import annotations
+
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+from datakit.errors import IndexMismatchError, InputNotFoundError, SchemaError
+from datakit.schema import DATASET_SCHEMA_VERSION
+from datakit.store.shards import PARTIAL_SUFFIX, ShardInfo
+
+__all__ = [
+    "SHARDS_DIR",
+    "INDEX_FILE",
+    "FRAMES_FILE",
+    "STATS_FILE",
+    "QUARANTINE_FILE",
+    "CONFIG_FILE",
+    "JOURNAL_FILE",
+    "DatasetPaths",
+    "EpisodeEntry",
+    "shard_name",
+    "write_json",
+    "load_index",
+    "shard_entries",
+]
+
+SHARDS_DIR = "shards"
+INDEX_FILE = "index.json"
+FRAMES_FILE = "frames.parquet"
+STATS_FILE = "stats.json"
+QUARANTINE_FILE = "quarantine.jsonl"
+CONFIG_FILE = "config.json"
+JOURNAL_FILE = ".ingest-journal.jsonl"   # progress of an unfinished ingest run; removed at the end
+
+def shard_name(split: str, number: int) -> str:
+    """The file name of a split's ``number``-th shard: ``train-000000.tar``."""
+    return f"{split}-{number:06d}.tar"
+
+
+@dataclass(frozen=True)
+class DatasetPaths:
+    """Where each file of a dataset directory lives."""
+
+    root: Path
+
+    @property
+    def shards(self) -> Path:
+        return self.root / SHARDS_DIR
+
+    @property
+    def index(self) -> Path:
+        return self.root / INDEX_FILE
+
+    @property
+    def frames(self) -> Path:
+        return self.root / FRAMES_FILE
+
+    @property
+    def stats(self) -> Path:
+        return self.root / STATS_FILE
+
+    @property
+    def quarantine(self) -> Path:
+        return self.root / QUARANTINE_FILE
+
+    @property
+    def config(self) -> Path:
+        return self.root / CONFIG_FILE
+
+    @property
+    def journal(self) -> Path:
+        return self.root / JOURNAL_FILE
+
+    def shard(self, split: str, number: int) -> Path:
+        """Final path of a split's ``number``-th shard."""
+        return self.shards / shard_name(split, number)
+
+    def outputs(self) -> list[Path]:
+        """Every file an ingest run writes (existing ones only), shards included."""
+        fixed = [self.index, self.frames, self.stats, self.quarantine, self.config, self.journal]
+        found = [p for p in fixed if p.exists()] + sorted(self.root.glob("*" + PARTIAL_SUFFIX))
+        if self.shards.is_dir():
+            found += sorted(self.shards.iterdir())
+        return found
+
+
+@dataclass
+class EpisodeEntry:
+    """One episode's entry in ``index.json`` ``episodes`` (``docs/dataset-format.md``)."""
+
+    split: str                                   # split the whole episode went to
+    town: str | None                             # episode.json town, when known
+    weather: str | None                          # episode.json weather, when known
+    source: str                                  # where the reader found it
+    frames_seen: int                             # frames the reader yielded
+    frames_ingested: int                         # frames written to the shards
+    quarantined: str | None = None               # why the whole episode was quarantined, else None
+    missing: list[str] = field(default_factory=list)   # sensors the source lacks (RawEpisode.missing)
+    # what later stages need from episode.json: camera intrinsics/mounts (show, closed-loop
+    # evaluation), frame period and the GNSS origin (the EKF)
+    cameras: Any = None
+    dt: float | None = None                      # s between frames
+    geo_reference: dict[str, Any] | None = None
+    not_read: dict[str, Any] = field(default_factory=dict)  # source content the reader could not use
+
+    @property
+    def frames_quarantined(self) -> int:
+        return self.frames_seen - self.frames_ingested
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form, with the derived ``frames_quarantined`` after ``frames_ingested``."""
+        d = asdict(self)
+        head = {k: d.pop(k) for k in ("split", "town", "weather", "source", "frames_seen", "frames_ingested")}
+        return {**head, "frames_quarantined": self.frames_quarantined, **d}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "EpisodeEntry":
+        """Inverse of :meth:`to_dict` (``frames_quarantined`` is derived, not read)."""
+        return cls(**{f.name: d[f.name] for f in fields(cls) if f.name in d})
+
+
+def write_json(path: Path, obj: Any, indent: int | None = 1) -> None:
+    """Write JSON atomically (temporary name, then rename); NaN/inf are refused."""
+    tmp = path.with_name(path.name + PARTIAL_SUFFIX)
+    try:
+        text = json.dumps(obj, indent=indent, allow_nan=False)
+    except ValueError as e:   # json's own message names neither the file nor the cause
+        raise ValueError(f"{path}: not written, a value is NaN or infinite, which JSON cannot hold ({e})") from e
+    tmp.write_text(text + "\n")
+    os.replace(tmp, path)
+
+
+def load_index(root: Path) -> dict[str, Any]:
+    """Read and sanity-check ``index.json`` of a dataset.
+
+    Args:
+        root: the dataset directory.
+
+    Returns:
+        The parsed index (see ``docs/dataset-format.md``).
+
+    Raises:
+        InputNotFoundError: there is no index.json (not a dataset, or an unfinished ingest).
+        IndexMismatchError: the file is not valid JSON or lacks required keys.
+        SchemaError: the dataset was written with another schema version.
+    """
+    path = DatasetPaths(Path(root)).index
+    if not path.exists():
+        hint = (" (an ingest run is unfinished: rerun it with --resume)"
+                if DatasetPaths(Path(root)).journal.exists() else "")
+        raise InputNotFoundError(f"{path}: no index.json, {root} is not a datakit dataset{hint}")
+    try:
+        index = json.loads(path.read_text())
+    except ValueError as e:
+        raise IndexMismatchError(f"{path}: not valid JSON ({e})") from e
+    required = ("schema_version", "frames_seen", "frames_ingested", "frames_quarantined",
+                "episodes", "splits", "shards")
+    missing = [k for k in required if not isinstance(index, dict) or k not in index]
+    if missing:
+        raise IndexMismatchError(f"{path}: missing keys {', '.join(missing)}")
+    if index["schema_version"] != DATASET_SCHEMA_VERSION:
+        raise SchemaError(f"{path}: schema_version {index['schema_version']!r}, this datakit "
+                          f"reads {DATASET_SCHEMA_VERSION!r}; re-ingest the raw logs")
+    return index
+
+
+def shard_entries(index: Mapping[str, Any], split: str | None = None) -> list[ShardInfo]:
+    """The shard entries of an index, optionally only one split's, in index order."""
+    return [ShardInfo.from_dict(s) for s in index["shards"] if split is None or s["split"] == split]

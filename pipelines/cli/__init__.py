@@ -1,0 +1,35 @@
+"""The ``datakit`` command: one typer root assembling every stage's commands.
+
+The data commands live in :mod:`datakit.cli` (they need nothing above the data layer); the
+commands that need the networks (``models``, training, caching, evaluation, the study) live
+beside this module. Each sub-app is merged into the root without a prefix, except ``models``.
+"""
+
+from __future__ import annotations
+
+import typer
+
+from datakit.cli import app as data_app
+from datakit.cli import set_verbose
+from pipelines.cli.models import app as models_app
+
+__all__ = ["app", "main"]
+
+app = typer.Typer(
+    name="datakit",
+    help="Verified, fast data pipeline and ensemble imitation-learning policies for logged driving rollouts.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+app.add_typer(data_app)
+app.add_typer(models_app, name="models")
+
+
+@app.callback()
+def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Show tracebacks on errors.")) -> None:
+    set_verbose(verbose)
+
+
+def main() -> None:  # pragma: no cover - console-script shim
+    app()

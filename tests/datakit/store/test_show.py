@@ -1,0 +1,121 @@
+"""Tests of datakit/show.py: projection geometry, the rendered mosaic, the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pipelines.cli import app
+from datakit.errors import MissingKeyError, ShardCorruptError
+from datakit.schema import CAMERAS, SEG_MEMBER
+from datakit.store.show import (
+    CARLA_PALETTE,
+    DEFAULT_FRONT_CAMERA,
+    load_sample,
+    project_ground_points,
+    render_sample,
+    show_frame,
+)
+from tests.datakit.factories import (
+    DATASET_FRONT_CAMERA as FRONT_CAMERA,
+    DATASET_SIZE as SIZE,
+    steady_light_and_lead,
+    write_native_root,
+    write_processed_dataset,
+)
+
+W = H = 64
+CAM = {"fov": 90.0, "mount": {"x": 1.3, "y": 0.0, "z": 2.3, "roll": 0.0, "pitch": 0.0, "yaw": 0.0}}
+
+
+@pytest.fixture
+def dataset(tmp_path: Path) -> Path:
+    return write_processed_dataset(tmp_path / "ds")
+
+
+def test_projection_of_ground_points() -> None:
+    # fov 90° → focal = W/2; a point 10 m ahead of the camera, 2.3 m below it, on the centre column.
+    uv = project_ground_points(np.array([[11.3, 0.0], [21.3, 0.0], [11.3, 2.0], [-3.0, 0.0]]), CAM, W, H)
+    np.testing.assert_allclose(uv[0], [W / 2, H / 2 + (W / 2) * 2.3 / 10.0])
+    assert H / 2 < uv[1, 1] < uv[0, 1]                      # farther → closer to the horizon
+    np.testing.assert_allclose(uv[2, 0], W / 2 - (W / 2) * 2.0 / 10.0)   # left of the car → left in the image
+    assert np.isnan(uv[3]).all()                             # behind the camera
+    pitched = {**CAM, "mount": {**CAM["mount"], "pitch": -10.0}}         # looking down: the point moves up
+    assert project_ground_points(np.array([[11.3, 0.0]]), pitched, W, H)[0, 1] < uv[0, 1]
+
+
+def test_render_size_waypoints_and_overlay(dataset: Path) -> None:
+    members, index = load_sample(dataset, "ep0_000000")
+    img = render_sample(members, index)
+    assert img.shape == (2 * SIZE, 3 * SIZE, 3) and img.dtype == np.uint8
+    doc = json.loads(members["json"])
+    uv = project_ground_points(np.array(doc["targets"]["waypoints"]), FRONT_CAMERA, SIZE, SIZE)
+    near = np.round(uv[0]).astype(int)
+    # The near waypoint is drawn (yellow, BGR) in the front tile, the top-middle one.
+    assert tuple(img[near[1], SIZE + near[0]]) == (0, 255, 255)
+    # The seg tile (bottom middle) blends the front image with the palette: road (tag 7) in the lower half.
+    front = cv2.imdecode(np.frombuffer(members["rgb_front.jpg"], np.uint8), cv2.IMREAD_COLOR)
+    road = CARLA_PALETTE[7][::-1].astype(np.float64)
+    expected = 0.45 * front[SIZE - 2, 5].astype(np.float64) + 0.55 * road
+    np.testing.assert_allclose(img[2 * SIZE - 2, SIZE + 5], expected, atol=1.5)
+
+
+def test_missing_cameras_and_seg_are_marked_not_fatal(dataset: Path) -> None:
+    members, index = load_sample(dataset, "ep1_000002")
+    kept = {k: v for k, v in members.items() if not k.startswith((CAMERAS[3], SEG_MEMBER))}
+    img = render_sample(kept, {**index, "episodes": {}})        # no camera metadata: default mount
+    assert img.shape == (2 * SIZE, 3 * SIZE, 3)
+    assert (img[SIZE + 20:, 20:SIZE] == 64).all()                # rear tile: grey "absent"
+    assert DEFAULT_FRONT_CAMERA["fov"] == 90.0
+
+
+def test_show_frame_writes_png(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "deep" / "frame.png"
+    assert show_frame(dataset, "ep2_000001", out) == (3 * SIZE, 2 * SIZE)
+    img = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
+    assert img.shape == (2 * SIZE, 3 * SIZE, 3)
+    with pytest.raises(MissingKeyError, match="no sample with key 'ep9_000000'"):
+        show_frame(dataset, "ep9_000000", out)
+
+
+def test_damaged_sample_names_dataset_key_and_fix(dataset: Path, tmp_path: Path) -> None:
+    side = json.loads((dataset / "shards/train-000000.offsets.json").read_text())
+    offset, _ = side["samples"][1]["members"]["json"]
+    shard = dataset / "shards/train-000000.tar"
+    data = bytearray(shard.read_bytes())
+    data[offset] = ord("!")                                         # the JSON's '{' becomes garbage
+    shard.write_bytes(bytes(data))
+    with pytest.raises(ShardCorruptError, match=rf"^{dataset}: sample ep0_000001: the json member does not parse "
+                                                rf"\(.*\); run `datakit verify` {dataset}$"):
+        show_frame(dataset, "ep0_000001", tmp_path / "f.png")
+    assert not (tmp_path / "f.png").exists()
+
+
+def test_cli_show(dataset: Path, tmp_path: Path) -> None:
+    runner = CliRunner()
+    out = tmp_path / "f.png"
+    ok = runner.invoke(app, ["show", str(dataset), "--key", "ep0_000003", "--out", str(out)])
+    assert ok.exit_code == 0, ok.output
+    assert f"wrote {out} (96x64)" in ok.output and out.is_file()
+    bad = runner.invoke(app, ["show", str(dataset), "--key", "nope_000000", "--out", str(out)])
+    assert bad.exit_code == 1 and bad.output.startswith("error:") and "no sample with key 'nope_000000'" in bad.output
+    ext = runner.invoke(app, ["show", str(dataset), "--key", "ep0_000003", "--out", str(tmp_path / "f.xyz")])
+    assert ext.exit_code == 1 and "use .png" in ext.output
+
+
+def test_show_and_stats_on_real_ingest_output(tmp_path: Path) -> None:
+    from datakit.ingest import IngestConfig, ingest
+    from datakit.store.stats import dataset_stats
+
+    out = tmp_path / "ds"
+    raw = write_native_root(tmp_path / "raw", 2, 6, size=SIZE, mutate=steady_light_and_lead("green", 25.0))
+    ingest(IngestConfig(raw=raw, out=out, shard_samples=4, fsync=False))
+    assert show_frame(out, "ep01_000002", tmp_path / "f.png") == (3 * SIZE, 2 * SIZE)
+    stats = dataset_stats(out)
+    assert stats["frames"] == 12 and stats["counts"]["town"] == {"Town01": 6, "Town02": 6}
+    assert stats["balance"]["light"] == {"1 green/none": 12} and stats["balance"]["lead_class"] == {"2 20-30 m": 12}
