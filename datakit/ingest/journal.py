@@ -1,9 +1,11 @@
 """The ingest journal: what an unfinished `datakit ingest` run has finished, and where a resume starts.
 
-``DATASET/.ingest-journal.jsonl`` holds one JSON line per finished shard
-(``{"kind": "shard", "shard": <index entry>}``) and per finished episode
+``DATASET/.ingest-journal.jsonl`` holds one JSON line per shard about to be written
+(``{"kind": "open", "path": "shards/train-000003.tar"}``, before any of its files exists), per
+finished shard (``{"kind": "shard", "shard": <index entry>}``) and per finished episode
 (``{"kind": "episode", "episode", "split", "samples", "entry", "stats", "rows", "quarantine"}``),
-appended and flushed as the run goes. A resume keeps the complete shards whose files are intact,
+appended and flushed as the run goes. The ``open`` lines are what lets a later run prove which
+files in ``shards/`` are its own, whatever moment the previous one was killed at. A resume keeps the complete shards whose files are intact,
 restarts from the earliest episode not wholly inside them, and rewrites the journal with only what
 it keeps (``docs/dataset-format.md`` § Crash safety).
 """
@@ -19,11 +21,11 @@ from typing import Any, Iterable, Iterator, Mapping
 
 from datakit.store.index import DatasetPaths
 from datakit.errors import ConfigError
-from datakit.store.shards import OFFSETS_SUFFIX, PARTIAL_SUFFIX, ShardInfo
+from datakit.store.shards import PARTIAL_SUFFIX, ShardInfo, offsets_path
 from datakit.ingest.splits import SPLITS
 
-__all__ = ["Journal", "ResumePlan", "iter_journal", "shard_intact", "plan_resume", "restart_journal",
-           "clean_shards_dir"]
+__all__ = ["Journal", "ResumePlan", "iter_journal", "journal_files", "shard_intact", "plan_resume",
+           "restart_journal", "clean_shards_dir"]
 
 
 class Journal:
@@ -31,6 +33,10 @@ class Journal:
 
     def __init__(self, path: Path) -> None:
         self._file = open(path, "a")
+
+    def open_shard(self, rel: str) -> None:
+        """Record a shard before its first byte is written (``rel``: path relative to the dataset)."""
+        self._write({"kind": "open", "path": rel})
 
     def shard(self, info: ShardInfo) -> None:
         """Record a shard that is complete under its final name."""
@@ -134,10 +140,27 @@ def restart_journal(paths: DatasetPaths, plan: ResumePlan) -> None:
     os.replace(tmp, paths.journal)
 
 
-def clean_shards_dir(paths: DatasetPaths, keep: Iterable[ShardInfo]) -> None:
-    """Remove temporary files and shards (with sidecars) that are not among the complete ones."""
-    names = {Path(p).name for s in keep for p in (s.path, s.offsets)}
-    for p in paths.shards.iterdir():
-        if p.name.endswith(PARTIAL_SUFFIX) or (p.name not in names and
-                                               (p.name.endswith(".tar") or p.name.endswith(OFFSETS_SUFFIX))):
+def journal_files(paths: DatasetPaths) -> set[Path]:
+    """The shard-directory files the journal proves this run family wrote: every opened or finished
+    shard, its sidecar and their temporaries (names datakit writes only, see ``DatasetPaths.own_shard_file``)."""
+    out: set[Path] = set()
+    for _, rec in iter_journal(paths.journal):
+        rels = ([rec.get("path")] if rec.get("kind") == "open" else
+                [rec.get("shard", {}).get("path"), rec.get("shard", {}).get("offsets")] if rec.get("kind") == "shard"
+                else [])
+        for rel in rels:
+            if not isinstance(rel, str):
+                continue
+            tar = paths.own_shard_file(rel)
+            if tar is not None:
+                side = offsets_path(tar) if tar.name.endswith(".tar") else tar
+                out.update({tar, side, tar.with_name(tar.name + PARTIAL_SUFFIX), side.with_name(side.name + PARTIAL_SUFFIX)})
+    return out
+
+
+def clean_shards_dir(owned: Iterable[Path], keep: Iterable[ShardInfo], root: Path) -> None:
+    """Remove the files of ``owned`` (proven datakit's) that are not part of the complete shards kept."""
+    kept = {root / p for s in keep for p in (s.path, s.offsets)}
+    for p in owned:
+        if p not in kept and (p.is_file() or p.is_symlink()):
             p.unlink()

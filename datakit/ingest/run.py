@@ -28,12 +28,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from datakit.errors import ConfigError, InputNotFoundError, OutputNotWritableError, StrictModeError
+from datakit.errors import ConfigError, DatakitError, InputNotFoundError, OutputNotWritableError, StrictModeError
 from datakit.formats.base import NOT_READ_KEYS
 from datakit.formats.detect import AUTO, build_reader, detect_format
 from datakit.ingest.config import IngestConfig
 from datakit.ingest.episode import EpisodeResult, episode_results
-from datakit.ingest.journal import Journal, ResumePlan, clean_shards_dir, iter_journal, plan_resume, restart_journal
+from datakit.ingest.journal import (Journal, ResumePlan, clean_shards_dir, iter_journal, journal_files, plan_resume,
+                                    restart_journal)
+from datakit.outputs import check_apart, refuse_foreign
 from datakit.ingest.splits import SPLITS, split_by_field, split_by_fraction
 from datakit.ingest.validation import ValidationConfig
 from datakit.schema import DATASET_SCHEMA_VERSION
@@ -80,8 +82,9 @@ class _SplitShards:
     the rest, rolls to a new shard at the limits, and journals every finished shard."""
 
     def __init__(self, paths: DatasetPaths, split: str, completed: list[ShardInfo], cursor: int,
-                 on_done: Callable[[ShardInfo], None], max_samples: int, max_bytes: int, fsync: bool) -> None:
-        self.paths, self.split, self.on_done = paths, split, on_done
+                 on_open: Callable[[str], None], on_done: Callable[[ShardInfo], None], max_samples: int,
+                 max_bytes: int, fsync: bool) -> None:
+        self.paths, self.split, self.on_open, self.on_done = paths, split, on_open, on_done
         self.max_samples, self.max_bytes, self.fsync = max_samples, max_bytes, fsync
         self.shards = list(completed)
         self._starts = [0]
@@ -103,8 +106,9 @@ class _SplitShards:
             w = None
         if w is None:
             path = self.paths.shard(self.split, len(self.shards))
-            w = self._writer = ShardWriter(path, split=self.split, root=self.paths.root, fsync=self.fsync)
             self._current = path.relative_to(self.paths.root).as_posix()
+            self.on_open(self._current)          # journaled before its first byte exists
+            w = self._writer = ShardWriter(path, split=self.split, root=self.paths.root, fsync=self.fsync)
         position = w.samples
         w.add(sample, episode)
         self.cursor += 1
@@ -122,9 +126,42 @@ class _SplitShards:
             self.on_done(info)
 
 
+def _owned_files(paths: DatasetPaths) -> set[Path] | None:
+    """The files at ``paths`` datakit can prove it wrote, or None when nothing marks the folder as
+    one of its datasets (issue 13: delete only what is listed in our own index or journal, under
+    our own names)."""
+    marked, owned = False, set()
+    if paths.index.exists():
+        try:
+            index = load_index(paths.root)
+            listed = [rel for s in index["shards"] for rel in (s.get("path"), s.get("offsets"))]
+        except (DatakitError, AttributeError, TypeError):
+            listed = []      # an unreadable index proves nothing about the shards
+        else:
+            marked = True
+        for rel in listed:
+            own = paths.own_shard_file(rel) if isinstance(rel, str) else None
+            if own is not None:
+                owned |= {own, own.with_name(own.name + PARTIAL_SUFFIX)}
+    if paths.journal.exists():
+        marked = True
+        owned |= journal_files(paths)
+    if not marked:
+        return None
+    owned |= {q for p in paths.fixed for q in (p, p.with_name(p.name + PARTIAL_SUFFIX))}
+    if paths.shards.is_dir():    # a worker's spill file of a killed run (episode.py, `.spill-<pid>-<episode>`)
+        owned |= {p for p in paths.shards.glob(".spill-*" + PARTIAL_SUFFIX)}
+    return owned
+
+
 def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) -> ResumePlan:
-    """Create (or check, or clear) the output directory; returns the resume plan."""
+    """Check the output against the input, create it, and clear or resume what datakit wrote there.
+
+    Returns:
+        The resume plan (empty for a fresh run).
+    """
     out = cfg.out
+    check_apart(out, {"the raw input": cfg.raw})
     if out.exists() and not out.is_dir():
         raise OutputNotWritableError(f"{out}: exists and is not a directory; choose another --out")
     try:
@@ -135,12 +172,16 @@ def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) ->
     except OSError as e:
         raise OutputNotWritableError(f"{out}: cannot write the dataset here ({e.strerror or e}); "
                                      f"choose a writable --out") from e
-    existing = paths.outputs()
+    present, owned = paths.present(), _owned_files(paths)
+    if owned is None:       # not one of our datasets: anything where we would write is the user's
+        refuse_foreign(out, present, "write a dataset there")
+        return ResumePlan()
+    action = "resume the run there" if cfg.resume else "replace the dataset there"
+    refuse_foreign(out, [p for p in present if p not in owned], action)
     if cfg.overwrite:
-        for p in existing:
+        for p in present:
             p.unlink()
-        existing = []
-    plan = ResumePlan()
+        return ResumePlan()
     if cfg.resume and paths.journal.exists():
         stored = json.loads(paths.config.read_text()) if paths.config.exists() else None
         now = cfg.to_dict(runtime=False)
@@ -149,15 +190,12 @@ def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) ->
             raise ConfigError(f"cannot resume {out}: options differ from the interrupted run "
                               f"({', '.join(changed)}); rerun with the same options or use --overwrite")
         plan = plan_resume(paths, order)
-    elif cfg.resume:   # nothing to resume (killed before the journal existed): start afresh
-        for p in existing:
-            p.unlink()
-    elif existing:
-        what = "an unfinished ingest run" if paths.journal.exists() else "a dataset"
-        raise OutputNotWritableError(f"{out}: already holds {what}; pass --resume to continue it "
-                                     f"or --overwrite to replace it")
-    clean_shards_dir(paths, [s for v in plan.shards.values() for s in v])
-    return plan
+        clean_shards_dir([p for p in present if p.parent == paths.shards], 
+                         [s for v in plan.shards.values() for s in v], paths.root)
+        return plan
+    what = "an unfinished ingest run" if paths.journal.exists() else "a dataset"
+    raise OutputNotWritableError(f"{out}: already holds {what}; pass --resume to continue it "
+                                 f"or --overwrite to replace it")
 
 
 # ---- the run ------------------------------------------------------------------------------------
@@ -178,10 +216,12 @@ class _Run:
         for rec in plan.episodes:          # what a resumed run keeps
             self._absorb(rec)
             cursor[rec["split"]] += rec["samples"]
-        restart_journal(paths, plan)
+        restart_journal(paths, plan)     # before anything else is written: it marks the folder as ours
+        write_json(paths.config, cfg.to_dict())
         self.journal = Journal(paths.journal)
-        self.writers = {s: _SplitShards(paths, s, plan.shards[s], cursor[s], self._shard_done,
-                                        cfg.shard_samples, cfg.shard_bytes, cfg.fsync) for s in SPLITS}
+        self.writers = {s: _SplitShards(paths, s, plan.shards[s], cursor[s], self.journal.open_shard,
+                                        self._shard_done, cfg.shard_samples, cfg.shard_bytes, cfg.fsync)
+                        for s in SPLITS}
         self.frames_seen = sum(e.frames_seen for e in self.episodes.values())
 
     def _absorb(self, rec: dict[str, Any]) -> None:
@@ -308,7 +348,6 @@ def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
 
     # open the run: output checked (or cleared, or resumed), config written, journal restarted
     plan = _prepare_output(cfg, paths, order)
-    write_json(paths.config, cfg.to_dict())
     run = _Run(cfg, paths, plan, on_shard)
     by_fraction = split_by_fraction(order, cfg.val_fraction, cfg.split_seed) if cfg.split_by is None else {}
     if progress is not None:

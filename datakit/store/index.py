@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Mapping
@@ -96,13 +97,32 @@ class DatasetPaths:
         """Final path of a split's ``number``-th shard."""
         return self.shards / shard_name(split, number)
 
-    def outputs(self) -> list[Path]:
-        """Every file an ingest run writes (existing ones only), shards included."""
-        fixed = [self.index, self.frames, self.stats, self.quarantine, self.config, self.journal]
-        found = [p for p in fixed if p.exists()] + sorted(self.root.glob("*" + PARTIAL_SUFFIX))
+    @property
+    def fixed(self) -> tuple[Path, ...]:
+        """The dataset's files of fixed name (everything but the shards)."""
+        return (self.index, self.frames, self.stats, self.quarantine, self.config, self.journal)
+
+    def present(self) -> list[Path]:
+        """What is at the places an ingest run writes: its fixed files (and their temporaries), and
+        everything inside ``shards/``, whoever wrote it."""
+        found = [q for p in self.fixed for q in (p, p.with_name(p.name + PARTIAL_SUFFIX)) if q.exists()]
         if self.shards.is_dir():
             found += sorted(self.shards.iterdir())
         return found
+
+    def own_shard_file(self, rel: str) -> Path | None:
+        """The path of a shard-directory file named in datakit's own index or journal, if the name is one
+        datakit writes (``shards/{split}-NNNNNN.tar``, its ``.offsets.json``, their ``.partial``); else None.
+
+        A name from a damaged or edited index that points anywhere else is never trusted.
+        """
+        path = self.root / rel
+        if path.parent != self.shards or not _OWN_SHARD_NAME.fullmatch(path.name):
+            return None
+        return path
+
+
+_OWN_SHARD_NAME = re.compile(r"[a-z]+-\d{6}(\.tar|\.offsets\.json)(\.partial)?")
 
 
 @dataclass

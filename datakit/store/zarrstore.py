@@ -35,6 +35,7 @@ import numpy as np
 from datakit.store.index import load_index, shard_entries
 from datakit.errors import ConfigError, IndexMismatchError, InputNotFoundError, MissingKeyError, OutputNotWritableError
 from datakit.media import decode_image, decode_seg
+from datakit.outputs import check_apart
 from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
 from datakit.store.shards import ShardFile
 
@@ -275,6 +276,16 @@ def _dir_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
+def _own_store(path: Path) -> bool:
+    """True when ``path`` is a zarr group that datakit's export wrote (its root attributes say so)."""
+    try:
+        doc = json.loads((path / "zarr.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and isinstance(doc.get("attributes"), dict) and \
+        doc["attributes"].get("format") == ZARR_FORMAT_NAME
+
+
 def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -> ZarrExportSummary:
     """Export a processed dataset to a zarr v3 store (one group per episode, consolidated metadata).
 
@@ -300,12 +311,20 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -
     cfg = cfg or ZarrExportConfig()
     dataset, out = Path(dataset), Path(out)
     index = load_index(dataset)
+    check_apart(out, {"the dataset": dataset})
     if out.exists() and not cfg.overwrite:
         raise OutputNotWritableError(f"{out}: already exists; pass --overwrite to replace it")
+    if out.exists() and not _own_store(out):
+        raise OutputNotWritableError(f"{out}: not a datakit zarr store, so --overwrite will not remove it; "
+                                     f"choose another --out")
     tmp = out.with_name(out.name + ".partial")
+    if tmp.exists() and not _own_store(tmp):
+        raise OutputNotWritableError(f"{tmp}: exists and is not a datakit zarr store (an unfinished export "
+                                     f"would be); move it away or choose another --out")
     try:
         shutil.rmtree(tmp, ignore_errors=True)
         root = zarr.open_group(str(tmp), mode="w", zarr_format=3)
+        root.attrs.update({"format": ZARR_FORMAT_NAME})     # marks it ours from the first byte
     except OSError as e:
         raise OutputNotWritableError(f"{out}: cannot be written ({e})") from e
     compressor = ZstdCodec(level=cfg.zstd_level)

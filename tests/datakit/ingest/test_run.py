@@ -218,12 +218,14 @@ def test_resume_cleans_leftovers_of_a_kill(raw: Path, tmp_path: Path) -> None:
     with pytest.raises(_Kill):
         ingest(_cfg(raw, out), on_shard=_interrupt_after(2))
     shards = out / "shards"
-    # what a SIGKILL can leave: a half-written temp shard, a renamed shard the journal never heard
-    # of (killed between rename and journal line), and a journal line cut in the middle
+    # what a SIGKILL can leave: a half-written temp shard and a renamed shard the journal never saw
+    # finish (each opened in the journal before its first byte, as a real run does), and a journal
+    # line cut in the middle
+    with open(out / JOURNAL_FILE, "a") as f:
+        f.write('{"kind": "open", "path": "shards/train-000002.tar"}\n'
+                '{"kind": "open", "path": "shards/train-000009.tar"}\n{"kind": "episode", "episo')
     (shards / f"train-000009.tar{PARTIAL_SUFFIX}").write_bytes(b"\0" * 700)
     shutil.copy(ref / "shards" / "train-000002.tar", shards / "train-000002.tar")
-    with open(out / JOURNAL_FILE, "a") as f:
-        f.write('{"kind": "episode", "episo')
     # and a complete shard damaged since (same size, one byte flipped): redone, not trusted
     damaged = shards / "train-000000.tar"
     data = bytearray(damaged.read_bytes())
