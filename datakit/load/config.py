@@ -34,6 +34,8 @@ class LoaderConfig:
     preprocess: Preprocess = field(default_factory=Preprocess)   # applied to every camera (and seg geometry)
     history: int = 1                                # frames T up to and including the current one
     future: int = 0                                 # frames after the current one (MPN next-frame target)
+    frame_skip: int = 1                             # logged frames from one window frame to the next
+    #                                                 (1 = consecutive; the KARNet authors used 4)
     batch_size: int = 64                            # windows per batch
     drop_last: bool = False                         # drop each rank's final partial batch
     shuffle: bool = True                            # shuffle chunk order and samples (seeded by seed, epoch)
@@ -78,7 +80,8 @@ class LoaderConfig:
             raise ConfigError(f"targets: {', '.join(bad)} unknown; choose from {', '.join(TARGETS)}")
         if not (self.cameras or self.seg or self.measurements or self.targets):
             raise ConfigError("cameras/seg/measurements/targets: nothing to load; ask for at least one member")
-        for name, low in (("history", 1), ("future", 0), ("batch_size", 1), ("chunk_windows", 1),
+        for name, low in (("history", 1), ("future", 0), ("frame_skip", 1), ("batch_size", 1),
+                          ("chunk_windows", 1),
                           ("shuffle_buffer", 1), ("workers", 0), ("prefetch", 1), ("epoch", 0)):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:

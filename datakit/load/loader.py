@@ -169,7 +169,7 @@ class Loader:
             source.fetch(rel)
         index = load_index(source.root)
         table = load_frame_table(source.root, cfg.split, index)
-        windows = WindowIndex(table, cfg.window)
+        windows = WindowIndex(table, cfg.window, cfg.frame_skip)
         images = (*cfg.cameras, *((SEG_MEMBER,) if cfg.seg else ()))
         wants_json = bool(cfg.measurements or cfg.targets)
         names = (*images, *((JSON_MEMBER,) if wants_json else ()))
@@ -228,6 +228,7 @@ class Loader:
 
     def _layout(self) -> dict[str, Any]:
         return {"split": self.cfg.split, "windows": self.windows, "window": self.cfg.window,
+                "frame_skip": self.cfg.frame_skip,
                 "world_size": self.world_size, "rank": self.rank, "batches": len(self),
                 "order": dataclasses.asdict(self.cfg.order())}
 

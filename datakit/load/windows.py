@@ -2,11 +2,13 @@
 
 Also where each frame's members lie in the shards (:func:`member_offsets`, from the shard sidecars).
 
-A *window* is ``history + future`` consecutive frames of one episode: consecutive frame numbers,
-so a window never spans a frame quarantined inside the episode. Each episode is cut into
+A *window* is ``history + future`` frames of one episode, ``frame_skip`` frame numbers apart, taken
+from a run of consecutive frame numbers, so a window never spans a frame quarantined inside the
+episode. Each episode is cut into
 *segments* (runs of consecutive frame numbers; one segment when nothing was quarantined) and
 windows are numbered ``0 … N-1`` segment by segment (episodes sorted by id, frames in order), so
-``N = Σ_segments max(0, frames − window_len + 1)`` — equal to ``Σ_episodes`` when no frame of the
+``N = Σ_segments max(0, frames − span + 1)`` with ``span = (window_len − 1)·frame_skip + 1`` —
+equal to ``Σ_episodes`` when no frame of the
 split was quarantined. A window is located by frame *rows* (one row
 per ingested frame, in shard order), and every row knows its shard and its position inside it, so
 an episode that continues into the next shard loses no window: the reader fetches each frame by
@@ -132,19 +134,20 @@ def _eq(column: Any, value: str) -> Any:
 
 
 class WindowIndex:
-    """Windows of ``length`` consecutive frames of one episode over a :class:`FrameTable`.
+    """Windows of ``length`` frames, ``step`` frame numbers apart, of one episode over a :class:`FrameTable`.
 
     An episode is first cut into *segments*: runs of rows whose frame numbers follow each other
     (a frame quarantined inside an episode is absent from the table and ends a segment). Windows
-    lie inside one segment, so none spans a hole; window ids are ``0 … len-1``, segment by
-    segment, and :meth:`rows` maps ids to frame rows. Memory is O(segments): nothing per window.
+    lie inside one segment, so none spans a hole; a window covers ``(length − 1)·step + 1``
+    consecutive frames and holds every ``step``-th of them. Window ids are ``0 … len-1``, segment
+    by segment, and :meth:`rows` maps ids to frame rows. Memory is O(segments): nothing per window.
     """
 
-    def __init__(self, table: FrameTable, length: int) -> None:
-        if length < 1:
-            raise ValueError(f"window length must be ≥ 1, got {length}")
+    def __init__(self, table: FrameTable, length: int, step: int = 1) -> None:
+        if length < 1 or step < 1:
+            raise ValueError(f"window length and step must be ≥ 1, got {length} and {step}")
         self.table = table
-        self.length = length
+        self.length, self.step = length, step
         n = len(table)
         new = np.zeros(n, dtype=bool)                                   # (N,) a segment starts here
         new[table.episode_start[:-1][np.diff(table.episode_start) > 0]] = True
@@ -152,7 +155,8 @@ class WindowIndex:
             new[1:] |= table.frame[1:] != table.frame[:-1] + 1
         self.segment_start = np.append(np.flatnonzero(new), n).astype(np.int64)   # (S + 1,) first rows
         frames = np.diff(self.segment_start)
-        self.per_segment = np.maximum(frames - length + 1, 0)             # (S,) windows per segment
+        self.span = (length - 1) * step + 1                               # consecutive frames a window covers
+        self.per_segment = np.maximum(frames - self.span + 1, 0)          # (S,) windows per segment
         self.offset = np.concatenate([[0], np.cumsum(self.per_segment)]).astype(np.int64)  # (S + 1,)
 
     def __len__(self) -> int:
@@ -167,7 +171,7 @@ class WindowIndex:
         ids = np.asarray(ids, np.int64)
         s = self.segment(ids)
         first = self.segment_start[s] + (ids - self.offset[s])
-        return first[:, None] + np.arange(self.length, dtype=np.int64)[None, :]
+        return first[:, None] + self.step * np.arange(self.length, dtype=np.int64)[None, :]
 
     def chunks(self, chunk_windows: int) -> np.ndarray:
         """(C, 2) ``[begin, end)`` window-id ranges: runs of ≤ ``chunk_windows`` windows of one segment."""

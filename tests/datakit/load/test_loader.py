@@ -99,6 +99,17 @@ def test_contents_match_raw_files_and_tar(dataset):
                 assert b["targets.ego_state"][i, t].tolist() == pytest.approx(doc["targets"]["ego_state"], abs=1e-5)
 
 
+def test_frame_skip_spaces_window_frames(dataset):
+    cfg = _cfg(dataset, history=3, future=1, frame_skip=2, shuffle=False, targets=(T.SPEED,))
+    loader = Loader(cfg)
+    batches = list(loader)
+    frames = np.concatenate([b["frame"].numpy() for b in batches])
+    assert loader.windows == len(frames) == sum(max(0, n - 7 + 1) for n in EPISODE_FRAMES)   # span (4 − 1)·2 + 1
+    assert (np.diff(frames, axis=1) == 2).all()
+    keys = [k for b in batches for k in b["key"]]                  # the current frame is index history − 1
+    assert [int(k.rsplit("_", 1)[1]) for k in keys] == frames[:, 2].tolist()
+
+
 def test_only_requested_members_are_read(dataset, monkeypatch):
     from datakit.store.shards import ShardFile
 

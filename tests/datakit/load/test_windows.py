@@ -100,26 +100,30 @@ def test_windows_never_span_a_quarantined_frame(tmp_path):
 
 @settings(max_examples=40, deadline=None)
 @given(frames=st.lists(st.lists(st.integers(0, 40), max_size=25, unique=True), min_size=1, max_size=4),
-       length=st.integers(1, 5), chunk=st.integers(1, 4))
-def test_windows_with_holes_count_and_stay_consecutive(frames, length, chunk):
+       length=st.integers(1, 5), chunk=st.integers(1, 4), step=st.integers(1, 4))
+def test_windows_with_holes_count_and_stay_consecutive(frames, length, chunk, step):
     frames = [sorted(f) for f in frames if f] or [[0]]
     starts = np.concatenate([[0], np.cumsum([len(f) for f in frames])]).astype(np.int64)
     n = int(starts[-1])
     table = FrameTable(split="train", episodes=tuple(f"e{i}" for i in range(len(frames))), episode_start=starts,
                        frame=np.concatenate(frames).astype(np.int64), shard=np.zeros(n, np.int32),
                        position=np.arange(n, dtype=np.int64), shards=("s.tar",), shard_samples=(n,))
-    win = WindowIndex(table, length)
-    assert len(win) == sum(max(0, k - length + 1) for f in frames for k in _segments(f))
+    win = WindowIndex(table, length, step)
+    span = (length - 1) * step + 1
+    assert len(win) == sum(max(0, k - span + 1) for f in frames for k in _segments(f))
     rows = win.rows(np.arange(len(win)))
     episode = np.searchsorted(starts, rows, side="right") - 1
     assert (episode == episode[:, :1]).all()
-    assert (np.diff(table.frame[rows], axis=1) == 1).all()
+    assert (np.diff(table.frame[rows], axis=1) == step).all()          # frame_skip apart, no hole inside
+    assert (np.diff(rows, axis=1) == step).all()
     assert len({tuple(r) for r in rows.tolist()}) == len(win)                  # every window once
     chunks = win.chunks(chunk)
     assert (chunks[:, 1] - chunks[:, 0] <= chunk).all() and (chunks[:, 1] - chunks[:, 0]).sum() == len(win)
     for b, e in chunks.tolist():                                               # a chunk stays in one segment
         r = win.rows(np.arange(b, e))
         assert (np.diff(table.frame[r[:, 0]]) == 1).all() and len(set(episode[b:e, 0].tolist())) == 1
+    if len(win):                                                               # every frame of a window exists
+        assert set(table.frame[rows[:, -1]] - table.frame[rows[:, 0]]) == {span - 1}
 
 
 def _table(lengths):

@@ -1,0 +1,1 @@
+"""What every stage of ``pipelines`` shares: the batch → network contract, run directories, checkpoints, devices."""
