@@ -9,6 +9,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from datakit.imagesize import declared_size, pixels_problem
+from datakit.limits import DEFAULT_LIMITS
 from datakit.schema import NUM_SEG_CLASSES
 
 __all__ = ["check_image", "decode_image", "decode_seg", "single_thread_cv"]
@@ -22,9 +24,9 @@ _PNG_IEND = b"IEND\xaeB`\x82"          # IEND chunk type + its fixed CRC: the la
 _JPEG_EOI = b"\xff\xd9"
 
 
-def check_image(data: bytes, ext: str, member: str,
-                size: tuple[int, int] | None) -> tuple[list[str], np.ndarray | None]:
-    """Decode one encoded image once and check it.
+def check_image(data: bytes, ext: str, member: str, size: tuple[int, int] | None,
+                max_pixels: int = DEFAULT_LIMITS.max_image_pixels) -> tuple[list[str], np.ndarray | None]:
+    """Decode one encoded image once and check it; its header first (issue 13 §3: never decode a bomb).
 
     Args:
         data: the encoded bytes as logged.
@@ -32,6 +34,7 @@ def check_image(data: bytes, ext: str, member: str,
         member: ``rgb_*`` (must be 3-channel uint8) or ``seg_*`` (single-channel uint8 PNG, ids
             0..22).
         size: expected ``(width, height)`` in px, or None to skip the size check.
+        max_pixels: ``Limits.max_image_pixels``; an image declaring more is not decoded.
 
     Returns:
         ``(problems, array)``: problems without file prefix, and the decoded array (None when it
@@ -47,6 +50,9 @@ def check_image(data: bytes, ext: str, member: str,
     is_seg = member.startswith("seg_")
     if is_seg and ext != "png":
         return ["segmentation must be a PNG (lossless), got a JPEG"], None
+    bomb = pixels_problem(declared_size(data), len(data), max_pixels)
+    if bomb is not None:
+        return [bomb], None
     if ext == "jpg":
         # OpenCV decodes a truncated JPEG partially without error: require the end-of-image marker
         # (it cannot occur inside entropy-coded data thanks to 0xFF byte stuffing)

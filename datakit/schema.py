@@ -14,6 +14,8 @@ from typing import Any
 __all__ = [
     "RAW_SCHEMA_VERSION",
     "DATASET_SCHEMA_VERSION",
+    "RAW_SCHEMA_VERSIONS",
+    "DATASET_SCHEMA_VERSIONS",
     "CAMERAS",
     "SEG_MEMBER",
     "IMAGE_MEMBERS",
@@ -36,8 +38,12 @@ __all__ = [
     "parse_sample_key",
 ]
 
-RAW_SCHEMA_VERSION = "1.0"      # schemas/measurement.schema.json, schemas/episode.schema.json
-DATASET_SCHEMA_VERSION = "1.0"  # schemas/sample.schema.json, index.json layout
+RAW_SCHEMA_VERSION = "1.1"      # schemas/measurement.schema.json, schemas/episode.schema.json
+DATASET_SCHEMA_VERSION = "1.1"  # schemas/sample.schema.json, index.json layout
+# Versions this datakit reads: 1.1 is additive to 1.0 (signed speed, target_speed, target_point;
+# docs/raw-log-format.md § Versions), so every 1.0 record is a valid 1.1 record.
+RAW_SCHEMA_VERSIONS: tuple[str, ...] = ("1.0", "1.1")
+DATASET_SCHEMA_VERSIONS: tuple[str, ...] = ("1.0", "1.1")
 
 # Camera folder names in the native layout == member names in the shards (extension appended).
 CAMERAS: tuple[str, ...] = ("rgb_front", "rgb_left", "rgb_right", "rgb_rear")
@@ -75,19 +81,21 @@ class F:
     TIMESTAMP = "timestamp"          # s, simulation time
     LOCATION = "location"            # [x, y, z] m, world frame
     ROTATION = "rotation"            # {roll, pitch, yaw} deg
-    SPEED = "speed"                  # m/s
+    SPEED = "speed"                  # m/s, signed: negative while reversing
     VELOCITY = "velocity"            # [vx, vy, vz] m/s, world frame
     IMU = "imu"                      # {accelerometer [3] m/s², gyroscope [3] rad/s, compass rad}
     GNSS = "gnss"                    # {lat, lon, alt} deg, deg, m
     CONTROL = "control"              # {steer [-1,1], throttle [0,1], brake [0,1]}
     COMMAND = "command"              # int, CARLA RoadOption
+    TARGET_SPEED = "target_speed"    # m/s, the speed the driving agent aimed for (1.1)
+    TARGET_POINT = "target_point"    # [x, y, z] m, world frame: next sparse route target (1.1)
     ROUTE = "route"                  # [[x, y, z], ...] m, upcoming route waypoints, world frame
     TRAFFIC_LIGHT = "traffic_light"  # {state: red|yellow|green|none, affects_ego: bool}
     LEAD_VEHICLE = "lead_vehicle"    # {distance: m or null}
     EVENTS = "events"                # {collision: bool, lane_invasion: bool, red_light: bool, off_road: bool}
 
     REQUIRED = (FRAME, TIMESTAMP, LOCATION, ROTATION, SPEED, CONTROL, COMMAND)
-    OPTIONAL = (VELOCITY, IMU, GNSS, ROUTE, TRAFFIC_LIGHT, LEAD_VEHICLE, EVENTS)
+    OPTIONAL = (VELOCITY, IMU, GNSS, ROUTE, TRAFFIC_LIGHT, LEAD_VEHICLE, EVENTS, TARGET_SPEED, TARGET_POINT)
 
 
 class S:

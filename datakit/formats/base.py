@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Protocol
 
+from datakit.limits import LimitExceeded, format_bytes, read_bytes_limited
+
 __all__ = ["NOT_READ_KEYS", "ImageRef", "RawFrame", "RawEpisode", "Detection", "Reader"]
 
 # Keys of RawEpisode.meta listing source content that has no place in the dataset (docs/formats.md);
@@ -25,12 +27,25 @@ class ImageRef:
     data: bytes | None = None     # bytes already in memory (tar members, re-encoded images)
     source: str = ""              # e.g. "ep0001/rgb_front/000012.jpg" or "Town01_..tar:sample000012.jpeg"
 
-    def read(self) -> bytes:
-        """Return the encoded bytes (reads the file when the ref is a path)."""
+    def read(self, max_bytes: int | None = None) -> bytes:
+        """Return the encoded bytes (reads the file when the ref is a path).
+
+        Args:
+            max_bytes: refuse a file larger than this without reading it (``Limits.max_member_bytes``).
+
+        Raises:
+            LimitExceeded: the file is larger than ``max_bytes``.
+            OSError: the file cannot be read.
+        """
         if self.data is not None:
+            if max_bytes is not None and len(self.data) > max_bytes:
+                raise LimitExceeded(f"{self.source}: {format_bytes(len(self.data))}, larger than max_member_bytes "
+                                    f"({format_bytes(max_bytes)}); not read")
             return self.data
         assert self.path is not None
-        return self.path.read_bytes()
+        if max_bytes is None:
+            return self.path.read_bytes()
+        return read_bytes_limited(self.path, max_bytes, self.source or str(self.path))
 
 
 @dataclass

@@ -20,9 +20,14 @@ from datakit.schema import CAMERAS, IMAGE_MEMBERS, F, ROAD_OPTION
 
 __all__ = ["CARLA08_TO_ROAD_OPTION", "CONVENTIONS", "COLLECTOR_KEYS", "decide_convention", "command_of",
            "collector_to_native", "truthy", "rotate_image", "image_shape", "seg_list_png",
-           "estimate_geo_reference", "missing_of", "nominal_camera", "number_field", "EARTH_R", "NOMINAL_CAMERA_YAW"]
+           "estimate_geo_reference", "missing_of", "nominal_camera", "number_field", "brake_field", "flag_field",
+           "signed_speed", "EARTH_R", "NOMINAL_CAMERA_YAW", "SPEED_NOISE_MPS"]
 
 EARTH_R = 6378137.0   # m, as in docs/raw-log-format.md
+# m/s: CARLA's speedometer at standstill (measured on LBC's public sample route: |v| from 1e-10 to
+# 4e-5 m/s while stopped, of either sign). Readings below this are numerical noise and become 0.0;
+# anything larger is kept with its sign (negative: reversing or rolling back), docs/formats.md.
+SPEED_NOISE_MPS = 1e-4
 # Camera yaw in the body frame (deg, counter-clockwise) recorded when a format logs no mount (nominal).
 NOMINAL_CAMERA_YAW = dict(zip(CAMERAS, (0.0, 90.0, -90.0, 180.0)))   # front, left, right, rear
 
@@ -108,13 +113,50 @@ def number_field(raw: dict[str, Any], key: str, where: str, problems: list[str])
         return None
     v = raw[key]
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        problems.append(f"{where}: {key} must be a number, got {v!r}")
+        problems.append(f"{where}: {key} must be a number, got {_shown(v)}")
         return None
     return float(v)
 
 
+def brake_field(raw: dict[str, Any], key: str, where: str, problems: list[str]) -> float | None:
+    """A brake command as logged: a number in [0, 1], or the boolean TransFuser's and LBC's experts
+    write (``brake = self._should_brake()``; CARLA applies ``float(brake)``), mapped to 1.0 / 0.0."""
+    if key in raw and isinstance(raw[key], bool):
+        return 1.0 if raw[key] else 0.0
+    if key in raw and raw[key] is not None and not isinstance(raw[key], (int, float)):
+        problems.append(f"{where}: {key} must be a number in [0, 1] or a boolean, got {_shown(raw[key])}")
+        return None
+    return number_field(raw, key, where, problems)
+
+
+def flag_field(raw: dict[str, Any], key: str, where: str, problems: list[str]) -> bool | None:
+    """A logged flag: a boolean, or the integer 0/1 some loggers write; None when absent, a problem otherwise."""
+    if key not in raw:
+        return None
+    v = raw[key]
+    if isinstance(v, bool):
+        return v
+    if isinstance(v, (int, float)) and v in (0, 1):
+        return bool(v)
+    problems.append(f"{where}: {key} must be a boolean (true/false or 0/1), got {_shown(v)}")
+    return None
+
+
+def signed_speed(v: float, noise_mps: float = SPEED_NOISE_MPS) -> float:
+    """A signed forward speed with CARLA's standstill noise (``|v| < noise_mps``) set to 0.0."""
+    return 0.0 if abs(v) < noise_mps else v
+
+
+def _shown(v: Any) -> str:
+    if isinstance(v, (dict, list, tuple, np.ndarray)):
+        return f"a {type(v).__name__}"
+    text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def collector_to_native(raw: dict[str, Any], frame: int, tick: int, tick_s: float, convention: str, where: str,
-              heading: list[float] | None = None) -> tuple[dict[str, Any], list[str]]:
+              heading: list[float] | None = None,
+              speed_noise_mps: float = SPEED_NOISE_MPS) -> tuple[dict[str, Any], list[str]]:
     """Map one collector JSON record (CARLA frame) to a native measurement (right-handed, SI).
 
     Args:
@@ -126,6 +168,7 @@ def collector_to_native(raw: dict[str, Any], frame: int, tick: int, tick_s: floa
         where: source name for problems.
         heading: one-element list carrying the last valid yaw (deg) across frames; used while the
             heading vector is zero (standing still), updated otherwise.
+        speed_noise_mps: |speed| below this is standstill noise and becomes 0.0 (signed otherwise).
 
     Returns:
         ``(measurement, problems)``; fields absent from ``raw`` stay absent.
@@ -150,11 +193,14 @@ def collector_to_native(raw: dict[str, Any], frame: int, tick: int, tick_s: floa
             p.append(f"{where}: moving_direction is zero and no earlier heading: yaw unknown")
     speed = number_field(raw, "speed", where, p)
     if speed is not None:
-        m[F.SPEED] = speed
+        m[F.SPEED] = signed_speed(speed, speed_noise_mps) if math.isfinite(speed) else speed
     vel = _vec(raw, "velocity", 3, where, p)
     if vel is not None:
         m[F.VELOCITY] = [vel[0], -vel[1], vel[2]]
-    control = {k: v for k in ("steer", "throttle", "brake") if (v := number_field(raw, k, where, p)) is not None}
+    control = {k: v for k in ("steer", "throttle") if (v := number_field(raw, k, where, p)) is not None}
+    brake = brake_field(raw, "brake", where, p)
+    if brake is not None:
+        control["brake"] = brake
     if control:
         m[F.CONTROL] = control
     cmd = command_value(raw)

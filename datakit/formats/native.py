@@ -17,7 +17,6 @@ records problems (per frame, or per episode for a missing/invalid ``episode.json
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from pathlib import Path
@@ -25,12 +24,16 @@ from typing import Any, Iterator
 
 from datakit.errors import InputNotFoundError
 from datakit.formats.base import Detection, ImageRef, RawEpisode, RawFrame
+from datakit.limits import DEFAULT_LIMITS, MAX_FRAME, Limits
+from datakit.safejson import JSONDecodeProblem, read_json_file
 from datakit.schema import EPISODE_FILE, IMAGE_MEMBERS, MEASUREMENTS_DIR
 
 __all__ = ["NativeReader"]
 
-_IMAGE_NAME = re.compile(r"^(\d{6,})\.(jpg|jpeg|png)$", re.IGNORECASE)
-_MEASUREMENT_NAME = re.compile(r"^(\d{6,})\.json$")
+# ASCII digits only: str.isdigit() and re's \d also accept "٣" or "３", which int() turns into a
+# frame number that collides with the real one (issue 13 §4).
+_IMAGE_NAME = re.compile(r"^([0-9]{6,})\.(jpg|jpeg|png)$", re.IGNORECASE)
+_MEASUREMENT_NAME = re.compile(r"^([0-9]{6,})\.json$")
 
 
 def _is_episode(path: Path) -> bool:
@@ -41,31 +44,38 @@ def _scan(folder: Path, pattern: re.Pattern[str], rel: str,
           problems: list[str]) -> dict[int, list[str]]:
     """Frame index → file names in ``folder``; a file not named like a frame is an episode problem."""
     found: dict[int, list[str]] = {}
-    with os.scandir(folder) as it:
-        for entry in it:
-            if entry.name.startswith("."):
-                continue  # .DS_Store, editor swap files: not part of the log
-            match = pattern.match(entry.name)
-            if match is None or not entry.is_file():
-                problems.append(f"{rel}/{entry.name}: unexpected entry, expected files named "
-                                f"NNNNNN.{'json' if pattern is _MEASUREMENT_NAME else 'jpg|png'}")
-                continue
-            found.setdefault(int(match.group(1)), []).append(entry.name)
-    for names in found.values():
-        names.sort()  # scandir order is arbitrary; several files for one frame must resolve the same way
+    try:
+        entries = sorted(os.scandir(folder), key=lambda e: e.name)
+    except OSError as e:
+        problems.append(f"{rel}/: cannot be listed ({e.strerror or e})")
+        return found
+    for entry in entries:
+        if entry.name.startswith("."):
+            continue  # .DS_Store, editor swap files: not part of the log
+        match = pattern.match(entry.name)
+        if match is None or not entry.is_file():
+            problems.append(f"{rel}/{entry.name}: unexpected entry, expected files named "
+                            f"NNNNNN.{'json' if pattern is _MEASUREMENT_NAME else 'jpg|png'}")
+            continue
+        index = int(match.group(1))
+        if index > MAX_FRAME:
+            problems.append(f"{rel}/{entry.name}: frame number {match.group(1)[:20]} is beyond the largest "
+                            f"frame index {MAX_FRAME}")
+            continue
+        found.setdefault(index, []).append(entry.name)
     return found
 
 
-def _read_json(path: Path, rel: str) -> tuple[Any, str | None]:
-    """Parse one JSON file; returns ``(value, None)`` or ``(None, problem)``."""
+def _read_json(path: Path, rel: str, limits: Limits) -> tuple[Any, str | None]:
+    """Parse one JSON file within ``limits``; returns ``(value, None)`` or ``(None, problem)``."""
     try:
-        return json.loads(path.read_bytes()), None
+        return read_json_file(path, rel, limits), None
     except FileNotFoundError:
         return None, f"{rel}: missing file"
     except OSError as e:
         return None, f"{rel}: cannot be read ({e.strerror or e})"
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        return None, f"{rel}: invalid JSON ({e})"
+    except JSONDecodeProblem as e:
+        return None, str(e)
 
 
 class NativeReader:
@@ -76,6 +86,9 @@ class NativeReader:
     """
 
     name = "native"
+
+    def __init__(self, limits: Limits | None = None) -> None:
+        self.limits = limits or DEFAULT_LIMITS
 
     def detect(self, root: Path) -> Detection:
         """Recognise a native-layout root (one episode folder or a folder of them)."""
@@ -131,7 +144,7 @@ class NativeReader:
         folder = self._folder(root, episode)
         problems: list[str] = []
 
-        meta, problem = _read_json(folder / EPISODE_FILE, f"{episode}/{EPISODE_FILE}")
+        meta, problem = _read_json(folder / EPISODE_FILE, f"{episode}/{EPISODE_FILE}", self.limits)
         if problem is not None:
             if not (folder / EPISODE_FILE).exists():
                 problem = f"{episode}/{EPISODE_FILE}: missing (every episode folder needs one)"
@@ -176,7 +189,7 @@ class NativeReader:
         else:
             if len(names) > 1:
                 frame.problems.append(f"{source}: several measurement files for frame {index}: {', '.join(names)}")
-            value, problem = _read_json(folder / MEASUREMENTS_DIR / names[0], source)
+            value, problem = _read_json(folder / MEASUREMENTS_DIR / names[0], source, self.limits)
             if problem is not None:
                 frame.problems.append(problem)
             else:

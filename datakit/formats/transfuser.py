@@ -26,11 +26,12 @@ import numpy as np
 
 from datakit.errors import ConfigError, InputNotFoundError
 from datakit.formats.base import Detection, ImageRef, RawEpisode, RawFrame
-from datakit.formats.carla import missing_of, nominal_camera, number_field
+from datakit.formats.carla import (SPEED_NOISE_MPS, brake_field, flag_field, missing_of, nominal_camera, number_field,
+                                   signed_speed)
 from datakit.formats.jsondecode import JSONDecodeProblem, load_json_bytes
 from datakit.schema import CAMERAS, EPISODE_FILE, MEASUREMENTS_DIR, F, RAW_SCHEMA_VERSION, ROAD_OPTION, SEG_MEMBER
 
-__all__ = ["TransfuserConfig", "TransfuserReader", "SENSOR_FOLDERS", "to_native", "find_routes"]
+__all__ = ["TransfuserConfig", "TransfuserReader", "SENSOR_FOLDERS", "PRODUCER_KEYS", "to_native", "find_routes"]
 
 NAME = "transfuser"
 # Source folder → schema member (first folder found wins for a member).
@@ -39,7 +40,28 @@ SENSOR_FOLDERS = {"rgb": _FRONT, "rgb_front": _FRONT, "rgb_left": _LEFT, "rgb_ri
                   "rgb_rear": _REAR, "rgb_back": _REAR,
                   "seg_front": SEG_MEMBER, "semantics": SEG_MEMBER, "semantics_front": SEG_MEMBER}
 _IMAGE_EXT = {".png": "png", ".jpg": "jpg", ".jpeg": "jpg"}
-_KNOWN_KEYS = frozenset({"x", "y", "theta", "speed", "steer", "throttle", "brake", "command", "light_hazard"})
+# What the producers write, key → Python type as written (issue 13 §1: read each field as the
+# producing code writes it). Sources, all ``measurements/%04d.json`` every 10th tick at 20 Hz:
+# - LBC, 2020_CARLA_challenge ``leaderboard/team_code/auto_pilot.py`` ``AutoPilot.save``:
+#   ``(save_path/'measurements'/...).write_text(str(data))`` — a Python literal (``'brake': False``),
+#   read here by the non-strict decoder (``datakit/formats/jsondecode.py``);
+# - TransFuser 2021, ``leaderboard/team_code/auto_pilot.py`` ``AutoPilot.save``: ``json.dump(data, f,
+#   indent=4)`` with the same keys plus ``weather`` (a preset name);
+# - TransFuser 2022, ``team_code_autopilot/autopilot.py`` ``AutoPilot.save``: ``json.dump(data, f,
+#   indent=4)`` adding ``waypoints``, ``junction``, the hazards and ``angle``, ``ego_matrix``.
+# ``speed`` is the speedometer's forward speed, ``np.dot(velocity, heading)``: signed.
+PRODUCER_KEYS: dict[str, str] = {
+    "x": "float m (GPS north)", "y": "float m (GPS east)", "theta": "float rad (compass)",
+    "speed": "float m/s (signed)", "target_speed": "float m/s (LBC: also the int 4)",
+    "x_command": "float m", "y_command": "float m", "command": "int RoadOption",
+    "steer": "float", "throttle": "float", "brake": "bool",
+    "weather": "str (TransFuser 2021)", "waypoints": "list of [x, y, theta] (2022)", "junction": "bool (2022)",
+    "vehicle_hazard": "list of bool (2022)", "light_hazard": "bool (2022)", "walker_hazard": "list of bool (2022)",
+    "stop_sign_hazard": "bool (2022)", "angle": "float (2022)", "ego_matrix": "4x4 list of float (2022)",
+}
+# Keys mapped to the schema; every other key is listed per episode as not read (unmapped_keys).
+_KNOWN_KEYS = frozenset({"x", "y", "theta", "speed", "steer", "throttle", "brake", "command", "light_hazard",
+                         "target_speed", "x_command", "y_command"})
 _FRAMES = ("gps", "carla")
 _PNG_GRAY = 0   # IHDR colour type of a single-channel PNG
 
@@ -53,6 +75,7 @@ class TransfuserConfig:
     fov_deg: float = 90.0    # deg, camera FOV recorded in the episode metadata (not logged by the format)
     town: str = ""           # town when the route folder name has no "townNN"; empty: "unknown"
     weather: str = ""        # weather when the folder name has no "_wNN"; empty: "unknown"
+    speed_noise_mps: float = SPEED_NOISE_MPS   # m/s, |speed| below this is CARLA's standstill noise → 0.0
 
     def __post_init__(self) -> None:
         if not (self.dt > 0 and math.isfinite(self.dt)):
@@ -61,6 +84,8 @@ class TransfuserConfig:
             raise ConfigError(f"xy_frame must be one of {', '.join(_FRAMES)}, got {self.xy_frame!r}")
         if not 0 < self.fov_deg <= 180:
             raise ConfigError(f"fov_deg must be in (0, 180] deg, got {self.fov_deg!r}")
+        if not (isinstance(self.speed_noise_mps, (int, float)) and 0 <= self.speed_noise_mps < 1):
+            raise ConfigError(f"speed_noise_mps must be in [0, 1) m/s, got {self.speed_noise_mps!r}")
 
 
 def _stem(name: str) -> int | None:
@@ -89,8 +114,13 @@ def _episode_id(root: Path, route: Path) -> str:
     return re.sub(r"[^A-Za-z0-9_-]+", "_", rel).strip("_") or "route"
 
 
-def to_native(src: dict[str, Any], frame: int, dt: float, xy_frame: str, where: str) -> tuple[dict[str, Any], list[str]]:
+def to_native(src: dict[str, Any], frame: int, dt: float, xy_frame: str, where: str,
+              speed_noise_mps: float = SPEED_NOISE_MPS) -> tuple[dict[str, Any], list[str]]:
     """Map one TransFuser/LBC measurement record to a native measurement (right-handed, SI).
+
+    The producers' conventions (see :data:`PRODUCER_KEYS`): numbers for positions, angles, speeds
+    and steer/throttle; a boolean ``brake`` (1.0/0.0 here) and ``light_hazard``; ``command`` a
+    RoadOption value; ``speed`` CARLA's signed forward speed (noise below ``speed_noise_mps`` → 0).
 
     Args:
         src: the decoded measurement file.
@@ -98,6 +128,7 @@ def to_native(src: dict[str, Any], frame: int, dt: float, xy_frame: str, where: 
         dt: s between frames (timestamp = frame × dt).
         xy_frame: "gps" (x north, y east, theta compass) or "carla" (CARLA x, y, yaw rad).
         where: file name for problems.
+        speed_noise_mps: |speed| below this is standstill noise and becomes 0.0.
 
     Returns:
         ``(measurement, problems)``; fields absent from ``src`` stay absent.
@@ -106,7 +137,7 @@ def to_native(src: dict[str, Any], frame: int, dt: float, xy_frame: str, where: 
     m: dict[str, Any] = {F.FRAME: frame, F.TIMESTAMP: round(frame * dt, 9)}
     x, y, theta = (number_field(src, k, where, p) for k in ("x", "y", "theta"))
     if x is not None and y is not None:
-        m[F.LOCATION] = [y, x, 0.0] if xy_frame == "gps" else [x, -y, 0.0]
+        m[F.LOCATION] = _world(x, y, xy_frame)
     if theta is not None:
         if not math.isfinite(theta):
             p.append(f"{where}: theta must be finite, got {theta}")
@@ -115,22 +146,36 @@ def to_native(src: dict[str, Any], frame: int, dt: float, xy_frame: str, where: 
             m[F.ROTATION] = {"roll": 0.0, "pitch": 0.0, "yaw": (yaw + 180.0) % 360.0 - 180.0}
     speed = number_field(src, "speed", where, p)
     if speed is not None:
-        m[F.SPEED] = speed
-    control = {k: v for k in ("steer", "throttle", "brake") if (v := number_field(src, k, where, p)) is not None}
+        m[F.SPEED] = signed_speed(speed, speed_noise_mps) if math.isfinite(speed) else speed
+    control = {k: v for k in ("steer", "throttle") if (v := number_field(src, k, where, p)) is not None}
+    brake = brake_field(src, "brake", where, p)
+    if brake is not None:
+        control["brake"] = brake
     if control:
         m[F.CONTROL] = control
     if "command" in src:
         c = src["command"]
-        if isinstance(c, bool) or not isinstance(c, (int, float)) or not float(c).is_integer() \
+        if isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) or not float(c).is_integer() \
                 or int(c) not in ROAD_OPTION.values():
-            p.append(f"{where}: command must be a RoadOption value (-1, 1..6), got {c!r}")
+            p.append(f"{where}: command must be a RoadOption value (-1, 1..6), got {c!r:.40}")
         else:
             m[F.COMMAND] = int(c)
-    if "light_hazard" in src:
-        hazard = bool(src["light_hazard"])
+    target_speed = number_field(src, "target_speed", where, p)
+    if target_speed is not None:
+        m[F.TARGET_SPEED] = target_speed
+    xc, yc = number_field(src, "x_command", where, p), number_field(src, "y_command", where, p)
+    if xc is not None and yc is not None:
+        m[F.TARGET_POINT] = _world(xc, yc, xy_frame)
+    hazard = flag_field(src, "light_hazard", where, p)
+    if hazard is not None:
         # TransFuser's light_hazard is "a red or yellow light stops the ego"; "red" stands for both.
         m[F.TRAFFIC_LIGHT] = {"state": "red" if hazard else "none", "affects_ego": hazard}
     return m, p
+
+
+def _world(x: float, y: float, xy_frame: str) -> list[float]:
+    """A logged (x, y) → native world [east, north, z=0] (z is not logged: nominal)."""
+    return [y, x, 0.0] if xy_frame == "gps" else [x, -y, 0.0]
 
 
 def _png_gray(data: bytes) -> bool:
@@ -242,7 +287,7 @@ class TransfuserReader:
                     if not isinstance(src, dict):
                         raise JSONDecodeProblem(f"{where}: expected a JSON object, got {type(src).__name__}")
                     frame.measurement, frame.problems = to_native(src, n, self.config.dt, self.config.xy_frame,
-                                                                  where)
+                                                                  where, self.config.speed_noise_mps)
                     unmapped_keys.update(set(src) - _KNOWN_KEYS)
                 except JSONDecodeProblem as e:
                     frame.problems.append(str(e))

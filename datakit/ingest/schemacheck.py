@@ -3,8 +3,9 @@
 The checker is compiled from the schema file itself into closures (no jsonschema call per frame): a
 bare predicate (:func:`_compile_valid`) is the fast path every record takes, and only a record it
 rejects goes through the explaining checker (:func:`_compile`), which collects every problem as
-``"<field> <what was expected>, got <what was found>"``. Numbers must also be finite everywhere,
-including in fields the schema leaves open (JSON has no NaN, Python's json parser accepts it).
+``"<field> <what was expected>, got <what was found>"``. Numbers must also be finite and within
+±``MAX_ABS_NUMBER`` (1e20) everywhere, including in fields the schema leaves open (JSON has no NaN,
+Python's json parser accepts it; a finite 1e308 would overflow statistics and the EKF).
 Unknown schema keywords are an error, so the schema files and the checker cannot drift apart.
 """
 
@@ -14,6 +15,7 @@ import math
 import re
 from typing import Any, Callable
 
+from datakit.limits import MAX_ABS_NUMBER
 from datakit.schema import load_json_schema
 
 __all__ = ["check_measurement", "check_episode_meta", "format_value", "is_json_type"]
@@ -60,11 +62,27 @@ def _field(path: str, key: str) -> str:
     return f"{path}.{key}" if path else key
 
 
+_BOUND = f"within ±{MAX_ABS_NUMBER:g}"
+
+
+def _in_bound(v: Any) -> bool:
+    """A number (int or float) is finite and of magnitude at most MAX_ABS_NUMBER (NaN fails too)."""
+    return -MAX_ABS_NUMBER <= v <= MAX_ABS_NUMBER
+
+
+def _number_problem(v: Any) -> str | None:
+    if type(v) is float and not math.isfinite(v):
+        return f"must be finite, got {format_value(v)}"
+    if not _in_bound(v):
+        return f"must be {_BOUND}, got {format_value(v)}"
+    return None
+
+
 def _all_finite(v: Any) -> bool:
-    """True when no number anywhere inside ``v`` is NaN or infinite (fields the schema leaves open)."""
+    """True when every number anywhere inside ``v`` is finite and within ±MAX_ABS_NUMBER (fields the schema leaves open)."""
     t = type(v)
-    if t is float:
-        return math.isfinite(v)
+    if t is float or t is int:
+        return _in_bound(v)
     if t is list:
         return all(_all_finite(x) for x in v)
     if t is dict:
@@ -74,8 +92,8 @@ def _all_finite(v: Any) -> bool:
 
 def _explain_finite(v: Any, path: str, out: list) -> None:
     t = type(v)
-    if t is float and not math.isfinite(v):
-        out.append((path, f"must be finite, got {format_value(v)}"))
+    if (t is float or t is int) and not _in_bound(v):
+        out.append((path, _number_problem(v)))
     elif t is list:
         for i, x in enumerate(v):
             _explain_finite(x, f"{path}[{i}]", out)
@@ -123,9 +141,9 @@ def _compile(node: dict[str, Any], root: dict[str, Any]) -> Check:
         lambda v: (lo is None or v >= lo) and (xlo is None or v > xlo) and (hi is None or v <= hi))
 
     def check_number(v: Any, path: str, out: list) -> None:
-        # every number must be finite (JSON has no NaN, Python's json parser accepts it)
-        if type(v) is float and not math.isfinite(v):
-            out.append((path, f"must be finite, got {format_value(v)}"))
+        # every number must be finite and bounded (JSON has no NaN, Python's json parser accepts it)
+        if not _in_bound(v):
+            out.append((path, _number_problem(v)))
         elif ok_range is not None and not ok_range(v):
             out.append((path, f"must be {bound}, got {format_value(v)}"))
 
@@ -238,11 +256,13 @@ def _compile_valid(node: dict[str, Any], root: dict[str, Any]) -> Callable[[Any]
     xlo = -math.inf if xlo is None else xlo
     isfinite = math.isfinite
 
+    bound = MAX_ABS_NUMBER
+
     def number(v: Any) -> bool:
         t = type(v)
-        if t is float:
-            return isfinite(v) and lo <= v <= hi and v > xlo
-        return t is int and lo <= v <= hi and v > xlo
+        if t is float or t is int:
+            return -bound <= v <= bound and lo <= v <= hi and v > xlo   # NaN fails every comparison
+        return False
 
     if types == ["number"]:
         preds.append(number)

@@ -61,7 +61,7 @@ class ValidationConfig:
     required_members: tuple[str, ...] = (CAMERAS[0],)
     check_images: bool = True            # decode every image (False: presence checks only)
     check_image_size: bool = True        # compare H×W with episode.json cameras (px)
-    max_speed_mps: float = 100.0         # m/s, plausibility bound on top of the schema's speed >= 0
+    max_speed_mps: float = 100.0         # m/s, plausibility bound on |speed| (the schema's speed is signed)
     min_timestamp_step_s: float = 0.0    # s, a frame's timestamp must exceed the previous one by more
     duplicate_location_tol_m: float = 1e-6  # m, locations closer than this count as the same
     keep_bytes: bool = False             # return the encoded bytes read (FrameValidation.data)
@@ -258,8 +258,9 @@ def _check_sequence(raw: RawFrame, m: dict[str, Any], prev: Any, v: FrameValidat
     if is_json_type(idx, "integer") and idx != raw.frame:
         v.add(raw.source, f"frame must equal the file stem {raw.frame}, got {format_value(idx)}")
     speed = m.get(F.SPEED)
-    if type(speed) in (int, float) and math.isfinite(speed) and speed > cfg.max_speed_mps:
-        v.add(raw.source, f"speed must be <= {cfg.max_speed_mps} m/s (max_speed_mps), got {format_value(speed)}")
+    if type(speed) in (int, float) and math.isfinite(speed) and abs(speed) > cfg.max_speed_mps:
+        v.add(raw.source, f"speed must be within ±{cfg.max_speed_mps} m/s (max_speed_mps; negative: reversing), "
+                          f"got {format_value(speed)}")
     t = m.get(F.TIMESTAMP)
     if type(t) not in (int, float) or not math.isfinite(t):
         return prev  # reported by the schema check; the next frame compares with the last good one

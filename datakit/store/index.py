@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from datakit.errors import IndexMismatchError, InputNotFoundError, SchemaError
-from datakit.schema import DATASET_SCHEMA_VERSION
+from datakit.schema import DATASET_SCHEMA_VERSIONS
 from datakit.store.shards import PARTIAL_SUFFIX, ShardInfo
 
 __all__ = [
@@ -199,9 +199,9 @@ def load_index(root: Path) -> dict[str, Any]:
     missing = [k for k in required if not isinstance(index, dict) or k not in index]
     if missing:
         raise IndexMismatchError(f"{path}: missing keys {', '.join(missing)}")
-    if index["schema_version"] != DATASET_SCHEMA_VERSION:
+    if index["schema_version"] not in DATASET_SCHEMA_VERSIONS:
         raise SchemaError(f"{path}: schema_version {index['schema_version']!r}, this datakit "
-                          f"reads {DATASET_SCHEMA_VERSION!r}; re-ingest the raw logs")
+                          f"reads {', '.join(map(repr, DATASET_SCHEMA_VERSIONS))}; re-ingest the raw logs")
     return index
 
 

@@ -238,7 +238,7 @@ CORRUPTIONS: dict[str, tuple[Callable[[Path, int], None], str]] = {
     "seg_id_30": (lambda d, i: _seg_id(_image(d, SEG_MEMBER, i)), "segmentation ids must be in 0..22"),
     "missing_image": (lambda d, i: _image(d, CAMERAS[-1], i).unlink(), "missing file"),
     "missing_measurement": (lambda d, i: _measurement(d, i).unlink(), "missing measurement"),
-    "bad_json": (lambda d, i: _measurement(d, i).write_text("{\"frame\": 1,"), "invalid JSON"),
+    "bad_json": (lambda d, i: _measurement(d, i).write_text("{\"frame\": 1,"), "not valid JSON"),
     "nan_speed": (lambda d, i: _edit(d, i, _set(F.SPEED, float("nan"))), "speed must be finite, got NaN"),
     "steer_out_of_range": (lambda d, i: _edit(d, i, lambda r: r[F.CONTROL].__setitem__("steer", 1.5)),
                            "control.steer must be in [-1, 1], got 1.5"),

@@ -13,9 +13,11 @@ from referencing import Registry, Resource
 from datakit.schema import (
     CAMERAS,
     DATASET_SCHEMA_VERSION,
+    DATASET_SCHEMA_VERSIONS,
     LIGHT_STATES,
     NUM_LEAD_CLASSES,
     RAW_SCHEMA_VERSION,
+    RAW_SCHEMA_VERSIONS,
     ROAD_OPTION,
     BRANCHES,
     F,
@@ -36,9 +38,10 @@ def test_schema_is_valid_draft_2020_12_with_id_and_version(name):
     schema = load_json_schema(name)
     jsonschema.Draft202012Validator.check_schema(schema)
     assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"
-    assert schema["$id"] == f"https://datakit.dev/schemas/1.0/{name}.schema.json"
+    assert schema["$id"] == f"https://datakit.dev/schemas/1.1/{name}.schema.json"
     version = DATASET_SCHEMA_VERSION if name == "sample" else RAW_SCHEMA_VERSION
-    assert schema["properties"]["schema_version"]["const"] == version == "1.0"
+    readable = DATASET_SCHEMA_VERSIONS if name == "sample" else RAW_SCHEMA_VERSIONS
+    assert version == "1.1" and schema["properties"]["schema_version"]["enum"] == list(readable) == ["1.0", "1.1"]
 
 
 def test_measurement_fields_match_schema_constants():
@@ -51,7 +54,11 @@ def test_measurement_fields_match_schema_constants():
     assert (control["steer"]["minimum"], control["steer"]["maximum"]) == (-1, 1)
     assert (control["throttle"]["minimum"], control["throttle"]["maximum"]) == (0, 1)
     assert (control["brake"]["minimum"], control["brake"]["maximum"]) == (0, 1)
-    assert schema["properties"][F.SPEED]["minimum"] == 0
+    speed = schema["properties"][F.SPEED]                     # 1.1: signed, negative while reversing
+    assert "minimum" not in speed and "negative while reversing" in speed["description"]
+    assert schema["properties"][F.TARGET_SPEED]["minimum"] == 0
+    assert schema["properties"][F.TARGET_POINT] == {**schema["properties"][F.LOCATION],
+                                                    "description": schema["properties"][F.TARGET_POINT]["description"]}
 
 
 def test_every_field_documents_its_unit_or_meaning():
@@ -93,7 +100,7 @@ def test_factory_output_validates(tmp_path):
 def test_schema_rejects_what_validation_rejects():
     measurement = load_json_schema("measurement")
     record = make_measurement(0, np.random.default_rng(0))
-    for bad in ({**record, F.COMMAND: 0}, {**record, F.SPEED: -1.0},
+    for bad in ({**record, F.COMMAND: 0}, {**record, F.TARGET_SPEED: -1.0}, {**record, F.FRAME: 10**8},
                 {**record, F.CONTROL: {"steer": 2.0, "throttle": 0.0, "brake": 0.0}},
                 {k: v for k, v in record.items() if k != F.TIMESTAMP}):
         with pytest.raises(jsonschema.ValidationError):

@@ -108,8 +108,8 @@ def test_unparseable_measurement(raw):
     (raw / "ep_b/measurements/000001.json").write_text("[1, 2")
     ep = READER.read_episode(raw, "ep_b")
     assert ep.frames[3].measurement is None
-    assert ep.frames[3].problems[0].startswith("ep_b/measurements/000003.json: invalid JSON (")
-    assert ep.frames[1].problems[0].startswith("ep_b/measurements/000001.json: invalid JSON (")
+    assert ep.frames[3].problems[0].startswith("ep_b/measurements/000003.json: not UTF-8 text (")
+    assert ep.frames[1].problems[0].startswith("ep_b/measurements/000001.json: not valid JSON (")
     (raw / "ep_b/measurements/000001.json").write_text("[1, 2]")  # valid JSON, not an object
     (bad,) = [f for f in validate_episode(READER.read_episode(raw, "ep_b")).frames if not f.ok and f.frame == 1]
     assert bad.reason == "ep_b/measurements/000001.json: record must be an object, got array"
@@ -117,7 +117,7 @@ def test_unparseable_measurement(raw):
 
 @pytest.mark.parametrize("content, expected", [
     (None, "ep_b/episode.json: missing (every episode folder needs one)"),
-    ("{\"town\": ", "ep_b/episode.json: invalid JSON ("),
+    ("{\"town\": ", "ep_b/episode.json: not valid JSON ("),
     ("[]", "ep_b/episode.json: must be a JSON object, got list"),
 ])
 def test_bad_episode_json_is_an_episode_problem(raw, content, expected):

@@ -13,7 +13,8 @@ from datakit.errors import ConfigError, InputNotFoundError
 from datakit.formats.transfuser import TransfuserConfig, TransfuserReader
 from datakit.schema import F, SEG_MEMBER
 from datakit.ingest.validation import check_episode_meta, check_measurement, validate_episode
-from tests.datakit.formats.writers import write_transfuser_route
+from tests.datakit.formats.writers import (expert_drive, write_lbc_route, write_transfuser2021_route,
+                                           write_transfuser2022_route, write_transfuser_route)
 
 
 def _decode(data: bytes) -> np.ndarray:
@@ -36,6 +37,8 @@ def test_route_read_field_by_field(tmp_path: Path) -> None:
         assert m[F.CONTROL] == {"steer": 0.05, "throttle": 0.6, "brake": 0.0}
         assert m[F.TIMESTAMP] == pytest.approx(0.5 * f.frame)
         assert m[F.TRAFFIC_LIGHT] == {"state": "none", "affects_ego": False}
+        assert m[F.TARGET_SPEED] == r["target_speed"]
+        assert m[F.TARGET_POINT] == pytest.approx([r["y_command"], r["x_command"], 0.0])
     f0 = ep.frames[0]
     assert f0.images["rgb_front"].read() == (route / "rgb_front" / "0000.png").read_bytes()
     assert f0.images[SEG_MEMBER].read() == (route / "semantics" / "0000.png").read_bytes()   # kept as logged
@@ -44,7 +47,7 @@ def test_route_read_field_by_field(tmp_path: Path) -> None:
     assert (meta["town"], meta["weather"]) == ("Town05", "w3")
     assert meta["cameras"]["rgb_front"]["width"] == 64 and meta["cameras"]["rgb_front"]["height"] == 48
     assert meta["unmapped_sensors"] == ["topdown"]
-    assert meta["unmapped_keys"] == ["target_speed", "vehicle_hazard", "waypoints", "x_command", "y_command"]
+    assert meta["unmapped_keys"] == ["vehicle_hazard", "waypoints"]
     assert sorted(meta["decoding"]) == ["gzip", "non-strict JSON"]
     assert ep.missing == ["rgb_right", "rgb_rear", F.VELOCITY, F.IMU, F.GNSS, F.ROUTE, F.LEAD_VEHICLE, F.EVENTS]
     v = validate_episode(ep)
@@ -130,7 +133,7 @@ def test_ingest_end_to_end_field_by_field(tmp_path: Path) -> None:
     assert index["episodes"]["routes_town01_w2"]["town"] == "Town01"
     assert index["episodes"]["routes_town01_w2"]["not_read"] == {
         "unmapped_sensors": ["topdown"],
-        "unmapped_keys": ["target_speed", "vehicle_hazard", "waypoints", "x_command", "y_command"]}
+        "unmapped_keys": ["vehicle_hazard", "waypoints"]}
 
 
 def test_image_without_measurement_is_a_frame_and_stray_files_are_reported(tmp_path: Path) -> None:
@@ -148,3 +151,98 @@ def test_image_without_measurement_is_a_frame_and_stray_files_are_reported(tmp_p
     assert ep.meta["ignored_files"] == ["route_00/measurements/notes.txt", "route_00/rgb_front/preview.png"]
     v = validate_episode(ep)
     assert v.frames_seen == 3 and v.frames_ok == 2
+
+
+# ---- the producers' own conventions (issue 13 §1) -----------------------------------------------
+
+def _kept(out: Path) -> tuple[int, int, list[dict]]:
+    import json
+
+    index = json.loads((out / "index.json").read_text())
+    q = [json.loads(x) for x in (out / "quarantine.jsonl").read_text().splitlines()]
+    return index["frames_ingested"], index["frames_seen"], q
+
+
+@pytest.mark.parametrize("numpy2", [False, True], ids=["numpy1-repr", "numpy2-repr"])
+def test_lbc_str_dict_route_is_read_as_lbc_writes_it(tmp_path: Path, numpy2: bool) -> None:
+    from datakit.ingest import IngestConfig, ingest
+
+    records = expert_drive(40)
+    route = tmp_path / "raw" / "route_00"
+    write_lbc_route(route, records, numpy2=numpy2)
+    text = (route / "measurements" / "0007.json").read_text()
+    assert "'brake': True" in text and ("np.float64(" in text) == numpy2       # written as LBC writes it
+    ep, = TransfuserReader().iter_episodes(tmp_path / "raw")
+    for f, r in zip(ep.frames, records):
+        m = f.measurement
+        assert f.problems == [] and check_measurement(m) == [], (f.frame, f.problems, check_measurement(m))
+        assert m[F.CONTROL]["brake"] == (1.0 if r["brake"] else 0.0)              # bool → 1.0 / 0.0
+        v = float(r["speed"])
+        assert m[F.SPEED] == (0.0 if abs(v) < 1e-4 else v)                          # signed; only noise clamped
+        assert m[F.TARGET_SPEED] == r["target_speed"]
+        assert m[F.TARGET_POINT] == pytest.approx([float(r["y_command"]), float(r["x_command"]), 0.0])
+    speeds = [f.measurement[F.SPEED] for f in ep.frames]
+    assert min(speeds) == pytest.approx(-0.01753278274022307) and 0.0 in speeds    # rolling back kept, noise → 0
+    assert sorted(ep.frames[0].images) == ["rgb_front", "rgb_left", "rgb_right"]
+    assert ep.meta["unmapped_sensors"] == ["topdown"] and "unmapped_keys" not in ep.meta   # every LBC key is read
+    out = tmp_path / "dataset"
+    ingest(IngestConfig(raw=tmp_path / "raw", out=out, format="auto", val_fraction=0.0, fsync=False))
+    kept, seen, q = _kept(out)
+    assert (kept, seen, q) == (40, 40, [])
+
+
+def test_transfuser_2021_json_dump_route(tmp_path: Path) -> None:
+    from datakit.ingest import IngestConfig, ingest
+
+    records = expert_drive(25)
+    write_transfuser2021_route(tmp_path / "raw" / "Town03_routes_town03_w1_01_14", records)
+    ep, = TransfuserReader().iter_episodes(tmp_path / "raw")
+    assert [f.problems for f in ep.frames] == [[]] * 25
+    assert sorted(ep.frames[0].images) == ["rgb_front", "rgb_left", "rgb_rear", "rgb_right", SEG_MEMBER]
+    seg = _decode(ep.frames[3].images[SEG_MEMBER].read())
+    assert seg.ndim == 2 and seg.max() < 23                                  # the red channel of the RGB seg
+    assert ep.meta["unmapped_keys"] == ["weather"]
+    assert ep.meta["unmapped_sensors"] == ["depth_front", "depth_left", "depth_rear", "depth_right", "lidar",
+                                           "seg_left", "seg_rear", "seg_right"]
+    assert (ep.meta["town"], ep.meta["weather"]) == ("Town03", "w1")
+    out = tmp_path / "dataset"
+    ingest(IngestConfig(raw=tmp_path / "raw", out=out, format="transfuser", val_fraction=0.0, fsync=False))
+    assert _kept(out) == (25, 25, [])
+
+
+def test_transfuser_2022_json_dump_route_with_hazard_lists(tmp_path: Path) -> None:
+    from datakit.ingest import IngestConfig, ingest
+
+    records = expert_drive(20)
+    write_transfuser2022_route(tmp_path / "raw" / "routes_town01_11_28" / "Town01_route0_11_28_16_45_42", records)
+    ep, = TransfuserReader().iter_episodes(tmp_path / "raw")
+    assert [f.problems for f in ep.frames] == [[]] * 20
+    hazards = [f.measurement[F.TRAFFIC_LIGHT]["affects_ego"] for f in ep.frames]
+    assert True in hazards and False in hazards                              # light_hazard: a bool, mapped
+    assert ep.meta["unmapped_keys"] == ["angle", "ego_matrix", "junction", "stop_sign_hazard", "vehicle_hazard",
+                                        "walker_hazard", "waypoints"]
+    assert ep.meta["unmapped_sensors"] == ["depth", "label_raw", "lidar", "topdown"]
+    out = tmp_path / "dataset"
+    ingest(IngestConfig(raw=tmp_path / "raw", out=out, format="transfuser", val_fraction=0.0, fsync=False))
+    assert _kept(out) == (20, 20, [])
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("brake", "'yes'", "brake must be a number in [0, 1] or a boolean, got 'yes'"),
+    ("light_hazard", "2", "light_hazard must be a boolean (true/false or 0/1), got 2"),
+    ("speed", "True", "speed must be a number, got True"),
+    ("theta", "nan", "theta must be finite, got nan"),                      # Python's repr of a NaN compass
+    ("command", "7", "command must be a RoadOption value (-1, 1..6), got 7"),
+])
+def test_wrong_kinds_are_problems_naming_the_field(tmp_path: Path, key: str, value: str, message: str) -> None:
+    write_lbc_route(tmp_path / "route_00", expert_drive(3))
+    path = tmp_path / "route_00" / "measurements" / "0001.json"
+    text = path.read_text()
+    if f"'{key}': " not in text:                       # a key LBC does not write (TransFuser 2022 does)
+        text = text[:-1] + f", '{key}': 0}}"
+    start = text.index(f"'{key}': ") + len(key) + 4
+    end = min(i for i in (text.find(",", start), text.find("}", start)) if i >= 0)
+    path.write_text(text[:start] + value + text[end:])
+    ep, = TransfuserReader().iter_episodes(tmp_path)
+    assert ep.frames[1].problems == [f"route_00/measurements/0001.json: {message}"]
+    assert [f.problems for f in (ep.frames[0], ep.frames[2])] == [[], []]

@@ -20,7 +20,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-__all__ = ["CollectorSample", "collector_record", "encode_jsonpickle", "write_collector_shard",
+__all__ = ["CollectorSample", "collector_record", "encode_jsonpickle", "write_collector_shard", "LBC_SAMPLE_SPEEDS",
+           "expert_drive", "write_lbc_route", "write_transfuser2021_route", "write_transfuser2022_route",
            "write_collector_series", "nonstrict_dumps", "write_transfuser_route", "transfuser_record",
            "make_image", "rotate_stored"]
 
@@ -208,3 +209,119 @@ def write_transfuser_route(route: Path, n: int, *, cameras: tuple[str, ...] = ("
         for folder in extra_folders:
             cv2.imwrite(str(route / folder / f"{stem}.png"), make_image(16, 16, seed=i))
     return records
+
+
+# ---- TransFuser / LBC as their experts write them (issue 13 §1) --------------------------------
+# Reproduced from the producers' public source, not from datakit's own conventions:
+# - LBC, 2020_CARLA_challenge leaderboard/team_code/auto_pilot.py AutoPilot.save:
+#   ``(self.save_path / 'measurements' / ('%04d.json' % frame)).write_text(str(data))`` — a Python
+#   literal: single quotes, ``'brake': False`` (the bool of ``_should_brake``), ``'target_speed': 4``
+#   (an int when slowing), numpy float64 values (printed as ``np.float64(0.75)`` under numpy >= 2);
+#   sensor folders rgb/, rgb_left/, rgb_right/ (256x144 RGB) and topdown/ (512x512 tags).
+# - TransFuser 2021, leaderboard/team_code/auto_pilot.py AutoPilot.save: ``json.dump(data, f, indent=4)``
+#   with the same keys plus ``'weather'`` (a preset name); every camera sensor saved as
+#   ``{id}/%04d.png`` (rgb_front, seg_front as RGB with the tag in red, depth_front, _left, _right, _rear),
+#   lidar/%04d.npy.
+# - TransFuser 2022, team_code_autopilot/autopilot.py AutoPilot.save + data_agent.py save_sensors:
+#   ``json.dump(data, f, indent=4)`` adding waypoints (tuples → lists), junction, vehicle_hazard and
+#   walker_hazard (lists of 80 bools), light_hazard, stop_sign_hazard (bools), angle, ego_matrix;
+#   rgb/ (left|front|right stitched), semantics/ (tags, 1 channel), depth/, lidar/*.npy,
+#   topdown/encoded_%04d.png, label_raw/%04d.json.
+# ``speed`` is the speedometer's forward speed ``np.dot(velocity, heading)``: signed. The values
+# below are from LBC's public sample route_00 (frames 0-12, 48, 120, 312, 384): standstill noise
+# of either sign and a car rolling back after a hard stop.
+LBC_SAMPLE_SPEEDS = (3.3797341881785896e-08, -4.4254745117890757e-08, 1.1073648751585912, 3.2242275164501613,
+                     4.484101990680977, 5.548496461942215, 3.7197551879255757, -0.01753278274022307,
+                     -0.0041927202363261145, -0.00022642588155692982, -3.757994374547926e-05,
+                     -1.9669654469562847e-06, -7.710912178132837e-10, 0.6541252962001288, 2.5728384660417736,
+                     -0.008093485756507148, -0.0006202991844464668, -2.3941392536350224e-06,
+                     -0.0066611673616035596, 6.30618984123666)
+
+
+def expert_drive(n: int, speeds: tuple[float, ...] = LBC_SAMPLE_SPEEDS) -> list[dict[str, Any]]:
+    """``n`` expert frames in TransFuser/LBC units (x north, y east GPS metres; theta compass rad):
+    a drive north with the sample's speeds, braking (brake True, throttle 0, target_speed 0) while
+    the speed is below 1 m/s, slowing (the int target_speed 4) now and then."""
+    out, x, y = [], -226.468, 338.763
+    for i in range(n):
+        v = speeds[i % len(speeds)]
+        brake = abs(v) < 1.0 and i % len(speeds) > 2
+        x += 0.5 * max(v, 0.0)
+        slow = i % 7 == 3
+        out.append({"x": np.float64(x), "y": np.float64(y + 0.001 * i), "theta": np.float64(0.0005980199784971774),
+                    "speed": np.float64(v), "target_speed": 0.0 if brake else (4 if slow else 7.0),
+                    "x_command": np.float64(x + 17.3), "y_command": np.float64(y), "command": 4 if i % 9 else 1,
+                    "steer": np.float64(round(0.0085 * (i % 5 - 2), 3)), "throttle": 0.0 if brake else np.float64(0.75),
+                    "brake": bool(brake)})
+    return out
+
+
+def _plain_floats(data: dict[str, Any]) -> dict[str, Any]:
+    return {k: float(v) if isinstance(v, np.floating) else v for k, v in data.items()}
+
+
+def write_lbc_route(route: Path, records: list[dict[str, Any]], *, numpy2: bool = False,
+                    size: tuple[int, int] = (36, 64)) -> None:
+    """A route folder exactly as LBC's AutoPilot.save writes it: ``write_text(str(data))``.
+
+    ``numpy2``: values stay numpy scalars, as ``str(dict)`` prints them under numpy >= 2
+    (``np.float64(0.75)``); otherwise plain floats, as under the numpy 1.x LBC ran with.
+    ``size`` is (H, W) of the three cameras (LBC: 144x256).
+    """
+    for folder in ("rgb", "rgb_left", "rgb_right", "topdown", "measurements"):
+        (route / folder).mkdir(parents=True, exist_ok=True)
+    for frame, data in enumerate(records):
+        text = str(data if numpy2 else _plain_floats(data))
+        (route / "measurements" / ("%04d.json" % frame)).write_text(text)
+        for k, cam in enumerate(("rgb", "rgb_left", "rgb_right")):
+            cv2.imwrite(str(route / cam / ("%04d.png" % frame)), make_image(*size, seed=frame * 3 + k))
+        cv2.imwrite(str(route / "topdown" / ("%04d.png" % frame)), make_image(32, 32, seed=frame, channels=1) % 26)
+
+
+def write_transfuser2021_route(route: Path, records: list[dict[str, Any]], *, size: tuple[int, int] = (30, 40),
+                               weathers: tuple[str, ...] = ("ClearNoon", "WetSunset")) -> None:
+    """A route folder as TransFuser's 2021 AutoPilot.save writes it: ``json.dump(data, f, indent=4)``
+    with ``weather``; every camera as ``{sensor id}/%04d.png``, segmentation RGB with the tag in red."""
+    cams = [f"{kind}_{view}" for view in ("front", "left", "rear", "right") for kind in ("rgb", "seg", "depth")]
+    for folder in (*cams, "lidar", "measurements"):
+        (route / folder).mkdir(parents=True, exist_ok=True)
+    h, w = size
+    for frame, data in enumerate(records):
+        data = {**_plain_floats(data), "weather": weathers[(frame // 10) % len(weathers)]}
+        with open(route / "measurements" / ("%04d.json" % frame), "w") as f:
+            json.dump(data, f, indent=4)
+        for k, cam in enumerate(cams):
+            if cam.startswith("seg_"):
+                tags = (make_image(h, w, seed=frame + k, channels=1) % 23).astype(np.uint8)
+                img = np.stack([np.zeros_like(tags), np.zeros_like(tags), tags], -1)   # BGR: tag in red
+            else:
+                img = make_image(h, w, seed=frame * 12 + k)
+            cv2.imwrite(str(route / cam / ("%04d.png" % frame)), img)
+        np.save(route / "lidar" / ("%04d.npy" % frame), np.zeros((4, 4), np.float32), allow_pickle=True)
+
+
+def write_transfuser2022_route(route: Path, records: list[dict[str, Any]], *, size: tuple[int, int] = (16, 24)) -> None:
+    """A route folder as TransFuser's 2022 autopilot + data agent write it (``json.dump(indent=4)``):
+    hazards as bools and lists of bools, waypoints, ego_matrix; rgb/ is left|front|right stitched."""
+    for folder in ("rgb", "semantics", "depth", "lidar", "topdown", "label_raw", "measurements"):
+        (route / folder).mkdir(parents=True, exist_ok=True)
+    h, w = size
+    for frame, data in enumerate(records):
+        data = _plain_floats(data)
+        x, y = data["x"], data["y"]
+        data.update({"waypoints": [list((x + k, y, 1.57)) for k in range(1, 5)], "junction": frame % 5 == 0,
+                     "vehicle_hazard": [False] * 80, "light_hazard": bool(data["brake"]) and frame % 2 == 0,
+                     "walker_hazard": [False] * 80, "stop_sign_hazard": False, "angle": 0.01 * frame,
+                     "ego_matrix": [[1.0, 0.0, 0.0, y], [0.0, 1.0, 0.0, -x], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]})
+        order = ["x", "y", "theta", "speed", "target_speed", "x_command", "y_command", "command", "waypoints",
+                 "steer", "throttle", "brake", "junction", "vehicle_hazard", "light_hazard", "walker_hazard",
+                 "stop_sign_hazard", "angle", "ego_matrix"]
+        with open(route / "measurements" / ("%04d.json" % frame), "w") as f:
+            json.dump({k: data[k] for k in order}, f, indent=4)
+        cv2.imwrite(str(route / "rgb" / ("%04d.png" % frame)), make_image(h, 3 * w, seed=frame))
+        cv2.imwrite(str(route / "semantics" / ("%04d.png" % frame)),
+                    (make_image(h, 3 * w, seed=frame, channels=1) % 23).astype(np.uint8))
+        cv2.imwrite(str(route / "depth" / ("%04d.png" % frame)), make_image(h, 3 * w, seed=frame + 1))
+        cv2.imwrite(str(route / "topdown" / ("encoded_%04d.png" % frame)), make_image(8, 8, seed=frame))
+        np.save(route / "lidar" / ("%04d.npy" % frame), np.zeros((4, 4), np.float32), allow_pickle=True)
+        (route / "label_raw" / ("%04d.json" % frame)).write_text(json.dumps([{"class": "Car", "brake": 0.0}], indent=4))

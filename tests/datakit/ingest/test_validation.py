@@ -241,7 +241,7 @@ def test_non_object_record_and_frame_stem_and_speed_bound():
     record[F.FRAME] = 5
     record[F.SPEED] = 120.0
     (v,) = iter_validate(_one_frame(record), ValidationConfig())
-    assert v.problems == [f"{SOURCE}: speed must be <= 100.0 m/s (max_speed_mps), got 120.0"]
+    assert v.problems == [f"{SOURCE}: speed must be within ±100.0 m/s (max_speed_mps; negative: reversing), got 120.0"]
 
 
 def test_episode_meta_checks():
@@ -252,8 +252,8 @@ def test_episode_meta_checks():
     meta["episode_id"] = "ep.1"
     assert check_episode_meta(meta) == [
         "needs dt or fps, found none of them",
-        "episode_id must match ^[A-Za-z0-9_-]+$, got 'ep.1'",
-        "cameras.rgb_front.width must be >= 1, got 0"]
+        "episode_id must match ^[A-Za-z0-9_-]{1,72}$, got 'ep.1'",
+        "cameras.rgb_front.width must be in [1, 65535], got 0"]
     assert check_episode_meta({**make_episode_meta("e"), "fps": 10.0}) == []
 
 
@@ -281,7 +281,7 @@ def test_truncated_jpeg_is_reported_before_decoding(keep):
 @pytest.mark.parametrize("data, ext, member, expected", [
     (b"", "jpg", "rgb_front", "file is empty (0 bytes)"),
     (_encode(SEG, "png")[:-20], "png", SEG_MEMBER, "truncated PNG: no IEND chunk at the end"),
-    (b"\xff\xd8\xff" + bytes(range(256)) * 4 + b"\xff\xd9", "jpg", "rgb_front", "cannot be decoded by OpenCV"),
+    (b"\xff\xd8\xff" + bytes(range(256)) * 4 + b"\xff\xd9", "jpg", "rgb_front", "has no readable image header"),
     (b"GIF89a" + bytes(100), "jpg", "rgb_front", "is not a JPEG file (starts with 474946383961"),
     (_encode(RGB, "png"), "jpg", "rgb_front", "is not a JPEG file (starts with 89504e470d0a1a0a)"),
     (_encode(RGB[:, :16], "jpg"), "jpg", "rgb_front", "size must be 32x24 (episode.json cameras), got 16x24"),

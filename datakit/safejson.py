@@ -1,0 +1,170 @@
+"""JSON from untrusted bytes: bounded size, nesting and integer range, and bounded gzip inflation.
+
+Every JSON document datakit reads from a file it did not just write — raw measurements,
+``episode.json``, collector members, and a dataset's ``index.json``, sidecars, ``stats.json`` —
+goes through :func:`parse_json` (or :func:`read_json_file`), so no input can make a reader recurse
+without bound, allocate without bound or raise anything but :class:`JSONDecodeProblem`, whose
+message names the source and, for a limit, the limit (issue 13 §3, §4):
+
+- the document is at most ``Limits.max_json_bytes`` (gzip members are inflated incrementally and
+  stopped at that size, :func:`inflate`);
+- arrays/objects nest at most ``Limits.max_json_depth`` levels;
+- integers fit 64 bits (Python would parse a 4000-digit integer, and later ``float()`` of it fails).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import zlib
+from pathlib import Path
+from typing import Any, Callable
+
+from datakit.limits import DEFAULT_LIMITS, LimitExceeded, Limits, format_bytes, read_bytes_limited
+
+__all__ = ["JSONDecodeProblem", "GZIP_MAGIC", "INT_BOUND", "inflate", "tree_problem", "parse_json",
+           "read_json_file", "finite_json"]
+
+GZIP_MAGIC = b"\x1f\x8b"
+INT_BOUND = 2**63 - 1             # largest integer magnitude accepted in a JSON document
+_CHUNK = 1 << 16
+
+
+class JSONDecodeProblem(ValueError):
+    """A JSON document could not be decoded safely; the message names the source and the position or limit."""
+
+
+def inflate(data: bytes, max_bytes: int, source: str) -> bytes:
+    """Inflate gzip data (any number of members), stopping as soon as the output passes ``max_bytes``.
+
+    Raises:
+        JSONDecodeProblem: corrupt or truncated gzip data, or more than ``max_bytes`` after inflation.
+    """
+    out: list[bytes] = []
+    size = 0
+    rest = data
+    try:
+        while rest:
+            d = zlib.decompressobj(wbits=31)         # one gzip member
+            buf = rest
+            while True:
+                chunk = d.decompress(buf, _CHUNK)
+                size += len(chunk)
+                if size > max_bytes:
+                    raise JSONDecodeProblem(f"{source}: inflates to more than max_json_bytes "
+                                            f"({format_bytes(max_bytes)}); not read")
+                out.append(chunk)
+                buf = d.unconsumed_tail
+                if d.eof or (not buf and not chunk):
+                    break
+            if not d.eof:
+                raise JSONDecodeProblem(f"{source}: gzip data is truncated (no end-of-stream marker)")
+            rest = d.unused_data.lstrip(b"\0")          # trailing zero padding is allowed
+            if rest and rest[:2] != GZIP_MAGIC:
+                raise JSONDecodeProblem(f"{source}: {len(rest):,} bytes of garbage after the gzip data")
+    except zlib.error as e:
+        raise JSONDecodeProblem(f"{source}: gzip data is corrupt ({e})") from e
+    return b"".join(out)
+
+
+def tree_problem(value: Any, max_depth: int) -> str | None:
+    """What is wrong with a parsed JSON value's shape: nesting deeper than ``max_depth`` or an
+    integer beyond 64 bits; None when nothing is. Iterative, so any depth is safe to check."""
+    stack = [(value, 1)]
+    while stack:
+        v, depth = stack.pop()
+        t = type(v)
+        if t is int:
+            if not -INT_BOUND <= v <= INT_BOUND:
+                return "holds an integer beyond 64 bits"
+            continue
+        if t is not dict and t is not list:
+            continue
+        if depth > max_depth:
+            return f"nests deeper than max_json_depth ({max_depth} levels)"
+        for x in (v.values() if t is dict else v):
+            tx = type(x)
+            if tx is dict or tx is list:
+                stack.append((x, depth + 1))
+            elif tx is int and not -INT_BOUND <= x <= INT_BOUND:
+                stack.append((x, depth + 1))
+    return None
+
+
+def parse_json(data: bytes | str, source: str, limits: Limits = DEFAULT_LIMITS,
+               loads: Callable[[str], Any] = json.loads) -> Any:
+    """Parse one JSON document within ``limits``.
+
+    Args:
+        data: the document (bytes are decoded as UTF-8, a BOM allowed; gzip is *not* undone here).
+        source: file or member name used in messages.
+        limits: size and nesting bounds.
+        loads: the parser (``json.loads`` by default; non-strict parsers pass their own).
+
+    Returns:
+        The parsed value (NaN/Infinity literals parse, as Python's ``json`` does; callers that
+        need finite numbers check them).
+
+    Raises:
+        JSONDecodeProblem: larger than ``max_json_bytes``, not UTF-8, not JSON, too deep, or an
+            integer beyond 64 bits; the message names ``source``.
+    """
+    if len(data) > limits.max_json_bytes:
+        raise JSONDecodeProblem(f"{source}: {format_bytes(len(data))}, larger than max_json_bytes "
+                                f"({format_bytes(limits.max_json_bytes)}); not read")
+    if isinstance(data, (bytes, bytearray, memoryview)):
+        try:
+            text = bytes(data).decode("utf-8-sig")
+        except UnicodeDecodeError as e:
+            raise JSONDecodeProblem(f"{source}: not UTF-8 text ({e})") from e
+    else:
+        text = data
+    try:
+        value = loads(text)
+    except RecursionError as e:
+        raise JSONDecodeProblem(f"{source}: nests deeper than max_json_depth ({limits.max_json_depth} "
+                                f"levels)") from e
+    except json.JSONDecodeError as e:
+        raise JSONDecodeProblem(f"{source}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from e
+    except JSONDecodeProblem:
+        raise
+    except (ValueError, OverflowError) as e:
+        if "integer string conversion" in str(e):   # Python refuses integers of more than 4300 digits
+            raise JSONDecodeProblem(f"{source}: holds an integer of more than 4300 digits, beyond 64 bits") from e
+        raise JSONDecodeProblem(f"{source}: not valid JSON ({str(e).splitlines()[0][:120]})") from e
+    problem = tree_problem(value, limits.max_json_depth)
+    if problem is not None:
+        raise JSONDecodeProblem(f"{source}: {problem}")
+    return value
+
+
+def read_json_file(path: Path, source: str, limits: Limits = DEFAULT_LIMITS) -> Any:
+    """Read and parse one JSON file within ``limits`` (a gzip file is inflated within them too).
+
+    Raises:
+        JSONDecodeProblem: see :func:`parse_json`; also a file larger than ``max_json_bytes``.
+        OSError: the file cannot be read.
+    """
+    try:
+        data = read_bytes_limited(path, limits.max_json_bytes, source, "max_json_bytes")
+    except LimitExceeded as e:
+        raise JSONDecodeProblem(str(e)) from e
+    if data[:2] == GZIP_MAGIC:
+        data = inflate(data, limits.max_json_bytes, source)
+    return parse_json(data, source, limits)
+
+
+def finite_json(value: Any) -> bool:
+    """True when every number inside ``value`` is finite (``json.dumps(allow_nan=False)`` accepts it)."""
+    stack = [value]
+    while stack:
+        v = stack.pop()
+        t = type(v)
+        if t is float:
+            if not math.isfinite(v):
+                return False
+        elif t is dict:
+            stack.extend(v.values())
+        elif t is list or t is tuple:
+            stack.extend(v)
+    return True
