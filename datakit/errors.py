@@ -19,6 +19,8 @@ __all__ = [
     "MissingKeyError",
     "LoaderError",
     "WorkerCrashError",
+    "NameCollisionError",
+    "RunLockedError",
 ]
 
 
@@ -71,3 +73,11 @@ class LoaderError(DatakitError, RuntimeError):
 
 class WorkerCrashError(DatakitError, RuntimeError):
     """A worker process died (killed, out of memory); the run can be resumed."""
+
+
+class NameCollisionError(DatakitError, ValueError):
+    """Two inputs map to the same episode id (or sample key); the message names both."""
+
+
+class RunLockedError(DatakitError, RuntimeError):
+    """Another run holds the output's lock (e.g. two concurrent ``ingest --resume``); the message names its pid."""

@@ -8,12 +8,21 @@ reported with :func:`refuse_foreign` and left alone.
 
 from __future__ import annotations
 
+import os
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import Iterable, Iterator, Mapping
 
-from datakit.errors import ConfigError, OutputNotWritableError
+from datakit.errors import ConfigError, OutputNotWritableError, RunLockedError
 
-__all__ = ["check_apart", "refuse_foreign"]
+__all__ = ["check_apart", "refuse_foreign", "output_lock", "LOCK_FILE"]
+
+LOCK_FILE = ".datakit.lock"     # in an output folder while a command writes it; holds the writer's pid
+
+try:
+    import fcntl
+except ImportError:             # pragma: no cover - not POSIX: no locking, as before
+    fcntl = None  # type: ignore[assignment]
 
 
 def _resolved(p: Path) -> Path:
@@ -61,3 +70,52 @@ def refuse_foreign(where: Path, foreign: Iterable[Path], action: str) -> None:
         names = ", ".join(str(p) for p in found[:3]) + (" …" if len(found) > 3 else "")
         raise OutputNotWritableError(f"{where}: refusing to {action}: it holds {len(found)} file(s) datakit did not "
                                      f"write ({names}); move them elsewhere or choose another output")
+
+
+@contextmanager
+def output_lock(folder: Path, command: str) -> Iterator[Path]:
+    """Hold an exclusive lock on an output folder while ``command`` writes it (issue 13 §4).
+
+    ``folder/.datakit.lock`` is locked with ``fcntl.flock`` (released by the kernel even when the
+    process is killed) and holds the holder's pid and command. A second writer of the same
+    folder — two ``datakit ingest --resume`` at once — fails at once instead of interleaving
+    shards. The file is removed on release.
+
+    Raises:
+        RunLockedError: another process holds the lock; the message names its pid.
+        OutputNotWritableError: the lock file cannot be created.
+    """
+    path = Path(folder) / LOCK_FILE
+    if fcntl is None:               # pragma: no cover
+        yield path
+        return
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise OutputNotWritableError(f"{folder}: cannot create the lock file {LOCK_FILE} ({e.strerror or e}); "
+                                         f"choose a writable output") from e
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.pread(fd, 200, 0).decode("utf-8", "replace").strip() or "unknown pid"
+            os.close(fd)
+            raise RunLockedError(f"{folder}: another datakit run holds its lock ({holder}); wait for it to "
+                                 f"finish (or stop it) and run again — two runs must not write one output") from None
+        try:           # the file we locked must still be the one at the path (a finishing run removes it)
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()}, datakit {command}".encode(), 0)
+        yield path
+    finally:
+        try:
+            os.unlink(path)       # while still locked: a waiting run then locks a fresh file
+        except OSError:
+            pass
+        os.close(fd)

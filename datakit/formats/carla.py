@@ -16,6 +16,8 @@ import cv2
 import numpy as np
 
 from datakit.formats.base import RawFrame
+from datakit.imagesize import declared_size
+from datakit.limits import DEFAULT_LIMITS
 from datakit.schema import CAMERAS, IMAGE_MEMBERS, F, ROAD_OPTION
 
 __all__ = ["CARLA08_TO_ROAD_OPTION", "CONVENTIONS", "COLLECTOR_KEYS", "decide_convention", "command_of",
@@ -43,10 +45,32 @@ COLLECTOR_KEYS = frozenset({"throttle", "steer", "brake", "speed", "location", "
 
 
 def truthy(v: Any) -> bool:
-    """A logged flag: bools, numbers (-1 is the collector's "none"), or any non-zero element of a list."""
+    """A logged flag: bools, numbers (-1 is the collector's "none"), or any non-zero element of a list.
+
+    Never raises: a value that is none of these is False here (segmentation uses this), and
+    :func:`collector_to_native` reports it as a problem.
+    """
     if isinstance(v, (list, tuple, np.ndarray)):
-        return bool(np.any(np.asarray(v, dtype=float) != 0))
-    return bool(v) and v != -1
+        try:
+            return bool(np.any(np.asarray(v, dtype=float) != 0))
+        except (TypeError, ValueError, OverflowError):
+            return False
+    if isinstance(v, bool) or (isinstance(v, (int, float)) and math.isfinite(v)):
+        return bool(v) and v != -1
+    return False
+
+
+def _flag_problem(v: Any) -> bool:
+    """True when a logged flag is none of the kinds :func:`truthy` understands (→ a frame problem)."""
+    if isinstance(v, bool) or (isinstance(v, (int, float)) and math.isfinite(v)):
+        return False
+    if isinstance(v, (list, tuple, np.ndarray)):
+        try:
+            arr = np.asarray(v, dtype=float)
+        except (TypeError, ValueError, OverflowError):
+            return True
+        return not bool(np.all(np.isfinite(arr)))
+    return True
 
 
 def command_value(raw: dict[str, Any]) -> Any:
@@ -223,13 +247,19 @@ def collector_to_native(raw: dict[str, Any], frame: int, tick: int, tick_s: floa
             p.append(f"{where}: traffic_light_state must be red, yellow, green or -1, got {raw['traffic_light_state']!r}")
         else:
             affects = raw.get("affected_by_traffic_light", state != "none")
-            m[F.TRAFFIC_LIGHT] = {"state": state, "affects_ego": truthy(affects)}
+            if _flag_problem(affects):
+                p.append(f"{where}: affected_by_traffic_light must be a boolean, got {_shown(affects)}")
+            else:
+                m[F.TRAFFIC_LIGHT] = {"state": state, "affects_ego": truthy(affects)}
     if "dist_to_vehicle" in raw:
         d = number_field(raw, "dist_to_vehicle", where, p)
         if d is not None:
             m[F.LEAD_VEHICLE] = {"distance": None if d < 0 else d}
     if "collision" in raw:
-        m[F.EVENTS] = {"collision": truthy(raw["collision"])}
+        if _flag_problem(raw["collision"]):
+            p.append(f"{where}: collision must be a boolean, a number or a list of numbers, got {_shown(raw['collision'])}")
+        else:
+            m[F.EVENTS] = {"collision": truthy(raw["collision"])}
     imu = _vec(raw, "imu", 7, where, p)
     if imu is not None:
         ax, ay, az, gx, gy, gz, compass = imu
@@ -256,34 +286,42 @@ def rotate_image(data: bytes, k: int, flags: int) -> bytes:
 
 
 def image_shape(data: bytes) -> tuple[int, int] | None:
-    """(H, W) of an encoded image, or None when it does not decode."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    return None if img is None else (int(img.shape[0]), int(img.shape[1]))
+    """(H, W) of an encoded image from its header (never decoded), or None when it has none."""
+    header = declared_size(data)
+    return None if header is None else (header.height, header.width)
 
 
-def seg_list_png(values: Any, shape: tuple[int, int] | None, k: int, where: str) -> tuple[bytes | None, str | None]:
+def seg_list_png(values: Any, shape: tuple[int, int] | None, k: int, where: str,
+                 max_pixels: int = DEFAULT_LIMITS.max_image_pixels) -> tuple[bytes | None, str | None]:
     """Encode a flat list of class ids as a uint8 PNG of ``shape`` (else a square), rotated by ``k`` × 90°.
 
     Returns:
-        ``(png, None)`` or ``(None, problem)``.
+        ``(png, None)`` or ``(None, problem)``; never raises for any value.
     """
+    if not isinstance(values, (list, tuple, np.ndarray)):
+        return None, f"{where}: semseg must be a flat list of integer class ids, got {_shown(values)}"
     try:
         flat = np.asarray(values).reshape(-1)
-        if flat.dtype.kind not in "iuf" or (flat.dtype.kind == "f" and not np.all(np.mod(flat, 1) == 0)):
-            return None, f"{where}: semseg must be a list of integer class ids"
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         return None, f"{where}: semseg must be a flat list of integers"
+    if flat.size == 0:
+        return None, f"{where}: semseg is empty (expected H*W class ids)"
+    if flat.size > max_pixels:
+        return None, f"{where}: semseg has {flat.size:,} values, more than max_image_pixels ({max_pixels:,})"
+    if flat.dtype.kind not in "iuf" or (flat.dtype.kind == "f" and not np.all(np.mod(flat, 1) == 0)):
+        return None, f"{where}: semseg must be a list of integer class ids"
     if shape is None or shape[0] * shape[1] != flat.size:
         side = math.isqrt(flat.size)
         if side * side != flat.size:
             return None, (f"{where}: semseg has {flat.size} values, which is not H*W of the front image "
                           f"{shape} nor a square")
         shape = (side, side)
-    if flat.size and (flat.min() < 0 or flat.max() > 255):
+    if flat.min() < 0 or flat.max() > 255:
         return None, f"{where}: semseg class ids must be in 0..255 to fit a uint8 PNG, got {flat.min()}..{flat.max()}"
     img = np.ascontiguousarray(np.rot90(flat.astype(np.uint8).reshape(shape), k))
     ok, buf = cv2.imencode(".png", img)
-    assert ok
+    if not ok:
+        return None, f"{where}: semseg could not be encoded as a PNG"
     return buf.tobytes(), None
 
 

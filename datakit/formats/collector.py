@@ -22,6 +22,7 @@ import json
 import math
 import re
 import tarfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Iterator
@@ -29,13 +30,15 @@ from typing import Any, BinaryIO, Iterator
 import cv2
 import numpy as np
 
-from datakit.errors import ConfigError, InputNotFoundError
+from datakit.errors import ConfigError, InputNotFoundError, NameCollisionError
 from datakit.formats.base import Detection, ImageRef, RawEpisode, RawFrame
-from datakit.formats.carla import (COLLECTOR_KEYS, CONVENTIONS, collector_to_native, command_value,
-                                   decide_convention, estimate_geo_reference, image_shape, missing_of,
-                                   nominal_camera, rotate_image, seg_list_png, truthy)
+from datakit.formats.carla import (COLLECTOR_KEYS, CONVENTIONS, SPEED_NOISE_MPS, collector_to_native, command_value,
+                                   decide_convention, estimate_geo_reference, missing_of, nominal_camera,
+                                   rotate_image, seg_list_png, truthy)
 from datakit.formats.jsondecode import (GZIP_MAGIC, JSONDecodeProblem, decode_jsonpickle, load_json_bytes,
                                         loads_lenient)
+from datakit.imagesize import declared_size, pixels_problem
+from datakit.limits import DEFAULT_LIMITS, MAX_FRAME, LimitExceeded, Limits, format_bytes, read_bytes_limited
 from datakit.schema import CAMERAS, RAW_SCHEMA_VERSION, SEG_MEMBER
 
 __all__ = ["CollectorConfig", "CollectorReader", "SHARD_NAME", "parse_shard_name", "segment", "iter_shard_samples"]
@@ -43,7 +46,7 @@ __all__ = ["CollectorConfig", "CollectorReader", "SHARD_NAME", "parse_shard_name
 NAME = "collector"
 SHARD_NAME = re.compile(r"^(?P<town>Town[0-9A-Za-z]+)_(?P<weather>[0-9A-Za-z]+)_(?P<behavior>[0-9A-Za-z]+)"
                         r"_(?P<index>\d{6})\.tar$")
-_SAMPLE_KEY = re.compile(r"^sample(?P<tick>\d+)$")
+_SAMPLE_KEY = re.compile(r"^sample(?P<tick>[0-9]{1,8})$")    # ASCII digits, tick <= MAX_FRAME
 _CONFIG_SUFFIX = "_configuration.json"
 
 # Tar member suffix → schema member. The single-camera variant logs only ``jpeg`` (front).
@@ -67,6 +70,7 @@ class CollectorConfig:
     tick_s: float = 0.1             # s per simulator tick (``fixed_delta_seconds`` in the configuration wins)
     ticks_per_sample: int = 3       # ticks between samples (``ticks_per_sample`` in the configuration wins)
     fov_deg: float = 90.0           # deg, camera FOV when the configuration has none (CARLA's default)
+    speed_noise_mps: float = SPEED_NOISE_MPS   # m/s, |speed| below this is standstill noise → 0.0 (signed otherwise)
 
     def __post_init__(self) -> None:
         if not (self.jump_m > 0 and math.isfinite(self.jump_m)):
@@ -83,6 +87,8 @@ class CollectorConfig:
             raise ConfigError(f"ticks_per_sample must be an integer >= 1, got {self.ticks_per_sample!r}")
         if not 0 < self.fov_deg <= 180:
             raise ConfigError(f"fov_deg must be in (0, 180] deg, got {self.fov_deg!r}")
+        if not (isinstance(self.speed_noise_mps, (int, float)) and 0 <= self.speed_noise_mps < 1):
+            raise ConfigError(f"speed_noise_mps must be in [0, 1) m/s, got {self.speed_noise_mps!r}")
 
 
 def parse_shard_name(name: str) -> dict[str, Any] | None:
@@ -110,11 +116,16 @@ def _sanitise(s: str) -> str:
     return re.sub(r"[^A-Za-z0-9_-]+", "-", s).strip("-") or "x"
 
 
-def _find_series(root: Path) -> list[_Series]:
+def _find_series(root: Path, limits: Limits = DEFAULT_LIMITS) -> list[_Series]:
+    """The shard series under ``root``, shards in number order.
+
+    Raises:
+        NameCollisionError: two series map to one id (``nav a/`` and ``nav-a/`` both become ``nav-a``).
+    """
     series: dict[str, _Series] = {}
     for path in sorted(root.rglob("*.tar")):
         parsed = parse_shard_name(path.name)
-        if parsed is None:
+        if parsed is None or not path.is_file():
             continue
         rel = path.parent.relative_to(root)
         nav = None if rel == Path(".") else rel.as_posix()
@@ -125,26 +136,38 @@ def _find_series(root: Path) -> list[_Series]:
             s = series[sid] = _Series(sid, path.parent, {k: parsed[k] for k in ("town", "weather", "behavior")}, nav)
             cfg_path = path.parent / f"{parsed['town']}{_CONFIG_SUFFIX}"
             if cfg_path.exists():
-                s.configuration, s.configuration_problem = _load_configuration(cfg_path)
+                s.configuration, s.configuration_problem = _load_configuration(cfg_path, limits)
+        elif s.folder != path.parent:
+            raise NameCollisionError(f"{root}: shard folders {s.folder.relative_to(root).as_posix()!r} and "
+                                     f"{rel.as_posix()!r} both map to series id {sid!r} (characters other than "
+                                     f"A-Z a-z 0-9 _ - become '-'); rename one of them")
         s.shards.append(path)
     for s in series.values():
         s.shards.sort(key=lambda p: parse_shard_name(p.name)["index"])  # type: ignore[index]
     return list(series.values())
 
 
-def _load_configuration(path: Path) -> tuple[dict[str, Any] | None, str | None]:
+def _load_configuration(path: Path, limits: Limits = DEFAULT_LIMITS) -> tuple[dict[str, Any] | None, str | None]:
     """``{Town}_configuration.json``: the settings, or a problem (which quarantines the series' episodes)."""
     try:
-        value, _ = loads_lenient(path.read_text(), path.name)
-    except (JSONDecodeProblem, UnicodeDecodeError) as e:
-        return None, f"{path.name}: {e}"
+        value, _ = loads_lenient(read_bytes_limited(path, limits.max_json_bytes, path.name, "max_json_bytes")
+                                 .decode("utf-8-sig"), path.name, limits)
+    except (JSONDecodeProblem, LimitExceeded) as e:
+        return None, str(e)
+    except UnicodeDecodeError as e:
+        return None, f"{path.name}: not UTF-8 text ({e})"
+    except OSError as e:
+        return None, f"{path.name}: cannot be read ({e.strerror or e})"
     if not isinstance(value, dict):
         return None, f"{path.name}: expected a JSON object, got {type(value).__name__}"
     ticks, tick_s = value.get("ticks_per_sample", 1), value.get("fixed_delta_seconds", 1.0)
-    if isinstance(ticks, bool) or not isinstance(ticks, int) or ticks < 1:
-        return None, f"{path.name}: ticks_per_sample must be an integer >= 1, got {ticks!r}"
-    if isinstance(tick_s, bool) or not isinstance(tick_s, (int, float)) or not (tick_s > 0 and math.isfinite(tick_s)):
-        return None, f"{path.name}: fixed_delta_seconds must be a positive number of seconds, got {tick_s!r}"
+    if isinstance(ticks, bool) or not isinstance(ticks, int) or not 1 <= ticks <= MAX_FRAME:
+        return None, f"{path.name}: ticks_per_sample must be an integer in [1, {MAX_FRAME}], got {ticks!r:.40}"
+    if isinstance(tick_s, bool) or not isinstance(tick_s, (int, float)) or not (0 < tick_s <= 3600):
+        return None, f"{path.name}: fixed_delta_seconds must be a number of seconds in (0, 3600], got {tick_s!r:.40}"
+    fov = value.get("fov", 90.0)
+    if isinstance(fov, bool) or not isinstance(fov, (int, float)) or not 0 < fov <= 180:
+        return None, f"{path.name}: fov must be a number of degrees in (0, 180], got {fov!r:.40}"
     return value, None
 
 
@@ -158,36 +181,64 @@ def _open_maybe_gzip(path: Path) -> BinaryIO:
     return gzip.open(path, "rb") if _is_gzip(path) else open(path, "rb")  # type: ignore[return-value]
 
 
-def iter_shard_samples(fileobj: BinaryIO, name: str
-                       ) -> Iterator[tuple[str, dict[str, bytes], tuple[int, int], str | None]]:
-    """Stream the samples of a tar stream: ``(key, {suffix: bytes}, (start, end), error)``.
+_STREAM_ERRORS = (tarfile.TarError, OSError, EOFError, zlib.error)   # gzip.BadGzipFile is an OSError
+
+
+def iter_shard_samples(fileobj: BinaryIO, name: str, limits: Limits = DEFAULT_LIMITS
+                       ) -> Iterator[tuple[str, dict[str, bytes], tuple[int, int], str | None, list[str]]]:
+    """Stream the samples of a tar stream: ``(key, {suffix: bytes}, (start, end), error, notes)``.
 
     Members sharing the part of the file name before its first dot form one sample (WebDataset's
     rule); ``(start, end)`` is the sample's byte span in the (decompressed) tar stream, headers
-    included, so it can be re-read alone. A read error ends the stream with a last item
-    ``("", {}, (0, 0), message)``.
+    included, so it can be re-read alone. Memory stays bounded whatever the stream holds: a member
+    larger than ``limits.max_member_bytes`` is not read (the stream skips it) and ``notes`` says so;
+    a member that is a link or a special file is not read either, and noted — a sample made only
+    of such members is still yielded (with its notes), so it is counted and quarantined rather
+    than lost (issue 13 §5). A read error (truncated, corrupt gzip, bad header) ends the stream
+    with a last item ``("", {}, (0, 0), message, [])``.
     """
-    key, members, start, end = None, {}, 0, 0
+    key: str | None = None
+    members: dict[str, bytes] = {}
+    notes: list[str] = []
+    start = end = 0
     try:
         with tarfile.open(fileobj=fileobj, mode="r|") as tar:
             for info in tar:
-                if not info.isfile():
-                    continue
-                k, _, suffix = info.name.rsplit("/", 1)[-1].partition(".")
+                base = info.name.rsplit("/", 1)[-1]
+                k, _, suffix = base.partition(".")
                 if k != key:
                     if key is not None:
-                        yield key, members, (start, end), None
-                    key, members, start = k, {}, info.offset
+                        yield key, members, (start, end), None, notes
+                    key, members, notes, start = k, {}, [], info.offset
+                end = info.offset_data + -(-info.size // tarfile.BLOCKSIZE) * tarfile.BLOCKSIZE \
+                    if info.isfile() else info.offset_data
+                if not info.isfile():
+                    kind = "a symbolic link" if info.issym() else "a hard link" if info.islnk() else \
+                        "a directory" if info.isdir() else "a special file"
+                    notes.append(f"{name}:{_printable(info.name)}: member is {kind}, not a regular file; not read")
+                    continue
+                if info.size > limits.max_member_bytes:
+                    notes.append(f"{name}:{_printable(info.name)}: member is {format_bytes(info.size)}, larger than "
+                                 f"max_member_bytes ({format_bytes(limits.max_member_bytes)}); not read")
+                    continue
                 fobj = tar.extractfile(info)
-                members[suffix] = fobj.read() if fobj is not None else b""
-                end = info.offset_data + -(-info.size // tarfile.BLOCKSIZE) * tarfile.BLOCKSIZE
-    except (tarfile.TarError, OSError, EOFError, gzip.BadGzipFile) as e:
+                data = fobj.read() if fobj is not None else b""
+                if suffix in members:
+                    notes.append(f"{name}:{_printable(info.name)}: member appears twice in the sample; the first is used")
+                    continue
+                members[suffix] = data
+    except _STREAM_ERRORS as e:
         if key is not None:
-            yield key, members, (start, end), None
-        yield "", {}, (0, 0), f"{name}: unreadable after sample {key or '(start)'}: {type(e).__name__}: {e}"
+            yield key, members, (start, end), None, notes
+        yield "", {}, (0, 0), f"{name}: unreadable after sample {key or '(start)'}: {type(e).__name__}: {e}", []
         return
     if key is not None:
-        yield key, members, (start, end), None
+        yield key, members, (start, end), None, notes
+
+
+def _printable(text: str) -> str:
+    text = text.encode("utf-8", "backslashreplace").decode("ascii", "backslashreplace")
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 @dataclass
@@ -214,9 +265,9 @@ _PEEK = {k: re.compile(rb'"' + k.encode() + rb'"\s*:\s*(\[[^\[\]{}]*\]|\{[^{}]*\
          for k in ("location", "collision")}
 
 
-def _peek(data: bytes) -> dict[str, Any] | None:
+def _peek(data: bytes, limits: Limits = DEFAULT_LIMITS) -> dict[str, Any] | None:
     """``{location, collision}`` of a JSON member (those present), or None when it does not decode."""
-    if data[:2] != GZIP_MAGIC:
+    if data[:2] != GZIP_MAGIC and len(data) <= limits.max_json_bytes:
         out: dict[str, Any] = {}
         try:
             for k, pattern in _PEEK.items():
@@ -226,28 +277,32 @@ def _peek(data: bytes) -> dict[str, Any] | None:
                 if found:
                     out[k] = decode_jsonpickle(json.loads(found[0]))
             return out
-        except (ValueError, JSONDecodeProblem):
+        except (ValueError, RecursionError, JSONDecodeProblem):
             pass
     try:
-        value, _ = load_json_bytes(data, "")
+        value, _ = load_json_bytes(data, "", limits)
     except JSONDecodeProblem:
         return None
     return value if isinstance(value, dict) else None
 
 
-def _load_sample(shard: Path, key: str, members: dict[str, bytes]) -> _Sample:
+def _load_sample(shard: Path, key: str, members: dict[str, bytes], notes: list[str],
+                 limits: Limits = DEFAULT_LIMITS) -> _Sample:
     m = _SAMPLE_KEY.match(key)
-    problems = [] if m else [f"{shard.name}:{key}: sample key does not match sampleNNNNNN"]
+    problems = list(notes)
+    if not m:
+        problems.append(f"{shard.name}:{_printable(key)}: sample key does not match sampleNNNNNN "
+                        f"(ASCII digits, at most {MAX_FRAME})")
     raw = None
     if _JSON not in members:
-        problems.append(f"{shard.name}:{key}: sample has no json member")
+        problems.append(f"{shard.name}:{_printable(key)}: sample has no json member")
     else:
         try:
-            value, _ = load_json_bytes(members[_JSON], f"{shard.name}:{key}.json")
+            value, _ = load_json_bytes(members[_JSON], f"{shard.name}:{_printable(key)}.json", limits)
             if isinstance(value, dict):
                 raw = value
             else:
-                problems.append(f"{shard.name}:{key}.json: expected a JSON object, got {type(value).__name__}")
+                problems.append(f"{shard.name}:{_printable(key)}.json: expected a JSON object, got {type(value).__name__}")
         except JSONDecodeProblem as e:
             problems.append(str(e))
     return _Sample(shard, key, int(m["tick"]) if m else None, raw, members, problems)
@@ -333,22 +388,67 @@ def _config_files(s: _Series) -> list[Path]:
 _SHARED_PLANS: dict[tuple[Any, ...], dict[str, _Plan]] = {}
 
 
+class _Window:
+    """At most ``size`` bytes of a stream, read forward (what ``tarfile`` streams one episode's span from)."""
+
+    def __init__(self, f: Any, size: int, close: bool) -> None:
+        self._f, self._left, self._close = f, max(size, 0), close
+
+    def read(self, n: int = -1) -> bytes:
+        n = self._left if n is None or n < 0 else min(n, self._left)
+        data = self._f.read(n) if n else b""
+        self._left -= len(data)
+        return data
+
+    def __enter__(self) -> "_Window":
+        return self
+
+    def __exit__(self, *_: Any) -> None:
+        if self._close:
+            self._f.close()
+
+
+class _GzipCursor:
+    """An open gzip shard and how far into its decompressed stream it has been read."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.pos = path, 0
+        self._f = gzip.open(path, "rb")
+
+    def read(self, n: int) -> bytes:
+        data = self._f.read(n)
+        self.pos += len(data)
+        return data
+
+    def skip_to(self, offset: int) -> None:
+        while self.pos < offset:
+            if not self.read(min(offset - self.pos, 1 << 20)):
+                raise EOFError(f"{self.path.name}: ends before byte {offset} of its tar stream")
+
+    def close(self) -> None:
+        self._f.close()
+
+
 class CollectorReader:
     """:class:`~datakit.formats.base.Reader` for collector WebDataset shards."""
 
     name = NAME
 
-    def __init__(self, config: CollectorConfig | None = None) -> None:
+    def __init__(self, config: CollectorConfig | None = None, limits: Limits | None = None) -> None:
         self.config = config or CollectorConfig()
+        self.limits = limits or DEFAULT_LIMITS
         self._plan_cache: dict[Path, dict[str, _Plan]] = {}
-        self._gz_cache: tuple[Path | None, bytes] = (None, b"")
+        self._gz: _GzipCursor | None = None     # the open gzip shard being read, positioned after its last span
+
+    def __getstate__(self) -> dict[str, Any]:   # workers open their own files
+        return {**self.__dict__, "_gz": None}
 
     def detect(self, root: Path) -> Detection:
         """Matches when ``root`` holds at least one ``{Town}_{Weather}_{behavior}_{NNNNNN}.tar``."""
         root = Path(root)
         if not root.is_dir():
             return Detection(NAME, False, f"{root} is not a directory")
-        series = _find_series(root)
+        series = _find_series(root, self.limits)
         if not series:
             return Detection(NAME, False, "no {Town}_{Weather}_{behavior}_{NNNNNN}.tar shard found (searched recursively)")
         shards = [p for s in series for p in s.shards]
@@ -376,12 +476,12 @@ class CollectorReader:
             for shard in s.shards:
                 index = parse_shard_name(shard.name)["index"]  # type: ignore[index]
                 with _open_maybe_gzip(shard) as f:
-                    for key, members, span, error in iter_shard_samples(f, shard.name):
+                    for key, members, span, error, _ in iter_shard_samples(f, shard.name, self.limits):
                         if error is not None:
-                            yield _Sample(shard, f"unreadable-after-{key or 'start'}", None, None, {}, [error]), index
+                            yield _Sample(shard, "unreadable", None, None, {}, [error]), index
                             continue
                         m = _SAMPLE_KEY.match(key)
-                        raw = _peek(members[_JSON]) if _JSON in members else None
+                        raw = _peek(members[_JSON], self.limits) if _JSON in members else None
                         yield _Sample(shard, key, int(m["tick"]) if m else None, raw, {}, [], span), index
 
         plans = []
@@ -409,10 +509,10 @@ class CollectorReader:
         """
         root = Path(root)
         if root not in self._plan_cache:
-            series = _find_series(root)
+            series = _find_series(root, self.limits)
             if not series:
                 raise InputNotFoundError(f"{root}: no collector shard {{Town}}_{{Weather}}_{{behavior}}_{{NNNNNN}}.tar")
-            key = (repr(self.config), tuple((str(p.resolve()), p.stat().st_size, p.stat().st_mtime_ns)
+            key = (repr(self.config), repr(self.limits), tuple((str(p.resolve()), p.stat().st_size, p.stat().st_mtime_ns)
                                             for s in series for p in [*s.shards, *_config_files(s)]))
             if key not in _SHARED_PLANS:
                 _SHARED_PLANS.clear()     # one root at a time: bounded memory
@@ -420,15 +520,23 @@ class CollectorReader:
             self._plan_cache[root] = _SHARED_PLANS[key]
         return self._plan_cache[root]
 
-    def _span(self, shard: Path, start: int, end: int) -> bytes:
+    def _open_span(self, shard: Path, start: int, end: int) -> BinaryIO:
+        """The bytes ``[start, end)`` of a shard's (decompressed) tar stream as a file to stream from.
+
+        A plain shard is seeked; a gzip shard cannot seek, so one decompressing cursor is kept open
+        and moved forward (episodes are read in order), reopened only to go back. Nothing is
+        decompressed whole (issue 13 §3): memory stays bounded by what the tar reader keeps.
+        """
         if not _is_gzip(shard):
-            with open(shard, "rb") as f:
-                f.seek(start)
-                return f.read(end - start)
-        if self._gz_cache[0] != shard:        # gzip cannot seek: keep the last decompressed shard
-            with gzip.open(shard, "rb") as f:
-                self._gz_cache = (shard, f.read())
-        return self._gz_cache[1][start:end]
+            f = open(shard, "rb")
+            f.seek(start)
+            return _Window(f, end - start, close=True)
+        if self._gz is None or self._gz.path != shard or self._gz.pos > start:
+            if self._gz is not None:
+                self._gz.close()
+            self._gz = _GzipCursor(shard)
+        self._gz.skip_to(start)
+        return _Window(self._gz, end - start, close=False)
 
     def _samples(self, plan: _Plan) -> list[_Sample]:
         out = []
@@ -436,11 +544,17 @@ class CollectorReader:
             if isinstance(item, str):
                 out.append(_Sample(shard, "unreadable-tail", None, None, {}, [item]))
                 continue
-            for key, members, _, error in iter_shard_samples(io.BytesIO(self._span(shard, *item)), shard.name):
-                if error is not None:   # the bytes changed since segmentation
-                    out.append(_Sample(shard, "unreadable-span", None, None, {}, [error]))
-                else:
-                    out.append(_load_sample(shard, key, members))
+            try:
+                window = self._open_span(shard, *item)
+            except (*_STREAM_ERRORS, ValueError) as e:
+                out.append(_Sample(shard, "unreadable-span", None, None, {}, [f"{shard.name}: cannot be re-read ({e})"]))
+                continue
+            with window:
+                for key, members, _, error, notes in iter_shard_samples(window, shard.name, self.limits):
+                    if error is not None:   # the bytes changed since segmentation
+                        out.append(_Sample(shard, "unreadable-span", None, None, {}, [error]))
+                    else:
+                        out.append(_load_sample(shard, key, members, notes, self.limits))
         if len(out) != plan.samples:
             out.append(_Sample(plan.series.shards[0], "changed", None, None, {},
                                [f"{plan.series.sid}: shards changed since they were listed "
@@ -451,46 +565,61 @@ class CollectorReader:
                  conv_reason: str) -> RawEpisode:
         s, ep_id = plan.series, plan.episode
         shape: dict[str, tuple[int, int] | None] = {}
-        k = self.config.rotate_images // 90
         frames: list[RawFrame] = []
         heading: list[float] = []
         unmapped: set[str] = set()
         for i, smp in enumerate(samples):
-            where = smp.source
-            frame = RawFrame(ep_id, i, where, None, problems=list(smp.problems))
-            for suffix, data in smp.members.items():
-                member = _IMAGE_MEMBERS.get(suffix)
-                if member is None:
-                    if suffix != _JSON:
-                        unmapped.add(suffix)
-                    continue
-                if member not in shape:
-                    shape[member] = image_shape(data)
-                ext = "png" if suffix.endswith("png") else "jpg"
-                if k:
-                    try:
-                        frame.images[member] = ImageRef("png", data=rotate_image(data, k, cv2.IMREAD_UNCHANGED),
-                                                        source=f"{where}.{suffix}")
-                    except ValueError:
-                        frame.problems.append(f"{where}.{suffix}: image does not decode, cannot rotate it")
-                else:
-                    frame.images[member] = ImageRef(ext, data=data, source=f"{where}.{suffix}")
-            if smp.raw is not None and smp.tick is not None:
-                frame.measurement, probs = collector_to_native(smp.raw, i, smp.tick, tick_s, convention, where, heading)
-                frame.problems += probs
-                unmapped.update(set(smp.raw) - COLLECTOR_KEYS)
-                if "semseg" in smp.raw:
-                    png, prob = seg_list_png(smp.raw["semseg"], shape.get(_FRONT), k, where)
-                    if prob:
-                        frame.problems.append(prob)
-                    else:
-                        frame.images[SEG_MEMBER] = ImageRef("png", data=png, source=f"{where}.json:semseg")
+            frame = RawFrame(ep_id, i, smp.source, None, problems=list(smp.problems))
+            try:
+                self._frame(frame, smp, shape, heading, unmapped, tick_s, convention)
+            except Exception as e:  # noqa: BLE001 - the one place a frame's failure becomes its problem
+                frame.measurement = None
+                frame.problems.append(f"{smp.source}: could not be read ({type(e).__name__}: {e}); if the sample "
+                                      f"is valid, this is a datakit bug: please report it")
             frames.append(frame)
         return RawEpisode(ep_id, self._meta(s, ep_id, len(frames), step, tick_s, convention, conv_reason,
                                             shape, frames, unmapped), s.sid, frames,
                           missing=missing_of(frames), boundaries=[{"side": "start", "found": plan.start},
                                                                                  {"side": "end", **plan.end}],
                           problems=[s.configuration_problem] if s.configuration_problem else [])
+
+    def _frame(self, frame: RawFrame, smp: _Sample, shape: dict[str, tuple[int, int] | None],
+               heading: list[float], unmapped: set[str], tick_s: float, convention: str) -> None:
+        """Map one sample into ``frame``: its images (judged by their headers first) and measurement."""
+        where, k = smp.source, self.config.rotate_images // 90
+        for suffix, data in smp.members.items():
+            member = _IMAGE_MEMBERS.get(suffix)
+            if member is None:
+                if suffix != _JSON:
+                    unmapped.add(_printable(suffix))
+                continue
+            header = declared_size(data)
+            if member not in shape:
+                shape[member] = None if header is None else (header.height, header.width)
+            ext = "png" if suffix.endswith("png") else "jpg"
+            if not k:
+                frame.images[member] = ImageRef(ext, data=data, source=f"{where}.{suffix}")
+                continue
+            bomb = pixels_problem(header, len(data), self.limits.max_image_pixels)
+            if bomb is not None:
+                frame.problems.append(f"{where}.{suffix}: {bomb}, cannot rotate it")
+                continue
+            try:
+                frame.images[member] = ImageRef("png", data=rotate_image(data, k, cv2.IMREAD_UNCHANGED),
+                                                source=f"{where}.{suffix}")
+            except ValueError:
+                frame.problems.append(f"{where}.{suffix}: image does not decode, cannot rotate it")
+        if smp.raw is not None and smp.tick is not None:
+            frame.measurement, probs = collector_to_native(smp.raw, frame.frame, smp.tick, tick_s, convention, where,
+                                                           heading, self.config.speed_noise_mps)
+            frame.problems += probs
+            unmapped.update(_printable(key) for key in set(smp.raw) - COLLECTOR_KEYS)
+            if "semseg" in smp.raw:
+                png, prob = seg_list_png(smp.raw["semseg"], shape.get(_FRONT), k, where, self.limits.max_image_pixels)
+                if prob:
+                    frame.problems.append(prob)
+                else:
+                    frame.images[SEG_MEMBER] = ImageRef("png", data=png, source=f"{where}.json:semseg")
 
     def _meta(self, s: _Series, ep_id: str, n: int, step: int, tick_s: float, convention: str, reason: str,
               shape: dict[str, tuple[int, int] | None], frames: list[RawFrame], unmapped: set[str]) -> dict[str, Any]:
@@ -502,7 +631,8 @@ class CollectorReader:
             if hw is None or not any(cam in f.images for f in frames):
                 continue
             h, w = (hw[1], hw[0]) if rot else hw
-            cameras[cam] = nominal_camera(cam, w, h, float(cfg.get("fov", self.config.fov_deg)))
+            if 0 < w <= 65535 and 0 < h <= 65535:
+                cameras[cam] = nominal_camera(cam, w, h, float(cfg.get("fov", self.config.fov_deg)))
         meta: dict[str, Any] = {
             "schema_version": RAW_SCHEMA_VERSION, "episode_id": ep_id, **s.name, "dt": round(step * tick_s, 9),
             "cameras": cameras, "collector": {"name": "paper-collector-webdataset", "version": "unknown"},

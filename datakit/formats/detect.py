@@ -17,35 +17,39 @@ from datakit.formats import get_reader as _default_reader
 from datakit.formats.base import Detection, Reader
 from datakit.formats.collector import CollectorConfig
 from datakit.formats.transfuser import TransfuserConfig
+from datakit.limits import Limits
 from datakit.schema import EPISODE_FILE
 
-__all__ = ["FORMATS", "AUTO", "make_reader", "reader_config", "build_reader", "detect_format", "detect_all"]
+__all__ = ["FORMATS", "AUTO", "make_reader", "reader_config", "build_reader", "detect_format", "detect_all",
+           "outlier_share"]
 
 AUTO = "auto"
 FORMATS: tuple[str, ...] = tuple(READERS)  # native, collector, transfuser (datakit.formats.READERS)
 _CONFIG_TYPES: dict[str, type] = {"collector": CollectorConfig, "transfuser": TransfuserConfig}
 
 
-def make_reader(name: str, config: Any = None) -> Reader:
+def make_reader(name: str, config: Any = None, limits: Limits | None = None) -> Reader:
     """The reader of one format, with its config.
 
     Args:
         name: one of :data:`FORMATS`.
         config: that reader's config (``CollectorConfig``, ``TransfuserConfig``); None for defaults.
             The native reader takes none.
+        limits: what one input may cost to read (``IngestConfig.limits``); None for the defaults.
 
     Raises:
         ConfigError: unknown format name, or a config of the wrong type.
     """
     if name not in FORMATS:
         raise ConfigError(f"format must be one of {', '.join((AUTO, *FORMATS))}, got {name!r}")
+    cls = type(_default_reader(name))
     if config is None:
-        return _default_reader(name)
+        return cls(limits=limits)  # type: ignore[call-arg]
     expected = _CONFIG_TYPES.get(name)
     if expected is None or not isinstance(config, expected):
         want = expected.__name__ if expected else "no config"
         raise ConfigError(f"format {name!r} takes {want}, got {type(config).__name__}")
-    return type(_default_reader(name))(config)  # type: ignore[call-arg]
+    return cls(config, limits=limits)  # type: ignore[call-arg]
 
 
 def reader_config(name: str, options: Mapping[str, Any] | None) -> Any:
@@ -76,12 +80,14 @@ def reader_config(name: str, options: Mapping[str, Any] | None) -> Any:
     return cls(**options)
 
 
-def build_reader(name: str, options: Mapping[str, Mapping[str, Any]] | None = None) -> Reader:
+def build_reader(name: str, options: Mapping[str, Mapping[str, Any]] | None = None,
+                 limits: Limits | None = None) -> Reader:
     """The reader of ``name`` configured from plain options by format (``IngestConfig.reader_options``).
 
     Args:
         name: the (resolved, not "auto") format.
         options: ``{format: {option: value}}``, e.g. ``{"collector": {"rotate_images": 90}}``.
+        limits: ``IngestConfig.limits`` (None: the defaults).
 
     Raises:
         ConfigError: options given for another format than ``name`` (they would be ignored), or invalid.
@@ -91,7 +97,7 @@ def build_reader(name: str, options: Mapping[str, Mapping[str, Any]] | None = No
     if others:
         raise ConfigError(f"reader options for {', '.join(others)} given, but the input is read as {name}: "
                           "drop them or pass the matching --format")
-    return make_reader(name, reader_config(name, options.get(name)))
+    return make_reader(name, reader_config(name, options.get(name)), limits)
 
 
 def detect_all(root: Path, configs: Mapping[str, Any] | None = None) -> list[tuple[Reader, Detection]]:
@@ -103,6 +109,31 @@ def detect_all(root: Path, configs: Mapping[str, Any] | None = None) -> list[tup
 
 def _has_episode_json(root: Path, native: Reader) -> bool:
     return (root / EPISODE_FILE).exists() or any((root / ep / EPISODE_FILE).exists() for ep in native.list_episodes(root))
+
+
+def outlier_share(folders: int) -> int:
+    """How many folders of a root may look like another format and still be outliers of the majority:
+    one, or a tenth of the folders, whichever is more (docs/formats.md § Format detection)."""
+    return max(1, folders // 10)
+
+
+def _native_majority(root: Path, native: Reader) -> tuple[list[str], list[str], str] | None:
+    """When ``root``'s episode folders are native but a few lost their ``episode.json`` (so they look like
+    TransFuser routes): ``(native ids, outlier ids, why)``; None when the root is genuinely mixed."""
+    if (root / EPISODE_FILE).exists():
+        return None
+    folders = native.list_episodes(root)
+    with_meta = [ep for ep in folders if (root / ep / EPISODE_FILE).is_file()]
+    outliers = [ep for ep in folders if ep not in with_meta]
+    from datakit.formats.transfuser import find_routes
+
+    deeper = [r for r in find_routes(root) if r.parent != root]
+    if deeper or not outliers or len(with_meta) <= len(outliers) or len(outliers) > outlier_share(len(folders)):
+        return None
+    shown = ", ".join(outliers[:5]) + (" …" if len(outliers) > 5 else "")
+    return with_meta, outliers, (f"{len(outliers)} folder(s) look like transfuser among {len(with_meta)} native "
+                                 f"episodes (measurements/ but no {EPISODE_FILE}: {shown}); decided by the majority, "
+                                 f"they are quarantined as episodes missing {EPISODE_FILE}")
 
 
 def detect_format(root: Path, requested: str = AUTO,
@@ -136,21 +167,37 @@ def detect_format(root: Path, requested: str = AUTO,
     verdicts = detect_all(root, configs)
     matched = {d.format: (r, d) for r, d in verdicts if d.matched}
     ruled_out: list[str] = []
+    notes = ""
     if "native" in matched and "transfuser" in matched:
         # Both accept measurements/ folders. Route folders (the transfuser match) lack episode.json by
-        # definition, so with no episode.json anywhere it is TransFuser; with some it is a mixed root.
-        if not _has_episode_json(root, matched["native"][0]):
+        # definition, so with no episode.json anywhere it is TransFuser; with some it is native if the
+        # route-like folders are a few outliers of native episode folders (issue 13 §2), else mixed.
+        native = matched["native"][0]
+        if not _has_episode_json(root, native):
             matched.pop("native")
             ruled_out.append("native (its measurements/ folders have no episode.json)")
+        elif (majority := _native_majority(root, native)) is not None:
+            matched.pop("transfuser")
+            notes = "; " + majority[2]
     looked = "; ".join(f"{d.format}: {d.reason}" for _, d in verdicts)
     if not matched:
         raise FormatDetectionError(f"{root}: no episodes found, no raw-log format recognised ({looked}). "
                                    "Pass --format native|collector|transfuser if the layout is known.")
     if len(matched) > 1:
         found = "; ".join(f"{d.format}: {d.reason}" for _, d in matched.values())
-        raise FormatDetectionError(f"{root}: several formats match ({found}); split the folder by format or pass --format")
+        raise FormatDetectionError(f"{root}: several formats match ({found}); the folder is genuinely mixed (more "
+                                   f"than {_mixed_hint(root, matched)} folders of the minority format), so "
+                                   f"split the folder by format or pass --format")
     (reader, d), = matched.values()
     others = ", ".join(ruled_out + [f"{v.format} (no: {v.reason})" for _, v in verdicts if not v.matched])
-    why = f"auto-detected {d.format}: {d.reason}" + (f"; ruled out {others}" if others else "")
+    why = f"auto-detected {d.format}: {d.reason}{notes}" + (f"; ruled out {others}" if others else "")
     return reader, Detection(d.format, True, why)
 
+
+
+def _mixed_hint(root: Path, matched: Mapping[str, Any]) -> str:
+    """For the "genuinely mixed" message: how many minority folders a majority tolerates."""
+    native = matched.get("native")
+    if native is None:
+        return "a tenth of the"
+    return f"{outlier_share(len(native[0].list_episodes(root)))} of the {len(native[0].list_episodes(root))}"

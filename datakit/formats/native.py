@@ -89,6 +89,14 @@ class NativeReader:
 
     def __init__(self, limits: Limits | None = None) -> None:
         self.limits = limits or DEFAULT_LIMITS
+        self._with_meta: dict[Path, int] = {}     # root → its episode folders holding episode.json
+
+    def episodes_with_meta(self, root: Path) -> int:
+        """How many of ``root``'s episode folders hold ``episode.json`` (cached per root)."""
+        root = Path(root)
+        if root not in self._with_meta:
+            self._with_meta[root] = sum(1 for ep in self.list_episodes(root) if (root / ep / EPISODE_FILE).is_file())
+        return self._with_meta[root]
 
     def detect(self, root: Path) -> Detection:
         """Recognise a native-layout root (one episode folder or a folder of them)."""
@@ -148,6 +156,11 @@ class NativeReader:
         if problem is not None:
             if not (folder / EPISODE_FILE).exists():
                 problem = f"{episode}/{EPISODE_FILE}: missing (every episode folder needs one)"
+                others = self.episodes_with_meta(root) if folder != Path(root) else 0
+                if others and (folder / MEASUREMENTS_DIR).is_dir():   # auto-detection chose native by majority
+                    problem = (f"{episode}: looks like transfuser among {others} native episode(s) "
+                               f"(measurements/ but no {EPISODE_FILE}); {EPISODE_FILE}: missing, every native "
+                               f"episode folder needs one")
             problems.append(problem)
             meta = {}
         elif not isinstance(meta, dict):

@@ -24,11 +24,13 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
-from datakit.errors import ConfigError, InputNotFoundError
+from datakit.errors import ConfigError, InputNotFoundError, NameCollisionError
 from datakit.formats.base import Detection, ImageRef, RawEpisode, RawFrame
 from datakit.formats.carla import (SPEED_NOISE_MPS, brake_field, flag_field, missing_of, nominal_camera, number_field,
                                    signed_speed)
 from datakit.formats.jsondecode import JSONDecodeProblem, load_json_bytes
+from datakit.imagesize import declared_size, pixels_problem
+from datakit.limits import DEFAULT_LIMITS, LimitExceeded, Limits, read_bytes_limited
 from datakit.schema import CAMERAS, EPISODE_FILE, MEASUREMENTS_DIR, F, RAW_SCHEMA_VERSION, ROAD_OPTION, SEG_MEMBER
 
 __all__ = ["TransfuserConfig", "TransfuserReader", "SENSOR_FOLDERS", "PRODUCER_KEYS", "to_native", "find_routes"]
@@ -88,9 +90,12 @@ class TransfuserConfig:
             raise ConfigError(f"speed_noise_mps must be in [0, 1) m/s, got {self.speed_noise_mps!r}")
 
 
+_STEM = re.compile(r"[0-9]{1,8}")     # ASCII digits only ("٣".isdigit() is True); at most MAX_FRAME
+
+
 def _stem(name: str) -> int | None:
     head = name.split(".", 1)[0]
-    return int(head) if head.isdigit() else None
+    return int(head) if _STEM.fullmatch(head) else None
 
 
 def _is_measurement(p: Path) -> bool:
@@ -112,6 +117,25 @@ def find_routes(root: Path) -> list[Path]:
 def _episode_id(root: Path, route: Path) -> str:
     rel = route.relative_to(root).as_posix() if route != root else route.name
     return re.sub(r"[^A-Za-z0-9_-]+", "_", rel).strip("_") or "route"
+
+
+def route_ids(root: Path) -> dict[str, Path]:
+    """Episode id → route folder, in sorted order.
+
+    Raises:
+        NameCollisionError: two folders map to the same id (``a b/`` and ``a_b/`` both become
+            ``a_b``); the message names both.
+    """
+    root = Path(root)
+    ids: dict[str, Path] = {}
+    for route in find_routes(root):
+        episode = _episode_id(root, route)
+        if episode in ids:
+            raise NameCollisionError(f"{root}: route folders {ids[episode].relative_to(root).as_posix() or '.'!r} and "
+                                     f"{route.relative_to(root).as_posix()!r} both map to episode id {episode!r} "
+                                     f"(characters other than A-Z a-z 0-9 _ - become '_'); rename one of them")
+        ids[episode] = route
+    return ids
 
 
 def to_native(src: dict[str, Any], frame: int, dt: float, xy_frame: str, where: str,
@@ -178,22 +202,44 @@ def _world(x: float, y: float, xy_frame: str) -> list[float]:
     return [y, x, 0.0] if xy_frame == "gps" else [x, -y, 0.0]
 
 
-def _png_gray(data: bytes) -> bool:
-    return data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 25 and data[25] == _PNG_GRAY
+def _seg_ref(path: Path, where: str, limits: Limits) -> tuple[ImageRef | None, str | None]:
+    """Single-channel PNGs are kept as logged; otherwise the red channel (the CARLA tag) is re-encoded.
 
-
-def _seg_ref(path: Path, where: str) -> tuple[ImageRef | None, str | None]:
-    """Single-channel PNGs are kept as logged; otherwise the red channel (the CARLA tag) is re-encoded."""
-    data = path.read_bytes()
-    if _png_gray(data):
-        return ImageRef("png", path=path, source=where), None
+    The header is judged first: an image too large to decode (``max_image_pixels``) or a file too
+    large to read (``max_member_bytes``) is a problem, never decoded.
+    """
+    try:
+        data = read_bytes_limited(path, limits.max_member_bytes, where)
+    except LimitExceeded as e:
+        return None, str(e)
+    except OSError as e:
+        return None, f"{where}: cannot be read ({e.strerror or e})"
+    header = declared_size(data)
+    if header is not None and header.kind == "png" and header.channels == 1 and header.bit_depth == 8:
+        return ImageRef("png", path=path, source=where), None       # kept as logged; validated by ingest
+    bomb = pixels_problem(header, len(data), limits.max_image_pixels)
+    if bomb is not None:
+        return None, f"{where}: {bomb}"
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         return None, f"{where}: segmentation image does not decode"
     tags = img if img.ndim == 2 else img[:, :, 2]              # BGR(A): index 2 is red
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(tags))
-    assert ok
+    if not ok:
+        return None, f"{where}: segmentation image could not be re-encoded as a PNG"
     return ImageRef("png", data=buf.tobytes(), source=where), None
+
+
+def _header(ref: ImageRef) -> Any:
+    """The declared size of an image file (its first 64 KiB suffice for PNG and JPEG headers)."""
+    try:
+        if ref.data is not None:
+            return declared_size(ref.data)
+        assert ref.path is not None
+        with open(ref.path, "rb") as f:
+            return declared_size(f.read(65536))
+    except OSError:
+        return None
 
 
 class TransfuserReader:
@@ -201,8 +247,9 @@ class TransfuserReader:
 
     name = NAME
 
-    def __init__(self, config: TransfuserConfig | None = None) -> None:
+    def __init__(self, config: TransfuserConfig | None = None, limits: Limits | None = None) -> None:
         self.config = config or TransfuserConfig()
+        self.limits = limits or DEFAULT_LIMITS
 
     def detect(self, root: Path) -> Detection:
         """Matches when some folder under ``root`` has ``measurements/NNNN.json[.gz]`` and no episode.json."""
@@ -219,20 +266,25 @@ class TransfuserReader:
                                      f"e.g. {_episode_id(root, routes[0])}")
 
     def list_episodes(self, root: Path) -> list[str]:
-        """One episode per route folder, ids from the folder path relative to ``root``."""
+        """One episode per route folder, ids from the folder path relative to ``root``.
+
+        Raises:
+            InputNotFoundError: no route folder.
+            NameCollisionError: two route folders map to one id.
+        """
         root = Path(root)
-        routes = find_routes(root)
-        if not routes:
+        ids = route_ids(root)
+        if not ids:
             raise InputNotFoundError(f"{root}: no route folder with measurements/NNNN.json[.gz]")
-        return [_episode_id(root, r) for r in routes]
+        return list(ids)
 
     def read_episode(self, root: Path, episode: str) -> RawEpisode:
         """Read one route folder: every measurement file becomes a frame; images matched by number."""
         root = Path(root)
-        for route in find_routes(root):
-            if _episode_id(root, route) == episode:
-                return self._read(route, episode)
-        raise InputNotFoundError(f"{root}: no route folder for episode {episode!r}")
+        route = route_ids(root).get(episode)
+        if route is None:
+            raise InputNotFoundError(f"{root}: no route folder for episode {episode!r}")
+        return self._read(route, episode)
 
     def iter_episodes(self, root: Path) -> Iterator[RawEpisode]:
         """All route folders in sorted order."""
@@ -250,8 +302,8 @@ class TransfuserReader:
             elif member in sensors:
                 unmapped.append(f"{d.name} (a second {member} folder; the first one found is used)")
             else:
-                sensors[member] = {n: f for f in d.iterdir()
-                                   if f.suffix.lower() in _IMAGE_EXT and (n := _stem(f.name)) is not None}
+                sensors[member] = {n: f for f in sorted(d.iterdir())
+                                   if f.suffix.lower() in _IMAGE_EXT and (n := _stem(f.name)) is not None and f.is_file()}
         return sensors, unmapped
 
     @staticmethod
@@ -259,7 +311,8 @@ class TransfuserReader:
         """Files in ``measurements/`` and the sensor folders not named like a frame (reported in the metadata)."""
         ignored = [f for f in (route / MEASUREMENTS_DIR).iterdir() if not _is_measurement(f)]
         for d in (p for p in route.iterdir() if p.is_dir() and p.name in SENSOR_FOLDERS):
-            ignored += [f for f in d.iterdir() if f.suffix.lower() not in _IMAGE_EXT or _stem(f.name) is None]
+            ignored += [f for f in d.iterdir()
+                        if f.suffix.lower() not in _IMAGE_EXT or _stem(f.name) is None or not f.is_file()]
         return sorted(f"{route.name}/{f.parent.name}/{f.name}" for f in ignored if not f.name.startswith("."))
 
     def _read(self, route: Path, episode: str) -> RawEpisode:
@@ -282,33 +335,51 @@ class TransfuserReader:
                 where = f"{route.name}/{MEASUREMENTS_DIR}/{path.name}"
                 frame = RawFrame(episode, n, where, None)
                 try:
-                    src, how = load_json_bytes(path.read_bytes(), where)
-                    notes.update(how)
-                    if not isinstance(src, dict):
-                        raise JSONDecodeProblem(f"{where}: expected a JSON object, got {type(src).__name__}")
-                    frame.measurement, frame.problems = to_native(src, n, self.config.dt, self.config.xy_frame,
-                                                                  where, self.config.speed_noise_mps)
-                    unmapped_keys.update(set(src) - _KNOWN_KEYS)
-                except JSONDecodeProblem as e:
-                    frame.problems.append(str(e))
-            for member, by_frame in sensors.items():
-                img = by_frame.get(n)
-                if img is None:
-                    continue
-                src_name = f"{route.name}/{img.parent.name}/{img.name}"
-                if member == SEG_MEMBER:
-                    ref, prob = _seg_ref(img, src_name)
-                    if prob:
-                        frame.problems.append(prob)
-                    if ref is not None:
-                        frame.images[member] = ref
-                else:
-                    frame.images[member] = ImageRef(_IMAGE_EXT[img.suffix.lower()], path=img, source=src_name)
+                    self._measurement(frame, path, where, notes, unmapped_keys)
+                except Exception as e:  # noqa: BLE001 - the one place a frame's failure becomes its problem
+                    frame.measurement = None
+                    frame.problems.append(f"{where}: could not be read ({type(e).__name__}: {e}); if the file "
+                                          f"is valid, this is a datakit bug: please report it")
+            self._images(frame, n, route, sensors)
             frames.append(frame)
         meta = self._meta(route, episode, frames, unmapped_sensors, unmapped_keys, notes)
         return RawEpisode(episode, meta, str(route), frames, missing=missing_of(frames),
                           problems=[] if frames else [f"{route}: measurements/ holds no readable frame"],
                           boundaries=[{"side": "start", "found": [{"rule": "route_folder", "at": str(route)}]}])
+
+    def _measurement(self, frame: RawFrame, path: Path, where: str, notes: set[str], unmapped_keys: set[str]) -> None:
+        """Decode one measurement file into ``frame`` (its problems too); raises nothing but bugs."""
+        try:
+            data = read_bytes_limited(path, self.limits.max_json_bytes, where, "max_json_bytes")
+            src, how = load_json_bytes(data, where, self.limits)
+        except (JSONDecodeProblem, LimitExceeded) as e:
+            frame.problems.append(str(e))
+            return
+        except OSError as e:
+            frame.problems.append(f"{where}: cannot be read ({e.strerror or e})")
+            return
+        notes.update(how)
+        if not isinstance(src, dict):
+            frame.problems.append(f"{where}: expected a JSON object, got {type(src).__name__}")
+            return
+        frame.measurement, frame.problems = to_native(src, frame.frame, self.config.dt, self.config.xy_frame,
+                                                      where, self.config.speed_noise_mps)
+        unmapped_keys.update(k if len(k) <= 64 else k[:61] + "..." for k in set(src) - _KNOWN_KEYS)
+
+    def _images(self, frame: RawFrame, n: int, route: Path, sensors: dict[str, dict[int, Path]]) -> None:
+        for member, by_frame in sensors.items():
+            img = by_frame.get(n)
+            if img is None:
+                continue
+            src_name = f"{route.name}/{img.parent.name}/{img.name}"
+            if member == SEG_MEMBER:
+                ref, prob = _seg_ref(img, src_name, self.limits)
+                if prob:
+                    frame.problems.append(prob)
+                if ref is not None:
+                    frame.images[member] = ref
+            else:
+                frame.images[member] = ImageRef(_IMAGE_EXT[img.suffix.lower()], path=img, source=src_name)
 
     def _meta(self, route: Path, episode: str, frames: list[RawFrame], unmapped_sensors: list[str],
               unmapped_keys: set[str], notes: set[str]) -> dict[str, Any]:
@@ -316,13 +387,11 @@ class TransfuserReader:
         weather = re.search(r"_w(\d+)(?:_|$)", route.name)
         cameras = {}
         for cam in CAMERAS:
-            ref = next((f.images[cam] for f in frames if cam in f.images), None)
-            if ref is None:
+            # the first frame's image header gives the size (never decoded here: it may be a bomb)
+            header = next((h for f in frames if cam in f.images and (h := _header(f.images[cam])) is not None), None)
+            if header is None or not (0 < header.width <= 65535 and 0 < header.height <= 65535):
                 continue
-            img = cv2.imdecode(np.frombuffer(ref.read(), np.uint8), cv2.IMREAD_UNCHANGED)
-            if img is None:
-                continue
-            cameras[cam] = nominal_camera(cam, int(img.shape[1]), int(img.shape[0]), self.config.fov_deg)
+            cameras[cam] = nominal_camera(cam, header.width, header.height, self.config.fov_deg)
         meta: dict[str, Any] = {
             "schema_version": RAW_SCHEMA_VERSION, "episode_id": episode,
             "town": f"Town{town.group(1)}" if town else (self.config.town or "unknown"),

@@ -13,6 +13,7 @@ from datakit.formats.detect import AUTO, reader_config
 from datakit.ingest.splits import SPLIT_FIELDS
 from datakit.ingest.targets import TargetsConfig
 from datakit.ingest.validation import ValidationConfig
+from datakit.limits import Limits
 
 __all__ = ["IngestConfig", "parse_bytes"]
 
@@ -44,6 +45,8 @@ class IngestConfig:
     targets: TargetsConfig = field(default_factory=TargetsConfig)
     # options of the raw reader by format, e.g. {"collector": {"rotate_images": 90}} (docs/formats.md)
     reader_options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # what one input may cost to read (bytes, px, nesting levels; docs/dataset-format.md § Limits)
+    limits: Limits = field(default_factory=Limits)
 
     def __post_init__(self) -> None:
         self.raw, self.out = Path(self.raw), Path(self.out)
@@ -51,6 +54,10 @@ class IngestConfig:
             self.validation = ValidationConfig(**self.validation)
         if isinstance(self.targets, dict):
             self.targets = TargetsConfig(**self.targets)
+        if isinstance(self.limits, dict):
+            self.limits = Limits.from_dict(self.limits)
+        if not isinstance(self.limits, Limits):
+            raise ConfigError(f"limits must be a Limits, got {type(self.limits).__name__}")
         if isinstance(self.holdout, str):
             self.holdout = tuple(v.strip() for v in self.holdout.split(",") if v.strip())
         self.holdout = tuple(str(v) for v in self.holdout)
@@ -85,7 +92,10 @@ class IngestConfig:
             if f.name == "raw":
                 value = str(value.resolve())
             elif f.name == "validation":
-                value = {k: v for k, v in asdict(value).items() if k not in ("keep_bytes", "keep_segmentation")}
+                value = {k: v for k, v in asdict(value).items() if k not in ("keep_bytes", "keep_segmentation",
+                                                                            "limits")}
+            elif f.name == "limits":
+                value = value.to_dict()
             elif f.name == "targets":
                 value = value.to_dict()
             d[f.name] = value

@@ -6,9 +6,11 @@ results of many episodes in order, from a process pool when there is more than o
 
 from __future__ import annotations
 
+import hashlib
 import json
 import multiprocessing as mp
 import os
+import re
 from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -16,16 +18,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+import numpy as np
+
 from datakit.errors import ConfigError, DatakitError, SchemaError, WorkerCrashError
 from datakit.formats.base import RawEpisode, Reader
 from datakit.ingest.targets import TargetsConfig, compute_targets
 from datakit.ingest.validation import ValidationConfig, validate_episode
+from datakit.limits import DEFAULT_LIMITS, MAX_EPISODE_ID, LimitExceeded, Limits
+from datakit.safejson import finite_json
 from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, F, S, T, sample_key
 from datakit.store.quarantine import Quarantine
 from datakit.store.shards import PARTIAL_SUFFIX, EncodedSample, encode_sample
 from datakit.store.stats import StatsAccumulator, sample_numeric_fields
 
-__all__ = ["EpisodeResult", "process_episode", "episode_results"]
+__all__ = ["EpisodeResult", "process_episode", "episode_results", "content_digest", "episode_id_problem", "safe_meta"]
 
 _SAMPLE_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False)   # compact, NaN refused
 
@@ -46,6 +52,7 @@ class EpisodeResult:
     missing: list[str] = field(default_factory=list)    # sensors the source lacks (RawEpisode.missing)
     spill: tuple[str, list[tuple[str, int, int, dict[str, tuple[int, int]]]]] | None = None
     # ^ set by a worker: the samples' bytes are in this file, (key, offset, size, members) each
+    digest: str = ""                      # content_digest of the raw input (the journal keeps it for --resume)
 
 
 # ---- one episode (runs in a worker) -------------------------------------------------------------
@@ -57,12 +64,72 @@ def _episode_dt(meta: dict[str, Any]) -> float:
     return dt  # type: ignore[return-value]  # validated by compute_targets
 
 
+_EPISODE_ID = re.compile(r"[A-Za-z0-9_-]{1,%d}" % MAX_EPISODE_ID)   # schemas/episode.schema.json episode_id
+
+
 def _quarantined_episode(episode: str, source: str, meta: dict[str, Any], frames: int,
-                         problems: list[str]) -> EpisodeResult:
+                         problems: list[str], digest: str = "") -> EpisodeResult:
     record = Quarantine.episode_record(episode, source, "; ".join(problems), problems, frames)
     return EpisodeResult(episode=episode, source=source, meta=meta, frames_seen=frames, samples=[],
                          rows=[], quarantine=[record], stats=StatsAccumulator().to_state(),
-                         problems=problems)
+                         problems=problems, digest=digest)
+
+
+def safe_meta(meta: Any) -> dict[str, Any]:
+    """The episode metadata later stages may record (index.json, the journal): only JSON with finite
+    numbers, names as strings — whatever an unvalidated ``episode.json`` held (issue 13 §4)."""
+    if not isinstance(meta, dict):
+        return {}
+    out: dict[str, Any] = {}
+    for k, v in meta.items():
+        if k in ("town", "weather"):
+            if isinstance(v, str):
+                out[k] = v
+        elif finite_json(v):
+            try:
+                json.dumps(v, allow_nan=False)
+            except (TypeError, ValueError, RecursionError):
+                continue
+            out[k] = v
+    return out
+
+
+def episode_id_problem(episode: str) -> str | None:
+    """Why an id taken from the input cannot name an episode (schema: ``[A-Za-z0-9_-]{1,72}``); None if it can."""
+    if _EPISODE_ID.fullmatch(episode):
+        return None
+    shown = episode.encode("utf-8", "backslashreplace").decode("ascii", "backslashreplace")
+    shown = shown if len(shown) <= 80 else shown[:77] + "..."
+    return (f"{shown}: episode id must be 1 to {MAX_EPISODE_ID} of A-Z a-z 0-9 _ - (it becomes part of WebDataset "
+            f"keys and tar member names); rename the folder")
+
+
+def content_digest(ep: RawEpisode, data: list[dict[str, bytes]] | None = None,
+                   limits: Limits = DEFAULT_LIMITS) -> str:
+    """A sha256 of everything ingest took from one episode's raw input: metadata, each frame's
+    measurement, problems and image bytes (``data[i]`` when already read, else read here).
+
+    Equal raw input gives an equal digest whatever the workers; ``--resume`` compares it with the
+    journal's to refuse input that changed since the interrupted run (issue 13 §5).
+    """
+    h = hashlib.sha256()
+
+    def put(value: Any) -> None:
+        h.update(json.dumps(value, sort_keys=True, default=repr, allow_nan=True).encode("utf-8", "surrogatepass"))
+        h.update(b"\0")
+
+    put([ep.episode, ep.meta, ep.problems, ep.missing])
+    for i, f in enumerate(ep.frames):
+        put([f.frame, f.source, f.measurement, f.problems, sorted(f.images)])
+        for member in sorted(f.images):
+            blob = (data[i] if data is not None and i < len(data) else {}).get(member)
+            if blob is None:
+                try:
+                    blob = f.images[member].read(limits.max_member_bytes)
+                except (LimitExceeded, OSError) as e:
+                    blob = f"unreadable: {e}".encode("utf-8", "backslashreplace")
+            h.update(hashlib.sha256(blob).digest())
+    return h.hexdigest()
 
 
 def process_episode(reader: Reader, root: Path, episode: str, validation: ValidationConfig,
@@ -73,6 +140,9 @@ def process_episode(reader: Reader, root: Path, episode: str, validation: Valida
     in the middle of an episode simply is not a point of the future path; a timestamp gap longer
     than ``targets_cfg.max_gap_frames`` frame periods ends the path there (waypoints beyond it are
     masked invalid), and time-based waypoints use the logged timestamps, so gaps are exact.
+
+    Nothing the input holds makes this raise: a failure of reading, validating or labelling the
+    episode quarantines it with the reason, a failure of encoding a frame quarantines that frame.
 
     Args:
         reader: the raw-format reader.
@@ -85,19 +155,36 @@ def process_episode(reader: Reader, root: Path, episode: str, validation: Valida
     Returns:
         The episode's samples, frame rows, quarantine records and statistics.
     """
-    if "." in episode:
-        return _quarantined_episode(episode, str(Path(root) / episode), {}, 0,
-                                    [f"{episode}: episode id must not contain '.' (WebDataset splits keys at dots)"])
+    where = str(Path(root) / episode)
     try:
         ep: RawEpisode = reader.read_episode(root, episode)
     except (DatakitError, OSError) as e:
-        return _quarantined_episode(episode, str(Path(root) / episode), {}, 0,
-                                    [f"{episode}: cannot be read ({e})"])
-    meta = ep.meta if isinstance(ep.meta, dict) else {}
+        return _quarantined_episode(episode, where, {}, 0, [f"{episode}: cannot be read ({e})"])
+    except Exception as e:  # noqa: BLE001 - no input may stop the run; the reason is recorded
+        return _quarantined_episode(episode, where, {}, 0, [f"{episode}: cannot be read ({type(e).__name__}: {e}); "
+                                                            f"this is a datakit bug: please report it"])
+    meta = safe_meta(ep.meta)
+    try:
+        return _process(ep, episode, meta, validation, targets_cfg)
+    except Exception as e:  # noqa: BLE001 - the episode's failure becomes its quarantine record
+        return _quarantined_episode(episode, ep.source, meta, len(ep.frames),
+                                    [f"{episode}: could not be processed ({type(e).__name__}: {e}); "
+                                     f"if the input is valid, this is a datakit bug: please report it"],
+                                    content_digest(ep, None, validation.limits))
+
+
+def _process(ep: RawEpisode, episode: str, meta: dict[str, Any], validation: ValidationConfig,
+             targets_cfg: TargetsConfig) -> EpisodeResult:
+    limits = validation.limits
+    bad_id = episode_id_problem(episode)
+    if bad_id is not None:
+        return _quarantined_episode(episode, ep.source, meta, len(ep.frames), [bad_id],
+                                    content_digest(ep, None, limits))
     verdict = validate_episode(ep, validation)
     if not verdict.ok:
-        return _quarantined_episode(episode, ep.source, meta, verdict.frames_seen, verdict.problems)
-
+        return _quarantined_episode(episode, ep.source, meta, verdict.frames_seen, verdict.problems,
+                                    content_digest(ep, None, limits))
+    digest = content_digest(ep, [v.data for v in verdict.frames], limits)
     quarantine: list[dict[str, Any]] = []
     valid = []
     keys: set[str] = set()
@@ -113,9 +200,9 @@ def process_episode(reader: Reader, root: Path, episode: str, validation: Valida
     try:
         targets = compute_targets([raw.measurement for _, raw, _ in valid], _episode_dt(meta),
                                   targets_cfg, meta.get("geo_reference"))
-    except (SchemaError, ConfigError) as e:
+    except (SchemaError, ConfigError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
         return _quarantined_episode(episode, ep.source, meta, verdict.frames_seen,
-                                    [f"{ep.source}: targets cannot be derived ({e})"])
+                                    [f"{ep.source}: targets cannot be derived ({e})"], digest)
 
     samples, rows, stats = [], [], StatsAccumulator()
     for (key, raw, v), tgt in zip(valid, targets):
@@ -124,15 +211,22 @@ def process_episode(reader: Reader, root: Path, episode: str, validation: Valida
                    for name in IMAGE_MEMBERS if name in v.data]
         doc = {S.SCHEMA_VERSION: DATASET_SCHEMA_VERSION, S.KEY: key, S.EPISODE: episode,
                S.FRAME: raw.frame, S.MEASUREMENT: m, S.TARGETS: tgt}
-        members.append((JSON_MEMBER, _SAMPLE_JSON.encode(doc).encode()))
-        samples.append(encode_sample(key, members))
+        try:
+            members.append((JSON_MEMBER, _SAMPLE_JSON.encode(doc).encode()))
+            sample = encode_sample(key, members)
+        except ValueError as e:        # e.g. a target that came out non-finite: the frame, not the run
+            v.add(raw.source, f"sample cannot be written ({e})")
+            quarantine.append(Quarantine.frame_record(episode, raw.frame, v.file, v.reason, v.problems))
+            continue
+        samples.append(sample)
         classes = {"branch": tgt[T.BRANCH], "command": m[F.COMMAND], "light": tgt.get(T.LIGHT),
                    "lead_class": tgt.get(T.LEAD_CLASS)}
         rows.append({"key": key, "episode": episode, "frame": raw.frame, "speed": tgt[T.SPEED], **classes})
-        stats.add(sample_numeric_fields(m, tgt), classes)
+        stats.add(sample_numeric_fields(m, tgt, validation.limits.max_numeric_leaves), classes)
+    quarantine.sort(key=lambda r: r["frame"])
     return EpisodeResult(episode=episode, source=ep.source, meta=meta, frames_seen=verdict.frames_seen,
                          samples=samples, rows=rows, quarantine=quarantine, stats=stats.to_state(),
-                         missing=list(ep.missing))
+                         missing=list(ep.missing), digest=digest)
 
 
 _WORKER: dict[str, Any] = {}

@@ -51,7 +51,8 @@ class Journal:
         self._file.flush()
 
     def close(self) -> None:
-        self._file.close()
+        if not self._file.closed:
+            self._file.close()
 
 
 @dataclass
@@ -68,13 +69,23 @@ class ResumePlan:
 
 
 def iter_journal(path: Path) -> Iterator[tuple[str, dict[str, Any]]]:
-    """``(line, record)`` of each intact journal line, in order."""
-    with open(path) as f:
-        for line in f:
+    """``(line, record)`` of each intact journal line, in order.
+
+    A line cut by a crash ends the journal (everything before it is intact); a line that parses
+    but is not a record (an edited or damaged journal) is refused rather than guessed at.
+
+    Raises:
+        ConfigError: a complete line is not a journal record; the message names the line.
+    """
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for n, line in enumerate(f, 1):
             try:
                 rec = json.loads(line)
-            except ValueError:
+            except (ValueError, RecursionError):
                 return   # a line cut by the crash: everything before it is intact
+            if not isinstance(rec, dict) or not isinstance(rec.get("kind"), str):
+                raise ConfigError(f"{path}:{n}: not a journal record (damaged or edited); "
+                                  f"rerun with --overwrite")
             yield line, rec
 
 
@@ -91,7 +102,12 @@ def plan_resume(paths: DatasetPaths, order: list[str]) -> ResumePlan:
     """Work out what an interrupted run finished (see the module docstring)."""
     journaled: list[dict[str, Any]] = []
     shard_recs: list[ShardInfo] = []
-    for _, rec in iter_journal(paths.journal):
+    for n, (_, rec) in enumerate(iter_journal(paths.journal), 1):
+        try:
+            _check_record(rec)
+        except (KeyError, TypeError, ValueError) as e:
+            raise ConfigError(f"cannot resume {paths.root}: journal record {n} is damaged ({type(e).__name__}: "
+                              f"{e}); rerun with --overwrite") from e
         if rec.get("kind") == "shard":
             shard_recs.append(ShardInfo.from_dict(rec["shard"]))
         elif rec.get("kind") == "episode":
@@ -100,7 +116,7 @@ def plan_resume(paths: DatasetPaths, order: list[str]) -> ResumePlan:
                 now = order[i] if i < len(order) else "nothing"
                 raise ConfigError(f"cannot resume {paths.root}: the raw input changed since the interrupted "
                                   f"run (episode {i} was {rec['episode']!r}, now {now!r}); use --overwrite")
-            journaled.append({k: rec[k] for k in ("episode", "split", "samples", "entry", "stats")})
+            journaled.append({k: rec.get(k) for k in ("episode", "split", "samples", "entry", "stats", "digest")})
     plan = ResumePlan()
     for split in SPLITS:   # keep the leading run of shards that are numbered in order and intact
         for s in (s for s in shard_recs if s.split == split):
@@ -123,6 +139,23 @@ def plan_resume(paths: DatasetPaths, order: list[str]) -> ResumePlan:
     plan.start = start
     plan.episodes = journaled[:start]
     return plan
+
+
+def _check_record(rec: dict[str, Any]) -> None:
+    """Raise (KeyError/TypeError/ValueError) when a journal record lacks what a resume reads from it."""
+    if rec["kind"] == "shard":
+        info = ShardInfo.from_dict(rec["shard"])
+        if not all(isinstance(v, str) for v in (info.path, info.split, info.sha256, info.offsets)):
+            raise TypeError("shard path/split/sha256/offsets must be strings")
+    elif rec["kind"] == "episode":
+        if not isinstance(rec["episode"], str) or rec["split"] not in SPLITS:
+            raise ValueError("episode id must be a string and split train or val")
+        if type(rec["samples"]) is not int or rec["samples"] < 0:
+            raise ValueError(f"samples must be an integer >= 0, got {rec['samples']!r}")
+        if not isinstance(rec["entry"], dict) or not isinstance(rec["stats"], dict):
+            raise TypeError("entry and stats must be objects")
+        if not isinstance(rec.get("rows", []), list) or not isinstance(rec.get("quarantine", []), list):
+            raise TypeError("rows and quarantine must be lists")
 
 
 def restart_journal(paths: DatasetPaths, plan: ResumePlan) -> None:

@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import time
 from bisect import bisect_right
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -32,12 +32,11 @@ from datakit.errors import ConfigError, DatakitError, InputNotFoundError, Output
 from datakit.formats.base import NOT_READ_KEYS
 from datakit.formats.detect import AUTO, build_reader, detect_format
 from datakit.ingest.config import IngestConfig
-from datakit.ingest.episode import EpisodeResult, episode_results
+from datakit.ingest.episode import EpisodeResult, content_digest, episode_results
 from datakit.ingest.journal import (Journal, ResumePlan, clean_shards_dir, iter_journal, journal_files, plan_resume,
                                     restart_journal)
-from datakit.outputs import check_apart, refuse_foreign
+from datakit.outputs import check_apart, output_lock, refuse_foreign
 from datakit.ingest.splits import SPLITS, split_by_field, split_by_fraction
-from datakit.ingest.validation import ValidationConfig
 from datakit.schema import DATASET_SCHEMA_VERSION
 from datakit.store.frames import write_frames
 from datakit.store.index import DatasetPaths, EpisodeEntry, load_index, write_json
@@ -120,10 +119,19 @@ class _SplitShards:
     def finish(self) -> None:
         """Close the open shard, if any."""
         if self._writer is not None:
-            info = self._writer.close()
-            self._writer = None
+            writer, self._writer = self._writer, None
+            info = writer.close()
             self.shards.append(info)
             self.on_done(info)
+
+    def abandon(self) -> None:
+        """Drop the open shard unfinished (after a write error); raises nothing."""
+        if self._writer is not None:
+            writer, self._writer = self._writer, None
+            try:
+                writer.abort()
+            except OSError:
+                pass
 
 
 def _owned_files(paths: DatasetPaths) -> set[Path] | None:
@@ -154,12 +162,8 @@ def _owned_files(paths: DatasetPaths) -> set[Path] | None:
     return owned
 
 
-def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) -> ResumePlan:
-    """Check the output against the input, create it, and clear or resume what datakit wrote there.
-
-    Returns:
-        The resume plan (empty for a fresh run).
-    """
+def _create_output(cfg: IngestConfig, paths: DatasetPaths) -> None:
+    """Check the output against the input and create it (before anything else touches it)."""
     out = cfg.out
     check_apart(out, {"the raw input": cfg.raw})
     if out.exists() and not out.is_dir():
@@ -172,6 +176,15 @@ def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) ->
     except OSError as e:
         raise OutputNotWritableError(f"{out}: cannot write the dataset here ({e.strerror or e}); "
                                      f"choose a writable --out") from e
+
+
+def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) -> ResumePlan:
+    """Clear or resume what datakit wrote in the (created, locked) output.
+
+    Returns:
+        The resume plan (empty for a fresh run).
+    """
+    out = cfg.out
     present, owned = paths.present(), _owned_files(paths)
     if owned is None:       # not one of our datasets: anything where we would write is the user's
         refuse_foreign(out, present, "write a dataset there")
@@ -183,19 +196,44 @@ def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) ->
             p.unlink()
         return ResumePlan()
     if cfg.resume and paths.journal.exists():
-        stored = json.loads(paths.config.read_text()) if paths.config.exists() else None
+        try:
+            stored = json.loads(paths.config.read_text()) if paths.config.exists() else None
+        except (OSError, ValueError, RecursionError) as e:
+            raise ConfigError(f"cannot resume {out}: {paths.config.name} is unreadable ({e}); use --overwrite") from e
         now = cfg.to_dict(runtime=False)
-        if stored is None or {k: stored.get(k) for k in now} != now:
-            changed = sorted(k for k in now if stored is None or stored.get(k) != now[k])
+        if not isinstance(stored, dict) or {k: stored.get(k) for k in now} != now:
+            changed = sorted(k for k in now if not isinstance(stored, dict) or stored.get(k) != now[k])
             raise ConfigError(f"cannot resume {out}: options differ from the interrupted run "
                               f"({', '.join(changed)}); rerun with the same options or use --overwrite")
         plan = plan_resume(paths, order)
-        clean_shards_dir([p for p in present if p.parent == paths.shards], 
+        _check_unchanged(cfg, plan)
+        clean_shards_dir([p for p in present if p.parent == paths.shards],
                          [s for v in plan.shards.values() for s in v], paths.root)
         return plan
     what = "an unfinished ingest run" if paths.journal.exists() else "a dataset"
     raise OutputNotWritableError(f"{out}: already holds {what}; pass --resume to continue it "
                                  f"or --overwrite to replace it")
+
+
+def _check_unchanged(cfg: IngestConfig, plan: ResumePlan) -> None:
+    """Refuse a resume whose kept episodes' raw input changed since the interrupted run (their
+    content digests differ from the journal's, issue 13 §5): the kept shards would be stale."""
+    reader = build_reader(cfg.format, cfg.reader_options, cfg.limits)
+    changed = []
+    for rec in plan.episodes:
+        if not rec.get("digest"):
+            continue                      # a journal line without a digest (an older datakit): nothing to compare
+        try:
+            now = content_digest(reader.read_episode(cfg.raw, rec["episode"]), None, cfg.limits)
+        except Exception:  # noqa: BLE001 - unreadable now: it changed (it was read before)
+            now = ""
+        if now != rec["digest"]:
+            changed.append(rec["episode"])
+    if changed:
+        shown = ", ".join(changed[:5]) + (f" … ({len(changed)} in all)" if len(changed) > 5 else "")
+        raise ConfigError(f"cannot resume {cfg.out}: the raw input of {len(changed)} episode(s) already written "
+                          f"changed since the interrupted run ({shown}: content digest differs); "
+                          f"rerun with --overwrite to ingest the input as it is now")
 
 
 # ---- the run ------------------------------------------------------------------------------------
@@ -243,26 +281,42 @@ class _Run:
             shard, position = self.writers[split].add(sample, res.episode)
             rows.append({**row, "split": split, "town": town, "weather": weather,
                          "shard": shard, "position": position})
-        entry = EpisodeEntry(split=split, town=town, weather=weather, source=res.source,
+        entry = EpisodeEntry(split=split, town=town if isinstance(town, str) else None,
+                             weather=weather if isinstance(weather, str) else None, source=res.source,
                              frames_seen=res.frames_seen, frames_ingested=len(res.samples),
                              quarantined="; ".join(res.problems) or None, missing=res.missing,
                              cameras=res.meta.get("cameras"), dt=res.meta.get("dt"),
                              geo_reference=res.meta.get("geo_reference"),
                              # issue 5: say exactly what was not used
                              not_read={k: res.meta[k] for k in NOT_READ_KEYS if res.meta.get(k)})
-        rec = {"episode": res.episode, "split": split, "samples": len(res.samples),
+        rec = {"episode": res.episode, "split": split, "samples": len(res.samples), "digest": res.digest,
                "entry": entry.to_dict(), "stats": res.stats, "rows": rows, "quarantine": res.quarantine}
         self.journal.episode(rec)
         self._absorb(rec)
         self.frames_seen += res.frames_seen
 
-    def close_shards(self) -> None:
-        """Finish every split's open shard and close the journal (also after a failure)."""
+    def close_shards(self, quiet: bool = False) -> None:
+        """Finish every split's open shard and close the journal (also after a failure; idempotent).
+
+        Args:
+            quiet: after a write error: drop the open shards (their ``.partial`` files are removed;
+                the journal lists them, so ``--resume`` writes them again) and raise nothing.
+        """
         try:
             for w in self.writers.values():
-                w.finish()
+                if quiet:
+                    w.abandon()
+                else:
+                    w.finish()
+        except OSError:
+            if not quiet:
+                raise
         finally:
-            self.journal.close()
+            try:
+                self.journal.close()
+            except OSError:
+                if not quiet:
+                    raise
 
     def finalise(self) -> tuple[dict[str, Any], int]:
         """Write quarantine.jsonl, frames.parquet, stats.json and, last, index.json; drop the journal.
@@ -311,7 +365,7 @@ def _episode_order(cfg: IngestConfig) -> list[str]:
         raise InputNotFoundError(f"{cfg.raw}: raw-log folder does not exist")
     if cfg.format == AUTO:   # resolved before config.json is written, so a resume compares formats
         cfg.format = detect_format(cfg.raw, AUTO)[1].format
-    reader = build_reader(cfg.format, cfg.reader_options)
+    reader = build_reader(cfg.format, cfg.reader_options, cfg.limits)
     order = reader.list_episodes(cfg.raw)
     if not order:
         raise InputNotFoundError(f"{cfg.raw}: no episodes found for format {cfg.format!r} "
@@ -345,8 +399,19 @@ def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
     paths = DatasetPaths(cfg.out)
     if cfg.resume and paths.index.exists() and not paths.journal.exists():   # finished already
         return _summary_from_index(cfg.out, load_index(cfg.out), time.perf_counter() - t0)
+    _create_output(cfg, paths)
+    with output_lock(cfg.out, "ingest"):      # a second run of the same --out fails here, naming this one
+        try:
+            return _ingest_locked(cfg, paths, order, t0, progress, on_shard)
+        except OSError as e:                  # writing failed: disk full, quota, permissions
+            raise OutputNotWritableError(f"{cfg.out}: writing the dataset failed ({e.strerror or e}"
+                                         f"{': ' + str(e.filename) if e.filename else ''}); free space or fix "
+                                         f"the output, then continue with --resume") from e
 
-    # open the run: output checked (or cleared, or resumed), config written, journal restarted
+
+def _ingest_locked(cfg: IngestConfig, paths: DatasetPaths, order: list[str], t0: float,
+                   progress: ProgressFn | None, on_shard: Callable[[ShardInfo], None] | None) -> IngestSummary:
+    # open the run: output cleared or resumed, config written, journal restarted
     plan = _prepare_output(cfg, paths, order)
     run = _Run(cfg, paths, plan, on_shard)
     by_fraction = split_by_fraction(order, cfg.val_fraction, cfg.split_seed) if cfg.split_by is None else {}
@@ -354,9 +419,10 @@ def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
         progress(run.frames_seen, plan.start, len(order))
 
     # write the episodes, in order, as the readers (maybe in workers) finish them
-    validation = ValidationConfig(**{**asdict(cfg.validation), "keep_bytes": True})
-    results = episode_results(lambda: build_reader(cfg.format, cfg.reader_options), cfg.raw, order[plan.start:],
-                              validation, cfg.targets, cfg.workers, cfg.prefetch, paths.shards)
+    validation = replace(cfg.validation, keep_bytes=True, limits=cfg.limits)
+    results = episode_results(lambda: build_reader(cfg.format, cfg.reader_options, cfg.limits), cfg.raw,
+                              order[plan.start:], validation, cfg.targets, cfg.workers, cfg.prefetch,
+                              paths.shards)
     try:
         for n, res in enumerate(results, plan.start + 1):
             split = (split_by_field(res.meta, cfg.split_by, cfg.holdout) if cfg.split_by is not None
@@ -364,6 +430,9 @@ def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
             run.write_episode(res, split)
             if progress is not None:
                 progress(run.frames_seen, n, len(order))
+    except OSError:
+        run.close_shards(quiet=True)          # the disk may be full: do not let closing mask the error
+        raise
     finally:
         run.close_shards()
 

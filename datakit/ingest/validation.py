@@ -29,6 +29,7 @@ import numpy as np
 
 from datakit.errors import ConfigError
 from datakit.formats.base import ImageRef, RawEpisode, RawFrame
+from datakit.limits import DEFAULT_LIMITS, LimitExceeded, Limits
 from datakit.schema import (
     CAMERAS,
     EPISODE_FILE,
@@ -66,8 +67,11 @@ class ValidationConfig:
     duplicate_location_tol_m: float = 1e-6  # m, locations closer than this count as the same
     keep_bytes: bool = False             # return the encoded bytes read (FrameValidation.data)
     keep_segmentation: bool = False      # return the decoded segmentation (FrameValidation.segmentation)
+    limits: Limits = DEFAULT_LIMITS      # file sizes and image pixels (ingest passes IngestConfig.limits)
 
     def __post_init__(self) -> None:
+        if isinstance(self.limits, dict):
+            self.limits = Limits.from_dict(self.limits)
         self.required_members = tuple(self.required_members)
         for m in self.required_members:
             if m not in IMAGE_MEMBERS:
@@ -288,7 +292,11 @@ def _check_images(raw: RawFrame, members: list[str], sizes: dict[str, tuple[int,
             continue
         source = ref.source or f"{folder}/{member}/{raw.frame:06d}.{ref.ext}"
         try:
-            data = ref.read()
+            data = ref.read(cfg.limits.max_member_bytes)
+        except LimitExceeded as e:
+            v.files.append(source)
+            v.problems.append(str(e) if str(e).startswith(source) else f"{source}: {e}")
+            continue
         except OSError as e:
             v.add(source, f"cannot be read ({e.strerror or e})")
             continue
@@ -299,7 +307,7 @@ def _check_images(raw: RawFrame, members: list[str], sizes: dict[str, tuple[int,
         if not cfg.check_images:
             continue
         size = sizes.get(member)
-        problems, arr = check_image(data, ext, member, size)
+        problems, arr = check_image(data, ext, member, size, cfg.limits.max_image_pixels)
         for p in problems:
             v.add(source, p)
         if arr is not None and size is None and cfg.check_image_size:

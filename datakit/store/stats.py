@@ -10,11 +10,12 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from datakit.errors import InputNotFoundError
+from datakit.limits import DEFAULT_LIMITS
 from datakit.schema import BRANCHES, COMMAND_NAMES, LEAD_CLASS_NAMES, LIGHT_NAMES, F, T
 from datakit.store.frames import load_frames
 from datakit.store.index import DatasetPaths, load_index
 
-__all__ = ["HISTOGRAM_FIELDS", "StatsAccumulator", "sample_numeric_fields", "load_stats",
+__all__ = ["HISTOGRAM_FIELDS", "MAX_LIST_LEAVES", "StatsAccumulator", "sample_numeric_fields", "load_stats",
            "GROUPS", "CLASSES", "ABSENT", "dataset_stats", "print_stats"]
 
 # Class histograms kept in stats.json: name → where the value comes from.
@@ -22,27 +23,45 @@ HISTOGRAM_FIELDS: tuple[str, ...] = ("branch", "command", "light", "lead_class")
 ABSENT = "absent"    # histogram bin / label of frames whose source lacks the field (light, lead unknown)
 
 
-def _flatten_dict(prefix: str, value: dict[str, Any], out: dict[str, float]) -> None:
+# A list longer than this is not summarised element-wise (an unknown 800 KB array must not become
+# 100,000 statistics fields, issue 13 §3); the schema's vectors (vec3, imu, ego_state) are far shorter.
+MAX_LIST_LEAVES = 64
+
+
+class _Budget:
+    """How many more numeric leaves one sample may add (``Limits.max_numeric_leaves``)."""
+
+    def __init__(self, left: int) -> None:
+        self.left = left
+
+
+def _flatten_dict(prefix: str, value: dict[str, Any], out: dict[str, float], budget: _Budget) -> None:
     # exact type tests: bool (a subclass of int) is a flag, not a number; strings and None are skipped
     for k, v in value.items():
+        if budget.left <= 0:
+            return
         t = type(v)
         if t is float or t is int:
             out[prefix + k] = v
+            budget.left -= 1
         elif t is dict:
-            _flatten_dict(f"{prefix}{k}.", v, out)
-        elif t is list or t is tuple:
-            _flatten_list(prefix + k, v, out)
+            _flatten_dict(f"{prefix}{k}.", v, out, budget)
+        elif (t is list or t is tuple) and len(v) <= MAX_LIST_LEAVES:
+            _flatten_list(prefix + k, v, out, budget)
 
 
-def _flatten_list(prefix: str, value: list[Any], out: dict[str, float]) -> None:
+def _flatten_list(prefix: str, value: list[Any], out: dict[str, float], budget: _Budget) -> None:
     for i, v in enumerate(value):
+        if budget.left <= 0:
+            return
         t = type(v)
         if t is float or t is int:
             out[f"{prefix}[{i}]"] = v
+            budget.left -= 1
         elif t is dict:
-            _flatten_dict(f"{prefix}[{i}].", v, out)
-        elif t is list or t is tuple:
-            _flatten_list(f"{prefix}[{i}]", v, out)
+            _flatten_dict(f"{prefix}[{i}].", v, out, budget)
+        elif (t is list or t is tuple) and len(v) <= MAX_LIST_LEAVES:
+            _flatten_list(f"{prefix}[{i}]", v, out, budget)
 
 
 # Measurement fields left out of the numeric statistics: identifiers and variable-length lists.
@@ -51,19 +70,22 @@ _STATS_SKIP = (F.FRAME, F.ROUTE, F.COMMAND)
 _TARGET_CLASSES = (T.LEAD_CLASS, T.LIGHT, T.BRANCH, T.WAYPOINTS, T.WAYPOINTS_VALID)
 
 
-def sample_numeric_fields(measurement: Mapping[str, Any], targets: Mapping[str, Any]) -> dict[str, float]:
+def sample_numeric_fields(measurement: Mapping[str, Any], targets: Mapping[str, Any],
+                          max_leaves: int = DEFAULT_LIMITS.max_numeric_leaves) -> dict[str, float]:
     """The numeric leaves of one sample that ``stats.json`` summarises.
 
-    Measurement leaves keep their path (``control.steer``, ``imu.accelerometer[2]``); targets are
-    prefixed ``targets.``; waypoints enter only where ``waypoints_valid`` is true.
+    Targets come first (prefixed ``targets.``; waypoints only where ``waypoints_valid`` is true), then
+    the measurement's leaves by path (``control.steer``, ``imu.accelerometer[2]``), in record order,
+    at most ``max_leaves`` in all; lists longer than :data:`MAX_LIST_LEAVES` are left out.
     """
     out: dict[str, float] = {}
-    _flatten_dict("", {k: v for k, v in measurement.items() if k not in _STATS_SKIP}, out)
-    _flatten_dict("targets.", {k: v for k, v in targets.items() if k not in _TARGET_CLASSES}, out)
+    budget = _Budget(max_leaves)
+    _flatten_dict("targets.", {k: v for k, v in targets.items() if k not in _TARGET_CLASSES}, out, budget)
     valid = targets.get(T.WAYPOINTS_VALID) or []
     for i, wp in enumerate(targets.get(T.WAYPOINTS) or []):
         if i < len(valid) and valid[i]:
-            _flatten_list(f"targets.{T.WAYPOINTS}[{i}]", wp, out)
+            _flatten_list(f"targets.{T.WAYPOINTS}[{i}]", wp, out, budget)
+    _flatten_dict("", {k: v for k, v in measurement.items() if k not in _STATS_SKIP}, out, budget)
     return out
 
 

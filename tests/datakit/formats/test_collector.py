@@ -303,7 +303,7 @@ def test_bad_configuration_quarantines_its_series(tmp_path: Path) -> None:
     write_collector_series(tmp_path, "Town01_ClearNoon_normal", _drive([0, 3], 0.0), per_shard=10)
     (tmp_path / "Town01_configuration.json").write_text('{"ticks_per_sample": 0}')
     ep, = CollectorReader().iter_episodes(tmp_path)
-    assert ep.problems == ["Town01_configuration.json: ticks_per_sample must be an integer >= 1, got 0"]
+    assert ep.problems == ["Town01_configuration.json: ticks_per_sample must be an integer in [1, 99999999], got 0"]
     assert validate_episode(ep).problems[0] == ep.problems[0]
 
 

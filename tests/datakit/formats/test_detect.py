@@ -106,3 +106,36 @@ def test_build_reader_refuses_options_of_another_format() -> None:
     assert isinstance(build_reader("native", {}), NativeReader)
     with pytest.raises(ConfigError, match="reader options for collector given, but the input is read as transfuser"):
         build_reader("transfuser", {"collector": {"rotate_images": 90}})
+
+
+# ---- a damaged native episode among many: decided by the majority (issue 13 §2) -----------------
+
+def test_one_native_folder_without_episode_json_is_an_outlier_not_a_refusal(tmp_path: Path) -> None:
+    import json
+
+    from datakit.ingest import IngestConfig, ingest
+
+    raw = tmp_path / "raw"
+    for e in range(10):
+        write_native_episode(raw, f"ep_{e:04d}", frames=3, size=16, seed=e)
+    (raw / "ep_0004" / "episode.json").unlink()                 # lost: the folder now looks like a route
+    reader, d = detect_format(raw)
+    assert isinstance(reader, NativeReader)
+    assert "1 folder(s) look like transfuser among 9 native episodes" in d.reason and "ep_0004" in d.reason
+    out = tmp_path / "dataset"
+    summary = ingest(IngestConfig(raw=raw, out=out, format="auto", val_fraction=0.0, fsync=False))
+    assert (summary.frames_ingested, summary.frames_quarantined, summary.episodes_quarantined) == (27, 3, 1)
+    (rec,) = [json.loads(x) for x in (out / "quarantine.jsonl").read_text().splitlines()]
+    assert rec["episode"] == "ep_0004" and rec["frame"] is None and rec["frames"] == 3
+    assert rec["reason"].startswith("ep_0004: looks like transfuser among 9 native episode(s) "
+                                    "(measurements/ but no episode.json); episode.json: missing")
+
+
+def test_a_genuinely_mixed_root_is_still_refused(tmp_path: Path) -> None:
+    for e in range(3):
+        write_native_episode(tmp_path, f"ep_{e}", frames=2, size=16, seed=e)
+    for r in range(2):
+        write_transfuser_route(tmp_path / f"route_{r}", 2, cameras=("rgb_front",), extra_folders=())
+    with pytest.raises(FormatDetectionError, match=r"several formats match .* genuinely mixed \(more than 1 of the 5 "
+                                                   r"folders of the minority format\)"):
+        detect_format(tmp_path)
