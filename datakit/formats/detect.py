@@ -16,6 +16,7 @@ from datakit.formats import READERS
 from datakit.formats import get_reader as _default_reader
 from datakit.formats.base import Detection, Reader
 from datakit.formats.collector import CollectorConfig
+from datakit.formats.native import is_native_majority, outlier_share
 from datakit.formats.transfuser import TransfuserConfig
 from datakit.limits import Limits
 from datakit.schema import EPISODE_FILE
@@ -111,12 +112,6 @@ def _has_episode_json(root: Path, native: Reader) -> bool:
     return (root / EPISODE_FILE).exists() or any((root / ep / EPISODE_FILE).exists() for ep in native.list_episodes(root))
 
 
-def outlier_share(folders: int) -> int:
-    """How many folders of a root may look like another format and still be outliers of the majority:
-    one, or a tenth of the folders, whichever is more (docs/formats.md § Format detection)."""
-    return max(1, folders // 10)
-
-
 def _native_majority(root: Path, native: Reader) -> tuple[list[str], list[str], str] | None:
     """When ``root``'s episode folders are native but a few lost their ``episode.json`` (so they look like
     TransFuser routes): ``(native ids, outlier ids, why)``; None when the root is genuinely mixed."""
@@ -128,7 +123,7 @@ def _native_majority(root: Path, native: Reader) -> tuple[list[str], list[str], 
     from datakit.formats.transfuser import find_routes
 
     deeper = [r for r in find_routes(root) if r.parent != root]
-    if deeper or not outliers or len(with_meta) <= len(outliers) or len(outliers) > outlier_share(len(folders)):
+    if deeper or not is_native_majority(len(folders), len(with_meta)):
         return None
     shown = ", ".join(outliers[:5]) + (" …" if len(outliers) > 5 else "")
     return with_meta, outliers, (f"{len(outliers)} folder(s) look like transfuser among {len(with_meta)} native "

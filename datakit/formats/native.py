@@ -28,12 +28,24 @@ from datakit.limits import DEFAULT_LIMITS, MAX_FRAME, Limits
 from datakit.safejson import JSONDecodeProblem, read_json_file
 from datakit.schema import EPISODE_FILE, IMAGE_MEMBERS, MEASUREMENTS_DIR
 
-__all__ = ["NativeReader"]
+__all__ = ["NativeReader", "outlier_share", "is_native_majority"]
 
 # ASCII digits only: str.isdigit() and re's \d also accept "٣" or "３", which int() turns into a
 # frame number that collides with the real one (issue 13 §4).
 _IMAGE_NAME = re.compile(r"^([0-9]{6,})\.(jpg|jpeg|png)$", re.IGNORECASE)
 _MEASUREMENT_NAME = re.compile(r"^([0-9]{6,})\.json$")
+
+
+def outlier_share(folders: int) -> int:
+    """How many folders of a root may look like another format and still be outliers of the majority:
+    one, or a tenth of the folders, whichever is more (docs/formats.md § Format detection)."""
+    return max(1, folders // 10)
+
+
+def is_native_majority(folders: int, with_meta: int) -> bool:
+    """True when the folders lacking ``episode.json`` are few enough to be outliers of native episodes."""
+    outliers = folders - with_meta
+    return 0 < outliers <= outlier_share(folders) and with_meta > outliers
 
 
 def _is_episode(path: Path) -> bool:
@@ -89,14 +101,15 @@ class NativeReader:
 
     def __init__(self, limits: Limits | None = None) -> None:
         self.limits = limits or DEFAULT_LIMITS
-        self._with_meta: dict[Path, int] = {}     # root → its episode folders holding episode.json
+        self._counts: dict[Path, tuple[int, int]] = {}   # root → (episode folders, those holding episode.json)
 
-    def episodes_with_meta(self, root: Path) -> int:
-        """How many of ``root``'s episode folders hold ``episode.json`` (cached per root)."""
+    def folder_counts(self, root: Path) -> tuple[int, int]:
+        """``(episode folders, of which hold episode.json)`` under ``root`` (cached per root)."""
         root = Path(root)
-        if root not in self._with_meta:
-            self._with_meta[root] = sum(1 for ep in self.list_episodes(root) if (root / ep / EPISODE_FILE).is_file())
-        return self._with_meta[root]
+        if root not in self._counts:
+            folders = self.list_episodes(root) if root.is_dir() and not _is_episode(root) else []
+            self._counts[root] = (len(folders), sum(1 for ep in folders if (root / ep / EPISODE_FILE).is_file()))
+        return self._counts[root]
 
     def detect(self, root: Path) -> Detection:
         """Recognise a native-layout root (one episode folder or a folder of them)."""
@@ -156,8 +169,9 @@ class NativeReader:
         if problem is not None:
             if not (folder / EPISODE_FILE).exists():
                 problem = f"{episode}/{EPISODE_FILE}: missing (every episode folder needs one)"
-                others = self.episodes_with_meta(root) if folder != Path(root) else 0
-                if others and (folder / MEASUREMENTS_DIR).is_dir():   # auto-detection chose native by majority
+                folders, others = self.folder_counts(root)
+                if is_native_majority(folders, others) and (folder / MEASUREMENTS_DIR).is_dir():
+                    # the other folders outvote this one (how auto-detection chose native, detect.py)
                     problem = (f"{episode}: looks like transfuser among {others} native episode(s) "
                                f"(measurements/ but no {EPISODE_FILE}); {EPISODE_FILE}: missing, every native "
                                f"episode folder needs one")
