@@ -36,6 +36,7 @@ from datakit.ingest.episode import EpisodeResult, content_digest, episode_result
 from datakit.ingest.journal import (Journal, ResumePlan, clean_shards_dir, iter_journal, journal_files, plan_resume,
                                     restart_journal)
 from datakit.outputs import check_apart, output_lock, refuse_foreign
+from datakit.safejson import JSONDecodeProblem, read_json_file
 from datakit.ingest.splits import SPLITS, split_by_field, split_by_fraction
 from datakit.schema import DATASET_SCHEMA_VERSION
 from datakit.store.frames import write_frames
@@ -140,10 +141,10 @@ def _owned_files(paths: DatasetPaths) -> set[Path] | None:
     our own names)."""
     marked, owned = False, set()
     if paths.index.exists():
-        try:
-            index = load_index(paths.root)
+        try:   # the raw document, not load_index: an edited index still marks the folder, its names are checked below
+            index = read_json_file(paths.index, str(paths.index))
             listed = [rel for s in index["shards"] for rel in (s.get("path"), s.get("offsets"))]
-        except (DatakitError, AttributeError, TypeError):
+        except (JSONDecodeProblem, OSError, AttributeError, TypeError, KeyError):
             listed = []      # an unreadable index proves nothing about the shards
         else:
             marked = True
@@ -403,6 +404,8 @@ def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
     with output_lock(cfg.out, "ingest"):      # a second run of the same --out fails here, naming this one
         try:
             return _ingest_locked(cfg, paths, order, t0, progress, on_shard)
+        except DatakitError:                  # already says what went wrong (some are OSErrors too)
+            raise
         except OSError as e:                  # writing failed: disk full, quota, permissions
             raise OutputNotWritableError(f"{cfg.out}: writing the dataset failed ({e.strerror or e}"
                                          f"{': ' + str(e.filename) if e.filename else ''}); free space or fix "
@@ -430,8 +433,9 @@ def _ingest_locked(cfg: IngestConfig, paths: DatasetPaths, order: list[str], t0:
             run.write_episode(res, split)
             if progress is not None:
                 progress(run.frames_seen, n, len(order))
-    except OSError:
-        run.close_shards(quiet=True)          # the disk may be full: do not let closing mask the error
+    except OSError as e:
+        if not isinstance(e, DatakitError):
+            run.close_shards(quiet=True)      # the disk may be full: do not let closing mask the error
         raise
     finally:
         run.close_shards()

@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-from datakit.errors import InputNotFoundError
+from datakit.errors import IndexMismatchError, InputNotFoundError
 from datakit.store.index import DatasetPaths
 from datakit.store.shards import PARTIAL_SUFFIX
 
@@ -56,14 +56,36 @@ def write_frames(path: Path, rows: Iterable[Mapping[str, Any]]) -> int:
 
 
 def load_frames(root: Path) -> Any:
-    """Read ``frames.parquet`` of a dataset as a ``pyarrow.Table``.
+    """Read ``frames.parquet`` of a dataset as a ``pyarrow.Table``, checked for the documented columns.
 
     Raises:
         InputNotFoundError: the file is missing.
+        IndexMismatchError: the file is not a readable parquet file, or a column is missing or of
+            another type (the message names it).
     """
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
     path = DatasetPaths(Path(root)).frames
     if not path.exists():
         raise InputNotFoundError(f"{path}: missing; re-run `datakit ingest`")
-    return pq.read_table(path)
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowException, OSError, ValueError) as e:
+        raise IndexMismatchError(f"{path}: not a readable parquet file ({str(e).splitlines()[0][:200]}); "
+                                 f"re-run `datakit ingest`") from e
+    wrong = [f"{c} (missing)" if c not in table.column_names else f"{c} ({table.schema.field(c).type}, expected {t})"
+             for c, t in _column_types().items()
+             if c not in table.column_names or not table.schema.field(c).type.equals(t())]
+    if wrong:
+        raise IndexMismatchError(f"{path}: columns not as documented: {', '.join(wrong[:4])}; re-run `datakit ingest`")
+    return table
+
+
+def _column_types() -> dict[str, Any]:
+    """Column → pyarrow type factory of the documented columns (pyarrow is imported lazily)."""
+    import pyarrow as pa
+
+    return {"key": pa.string, "episode": pa.string, "frame": pa.int64, "split": pa.string, "shard": pa.string,
+            "position": pa.int64, "command": pa.int64, "branch": pa.int64, "speed": pa.float64,
+            "light": pa.int64, "lead_class": pa.int64}

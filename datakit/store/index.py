@@ -27,6 +27,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from datakit.errors import IndexMismatchError, InputNotFoundError, SchemaError
+from datakit.limits import Limits
+from datakit.safejson import JSONDecodeProblem, read_json_file
 from datakit.schema import DATASET_SCHEMA_VERSIONS
 from datakit.store.shards import PARTIAL_SUFFIX, ShardInfo
 
@@ -43,6 +45,7 @@ __all__ = [
     "shard_name",
     "write_json",
     "load_index",
+    "index_problems",
     "shard_entries",
 ]
 
@@ -53,6 +56,9 @@ STATS_FILE = "stats.json"
 QUARANTINE_FILE = "quarantine.jsonl"
 CONFIG_FILE = "config.json"
 JOURNAL_FILE = ".ingest-journal.jsonl"   # progress of an unfinished ingest run; removed at the end
+# How much a dataset's own JSON files (index.json, sidecars, stats.json) may hold: large enough for
+# millions of frames, small enough that a damaged file cannot exhaust memory.
+_DATASET_LIMITS = Limits(max_json_bytes=2 * 2**30, max_json_depth=16)
 
 def shard_name(split: str, number: int) -> str:
     """The file name of a split's ``number``-th shard: ``train-000000.tar``."""
@@ -172,17 +178,19 @@ def write_json(path: Path, obj: Any, indent: int | None = 1) -> None:
 
 
 def load_index(root: Path) -> dict[str, Any]:
-    """Read and sanity-check ``index.json`` of a dataset.
+    """Read and check ``index.json`` of a dataset: valid JSON of the documented shape and types.
 
     Args:
         root: the dataset directory.
 
     Returns:
-        The parsed index (see ``docs/dataset-format.md``).
+        The parsed index (see ``docs/dataset-format.md``); every field the readers use has the
+        documented type (counts are integers >= 0, ``shards`` a list of entries, …).
 
     Raises:
         InputNotFoundError: there is no index.json (not a dataset, or an unfinished ingest).
-        IndexMismatchError: the file is not valid JSON or lacks required keys.
+        IndexMismatchError: the file is not valid JSON, lacks required keys or holds a value of
+            the wrong type; the message names the field.
         SchemaError: the dataset was written with another schema version.
     """
     path = DatasetPaths(Path(root)).index
@@ -191,18 +199,78 @@ def load_index(root: Path) -> dict[str, Any]:
                 if DatasetPaths(Path(root)).journal.exists() else "")
         raise InputNotFoundError(f"{path}: no index.json, {root} is not a datakit dataset{hint}")
     try:
-        index = json.loads(path.read_text())
-    except ValueError as e:
-        raise IndexMismatchError(f"{path}: not valid JSON ({e})") from e
+        index = read_json_file(path, str(path), _DATASET_LIMITS)
+    except JSONDecodeProblem as e:
+        raise IndexMismatchError(f"{e}; re-run `datakit ingest`".replace(f"{path}: ", f"{path}: ", 1)) from e
+    except OSError as e:
+        raise IndexMismatchError(f"{path}: cannot be read ({e.strerror or e})") from e
     required = ("schema_version", "frames_seen", "frames_ingested", "frames_quarantined",
                 "episodes", "splits", "shards")
     missing = [k for k in required if not isinstance(index, dict) or k not in index]
     if missing:
         raise IndexMismatchError(f"{path}: missing keys {', '.join(missing)}")
     if index["schema_version"] not in DATASET_SCHEMA_VERSIONS:
-        raise SchemaError(f"{path}: schema_version {index['schema_version']!r}, this datakit "
+        raise SchemaError(f"{path}: schema_version {index['schema_version']!r:.40}, this datakit "
                           f"reads {', '.join(map(repr, DATASET_SCHEMA_VERSIONS))}; re-ingest the raw logs")
+    problems = index_problems(index)
+    if problems:
+        more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+        raise IndexMismatchError(f"{path}: {'; '.join(problems[:3])}{more}; the file is damaged or was edited, "
+                                 f"re-run `datakit ingest` (or `datakit verify` to see what else differs)")
     return index
+
+
+def _count(v: Any) -> bool:
+    return type(v) is int and v >= 0
+
+
+def _kind(v: Any) -> str:
+    return "null" if v is None else {dict: "an object", list: "a list", str: "a string", bool: "a boolean",
+                                     int: "an integer", float: "a number"}.get(type(v), type(v).__name__)
+
+
+def index_problems(index: Mapping[str, Any]) -> list[str]:
+    """Every field of a parsed ``index.json`` whose type or value is not the documented one."""
+    out: list[str] = []
+    for k in ("frames_seen", "frames_ingested", "frames_quarantined"):
+        if not _count(index.get(k)):
+            out.append(f"{k} must be an integer >= 0, got {_kind(index.get(k))} {index.get(k)!r:.30}")
+    episodes, splits, shards = index.get("episodes"), index.get("splits"), index.get("shards")
+    if not isinstance(episodes, dict):
+        out.append(f"episodes must be an object, got {_kind(episodes)}")
+    else:
+        for name, e in episodes.items():
+            if not isinstance(e, dict):
+                out.append(f"episodes[{name!r:.40}] must be an object, got {_kind(e)}")
+            elif not (isinstance(e.get("split"), str) and _count(e.get("frames_seen"))
+                      and _count(e.get("frames_ingested")) and e["frames_ingested"] <= e["frames_seen"]):
+                out.append(f"episodes[{name!r:.40}] needs split (a string) and frames_seen >= frames_ingested "
+                           f"(integers >= 0)")
+            if len(out) > 20:
+                break
+    if not isinstance(splits, dict) or not all(isinstance(v, dict) and _count(v.get("frames", 0))
+                                               and _count(v.get("episodes", 0)) for v in splits.values()):
+        out.append(f"splits must map each split to {{episodes, frames}} integers >= 0, got {_kind(splits)}")
+    if not isinstance(shards, list):
+        out.append(f"shards must be a list of shard entries, got {_kind(shards)} {shards!r:.30}")
+    else:
+        for i, e in enumerate(shards):
+            if not isinstance(e, dict):
+                out.append(f"shards[{i}] must be an object, got {_kind(e)}")
+                continue
+            bad = [k for k in ("path", "split", "sha256", "offsets") if not isinstance(e.get(k), str)]
+            bad += [k for k in ("samples", "bytes") if not _count(e.get(k))]
+            if not (isinstance(e.get("episodes"), list) and all(isinstance(x, str) for x in e["episodes"])):
+                bad.append("episodes")
+            for k in ("path", "offsets"):      # relative to the dataset, inside it (never followed outside)
+                rel = e.get(k)
+                if isinstance(rel, str) and (rel.startswith("/") or ".." in Path(rel).parts or not rel):
+                    bad.append(f"{k} ({rel!r:.60} is not a path inside the dataset)")
+            if bad:
+                out.append(f"shards[{i}] has a missing or wrong-typed {', '.join(bad)}")
+            if len(out) > 20:
+                break
+    return out
 
 
 def shard_entries(index: Mapping[str, Any], split: str | None = None) -> list[ShardInfo]:

@@ -11,7 +11,7 @@ from datakit.errors import IndexMismatchError, InputNotFoundError
 from datakit.store.index import DatasetPaths
 from datakit.store.shards import PARTIAL_SUFFIX
 
-__all__ = ["Quarantine", "load_quarantine"]
+__all__ = ["Quarantine", "load_quarantine", "record_problem"]
 
 
 class Quarantine:
@@ -64,13 +64,40 @@ class Quarantine:
 
 
 def load_quarantine(root: Path) -> Iterator[dict[str, Any]]:
-    """Yield the records of a dataset's ``quarantine.jsonl``."""
+    """Yield the records of a dataset's ``quarantine.jsonl``, each checked for the documented keys.
+
+    Raises:
+        InputNotFoundError: the file is missing.
+        IndexMismatchError: a line is not JSON or not a record (``episode``, ``frame``, ``file``,
+            ``reason``, ``problems``; ``frames`` for an episode record); the message names the line.
+    """
     path = DatasetPaths(Path(root)).quarantine
     if not path.exists():
         raise InputNotFoundError(f"{path}: missing; re-run `datakit ingest`")
-    with open(path) as f:
+    with open(path, encoding="utf-8", errors="replace") as f:
         for n, line in enumerate(f, 1):
             try:
-                yield json.loads(line)
-            except ValueError as e:
-                raise IndexMismatchError(f"{path}:{n}: not valid JSON ({e})") from e
+                rec = json.loads(line)
+            except (ValueError, RecursionError) as e:
+                raise IndexMismatchError(f"{path}:{n}: not valid JSON ({str(e)[:120]})") from e
+            problem = record_problem(rec)
+            if problem is not None:
+                raise IndexMismatchError(f"{path}:{n}: {problem}")
+            yield rec
+
+
+def record_problem(rec: Any) -> str | None:
+    """What is wrong with one quarantine record (None when it is a documented frame or episode record)."""
+    if not isinstance(rec, dict):
+        return f"a record must be an object, got {type(rec).__name__}"
+    if not isinstance(rec.get("episode"), str) or not isinstance(rec.get("reason"), str):
+        return "a record needs an episode and a reason (strings)"
+    if not isinstance(rec.get("problems"), list) or not all(isinstance(p, str) for p in rec["problems"]):
+        return "problems must be a list of strings"
+    frame = rec.get("frame", "missing")
+    if frame is None:
+        if type(rec.get("frames")) is not int or rec["frames"] < 0:
+            return "an episode record (frame null) needs frames, an integer >= 0"
+    elif type(frame) is not int or frame < 0:
+        return f"frame must be an integer >= 0 or null, got {frame!r:.30}"
+    return None

@@ -25,6 +25,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 from datakit.errors import ShardCorruptError
+from datakit.limits import Limits
+from datakit.safejson import JSONDecodeProblem, read_json_file
 
 __all__ = [
     "BLOCK",
@@ -58,6 +60,7 @@ _CHKSUM_BLANK = b" " * 8
 _FIXED_SUM = sum(_MODE_UID_GID) + sum(_MTIME) + sum(_CHKSUM_BLANK) + sum(_TAIL)
 _MAX_NAME = 100
 _MAX_SIZE = 8**11 - 1                # largest size an 11-digit octal field holds (8 GiB)
+_SIDECAR_LIMITS = Limits(max_json_bytes=2 * 2**30, max_json_depth=8)   # a sidecar is flat: 4 levels
 
 
 def tar_header(name: str, size: int) -> bytes:
@@ -327,20 +330,38 @@ def read_shard(path: Path) -> Iterator[tuple[str, dict[str, bytes]]]:
 def load_offsets(shard: Path) -> list[dict[str, Any]]:
     """Read a shard's offsets sidecar: ``[{"key": k, "members": {suffix: [offset, size]}}]``.
 
+    Every entry is checked for the documented types (a key string, members mapping to two
+    integers >= 0), so a damaged sidecar fails here with its name rather than later in a read.
+
     Raises:
-        ShardCorruptError: the sidecar is missing or not valid JSON of the documented shape.
+        ShardCorruptError: the sidecar is missing, not valid JSON, or not of the documented shape.
     """
     side = offsets_path(Path(shard))
     try:
-        doc = json.loads(side.read_text())
-        samples = doc["samples"]
-        if not isinstance(samples, list):
-            raise TypeError("'samples' is not a list")
-        return samples
+        doc = read_json_file(side, str(side), _SIDECAR_LIMITS)
     except FileNotFoundError as e:
         raise ShardCorruptError(f"{side}: offsets sidecar missing for shard {Path(shard).name}") from e
-    except (ValueError, KeyError, TypeError) as e:
+    except (JSONDecodeProblem, OSError) as e:
         raise ShardCorruptError(f"{side}: malformed offsets sidecar ({e})") from e
+    samples = doc.get("samples") if isinstance(doc, dict) else None
+    if not isinstance(samples, list):
+        why = "'samples' is not a list"
+        raise ShardCorruptError(f"{side}: malformed offsets sidecar ({why})") from ValueError(why)
+    for i, entry in enumerate(samples):
+        problem = _entry_problem(entry)
+        if problem is not None:
+            why = f"sample {i}: {problem}"
+            raise ShardCorruptError(f"{side}: malformed offsets sidecar ({why}); run `datakit verify`") from ValueError(why)
+    return samples
+
+
+def _entry_problem(entry: Any) -> str | None:
+    if not isinstance(entry, dict) or not isinstance(entry.get("key"), str) or not isinstance(entry.get("members"), dict):
+        return "needs a string 'key' and an object 'members'"
+    for suffix, where in entry["members"].items():
+        if not (isinstance(where, list) and len(where) == 2 and all(type(v) is int and v >= 0 for v in where)):
+            return f"member {suffix!r:.40} must be [offset, size], two integers >= 0, got {where!r:.40}"
+    return None
 
 
 class ShardFile:
@@ -393,14 +414,44 @@ class ShardFile:
             ShardCorruptError: the range lies (partly) outside the file, e.g. a truncated shard,
                 or the read fails.
         """
+        if type(offset) is not int or type(size) is not int or offset < 0 or size < 0 or offset + size > self.size:
+            # checked before reading: a damaged sidecar saying [1e15, 1e12] must not allocate a terabyte
+            end = offset + size if type(offset) is int and type(size) is int else f"{offset!r:.20} + {size!r:.20}"
+            raise ShardCorruptError(f"{self.name}: {what} at [{offset!r:.20}, {end}) lies outside the "
+                                    f"{self.size}-byte shard (truncated?); run `datakit verify`")
         try:
-            data = os.pread(self._fd, size, offset) if offset >= 0 else b""
+            data = os.pread(self._fd, size, offset)
         except OSError as e:
             raise ShardCorruptError(f"{self.name}: cannot read {what} ({e.strerror}); run `datakit verify`") from e
         if len(data) != size:
             raise ShardCorruptError(f"{self.name}: {what} at [{offset}, {offset + size}) lies outside "
                                     f"the {self.size}-byte shard (truncated?); run `datakit verify`")
         return data
+
+    def check_headers(self, entry: Mapping[str, Any]) -> None:
+        """Check that the tar header before each member of a sidecar entry names that member and its size.
+
+        One 512-byte read per member: cheap next to the data, and what makes a reader that follows
+        a sidecar (``export-zarr``, ``show``) notice swapped or shifted offsets (issue 13 §5).
+
+        Raises:
+            ShardCorruptError: a header names another member or size; the message names both.
+        """
+        key = entry["key"]
+        for suffix, (offset, size) in entry["members"].items():
+            if offset < BLOCK:
+                raise ShardCorruptError(f"{self.name}: sample {key} member {suffix}: offset {offset} leaves no room "
+                                        f"for its tar header; run `datakit verify`")
+            header = self.read(offset - BLOCK, BLOCK, f"the tar header of sample {key} member {suffix}")
+            name = header[:_MAX_NAME].rstrip(b"\0").decode("utf-8", "replace")
+            try:
+                stored = int(header[124:135].rstrip(b"\0 ") or b"0", 8)
+            except ValueError:
+                stored = -1
+            if name != f"{key}.{suffix}" or stored != size:
+                raise ShardCorruptError(f"{self.name}: the offsets sidecar puts sample {key} member {suffix} "
+                                        f"({size} bytes) at byte {offset}, but the tar header there is {name!r:.80} "
+                                        f"({stored} bytes); run `datakit verify`")
 
     def read_member(self, key: str, member: str) -> bytes:
         """One member of one sample, e.g. ``read_member(k, "json")``. Raises KeyError when absent."""

@@ -30,6 +30,8 @@ from datakit.store.frames import load_frames
 from datakit.store.index import load_index
 from datakit.errors import MissingKeyError, OutputNotWritableError, ShardCorruptError
 from datakit.schema import BRANCHES, CAMERAS, JSON_MEMBER, NUM_SEG_CLASSES, SEG_MEMBER, F, S, T, parse_sample_key
+from datakit.imagesize import declared_size, pixels_problem
+from datakit.limits import DEFAULT_LIMITS
 from datakit.store.shards import ShardFile
 from datakit.schema import COMMAND_NAMES, LEAD_CLASS_NAMES
 
@@ -85,9 +87,11 @@ def load_sample(dataset: Path | str, key: str) -> tuple[dict[str, bytes], dict[s
         raise ShardCorruptError(f"{root}: frames.parquet puts {key} in shard {shard!r}, which index.json does not list")
     with ShardFile(root / entry["path"]) as shard:
         try:
-            return shard.read_sample(key), index
+            sample = shard.samples[shard.position(key)]
         except KeyError:
             raise ShardCorruptError(f"{entry['path']}: offsets sidecar lacks {key}; run `datakit verify {root}`") from None
+        shard.check_headers(sample)       # the sidecar's offsets really point at this sample's members
+        return shard.read_sample(key), index
 
 
 def _member(members: Mapping[str, bytes], name: str) -> bytes | None:
@@ -136,7 +140,12 @@ def _front_camera(index: Mapping[str, Any], episode: str) -> tuple[dict[str, Any
 # ---- drawing ------------------------------------------------------------------------------------
 
 def _decode(data: bytes | None, flags: int) -> np.ndarray | None:
-    return cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
+    if not data:
+        return None
+    bomb = pixels_problem(declared_size(data), len(data), DEFAULT_LIMITS.max_image_pixels)
+    if bomb is not None:       # judged by its header: never decode what would not fit in memory
+        raise ShardCorruptError(f"an image member {bomb}; run `datakit verify`")
+    return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
 
 
 def _label(img: np.ndarray, text: str) -> None:
@@ -197,7 +206,7 @@ def render_sample(members: Mapping[str, bytes], index: Mapping[str, Any]) -> np.
     raw = members.get(JSON_MEMBER)
     try:
         doc = json.loads(raw) if raw is not None else None
-    except ValueError as e:
+    except (ValueError, RecursionError) as e:
         raise ShardCorruptError(f"the {JSON_MEMBER} member does not parse ({e}); run `datakit verify`") from e
     if not isinstance(doc, dict):
         raise ShardCorruptError(f"the {JSON_MEMBER} member is missing or not a JSON object; run `datakit verify`")
@@ -273,6 +282,10 @@ def show_frame(dataset: Path | str, key: str, out: Path | str) -> tuple[int, int
         img = render_sample(members, index)
     except ShardCorruptError as e:  # say which dataset and sample, so the fix can be found
         raise ShardCorruptError(f"{dataset}: sample {key}: {e} {dataset}") from e
+    except (TypeError, ValueError, KeyError, IndexError, AttributeError, OverflowError) as e:
+        # a JSON member that parses but is not a datakit sample (wrong types): say so, not a traceback
+        raise ShardCorruptError(f"{dataset}: sample {key}: the {JSON_MEMBER} member is not a datakit sample "
+                                f"({type(e).__name__}: {e}); run `datakit verify {dataset}`") from e
     out = Path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -9,13 +9,15 @@ from collections import Counter
 from pathlib import Path
 from typing import Any, Mapping
 
-from datakit.errors import InputNotFoundError
-from datakit.limits import DEFAULT_LIMITS
+from datakit.errors import IndexMismatchError, InputNotFoundError
+from datakit.limits import DEFAULT_LIMITS, Limits
+from datakit.safejson import JSONDecodeProblem, read_json_file
 from datakit.schema import BRANCHES, COMMAND_NAMES, LEAD_CLASS_NAMES, LIGHT_NAMES, F, T
 from datakit.store.frames import load_frames
 from datakit.store.index import DatasetPaths, load_index
 
 __all__ = ["HISTOGRAM_FIELDS", "MAX_LIST_LEAVES", "StatsAccumulator", "sample_numeric_fields", "load_stats",
+           "stats_problem",
            "GROUPS", "CLASSES", "ABSENT", "dataset_stats", "print_stats"]
 
 # Class histograms kept in stats.json: name → where the value comes from.
@@ -188,7 +190,40 @@ def load_stats(root: Path) -> dict[str, Any]:
     path = DatasetPaths(Path(root)).stats
     if not path.exists():
         raise InputNotFoundError(f"{path}: missing; re-run `datakit ingest`")
-    return json.loads(path.read_text())
+    try:
+        stats = read_json_file(path, str(path), Limits(max_json_bytes=2 * 2**30, max_json_depth=16))
+    except (JSONDecodeProblem, OSError) as e:
+        raise IndexMismatchError(f"{e}; re-run `datakit ingest`") from e
+    problem = stats_problem(stats)
+    if problem is not None:
+        raise IndexMismatchError(f"{path}: {problem}; re-run `datakit ingest`")
+    return stats
+
+
+def stats_problem(stats: Any) -> str | None:
+    """What in a parsed ``stats.json`` is not of the documented shape (None when nothing is): frames
+    an integer >= 0; every field {count integer >= 0, mean/std/min/max finite numbers}; histograms
+    of integer counts; the same for each split block."""
+    blocks = [("", stats)]
+    if isinstance(stats, dict) and isinstance(stats.get("splits"), dict):
+        blocks += [(f"splits.{k}.", v) for k, v in stats["splits"].items()]
+    for where, block in blocks:
+        if not isinstance(block, dict) or type(block.get("frames")) is not int or block["frames"] < 0:
+            return f"{where}frames must be an integer >= 0"
+        fields = block.get("fields", {})
+        if not isinstance(fields, dict):
+            return f"{where}fields must be an object"
+        for name, f in fields.items():
+            ok = isinstance(f, dict) and type(f.get("count")) is int and f["count"] >= 0 and all(
+                type(f.get(k)) in (int, float) and math.isfinite(f[k]) for k in ("mean", "std", "min", "max"))
+            if not ok:
+                return f"{where}fields[{name!r:.60}] must hold count (integer) and finite mean/std/min/max"
+        hist = block.get("histograms", {})
+        if not isinstance(hist, dict) or not all(isinstance(h, dict) and all(type(n) is int and n >= 0
+                                                                             for n in h.values())
+                                                 for h in hist.values()):
+            return f"{where}histograms must map class labels to integer counts"
+    return None
 
 
 # ---- `datakit stats` ----------------------------------------------------------------------------

@@ -23,12 +23,14 @@ from typing import Any, BinaryIO, Callable, Iterator
 
 from datakit.store.frames import load_frames
 from datakit.store.index import FRAMES_FILE, DatasetPaths, load_index
-from datakit.errors import ConfigError, ShardCorruptError
+from datakit.store.quarantine import load_quarantine
+from datakit.store.stats import load_stats
+from datakit.errors import ConfigError, DatakitError, ShardCorruptError
 from datakit.schema import CAMERAS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
 from datakit.store.shards import OFFSETS_SUFFIX, PARTIAL_SUFFIX, load_offsets, offsets_path
 from datakit.media import check_image
 
-__all__ = ["VerifyProblem", "VerifyReport", "ShardCheck", "verify_dataset", "verify_shard"]
+__all__ = ["VerifyProblem", "VerifyReport", "ShardCheck", "verify_dataset", "verify_shard", "check_structure"]
 
 _IMAGE_EXTS = ("jpg", "png")
 _MEMBER_ORDER = {**{f"{cam}.{ext}": i for i, cam in enumerate(CAMERAS) for ext in _IMAGE_EXTS},
@@ -328,8 +330,73 @@ def verify_dataset(path: Path | str, workers: int = 1,
             pool.shutdown()
     _check_counts(index, entries, report)
     _check_frames(root, index, keys_of, unreadable, report)
+    _check_episodes(root, index, report)
+    _check_quarantine(root, index, report)
+    _check_stats(root, index, report)
     _check_strays(root, entries, report)
     return report
+
+
+def _check_episodes(root: Path, index: dict[str, Any], report: VerifyReport) -> None:
+    """Per-episode counts add up to the totals and match frames.parquet's rows per episode."""
+    episodes = index["episodes"]
+    for key, what in (("frames_seen", "frames_seen"), ("frames_ingested", "frames_ingested")):
+        total = sum(e[key] for e in episodes.values())
+        if total != index[key]:
+            report.problems.append(VerifyProblem("", f"index.json: the episodes' {what} add up to {total:,}, "
+                                                     f"the dataset's {what} is {index[key]:,}"))
+    try:
+        rows = Counter(load_frames(root).column("episode").to_pylist())
+    except DatakitError:
+        return                               # reported by _check_frames
+    for name, e in episodes.items():
+        if rows.get(name, 0) != e["frames_ingested"]:
+            report.problems.append(VerifyProblem("", f"index.json: episode {name} lists {e['frames_ingested']} "
+                                                     f"frames ingested, {FRAMES_FILE} has {rows.get(name, 0)}"))
+    for name in sorted(set(rows) - set(episodes))[:5]:
+        report.problems.append(VerifyProblem("", f"{FRAMES_FILE}: {rows[name]} row(s) of episode {name!r:.60}, "
+                                                 f"which index.json does not list"))
+
+
+def _check_quarantine(root: Path, index: dict[str, Any], report: VerifyReport) -> None:
+    """quarantine.jsonl parses, every line is a record, and it accounts for every quarantined frame."""
+    path = DatasetPaths(root).quarantine
+    if not path.is_file():
+        report.problems.append(VerifyProblem("", f"{path.name} missing"))
+        return
+    per_episode: Counter[str] = Counter()
+    try:
+        for rec in load_quarantine(root):
+            per_episode[rec["episode"]] += rec["frames"] if rec["frame"] is None else 1
+    except DatakitError as e:
+        report.problems.append(VerifyProblem("", str(e).replace(f"{root}/", "")))
+        return
+    total = sum(per_episode.values())
+    if total != index["frames_quarantined"]:
+        report.problems.append(VerifyProblem("", f"{path.name} accounts for {total:,} quarantined frame(s), "
+                                                 f"index.json frames_quarantined is {index['frames_quarantined']:,}"))
+    for name, e in index["episodes"].items():
+        expected = e["frames_seen"] - e["frames_ingested"]
+        if per_episode.get(name, 0) != expected:
+            report.problems.append(VerifyProblem("", f"{path.name}: episode {name} has {per_episode.get(name, 0)} "
+                                                     f"quarantined frame(s), index.json says {expected}"))
+
+
+def _check_stats(root: Path, index: dict[str, Any], report: VerifyReport) -> None:
+    """stats.json parses, is of the documented shape, and counts the frames the index does."""
+    try:
+        stats = load_stats(root)
+    except DatakitError as e:
+        report.problems.append(VerifyProblem("", str(e).replace(f"{root}/", "")))
+        return
+    if stats["frames"] != index["frames_ingested"]:
+        report.problems.append(VerifyProblem("", f"stats.json counts {stats['frames']:,} frames, index.json "
+                                                 f"frames_ingested is {index['frames_ingested']:,}"))
+    for split, info in index["splits"].items():
+        block = (stats.get("splits") or {}).get(split)
+        if isinstance(block, dict) and block.get("frames") != info.get("frames", block.get("frames")):
+            report.problems.append(VerifyProblem("", f"stats.json split {split!r} counts {block.get('frames')} "
+                                                     f"frames, index.json says {info.get('frames')}"))
 
 
 def _check_counts(index: dict[str, Any], entries: list[dict[str, Any]], report: VerifyReport) -> None:
@@ -395,3 +462,93 @@ def _check_strays(root: Path, entries: list[dict[str, Any]], report: VerifyRepor
                                                                                  "in index.json"))
         elif f.name.endswith(OFFSETS_SUFFIX) and f.with_name(f.name.removesuffix(OFFSETS_SUFFIX) + ".tar").resolve() not in listed:
             report.warnings.append(f"{f.relative_to(root).as_posix()}: offsets sidecar of no listed shard")
+
+
+# ---- the cheap cross-check (export-zarr, before it reads anything) -------------------------------
+
+def check_structure(path: Path | str, index: dict[str, Any] | None = None,
+                    hash_shards: bool = True) -> list[VerifyProblem]:
+    """Cross-check ``index.json``, ``frames.parquet`` and the offsets sidecars without decoding anything.
+
+    What a reader that follows the sidecars (``datakit export-zarr``) must know before it starts,
+    so a lost shard entry or swapped offsets stop it instead of producing half a store (issue 13
+    §5): every shard is listed once, exists with its size (and sha256 when ``hash_shards``), its
+    sidecar lists its sample count with offsets inside the file and the tar header at each offset
+    naming that member; ``frames.parquet`` rows point at exactly the sidecars' keys; the counts of
+    the index, the parquet and the episodes agree; no ``.tar`` in ``shards/`` is unlisted.
+
+    Returns:
+        The problems found (empty: consistent).
+    """
+    from datakit.store.shards import ShardFile
+
+    root = Path(path)
+    index = load_index(root) if index is None else index
+    problems: list[VerifyProblem] = []
+    keys_of: dict[str, list[str]] = {}
+    for entry in index["shards"]:
+        rel = entry["path"]
+        file = root / rel
+        if not file.is_file():
+            problems.append(VerifyProblem(rel, "shard file missing"))
+            continue
+        if file.stat().st_size != entry["bytes"]:
+            problems.append(VerifyProblem(rel, f"size is {file.stat().st_size:,} bytes, index.json says "
+                                               f"{entry['bytes']:,}"))
+            continue
+        if hash_shards:
+            with open(file, "rb") as f:
+                if hashlib.file_digest(f, "sha256").hexdigest() != entry["sha256"]:
+                    problems.append(VerifyProblem(rel, "sha256 differs from index.json"))
+                    continue
+        try:
+            with ShardFile(file, name=rel) as shard:
+                samples = shard.samples
+                if len(samples) != entry["samples"]:
+                    problems.append(VerifyProblem(rel, f"offsets sidecar lists {len(samples)} samples, index.json "
+                                                       f"says {entry['samples']}"))
+                    continue
+                for sample in samples:
+                    shard.check_headers(sample)
+                keys_of[rel] = [smp["key"] for smp in samples]
+        except ShardCorruptError as e:
+            problems.append(VerifyProblem(rel, str(e).removeprefix(f"{rel}: ")))
+    _check_counts(index, index["shards"], _Collect(problems))
+    if problems:
+        return problems
+    try:
+        frames = load_frames(root).select(["key", "episode", "shard", "position"]).to_pydict()
+    except DatakitError as e:
+        return [VerifyProblem("", str(e))]
+    rel_of = {**{Path(r).name: r for r in keys_of}, **{r: r for r in keys_of}}
+    seen: Counter[str] = Counter()
+    bad = 0
+    for key, shard, position in zip(frames["key"], frames["shard"], frames["position"]):
+        rel = rel_of.get(str(shard))
+        keys = keys_of.get(rel) if rel is not None else None
+        if keys is None or position is None or not 0 <= position < len(keys) or keys[position] != key:
+            bad += 1
+        else:
+            seen[rel] += 1
+    if bad:
+        problems.append(VerifyProblem("", f"{bad:,} {FRAMES_FILE} row(s) point at a shard/position whose sidecar "
+                                          f"does not hold their key (a shard missing from index.json, or "
+                                          f"swapped offsets)"))
+    for rel, keys in keys_of.items():
+        if seen[rel] != len(keys):
+            problems.append(VerifyProblem(rel, f"{len(keys) - seen[rel]:,} sample(s) no {FRAMES_FILE} row points at"))
+    rows = Counter(frames["episode"])
+    for name, e in index["episodes"].items():
+        if rows.get(name, 0) != e["frames_ingested"]:
+            problems.append(VerifyProblem("", f"index.json: episode {name} lists {e['frames_ingested']} frames "
+                                              f"ingested, {FRAMES_FILE} has {rows.get(name, 0)}"))
+    _check_strays(root, index["shards"], _Collect(problems))
+    return problems
+
+
+class _Collect:
+    """The ``problems`` list of a VerifyReport, for the checks shared with :func:`check_structure`."""
+
+    def __init__(self, problems: list[VerifyProblem]) -> None:
+        self.problems = problems
+        self.warnings: list[str] = []

@@ -33,11 +33,15 @@ from typing import Any, Iterator, Mapping, Sequence
 import numpy as np
 
 from datakit.store.index import load_index, shard_entries
-from datakit.errors import ConfigError, IndexMismatchError, InputNotFoundError, MissingKeyError, OutputNotWritableError
+from datakit.errors import (ConfigError, DatakitError, IndexMismatchError, InputNotFoundError, MissingKeyError,
+                            OutputNotWritableError, ShardCorruptError)
 from datakit.media import decode_image, decode_seg
 from datakit.outputs import check_apart
 from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
+from datakit.imagesize import declared_size, pixels_problem
+from datakit.limits import DEFAULT_LIMITS
 from datakit.store.shards import ShardFile
+from datakit.store.verify import check_structure
 
 __all__ = ["ZarrExportConfig", "ZarrExportSummary", "export_zarr", "ZarrFrames", "ZARR_FORMAT_NAME",
            "flatten_numeric"]
@@ -194,8 +198,14 @@ def _iter_samples(root: Path, index: Mapping[str, Any], splits: tuple[str, ...])
             yield from iter(shard)
 
 
-def _decoded(member: str, data: bytes) -> np.ndarray:
-    return decode_seg(data) if member == SEG_MEMBER else decode_image(data, "rgb")
+def _decoded(member: str, data: bytes, key: str) -> np.ndarray:
+    bomb = pixels_problem(declared_size(data), len(data), DEFAULT_LIMITS.max_image_pixels)
+    if bomb is not None:          # judged by its header, never decoded
+        raise ShardCorruptError(f"{key}: member {member} {bomb}; run `datakit verify`")
+    try:
+        return decode_seg(data) if member == SEG_MEMBER else decode_image(data, "rgb")
+    except ValueError as e:
+        raise ShardCorruptError(f"{key}: member {member}: {e}; run `datakit verify`") from e
 
 
 class _EpisodeWriter:
@@ -215,10 +225,21 @@ class _EpisodeWriter:
         self.skipped: list[str] = []     # numeric leaves flatten_numeric could not stack (set by close)
 
     def add(self, key: str, sample: Mapping[str, bytes]) -> None:
-        doc_text = sample[JSON_MEMBER].decode()
+        try:
+            doc_text = bytes(sample[JSON_MEMBER]).decode("utf-8")
+            doc = json.loads(doc_text)
+        except KeyError:
+            raise ShardCorruptError(f"{key}: no {JSON_MEMBER} member; run `datakit verify`") from None
+        except (ValueError, RecursionError) as e:     # UnicodeDecodeError is a ValueError
+            raise ShardCorruptError(f"{key}: the {JSON_MEMBER} member is not valid JSON ({str(e)[:120]}); "
+                                    f"run `datakit verify`") from e
+        if not isinstance(doc, dict) or not all(isinstance(doc.get(k), dict) for k in _SECTIONS) \
+                or type(doc.get(S.FRAME)) is not int:
+            raise ShardCorruptError(f"{key}: the {JSON_MEMBER} member is not a datakit sample (an object with "
+                                    f"an integer frame, measurement and targets); run `datakit verify`")
         self.keys.append(key)
         self.texts.append(doc_text)
-        self.docs.append(json.loads(doc_text))
+        self.docs.append(doc)
         pos = len(self.keys) - 1
         for suffix, data in sample.items():
             member = suffix.split(".", 1)[0]
@@ -227,7 +248,7 @@ class _EpisodeWriter:
             if member not in IMAGE_MEMBERS:   # ingest writes no other member: refuse rather than drop it
                 raise IndexMismatchError(f"{key}: unexpected member {suffix!r} (a datakit sample holds "
                                          f"{', '.join(IMAGE_MEMBERS)} and {JSON_MEMBER}); run `datakit verify`")
-            img = _decoded(member, data)
+            img = _decoded(member, data, key)
             if member not in self.images:
                 if pos != 0:
                     raise IndexMismatchError(f"{key}: member {member} appears mid-episode; run `datakit verify`")
@@ -305,13 +326,17 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -
         OutputNotWritableError: ``out`` exists (without ``overwrite``) or cannot be written.
     """
     import zarr
-    from zarr.codecs import ZstdCodec
 
     t0 = time.perf_counter()
     cfg = cfg or ZarrExportConfig()
     dataset, out = Path(dataset), Path(out)
     index = load_index(dataset)
     check_apart(out, {"the dataset": dataset})
+    problems = check_structure(dataset, index)   # as verify does: a lost shard entry or swapped offsets stop here
+    if problems:
+        shown = "; ".join(str(p) for p in problems[:3]) + (f" (and {len(problems) - 3} more)" if len(problems) > 3 else "")
+        raise IndexMismatchError(f"{dataset}: index.json, frames.parquet and the offsets sidecars disagree, so "
+                                 f"nothing was exported: {shown}; run `datakit verify {dataset}`")
     if out.exists() and not cfg.overwrite:
         raise OutputNotWritableError(f"{out}: already exists; pass --overwrite to replace it")
     if out.exists() and not _own_store(out):
@@ -327,6 +352,29 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -
         root.attrs.update({"format": ZARR_FORMAT_NAME})     # marks it ours from the first byte
     except OSError as e:
         raise OutputNotWritableError(f"{out}: cannot be written ({e})") from e
+    try:
+        listed, frames, skipped = _write_episodes(root, dataset, index, cfg)
+        root.attrs.update({"format": ZARR_FORMAT_NAME, "version": ZARR_LAYOUT_VERSION,
+                           "dataset_schema_version": index.get("schema_version", DATASET_SCHEMA_VERSION),
+                           "source": str(dataset.resolve()), "episodes": listed})
+        with _quiet():
+            zarr.consolidate_metadata(str(tmp))
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except DatakitError:
+        raise
+    except OSError as e:            # disk full, quota: the partial store stays, marked ours, for the next run
+        raise OutputNotWritableError(f"{out}: writing the store failed ({e.strerror or e}); free space and "
+                                     f"export again (the unfinished {tmp.name} is replaced then)") from e
+    return ZarrExportSummary(str(out), len(listed), frames, _dir_bytes(out), time.perf_counter() - t0, skipped)
+
+
+def _write_episodes(root: Any, dataset: Path, index: Mapping[str, Any],
+                    cfg: ZarrExportConfig) -> tuple[list[dict[str, Any]], int, list[str]]:
+    """Write every episode group of the export; returns (episodes listed, frames, fields skipped)."""
+    from zarr.codecs import ZstdCodec
+
     compressor = ZstdCodec(level=cfg.zstd_level)
     episodes_group = root.create_group(EPISODES_GROUP)
     listed: list[dict[str, Any]] = []
@@ -339,6 +387,9 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -
             if writer is not None:
                 writer.close()
                 skipped += [f"{writer.group.attrs['episode']}: {s}" for s in writer.skipped]
+            if any(e["episode"] == episode for e in listed):
+                raise IndexMismatchError(f"{dataset}: episode {episode} appears in two places of the shards "
+                                         f"(at {key}); run `datakit verify {dataset}`")
             entry = index["episodes"].get(episode, {})
             n = int(entry.get("frames_ingested", 0))
             writer = _EpisodeWriter(episodes_group, episode, n, entry, cfg, compressor)
@@ -348,15 +399,7 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -
     if writer is not None:
         writer.close()
         skipped += [f"{writer.group.attrs['episode']}: {s}" for s in writer.skipped]
-    root.attrs.update({"format": ZARR_FORMAT_NAME, "version": ZARR_LAYOUT_VERSION,
-                       "dataset_schema_version": index.get("schema_version", DATASET_SCHEMA_VERSION),
-                       "source": str(dataset.resolve()), "episodes": listed})
-    with _quiet():
-        zarr.consolidate_metadata(str(tmp))
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
-    return ZarrExportSummary(str(out), len(listed), frames, _dir_bytes(out), time.perf_counter() - t0, skipped)
+    return listed, frames, skipped
 
 
 # ---- the map-style Dataset ----------------------------------------------------------------

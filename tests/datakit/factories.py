@@ -356,13 +356,20 @@ def write_processed_dataset(root: Path, shard_samples: int = 3) -> Path:
     total = len(rows)
     index = {"schema_version": DATASET_SCHEMA_VERSION, "config": {}, "frames_seen": total + 1,
              "frames_ingested": total, "frames_quarantined": 1,
-             "episodes": {ep: {"split": sp, "town": t, "weather": w, "frames": n,
-                               "cameras": {CAMERAS[0]: DATASET_FRONT_CAMERA}}
-                          for ep, (sp, t, w, n) in episodes.items()},
-             "splits": {sp: {"episodes": sorted(ep for ep, v in episodes.items() if v[0] == sp),
+             "episodes": {ep: {"split": sp, "town": t, "weather": w, "source": f"raw/{ep}",
+                               "frames_seen": n + (i == 0), "frames_ingested": n, "frames_quarantined": int(i == 0),
+                               "quarantined": None, "missing": [], "cameras": {CAMERAS[0]: DATASET_FRONT_CAMERA}}
+                          for i, (ep, (sp, t, w, n)) in enumerate(episodes.items())},
+             "splits": {sp: {"episodes": sum(1 for v in episodes.values() if v[0] == sp),
                              "frames": sum(1 for r in rows if r["split"] == sp)} for sp in samples},
              "shards": shards}
     (root / "index.json").write_text(json.dumps(index, indent=1))
+    first = next(iter(episodes))
+    (root / "quarantine.jsonl").write_text(json.dumps({"episode": first, "frame": 999, "file": f"{first}/x.json",
+                                                       "reason": "r", "problems": ["r"]}) + "\n")
+    (root / "stats.json").write_text(json.dumps({
+        "schema_version": DATASET_SCHEMA_VERSION, "frames": total, "fields": {}, "histograms": {},
+        "splits": {sp: {"frames": index["splits"][sp]["frames"], "fields": {}, "histograms": {}} for sp in samples}}))
     types = {"frame": pa.int64(), "command": pa.int64(), "branch": pa.int64(), "speed": pa.float64(),
              "light": pa.int64(), "lead_class": pa.int64(), "position": pa.int64()}
     table = pa.table({c: pa.array([r[c] for r in rows], type=types.get(c, pa.string())) for c in FRAME_COLUMNS})

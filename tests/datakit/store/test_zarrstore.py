@@ -164,7 +164,7 @@ def test_unknown_member_is_refused_not_dropped() -> None:
     group = zarr.group(store=zarr.storage.MemoryStore())
     w = _EpisodeWriter(group, "e", 1, {"split": "train"}, ZarrExportConfig(), None)
     with pytest.raises(IndexMismatchError, match="e_000000: unexpected member 'depth.png'"):
-        w.add("e_000000", {"json": b'{"frame": 0}', "depth.png": b"x"})
+        w.add("e_000000", {"json": b'{"frame": 0, "measurement": {}, "targets": {}}', "depth.png": b"x"})
 
 
 def test_summary_line_reports_fields_not_stored_as_arrays(store: Path) -> None:
