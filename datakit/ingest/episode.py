@@ -182,7 +182,12 @@ def _process(ep: RawEpisode, episode: str, meta: dict[str, Any], validation: Val
                                     content_digest(ep, None, limits))
     verdict = validate_episode(ep, validation)
     if not verdict.ok:
-        return _quarantined_episode(episode, ep.source, meta, verdict.frames_seen, verdict.problems,
+        # the frames' own reading problems are often the cause (an unreadable shard leaves no image at
+        # all): say them too, or the record would name only the symptom
+        frame_problems = list(dict.fromkeys(p for f in ep.frames for p in f.problems))
+        extra = frame_problems[:5] + ([f"… and {len(frame_problems) - 5} more frame problem(s)"]
+                                      if len(frame_problems) > 5 else [])
+        return _quarantined_episode(episode, ep.source, meta, verdict.frames_seen, verdict.problems + extra,
                                     content_digest(ep, None, limits))
     digest = content_digest(ep, [v.data for v in verdict.frames], limits)
     quarantine: list[dict[str, Any]] = []

@@ -205,7 +205,7 @@ def render_sample(members: Mapping[str, bytes], index: Mapping[str, Any]) -> np.
     """
     raw = members.get(JSON_MEMBER)
     try:
-        doc = json.loads(raw) if raw is not None else None
+        doc = json.loads(bytes(raw).decode("utf-8")) if raw is not None else None
     except (ValueError, RecursionError) as e:
         raise ShardCorruptError(f"the {JSON_MEMBER} member does not parse ({e}); run `datakit verify`") from e
     if not isinstance(doc, dict):

@@ -182,3 +182,25 @@ def test_export_zarr_refuses_to_write_into_the_dataset(dataset: Path) -> None:
     with pytest.raises(ConfigError, match="lies inside the dataset"):
         export_zarr(dataset, dataset / "x.zarr")
     assert _snapshot(dataset) == before
+
+
+def test_a_second_writer_of_one_output_is_refused_naming_the_first(tmp_path: Path) -> None:
+    import os
+
+    from datakit.errors import RunLockedError
+    from datakit.outputs import LOCK_FILE, output_lock
+
+    out = tmp_path / "ds"
+    out.mkdir()
+    with output_lock(out, "ingest"):
+        assert (out / LOCK_FILE).read_text() == f"pid {os.getpid()}, datakit ingest"
+        with pytest.raises(RunLockedError, match=rf"another datakit run holds its lock \(pid {os.getpid()}, "
+                                                 r"datakit ingest\); wait for it to finish"):
+            with output_lock(out, "ingest"):
+                pass
+        raw = _raw(tmp_path / "raw")
+        with pytest.raises(RunLockedError, match="another datakit run holds its lock"):
+            ingest(_cfg(raw, out, resume=True))
+    assert not (out / LOCK_FILE).exists()               # released and removed
+    with output_lock(out, "ingest"):                    # and free again
+        pass

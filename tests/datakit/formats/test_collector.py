@@ -353,3 +353,165 @@ def test_cli_ingest_auto_detects_and_passes_reader_options(tmp_path: Path) -> No
     res = CliRunner().invoke(app, ["ingest", str(tmp_path / "raw"), "--out", str(tmp_path / "ds2"), "--no-progress",
                                    "--xy-frame", "carla"])
     assert res.exit_code == 1 and "reader options for transfuser given, but the input is read as collector" in res.output
+
+
+# ---- hostile input (issue 13 §3, §4, §5) ------------------------------------------------------------
+
+import io                                                              # noqa: E402
+import json                                                            # noqa: E402
+import tarfile                                                         # noqa: E402
+
+from hypothesis import HealthCheck, given, settings                    # noqa: E402
+from hypothesis import strategies as st                                # noqa: E402
+
+from datakit.errors import NameCollisionError                          # noqa: E402
+from datakit.limits import Limits                                      # noqa: E402
+from tests.datakit.formats.writers import encode_jsonpickle, write_collector_shard   # noqa: E402
+from tests.datakit.hostile import SMALL_LIMITS, json_values, only_problems           # noqa: E402
+
+_SHARD = "Town01_ClearNoon_normal_000000.tar"
+_COLLECTOR_KEYS = ["location", "moving_direction", "speed", "velocity", "steer", "throttle", "brake", "direction",
+                   "modified_direction", "waypoints", "traffic_light_state", "affected_by_traffic_light",
+                   "dist_to_vehicle", "collision", "imu", "gnss", "semseg", "unknown"]
+
+
+def _record(tick: int) -> dict:
+    return json.loads(json.dumps(encode_jsonpickle(collector_record(tick, 0.5 * tick, 0.0, 0.0, 5.0,
+                                                                    seg=_seg(tick)))))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(key=st.sampled_from(_COLLECTOR_KEYS), value=json_values, gz=st.booleans())
+def test_any_value_at_any_key_is_a_problem_record(tmp_path: Path, key: str, value: object, gz: bool) -> None:
+    samples = _drive([0, 3, 6], 0.0)
+    samples[1].json_text = json.dumps({**_record(3), key: value})
+    root = tmp_path / "raw"
+    write_collector_shard(root / _SHARD, samples, gzip_compress=gz)
+    results = only_problems(CollectorReader(limits=SMALL_LIMITS), root)
+    assert sum(r.frames_seen for r in results) == 3
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(member=st.sampled_from(["json", "jpeg"]), data=st.binary(max_size=200), cut=st.integers(0, 4000))
+def test_any_member_bytes_or_truncated_shard_is_a_problem_record(tmp_path: Path, member: str, data: bytes,
+                                                                 cut: int) -> None:
+    samples = _drive([0, 3, 6], 0.0)
+    if member == "json":
+        samples[1].json_text = data.decode("latin-1")
+    else:
+        samples[1].images["jpeg"] = data
+    root = tmp_path / "raw"
+    path = write_collector_shard(root / _SHARD, samples, gzip_compress=cut % 2 == 1)
+    path.write_bytes(path.read_bytes()[:max(len(path.read_bytes()) - cut, 0)])
+    for reader in (CollectorReader(limits=SMALL_LIMITS),):
+        try:
+            episodes = reader.list_episodes(root)
+        except InputNotFoundError:
+            continue
+        assert episodes
+        only_problems(reader, root)
+
+
+def _tar(members: list[tarfile.TarInfo | tuple[str, bytes]]) -> bytes:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w", format=tarfile.USTAR_FORMAT) as tar:
+        for m in members:
+            if isinstance(m, tarfile.TarInfo):
+                tar.addfile(m)
+            else:
+                info = tarfile.TarInfo(m[0])
+                info.size = len(m[1])
+                tar.addfile(info, io.BytesIO(m[1]))
+    return buf.getvalue()
+
+
+def _members(ticks: list[int]) -> list[tuple[str, bytes]]:
+    out = []
+    for t in ticks:
+        out += [(f"sample{t:06d}.jpeg", _jpeg(make_image(H, W, t))), (f"sample{t:06d}.json", json.dumps(_record(t)).encode())]
+    return out
+
+
+def test_a_sample_of_only_links_is_counted_and_quarantined(tmp_path: Path) -> None:
+    links = []
+    for suffix, kind in (("jpeg", tarfile.SYMTYPE), ("json", tarfile.LNKTYPE)):
+        info = tarfile.TarInfo(f"sample000009.{suffix}")
+        info.type, info.linkname = kind, "/etc/passwd"
+        links.append(info)
+    fifo = tarfile.TarInfo("sample000006.png")
+    fifo.type = tarfile.FIFOTYPE
+    (tmp_path / _SHARD).write_bytes(_tar([*_members([0, 3, 6]), fifo, *links]))
+    results = only_problems(CollectorReader(), tmp_path)
+    assert sum(r.frames_seen for r in results) == 4                   # 3 samples + the one made of links
+    reasons = [q["reason"] for r in results for q in r.quarantine]
+    assert any("sample000009.jpeg: member is a symbolic link, not a regular file; not read" in x
+               and "sample000009.json: member is a hard link" in x for x in reasons), reasons
+    assert any("sample000006.png: member is a special file" in x for x in reasons), reasons
+
+
+def test_an_oversized_member_is_skipped_in_the_stream_and_quarantined_by_its_limit(tmp_path: Path) -> None:
+    big = ("sample000003.jpeg", b"\xff\xd8\xff" + b"\0" * (3 << 20))
+    members = _members([0, 3, 6])
+    members[2] = big
+    data = gzip.compress(_tar(members) + b"\0" * (8 << 20), 6)       # zeros after the archive end too
+    (tmp_path / _SHARD).write_bytes(data)
+    limits = Limits(max_member_bytes=1 << 20)
+    results = only_problems(CollectorReader(limits=limits), tmp_path, limits)
+    (bad,) = [q for r in results for q in r.quarantine]
+    assert "sample000003.jpeg: member is 3.0 MiB, larger than max_member_bytes (1 MiB); not read" in bad["reason"]
+    assert sum(len(r.samples) for r in results) == 2
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda b: b"\x1f\x8b\x08\x00" + bytes(range(256)) * 8, "unreadable after sample (start)"),
+    (lambda b: gzip.compress(b)[:-200], "unreadable after sample"),
+])
+def test_corrupt_or_truncated_gzip_shards_are_quarantined(tmp_path: Path, damage, message: str) -> None:
+    (tmp_path / _SHARD).write_bytes(damage(_tar(_members([0, 3, 6]))))
+    results = only_problems(CollectorReader(), tmp_path)
+    assert any(message in q["reason"] for r in results for q in r.quarantine)
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("semseg", [], "semseg is empty (expected H*W class ids)"),
+    ("semseg", "abc", "semseg must be a flat list of integer class ids, got 'abc'"),
+    ("semseg", {"a": 1}, "semseg must be a flat list of integer class ids, got a dict"),
+    ("collision", "yes", "collision must be a boolean, a number or a list of numbers, got 'yes'"),
+    ("collision", [["a"]], "collision must be a boolean, a number or a list of numbers, got a list"),
+    ("brake", "full", "brake must be a number in [0, 1] or a boolean, got 'full'"),
+])
+def test_wrong_kinds_of_collector_values_are_problems(tmp_path: Path, key: str, value: object, message: str) -> None:
+    samples = _drive([0, 3, 6], 0.0)
+    samples[1].json_text = json.dumps({**_record(3), key: value})
+    write_collector_shard(tmp_path / _SHARD, samples)
+    ep, = CollectorReader().iter_episodes(tmp_path)
+    assert f"{_SHARD}:sample000003: {message}" in ep.frames[1].problems
+
+
+def test_a_non_numeric_configuration_fov_quarantines_the_series(tmp_path: Path) -> None:
+    write_collector_shard(tmp_path / _SHARD, _drive([0, 3], 0.0))
+    (tmp_path / "Town01_configuration.json").write_text('{"fov": "wide"}')
+    ep, = CollectorReader().iter_episodes(tmp_path)
+    assert ep.problems == ["Town01_configuration.json: fov must be a number of degrees in (0, 180], got 'wide'"]
+
+
+def test_two_folders_mapping_to_one_series_are_an_error_naming_both(tmp_path: Path) -> None:
+    for nav in ("nav a", "nav-a"):
+        write_collector_shard(tmp_path / nav / _SHARD, _drive([0, 3], 0.0))
+    with pytest.raises(NameCollisionError, match=r"shard folders 'nav a' and 'nav-a' both map to series id "
+                                                 r"'nav-a_Town01_ClearNoon_normal'"):
+        CollectorReader().list_episodes(tmp_path)
+
+
+def test_gzip_shards_are_streamed_not_decompressed_whole(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    write_collector_series(tmp_path, "Town01_ClearNoon_normal", _drive([0, 3, 6, 9, 30, 33], 0.0), per_shard=6,
+                           gzip_compress=True)
+    reads: list[int] = []
+    real = gzip.GzipFile.read
+
+    def spy(self, size=-1):  # type: ignore[no-untyped-def]
+        reads.append(size)
+        return real(self, size)
+    monkeypatch.setattr(gzip.GzipFile, "read", spy)
+    episodes = list(CollectorReader().iter_episodes(tmp_path))
+    assert len(episodes) == 2 and all(n is not None and n >= 0 for n in reads)   # never read(-1): never whole

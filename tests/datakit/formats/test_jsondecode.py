@@ -77,3 +77,60 @@ def test_roadoption_enum_and_gzip_bytes() -> None:
     assert value == {"cmd": 3} and notes == ["gzip"]
     with pytest.raises(JSONDecodeProblem, match=r"^m.json: not valid JSON"):
         load_json_bytes(b"{'a': ", "m.json")
+
+
+# ---- what real loggers write, and what hostile input holds (issue 13 §1, §4) ---------------------
+
+def test_python_reprs_of_lbc_str_dict_under_numpy_1_and_2() -> None:
+    data = {"x": np.float64(-226.5), "speed": np.float64(-4.4e-08), "brake": False, "target_speed": 4,
+            "theta": float("nan"), "steer": np.float64(-0.0), "big": float("inf")}
+    plain = str({k: float(v) if isinstance(v, np.floating) else v for k, v in data.items()})   # numpy 1.x
+    for text in (plain, str(data)):                                                             # numpy >= 2
+        value, relaxed = loads_lenient(text)
+        assert relaxed and value["x"] == -226.5 and value["speed"] == -4.4e-08 and value["brake"] is False
+        assert value["target_speed"] == 4 and math.isnan(value["theta"]) and value["big"] == math.inf
+    assert "np.float64(" in str(data)
+    assert loads_lenient("{'f': np.True_, 'g': np.int64(3)}")[0] == {"f": True, "g": 3}
+
+
+@pytest.mark.parametrize("doc, message", [
+    ({"py/object": "numpy.float64", "value": "fast"}, "numpy.float64 value must be a number, got 'fast'"),
+    ({"py/object": "numpy.int8", "value": 300}, "numpy.int8 value 300 does not fit"),
+    ({"py/object": "numpy.float64", "value": [1, 2]}, "numpy.float64 value must be a number, got list"),
+    ({"py/tuple": 5}, "py/tuple must hold a list, got 5"),
+    ({"py/tuple": {"a": 1}}, "py/tuple must hold a list, got dict"),
+    ({"py/object": "numpy.ndarray", "dtype": "float32", "values": "AAAA", "shape": [1.5]},
+     "numpy.ndarray shape must be a list of integers >= 0, got list"),
+    ({"py/object": "numpy.ndarray", "dtype": "int8", "values": [1, 1000]}, "numpy.ndarray values do not fit dtype int8"),
+    ({"py/object": "numpy.ndarray", "dtype": "float64", "values": "!!"}, "numpy.ndarray base64 values do not decode"),
+    ({"py/object": 7}, "py/object must name a type, got 7"),
+])
+def test_malformed_known_tags_are_problems(doc: dict, message: str) -> None:
+    with pytest.raises(JSONDecodeProblem, match="^m.json: " + message.replace("(", r"\(")):
+        decode_jsonpickle({"x": doc}, "m.json")
+
+
+_value = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=6)
+    | st.sampled_from(["numpy.ndarray", "numpy.float64", "numpy.int8", "float64", "int8", "AAAA", "py/tuple"]),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
+        st.sampled_from(["py/object", "py/tuple", "py/reduce", "py/type", "py/id", "dtype", "values", "value",
+                         "shape", "byteorder", "x"]), inner, max_size=4), max_leaves=20)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_value)
+def test_any_json_value_decodes_or_is_a_problem_never_another_error(value: object) -> None:
+    try:
+        decode_jsonpickle(value, "m.json")
+    except JSONDecodeProblem as e:
+        assert str(e).startswith("m.json: ")
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.text(alphabet="{}[]',:\"0123456789.eE+-npTFNIaifulsrTrue#/*\n ()_", max_size=60))
+def test_any_text_parses_or_is_a_problem(text: str) -> None:
+    try:
+        load_json_bytes(text.encode(), "m.json")
+    except JSONDecodeProblem as e:
+        assert str(e).startswith("m.json: ")

@@ -178,3 +178,81 @@ def test_missing_member_folder_is_listed(raw):
     assert ep.missing == ["rgb_rear"] and ep.problems == []
     assert validate_episode(ep).problems == [
         "ep_b/rgb_rear/: camera declared in episode.json has no image in any frame"]
+
+
+# ---- hostile input (issue 13 §4): every failure of a frame is a problem record ---------------------
+
+import shutil                                                         # noqa: E402
+
+from hypothesis import HealthCheck, given, settings                   # noqa: E402
+from hypothesis import strategies as st                               # noqa: E402
+
+from datakit.formats.native import NativeReader as _Native            # noqa: E402
+from tests.datakit.hostile import SMALL_LIMITS, json_values, only_problems, set_path   # noqa: E402
+
+_FIELDS = [("frame",), ("timestamp",), ("location",), ("rotation", "yaw"), ("speed",), ("control", "brake"),
+           ("control",), ("command",), ("route",), ("imu", "compass"), ("gnss",), ("traffic_light", "state"),
+           ("lead_vehicle", "distance"), ("events", "collision"), ("target_point",), ("extra",), ("schema_version",)]
+_META = [("dt",), ("fps",), ("cameras",), ("cameras", "rgb_front", "width"), ("cameras", "rgb_front", "fov"),
+         ("episode_id",), ("town",), ("geo_reference",), ("frames",), ("schema_version",), ("x",)]
+
+
+@pytest.fixture(scope="module")
+def template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("native_fuzz") / "raw"
+    write_native_episode(root, "ep_0", frames=3, size=16, seed=3)
+    return root
+
+
+def _copy(template: Path, tmp: Path) -> Path:
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(template, tmp)
+    return tmp
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(field=st.sampled_from(_FIELDS), value=json_values)
+def test_any_value_at_any_measurement_field_is_a_problem_record(template: Path, tmp_path: Path, field: tuple,
+                                                                value: object) -> None:
+    root = _copy(template, tmp_path / "raw")
+    path = root / "ep_0/measurements/000001.json"
+    path.write_text(json.dumps(set_path(json.loads(path.read_text()), field, value)))
+    (res,) = only_problems(_Native(SMALL_LIMITS), root)
+    assert res.frames_seen == 3
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(field=st.sampled_from(_META), value=json_values)
+def test_any_value_at_any_episode_json_field_is_a_problem_record(template: Path, tmp_path: Path, field: tuple,
+                                                                 value: object) -> None:
+    import math
+
+    root = _copy(template, tmp_path / "raw")
+    path = root / "ep_0/episode.json"
+    path.write_text(json.dumps(set_path(json.loads(path.read_text()), field, value)))
+    (res,) = only_problems(_Native(SMALL_LIMITS), root)
+    json.dumps(res.meta, allow_nan=False)       # what reaches the journal and index.json is always valid JSON
+    assert all(not isinstance(v, float) or math.isfinite(v) for v in res.meta.values())
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(which=st.sampled_from(["ep_0/measurements/000001.json", "ep_0/episode.json", "ep_0/rgb_front/000001.jpg",
+                              "ep_0/seg_front/000002.png"]), data=st.binary(max_size=200))
+def test_any_bytes_in_any_file_are_a_problem_record(template: Path, tmp_path: Path, which: str, data: bytes) -> None:
+    root = _copy(template, tmp_path / "raw")
+    (root / which).write_bytes(data)
+    (res,) = only_problems(_Native(SMALL_LIMITS), root)
+    assert res.frames_seen == 3
+
+
+def test_non_ascii_digits_and_huge_frame_numbers_are_not_frames(tmp_path: Path) -> None:
+    root = tmp_path / "raw"
+    write_native_episode(root, "ep_0", frames=2, size=16)
+    m = root / "ep_0/measurements"
+    (m / "٠٠٠٠٠١.json").write_text((m / "000001.json").read_text())       # Arabic-Indic digits
+    (m / "99999999999.json").write_text((m / "000001.json").read_text())
+    ep = _Native().read_episode(root, "ep_0")
+    assert [f.frame for f in ep.frames] == [0, 1]                           # no frame 1 collides with "٠٠٠٠٠١"
+    assert ep.problems == [
+        "ep_0/measurements/99999999999.json: frame number 99999999999 is beyond the largest frame index 99999999",
+        "ep_0/measurements/٠٠٠٠٠١.json: unexpected entry, expected files named NNNNNN.json"]

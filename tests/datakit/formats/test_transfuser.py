@@ -246,3 +246,96 @@ def test_wrong_kinds_are_problems_naming_the_field(tmp_path: Path, key: str, val
     ep, = TransfuserReader().iter_episodes(tmp_path)
     assert ep.frames[1].problems == [f"route_00/measurements/0001.json: {message}"]
     assert [f.problems for f in (ep.frames[0], ep.frames[2])] == [[], []]
+
+
+# ---- hostile input (issue 13 §3, §4, §5) ------------------------------------------------------------
+
+import gzip                                                            # noqa: E402
+import shutil                                                          # noqa: E402
+
+from hypothesis import HealthCheck, given, settings                    # noqa: E402
+from hypothesis import strategies as st                                # noqa: E402
+
+from datakit.errors import NameCollisionError                          # noqa: E402
+from datakit.limits import Limits                                      # noqa: E402
+from tests.datakit.hostile import SMALL_LIMITS, json_values, only_problems   # noqa: E402
+from tests.datakit.test_imagesize import png_bomb                      # noqa: E402
+
+_KEYS = ["x", "y", "theta", "speed", "target_speed", "x_command", "y_command", "command", "steer", "throttle",
+         "brake", "light_hazard", "waypoints", "junction", "vehicle_hazard", "weather", "unknown"]
+
+
+@pytest.fixture(scope="module")
+def route_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("tf_fuzz") / "raw"
+    write_transfuser2022_route(root / "route_00", expert_drive(3))
+    return root
+
+
+def _fresh(template: Path, tmp: Path) -> Path:
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(template, tmp)
+    return tmp
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(key=st.sampled_from(_KEYS), value=json_values, gz=st.booleans())
+def test_any_value_at_any_key_is_a_problem_record(route_template: Path, tmp_path: Path, key: str, value: object,
+                                                  gz: bool) -> None:
+    import json
+
+    root = _fresh(route_template, tmp_path / "raw")
+    path = root / "route_00/measurements/0001.json"
+    text = json.dumps({**json.loads(path.read_text()), key: value})
+    if gz:
+        path.unlink()
+        path.with_suffix(".json.gz").write_bytes(gzip.compress(text.encode()))
+    else:
+        path.write_text(text)
+    (res,) = only_problems(TransfuserReader(limits=SMALL_LIMITS), root)
+    assert res.frames_seen == 3
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(which=st.sampled_from(["measurements/0001.json", "rgb/0001.png", "semantics/0002.png"]),
+       data=st.binary(max_size=200), gz_header=st.booleans())
+def test_any_bytes_in_any_file_are_a_problem_record(route_template: Path, tmp_path: Path, which: str, data: bytes,
+                                                    gz_header: bool) -> None:
+    root = _fresh(route_template, tmp_path / "raw")
+    (root / "route_00" / which).write_bytes((b"\x1f\x8b\x08\x00" if gz_header else b"") + data)
+    (res,) = only_problems(TransfuserReader(limits=SMALL_LIMITS), root)
+    assert res.frames_seen == 3
+
+
+def test_bombs_and_corrupt_gzip_are_quarantined_naming_the_limit(tmp_path: Path) -> None:
+    route = tmp_path / "raw" / "route_00"
+    write_transfuser_route(route, 4, cameras=("rgb_front",), extra_folders=())
+    (route / "measurements" / "0001.json").unlink()
+    (route / "measurements" / "0001.json.gz").write_bytes(gzip.compress(b"[" + b"0," * (4 << 20) + b"0]", 9))
+    (route / "measurements" / "0002.json").unlink()
+    (route / "measurements" / "0002.json.gz").write_bytes(b"\x1f\x8b\x08\x00" + bytes(range(100)))
+    (route / "semantics" / "0003.png").write_bytes(png_bomb(30000, 30000))
+    limits = Limits(max_json_bytes=1 << 20)
+    (res,) = only_problems(TransfuserReader(limits=limits), tmp_path / "raw", limits)
+    reasons = {q["frame"]: q["reason"] for q in res.quarantine}
+    assert reasons[1] == "route_00/measurements/0001.json.gz: inflates to more than max_json_bytes (1 MiB); not read"
+    assert reasons[2].startswith("route_00/measurements/0002.json.gz: gzip data is corrupt")
+    assert reasons[3].startswith("route_00/semantics/0003.png: declares 30000x30000 px (900,000,000 pixels)")
+    assert len(res.samples) == 1
+
+
+def test_two_routes_mapping_to_one_id_are_an_error_naming_both(tmp_path: Path) -> None:
+    for name in ("a b", "a_b"):
+        write_transfuser_route(tmp_path / name, 2, cameras=("rgb_front",), extra_folders=())
+    with pytest.raises(NameCollisionError, match=r"route folders 'a b' and 'a_b' both map to episode id 'a_b'"):
+        TransfuserReader().list_episodes(tmp_path)
+
+
+def test_non_ascii_digit_stems_are_not_frames(tmp_path: Path) -> None:
+    route = tmp_path / "route_00"
+    write_transfuser_route(route, 2, cameras=("rgb_front",), extra_folders=())
+    (route / "measurements" / "０００１.json").write_text("{}")          # fullwidth digits
+    (route / "measurements" / "²³.json").write_text("{}")                 # int("²³") raises
+    ep, = TransfuserReader().iter_episodes(tmp_path)
+    assert [f.frame for f in ep.frames] == [0, 1]
+    assert ep.meta["ignored_files"] == ["route_00/measurements/²³.json", "route_00/measurements/０００１.json"]
