@@ -98,7 +98,7 @@ def episode_id_problem(episode: str) -> str | None:
     """Why an id taken from the input cannot name an episode (schema: ``[A-Za-z0-9_-]{1,72}``); None if it can."""
     if _EPISODE_ID.fullmatch(episode):
         return None
-    shown = episode.encode("utf-8", "backslashreplace").decode("ascii", "backslashreplace")
+    shown = episode.encode("ascii", "backslashreplace").decode("ascii")
     shown = shown if len(shown) <= 80 else shown[:77] + "..."
     return (f"{shown}: episode id must be 1 to {MAX_EPISODE_ID} of A-Z a-z 0-9 _ - (it becomes part of WebDataset "
             f"keys and tar member names); rename the folder")

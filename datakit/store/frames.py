@@ -74,7 +74,7 @@ def load_frames(root: Path) -> Any:
     except (pa.ArrowException, OSError, ValueError) as e:
         raise IndexMismatchError(f"{path}: not a readable parquet file ({str(e).splitlines()[0][:200]}); "
                                  f"re-run `datakit ingest`") from e
-    wrong = [f"{c} (missing)" if c not in table.column_names else f"{c} ({table.schema.field(c).type}, expected {t})"
+    wrong = [f"{c} (missing)" if c not in table.column_names else f"{c} ({table.schema.field(c).type}, expected {t()})"
              for c, t in _column_types().items()
              if c not in table.column_names or not table.schema.field(c).type.equals(t())]
     if wrong:

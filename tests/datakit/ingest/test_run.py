@@ -461,3 +461,118 @@ def test_dead_worker_is_an_error_and_resumable(raw: Path, tmp_path: Path, monkey
     ref = tmp_path / "ref"
     ingest(_cfg(raw, ref, workers=2))
     assert _files(out) == _files(ref)
+
+
+# ---- hostile conditions of a run (issue 13 §4, §5) ------------------------------------------------
+
+def test_resume_refuses_raw_input_that_changed_naming_the_episodes(tmp_path: Path) -> None:
+    raw = _raw(tmp_path / "raw")
+    out = tmp_path / "ds"
+    with pytest.raises(_Kill):
+        ingest(_cfg(raw, out, val_fraction=0.0), on_shard=_interrupt_after(6))
+    kept = [json.loads(x)["episode"] for x in (out / JOURNAL_FILE).read_text().splitlines()
+            if json.loads(x)["kind"] == "episode"]
+    assert kept[:2] == ["ep_a", "ep_b"]
+    m = raw / "ep_a" / "measurements" / "000003.json"                   # a value changed, same size
+    record = json.loads(m.read_text())
+    m.write_text(m.read_text().replace(f'"throttle": {record["control"]["throttle"]}', '"throttle": 0.0' + "1" *
+                                       (len(str(record["control"]["throttle"])) - 3)))
+    assert json.loads(m.read_text())["control"]["throttle"] != record["control"]["throttle"]
+    n = raw / "ep_a" / "measurements" / "000004.json"                   # only whitespace: the same content
+    n.write_text(n.read_text().replace(": ", ":  ", 1))
+    img = raw / "ep_b" / "rgb_front" / "000001.jpg"
+    data = bytearray(img.read_bytes())
+    data[300] ^= 1
+    img.write_bytes(bytes(data))
+    with pytest.raises(ConfigError, match=r"cannot resume .*: the raw input of 2 episode\(s\) already written changed "
+                                          r"since the interrupted run \(ep_a, ep_b: content digest differs\); rerun "
+                                          r"with --overwrite"):
+        ingest(_cfg(raw, out, val_fraction=0.0, resume=True))
+    ingest(_cfg(raw, out, val_fraction=0.0, overwrite=True))           # as it is now: fine
+
+
+def test_a_damaged_journal_is_refused_not_guessed_at(raw: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    with pytest.raises(_Kill):
+        ingest(_cfg(raw, out), on_shard=_interrupt_after(6))
+    lines = (out / JOURNAL_FILE).read_text().splitlines()
+    i = next(n for n, x in enumerate(lines) if json.loads(x)["kind"] == "episode")
+    rec = json.loads(lines[i])
+    rec["samples"] = "many"
+    lines[i] = json.dumps(rec)
+    (out / JOURNAL_FILE).write_text("\n".join(lines) + "\n")
+    with pytest.raises(ConfigError, match=r"journal record \d+ is damaged \(ValueError: samples must be an integer "
+                                          r">= 0, got 'many'\); rerun with --overwrite"):
+        ingest(_cfg(raw, out, resume=True))
+
+
+@pytest.mark.parametrize("where", ["shard", "journal", "parquet"])
+def test_disk_full_is_one_error_naming_the_output_and_resume(raw: Path, tmp_path: Path, where: str,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+
+    from datakit.ingest import journal as journal_module
+    from datakit.store import frames as frames_module, shards as shards_module
+
+    def full(*_: Any, **__: Any) -> None:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    target = {"shard": (shards_module.ShardWriter, "add"), "journal": (journal_module.Journal, "episode"),
+              "parquet": (frames_module, "write_frames")}[where]
+    monkeypatch.setattr(*target, full)
+    if where == "parquet":
+        import datakit.ingest.run as run_module
+        monkeypatch.setattr(run_module, "write_frames", full)
+    out = tmp_path / "ds"
+    with pytest.raises(OutputNotWritableError, match=rf"{out}: writing the dataset failed \(No space left on device\); "
+                                                     r"free space or fix the output, then continue with --resume"):
+        ingest(_cfg(raw, out))
+    assert not (out / "index.json").exists() and (out / JOURNAL_FILE).exists()
+    assert not (out / ".datakit.lock").exists()                        # the lock is released
+    monkeypatch.undo()
+    ingest(_cfg(raw, out, resume=True))                                # space freed: the run finishes
+    assert load_index(out)["frames_ingested"] == len(EPISODES) * FRAMES - 1
+
+
+def test_episode_metadata_with_huge_or_non_finite_numbers_never_reaches_the_journal(tmp_path: Path) -> None:
+    raw = _raw(tmp_path / "raw")
+    meta = json.loads((raw / "ep_a" / "episode.json").read_text())
+    meta["dt"] = 1e308
+    meta["cameras"]["rgb_front"]["fov"] = float("nan")
+    meta["extra"] = float("inf")
+    (raw / "ep_a" / "episode.json").write_text(json.dumps(meta))
+    out = tmp_path / "ds"
+    summary = ingest(_cfg(raw, out))
+    assert summary.episodes_quarantined == 1
+    index = load_index(out)
+    entry = index["episodes"]["ep_a"]
+    assert "dt must be within ±1e+20, got 1e+308" in entry["quarantined"]
+    assert "cameras.rgb_front.fov must be finite, got NaN" in entry["quarantined"]
+    assert entry["cameras"] is None and entry["dt"] == 1e308            # NaN: not recorded; 1e308: valid JSON
+
+
+def test_a_measurement_with_a_huge_array_does_not_become_thousands_of_statistics(tmp_path: Path) -> None:
+    raw = _raw(tmp_path / "raw")
+    m = raw / "ep_a" / "measurements" / "000001.json"
+    record = json.loads(m.read_text())
+    record["junk"] = [0.5] * 100_000
+    record["many"] = {f"k{i}": float(i) for i in range(2000)}
+    m.write_text(json.dumps(record))
+    out = tmp_path / "ds"
+    ingest(_cfg(raw, out))
+    stats = json.loads((out / "stats.json").read_text())
+    assert not any(name.startswith("junk") for name in stats["fields"])
+    assert sum(name.startswith("many.") for name in stats["fields"]) < 512
+    assert (out / "stats.json").stat().st_size < 200_000
+
+
+def test_an_invalid_episode_id_is_quarantined_with_its_frames_counted(tmp_path: Path) -> None:
+    raw = _raw(tmp_path / "raw")
+    shutil.copytree(raw / "ep_a", raw / "ep ä")
+    meta = json.loads((raw / "ep ä" / "episode.json").read_text())
+    meta["episode_id"] = "ep ä"
+    (raw / "ep ä" / "episode.json").write_text(json.dumps(meta))
+    summary = ingest(_cfg(raw, tmp_path / "ds"))
+    index = load_index(tmp_path / "ds")
+    assert index["episodes"]["ep ä"]["frames_seen"] == FRAMES and summary.frames_seen == 5 * FRAMES
+    assert index["episodes"]["ep ä"]["quarantined"].startswith(
+        "ep \\xe4: episode id must be 1 to 72 of A-Z a-z 0-9 _ -")

@@ -329,3 +329,20 @@ def test_config_errors_and_warning(dataset):
         Loader(_cfg(dataset, history=41))
     cfg = _cfg(dataset, preprocess=Preprocess(resize=(8, 8)))
     assert LoaderConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_offsets_beyond_the_shard_are_skipped_with_skip_corrupt_not_a_memory_error(dataset, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(dataset, ds)
+    side = ds / "shards" / "train-000002.offsets.json"
+    doc = json.loads(side.read_text())
+    for member in doc["samples"][3]["members"]:
+        doc["samples"][3]["members"][member] = [10**15, 10**12]            # what a damaged sidecar says
+    side.write_text(json.dumps(doc))
+    with pytest.raises(ShardCorruptError, match=r"at \[1000000000000000, 1001000000000000\) lies outside the "
+                                                r"\d+-byte shard"):
+        list(Loader(_cfg(ds, shuffle=False)))
+    skipping = Loader(_cfg(ds, skip_corrupt=True, shuffle=False))
+    with pytest.warns(UserWarning, match=r"skipped \d+ unreadable sample\(s\)"):
+        batches = list(skipping)
+    assert 0 < len(skipping.skipped[0]) and len(_indices(batches)) + len(skipping.skipped[0]) == 150

@@ -142,3 +142,50 @@ def test_split_by_fraction_is_deterministic_and_exact() -> None:
 def test_split_by_field() -> None:
     assert split_by_field({"town": "Town02"}, "town", ("Town02", "Town05")) == "val"
     assert split_by_field({"town": "Town01"}, "town", ("Town02",)) == "train"
+
+
+# ---- an edited or damaged index is refused naming the field (issue 13 §4) ----------------------------
+
+@pytest.mark.parametrize("change, message", [
+    ({"shards": "oops"}, "shards must be a list of shard entries, got a string 'oops'"),
+    ({"frames_seen": float("nan")}, "frames_seen must be an integer >= 0, got a number nan"),
+    ({"frames_ingested": -3}, "frames_ingested must be an integer >= 0, got an integer -3"),
+    ({"episodes": []}, "episodes must be an object, got a list"),
+    ({"episodes": {"e": {"split": "train", "frames_seen": 1, "frames_ingested": 5}}},
+     "episodes\\['e'\\] needs split \\(a string\\) and frames_seen >= frames_ingested"),
+    ({"shards": [{"path": "/etc/passwd", "split": "train", "samples": 1, "bytes": 1, "sha256": "x",
+                  "episodes": [], "offsets": "../x"}]},
+     "shards\\[0\\] has a missing or wrong-typed path \\('/etc/passwd' is not a path inside the dataset\\), "
+     "offsets \\('../x' is not a path inside the dataset\\)"),
+    ({"shards": [{"path": "shards/a.tar"}]}, "shards\\[0\\] has a missing or wrong-typed split, sha256, offsets, "
+                                             "samples, bytes, episodes"),
+])
+def test_wrong_types_in_index_are_refused_naming_the_field(tmp_path: Path, change: dict, message: str) -> None:
+    text = json.dumps({**_INDEX, **change})
+    (tmp_path / "index.json").write_text(text)
+    with pytest.raises(IndexMismatchError, match=f"index.json: {message}"):
+        load_index(tmp_path)
+
+
+def test_deep_or_huge_index_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "index.json").write_text('{"a": ' * 5000 + "1" + "}" * 5000)
+    with pytest.raises(IndexMismatchError, match="index.json: nests deeper than max_json_depth"):
+        load_index(tmp_path)
+
+
+def test_unreadable_frames_parquet_and_wrong_columns(tmp_path: Path) -> None:
+    import pyarrow as pa
+
+    (tmp_path / "frames.parquet").write_bytes(b"PAR1 not really PAR1")
+    with pytest.raises(IndexMismatchError, match=r"frames.parquet: not a readable parquet file \("):
+        load_frames(tmp_path)
+    pq.write_table(pa.table({"key": ["a"], "frame": ["zero"]}), tmp_path / "frames.parquet")
+    with pytest.raises(IndexMismatchError, match=r"columns not as documented: episode \(missing\), frame \(string, "
+                                                 r"expected int64\)"):
+        load_frames(tmp_path)
+
+
+def test_stats_leaves_are_bounded(tmp_path: Path) -> None:
+    m = {"speed": 1.0, "junk": list(range(100)), "many": {f"k{i}": i for i in range(50)}}
+    fields = sample_numeric_fields(m, {"speed": 1.0}, max_leaves=20)
+    assert len(fields) == 20 and "targets.speed" in fields and not any(k.startswith("junk") for k in fields)

@@ -193,3 +193,49 @@ def test_webdataset_reads_in_memory_stream(tmp_path: Path) -> None:
     write_shard(path, _samples(2))
     with tarfile.open(fileobj=io.BytesIO(path.read_bytes()), mode="r|") as tar:
         assert [m.name for m in tar][-1] == "ep_000001.json"
+
+
+# ---- damaged sidecars (issue 13 §3, §5) ---------------------------------------------------------------
+
+def _one_shard(tmp_path: Path) -> Path:
+    return Path(write_shard(tmp_path / "t.tar", [(f"ep_{i:06d}", [("rgb_front.jpg", b"\xff\xd8" + bytes([i]) * 300),
+                                                                  ("json", b'{"i": %d}' % i)]) for i in range(3)]).path)
+
+
+@pytest.mark.parametrize("where, message", [
+    ([1e15, 1e12], "member 'json' must be \\[offset, size\\], two integers >= 0, got \\[1000000000000000.0, 1000000000000.0\\]"),
+    ([-1, 5], "member 'json' must be \\[offset, size\\], two integers >= 0, got \\[-1, 5\\]"),
+    ("oops", "member 'json' must be \\[offset, size\\], two integers >= 0, got 'oops'"),
+])
+def test_a_malformed_sidecar_entry_is_refused_when_loaded(tmp_path: Path, where: object, message: str) -> None:
+    shard = _one_shard(tmp_path)
+    side = offsets_path(shard)
+    doc = json.loads(side.read_text())
+    doc["samples"][1]["members"]["json"] = where
+    side.write_text(json.dumps(doc))
+    with pytest.raises(ShardCorruptError, match=r"t\.offsets\.json: malformed offsets sidecar \(sample 1: " + message):
+        load_offsets(shard)
+
+
+def test_reads_are_checked_against_the_shard_size_before_reading(tmp_path: Path) -> None:
+    shard = _one_shard(tmp_path)
+    with ShardFile(shard) as f:
+        with pytest.raises(ShardCorruptError, match=r"data at \[1000000000000000, 1001000000000000\) lies outside "
+                                                    r"the \d+-byte shard \(truncated\?\)"):
+            f.read(10**15, 10**12)
+        with pytest.raises(ShardCorruptError, match="lies outside"):
+            f.read(-5, 10)
+
+
+def test_swapped_offsets_are_caught_by_the_tar_headers(tmp_path: Path) -> None:
+    shard = _one_shard(tmp_path)
+    side = offsets_path(shard)
+    doc = json.loads(side.read_text())
+    doc["samples"][0]["members"], doc["samples"][1]["members"] = doc["samples"][1]["members"], doc["samples"][0]["members"]
+    side.write_text(json.dumps(doc))
+    with ShardFile(shard) as f:
+        f.check_headers(f.samples[2])                                       # untouched: fine
+        with pytest.raises(ShardCorruptError, match=r"the offsets sidecar puts sample ep_000000 member rgb_front\.jpg "
+                                                    r"\(302 bytes\) at byte \d+, but the tar header there is "
+                                                    r"'ep_000001\.rgb_front\.jpg' \(302 bytes\)"):
+            f.check_headers(f.samples[0])

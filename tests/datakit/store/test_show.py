@@ -119,3 +119,28 @@ def test_show_and_stats_on_real_ingest_output(tmp_path: Path) -> None:
     stats = dataset_stats(out)
     assert stats["frames"] == 12 and stats["counts"]["town"] == {"Town01": 6, "Town02": 6}
     assert stats["balance"]["light"] == {"1 green/none": 12} and stats["balance"]["lead_class"] == {"2 20-30 m": 12}
+
+
+def test_zeroed_json_member_and_bad_offsets_are_one_error(dataset: Path, tmp_path: Path) -> None:
+    import json
+    import shutil
+
+    from datakit.errors import ShardCorruptError
+    from datakit.store.show import show_frame
+
+    ds = tmp_path / "copy"
+    shutil.copytree(dataset, ds)
+    side = sorted((ds / "shards").glob("*.offsets.json"))[0]
+    doc = json.loads(side.read_text())
+    key, (o, n) = doc["samples"][0]["key"], doc["samples"][0]["members"]["json"]
+    tar = side.with_name(side.name.replace(".offsets.json", ".tar"))
+    data = bytearray(tar.read_bytes())
+    data[o:o + n] = b"\0" * n
+    tar.write_bytes(bytes(data))
+    with pytest.raises(ShardCorruptError, match=rf"sample {key}: the json member does not parse \(Expecting value"):
+        show_frame(ds, key, tmp_path / "a.png")
+    k1 = doc["samples"][1]["key"]
+    doc["samples"][1]["members"]["json"] = [10**12, 10**9]
+    side.write_text(json.dumps(doc))
+    with pytest.raises(ShardCorruptError, match=rf"lies outside the \d+-byte shard"):
+        show_frame(ds, k1, tmp_path / "b.png")

@@ -203,3 +203,40 @@ def test_malformed_sidecar_is_named(dataset: Path) -> None:
     messages = [str(p) for p in verify_dataset(dataset).problems]
     assert ("shards/train-000001.tar: offsets sidecar train-000001.offsets.json malformed "
             "('samples' is not a list)") in messages
+
+
+# ---- what an edited dataset hides (issue 13 §4) --------------------------------------------------------
+
+def test_nan_counts_are_refused_naming_the_field(dataset: Path) -> None:
+    from datakit.errors import IndexMismatchError
+
+    text = (dataset / "index.json").read_text().replace('"frames_seen": ', '"frames_seen": NaN, "was": ', 1)
+    (dataset / "index.json").write_text(text)
+    with pytest.raises(IndexMismatchError, match="index.json: frames_seen must be an integer >= 0, got a number nan"):
+        verify_dataset(dataset)
+
+
+def test_edited_per_episode_counts_are_noticed(dataset: Path) -> None:
+    index = _index(dataset)
+    first = next(iter(index["episodes"]))
+    index["episodes"][first]["frames_ingested"] -= 1
+    (dataset / "index.json").write_text(json.dumps(index))
+    messages = [p.message for p in verify_dataset(dataset).problems]
+    assert any(m.startswith("index.json: the episodes' frames_ingested add up to") for m in messages), messages
+    assert any(f"episode {first} lists" in m and "frames.parquet has" in m for m in messages), messages
+
+
+def test_garbage_quarantine_and_stats_are_noticed(dataset: Path) -> None:
+    (dataset / "quarantine.jsonl").write_text('{"episode": "ep_0001", "frame": "x", "reason": "r", "problems": []}\n')
+    (dataset / "stats.json").write_text('{"frames": 11, "fields": {"speed": {"count": 3, "mean": NaN, '
+                                        '"std": 0, "min": 0, "max": 0}}}')
+    messages = [p.message for p in verify_dataset(dataset).problems]
+    assert "quarantine.jsonl:1: frame must be an integer >= 0 or null, got 'x'" in messages
+    assert any("stats.json: fields['speed'] must hold count (integer) and finite mean/std/min/max" in m
+               for m in messages), messages
+
+
+def test_quarantine_that_does_not_account_for_the_quarantined_frames(dataset: Path) -> None:
+    (dataset / "quarantine.jsonl").write_text("")
+    messages = [p.message for p in verify_dataset(dataset).problems]
+    assert "quarantine.jsonl accounts for 0 quarantined frame(s), index.json frames_quarantined is 1" in messages

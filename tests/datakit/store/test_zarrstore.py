@@ -177,3 +177,39 @@ def test_summary_line_reports_fields_not_stored_as_arrays(store: Path) -> None:
                              "(e.g. ep_a: measurement.x: rows of different shapes)")
     group = zarr.open_group(str(store), mode="r")
     assert all(group[f"episodes/{e}"].attrs["skipped"] == [] for e in ("ep_a", "ep_b"))
+
+
+# ---- an inconsistent dataset is refused, not half exported (issue 13 §5) ----------------------------------
+
+def _copy(dataset: Path, tmp_path: Path) -> Path:
+    import shutil
+
+    shutil.copytree(dataset, tmp_path / "ds")
+    return tmp_path / "ds"
+
+
+def test_a_lost_shard_entry_stops_the_export(dataset: Path, tmp_path: Path) -> None:
+    from datakit.errors import IndexMismatchError
+
+    ds = _copy(dataset, tmp_path)
+    index = json.loads((ds / "index.json").read_text())
+    index["shards"].pop()
+    (ds / "index.json").write_text(json.dumps(index))
+    with pytest.raises(IndexMismatchError, match=r"disagree, so nothing was exported: index.json: frames_ingested is "
+                                                 r"\d+ but the shards list \d+ samples"):
+        export_zarr(ds, tmp_path / "x.zarr")
+    assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "x.zarr.partial").exists()
+
+
+def test_swapped_offsets_stop_the_export(dataset: Path, tmp_path: Path) -> None:
+    from datakit.errors import IndexMismatchError
+
+    ds = _copy(dataset, tmp_path)
+    side = sorted((ds / "shards").glob("*.offsets.json"))[0]
+    doc = json.loads(side.read_text())
+    doc["samples"][0]["key"], doc["samples"][1]["key"] = doc["samples"][1]["key"], doc["samples"][0]["key"]
+    side.write_text(json.dumps(doc))
+    with pytest.raises(IndexMismatchError, match=r"nothing was exported: .*the offsets sidecar puts sample ep_a_000001 "
+                                                 r"member rgb_front\.\w+ \(\d+ bytes\) at byte \d+, but the tar header "
+                                                 r"there is 'ep_a_000000"):
+        export_zarr(ds, tmp_path / "x.zarr")
