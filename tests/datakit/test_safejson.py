@@ -52,9 +52,9 @@ def test_inflate_stops_at_the_limit_without_inflating_the_rest() -> None:
 
 @pytest.mark.parametrize("data, message", [
     (b"\x1f\x8b\x08\x00" + bytes(range(200)), "gzip data is corrupt"),
-    (gzip.compress(b'{"a": 1}')[:-6], "gzip data is truncated"),
-    (gzip.compress(b'{"a": 1}') + b"junk", "4 bytes of garbage after the gzip data"),
-])
+    (gzip.compress(b'{"a": 1}', mtime=0)[:-6], "gzip data is truncated"),
+    (gzip.compress(b'{"a": 1}', mtime=0) + b"junk", "4 bytes of garbage after the gzip data"),
+], ids=["corrupt", "truncated", "trailing"])
 def test_corrupt_truncated_or_trailed_gzip_is_a_problem(data: bytes, message: str) -> None:
     with pytest.raises(JSONDecodeProblem, match=f"^g: {message}"):
         inflate(data, 1 << 20, "g")
