@@ -1,7 +1,8 @@
 """The import layers of docs/architecture.md, checked on the source: every import points down, none is private.
 
 Layers, bottom up (a module may import its own package and any lower layer, never a sibling or a
-higher one): ground (``datakit.schema``, ``datakit.errors``, ``datakit.media``) → ``datakit.formats``,
+higher one): ground (the top-level modules: ``datakit.schema``, ``errors``, ``media``, ``imagesize``, ``limits``,
+``safejson``, ``outputs``) → ``datakit.formats``,
 ``datakit.synth`` → ``datakit.store`` → ``datakit.ingest``, ``datakit.load`` → ``datakit.cli``.
 ``models`` imports nothing of ``datakit`` or ``pipelines``; ``datakit`` imports nothing of ``models``
 or ``pipelines``; nothing in ``datakit`` or ``models`` imports ``pipelines``.
