@@ -237,7 +237,7 @@ def iter_shard_samples(fileobj: BinaryIO, name: str, limits: Limits = DEFAULT_LI
 
 
 def _printable(text: str) -> str:
-    text = text.encode("utf-8", "backslashreplace").decode("ascii", "backslashreplace")
+    text = text.encode("ascii", "backslashreplace").decode("ascii")
     return text if len(text) <= 80 else text[:77] + "..."
 
 

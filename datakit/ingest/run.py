@@ -35,6 +35,7 @@ from datakit.ingest.config import IngestConfig
 from datakit.ingest.episode import EpisodeResult, content_digest, episode_results
 from datakit.ingest.journal import (Journal, ResumePlan, clean_shards_dir, iter_journal, journal_files, plan_resume,
                                     restart_journal)
+from datakit.limits import Limits
 from datakit.outputs import check_apart, output_lock, refuse_foreign
 from datakit.safejson import JSONDecodeProblem, read_json_file
 from datakit.ingest.splits import SPLITS, split_by_field, split_by_fraction
@@ -202,6 +203,8 @@ def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) ->
         except (OSError, ValueError, RecursionError) as e:
             raise ConfigError(f"cannot resume {out}: {paths.config.name} is unreadable ({e}); use --overwrite") from e
         now = cfg.to_dict(runtime=False)
+        if isinstance(stored, dict) and "limits" not in stored:      # written before limits existed: the defaults
+            stored = {**stored, "limits": Limits().to_dict()}
         if not isinstance(stored, dict) or {k: stored.get(k) for k in now} != now:
             changed = sorted(k for k in now if not isinstance(stored, dict) or stored.get(k) != now[k])
             raise ConfigError(f"cannot resume {out}: options differ from the interrupted run "

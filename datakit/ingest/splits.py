@@ -19,7 +19,8 @@ SPLIT_FIELDS: tuple[str, ...] = ("town", "weather")   # episode.json fields usab
 
 def episode_hash(episode: str, seed: int) -> str:
     """The seeded, platform-independent hash that orders episodes for the fraction split."""
-    return hashlib.sha256(f"{seed}\0{episode}".encode()).hexdigest()
+    # surrogateescape: a folder name that is not UTF-8 hashes as its own bytes (it is quarantined, but ranked)
+    return hashlib.sha256(f"{seed}\0{episode}".encode("utf-8", "surrogateescape")).hexdigest()
 
 
 def split_by_fraction(episodes: Iterable[str], fraction: float, seed: int) -> dict[str, str]:

@@ -576,3 +576,13 @@ def test_an_invalid_episode_id_is_quarantined_with_its_frames_counted(tmp_path: 
     assert index["episodes"]["ep ä"]["frames_seen"] == FRAMES and summary.frames_seen == 5 * FRAMES
     assert index["episodes"]["ep ä"]["quarantined"].startswith(
         "ep \\xe4: episode id must be 1 to 72 of A-Z a-z 0-9 _ -")
+
+
+def test_folder_names_that_are_not_utf8_or_too_long_are_quarantined_not_a_crash(tmp_path: Path) -> None:
+    raw = _raw(tmp_path / "raw")
+    for name in (os.fsdecode(b"bad\xff"), "x" * 200):
+        shutil.copytree(raw / "ep_a", raw / name)
+    summary = ingest(_cfg(raw, tmp_path / "ds", format="native"))
+    assert summary.episodes_quarantined == 2 and summary.frames_seen == 6 * FRAMES
+    reasons = sorted(e["quarantined"][:30] for e in load_index(tmp_path / "ds")["episodes"].values() if e["quarantined"])
+    assert reasons == ["bad\\udcff: episode id must be ", "x" * 30]
