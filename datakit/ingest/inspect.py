@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from datakit.errors import ConfigError
+from datakit.errors import ConfigError, DatakitError
 from datakit.formats.base import NOT_READ_KEYS
 from datakit.formats.detect import AUTO, detect_format
 from datakit.ingest.validation import validate_episode
@@ -111,7 +111,14 @@ def inspect_raw(root: Path, cfg: InspectConfig | None = None, configs: Mapping[s
     problems: list[str] = []
     not_read: dict[str, set[str]] = {}
     for n, episode in enumerate(episodes[:cfg.max_episodes] if cfg.max_episodes else episodes):
-        ep = reader.read_episode(Path(root), episode)
+        try:
+            ep = reader.read_episode(Path(root), episode)
+        except (DatakitError, OSError) as e:          # as ingest would: a problem of that episode, not the end
+            problems.append(f"{episode}: cannot be read ({e})")
+            continue
+        except Exception as e:  # noqa: BLE001 - inspect reports what it cannot read and goes on
+            problems.append(f"{episode}: cannot be read ({type(e).__name__}: {e}); this is a datakit bug: please report it")
+            continue
         report.episodes_read += 1
         report.frames += len(ep.frames)
         present.update({m for f in ep.frames for m in f.images})
