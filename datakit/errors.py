@@ -19,6 +19,8 @@ __all__ = [
     "MissingKeyError",
     "LoaderError",
     "WorkerCrashError",
+    "StaleCacheError",
+    "CacheCorruptError",
 ]
 
 
@@ -71,3 +73,11 @@ class LoaderError(DatakitError, RuntimeError):
 
 class WorkerCrashError(DatakitError, RuntimeError):
     """A worker process died (killed, out of memory); the run can be resumed."""
+
+
+class StaleCacheError(DatakitError, ValueError):
+    """An embedding cache was made from other inputs than expected; the message names each changed component."""
+
+
+class CacheCorruptError(DatakitError, IOError):
+    """An embedding cache file is missing, truncated, or differs from its manifest or record."""
