@@ -166,9 +166,9 @@ def hash_arrays(arrays: Mapping[str, Any]) -> str:
     """
     h = hashlib.sha256()
     for name in sorted(arrays):
-        a = np.ascontiguousarray(arrays[name])
+        a = np.asarray(arrays[name])                 # torch: t.detach().cpu().numpy() (bf16: view as int16)
         h.update(canonical_json([name, a.dtype.str, list(a.shape)]).encode())
-        h.update(a.tobytes())
+        h.update(a.tobytes())                        # C order whatever the strides
     return h.hexdigest()
 
 

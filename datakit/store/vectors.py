@@ -187,6 +187,7 @@ class _KeyIndex:
     def gather_plan(self, keys: Sequence[str]) -> _Gather | int:
         """The batch's keys grouped by file, kept for the next call with equal keys; or the position of
         the first key not found."""
+        keys = keys if isinstance(keys, list) else list(keys)
         last = self._last
         if last is not None and last.keys == keys:
             return last

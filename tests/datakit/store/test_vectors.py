@@ -155,6 +155,8 @@ def test_hash_arrays_depends_on_values_names_and_dtypes() -> None:
     assert hash_arrays(a) != hash_arrays({**a, "w": a["w"] * 2})
     assert hash_arrays(a) != hash_arrays({**a, "w": a["w"].astype(np.float64)})
     assert hash_arrays(a) != hash_arrays({"w2": a["w"], "b": a["b"]})
+    assert hash_arrays({"w": a["w"].T.copy().T}) == hash_arrays({"w": a["w"]})      # strides do not count
+    assert hash_arrays({"n": np.int64(3)}) != hash_arrays({"n": np.array([3])})      # 0-d keeps its shape
 
 
 # ---- what changed ----------------------------------------------------------------------------------
@@ -237,6 +239,7 @@ def test_round_trip_equals_what_was_written(ds: Path, dtype: str) -> None:
             assert compare_vectors(got, want, dtype).ok
         assert np.array_equal(store.side(field, dtype=np.float32).get(query), got.astype(np.float32))
     assert store.get([], "latent_t").shape == (0, D)
+    assert np.array_equal(store.get(np.array(query[:5]), "latent_t"), store.get(tuple(query[:5]), "latent_t"))
 
 
 def test_files_read_back_with_plain_numpy_and_json(ds: Path) -> None:
