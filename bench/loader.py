@@ -19,6 +19,10 @@ sample JSON (one measurement field and two targets):
   (main process + workers): the same efficiency measured in CPU time, which other jobs on a shared
   machine disturb far less than wall-clock rates (``load_average`` is reported beside it);
   ``cpu_vs_per_file[W]`` likewise against the per-file Dataset;
+- ``reduced_decode_speedup``: loader samples/s (1 worker) of the four cameras decoded for the
+  networks (gray, 64 px, ``Preprocess(decode="auto")``: direct gray + libjpeg DCT scaling) over the
+  same loader with ``decode="full"`` (full-resolution colour decode → gray → area resize), no
+  segmentation, no JSON (target ≥ 3; issue 8 §5); ``reduced_decode_sps`` gives both rates;
 - ``rss_growth``: peak RSS of the loading process tree (a subprocess and its 2 workers, sampled
   every 20 ms, one full epoch) on a dataset with 8× the frames / on the 1× dataset (target ≤ 1.2).
   The 8× raw input repeats the episodes under new ids (hard links), then is ingested normally.
@@ -54,6 +58,7 @@ from datakit.store.index import load_index
 from datakit.ingest import IngestConfig, ingest
 from datakit.load.config import LoaderConfig
 from datakit.load.loader import Loader
+from datakit.load.preprocess import Preprocess
 from datakit.schema import CAMERAS, EPISODE_FILE, JSON_MEMBER, MEASUREMENTS_DIR, SEG_MEMBER, F, T
 from datakit.store.shards import load_offsets
 from datakit.synth import SynthConfig, synthesize
@@ -106,6 +111,23 @@ def _ensure_repeated(raw: Path, base: Path, times: int) -> Path:
 def _loader_cfg(ds: Path, workers: int) -> LoaderConfig:
     return LoaderConfig(dataset=str(ds), cameras=CAMERAS, seg=True, measurements=MEASUREMENTS, targets=TARGETS,
                         batch_size=BATCH, workers=workers, seed=1)
+
+
+def _network_cfg(ds: Path, decode: str) -> LoaderConfig:
+    return LoaderConfig(dataset=str(ds), cameras=CAMERAS, batch_size=BATCH, workers=1, seed=1,
+                        preprocess=Preprocess(color="gray", resize=(64, 64), decode=decode))
+
+
+def network_rate(ds: Path, decode: str, epochs: int = 2) -> float:
+    """Samples/s of the loader reading the four cameras as the networks want them (best later epoch)."""
+    loader = Loader(_network_cfg(ds, decode))
+    rates = []
+    for _ in range(epochs):
+        t0 = time.perf_counter()
+        n = sum(len(b["key"]) for b in loader)
+        rates.append(n / (time.perf_counter() - t0))
+    loader.close()
+    return max(rates[1:] or rates)
 
 
 # ---- the decode limit ----------------------------------------------------------------------------
@@ -259,7 +281,10 @@ def main(argv: list[str] | None = None) -> int:
     limit_cpu: dict[int, float] = {1: math.inf, 2: math.inf}
     loader_cpu: dict[int, float] = {1: math.inf, 2: math.inf}
     per_file_cpu: dict[int, float] = {1: math.inf, 2: math.inf}
+    network = {"auto": 0.0, "full": 0.0}
     for _ in range(args.repeats):
+        for mode in network:
+            network[mode] = max(network[mode], network_rate(ds, mode))
         for w in (1, 2):
             rate, cpu = decode_limit(ds, w)
             limit[w], limit_cpu[w] = max(limit[w], rate), min(limit_cpu[w], cpu)
@@ -288,6 +313,8 @@ def main(argv: list[str] | None = None) -> int:
         "load_average": round(os.getloadavg()[0], 2),
         "vs_per_file": {w: round(loader[w] / per_file[w], 3) for w in (1, 2)},
         "cpu_vs_per_file": {w: round(per_file_cpu[w] / loader_cpu[w], 3) for w in (1, 2)},
+        "reduced_decode_sps": {m: round(v, 1) for m, v in network.items()},
+        "reduced_decode_speedup": round(network["auto"] / network["full"], 3),
         "rss_peak_mb": {"1x": round(rss_small, 1), "8x": round(rss_big, 1)},
         "rss_growth": round(rss_big / rss_small, 3),
         "prepare_s": round(prepared, 1),

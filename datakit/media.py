@@ -11,7 +11,8 @@ import numpy as np
 
 from datakit.schema import NUM_SEG_CLASSES
 
-__all__ = ["check_image", "decode_image", "decode_seg", "single_thread_cv"]
+__all__ = ["check_image", "decode_image", "decode_seg", "decode_gray", "is_jpeg", "jpeg_size", "jpeg_reduction",
+           "single_thread_cv"]
 
 _CV_THREADS_SET = False
 
@@ -114,4 +115,75 @@ def decode_seg(data: bytes) -> np.ndarray:
         raise ValueError(f"not a decodable image ({len(data)} bytes)")
     if img.ndim != 2 or img.dtype != np.uint8:
         raise ValueError(f"segmentation must be single-channel uint8, got shape {img.shape} {img.dtype}")
+    return img
+
+
+# libjpeg's DCT-domain scaling (OpenCV IMREAD_REDUCED_*): the IDCT itself produces the 1/f image, so
+# a 4× smaller decode costs a fraction of a full one and is close to a full decode + area resize.
+_REDUCED_GRAY = {2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
+                 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
+_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}      # start-of-frame markers (not DHT, JPG, DAC)
+
+
+def is_jpeg(data: bytes | memoryview) -> bool:
+    """True when the bytes start like a JPEG (SOI marker)."""
+    return len(data) >= 3 and data[0] == 0xFF and data[1] == 0xD8 and data[2] == 0xFF
+
+
+def jpeg_size(data: bytes | memoryview) -> tuple[int, int] | None:
+    """``(height, width)`` px from a JPEG's start-of-frame segment, without decoding; None if not found.
+
+    Walks the marker segments from the start (a few, before the first scan); stops at the first
+    scan or at anything that is not a marker.
+    """
+    n, i = len(data), 2
+    if not is_jpeg(data):
+        return None
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:                                   # fill byte
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:         # markers without a length
+            i += 2
+            continue
+        if marker in _SOF:
+            if i + 9 > n:
+                return None
+            return (data[i + 5] << 8) | data[i + 6], (data[i + 7] << 8) | data[i + 8]
+        if marker == 0xDA:                                   # a scan before any frame header
+            return None
+        i += 2 + ((data[i + 2] << 8) | data[i + 3])
+    return None
+
+
+def jpeg_reduction(source: tuple[int, int], target: tuple[int, int]) -> int:
+    """The DCT scale-down 1/f (f in 8, 4, 2) for decoding a ``source`` (h, w) JPEG that is resized to
+    ``target`` (h, w) px; 1 = decode at full scale.
+
+    The largest f whose reduced image (libjpeg rounds up: ⌈side / f⌉) is the target exactly, or at
+    least twice the target on both sides, so the area resize that finishes it still averages ≥ 2×2
+    pixels per output pixel (close to a full decode + area resize: on synthetic-town frames the mean
+    difference is ≤ 0.15 grey levels at exact factors, ≤ 0.3 otherwise; bounded in the tests).
+    """
+    for f in (8, 4, 2):
+        h, w = -(-source[0] // f), -(-source[1] // f)
+        if (h, w) == tuple(target) or (h >= 2 * target[0] and w >= 2 * target[1]):
+            return f
+    return 1
+
+
+def decode_gray(data: bytes | memoryview, reduce: int = 1) -> np.ndarray:
+    """Decode JPEG/PNG bytes straight to ``(H, W)`` gray ``uint8``, a JPEG at 1/``reduce`` scale (2, 4, 8).
+
+    Raises:
+        ValueError: the bytes are empty or not a decodable image.
+    """
+    single_thread_cv()
+    flag = _REDUCED_GRAY[reduce] if reduce > 1 else cv2.IMREAD_GRAYSCALE
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flag) if len(data) else None
+    if img is None:
+        raise ValueError(f"not a decodable image ({len(data)} bytes)")
     return img

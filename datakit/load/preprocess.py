@@ -9,6 +9,14 @@ this config only, so later stages (the embedding cache) can key their outputs by
 Order of operations on a camera image: decode (RGB or grayscale) → crop → resize → rotate, all on
 ``uint8`` HWC arrays; normalisation ``(x / 255 - mean) / std`` is applied per batch
 (:meth:`Preprocess.normalise`), which is cheaper than per frame.
+
+Decoding only what the network needs (``decode="auto"``, the default): a gray image is decoded
+straight to gray (libjpeg skips the chroma), and when the resize shrinks a JPEG by 2×, 4× or 8×
+(no crop) it is decoded at that reduced scale by libjpeg's DCT scaling and finished with the exact
+(area) resize — 3–4× cheaper than a full colour decode at 256 → 64 px, within about a tenth of a grey
+level of it on average (``tests/datakit/load/test_preprocess.py``). ``decode="full"`` is the
+reference path: the full-resolution colour image, converted and resized. The choice is a pure
+function of the image bytes and the config, so equal inputs give equal arrays.
 """
 
 from __future__ import annotations
@@ -23,14 +31,15 @@ import cv2
 import numpy as np
 
 from datakit.errors import ConfigError
-from datakit.media import decode_image, decode_seg, single_thread_cv
+from datakit.media import decode_gray, decode_image, decode_seg, jpeg_reduction, jpeg_size, single_thread_cv
 
-__all__ = ["COLORS", "PREPROCESS_VERSION", "Preprocess"]
+__all__ = ["COLORS", "DECODES", "PREPROCESS_VERSION", "Preprocess"]
 
 COLORS: tuple[str, ...] = ("rgb", "gray")
+DECODES: tuple[str, ...] = ("auto", "full")
 # Bumped whenever the code below changes what a given config produces, so fingerprints of
-# caches made by older code stop matching.
-PREPROCESS_VERSION = 1
+# caches made by older code stop matching (2: direct gray and reduced-scale JPEG decode).
+PREPROCESS_VERSION = 2
 
 
 def _as_pair(name: str, value: Any) -> tuple[int, int] | None:
@@ -71,10 +80,14 @@ class Preprocess:
     #                                                 the size and fill the corners with 0
     mean: tuple[float, ...] | None = None           # per channel on the [0, 1] scale (1 value broadcasts)
     std: tuple[float, ...] | None = None            # per channel, > 0; with mean → float32 output
+    decode: str = "auto"                            # "auto": gray decoded as gray, JPEGs shrunk ≥ 2× decoded
+    #                                                 at reduced DCT scale; "full": full colour decode first
 
     def __post_init__(self) -> None:
         if self.color not in COLORS:
             raise ConfigError(f"preprocess.color: expected one of {', '.join(COLORS)}, got {self.color!r}")
+        if self.decode not in DECODES:
+            raise ConfigError(f"preprocess.decode: expected one of {', '.join(DECODES)}, got {self.decode!r}")
         if self.crop is not None:
             try:
                 crop = tuple(int(v) for v in self.crop)
@@ -185,9 +198,25 @@ class Preprocess:
         Raises:
             ValueError: the bytes are not a decodable image, or the crop does not fit.
         """
-        img = decode_image(data, self.color)
+        if self.decode == "full":
+            img = decode_image(data, "rgb")
+            if self.color == "gray":
+                img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+        elif self.color == "gray":
+            img = decode_gray(data, self._reduction(data))
+        else:
+            img = decode_image(data, self.color)
         img = self.geometry(img)
         return img.reshape(img.shape[0], img.shape[1], self.channels)
+
+    def _reduction(self, data: bytes) -> int:
+        """The DCT scale-down of a gray JPEG decode (1 = none): only with a resize, no crop."""
+        if self.resize is None or self.crop is not None:
+            return 1
+        size = jpeg_size(data)
+        if size is None:
+            return 1
+        return jpeg_reduction(size, self.resize)         # the resize comes before any rotation
 
     def seg(self, data: bytes) -> np.ndarray:
         """Decode and geometrically preprocess one segmentation PNG: ``(H, W)`` ``uint8`` tags.
@@ -204,7 +233,7 @@ class Preprocess:
         steps: the loader calls it once per member and frame, where each Python call counts
         (issue 4's per-sample overhead).
         """
-        if self.crop is not None or self.resize is not None or self.rotate % 360.0:
+        if self.crop is not None or self.resize is not None or self.rotate % 360.0 or self.decode == "full":
             return self.seg if seg else self.image
         single_thread_cv()
         imdecode, frombuffer, u8 = cv2.imdecode, np.frombuffer, np.uint8
@@ -222,7 +251,10 @@ class Preprocess:
                 return img
         else:
             def decode(data: Any) -> np.ndarray:
-                return self.image(data)
+                img = imdecode(frombuffer(data, u8), cv2.IMREAD_GRAYSCALE) if len(data) else None
+                if img is None:
+                    raise ValueError(f"not a decodable image ({len(data)} bytes)")
+                return img.reshape(*img.shape, 1)
         return decode
 
     def normalise(self, batch: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:

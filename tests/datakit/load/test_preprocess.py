@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from datakit.errors import ConfigError
 from datakit.load.preprocess import Preprocess
-from datakit.media import decode_image, decode_seg
+from datakit.media import decode_gray, decode_image, decode_seg, jpeg_reduction, jpeg_size
 
 BASE = Preprocess(color="rgb", crop=(2, 3, 20, 24), resize=(16, 16), rotate=0.0, mean=(0.5, 0.4, 0.3),
                   std=(0.2, 0.2, 0.2))
@@ -26,6 +26,7 @@ BASE = Preprocess(color="rgb", crop=(2, 3, 20, 24), resize=(16, 16), rotate=0.0,
     {"resize": (16, 15)}, {"resize": None},
     {"rotate": 90.0}, {"rotate": 0.5},
     {"mean": (0.5, 0.4, 0.31)}, {"std": (0.2, 0.2, 0.21)}, {"mean": None, "std": None},
+    {"decode": "full"},
 ])
 def test_fingerprint_changes_with_every_option(change):
     assert dataclasses.replace(BASE, **change).fingerprint() != BASE.fingerprint()
@@ -108,6 +109,7 @@ def test_decoders_reject_garbage():
 
 
 @pytest.mark.parametrize("pre", [Preprocess(), Preprocess(color="gray"), Preprocess(rotate=360.0),
+                                 Preprocess(color="gray", resize=(4, 5)), Preprocess(color="gray", decode="full"),
                                  Preprocess(crop=(1, 2, 10, 12), resize=(8, 6), rotate=90.0)])
 def test_decoder_equals_image_and_seg(pre):
     rng = np.random.default_rng(0)
@@ -124,3 +126,70 @@ def test_decoder_equals_image_and_seg(pre):
         seg(memoryview(b""))
     with pytest.raises(ValueError, match="segmentation must be single-channel uint8"):
         seg(jpg)
+
+
+# ---- decoding only what the network needs (issue 8 §5) -------------------------------------------
+
+def _town_jpegs(tmp_path, size=256, frames=12):
+    from datakit.synth import SynthConfig, synthesize
+
+    synthesize(SynthConfig(out=tmp_path, episodes=1, frames=frames, size=size, seed=5))
+    return [f.read_bytes() for f in sorted(tmp_path.glob("*/rgb_*/*.jpg"))]
+
+
+@settings(max_examples=30, deadline=None)
+@given(h=st.integers(1, 300), w=st.integers(1, 300), progressive=st.booleans(), exif=st.booleans())
+def test_jpeg_size_reads_the_frame_header(h, w, progressive, exif):
+    img = np.random.default_rng(h * w).integers(0, 255, (h, w, 3), dtype=np.uint8)
+    data = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, int(progressive)])[1].tobytes()
+    if exif:                                      # an APP1 segment before the frame header
+        app1 = b"Exif\x00\x00" + bytes(200)
+        data = data[:2] + b"\xff\xe1" + (len(app1) + 2).to_bytes(2, "big") + app1 + data[2:]
+    assert jpeg_size(data) == (h, w) == decode_image(data).shape[:2]
+    assert jpeg_size(data[:4]) is None and jpeg_size(b"\x89PNG\r\n\x1a\n" + bytes(30)) is None
+
+
+@settings(max_examples=60, deadline=None)
+@given(src=st.tuples(st.integers(1, 2000), st.integers(1, 2000)), dst=st.tuples(st.integers(1, 600), st.integers(1, 600)))
+def test_jpeg_reduction_keeps_two_pixels_per_output_pixel(src, dst):
+    f = jpeg_reduction(src, dst)
+    assert f in (1, 2, 4, 8)
+
+    def ok(g: int) -> bool:
+        h, w = -(-src[0] // g), -(-src[1] // g)
+        return (h, w) == dst or (h >= 2 * dst[0] and w >= 2 * dst[1])
+    assert f == 1 or ok(f)
+    assert not any(ok(g) for g in (2, 4, 8) if g > f)      # the largest that qualifies
+
+
+@pytest.mark.parametrize("size, mean_max, worst_max", [
+    ((64, 64), 0.2, 2), ((128, 128), 0.2, 2), ((32, 32), 0.2, 2),       # exact DCT factors: measured ≤ 0.14, 1
+    ((50, 50), 0.5, 16), ((33, 40), 0.5, 16), ((100, 80), 0.5, 16),     # reduced + area finish: ≤ 0.30, 12
+])
+def test_reduced_decode_is_close_to_full_decode_and_area_resize(tmp_path, size, mean_max, worst_max):
+    auto, full = Preprocess(color="gray", resize=size), Preprocess(color="gray", resize=size, decode="full")
+    diffs = []
+    for data in _town_jpegs(tmp_path):
+        a, b = auto.image(data), full.image(data)
+        assert a.shape == b.shape == (*size, 1) and a.dtype == np.uint8
+        diffs.append(np.abs(a.astype(np.int16) - b.astype(np.int16)))
+    mean, worst = float(np.mean([d.mean() for d in diffs])), max(int(d.max()) for d in diffs)
+    assert mean <= mean_max, f"mean |reduced − full| = {mean:.3f} grey levels"
+    assert worst <= worst_max, f"max |reduced − full| = {worst} grey levels"
+
+
+def test_reduced_decode_is_used_and_deterministic(tmp_path, monkeypatch):
+    data = _town_jpegs(tmp_path, frames=1)[0]
+    pre = Preprocess(color="gray", resize=(64, 64))
+    flags = []
+    real = cv2.imdecode
+    monkeypatch.setattr(cv2, "imdecode", lambda buf, flag: flags.append(flag) or real(buf, flag))
+    first, again = pre.image(data), pre.decoder()(memoryview(data))
+    assert flags == [cv2.IMREAD_REDUCED_GRAYSCALE_4] * 2 and np.array_equal(first, again)
+    flags.clear()
+    Preprocess(color="gray", resize=(64, 64), crop=(0, 0, 200, 200)).image(data)   # a crop: full-scale decode
+    Preprocess(color="gray", resize=(200, 200)).image(data)                        # < 2× smaller: full scale
+    assert flags == [cv2.IMREAD_GRAYSCALE] * 2
+    png = cv2.imencode(".png", decode_gray(data))[1].tobytes()
+    flags.clear()
+    assert pre.image(png).shape == (64, 64, 1) and flags == [cv2.IMREAD_GRAYSCALE]       # PNG: never reduced
