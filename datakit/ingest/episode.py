@@ -21,6 +21,7 @@ from datakit.formats.base import RawEpisode, Reader
 from datakit.ingest.targets import TargetsConfig, compute_targets
 from datakit.ingest.validation import ValidationConfig, validate_episode
 from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, F, S, T, sample_key
+from datakit.store.frames import Col
 from datakit.store.quarantine import Quarantine
 from datakit.store.shards import PARTIAL_SUFFIX, EncodedSample, encode_sample
 from datakit.store.stats import StatsAccumulator, sample_numeric_fields
@@ -57,9 +58,18 @@ def _episode_dt(meta: dict[str, Any]) -> float:
     return dt  # type: ignore[return-value]  # validated by compute_targets
 
 
-def _quarantined_episode(episode: str, source: str, meta: dict[str, Any], frames: int,
+def _relative(root: Path, source: str) -> str:
+    """``source`` relative to the raw root when it lies inside it (the ``file`` of quarantine records)."""
+    try:
+        return Path(source).resolve().relative_to(Path(root).resolve()).as_posix()
+    except ValueError:
+        return source
+
+
+def _quarantined_episode(root: Path, episode: str, source: str, meta: dict[str, Any], frames: int,
                          problems: list[str]) -> EpisodeResult:
-    record = Quarantine.episode_record(episode, source, "; ".join(problems), problems, frames)
+    record = Quarantine.episode_record(episode, _relative(Path(root), source), "; ".join(problems), problems,
+                                       frames)
     return EpisodeResult(episode=episode, source=source, meta=meta, frames_seen=frames, samples=[],
                          rows=[], quarantine=[record], stats=StatsAccumulator().to_state(),
                          problems=problems)
@@ -86,17 +96,17 @@ def process_episode(reader: Reader, root: Path, episode: str, validation: Valida
         The episode's samples, frame rows, quarantine records and statistics.
     """
     if "." in episode:
-        return _quarantined_episode(episode, str(Path(root) / episode), {}, 0,
+        return _quarantined_episode(root, episode, str(Path(root) / episode), {}, 0,
                                     [f"{episode}: episode id must not contain '.' (WebDataset splits keys at dots)"])
     try:
         ep: RawEpisode = reader.read_episode(root, episode)
     except (DatakitError, OSError) as e:
-        return _quarantined_episode(episode, str(Path(root) / episode), {}, 0,
+        return _quarantined_episode(root, episode, str(Path(root) / episode), {}, 0,
                                     [f"{episode}: cannot be read ({e})"])
     meta = ep.meta if isinstance(ep.meta, dict) else {}
     verdict = validate_episode(ep, validation)
     if not verdict.ok:
-        return _quarantined_episode(episode, ep.source, meta, verdict.frames_seen, verdict.problems)
+        return _quarantined_episode(root, episode, ep.source, meta, verdict.frames_seen, verdict.problems)
 
     quarantine: list[dict[str, Any]] = []
     valid = []
@@ -114,7 +124,7 @@ def process_episode(reader: Reader, root: Path, episode: str, validation: Valida
         targets = compute_targets([raw.measurement for _, raw, _ in valid], _episode_dt(meta),
                                   targets_cfg, meta.get("geo_reference"))
     except (SchemaError, ConfigError) as e:
-        return _quarantined_episode(episode, ep.source, meta, verdict.frames_seen,
+        return _quarantined_episode(root, episode, ep.source, meta, verdict.frames_seen,
                                     [f"{ep.source}: targets cannot be derived ({e})"])
 
     samples, rows, stats = [], [], StatsAccumulator()
@@ -126,9 +136,9 @@ def process_episode(reader: Reader, root: Path, episode: str, validation: Valida
                S.FRAME: raw.frame, S.MEASUREMENT: m, S.TARGETS: tgt}
         members.append((JSON_MEMBER, _SAMPLE_JSON.encode(doc).encode()))
         samples.append(encode_sample(key, members))
-        classes = {"branch": tgt[T.BRANCH], "command": m[F.COMMAND], "light": tgt.get(T.LIGHT),
-                   "lead_class": tgt.get(T.LEAD_CLASS)}
-        rows.append({"key": key, "episode": episode, "frame": raw.frame, "speed": tgt[T.SPEED], **classes})
+        classes = {Col.BRANCH: tgt[T.BRANCH], Col.COMMAND: m[F.COMMAND], Col.LIGHT: tgt.get(T.LIGHT),
+                   Col.LEAD_CLASS: tgt.get(T.LEAD_CLASS)}
+        rows.append({Col.KEY: key, Col.EPISODE: episode, Col.FRAME: raw.frame, Col.SPEED: tgt[T.SPEED], **classes})
         stats.add(sample_numeric_fields(m, tgt), classes)
     return EpisodeResult(episode=episode, source=ep.source, meta=meta, frames_seen=verdict.frames_seen,
                          samples=samples, rows=rows, quarantine=quarantine, stats=stats.to_state(),

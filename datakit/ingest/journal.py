@@ -65,16 +65,28 @@ class ResumePlan:
     start: int = 0
     episodes: list[dict[str, Any]] = field(default_factory=list)
     shards: dict[str, list[ShardInfo]] = field(default_factory=lambda: {s: [] for s in SPLITS})
+    warnings: list[str] = field(default_factory=list)     # what the journal could not tell (shown to the user)
 
 
-def iter_journal(path: Path) -> Iterator[tuple[str, dict[str, Any]]]:
-    """``(line, record)`` of each intact journal line, in order."""
+def iter_journal(path: Path, problems: list[str] | None = None) -> Iterator[tuple[str, dict[str, Any]]]:
+    """``(line, record)`` of each intact journal line, in order, up to the first line that is not.
+
+    A last line cut by a crash is expected and ends the journal quietly; an unparsable line with
+    more lines after it means the journal was damaged: what follows it is not trusted either, and
+    ``problems`` (when given) gets one message saying so (the resumed run redoes that work).
+    """
     with open(path) as f:
-        for line in f:
+        for n, line in enumerate(f, 1):
             try:
                 rec = json.loads(line)
-            except ValueError:
-                return   # a line cut by the crash: everything before it is intact
+                if not isinstance(rec, dict):
+                    raise ValueError(f"a {type(rec).__name__}, not an object")
+            except ValueError as e:
+                rest = sum(1 for _ in f)
+                if problems is not None and rest:
+                    problems.append(f"{path}:{n}: unparsable journal line ({str(e)[:80]}); it and the {rest} "
+                                    f"line(s) after it are ignored, their work is redone")
+                return
             yield line, rec
 
 
@@ -91,7 +103,8 @@ def plan_resume(paths: DatasetPaths, order: list[str]) -> ResumePlan:
     """Work out what an interrupted run finished (see the module docstring)."""
     journaled: list[dict[str, Any]] = []
     shard_recs: list[ShardInfo] = []
-    for _, rec in iter_journal(paths.journal):
+    warnings: list[str] = []
+    for _, rec in iter_journal(paths.journal, warnings):
         if rec.get("kind") == "shard":
             shard_recs.append(ShardInfo.from_dict(rec["shard"]))
         elif rec.get("kind") == "episode":
@@ -122,6 +135,7 @@ def plan_resume(paths: DatasetPaths, order: list[str]) -> ResumePlan:
                 break
     plan.start = start
     plan.episodes = journaled[:start]
+    plan.warnings = warnings
     return plan
 
 

@@ -39,7 +39,7 @@ from datakit.outputs import check_apart, refuse_foreign
 from datakit.ingest.splits import SPLITS, split_by_field, split_by_fraction
 from datakit.ingest.validation import ValidationConfig
 from datakit.schema import DATASET_SCHEMA_VERSION
-from datakit.store.frames import write_frames
+from datakit.store.frames import Col, write_frames
 from datakit.store.index import DatasetPaths, EpisodeEntry, load_index, write_json
 from datakit.store.quarantine import Quarantine
 from datakit.store.shards import PARTIAL_SUFFIX, EncodedSample, ShardInfo, ShardWriter
@@ -241,8 +241,8 @@ class _Run:
         rows = []
         for sample, row in zip(res.samples, res.rows):
             shard, position = self.writers[split].add(sample, res.episode)
-            rows.append({**row, "split": split, "town": town, "weather": weather,
-                         "shard": shard, "position": position})
+            rows.append({**row, Col.SPLIT: split, Col.TOWN: town, Col.WEATHER: weather,
+                         Col.SHARD: shard, Col.POSITION: position})
         entry = EpisodeEntry(split=split, town=town, weather=weather, source=res.source,
                              frames_seen=res.frames_seen, frames_ingested=len(res.samples),
                              quarantined="; ".join(res.problems) or None, missing=res.missing,
@@ -371,7 +371,7 @@ def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
     index, quarantined = run.finalise()
     summary = _summary_from_index(cfg.out, index, time.perf_counter() - t0)
     summary.resumed_from = plan.start if cfg.resume else None
-    summary.warnings = _holdout_warnings(cfg, index["episodes"])
+    summary.warnings = plan.warnings + _holdout_warnings(cfg, index["episodes"])
     if cfg.strict and quarantined:
         raise StrictModeError(f"--strict: {index['frames_quarantined']:,} frame(s) quarantined "
                               f"({summary.episodes_quarantined} whole episode(s)); see {paths.quarantine}")

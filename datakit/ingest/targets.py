@@ -86,9 +86,10 @@ class TargetsConfig:
 # ---- per-frame classes --------------------------------------------------------------------------
 
 def lead_class_of(lead_vehicle: dict[str, Any]) -> int:
-    """Lead-distance class: paper bins [0,10) [10,20) [20,30) [30,40) [40,100] m; no lead → farthest (4).
+    """Lead-distance class: the paper's bins [0,10) [10,20) [20,30) [30,40) [40,100] m.
 
-    Distances beyond 100 m also fall into the farthest bin.
+    Distances beyond 100 m also fall into the farthest bin, and so does "no lead vehicle"
+    (``distance: null``): our choice, the paper does not say (docs/targets.md).
     """
     distance = lead_vehicle.get("distance")
     if distance is None:

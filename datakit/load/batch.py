@@ -327,6 +327,157 @@ class Job:
     rows: np.ndarray            # (n, L) frame rows
 
 
+@dataclass
+class _Cells:
+    """Where one batch is written: the image cells of each member and the per-frame field arrays."""
+
+    slot: int | None                                # pool slot of the image tensors (None: fresh)
+    images: dict[str, torch.Tensor]                 # member → (n, L, ...) tensors handed to the caller
+    cells: dict[str, np.ndarray]                    # member → uint8 array decoded images are copied into
+    places: list[tuple[str, np.ndarray | None, Any]]  # (member, flat view or None, CHW planes or None)
+    fields: dict[str, np.ndarray]                   # batch key → (n, L, ...) measurement / target values
+
+
+class _Assembler:
+    """The steps of :func:`fill_batches` for one worker: cells → decode → drop unreadable → assemble."""
+
+    def __init__(self, plan: Plan, pool: BufferPool, worker: int, shared: bool, cache: FrameCache) -> None:
+        self.plan, self.pool, self.worker, self.shared, self.cache = plan, pool, worker, shared, cache
+        self.pre, self.history = plan.cfg.preprocess, plan.cfg.history
+        self.decoders = plan.decoders()
+        self.scratch: dict[str, np.ndarray] = {}        # uint8 staging of normalised cameras, reused
+        self.planes: dict[tuple[str, int], list[list[list[np.ndarray]]]] = {}   # (member, slot) → [i][t] planes
+        self.field_specs = {**{MEASUREMENT_PREFIX + p: ((w,), np.float32) for p, w in plan.widths.items()},
+                            **{TARGET_PREFIX + t: (shape, TARGETS[t][0]) for t, shape in plan.target_shapes.items()}}
+
+    def _normalised(self, member: str) -> bool:
+        return member != SEG_MEMBER and self.pre.normalised
+
+    def cells(self, n: int, length: int) -> _Cells:
+        """Step 1: take a pool slot (or fresh tensors) and lay out where every decoded image goes."""
+        slot = self.pool.acquire(self.worker)
+        images = self.pool.tensors(slot, n, self.shared)
+        cells: dict[str, np.ndarray] = {}
+        for m, tensor in images.items():
+            if self._normalised(m):
+                if m not in self.scratch:
+                    self.scratch[m] = np.empty((self.plan.cfg.batch_size, *tensor.shape[1:]), np.uint8)
+                cells[m] = self.scratch[m][:n]
+            else:
+                cells[m] = tensor.numpy()
+        # Multi-plane images go into the (C, H, W) cell's planes, written by cv2.split (HWC → CHW ~5×
+        # faster than a strided copy, as fast as a plain copy); the plane views of a pool slot or of
+        # the scratch are made once and reused. Single-plane images are copied into the cell.
+        places: list[tuple[str, np.ndarray | None, Any]] = []
+        for m, arr in cells.items():
+            if arr.ndim == 5 and arr.shape[2] > 1:
+                base = -1 if m in self.scratch else slot
+                if base is None:
+                    places.append((m, None, [[list(c) for c in w] for w in arr]))
+                    continue
+                if (m, base) not in self.planes:
+                    full = self.scratch[m] if base == -1 else self.pool.buffers[base][m].numpy()
+                    self.planes[m, base] = [[list(c) for c in w] for w in full]
+                places.append((m, None, self.planes[m, base]))
+            else:
+                places.append((m, arr if arr.ndim == 4 else arr[:, :, 0], None))     # (n, L, H, W) view
+        fields = {k: np.empty((n, length, *shape), dtype) for k, (shape, dtype) in self.field_specs.items()}
+        return _Cells(slot, images, cells, places, fields)
+
+    def decode(self, job: Job, out: _Cells) -> dict[int, str]:
+        """Step 2: decode every frame the batch needs once, in row order, and copy it into all its cells.
+
+        Returns:
+            Unreadable frame rows → why (skip mode; otherwise the first one raises).
+        """
+        plan, cache, split = self.plan, self.cache, cv2.split
+        caching = cache.budget > 0
+        length = job.rows.shape[1]
+        wants = [(m, arr.shape[2:] if m == SEG_MEMBER else (*arr.shape[3:], arr.shape[2]))
+                 for m, arr in out.cells.items()]
+        unique, inverse = np.unique(job.rows, return_inverse=True)
+        flat = np.argsort(inverse.reshape(-1), kind="stable")           # cells grouped by unique row
+        bounds = np.searchsorted(inverse.reshape(-1)[flat], np.arange(len(unique) + 1)).tolist()
+        cell_i, cell_t = (a.tolist() for a in np.divmod(flat, length))
+        bad: dict[int, str] = {}
+        for u, row in enumerate(unique.tolist()):
+            frame = cache.get(row) if caching else None
+            if frame is None:
+                try:
+                    frame = load_frame(plan, row, self.decoders)
+                except ShardCorruptError as e:
+                    if not plan.cfg.skip_corrupt:
+                        raise
+                    bad[row] = str(e)
+                    continue
+                if caching:
+                    cache.put(row, frame)
+            for m, want in wants:                                       # every frame the size of the first
+                img = frame[m]
+                if img.shape != want:
+                    raise SchemaError(f"sample {plan.key(row)}: {m} is {img.shape[1]}×{img.shape[0]} px, "
+                                      f"the first frame {want[1]}×{want[0]}; set preprocess.resize to "
+                                      f"load mixed sizes")
+            for c in range(bounds[u], bounds[u + 1]):
+                i, t = cell_i[c], cell_t[c]
+                for m, view, plane in out.places:
+                    if view is None:
+                        split(frame[m], plane[i][t])
+                    else:
+                        view[i, t] = frame[m].reshape(view.shape[2:])      # (H, W) or (H, W, 1)
+                for k, arr in out.fields.items():
+                    arr[i, t] = frame[k]
+        return bad
+
+    def drop_unreadable(self, job: Job, bad: dict[int, str], out: _Cells) -> tuple[np.ndarray, list[tuple[str, str]]]:
+        """Step 3: drop the windows that hold an unreadable frame, compacting the survivors to the front.
+
+        Returns:
+            ``(keep (n,) bool, [(sample key, reason)] of the dropped windows)``.
+
+        Raises:
+            ShardCorruptError: every window of the batch is unreadable.
+        """
+        keep = np.ones(len(job.rows), bool)
+        skipped: list[tuple[str, str]] = []
+        if not bad:
+            return keep, skipped
+        for i, window in enumerate(job.rows.tolist()):
+            reason = next((bad[r] for r in window if r in bad), None)
+            if reason is not None:
+                keep[i] = False
+                skipped.append((self.plan.key(window[self.history - 1]), reason))
+        if not keep.any():
+            raise ShardCorruptError(f"every window of batch {job.batch} (epoch {job.epoch}) is "
+                                    f"unreadable; first: {skipped[0][1]}")
+        k = int(keep.sum())
+        for arr in (*out.cells.values(), *out.fields.values()):
+            arr[:k] = arr[keep]
+        out.cells = {m: a[:k] for m, a in out.cells.items()}
+        out.fields = {name: a[:k] for name, a in out.fields.items()}
+        return keep, skipped
+
+    def assemble(self, job: Job, out: _Cells, keep: np.ndarray, skipped: list[tuple[str, str]]
+                 ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Step 4: normalise cameras into their tensors and put the batch dict together."""
+        plan = self.plan
+        rows = job.rows[keep]                                # (B, L)
+        k = len(rows)
+        for m, tensor in out.images.items():
+            if self._normalised(m):
+                self.pre.normalise(out.cells[m], out=tensor.numpy()[:k])
+        batch: dict[str, Any] = {KEY: [plan.key(int(r)) for r in rows[:, self.history - 1]],
+                                 INDEX: job.ids[keep].copy(),
+                                 FRAME: plan.windows.table.frame[rows]}
+        if out.slot is None:
+            batch.update({m: t[:k] for m, t in out.images.items()})
+        else:
+            batch[SLOT], batch[ROWS_N] = out.slot, k
+        batch.update(out.fields)        # small arrays travel pickled by value; tensors made in the main process
+        batch[SKIPPED] = skipped
+        return rows, batch
+
+
 def fill_batches(jobs: Iterator[Job], plan: Plan, pool: BufferPool, worker: int, shared: bool,
                  cache: FrameCache) -> Iterator[tuple[np.ndarray, dict[str, Any]]]:
     """Stage: decode every frame a batch needs once, in row order, straight into the batch buffers.
@@ -336,106 +487,12 @@ def fill_batches(jobs: Iterator[Job], plan: Plan, pool: BufferPool, worker: int,
     Yields ``(rows (B, L), batch)``; a batch in a pool slot carries :data:`SLOT`/:data:`ROWS_N`
     instead of its image tensors.
     """
-    pre, history = plan.cfg.preprocess, plan.cfg.history
-    decoders, caching, split = plan.decoders(), cache.budget > 0, cv2.split
-    scratch: dict[str, np.ndarray] = {}        # uint8 staging of normalised cameras, reused
-    planes: dict[tuple[str, int], list[list[list[np.ndarray]]]] = {}    # (member, slot) → [i][t] planes
-    field_specs = {**{MEASUREMENT_PREFIX + p: ((w,), np.float32) for p, w in plan.widths.items()},
-                   **{TARGET_PREFIX + t: (shape, TARGETS[t][0]) for t, shape in plan.target_shapes.items()}}
+    steps = _Assembler(plan, pool, worker, shared, cache)
     for job in jobs:
-        n, length = job.rows.shape
-        slot = pool.acquire(worker)
-        images = pool.tensors(slot, n, shared)
-        cells: dict[str, np.ndarray] = {}
-        for m, tensor in images.items():
-            if m != SEG_MEMBER and pre.normalised:
-                if m not in scratch:
-                    scratch[m] = np.empty((plan.cfg.batch_size, *tensor.shape[1:]), np.uint8)
-                cells[m] = scratch[m][:n]
-            else:
-                cells[m] = tensor.numpy()
-        wants = [(m, arr.shape[2:] if m == SEG_MEMBER else (*arr.shape[3:], arr.shape[2])) for m, arr in cells.items()]
-        # Where each decoded image goes: the (C, H, W) cell's planes, written by cv2.split (HWC → CHW
-        # ~5× faster than a strided copy, as fast as a plain copy); the plane views of a pool slot
-        # or of the scratch are made once and reused. Single-plane images are copied into the cell.
-        places = []
-        for m, arr in cells.items():
-            if arr.ndim == 5 and arr.shape[2] > 1:
-                base = -1 if m in scratch else slot
-                if base is None:
-                    places.append((m, None, [[list(c) for c in w] for w in arr]))
-                    continue
-                if (m, base) not in planes:
-                    full = scratch[m] if base == -1 else pool.buffers[base][m].numpy()
-                    planes[m, base] = [[list(c) for c in w] for w in full]
-                places.append((m, None, planes[m, base]))
-            else:
-                places.append((m, arr if arr.ndim == 4 else arr[:, :, 0], None))     # (n, L, H, W) view
-        fields = {k: np.empty((n, length, *shape), dtype) for k, (shape, dtype) in field_specs.items()}
-        unique, inverse = np.unique(job.rows, return_inverse=True)
-        flat = np.argsort(inverse.reshape(-1), kind="stable")           # cells grouped by unique row
-        bounds = np.searchsorted(inverse.reshape(-1)[flat], np.arange(len(unique) + 1)).tolist()
-        cell_i, cell_t = np.divmod(flat, length)
-        cell_i, cell_t = cell_i.tolist(), cell_t.tolist()
-        bad: dict[int, str] = {}
-        for u, row in enumerate(unique.tolist()):
-            frame = cache.get(row) if caching else None
-            if frame is None:
-                try:
-                    frame = load_frame(plan, row, decoders)
-                except ShardCorruptError as e:
-                    if not plan.cfg.skip_corrupt:
-                        raise
-                    bad[row] = str(e)
-                    continue
-                if caching:
-                    cache.put(row, frame)
-            for m, want in wants:
-                img = frame[m]
-                if img.shape != want:
-                    raise SchemaError(f"sample {plan.key(row)}: {m} is {img.shape[1]}×{img.shape[0]} px, "
-                                      f"the first frame {want[1]}×{want[0]}; set preprocess.resize to "
-                                      f"load mixed sizes")
-            for c in range(bounds[u], bounds[u + 1]):
-                i, t = cell_i[c], cell_t[c]
-                for m, flat, plane in places:
-                    if flat is None:
-                        split(frame[m], plane[i][t])
-                    else:
-                        flat[i, t] = frame[m].reshape(flat.shape[2:])      # (H, W) or (H, W, 1)
-                for k, arr in fields.items():
-                    arr[i, t] = frame[k]
-        keep = np.ones(n, bool)
-        skipped: list[tuple[str, str]] = []
-        if bad:
-            for i, window in enumerate(job.rows.tolist()):
-                reason = next((bad[r] for r in window if r in bad), None)
-                if reason is not None:
-                    keep[i] = False
-                    skipped.append((plan.key(window[history - 1]), reason))
-            if not keep.any():
-                raise ShardCorruptError(f"every window of batch {job.batch} (epoch {job.epoch}) is "
-                                        f"unreadable; first: {skipped[0][1]}")
-            k = int(keep.sum())
-            for arr in (*cells.values(), *fields.values()):
-                arr[:k] = arr[keep]                          # compact the survivors to the front
-            cells = {m: a[:k] for m, a in cells.items()}
-            fields = {name: a[:k] for name, a in fields.items()}
-        rows = job.rows[keep]                                # (B, L)
-        k = len(rows)
-        for m, tensor in images.items():
-            if m != SEG_MEMBER and pre.normalised:
-                pre.normalise(cells[m], out=tensor.numpy()[:k])
-        batch: dict[str, Any] = {KEY: [plan.key(int(r)) for r in rows[:, history - 1]],
-                                 INDEX: job.ids[keep].copy(),
-                                 FRAME: plan.windows.table.frame[rows]}
-        if slot is None:
-            batch.update({m: t[:k] for m, t in images.items()})
-        else:
-            batch[SLOT], batch[ROWS_N] = slot, k
-        batch.update(fields)            # small arrays travel pickled by value; tensors made in the main process
-        batch[SKIPPED] = skipped
-        yield rows, batch
+        out = steps.cells(*job.rows.shape)                   # where each decoded image goes
+        bad = steps.decode(job, out)                         # each frame decoded once, copied to its cells
+        keep, skipped = steps.drop_unreadable(job, bad, out)  # skip mode: windows with an unreadable frame
+        yield steps.assemble(job, out, keep, skipped)
 
 
 def attach_side(stream: Iterator[tuple[np.ndarray, dict[str, Any]]], plan: Plan) -> Iterator[dict[str, Any]]:

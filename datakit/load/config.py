@@ -52,7 +52,8 @@ class LoaderConfig:
     cache_dir: str = ""                             # local mirror of a remote dataset ("" → ~/.cache/datakit)
     rank: int | None = None                         # None → torch.distributed's rank (0 when not initialised)
     world_size: int | None = None                   # None → torch.distributed's world size (1 when not)
-    pin_memory: bool = False                        # pin batches (for CUDA training)
+    pin_memory: bool = False                        # pin every batch tensor, images included (CUDA only;
+    #                                                 a no-op without a CUDA device)
     persistent_workers: bool = True                 # keep worker processes from epoch to epoch
     start_method: str = ""                          # worker start: "fork" | "spawn" | "forkserver";
     #                                                 "" → fork where the OS has it (starts in ms, even

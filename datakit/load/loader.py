@@ -118,6 +118,15 @@ def _as_tensors(batch: dict[str, Any]) -> None:
             batch[name] = torch.from_numpy(value)
 
 
+def _pin(batch: dict[str, Any]) -> None:
+    # After the pool slot's image tensors are attached (the DataLoader's own pin thread would see
+    # only the numpy arrays a worker sends, and pin nothing): every tensor, images included, is
+    # copied into page-locked memory so `.to("cuda", non_blocking=True)` overlaps the copy.
+    for name, value in batch.items():
+        if isinstance(value, torch.Tensor):
+            batch[name] = value.pin_memory()
+
+
 def _identity(batch: Any) -> Any:
     return batch
 
@@ -275,7 +284,7 @@ class Loader:
         if not cfg.workers:
             return None
         return DataLoader(stream, batch_size=None, num_workers=cfg.workers, collate_fn=_identity,
-                          prefetch_factor=cfg.prefetch, worker_init_fn=_init_worker, pin_memory=cfg.pin_memory,
+                          prefetch_factor=cfg.prefetch, worker_init_fn=_init_worker, pin_memory=False,
                           multiprocessing_context=_context(cfg), persistent_workers=persistent)
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
@@ -284,6 +293,7 @@ class Loader:
         stream, dl, owned = self._take_stream()
         stream.start[0], stream.start[1] = self._epoch, self._batch
         pool = stream.pool
+        pin = self.cfg.pin_memory and torch.cuda.is_available()     # pinning needs a CUDA device
         pool.release()                  # batches of the last pass dropped since: their slots are free
         batches: Iterator[dict[str, Any]] = iter(stream) if dl is None else iter(dl)
         try:
@@ -293,6 +303,8 @@ class Loader:
                 if SLOT in batch:
                     batch.update(pool.received(batch.pop(SLOT), batch.pop(ROWS_N)))
                 _as_tensors(batch)
+                if pin:
+                    _pin(batch)
                 skipped = batch.pop(SKIPPED)
                 if skipped:
                     self.skipped.setdefault(self._epoch, []).extend(skipped)

@@ -25,7 +25,7 @@ import numpy as np
 
 from datakit.errors import IndexMismatchError, LoaderError
 from datakit.schema import JSON_MEMBER, sample_key
-from datakit.store.frames import load_frames
+from datakit.store.frames import Col, load_frames
 from datakit.store.index import DatasetPaths, load_index
 from datakit.store.shards import load_offsets
 from datakit.store.source import DatasetSource
@@ -91,11 +91,11 @@ def load_frame_table(root: Path, split: str, index: Mapping[str, Any] | None = N
     lookup.update({Path(p).name: i for i, p in enumerate(shard_paths)})
 
     table = load_frames(root)
-    table = table.filter(_eq(table.column("split"), split))
-    episode = np.asarray(table.column("episode").to_pylist(), dtype=object)
-    frame = table.column("frame").to_numpy().astype(np.int64)
-    position = table.column("position").to_numpy().astype(np.int64)
-    shard_names = table.column("shard").to_pylist()
+    table = table.filter(_eq(table.column(Col.SPLIT), split))
+    episode = np.asarray(table.column(Col.EPISODE).to_pylist(), dtype=object)
+    frame = table.column(Col.FRAME).to_numpy().astype(np.int64)
+    position = table.column(Col.POSITION).to_numpy().astype(np.int64)
+    shard_names = table.column(Col.SHARD).to_pylist()
     unknown = sorted({s for s in shard_names if s not in lookup})
     if unknown:
         raise IndexMismatchError(f"{frames_path}: shard(s) {', '.join(unknown[:3])} of split {split!r} "

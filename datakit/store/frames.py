@@ -10,11 +10,30 @@ from datakit.errors import InputNotFoundError
 from datakit.store.index import DatasetPaths
 from datakit.store.shards import PARTIAL_SUFFIX
 
-__all__ = ["FRAME_COLUMNS", "write_frames", "load_frames"]
+__all__ = ["Col", "FRAME_COLUMNS", "write_frames", "load_frames"]
 
-# frames.parquet columns, in order; light and lead_class are null when the source lacks them.
-FRAME_COLUMNS: tuple[str, ...] = ("key", "episode", "frame", "split", "town", "weather", "command",
-                                  "branch", "speed", "light", "lead_class", "shard", "position")
+
+class Col:
+    """Column names of ``frames.parquet`` (one row per ingested frame); the one place they are spelled."""
+
+    KEY = "key"                  # str, sample key
+    EPISODE = "episode"          # str, episode id
+    FRAME = "frame"              # int64, frame number inside the episode
+    SPLIT = "split"              # str, train | val
+    TOWN = "town"                # str or null (episode.json)
+    WEATHER = "weather"          # str or null (episode.json)
+    COMMAND = "command"          # int64, CARLA RoadOption
+    BRANCH = "branch"            # int64, APN branch 0..3
+    SPEED = "speed"              # float64, m/s
+    LIGHT = "light"              # int64 0/1, null when the source lacks the light
+    LEAD_CLASS = "lead_class"    # int64 0..4, null when the source lacks the lead vehicle
+    SHARD = "shard"              # str, shard path relative to the dataset
+    POSITION = "position"        # int64, sample index inside the shard
+
+
+# frames.parquet columns, in order.
+FRAME_COLUMNS: tuple[str, ...] = (Col.KEY, Col.EPISODE, Col.FRAME, Col.SPLIT, Col.TOWN, Col.WEATHER, Col.COMMAND,
+                                  Col.BRANCH, Col.SPEED, Col.LIGHT, Col.LEAD_CLASS, Col.SHARD, Col.POSITION)
 
 _ROWS_PER_GROUP = 65_536   # frames.parquet row-group size (fixed, so the file is a function of the rows)
 
@@ -30,11 +49,11 @@ def write_frames(path: Path, rows: Iterable[Mapping[str, Any]]) -> int:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    schema = pa.schema([("key", pa.string()), ("episode", pa.string()), ("frame", pa.int64()),
-                        ("split", pa.string()), ("town", pa.string()), ("weather", pa.string()),
-                        ("command", pa.int64()), ("branch", pa.int64()), ("speed", pa.float64()),
-                        ("light", pa.int64()), ("lead_class", pa.int64()), ("shard", pa.string()),
-                        ("position", pa.int64())])
+    types = {Col.KEY: pa.string(), Col.EPISODE: pa.string(), Col.FRAME: pa.int64(), Col.SPLIT: pa.string(),
+             Col.TOWN: pa.string(), Col.WEATHER: pa.string(), Col.COMMAND: pa.int64(), Col.BRANCH: pa.int64(),
+             Col.SPEED: pa.float64(), Col.LIGHT: pa.int64(), Col.LEAD_CLASS: pa.int64(), Col.SHARD: pa.string(),
+             Col.POSITION: pa.int64()}
+    schema = pa.schema([(c, types[c]) for c in FRAME_COLUMNS])
     tmp = path.with_name(path.name + PARTIAL_SUFFIX)
     n = 0
     with pq.ParquetWriter(tmp, schema) as writer:

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 import pyarrow.compute as pc
 
-from datakit.store.frames import load_frames
+from datakit.store.frames import Col, load_frames
 from datakit.store.index import load_index
 from datakit.errors import MissingKeyError, OutputNotWritableError, ShardCorruptError
 from datakit.schema import BRANCHES, CAMERAS, JSON_MEMBER, NUM_SEG_CLASSES, SEG_MEMBER, F, S, T, parse_sample_key
@@ -73,12 +73,12 @@ def load_sample(dataset: Path | str, key: str) -> tuple[dict[str, bytes], dict[s
     root = Path(dataset)
     index = load_index(root)
     frames = load_frames(root)
-    row = pc.index(frames.column("key"), key).as_py()
+    row = pc.index(frames.column(Col.KEY), key).as_py()
     if row < 0:
-        hint = ", ".join(frames.column("key").slice(0, 3).to_pylist())
+        hint = ", ".join(frames.column(Col.KEY).slice(0, 3).to_pylist())
         raise MissingKeyError(f"{root}: no sample with key {key!r} (keys look like {hint}, ...; "
                               f"`datakit stats {root}` lists the episodes)")
-    shard = str(frames.column("shard")[row].as_py())
+    shard = str(frames.column(Col.SHARD)[row].as_py())
     entry = next((e for e in index["shards"] if e["path"] == shard or Path(e["path"]).name == Path(shard).name),
                  None)
     if entry is None:

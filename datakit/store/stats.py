@@ -11,14 +11,14 @@ from typing import Any, Mapping
 
 from datakit.errors import InputNotFoundError
 from datakit.schema import BRANCHES, COMMAND_NAMES, LEAD_CLASS_NAMES, LIGHT_NAMES, F, T
-from datakit.store.frames import load_frames
+from datakit.store.frames import Col, load_frames
 from datakit.store.index import DatasetPaths, load_index
 
 __all__ = ["HISTOGRAM_FIELDS", "StatsAccumulator", "sample_numeric_fields", "load_stats",
            "GROUPS", "CLASSES", "ABSENT", "dataset_stats", "print_stats"]
 
 # Class histograms kept in stats.json: name → where the value comes from.
-HISTOGRAM_FIELDS: tuple[str, ...] = ("branch", "command", "light", "lead_class")
+HISTOGRAM_FIELDS: tuple[str, ...] = (Col.BRANCH, Col.COMMAND, Col.LIGHT, Col.LEAD_CLASS)
 ABSENT = "absent"    # histogram bin / label of frames whose source lacks the field (light, lead unknown)
 
 
@@ -171,16 +171,16 @@ def load_stats(root: Path) -> dict[str, Any]:
 
 # ---- `datakit stats` ----------------------------------------------------------------------------
 
-GROUPS: tuple[str, ...] = ("split", "town", "weather", "command")   # counted per value
-CLASSES: tuple[str, ...] = ("branch", "light", "lead_class")                 # class balance, also per split
+GROUPS: tuple[str, ...] = (Col.SPLIT, Col.TOWN, Col.WEATHER, Col.COMMAND)   # counted per value
+CLASSES: tuple[str, ...] = (Col.BRANCH, Col.LIGHT, Col.LEAD_CLASS)            # class balance, also per split
 
 
 def _label(column: str, value: Any) -> str:
     """A readable label for one value of a frames.parquet column."""
     if value is None:
         return ABSENT
-    names = {"command": COMMAND_NAMES, "branch": dict(enumerate(BRANCHES)),
-             "light": dict(enumerate(LIGHT_NAMES)), "lead_class": dict(enumerate(LEAD_CLASS_NAMES))}.get(column)
+    names = {Col.COMMAND: COMMAND_NAMES, Col.BRANCH: dict(enumerate(BRANCHES)),
+             Col.LIGHT: dict(enumerate(LIGHT_NAMES)), Col.LEAD_CLASS: dict(enumerate(LEAD_CLASS_NAMES))}.get(column)
     if names is None:
         return str(value)
     return f"{value} {names[value]}" if value in names else f"{value} (unknown)"

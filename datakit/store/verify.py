@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterator
 
-from datakit.store.frames import load_frames
+from datakit.store.frames import Col, load_frames
 from datakit.store.index import FRAMES_FILE, DatasetPaths, load_index
 from datakit.errors import ConfigError, ShardCorruptError
 from datakit.schema import CAMERAS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
@@ -357,7 +357,7 @@ def _check_frames(root: Path, index: dict[str, Any], keys_of: dict[str, list[str
         report.problems.append(VerifyProblem("", f"{FRAMES_FILE} missing"))
         return
     try:
-        frames = load_frames(root).select(["key", "shard", "position"]).to_pydict()
+        frames = load_frames(root).select([Col.KEY, Col.SHARD, Col.POSITION]).to_pydict()
     except Exception as e:  # noqa: BLE001 - any parquet failure is a corrupt dataset, reported
         report.problems.append(VerifyProblem("", f"{FRAMES_FILE} unreadable ({e})"))
         return
@@ -365,7 +365,7 @@ def _check_frames(root: Path, index: dict[str, Any], keys_of: dict[str, list[str
     rel_of = {**{Path(r).name: r for r in (*keys_of, *unreadable)}, **{r: r for r in (*keys_of, *unreadable)}}
     bad: Counter[str] = Counter()
     rows = 0
-    for key, shard, position in zip(frames["key"], frames["shard"], frames["position"]):
+    for key, shard, position in zip(frames[Col.KEY], frames[Col.SHARD], frames[Col.POSITION]):
         rows += 1
         rel = rel_of.get(str(shard))
         if rel in unreadable:

@@ -24,7 +24,27 @@ def test_reading_stops_at_a_cut_line(tmp_path: Path) -> None:
     j.close()
     with open(path, "a") as f:
         f.write('{"kind": "episode", "epi')
-    assert [rec["episode"] for _, rec in iter_journal(path)] == ["a"]
+    problems: list[str] = []
+    assert [rec["episode"] for _, rec in iter_journal(path, problems)] == ["a"]
+    assert problems == []                    # a cut last line is what a crash leaves: nothing to report
+
+
+@pytest.mark.parametrize("bad", ['{"kind": "episode", "epi', "[1, 2]", "\x00\x00\x00"])
+def test_a_damaged_line_in_the_middle_is_reported(tmp_path: Path, bad: str) -> None:
+    path = tmp_path / "j.jsonl"
+    j = Journal(path)
+    j.episode(_episode("a", "train", 3))
+    j.close()
+    with open(path, "a") as f:
+        f.write(bad + "\n")
+    j = Journal(path)
+    j.episode(_episode("b", "train", 3))
+    j.episode(_episode("c", "train", 3))
+    j.close()
+    problems: list[str] = []
+    assert [rec["episode"] for _, rec in iter_journal(path, problems)] == ["a"]
+    assert len(problems) == 1 and f"{path}:2: unparsable journal line" in problems[0]
+    assert "the 2 line(s) after it are ignored, their work is redone" in problems[0]
 
 
 def test_shard_intact_checks_size_hash_and_sidecar(tmp_path: Path) -> None:

@@ -153,6 +153,7 @@ def test_unusable_episode_is_quarantined_whole(tmp_path: Path) -> None:
     summary = ingest(_cfg(root, out, val_fraction=0.0))
     (record,) = [json.loads(line) for line in (out / "quarantine.jsonl").read_text().splitlines()]
     assert record["episode"] == "nometa" and record["frame"] is None and record["frames"] == 4
+    assert record["file"] == "nometa"      # root-relative, like the file of frame records
     assert "episode.json: missing" in record["reason"]
     assert (summary.frames_seen, summary.frames_ingested, summary.frames_quarantined) == (10, 6, 4)
     assert summary.episodes_quarantined == 1

@@ -110,6 +110,18 @@ def test_frame_skip_spaces_window_frames(dataset):
     assert [int(k.rsplit("_", 1)[1]) for k in keys] == frames[:, 2].tolist()
 
 
+def test_pin_memory_pins_images_too_or_is_a_no_op_without_cuda(dataset, monkeypatch):
+    pinned = []
+    monkeypatch.setattr(torch.Tensor, "pin_memory", lambda self: pinned.append(self.shape) or self.clone())
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)       # as on a CUDA machine
+    batch = next(iter(Loader(_cfg(dataset, pin_memory=True, targets=(T.SPEED,)))))
+    assert tuple(batch[CAMERAS[0]].shape) in pinned and tuple(batch["targets.speed"].shape) in pinned
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    pinned.clear()
+    next(iter(Loader(_cfg(dataset, pin_memory=True))))
+    assert pinned == []
+
+
 def test_only_requested_members_are_read(dataset, monkeypatch):
     from datakit.store.shards import ShardFile
 
