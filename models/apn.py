@@ -9,7 +9,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from models.encoder import _from_dict
+from models._config import check_non_negative, check_positive_int, dataclass_from_dict
 
 __all__ = ["APNConfig", "APN", "waypoint_l1"]
 
@@ -31,13 +31,11 @@ class APNConfig:
 
     def __post_init__(self) -> None:
         for name in ("in_dim", "hidden", "num_branches", "num_waypoints"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"APNConfig.{name}: expected a positive integer, got {getattr(self, name)}")
-        self.fc_sizes = tuple(int(w) for w in self.fc_sizes)
-        if any(w < 1 for w in self.fc_sizes):
-            raise ValueError(f"APNConfig.fc_sizes: expected positive widths, got {self.fc_sizes}")
-        if not (math.isfinite(self.speed_weight) and self.speed_weight >= 0):
-            raise ValueError(f"APNConfig.speed_weight: expected a finite weight >= 0, got {self.speed_weight}")
+            check_positive_int("APNConfig", name, getattr(self, name))
+        self.fc_sizes = tuple(self.fc_sizes)  # lists come back from config.json
+        for width in self.fc_sizes:
+            check_positive_int("APNConfig", "fc_sizes", width)
+        check_non_negative("APNConfig", "speed_weight", self.speed_weight)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict for config.json."""
@@ -48,7 +46,7 @@ class APNConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "APNConfig":
         """Inverse of `to_dict`; unknown keys raise ValueError naming them."""
-        return _from_dict(cls, d)
+        return dataclass_from_dict(cls, d)
 
 
 # ---- helpers -----------------------------------------------------------------------------------

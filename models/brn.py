@@ -16,7 +16,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from models.encoder import _check_positive_int, _from_dict
+from models._config import check_positive_int, dataclass_from_dict
 
 __all__ = ["BRNConfig", "BRN", "Bottleneck"]
 
@@ -37,11 +37,11 @@ class BRNConfig:
         self.widths = tuple(self.widths)
         self.blocks = tuple(self.blocks)
         for name in ("in_channels", "embed_dim", "stem_channels", "expansion"):
-            _check_positive_int("BRNConfig", name, getattr(self, name))
+            check_positive_int("BRNConfig", name, getattr(self, name))
         if not self.widths:
             raise ValueError("BRNConfig.widths must name at least one stage, got ()")
         for w in self.widths:
-            _check_positive_int("BRNConfig", "widths", w)
+            check_positive_int("BRNConfig", "widths", w)
             if w % self.expansion:
                 raise ValueError(f"BRNConfig.widths: every width must be divisible by expansion {self.expansion}, got {w}")
         if len(self.blocks) != len(self.widths):
@@ -49,7 +49,7 @@ class BRNConfig:
                 f"BRNConfig.blocks must have one count per stage ({len(self.widths)} widths), got {self.blocks}"
             )
         for n in self.blocks:
-            _check_positive_int("BRNConfig", "blocks", n)
+            check_positive_int("BRNConfig", "blocks", n)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict for config.json."""
@@ -60,7 +60,7 @@ class BRNConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "BRNConfig":
         """Inverse of `to_dict`."""
-        return _from_dict(cls, d)
+        return dataclass_from_dict(cls, d)
 
 
 # ---------------------------------------------------------------- helpers

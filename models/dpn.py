@@ -19,7 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from models.encoder import Decoder, Encoder, EncoderConfig, _check_positive_int, _from_dict
+from models._config import check_non_negative, check_positive_int, dataclass_from_dict, sub_config
+from models.encoder import Decoder, Encoder, EncoderConfig
 
 __all__ = ["DPNConfig", "DPN", "IGNORE_INDEX"]
 
@@ -46,19 +47,14 @@ class DPNConfig:
     light_class_weights: tuple[float, ...] | None = None  # per-class CE weights (num_light_classes)
 
     def __post_init__(self) -> None:
-        if isinstance(self.encoder, dict):  # from config.json
-            self.encoder = EncoderConfig.from_dict(self.encoder)
-        if not isinstance(self.encoder, EncoderConfig):
-            raise ValueError(f"DPNConfig.encoder must be an EncoderConfig, got {type(self.encoder).__name__}")
-        _check_positive_int("DPNConfig", "head_hidden", self.head_hidden)
+        self.encoder = sub_config("DPNConfig", "encoder", self.encoder, EncoderConfig)
+        check_positive_int("DPNConfig", "head_hidden", self.head_hidden)
         for head in _HEADS:
             n = getattr(self, f"num_{head}_classes")
-            _check_positive_int("DPNConfig", f"num_{head}_classes", n)
+            check_positive_int("DPNConfig", f"num_{head}_classes", n)
             if n < 2:
                 raise ValueError(f"DPNConfig.num_{head}_classes must be at least 2, got {n}")
-            w = getattr(self, f"{head}_weight")
-            if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
-                raise ValueError(f"DPNConfig.{head}_weight must be a finite number ≥ 0, got {w!r}")
+            check_non_negative("DPNConfig", f"{head}_weight", getattr(self, f"{head}_weight"))
             name = f"{head}_class_weights"
             cw = getattr(self, name)
             if cw is None:
@@ -82,7 +78,7 @@ class DPNConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "DPNConfig":
         """Inverse of `to_dict`."""
-        return _from_dict(cls, d)
+        return dataclass_from_dict(cls, d)
 
 
 def _head(d_in: int, hidden: int, k: int) -> nn.Sequential:

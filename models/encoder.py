@@ -24,6 +24,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from models._config import check_positive_int, dataclass_from_dict
+
 __all__ = ["EncoderConfig", "Encoder", "Decoder", "FINAL_ACTIVATIONS"]
 
 #: Values accepted by `Decoder(final_activation=...)`: "sigmoid" for images in [0, 1], "none" for logits.
@@ -44,13 +46,13 @@ class EncoderConfig:
 
     def __post_init__(self) -> None:
         self.channels = tuple(self.channels)  # lists come back from config.json
-        _check_positive_int("EncoderConfig", "in_channels", self.in_channels)
-        _check_positive_int("EncoderConfig", "image_size", self.image_size)
-        _check_positive_int("EncoderConfig", "latent_dim", self.latent_dim)
-        _check_positive_int("EncoderConfig", "bottleneck_size", self.bottleneck_size)
+        check_positive_int("EncoderConfig", "in_channels", self.in_channels)
+        check_positive_int("EncoderConfig", "image_size", self.image_size)
+        check_positive_int("EncoderConfig", "latent_dim", self.latent_dim)
+        check_positive_int("EncoderConfig", "bottleneck_size", self.bottleneck_size)
         for name in ("height", "width"):
             if getattr(self, name) is not None:
-                _check_positive_int("EncoderConfig", name, getattr(self, name))
+                check_positive_int("EncoderConfig", name, getattr(self, name))
         if not self.channels or not all(isinstance(c, int) and c > 0 for c in self.channels):
             raise ValueError(f"EncoderConfig.channels must be a non-empty tuple of positive ints, got {self.channels!r}")
         h, w = self.image_hw
@@ -103,24 +105,10 @@ class EncoderConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "EncoderConfig":
         """Inverse of `to_dict`; unknown keys raise ValueError naming them."""
-        return _from_dict(cls, d)
+        return dataclass_from_dict(cls, d)
 
 
 # ---------------------------------------------------------------- helpers
-
-
-def _check_positive_int(owner: str, name: str, value: object) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise ValueError(f"{owner}.{name} must be a positive int, got {value!r}")
-
-
-def _from_dict(cls: type, d: dict[str, Any]) -> Any:
-    """Build dataclass `cls` from a dict, naming unknown keys instead of a bare TypeError."""
-    known = set(cls.__dataclass_fields__)
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown option(s) {unknown}; known: {sorted(known)}")
-    return cls(**d)
 
 
 def _conv_bn_relu(c_in: int, c_out: int, stride: int) -> nn.Sequential:
@@ -204,7 +192,7 @@ class Decoder(nn.Module):
         if final_activation not in FINAL_ACTIVATIONS:
             raise ValueError(f"Decoder.final_activation must be one of {FINAL_ACTIVATIONS}, got {final_activation!r}")
         out_channels = cfg.in_channels if out_channels is None else out_channels
-        _check_positive_int("Decoder", "out_channels", out_channels)
+        check_positive_int("Decoder", "out_channels", out_channels)
         self.cfg = cfg
         self.out_channels = out_channels
         self.final_activation = final_activation

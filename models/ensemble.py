@@ -21,10 +21,10 @@ from typing import Any, Iterator
 import torch
 from torch import nn
 
+from models._config import check_positive_int, dataclass_from_dict, sub_config
 from models.apn import APN, APNConfig
 from models.brn import BRN, BRNConfig
 from models.dpn import DPN, DPNConfig
-from models.encoder import _from_dict
 from models.merge import MERGE_KINDS, Merge, MergeConfig
 from models.mpn import MPN, MPNConfig
 
@@ -54,11 +54,7 @@ class EnsembleConfig:
 
     def __post_init__(self) -> None:
         for name, cls in (("mpn", MPNConfig), ("dpn", DPNConfig), ("brn", BRNConfig), ("apn", APNConfig)):
-            value = getattr(self, name)
-            if isinstance(value, dict):  # from config.json
-                setattr(self, name, cls.from_dict(value))
-            elif not isinstance(value, cls):
-                raise ValueError(f"EnsembleConfig.{name} must be a {cls.__name__}, got {type(value).__name__}")
+            setattr(self, name, sub_config("EnsembleConfig", name, getattr(self, name), cls))
         if self.merge_kind not in MERGE_KINDS:
             raise ValueError(
                 f"EnsembleConfig.merge_kind: expected one of {', '.join(MERGE_KINDS)}, got {self.merge_kind!r}"
@@ -73,8 +69,7 @@ class EnsembleConfig:
             if value != d:
                 raise ValueError(f"EnsembleConfig.{name}: every embedding must have the APN's width apn.in_dim = {d} "
                                  f"to be merged, got {value}")
-        if isinstance(self.image_channels, bool) or not isinstance(self.image_channels, int) or self.image_channels < 1:
-            raise ValueError(f"EnsembleConfig.image_channels must be a positive int, got {self.image_channels!r}")
+        check_positive_int("EnsembleConfig", "image_channels", self.image_channels)
         c = self.image_channels
         for name in ("mpn", "dpn"):
             if getattr(self, f"use_{name}") and getattr(self, name).encoder.in_channels != c:
@@ -123,7 +118,7 @@ class EnsembleConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "EnsembleConfig":
         """Inverse of `to_dict`; unknown keys raise ValueError naming them."""
-        return _from_dict(cls, d)
+        return dataclass_from_dict(cls, d)
 
 
 class Ensemble(nn.Module):

@@ -9,7 +9,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from models.encoder import _from_dict
+from models._config import check_positive_int, dataclass_from_dict
 
 __all__ = ["MERGE_KINDS", "MergeConfig", "Merge"]
 
@@ -42,21 +42,21 @@ class MergeConfig:
     def __post_init__(self) -> None:
         if self.kind not in MERGE_KINDS:
             raise ValueError(f"MergeConfig.kind: expected one of {', '.join(MERGE_KINDS)}, got {self.kind!r}")
-        if not 1 <= int(self.num_embeddings) <= _MAX_EMBEDDINGS:
+        p = self.num_embeddings
+        if isinstance(p, bool) or not isinstance(p, int) or not 1 <= p <= _MAX_EMBEDDINGS:
             raise ValueError(
                 f"MergeConfig.num_embeddings: expected 1..{_MAX_EMBEDDINGS} (ℓ_t, ℓ_t+1, η_t, δ_t), "
                 f"got {self.num_embeddings}"
             )
-        if int(self.dim) < 1:
-            raise ValueError(f"MergeConfig.dim: expected a positive width, got {self.dim}")
+        check_positive_int("MergeConfig", "dim", self.dim)
         if self.stack_hidden is not None:
             self.stack_hidden = tuple(int(w) for w in self.stack_hidden)  # type: ignore[assignment]
             if len(self.stack_hidden) != 2 or min(self.stack_hidden) < 1:
                 raise ValueError(
                     f"MergeConfig.stack_hidden: expected two positive widths, got {self.stack_hidden}"
                 )
-        if self.attention_dim is not None and int(self.attention_dim) < 1:
-            raise ValueError(f"MergeConfig.attention_dim: expected a positive width, got {self.attention_dim}")
+        if self.attention_dim is not None:
+            check_positive_int("MergeConfig", "attention_dim", self.attention_dim)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict for config.json."""
@@ -67,7 +67,7 @@ class MergeConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "MergeConfig":
         """Inverse of `to_dict`; unknown keys raise ValueError naming them."""
-        return _from_dict(cls, d)
+        return dataclass_from_dict(cls, d)
 
     def stack_widths(self) -> tuple[int, int, int, int]:
         """Input and output widths of the three ``stack`` FC layers: (P·D, h1, h2, D)."""

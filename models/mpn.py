@@ -27,7 +27,8 @@ import torch.nn.functional as F
 from pytorch_msssim import ms_ssim, ssim
 from torch import nn
 
-from models.encoder import Decoder, Encoder, EncoderConfig, _check_positive_int, _from_dict
+from models._config import check_non_negative, check_positive_int, dataclass_from_dict, sub_config
+from models.encoder import Decoder, Encoder, EncoderConfig
 
 __all__ = ["MPNConfig", "MPN", "msssim_settings", "MSSSIM_WEIGHTS"]
 
@@ -86,21 +87,15 @@ class MPNConfig:
     msssim_levels: int | None = None  # MS-SSIM scales (1 = plain SSIM); None: chosen from the image size
 
     def __post_init__(self) -> None:
-        if isinstance(self.encoder, dict):  # from config.json
-            self.encoder = EncoderConfig.from_dict(self.encoder)
-        if not isinstance(self.encoder, EncoderConfig):
-            raise ValueError(f"MPNConfig.encoder must be an EncoderConfig, got {type(self.encoder).__name__}")
-        _check_positive_int("MPNConfig", "ego_dim", self.ego_dim)
-        _check_positive_int("MPNConfig", "fusion_dim", self.fusion_dim)
-        _check_positive_int("MPNConfig", "gru_hidden", self.gru_hidden)
-        if not (isinstance(self.latent_weight, (int, float)) and math.isfinite(self.latent_weight)) or (
-            self.latent_weight < 0
-        ):
-            raise ValueError(f"MPNConfig.latent_weight must be a finite number ≥ 0, got {self.latent_weight!r}")
+        self.encoder = sub_config("MPNConfig", "encoder", self.encoder, EncoderConfig)
+        check_positive_int("MPNConfig", "ego_dim", self.ego_dim)
+        check_positive_int("MPNConfig", "fusion_dim", self.fusion_dim)
+        check_positive_int("MPNConfig", "gru_hidden", self.gru_hidden)
+        check_non_negative("MPNConfig", "latent_weight", self.latent_weight)
         for name in ("msssim_window", "msssim_levels"):
             value = getattr(self, name)
             if value is not None:
-                _check_positive_int("MPNConfig", name, value)
+                check_positive_int("MPNConfig", name, value)
         msssim_settings(*self.encoder.image_hw, self.msssim_window, self.msssim_levels)  # raises naming the option
 
     @property
@@ -117,7 +112,7 @@ class MPNConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "MPNConfig":
         """Inverse of `to_dict`."""
-        return _from_dict(cls, d)
+        return dataclass_from_dict(cls, d)
 
 
 class MPN(nn.Module):

@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from models._config import check_non_negative, check_positive_int, dataclass_from_dict
+
 __all__ = ["PIDConfig", "PIDController"]
 
 # Conventions: waypoints in the ego frame, x forward, y left, m (as the APN predicts them); heading error
@@ -45,17 +47,16 @@ class PIDConfig:
     def __post_init__(self) -> None:
         for name in ("lateral_kp", "lateral_ki", "lateral_kd", "longitudinal_kp", "longitudinal_ki",
                      "longitudinal_kd", "aim_distance", "stop_speed"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"PIDConfig.{name}: expected a finite value >= 0, got {value}")
-        if not (math.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"PIDConfig.dt: expected a positive period in s, got {self.dt}")
-        if int(self.integral_window) < 1:
-            raise ValueError(f"PIDConfig.integral_window: expected at least 1 step, got {self.integral_window}")
+            check_non_negative("PIDConfig", name, getattr(self, name))
+        if isinstance(self.dt, bool) or not isinstance(self.dt, (int, float)) or not math.isfinite(self.dt) or (
+            self.dt <= 0
+        ):
+            raise ValueError(f"PIDConfig.dt must be a positive period in s, got {self.dt!r}")
+        check_positive_int("PIDConfig", "integral_window", self.integral_window)
         for name in ("max_throttle", "max_brake", "max_steer", "max_steer_rate"):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0 < value <= 1):
-                raise ValueError(f"PIDConfig.{name}: expected a limit in (0, 1], got {value}")
+                raise ValueError(f"PIDConfig.{name} must be a limit in (0, 1], got {value!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict for config.json."""
@@ -64,10 +65,7 @@ class PIDConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "PIDConfig":
         """Inverse of `to_dict`; unknown keys raise ValueError naming them."""
-        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
-        if unknown:
-            raise ValueError(f"PIDConfig: unknown option(s) {unknown}; known: {sorted(cls.__dataclass_fields__)}")
-        return cls(**d)
+        return dataclass_from_dict(cls, d)
 
 
 class _PID:

@@ -149,11 +149,13 @@ def test_bad_inputs_are_named(alpha_shape: tuple, command: torch.Tensor, message
 
 
 def test_config_validation_and_round_trip() -> None:
-    with pytest.raises(ValueError, match="APNConfig.hidden: expected a positive integer, got 0"):
+    with pytest.raises(ValueError, match="APNConfig.hidden must be a positive int, got 0"):
         APNConfig(hidden=0)
-    with pytest.raises(ValueError, match=r"APNConfig.fc_sizes: expected positive widths, got \(64, 0\)"):
+    with pytest.raises(ValueError, match="APNConfig.num_waypoints must be a positive int, got 2.5"):
+        APNConfig(num_waypoints=2.5)
+    with pytest.raises(ValueError, match="APNConfig.fc_sizes must be a positive int, got 0"):
         APNConfig(fc_sizes=(64, 0))
-    with pytest.raises(ValueError, match="APNConfig.speed_weight"):
+    with pytest.raises(ValueError, match="APNConfig.speed_weight must be a finite number ≥ 0, got nan"):
         APNConfig(speed_weight=float("nan"))
     cfg = APNConfig(fc_sizes=(10, 20), speed_head=True)
     assert APNConfig.from_dict(cfg.to_dict()) == cfg

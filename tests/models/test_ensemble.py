@@ -186,7 +186,7 @@ def test_config_checks_name_the_option() -> None:
         EnsembleConfig(merge_kind="max")
     with pytest.raises(ValueError, match=r"EnsembleConfig.merge_\*: MergeConfig.stack_hidden: expected two"):
         EnsembleConfig(merge_kind="stack", merge_stack_hidden=(0, 5))
-    with pytest.raises(ValueError, match="EnsembleConfig.apn must be a APNConfig, got int"):
+    with pytest.raises(ValueError, match="EnsembleConfig.apn: expected APNConfig or a dict of its fields, got int"):
         EnsembleConfig(apn=3)
 
 

@@ -118,9 +118,9 @@ def test_wrong_input_shape_is_named() -> None:
         ({"kind": "sum"}, "MergeConfig.kind: expected one of conv, convex, stack, attention, got 'sum'"),
         ({"num_embeddings": 0}, "MergeConfig.num_embeddings: expected 1..4"),
         ({"num_embeddings": 5}, "MergeConfig.num_embeddings: expected 1..4"),
-        ({"dim": 0}, "MergeConfig.dim: expected a positive width"),
+        ({"dim": 0}, "MergeConfig.dim must be a positive int, got 0"),
         ({"stack_hidden": (10,)}, "MergeConfig.stack_hidden: expected two positive widths"),
-        ({"attention_dim": 0}, "MergeConfig.attention_dim: expected a positive width"),
+        ({"attention_dim": 0}, "MergeConfig.attention_dim must be a positive int, got 0"),
     ],
 )
 def test_config_errors_name_the_option(kwargs: dict, message: str) -> None:

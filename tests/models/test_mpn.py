@@ -114,7 +114,7 @@ def test_loss_is_zero_for_a_perfect_prediction(size):
         ({"msssim_window": 4}, "MPNConfig.msssim_window must be odd"),
         ({"msssim_window": 11, "msssim_levels": 5}, r"MPNConfig.msssim_levels must be in 1..1 for 64×64 px"),
         ({"msssim_levels": 6}, r"MPNConfig.msssim_levels must be in 1..5"),
-        ({"encoder": "big"}, "MPNConfig.encoder must be an EncoderConfig"),
+        ({"encoder": "big"}, "MPNConfig.encoder: expected EncoderConfig or a dict of its fields, got str"),
     ],
 )
 def test_config_errors(kwargs, message):

@@ -132,10 +132,11 @@ def test_bad_inputs_are_named() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"dt": 0.0}, "PIDConfig.dt: expected a positive period in s, got 0.0"),
-        ({"lateral_kp": -1.0}, "PIDConfig.lateral_kp: expected a finite value >= 0, got -1.0"),
-        ({"max_brake": 1.5}, r"PIDConfig.max_brake: expected a limit in \(0, 1\], got 1.5"),
-        ({"integral_window": 0}, "PIDConfig.integral_window: expected at least 1 step, got 0"),
+        ({"dt": 0.0}, "PIDConfig.dt must be a positive period in s, got 0.0"),
+        ({"lateral_kp": -1.0}, "PIDConfig.lateral_kp must be a finite number ≥ 0, got -1.0"),
+        ({"longitudinal_ki": float("nan")}, "PIDConfig.longitudinal_ki must be a finite number ≥ 0, got nan"),
+        ({"max_brake": 1.5}, r"PIDConfig.max_brake must be a limit in \(0, 1\], got 1.5"),
+        ({"integral_window": 0}, "PIDConfig.integral_window must be a positive int, got 0"),
     ],
 )
 def test_config_errors_name_the_option(kwargs: dict, message: str) -> None:
