@@ -3,8 +3,9 @@
 Same encoder/decoder shape as the MPN, the decoder ending in 23 channels (CARLA semantic tags 0–22) with no
 activation before the cross-entropy; two small heads on the latent δ_t classify the lead-vehicle distance
 (5 bins: 0–10, 10–20, 20–30, 30–40, 40–100 m, no lead vehicle = farthest) and the traffic light (0 red/yellow,
-1 green or none). Loss = weighted sum of the three cross-entropies; targets equal to ``ignore_index`` (−1) are
-masked out. Trained offline, then frozen.
+1 green or none). Loss = weighted sum of the three cross-entropies; targets equal to ``IGNORE_INDEX`` (−100,
+torch ``cross_entropy``'s default and the loader's fill for an absent label) are masked out. Trained offline,
+then frozen.
 
 Shape legend: B batch, C channels, H, W, D latent, K classes.
 """
@@ -24,8 +25,9 @@ from models.encoder import Decoder, Encoder, EncoderConfig
 
 __all__ = ["DPNConfig", "DPN", "IGNORE_INDEX"]
 
-#: Target value that masks a pixel / sample out of a cross-entropy.
-IGNORE_INDEX = -1
+#: Target value that masks a pixel / sample out of a cross-entropy: torch ``cross_entropy``'s default, and the
+#: value the loader writes for an absent class label (kept equal to ``datakit`` by a test there, not imported).
+IGNORE_INDEX = -100
 
 _HEADS = ("seg", "lead", "light")
 
@@ -142,19 +144,20 @@ class DPN(nn.Module):
     def loss(
         self, out: dict[str, torch.Tensor], seg: torch.Tensor, lead: torch.Tensor, light: torch.Tensor
     ) -> dict[str, torch.Tensor]:
-        """Weighted sum of the three cross-entropies; targets of −1 are ignored.
+        """Weighted sum of the three cross-entropies; targets equal to ``IGNORE_INDEX`` (−100) are ignored.
 
         Args:
             out: the dict `forward` returned.
-            seg: (B, H, W) long semantic tags in 0..K_seg−1 or −1.
-            lead: (B,) long lead-distance bins in 0..K_lead−1 or −1.
-            light: (B,) long traffic-light classes in 0..K_light−1 or −1.
+            seg: (B, H, W) long semantic tags in 0..K_seg−1 or ``IGNORE_INDEX``.
+            lead: (B,) long lead-distance bins in 0..K_lead−1 or ``IGNORE_INDEX``.
+            light: (B,) long traffic-light classes in 0..K_light−1 or ``IGNORE_INDEX``.
 
         Returns:
             ``total``, ``seg``, ``lead``, ``light`` (unweighted cross-entropies), scalars.
 
         Raises:
-            ValueError: a target has the wrong shape or a class outside its range.
+            ValueError: a target has the wrong shape, or a value that is neither a class 0..K−1 nor
+                ``IGNORE_INDEX`` (e.g. −1, this package's former ignore value), listing the values found.
         """
         targets = {"seg": seg, "lead": lead, "light": light}
         losses = {}
@@ -164,10 +167,12 @@ class DPN(nn.Module):
             expected = (logits.shape[0], *logits.shape[2:])  # logits (B, K, ...) -> target (B, ...)
             if tuple(target.shape) != expected:
                 raise ValueError(f"DPN.loss: {head} target must have shape {expected}, got {tuple(target.shape)}")
-            if target.numel() and (int(target.min()) < IGNORE_INDEX or int(target.max()) >= k):
+            bad = target[((target < 0) | (target >= k)) & (target != IGNORE_INDEX)]  # (n_bad,)
+            if bad.numel():
+                values = bad.unique().tolist()
                 raise ValueError(
                     f"DPN.loss: {head} target classes must be in 0..{k - 1} (or {IGNORE_INDEX} to ignore), "
-                    f"got range {int(target.min())}..{int(target.max())}"
+                    f"got {bad.numel()} other value(s): {values[:5]}{' …' if len(values) > 5 else ''}"
                 )
             losses[head] = _masked_ce(logits, target.long(), getattr(self, f"{head}_class_weights"))
         total = sum(getattr(self.cfg, f"{head}_weight") * losses[head] for head in _HEADS)

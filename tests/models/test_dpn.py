@@ -8,7 +8,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from models.dpn import DPN, DPNConfig
+import models
+from models.dpn import DPN, IGNORE_INDEX, DPNConfig
 from models.encoder import EncoderConfig
 
 
@@ -28,7 +29,8 @@ def test_dpn_smoke(batch, size, in_channels):
         "light_logits": (batch, 2),
     }
     assert all(torch.isfinite(v).all() for v in out.values())
-    seg = torch.randint(-1, 23, (batch, size, size))
+    seg = torch.randint(0, 23, (batch, size, size))
+    seg[:, : size // 4] = IGNORE_INDEX  # a band of unlabelled pixels
     losses = model.loss(out, seg, torch.randint(0, 5, (batch,)), torch.randint(0, 2, (batch,)))
     assert set(losses) == {"total", "seg", "lead", "light"}
     assert all(v.dim() == 0 and torch.isfinite(v) for v in losses.values())
@@ -40,12 +42,13 @@ def test_loss_matches_weighted_cross_entropies():
     model = _dpn(seg_weight=0.5, lead_weight=2.0, light_weight=0.0, lead_class_weights=(1, 2, 3, 4, 5))
     out = model(torch.rand(4, 1, 64, 64))
     seg = torch.randint(0, 23, (4, 64, 64))
-    seg[0] = -1  # a fully masked image
-    lead, light = torch.tensor([0, -1, 3, 4]), torch.tensor([1, 0, -1, 1])
+    seg[0] = IGNORE_INDEX  # a fully masked image
+    lead, light = torch.tensor([0, IGNORE_INDEX, 3, 4]), torch.tensor([1, 0, IGNORE_INDEX, 1])
     losses = model.loss(out, seg, lead, light)
-    expected_seg = F.cross_entropy(out["seg_logits"], seg, ignore_index=-1)
-    expected_lead = F.cross_entropy(out["lead_logits"], lead, weight=torch.arange(1.0, 6.0), ignore_index=-1)
-    expected_light = F.cross_entropy(out["light_logits"], light, ignore_index=-1)
+    # torch's own default ignore_index is the same value, so the plain calls are the reference
+    expected_seg = F.cross_entropy(out["seg_logits"], seg)
+    expected_lead = F.cross_entropy(out["lead_logits"], lead, weight=torch.arange(1.0, 6.0))
+    expected_light = F.cross_entropy(out["light_logits"], light)
     assert torch.allclose(losses["seg"], expected_seg)
     assert torch.allclose(losses["lead"], expected_lead)
     assert torch.allclose(losses["light"], expected_light)
@@ -55,8 +58,8 @@ def test_loss_matches_weighted_cross_entropies():
 def test_fully_masked_targets_give_zero_not_nan():
     model = _dpn()
     out = model(torch.rand(2, 1, 64, 64))
-    minus = torch.full((2,), -1)
-    losses = model.loss(out, torch.full((2, 64, 64), -1), minus, minus)
+    absent = torch.full((2,), IGNORE_INDEX)
+    losses = model.loss(out, torch.full((2, 64, 64), IGNORE_INDEX), absent, absent)
     assert all(v.item() == 0.0 for v in losses.values())
     losses["total"].backward()  # still attached to the graph
 
@@ -64,9 +67,11 @@ def test_fully_masked_targets_give_zero_not_nan():
 @pytest.mark.parametrize(
     ("target", "message"),
     [
-        ("lead", r"DPN.loss: lead target classes must be in 0..4 \(or -1 to ignore\), got range 0..5"),
+        ("lead", r"DPN.loss: lead target classes must be in 0..4 \(or -100 to ignore\), got 1 other value\(s\): \[5\]"),
         ("light", r"DPN.loss: light target must have shape \(2,\), got \(3,\)"),
-        ("seg", r"DPN.loss: seg target classes must be in 0..22 \(or -1 to ignore\), got range -2..0"),
+        # −1, the old ignore value, is refused rather than silently read as a class or a crash in cross_entropy
+        ("seg", r"DPN.loss: seg target classes must be in 0..22 \(or -100 to ignore\), got 192 other value\(s\): "
+                r"\[-101, -1\]"),
     ],
 )
 def test_bad_targets_are_named(target, message):
@@ -74,8 +79,10 @@ def test_bad_targets_are_named(target, message):
     out = model(torch.rand(2, 1, 64, 64))
     targets = {"seg": torch.zeros(2, 64, 64, dtype=torch.long), "lead": torch.zeros(2, dtype=torch.long),
                "light": torch.zeros(2, dtype=torch.long)}
-    targets[target] = {"lead": torch.tensor([0, 5]), "light": torch.zeros(3, dtype=torch.long),
-                       "seg": torch.zeros(2, 64, 64, dtype=torch.long).index_fill_(2, torch.tensor([5]), -2)}[target]
+    seg = torch.zeros(2, 64, 64, dtype=torch.long).index_fill_(2, torch.tensor([5]), -1)  # column 5: −1
+    seg[0, :, 6] = IGNORE_INDEX - 1  # and one column below the ignore value
+    seg[1, :, 7] = IGNORE_INDEX  # the ignore value itself is fine
+    targets[target] = {"lead": torch.tensor([0, 5]), "light": torch.zeros(3, dtype=torch.long), "seg": seg}[target]
     with pytest.raises(ValueError, match=message):
         model.loss(out, **targets)
 
@@ -99,6 +106,11 @@ def test_wrong_image_shape_is_named():
 def test_config_errors(kwargs, message):
     with pytest.raises(ValueError, match=message):
         DPNConfig(encoder=EncoderConfig(image_size=64), **kwargs)
+
+
+def test_ignore_index_is_torchs_default_and_exported():
+    assert IGNORE_INDEX == -100 == models.IGNORE_INDEX
+    assert torch.nn.CrossEntropyLoss().ignore_index == IGNORE_INDEX
 
 
 def test_config_dict_round_trip():
