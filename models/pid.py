@@ -1,4 +1,13 @@
-"""The PID controller that turns predicted waypoints into steer, throttle and brake (plain numpy, no torch)."""
+"""The PID controller that turns predicted waypoints into steer, throttle and brake (plain numpy, no torch).
+
+It is CARLA's agent controller (``PythonAPI/carla/agents/navigation/controller.py``: ``VehiclePIDController``
+with ``PIDLateralController`` and ``PIDLongitudinalController``, the gains of its ``LocalPlanner``) with the
+speeds in m/s. CARLA's longitudinal PID reads its speeds from ``agents.tools.misc.get_speed``, which returns
+km/h, so its gains are per km/h; here they are multiplied by 3.6 (km/h per m/s) so that the throttle and brake
+are the ones CARLA's controller would give. CARLA's lateral PID reads the signed angle between the vehicle's
+forward vector and the direction to the target waypoint in rad (``math.acos`` of the cosine), so its gains
+carry over unchanged.
+"""
 
 from __future__ import annotations
 
@@ -11,30 +20,38 @@ import numpy as np
 
 from models._config import check_non_negative, check_positive_int, dataclass_from_dict
 
-__all__ = ["PIDConfig", "PIDController"]
+__all__ = ["PIDConfig", "PIDController", "KMH_PER_MS"]
 
 # Conventions: waypoints in the ego frame, x forward, y left, m (as the APN predicts them); heading error
 # in rad, positive when the aim point is to the left; steer in [-1, 1] with CARLA's sign, positive = right;
 # throttle and brake in [0, 1]; speeds in m/s.
 
+#: km/h per m/s: CARLA's longitudinal gains are per km/h of speed error, these are per m/s.
+KMH_PER_MS = 3.6
+
 
 @dataclass
 class PIDConfig:
-    """Gains and limits; the defaults are CARLA's BasicAgent (the paper's data-collection autopilot).
+    """Gains and limits; the defaults are CARLA's agents' (``LocalPlanner``, the paper's data-collection autopilot).
 
-    ``dt`` defaults to 0.05 s, the 20 Hz fixed step CARLA's autopilot PID was tuned at (``1/20`` in its
-    BasicAgent), so the gains mean what they meant there. Set it to the dataset's frame period if the
+    CARLA's longitudinal gains K_P 1.0, K_I 0.05, K_D 0.0 act on a speed error in km/h; the defaults here
+    are those × 3.6 (``KMH_PER_MS``) for an error in m/s, so the controller gives CARLA's throttle and brake.
+    The lateral gains K_P 1.95, K_I 0.05, K_D 0.2 act on a heading error in rad in CARLA too and are
+    unchanged (CARLA 0.9.11 and later; 0.9.10 used K_I 0.07).
+
+    ``dt`` defaults to 0.05 s, the 20 Hz fixed step CARLA's agents were tuned at (``1/20`` in its
+    LocalPlanner), so the gains mean what they meant there. Set it to the dataset's frame period if the
     policy runs at another rate. Like CARLA, the integral term sums only the last ``integral_window`` errors
-    (× dt), which bounds wind-up; with K_I = 0.05 it is small, so the speed loop keeps a small proportional
-    offset under load (about 0.1 m/s against a drag needing throttle 0.1).
+    (× dt), which bounds wind-up, so the speed loop keeps a small proportional offset under load: 0.1 km/h
+    (0.03 m/s) against a drag that needs throttle 0.1, as CARLA's would.
     """
 
-    lateral_kp: float = 1.95  # 1/rad: steer per rad of heading error
-    lateral_ki: float = 0.05  # 1/(rad·s)
-    lateral_kd: float = 0.2  # s/rad
-    longitudinal_kp: float = 1.0  # throttle per m/s of speed error
-    longitudinal_ki: float = 0.05  # 1/m
-    longitudinal_kd: float = 0.0  # s²/m
+    lateral_kp: float = 1.95  # steer per rad of heading error (CARLA: the same, its error is in rad too)
+    lateral_ki: float = 0.05  # steer per rad·s of summed heading error
+    lateral_kd: float = 0.2  # steer per rad/s of heading-error rate
+    longitudinal_kp: float = 3.6  # throttle per m/s of speed error (CARLA: 1.0 per km/h)
+    longitudinal_ki: float = 0.18  # throttle per m (m/s · s) of summed speed error (CARLA: 0.05 per km/h·s)
+    longitudinal_kd: float = 0.0  # throttle per m/s² of speed-error rate (CARLA: 0.0 per km/h/s)
     dt: float = 0.05  # s, control period
     integral_window: int = 10  # steps of error the I term sums (CARLA's error buffer)
     max_throttle: float = 0.75  # [0, 1]
@@ -69,19 +86,29 @@ class PIDConfig:
 
 
 class _PID:
-    """u = K_P e + K_I Σ_window e·dt + K_D Δe/dt, clipped to [-1, 1] (CARLA's PIDLateral/LongitudinalController)."""
+    """u = K_P e + K_I Σ_window e·dt + K_D Δe/dt, clipped to [-1, 1] (CARLA's PIDLateral/LongitudinalController).
+
+    As in CARLA's ``_pid_control``, the I and D terms are 0 on the first step after a reset (CARLA computes
+    them only once its error buffer holds two errors).
+    """
 
     def __init__(self, kp: float, ki: float, kd: float, dt: float, window: int) -> None:
         self.kp, self.ki, self.kd, self.dt = kp, ki, kd, dt
         self.errors: deque[float] = deque(maxlen=window)
+        self.previous: float | None = None  # last error, for the D term (kept apart so a window of 1 works)
 
     def reset(self) -> None:
         self.errors.clear()
+        self.previous = None
 
     def step(self, error: float) -> float:
-        derivative = (error - self.errors[-1]) / self.dt if self.errors else 0.0
         self.errors.append(error)
-        integral = sum(self.errors) * self.dt
+        if self.previous is None:
+            derivative = integral = 0.0
+        else:
+            derivative = (error - self.previous) / self.dt
+            integral = sum(self.errors) * self.dt
+        self.previous = error
         return float(np.clip(self.kp * error + self.ki * integral + self.kd * derivative, -1.0, 1.0))
 
 
@@ -147,7 +174,8 @@ class PIDController:
         steer = float(np.clip(steer, -c.max_steer, c.max_steer))
         self._steer = steer
 
-        # longitudinal: speed error, m/s; positive output is throttle, negative is brake
+        # longitudinal: speed error, m/s (the gains are CARLA's per-km/h ones × 3.6); positive output is
+        # throttle, negative is brake
         if target_speed < c.stop_speed:
             self._longitudinal.reset()  # don't carry wind-up from the stop into the next start
             return steer, 0.0, c.max_brake

@@ -1,16 +1,18 @@
-"""Tests for models/pid.py: closed loop around a kinematic bicycle model, limits, reset, input checks."""
+"""Tests for models/pid.py: closed loop around a kinematic bicycle model, equality with CARLA's controller
+(km/h gains), limits, reset, input checks."""
 
 from __future__ import annotations
 
 import ast
 import math
+from collections import deque
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import models.pid
-from models.pid import PIDConfig, PIDController
+from models.pid import KMH_PER_MS, PIDConfig, PIDController
 
 WHEELBASE = 2.5  # m
 MAX_WHEEL_ANGLE = math.radians(70.0)  # rad at |steer| = 1 (CARLA's default vehicle)
@@ -75,9 +77,104 @@ def test_tracks_a_curve() -> None:
 def test_settles_on_the_target_speed() -> None:
     _, speeds = _drive("line", y0=0.0, v0=0.0, target_speed=8.0, seconds=20.0)
     tail = speeds[-40:]  # the last 2 s
-    assert abs(tail.mean() - 8.0) < 0.25  # m/s (CARLA's windowed I term leaves a small offset)
-    assert tail.std() < 0.01  # settled, not oscillating
-    assert speeds.max() < 8.5  # no big overshoot
+    # CARLA's windowed I term leaves a proportional offset: the drag at 8 m/s needs throttle 0.05·8/4 = 0.1, and
+    # u = K_P e + K_I·(10 e·dt) = (3.6 + 0.18·0.5) e, so e = 0.1 / 3.69 m/s (0.1 km/h, as in CARLA)
+    assert tail.mean() == pytest.approx(8.0 - 0.1 / 3.69, abs=2e-3)
+    assert tail.std() < 1e-3  # settled, not oscillating
+    assert speeds.max() < 8.0  # approaches from below: no overshoot
+    assert np.argmax(speeds > 7.9) * PIDConfig().dt < 3.5  # s; full throttle (0.75 → 3 m/s²) takes 2.7 s
+
+
+# ---- equality with CARLA's controller ----------------------------------------------------------------------
+# CARLA's agents (PythonAPI/carla/agents/navigation: LocalPlanner's gains, dt = 1/20, controller.py's PIDs)
+CARLA_LATERAL = (1.95, 0.05, 0.2)  # K_P, K_I, K_D on the heading error in rad
+CARLA_LONGITUDINAL = (1.0, 0.05, 0.0)  # K_P, K_I, K_D on the speed error in km/h (get_speed returns km/h)
+CARLA_DT, CARLA_MAX_THROTTLE, CARLA_MAX_BRAKE, CARLA_MAX_STEER = 0.05, 0.75, 0.3, 0.8
+
+
+class _CarlaPID:
+    """CARLA's ``_pid_control``: a 10-error deque; D and I only once it holds two errors; clipped to [-1, 1]."""
+
+    def __init__(self, k_p: float, k_i: float, k_d: float, dt: float = CARLA_DT) -> None:
+        self.k_p, self.k_i, self.k_d, self.dt = k_p, k_i, k_d, dt
+        self.buffer: deque[float] = deque(maxlen=10)
+
+    def __call__(self, error: float) -> float:
+        self.buffer.append(error)
+        if len(self.buffer) >= 2:
+            de = (self.buffer[-1] - self.buffer[-2]) / self.dt
+            ie = sum(self.buffer) * self.dt
+        else:
+            de = ie = 0.0
+        return float(np.clip(self.k_p * error + self.k_d * de + self.k_i * ie, -1.0, 1.0))
+
+
+def _carla_longitudinal(acceleration: float) -> tuple[float, float]:
+    """VehiclePIDController.run_step: the PID output split into (throttle, brake)."""
+    if acceleration >= 0.0:
+        return min(acceleration, CARLA_MAX_THROTTLE), 0.0
+    return 0.0, min(abs(acceleration), CARLA_MAX_BRAKE)
+
+
+def _speed_plant(v: float, throttle: float, brake: float, dt: float) -> float:
+    """A simple longitudinal vehicle: 4 m/s² at full throttle, 8 m/s² at full brake, a little drag."""
+    return max(0.0, v + (4.0 * throttle - 8.0 * brake - 0.05 * v) * dt)
+
+
+def _step_response(control) -> np.ndarray:
+    """(throttle, brake) per step for 0 → 8 m/s for 8 s, then 8 → 3 m/s for 6 s; ``control(v, target)`` in m/s."""
+    v, out = 0.0, []
+    for target in [8.0] * 160 + [3.0] * 120:
+        throttle, brake = control(v, target)
+        out.append((throttle, brake))
+        v = _speed_plant(v, throttle, brake, CARLA_DT)
+    return np.array(out)
+
+
+def _ours(cfg: PIDConfig):
+    pid, ahead = PIDController(cfg), np.array([[5.0, 0.0], [10.0, 0.0]])
+    return lambda v, target: pid.step(ahead, v, target)[1:]
+
+
+def _carlas():
+    pid = _CarlaPID(*CARLA_LONGITUDINAL)
+    return lambda v, target: _carla_longitudinal(pid(target * 3.6 - v * 3.6))  # get_speed: km/h
+
+
+def test_step_response_equals_carlas_controller_in_kmh() -> None:
+    ours = _step_response(_ours(PIDConfig()))
+    carla = _step_response(_carlas())
+    np.testing.assert_allclose(ours, carla, rtol=0, atol=1e-9)
+    throttle, brake = carla[:, 0], carla[:, 1]
+    # the comparison covers the unsaturated range and the brake, not only the limits
+    assert ((throttle > 0.01) & (throttle < CARLA_MAX_THROTTLE - 0.01)).sum() > 100
+    assert ((brake > 0.01) & (brake < CARLA_MAX_BRAKE)).sum() >= 1 and brake.max() == CARLA_MAX_BRAKE
+
+
+def test_carlas_gains_applied_to_m_per_s_would_be_3_6_times_too_weak() -> None:
+    weak = PIDConfig(longitudinal_kp=1.0, longitudinal_ki=0.05, longitudinal_kd=0.0)  # the old, unconverted defaults
+    difference = np.abs(_step_response(_ours(weak)) - _step_response(_carlas())).max()
+    assert difference > 0.05
+
+
+def test_steer_equals_carlas_lateral_controller() -> None:
+    # CARLA's error: the angle between the forward vector and the vector to the waypoint (acos, rad), negative when
+    # the cross product's z is negative; in CARLA's left-handed frame (y right) that is a waypoint to the left
+    lateral, past, expected = _CarlaPID(*CARLA_LATERAL), 0.0, []
+    pid, got = PIDController(), []
+    for k in range(60):
+        x, y_left = 6.0, 4.0 * math.sin(0.25 * k)  # an aim point swinging left and right, ego frame
+        w = np.array([x, -y_left, 0.0])  # CARLA's frame: y to the right
+        v = np.array([1.0, 0.0, 0.0])  # the forward vector
+        angle = math.acos(np.clip(w @ v / (np.linalg.norm(w) * np.linalg.norm(v)), -1.0, 1.0))
+        if np.cross(v, w)[2] < 0:
+            angle = -angle
+        steer = float(np.clip(lateral(angle), past - 0.1, past + 0.1))  # VehiclePIDController: rate, then limit
+        past = min(CARLA_MAX_STEER, steer) if steer >= 0 else max(-CARLA_MAX_STEER, steer)
+        expected.append(past)
+        got.append(pid.step(np.array([[x, y_left]]), 5.0, 5.0)[0])
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
+    assert min(expected) < -0.3 and max(expected) > 0.3  # both directions, beyond the first rate-limited steps
 
 
 def test_stop_target_brakes_to_standstill() -> None:
@@ -146,8 +243,11 @@ def test_config_errors_name_the_option(kwargs: dict, message: str) -> None:
 
 def test_defaults_are_carlas_autopilot_and_round_trip() -> None:
     cfg = PIDConfig()
-    assert (cfg.lateral_kp, cfg.lateral_ki, cfg.lateral_kd) == (1.95, 0.05, 0.2)
-    assert (cfg.longitudinal_kp, cfg.longitudinal_ki, cfg.longitudinal_kd) == (1.0, 0.05, 0.0)
+    assert (cfg.lateral_kp, cfg.lateral_ki, cfg.lateral_kd) == CARLA_LATERAL  # rad in both
+    longitudinal = (cfg.longitudinal_kp, cfg.longitudinal_ki, cfg.longitudinal_kd)
+    assert longitudinal == pytest.approx(tuple(KMH_PER_MS * k for k in CARLA_LONGITUDINAL))  # per km/h → per m/s
+    assert longitudinal == (3.6, 0.18, 0.0)
+    assert (cfg.dt, cfg.integral_window, cfg.max_throttle, cfg.max_brake, cfg.max_steer) == (0.05, 10, 0.75, 0.3, 0.8)
     assert PIDConfig.from_dict(cfg.to_dict()) == cfg
 
 
