@@ -1,5 +1,9 @@
 """The Behavior Reflex Network: a small bottleneck ResNet mapping a stack of frames to the embedding η_t.
 
+The input is the last ``frames`` frames stacked as channels, (B, frames·frame_channels, H, W). The paper
+speaks of a stack of three images (x_{t-3} … x_t); the authors' code feeds one, which is the default here
+(see docs/models.md, "BRN frame stack", for why).
+
 The paper's table: 7×7/2 stem with 64 channels, 3×3/2 max-pool, four residual stages of one bottleneck block
 each with outputs 256, 512, 1024, 2048 (the first at stride 1, the others halving), adaptive average pool,
 FC 2048 → 128. Laid out like torchvision's resnet.py (helpers → blocks → network), written here because
@@ -23,9 +27,10 @@ __all__ = ["BRNConfig", "BRN", "Bottleneck"]
 
 @dataclass
 class BRNConfig:
-    """BRN shape; the defaults are the paper's."""
+    """BRN shape; the defaults are the paper's table, with the authors' one-frame input."""
 
-    in_channels: int = 1  # frames stacked as channels (1 grayscale frame, 3 for RGB or 3 stacked frames)
+    frames: int = 1  # frames stacked as channels: frame t alone (the authors' code); the paper's text says 3
+    frame_channels: int = 1  # C, channels of one frame (1 grayscale as in the paper, 3 RGB)
     embed_dim: int = 128  # D, size of η_t
     stem_channels: int = 64  # width of the 7×7/2 stem convolution
     widths: tuple[int, ...] = (256, 512, 1024, 2048)  # output channels of the stages
@@ -36,7 +41,7 @@ class BRNConfig:
     def __post_init__(self) -> None:
         self.widths = tuple(self.widths)
         self.blocks = tuple(self.blocks)
-        for name in ("in_channels", "embed_dim", "stem_channels", "expansion"):
+        for name in ("frames", "frame_channels", "embed_dim", "stem_channels", "expansion"):
             check_positive_int("BRNConfig", name, getattr(self, name))
         if not self.widths:
             raise ValueError("BRNConfig.widths must name at least one stage, got ()")
@@ -51,8 +56,13 @@ class BRNConfig:
         for n in self.blocks:
             check_positive_int("BRNConfig", "blocks", n)
 
+    @property
+    def in_channels(self) -> int:
+        """Input channels of the stem: ``frames × frame_channels``."""
+        return self.frames * self.frame_channels
+
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-able dict for config.json."""
+        """Plain JSON-able dict for config.json (the fields only; ``in_channels`` follows from them)."""
         d = asdict(self)
         d["widths"], d["blocks"] = list(self.widths), list(self.blocks)
         return d
@@ -107,7 +117,7 @@ class Bottleneck(nn.Module):
 
 
 class BRN(nn.Module):
-    """Stack of frames (B, C, H, W) → η_t (B, D)."""
+    """Stack of frames as channels (B, frames·C, H, W) → η_t (B, D)."""
 
     def __init__(self, cfg: BRNConfig) -> None:
         super().__init__()
@@ -144,9 +154,15 @@ class BRN(nn.Module):
                     nn.init.zeros_(m.bn3.weight)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Embed frames stacked as channels (B, C, H, W) in [0, 1] into η_t (B, D)."""
-        if x.dim() != 4 or x.shape[1] != self.cfg.in_channels:
-            raise ValueError(f"BRN: input must have shape (B, {self.cfg.in_channels}, H, W), got {tuple(x.shape)}")
+        """Embed frames stacked as channels, oldest first, (B, frames·C, H, W) in [0, 1] into η_t (B, D).
+
+        Raises:
+            ValueError: ``x`` is not 4-D with ``in_channels`` channels.
+        """
+        cfg = self.cfg
+        if x.dim() != 4 or x.shape[1] != cfg.in_channels:
+            raise ValueError(f"BRN: input must have shape (B, {cfg.in_channels}, H, W) ({cfg.frames} frame(s) × "
+                             f"{cfg.frame_channels} channel(s) stacked as channels), got {tuple(x.shape)}")
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))  # (B, 64, H/4, W/4)
         x = self.stages(x)  # (B, 2048, H/32, W/32)
         x = self.avgpool(x).flatten(1)  # (B, 2048, 1, 1) -> (B, 2048)

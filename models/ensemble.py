@@ -5,8 +5,8 @@ stacked in the fixed order ℓ_t, ℓ_{t+1}, η_t, δ_t (those enabled), so inde
 the same vector for a given config (the ablation zeroes them one at a time).
 
 Inputs: ``images`` (B, T, C, H, W), the last frame being frame t. The MPN reads all T frames with the ego state
-(B, T, S); the DPN reads frame t; the BRN reads the last ``brn.in_channels / C`` frames stacked as channels
-(just frame t when ``brn.in_channels == C``). Instead of recomputing the frozen networks, a dict may carry
+(B, T, S); the DPN reads frame t; the BRN reads the last ``brn.frames`` frames stacked as channels
+(just frame t by default). Instead of recomputing the frozen networks, a dict may carry
 their precomputed outputs (``latent_t``, ``latent_next``, ``dpn_latent``, e.g. from the embedding cache)
 beside ``images``; the result is the same as computing them.
 
@@ -82,9 +82,9 @@ class EnsembleConfig:
             )
         if self.merge_stack_hidden is not None:
             self.merge_stack_hidden = tuple(self.merge_stack_hidden)  # type: ignore[assignment]  # JSON lists
-        if self.brn.in_channels % c:
-            raise ValueError(f"EnsembleConfig.brn.in_channels: the BRN stacks whole frames of {c} channel(s), so "
-                             f"in_channels must be a multiple of {c}, got {self.brn.in_channels}")
+        if self.brn.frame_channels != c:
+            raise ValueError(f"EnsembleConfig.brn.frame_channels: the BRN stacks frames of image_channels = {c} "
+                             f"channel(s), got {self.brn.frame_channels}")
         try:
             self.merge_config()
         except ValueError as e:
@@ -92,8 +92,8 @@ class EnsembleConfig:
 
     @property
     def brn_frames(self) -> int:
-        """How many of the last frames the BRN stacks as channels."""
-        return self.brn.in_channels // self.image_channels
+        """How many of the last frames the BRN stacks as channels (``brn.frames``)."""
+        return self.brn.frames
 
     @property
     def embeddings(self) -> tuple[str, ...]:

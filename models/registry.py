@@ -94,7 +94,7 @@ def _example(name: str, size: int) -> tuple[Any, dict[str, Any]]:
     if name == "dpn":
         return dpn, {"image": image}
     if name == "brn":
-        cfg = BRNConfig(in_channels=enc.in_channels)
+        cfg = BRNConfig(frame_channels=enc.in_channels)
         return cfg, {"image": image}
     if name == "merge":
         cfg = MergeConfig()

@@ -13,7 +13,8 @@ from models.brn import BRN, Bottleneck, BRNConfig
 
 @pytest.mark.parametrize(
     ("kwargs", "batch", "size"),
-    [({}, 2, 64), ({"in_channels": 3}, 2, 64), ({"in_channels": 3, "embed_dim": 32}, 1, 40)],
+    [({}, 2, 64), ({"frame_channels": 3}, 2, 64), ({"frames": 3}, 2, 64), ({"frames": 2, "frame_channels": 3,
+                                                                            "embed_dim": 32}, 1, 40)],
 )
 def test_brn_smoke(kwargs, batch, size):
     model = BRN(BRNConfig(**kwargs))
@@ -58,7 +59,8 @@ def test_deeper_stages_stack_blocks():
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"in_channels": 0}, "BRNConfig.in_channels must be a positive int"),
+        ({"frames": 0}, "BRNConfig.frames must be a positive int, got 0"),
+        ({"frame_channels": 1.0}, "BRNConfig.frame_channels must be a positive int, got 1.0"),
         ({"widths": ()}, r"BRNConfig.widths must name at least one stage"),
         ({"widths": (256, 510, 1024, 2048)}, "BRNConfig.widths: every width must be divisible by expansion 4, got 510"),
         ({"blocks": (1, 1)}, r"BRNConfig.blocks must have one count per stage \(4 widths\)"),
@@ -71,13 +73,26 @@ def test_config_errors(kwargs, message):
 
 
 def test_wrong_channels_are_named():
-    with pytest.raises(ValueError, match=r"BRN: input must have shape \(B, 3, H, W\), got \(2, 1, 64, 64\)"):
-        BRN(BRNConfig(in_channels=3))(torch.rand(2, 1, 64, 64))
+    with pytest.raises(ValueError, match=r"BRN: input must have shape \(B, 3, H, W\) \(3 frame\(s\) × 1 channel\(s\) "
+                                         r"stacked as channels\), got \(2, 1, 64, 64\)"):
+        BRN(BRNConfig(frames=3))(torch.rand(2, 1, 64, 64))
+
+
+def test_frames_set_the_stem_width():
+    cfg = BRNConfig(frames=3, frame_channels=3)
+    assert cfg.in_channels == 9
+    assert BRN(cfg).conv1.in_channels == 9
+    assert BRNConfig().in_channels == 1  # default: one grayscale frame, as the authors' code
 
 
 def test_config_dict_round_trip():
-    cfg = BRNConfig(in_channels=3, blocks=(1, 2, 1, 1))
-    assert BRNConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    cfg = BRNConfig(frames=3, frame_channels=3, blocks=(1, 2, 1, 1))
+    d = cfg.to_dict()
+    assert "in_channels" not in d and (d["frames"], d["frame_channels"]) == (3, 3)  # derived, not stored twice
+    back = BRNConfig.from_dict(json.loads(json.dumps(d)))
+    assert back == cfg and back.to_dict() == d
+    with pytest.raises(ValueError, match=r"BRNConfig: unknown option\(s\) \['in_channels'\]"):
+        BRNConfig.from_dict({"in_channels": 3})
 
 
 def test_brn_fits_a_batch():

@@ -19,7 +19,7 @@ SIZE, T, S, B = 64, 3, 6, 4  # px, frames, ego-state size, batch
 COMBOS = [(False, False), (True, False), (False, True), (True, True)]  # (use_mpn, use_dpn)
 
 
-def _cfg(use_mpn: bool = True, use_dpn: bool = True, merge_kind: str = "conv", brn_in: int = 1) -> EnsembleConfig:
+def _cfg(use_mpn: bool = True, use_dpn: bool = True, merge_kind: str = "conv", brn_frames: int = 1) -> EnsembleConfig:
     enc = EncoderConfig(image_size=SIZE)
     return EnsembleConfig(
         use_mpn=use_mpn,
@@ -27,7 +27,7 @@ def _cfg(use_mpn: bool = True, use_dpn: bool = True, merge_kind: str = "conv", b
         merge_kind=merge_kind,
         mpn=MPNConfig(encoder=enc, ego_dim=S),
         dpn=DPNConfig(encoder=enc),
-        brn=BRNConfig(in_channels=brn_in, stem_channels=16, widths=(32, 64, 128, 256)),  # small for speed
+        brn=BRNConfig(frames=brn_frames, stem_channels=16, widths=(32, 64, 128, 256)),  # small for speed
         apn=APNConfig(fc_sizes=(64,)),
     )
 
@@ -119,7 +119,8 @@ def test_precomputed_latents_give_the_same_result(use_mpn: bool, use_dpn: bool) 
 
 def test_brn_stacks_the_last_frames_as_channels() -> None:
     torch.manual_seed(0)
-    ens = Ensemble(_cfg(False, False, brn_in=2)).eval()
+    ens = Ensemble(_cfg(False, False, brn_frames=2)).eval()
+    assert ens.cfg.brn_frames == 2 and ens.brn.conv1.in_channels == 2
     images, ego, command = _inputs()
     eta = ens.embed(images)["eta"]
     changed_first = images.clone()
@@ -159,7 +160,7 @@ def test_bad_inputs_are_named(use_mpn: bool, use_dpn: bool, given: dict, ego: bo
 
 
 def test_images_shape_is_checked() -> None:
-    ens = Ensemble(_cfg(False, False, brn_in=2))
+    ens = Ensemble(_cfg(False, False, brn_frames=2))
     with pytest.raises(ValueError, match=r"images must have shape \(B, T ≥ 2, 1, H, W\), got \(4, 1, 1, 64, 64\)"):
         ens(torch.zeros(B, 1, 1, SIZE, SIZE), None, torch.zeros(B, dtype=torch.long))
     with pytest.raises(ValueError, match="the input dict needs 'images'"):
@@ -178,10 +179,11 @@ def test_config_checks_name_the_option() -> None:
     with pytest.raises(ValueError, match="EnsembleConfig.mpn.encoder.in_channels: the encoder reads frames of "
                                          "image_channels = 1 channel"):
         EnsembleConfig(mpn=MPNConfig(encoder=EncoderConfig(in_channels=3)))
-    with pytest.raises(ValueError, match="EnsembleConfig.brn.in_channels: the BRN stacks whole frames of 3 channel"):
+    with pytest.raises(ValueError, match=r"EnsembleConfig.brn.frame_channels: the BRN stacks frames of "
+                                         r"image_channels = 3 channel\(s\), got 1"):
         enc = EncoderConfig(image_size=SIZE, in_channels=3)
         EnsembleConfig(image_channels=3, mpn=MPNConfig(encoder=enc), dpn=DPNConfig(encoder=enc),
-                       brn=BRNConfig(in_channels=4))
+                       brn=BRNConfig(frames=3))
     with pytest.raises(ValueError, match="EnsembleConfig.merge_kind: expected one of conv, convex, stack, attention"):
         EnsembleConfig(merge_kind="max")
     with pytest.raises(ValueError, match=r"EnsembleConfig.merge_\*: MergeConfig.stack_hidden: expected two"):
@@ -191,8 +193,9 @@ def test_config_checks_name_the_option() -> None:
 
 
 def test_config_round_trips_through_json() -> None:
-    cfg = _cfg(True, False, "stack")
+    cfg = _cfg(True, False, "stack", brn_frames=3)
     cfg.merge_stack_hidden = (300, 200)
     back = EnsembleConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
-    assert back == cfg
+    assert back == cfg and back.to_dict() == cfg.to_dict()
+    assert back.brn_frames == 3 and back.brn.in_channels == 3
     assert back.merge_config().stack_widths() == (384, 300, 200, 128)
