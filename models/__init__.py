@@ -1,6 +1,6 @@
 """Networks of the ensemble (MPN, DPN, BRN, merging, APN, PID); imports nothing from datakit."""
 
-from models.apn import APN, APNConfig, waypoint_l1
+from models.apn import APN, APNConfig, speed_l1, waypoint_l1
 from models.brn import BRN, BRNConfig
 from models.dpn import DPN, IGNORE_INDEX, DPNConfig
 from models.encoder import Decoder, Encoder, EncoderConfig
@@ -30,6 +30,7 @@ __all__ = [
     "APNConfig",
     "APN",
     "waypoint_l1",
+    "speed_l1",
     "PIDConfig",
     "PIDController",
     # the assembled policy

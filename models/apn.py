@@ -11,7 +11,7 @@ from torch import nn
 
 from models._config import check_non_negative, check_positive_int, dataclass_from_dict
 
-__all__ = ["APNConfig", "APN", "waypoint_l1"]
+__all__ = ["APNConfig", "APN", "waypoint_l1", "speed_l1"]
 
 # Shape legend: B batch, D latent width (α_t), N branches, H GRU hidden, K waypoints.
 # Branch order (paper; datakit.schema.BRANCHES): 0 follow lane, 1 straight, 2 left, 3 right.
@@ -78,6 +78,34 @@ def waypoint_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | 
     # masked targets may hold NaN placeholders: select, don't multiply, so NaN never reaches the sum
     err = torch.where(mask.bool(), (pred - target).abs(), torch.zeros_like(pred))  # (B, K, 2)
     return err.sum() / (mask.sum() * 2).clamp(min=1.0)
+
+
+def speed_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean L1 error over the samples whose target speed exists, m/s.
+
+    Args:
+        pred: (B,) predicted target speeds.
+        target: (B,) target speeds; NaN where absent (the loader's fill value).
+        valid: (B,) bool, False where the target does not exist; None = wherever the target is finite.
+
+    Returns:
+        A scalar; 0 (still attached to the graph) when no target is valid.
+
+    Raises:
+        ValueError: the shapes disagree.
+    """
+    if pred.ndim != 1 or pred.shape != target.shape:
+        raise ValueError(f"speed_l1: expected pred and target of equal shape (B,), got "
+                         f"{tuple(pred.shape)} and {tuple(target.shape)}")
+    if valid is None:
+        valid = torch.isfinite(target)
+    elif tuple(valid.shape) != tuple(pred.shape):
+        raise ValueError(f"speed_l1: expected valid of shape {tuple(pred.shape)}, got {tuple(valid.shape)}")
+    valid = valid.bool()
+    # select, don't multiply: a NaN target must reach neither the sum nor the gradient
+    target = torch.where(valid, target, pred.detach())  # (B,) absent targets replaced by the prediction
+    err = torch.where(valid, (pred - target).abs(), torch.zeros_like(pred))  # (B,)
+    return err.sum() / valid.sum().clamp(min=1).to(pred.dtype)
 
 
 # ---- blocks ------------------------------------------------------------------------------------
@@ -232,23 +260,28 @@ class APN(nn.Module):
         waypoints: torch.Tensor,
         valid: torch.Tensor | None = None,
         speed: torch.Tensor | None = None,
+        speed_valid: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
-        """Combine the heads by name: L1 on valid waypoints + ``speed_weight`` × L1 on speed.
+        """Combine the heads by name: L1 on valid waypoints + ``speed_weight`` × L1 on valid speeds.
 
         Args:
             out: the dict returned by :meth:`forward`.
             waypoints: (B, K, 2) target waypoints (m).
-            valid: (B, K) bool validity mask of the targets; None = all valid.
-            speed: (B,) target speed (m/s); required when the config has ``speed_head``.
+            valid: (B, K) bool validity mask of the waypoint targets; None = all valid.
+            speed: (B,) target speed (m/s), NaN where absent; required when the config has ``speed_head``.
+            speed_valid: (B,) bool validity mask of the speed targets; None = wherever ``speed`` is finite.
 
         Returns:
             ``total``, ``waypoint`` and, with the speed head, ``speed`` (unweighted), scalars.
+
+        Raises:
+            ValueError: ``speed_head`` is on and ``speed`` is missing, or a shape disagrees.
         """
         terms = {"waypoint": waypoint_l1(out["waypoints"], waypoints, valid)}
         total = terms["waypoint"]
         if self.to_speed is not None:
             if speed is None:
                 raise ValueError("APN.loss: the config has speed_head=True, so a target speed (B,) is required")
-            terms["speed"] = (out["speed"] - speed).abs().mean()
+            terms["speed"] = speed_l1(out["speed"], speed, speed_valid)
             total = total + self.cfg.speed_weight * terms["speed"]
         return {"total": total, **terms}

@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models.apn import APN, APNConfig, waypoint_l1
+from models.apn import APN, APNConfig, speed_l1, waypoint_l1
 
 D = 32
 
@@ -124,6 +124,39 @@ def test_waypoint_l1_ignores_invalid_targets_even_if_nan() -> None:
     assert torch.isfinite(pred.grad).all() and (pred.grad[0, 1] == 0).all()
     none_valid = waypoint_l1(pred, target, torch.zeros(2, 2, dtype=torch.bool))
     assert none_valid.item() == 0.0 and none_valid.requires_grad
+
+
+def test_speed_l1_ignores_absent_targets() -> None:
+    pred = torch.tensor([1.0, 2.0, 3.0, 4.0], requires_grad=True)
+    target = torch.tensor([2.0, float("nan"), 0.0, float("nan")])  # NaN = absent, as the loader writes it
+    loss = speed_l1(pred, target)
+    torch.testing.assert_close(loss.detach(), torch.tensor((1.0 + 3.0) / 2))  # the mean over the 2 present
+    loss.backward()
+    torch.testing.assert_close(pred.grad, torch.tensor([-0.5, 0.0, 0.5, 0.0]))  # none through the absent ones
+    explicit = speed_l1(pred, torch.tensor([2.0, 2.0, 0.0, 4.0]), torch.tensor([True, False, False, True]))
+    torch.testing.assert_close(explicit.detach(), torch.tensor(0.5))  # |1 − 2| and |4 − 4| over 2
+    none_valid = speed_l1(pred, torch.full((4,), float("nan")))
+    assert none_valid.item() == 0.0 and none_valid.requires_grad
+    with pytest.raises(ValueError, match=r"speed_l1: expected pred and target of equal shape \(B,\), got \(4,\) and "
+                                         r"\(4, 1\)"):
+        speed_l1(pred, target[:, None])
+    with pytest.raises(ValueError, match=r"speed_l1: expected valid of shape \(4,\), got \(2,\)"):
+        speed_l1(pred, target, torch.ones(2, dtype=torch.bool))
+
+
+def test_loss_masks_the_speed_term() -> None:
+    apn = _apn(speed_head=True)
+    alpha = torch.randn(4, D, requires_grad=True)
+    out = apn(alpha, torch.tensor([0, 1, 2, 3]))
+    speed = torch.tensor([5.0, float("nan"), float("nan"), 7.0])
+    losses = apn.loss(out, torch.zeros(4, 2, 2), None, speed)
+    expected = ((out["speed"][0] - 5.0).abs() + (out["speed"][3] - 7.0).abs()) / 2
+    torch.testing.assert_close(losses["speed"], expected)
+    torch.testing.assert_close(losses["total"], losses["waypoint"] + 0.1 * expected)
+    losses["total"].backward()
+    assert torch.isfinite(alpha.grad).all()
+    only_first = apn.loss(out, torch.zeros(4, 2, 2), None, speed, torch.tensor([True, False, False, False]))
+    torch.testing.assert_close(only_first["speed"], (out["speed"][0] - 5.0).abs())
 
 
 def test_loss_requires_speed_with_speed_head() -> None:
