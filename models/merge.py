@@ -30,6 +30,11 @@ class MergeConfig:
     ``stack``: concatenate to (B, P·D), then three FC layers of decreasing width down to D.
     ``attention``: single-head self-attention across the P embeddings (learned W_Q, W_K, W_V), then the
     mean over P.
+
+    With one embedding (P = 1, the BRN-only policy) there is nothing to merge: every kind is the identity
+    α_t = e_1, with no parameters. So the BRN-only policy is the same network whatever the kind (the paper
+    reports one BRN row for both merges), and it gets no extra capacity a one-embedding "merge" would add
+    (a learned scale and bias for ``conv``, W_V for ``attention``, three FC layers for ``stack``).
     """
 
     kind: str = "conv"  # one of MERGE_KINDS
@@ -79,6 +84,13 @@ class MergeConfig:
 
 
 # ---- blocks ------------------------------------------------------------------------------------
+
+
+class _OneEmbedding(nn.Module):
+    """P = 1: α = e_1, whatever the kind (nothing to merge, nothing to learn)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x[:, 0]  # (B, 1, D) -> (B, D)
 
 
 class _ConvMerge(nn.Module):
@@ -155,8 +167,10 @@ class Merge(nn.Module):
         super().__init__()
         self.cfg = cfg
         p, d = cfg.num_embeddings, cfg.dim
-        if cfg.kind == "conv":
-            self.body: nn.Module = _ConvMerge(p)
+        if p == 1:
+            self.body: nn.Module = _OneEmbedding()
+        elif cfg.kind == "conv":
+            self.body = _ConvMerge(p)
         elif cfg.kind == "convex":
             self.body = _ConvexMerge(p)
         elif cfg.kind == "stack":
@@ -184,26 +198,31 @@ class Merge(nn.Module):
         return self.body(embeddings)
 
     def mixing_weights(self) -> torch.Tensor:
-        """The learned per-embedding weights w (P,), for analysis (``conv`` and ``convex`` only).
+        """The learned per-embedding weights w (P,), for analysis (``conv`` and ``convex`` only; [1] at P = 1).
 
         Raises:
             ValueError: the merge kind has no per-embedding weights (``stack``, ``attention``).
         """
-        if not isinstance(self.body, (_ConvMerge, _ConvexMerge)):
+        if self.cfg.kind not in ("conv", "convex"):
             raise ValueError(
                 f"Merge.mixing_weights: only the conv and convex merges have per-embedding weights, "
                 f"this one is {self.cfg.kind!r} (use attention_map() for attention)"
             )
+        if isinstance(self.body, _OneEmbedding):
+            return torch.ones(1)
         return self.body.weights().detach().clone()
 
     def attention_map(self) -> torch.Tensor:
         """The attention map (B, P, P) of the last forward pass (``attention`` only); rows sum to 1.
 
         Raises:
-            ValueError: the merge kind is not ``attention``, or no forward pass has run yet.
+            ValueError: the merge kind is not ``attention``, P = 1 (the identity, no attention), or no
+                forward pass has run yet.
         """
-        if not isinstance(self.body, _AttentionMerge):
+        if self.cfg.kind != "attention":
             raise ValueError(f"Merge.attention_map: only the attention merge has one, this one is {self.cfg.kind!r}")
+        if not isinstance(self.body, _AttentionMerge):
+            raise ValueError("Merge.attention_map: with one embedding the merge is the identity, there is no attention")
         if self.body.last_attention is None:
             raise ValueError("Merge.attention_map: no forward pass has run yet")
         return self.body.last_attention

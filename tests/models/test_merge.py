@@ -26,6 +26,19 @@ def test_merge_smoke(kind: str, p: int) -> None:
     assert all(param.grad is not None for param in merge.parameters())
 
 
+@pytest.mark.parametrize("kind", MERGE_KINDS)
+def test_one_embedding_is_passed_through_unchanged(kind: str) -> None:
+    merge = Merge(MergeConfig(kind=kind, num_embeddings=1, dim=D))
+    assert list(merge.parameters()) == []  # nothing to merge, nothing to learn
+    x = torch.randn(3, 1, D)
+    torch.testing.assert_close(merge(x), x[:, 0], rtol=0, atol=0)
+    if kind in ("conv", "convex"):
+        torch.testing.assert_close(merge.mixing_weights(), torch.ones(1))
+    if kind == "attention":
+        with pytest.raises(ValueError, match="with one embedding the merge is the identity"):
+            merge.attention_map()
+
+
 def test_conv_starts_as_mean_and_is_a_weighted_sum() -> None:
     merge = Merge(MergeConfig(kind="conv", num_embeddings=3, dim=D))
     x = torch.randn(2, 3, D)
@@ -58,7 +71,7 @@ def test_convex_weights_stay_on_simplex_after_optimiser_steps() -> None:
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.lists(st.floats(-80.0, 80.0), min_size=1, max_size=4))
+@given(st.lists(st.floats(-80.0, 80.0), min_size=2, max_size=4))  # P = 1 has no logits: the identity
 def test_convex_weights_are_on_the_simplex_for_any_logits(logits: list[float]) -> None:
     merge = Merge(MergeConfig(kind="convex", num_embeddings=len(logits), dim=4))
     with torch.no_grad():
