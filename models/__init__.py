@@ -4,7 +4,7 @@ from models.apn import APN, APNConfig, speed_l1, waypoint_l1
 from models.brn import BRN, BRNConfig
 from models.dpn import DPN, IGNORE_INDEX, DPNConfig
 from models.encoder import Decoder, Encoder, EncoderConfig
-from models.ensemble import EMBEDDINGS, PRECOMPUTED, Ensemble, EnsembleConfig
+from models.ensemble import COMBOS, EMBEDDINGS, PRECOMPUTED, Ensemble, EnsembleConfig
 from models.merge import MERGE_KINDS, Merge, MergeConfig
 from models.mpn import MPN, MPNConfig
 from models.pid import PIDConfig, PIDController
@@ -34,6 +34,7 @@ __all__ = [
     "PIDConfig",
     "PIDController",
     # the assembled policy
+    "COMBOS",
     "EMBEDDINGS",
     "PRECOMPUTED",
     "EnsembleConfig",

@@ -1,8 +1,9 @@
 """The ensemble: frozen MPN/DPN latents + the trainable BRN, merged into α_t, then the APN's waypoints.
 
-Any of the paper's combinations: BRN; MPN+BRN; DPN+BRN; MPN+DPN+BRN, with any merge kind. The embeddings are
-stacked in the fixed order ℓ_t, ℓ_{t+1}, η_t, δ_t (those enabled), so index p of ``embeddings`` always means
-the same vector for a given config (the ablation zeroes them one at a time).
+Any of the paper's combinations (``COMBOS``: BRN; MPN+BRN; DPN+BRN; MPN+DPN+BRN; built by name with
+``EnsembleConfig.for_combo``), with any merge kind; with the BRN alone P = 1 and the merge is the identity for
+every kind. The embeddings are stacked in the fixed order ℓ_t, ℓ_{t+1}, η_t, δ_t (those enabled), so index p
+of ``embeddings`` always means the same vector for a given config (the ablation zeroes them one at a time).
 
 Inputs: ``images`` (B, T, C, H, W), the last frame being frame t. The MPN reads all T frames with the ego state
 (B, T, S); the DPN reads frame t; the BRN reads the last ``brn.frames`` frames stacked as channels
@@ -25,16 +26,21 @@ from models._config import check_positive_int, dataclass_from_dict, sub_config
 from models.apn import APN, APNConfig
 from models.brn import BRN, BRNConfig
 from models.dpn import DPN, DPNConfig
+from models.encoder import EncoderConfig
 from models.merge import MERGE_KINDS, Merge, MergeConfig
 from models.mpn import MPN, MPNConfig
 
-__all__ = ["EMBEDDINGS", "PRECOMPUTED", "EnsembleConfig", "Ensemble"]
+__all__ = ["COMBOS", "EMBEDDINGS", "PRECOMPUTED", "EnsembleConfig", "Ensemble"]
 
 #: Names of the embeddings in their stacking order: ℓ_t, ℓ_{t+1} (MPN), η_t (BRN), δ_t (DPN).
 EMBEDDINGS: tuple[str, ...] = ("latent_t", "latent_next", "eta", "dpn_latent")
 #: Keys a forward-input dict may carry instead of recomputing a frozen network, per network.
 PRECOMPUTED: dict[str, tuple[str, ...]] = {"mpn": ("latent_t", "latent_next"), "dpn": ("dpn_latent",)}
 IMAGES = "images"  # the key of the image window in a forward-input dict
+#: The paper's combinations, named by the networks whose embeddings are merged (the BRN always takes part).
+COMBOS: tuple[str, ...] = ("brn", "mpn+brn", "dpn+brn", "mpn+dpn+brn")
+_COMBO_FLAGS = {"brn": (False, False), "mpn+brn": (True, False), "dpn+brn": (False, True), "mpn+dpn+brn": (True, True)}
+_SET_BY_COMBO = ("use_mpn", "use_dpn", "merge_kind")  # EnsembleConfig fields for_combo sets from its arguments
 
 
 @dataclass
@@ -89,6 +95,65 @@ class EnsembleConfig:
             self.merge_config()
         except ValueError as e:
             raise ValueError(f"EnsembleConfig.merge_*: {e}") from e
+
+    @classmethod
+    def for_combo(
+        cls,
+        combo: str,
+        merge: str = "conv",
+        image_size: int = 256,
+        image_channels: int = 1,
+        brn_frames: int | None = None,
+        **overrides: Any,
+    ) -> "EnsembleConfig":
+        """The config of one of the paper's combinations, the sub-networks at their defaults for the image size.
+
+        Args:
+            combo: one of ``COMBOS`` ("brn", "mpn+brn", "dpn+brn", "mpn+dpn+brn").
+            merge: one of ``MERGE_KINDS``. With "brn" (P = 1) every kind is the identity, so the choice is
+                recorded but changes nothing.
+            image_size: px, side of the square frames the MPN and DPN read.
+            image_channels: C, channels of one frame (1 grayscale, 3 RGB).
+            brn_frames: frames the BRN stacks (None: 1, or the ``brn`` override's).
+            **overrides: any other ``EnsembleConfig`` field (``mpn``, ``dpn``, ``brn``, ``apn``,
+                ``merge_stack_hidden``, ``merge_attention_dim``); a sub-config given here replaces the one
+                built from ``image_size`` / ``image_channels`` and must agree with them.
+
+        Returns:
+            The validated config; ``config.combo == combo``.
+
+        Raises:
+            ValueError: an unknown combo or merge (named, with the choices), an override of a field the
+                combo sets or of no field at all, ``brn_frames`` together with a ``brn`` override, or an
+                invalid resulting config.
+        """
+        where = "EnsembleConfig.for_combo"
+        if combo not in _COMBO_FLAGS:
+            raise ValueError(f"{where}: unknown combo {combo!r}; expected one of {', '.join(COMBOS)}")
+        if merge not in MERGE_KINDS:
+            raise ValueError(f"{where}: unknown merge {merge!r}; expected one of {', '.join(MERGE_KINDS)}")
+        fixed = sorted(set(overrides) & set(_SET_BY_COMBO))
+        if fixed:
+            raise ValueError(f"{where}: {fixed} follow from combo and merge; choose those instead")
+        unknown = sorted(set(overrides) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"{where}: unknown option(s) {unknown}; known: {sorted(cls.__dataclass_fields__)}")
+        if brn_frames is not None and "brn" in overrides:
+            raise ValueError(f"{where}: give brn_frames or a brn config (with its frames), not both")
+        enc = EncoderConfig(image_size=image_size, in_channels=image_channels)
+        use_mpn, use_dpn = _COMBO_FLAGS[combo]
+        defaults = {
+            "mpn": MPNConfig(encoder=enc),
+            "dpn": DPNConfig(encoder=enc),
+            "brn": BRNConfig(frames=1 if brn_frames is None else brn_frames, frame_channels=image_channels),
+        }
+        return cls(use_mpn=use_mpn, use_dpn=use_dpn, image_channels=image_channels, merge_kind=merge,
+                   **{**defaults, **overrides})
+
+    @property
+    def combo(self) -> str:
+        """The combination's name in ``COMBOS``, e.g. "mpn+dpn+brn"."""
+        return next(name for name, flags in _COMBO_FLAGS.items() if flags == (self.use_mpn, self.use_dpn))
 
     @property
     def brn_frames(self) -> int:

@@ -1,4 +1,5 @@
-"""Tests for models/ensemble.py: every combination, frozen MPN/DPN, precomputed latents, input checks."""
+"""Tests for models/ensemble.py: every combination, frozen MPN/DPN, precomputed latents, the speed head, input
+checks, and configs built from a combination's name."""
 
 from __future__ import annotations
 
@@ -11,24 +12,18 @@ from models.apn import APNConfig
 from models.brn import BRNConfig
 from models.dpn import DPNConfig
 from models.encoder import EncoderConfig
-from models.ensemble import EMBEDDINGS, Ensemble, EnsembleConfig
+from models.ensemble import COMBOS, EMBEDDINGS, Ensemble, EnsembleConfig
 from models.merge import MERGE_KINDS
 from models.mpn import MPNConfig
 
 SIZE, T, S, B = 64, 3, 6, 4  # px, frames, ego-state size, batch
-COMBOS = [(False, False), (True, False), (False, True), (True, True)]  # (use_mpn, use_dpn)
 
 
-def _cfg(use_mpn: bool = True, use_dpn: bool = True, merge_kind: str = "conv", brn_frames: int = 1) -> EnsembleConfig:
-    enc = EncoderConfig(image_size=SIZE)
-    return EnsembleConfig(
-        use_mpn=use_mpn,
-        use_dpn=use_dpn,
-        merge_kind=merge_kind,
-        mpn=MPNConfig(encoder=enc, ego_dim=S),
-        dpn=DPNConfig(encoder=enc),
+def _cfg(combo: str = "mpn+dpn+brn", merge_kind: str = "conv", brn_frames: int = 1, **apn: object) -> EnsembleConfig:
+    return EnsembleConfig.for_combo(
+        combo, merge_kind, image_size=SIZE,
         brn=BRNConfig(frames=brn_frames, stem_channels=16, widths=(32, 64, 128, 256)),  # small for speed
-        apn=APNConfig(fc_sizes=(64,)),
+        apn=APNConfig(fc_sizes=(64,), **apn),
     )
 
 
@@ -39,10 +34,11 @@ def _inputs(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     return images, ego, torch.tensor([0, 1, 2, 3])
 
 
-@pytest.mark.parametrize(("use_mpn", "use_dpn"), COMBOS)
-def test_every_combination_smoke(use_mpn: bool, use_dpn: bool) -> None:
+@pytest.mark.parametrize("combo", COMBOS)
+def test_every_combination_smoke(combo: str) -> None:
     torch.manual_seed(0)
-    ens = Ensemble(_cfg(use_mpn, use_dpn))
+    ens = Ensemble(_cfg(combo))
+    use_mpn, use_dpn = ens.mpn is not None, ens.dpn is not None
     images, ego, command = _inputs()
     images.requires_grad_(True)
     out = ens(images, ego, command)
@@ -64,7 +60,7 @@ def test_every_combination_smoke(use_mpn: bool, use_dpn: bool) -> None:
 
 @pytest.mark.parametrize("kind", MERGE_KINDS)
 def test_every_merge_kind(kind: str) -> None:
-    ens = Ensemble(_cfg(True, True, kind))
+    ens = Ensemble(_cfg("mpn+dpn+brn", kind))
     images, ego, command = _inputs()
     out = ens(images, ego, command)
     assert out["alpha"].shape == (B, 128) and torch.isfinite(out["waypoints"]).all()
@@ -73,7 +69,7 @@ def test_every_merge_kind(kind: str) -> None:
 
 def test_frozen_networks_unchanged_by_an_optimiser_step() -> None:
     torch.manual_seed(0)
-    ens = Ensemble(_cfg(True, True))
+    ens = Ensemble(_cfg("mpn+dpn+brn"))
     ens.train()
     assert ens.brn.training and ens.apn.training
     assert not ens.mpn.training and not ens.dpn.training
@@ -97,10 +93,11 @@ def _prefixed(module: torch.nn.Module, prefix: str) -> dict[str, torch.Tensor]:
     return {f"{prefix}.{k}": v for k, v in module.state_dict().items()}  # parameters and buffers (BN stats)
 
 
-@pytest.mark.parametrize(("use_mpn", "use_dpn"), COMBOS[1:])
-def test_precomputed_latents_give_the_same_result(use_mpn: bool, use_dpn: bool) -> None:
+@pytest.mark.parametrize("combo", COMBOS[1:])
+def test_precomputed_latents_give_the_same_result(combo: str) -> None:
     torch.manual_seed(0)
-    ens = Ensemble(_cfg(use_mpn, use_dpn, "attention")).eval()
+    ens = Ensemble(_cfg(combo, "attention")).eval()
+    use_mpn, use_dpn = ens.mpn is not None, ens.dpn is not None
     images, ego, command = _inputs()
     from_images = ens(images, ego, command)
     given: dict[str, torch.Tensor] = {"images": images}
@@ -119,7 +116,7 @@ def test_precomputed_latents_give_the_same_result(use_mpn: bool, use_dpn: bool) 
 
 def test_brn_stacks_the_last_frames_as_channels() -> None:
     torch.manual_seed(0)
-    ens = Ensemble(_cfg(False, False, brn_frames=2)).eval()
+    ens = Ensemble(_cfg("brn", brn_frames=2)).eval()
     assert ens.cfg.brn_frames == 2 and ens.brn.conv1.in_channels == 2
     images, ego, command = _inputs()
     eta = ens.embed(images)["eta"]
@@ -132,7 +129,7 @@ def test_brn_stacks_the_last_frames_as_channels() -> None:
 
 
 def test_changing_one_command_changes_only_that_sample() -> None:
-    ens = Ensemble(_cfg(True, False)).eval()
+    ens = Ensemble(_cfg("mpn+brn")).eval()
     images, ego, command = _inputs()
     before = ens(images, ego, command)["waypoints"]
     after = ens(images, ego, torch.tensor([0, 1, 0, 3]))["waypoints"]
@@ -141,18 +138,17 @@ def test_changing_one_command_changes_only_that_sample() -> None:
 
 
 @pytest.mark.parametrize(
-    ("use_mpn", "use_dpn", "given", "ego", "message"),
+    ("combo", "given", "ego", "message"),
     [
-        (False, True, {"latent_t": 0}, False,
+        ("dpn+brn", {"latent_t": 0}, False,
          r"unexpected input\(s\) \['latent_t'\] for embeddings \['eta', 'dpn_latent'\]"),
-        (True, False, {"latent_t": 0}, True,
-         "give both precomputed MPN latents 'latent_t' and 'latent_next', or neither"),
-        (True, False, {}, False, r"the MPN latents are not precomputed, so ego \(B, T, S\) is required"),
-        (True, True, {"dpn_latent": torch.zeros(B, 64)}, True, r"dpn_latent must have shape \(4, 128\), got \(4, 64\)"),
+        ("mpn+brn", {"latent_t": 0}, True, "give both precomputed MPN latents 'latent_t' and 'latent_next', or neither"),
+        ("mpn+brn", {}, False, r"the MPN latents are not precomputed, so ego \(B, T, S\) is required"),
+        ("mpn+dpn+brn", {"dpn_latent": torch.zeros(B, 64)}, True, r"dpn_latent must have shape \(4, 128\), got \(4, 64\)"),
     ],
 )
-def test_bad_inputs_are_named(use_mpn: bool, use_dpn: bool, given: dict, ego: bool, message: str) -> None:
-    ens = Ensemble(_cfg(use_mpn, use_dpn)).eval()
+def test_bad_inputs_are_named(combo: str, given: dict, ego: bool, message: str) -> None:
+    ens = Ensemble(_cfg(combo)).eval()
     images, ego_state, command = _inputs()
     given = {k: (torch.zeros(B, 128) if isinstance(v, int) else v) for k, v in given.items()}
     with pytest.raises(ValueError, match=message):
@@ -160,7 +156,7 @@ def test_bad_inputs_are_named(use_mpn: bool, use_dpn: bool, given: dict, ego: bo
 
 
 def test_images_shape_is_checked() -> None:
-    ens = Ensemble(_cfg(False, False, brn_frames=2))
+    ens = Ensemble(_cfg("brn", brn_frames=2))
     with pytest.raises(ValueError, match=r"images must have shape \(B, T ≥ 2, 1, H, W\), got \(4, 1, 1, 64, 64\)"):
         ens(torch.zeros(B, 1, 1, SIZE, SIZE), None, torch.zeros(B, dtype=torch.long))
     with pytest.raises(ValueError, match="the input dict needs 'images'"):
@@ -193,9 +189,97 @@ def test_config_checks_name_the_option() -> None:
 
 
 def test_config_round_trips_through_json() -> None:
-    cfg = _cfg(True, False, "stack", brn_frames=3)
+    cfg = _cfg("mpn+brn", "stack", brn_frames=3)
     cfg.merge_stack_hidden = (300, 200)
     back = EnsembleConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
     assert back == cfg and back.to_dict() == cfg.to_dict()
     assert back.brn_frames == 3 and back.brn.in_channels == 3
     assert back.merge_config().stack_widths() == (384, 300, 200, 128)
+
+
+# ---- configs from a combination's name ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("merge", MERGE_KINDS)
+@pytest.mark.parametrize(("combo", "embeddings"), [
+    ("brn", ("eta",)),
+    ("mpn+brn", ("latent_t", "latent_next", "eta")),
+    ("dpn+brn", ("eta", "dpn_latent")),
+    ("mpn+dpn+brn", ("latent_t", "latent_next", "eta", "dpn_latent")),
+])
+def test_for_combo_sets_the_networks_and_the_merge(combo: str, embeddings: tuple, merge: str) -> None:
+    cfg = EnsembleConfig.for_combo(combo, merge, image_size=SIZE)
+    assert cfg.combo == combo and cfg.embeddings == embeddings and cfg.merge_kind == merge
+    assert cfg.merge_config().num_embeddings == len(embeddings)
+    assert cfg.mpn.encoder.image_hw == cfg.dpn.encoder.image_hw == (SIZE, SIZE)
+    assert cfg.brn_frames == 1 and cfg.apn == APNConfig()
+    assert EnsembleConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def test_for_combo_passes_image_channels_frames_and_overrides_on() -> None:
+    cfg = EnsembleConfig.for_combo("mpn+dpn+brn", "attention", image_size=32, image_channels=3, brn_frames=2,
+                                   apn=APNConfig(speed_head=True), merge_attention_dim=16)
+    assert (cfg.mpn.encoder.in_channels, cfg.dpn.encoder.in_channels, cfg.brn.frame_channels) == (3, 3, 3)
+    assert cfg.brn_frames == 2 and cfg.brn.in_channels == 6
+    assert cfg.apn.speed_head and cfg.merge_config().attention_dim == 16
+    assert EnsembleConfig.for_combo("brn", brn=BRNConfig(frames=3)).brn_frames == 3
+    assert EnsembleConfig.for_combo("brn") == EnsembleConfig(use_mpn=False, use_dpn=False)  # the defaults: 256 px
+
+
+@pytest.mark.parametrize(
+    ("args", "kwargs", "message"),
+    [
+        (("mpn+lidar",), {}, "EnsembleConfig.for_combo: unknown combo 'mpn\\+lidar'; expected one of brn, mpn\\+brn, "
+                             "dpn\\+brn, mpn\\+dpn\\+brn"),
+        (("brn+mpn",), {}, "unknown combo 'brn\\+mpn'"),
+        (("brn", "max"), {}, "EnsembleConfig.for_combo: unknown merge 'max'; expected one of conv, convex, stack, "
+                             "attention"),
+        (("brn",), {"use_dpn": True}, r"\['use_dpn'\] follow from combo and merge"),
+        (("brn",), {"apn_hidden": 3}, r"unknown option\(s\) \['apn_hidden'\]"),
+        (("brn",), {"brn_frames": 3, "brn": BRNConfig()}, "give brn_frames or a brn config"),
+        (("mpn+dpn+brn",), {"image_size": SIZE, "dpn": DPNConfig(encoder=EncoderConfig(image_size=32))},
+         "EnsembleConfig.dpn.encoder: the MPN and DPN read the same images"),
+    ],
+)
+def test_for_combo_errors_name_the_problem(args: tuple, kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        EnsembleConfig.for_combo(*args, **kwargs)
+
+
+def test_brn_only_merge_is_the_identity_for_every_kind() -> None:
+    images, ego, command = _inputs()
+    outputs, keys = [], []
+    for kind in MERGE_KINDS:
+        torch.manual_seed(0)
+        ens = Ensemble(_cfg("brn", kind)).eval()
+        assert ens.merge.cfg.num_embeddings == 1 and sum(p.numel() for p in ens.merge.parameters()) == 0
+        out = ens(images, None, command)  # no ego: nothing needs it
+        torch.testing.assert_close(out["alpha"], out["eta"], rtol=0, atol=0)
+        outputs.append(out["waypoints"])
+        keys.append(sorted(ens.state_dict()))
+    assert all(k == keys[0] for k in keys)  # one network whatever the kind: the paper's single BRN row
+    for waypoints in outputs[1:]:
+        torch.testing.assert_close(waypoints, outputs[0], rtol=0, atol=0)
+
+
+# ---- the speed head ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("combo", ["brn", "mpn+dpn+brn"])
+def test_speed_head_runs_and_trains_through_the_ensemble(combo: str) -> None:
+    torch.manual_seed(0)
+    ens = Ensemble(_cfg(combo, speed_head=True))
+    images, ego, command = _inputs()
+    out = ens(images, ego, command)
+    assert out["speed"].shape == (B,) and torch.isfinite(out["speed"]).all()
+    target = torch.tensor([3.0, float("nan"), 5.0, float("nan")])  # the loader writes NaN where speed is absent
+    waypoints = torch.zeros(B, 2, 2)
+    losses = ens.apn.loss(out, waypoints, None, target)
+    assert all(torch.isfinite(v) for v in losses.values())
+    expected = (out["speed"][[0, 2]] - target[[0, 2]]).abs().mean()
+    torch.testing.assert_close(losses["speed"], expected)
+    torch.testing.assert_close(losses["total"], losses["waypoint"] + ens.cfg.apn.speed_weight * expected)
+    ens.zero_grad()
+    losses["speed"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in ens.trainable_parameters() if p.grad is not None)
+    assert ens.brn.fc.weight.grad.abs().sum() > 0  # the speed target trains the BRN too
