@@ -8,7 +8,7 @@ from models.ensemble import COMBOS, EMBEDDINGS, PRECOMPUTED, Ensemble, EnsembleC
 from models.merge import MERGE_KINDS, Merge, MergeConfig
 from models.mpn import MPN, MPNConfig
 from models.pid import PIDConfig, PIDController
-from models.registry import NETWORKS, build, config_class, summary
+from models.registry import NETWORKS, SUMMARY_KEYS, SUMMARY_KINDS, build, config_class, summary
 
 __all__ = [
     # autoencoder (part of the MPN and the DPN)
@@ -41,6 +41,8 @@ __all__ = [
     "Ensemble",
     # registry
     "NETWORKS",
+    "SUMMARY_KEYS",
+    "SUMMARY_KINDS",
     "build",
     "config_class",
     "summary",

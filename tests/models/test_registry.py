@@ -10,7 +10,9 @@ from typer.testing import CliRunner
 
 import models
 from datakit.cli import app
-from models.registry import NETWORKS, build, config_class, summary
+from models.ensemble import COMBOS
+from models.merge import MERGE_KINDS
+from models.registry import NETWORKS, SUMMARY_KEYS, SUMMARY_KINDS, build, config_class, summary
 
 SIZE = 64
 
@@ -58,9 +60,23 @@ def rows() -> list[dict]:
     return summary(SIZE)
 
 
+def _params(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def test_summary_rows_have_one_shape(rows: list[dict]) -> None:
+    assert [r["name"] for r in rows] == [*NETWORKS, *(f"merge:{k}" for k in MERGE_KINDS),
+                                         *(f"ensemble:{c}" for c in COMBOS)]
+    assert [r["kind"] for r in rows] == ["network"] * 9 + ["merge"] * 4 + ["ensemble"] * 4
+    assert SUMMARY_KINDS == ("network", "merge", "ensemble")
+    for r in rows:
+        assert tuple(r) == SUMMARY_KEYS
+        assert r["params"] == r["trainable"] + r["frozen"] and min(r["trainable"], r["frozen"]) >= 0
+    json.dumps(rows)  # plain data, printable as JSON
+
+
 def test_summary_shapes(rows: list[dict]) -> None:
     by_name = {r["name"]: r for r in rows}
-    assert [r["name"] for r in rows] == list(NETWORKS)
     assert by_name["encoder"]["inputs"] == {"image": ["B", 1, SIZE, SIZE]}
     assert by_name["encoder"]["outputs"] == {"latent": ["B", 128]}
     assert by_name["dpn"]["outputs"]["seg_logits"] == ["B", 23, SIZE, SIZE]
@@ -74,9 +90,46 @@ def test_summary_parameter_counts_add_up(rows: list[dict]) -> None:
     parts = ("mpn", "dpn", "brn", "merge", "apn")
     assert by_name["ensemble"]["params"] == sum(by_name[p]["params"] for p in parts)
     assert by_name["ensemble"]["trainable"] == sum(by_name[p]["params"] for p in ("brn", "merge", "apn"))
+    assert by_name["ensemble"]["frozen"] == by_name["mpn"]["params"] + by_name["dpn"]["params"]
     assert by_name["merge"]["params"] == 5  # the conv merge: one weight per embedding + a bias
-    assert by_name["brn"]["params"] == sum(p.numel() for p in models.BRN(models.BRNConfig()).parameters())
+    assert by_name["brn"]["params"] == _params(models.BRN(models.BRNConfig()))
     assert by_name["pid"]["params"] == 0
+    assert all(by_name[n]["frozen"] == 0 for n in NETWORKS if n != "ensemble")
+
+
+def test_summary_merge_rows(rows: list[dict]) -> None:
+    by_name = {r["name"]: r for r in rows}
+    d = 128
+    expected = {
+        "conv": 4 + 1,  # one weight per embedding + a bias
+        "convex": 4,  # θ
+        "stack": (4 * d * 384 + 384) + (384 * 256 + 256) + (256 * d + d),  # 512 → 384 → 256 → 128
+        "attention": 3 * d * d,  # W_Q, W_K, W_V, no bias
+    }
+    for kind, count in expected.items():
+        row = by_name[f"merge:{kind}"]
+        assert (row["params"], row["trainable"], row["frozen"]) == (count, count, 0), kind
+        assert row["inputs"] == {"embeddings": ["B", 4, d]} and row["outputs"] == {"alpha": ["B", d]}
+        assert row["config"]["kind"] == kind and row["config"]["num_embeddings"] == 4
+    assert by_name["merge:conv"]["params"] == by_name["merge"]["params"]
+
+
+def test_summary_combination_rows(rows: list[dict]) -> None:
+    by_name = {r["name"]: r for r in rows}
+    mpn, dpn = by_name["mpn"]["params"], by_name["dpn"]["params"]
+    trainable_base = by_name["brn"]["params"] + by_name["apn"]["params"]
+    # combo → (frozen parameters, conv-merge parameters = P + 1, or 0 for the identity at P = 1, embeddings)
+    expected = {"brn": (0, 0, 1), "mpn+brn": (mpn, 4, 3), "dpn+brn": (dpn, 3, 2), "mpn+dpn+brn": (mpn + dpn, 5, 4)}
+    for combo, (frozen, merge, p) in expected.items():
+        row = by_name[f"ensemble:{combo}"]
+        assert (row["trainable"], row["frozen"]) == (trainable_base + merge, frozen), combo
+        assert row["params"] == trainable_base + merge + frozen
+        assert row["outputs"]["embeddings"] == ["B", p, 128]
+        assert ("ego" in row["inputs"]) == ("mpn" in combo)  # only the MPN reads the ego state
+        assert models.EnsembleConfig.from_dict(row["config"]).combo == combo
+    full = by_name["ensemble:mpn+dpn+brn"]
+    assert {k: v for k, v in full.items() if k not in ("name", "kind")} == {
+        k: v for k, v in by_name["ensemble"].items() if k not in ("name", "kind")}
 
 
 def test_cli_summary_json(rows: list[dict]) -> None:
@@ -87,15 +140,19 @@ def test_cli_summary_json(rows: list[dict]) -> None:
 
 
 def test_cli_summary_table(rows: list[dict]) -> None:
-    result = CliRunner().invoke(app, ["models", "summary", "--size", str(SIZE)])
+    # a wide terminal, so rich folds no cell (at 80 columns it wraps long names and shapes onto two lines)
+    result = CliRunner().invoke(app, ["models", "summary", "--size", str(SIZE)], env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.output
     assert f"networks at {SIZE}×{SIZE} px" in result.stdout
     for r in rows:
         assert r["name"] in result.stdout and f"{r['params']:,}" in result.stdout
     assert "image (B×1×64×64)" in result.stdout
     ens = next(r for r in rows if r["name"] == "ensemble")
+    for r in rows:  # merges and combinations too, with their own counts
+        assert f"{r['trainable']:,}" in result.stdout
     assert result.stdout.strip().endswith(
-        f"9 networks; ensemble {ens['params']:,} parameters, {ens['trainable']:,} trainable (MPN and DPN frozen)")
+        f"{len(rows)} networks; ensemble {ens['params']:,} parameters, {ens['trainable']:,} trainable "
+        f"(MPN and DPN frozen)")
 
 
 def test_cli_summary_bad_size_is_one_line() -> None:
