@@ -37,7 +37,7 @@ class PIDConfig:
     CARLA's longitudinal gains K_P 1.0, K_I 0.05, K_D 0.0 act on a speed error in km/h; the defaults here
     are those × 3.6 (``KMH_PER_MS``) for an error in m/s, so the controller gives CARLA's throttle and brake.
     The lateral gains K_P 1.95, K_I 0.05, K_D 0.2 act on a heading error in rad in CARLA too and are
-    unchanged (CARLA 0.9.11 and later; 0.9.10 used K_I 0.07).
+    unchanged (the current agents'; the LocalPlanner of older releases used K_I 0.07).
 
     ``dt`` defaults to 0.05 s, the 20 Hz fixed step CARLA's agents were tuned at (``1/20`` in its
     LocalPlanner), so the gains mean what they meant there. Set it to the dataset's frame period if the

@@ -142,9 +142,11 @@ def test_changing_one_command_changes_only_that_sample() -> None:
     [
         ("dpn+brn", {"latent_t": 0}, False,
          r"unexpected input\(s\) \['latent_t'\] for embeddings \['eta', 'dpn_latent'\]"),
-        ("mpn+brn", {"latent_t": 0}, True, "give both precomputed MPN latents 'latent_t' and 'latent_next', or neither"),
+        ("mpn+brn", {"latent_t": 0}, True,
+         "give both precomputed MPN latents 'latent_t' and 'latent_next', or neither"),
         ("mpn+brn", {}, False, r"the MPN latents are not precomputed, so ego \(B, T, S\) is required"),
-        ("mpn+dpn+brn", {"dpn_latent": torch.zeros(B, 64)}, True, r"dpn_latent must have shape \(4, 128\), got \(4, 64\)"),
+        ("mpn+dpn+brn", {"dpn_latent": torch.zeros(B, 64)}, True,
+         r"dpn_latent must have shape \(4, 128\), got \(4, 64\)"),
     ],
 )
 def test_bad_inputs_are_named(combo: str, given: dict, ego: bool, message: str) -> None:
