@@ -111,6 +111,8 @@ class T:
     BRANCH = "branch"                    # int 0..3 (BRANCHES)
     EGO_STATE = "ego_state"              # [px, py, vx, vy, cos(yaw), sin(yaw)] normalised EKF output
     SPEED = "speed"                      # m/s (copy of the measurement speed)
+    SPEED_AHEAD = "speed_ahead"          # m/s, logged speed speed_ahead_s later (the policy's target
+    #                                      speed); absent where the episode ends first or a gap cuts it
 
 
 _SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"

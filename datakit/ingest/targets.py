@@ -22,6 +22,7 @@ __all__ = [
     "WAYPOINT_MODES",
     "compute_targets",
     "future_waypoints",
+    "speed_ahead",
     "lead_class_of",
     "light_of",
     "branch_of",
@@ -44,6 +45,7 @@ class TargetsConfig:
                                        # cuts the future path: waypoints beyond it are masked, not interpolated
     position_scale_m: float = 100.0    # m, ego_state px, py = (position − episode start) / this
     velocity_scale_mps: float = 10.0   # m/s, ego_state vx, vy = velocity / this
+    speed_ahead_s: float = 1.0         # s, speed_ahead = the logged speed this long after the frame
     ekf: EKFConfig = field(default_factory=EKFConfig)  # noise parameters of the ego-state filter
 
     def __post_init__(self) -> None:
@@ -65,7 +67,7 @@ class TargetsConfig:
                     or any(b <= a for a, b in zip(hs, hs[1:]))):
                 raise ConfigError(f"TargetsConfig.{name} must be a non-empty, strictly increasing tuple of "
                                   f"finite numbers > 0, got {hs!r}")
-        for name in ("max_gap_frames", "position_scale_m", "velocity_scale_mps"):
+        for name in ("max_gap_frames", "position_scale_m", "velocity_scale_mps", "speed_ahead_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"TargetsConfig.{name} must be a finite number > 0, got {value!r}")
@@ -173,6 +175,34 @@ def future_waypoints(xy: np.ndarray, yaw_rad: np.ndarray, t: np.ndarray, horizon
     return ego, valid
 
 
+def speed_ahead(t: np.ndarray, speed: np.ndarray, horizon_s: float, max_gap_s: float = math.inf
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The logged speed ``horizon_s`` after each frame, linearly interpolated in time.
+
+    This is the policy's target speed (the APN speed head; the closed-loop PID needs one because
+    waypoints at fixed path distances carry no speed): what the expert did a second later, so a
+    stopped car ahead of a green light is asked to pull away and one approaching a red to slow.
+
+    Args:
+        t: (N,) timestamps in s, strictly increasing.
+        speed: (N,) logged speeds in m/s.
+        horizon_s: how far ahead, s.
+        max_gap_s: the future ends at the first timestamp gap longer than this.
+
+    Returns:
+        ``(speed_ahead (N,) m/s, valid (N,) bool)``; invalid where the episode (or its contiguous
+        run of frames) ends before ``t + horizon_s``; those values are 0.0.
+    """
+    n = len(t)
+    if n == 0:
+        return np.zeros(0), np.zeros(0, dtype=bool)
+    end = _path_ends(t, max_gap_s)                                     # (N,) last reachable frame
+    target = t + horizon_s                                             # (N,)
+    valid = target <= t[end] + 1e-9
+    ahead = np.interp(np.minimum(target, t[end]), t, speed)           # (N,) t increasing: exact within a run
+    return np.where(valid, ahead, 0.0), valid
+
+
 # ---- ego state ----------------------------------------------------------------------------------
 
 def normalise_ego_state(state: np.ndarray, cfg: TargetsConfig) -> np.ndarray:
@@ -213,8 +243,9 @@ def compute_targets(measurements: Sequence[dict[str, Any]], dt: float, cfg: Targ
     Returns:
         One dict per input record with the keys of ``schema.T``: ``waypoints`` (K × [x, y] m,
         ego frame, 0.0 where invalid), ``waypoints_valid``, ``branch``, ``speed``, ``ego_state``,
-        and ``lead_class`` / ``light`` only when the record has ``lead_vehicle`` /
-        ``traffic_light`` (absent otherwise, never guessed).
+        ``speed_ahead`` where the episode lasts ``cfg.speed_ahead_s`` longer, and ``lead_class`` /
+        ``light`` only when the record has ``lead_vehicle`` / ``traffic_light`` (absent otherwise,
+        never guessed).
 
     Raises:
         ConfigError: ``dt`` is not a positive finite number.
@@ -230,8 +261,10 @@ def compute_targets(measurements: Sequence[dict[str, Any]], dt: float, cfg: Targ
     waypoints, valid = future_waypoints(xy, np.radians(yaw), t, cfg.horizons, cfg.mode,
                                         max_gap_s=cfg.max_gap_frames * dt)
     ego_state = normalise_ego_state(filter_episode(measurements, geo_reference, cfg.ekf), cfg)
+    ahead, ahead_valid = speed_ahead(t, speed, cfg.speed_ahead_s, max_gap_s=cfg.max_gap_frames * dt)
 
     wp_list, valid_list, ego_list, speed_list = waypoints.tolist(), valid.tolist(), ego_state.tolist(), speed.tolist()
+    ahead_list, ahead_ok = ahead.tolist(), ahead_valid.tolist()
     out = []
     for i, m in enumerate(measurements):
         targets: dict[str, Any] = {
@@ -241,6 +274,8 @@ def compute_targets(measurements: Sequence[dict[str, Any]], dt: float, cfg: Targ
             T.SPEED: speed_list[i],
             T.EGO_STATE: ego_list[i],
         }
+        if ahead_ok[i]:
+            targets[T.SPEED_AHEAD] = ahead_list[i]
         if m.get(F.LEAD_VEHICLE) is not None:
             targets[T.LEAD_CLASS] = lead_class_of(m[F.LEAD_VEHICLE])
         if m.get(F.TRAFFIC_LIGHT) is not None:

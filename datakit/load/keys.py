@@ -35,6 +35,7 @@ TARGETS: dict[str, tuple[Any, Any]] = {
     T.WAYPOINTS: (np.float32, np.nan), T.WAYPOINTS_VALID: (np.bool_, False),
     T.LEAD_CLASS: (np.int64, IGNORE_INDEX), T.LIGHT: (np.int64, IGNORE_INDEX),
     T.BRANCH: (np.int64, IGNORE_INDEX), T.EGO_STATE: (np.float32, np.nan), T.SPEED: (np.float32, np.nan),
+    T.SPEED_AHEAD: (np.float32, np.nan),
 }
 LIST_TARGETS = (T.WAYPOINTS, T.WAYPOINTS_VALID, T.EGO_STATE)   # sized from the first sample
 SKIPPED = "__skipped__"              # batch entry carrying skipped samples from a worker to the main process

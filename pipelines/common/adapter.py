@@ -14,7 +14,7 @@ DPN           front gray + segmentation, lead, light        ``image`` (B, 1, H, 
                                                             ``lead`` (B,), ``light`` (B,) (−100 = absent)
 policy        front gray, ``history`` frames (BRN stack /   ``images`` (B, T, 1, H, W), ``ego`` (B, T, S),
 (BRN + APN,   MPN window), waypoints, validity, branch,     ``command`` (B,), ``waypoints`` (B, K, 2),
-ensemble)     speed, ego state                              ``valid`` (B, K), ``speed`` (B,)
+ensemble)     target speed, ego state                       ``valid`` (B, K), ``speed`` (B,)
 ============  ===========================================  ==============================================
 
 Shape legend: B batch, T time, H, W image, S ego-state size, K waypoints.
@@ -95,7 +95,7 @@ def dpn_inputs(batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
 
 # ---- the policy (BRN + merge + APN, with or without the MPN/DPN) -----------------------------------
 
-POLICY_TARGETS = (T.WAYPOINTS, T.WAYPOINTS_VALID, T.BRANCH, T.SPEED, T.EGO_STATE)
+POLICY_TARGETS = (T.WAYPOINTS, T.WAYPOINTS_VALID, T.BRANCH, T.SPEED_AHEAD, T.EGO_STATE)
 
 
 def policy_loader_config(dataset: str, split: str, size: int, history: int = 1, frame_skip: int = 1,
@@ -110,12 +110,13 @@ def policy_loader_config(dataset: str, split: str, size: int, history: int = 1, 
 
 def policy_inputs(batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
     """``images`` (B, T, 1, H, W) when read, ``ego`` (B, T, S), and the current frame's ``command`` (branch),
-    ``waypoints`` (B, K, 2), ``valid`` (B, K) and ``speed`` (B,) targets."""
+    ``waypoints`` (B, K, 2), ``valid`` (B, K) and ``speed`` (B,) targets; ``speed`` is the target speed
+    (``targets.speed_ahead``: the logged speed 1 s later, NaN where absent — ``models.speed_l1`` masks it)."""
     out = {"ego": batch[_target(T.EGO_STATE)].to(torch.float32),
            "command": batch[_target(T.BRANCH)][:, -1].to(torch.int64),
            "waypoints": batch[_target(T.WAYPOINTS)][:, -1].to(torch.float32),
            "valid": batch[_target(T.WAYPOINTS_VALID)][:, -1].to(torch.bool),
-           "speed": batch[_target(T.SPEED)][:, -1].to(torch.float32)}
+           "speed": batch[_target(T.SPEED_AHEAD)][:, -1].to(torch.float32)}
     if FRONT in batch:
         out["images"] = unit_images(batch[FRONT])
     return out

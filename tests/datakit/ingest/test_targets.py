@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from datakit.errors import ConfigError, SchemaError
 from datakit.schema import BRANCH_OF_ROAD_OPTION, ROAD_OPTION, F, T
 from datakit.ingest.targets import (TargetsConfig, branch_of, compute_targets, future_waypoints, lead_class_of,
-                             light_of)
+                                    light_of, speed_ahead)
 
 DT = 0.1
 
@@ -110,6 +110,30 @@ def test_timestamp_gap_cuts_the_future_path() -> None:
     assert out[0][T.WAYPOINTS] == [[5.0, 0.0], [0.0, 0.0]]
     assert out[5][T.WAYPOINTS_VALID] == [True, True]      # after the gap the path is whole again
     assert compute_targets(ms, DT, TargetsConfig(max_gap_frames=100.0))[0][T.WAYPOINTS_VALID] == [True, True]
+
+
+# ---- speed ahead ----------------------------------------------------------------------------------
+
+def test_speed_ahead_is_the_speed_one_second_later() -> None:
+    # accelerating 0 → 2.9 m/s over 30 frames at 10 Hz: speed(t) = t
+    ms = [rec(i, 0.05 * i * i * DT, 0.0, speed=i * DT) for i in range(30)]
+    out = compute_targets(ms, DT)
+    assert out[0][T.SPEED_AHEAD] == pytest.approx(1.0) and out[19][T.SPEED_AHEAD] == pytest.approx(2.9)
+    assert all(T.SPEED_AHEAD not in o for o in out[20:])          # the episode ends within the second
+    half = compute_targets(ms, DT, TargetsConfig(speed_ahead_s=0.25))
+    assert half[3][T.SPEED_AHEAD] == pytest.approx(0.55)           # interpolated between frames 5 and 6
+
+
+def test_speed_ahead_stops_at_a_gap_and_waits_at_a_stop() -> None:
+    t = np.round(np.concatenate([np.arange(4) * 0.1, 2.0 + np.arange(14) * 0.1]), 6)   # a 1.7 s hole after 0.3 s
+    speed = np.concatenate([np.zeros(4), np.full(7, 4.0), np.full(7, 6.0)])          # 4 m/s from 2.0 s, 6 from 2.7
+    ahead, ok = speed_ahead(t, speed, 1.0, max_gap_s=0.5)
+    assert ok.tolist() == [False] * 4 + [True] * 4 + [False] * 10      # the future beyond the hole is not guessed
+    assert ahead[4] == pytest.approx(6.0) and ahead[0] == 0.0
+    ahead, ok = speed_ahead(t, speed, 1.0)      # no gap limit: interpolated across it, 0.7 s into 1.7 s
+    assert ok[0] and ahead[0] == pytest.approx(4.0 * 0.7 / 1.7) and ahead[3] == pytest.approx(4.0 * 1.0 / 1.7)
+    assert speed_ahead(t, speed, 1.0, max_gap_s=0.5)[0][4:8].tolist() == pytest.approx([6.0] * 4)
+    assert len(speed_ahead(np.zeros(0), np.zeros(0), 1.0)[0]) == 0
 
 
 # ---- classes ------------------------------------------------------------------------------------
