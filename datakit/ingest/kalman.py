@@ -24,14 +24,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
 from datakit.errors import ConfigError, SchemaError
 from datakit.schema import F
 
-__all__ = ["EKFConfig", "EARTH_RADIUS_M", "geodetic_to_local", "wrap_angle", "pose_arrays", "filter_episode"]
+__all__ = ["EKFConfig", "EARTH_RADIUS_M", "EgoFilter", "geodetic_to_local", "wrap_angle", "pose_arrays",
+           "filter_episode"]
 
 EARTH_RADIUS_M = 6378137.0  # WGS84 equatorial radius, the projection of docs/raw-log-format.md
 
@@ -211,9 +212,109 @@ def _update(s: list[float], p: list[list[float]], i: int, z: float, r: float) ->
     s[_YAW] = wrap_angle(s[_YAW])
 
 
+class EgoFilter:
+    """The ego-state EKF one frame at a time: what :func:`filter_episode` runs over an episode, and
+    what a closed-loop agent runs online on the live IMU/GNSS (the same code, so the same numbers).
+
+    Args:
+        cfg: noise parameters; defaults to ``EKFConfig()``.
+        geo_reference: the GNSS projection origin ({lat, lon} deg, ``episode.json: geo_reference``);
+            None takes the first GNSS fix as origin (the logged locations are then expressed in that
+            frame from that fix on; see :func:`filter_episode` for the batch rule before it).
+    """
+
+    def __init__(self, cfg: EKFConfig | None = None, geo_reference: dict[str, Any] | None = None) -> None:
+        self.cfg = cfg or EKFConfig()
+        self._origin = None if geo_reference is None else (float(geo_reference["lat"]), float(geo_reference["lon"]))
+        self._shift = (0.0, 0.0)          # world → local offset of logged locations (first fix, no reference)
+        self._s: list[float] | None = None
+        self._p: list[list[float]] = []
+        self._prev: tuple[float, bool, float, float] | None = None    # t, has_imu, gyro_z, accel_x of the last frame
+
+    def update(self, m: dict[str, Any]) -> np.ndarray:
+        """Fold in the measurement record of the next frame; returns the state ``[x, y, yaw, v]``.
+
+        Raises:
+            SchemaError: the record lacks a field the filter needs, or time does not increase.
+        """
+        t, loc, rot_yaw, speed = pose_arrays([m], "the EKF")
+        imu, gnss = m.get(F.IMU), m.get(F.GNSS)
+        xy = None
+        if gnss is not None:
+            lat, lon = float(gnss["lat"]), float(gnss["lon"])
+            if self._origin is None:
+                self._origin, self._shift = (lat, lon), (float(loc[0, 0]), float(loc[0, 1]))
+            xy = geodetic_to_local(np.array([lat]), np.array([lon]), *self._origin)[0]
+        row = _Frame(t=float(t[0]), has_imu=imu is not None,
+                     gyro_z=float(imu["gyroscope"][2]) if imu is not None else 0.0,
+                     accel_x=float(imu["accelerometer"][0]) if imu is not None else 0.0,
+                     compass_yaw=float(wrap_angle(np.pi / 2.0 - float(imu["compass"]))) if imu is not None else 0.0,
+                     gnss_xy=None if xy is None else (float(xy[0]), float(xy[1])),
+                     loc_xy=(float(loc[0, 0]) - self._shift[0], float(loc[0, 1]) - self._shift[1]),
+                     rot_yaw=float(wrap_angle(np.radians(rot_yaw[0]))), speed=float(speed[0]))
+        return np.asarray(self.advance(row, frame=m.get(F.FRAME)))
+
+    def advance(self, z: "_Frame", frame: Any = None) -> list[float]:
+        """One step from already extracted inputs (``filter_episode`` extracts a whole episode at once)."""
+        cfg = self.cfg
+        if self._s is None:                 # first frame: the state from its own measurements
+            pos, pos_var = ((z.gnss_xy, cfg.gnss_sigma_m ** 2) if z.gnss_xy is not None
+                            else (z.loc_xy, cfg.location_sigma_m ** 2))
+            yaw, yaw_var = ((z.compass_yaw, cfg.compass_sigma_rad ** 2) if z.has_imu
+                            else (z.rot_yaw, cfg.rotation_sigma_rad ** 2))
+            self._s = [float(pos[0]), float(pos[1]), float(yaw), float(z.speed)]
+            self._p = [[0.0] * 4 for _ in range(4)]
+            for i, var in enumerate((pos_var, pos_var, yaw_var, cfg.init_speed_sigma_mps ** 2)):
+                self._p[i][i] = var
+        else:
+            t0, had_imu, gyro_z, accel_x = self._prev  # type: ignore[misc]
+            dt = z.t - t0
+            if not dt > 0:
+                raise SchemaError(f"frame {frame}: timestamps must strictly increase for the EKF, got {t0} then {z.t}")
+            s, p = self._s, self._p
+            # predict with the previous frame's IMU reading held over the interval
+            if had_imu:
+                yaw_rate, accel, sig_w, sig_a = gyro_z, accel_x, cfg.gyro_sigma_radps, cfg.accel_sigma_mps2
+            else:
+                yaw_rate, accel, sig_w, sig_a = 0.0, 0.0, cfg.cv_yaw_rate_sigma_radps, cfg.cv_accel_sigma_mps2
+            q_jitter = cfg.position_jitter_m ** 2
+            _predict(s, p, dt, yaw_rate, accel, (q_jitter, q_jitter, (sig_w * dt) ** 2, (sig_a * dt) ** 2))
+            # position: GNSS when present, else the logged location
+            pos, r_pos = ((z.gnss_xy, cfg.gnss_sigma_m ** 2) if z.gnss_xy is not None
+                          else (z.loc_xy, cfg.location_sigma_m ** 2))
+            _update(s, p, _X, pos[0], r_pos)
+            _update(s, p, _Y, pos[1], r_pos)
+            # heading (and speed without IMU): compass when the IMU is present, else the logged pose
+            if z.has_imu:
+                _update(s, p, _YAW, z.compass_yaw, cfg.compass_sigma_rad ** 2)
+            else:
+                _update(s, p, _YAW, z.rot_yaw, cfg.rotation_sigma_rad ** 2)
+                _update(s, p, _V, z.speed, cfg.speed_sigma_mps ** 2)
+            for i in range(4):              # keep P symmetric against round-off
+                for j in range(i):
+                    p[i][j] = p[j][i] = 0.5 * (p[i][j] + p[j][i])
+        self._prev = (z.t, z.has_imu, z.gyro_z, z.accel_x)
+        return list(self._s)
+
+
+class _Frame(NamedTuple):
+    """One frame's filter inputs (plain floats: for a 4-state filter NumPy's per-call overhead costs
+    more than the arithmetic)."""
+
+    t: float                                   # s
+    has_imu: bool
+    gyro_z: float                              # rad/s
+    accel_x: float                             # m/s²
+    compass_yaw: float                         # rad, yaw from the compass
+    gnss_xy: tuple[float, float] | None        # m, local frame; None without a fix
+    loc_xy: tuple[float, float]                # m, logged location in the same local frame
+    rot_yaw: float                             # rad, logged rotation.yaw
+    speed: float                               # m/s, logged speed
+
+
 def filter_episode(measurements: Sequence[dict[str, Any]], geo_reference: dict[str, Any] | None = None,
                    cfg: EKFConfig | None = None) -> np.ndarray:
-    """Run the EKF over one episode's valid measurements, in frame order.
+    """Run the EKF over one episode's valid measurements, in frame order (:class:`EgoFilter` per frame).
 
     Args:
         measurements: raw measurement records (``schemas/measurement.schema.json``) with strictly
@@ -221,7 +322,8 @@ def filter_episode(measurements: Sequence[dict[str, Any]], geo_reference: dict[s
             for the per-frame fallbacks).
         geo_reference: ``episode.json: geo_reference`` ({lat, lon} deg), the origin of the GNSS
             projection; ``None`` takes the first fix as origin (positions then differ from the world
-            frame by a constant offset, removed again from the fallback measurements).
+            frame by a constant offset, removed again from the fallback measurements — of every
+            frame, including those before the first fix).
         cfg: noise parameters; defaults to ``EKFConfig()``.
 
     Returns:
@@ -230,59 +332,17 @@ def filter_episode(measurements: Sequence[dict[str, Any]], geo_reference: dict[s
     Raises:
         SchemaError: a record lacks a field the filter needs, or timestamps do not increase.
     """
-    cfg = cfg or EKFConfig()
     n = len(measurements)
     out = np.zeros((n, 4))
     if n == 0:
         return out
     z = _extract(measurements, geo_reference)
-    dts = np.diff(z.t)
-    if (dts <= 0).any():
-        bad = int(np.argmax(dts <= 0)) + 1
-        raise SchemaError(f"frame {measurements[bad].get(F.FRAME, bad)}: timestamps must strictly increase "
-                          f"for the EKF, got {z.t[bad - 1]} then {z.t[bad]}")
-
-    r_gnss = cfg.gnss_sigma_m ** 2
-    r_loc = cfg.location_sigma_m ** 2
-    r_compass = cfg.compass_sigma_rad ** 2
-    r_rot = cfg.rotation_sigma_rad ** 2
-    r_speed = cfg.speed_sigma_mps ** 2
-    q_jitter = cfg.position_jitter_m ** 2
-
-    # Initial state from the first frame's measurements (position, heading, logged speed).
-    pos0, pos_var = (z.gnss_xy[0], cfg.gnss_sigma_m ** 2) if z.has_gnss[0] else (z.loc_xy[0], cfg.location_sigma_m ** 2)
-    yaw0, yaw_var = ((z.compass_yaw[0], cfg.compass_sigma_rad ** 2) if z.has_imu[0]
-                     else (z.rot_yaw[0], cfg.rotation_sigma_rad ** 2))
-    s = [float(pos0[0]), float(pos0[1]), float(yaw0), float(z.speed[0])]
-    p = [[0.0] * 4 for _ in range(4)]
-    for i, var in enumerate((pos_var, pos_var, yaw_var, cfg.init_speed_sigma_mps ** 2)):
-        p[i][i] = var
-    out[0] = s
-    # Plain-float views of the inputs (indexing NumPy scalars in the loop is slow).
-    has_imu, has_gnss = z.has_imu.tolist(), z.has_gnss.tolist()
-    gyro_z, accel_x, compass_yaw = z.gyro_z.tolist(), z.accel_x.tolist(), z.compass_yaw.tolist()
-    gnss_xy, loc_xy, rot_yaw, speed = z.gnss_xy.tolist(), z.loc_xy.tolist(), z.rot_yaw.tolist(), z.speed.tolist()
-    for k, dt in enumerate(dts.tolist(), 1):
-        # Predict with the previous frame's IMU reading held over the interval.
-        if has_imu[k - 1]:
-            yaw_rate, accel = gyro_z[k - 1], accel_x[k - 1]
-            sig_w, sig_a = cfg.gyro_sigma_radps, cfg.accel_sigma_mps2
-        else:
-            yaw_rate, accel = 0.0, 0.0
-            sig_w, sig_a = cfg.cv_yaw_rate_sigma_radps, cfg.cv_accel_sigma_mps2
-        _predict(s, p, dt, yaw_rate, accel, (q_jitter, q_jitter, (sig_w * dt) ** 2, (sig_a * dt) ** 2))
-        # Position: GNSS when present, else the logged location.
-        pos, r_pos = (gnss_xy[k], r_gnss) if has_gnss[k] else (loc_xy[k], r_loc)
-        _update(s, p, _X, pos[0], r_pos)
-        _update(s, p, _Y, pos[1], r_pos)
-        # Heading (and speed without IMU): compass when the IMU is present, else the logged pose.
-        if has_imu[k]:
-            _update(s, p, _YAW, compass_yaw[k], r_compass)
-        else:
-            _update(s, p, _YAW, rot_yaw[k], r_rot)
-            _update(s, p, _V, speed[k], r_speed)
-        for i in range(4):              # keep P symmetric against round-off
-            for j in range(i):
-                p[i][j] = p[j][i] = 0.5 * (p[i][j] + p[j][i])
-        out[k] = s
+    filt = EgoFilter(cfg, geo_reference)
+    gnss = z.gnss_xy.tolist()
+    for k, (t, has_imu, gyro_z, accel_x, compass_yaw, has_gnss, loc, rot_yaw, speed) in enumerate(zip(
+            z.t.tolist(), z.has_imu.tolist(), z.gyro_z.tolist(), z.accel_x.tolist(), z.compass_yaw.tolist(),
+            z.has_gnss.tolist(), z.loc_xy.tolist(), z.rot_yaw.tolist(), z.speed.tolist())):
+        row = _Frame(t, has_imu, gyro_z, accel_x, compass_yaw, tuple(gnss[k]) if has_gnss else None, tuple(loc),
+                     rot_yaw, speed)
+        out[k] = filt.advance(row, frame=measurements[k].get(F.FRAME, k))
     return out

@@ -171,3 +171,15 @@ def test_on_the_synthetic_town(tmp_path: Any) -> None:
     assert rmse(out[10:, :2], truth[10:]) < 0.8 * rmse(fixes[10:], truth[10:])
     yaw = np.radians([m[F.ROTATION]["yaw"] for m in ms])
     assert np.abs(wrap_angle(out[:, 2] - yaw)).max() < 0.1
+
+
+@pytest.mark.parametrize("geo", [GEO, None])
+@pytest.mark.parametrize("imu, gnss", [(True, True), (False, True), (True, False), (False, False)])
+def test_online_filter_equals_the_episode_filter(geo, imu: bool, gnss: bool) -> None:
+    """A closed-loop agent runs EgoFilter frame by frame: exactly the numbers ingest computed."""
+    from datakit.ingest.kalman import EgoFilter
+
+    ms, _ = trajectory("circle", 120, imu=imu, gnss=gnss)
+    filt = EgoFilter(geo_reference=geo)
+    online = np.stack([filt.update(m) for m in ms])
+    np.testing.assert_array_equal(online, filter_episode(ms, geo))
