@@ -36,6 +36,9 @@ class LoaderConfig:
     future: int = 0                                 # frames after the current one (MPN next-frame target)
     frame_skip: int = 1                             # logged frames from one window frame to the next
     #                                                 (1 = consecutive; the KARNet authors used 4)
+    pad_history: bool = False                       # also windows whose history starts before the
+    #                                                 episode (segment): those frames repeat its first
+    #                                                 frame, so every frame is a current frame once
     batch_size: int = 64                            # windows per batch
     drop_last: bool = False                         # drop each rank's final partial batch
     shuffle: bool = True                            # shuffle chunk order and samples (seeded by seed, epoch)

@@ -178,7 +178,7 @@ class Loader:
             source.fetch(rel)
         index = load_index(source.root)
         table = load_frame_table(source.root, cfg.split, index)
-        windows = WindowIndex(table, cfg.window, cfg.frame_skip)
+        windows = WindowIndex(table, cfg.window, cfg.frame_skip, cfg.history - 1 if cfg.pad_history else 0)
         images = (*cfg.cameras, *((SEG_MEMBER,) if cfg.seg else ()))
         wants_json = bool(cfg.measurements or cfg.targets)
         names = (*images, *((JSON_MEMBER,) if wants_json else ()))
@@ -237,7 +237,7 @@ class Loader:
 
     def _layout(self) -> dict[str, Any]:
         return {"split": self.cfg.split, "windows": self.windows, "window": self.cfg.window,
-                "frame_skip": self.cfg.frame_skip,
+                "frame_skip": self.cfg.frame_skip, "pad_history": self.cfg.pad_history,
                 "world_size": self.world_size, "rank": self.rank, "batches": len(self),
                 "order": dataclasses.asdict(self.cfg.order())}
 

@@ -136,6 +136,11 @@ def _eq(column: Any, value: str) -> Any:
 class WindowIndex:
     """Windows of ``length`` frames, ``step`` frame numbers apart, of one episode over a :class:`FrameTable`.
 
+    With ``pad = p`` the first ``p`` frames of a window may fall before its segment's first frame
+    and are then that first frame, repeated (the history rule of the embedding cache and of the
+    closed-loop agent's buffer); with ``p = history − 1`` and no future frames every frame of a
+    segment is the current frame of exactly one window.
+
     An episode is first cut into *segments*: runs of rows whose frame numbers follow each other
     (a frame quarantined inside an episode is absent from the table and ends a segment). Windows
     lie inside one segment, so none spans a hole; a window covers ``(length − 1)·step + 1``
@@ -143,11 +148,11 @@ class WindowIndex:
     by segment, and :meth:`rows` maps ids to frame rows. Memory is O(segments): nothing per window.
     """
 
-    def __init__(self, table: FrameTable, length: int, step: int = 1) -> None:
-        if length < 1 or step < 1:
-            raise ValueError(f"window length and step must be ≥ 1, got {length} and {step}")
+    def __init__(self, table: FrameTable, length: int, step: int = 1, pad: int = 0) -> None:
+        if length < 1 or step < 1 or not 0 <= pad < length:
+            raise ValueError(f"window length and step must be ≥ 1 and 0 ≤ pad < length, got {length}, {step}, {pad}")
         self.table = table
-        self.length, self.step = length, step
+        self.length, self.step, self.pad = length, step, pad
         n = len(table)
         new = np.zeros(n, dtype=bool)                                   # (N,) a segment starts here
         new[table.episode_start[:-1][np.diff(table.episode_start) > 0]] = True
@@ -156,7 +161,9 @@ class WindowIndex:
         self.segment_start = np.append(np.flatnonzero(new), n).astype(np.int64)   # (S + 1,) first rows
         frames = np.diff(self.segment_start)
         self.span = (length - 1) * step + 1                               # consecutive frames a window covers
-        self.per_segment = np.maximum(frames - self.span + 1, 0)          # (S,) windows per segment
+        # with padding, the first `pad` frames of a window may lie before the segment start (they
+        # repeat its first frame), so only the rest must fit: windows = frames − (span − 1 − pad·step)
+        self.per_segment = np.maximum(frames - (self.span - 1 - pad * step), 0)   # (S,) windows per segment
         self.offset = np.concatenate([[0], np.cumsum(self.per_segment)]).astype(np.int64)  # (S + 1,)
 
     def __len__(self) -> int:
@@ -167,11 +174,13 @@ class WindowIndex:
         return np.searchsorted(self.offset, np.asarray(ids, np.int64), side="right") - 1
 
     def rows(self, ids: np.ndarray) -> np.ndarray:
-        """(n, length) frame rows of each window, oldest first."""
+        """(n, length) frame rows of each window, oldest first (padded ones repeat the segment's first row)."""
         ids = np.asarray(ids, np.int64)
         s = self.segment(ids)
-        first = self.segment_start[s] + (ids - self.offset[s])
-        return first[:, None] + self.step * np.arange(self.length, dtype=np.int64)[None, :]
+        start = self.segment_start[s]
+        anchor = start + (ids - self.offset[s])                          # row of window frame `pad`
+        rows = anchor[:, None] + self.step * (np.arange(self.length, dtype=np.int64) - self.pad)[None, :]
+        return np.maximum(rows, start[:, None]) if self.pad else rows
 
     def chunks(self, chunk_windows: int) -> np.ndarray:
         """(C, 2) ``[begin, end)`` window-id ranges: runs of ≤ ``chunk_windows`` windows of one segment."""

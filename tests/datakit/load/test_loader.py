@@ -110,6 +110,16 @@ def test_frame_skip_spaces_window_frames(dataset):
     assert [int(k.rsplit("_", 1)[1]) for k in keys] == frames[:, 2].tolist()
 
 
+def test_pad_history_makes_every_frame_current_once(dataset):
+    loader = Loader(_cfg(dataset, history=3, frame_skip=2, pad_history=True, shuffle=False))
+    batches = list(loader)
+    frames = np.concatenate([b["frame"].numpy() for b in batches])
+    keys = [k for b in batches for k in b["key"]]
+    assert loader.windows == len(keys) == len(set(keys)) == sum(EPISODE_FRAMES)
+    # the first episode's first frames: history before frame 0 is frame 0 (frames 2 apart otherwise)
+    assert frames[:6].tolist() == [[0, 0, 0], [0, 0, 1], [0, 0, 2], [0, 1, 3], [0, 2, 4], [1, 3, 5]]
+
+
 def test_pin_memory_pins_images_too_or_is_a_no_op_without_cuda(dataset, monkeypatch):
     pinned = []
     monkeypatch.setattr(torch.Tensor, "pin_memory", lambda self: pinned.append(self.shape) or self.clone())

@@ -126,6 +126,30 @@ def test_windows_with_holes_count_and_stay_consecutive(frames, length, chunk, st
         assert set(table.frame[rows[:, -1]] - table.frame[rows[:, 0]]) == {span - 1}
 
 
+@settings(max_examples=40, deadline=None)
+@given(frames=st.lists(st.lists(st.integers(0, 40), max_size=25, unique=True), min_size=1, max_size=4),
+       history=st.integers(1, 5), future=st.integers(0, 2), step=st.integers(1, 3))
+def test_padded_history_gives_every_frame_one_window(frames, history, future, step):
+    frames = [sorted(f) for f in frames if f] or [[0]]
+    starts = np.concatenate([[0], np.cumsum([len(f) for f in frames])]).astype(np.int64)
+    n = int(starts[-1])
+    table = FrameTable(split="train", episodes=tuple(f"e{i}" for i in range(len(frames))), episode_start=starts,
+                       frame=np.concatenate(frames).astype(np.int64), shard=np.zeros(n, np.int32),
+                       position=np.arange(n, dtype=np.int64), shards=("s.tar",), shard_samples=(n,))
+    win = WindowIndex(table, history + future, step, pad=history - 1)
+    assert len(win) == sum(max(0, k - future * step) for f in frames for k in _segments(f))
+    rows = win.rows(np.arange(len(win)))
+    current = rows[:, history - 1]
+    assert len(set(current.tolist())) == len(win)                         # each current frame once
+    if not future:
+        assert sorted(current.tolist()) == list(range(n))                 # … and every frame is one
+    seg = np.searchsorted(win.segment_start, rows, side="right") - 1
+    assert (seg == seg[:, :1]).all()                                      # never across a hole
+    first = win.segment_start[seg[:, 0]]
+    wanted = current[:, None] + step * (np.arange(history + future) - (history - 1))[None, :]
+    assert (rows == np.maximum(wanted, first[:, None])).all()           # before the segment: its first frame
+
+
 def _table(lengths):
     starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
     n = int(starts[-1])
