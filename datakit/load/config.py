@@ -36,6 +36,9 @@ class LoaderConfig:
     future: int = 0                                 # frames after the current one (MPN next-frame target)
     frame_skip: int = 1                             # logged frames from one window frame to the next
     #                                                 (1 = consecutive; the KARNet authors used 4)
+    pad_history: bool = False                       # also windows whose history starts before the
+    #                                                 episode (segment): those frames repeat its first
+    #                                                 frame, so every frame is a current frame once
     batch_size: int = 64                            # windows per batch
     drop_last: bool = False                         # drop each rank's final partial batch
     shuffle: bool = True                            # shuffle chunk order and samples (seeded by seed, epoch)
@@ -52,7 +55,8 @@ class LoaderConfig:
     cache_dir: str = ""                             # local mirror of a remote dataset ("" → ~/.cache/datakit)
     rank: int | None = None                         # None → torch.distributed's rank (0 when not initialised)
     world_size: int | None = None                   # None → torch.distributed's world size (1 when not)
-    pin_memory: bool = False                        # pin batches (for CUDA training)
+    pin_memory: bool = False                        # pin every batch tensor, images included (CUDA only;
+    #                                                 a no-op without a CUDA device)
     persistent_workers: bool = True                 # keep worker processes from epoch to epoch
     start_method: str = ""                          # worker start: "fork" | "spawn" | "forkserver";
     #                                                 "" → fork where the OS has it (starts in ms, even

@@ -26,6 +26,19 @@ def test_merge_smoke(kind: str, p: int) -> None:
     assert all(param.grad is not None for param in merge.parameters())
 
 
+@pytest.mark.parametrize("kind", MERGE_KINDS)
+def test_one_embedding_is_passed_through_unchanged(kind: str) -> None:
+    merge = Merge(MergeConfig(kind=kind, num_embeddings=1, dim=D))
+    assert list(merge.parameters()) == []  # nothing to merge, nothing to learn
+    x = torch.randn(3, 1, D)
+    torch.testing.assert_close(merge(x), x[:, 0], rtol=0, atol=0)
+    if kind in ("conv", "convex"):
+        torch.testing.assert_close(merge.mixing_weights(), torch.ones(1))
+    if kind == "attention":
+        with pytest.raises(ValueError, match="with one embedding the merge is the identity"):
+            merge.attention_map()
+
+
 def test_conv_starts_as_mean_and_is_a_weighted_sum() -> None:
     merge = Merge(MergeConfig(kind="conv", num_embeddings=3, dim=D))
     x = torch.randn(2, 3, D)
@@ -58,7 +71,7 @@ def test_convex_weights_stay_on_simplex_after_optimiser_steps() -> None:
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.lists(st.floats(-80.0, 80.0), min_size=1, max_size=4))
+@given(st.lists(st.floats(-80.0, 80.0), min_size=2, max_size=4))  # P = 1 has no logits: the identity
 def test_convex_weights_are_on_the_simplex_for_any_logits(logits: list[float]) -> None:
     merge = Merge(MergeConfig(kind="convex", num_embeddings=len(logits), dim=4))
     with torch.no_grad():
@@ -118,9 +131,9 @@ def test_wrong_input_shape_is_named() -> None:
         ({"kind": "sum"}, "MergeConfig.kind: expected one of conv, convex, stack, attention, got 'sum'"),
         ({"num_embeddings": 0}, "MergeConfig.num_embeddings: expected 1..4"),
         ({"num_embeddings": 5}, "MergeConfig.num_embeddings: expected 1..4"),
-        ({"dim": 0}, "MergeConfig.dim: expected a positive width"),
+        ({"dim": 0}, "MergeConfig.dim must be a positive int, got 0"),
         ({"stack_hidden": (10,)}, "MergeConfig.stack_hidden: expected two positive widths"),
-        ({"attention_dim": 0}, "MergeConfig.attention_dim: expected a positive width"),
+        ({"attention_dim": 0}, "MergeConfig.attention_dim must be a positive int, got 0"),
     ],
 )
 def test_config_errors_name_the_option(kwargs: dict, message: str) -> None:
