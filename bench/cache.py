@@ -8,13 +8,19 @@ caches are written beside the shards: ``mpn`` with fields ``latent_t`` and ``lat
 
 - ``side_data_ratio[config]``: loader samples/s with the three cached fields of the two stores
   attached (``Loader(cfg, side=...)``) over the same loader without them, 2 workers, whole epochs
-  after the first for at least ``--seconds``, interleaved best of ``--repeats`` (target ≥ 0.95). ``images``: the policy preset reading
-  images (front camera, gray 128², ``history`` 4, waypoint/branch/speed/ego-state targets);
+  after the first for at least ``--seconds``, interleaved best of ``--repeats`` (target ≥ 0.95).
+  ``images``: the policy preset reading images (front camera, gray 128², ``history`` 4,
+  waypoint/branch/speed/ego-state targets);
   ``vectors_only``: the same without images (a frozen BRN: cached vectors and targets only), where
   side data is the largest share of the work. ``cpu_side_data_ratio`` is the same in CPU time of
   the process tree (less disturbed by other jobs; ``load_average`` is reported beside it).
-- ``get_us_per_batch``: one ``get`` of B·L keys (the loader's call) per store field, in process,
-  warm, for batches of the loader's own shuffled order.
+  ``ratio_to_trivial_side``: the same loader with the caches over the same loader with stores that
+  look nothing up (``ZeroSide``, zeros of the same shape): what the store itself costs, apart from
+  the loader's own work of joining side data (building B·L keys per batch, reshaping, sending the
+  arrays from the worker).
+- ``get_cpu_us_per_batch``: CPU µs, in process, warm, over the loader's own shuffled batches, of
+  ``get`` with one batch's B·L keys: ``all_fields`` the three fields in turn as the loader asks
+  them (one key lookup, shared by the two stores), and each field alone with a fresh lookup.
 - ``bytes_per_sample[cache]``: the vector files' bytes per sample (header included) and the keys
   sidecars' bytes per sample.
 - ``write_s``, ``manifest_s``; ``rerun``: a second caching run on the unchanged dataset (its plan
@@ -120,6 +126,13 @@ def _side(stores: Mapping[str, VectorStore]) -> dict[str, Any]:
     return {f"{name}_{field}": stores[name].side(field) for name, fields in CACHES.items() for field in fields}
 
 
+class ZeroSide:
+    """A side store that looks nothing up: the loader's own cost of joining side data (keys, arrays, transfer)."""
+
+    def get(self, keys: Any) -> np.ndarray:
+        return np.zeros((len(keys), DIM), np.float16)
+
+
 def _tree_cpu() -> float:
     me = psutil.Process()
     return sum(t.user + t.system for t in [me.cpu_times()] + [c.cpu_times() for c in me.children(recursive=True)])
@@ -139,18 +152,21 @@ def loader_rate(ds: Path, images: bool, side: Mapping[str, Any] | None, seconds:
 
 
 def get_us(ds: Path, stores: Mapping[str, VectorStore]) -> dict[str, float]:
-    """µs per ``get`` of one batch's B·L keys, per store field, over the loader's own batches (warm)."""
+    """CPU µs per batch of ``get`` with the B·L keys of the loader's own batches (warm)."""
     batches = [[f"{k.rsplit('_', 1)[0]}_{int(f):06d}" for k, row in zip(b["key"], b["frame"].tolist()) for f in row]
                for b in Loader(_loader_cfg(ds, images=False, workers=0))]
-    out = {}
-    for name, fields in CACHES.items():
-        for field in fields:
-            for keys in batches:                       # warm: maps open, pages in cache
-                stores[name].get(keys, field)
-            t0 = time.perf_counter()
-            for keys in batches:
-                stores[name].get(list(keys), field)    # a fresh list each time, as the loader passes
-            out[f"{name}.{field}"] = round((time.perf_counter() - t0) / len(batches) * 1e6, 1)
+    side = _side(stores)
+
+    def cpu_us(calls: Any, rounds: int = 20) -> float:
+        calls()                                        # warm: maps open, pages in cache
+        t0 = time.process_time()
+        for _ in range(rounds):
+            calls()
+        return round((time.process_time() - t0) / rounds / len(batches) * 1e6, 1)
+
+    out = {"all_fields": cpu_us(lambda: [s.get(k) for keys in batches for k in [list(keys)] for s in side.values()])}
+    for name, s in side.items():
+        out[name] = cpu_us(lambda s=s: [s.get(list(keys)) for keys in batches])
     return out
 
 
@@ -186,11 +202,13 @@ def main(argv: list[str] | None = None) -> int:
     side = _side(stores)
 
     configs = {"images": True, "vectors_only": False}
-    rate = {c: {"without": 0.0, "with": 0.0} for c in configs}
-    cpu = {c: {"without": math.inf, "with": math.inf} for c in configs}
-    for _ in range(args.repeats):                      # interleaved: both contenders see the same machine
+    zero = {name: ZeroSide() for name in side}
+    contenders = {"without": None, "with": side, "trivial_side": zero}
+    rate = {c: {k: 0.0 for k in contenders} for c in configs}
+    cpu = {c: {k: math.inf for k in contenders} for c in configs}
+    for _ in range(args.repeats):                      # interleaved: the contenders see the same machine
         for c, images in configs.items():
-            for label, s in (("without", None), ("with", side)):
+            for label, s in contenders.items():
                 r, ms = loader_rate(ds, images, s, args.seconds)
                 rate[c][label], cpu[c][label] = max(rate[c][label], r), min(cpu[c][label], ms)
     result = {
@@ -198,9 +216,11 @@ def main(argv: list[str] | None = None) -> int:
         "batch": BATCH, "history": HISTORY, "workers": 2, "stores": {n: list(f) for n, f in CACHES.items()},
         "side_data_ratio": {c: round(rate[c]["with"] / rate[c]["without"], 3) for c in configs},
         "cpu_side_data_ratio": {c: round(cpu[c]["without"] / cpu[c]["with"], 3) for c in configs},
+        "ratio_to_trivial_side": {c: round(rate[c]["with"] / rate[c]["trivial_side"], 3) for c in configs},
+        "cpu_ratio_to_trivial_side": {c: round(cpu[c]["trivial_side"] / cpu[c]["with"], 3) for c in configs},
         "loader_sps": {c: {k: round(v, 1) for k, v in rate[c].items()} for c in configs},
         "cpu_ms_per_sample": {c: {k: round(v, 3) for k, v in cpu[c].items()} for c in configs},
-        "get_us_per_batch": get_us(ds, stores),
+        "get_cpu_us_per_batch": get_us(ds, stores),
         "bytes_per_sample": bytes_per_sample(ds, stores),
         **written, "rerun": again, "open_s": round(open_s, 3),
         "load_average": {"start": round(load_before, 2), "end": round(os.getloadavg()[0], 2)},

@@ -148,7 +148,7 @@ def _as_bytes(keys: Sequence[str]) -> np.ndarray:
 
 @dataclass
 class _Gather:
-    """Where one batch's keys are: ``order`` groups them by file, ``rows`` in that order, ``runs`` of ``(file, start, end)``."""
+    """Where one batch's keys are: ``order`` groups them by file, ``rows`` in that order, ``(file, start, end)`` runs."""
 
     keys: list[str]
     order: np.ndarray

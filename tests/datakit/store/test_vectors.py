@@ -105,7 +105,8 @@ def _reorder(obj: Any, rnd: random.Random) -> Any:
 
 _json = st.recursive(st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.text(max_size=6)
                      | st.floats(allow_nan=False, allow_infinity=False),
-                     lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner, max_size=3),
+                     lambda inner: (st.lists(inner, max_size=3)
+                                    | st.dictionaries(st.text(max_size=4), inner, max_size=3)),
                      max_leaves=8)
 
 
@@ -199,7 +200,8 @@ def test_preprocess_same_options_other_fingerprint_names_the_code_change() -> No
 
 
 def test_changes_are_listed_in_component_order_and_many_shards_summarised() -> None:
-    old = {"weights": "a", "window": {"history": 4}, "shards": {f"shards/train-{i:06d}.tar": "a" * 64 for i in range(6)}}
+    old = {"weights": "a", "window": {"history": 4},
+           "shards": {f"shards/train-{i:06d}.tar": "a" * 64 for i in range(6)}}
     new = {"weights": "b", "window": {"history": 4},
            "shards": {**{f"shards/train-{i:06d}.tar": "b" * 64 for i in range(5)}, "shards/train-000005.tar": "a" * 64}}
     out = describe_changes(old, new)
@@ -353,7 +355,8 @@ def test_rerun_after_more_episodes_computes_only_new_and_changed_shards(ds: Path
     assert all((writer.cache_dir / f"{Path(s).stem}.latent_t.npy").stat().st_mtime_ns == t for s, t in kept.items())
     store = VectorStore(writer.cache_dir, comps)
     keys = [k for s in comps["shards"] for k in _shard_keys(ds, s)]
-    assert len(store) == 20 and np.array_equal(store.get(keys, "latent_t"), _vectors(keys, "latent_t").astype(np.float16))
+    assert len(store) == 20
+    assert np.array_equal(store.get(keys, "latent_t"), _vectors(keys, "latent_t").astype(np.float16))
     assert old_keys["shards/train-000000.tar"] == _shard_keys(ds, "shards/train-000000.tar")
 
 
