@@ -47,6 +47,7 @@ __all__ = [
     "read_manifest",
     "VectorStore",
     "VectorField",
+    "find_caches",
     "open_cache",
     "TOLERANCE",
     "tolerance",
@@ -421,6 +422,18 @@ class VectorField:
         return self.store.get(keys, self.field, self.dtype)
 
 
+def find_caches(dataset: Path, name: str) -> list[Path]:
+    """The finished ``name`` caches of a dataset (``DATASET/cache/<name>-<16 hex>/`` with a manifest), oldest first.
+
+    E.g. to find the checkpoint the newest one was made with (``read_manifest(d)["info"]``) and re-hash it.
+    """
+    own = re.compile(re.escape(name) + r"-[0-9a-f]{16}")
+    base = Path(dataset) / CACHE_DIR
+    found = [p for p in base.iterdir() if own.fullmatch(p.name) and (p / MANIFEST_FILE).is_file()] \
+        if base.is_dir() else []
+    return sorted(found, key=lambda p: ((p / MANIFEST_FILE).stat().st_mtime_ns, p.name))
+
+
 def open_cache(dataset: Path, name: str, expected: Mapping[str, Any], cache_dir: Path | None = None,
                max_open: int = 256) -> VectorStore:
     """Open the ``name`` cache of a dataset for the expected components (default location, or ``cache_dir``).
@@ -437,8 +450,7 @@ def open_cache(dataset: Path, name: str, expected: Mapping[str, Any], cache_dir:
     where = Path(cache_dir) if cache_dir is not None else default_cache_dir(dataset, name, expected)
     if cache_dir is not None or where.is_dir():
         return VectorStore(where, expected, max_open=max_open)
-    others = sorted((p for p in (Path(dataset) / CACHE_DIR).glob(f"{name}-*") if (p / MANIFEST_FILE).is_file()),
-                    key=lambda p: (p / MANIFEST_FILE).stat().st_mtime)
+    others = find_caches(dataset, name)
     if others:
         m = read_manifest(others[-1])
         changes = describe_changes(m["components"], expected) or ["cache key differs"]

@@ -26,7 +26,7 @@ from datakit.store.cachekey import (CACHE_FORMAT_VERSION, COMPONENTS, cache_key,
 from datakit.store.index import load_index
 from datakit.store.shards import PARTIAL_SUFFIX, write_shard
 from datakit.store.vectors import (MANIFEST_FILE, VectorStore, check_vectors, compare_vectors, default_cache_dir,
-                                   open_cache, read_manifest, tolerance)
+                                   find_caches, open_cache, read_manifest, tolerance)
 from datakit.store.vectorwriter import VectorWriter, assign_shards
 
 D = 8
@@ -82,7 +82,8 @@ def _fill(writer: VectorWriter, root: Path, shards: Any = None) -> None:
 
 
 def _cache(root: Path, **kw: Any) -> VectorWriter:
-    writer = VectorWriter(root, kw.pop("components", None) or _components(root), FIELDS, name="mpn", fsync=False, **kw)
+    writer = VectorWriter(root, kw.pop("components", None) or _components(root), FIELDS, name="mpn", fsync=False,
+                          info={"checkpoint": "runs/mpn/last.pt"}, **kw)
     _fill(writer, root)
     writer.write_manifest()
     return writer
@@ -219,6 +220,8 @@ def test_open_cache_finds_the_cache_and_names_what_changed_when_the_key_moved(ds
         open_cache(ds, "mpn", other)
     with pytest.raises(InputNotFoundError, match="no dpn cache in"):
         open_cache(ds, "dpn", writer.components)
+    assert find_caches(ds, "mpn") == [writer.cache_dir] and find_caches(ds, "mp") == []
+    assert read_manifest(find_caches(ds, "mpn")[-1])["info"] == {"checkpoint": "runs/mpn/last.pt"}
 
 
 # ---- writing and reading back ------------------------------------------------------------------------
