@@ -19,6 +19,7 @@ __all__ = [
     "MissingKeyError",
     "LoaderError",
     "WorkerCrashError",
+    "RouteLogError",
 ]
 
 
@@ -71,3 +72,8 @@ class LoaderError(DatakitError, RuntimeError):
 
 class WorkerCrashError(DatakitError, RuntimeError):
     """A worker process died (killed, out of memory); the run can be resumed."""
+
+
+class RouteLogError(DatakitError, ValueError):
+    """A closed-loop route log (``route.json``, ``events.jsonl``, ``plan.json``) is malformed or inconsistent;
+    the message names the file, the line and every problem found."""
