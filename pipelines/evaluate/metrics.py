@@ -17,10 +17,9 @@ Definitions (``docs/evaluation.md``):
 from __future__ import annotations
 
 import json
-import math
 import zlib
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
