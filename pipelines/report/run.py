@@ -1,0 +1,106 @@
+"""The report stage: find what DIR holds, render every section that has inputs, write one self-contained page.
+
+``run(cfg)`` reads as its steps: check the paths → detect the sections' inputs → render them → assemble the
+page → check it references nothing outside itself → write it atomically. Same inputs, same bytes: nothing
+depends on the clock, the path of DIR or directory listing order.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+from datakit.errors import InputNotFoundError, OutputNotWritableError
+from datakit.outputs import check_apart, refuse_foreign
+from pipelines.report.config import ReportConfig
+from pipelines.report.html import GENERATOR, external_references, json_script, page
+from pipelines.report.section import Fragment, Section
+from pipelines.report.sections import SECTIONS
+
+__all__ = ["ReportSummary", "detect_sections", "render_report", "run"]
+
+
+@dataclass(frozen=True)
+class ReportSummary:
+    """What was written."""
+
+    out: Path
+    sections: tuple[str, ...]       # names of the sections rendered, in page order
+    bytes: int
+
+    def line(self) -> str:
+        """The command's last line: ``wrote report.html (1.2 MB): dataset, closed-loop, provenance``."""
+        size = f"{self.bytes / 1e6:.1f} MB" if self.bytes >= 1e5 else f"{self.bytes / 1e3:.1f} kB"
+        return f"wrote {self.out} ({size}): {', '.join(self.sections)}"
+
+
+def detect_sections(root: Path, sections: Sequence[Section] = SECTIONS) -> list[tuple[Section, Any]]:
+    """``(section, inputs)`` of every section with inputs under ``root``, in registry order.
+
+    Raises:
+        InputNotFoundError: only ``always`` sections would render: DIR holds nothing to report.
+    """
+    found = [(s, s.detect(root)) for s in sections]
+    found = [(s, inputs) for s, inputs in found if inputs is not None]
+    if not any(not s.always for s, _ in found):
+        looked = ", ".join(s.name for s in sections if not s.always)
+        raise InputNotFoundError(f"{root}: nothing to report: no section found its inputs ({looked}); give a dataset "
+                                 f"(index.json), a run or evaluation folder (route.json), or a study folder")
+    return found
+
+
+def render_report(cfg: ReportConfig, sections: Sequence[Section] = SECTIONS) -> tuple[str, tuple[str, ...]]:
+    """The page's HTML and the names of the sections in it (nothing written)."""
+    rendered: list[tuple[Section, Fragment]] = [(s, s.render(inputs, cfg)) for s, inputs in
+                                                detect_sections(cfg.root.resolve(), sections)]
+    title = cfg.title or f"datakit report: {cfg.root.resolve().name}"
+    text = page(title, [(s.name, s.title, f.html) for s, f in rendered],
+                [json_script(f"data-{s.name}", f.data) for s, f in rendered if f.data is not None])
+    refs = external_references(text)
+    if refs:  # every builder escapes and inlines; a reference here is a datakit bug, never written
+        raise RuntimeError(f"the report would reference {refs[0]!r} outside itself")
+    return text, tuple(s.name for s, _ in rendered)
+
+
+def _check_output(cfg: ReportConfig) -> None:
+    check_apart(cfg.out, {"the report's input": cfg.root})
+    if cfg.out.is_dir():
+        raise OutputNotWritableError(f"--out {cfg.out} is a folder; give the report's file name, e.g. report.html")
+    if cfg.out.exists():
+        with open(cfg.out, "rb") as f:
+            head = f.read(4096)
+        if f'<meta name="generator" content="{GENERATOR}">'.encode() not in head:
+            refuse_foreign(cfg.out.parent, [cfg.out], f"replace {cfg.out.name} with the report")
+
+
+def run(cfg: ReportConfig) -> ReportSummary:
+    """Write the report of ``cfg.root`` to ``cfg.out``.
+
+    Args:
+        cfg: the report options.
+
+    Returns:
+        What was written.
+
+    Raises:
+        InputNotFoundError: DIR is missing or holds nothing any section reads.
+        ConfigError: the output lies inside DIR (or is DIR).
+        OutputNotWritableError: the output exists and is not a datakit report, or cannot be written.
+        RouteLogError: a route log is malformed (no run is skipped).
+    """
+    if not cfg.root.is_dir():
+        raise InputNotFoundError(f"{cfg.root}: not a folder; give a dataset, run, evaluation or study folder")
+    _check_output(cfg)
+    text, names = render_report(cfg)
+    data = text.encode("utf-8")
+    tmp = cfg.out.with_name(cfg.out.name + ".partial")
+    try:
+        cfg.out.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_bytes(data)
+        os.replace(tmp, cfg.out)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise OutputNotWritableError(f"{cfg.out}: cannot write the report ({e})") from e
+    return ReportSummary(out=cfg.out, sections=names, bytes=len(data))

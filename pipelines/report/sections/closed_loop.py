@@ -1,0 +1,141 @@
+"""The closed-loop section: results per policy (RC, IN/km, driving score with 95% intervals, baselines first,
+the paper's numbers beside them), the penalty table, and every run with how it ended.
+
+Inputs: the route directories under DIR (``docs/evaluation.md``) and ``plan.json`` when there is one. The
+top-down picture of a route is the route directory's ``topdown.png`` when the drive stage wrote one; until
+then its cell is an empty slot (``<span class="slot" data-slot="topdown">``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from datakit.errors import RouteLogError
+from pipelines.evaluate import (LEADERBOARD_2X, PAPER_RESULTS, PLAN_FILE, TOPDOWN_FILE, RouteMetrics, aggregate,
+                                find_route_dirs, format_ratio, format_summary, metrics_of_logs, read_plan,
+                                read_route_logs)
+from pipelines.evaluate.metrics import ResultsTable
+from pipelines.report.config import ReportConfig
+from pipelines.report.figures import PNG_SIGNATURE, figure, figure_png, png_img
+from pipelines.report.html import Raw, esc, heading, note, table
+from pipelines.report.section import Fragment, Section, find_dirs_with
+
+__all__ = ["SECTION", "ClosedLoopInputs"]
+
+
+@dataclass(frozen=True)
+class ClosedLoopInputs:
+    """The route directories found and the plan that goes with them."""
+
+    root: Path
+    routes: tuple[Path, ...]
+    plan: Path | None
+
+
+def _detect(root: Path) -> ClosedLoopInputs | None:
+    routes = find_route_dirs(root)
+    if not routes:
+        return None
+    plans = [d / PLAN_FILE for d in find_dirs_with(root, PLAN_FILE, max_depth=3)]
+    if len(plans) > 1:
+        raise RouteLogError(f"{root}: {len(plans)} {PLAN_FILE} files ({', '.join(str(p) for p in plans[:3])}); "
+                            f"report one evaluation folder at a time")
+    return ClosedLoopInputs(root=root, routes=tuple(routes), plan=plans[0] if plans else None)
+
+
+def _results_table(results: ResultsTable) -> str:
+    rows = []
+    for r in results.rows:
+        policy = esc(r.key["policy"]) + (Raw(" <em>(baseline)</em>") if r.baseline else "")
+        ipk = r.in_per_km
+        per_run = "n/a" if ipk.mean is None else f"{ipk.mean:.2f}" + (f" ± {ipk.std:.2f}" if ipk.std is not None else "")
+        if ipk.n_undefined:
+            per_run += f" ({ipk.n_undefined} run(s) drove nothing)"
+        rows.append((Raw(policy), r.n, f"{r.routes} × {r.seeds}", format_summary(r.rc_pct), format_ratio(ipk),
+                     per_run, format_summary(r.ds_pct), format_summary(r.penalty, 3),
+                     ", ".join(f"{k} {v}" for k, v in r.ends.items())))
+    return table(["policy", "runs", "routes × seeds", "RC %", "IN/km pooled", "IN/km per run", "DS %", "penalty",
+                  "ends"], rows, id="closed-loop-results", numeric=range(1, 8),
+                 caption="mean ± std [95% bootstrap interval] over runs; IN/km pooled = Σ infractions / Σ km")
+
+
+def _penalty_table(results: ResultsTable) -> str:
+    p = results.penalty
+    rows = [(k, f"{v:.2f}") for k, v in p["factors"].items()]
+    rows += [(k, f"{rule}, base {base}") for k, (base, rule) in p["percent"].items()]
+    return table(["infraction", "factor per event"], rows, caption=f"penalty table {p['version']}", numeric=[1])
+
+
+def _paper_table() -> str:
+    rows = [(r.combo, r.merge, f"{r.rc_pct:.2f}", f"{r.in_per_km:.2f}", r.where) for r in PAPER_RESULTS]
+    return table(["embeddings", "merge", "RC %", "IN/km", "where"], rows, id="closed-loop-paper", numeric=[2, 3],
+                 caption="the paper's numbers (CARLA Town02, 15 runs, best-5 summary, lane invasions only): a scale, "
+                         "not comparable one to one")
+
+
+def _topdown(source: str | None) -> str:
+    path = Path(source) / TOPDOWN_FILE if source else None
+    if path is not None and path.is_file():
+        data = path.read_bytes()
+        if data.startswith(PNG_SIGNATURE):
+            return png_img(data, "top-down view of the route", cls="topdown")
+    return Raw('<span class="slot" data-slot="topdown"></span>')
+
+
+def _runs_table(runs: list[RouteMetrics]) -> str:
+    rows = []
+    for m in runs:
+        ipk = f"{m.in_per_km:.2f}" if m.in_per_km is not None else Raw(f"n/a: {esc(m.in_per_km_note)}")
+        rows.append((m.policy, m.route, m.seed, m.town, m.weather, m.end, m.failure or "", f"{m.rc_pct:.1f}",
+                     f"{m.driven_km:.3f}", m.in_count, ipk, f"{m.penalty:.3f}", f"{m.ds_pct:.1f}",
+                     ", ".join(f"{k} {v}" for k, v in m.counts.items()), m.collisions_merged, _topdown(m.source)))
+    return table(["policy", "route", "seed", "town", "weather", "end", "failure", "RC %", "km", "IN", "IN/km",
+                  "penalty", "DS %", "infractions", "merged", "top-down"], rows, id="closed-loop-routes",
+                 numeric=[2, 7, 8, 9, 10, 11, 12, 14], caption="every run (nothing selected): how it ended")
+
+
+def _strip_figure(runs: list[RouteMetrics], policies: list[str]) -> str:
+    with figure(4.5 * 2, 0.5 + 0.35 * max(len(policies), 2), ncols=2, squeeze=False) as (fig, axes):
+        for ax, (name, attr) in zip(axes[0], (("RC %", "rc_pct"), ("driving score %", "ds_pct"))):
+            for i, p in enumerate(policies):
+                values = [getattr(m, attr) for m in runs if m.policy == p]
+                offsets = [(j % 7 - 3) * 0.05 for j in range(len(values))]    # fixed jitter: deterministic
+                ax.scatter(values, [i + o for o in offsets], s=12, color="#4a7aa8", alpha=0.8)
+                ax.plot([sum(values) / len(values)] * 2, [i - 0.3, i + 0.3], color="#c0392b")
+            ax.set_yticks(range(len(policies)), policies)
+            ax.set_xlim(-2, 102)
+            ax.invert_yaxis()
+            ax.set_title(f"{name} per run (red: mean)")
+        png = figure_png(fig)
+    return Raw(f"<figure>{png_img(png, 'route completion and driving score per run and policy')}"
+               f"<figcaption>every run per policy</figcaption></figure>\n")
+
+
+def _render(inputs: ClosedLoopInputs, cfg: ReportConfig) -> Fragment:
+    plan = read_plan(inputs.plan) if inputs.plan else None
+    runs = metrics_of_logs(read_route_logs(inputs.root), plan, LEADERBOARD_2X)
+    results = aggregate(runs, ("policy",), n_boot=cfg.n_boot, seed=cfg.seed, table=LEADERBOARD_2X)
+    order = {str(r.key["policy"]): i for i, r in enumerate(results.rows)}      # baselines first, as the results
+    runs = sorted(runs, key=lambda m: (order[m.policy], m.route, m.seed))
+    parts = [note(f"{len(runs)} run(s) from {len(inputs.routes)} route log(s); "
+                  + (f"plan {cfg.rel(inputs.plan)}: every planned run counts, a missing one with RC 0"
+                     if inputs.plan else f"no {PLAN_FILE}: the runs found are counted, none left out"))]
+    if results.baselines_missing:
+        parts.append(note(f"baselines missing: {', '.join(results.baselines_missing)} — evaluate them on the same "
+                          f"routes so the numbers have a scale"))
+    parts += [_results_table(results),
+              note(f"penalty table {results.penalty_version}; bootstrap {results.n_boot} resamples of runs, "
+                   f"seed {results.seed}"),
+              _strip_figure(runs, [str(r.key["policy"]) for r in results.rows]),
+              Raw('<div class="row">' + _penalty_table(results) + _paper_table() + "</div>\n"),
+              heading(3, "runs"), _runs_table(runs)]
+    shown = [replace(m, source=cfg.rel(m.source) if m.source else None).to_dict() for m in runs]
+    data: dict[str, Any] = {"results": results.to_dict(), "runs": shown,
+                            "paper": [r.to_dict() for r in PAPER_RESULTS],
+                            "plan": cfg.rel(inputs.plan) if inputs.plan else None}
+    return Fragment(html="".join(parts), data=data)
+
+
+SECTION = Section(name="closed-loop", title="Closed loop", detect=_detect, render=_render)
