@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 DEMO   ?= demo_out
 
-.PHONY: venv demo test clean
+.PHONY: venv demo test chromium clean
 
 # torch==2.13.0 goes first: it is the CPU build on this disk; any later unpinned
 # torch requirement is then already satisfied and no CUDA build is pulled.
@@ -20,7 +20,16 @@ venv: $(VENV)/.installed
 demo: venv
 	$(PY) -m pipelines.demo --out $(DEMO)
 
-test: venv
+# The report's browser test (tests/pipelines/report/test_browser.py) needs Debian's chromium: installed here
+# when missing and this is root with apt-get; otherwise the rest runs and that test is skipped, saying why.
+chromium:
+	@command -v chromium >/dev/null 2>&1 || test -x /usr/bin/chromium || \
+	{ test "$$(id -u)" = 0 && command -v apt-get >/dev/null 2>&1 && \
+	  { DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null 2>&1 || \
+	    { apt-get update -q >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null 2>&1; }; }; } || \
+	echo "chromium could not be installed: the report's browser test will be skipped"
+
+test: venv chromium
 	$(PY) -m pytest -n 2 tests
 
 clean:
