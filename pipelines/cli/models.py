@@ -36,7 +36,7 @@ def models_summary(
     size: Annotated[int, typer.Option("--size", min=1, help="Side of the square input images, px.")] = 256,
     as_json: JsonOpt = False,
 ) -> None:
-    """Per network: parameter count, input shapes and output shapes (default configs, batch B)."""
+    """Per network, merge method and ensemble combination: parameters (trainable, frozen), input and output shapes."""
     from rich.console import Console
     from rich.table import Table
 
@@ -44,12 +44,19 @@ def models_summary(
     if as_json:
         typer.echo(json.dumps([{k: v for k, v in r.items() if k != "config"} for r in rows], indent=1))
         return
-    table = Table(title=f"networks at {size}×{size} px")
-    for column in ("network", "params", "trainable", "inputs", "outputs"):
-        table.add_column(column, justify="right" if column in ("params", "trainable") else "left", overflow="fold")
-    for r in rows:
-        table.add_row(r["name"], f"{r['params']:,}", f"{r['trainable']:,}", _shapes(r["inputs"]), _shapes(r["outputs"]))
-    Console().print(table)
+    console = Console()
+    for kind, title in (("network", "networks"), ("merge", "merge methods (all four embeddings)"),
+                        ("ensemble", "ensemble combinations (conv merge)")):
+        table = Table(title=f"{title} at {size}×{size} px", title_justify="left")
+        for column in ("name", "params", "trainable", "frozen", "inputs", "outputs"):
+            table.add_column(column, justify="right" if column in ("params", "trainable", "frozen") else "left",
+                             overflow="fold")
+        for r in (r for r in rows if r["kind"] == kind):
+            table.add_row(r["name"], f"{r['params']:,}", f"{r['trainable']:,}", f"{r['frozen']:,}",
+                          _shapes(r["inputs"]), _shapes(r["outputs"]))
+        console.print(table)
     ens = next(r for r in rows if r["name"] == "ensemble")
-    typer.echo(f"{len(rows)} networks; ensemble {ens['params']:,} parameters, {ens['trainable']:,} trainable "
-               f"(MPN and DPN frozen)")
+    counts = {k: sum(1 for r in rows if r["kind"] == k) for k in ("network", "merge", "ensemble")}
+    typer.echo(f"{counts['network']} networks, {counts['merge']} merge methods, {counts['ensemble']} combinations; "
+               f"full ensemble {ens['params']:,} parameters, {ens['trainable']:,} trainable, "
+               f"{ens['frozen']:,} frozen (MPN and DPN)")
