@@ -36,7 +36,7 @@ def study(tmp_path_factory: pytest.TempPathFactory) -> Path:
     write_route_dir(root / "eval" / "hostile", "r0_s0", route(policy=HOSTILE, end="agent_error", completed_m=0.0,
                                                               driven_m=0.0, duration_s=0.0, failure=HOSTILE),
                     [event(0.0, "collision", actor_id=3, actor_type="pedestrian", message=HOSTILE)])
-    (root / "eval" / "runs" / "brn-conv" ).mkdir(parents=True, exist_ok=True)
+    (root / "eval" / "runs" / "brn-conv").mkdir(parents=True, exist_ok=True)
     (root / "eval" / "runs" / "brn-conv" / "config.json").write_text('{"seed": 1337, "loader": {"split_seed": 0}}')
     return root
 
