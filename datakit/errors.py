@@ -21,6 +21,7 @@ __all__ = [
     "WorkerCrashError",
     "StaleCacheError",
     "CacheCorruptError",
+    "RouteLogError",
 ]
 
 
@@ -81,3 +82,8 @@ class StaleCacheError(DatakitError, ValueError):
 
 class CacheCorruptError(DatakitError, IOError):
     """An embedding cache file is missing, truncated, or differs from its manifest or record."""
+
+
+class RouteLogError(DatakitError, ValueError):
+    """A closed-loop route log (``route.json``, ``events.jsonl``, ``plan.json``) is malformed or inconsistent;
+    the message names the file, the line and every problem found."""
