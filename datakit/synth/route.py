@@ -8,18 +8,16 @@ CARLA's RoadOption: the turn at a junction (LEFT/RIGHT/STRAIGHT) is issued from
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass
 
 import numpy as np
 
 from datakit.schema import ROAD_OPTION
-from datakit.synth.town import DIRS, JUNCTION_HALF, LANE_WIDTH, Town
+from datakit.synth.lanes import PATH_STEP, lane_graph
+from datakit.synth.town import JUNCTION_HALF, Town
 
-__all__ = ["Crossing", "Route", "random_route", "route_through"]
-
-PATH_STEP = 0.25       # m between dense path points
-_LANE_OFFSET = LANE_WIDTH / 2
-_LEFT_HANDLE = 0.45    # Bézier handle of left turns (0.5523 would be a quarter circle)
+__all__ = ["Crossing", "Route", "random_route", "route_through", "trail", "PATH_STEP"]
 
 
 @dataclass(frozen=True)
@@ -33,32 +31,15 @@ class Crossing:
     command: int           # RoadOption of the manoeuvre (LANEFOLLOW at non-junction nodes)
     junction: bool         # True when the node is a junction (traffic light, command)
     exit_dir: int = -1     # direction index of travel when leaving
-
-
-def _bezier(p0: np.ndarray, d0: np.ndarray, p3: np.ndarray, d3: np.ndarray, radius: float,
-            handle: float = 0.5523) -> np.ndarray:
-    """Cubic Bézier from p0 (heading d0) to p3 (heading d3); handle 0.5523 ≈ a quarter circle of radius."""
-    k = handle * radius
-    p1, p2 = p0 + d0 * k, p3 - d3 * k
-    n = max(int(np.ceil(radius * 1.6 / PATH_STEP)), 4)
-    t = np.linspace(0.0, 1.0, n + 1)[1:, None]
-    return (1 - t) ** 3 * p0 + 3 * (1 - t) ** 2 * t * p1 + 3 * (1 - t) * t ** 2 * p2 + t ** 3 * p3
-
-
-def _segment(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    n = max(int(np.ceil(np.linalg.norm(b - a) / PATH_STEP)), 1)
-    t = np.linspace(0.0, 1.0, n + 1)[1:, None]
-    return a + (b - a) * t
-
-
-def _turn_command(d_in: int, d_out: int) -> int:
-    if d_out == d_in:
-        return ROAD_OPTION["STRAIGHT"]
-    return ROAD_OPTION["LEFT"] if d_out == (d_in + 1) % 4 else ROAD_OPTION["RIGHT"]
+    piece: int = -1        # lane-graph id of the connector crossing the node
 
 
 class Route:
     """The dense path of a node sequence and the queries the world and the autopilot need.
+
+    The path is the concatenation of the lane pieces (``lanes.py``) of the node sequence, so a
+    vehicle on one of those pieces is on the route: :meth:`offsets` maps a piece to the route
+    arc length where it starts.
 
     Args:
         town: the town the route lies in.
@@ -70,48 +51,33 @@ class Route:
         if len(nodes) < 2:
             raise ValueError("a route needs at least two nodes")
         self.town, self.nodes = town, list(nodes)
-        dirs = []
         for a, b in zip(nodes[:-1], nodes[1:]):
-            ks = [k for k, m in town.neighbors[a].items() if m == b]
-            if not ks:
+            if b not in town.neighbors[a].values():
                 raise ValueError(f"route nodes {a} and {b} are not connected")
-            dirs.append(ks[0])
-        pts = []
-        crossings: list[tuple[int, int, int, int, int, int]] = []  # node, approach, entry, exit idx, cmd, exit dir
-        for i, k in enumerate(dirs):
-            d, right = DIRS[k], -DIRS[(k + 1) % 4]
-            a, b = town.nodes[nodes[i]], town.nodes[nodes[i + 1]]
-            start = a + d * JUNCTION_HALF + right * _LANE_OFFSET
-            end = b - d * JUNCTION_HALF + right * _LANE_OFFSET
-            if not pts:
-                pts.append(start[None])
-            pts.append(_segment(start, end))
-            if i + 1 < len(dirs):
-                k2 = dirs[i + 1]
-                if k2 == (k + 2) % 4:
-                    raise ValueError(f"route makes a U-turn at node {nodes[i + 1]}")
-                d2, right2 = DIRS[k2], -DIRS[(k2 + 1) % 4]
-                exit_ = b + d2 * JUNCTION_HALF + right2 * _LANE_OFFSET
-                entry_idx = sum(len(p) for p in pts) - 1
-                if k2 == k:
-                    pts.append(_segment(end, exit_))
-                else:
-                    left = k2 == (k + 1) % 4
-                    radius = JUNCTION_HALF + (_LANE_OFFSET if left else -_LANE_OFFSET)
-                    # left turns cut slightly inside the quarter circle: the car's outer front corner
-                    # sweeps wide of its centre and would clip the far corner's curb
-                    pts.append(_bezier(end, d, exit_, d2, radius, handle=_LEFT_HANDLE if left else 0.5523))
-                node = nodes[i + 1]
-                cmd = _turn_command(k, k2) if town.is_junction(node) else ROAD_OPTION["LANEFOLLOW"]
-                crossings.append((node, k, entry_idx, sum(len(p) for p in pts) - 1, cmd, k2))
-        self.xy = np.concatenate(pts)                                    # (N, 2) m
+        for a, n, b in zip(nodes[:-2], nodes[1:-1], nodes[2:]):
+            if a == b:
+                raise ValueError(f"route makes a U-turn at node {n}")
+        graph = lane_graph(town)
+        self.piece_ids = graph.chain(self.nodes)
+        parts = [graph.pieces[self.piece_ids[0]].xy] + [graph.pieces[i].xy[1:] for i in self.piece_ids[1:]]
+        starts = np.cumsum([0] + [len(p) for p in parts])[:-1]
+        starts[1:] -= 1                       # index of each piece's first point (shared with the previous end)
+        self.xy = np.concatenate(parts)                                  # (N, 2) m
         steps = np.linalg.norm(np.diff(self.xy, axis=0), axis=1)
         self.s = np.concatenate([[0.0], np.cumsum(steps)])              # (N,) m arc length
         tangent = np.gradient(self.xy, axis=0)
         self.heading = np.arctan2(tangent[:, 1], tangent[:, 0])         # (N,) rad
         self.length = float(self.s[-1])
-        self.crossings = [Crossing(n, k, float(self.s[e]), float(self.s[x]), c, town.is_junction(n), k2)
-                          for n, k, e, x, c, k2 in crossings]
+        self.piece_s = [float(self.s[i]) for i in starts]               # route s where each piece starts
+        self._offsets: dict[int, list[float]] = {}
+        for pid, s0 in zip(self.piece_ids, self.piece_s):
+            self._offsets.setdefault(pid, []).append(s0)
+        self.crossings = []
+        for j in range(1, len(self.piece_ids), 2):
+            p = graph.pieces[self.piece_ids[j]]
+            cmd = p.command if p.junction else ROAD_OPTION["LANEFOLLOW"]
+            self.crossings.append(Crossing(p.node, p.direction, self.piece_s[j], self.piece_s[j + 1], cmd,
+                                           p.junction, p.exit_dir, p.id))
         self.command = np.full(len(self.xy), ROAD_OPTION["LANEFOLLOW"], dtype=np.int64)
         self.in_junction = np.zeros(len(self.xy), dtype=bool)
         for c in self.crossings:
@@ -123,10 +89,20 @@ class Route:
         kernel = np.ones(9) / 9
         self.curvature = np.abs(np.convolve(dh / PATH_STEP, kernel, mode="same"))
 
+    # ---- pieces --------------------------------------------------------------------------
+    def offsets(self, piece: int) -> list[float]:
+        """Route arc lengths (m) at which lane piece ``piece`` starts (empty: not on the route)."""
+        return self._offsets.get(piece, [])
+
+    def piece_at(self, s: float) -> tuple[int, float]:
+        """(lane piece id, arc length along it) of route arc length ``s`` (clamped to the route)."""
+        j = max(0, min(bisect.bisect_right(self.piece_s, s) - 1, len(self.piece_ids) - 1))
+        return self.piece_ids[j], max(0.0, s - self.piece_s[j])
+
     # ---- queries -------------------------------------------------------------------------
     def index_at(self, s: float) -> int:
         """Index of the dense path point at arc length ``s`` (clamped to the route)."""
-        return int(np.clip(np.searchsorted(self.s, s), 0, len(self.s) - 1))
+        return min(max(int(np.searchsorted(self.s, s)), 0), len(self.s) - 1)
 
     def point_at(self, s: float) -> np.ndarray:
         """World (x, y) of arc length ``s`` (linear interpolation, clamped)."""
@@ -197,17 +173,21 @@ class Route:
         return float(self.curvature[i0:i1].max()) if i1 > i0 else 0.0
 
 
-def random_route(town: Town, rng: np.random.Generator, length_m: float, command_lookahead: float = 15.0) -> Route:
+def random_route(town: Town, rng: np.random.Generator, length_m: float, command_lookahead: float = 15.0,
+                 turn_bias: float = 0.0) -> Route:
     """Plan a route of at least ``length_m`` metres: a random walk over the road graph without U-turns.
 
-    The walk starts on a random road and at each node picks uniformly among the exits other than
-    going back, so left, right and straight manoeuvres all occur.
+    The walk starts on a random road and at each node picks among the exits other than going
+    back: uniformly when ``turn_bias`` is 0, so left, right and straight manoeuvres all occur; a
+    bias b weights going straight at a junction by 1 − b against 1 for each turn (more turns in
+    the data, docs/synth.md ``--turn-bias``).
 
     Args:
         town: the town.
         rng: random generator (the route is a deterministic function of its state).
         length_m: minimum route length, m.
         command_lookahead: see :class:`Route`.
+        turn_bias: in [0, 1), see above.
 
     Returns:
         The planned route.
@@ -219,11 +199,52 @@ def random_route(town: Town, rng: np.random.Generator, length_m: float, command_
     while total < length_m + 2 * JUNCTION_HALF:
         here = nodes[-1]
         options = sorted(d for d in town.neighbors[here] if d != (k + 2) % 4)
-        k = int(rng.choice(options))
+        k = _choose_exit(rng, options, k, turn_bias if town.is_junction(here) else 0.0)
         nxt = town.neighbors[here][k]
         total += float(np.linalg.norm(town.nodes[nxt] - town.nodes[here]))
         nodes.append(nxt)
     return Route(town, nodes, command_lookahead)
+
+
+def _choose_exit(rng: np.random.Generator, options: list[int], k: int, turn_bias: float) -> int:
+    """One of the exit directions ``options`` when arriving travelling ``k`` (see random_route)."""
+    if turn_bias <= 0.0 or k not in options or len(options) == 1:
+        return int(rng.choice(options))  # uniform, the draw the unbiased walk has always made
+    weights = np.array([1.0 - turn_bias if d == k else 1.0 for d in options])
+    return int(options[int(rng.choice(len(options), p=weights / weights.sum()))])
+
+
+def trail(town: Town, rng: np.random.Generator, length_m: float, attempts: int = 200) -> tuple[list[int] | None, float]:
+    """A node sequence of at least ``length_m`` m that never drives a lane twice.
+
+    Random walks without U-turns that never reuse a directed road; a walk that runs out of unused
+    exits is abandoned and a new one started, up to ``attempts`` times.
+
+    Returns:
+        (the nodes, or None when no walk got that long; the longest walk's length in m).
+    """
+    graph = lane_graph(town)
+    longest = 0.0
+    for _ in range(attempts):
+        a = int(rng.integers(len(town.nodes)))
+        k = int(rng.choice(sorted(town.neighbors[a])))
+        nodes = [a, town.neighbors[a][k]]
+        used = {(a, nodes[1])}
+        total = graph.segment(a, nodes[1]).length       # m of lane path, as Route measures it
+        while total < length_m:
+            here = nodes[-1]
+            options = sorted(d for d, m in town.neighbors[here].items() if d != (k + 2) % 4 and (here, m) not in used)
+            if not options:
+                break
+            k = int(rng.choice(options))
+            nxt = town.neighbors[here][k]
+            used.add((here, nxt))
+            total += graph.connector(nodes[-2], here, nxt).length + graph.segment(here, nxt).length
+            nodes.append(nxt)
+        longest = max(longest, total)
+        if total >= length_m:
+            return nodes, longest
+    return None, longest
 
 
 def route_through(town: Town, start: int, turns: list[str], first_direction: int | None = None,
