@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from datakit.schema import CAMERAS, SEG_MEMBER
-from datakit.synth.town import DIRS, JUNCTION_HALF, LANE_WIDTH, ROAD_HALF, TAG, Town
+from datakit.synth.town import DIRS, JUNCTION_HALF, LANE_WIDTH, TAG, Town, light_pole_xy, sign_post_xy
 from datakit.synth.world import World
 
 __all__ = ["CameraSpec", "Weather", "WEATHERS", "default_cameras", "Renderer"]
@@ -351,7 +351,7 @@ class Renderer:
         and a stop bar before the stop line lit in the light's colour (RGB only: the ground stays road)."""
         d, right = DIRS[k], -DIRS[(k + 1) % 4]
         grey = (70, 70, 70)
-        pole = p + d * (JUNCTION_HALF + 1.0) + right * (ROAD_HALF + 1.2)
+        pole = np.array(light_pole_xy(p, k))
         q.box(pole[0], pole[1], 0.0, 0.25, 0.25, 0.0, 6.0, grey, TAG["pole"], obj, light=light)
         lane = p + d * (JUNCTION_HALF + 1.0) + right * (LANE_WIDTH / 2)
         mid = (pole + lane) / 2
@@ -374,7 +374,7 @@ class Renderer:
     def _sign(self, q: _Quads, p: np.ndarray, k: int, obj: int) -> None:
         """A sign on the near-right corner of a junction approach, its panel facing the traffic."""
         d, right = DIRS[k], -DIRS[(k + 1) % 4]
-        post = p - d * (JUNCTION_HALF + 3.0) + right * (ROAD_HALF + 0.9)
+        post = np.array(sign_post_xy(p, k))
         q.box(post[0], post[1], 0.0, 0.12, 0.12, 0.0, 2.9, (90, 90, 90), TAG["pole"], obj)
         face = post - d * 0.08
         a, b = face - right * 0.4, face + right * 0.4

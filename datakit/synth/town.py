@@ -9,8 +9,13 @@ Geometry (world frame, x east, y north, metres; right-hand traffic):
 - Every node owns a square of half-size ``JUNCTION_HALF`` around it; lanes run between these
   squares and connector curves cross them. Stop lines lie on the square's edge.
 
+- Every junction arm has a zebra crossing inside the square, ``CROSSWALK_NEAR``..``CROSSWALK_FAR``
+  from the node, just past the approach's stop line; pedestrians cross there (``walkers.py``).
+
 The map is rasterised once per town at ``MAP_RES`` m/px into a uint8 CARLA-tag label map and a
-textured BGR colour map; the cameras warp both (see ``render.py``).
+textured BGR colour map; the cameras warp both (see ``render.py``). Layout ``i`` of the training
+towns is :func:`build_town`; :func:`build_eval_town` is one more layout drawn from a seed no
+training index reaches, held out for closed-loop evaluation.
 """
 
 from __future__ import annotations
@@ -28,10 +33,16 @@ __all__ = [
     "LANE_WIDTH",
     "JUNCTION_HALF",
     "MAP_RES",
+    "CROSSWALK_NEAR",
+    "CROSSWALK_FAR",
+    "EVAL_TOWN_NAME",
     "Building",
     "Town",
     "build_town",
+    "build_eval_town",
     "town_name",
+    "light_pole_xy",
+    "sign_post_xy",
 ]
 
 # CARLA 0.9.10+ semantic tags (carla.CityObjectLabel); the subset the synthetic town uses.
@@ -67,6 +78,12 @@ MAP_RES = 0.125           # m per map pixel
 GRID_NODES = (5, 5)       # nodes along x, y
 SPACING_M = (42.0, 62.0)  # m, range of the distance between neighbouring node rows/columns
 EDGE_DROP = 0.18          # fraction of interior edges removed (T-junctions)
+# Zebra crossing across every junction arm, inside the junction square: it starts 1 m past the stop
+# line (which lies 0.25 m outside the square), so a car waiting at the line leaves it free.
+CROSSWALK_NEAR = 6.0      # m from the node centre
+CROSSWALK_FAR = 8.75      # m
+EVAL_TOWN_NAME = "SynthTownEval"   # the held-out layout (build_eval_town); no training index has it
+_EVAL_SEED = (0x70A1, 0xE7A1, 2)   # 3 words: never equal to a training seed [0x70A1, index]
 
 # Base BGR colours of the colour map, per tag.
 _COLORS = {
@@ -103,9 +120,19 @@ class Town:
     colors: np.ndarray                    # (H, W, 3) uint8 BGR texture
     origin: tuple[float, float]           # world (x, y) of the map's top-left corner (m)
     building_xy: np.ndarray = field(init=False)  # (B, 2) building centres, for range queries
+    static_boxes: np.ndarray = field(init=False)  # (S, 4) axis-aligned x0, y0, x1, y1 m of solid static objects
 
     def __post_init__(self) -> None:
         self.building_xy = np.array([((b.x0 + b.x1) / 2, (b.y0 + b.y1) / 2) for b in self.buildings]).reshape(-1, 2)
+        # what a car can hit that is not an actor: buildings, light poles, sign posts (CARLA's "static")
+        boxes = [(b.x0, b.y0, b.x1, b.y1) for b in self.buildings]
+        for node in self.junctions:
+            for k in sorted(self.neighbors[node]):
+                approach = (k + 2) % 4
+                for (x, y), half in ((light_pole_xy(self.nodes[node], approach), 0.125),
+                                     (sign_post_xy(self.nodes[node], approach), 0.06)):
+                    boxes.append((x - half, y - half, x + half, y + half))
+        self.static_boxes = np.array(boxes, dtype=np.float64).reshape(-1, 4)
 
     def is_junction(self, node: int) -> bool:
         """A node with three or more roads has a traffic light and a route command."""
@@ -141,6 +168,23 @@ class Town:
     def is_drivable(self, xy: np.ndarray) -> np.ndarray:
         """True where world points ``xy`` (..., 2) lie on road or road markings."""
         return np.isin(self.label_at(xy), DRIVABLE_TAGS)
+
+
+def light_pole_xy(node_xy: np.ndarray, approach: int) -> tuple[float, float]:
+    """World (x, y) of the pole of the light facing traffic that enters the node travelling ``approach``.
+
+    The pole stands on the far-right corner, past the junction square (the head hangs over the lane).
+    """
+    d, right = DIRS[approach], -DIRS[(approach + 1) % 4]
+    p = node_xy + d * (JUNCTION_HALF + 1.0) + right * (ROAD_HALF + 1.2)
+    return float(p[0]), float(p[1])
+
+
+def sign_post_xy(node_xy: np.ndarray, approach: int) -> tuple[float, float]:
+    """World (x, y) of the sign post on the near-right corner of the approach ``approach``."""
+    d, right = DIRS[approach], -DIRS[(approach + 1) % 4]
+    p = node_xy - d * (JUNCTION_HALF + 3.0) + right * (ROAD_HALF + 0.9)
+    return float(p[0]), float(p[1])
 
 
 def town_name(index: int) -> str:
@@ -250,6 +294,15 @@ def _draw_markings(r: _Raster, nodes: np.ndarray, neighbors: list[dict[int, int]
             if len(neighbors[b]) >= 3:  # stop line across the incoming lane at the junction square
                 stop = nodes[b] - d * (JUNCTION_HALF + 0.25)
                 r.line(stop, stop - n * (ROAD_HALF - 0.3), 0.4, TAG["road_line"])
+                _draw_crosswalk(r, nodes[b], (k + 2) % 4)
+
+
+def _draw_crosswalk(r: _Raster, node: np.ndarray, arm: int) -> None:
+    """Zebra bars (0.5 m wide, 0.5 m apart, along the road) across arm ``arm`` of a junction."""
+    d, n = DIRS[arm], DIRS[(arm + 1) % 4]
+    a, b = node + d * CROSSWALK_NEAR, node + d * CROSSWALK_FAR
+    for lateral in np.arange(-ROAD_HALF + 0.45, ROAD_HALF - 0.2, 1.0):
+        r.line(a + n * lateral, b + n * lateral, 0.5, TAG["road_line"])
 
 
 def _draw_blocks(r: _Raster, rng: np.random.Generator, xs: np.ndarray, ys: np.ndarray) -> list[Building]:
@@ -303,15 +356,30 @@ def _texture(labels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 @lru_cache(maxsize=4)
 def build_town(index: int) -> Town:
-    """Generate town layout ``index``; the same index always gives the same town.
+    """Generate training town layout ``index``; the same index always gives the same town.
 
     Args:
-        index: 0-based layout number; the name is :func:`town_name` of it.
+        index: 0-based layout number (≥ 0); the name is :func:`town_name` of it.
 
     Returns:
         The town with its road graph, buildings and rasterised maps (cached per process).
     """
-    rng = np.random.default_rng([0x70A1, index])
+    if index < 0:
+        raise ValueError(f"town layout index must be >= 0, got {index}")
+    return _generate(np.random.default_rng([0x70A1, index]), town_name(index))
+
+
+@lru_cache(maxsize=1)
+def build_eval_town() -> Town:
+    """The held-out evaluation layout ``EVAL_TOWN_NAME`` (closed loop; never a training layout).
+
+    Its generator seed has three words while every training layout's has two, so no
+    ``build_town(index)`` can produce it (the paper evaluates in Town02, unseen in training).
+    """
+    return _generate(np.random.default_rng(list(_EVAL_SEED)), EVAL_TOWN_NAME)
+
+
+def _generate(rng: np.random.Generator, name: str) -> Town:
     nodes, neighbors = _graph(rng)
     xs, ys = np.unique(nodes[:, 0]), np.unique(nodes[:, 1])
     x_min, y_max = xs[0] - MARGIN, ys[-1] + MARGIN
@@ -322,4 +390,4 @@ def build_town(index: int) -> Town:
     _draw_roads(raster, nodes, neighbors)
     _draw_markings(raster, nodes, neighbors)
     colors = _texture(raster.labels, rng)
-    return Town(town_name(index), nodes, neighbors, buildings, raster.labels, colors, (x_min, y_max))
+    return Town(name, nodes, neighbors, buildings, raster.labels, colors, (x_min, y_max))
