@@ -1,25 +1,37 @@
 """The synthetic town: a small driving simulator that writes rollouts in the native layout.
 
-``World.step(control)`` advances a kinematic ego through a procedural town with traffic lights and
-lead vehicles; ``Autopilot`` is one controller for it; ``Renderer`` draws the four cameras and the
-front segmentation; ``synthesize(SynthConfig)`` drives episodes and writes them (docs/synth.md).
+``World.step(control)`` advances a kinematic ego through a procedural town with traffic lights,
+traffic and pedestrians; ``Autopilot`` is one controller for it; ``Renderer`` draws the cameras and
+the front segmentation; ``synthesize(SynthConfig)`` drives episodes and writes them (docs/synth.md).
 """
 
 from datakit.synth.autopilot import Autopilot, AutopilotConfig, SteerNoise
-from datakit.synth.render import WEATHERS, CameraSpec, Renderer, Weather, default_cameras
-from datakit.synth.route import Crossing, Route, random_route, route_through
-from datakit.synth.town import TAG, Town, build_town, town_name
+from datakit.synth.events import ACTOR_TYPES, EVENT_KINDS, CollisionFilter, Events, Infractions, WorldEvent
+from datakit.synth.lanes import LaneGraph, Piece, lane_graph
+from datakit.synth.lights import LightTiming, TrafficLights
+from datakit.synth.render import (EVAL_WEATHER, TRAIN_WEATHERS, WEATHERS, CameraSpec, Renderer, Weather,
+                                  default_cameras, front_camera, weather_named)
+from datakit.synth.route import Crossing, Route, random_route, route_through, trail
+from datakit.synth.town import EVAL_TOWN_NAME, TAG, Town, build_eval_town, build_town, town_name
+from datakit.synth.traffic import NPC, TrafficConfig, Vehicle
 from datakit.synth.vehicle import Control, KinematicBicycle, VehicleParams, VehicleState
-from datakit.synth.world import NPC, Events, Infractions, Observation, TrafficLights, World, WorldConfig, default_npcs
+from datakit.synth.walkers import Pedestrians, WalkerConfig
+from datakit.synth.world import Observation, World, WorldConfig
 from datakit.synth.writer import (BEHAVIORS, EpisodeSummary, SynthConfig, SynthSummary, episode_id, make_episode,
                                   synthesize)
 
 __all__ = [
     "Autopilot", "AutopilotConfig", "SteerNoise",
-    "CameraSpec", "Renderer", "Weather", "WEATHERS", "default_cameras",
-    "Crossing", "Route", "random_route", "route_through",
-    "TAG", "Town", "build_town", "town_name",
+    "ACTOR_TYPES", "EVENT_KINDS", "CollisionFilter", "Events", "Infractions", "WorldEvent",
+    "LaneGraph", "Piece", "lane_graph",
+    "LightTiming", "TrafficLights",
+    "CameraSpec", "Renderer", "Weather", "WEATHERS", "TRAIN_WEATHERS", "EVAL_WEATHER", "default_cameras",
+    "front_camera", "weather_named",
+    "Crossing", "Route", "random_route", "route_through", "trail",
+    "EVAL_TOWN_NAME", "TAG", "Town", "build_eval_town", "build_town", "town_name",
+    "NPC", "TrafficConfig", "Vehicle",
     "Control", "KinematicBicycle", "VehicleParams", "VehicleState",
-    "NPC", "Events", "Infractions", "Observation", "TrafficLights", "World", "WorldConfig", "default_npcs",
+    "Pedestrians", "WalkerConfig",
+    "Observation", "World", "WorldConfig",
     "BEHAVIORS", "EpisodeSummary", "SynthConfig", "SynthSummary", "episode_id", "make_episode", "synthesize",
 ]

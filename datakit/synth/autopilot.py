@@ -39,7 +39,8 @@ class AutopilotConfig:
 
 
 class Autopilot:
-    """Follows the world's route, stops at red lights and keeps its distance to the lead vehicle."""
+    """Follows the world's route, stops at red lights, yields at junctions, keeps its distance to the
+    lead vehicle and stops for pedestrians and vehicles in its path."""
 
     def __init__(self, cfg: AutopilotConfig | None = None) -> None:
         self.cfg = cfg or AutopilotConfig()
@@ -49,7 +50,8 @@ class Autopilot:
         return self.run_step(world)
 
     def target_accel(self, world: World) -> float:
-        """Desired longitudinal acceleration (m/s²) from the IDM with lights and the lead as obstacles."""
+        """Desired longitudinal acceleration (m/s²) from the IDM: lights, right of way, the lead and
+        whatever stands in the path are its obstacles."""
         cfg, e, p = self.cfg, world.ego, world.params
         v = e.speed
         s_front = world.route_s + p.length / 2
@@ -66,9 +68,14 @@ class Autopilot:
             stop = state == "red" or (dist > v * v / (2 * 6.0) and not hurry)
             if stop:
                 obstacles.append((dist - 0.5 + cfg.min_gap, 0.0))  # the stop point is 0.5 m before the line
+        wait = world.junction_wait()   # right of way: conflicting traffic in the junction, the oncoming, no room
+        if wait is not None and wait > v * v / (2 * 6.0) - 0.5:
+            obstacles.append((wait - 0.5 + cfg.min_gap, 0.0))
         lead, gap = world.lead()
         if lead is not None and gap is not None:
             obstacles.append((gap, lead.speed))
+        # a pedestrian crossing or a vehicle standing in its path (not its lane's traffic, that is the lead)
+        obstacles += world.obstacles_ahead(max(30.0, 3.0 * v + 15.0))
         acc = cfg.max_accel * (1 - (v / max(v0, 0.1)) ** 4)
         for gap_m, v_lead in obstacles:
             s_star = cfg.min_gap + v * cfg.headway + v * (v - v_lead) / (2 * math.sqrt(cfg.max_accel * cfg.comfort_decel))

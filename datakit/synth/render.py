@@ -24,7 +24,8 @@ from datakit.schema import CAMERAS, SEG_MEMBER
 from datakit.synth.town import DIRS, JUNCTION_HALF, LANE_WIDTH, TAG, Town, light_pole_xy, sign_post_xy
 from datakit.synth.world import World
 
-__all__ = ["CameraSpec", "Weather", "WEATHERS", "default_cameras", "Renderer"]
+__all__ = ["CameraSpec", "Weather", "WEATHERS", "TRAIN_WEATHERS", "EVAL_WEATHER", "weather_named",
+           "default_cameras", "front_camera", "Renderer"]
 
 _NEAR = 0.15          # m, near clipping plane
 _OBJECT_RANGE = 90.0  # m, objects farther from the ego are not drawn
@@ -60,6 +61,11 @@ class CameraSpec:
                 "mount": {"x": self.x, "y": self.y, "z": self.z, "roll": self.roll, "pitch": self.pitch, "yaw": self.yaw}}
 
 
+def front_camera(size: int) -> CameraSpec:
+    """The front camera alone, ``size``×``size`` px: what a driving policy sees in closed loop."""
+    return default_cameras(size)[0]
+
+
 def default_cameras(size: int) -> list[CameraSpec]:
     """Front, left (+60°), right (−60°) and rear cameras on the roof, ``size``×``size`` px, 90° FOV."""
     yaws = {CAMERAS[0]: 0.0, CAMERAS[1]: 60.0, CAMERAS[2]: -60.0, CAMERAS[3]: 180.0}
@@ -79,13 +85,26 @@ class Weather:
     sun_azimuth: float                    # deg, CCW from east, lights building and car sides
 
 
-WEATHERS: tuple[Weather, ...] = (
+# The weathers `datakit synth` draws from (training data).
+TRAIN_WEATHERS: tuple[Weather, ...] = (
     Weather("ClearNoon", (1.0, 1.0, 1.0), (205, 150, 95), (228, 214, 196), 220.0, 60.0),
     Weather("CloudyNoon", (0.9, 0.9, 0.9), (175, 170, 165), (196, 195, 192), 140.0, 120.0),
     Weather("WetNoon", (0.82, 0.82, 0.84), (160, 150, 140), (180, 178, 175), 110.0, 200.0),
     Weather("ClearSunset", (0.72, 0.84, 1.08), (150, 105, 85), (120, 165, 235), 160.0, 190.0),
     Weather("HardRainNoon", (0.62, 0.63, 0.64), (120, 118, 115), (138, 138, 136), 60.0, 300.0),
 )
+# Held out for closed-loop evaluation (the paper drives under a weather unseen in training): a wet,
+# overcast sunset between the training presets in light and fog, with the sun from a new side.
+EVAL_WEATHER = Weather("WetCloudySunset", (0.7, 0.76, 0.9), (140, 118, 105), (132, 150, 186), 90.0, 250.0)
+WEATHERS: tuple[Weather, ...] = (*TRAIN_WEATHERS, EVAL_WEATHER)   # every preset, for lookup by name
+
+
+def weather_named(name: str) -> Weather:
+    """The preset called ``name`` (``KeyError`` listing the presets when there is none)."""
+    for w in WEATHERS:
+        if w.name == name:
+            return w
+    raise KeyError(f"no weather {name!r}; presets: {', '.join(w.name for w in WEATHERS)}")
 
 
 def _rot_z(a: float) -> np.ndarray:
@@ -203,6 +222,13 @@ class _Quads:
         self.chunks.append((verts, colors, np.full(n, tag), np.full(n, obj), np.full(n, ground),
                             np.full(n, light), np.full(n, lamp), np.full(n, decal)))
 
+    def many(self, verts: np.ndarray, colors: np.ndarray, tag: int, objs: np.ndarray, ground: bool = False,
+             decal: bool = False) -> None:
+        """N quads at once with a colour and an object id each: ``verts`` (N, 4, 3), ``colors`` (N, 3)."""
+        n = len(verts)
+        self.chunks.append((np.asarray(verts, np.float64), np.asarray(colors, np.float64), np.full(n, tag),
+                            np.asarray(objs), np.full(n, ground), np.full(n, -1), np.full(n, -1), np.full(n, decal)))
+
     def box(self, cx: float, cy: float, yaw: float, length: float, width: float, z0: float, z1: float,
             color, tag: int, obj: int, top_color=None, light: int = -1) -> None:
         """Four sides and the top of an oriented box; sides shaded by the sun direction."""
@@ -289,14 +315,19 @@ class Renderer:
         town: the town (its colour and label maps are warped).
         cameras: camera specs (names from ``schema.CAMERAS``).
         weather: lighting preset.
-        seg_camera: name of the camera whose segmentation is rendered.
+        seg_camera: name of the camera whose segmentation is rendered; None renders none (a
+            closed-loop policy needs only ``Renderer(town, [front_camera(64)], w, seg_camera=None)``).
     """
 
     def __init__(self, town: Town, cameras: list[CameraSpec], weather: Weather,
-                 seg_camera: str = CAMERAS[0]) -> None:
+                 seg_camera: str | None = CAMERAS[0]) -> None:
         self.town, self.weather = town, weather
         self.cams = [_Camera(c, weather) for c in cameras]
         self.seg_camera = seg_camera
+        # Windows are decals a few pixels tall at 256 px; at a smaller focal length they shrink below
+        # a pixel sooner, so their range scales with the largest focal length (256 px: 60 m as before).
+        focal = max((cam.K[0, 0] for cam in self.cams), default=128.0)
+        self._window_range = _DECAL_RANGE * min(1.0, focal / 128.0)
         self.gain = np.array(weather.gain)
         self._colors_half = cv2.resize(town.colors, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
         self._labels_half = np.ascontiguousarray(town.labels[::2, ::2])
@@ -381,10 +412,31 @@ class Renderer:
         q.add([[a[0], a[1], 2.1], [b[0], b[1], 2.1], [b[0], b[1], 2.9], [a[0], a[1], 2.9]],
               (160, 90, 30), TAG["traffic_sign"], obj)
 
+    def _in_view(self, world: World, xy: np.ndarray, radius: float) -> np.ndarray:
+        """(N,) True where a sphere of ``radius`` m at world ``xy`` may show in some camera.
+
+        A coarse horizontal test (half the field of view + 15°, the pitch widens the image corners),
+        so that a front camera alone does not build the quads of everything behind the car.
+        """
+        e = world.ego
+        c, s = math.cos(e.yaw), math.sin(e.yaw)
+        rel = xy - (e.x, e.y)
+        fwd, left = rel[:, 0] * c + rel[:, 1] * s, -rel[:, 0] * s + rel[:, 1] * c     # vehicle frame
+        out = np.zeros(len(xy), bool)
+        for cam in self.cams:
+            sp = cam.spec
+            dx, dy = fwd - sp.x, left - sp.y
+            dist = np.hypot(dx, dy)
+            off = np.abs(np.angle(np.exp(1j * (np.arctan2(dy, dx) - math.radians(sp.yaw)))))
+            slack = np.arcsin(np.minimum(1.0, radius / np.maximum(dist, 1e-6)))
+            out |= (dist < radius + 1.0) | (off < math.radians(sp.fov / 2 + 15.0) + slack)
+        return out
+
     def _pedestrians(self, world: World, q: _Quads) -> None:
         ego = world.ego
         poses = world.pedestrian_poses()
-        near = np.nonzero(np.hypot(poses[:, 0] - ego.x, poses[:, 1] - ego.y) < _OBJECT_RANGE * 0.6)[0]
+        near = np.nonzero((np.hypot(poses[:, 0] - ego.x, poses[:, 1] - ego.y) < _OBJECT_RANGE * 0.6)
+                          & self._in_view(world, poses[:, :2], 1.2))[0]
         if len(near) == 0:
             return
         x, y, yaw = poses[near].T
@@ -400,34 +452,40 @@ class Renderer:
     def _vehicles(self, world: World) -> _QuadArrays:
         """Other vehicles (tyres, body, cabin, shadow, tail lights) and pedestrians near the ego."""
         q, ego = _Quads(self.sun), world.ego
-        geo, colors, tops, objs = [], [], [], []
-        for obj, n in enumerate(world.npcs, start=1_000_000):
-            x, y, yaw = world.npc_pose(n)
-            if math.hypot(x - ego.x, y - ego.y) > _OBJECT_RANGE:
-                continue
-            c, s = math.cos(yaw), math.sin(yaw)
-            geo += [[x, y, yaw, n.length - 0.3, n.width - 0.1, 0.0, 0.35], [x, y, yaw, n.length, n.width, 0.35, 1.0],
-                    [x - c * 0.35, y - s * 0.35, yaw, n.length * 0.5, n.width * 0.86, 1.0, n.height]]
-            colors += [_TYRES, n.color, _CABIN]
-            tops += [_TYRES, n.color, n.color]
-            objs += [obj] * 3
-            rot = np.array([[c, -s], [s, c]])
-            shadow = (np.array([[n.length / 2 + 0.2, n.width / 2 + 0.15], [-n.length / 2 - 0.3, n.width / 2 + 0.15],
-                                [-n.length / 2 - 0.3, -n.width / 2 - 0.15], [n.length / 2 + 0.2, -n.width / 2 - 0.15]])
-                      @ rot.T + [x, y])
-            q.add(np.column_stack([shadow, np.full(4, 0.02)]), (25, 25, 25), -1, obj, ground=True)
+        vs = [v for v in world.npcs if math.hypot(v.x - ego.x, v.y - ego.y) <= _OBJECT_RANGE]
+        if vs:
+            seen = self._in_view(world, np.array([(v.x, v.y) for v in vs]), 3.5)
+            vs = [v for v, ok in zip(vs, seen.tolist()) if ok]
+        if vs:
+            x, y, yaw, ln, wd, ht = (np.array(a, np.float64) for a in zip(*((v.x, v.y, v.yaw, v.length, v.width, v.height)
+                                                                          for v in vs)))
+            body = np.array([v.color for v in vs], np.float64)
+            objs = 1_000_000 + np.array([v.id for v in vs])       # stable per vehicle across frames
+            c, s, n, zero = np.cos(yaw), np.sin(yaw), len(vs), np.zeros(len(vs))
+            geo = np.stack([np.column_stack([x, y, yaw, ln - 0.3, wd - 0.1, zero, zero + 0.35]),
+                            np.column_stack([x, y, yaw, ln, wd, zero + 0.35, zero + 1.0]),
+                            np.column_stack([x - c * 0.35, y - s * 0.35, yaw, ln * 0.5, wd * 0.86, zero + 1.0, ht])],
+                           axis=1).reshape(-1, 7)                  # per vehicle: tyres, body, cabin
+            tyres, cabin = np.broadcast_to(np.array(_TYRES, np.float64), (n, 3)), np.broadcast_to(np.array(_CABIN, np.float64), (n, 3))
+            q.boxes(geo, np.stack([tyres, body, cabin], 1).reshape(-1, 3), np.stack([tyres, body, body], 1).reshape(-1, 3),
+                    TAG["vehicle"], np.repeat(objs, 3))
+            fwd, left = np.column_stack([c, s]), np.column_stack([-s, c])              # (n, 2)
+            centre = np.column_stack([x, y])
+            corners = [(ln / 2 + 0.2, wd / 2 + 0.15), (-ln / 2 - 0.3, wd / 2 + 0.15), (-ln / 2 - 0.3, -wd / 2 - 0.15),
+                       (ln / 2 + 0.2, -wd / 2 - 0.15)]
+            shadow = np.stack([centre + fwd * a[:, None] + left * b[:, None] for a, b in corners], axis=1)  # (n, 4, 2)
+            q.many(np.concatenate([shadow, np.full((n, 4, 1), 0.02)], -1), np.full((n, 3), 25.0), -1, objs, ground=True)
             # tail lights on the rear face, bright while braking (the lead's brake lights are a cue)
-            tail = (40, 40, 255) if n.braking else (30, 30, 120)
-            rear = np.array([x, y]) - np.array([c, s]) * (n.length / 2 + 0.02)
-            left = np.array([-s, c])
+            tail = np.where(np.array([v.braking for v in vs])[:, None], [[40.0, 40.0, 255.0]], [[30.0, 30.0, 120.0]])
+            rear = centre - fwd * (ln / 2 + 0.02)[:, None]
+            lamps = []
             for side in (1.0, -1.0):
-                o = rear + left * side * n.width * 0.36
-                a, b = o + left * 0.18, o - left * 0.18   # winding: faces backwards
-                q.add([[a[0], a[1], 0.65], [b[0], b[1], 0.65], [b[0], b[1], 0.9], [a[0], a[1], 0.9]],
-                      tail, TAG["vehicle"], obj, decal=True)
-        if geo:
-            q.boxes(np.array(geo), np.array(colors, np.float64), np.array(tops, np.float64), TAG["vehicle"],
-                    np.array(objs))
+                o = rear + left * (side * wd * 0.36)[:, None]
+                a, b = o + left * 0.18, o - left * 0.18            # winding: faces backwards
+                lamps.append(np.stack([np.column_stack([a, zero + 0.65]), np.column_stack([b, zero + 0.65]),
+                                       np.column_stack([b, zero + 0.9]), np.column_stack([a, zero + 0.9])], axis=1))
+            q.many(np.stack(lamps, 1).reshape(-1, 4, 3), np.repeat(tail, 2, axis=0), TAG["vehicle"], np.repeat(objs, 2),
+                   decal=True)
         self._pedestrians(world, q)
         return q.arrays()
 
@@ -527,7 +585,8 @@ class Renderer:
         normal = np.cross(pc[:, 1] - pc[:, 0], pc[:, 3] - pc[:, 0])
         facing = np.einsum("ij,ij->i", normal, pc[:, 0]) < 0
         depth = np.linalg.norm(pc.mean(axis=1), axis=1)
-        keep = (z.max(axis=1) > _NEAR) & ~outside & (facing | scene.ground) & ~(scene.decal & (depth > _DECAL_RANGE))
+        decal_range = np.where(scene.tag == TAG["building"], self._window_range, _DECAL_RANGE)  # windows: LOD
+        keep = (z.max(axis=1) > _NEAR) & ~outside & (facing | scene.ground) & ~(scene.decal & (depth > decal_range))
         idx = np.nonzero(keep)[0]
         if len(idx) == 0:
             return

@@ -1,26 +1,32 @@
-"""The simulated world: ego kinematics, traffic lights, lead vehicles, sensors, events and route progress.
+"""The simulated world: ego kinematics, traffic lights, traffic, pedestrians, sensors, events and route progress.
 
 ``World.step(control)`` advances the simulation by ``dt`` and returns an :class:`Observation`
 (the measurement record of the new frame, without images); the autopilot or a trained policy
-supplies the control. Events follow what driving benchmarks count: collision with a vehicle,
-running a red light, leaving the drivable area, invading the opposite lane; ``progress`` and
-``infractions`` expose route completion and infraction counts for closed-loop evaluation.
+supplies the control. Events follow what driving benchmarks count: collisions (typed: vehicle,
+pedestrian, static), running a red light, leaving the drivable area, invading the opposite lane
+and leaving the route. ``world.event_log`` holds each infraction once (collisions deduplicated as
+CARLA's CollisionTest does, see ``events.py``); ``progress`` and ``infractions`` expose route
+completion and counts for closed-loop evaluation.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from datakit.schema import F
+from datakit.synth.events import CollisionFilter, Events, Infractions, WorldEvent
+from datakit.synth.lights import LightTiming, TrafficLights
 from datakit.synth.route import Crossing, Route
-from datakit.synth.town import DIRS, JUNCTION_HALF, LANE_WIDTH, Town
+from datakit.synth.town import JUNCTION_HALF, LANE_WIDTH, Town
+from datakit.synth.traffic import EGO_ID, NPC, EgoState, Traffic, TrafficConfig, Vehicle, path_hit
 from datakit.synth.vehicle import Control, KinematicBicycle, VehicleParams, VehicleState
+from datakit.synth.walkers import PEDESTRIAN_RADIUS, Pedestrians, WalkerConfig
 
-__all__ = ["WorldConfig", "TrafficLights", "NPC", "Events", "Infractions", "Observation", "World", "GEO_REFERENCE",
-           "default_npcs"]
+__all__ = ["WorldConfig", "TrafficLights", "NPC", "Vehicle", "Events", "Infractions", "WorldEvent", "Observation",
+           "World", "GEO_REFERENCE"]
 
 GRAVITY = 9.81              # m/s²
 EARTH_RADIUS = 6378137.0    # m, as in docs/raw-log-format.md
@@ -29,6 +35,8 @@ GEO_REFERENCE = {"lat": 49.0, "lon": 8.4, "alt": 110.0}  # deg, deg, m: origin o
 # sub-field names of the measurement record (docs/raw-log-format.md)
 _ROT = ("roll", "pitch", "yaw")
 _CTRL = ("steer", "throttle", "brake")
+_ON_LANE_M = 2.5            # m from the lane centre within which the ego occupies its route's junction manoeuvre
+_CORRIDOR = 2.15            # m, as traffic.py: path centre line to an obstacle's centre
 
 
 @dataclass
@@ -42,9 +50,9 @@ class WorldConfig:
     light_range_m: float = 45.0      # m: a light is reported when its stop line is this close ahead
     light_trigger_m: float = 20.0    # m: affects_ego when the stop line is this close ahead
     lead_range_m: float = 100.0      # m: farther vehicles are not a lead vehicle (null)
-    route_tolerance_m: float = 4.0   # m off the route beyond which progress stops counting
-    oncoming_rate: float = 0.08      # 1/s, how often a vehicle is spawned in the opposite lane ahead
-    pedestrians: int = 80            # pedestrians walking on the town's sidewalks
+    route_tolerance_m: float = 4.0   # m off the route beyond which progress stops (a route deviation)
+    traffic: TrafficConfig = field(default_factory=TrafficConfig)   # other vehicles
+    walkers: WalkerConfig = field(default_factory=WalkerConfig)     # pedestrians
     accel_noise: float = 0.08        # m/s², IMU accelerometer white noise (1σ)
     gyro_noise: float = 0.003        # rad/s, IMU gyroscope white noise (1σ)
     compass_noise: float = 0.01      # rad, compass white noise (1σ)
@@ -53,89 +61,13 @@ class WorldConfig:
 
     def __post_init__(self) -> None:
         from datakit.errors import ConfigError
-        for name in ("dt", "light_green_s", "light_yellow_s", "light_range_m", "lead_range_m"):
+        for name in ("dt", "light_green_s", "light_yellow_s", "light_range_m", "lead_range_m", "route_tolerance_m"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"WorldConfig.{name} must be > 0, got {getattr(self, name)!r}")
 
-
-class TrafficLights:
-    """Two-phase lights at every junction: the east-west approaches, then the north-south ones.
-
-    Each junction has its own phase offset. ``fix(node, state)`` pins a junction's lights for
-    every approach to one state (scenarios and tests).
-    """
-
-    def __init__(self, town: Town, cfg: WorldConfig, rng: np.random.Generator) -> None:
-        self.cfg = cfg
-        self.period = 2 * (cfg.light_green_s + cfg.light_yellow_s + cfg.light_all_red_s)
-        self.offset = {n: float(rng.uniform(0, self.period)) for n in town.junctions}
-        self.fixed: dict[int, str] = {}
-
-    def fix(self, node: int, state: str | None) -> None:
-        """Pin junction ``node`` to ``state`` ("red", "yellow", "green"), or release it with None."""
-        if state is None:
-            self.fixed.pop(node, None)
-        else:
-            self.fixed[node] = state
-
-    def state(self, node: int, approach: int, t: float) -> str:
-        """State of the light facing traffic that enters ``node`` travelling in ``approach``."""
-        if node in self.fixed:
-            return self.fixed[node]
-        c = self.cfg
-        phase = (t + self.offset[node]) % self.period
-        if approach % 2 == 1:  # north-south axis runs half a period later
-            phase = (phase + self.period / 2) % self.period
-        if phase < c.light_green_s:
-            return "green"
-        if phase < c.light_green_s + c.light_yellow_s:
-            return "yellow"
-        return "red"
-
-
-@dataclass
-class NPC:
-    """A vehicle driving along the ego's route ahead of it (a potential lead vehicle)."""
-
-    s: float                         # m, route arc length of its centre
-    cruise: float                    # m/s, desired speed
-    speed: float = 0.0               # m/s
-    color: tuple[int, int, int] = (40, 40, 160)  # BGR body colour
-    length: float = 4.5              # m
-    width: float = 1.9               # m
-    height: float = 1.5              # m
-    braking: bool = False            # brake lights on (decelerating)
-    varies_pace: bool = True         # now and then picks a new cruise speed (incl. brief stops)
-    oncoming: bool = False           # drives the route backwards in the opposite lane (s decreases)
-    stop_until: float = -1.0         # s, world time until which a brief stop lasts
-
-
-@dataclass(frozen=True)
-class Events:
-    """What happened at this frame (``events`` of the measurement record)."""
-
-    collision: bool = False
-    lane_invasion: bool = False
-    red_light: bool = False
-    off_road: bool = False
-
-    def to_dict(self) -> dict[str, bool]:
-        return {"collision": self.collision, "lane_invasion": self.lane_invasion,
-                "red_light": self.red_light, "off_road": self.off_road}
-
-
-@dataclass
-class Infractions:
-    """Counts of infractions over the episode: each onset of a condition counts once."""
-
-    collisions: int = 0
-    red_lights: int = 0
-    off_road: int = 0
-    lane_invasions: int = 0
-
-    def to_dict(self) -> dict[str, int]:
-        return {"collisions": self.collisions, "red_lights": self.red_lights,
-                "off_road": self.off_road, "lane_invasions": self.lane_invasions}
+    @property
+    def light_timing(self) -> LightTiming:
+        return LightTiming(self.light_green_s, self.light_yellow_s, self.light_all_red_s)
 
 
 @dataclass
@@ -184,16 +116,6 @@ class Observation:
         }
 
 
-def _idm(v: float, v0: float, obstacles: list[tuple[float, float]], amax: float = 2.0, b: float = 3.0,
-         gap0: float = 2.5, headway: float = 1.2) -> float:
-    """Intelligent-driver-model acceleration (m/s²) at speed ``v`` towards ``v0`` with (gap m, speed m/s) obstacles."""
-    acc = amax * (1 - (v / v0) ** 4)
-    for gap, v_lead in obstacles:
-        s_star = gap0 + v * headway + v * (v - v_lead) / (2 * math.sqrt(amax * b))
-        acc -= amax * (max(s_star, 0.0) / max(gap, 0.1)) ** 2
-    return max(acc, -8.0)
-
-
 def _obb_overlap(a: tuple[float, float, float, float, float], b: tuple[float, float, float, float, float]) -> bool:
     """Separating-axis test of two oriented rectangles (x, y, yaw, length, width)."""
     axes, corners = [], []
@@ -216,22 +138,28 @@ class World:
     Args:
         town: the town.
         route: the route the ego is asked to follow; the ego starts on it at ``start_s``.
-        cfg: simulation settings.
-        rng: random generator for sensor noise, light phases and NPC behaviour.
-        npcs: vehicles ahead on the route.
+        cfg: simulation settings (traffic and pedestrians included).
+        rng: random generator; the lights, the traffic and the pedestrians each get their own
+            stream drawn from it, the sensor noise uses it directly.
+        npcs: vehicles placed first on the route (ahead, or oncoming); the pool
+            (``cfg.traffic.vehicles``) fills up the rest.
         start_s: m, arc length of the ego's start on the route.
         start_speed: m/s.
         params: ego vehicle parameters.
+
+    Raises:
+        ConfigError: the requested pedestrians do not fit on the sidewalks.
     """
 
     def __init__(self, town: Town, route: Route, cfg: WorldConfig, rng: np.random.Generator,
                  npcs: list[NPC] | None = None, start_s: float = 2.0, start_speed: float = 0.0,
                  params: VehicleParams | None = None) -> None:
         self.town, self.route, self.cfg, self.rng = town, route, cfg, rng
-        self.lights = TrafficLights(town, cfg, rng)
+        # separate streams: how often the traffic draws does not move the sensor noise, and back
+        seeds = rng.integers(0, 2**63, size=3)
+        self.lights = TrafficLights(town, cfg.light_timing, np.random.default_rng(seeds[0]))
         self.model = KinematicBicycle(params)
         self.params = self.model.p
-        self.npcs = sorted(npcs or [], key=lambda n: n.s)
         x, y = route.point_at(start_s)
         self.ego = KinematicBicycle.at_rest(float(x), float(y), route.heading_at(start_s), start_speed)
         self.frame, self.time = 0, 0.0
@@ -239,13 +167,24 @@ class World:
         self.progress_m = self.route_s          # furthest arc length reached while on the route
         self.start_s = self.route_s
         self.distance_m = 0.0                   # odometer, m
+        self.traffic = Traffic(town, route, cfg.traffic, self.lights, np.random.default_rng(seeds[1]),
+                               self.route_s, npcs)
+        self.walkers = Pedestrians(town, cfg.walkers, np.random.default_rng(seeds[2]), route.nodes)
+        self.event_log: list[WorldEvent] = []
         self.infractions = Infractions()
-        self._peds = self._spawn_pedestrians()
-        self._prev_events = Events()
+        self._collisions = CollisionFilter()
+        self._prev = {"off_road": False, "lane_invasion": False, "route_deviation": False}
         self._passed_stops: set[int] = set()    # crossing indices whose stop line the ego has passed
+        self._junction_xy = town.nodes[town.junctions] if town.junctions else np.zeros((0, 2))
+        self._junction_ids = list(town.junctions)
         self.observation = self._observe(Events())
 
     # ---- public ---------------------------------------------------------------------------
+    @property
+    def npcs(self) -> list[Vehicle]:
+        """The other vehicles now (``Vehicle``: pose ``x``, ``y``, ``yaw``, ``speed``, size, colour, id)."""
+        return self.traffic.vehicles
+
     @property
     def goal_s(self) -> float:
         """Arc length of the ego's centre when its front bumper is 1 m before the route end."""
@@ -262,11 +201,15 @@ class World:
         return self.progress_m >= self.goal_s
 
     def metrics(self) -> dict[str, float | int]:
-        """Closed-loop driving metrics so far: route completion, km driven, infractions and per km."""
+        """Route completion, km driven, the event-log counts, and the paper's infractions per km.
+
+        ``infractions`` counts what the paper's IN/km counts: collisions with vehicles or
+        pedestrians, lane invasions and off-road events (not red lights, not static collisions).
+        """
         km = self.distance_m / 1000.0
-        inf = self.infractions.to_dict()
-        total = sum(inf.values())
-        return {"route_completion": self.completion, "distance_km": km, **inf, "infractions": total,
+        inf = self.infractions
+        total = inf.collisions_vehicle + inf.collisions_pedestrian + inf.lane_invasions + inf.off_road
+        return {"route_completion": self.completion, "distance_km": km, **inf.to_dict(), "infractions": total,
                 "infractions_per_km": total / km if km > 0 else 0.0}
 
     def light_ahead(self, s_front: float) -> tuple[Crossing | None, float, str]:
@@ -276,8 +219,58 @@ class World:
             return None, math.inf, "none"
         return c, c.s_entry - s_front, self.lights.state(c.node, c.approach, self.time)
 
+    def lead(self) -> tuple[Vehicle | None, float | None]:
+        """The nearest vehicle ahead in the ego's lane within range, and the bumper-to-bumper gap (m)."""
+        if abs(self.route_lateral) >= self.cfg.route_tolerance_m:
+            return None, None
+        return self.traffic.lead(self.route_s, self.params.length / 2, self.cfg.lead_range_m)
+
+    def npc_pose(self, n: Vehicle) -> tuple[float, float, float]:
+        """World (x, y, yaw) of a vehicle."""
+        return n.x, n.y, n.yaw
+
+    def pedestrian_poses(self) -> np.ndarray:
+        """(P, 3) world x, y, yaw of the pedestrians now."""
+        return self.walkers.poses()
+
+    def junction_wait(self) -> float | None:
+        """Front-to-stop-line distance (m) when the ego must yield at the next junction, else None.
+
+        The right of way of ``traffic.py`` (conflicting vehicles in the junction, priority to the
+        oncoming for a left turn, room on the exit road) as it applies to the ego; lights are the
+        caller's own business (see :meth:`light_ahead`).
+        """
+        s_front = self.route_s + self.params.length / 2
+        c = self.route.next_crossing(s_front)
+        if c is None or c.s_entry - s_front > 45.0:
+            return None
+        if self.traffic.may_enter(EGO_ID, c.node, c.piece, c.approach, self.params.length):
+            return None
+        return c.s_entry - s_front
+
+    def obstacles_ahead(self, horizon: float) -> list[tuple[float, float]]:
+        """Crossing pedestrians and vehicles (not in the ego's lane) on the route within ``horizon`` m.
+
+        Returns:
+            (gap m from the front bumper, speed m/s along the route) per obstacle, nearest first.
+        """
+        r, half = self.route, self.params.length / 2
+        i0, i1 = r.index_at(self.route_s), r.index_at(self.route_s + horizon) + 1
+        path, along = r.xy[i0:i1:4], r.s[i0:i1:4] - self.route_s
+        out = []
+        _, xy, v = self.walkers.crossing()
+        if len(xy):
+            row, s = path_hit(path, along, np.concatenate([xy, xy + v * 1.5]), _CORRIDOR)
+            if row >= 0:
+                out.append((s - half - 1.0, 0.0))
+        in_lane = {w.id for w in self.traffic.vehicles if r.offsets(w.plan[0])}
+        s, speed = self.traffic.blockers(path, along, in_lane)
+        if math.isfinite(s):
+            out.append((s - half, speed))
+        return sorted(out)
+
     def step(self, control: Control) -> Observation:
-        """Apply ``control`` for one ``dt``, move the NPCs, detect events and observe the new frame.
+        """Apply ``control`` for one ``dt``, move the traffic and pedestrians, detect events, observe.
 
         Args:
             control: driver inputs (clamped to their ranges).
@@ -293,122 +286,77 @@ class World:
         self.observation.control = control.clipped()
         self.ego = self.model.step(self.ego, control, dt)
         self.distance_m += math.hypot(self.ego.x - before.x, self.ego.y - before.y)
-        self._step_npcs(dt)
+        self.route_s, self.route_lateral = self.route.locate(np.array([self.ego.x, self.ego.y]), hint=self.route_s)
+        ego = self._ego_state()
+        vehicles = np.concatenate([self.traffic.positions(), [[ego.x, ego.y, ego.speed]]])
+        self.walkers.step(dt, self.time + dt, self.lights, vehicles)
+        _, peds_xy, peds_v = self.walkers.crossing()
+        self.traffic.step(dt, self.time, ego, peds_xy, peds_v)
         self.time += dt
         self.frame += 1
-        self.route_s, self.route_lateral = self.route.locate(np.array([self.ego.x, self.ego.y]), hint=self.route_s)
         on_route = abs(self.route_lateral) < self.cfg.route_tolerance_m
         if on_route and self.route_s - self.progress_m < 10.0:  # no jumping ahead across the route
             self.progress_m = max(self.progress_m, self.route_s)
         events = self._events(s_front_before, on_route)
-        self._count(events)
         self.observation = self._observe(events)
         return self.observation
 
     # ---- internals ------------------------------------------------------------------------
-    def _step_npcs(self, dt: float) -> None:
-        """Intelligent-driver model along the route: red lights and the vehicle ahead are obstacles."""
-        leads = [n for n in self.npcs if not n.oncoming]
-        oncoming = sorted((n for n in self.npcs if n.oncoming), key=lambda n: -n.s)
-        for group, sign in ((leads, 1.0), (oncoming, -1.0)):
-            for i, n in enumerate(group):
-                if n.varies_pace:
-                    self._vary_pace(n, dt)
-                obstacles = []
-                front = n.s + sign * n.length / 2
-                dist, state = self._light_for(front, sign)
-                if state in ("red", "yellow") and dist > 0.5 * n.speed ** 2 / 6.0 - 0.5:
-                    obstacles.append((dist, 0.0))
-                if i + 1 < len(group):
-                    ahead = group[i + 1]
-                    obstacles.append((sign * (ahead.s - front) - ahead.length / 2, ahead.speed))
-                acc = _idm(n.speed, min(max(n.cruise, 0.1), math.sqrt(2.0 / max(
-                    self.route.max_curvature(min(n.s, n.s + sign * 15.0), max(n.s, n.s + sign * 15.0)), 1e-3))),
-                    obstacles)
-                n.braking = acc < -0.5
-                n.speed = max(0.0, n.speed + acc * dt)
-                n.s += sign * n.speed * dt
-        self.npcs = [n for n in self.npcs if (n.s < self.route.length - 1.0 if not n.oncoming
-                                              else n.s > max(1.0, self.route_s - 60.0))]
-        self.npcs.sort(key=lambda n: n.s)
-        self._spawn_oncoming(dt)
+    def _ego_state(self) -> EgoState:
+        """The ego as the traffic sees it: which junction manoeuvre it occupies or goes for."""
+        e, half = self.ego, self.params.length / 2
+        state = EgoState(e.x, e.y, e.yaw, e.speed, self.route_s, abs(self.route_lateral) < _ON_LANE_M)
+        if not state.on_route:
+            inside = np.flatnonzero((np.abs(self._junction_xy - (e.x, e.y)) < JUNCTION_HALF + 1.0).all(axis=1))
+            if len(inside):  # off its lane in a junction: it could be anywhere, everyone waits
+                state.claims = (self._junction_ids[int(inside[0])], -1)
+            return state
+        front, rear = self.route_s + half, self.route_s - half
+        for c in self.route.crossings:
+            if not c.junction or rear > c.s_exit:
+                continue
+            dist = c.s_entry - front
+            if dist > 45.0:
+                break
+            goes = (self.lights.state(c.node, c.approach, self.time) == "green"
+                    or dist < e.speed * e.speed / 12.0 - 0.5)   # cannot stop at 6 m/s² any more
+            if dist <= 0.0 or (goes and e.speed > 0.3 and dist <= max(2.0, 1.5 * e.speed)):
+                state.claims = (c.node, c.piece)
+            elif goes:
+                state.approach = (c.node, c.piece, dist)
+            break
+        return state
 
-    def _vary_pace(self, n: NPC, dt: float) -> None:
-        """About every 25 s pick a new cruise speed; one change in five is a brief stop (2-6 s)."""
-        if n.stop_until >= 0.0:
-            if self.time >= n.stop_until:
-                n.stop_until, n.cruise = -1.0, float(self.rng.uniform(4.5, 8.5))
-            return
-        if self.rng.random() < 0.004 * dt / 0.1:
-            if self.rng.random() < 0.2:
-                n.cruise, n.stop_until = 0.0, self.time + float(self.rng.uniform(2.0, 6.0))
-            else:
-                n.cruise = float(self.rng.uniform(4.5, 8.5))
-
-    def _light_for(self, front: float, sign: float) -> tuple[float, str]:
-        """Distance to and state of the next light for traffic at ``front`` driving with ``sign``."""
-        if sign > 0:
-            c, dist, state = self.light_ahead(front)
-            return dist, state
-        c = self.route.previous_crossing(front)
-        if c is None:
-            return math.inf, "none"
-        return front - c.s_exit, self.lights.state(c.node, (c.exit_dir + 2) % 4, self.time)
-
-    def _spawn_oncoming(self, dt: float) -> None:
-        if self.rng.random() >= self.cfg.oncoming_rate * dt:
-            return
-        s = self.route_s + float(self.rng.uniform(70.0, 140.0))
-        if s > self.route.length - 5.0 or any(n.oncoming and abs(n.s - s) < 15.0 for n in self.npcs):
-            return
-        tone = self.rng.integers(30, 230, 3)
-        cruise = float(self.rng.uniform(5.0, 9.0))
-        self.npcs.append(NPC(s=s, cruise=cruise, speed=cruise, color=(int(tone[0]), int(tone[1]), int(tone[2])),
-                             oncoming=True))
-        self.npcs.sort(key=lambda n: n.s)
-
-    def npc_pose(self, n: NPC) -> tuple[float, float, float]:
-        """World (x, y, yaw) of an NPC (oncoming ones one lane to the left, facing backwards)."""
-        x, y = self.route.point_at(n.s)
-        h = self.route.heading_at(n.s)
-        if n.oncoming:
-            return float(x - math.sin(h) * LANE_WIDTH), float(y + math.cos(h) * LANE_WIDTH), h + math.pi
-        return float(x), float(y), h
-
-    def pedestrian_poses(self) -> np.ndarray:
-        """(P, 3) world x, y, yaw of the pedestrians now: each walks to and fro along one sidewalk."""
-        p = self._peds
-        if len(p) == 0:
-            return np.zeros((0, 3))
-        u = np.abs((p[:, 5] + p[:, 6] * self.time) % (2 * p[:, 4]) - p[:, 4])   # ping-pong over [0, L]
-        forward = ((p[:, 5] + p[:, 6] * self.time) % (2 * p[:, 4])) < p[:, 4]
-        x = p[:, 0] + p[:, 2] * (p[:, 4] - u)
-        y = p[:, 1] + p[:, 3] * (p[:, 4] - u)
-        yaw = np.arctan2(p[:, 3], p[:, 2]) + np.where(forward, np.pi, 0.0)
-        return np.column_stack([x, y, yaw])
-
-    def _spawn_pedestrians(self) -> np.ndarray:
-        """Per pedestrian: start x, y, direction dx, dy, walk length, phase, speed (m, m/s)."""
-        rows = []
-        town, rng = self.town, self.rng
-        roads = [(a, k, b) for a, nb in enumerate(town.neighbors) for k, b in sorted(nb.items()) if a < b]
-        for _ in range(self.cfg.pedestrians if roads else 0):
-            a, k, b = roads[int(rng.integers(len(roads)))]
-            d, left = DIRS[k], DIRS[(k + 1) % 4]
-            side = 1.0 if rng.random() < 0.5 else -1.0
-            start = town.nodes[a] + d * JUNCTION_HALF + left * side * (LANE_WIDTH + 1.4 + rng.uniform(-0.5, 0.5))
-            length = float(np.linalg.norm(town.nodes[b] - town.nodes[a])) - 2 * JUNCTION_HALF
-            rows.append([*start, *d, max(length, 1.0), rng.uniform(0, 2 * length), rng.uniform(0.8, 1.6)])
-        return np.array(rows).reshape(-1, 7)
+    def _contacts(self, off_road: bool) -> list[tuple[int | None, str]]:
+        """(actor id or None, actor type) of everything the ego's box touches now."""
+        p, e = self.params, self.ego
+        box = (e.x, e.y, e.yaw, p.length, p.width)
+        out: list[tuple[int | None, str]] = []
+        for v in self.traffic.vehicles:
+            if abs(v.x - e.x) < 8.0 and abs(v.y - e.y) < 8.0 and _obb_overlap(box, (v.x, v.y, v.yaw, v.length, v.width)):
+                out.append((v.id, "vehicle"))
+        xy = self.walkers.positions()
+        if len(xy):
+            c, s = math.cos(e.yaw), math.sin(e.yaw)
+            rel = xy - (e.x, e.y)
+            lon, lat = rel[:, 0] * c + rel[:, 1] * s, -rel[:, 0] * s + rel[:, 1] * c
+            # distance from the pedestrian's centre to the ego's rectangle < its radius
+            dx = np.maximum(np.abs(lon) - p.length / 2, 0.0)
+            dy = np.maximum(np.abs(lat) - p.width / 2, 0.0)
+            for i in np.flatnonzero(dx * dx + dy * dy < PEDESTRIAN_RADIUS ** 2).tolist():
+                out.append((int(self.walkers.ids[i]), "pedestrian"))
+        if off_road:  # poles and buildings stand off the road: only then can the ego touch one
+            b = self.town.static_boxes
+            near = np.flatnonzero((np.abs((b[:, 0] + b[:, 2]) / 2 - e.x) < 15.0) & (np.abs((b[:, 1] + b[:, 3]) / 2 - e.y) < 15.0))
+            for i in near.tolist():
+                x0, y0, x1, y1 = b[i]
+                if _obb_overlap(box, ((x0 + x1) / 2, (y0 + y1) / 2, 0.0, x1 - x0, y1 - y0)):
+                    out.append((None, "static"))
+                    break
+        return out
 
     def _events(self, s_front_before: float, on_route: bool) -> Events:
         p, e = self.params, self.ego
-        ego_box = (e.x, e.y, e.yaw, p.length, p.width)
-        collision = False
-        for n in self.npcs:
-            x, y, yaw = self.npc_pose(n)
-            if math.hypot(x - e.x, y - e.y) < 8.0 and _obb_overlap(ego_box, (x, y, yaw, n.length, n.width)):
-                collision = True
         c, s = math.cos(e.yaw), math.sin(e.yaw)
         corners = np.array([(e.x + c * dx - s * dy, e.y + s * dx + c * dy)
                             for dx in (p.length / 2, -p.length / 2) for dy in (p.width / 2, -p.width / 2)])
@@ -423,28 +371,29 @@ class World:
                 if cr.junction and i not in self._passed_stops and s_front_before < cr.s_entry <= s_front:
                     self._passed_stops.add(i)
                     red_light = red_light or self.lights.state(cr.node, cr.approach, self.time) == "red"
-        return Events(collision, lane_invasion, red_light, off_road)
+        contacts = self._contacts(off_road)
+        self._log_collisions(contacts)
+        if red_light:
+            self._log("red_light")
+        for kind, now in (("off_road", off_road), ("lane_invasion", lane_invasion), ("route_deviation", not on_route)):
+            if now and not self._prev[kind]:   # each onset of a condition is one infraction
+                self._log(kind)
+            self._prev[kind] = now
+        kinds = [t for _, t in contacts]
+        collision_type = next((t for t in ("pedestrian", "vehicle", "static") if t in kinds), None)
+        return Events(bool(contacts), lane_invasion, red_light, off_road, collision_type)
 
-    def _count(self, ev: Events) -> None:
-        prev, inf = self._prev_events, self.infractions
-        inf.collisions += ev.collision and not prev.collision
-        inf.off_road += ev.off_road and not prev.off_road
-        inf.lane_invasions += ev.lane_invasion and not prev.lane_invasion
-        inf.red_lights += ev.red_light
-        self._prev_events = ev
+    def _log_collisions(self, contacts: list[tuple[int | None, str]]) -> None:
+        e = self.ego
+        self._collisions.update(self.time, e.x, e.y)
+        for actor_id, actor_type in contacts:
+            if self._collisions.accept(self.time, e.x, e.y, e.speed, actor_id):
+                self._log("collision", actor_id, actor_type)
 
-    def lead(self) -> tuple[NPC | None, float | None]:
-        """The nearest NPC ahead on the route within range, and the bumper-to-bumper gap (m)."""
-        if abs(self.route_lateral) >= self.cfg.route_tolerance_m:
-            return None, None
-        half = self.params.length / 2
-        for n in self.npcs:
-            if n.oncoming:
-                continue
-            gap = n.s - n.length / 2 - (self.route_s + half)
-            if n.s > self.route_s and gap <= self.cfg.lead_range_m:
-                return n, max(gap, 0.0)
-        return None, None
+    def _log(self, kind: str, actor_id: int | None = None, actor_type: str | None = None) -> None:
+        event = WorldEvent(self.time, self.frame, self.ego.x, self.ego.y, kind, actor_id, actor_type)
+        self.event_log.append(event)
+        self.infractions.add(event)
 
     def _observe(self, events: Events) -> Observation:
         cfg, e, rng = self.cfg, self.ego, self.rng
@@ -472,19 +421,3 @@ class World:
             light_node=crossing.node if visible and crossing is not None else None,
             lead_distance=gap, events=events, imu_accel=accel, imu_gyro=gyro, compass=compass,
             gnss=(lat, lon, alt), route_s=self.route_s, route_lateral=self.route_lateral)
-
-
-def default_npcs(route: Route, rng: np.random.Generator, start_s: float) -> list[NPC]:
-    """0-2 vehicles ahead of the ego on its route, mostly slower than it so it catches up and follows."""
-    count = int(rng.choice([0, 1, 1, 2]))
-    out, s = [], start_s
-    for _ in range(count):
-        s += float(rng.uniform(12.0, 45.0))
-        if s > route.length - 20:
-            break
-        cruise = float(rng.uniform(4.5, 8.5))
-        tone = rng.integers(30, 230, 3)
-        out.append(NPC(s=s, cruise=cruise, speed=cruise * float(rng.uniform(0.5, 1.0)),
-                       color=(int(tone[0]), int(tone[1]), int(tone[2]))))
-    return out
-

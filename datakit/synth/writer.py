@@ -35,11 +35,13 @@ import datakit
 from datakit.errors import ConfigError, OutputNotWritableError
 from datakit.schema import CAMERAS, EPISODE_FILE, F, MEASUREMENTS_DIR, RAW_SCHEMA_VERSION, SEG_MEMBER
 from datakit.synth.autopilot import Autopilot, AutopilotConfig, SteerNoise
-from datakit.synth.render import WEATHERS, Renderer, default_cameras
+from datakit.synth.render import TRAIN_WEATHERS, Renderer, default_cameras
 from datakit.synth.route import random_route
 from datakit.synth.town import build_town
+from datakit.synth.traffic import TrafficConfig
 from datakit.synth.vehicle import Control
-from datakit.synth.world import GEO_REFERENCE, World, WorldConfig, default_npcs
+from datakit.synth.walkers import WalkerConfig
+from datakit.synth.world import GEO_REFERENCE, World, WorldConfig
 
 __all__ = ["SynthConfig", "EpisodeSummary", "SynthSummary", "episode_id", "make_episode", "synthesize",
            "BEHAVIORS", "COLLECTOR"]
@@ -68,6 +70,9 @@ class SynthConfig:
     image_format: str = "jpg"         # "jpg" | "png" for the rgb_* cameras (segmentation is always PNG)
     workers: int = 1                  # processes over episodes (output does not depend on it)
     steer_noise: float = 0.0          # 1/s, steering perturbations injected (logged control stays clean); 0 off
+    turn_bias: float = 0.0            # [0, 1): routes weight going straight at a junction by 1 - bias (more turns)
+    vehicles: int = 10                # other vehicles alive around the ego (ahead, oncoming, crossing)
+    pedestrians: int = 80             # pedestrians on the town's sidewalks
     overwrite: bool = False           # replace episode folders that already exist
 
     def __post_init__(self) -> None:
@@ -78,7 +83,10 @@ class SynthConfig:
                   ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "in 1..100"),
                   ("image_format", self.image_format in ("jpg", "png"), "'jpg' or 'png'"),
                   ("workers", self.workers >= 1, "≥ 1"),
-                  ("steer_noise", math.isfinite(self.steer_noise) and 0 <= self.steer_noise <= 2, "in 0..2 per s")]
+                  ("steer_noise", math.isfinite(self.steer_noise) and 0 <= self.steer_noise <= 2, "in 0..2 per s"),
+                  ("turn_bias", math.isfinite(self.turn_bias) and 0 <= self.turn_bias < 1, "in [0, 1)"),
+                  ("vehicles", 0 <= self.vehicles <= 60, "in 0..60"),
+                  ("pedestrians", 0 <= self.pedestrians <= 400, "in 0..400")]
         for name, ok, expected in checks:
             if not ok:
                 raise ConfigError(f"synth option {name} must be {expected}, got {getattr(self, name)!r}")
@@ -148,20 +156,22 @@ def episode_id(seed: int, index: int) -> str:
 def make_episode(cfg: SynthConfig, index: int) -> tuple[World, Autopilot, Renderer, dict[str, Any]]:
     """Build episode ``index``: its world, autopilot, renderer and episode.json metadata.
 
-    The episode's random choices (town layout, weather, behaviour, route, start, NPCs, light phases,
-    sensor noise) all come from one generator seeded with ``(cfg.seed, index)``.
+    The episode's random choices (town layout, weather, behaviour, route, start, traffic, light
+    phases, sensor noise) all come from one generator seeded with ``(cfg.seed, index)``. Layouts
+    and weathers are the training ones only: the evaluation town and weather are held out.
     """
     rng = np.random.default_rng([cfg.seed, index])
     town = build_town(index % cfg.towns)
-    weather = WEATHERS[int(rng.integers(len(WEATHERS)))]
+    weather = TRAIN_WEATHERS[int(rng.integers(len(TRAIN_WEATHERS)))]
     behavior = sorted(BEHAVIORS)[int(rng.integers(len(BEHAVIORS)))]
     pilot_cfg = BEHAVIORS[behavior]
     length = cfg.frames * cfg.dt * pilot_cfg.cruise_speed + 80.0
-    route = random_route(town, rng, length)
+    route = random_route(town, rng, length, turn_bias=cfg.turn_bias)
     start_s = float(rng.uniform(1.0, 8.0))
     start_speed = float(rng.uniform(0.0, pilot_cfg.cruise_speed))
-    npcs = default_npcs(route, rng, start_s)
-    world = World(town, route, WorldConfig(dt=cfg.dt), rng, npcs=npcs, start_s=start_s, start_speed=start_speed)
+    world_cfg = WorldConfig(dt=cfg.dt, traffic=TrafficConfig(vehicles=cfg.vehicles),
+                            walkers=WalkerConfig(count=cfg.pedestrians))
+    world = World(town, route, world_cfg, rng, start_s=start_s, start_speed=start_speed)
     cameras = default_cameras(cfg.size)
     renderer = Renderer(town, cameras, weather)
     meta = {

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.synth import NPC, Route, Town, World, WorldConfig, build_town, route_through
+from datakit.synth import NPC, Route, TrafficConfig, Town, WalkerConfig, World, WorldConfig, build_town, route_through
 
 
 @pytest.fixture(scope="session")
@@ -30,5 +30,13 @@ def straight_route(town: Town) -> Route:
     return turn_route(town, "straight")
 
 
+def quiet(**cfg) -> WorldConfig:
+    """A world config without the traffic pool and pedestrians (tests place what they need)."""
+    cfg.setdefault("traffic", TrafficConfig(vehicles=0))
+    cfg.setdefault("walkers", WalkerConfig(count=0))
+    return WorldConfig(**cfg)
+
+
 def make_world(town: Town, route: Route, npcs: list[NPC] | None = None, seed: int = 0, **cfg) -> World:
-    return World(town, route, WorldConfig(**cfg), np.random.default_rng(seed), npcs=npcs or [], start_s=2.0)
+    """A world on ``route`` with only the given vehicles (no pool, no pedestrians unless configured)."""
+    return World(town, route, quiet(**cfg), np.random.default_rng(seed), npcs=npcs or [], start_s=2.0)

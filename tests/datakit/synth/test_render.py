@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from datakit.schema import CAMERAS, NUM_SEG_CLASSES, SEG_MEMBER
-from datakit.synth import NPC, TAG, WEATHERS, Renderer, World, WorldConfig, default_cameras
+from datakit.synth import NPC, TAG, WEATHERS, Renderer, World, default_cameras
 
-from .conftest import straight_route
+from .conftest import quiet, straight_route
 
 SIZE = 96
 
@@ -16,7 +16,7 @@ SIZE = 96
 def _world(town, npcs=None, back_from_stop: float = 14.0) -> World:
     route = straight_route(town)
     start = route.crossings[0].s_entry - back_from_stop - 2.3
-    return World(town, route, WorldConfig(), np.random.default_rng(0), npcs=npcs or [], start_s=start)
+    return World(town, route, quiet(), np.random.default_rng(0), npcs=npcs or [], start_s=start)
 
 
 @pytest.fixture(scope="module")

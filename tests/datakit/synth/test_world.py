@@ -82,7 +82,7 @@ def test_autopilot_follows_a_slow_lead_vehicle(town) -> None:
     assert min(gaps) > 2.0 and world.infractions.collisions == 0
     assert abs(np.mean(speeds[-30:]) - 3.0) < 0.5          # matched the lead's speed
     lead = world.npcs[0]
-    expected = lead.s - lead.length / 2 - (world.route_s + world.params.length / 2)
+    expected = world.traffic.route_s(lead, world.route_s) - lead.length / 2 - (world.route_s + world.params.length / 2)
     assert abs(gaps[-1] - expected) < 1e-9
 
 

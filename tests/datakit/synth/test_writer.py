@@ -146,3 +146,24 @@ def test_steer_noise_perturbs_the_drive_not_the_logged_control(tmp_path) -> None
     assert max(np.hypot(a[0] - b[0], a[1] - b[1]) for a, b in zip(loc, ref)) > 0.05
     steer = [json.loads(noisy[f"measurements/{t:06d}.json"])["control"]["steer"] for t in range(60)]
     assert max(abs(s) for s in steer) <= 1.0
+
+
+def test_turn_bias_gives_routes_more_turns(town) -> None:
+    from datakit.synth import random_route
+
+    def turn_share(bias: float) -> float:
+        cmds = [c.command for seed in range(30) for c in
+                random_route(town, np.random.default_rng(seed), 500, turn_bias=bias).crossings if c.junction]
+        return sum(c in (ROAD_OPTION["LEFT"], ROAD_OPTION["RIGHT"]) for c in cmds) / len(cmds)
+
+    plain, biased = turn_share(0.0), turn_share(0.8)
+    assert biased > plain + 0.15 and biased > 0.8
+
+
+@pytest.mark.parametrize(("option", "value", "message"), [
+    ("turn_bias", 1.0, "turn_bias must be in \\[0, 1\\)"), ("vehicles", -1, "vehicles must be in 0..60"),
+    ("pedestrians", 1000, "pedestrians must be in 0..400"),
+])
+def test_traffic_options_are_validated(tmp_path, option, value, message) -> None:
+    with pytest.raises(ConfigError, match=message):
+        SynthConfig(out=tmp_path, **{option: value})
