@@ -2,7 +2,8 @@
 
 ``World.step(control)`` advances a kinematic ego through a procedural town with traffic lights,
 traffic and pedestrians; ``Autopilot`` is one controller for it; ``Renderer`` draws the cameras and
-the front segmentation; ``synthesize(SynthConfig)`` drives episodes and writes them (docs/synth.md).
+the front segmentation; ``synthesize(SynthConfig)`` drives episodes and writes them;
+``eval_scenarios(EvalScenarioConfig)`` is the held-out closed-loop evaluation set (docs/synth.md).
 """
 
 from datakit.synth.autopilot import Autopilot, AutopilotConfig, SteerNoise
@@ -12,6 +13,7 @@ from datakit.synth.lights import LightTiming, TrafficLights
 from datakit.synth.render import (EVAL_WEATHER, TRAIN_WEATHERS, WEATHERS, CameraSpec, Renderer, Weather,
                                   default_cameras, front_camera, weather_named)
 from datakit.synth.route import Crossing, Route, random_route, route_through, trail
+from datakit.synth.scenario import EvalScenarioConfig, Scenario, eval_scenarios, is_terminal
 from datakit.synth.town import EVAL_TOWN_NAME, TAG, Town, build_eval_town, build_town, town_name
 from datakit.synth.traffic import NPC, TrafficConfig, Vehicle
 from datakit.synth.vehicle import Control, KinematicBicycle, VehicleParams, VehicleState
@@ -28,6 +30,7 @@ __all__ = [
     "CameraSpec", "Renderer", "Weather", "WEATHERS", "TRAIN_WEATHERS", "EVAL_WEATHER", "default_cameras",
     "front_camera", "weather_named",
     "Crossing", "Route", "random_route", "route_through", "trail",
+    "EvalScenarioConfig", "Scenario", "eval_scenarios", "is_terminal",
     "EVAL_TOWN_NAME", "TAG", "Town", "build_eval_town", "build_town", "town_name",
     "NPC", "TrafficConfig", "Vehicle",
     "Control", "KinematicBicycle", "VehicleParams", "VehicleState",
