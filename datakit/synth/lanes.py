@@ -71,6 +71,7 @@ class Piece:
     heading: np.ndarray = field(init=False)    # (N,) rad
     length: float = field(init=False)          # m
     max_curvature: float = field(init=False)   # 1/m, largest along the piece (speed planning)
+    bbox: tuple[float, float, float, float] = field(init=False)  # x0, y0, x1, y1 m of the centre line
     successors: list[int] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -84,6 +85,8 @@ class Piece:
         self.max_curvature = float((dh / np.maximum(steps, 1e-9)).max()) if len(steps) else 0.0
         if len(self.nodes) == 2:
             self.max_curvature = 0.0  # a straight segment (gradient noise aside)
+        lo, hi = self.xy.min(axis=0), self.xy.max(axis=0)
+        self.bbox = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
         # plain Python lists: scalar lookups per vehicle and step stay cheap
         self._s = self.s.tolist()
         self._x = self.xy[:, 0].tolist()

@@ -34,6 +34,7 @@ _RESELECT_M = 8.0     # m the ego moves before the static quads near it are sele
 _SKY_DIST = 400.0     # m, rays hitting the ground farther than this show sky
 _DECAL_RANGE = 60.0   # m, windows and lamps of farther objects are not drawn (a pixel or less)
 _FAR_SPLIT = 35.0     # m, ground farther than this is sampled from the half-resolution map
+_CAR_DETAIL = 35.0    # m at 128 px focal length: farther cars are one box (tyres, cabin, shadow < 2 px)
 # map pixel → half-resolution map pixel (pixel centres at integer coordinates)
 _HALF = np.array([[0.5, 0.0, -0.25], [0.0, 0.5, -0.25], [0.0, 0.0, 1.0]])
 # OpenCV camera axes (x right, y down, z forward) expressed from a camera body frame (x fwd, y left, z up)
@@ -328,6 +329,7 @@ class Renderer:
         # a pixel sooner, so their range scales with the largest focal length (256 px: 60 m as before).
         focal = max((cam.K[0, 0] for cam in self.cams), default=128.0)
         self._window_range = _DECAL_RANGE * min(1.0, focal / 128.0)
+        self._car_detail = _CAR_DETAIL * focal / 128.0
         self.gain = np.array(weather.gain)
         self._colors_half = cv2.resize(town.colors, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
         self._labels_half = np.ascontiguousarray(town.labels[::2, ::2])
@@ -456,6 +458,12 @@ class Renderer:
         if vs:
             seen = self._in_view(world, np.array([(v.x, v.y) for v in vs]), 3.5)
             vs = [v for v, ok in zip(vs, seen.tolist()) if ok]
+        far = [v for v in vs if math.hypot(v.x - ego.x, v.y - ego.y) > self._car_detail]
+        if far:   # one box each: the body's colour up to the roof
+            geo = np.array([(v.x, v.y, v.yaw, v.length, v.width, 0.0, v.height) for v in far], np.float64)
+            body = np.array([v.color for v in far], np.float64)
+            q.boxes(geo, body, body, TAG["vehicle"], 1_000_000 + np.array([v.id for v in far]))
+        vs = [v for v in vs if math.hypot(v.x - ego.x, v.y - ego.y) <= self._car_detail]
         if vs:
             x, y, yaw, ln, wd, ht = (np.array(a, np.float64) for a in zip(*((v.x, v.y, v.yaw, v.length, v.width, v.height)
                                                                           for v in vs)))

@@ -63,6 +63,7 @@ TAG = {
 }
 TAG_NAMES = {v: k for k, v in TAG.items()}
 DRIVABLE_TAGS = (TAG["road"], TAG["road_line"])
+_DRIVABLE = np.isin(np.arange(256), DRIVABLE_TAGS)   # tag → drivable, one lookup per point
 
 # Direction index → unit vector: 0 east, 1 north, 2 west, 3 south (counter-clockwise order, so
 # (d + 1) % 4 is a left turn and (d + 3) % 4 a right turn).
@@ -167,7 +168,7 @@ class Town:
 
     def is_drivable(self, xy: np.ndarray) -> np.ndarray:
         """True where world points ``xy`` (..., 2) lie on road or road markings."""
-        return np.isin(self.label_at(xy), DRIVABLE_TAGS)
+        return _DRIVABLE[self.label_at(xy)]
 
 
 def light_pole_xy(node_xy: np.ndarray, approach: int) -> tuple[float, float]:

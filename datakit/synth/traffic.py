@@ -332,8 +332,14 @@ class Traffic:
             peds_v: (K, 2) m/s, their velocities.
         """
         self._junctions(ego, t)
-        # where each pedestrian on the road is now and will be in 1.5 s: both block a path
-        peds = [tuple(p) for p in np.concatenate([peds_xy, peds_xy + peds_v * 1.5]).tolist()] if len(peds_xy) else []
+        # where each pedestrian on the road is now and will be in 1.5 s: both block a path (only those
+        # within 60 m of some vehicle can matter this step)
+        peds: list[tuple[float, float]] = []
+        if len(peds_xy) and self.vehicles:
+            pts = np.concatenate([peds_xy, peds_xy + peds_v * 1.5])
+            cars = np.array([(v.x, v.y) for v in self.vehicles])
+            near = (np.abs(pts[:, None, :] - cars[None, :, :]).max(-1) < 60.0).any(axis=1)
+            peds = [tuple(p) for p in pts[near].tolist()]
         accel = [self._accel(v, t, ego, peds) for v in self.vehicles]
         for v, acc in zip(self.vehicles, accel):
             v.braking = acc < -0.5
@@ -448,8 +454,8 @@ class Traffic:
             dx, dy = x - v.x, y - v.y
             return dx * dx + dy * dy < reach2 and dx * c + dy * s > -4.0
 
-        ego_near = near(ego.x, ego.y)
-        close = [p for p in peds if near(*p)]
+        ego_near = near(ego.x, ego.y) and self._by_plan(v, horizon, ego.x, ego.y, _CORRIDOR + 1.5)
+        close = [p for p in peds if near(*p) and self._by_plan(v, horizon, p[0], p[1], _CORRIDOR)]
         if not ego_near and not close:
             return []
         piece = self.pieces[v.plan[0]]
@@ -468,6 +474,18 @@ class Traffic:
             if math.isfinite(at):
                 out.append((at - v.length / 2 - 1.0, 0.0))
         return out
+
+    def _by_plan(self, v: Vehicle, horizon: float, x: float, y: float, reach: float) -> bool:
+        """True when (x, y) lies within ``reach`` of the bounding box of a piece of the plan ahead (cheap test)."""
+        ahead = -v.u
+        for pid in v.plan:
+            if ahead > horizon:
+                return False
+            x0, y0, x1, y1 = self.pieces[pid].bbox
+            if x0 - reach <= x <= x1 + reach and y0 - reach <= y <= y1 + reach:
+                return True
+            ahead += self.pieces[pid].length
+        return False
 
     def _path_ahead(self, v: Vehicle, horizon: float) -> tuple[np.ndarray, np.ndarray]:
         """Points (K, 2) about 1 m apart on the vehicle's plan from its centre to ``horizon``, and their arc lengths."""
@@ -548,13 +566,13 @@ class Traffic:
         if t < self._next_try:
             return
         if len(self.vehicles) >= self.cfg.vehicles:
+            self._next_try = t + self.cfg.respawn_s     # a full pool is looked at once per respawn_s
             if self.cfg.vehicles == 0 or self._leads_ahead(ego, 200.0) or self.cfg.lead_weight == 0:
                 return
             spare = [v for v in self.vehicles if math.hypot(v.x - ego.x, v.y - ego.y) > far
                      and not ((s := self.route_s(v, ego.route_s)) is not None and s > ego.route_s)]
             spot = self._spot("lead", ego) if spare else None
             if spot is None:
-                self._next_try = t + self.cfg.respawn_s
                 return
             drop = max(spare, key=lambda v: (math.hypot(v.x - ego.x, v.y - ego.y), v.id))
             self.vehicles.remove(drop)

@@ -112,6 +112,7 @@ class Pedestrians:
         self.u, self.sign, self.speed = f(), f(), f()
         self.mode = np.zeros(n, np.int64)
         self.cx, self.cy, self.c = f(), f(), f()      # crossing: start point and metres done
+        self._crossing: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None   # cache of crossing()
         lengths = np.array([s[4] for s in strips])
         for i in range(n):
             a, b, k, start, length = strips[int(rng.choice(len(strips), p=lengths / lengths.sum()))]
@@ -147,6 +148,11 @@ class Pedestrians:
 
     def crossing(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pedestrians on the road now: (indices (K,), positions (K, 2) m, velocities (K, 2) m/s)."""
+        if self._crossing is None:   # asked for by the world, the traffic and the autopilot each step
+            self._crossing = self._find_crossing()
+        return self._crossing
+
+    def _find_crossing(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         idx = np.flatnonzero(self.mode == _CROSS)
         xy = np.column_stack([self.cx[idx] + self.nx[idx] * self.c[idx], self.cy[idx] + self.ny[idx] * self.c[idx]])
         v = np.maximum(self.speed[idx], self.cfg.cross_speed)[:, None] * np.column_stack([self.nx[idx], self.ny[idx]])
@@ -162,6 +168,7 @@ class Pedestrians:
             lights: the town's lights (crossings wait for the road's red).
             vehicles: (V, 3) x, y m and speed m/s of every vehicle, the ego included.
         """
+        self._crossing = None
         if len(self) == 0:
             return
         walk = self.mode == _WALK
