@@ -71,7 +71,8 @@ class SynthConfig:
     workers: int = 1                  # processes over episodes (output does not depend on it)
     steer_noise: float = 0.0          # 1/s, steering perturbations injected (logged control stays clean); 0 off
     turn_bias: float = 0.0            # [0, 1): routes weight going straight at a junction by 1 - bias (more turns)
-    vehicles: int = 10                # other vehicles alive around the ego (ahead, oncoming, crossing)
+    vehicles: int = 6                 # other vehicles alive around the ego (ahead, oncoming, crossing); more
+                                      # traffic, more stopped frames (docs/synth.md, "Training data")
     pedestrians: int = 80             # pedestrians on the town's sidewalks
     overwrite: bool = False           # replace episode folders that already exist
 
@@ -117,6 +118,7 @@ class EpisodeSummary:
     commands: dict[int, int]          # RoadOption → frames
     lights: dict[str, int]            # light state → frames
     lead_frames: int                  # frames with a lead vehicle within range
+    stopped_frames: int = 0           # frames at which the ego stands (speed < 0.1 m/s)
 
 
 @dataclass
@@ -142,10 +144,12 @@ class SynthSummary:
         for e in self.episodes:
             commands.update(e.commands)
             infractions.update(e.infractions)
-        inf = sum(infractions.values())
+        inf = sum(infractions.get(k, 0) for k in ("collisions", "red_lights", "off_road", "lane_invasions",
+                                                    "route_deviations"))
+        stopped = sum(e.stopped_frames for e in self.episodes) / max(self.frames, 1)
         return (f"synthesised {self.frames:,} frames in {len(self.episodes)} episodes to {self.out} "
                 f"({self.frames_per_s:.0f} frames/s; commands {dict(sorted(commands.items()))}; "
-                f"autopilot infractions: {inf})")
+                f"stopped {stopped:.0%}; autopilot infractions: {inf})")
 
 
 def episode_id(seed: int, index: int) -> str:
@@ -220,7 +224,7 @@ def _write_episode_single_thread(cfg: SynthConfig, index: int,
         (tmp / sub).mkdir(parents=True)
     commands: Counter[int] = Counter()
     lights: Counter[str] = Counter()
-    lead_frames = 0
+    lead_frames = stopped = 0
     noise = SteerNoise(cfg.steer_noise, np.random.default_rng([cfg.seed, index, 1]))
     for t in range(cfg.frames):
         control = pilot(world)
@@ -241,6 +245,7 @@ def _write_episode_single_thread(cfg: SynthConfig, index: int,
         commands[record[F.COMMAND]] += 1
         lights[obs.light_state] += 1
         lead_frames += obs.lead_distance is not None
+        stopped += obs.ego.speed < 0.1
         if t + 1 < cfg.frames:
             world.step(applied)   # the log above keeps the autopilot's own control (recovery targets)
         if progress is not None:
@@ -254,7 +259,7 @@ def _write_episode_single_thread(cfg: SynthConfig, index: int,
     tmp.rename(final)
     return EpisodeSummary(name, meta["town"], meta["weather"], meta["behavior"], cfg.frames,
                           round(world.distance_m, 3), round(world.route.length, 3), world.completion,
-                          world.infractions.to_dict(), dict(commands), dict(lights), lead_frames)
+                          world.infractions.to_dict(), dict(commands), dict(lights), lead_frames, stopped)
 
 
 def _worker(args: tuple[SynthConfig, int]) -> EpisodeSummary:
