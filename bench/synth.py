@@ -6,6 +6,11 @@ and its workers, which is what one core delivers when the machine is shared (``f
 depends on the load; ``load_average_1m`` is reported with it). ``ms_per_frame`` (CPU ms) splits one episode
 into simulation (autopilot + World.step), rendering, encoding and writing.
 
+``closed_loop`` measures what closed-loop evaluation costs per step (CPU ms): ``World.step`` on the first
+evaluation scenario (20 vehicles + 20 pedestrians), the front camera alone at 64 px without
+segmentation (what a policy sees), and the autopilot (a stand-in for the policy, not counted in
+``steps_per_cpu_s`` = 1000 / (step + render)).
+
     .venv/bin/python bench/synth.py --quick        # < 1 min
     .venv/bin/python bench/synth.py --size 256 --episodes 2 --frames 500
 """
@@ -24,7 +29,7 @@ from pathlib import Path
 import cv2
 
 from datakit.schema import CAMERAS, SEG_MEMBER
-from datakit.synth import SynthConfig, make_episode, synthesize
+from datakit.synth import Autopilot, EvalScenarioConfig, SynthConfig, eval_scenarios, make_episode, synthesize
 from datakit.synth.writer import _encode
 
 TARGET_FPS = 50.0
@@ -63,6 +68,27 @@ def _breakdown(cfg: SynthConfig, frames: int, tmp: Path) -> dict[str, float]:
     return {k: round(v / frames * 1000, 3) for k, v in stages.items()}
 
 
+def _closed_loop(frames: int, size: int = 64) -> dict[str, float]:
+    """CPU ms per step of World.step (20 vehicles + 20 pedestrians), of the front camera, of the autopilot."""
+    cv2.setNumThreads(1)
+    scenario = eval_scenarios(EvalScenarioConfig(routes=1, seed=0, size=size))[0]
+    world, renderer, pilot = scenario.world(), scenario.renderer(), Autopilot()
+    step = render = control = 0.0
+    for _ in range(frames):
+        t0 = time.process_time()
+        c = pilot(world)
+        t1 = time.process_time()
+        world.step(c)
+        t2 = time.process_time()
+        renderer.render(world)
+        t3 = time.process_time()
+        control, step, render = control + t1 - t0, step + t2 - t1, render + t3 - t2
+    ms = lambda v: round(v / frames * 1000, 3)  # noqa: E731
+    return {"size": size, "vehicles": scenario.vehicles, "pedestrians": scenario.pedestrians, "frames": frames,
+            "ms_per_step": ms(step), "ms_per_render": ms(render), "ms_per_autopilot": ms(control),
+            "steps_per_cpu_s": round(frames / (step + render), 1)}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="1 episode × 150 frames (< 1 min)")
@@ -70,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=2)
     ap.add_argument("--frames", type=int, default=400)
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--closed-loop-frames", type=int, default=1500, help="steps of the closed-loop measurement")
     args = ap.parse_args(argv)
     episodes, frames = (1, 150) if args.quick else (args.episodes, args.frames)
     with tempfile.TemporaryDirectory(prefix="bench_synth_") as tmp:
@@ -83,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         cpu, wall = _cpu() - cpu0, time.perf_counter() - wall0
         total_bytes = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
         breakdown = _breakdown(cfg, min(frames, 150), Path(tmp) / "stages")
+    closed_loop = _closed_loop(300 if args.quick else args.closed_loop_frames)
     n = summary.frames
     result = {
         "frames_per_s": round(n / wall, 1),
@@ -97,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_seconds": round(cpu, 2),
         "bytes_per_frame": round(total_bytes / n),
         "ms_per_frame": breakdown,
+        "closed_loop": closed_loop,
         "target_frames_per_s": TARGET_FPS,
         "meets_target_per_core": n / cpu >= TARGET_FPS,
         "load_average_1m": round(os.getloadavg()[0], 2),
