@@ -129,7 +129,8 @@ class CollisionFilter:
 
     def update(self, t: float, x: float, y: float) -> None:
         """Forget what no longer suppresses a collision (CollisionTest.update)."""
-        if self._location is not None and math.hypot(x - self._location[0], y - self._location[1]) > COLLISION_RADIUS_M:
+        last = self._location
+        if last is not None and math.hypot(x - last[0], y - last[1]) > COLLISION_RADIUS_M:
             self._location = None
         if self._id is not None and t - self._time > MAX_ID_TIME_S:
             self._id = None
@@ -146,7 +147,8 @@ class CollisionFilter:
         """
         if actor_id is not None and actor_id == self._id:
             return False
-        if self._location is not None and math.hypot(x - self._location[0], y - self._location[1]) <= COLLISION_RADIUS_M:
+        last = self._location
+        if last is not None and math.hypot(x - last[0], y - last[1]) <= COLLISION_RADIUS_M:
             return False
         if speed < MIN_COLLISION_SPEED:
             return False

@@ -465,8 +465,8 @@ class Renderer:
             q.boxes(geo, body, body, TAG["vehicle"], 1_000_000 + np.array([v.id for v in far]))
         vs = [v for v in vs if math.hypot(v.x - ego.x, v.y - ego.y) <= self._car_detail]
         if vs:
-            x, y, yaw, ln, wd, ht = (np.array(a, np.float64) for a in zip(*((v.x, v.y, v.yaw, v.length, v.width, v.height)
-                                                                          for v in vs)))
+            rows = [(v.x, v.y, v.yaw, v.length, v.width, v.height) for v in vs]
+            x, y, yaw, ln, wd, ht = np.array(rows, np.float64).T
             body = np.array([v.color for v in vs], np.float64)
             objs = 1_000_000 + np.array([v.id for v in vs])       # stable per vehicle across frames
             c, s, n, zero = np.cos(yaw), np.sin(yaw), len(vs), np.zeros(len(vs))
@@ -474,9 +474,10 @@ class Renderer:
                             np.column_stack([x, y, yaw, ln, wd, zero + 0.35, zero + 1.0]),
                             np.column_stack([x - c * 0.35, y - s * 0.35, yaw, ln * 0.5, wd * 0.86, zero + 1.0, ht])],
                            axis=1).reshape(-1, 7)                  # per vehicle: tyres, body, cabin
-            tyres, cabin = np.broadcast_to(np.array(_TYRES, np.float64), (n, 3)), np.broadcast_to(np.array(_CABIN, np.float64), (n, 3))
-            q.boxes(geo, np.stack([tyres, body, cabin], 1).reshape(-1, 3), np.stack([tyres, body, body], 1).reshape(-1, 3),
-                    TAG["vehicle"], np.repeat(objs, 3))
+            tyres = np.broadcast_to(np.array(_TYRES, np.float64), (n, 3))
+            cabin = np.broadcast_to(np.array(_CABIN, np.float64), (n, 3))
+            sides = np.stack([tyres, body, cabin], 1).reshape(-1, 3)
+            q.boxes(geo, sides, np.stack([tyres, body, body], 1).reshape(-1, 3), TAG["vehicle"], np.repeat(objs, 3))
             fwd, left = np.column_stack([c, s]), np.column_stack([-s, c])              # (n, 2)
             centre = np.column_stack([x, y])
             corners = [(ln / 2 + 0.2, wd / 2 + 0.15), (-ln / 2 - 0.3, wd / 2 + 0.15), (-ln / 2 - 0.3, -wd / 2 - 0.15),

@@ -94,10 +94,15 @@ class Route:
         """Route arc lengths (m) at which lane piece ``piece`` starts (empty: not on the route)."""
         return self._offsets.get(piece, [])
 
+    def piece_index(self, s: float) -> tuple[int, float]:
+        """(index into ``piece_ids``, arc length along that piece) of route arc length ``s`` (clamped)."""
+        j = max(0, min(bisect.bisect_right(self.piece_s, s) - 1, len(self.piece_ids) - 1))
+        return j, max(0.0, s - self.piece_s[j])
+
     def piece_at(self, s: float) -> tuple[int, float]:
         """(lane piece id, arc length along it) of route arc length ``s`` (clamped to the route)."""
-        j = max(0, min(bisect.bisect_right(self.piece_s, s) - 1, len(self.piece_ids) - 1))
-        return self.piece_ids[j], max(0.0, s - self.piece_s[j])
+        j, u = self.piece_index(s)
+        return self.piece_ids[j], u
 
     # ---- queries -------------------------------------------------------------------------
     def index_at(self, s: float) -> int:

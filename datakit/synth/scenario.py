@@ -31,7 +31,8 @@ from datakit.synth.events import WorldEvent
 from datakit.synth.render import EVAL_WEATHER, Renderer, front_camera, weather_named
 from datakit.synth.route import Route, trail
 from datakit.synth.town import EVAL_TOWN_NAME, Town, build_eval_town, build_town, town_name
-from datakit.synth.traffic import TrafficConfig, vehicle_capacity
+from datakit.synth.pool import vehicle_capacity
+from datakit.synth.traffic import TrafficConfig
 from datakit.synth.vehicle import Control
 from datakit.synth.walkers import WalkerConfig, pedestrian_capacity
 from datakit.synth.world import World, WorldConfig

@@ -33,11 +33,11 @@ from datakit.errors import ConfigError
 from datakit.schema import ROAD_OPTION
 from datakit.synth.lanes import LaneGraph, Piece, lane_graph
 from datakit.synth.lights import TrafficLights
-from datakit.synth.route import Crossing, Route
+from datakit.synth.pool import Pool
+from datakit.synth.route import Route
 from datakit.synth.town import Town
 
-__all__ = ["TrafficConfig", "NPC", "Vehicle", "EgoState", "Traffic", "EGO_ID", "idm", "path_hit",
-           "placement_slots", "vehicle_capacity", "cross_arms"]
+__all__ = ["TrafficConfig", "NPC", "Vehicle", "EgoState", "Traffic", "EGO_ID", "idm", "path_hit"]
 
 EGO_ID = 0                     # actor id of the ego in junction bookkeeping (vehicles count up from 1)
 _HARD_DECEL = 6.0              # m/s²: a vehicle that cannot stop before a line at this braking goes through
@@ -72,7 +72,8 @@ class TrafficConfig:
                   ("cruise_range", 0.0 < self.cruise_range[0] <= self.cruise_range[1], "0 < low ≤ high m/s"),
                   ("yield_gap_s", self.yield_gap_s >= 0.0, "≥ 0 s"), ("respawn_s", self.respawn_s > 0.0, "> 0 s")]
         weights = (self.lead_weight, self.oncoming_weight, self.cross_weight)
-        checks.append(("lead_weight", min(weights) >= 0.0 and sum(weights) > 0.0, "≥ 0 with a positive sum of weights"))
+        checks.append(("lead_weight", min(weights) >= 0.0 and sum(weights) > 0.0,
+                       "≥ 0 with a positive sum of weights"))
         for name, ok, expected in checks:
             if not ok:
                 raise ConfigError(f"traffic option {name} must be {expected}, got {getattr(self, name)!r}")
@@ -166,9 +167,9 @@ class Traffic:
         start_s: m, the ego's start on its route.
         specs: vehicles to place first (kept out of the pool's count of new placements).
 
-    At the start as many vehicles are placed as fit (:func:`vehicle_capacity`); the pool places
-    the rest during the episode as room appears. :func:`~datakit.synth.scenario.eval_scenarios`
-    refuses a scenario whose vehicles do not all fit at the start.
+    At the start as many vehicles are placed as fit (:func:`~datakit.synth.pool.vehicle_capacity`);
+    the pool (``pool.py``) places the rest during the episode as room appears.
+    :func:`~datakit.synth.scenario.eval_scenarios` refuses a scenario whose vehicles do not all fit at the start.
     """
 
     def __init__(self, town: Town, route: Route, cfg: TrafficConfig, lights: TrafficLights,
@@ -177,10 +178,10 @@ class Traffic:
         self.graph: LaneGraph = lane_graph(town)
         self.pieces: list[Piece] = self.graph.pieces
         self.reverse = self.graph.chain(route.nodes[::-1])                 # the opposite lane, as pieces
-        self._reverse_at = {pid: i for i, pid in reversed(list(enumerate(self.reverse)))}
+        self.reverse_at = {pid: i for i, pid in reversed(list(enumerate(self.reverse)))}  # piece → index
         self.vehicles: list[Vehicle] = []
         self._next_id = 1
-        self._next_try = 0.0
+        self.pool = Pool(self)
         self._occupancy: dict[int, list[Vehicle]] = {}
         self._inside: dict[int, list[tuple[int, int]]] = {}
         self._approaching: dict[int, list[tuple[int, int, float, float, tuple[int, int]]]] = {}
@@ -188,7 +189,7 @@ class Traffic:
             self._add_spec(spec)
         wanted = cfg.vehicles - len(self.vehicles)
         if wanted > 0:
-            self._place_initial(wanted, start_s)
+            self.pool.place_initial(wanted, start_s)
         self._reindex()
 
     # ---- placement -----------------------------------------------------------------------
@@ -207,7 +208,8 @@ class Traffic:
         rng = self.rng
         tone = rng.integers(30, 230, 3)
         cruise = float(rng.uniform(*self.cfg.cruise_range)) if cruise is None else cruise
-        v = Vehicle(self._next_id, plan, u, cruise, speed=speed if speed >= 0 else cruise * float(rng.uniform(0.6, 1.0)),
+        speed = speed if speed >= 0 else cruise * float(rng.uniform(0.6, 1.0))
+        v = Vehicle(self._next_id, plan, u, cruise, speed=speed,
                     color=(int(tone[0]), int(tone[1]), int(tone[2])), varies_pace=self.cfg.varies_pace, target=target)
         for k, val in looks.items():
             setattr(v, k, val)
@@ -220,49 +222,13 @@ class Traffic:
     def _add_spec(self, spec: NPC) -> None:
         looks = dict(color=spec.color, length=spec.length, width=spec.width, height=spec.height,
                      varies_pace=spec.varies_pace)
-        j, u = self._route_piece(spec.s)
+        j, u = self.route.piece_index(spec.s)
         if not spec.oncoming:
             self.add(list(self.route.piece_ids[j:]), u, spec.speed, spec.cruise, **looks)
             return
         i = len(self.reverse) - 1 - j                 # the same stretch of road, the other way
         twin = self.pieces[self.reverse[i]]
         self.add(list(self.reverse[i:]), max(0.0, twin.length - u), spec.speed, spec.cruise, **looks)
-
-    def slots(self, start_s: float) -> dict[str, list[tuple[int, float, int]]]:
-        """Where vehicles can be placed at the start (see :func:`placement_slots`)."""
-        return placement_slots(self.graph, self.route, start_s, self.cfg.spacing_m)
-
-    def _cross_arms(self, c: Crossing) -> list[int]:
-        return cross_arms(self.town, self.graph, c)
-
-    def _route_piece(self, s: float) -> tuple[int, float]:
-        """(index into route.piece_ids, arc length along that piece) of route arc length ``s``."""
-        j = max(0, min(bisect.bisect_right(self.route.piece_s, s) - 1, len(self.route.piece_ids) - 1))
-        return j, max(0.0, s - self.route.piece_s[j])
-
-    def _place_initial(self, count: int, start_s: float) -> None:
-        """Place up to ``count`` vehicles (as many as :func:`vehicle_capacity` allows; the pool tops up later)."""
-        slots = self.slots(start_s)
-        roles = ("lead", "oncoming", "cross")
-        weights = dict(zip(roles, (self.cfg.lead_weight, self.cfg.oncoming_weight, self.cfg.cross_weight)))
-        leads = _lead_cap(self.route, start_s, self.cfg.lead_every_m)
-        for _ in range(count):
-            if leads <= 0:
-                slots["lead"] = []
-            live = [r for r in roles if slots[r] and weights[r] > 0] or [r for r in roles if slots[r]]
-            if not live:
-                return
-            w = np.array([max(weights[r], 1e-6) for r in live])
-            role = live[int(self.rng.choice(len(live), p=w / w.sum()))]
-            pid, u, target = slots[role].pop(int(self.rng.integers(len(slots[role]))))
-            if role == "lead":
-                leads -= 1
-                plan = list(self.route.piece_ids[self.route.piece_ids.index(pid):])
-            elif role == "oncoming":
-                plan = list(self.reverse[self._reverse_at[pid]:])
-            else:
-                plan = [pid]
-            self.add(plan, u, -1.0, target=target)
 
     # ---- queries -------------------------------------------------------------------------
     def route_s(self, v: Vehicle, near: float) -> float | None:
@@ -345,7 +311,7 @@ class Traffic:
             v.braking = acc < -0.5
             v.speed = max(0.0, v.speed + acc * dt)
             self._advance(v, v.speed * dt)
-        self._maintain(t + dt, ego)
+        self.pool.maintain(t + dt, ego)
         self._reindex()
 
     def _reindex(self) -> None:
@@ -467,7 +433,7 @@ class Traffic:
         out = []
         if ego_near:
             at = hit(_circles(ego.x, ego.y, ego.yaw))
-            if math.isfinite(at):  # the ego's speed along this vehicle's heading: following it is not braking for a wall
+            if math.isfinite(at):  # the ego's speed along this heading: following it is not braking for a wall
                 out.append((at - v.length / 2 - 1.0, max(0.0, ego.speed * math.cos(ego.yaw - v.yaw))))
         if close:
             at = hit(close)
@@ -534,189 +500,6 @@ class Traffic:
 
     def _pose(self, v: Vehicle) -> None:
         v.x, v.y, v.yaw = self.pieces[v.plan[0]].pose(v.u)
-
-    # ---- the pool ------------------------------------------------------------------------
-    def _relevant(self, v: Vehicle, ego: EgoState) -> bool:
-        """Still matters to the ego: ahead in its lane, oncoming ahead, or heading for one of its next junctions."""
-        s = self.route_s(v, ego.route_s)
-        if s is not None and ego.route_s < s < ego.route_s + 400.0:
-            return True
-        i = self._reverse_at.get(v.plan[0])
-        if i is not None:
-            j = len(self.reverse) - 1 - i
-            s_twin = self.route.piece_s[min(j + 1, len(self.route.piece_s) - 1)] - v.u
-            if s_twin > ego.route_s:
-                return True
-        if v.target >= 0:
-            heading = any(self.pieces[pid].is_connector and self.pieces[pid].node == v.target for pid in v.plan[:3])
-            ahead = any(c.node == v.target and c.s_exit > ego.route_s for c in self.route.crossings)
-            return heading and ahead
-        return False
-
-    def _maintain(self, t: float, ego: EgoState) -> None:
-        """Remove vehicles that no longer matter (out of view) and place one new vehicle per step when short.
-
-        When the pool is full but nothing is ahead in the ego's lane, the farthest vehicle out of view
-        that is not ahead in its lane gives its place to a new lead vehicle: there should always be
-        traffic to catch up with.
-        """
-        far = self.cfg.spawn_min_m
-        self.vehicles = [v for v in self.vehicles
-                         if math.hypot(v.x - ego.x, v.y - ego.y) <= far or self._relevant(v, ego)]
-        if t < self._next_try:
-            return
-        if len(self.vehicles) >= self.cfg.vehicles:
-            self._next_try = t + self.cfg.respawn_s     # a full pool is looked at once per respawn_s
-            if self.cfg.vehicles == 0 or self._leads_ahead(ego, 200.0) or self.cfg.lead_weight == 0:
-                return
-            spare = [v for v in self.vehicles if math.hypot(v.x - ego.x, v.y - ego.y) > far
-                     and not ((s := self.route_s(v, ego.route_s)) is not None and s > ego.route_s)]
-            spot = self._spot("lead", ego) if spare else None
-            if spot is None:
-                return
-            drop = max(spare, key=lambda v: (math.hypot(v.x - ego.x, v.y - ego.y), v.id))
-            self.vehicles.remove(drop)
-            self.add(*spot)
-            return
-        roles = ("lead", "oncoming", "cross")
-        w = np.array([self.cfg.lead_weight, self.cfg.oncoming_weight, self.cfg.cross_weight])
-        first = int(self.rng.choice(3, p=w / w.sum()))
-        for role in (roles[first], *(r for r in roles if r != roles[first])):
-            spot = self._spot(role, ego)
-            if spot is not None:
-                self.add(*spot)
-                return
-        self._next_try = t + self.cfg.respawn_s
-
-    def _leads_ahead(self, ego: EgoState, within: float) -> int:
-        """Vehicles ahead in the ego's lane within ``within`` m of route."""
-        return sum(1 for v in self.vehicles if (s := self.route_s(v, ego.route_s)) is not None
-                   and ego.route_s < s < ego.route_s + within)
-
-    def _free(self, pid: int, u: float) -> bool:
-        """No vehicle within ``spacing_m`` of (piece, u), counting the pieces just before and after."""
-        sp = self.cfg.spacing_m
-        for w in self.vehicles:
-            if w.plan[0] == pid and abs(w.u - u) < sp:
-                return False
-            if w.prev == pid and w.u < sp or (len(w.plan) > 1 and w.plan[1] == pid and u < sp):
-                return False
-        return True
-
-    def _out_of_view(self, pid: int, u: float, ego: EgoState) -> bool:
-        x, y, _ = self.pieces[pid].pose(u)
-        return math.hypot(x - ego.x, y - ego.y) > self.cfg.spawn_min_m
-
-    def _spot(self, role: str, ego: EgoState) -> tuple[list[int], float, float, float | None, int] | None:
-        """Where a new vehicle of ``role`` can appear out of view: ``add`` arguments, or None."""
-        rng = self.rng
-        if role == "lead" and self._leads_ahead(ego, 300.0) >= 300.0 / self.cfg.lead_every_m:
-            return None
-        if role in ("lead", "oncoming"):
-            # the nearest free spot just out of view: the ego meets it soon (a lead is caught up with)
-            jitter = float(rng.uniform(0.0, 8.0))
-            for s in (ego.route_s + jitter + np.arange(self.cfg.spawn_min_m, 300.0, 4.0)).tolist():
-                if s >= self.route.length - 10.0:
-                    break
-                j, u = self._route_piece(s)
-                pid = self.route.piece_ids[j]
-                p = self.pieces[pid]
-                if p.is_connector or not 4.0 <= u <= p.length - 4.0:
-                    continue
-                if role == "oncoming":
-                    i = len(self.reverse) - 1 - j
-                    pid, u = self.reverse[i], p.length - u
-                    plan = list(self.reverse[i:])
-                else:
-                    plan = list(self.route.piece_ids[j:])
-                if self._out_of_view(pid, u, ego) and self._free(pid, u):
-                    lo, hi = self.cfg.cruise_range
-                    # a new lead drives the slower half of the speeds, so the ego catches up with it
-                    cruise = float(rng.uniform(lo, (lo + hi) / 2)) if role == "lead" else None
-                    return plan, u, -1.0, cruise, -1
-            return None
-        ahead = [c for c in self.route.crossings if c.junction and c.s_entry > ego.route_s + 15.0][:3]
-        for c in [ahead[i] for i in rng.permutation(len(ahead))]:
-            arms = self._cross_arms(c)
-            for arm in [arms[i] for i in rng.permutation(len(arms))]:
-                found = self._upstream(arm, c.node, ego)
-                if found is not None:
-                    return found[0], found[1], -1.0, None, c.node
-        return None
-
-    def _upstream(self, arm: int, node: int, ego: EgoState) -> tuple[list[int], float] | None:
-        """A free spot out of view on the roads leading through ``arm`` into ``node`` (≤ 200 m of lane)."""
-        plan = [self.graph.segments[(arm, node)]]
-        back, here, after = 0.0, arm, node
-        while back < 200.0:
-            p = self.pieces[plan[0]]
-            for u in np.arange(p.length - 6.0, 3.0, -6.0).tolist():
-                if self._out_of_view(plan[0], u, ego) and self._free(plan[0], u):
-                    return list(plan), u
-            back += p.length
-            options = [m for _, m in sorted(self.town.neighbors[here].items()) if m != after]
-            prev = options[int(self.rng.integers(len(options)))]
-            plan = [self.graph.segments[(prev, here)], self.graph.connectors[(prev, here, after)], *plan]
-            back += self.pieces[plan[1]].length
-            here, after = prev, here
-        return None
-
-
-def cross_arms(town: Town, graph: LaneGraph, c: Crossing) -> list[int]:
-    """Neighbours of a route junction whose roads lead into it across the ego's path (not its way in or out)."""
-    ego_in, _, ego_out = graph.pieces[c.piece].nodes
-    return [m for _, m in sorted(town.neighbors[c.node].items()) if m not in (ego_in, ego_out)]
-
-
-def placement_slots(graph: LaneGraph, route: Route, start_s: float,
-                    spacing_m: float) -> dict[str, list[tuple[int, float, int]]]:
-    """Where vehicles can stand at the start, ``spacing_m`` apart: role → [(piece id, u m, target node)].
-
-    ``lead``: the ego's lane from 15 m ahead of its start; ``oncoming``: the opposite lane of the same
-    roads; ``cross``: the roads leading into each junction of the route from the side.
-    """
-    pieces, out = graph.pieces, {"lead": [], "oncoming": [], "cross": []}
-    used: set[int] = set()
-    for j, pid in enumerate(route.piece_ids):
-        p = pieces[pid]
-        if p.is_connector or pid in used:
-            continue
-        used.add(pid)
-        s0 = route.piece_s[j]
-        for u in np.arange(4.0, p.length - 3.0, spacing_m).tolist():
-            if s0 + u >= start_s + 15.0:
-                out["lead"].append((pid, u, -1))
-        twin = graph.segments[(p.nodes[1], p.nodes[0])]
-        if twin not in used:
-            used.add(twin)
-            for u in np.arange(4.0, p.length - 3.0, spacing_m).tolist():
-                if s0 + p.length - u >= start_s + 15.0:
-                    out["oncoming"].append((twin, u, -1))
-    for c in route.crossings:
-        if not c.junction:
-            continue
-        for arm in cross_arms(graph.town, graph, c):
-            pid = graph.segments[(arm, c.node)]
-            if pid in used:
-                continue
-            used.add(pid)
-            for u in np.arange(pieces[pid].length - 6.0, 3.0, -spacing_m).tolist():
-                out["cross"].append((pid, u, c.node))
-    return out
-
-
-def _lead_cap(route: Route, start_s: float, lead_every_m: float) -> int:
-    """Vehicles placed at the start ahead in the ego's lane, at most (one per ``lead_every_m``)."""
-    return max(1, int((route.length - start_s) / lead_every_m))
-
-
-def vehicle_capacity(town: Town, route: Route, start_s: float, cfg: TrafficConfig | None = None) -> int:
-    """How many vehicles :class:`Traffic` can place at the start around ``route``."""
-    cfg = cfg or TrafficConfig()
-    slots = placement_slots(lane_graph(town), route, start_s, cfg.spacing_m)
-    return (min(len(slots["lead"]), _lead_cap(route, start_s, cfg.lead_every_m)) + len(slots["oncoming"])
-            + len(slots["cross"]))
-
 
 def _straight_hit(x: float, y: float, c: float, s: float, centres: list[tuple[float, float]], horizon: float) -> float:
     """:func:`path_hit` for a straight path from (x, y) along (c, s): arc length where the corridor meets a centre."""

@@ -333,7 +333,8 @@ class World:
         box = (e.x, e.y, e.yaw, p.length, p.width)
         out: list[tuple[int | None, str]] = []
         for v in self.traffic.vehicles:
-            if abs(v.x - e.x) < 8.0 and abs(v.y - e.y) < 8.0 and _obb_overlap(box, (v.x, v.y, v.yaw, v.length, v.width)):
+            near = abs(v.x - e.x) < 8.0 and abs(v.y - e.y) < 8.0
+            if near and _obb_overlap(box, (v.x, v.y, v.yaw, v.length, v.width)):
                 out.append((v.id, "vehicle"))
         xy = self.walkers.positions()
         if len(xy):
@@ -347,8 +348,8 @@ class World:
                 out.append((int(self.walkers.ids[i]), "pedestrian"))
         if off_road:  # poles and buildings stand off the road: only then can the ego touch one
             b = self.town.static_boxes
-            near = np.flatnonzero((np.abs((b[:, 0] + b[:, 2]) / 2 - e.x) < 15.0) & (np.abs((b[:, 1] + b[:, 3]) / 2 - e.y) < 15.0))
-            for i in near.tolist():
+            cx, cy = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
+            for i in np.flatnonzero((np.abs(cx - e.x) < 15.0) & (np.abs(cy - e.y) < 15.0)).tolist():
                 x0, y0, x1, y1 = b[i]
                 if _obb_overlap(box, ((x0 + x1) / 2, (y0 + y1) / 2, 0.0, x1 - x0, y1 - y0)):
                     out.append((None, "static"))

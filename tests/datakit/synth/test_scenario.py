@@ -89,7 +89,8 @@ def test_terminal_events_follow_the_paper() -> None:
     def ev(kind: str, actor_type: str | None = None) -> WorldEvent:
         return WorldEvent(0.0, 0, 0.0, 0.0, kind, None, actor_type)
 
-    assert is_terminal(ev("off_road")) and is_terminal(ev("collision", "vehicle")) and is_terminal(ev("collision", "static"))
+    assert is_terminal(ev("off_road")) and is_terminal(ev("collision", "vehicle"))
+    assert is_terminal(ev("collision", "static"))
     assert not is_terminal(ev("collision", "pedestrian")) and not is_terminal(ev("red_light"))
     assert not is_terminal(ev("lane_invasion"))
 

@@ -10,7 +10,8 @@ import pytest
 from datakit.errors import ConfigError
 from datakit.synth import Autopilot, Route, TrafficConfig, WalkerConfig, World, WorldConfig, lane_graph, trail
 from datakit.synth.render import _OBJECT_RANGE
-from datakit.synth.traffic import EGO_ID, vehicle_capacity
+from datakit.synth.pool import vehicle_capacity
+from datakit.synth.traffic import EGO_ID
 
 from .conftest import make_world, turn_route
 
@@ -122,7 +123,7 @@ def test_nobody_enters_a_junction_the_ego_occupies(town) -> None:
 
 
 def test_capacity_limits_the_vehicles(town, long_route) -> None:
-    cap = vehicle_capacity(town, long_route, 2.0)
+    cap = vehicle_capacity(town, long_route, 2.0, TrafficConfig())
     assert 20 < cap < 200
     world = _busy(town, long_route, vehicles=cap + 50)   # a world places what fits, the pool tops up later
     assert len(world.npcs) == cap
