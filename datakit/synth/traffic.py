@@ -156,20 +156,20 @@ def path_hit(path: np.ndarray, along: np.ndarray, centres: np.ndarray, reach: fl
 
 
 class Traffic:
-    """Every other vehicle of a world.
+    """Every other vehicle of a world: how they drive (here) and where they come and go (``pool.py``).
+
+    At the start as many vehicles are placed as fit (:func:`~datakit.synth.pool.vehicle_capacity`);
+    the pool places the rest during the episode as room appears.
+    :func:`~datakit.synth.scenario.eval_scenarios` refuses a scenario whose vehicles do not all fit.
 
     Args:
         town: the town.
         route: the ego's route.
-        cfg: the pool.
+        cfg: the traffic settings (pool size, speeds, right of way).
         lights: the town's lights.
         rng: this subsystem's own random generator.
         start_s: m, the ego's start on its route.
-        specs: vehicles to place first (kept out of the pool's count of new placements).
-
-    At the start as many vehicles are placed as fit (:func:`~datakit.synth.pool.vehicle_capacity`);
-    the pool (``pool.py``) places the rest during the episode as room appears.
-    :func:`~datakit.synth.scenario.eval_scenarios` refuses a scenario whose vehicles do not all fit at the start.
+        specs: vehicles placed first on the route (they count towards ``cfg.vehicles``).
     """
 
     def __init__(self, town: Town, route: Route, cfg: TrafficConfig, lights: TrafficLights,
