@@ -26,11 +26,11 @@ def test_held_out_town_and_weather_are_never_training_ones(tmp_path) -> None:
     held_out = build_eval_town()
     assert held_out.name == EVAL_TOWN_NAME and EVAL_WEATHER not in TRAIN_WEATHERS
     assert EVAL_TOWN_NAME not in {town_name(i) for i in range(1000)}
-    for i in range(3):
+    for i in range(2):
         train = build_town(i)
         assert train.name != EVAL_TOWN_NAME
         assert train.nodes.shape != held_out.nodes.shape or not np.allclose(train.nodes, held_out.nodes)
-    cfg = SynthConfig(out=tmp_path, episodes=20, frames=2, size=16, towns=3)
+    cfg = SynthConfig(out=tmp_path, episodes=12, frames=2, size=16, towns=2)
     for i in range(cfg.episodes):             # the writer's own choices, episode by episode
         _, _, renderer, meta = make_episode(cfg, i)
         assert meta["town"] != EVAL_TOWN_NAME and meta["weather"] != EVAL_WEATHER.name

@@ -10,7 +10,7 @@ from datakit.schema import ROAD_OPTION
 from datakit.synth import NPC, Autopilot, Control, World, WorldConfig, random_route
 from datakit.synth.world import EARTH_RADIUS, GEO_REFERENCE
 
-from .conftest import make_world, straight_route, turn_route
+from .conftest import make_world, quiet, straight_route, turn_route
 
 
 def test_steering_off_the_road_is_detected(town) -> None:
@@ -98,7 +98,7 @@ def test_all_four_commands_occur_and_precede_turns(town) -> None:
     for seed in range(6):
         rng = np.random.default_rng(seed)
         route = random_route(town, rng, 600)
-        world = World(town, route, WorldConfig(), rng)
+        world = World(town, route, quiet(), rng)
         pilot = Autopilot()
         for _ in range(600):
             seen.add(world.step(pilot(world)).command)
