@@ -206,13 +206,8 @@ class LaneGraph:
         return ids
 
 
-_GRAPHS: dict[int, tuple[Town, LaneGraph]] = {}
-
-
 def lane_graph(town: Town) -> LaneGraph:
-    """The lane graph of ``town``, built once per town object and process."""
-    entry = _GRAPHS.get(id(town))
-    if entry is None or entry[0] is not town:
-        entry = (town, LaneGraph(town))   # keeping the town alive keeps its id unique
-        _GRAPHS[id(town)] = entry
-    return entry[1]
+    """The lane graph of ``town``, built once per town (kept on the town, so it goes with it)."""
+    if town._lanes is None:
+        town._lanes = LaneGraph(town)
+    return town._lanes  # type: ignore[return-value]

@@ -122,6 +122,7 @@ class Town:
     origin: tuple[float, float]           # world (x, y) of the map's top-left corner (m)
     building_xy: np.ndarray = field(init=False)  # (B, 2) building centres, for range queries
     static_boxes: np.ndarray = field(init=False)  # (S, 4) axis-aligned x0, y0, x1, y1 m of solid static objects
+    _lanes: object = field(default=None, init=False, repr=False, compare=False)  # lanes.lane_graph's cache
 
     def __post_init__(self) -> None:
         self.building_xy = np.array([((b.x0 + b.x1) / 2, (b.y0 + b.y1) / 2) for b in self.buildings]).reshape(-1, 2)
