@@ -47,6 +47,10 @@ def synth(
     = ImageFormat.jpg,
     steer_noise: Annotated[float, typer.Option(
         help="Steering perturbations per second (recovery data; the logged control stays the autopilot's).")] = 0.0,
+    turn_bias: Annotated[float, typer.Option(
+        help="In [0, 1): routes go straight at a junction with weight 1 − bias (more turns in the data).")] = 0.0,
+    vehicles: Annotated[int, typer.Option(help="Other vehicles around the ego (more traffic, more stops).")] = 6,
+    pedestrians: Annotated[int, typer.Option(help="Pedestrians on the sidewalks.")] = 80,
     workers: Annotated[int, typer.Option("--workers", "-j", help="Processes over episodes.")] = 1,
     overwrite: OverwriteOpt = False,
     progress: ProgressOpt = True,
@@ -57,7 +61,7 @@ def synth(
     cfg = run_command(lambda: SynthConfig(
         out=out, episodes=episodes, frames=frames, size=size, seed=seed, fps=fps, towns=towns,
         jpeg_quality=jpeg_quality, image_format=image_format.value, steer_noise=steer_noise,
-        workers=workers, overwrite=overwrite))
+        turn_bias=turn_bias, vehicles=vehicles, pedestrians=pedestrians, workers=workers, overwrite=overwrite))
     with ProgressBar("synth", "frames", enabled=progress) as bar:
         bar.update(completed=0, total=cfg.episodes * cfg.frames)
         summary = run_command(synthesize, cfg, progress=bar.advance)

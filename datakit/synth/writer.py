@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 import datakit
+from datakit.outputs import refuse_foreign
 from datakit.errors import ConfigError, OutputNotWritableError
 from datakit.schema import CAMERAS, EPISODE_FILE, F, MEASUREMENTS_DIR, RAW_SCHEMA_VERSION, SEG_MEMBER
 from datakit.synth.autopilot import Autopilot, AutopilotConfig, SteerNoise
@@ -281,6 +282,29 @@ def _prepare_output(cfg: SynthConfig) -> None:
         raise OutputNotWritableError(
             f"--out {cfg.out} already holds {len(existing)} of these episodes (e.g. {existing[0]}); "
             f"pass --overwrite to replace them or choose another --out/--seed")
+    # --overwrite replaces only episodes synth wrote, and a killed run's temporaries of its own shape
+    names = [episode_id(cfg.seed, i) for i in range(cfg.episodes)]
+    refuse_foreign(cfg.out, [cfg.out / n for n in existing if not _own_episode(cfg.out / n)], "replace episodes")
+    refuse_foreign(cfg.out, [t for n in names if (t := cfg.out / f".{n}.partial").exists() and not _own_partial(t)],
+                   "clear unfinished episodes")
+
+
+_EPISODE_PARTS = frozenset((*CAMERAS, SEG_MEMBER, MEASUREMENTS_DIR, EPISODE_FILE))
+
+
+def _own_episode(folder: Path) -> bool:
+    """True for an episode folder ``datakit synth`` wrote (its episode.json says so, under this id)."""
+    try:
+        meta = json.loads((folder / EPISODE_FILE).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and isinstance(meta.get("synth"), dict) and meta.get("episode_id") == folder.name \
+        and _own_partial(folder)
+
+
+def _own_partial(folder: Path) -> bool:
+    """True for a folder holding nothing but the parts of an episode synth writes."""
+    return folder.is_dir() and all(p.name in _EPISODE_PARTS for p in folder.iterdir())
 
 
 def synthesize(cfg: SynthConfig, progress: Callable[[int], None] | None = None) -> SynthSummary:

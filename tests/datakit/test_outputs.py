@@ -182,3 +182,25 @@ def test_export_zarr_refuses_to_write_into_the_dataset(dataset: Path) -> None:
     with pytest.raises(ConfigError, match="lies inside the dataset"):
         export_zarr(dataset, dataset / "x.zarr")
     assert _snapshot(dataset) == before
+
+
+# ---- synth ---------------------------------------------------------------------------------------
+
+def test_synth_overwrite_replaces_only_its_own_episodes(tmp_path: Path) -> None:
+    from datakit.synth import SynthConfig, episode_id, synthesize
+
+    cfg = dict(out=tmp_path, episodes=2, frames=3, size=32, seed=4)
+    synthesize(SynthConfig(**cfg))
+    synthesize(SynthConfig(**cfg, overwrite=True))                        # its own episodes: replaced
+    theirs = tmp_path / episode_id(4, 1)
+    (theirs / USER_FILE).write_bytes(USER_BYTES)                           # now it holds something of the user's
+    with pytest.raises(OutputNotWritableError, match="refusing to replace episodes"):
+        synthesize(SynthConfig(**cfg, overwrite=True))
+    assert (theirs / USER_FILE).read_bytes() == USER_BYTES
+    (theirs / USER_FILE).unlink()
+    partial = tmp_path / f".{episode_id(4, 0)}.partial"
+    partial.mkdir()
+    (partial / USER_FILE).write_bytes(USER_BYTES)
+    with pytest.raises(OutputNotWritableError, match="refusing to clear unfinished episodes"):
+        synthesize(SynthConfig(**cfg, overwrite=True))
+    assert (partial / USER_FILE).read_bytes() == USER_BYTES

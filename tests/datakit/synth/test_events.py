@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from datakit.schema import load_json_schema
-from datakit.schemacheck import check_measurement
+from datakit.ingest.schemacheck import check_measurement
 from datakit.synth import NPC, CollisionFilter, Control, Events, Infractions, WorldEvent
 from datakit.synth.events import COLLISION_RADIUS_M, MAX_ID_TIME_S, MIN_COLLISION_SPEED
 from datakit.synth.walkers import PEDESTRIAN_ID_BASE
