@@ -19,6 +19,9 @@ __all__ = [
     "MissingKeyError",
     "LoaderError",
     "WorkerCrashError",
+    "StaleCacheError",
+    "CacheCorruptError",
+    "RouteLogError",
     "NameCollisionError",
     "RunLockedError",
 ]
@@ -73,6 +76,19 @@ class LoaderError(DatakitError, RuntimeError):
 
 class WorkerCrashError(DatakitError, RuntimeError):
     """A worker process died (killed, out of memory); the run can be resumed."""
+
+
+class StaleCacheError(DatakitError, ValueError):
+    """An embedding cache was made from other inputs than expected; the message names each changed component."""
+
+
+class CacheCorruptError(DatakitError, IOError):
+    """An embedding cache file is missing, truncated, or differs from its manifest or record."""
+
+
+class RouteLogError(DatakitError, ValueError):
+    """A closed-loop route log (``route.json``, ``events.jsonl``, ``plan.json``) is malformed or inconsistent;
+    the message names the file, the line and every problem found."""
 
 
 class NameCollisionError(DatakitError, ValueError):

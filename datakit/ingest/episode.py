@@ -27,6 +27,7 @@ from datakit.ingest.validation import ValidationConfig, validate_episode
 from datakit.limits import DEFAULT_LIMITS, MAX_EPISODE_ID, LimitExceeded, Limits
 from datakit.safejson import finite_json
 from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, F, S, T, sample_key
+from datakit.store.frames import Col
 from datakit.store.quarantine import Quarantine
 from datakit.store.shards import PARTIAL_SUFFIX, EncodedSample, encode_sample
 from datakit.store.stats import StatsAccumulator, sample_numeric_fields
@@ -67,9 +68,18 @@ def _episode_dt(meta: dict[str, Any]) -> float:
 _EPISODE_ID = re.compile(r"[A-Za-z0-9_-]{1,%d}" % MAX_EPISODE_ID)   # schemas/episode.schema.json episode_id
 
 
-def _quarantined_episode(episode: str, source: str, meta: dict[str, Any], frames: int,
+def _relative(root: Path, source: str) -> str:
+    """``source`` relative to the raw root when it lies inside it (the ``file`` of quarantine records)."""
+    try:
+        return Path(source).resolve().relative_to(Path(root).resolve()).as_posix()
+    except (ValueError, OSError):
+        return source
+
+
+def _quarantined_episode(root: Path, episode: str, source: str, meta: dict[str, Any], frames: int,
                          problems: list[str], digest: str = "") -> EpisodeResult:
-    record = Quarantine.episode_record(episode, source, "; ".join(problems), problems, frames)
+    record = Quarantine.episode_record(episode, _relative(Path(root), source), "; ".join(problems), problems,
+                                       frames)
     return EpisodeResult(episode=episode, source=source, meta=meta, frames_seen=frames, samples=[],
                          rows=[], quarantine=[record], stats=StatsAccumulator().to_state(),
                          problems=problems, digest=digest)
@@ -159,26 +169,26 @@ def process_episode(reader: Reader, root: Path, episode: str, validation: Valida
     try:
         ep: RawEpisode = reader.read_episode(root, episode)
     except (DatakitError, OSError) as e:
-        return _quarantined_episode(episode, where, {}, 0, [f"{episode}: cannot be read ({e})"])
+        return _quarantined_episode(root, episode, where, {}, 0, [f"{episode}: cannot be read ({e})"])
     except Exception as e:  # noqa: BLE001 - no input may stop the run; the reason is recorded
-        return _quarantined_episode(episode, where, {}, 0, [f"{episode}: cannot be read ({type(e).__name__}: {e}); "
+        return _quarantined_episode(root, episode, where, {}, 0, [f"{episode}: cannot be read ({type(e).__name__}: {e}); "
                                                             f"this is a datakit bug: please report it"])
     meta = safe_meta(ep.meta)
     try:
-        return _process(ep, episode, meta, validation, targets_cfg)
+        return _process(Path(root), ep, episode, meta, validation, targets_cfg)
     except Exception as e:  # noqa: BLE001 - the episode's failure becomes its quarantine record
-        return _quarantined_episode(episode, ep.source, meta, len(ep.frames),
+        return _quarantined_episode(root, episode, ep.source, meta, len(ep.frames),
                                     [f"{episode}: could not be processed ({type(e).__name__}: {e}); "
                                      f"if the input is valid, this is a datakit bug: please report it"],
                                     content_digest(ep, None, validation.limits))
 
 
-def _process(ep: RawEpisode, episode: str, meta: dict[str, Any], validation: ValidationConfig,
+def _process(root: Path, ep: RawEpisode, episode: str, meta: dict[str, Any], validation: ValidationConfig,
              targets_cfg: TargetsConfig) -> EpisodeResult:
     limits = validation.limits
     bad_id = episode_id_problem(episode)
     if bad_id is not None:
-        return _quarantined_episode(episode, ep.source, meta, len(ep.frames), [bad_id],
+        return _quarantined_episode(root, episode, ep.source, meta, len(ep.frames), [bad_id],
                                     content_digest(ep, None, limits))
     verdict = validate_episode(ep, validation)
     if not verdict.ok:
@@ -187,7 +197,7 @@ def _process(ep: RawEpisode, episode: str, meta: dict[str, Any], validation: Val
         frame_problems = list(dict.fromkeys(p for f in ep.frames for p in f.problems))
         extra = frame_problems[:5] + ([f"… and {len(frame_problems) - 5} more frame problem(s)"]
                                       if len(frame_problems) > 5 else [])
-        return _quarantined_episode(episode, ep.source, meta, verdict.frames_seen, verdict.problems + extra,
+        return _quarantined_episode(root, episode, ep.source, meta, verdict.frames_seen, verdict.problems + extra,
                                     content_digest(ep, None, limits))
     digest = content_digest(ep, [v.data for v in verdict.frames], limits)
     quarantine: list[dict[str, Any]] = []
@@ -206,7 +216,7 @@ def _process(ep: RawEpisode, episode: str, meta: dict[str, Any], validation: Val
         targets = compute_targets([raw.measurement for _, raw, _ in valid], _episode_dt(meta),
                                   targets_cfg, meta.get("geo_reference"))
     except (SchemaError, ConfigError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
-        return _quarantined_episode(episode, ep.source, meta, verdict.frames_seen,
+        return _quarantined_episode(root, episode, ep.source, meta, verdict.frames_seen,
                                     [f"{ep.source}: targets cannot be derived ({e})"], digest)
 
     samples, rows, stats = [], [], StatsAccumulator()
@@ -224,9 +234,9 @@ def _process(ep: RawEpisode, episode: str, meta: dict[str, Any], validation: Val
             quarantine.append(Quarantine.frame_record(episode, raw.frame, v.file, v.reason, v.problems))
             continue
         samples.append(sample)
-        classes = {"branch": tgt[T.BRANCH], "command": m[F.COMMAND], "light": tgt.get(T.LIGHT),
-                   "lead_class": tgt.get(T.LEAD_CLASS)}
-        rows.append({"key": key, "episode": episode, "frame": raw.frame, "speed": tgt[T.SPEED], **classes})
+        classes = {Col.BRANCH: tgt[T.BRANCH], Col.COMMAND: m[F.COMMAND], Col.LIGHT: tgt.get(T.LIGHT),
+                   Col.LEAD_CLASS: tgt.get(T.LEAD_CLASS)}
+        rows.append({Col.KEY: key, Col.EPISODE: episode, Col.FRAME: raw.frame, Col.SPEED: tgt[T.SPEED], **classes})
         stats.add(sample_numeric_fields(m, tgt, validation.limits.max_numeric_leaves), classes)
     quarantine.sort(key=lambda r: r["frame"])
     return EpisodeResult(episode=episode, source=ep.source, meta=meta, frames_seen=verdict.frames_seen,

@@ -66,26 +66,33 @@ class ResumePlan:
     start: int = 0
     episodes: list[dict[str, Any]] = field(default_factory=list)
     shards: dict[str, list[ShardInfo]] = field(default_factory=lambda: {s: [] for s in SPLITS})
+    warnings: list[str] = field(default_factory=list)     # what the journal could not tell (shown to the user)
 
 
-def iter_journal(path: Path) -> Iterator[tuple[str, dict[str, Any]]]:
-    """``(line, record)`` of each intact journal line, in order.
+def iter_journal(path: Path, problems: list[str] | None = None) -> Iterator[tuple[str, dict[str, Any]]]:
+    """``(line, record)`` of each intact journal line, in order, up to the first line that is not.
 
-    A line cut by a crash ends the journal (everything before it is intact); a line that parses
-    but is not a record (an edited or damaged journal) is refused rather than guessed at.
-
-    Raises:
-        ConfigError: a complete line is not a journal record; the message names the line.
+    A last line cut by a crash is expected and ends the journal quietly; an unparsable line with
+    more lines after it, or a line that parses but is not a record of the documented shape (an
+    edited or damaged journal), ends it too: what follows is not trusted either, and ``problems``
+    (when given) gets one message saying so (the resumed run redoes that work).
     """
     with open(path, encoding="utf-8", errors="replace") as f:
         for n, line in enumerate(f, 1):
+            parsed = False
             try:
                 rec = json.loads(line)
-            except (ValueError, RecursionError):
-                return   # a line cut by the crash: everything before it is intact
-            if not isinstance(rec, dict) or not isinstance(rec.get("kind"), str):
-                raise ConfigError(f"{path}:{n}: not a journal record (damaged or edited); "
-                                  f"rerun with --overwrite")
+                if not isinstance(rec, dict):
+                    raise ValueError(f"a {type(rec).__name__}, not an object")
+                parsed = True
+                _check_record(rec)
+            except (ValueError, KeyError, TypeError, RecursionError) as e:
+                rest = sum(1 for _ in f)
+                if problems is not None and (rest or parsed):
+                    what = "damaged journal record" if parsed else "unparsable journal line"
+                    problems.append(f"{path}:{n}: {what} ({type(e).__name__}: {str(e)[:80]}); it and the {rest} "
+                                    f"line(s) after it are ignored, their work is redone")
+                return
             yield line, rec
 
 
@@ -102,12 +109,8 @@ def plan_resume(paths: DatasetPaths, order: list[str]) -> ResumePlan:
     """Work out what an interrupted run finished (see the module docstring)."""
     journaled: list[dict[str, Any]] = []
     shard_recs: list[ShardInfo] = []
-    for n, (_, rec) in enumerate(iter_journal(paths.journal), 1):
-        try:
-            _check_record(rec)
-        except (KeyError, TypeError, ValueError) as e:
-            raise ConfigError(f"cannot resume {paths.root}: journal record {n} is damaged ({type(e).__name__}: "
-                              f"{e}); rerun with --overwrite") from e
+    warnings: list[str] = []
+    for _, rec in iter_journal(paths.journal, warnings):
         if rec.get("kind") == "shard":
             shard_recs.append(ShardInfo.from_dict(rec["shard"]))
         elif rec.get("kind") == "episode":
@@ -138,11 +141,14 @@ def plan_resume(paths: DatasetPaths, order: list[str]) -> ResumePlan:
                 break
     plan.start = start
     plan.episodes = journaled[:start]
+    plan.warnings = warnings
     return plan
 
 
 def _check_record(rec: dict[str, Any]) -> None:
     """Raise (KeyError/TypeError/ValueError) when a journal record lacks what a resume reads from it."""
+    if not isinstance(rec.get("kind"), str):
+        raise ValueError("a record needs a kind")
     if rec["kind"] == "shard":
         info = ShardInfo.from_dict(rec["shard"])
         if not all(isinstance(v, str) for v in (info.path, info.split, info.sha256, info.offsets)):
@@ -173,14 +179,26 @@ def restart_journal(paths: DatasetPaths, plan: ResumePlan) -> None:
     os.replace(tmp, paths.journal)
 
 
+def _every_record(path: Path) -> Iterator[dict[str, Any]]:
+    """Every line of the journal that parses as an object, damaged lines skipped (for ownership only)."""
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for line in f:
+            try:
+                rec = json.loads(line)
+            except (ValueError, RecursionError):
+                continue
+            if isinstance(rec, dict):
+                yield rec
+
+
 def journal_files(paths: DatasetPaths) -> set[Path]:
     """The shard-directory files the journal proves this run family wrote: every opened or finished
     shard, its sidecar and their temporaries (names datakit writes only, see ``DatasetPaths.own_shard_file``)."""
     out: set[Path] = set()
-    for _, rec in iter_journal(paths.journal):
+    for rec in _every_record(paths.journal):    # past a damaged line too: names are checked below
+        shard = rec.get("shard") if isinstance(rec.get("shard"), dict) else {}
         rels = ([rec.get("path")] if rec.get("kind") == "open" else
-                [rec.get("shard", {}).get("path"), rec.get("shard", {}).get("offsets")] if rec.get("kind") == "shard"
-                else [])
+                [shard.get("path"), shard.get("offsets")] if rec.get("kind") == "shard" else [])
         for rel in rels:
             if not isinstance(rel, str):
                 continue

@@ -40,7 +40,7 @@ from datakit.outputs import check_apart, output_lock, refuse_foreign
 from datakit.safejson import JSONDecodeProblem, read_json_file
 from datakit.ingest.splits import SPLITS, split_by_field, split_by_fraction
 from datakit.schema import DATASET_SCHEMA_VERSION
-from datakit.store.frames import write_frames
+from datakit.store.frames import Col, write_frames
 from datakit.store.index import DatasetPaths, EpisodeEntry, load_index, write_json
 from datakit.store.quarantine import Quarantine
 from datakit.store.shards import PARTIAL_SUFFIX, EncodedSample, ShardInfo, ShardWriter
@@ -283,8 +283,8 @@ class _Run:
         rows = []
         for sample, row in zip(res.samples, res.rows):
             shard, position = self.writers[split].add(sample, res.episode)
-            rows.append({**row, "split": split, "town": town, "weather": weather,
-                         "shard": shard, "position": position})
+            rows.append({**row, Col.SPLIT: split, Col.TOWN: town, Col.WEATHER: weather,
+                         Col.SHARD: shard, Col.POSITION: position})
         entry = EpisodeEntry(split=split, town=town if isinstance(town, str) else None,
                              weather=weather if isinstance(weather, str) else None, source=res.source,
                              frames_seen=res.frames_seen, frames_ingested=len(res.samples),
@@ -447,7 +447,7 @@ def _ingest_locked(cfg: IngestConfig, paths: DatasetPaths, order: list[str], t0:
     index, quarantined = run.finalise()
     summary = _summary_from_index(cfg.out, index, time.perf_counter() - t0)
     summary.resumed_from = plan.start if cfg.resume else None
-    summary.warnings = _holdout_warnings(cfg, index["episodes"])
+    summary.warnings = plan.warnings + _holdout_warnings(cfg, index["episodes"])
     if cfg.strict and quarantined:
         raise StrictModeError(f"--strict: {index['frames_quarantined']:,} frame(s) quarantined "
                               f"({summary.episodes_quarantined} whole episode(s)); see {paths.quarantine}")

@@ -13,7 +13,7 @@ from datakit.errors import IndexMismatchError, InputNotFoundError
 from datakit.limits import DEFAULT_LIMITS, Limits
 from datakit.safejson import JSONDecodeProblem, read_json_file
 from datakit.schema import BRANCHES, COMMAND_NAMES, LEAD_CLASS_NAMES, LIGHT_NAMES, F, T
-from datakit.store.frames import load_frames
+from datakit.store.frames import Col, load_frames
 from datakit.store.index import DatasetPaths, load_index
 
 __all__ = ["HISTOGRAM_FIELDS", "MAX_LIST_LEAVES", "StatsAccumulator", "sample_numeric_fields", "load_stats",
@@ -21,7 +21,7 @@ __all__ = ["HISTOGRAM_FIELDS", "MAX_LIST_LEAVES", "StatsAccumulator", "sample_nu
            "GROUPS", "CLASSES", "ABSENT", "dataset_stats", "print_stats"]
 
 # Class histograms kept in stats.json: name → where the value comes from.
-HISTOGRAM_FIELDS: tuple[str, ...] = ("branch", "command", "light", "lead_class")
+HISTOGRAM_FIELDS: tuple[str, ...] = (Col.BRANCH, Col.COMMAND, Col.LIGHT, Col.LEAD_CLASS)
 ABSENT = "absent"    # histogram bin / label of frames whose source lacks the field (light, lead unknown)
 
 
@@ -228,16 +228,16 @@ def stats_problem(stats: Any) -> str | None:
 
 # ---- `datakit stats` ----------------------------------------------------------------------------
 
-GROUPS: tuple[str, ...] = ("split", "town", "weather", "command")   # counted per value
-CLASSES: tuple[str, ...] = ("branch", "light", "lead_class")                 # class balance, also per split
+GROUPS: tuple[str, ...] = (Col.SPLIT, Col.TOWN, Col.WEATHER, Col.COMMAND)   # counted per value
+CLASSES: tuple[str, ...] = (Col.BRANCH, Col.LIGHT, Col.LEAD_CLASS)            # class balance, also per split
 
 
 def _label(column: str, value: Any) -> str:
     """A readable label for one value of a frames.parquet column."""
     if value is None:
         return ABSENT
-    names = {"command": COMMAND_NAMES, "branch": dict(enumerate(BRANCHES)),
-             "light": dict(enumerate(LIGHT_NAMES)), "lead_class": dict(enumerate(LEAD_CLASS_NAMES))}.get(column)
+    names = {Col.COMMAND: COMMAND_NAMES, Col.BRANCH: dict(enumerate(BRANCHES)),
+             Col.LIGHT: dict(enumerate(LIGHT_NAMES)), Col.LEAD_CLASS: dict(enumerate(LEAD_CLASS_NAMES))}.get(column)
     if names is None:
         return str(value)
     return f"{value} {names[value]}" if value in names else f"{value} (unknown)"

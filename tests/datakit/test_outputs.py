@@ -204,3 +204,25 @@ def test_a_second_writer_of_one_output_is_refused_naming_the_first(tmp_path: Pat
     assert not (out / LOCK_FILE).exists()               # released and removed
     with output_lock(out, "ingest"):                    # and free again
         pass
+
+
+# ---- synth ---------------------------------------------------------------------------------------
+
+def test_synth_overwrite_replaces_only_its_own_episodes(tmp_path: Path) -> None:
+    from datakit.synth import SynthConfig, episode_id, synthesize
+
+    cfg = dict(out=tmp_path, episodes=2, frames=3, size=32, seed=4)
+    synthesize(SynthConfig(**cfg))
+    synthesize(SynthConfig(**cfg, overwrite=True))                        # its own episodes: replaced
+    theirs = tmp_path / episode_id(4, 1)
+    (theirs / USER_FILE).write_bytes(USER_BYTES)                           # now it holds something of the user's
+    with pytest.raises(OutputNotWritableError, match="refusing to replace episodes"):
+        synthesize(SynthConfig(**cfg, overwrite=True))
+    assert (theirs / USER_FILE).read_bytes() == USER_BYTES
+    (theirs / USER_FILE).unlink()
+    partial = tmp_path / f".{episode_id(4, 0)}.partial"
+    partial.mkdir()
+    (partial / USER_FILE).write_bytes(USER_BYTES)
+    with pytest.raises(OutputNotWritableError, match="refusing to clear unfinished episodes"):
+        synthesize(SynthConfig(**cfg, overwrite=True))
+    assert (partial / USER_FILE).read_bytes() == USER_BYTES

@@ -153,6 +153,7 @@ def test_unusable_episode_is_quarantined_whole(tmp_path: Path) -> None:
     summary = ingest(_cfg(root, out, val_fraction=0.0))
     (record,) = [json.loads(line) for line in (out / "quarantine.jsonl").read_text().splitlines()]
     assert record["episode"] == "nometa" and record["frame"] is None and record["frames"] == 4
+    assert record["file"] == "nometa"      # root-relative, like the file of frame records
     assert "episode.json: missing" in record["reason"]
     assert (summary.frames_seen, summary.frames_ingested, summary.frames_quarantined) == (10, 6, 4)
     assert summary.episodes_quarantined == 1
@@ -491,19 +492,23 @@ def test_resume_refuses_raw_input_that_changed_naming_the_episodes(tmp_path: Pat
     ingest(_cfg(raw, out, val_fraction=0.0, overwrite=True))           # as it is now: fine
 
 
-def test_a_damaged_journal_is_refused_not_guessed_at(raw: Path, tmp_path: Path) -> None:
+def test_a_damaged_journal_record_is_not_trusted_its_work_is_redone(raw: Path, tmp_path: Path) -> None:
+    ref = tmp_path / "ref"
+    ingest(_cfg(raw, ref))
     out = tmp_path / "ds"
     with pytest.raises(_Kill):
         ingest(_cfg(raw, out), on_shard=_interrupt_after(6))
     lines = (out / JOURNAL_FILE).read_text().splitlines()
     i = next(n for n, x in enumerate(lines) if json.loads(x)["kind"] == "episode")
     rec = json.loads(lines[i])
-    rec["samples"] = "many"
+    rec["samples"] = "many"                                        # parses, but is not a record a resume can use
     lines[i] = json.dumps(rec)
     (out / JOURNAL_FILE).write_text("\n".join(lines) + "\n")
-    with pytest.raises(ConfigError, match=r"journal record \d+ is damaged \(ValueError: samples must be an integer "
-                                          r">= 0, got 'many'\); rerun with --overwrite"):
-        ingest(_cfg(raw, out, resume=True))
+    summary = ingest(_cfg(raw, out, resume=True))
+    assert any(f":{i + 1}: damaged journal record (ValueError: samples must be an integer >= 0, got 'many'); it and "
+               f"the {len(lines) - i - 1} line(s) after it are ignored, their work is redone" in w
+               for w in summary.warnings), summary.warnings
+    assert _files(out) == _files(ref)
 
 
 @pytest.mark.parametrize("where", ["shard", "journal", "parquet"])
