@@ -16,13 +16,9 @@ quarantine and targets are ingest's job.
 
 from __future__ import annotations
 
-import gzip
-import io
 import json
 import math
 import re
-import tarfile
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Iterator
@@ -37,8 +33,10 @@ from datakit.formats.carla import (COLLECTOR_KEYS, CONVENTIONS, SPEED_NOISE_MPS,
                                    rotate_image, seg_list_png, truthy)
 from datakit.formats.jsondecode import (GZIP_MAGIC, JSONDecodeProblem, decode_jsonpickle, load_json_bytes,
                                         loads_lenient)
+from datakit.formats.tarstream import (STREAM_ERRORS, GzipCursor, Window, is_gzip, iter_shard_samples,
+                                      open_maybe_gzip, printable)
 from datakit.imagesize import declared_size, pixels_problem
-from datakit.limits import DEFAULT_LIMITS, MAX_FRAME, LimitExceeded, Limits, format_bytes, read_bytes_limited
+from datakit.limits import DEFAULT_LIMITS, MAX_FRAME, LimitExceeded, Limits, read_bytes_limited
 from datakit.schema import CAMERAS, RAW_SCHEMA_VERSION, SEG_MEMBER
 
 __all__ = ["CollectorConfig", "CollectorReader", "SHARD_NAME", "parse_shard_name", "segment", "iter_shard_samples"]
@@ -171,76 +169,6 @@ def _load_configuration(path: Path, limits: Limits = DEFAULT_LIMITS) -> tuple[di
     return value, None
 
 
-def _is_gzip(path: Path) -> bool:
-    with open(path, "rb") as f:
-        return f.read(2) == GZIP_MAGIC
-
-
-def _open_maybe_gzip(path: Path) -> BinaryIO:
-    """Open a shard, decompressing when its first bytes are the gzip magic (names lie: ``.tar`` may be gzip)."""
-    return gzip.open(path, "rb") if _is_gzip(path) else open(path, "rb")  # type: ignore[return-value]
-
-
-_STREAM_ERRORS = (tarfile.TarError, OSError, EOFError, zlib.error)   # gzip.BadGzipFile is an OSError
-
-
-def iter_shard_samples(fileobj: BinaryIO, name: str, limits: Limits = DEFAULT_LIMITS
-                       ) -> Iterator[tuple[str, dict[str, bytes], tuple[int, int], str | None, list[str]]]:
-    """Stream the samples of a tar stream: ``(key, {suffix: bytes}, (start, end), error, notes)``.
-
-    Members sharing the part of the file name before its first dot form one sample (WebDataset's
-    rule); ``(start, end)`` is the sample's byte span in the (decompressed) tar stream, headers
-    included, so it can be re-read alone. Memory stays bounded whatever the stream holds: a member
-    larger than ``limits.max_member_bytes`` is not read (the stream skips it) and ``notes`` says so;
-    a member that is a link or a special file is not read either, and noted — a sample made only
-    of such members is still yielded (with its notes), so it is counted and quarantined rather
-    than lost (issue 13 §5). A read error (truncated, corrupt gzip, bad header) ends the stream
-    with a last item ``("", {}, (0, 0), message, [])``.
-    """
-    key: str | None = None
-    members: dict[str, bytes] = {}
-    notes: list[str] = []
-    start = end = 0
-    try:
-        with tarfile.open(fileobj=fileobj, mode="r|") as tar:
-            for info in tar:
-                base = info.name.rsplit("/", 1)[-1]
-                k, _, suffix = base.partition(".")
-                if k != key:
-                    if key is not None:
-                        yield key, members, (start, end), None, notes
-                    key, members, notes, start = k, {}, [], info.offset
-                end = info.offset_data + -(-info.size // tarfile.BLOCKSIZE) * tarfile.BLOCKSIZE \
-                    if info.isfile() else info.offset_data
-                if not info.isfile():
-                    kind = "a symbolic link" if info.issym() else "a hard link" if info.islnk() else \
-                        "a directory" if info.isdir() else "a special file"
-                    notes.append(f"{name}:{_printable(info.name)}: member is {kind}, not a regular file; not read")
-                    continue
-                if info.size > limits.max_member_bytes:
-                    notes.append(f"{name}:{_printable(info.name)}: member is {format_bytes(info.size)}, larger than "
-                                 f"max_member_bytes ({format_bytes(limits.max_member_bytes)}); not read")
-                    continue
-                fobj = tar.extractfile(info)
-                data = fobj.read() if fobj is not None else b""
-                if suffix in members:
-                    notes.append(f"{name}:{_printable(info.name)}: member appears twice in the sample; the first is used")
-                    continue
-                members[suffix] = data
-    except _STREAM_ERRORS as e:
-        if key is not None:
-            yield key, members, (start, end), None, notes
-        yield "", {}, (0, 0), f"{name}: unreadable after sample {key or '(start)'}: {type(e).__name__}: {e}", []
-        return
-    if key is not None:
-        yield key, members, (start, end), None, notes
-
-
-def _printable(text: str) -> str:
-    text = text.encode("ascii", "backslashreplace").decode("ascii")
-    return text if len(text) <= 80 else text[:77] + "..."
-
-
 @dataclass
 class _Sample:
     """One shard sample with its JSON decoded (CARLA frame), before segmentation and mapping."""
@@ -291,18 +219,18 @@ def _load_sample(shard: Path, key: str, members: dict[str, bytes], notes: list[s
     m = _SAMPLE_KEY.match(key)
     problems = list(notes)
     if not m:
-        problems.append(f"{shard.name}:{_printable(key)}: sample key does not match sampleNNNNNN "
+        problems.append(f"{shard.name}:{printable(key)}: sample key does not match sampleNNNNNN "
                         f"(ASCII digits, at most {MAX_FRAME})")
     raw = None
     if _JSON not in members:
-        problems.append(f"{shard.name}:{_printable(key)}: sample has no json member")
+        problems.append(f"{shard.name}:{printable(key)}: sample has no json member")
     else:
         try:
-            value, _ = load_json_bytes(members[_JSON], f"{shard.name}:{_printable(key)}.json", limits)
+            value, _ = load_json_bytes(members[_JSON], f"{shard.name}:{printable(key)}.json", limits)
             if isinstance(value, dict):
                 raw = value
             else:
-                problems.append(f"{shard.name}:{_printable(key)}.json: expected a JSON object, got {type(value).__name__}")
+                problems.append(f"{shard.name}:{printable(key)}.json: expected a JSON object, got {type(value).__name__}")
         except JSONDecodeProblem as e:
             problems.append(str(e))
     return _Sample(shard, key, int(m["tick"]) if m else None, raw, members, problems)
@@ -388,47 +316,6 @@ def _config_files(s: _Series) -> list[Path]:
 _SHARED_PLANS: dict[tuple[Any, ...], dict[str, _Plan]] = {}
 
 
-class _Window:
-    """At most ``size`` bytes of a stream, read forward (what ``tarfile`` streams one episode's span from)."""
-
-    def __init__(self, f: Any, size: int, close: bool) -> None:
-        self._f, self._left, self._close = f, max(size, 0), close
-
-    def read(self, n: int = -1) -> bytes:
-        n = self._left if n is None or n < 0 else min(n, self._left)
-        data = self._f.read(n) if n else b""
-        self._left -= len(data)
-        return data
-
-    def __enter__(self) -> "_Window":
-        return self
-
-    def __exit__(self, *_: Any) -> None:
-        if self._close:
-            self._f.close()
-
-
-class _GzipCursor:
-    """An open gzip shard and how far into its decompressed stream it has been read."""
-
-    def __init__(self, path: Path) -> None:
-        self.path, self.pos = path, 0
-        self._f = gzip.open(path, "rb")
-
-    def read(self, n: int) -> bytes:
-        data = self._f.read(n)
-        self.pos += len(data)
-        return data
-
-    def skip_to(self, offset: int) -> None:
-        while self.pos < offset:
-            if not self.read(min(offset - self.pos, 1 << 20)):
-                raise EOFError(f"{self.path.name}: ends before byte {offset} of its tar stream")
-
-    def close(self) -> None:
-        self._f.close()
-
-
 class CollectorReader:
     """:class:`~datakit.formats.base.Reader` for collector WebDataset shards."""
 
@@ -438,7 +325,7 @@ class CollectorReader:
         self.config = config or CollectorConfig()
         self.limits = limits or DEFAULT_LIMITS
         self._plan_cache: dict[Path, dict[str, _Plan]] = {}
-        self._gz: _GzipCursor | None = None     # the open gzip shard being read, positioned after its last span
+        self._gz: GzipCursor | None = None     # the open gzip shard being read, positioned after its last span
 
     def __getstate__(self) -> dict[str, Any]:   # workers open their own files
         return {**self.__dict__, "_gz": None}
@@ -452,7 +339,7 @@ class CollectorReader:
         if not series:
             return Detection(NAME, False, "no {Town}_{Weather}_{behavior}_{NNNNNN}.tar shard found (searched recursively)")
         shards = [p for s in series for p in s.shards]
-        gz = sum(1 for p in shards if _is_gzip(p))
+        gz = sum(1 for p in shards if is_gzip(p))
         # a .tar not named like a shard carries no town/weather/behaviour and is not read: say so
         others = sorted(p.relative_to(root).as_posix() for p in root.rglob("*.tar")
                         if parse_shard_name(p.name) is None)
@@ -475,7 +362,7 @@ class CollectorReader:
         def stream() -> Iterator[tuple[_Sample, int]]:
             for shard in s.shards:
                 index = parse_shard_name(shard.name)["index"]  # type: ignore[index]
-                with _open_maybe_gzip(shard) as f:
+                with open_maybe_gzip(shard) as f:
                     for key, members, span, error, _ in iter_shard_samples(f, shard.name, self.limits):
                         if error is not None:
                             yield _Sample(shard, "unreadable", None, None, {}, [error]), index
@@ -527,16 +414,16 @@ class CollectorReader:
         and moved forward (episodes are read in order), reopened only to go back. Nothing is
         decompressed whole (issue 13 §3): memory stays bounded by what the tar reader keeps.
         """
-        if not _is_gzip(shard):
+        if not is_gzip(shard):
             f = open(shard, "rb")
             f.seek(start)
-            return _Window(f, end - start, close=True)
+            return Window(f, end - start, close=True)
         if self._gz is None or self._gz.path != shard or self._gz.pos > start:
             if self._gz is not None:
                 self._gz.close()
-            self._gz = _GzipCursor(shard)
+            self._gz = GzipCursor(shard)
         self._gz.skip_to(start)
-        return _Window(self._gz, end - start, close=False)
+        return Window(self._gz, end - start, close=False)
 
     def _samples(self, plan: _Plan) -> list[_Sample]:
         out = []
@@ -546,7 +433,7 @@ class CollectorReader:
                 continue
             try:
                 window = self._open_span(shard, *item)
-            except (*_STREAM_ERRORS, ValueError) as e:
+            except (*STREAM_ERRORS, ValueError) as e:
                 out.append(_Sample(shard, "unreadable-span", None, None, {}, [f"{shard.name}: cannot be re-read ({e})"]))
                 continue
             with window:
@@ -591,7 +478,7 @@ class CollectorReader:
             member = _IMAGE_MEMBERS.get(suffix)
             if member is None:
                 if suffix != _JSON:
-                    unmapped.add(_printable(suffix))
+                    unmapped.add(printable(suffix))
                 continue
             header = declared_size(data)
             if member not in shape:
@@ -613,7 +500,7 @@ class CollectorReader:
             frame.measurement, probs = collector_to_native(smp.raw, frame.frame, smp.tick, tick_s, convention, where,
                                                            heading, self.config.speed_noise_mps)
             frame.problems += probs
-            unmapped.update(_printable(key) for key in set(smp.raw) - COLLECTOR_KEYS)
+            unmapped.update(printable(key) for key in set(smp.raw) - COLLECTOR_KEYS)
             if "semseg" in smp.raw:
                 png, prob = seg_list_png(smp.raw["semseg"], shape.get(_FRONT), k, where, self.limits.max_image_pixels)
                 if prob:
