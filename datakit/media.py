@@ -13,8 +13,7 @@ from datakit.imagesize import declared_size, pixels_problem
 from datakit.limits import DEFAULT_LIMITS
 from datakit.schema import NUM_SEG_CLASSES
 
-__all__ = ["check_image", "decode_image", "decode_seg", "decode_gray", "is_jpeg", "jpeg_size", "jpeg_reduction",
-           "single_thread_cv"]
+__all__ = ["check_image", "decode_image", "decode_seg", "decode_gray", "jpeg_reduction", "single_thread_cv"]
 
 _CV_THREADS_SET = False
 
@@ -128,41 +127,6 @@ def decode_seg(data: bytes) -> np.ndarray:
 # a 4× smaller decode costs a fraction of a full one and is close to a full decode + area resize.
 _REDUCED_GRAY = {2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
                  8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
-_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}      # start-of-frame markers (not DHT, JPG, DAC)
-
-
-def is_jpeg(data: bytes | memoryview) -> bool:
-    """True when the bytes start like a JPEG (SOI marker)."""
-    return len(data) >= 3 and data[0] == 0xFF and data[1] == 0xD8 and data[2] == 0xFF
-
-
-def jpeg_size(data: bytes | memoryview) -> tuple[int, int] | None:
-    """``(height, width)`` px from a JPEG's start-of-frame segment, without decoding; None if not found.
-
-    Walks the marker segments from the start (a few, before the first scan); stops at the first
-    scan or at anything that is not a marker.
-    """
-    n, i = len(data), 2
-    if not is_jpeg(data):
-        return None
-    while i + 4 <= n:
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker == 0xFF:                                   # fill byte
-            i += 1
-            continue
-        if marker == 0x01 or 0xD0 <= marker <= 0xD8:         # markers without a length
-            i += 2
-            continue
-        if marker in _SOF:
-            if i + 9 > n:
-                return None
-            return (data[i + 5] << 8) | data[i + 6], (data[i + 7] << 8) | data[i + 8]
-        if marker == 0xDA:                                   # a scan before any frame header
-            return None
-        i += 2 + ((data[i + 2] << 8) | data[i + 3])
-    return None
 
 
 def jpeg_reduction(source: tuple[int, int], target: tuple[int, int]) -> int:

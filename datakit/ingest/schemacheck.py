@@ -254,7 +254,6 @@ def _compile_valid(node: dict[str, Any], root: dict[str, Any]) -> Callable[[Any]
     lo = -math.inf if lo is None else lo
     hi = math.inf if hi is None else hi
     xlo = -math.inf if xlo is None else xlo
-    isfinite = math.isfinite
 
     bound = MAX_ABS_NUMBER
 

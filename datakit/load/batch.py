@@ -151,10 +151,10 @@ def _json_fields(plan: Plan, doc: Any, row: int) -> dict[str, Any]:
     that fill their fixed-shape batch cells (a plain number for a scalar cell, else an array of
     the cell's shape)."""
     out: dict[str, Any] = {}
-    try:
-        measurement, targets = doc[S.MEASUREMENT], doc[S.TARGETS]
-    except (KeyError, TypeError) as e:
-        raise SchemaError(f"sample {plan.key(row)}: JSON lacks 'measurement'/'targets' ({e!r})") from None
+    measurement = doc.get(S.MEASUREMENT) if isinstance(doc, dict) else None
+    targets = doc.get(S.TARGETS) if isinstance(doc, dict) else None
+    if not isinstance(measurement, dict) or not isinstance(targets, dict):
+        raise SchemaError(f"sample {plan.key(row)}: JSON lacks the 'measurement'/'targets' objects")
     for name, parts, width in plan.measurement_paths:
         value = _field(measurement, parts)
         if value is None:
@@ -204,7 +204,10 @@ def load_frame(plan: Plan, row: int, decoders: list[tuple[str, Callable[[Any], n
         except ValueError as e:
             raise ShardCorruptError(f"{plan.where(row)}: sample {key} member json: "
                                     f"not valid JSON ({e}); run `datakit verify`") from e
-        out.update(_json_fields(plan, doc, row))
+        try:    # a sample JSON ingest did not write (wrong types, shapes): a corrupt sample, skippable
+            out.update(_json_fields(plan, doc, row))
+        except (SchemaError, TypeError, ValueError) as e:
+            raise ShardCorruptError(f"{plan.where(row)}: sample {key} member json: {e}; run `datakit verify`") from e
     return out
 
 

@@ -31,7 +31,9 @@ import cv2
 import numpy as np
 
 from datakit.errors import ConfigError
-from datakit.media import decode_gray, decode_image, decode_seg, jpeg_reduction, jpeg_size, single_thread_cv
+from datakit.imagesize import declared_size
+from datakit.limits import Limits
+from datakit.media import decode_gray, decode_image, decode_seg, jpeg_reduction, single_thread_cv
 
 __all__ = ["COLORS", "DECODES", "PREPROCESS_VERSION", "Preprocess"]
 
@@ -66,6 +68,25 @@ def _as_floats(name: str, value: Any) -> tuple[float, ...] | None:
     if not out or not all(math.isfinite(v) for v in out):
         raise ConfigError(f"preprocess.{name}: expected finite numbers, got {value!r}")
     return out
+
+
+_MAX_PIXELS = Limits().max_image_pixels
+
+
+def check_declared(data: Any) -> None:
+    """Refuse bytes whose image header declares more than ``Limits.max_image_pixels`` (or has none), before
+    any decoder allocates for them: a shard written by ingest never holds such an image (ingest checks
+    every header), so this guards against damaged or hand-made shards (issue 13 §3).
+
+    Raises:
+        ValueError: naming the declared size.
+    """
+    header = declared_size(data)
+    if header is None:
+        raise ValueError(f"not a decodable image ({len(data)} bytes), no PNG or JPEG header")
+    if not 0 < header.pixels <= _MAX_PIXELS:
+        raise ValueError(f"not decoded: the header declares {header.width}x{header.height} px (at most "
+                         f"{_MAX_PIXELS:,} pixels, Limits.max_image_pixels)")
 
 
 @dataclass(frozen=True)
@@ -196,8 +217,10 @@ class Preprocess:
         """Decode and preprocess one camera image: ``(H, W, C)`` ``uint8`` (C = :attr:`channels`).
 
         Raises:
-            ValueError: the bytes are not a decodable image, or the crop does not fit.
+            ValueError: the bytes are not a decodable image, declare more than ``Limits.max_image_pixels``,
+                or the crop does not fit.
         """
+        check_declared(data)
         if self.decode == "full":
             img = decode_image(data, "rgb")
             if self.color == "gray":
@@ -213,10 +236,10 @@ class Preprocess:
         """The DCT scale-down of a gray JPEG decode (1 = none): only with a resize, no crop."""
         if self.resize is None or self.crop is not None:
             return 1
-        size = jpeg_size(data)
-        if size is None:
+        header = declared_size(data)
+        if header is None or header.kind != "jpg":
             return 1
-        return jpeg_reduction(size, self.resize)         # the resize comes before any rotation
+        return jpeg_reduction((header.height, header.width), self.resize)   # the resize comes before any rotation
 
     def seg(self, data: bytes) -> np.ndarray:
         """Decode and geometrically preprocess one segmentation PNG: ``(H, W)`` ``uint8`` tags.
@@ -224,6 +247,7 @@ class Preprocess:
         Raises:
             ValueError: the bytes are not a decodable image, or the crop does not fit.
         """
+        check_declared(data)
         return self.geometry(decode_seg(data), nearest=True)
 
     def decoder(self, seg: bool = False) -> Callable[[Any], np.ndarray]:
@@ -239,19 +263,22 @@ class Preprocess:
         imdecode, frombuffer, u8 = cv2.imdecode, np.frombuffer, np.uint8
         if seg:
             def decode(data: Any) -> np.ndarray:
-                img = imdecode(frombuffer(data, u8), cv2.IMREAD_UNCHANGED) if len(data) else None
+                check_declared(data)
+                img = imdecode(frombuffer(data, u8), cv2.IMREAD_UNCHANGED)
                 if img is None or img.ndim != 2 or img.dtype != u8:
                     return decode_seg(data)        # raises the precise ValueError
                 return img
         elif self.color == "rgb":
             def decode(data: Any) -> np.ndarray:
-                img = imdecode(frombuffer(data, u8), cv2.IMREAD_COLOR_RGB) if len(data) else None
+                check_declared(data)
+                img = imdecode(frombuffer(data, u8), cv2.IMREAD_COLOR_RGB)
                 if img is None:
                     raise ValueError(f"not a decodable image ({len(data)} bytes)")
                 return img
         else:
             def decode(data: Any) -> np.ndarray:
-                img = imdecode(frombuffer(data, u8), cv2.IMREAD_GRAYSCALE) if len(data) else None
+                check_declared(data)
+                img = imdecode(frombuffer(data, u8), cv2.IMREAD_GRAYSCALE)
                 if img is None:
                     raise ValueError(f"not a decodable image ({len(data)} bytes)")
                 return img.reshape(*img.shape, 1)

@@ -3,7 +3,6 @@ and ``datakit stats`` (counts per split/town/weather/command and class balance, 
 
 from __future__ import annotations
 
-import json
 import math
 from collections import Counter
 from pathlib import Path

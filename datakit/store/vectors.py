@@ -33,7 +33,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from datakit.errors import CacheCorruptError, ConfigError, InputNotFoundError, MissingKeyError, StaleCacheError
-from datakit.store.cachekey import CACHE_FORMAT_VERSION, VECTOR_DTYPES, base_key, cache_key, describe_changes
+from datakit.store.cachekey import VECTOR_DTYPES, base_key, cache_key, describe_changes
 from datakit.store.shards import PARTIAL_SUFFIX
 
 __all__ = [

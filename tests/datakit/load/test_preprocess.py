@@ -14,7 +14,8 @@ from hypothesis import strategies as st
 
 from datakit.errors import ConfigError
 from datakit.load.preprocess import Preprocess
-from datakit.media import decode_gray, decode_image, decode_seg, jpeg_reduction, jpeg_size
+from datakit.imagesize import declared_size
+from datakit.media import decode_gray, decode_image, decode_seg, jpeg_reduction
 
 BASE = Preprocess(color="rgb", crop=(2, 3, 20, 24), resize=(16, 16), rotate=0.0, mean=(0.5, 0.4, 0.3),
                   std=(0.2, 0.2, 0.2))
@@ -139,14 +140,15 @@ def _town_jpegs(tmp_path, size=256, frames=12):
 
 @settings(max_examples=30, deadline=None)
 @given(h=st.integers(1, 300), w=st.integers(1, 300), progressive=st.booleans(), exif=st.booleans())
-def test_jpeg_size_reads_the_frame_header(h, w, progressive, exif):
+def test_declared_size_reads_the_jpeg_frame_header(h, w, progressive, exif):
     img = np.random.default_rng(h * w).integers(0, 255, (h, w, 3), dtype=np.uint8)
     data = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, int(progressive)])[1].tobytes()
     if exif:                                      # an APP1 segment before the frame header
         app1 = b"Exif\x00\x00" + bytes(200)
         data = data[:2] + b"\xff\xe1" + (len(app1) + 2).to_bytes(2, "big") + app1 + data[2:]
-    assert jpeg_size(data) == (h, w) == decode_image(data).shape[:2]
-    assert jpeg_size(data[:4]) is None and jpeg_size(b"\x89PNG\r\n\x1a\n" + bytes(30)) is None
+    header = declared_size(data)
+    assert (header.kind, header.height, header.width) == ("jpg", h, w) and decode_image(data).shape[:2] == (h, w)
+    assert declared_size(data[:4]) is None
 
 
 @settings(max_examples=60, deadline=None)
@@ -193,3 +195,13 @@ def test_reduced_decode_is_used_and_deterministic(tmp_path, monkeypatch):
     png = cv2.imencode(".png", decode_gray(data))[1].tobytes()
     flags.clear()
     assert pre.image(png).shape == (64, 64, 1) and flags == [cv2.IMREAD_GRAYSCALE]       # PNG: never reduced
+
+
+def test_the_loader_refuses_an_image_bomb_by_its_header():
+    """A damaged shard's image that declares 30000×30000 px is refused before any decoder allocates."""
+    png = bytearray(cv2.imencode(".png", np.zeros((4, 4), np.uint8))[1].tobytes())
+    png[16:24] = (30000).to_bytes(4, "big") * 2                      # IHDR width, height
+    for decode in (Preprocess().decoder(), Preprocess(color="gray").decoder(), Preprocess().decoder(seg=True),
+                   Preprocess(color="gray", resize=(8, 8)).image):
+        with pytest.raises(ValueError, match="declares 30000x30000 px"):
+            decode(bytes(png))
