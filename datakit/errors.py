@@ -19,6 +19,8 @@ __all__ = [
     "MissingKeyError",
     "LoaderError",
     "WorkerCrashError",
+    "CheckpointError",
+    "TrainingError",
 ]
 
 
@@ -71,3 +73,11 @@ class LoaderError(DatakitError, RuntimeError):
 
 class WorkerCrashError(DatakitError, RuntimeError):
     """A worker process died (killed, out of memory); the run can be resumed."""
+
+
+class CheckpointError(DatakitError, ValueError):
+    """A checkpoint or run directory is missing, truncated, corrupt, or holds another network or size."""
+
+
+class TrainingError(DatakitError, RuntimeError):
+    """Training cannot go on (a non-finite loss, a resume that would not continue the same run)."""

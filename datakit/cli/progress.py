@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import time
 from types import TracebackType
-from typing import Any
+from typing import Any, Mapping
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 __all__ = ["ProgressBar"]
 
@@ -24,16 +24,24 @@ class ProgressBar:
         rate_of: counter the rate is computed from (``None``: ``completed`` itself).
         rate_unit: how the rate is labelled (default: ``rate_of`` or ``unit``).
         enabled: ``False`` draws nothing (``--no-progress``).
-        **counters: extra integer counters shown after the count, with their initial values.
+        formats: format spec of a counter (default ``","``: integers), e.g. ``{"loss": ".4f"}``.
+        hidden: counters that feed the rate without being shown.
+        eta: also show the estimated time remaining (needs a total).
+        **counters: extra counters shown after the count, with their initial values.
     """
 
     def __init__(self, label: str, unit: str, *, rate_of: str | None = None, rate_unit: str | None = None,
-                 enabled: bool = True, **counters: int) -> None:
+                 enabled: bool = True, formats: Mapping[str, str] | None = None, hidden: tuple[str, ...] = (),
+                 eta: bool = False, **counters: float) -> None:
         self._rate_of = rate_of
         self._base: tuple[float, float] | None = None
+        formats = dict(formats or {})
         columns: list[Any] = [TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn(unit)]
-        columns += [TextColumn(f"{{task.fields[{name}]:,}} {name}") for name in counters]
+        columns += [TextColumn(f"{name} {{task.fields[{name}]:{formats[name]}}}" if name in formats
+                               else f"{{task.fields[{name}]:,}} {name}") for name in counters if name not in hidden]
         columns += [TextColumn(f"{{task.fields[rate]:,.0f}} {rate_unit or rate_of or unit}/s"), TimeElapsedColumn()]
+        if eta:
+            columns += [TextColumn("ETA"), TimeRemainingColumn()]
         self._progress = Progress(*columns, console=Console(stderr=True), disable=not enabled)
         self._task = self._progress.add_task(label, total=None, rate=0.0, **counters)
 
@@ -46,7 +54,7 @@ class ProgressBar:
             self._progress.update(self._task, visible=False)
         self._progress.__exit__(kind, err, tb)
 
-    def update(self, completed: int | None = None, total: int | None = None, **counters: int) -> None:
+    def update(self, completed: int | None = None, total: int | None = None, **counters: float) -> None:
         """Set the count (and total, and counters) and refresh the rate."""
         fields: dict[str, Any] = dict(counters)
         if completed is not None:
