@@ -12,6 +12,7 @@ import typer
 from datakit.cli import app as data_app
 from datakit.cli import set_verbose
 from pipelines.cli.models import app as models_app
+from pipelines.cli.train import app as train_app
 
 __all__ = ["app", "main"]
 
@@ -24,6 +25,7 @@ app = typer.Typer(
 )
 app.add_typer(data_app)
 app.add_typer(models_app, name="models")
+app.add_typer(train_app)
 
 
 @app.callback()

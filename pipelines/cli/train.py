@@ -1,0 +1,185 @@
+"""``datakit train-mpn`` and ``datakit train-dpn``: parse, build the stage config, run it (``docs/training.md``).
+
+Under ``torchrun --nproc-per-node N -m pipelines.cli train-… …`` every process runs the same command;
+only rank 0 draws the progress bar and prints the summary line.
+"""
+
+from __future__ import annotations
+
+import os
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any, Callable
+
+import typer
+
+from datakit.cli.common import ProgressOpt, run_command
+from datakit.cli.progress import ProgressBar
+
+__all__ = ["app"]
+
+app = typer.Typer(add_completion=False)
+
+
+class Device(str, Enum):
+    auto = "auto"
+    cpu = "cpu"
+    cuda = "cuda"
+
+
+class Optimizer(str, Enum):
+    adam = "adam"
+    adamw = "adamw"
+
+
+class Schedule(str, Enum):
+    constant = "constant"
+    cosine = "cosine"
+    plateau = "plateau"
+
+
+class ClassWeights(str, Enum):
+    none = "none"
+    stats = "stats"
+
+
+# ---- options every training command shares --------------------------------------------------------
+
+DatasetIn = Annotated[Path, typer.Argument(help="Processed dataset directory (datakit ingest).")]
+OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Run directory to write (config, metrics, checkpoints).")]
+SizeOpt = Annotated[int, typer.Option("--size", help="Side the front camera is resized to, px (paper: 256).")]
+EpochsOpt = Annotated[int, typer.Option("--epochs", help="Passes over the train split.")]
+MaxStepsOpt = Annotated[int, typer.Option("--max-steps", help="Stop after this many steps (0: --epochs decides).")]
+BatchOpt = Annotated[int, typer.Option("--batch-size", "-b", help="Windows per step and per process.")]
+LrOpt = Annotated[float, typer.Option("--lr", help="Learning rate (peak).")]
+OptimOpt = Annotated[Optimizer, typer.Option("--optimizer", help="adam or adamw.")]
+DecayOpt = Annotated[float, typer.Option("--weight-decay", help="Weight decay.")]
+ScheduleOpt = Annotated[Schedule, typer.Option("--schedule", help="constant, cosine (per step) or plateau.")]
+PatienceOpt = Annotated[int, typer.Option("--plateau-patience", help="Validations without improvement before a cut.")]
+FactorOpt = Annotated[float, typer.Option("--plateau-factor", help="lr multiplier at a plateau.")]
+ClipOpt = Annotated[float, typer.Option("--grad-clip", help="Max gradient L2 norm (0: off).")]
+SeedOpt = Annotated[int, typer.Option("--seed", help="Seed of weights, data order and every generator.")]
+WorkersOpt = Annotated[int, typer.Option("--workers", "-j", help="Loader worker processes per training process.")]
+DeviceOpt = Annotated[Device, typer.Option("--device", help="auto (CUDA if present), cpu or cuda (bf16 autocast).")]
+ThreadsOpt = Annotated[int, typer.Option("--threads", help="torch intra-op threads (0: torch's default).")]
+ValEveryOpt = Annotated[int, typer.Option("--val-every", help="Validate every N steps (0: every epoch).")]
+LogEveryOpt = Annotated[int, typer.Option("--log-every", help="Steps per metrics.jsonl line.")]
+CkptEveryOpt = Annotated[int, typer.Option("--checkpoint-every", help="Steps between checkpoints (0: at validations).")]
+KeepOpt = Annotated[int, typer.Option("--keep", help="Newest checkpoints kept (plus the best).")]
+EarlyOpt = Annotated[int, typer.Option("--early-stop", help="Stop after N validations without improvement (0: off).")]
+ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its latest checkpoint.")]
+OverwriteRunOpt = Annotated[bool, typer.Option("--overwrite", help="Replace a previous datakit run in --out.")]
+
+
+def _train_config(**options: Any) -> Any:
+    from pipelines.train.config import TrainConfig
+
+    for name in ("optimizer", "schedule", "device"):
+        options[name] = options[name].value
+    options["dataset"], options["out"] = str(options["dataset"]), str(options["out"])
+    return TrainConfig(**options)
+
+
+def _rank() -> int:
+    return int(os.environ.get("RANK", "0"))
+
+
+def _run(label: str, make: Callable[[], Any], run: Callable[..., Any], progress: bool) -> None:
+    cfg = run_command(make)
+    shown = progress and _rank() == 0
+    with ProgressBar(label, "steps", rate_of="samples", rate_unit="samples", enabled=shown, eta=True,
+                     formats={"epoch": "d", "loss": ".4g"}, hidden=("samples",), epoch=0, loss=float("nan"),
+                     samples=0) as bar:
+        def report(step: int, total: int, epoch: int, loss: float, samples: int) -> None:
+            bar.update(step, total, epoch=epoch, loss=loss, samples=samples)
+
+        summary = run_command(run, cfg, progress=report if shown else None)
+    if _rank() == 0:
+        typer.echo(summary.line())
+
+
+@app.command("train-mpn")
+def train_mpn(
+    dataset: DatasetIn,
+    out: OutOpt,
+    size: SizeOpt = 256,
+    history: Annotated[int, typer.Option("--history", help="Frames T per window (authors: 4).")] = 4,
+    frame_skip: Annotated[int, typer.Option("--frame-skip", help="Logged frames between window frames "
+                                                                 "(authors: 4).")] = 1,
+    latent_weight: Annotated[float, typer.Option("--latent-weight", help="Weight of the latent-consistency "
+                                                                         "term.")] = 0.0,
+    epochs: EpochsOpt = 100, max_steps: MaxStepsOpt = 0, batch_size: BatchOpt = 64, lr: LrOpt = 1e-3,
+    optimizer: OptimOpt = Optimizer.adam, weight_decay: DecayOpt = 0.0, schedule: ScheduleOpt = Schedule.plateau,
+    plateau_patience: PatienceOpt = 5, plateau_factor: FactorOpt = 0.95, grad_clip: ClipOpt = 0.0,
+    seed: SeedOpt = 1337, workers: WorkersOpt = 2, device: DeviceOpt = Device.auto, threads: ThreadsOpt = 0,
+    val_every: ValEveryOpt = 0, log_every: LogEveryOpt = 10, checkpoint_every: CkptEveryOpt = 0, keep: KeepOpt = 3,
+    early_stop: EarlyOpt = 0, resume: ResumeOpt = False, overwrite: OverwriteRunOpt = False,
+    progress: ProgressOpt = True,
+) -> None:
+    """Train the MPN (KARNet world model): next gray front frames from T frames and ego states, 1 − MS-SSIM."""
+    train = dict(dataset=dataset, out=out, size=size, epochs=epochs, max_steps=max_steps, batch_size=batch_size,
+                 lr=lr, optimizer=optimizer, weight_decay=weight_decay, schedule=schedule,
+                 plateau_patience=plateau_patience, plateau_factor=plateau_factor, grad_clip=grad_clip, seed=seed,
+                 workers=workers, device=device, threads=threads, val_every=val_every, log_every=log_every,
+                 checkpoint_every=checkpoint_every, keep=keep, early_stop=early_stop, resume=resume,
+                 overwrite=overwrite)
+
+    def make() -> Any:
+        from models import MPNConfig
+        from models.encoder import EncoderConfig
+        from pipelines.train.mpn import TrainMPNConfig
+
+        t = _train_config(**train)
+        try:
+            model = MPNConfig(encoder=EncoderConfig(image_size=size), latent_weight=latent_weight)
+        except ValueError as e:
+            from datakit.errors import ConfigError
+
+            raise ConfigError(f"--size {size}: {e}") from e
+        return TrainMPNConfig(train=t, history=history, frame_skip=frame_skip, model=model)
+
+    from pipelines.train.mpn import run
+
+    _run("train-mpn", make, run, progress)
+
+
+@app.command("train-dpn")
+def train_dpn(
+    dataset: DatasetIn,
+    out: OutOpt,
+    size: SizeOpt = 256,
+    heads: Annotated[str, typer.Option("--heads", help="Comma-separated heads to train: seg,lead,light.")]
+    = "seg,lead,light",
+    seg_weight: Annotated[float, typer.Option("--seg-weight", help="Weight of the segmentation loss.")] = 1.0,
+    lead_weight: Annotated[float, typer.Option("--lead-weight", help="Weight of the lead-distance loss.")] = 1.0,
+    light_weight: Annotated[float, typer.Option("--light-weight", help="Weight of the traffic-light loss.")] = 1.0,
+    class_weights: Annotated[ClassWeights, typer.Option("--class-weights", help="none, or stats: inverse "
+                                                        "frequency of lead/light classes (stats.json).")]
+    = ClassWeights.none,
+    epochs: EpochsOpt = 100, max_steps: MaxStepsOpt = 0, batch_size: BatchOpt = 64, lr: LrOpt = 1e-3,
+    optimizer: OptimOpt = Optimizer.adam, weight_decay: DecayOpt = 0.0, schedule: ScheduleOpt = Schedule.plateau,
+    plateau_patience: PatienceOpt = 5, plateau_factor: FactorOpt = 0.95, grad_clip: ClipOpt = 0.0,
+    seed: SeedOpt = 1337, workers: WorkersOpt = 2, device: DeviceOpt = Device.auto, threads: ThreadsOpt = 0,
+    val_every: ValEveryOpt = 0, log_every: LogEveryOpt = 10, checkpoint_every: CkptEveryOpt = 0, keep: KeepOpt = 3,
+    early_stop: EarlyOpt = 0, resume: ResumeOpt = False, overwrite: OverwriteRunOpt = False,
+    progress: ProgressOpt = True,
+) -> None:
+    """Train the DPN: segmentation, lead-distance and traffic-light heads on the gray front camera."""
+    train = dict(dataset=dataset, out=out, size=size, epochs=epochs, max_steps=max_steps, batch_size=batch_size,
+                 lr=lr, optimizer=optimizer, weight_decay=weight_decay, schedule=schedule,
+                 plateau_patience=plateau_patience, plateau_factor=plateau_factor, grad_clip=grad_clip, seed=seed,
+                 workers=workers, device=device, threads=threads, val_every=val_every, log_every=log_every,
+                 checkpoint_every=checkpoint_every, keep=keep, early_stop=early_stop, resume=resume,
+                 overwrite=overwrite)
+
+    def make() -> Any:
+        from pipelines.train.dpn import TrainDPNConfig
+
+        return TrainDPNConfig(train=_train_config(**train), heads=tuple(h.strip() for h in heads.split(",")
+                                                                        if h.strip()),
+                              seg_weight=seg_weight, lead_weight=lead_weight, light_weight=light_weight,
+                              class_weights=class_weights.value)
+
+    from pipelines.train.dpn import run
+
+    _run("train-dpn", make, run, progress)
