@@ -30,6 +30,7 @@ class Device(str, Enum):
 class Optimizer(str, Enum):
     adam = "adam"
     adamw = "adamw"
+    sgd = "sgd"
 
 
 class Schedule(str, Enum):
@@ -52,7 +53,7 @@ EpochsOpt = Annotated[int, typer.Option("--epochs", help="Passes over the train 
 MaxStepsOpt = Annotated[int, typer.Option("--max-steps", help="Stop after this many steps (0: --epochs decides).")]
 BatchOpt = Annotated[int, typer.Option("--batch-size", "-b", help="Windows per step and per process.")]
 LrOpt = Annotated[float, typer.Option("--lr", help="Learning rate (peak).")]
-OptimOpt = Annotated[Optimizer, typer.Option("--optimizer", help="adam or adamw.")]
+OptimOpt = Annotated[Optimizer, typer.Option("--optimizer", help="adam, adamw or sgd (momentum 0.9).")]
 DecayOpt = Annotated[float, typer.Option("--weight-decay", help="Weight decay.")]
 ScheduleOpt = Annotated[Schedule, typer.Option("--schedule", help="constant, cosine (per step) or plateau.")]
 PatienceOpt = Annotated[int, typer.Option("--plateau-patience", help="Validations without improvement before a cut.")]

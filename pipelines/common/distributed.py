@@ -67,13 +67,30 @@ def shutdown(ctx: DistContext) -> None:
 
 # ---- the model ------------------------------------------------------------------------------------
 
+class _SumOverRanks(torch.autograd.Function):
+    """``all_reduce(SUM)`` with its gradient (also a sum over ranks: every rank's loss depends on every input)."""
+
+    @staticmethod
+    def forward(ctx: Any, t: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        out = t.clone()
+        dist.all_reduce(out)
+        return out
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        out = grad.contiguous().clone()
+        dist.all_reduce(out)
+        return out
+
+
 class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
     """Batch norm whose training statistics are those of the whole global batch (all ranks), on any device.
 
-    torch's ``SyncBatchNorm`` runs on GPUs only; this one sums shifted moments with one differentiable
-    ``all_reduce`` (gloo or NCCL), so B per rank × N ranks normalise exactly like one batch of N·B. The
-    shift is the running mean (the same on every rank), which keeps E[x²] − E[x]² well conditioned.
-    Parameters and buffers have the names of ``nn.BatchNorm*d``: state dicts load into either.
+    torch's ``SyncBatchNorm`` runs on GPUs only; this one computes the global mean and then the global
+    variance about it with two differentiable sums over ranks (gloo or NCCL): B per rank × N ranks
+    normalise like one batch of N·B, as precisely as ``nn.BatchNorm`` (two passes — the one-pass
+    E[x²] − E[x]² loses digits on activations whose mean is large against their spread). Parameters and
+    buffers have the names of ``nn.BatchNorm*d``: state dicts load into either.
     """
 
     def _check_input_dim(self, input: torch.Tensor) -> None:
@@ -84,27 +101,22 @@ class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
         self._check_input_dim(x)
         if not (self.training and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
-        from torch.distributed.nn.functional import all_reduce
-
         c = x.shape[1]
         dims = [0, *range(2, x.dim())]
         view = (1, c, *([1] * (x.dim() - 2)))                      # (1, C, 1, ...) broadcasts over N, spatial
-        shift = (self.running_mean if self.running_mean is not None else torch.zeros(c, device=x.device))
-        shift = shift.detach().to(x.dtype)
-        xs = x - shift.view(view)
         n = torch.full((1,), x.numel() // c, dtype=x.dtype, device=x.device)
-        stats = all_reduce(torch.cat([xs.sum(dims), (xs * xs).sum(dims), n]))   # (2C + 1,) summed over ranks
-        count = stats[-1]
-        mean_s = stats[:c] / count                                  # mean of x − shift
-        var = (stats[c:2 * c] / count - mean_s * mean_s).clamp(min=0)          # biased, as batch norm uses
+        first = _SumOverRanks.apply(torch.cat([x.sum(dims), n]))   # (C + 1,) summed over ranks
+        count = first[-1].detach()
+        mean = first[:c] / count
+        xc = x - mean.view(view)
+        var = _SumOverRanks.apply((xc * xc).sum(dims)) / count     # biased, as batch norm normalises with
         if self.track_running_stats and self.running_mean is not None:
             with torch.no_grad():
                 self.num_batches_tracked.add_(1)
                 m = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
-                unbiased = var * (count / (count - 1).clamp(min=1))
-                self.running_mean.mul_(1 - m).add_((mean_s + shift).detach(), alpha=m)
-                self.running_var.mul_(1 - m).add_(unbiased.detach(), alpha=m)
-        y = (xs - mean_s.view(view)) * torch.rsqrt(var + self.eps).view(view)
+                self.running_mean.mul_(1 - m).add_(mean.detach(), alpha=m)
+                self.running_var.mul_(1 - m).add_(var.detach() * (count / (count - 1).clamp(min=1)), alpha=m)
+        y = xc * torch.rsqrt(var + self.eps).view(view)
         if self.affine:
             y = y * self.weight.view(view) + self.bias.view(view)
         return y
@@ -132,7 +144,7 @@ def wrap_model(model: nn.Module, ctx: DistContext, device: torch.device) -> nn.M
     model = convert_batchnorm(model, device)
     ids = [device.index] if device.type == "cuda" else None
     # The synced statistics keep batch-norm buffers equal on every rank: no per-step broadcast needed.
-    return nn.parallel.DistributedDataParallel(model, device_ids=ids, broadcast_buffers=False)
+    return nn.parallel.DistributedDataParallel(model, device_ids=ids, forward_sync_buffers=False)
 
 
 def unwrap(model: nn.Module) -> nn.Module:

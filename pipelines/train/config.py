@@ -16,7 +16,7 @@ from pipelines.common.device import DEVICES
 
 __all__ = ["TrainConfig", "OPTIMIZERS", "SCHEDULES", "MUTABLE"]
 
-OPTIMIZERS: tuple[str, ...] = ("adam", "adamw")
+OPTIMIZERS: tuple[str, ...] = ("adam", "adamw", "sgd")
 SCHEDULES: tuple[str, ...] = ("constant", "cosine", "plateau")
 
 #: Options (flattened stage-config names) a ``--resume`` may change: when to stop, how often to log,
@@ -37,7 +37,7 @@ class TrainConfig:
     max_steps: int = 0                 # stop after this many optimiser steps (0: epochs decide)
     batch_size: int = 64               # windows per step and per process (authors: 64)
     lr: float = 1e-3                   # peak learning rate (authors: 1e-3 for the perception networks)
-    optimizer: str = "adam"            # adam | adamw
+    optimizer: str = "adam"            # adam | adamw | sgd (momentum 0.9)
     weight_decay: float = 0.0          # L2 (adam) or decoupled (adamw) weight decay
     schedule: str = "plateau"          # constant | cosine (per step, to 0 at the last step) | plateau
     plateau_patience: int = 5          # validations without improvement before the lr is cut (authors: 5)

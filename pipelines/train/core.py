@@ -203,6 +203,8 @@ class _Schedule:
 
 
 def _optimizer(cfg: TrainConfig, params: Iterator[nn.Parameter]) -> torch.optim.Optimizer:
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
     cls = torch.optim.AdamW if cfg.optimizer == "adamw" else torch.optim.Adam
     return cls(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
@@ -382,7 +384,7 @@ class _Trainer:
         bad = [keys for finite, keys in ranks if not finite] or [keys for _, keys in ranks]
         keys = [k for ks in bad for k in ks]
         shown = ", ".join(keys[:8]) + (f", … ({len(keys)} windows)" if len(keys) > 8 else "")
-        values = ", ".join(f"{k} {float(v):.4g}" for k, v in terms.items())
+        values = ", ".join(f"{k} {float(v.detach()):.4g}" for k, v in terms.items())
         prev = read_pointer(self.run, "latest", missing_ok=True)
         kept = f"the last good checkpoint is {prev.relative_to(self.run.root)}" if prev else "no checkpoint was written"
         what = "the loss" if not all(f for f, _ in ranks) else "the gradient"

@@ -1,0 +1,74 @@
+"""DDP on the CPU with gloo, two processes: identical weights on both ranks after every step, and a 2 × B run
+matching a 1 × 2B run (batch norm over the global batch) within float tolerance; resume needs the same world."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+from pathlib import Path
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+from datakit.errors import ConfigError
+from pipelines.common.checkpoint import load_network, tensor_digest
+from pipelines.common.device import seed_everything
+from pipelines.common.rundir import RunDir, read_metrics
+from pipelines.train.core import train
+from pipelines.train.mpn import MPNStage
+from pipelines.train.mpn import run as run_mpn
+from tests.pipelines.train.conftest import mpn_config
+
+WINDOWS = 66         # train windows of 3 frames in the tiny dataset: one batch per epoch per rank below
+STEPS = 3
+
+
+def _cfg(dataset: Path, out: Path, batch: int, **kw):
+    # SGD: its update is linear in the gradient, so float noise stays float noise (Adam's first steps
+    # are ±lr for any gradient, and turn rounding in near-zero gradients into lr-sized differences).
+    return mpn_config(dataset, out, batch_size=batch, epochs=STEPS, val_every=1000, optimizer="sgd", lr=0.05, **kw)
+
+
+def _rank_main(rank: int, world: int, port: int, dataset: str, out: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
+                      LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    digests: list[str] = []
+    train(MPNStage(_cfg(Path(dataset), Path(out), WINDOWS // world)),
+          on_step=lambda step, net: digests.append(tensor_digest(net.state_dict())))
+    Path(out, f"digests-rank{rank}.json.tmp").write_text(json.dumps(digests))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _losses(out: Path) -> list[float]:
+    return [r["total"] for r in read_metrics(RunDir(out).metrics) if r["split"] == "train"]
+
+
+def test_two_ranks_match_one_process_with_the_double_batch(tiny_dataset: Path, tmp_path: Path) -> None:
+    two, one = tmp_path / "two", tmp_path / "one"
+    mp.spawn(_rank_main, args=(2, _free_port(), str(tiny_dataset), str(two)), nprocs=2, join=True)
+    ranks = [json.loads((two / f"digests-rank{r}.json.tmp").read_text()) for r in (0, 1)]
+    assert len(ranks[0]) == STEPS and ranks[0] == ranks[1], "the ranks' weights differ after some step"
+    doc = json.loads(RunDir(two).config.read_text())
+    assert doc["world_size"] == 2
+
+    run_mpn(_cfg(tiny_dataset, one, WINDOWS))
+    assert _losses(two) == pytest.approx(_losses(one), rel=1e-5)
+    a, b = load_network(two, "latest")[1].state_dict(), load_network(one, "latest")[1].state_dict()
+    seed_everything(1337)
+    init = MPNStage(_cfg(tiny_dataset, one, WINDOWS)).build_model().state_dict()     # what training started from
+    worst = max((float((a[k] - w).norm() / ((w - init[k]).norm() + 1e-12)), k) for k, w in b.items()
+                if w.is_floating_point() and "running" not in k)
+    # measured ≈ 2e-3 (the first conv layer; gradients agree to ~2e-6 at step 1, and three SGD steps with
+    # momentum amplify the rounding): far below any real difference such as per-rank batch statistics.
+    assert worst[0] < 1e-2, f"{worst[1]}: the runs differ by {worst[0]:.2%} of what training moved it"
+
+    with pytest.raises(ConfigError, match=r"trained with 2 process\(es\), this resume has 1"):
+        run_mpn(_cfg(tiny_dataset, two, WINDOWS // 2, resume=True))
