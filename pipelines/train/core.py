@@ -135,7 +135,8 @@ class TrainSummary:
     steps: int
     epochs: float
     stopped: str
-    samples_per_s: float
+    samples_per_s: float               # over the training loop of this session (validation excluded)
+    steady_samples_per_s: float        # the same without the first step (loader start-up, first allocations)
     seconds: float
     final: dict[str, Any] = field(default_factory=dict)
     best: dict[str, Any] = field(default_factory=dict)
@@ -311,7 +312,9 @@ class _Trainer:
     # -- the loop --
     def fit(self) -> TrainSummary:
         stopped = "epochs" if self.total == self.cfg.epochs * len(self.train_loader) else "max_steps"
-        t_start = time.perf_counter()
+        t_start = self._t_start = time.perf_counter()
+        self._first_step_s: float | None = None
+        self._first_samples = 0
         self._acc: dict[str, torch.Tensor] = {}
         self._acc_steps, self._log_t, self._log_samples = 0, time.perf_counter(), 0
         self._session_samples = 0
@@ -366,6 +369,8 @@ class _Trainer:
         n = len(batch[KEY]) * self.ctx.world_size
         self.state.samples += n
         self._session_samples += n
+        if self._first_step_s is None:          # loader start-up and first-step allocations, for steady rates
+            self._first_step_s, self._first_samples = time.perf_counter() - self._t_start, n
         self._log_samples += n
         for name, value in terms.items():
             self._acc[name] = self._acc.get(name, 0.0) + value.detach().float()
@@ -429,7 +434,7 @@ class _Trainer:
             first = {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
         names = sorted(acc)
         for k in names:                     # sums over every rank's share of the split
-            acc[k] = all_reduce_sum(acc[k].float().cpu())
+            acc[k] = all_reduce_sum(acc[k].double().cpu())     # float64: pixel counts stay exact
         metrics = self.stage.val_end(acc)
         loss = float(metrics["total"])
         s = self.state
@@ -483,6 +488,7 @@ class _Trainer:
         s, t = self.state, self.timings
         ck = t["checkpoint_s"]
         timings = {"setup_s": round(t["setup_s"], 3), "train_s": round(t["train_s"], 3), "val_s": round(t["val_s"], 3),
+                   "first_step_s": round(self._first_step_s, 3) if self._first_step_s is not None else None,
                    "checkpoints": len(ck), "checkpoint_mean_s": round(sum(ck) / len(ck), 4) if ck else None,
                    "checkpoint_max_s": round(max(ck), 4) if ck else None}
         best = {"step": s.best_step, "val_loss": s.best_val if math.isfinite(s.best_val) else None}
@@ -492,6 +498,8 @@ class _Trainer:
             stage=self.stage.name, network=self.stage.network, out=str(self.run.root), steps=s.step,
             epochs=round(s.step / max(len(self.train_loader), 1), 3), stopped=stopped,
             samples_per_s=round(self._session_samples / max(t["train_s"], 1e-9), 2),
+            steady_samples_per_s=round((self._session_samples - self._first_samples)
+                                       / max(t["train_s"] - (self._first_step_s or 0.0), 1e-9), 2),
             seconds=round(seconds, 2),
             final={"step": s.last_val_step, "val": s.last_val}, best=best, timings=timings,
             world_size=self.ctx.world_size, device=str(self.device), parameters=self.parameters)
