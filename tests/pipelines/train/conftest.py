@@ -7,7 +7,6 @@ from typing import Any
 
 import pytest
 
-import models
 from datakit.ingest import IngestConfig, ingest
 from pipelines.train.config import TrainConfig
 from pipelines.train.dpn import TrainDPNConfig
@@ -15,11 +14,6 @@ from pipelines.train.mpn import TrainMPNConfig
 from tests.datakit.factories import write_native_episode
 
 SIZE = 32            # px the tests train at (the tiny dataset is 64 px, resized by the loader)
-
-#: DPN training on the tiny dataset meets absent labels (−100): it needs models.IGNORE_INDEX == −100.
-needs_ignore_100 = pytest.mark.xfail(models.IGNORE_INDEX != -100, strict=True,
-                                     reason="models.IGNORE_INDEX is still -1 here: DPN.loss rejects the "
-                                            "loader's -100 until the models change lands on main")
 
 
 def train_options(dataset: Path, out: Path, **overrides: Any) -> TrainConfig:

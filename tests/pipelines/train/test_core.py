@@ -16,7 +16,7 @@ from pipelines.train.core import train
 from pipelines.train.dpn import run as run_dpn
 from pipelines.train.mpn import MPNStage, TrainMPNConfig
 from pipelines.train.mpn import run as run_mpn
-from tests.pipelines.train.conftest import dpn_config, mpn_config, needs_ignore_100
+from tests.pipelines.train.conftest import dpn_config, mpn_config
 
 STEPS_PER_EPOCH = 9          # 3 train episodes × (24 − 3 + 1) windows of 3 frames, batches of 8
 
@@ -118,7 +118,6 @@ def test_a_non_finite_loss_stops_with_the_step_and_the_windows(tiny_dataset: Pat
     assert read_pointer(run, "latest") == run.step_dir(4) and load_network(run.root, "latest")[0] == "mpn"
 
 
-@needs_ignore_100
 def test_dpn_overfits_a_few_batches_and_reports_its_metrics(tiny_dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     torch.manual_seed(0)
