@@ -34,7 +34,7 @@ from pipelines.common.curves import draw_curves
 from pipelines.common.device import autocast, resolve_device, rng_state, seed_everything, set_rng_state, set_threads
 from pipelines.common.distributed import (DistContext, all_gather_objects, all_reduce_sum, init_distributed,
                                           run_on_main, shutdown, unwrap, wrap_model)
-from pipelines.common.rundir import MetricsLog, RunDir, prepare_run_dir, write_json_atomic
+from pipelines.common.rundir import MetricsLog, RunDir, dataset_identity, prepare_run_dir, write_json_atomic
 from pipelines.train.config import MUTABLE, TrainConfig
 
 __all__ = ["Stage", "TrainSummary", "train", "Progress"]
@@ -239,17 +239,19 @@ class _Trainer:
 
     # -- setup: run dir, data, model, optimiser, resume --
     def setup(self) -> None:
+        """Device, data and model checks first (they write nothing), then the run directory, then the rest."""
         t0 = time.perf_counter()
         cfg, stage = self.cfg, self.stage
-        self.doc = run_on_main(lambda: prepare_run_dir(
-            Path(cfg.out), stage=stage.name, config=stage.cfg.to_dict(), dataset=cfg.dataset,
-            cache_dir=cfg.cache_dir, resume=cfg.resume, overwrite=cfg.overwrite, world_size=self.ctx.world_size,
-            mutable=MUTABLE))
         self.device = resolve_device(cfg.device, self.ctx.local_rank)
+        dataset_identity(cfg.dataset, cfg.cache_dir)          # a missing dataset is named before anything else
         seed_everything(cfg.seed)
         stage.check_data()
         self.train_loader = Loader(self._loader_cfg(stage.loader_config("train", training=True)))
         self.val_loader = Loader(self._loader_cfg(stage.loader_config(cfg.val_split, training=False)))
+        self.doc = run_on_main(lambda: prepare_run_dir(
+            Path(cfg.out), stage=stage.name, config=stage.cfg.to_dict(), dataset=cfg.dataset,
+            cache_dir=cfg.cache_dir, resume=cfg.resume, overwrite=cfg.overwrite, world_size=self.ctx.world_size,
+            mutable=MUTABLE))
         model = stage.build_model().to(self.device)
         self.parameters = sum(p.numel() for p in model.parameters())
         self.model = wrap_model(model, self.ctx, self.device)

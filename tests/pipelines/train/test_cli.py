@@ -31,7 +31,7 @@ def _error(result) -> str:
 @pytest.fixture(scope="module")
 def cli_run(tiny_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("cli") / "run"
-    result = _invoke("train-mpn", tiny_dataset, "--out", out, "--epochs", "1", *MPN)
+    result = _invoke("train-mpn", tiny_dataset, "--out", out, "--epochs", "1", *[a for a in MPN if a != "--no-progress"])
     assert result.exit_code == 0, result.output
     assert result.output.strip().splitlines()[-1].startswith("train-mpn: 9 steps (1 epochs, epochs) in ")
     assert "samples/s; val loss" in result.output and f"→ {out}" in result.output
@@ -62,6 +62,7 @@ def test_bad_inputs_are_one_line_errors(cli_run: Path, tiny_dataset: Path, no_se
     assert "split 'train' has no window of 31 frames" in line
     line = _error(_invoke("train-dpn", no_seg_dataset, "--out", tmp_path / "r3", *FAST))
     assert "has no seg_front member" in line and "--heads lead,light" in line
+    assert not (tmp_path / "r2").exists() and not (tmp_path / "r3").exists()   # refused before writing anything
     assert "--size 100" in _error(_invoke("train-mpn", tiny_dataset, "--out", tmp_path / "r4", "--size", "100",
                                           "--history", "2"))
 
