@@ -4,7 +4,8 @@ For MPN and DPN at 64 and 128 px (batch 32, one torch thread): training samples/
 stage (``pipelines.train.*.run``: loader with one worker, adapter, step, logging, a checkpoint at every
 epoch as by default; validation time excluded) against a bare loop over batches already in memory
 (forward, loss, zero_grad, backward, step — nothing else). ``ratio_to_bare_loop`` = stage ÷ bare
-(target ≥ 0.9). Also: samples/s at 256 px, the checkpoint save time, and the speedup of a 2-process
+(target ≥ 0.9), both without their first step; ``cpu_ratio_to_bare_loop`` is the same with the CPU time
+of the training process (its loader worker runs beside it), which other jobs on the machine disturb less. Also: samples/s at 256 px, the checkpoint save time, and the speedup of a 2-process
 DDP run (``torchrun``-style launch through ``python -m torch.distributed.run``) over one process at
 the same per-process batch (bounded by the machine's 2 cores). Prints one JSON object.
 
@@ -60,12 +61,17 @@ def _config(net: str, dataset: Path, out: Path, size: int, epochs: int, workers:
 
 def _stage(net: str, cfg: Any) -> dict[str, Any]:
     summary = (run_mpn if net == "mpn" else run_dpn)(cfg)
+    t = summary.timings
+    cpu = (summary.steps - 1) * BATCH / max(t["train_cpu_s"] - t["first_step_cpu_s"], 1e-9)
+    saving = (t["checkpoint_mean_s"] or 0.0) * t["checkpoints"]
+    bare_loop_like = (summary.steps - 1) * BATCH / max(t["train_s"] - t["first_step_s"] - saving, 1e-9)
     return {"samples_per_s": summary.steady_samples_per_s, "samples_per_s_with_first_step": summary.samples_per_s,
+            "samples_per_cpu_s": round(cpu, 2), "samples_per_s_without_checkpoints": round(bare_loop_like, 2),
             "steps": summary.steps, "train_s": summary.timings["train_s"],
             "checkpoint_mean_s": summary.timings["checkpoint_mean_s"], "checkpoints": summary.timings["checkpoints"]}
 
 
-def _bare(net: str, cfg: Any, steps: int) -> float:
+def _bare(net: str, cfg: Any, steps: int) -> tuple[float, float]:
     """samples/s of forward + loss + backward + Adam step over batches already in memory (same model, batch)."""
     stage = (MPNStage if net == "mpn" else DPNStage)(cfg)
     lc = stage.loader_config("train", training=True)
@@ -82,12 +88,12 @@ def _bare(net: str, cfg: Any, steps: int) -> float:
     model.train()
     for i in range(steps + 1):
         if i == 1:                                   # the first step (allocations) is left out, as in the stage's
-            t0 = time.perf_counter()                 # steady rate
+            t0, c0 = time.perf_counter(), time.process_time()                                   # steady rate
         terms = stage.loss(model, batches[i % len(batches)])
         opt.zero_grad(set_to_none=True)
         terms["total"].backward()
         opt.step()
-    return steps * BATCH / (time.perf_counter() - t0)
+    return steps * BATCH / (time.perf_counter() - t0), steps * BATCH / (time.process_time() - c0)
 
 
 def _ddp(dataset: Path, root: Path, steps: int) -> dict[str, Any]:
@@ -128,11 +134,16 @@ def main() -> None:
             for size in sizes:
                 cfg = _config(net, ds, root / f"{net}{size}", size, epochs[net])
                 stage = _stage(net, cfg)
-                bare = _bare(net, cfg, stage["steps"] - 1)
+                bare, bare_cpu = _bare(net, cfg, stage["steps"] - 1)
                 rows[f"{net}_{size}"] = {**stage, "bare_samples_per_s": round(bare, 2),
-                                         "ratio_to_bare_loop": round(stage["samples_per_s"] / bare, 3)}
+                                         "bare_samples_per_cpu_s": round(bare_cpu, 2),
+                                         "ratio_to_bare_loop": round(stage["samples_per_s"] / bare, 3),
+                                         "cpu_ratio_to_bare_loop": round(stage["samples_per_cpu_s"] / bare_cpu, 3),
+                                         "ratio_without_checkpoints": round(
+                                             stage["samples_per_s_without_checkpoints"] / bare, 3)}
         result["stages"] = rows
         result["ratio_to_bare_loop"] = {k: v["ratio_to_bare_loop"] for k, v in rows.items()}
+        result["cpu_ratio_to_bare_loop"] = {k: v["cpu_ratio_to_bare_loop"] for k, v in rows.items()}
         result["meets_target"] = all(v >= 0.9 for v in result["ratio_to_bare_loop"].values())
         if not args.quick:
             ds256 = _dataset(root, 256, episodes=3, frames=36)

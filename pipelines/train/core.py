@@ -235,7 +235,8 @@ class _Trainer:
         self.run = RunDir(Path(self.cfg.out))
         self.metrics = MetricsLog(self.run.metrics)
         self.state = _State()
-        self.timings: dict[str, Any] = {"train_s": 0.0, "val_s": 0.0, "checkpoint_s": [], "setup_s": 0.0}
+        self.timings: dict[str, Any] = {"train_s": 0.0, "val_s": 0.0, "checkpoint_s": [], "setup_s": 0.0,
+                                        "val_cpu_s": 0.0}
 
     # -- setup: run dir, data, model, optimiser, resume --
     def setup(self) -> None:
@@ -246,7 +247,10 @@ class _Trainer:
         dataset_identity(cfg.dataset, cfg.cache_dir)          # a missing dataset is named before anything else
         seed_everything(cfg.seed)
         stage.check_data()
-        self.train_loader = Loader(self._loader_cfg(stage.loader_config("train", training=True)))
+        # One endless stream over the epochs (the workers prefetch across epoch ends instead of stalling
+        # there); the loop finds each epoch's end from the loader's position.
+        train_cfg = dataclasses.replace(stage.loader_config("train", training=True), infinite=True)
+        self.train_loader = Loader(self._loader_cfg(train_cfg))
         self.val_loader = Loader(self._loader_cfg(stage.loader_config(cfg.val_split, training=False)))
         self.doc = run_on_main(lambda: prepare_run_dir(
             Path(cfg.out), stage=stage.name, config=stage.cfg.to_dict(), dataset=cfg.dataset,
@@ -305,8 +309,8 @@ class _Trainer:
             best = self.run.step_dir(self.state.best_step)
             if self.state.best_step >= 0 and best.is_dir():
                 write_pointer(self.run.best, best, step=self.state.best_step, val_loss=self.state.best_val)
-            elif read_pointer(self.run, "best", missing_ok=True) is None and self.run.best.exists():
-                self.run.best.unlink()
+            else:        # pruned by the interrupted pass after a later best: back when the replay reaches it
+                self.run.best.unlink(missing_ok=True)
 
         run_on_main(tidy)
         set_rng_state(rng)
@@ -315,23 +319,28 @@ class _Trainer:
     def fit(self) -> TrainSummary:
         stopped = "epochs" if self.total == self.cfg.epochs * len(self.train_loader) else "max_steps"
         t_start = self._t_start = time.perf_counter()
+        cpu_start = self._cpu_start = time.process_time()
         self._first_step_s: float | None = None
+        self._first_step_cpu_s = 0.0
         self._first_samples = 0
         self._acc: dict[str, torch.Tensor] = {}
         self._acc_steps, self._log_t, self._log_samples = 0, time.perf_counter(), 0
         self._session_samples = 0
         self._last_loss, self._last_rate = math.nan, 0.0
         early = False
-        while self.state.step < self.total and not early:
-            epoch = self.train_loader.epoch
-            for batch in self.train_loader:
+        epoch = self.train_loader.epoch
+        if self.state.step < self.total:
+            for batch in self.train_loader:                 # endless: stops here, at the last step
                 self._step(batch, epoch)
-                early = self._after_step(epoch, epoch_done=self.train_loader.epoch != epoch)
+                done = self.train_loader.epoch != epoch
+                early = self._after_step(epoch, epoch_done=done)
                 if early or self.state.step >= self.total:
                     break
+                epoch = self.train_loader.epoch
         if early:
             stopped = f"early stop: {self.cfg.early_stop} validations without improvement"
         self.timings["train_s"] = time.perf_counter() - t_start - self.timings["val_s"]
+        self.timings["train_cpu_s"] = time.process_time() - cpu_start - self.timings["val_cpu_s"]
         return self._finish(stopped, time.perf_counter() - t_start)
 
     def _after_step(self, epoch: int, epoch_done: bool) -> bool:
@@ -373,6 +382,7 @@ class _Trainer:
         self._session_samples += n
         if self._first_step_s is None:          # loader start-up and first-step allocations, for steady rates
             self._first_step_s, self._first_samples = time.perf_counter() - self._t_start, n
+            self._first_step_cpu_s = time.process_time() - self._cpu_start
         self._log_samples += n
         for name, value in terms.items():
             self._acc[name] = self._acc.get(name, 0.0) + value.detach().float()
@@ -421,7 +431,7 @@ class _Trainer:
         early-stopping count; the extra one at a ``--max-steps`` stop only logs and may become the best,
         so a run stopped there and resumed trains exactly as one that never stopped.
         """
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         self.net.eval()
         acc = self.stage.val_begin(self.device)
         first, rows = None, []
@@ -459,6 +469,7 @@ class _Trainer:
                         title=f"{self.stage.name} — {self.run.root.name}")
         self.net.train()
         self.timings["val_s"] += time.perf_counter() - t0
+        self.timings["val_cpu_s"] += time.process_time() - c0
         return bool(scheduled and self.cfg.early_stop and s.bad_validations >= self.cfg.early_stop)
 
     def _checkpoint(self, epoch: int) -> None:
@@ -491,6 +502,8 @@ class _Trainer:
         ck = t["checkpoint_s"]
         timings = {"setup_s": round(t["setup_s"], 3), "train_s": round(t["train_s"], 3), "val_s": round(t["val_s"], 3),
                    "first_step_s": round(self._first_step_s, 3) if self._first_step_s is not None else None,
+                   # CPU seconds of this process (not its loader workers): a rate that other jobs disturb less
+                   "train_cpu_s": round(t["train_cpu_s"], 3), "first_step_cpu_s": round(self._first_step_cpu_s, 3),
                    "checkpoints": len(ck), "checkpoint_mean_s": round(sum(ck) / len(ck), 4) if ck else None,
                    "checkpoint_max_s": round(max(ck), 4) if ck else None}
         best = {"step": s.best_step, "val_loss": s.best_val if math.isfinite(s.best_val) else None}

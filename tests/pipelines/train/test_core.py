@@ -131,3 +131,12 @@ def test_dpn_overfits_a_few_batches_and_reports_its_metrics(tiny_dataset: Path, 
     assert len(val["lead_confusion"]) == 5 and len(val["light_confusion"]) == 2
     assert 0 <= val["lead_acc"] <= 1 and 0 <= val["light_acc"] <= 1
     assert RunDir(out).sample_png(30).exists()
+
+
+def test_early_stopping_counts_validations_without_improvement(tiny_dataset: Path, tmp_path: Path) -> None:
+    # min_delta 10: only the first validation can count as an improvement, so the second one stops the run
+    cfg = mpn_config(tiny_dataset, tmp_path / "run", batch_size=24, epochs=5, early_stop=1, min_delta=10.0)
+    summary = run_mpn(cfg)
+    assert summary.steps == 6 and summary.stopped == "early stop: 1 validations without improvement"
+    assert sorted(_records(tmp_path / "run", "val")) == [3, 6]
+    assert summary.best["step"] == 3 and summary.final["step"] == 6
