@@ -67,29 +67,62 @@ def shutdown(ctx: DistContext) -> None:
 
 # ---- the model ------------------------------------------------------------------------------------
 
-class _SumOverRanks(torch.autograd.Function):
-    """``all_reduce(SUM)`` with its gradient (also a sum over ranks: every rank's loss depends on every input)."""
+def _sum_over_ranks(t: torch.Tensor) -> torch.Tensor:
+    t = t.contiguous()
+    dist.all_reduce(t)
+    return t
+
+
+class _GlobalBatchNormFn(torch.autograd.Function):
+    """Batch norm of the global batch: statistics summed over ranks, gradients as for one batch of N·B.
+
+    Forward: the global mean (one sum over ranks), then the global variance about it (a second one:
+    two passes keep the digits that E[x²] − E[x]² loses), then the fused ``F.batch_norm`` kernel with
+    those statistics. Backward (as torch's ``SyncBatchNorm``): Σ dy and Σ dy·x̂ summed over ranks (one
+    collective), dx = w·invstd·(dy − mean(dy) − x̂·mean(dy·x̂)); dw, db stay local (DDP averages them).
+    """
 
     @staticmethod
-    def forward(ctx: Any, t: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
-        out = t.clone()
-        dist.all_reduce(out)
-        return out
+    def forward(ctx: Any, x: torch.Tensor, weight: torch.Tensor | None, bias: torch.Tensor | None,
+                eps: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:  # type: ignore[override]
+        c = x.shape[1]
+        dims = [0, *range(2, x.dim())]
+        view = (1, c, *([1] * (x.dim() - 2)))                      # (1, C, 1, ...) broadcasts over N, spatial
+        first = _sum_over_ranks(torch.cat([x.sum(dims), x.new_full((1,), x.numel() // c)]))   # (C + 1,)
+        count = first[-1]
+        mean = first[:c] / count
+        xc = x - mean.view(view)
+        var = _sum_over_ranks((xc * xc).sum(dims)) / count           # biased, as batch norm normalises with
+        invstd = torch.rsqrt(var + eps)
+        y = xc.mul_(invstd.view(view))                               # x̂, in place of xc
+        ctx.save_for_backward(y, invstd, weight)
+        ctx.mark_non_differentiable(mean, var, count)
+        ctx.count, ctx.has_weight, ctx.has_bias = count, weight is not None, bias is not None
+        if weight is not None:
+            y = y * weight.view(view)
+        if bias is not None:
+            y = y + bias.view(view)
+        return y, mean, var, count
 
     @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
-        out = grad.contiguous().clone()
-        dist.all_reduce(out)
-        return out
+    def backward(ctx: Any, gy: torch.Tensor, *_: Any) -> tuple[Any, ...]:  # type: ignore[override]
+        xhat, invstd, weight = ctx.saved_tensors
+        c = gy.shape[1]
+        dims = [0, *range(2, gy.dim())]
+        view = (1, c, *([1] * (gy.dim() - 2)))
+        sum_g, sum_gx = gy.sum(dims), (gy * xhat).sum(dims)         # this rank's Σ dy, Σ dy·x̂
+        both = _sum_over_ranks(torch.cat([sum_g, sum_gx]))
+        scale = invstd if weight is None else invstd * weight
+        dx = (gy - (both[:c] / ctx.count).view(view) - xhat * (both[c:] / ctx.count).view(view)) * scale.view(view)
+        return dx, (sum_gx if ctx.has_weight else None), (sum_g if ctx.has_bias else None), None
 
 
 class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
     """Batch norm whose training statistics are those of the whole global batch (all ranks), on any device.
 
-    torch's ``SyncBatchNorm`` runs on GPUs only; this one computes the global mean and then the global
-    variance about it with two differentiable sums over ranks (gloo or NCCL): B per rank × N ranks
-    normalise like one batch of N·B, as precisely as ``nn.BatchNorm`` (two passes — the one-pass
-    E[x²] − E[x]² loses digits on activations whose mean is large against their spread). Parameters and
+    torch's ``SyncBatchNorm`` runs on GPUs only (its kernels have no CPU version); this one is the same
+    computation with ``all_reduce`` (gloo or NCCL): B per rank × N ranks normalise like one batch of N·B,
+    with the global variance computed about the global mean (:class:`_GlobalBatchNormFn`). Parameters and
     buffers have the names of ``nn.BatchNorm*d``: state dicts load into either.
     """
 
@@ -101,24 +134,13 @@ class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
         self._check_input_dim(x)
         if not (self.training and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
-        c = x.shape[1]
-        dims = [0, *range(2, x.dim())]
-        view = (1, c, *([1] * (x.dim() - 2)))                      # (1, C, 1, ...) broadcasts over N, spatial
-        n = torch.full((1,), x.numel() // c, dtype=x.dtype, device=x.device)
-        first = _SumOverRanks.apply(torch.cat([x.sum(dims), n]))   # (C + 1,) summed over ranks
-        count = first[-1].detach()
-        mean = first[:c] / count
-        xc = x - mean.view(view)
-        var = _SumOverRanks.apply((xc * xc).sum(dims)) / count     # biased, as batch norm normalises with
+        y, mean, var, count = _GlobalBatchNormFn.apply(x, self.weight, self.bias, self.eps)
         if self.track_running_stats and self.running_mean is not None:
             with torch.no_grad():
                 self.num_batches_tracked.add_(1)
                 m = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
-                self.running_mean.mul_(1 - m).add_(mean.detach(), alpha=m)
-                self.running_var.mul_(1 - m).add_(var.detach() * (count / (count - 1).clamp(min=1)), alpha=m)
-        y = xc * torch.rsqrt(var + self.eps).view(view)
-        if self.affine:
-            y = y * self.weight.view(view) + self.bias.view(view)
+                self.running_mean.mul_(1 - m).add_(mean, alpha=m)
+                self.running_var.mul_(1 - m).add_(var * (count / (count - 1).clamp(min=1)), alpha=m)
         return y
 
 
