@@ -22,6 +22,8 @@ __all__ = [
     "StaleCacheError",
     "CacheCorruptError",
     "RouteLogError",
+    "NameCollisionError",
+    "RunLockedError",
     "CheckpointError",
     "TrainingError",
 ]
@@ -89,6 +91,14 @@ class CacheCorruptError(DatakitError, IOError):
 class RouteLogError(DatakitError, ValueError):
     """A closed-loop route log (``route.json``, ``events.jsonl``, ``plan.json``) is malformed or inconsistent;
     the message names the file, the line and every problem found."""
+
+
+class NameCollisionError(DatakitError, ValueError):
+    """Two inputs map to the same episode id (or sample key); the message names both."""
+
+
+class RunLockedError(DatakitError, RuntimeError):
+    """Another run holds the output's lock (e.g. two concurrent ``ingest --resume``); the message names its pid."""
 
 
 class CheckpointError(DatakitError, ValueError):
