@@ -24,6 +24,8 @@ __all__ = [
     "RouteLogError",
     "NameCollisionError",
     "RunLockedError",
+    "CheckpointError",
+    "TrainingError",
 ]
 
 
@@ -97,3 +99,11 @@ class NameCollisionError(DatakitError, ValueError):
 
 class RunLockedError(DatakitError, RuntimeError):
     """Another run holds the output's lock (e.g. two concurrent ``ingest --resume``); the message names its pid."""
+
+
+class CheckpointError(DatakitError, ValueError):
+    """A checkpoint or run directory is missing, truncated, corrupt, or holds another network or size."""
+
+
+class TrainingError(DatakitError, RuntimeError):
+    """Training cannot go on (a non-finite loss, a resume that would not continue the same run)."""
