@@ -46,7 +46,7 @@ _IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 def _synth(out: Path, episodes: int, frames: int, size: int) -> str:
     """Write the raw logs with `datakit synth`; falls back to the test factory if synth is absent."""
-    cmd = [sys.executable, "-m", "datakit.cli", "synth", "--out", str(out), "--episodes", str(episodes),
+    cmd = [sys.executable, "-m", "pipelines.cli", "synth", "--out", str(out), "--episodes", str(episodes),
            "--frames", str(frames), "--size", str(size), "--seed", "0"]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=_ROOT)
     if done.returncode == 0:
@@ -121,7 +121,7 @@ def _ingest_time(raw: Path, out: Path, workers: int) -> tuple[float, float, int]
 def _peak_rss(raw: Path, out: Path, workers: int) -> int:
     """Peak summed RSS (bytes) of a `datakit ingest` subprocess and its children."""
     shutil.rmtree(out, ignore_errors=True)
-    cmd = [sys.executable, "-m", "datakit.cli", "ingest", str(raw), "--out", str(out),
+    cmd = [sys.executable, "-m", "pipelines.cli", "ingest", str(raw), "--out", str(out),
            "--workers", str(workers), "--no-progress"]
     return peak_rss(cmd, cwd=_ROOT)
 
