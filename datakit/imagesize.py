@@ -8,7 +8,7 @@ validator (:func:`datakit.media.check_image`) and every reader that needs an ima
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from datakit.limits import format_bytes
 
@@ -30,6 +30,7 @@ class ImageHeader:
     height: int        # px
     channels: int      # after decoding (PNG palette → 3)
     bit_depth: int     # bits per sample (PNG IHDR; JPEG sample precision)
+    marker: int = field(default=0, compare=False)   # JPEG start-of-frame marker (0xC0 baseline, 0xC2 progressive, …); 0 for PNG
 
     @property
     def pixels(self) -> int:
@@ -66,7 +67,7 @@ def declared_size(data: bytes) -> ImageHeader | None:
             precision = data[i + 4]
             height = int.from_bytes(data[i + 5:i + 7], "big")
             width = int.from_bytes(data[i + 7:i + 9], "big")
-            return ImageHeader("jpg", width, height, data[i + 9], precision)
+            return ImageHeader("jpg", width, height, data[i + 9], precision, marker)
         if length < 2:
             return None
         i += 2 + length

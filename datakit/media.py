@@ -6,14 +6,18 @@ the same way at ingest (:func:`check_image`), in ``datakit verify`` and in the l
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import cv2
 import numpy as np
+import simplejpeg
 
 from datakit.imagesize import declared_size, pixels_problem
 from datakit.limits import DEFAULT_LIMITS
 from datakit.schema import NUM_SEG_CLASSES
 
-__all__ = ["check_image", "decode_image", "decode_seg", "decode_gray", "jpeg_reduction", "single_thread_cv"]
+__all__ = ["ImageCheck", "check_image", "decode_image", "decode_seg", "decode_gray", "jpeg_reduction",
+           "single_thread_cv"]
 
 _CV_THREADS_SET = False
 
@@ -22,11 +26,35 @@ _MAGIC = {"jpg": b"\xff\xd8\xff", "png": b"\x89PNG\r\n\x1a\n"}
 _KIND = {"jpg": "JPEG", "png": "PNG"}
 _PNG_IEND = b"IEND\xaeB`\x82"          # IEND chunk type + its fixed CRC: the last 8 bytes of a PNG
 _JPEG_EOI = b"\xff\xd9"
+# JPEGs whose entropy-coded data is checked at 1/8 scale (below): 8-bit, grey or three components,
+# Huffman-coded baseline / extended / progressive (SOF0-2) — what cameras write and where OpenCV's and
+# simplejpeg's libjpeg-turbo agree. Anything else (CMYK, 12-bit, lossless, arithmetic) is decoded in full
+# by OpenCV, as before issue 14.
+_FAST_SOF = frozenset({0xC0, 0xC1, 0xC2})
+# libjpeg complaints that say nothing about the pixels: such a JPEG is judged by OpenCV's full decode.
+# TurboJPEG's own API errors name their function ("tj3Decompress8(): ...").
+_HARMLESS = ("Warning: unknown JFIF revision", "Unknown Adobe color transform")
+
+
+class ImageCheck(NamedTuple):
+    """What :func:`check_image` found out about one encoded image."""
+
+    problems: list[str]                 # without file prefix; empty when the image is good
+    size: tuple[int, int] | None        # (width, height) px when the image decoded, else None
+    array: np.ndarray | None            # the pixels when they were decoded in full (every PNG, unusual JPEGs)
 
 
 def check_image(data: bytes, ext: str, member: str, size: tuple[int, int] | None,
-                max_pixels: int = DEFAULT_LIMITS.max_image_pixels) -> tuple[list[str], np.ndarray | None]:
-    """Decode one encoded image once and check it; its header first (issue 13 §3: never decode a bomb).
+                max_pixels: int = DEFAULT_LIMITS.max_image_pixels) -> ImageCheck:
+    """Check one encoded image: header first (issue 13 §3: never decode a bomb), then one decode.
+
+    A JPEG camera image is not decoded in full (issue 14): its size and channels come from the
+    header, and libjpeg-turbo entropy-decodes every scan at 1/8 scale to grey (simplejpeg, strict),
+    which finds what a full decode finds — truncation, undecodable data — plus the corrupt data
+    that OpenCV decodes without an error (``Corrupt JPEG data: 89 extraneous bytes before marker
+    0xd9`` from a few damaged bytes): such an image is a problem, ``corrupt JPEG data``. Only when
+    libjpeg-turbo complains is the JPEG decoded in full by OpenCV too, so what was undecodable before
+    is reported as before. A PNG is decoded in full (segmentation ids must be read).
 
     Args:
         data: the encoded bytes as logged.
@@ -37,53 +65,81 @@ def check_image(data: bytes, ext: str, member: str, size: tuple[int, int] | None
         max_pixels: ``Limits.max_image_pixels``; an image declaring more is not decoded.
 
     Returns:
-        ``(problems, array)``: problems without file prefix, and the decoded array (None when it
-        could not be decoded or the bytes are not what the extension says).
+        The problems (without file prefix), the image's size when it decoded, and the pixels when
+        they were decoded in full.
     """
     if not data:
-        return ["file is empty (0 bytes)"], None
+        return ImageCheck(["file is empty (0 bytes)"], None, None)
     magic = _MAGIC.get(ext)
     if magic is None:
-        return [f"unsupported image type .{ext}, expected .jpg or .png"], None
+        return ImageCheck([f"unsupported image type .{ext}, expected .jpg or .png"], None, None)
     if not data.startswith(magic):
-        return [f"is not a {_KIND[ext]} file (starts with {data[:8].hex()})"], None
+        return ImageCheck([f"is not a {_KIND[ext]} file (starts with {data[:8].hex()})"], None, None)
     is_seg = member.startswith("seg_")
     if is_seg and ext != "png":
-        return ["segmentation must be a PNG (lossless), got a JPEG"], None
-    bomb = pixels_problem(declared_size(data), len(data), max_pixels)
+        return ImageCheck(["segmentation must be a PNG (lossless), got a JPEG"], None, None)
+    header = declared_size(data)
+    bomb = pixels_problem(header, len(data), max_pixels)
     if bomb is not None:
-        return [bomb], None
+        return ImageCheck([bomb], None, None)
+    complaint = None
     if ext == "jpg":
         # OpenCV decodes a truncated JPEG partially without error: require the end-of-image marker
         # (it cannot occur inside entropy-coded data thanks to 0xFF byte stuffing)
         if not (data.endswith(_JPEG_EOI) or data.rstrip(b"\x00").endswith(_JPEG_EOI)):
-            return [f"truncated JPEG: no end-of-image marker FFD9 ({len(data)} bytes)"], None
+            return ImageCheck([f"truncated JPEG: no end-of-image marker FFD9 ({len(data)} bytes)"], None, None)
+        assert header is not None  # pixels_problem refuses a missing header
+        if header.marker in _FAST_SOF and header.bit_depth == 8 and header.channels in (1, 3):
+            complaint = _jpeg_complaint(data)
+            if complaint is None:
+                shape = (header.height, header.width) + ((3,) if header.channels == 3 else ())
+                return ImageCheck(_pixel_problems(shape, np.dtype(np.uint8), member, size), shape[1::-1], None)
     elif not data.endswith(_PNG_IEND):
-        return [f"truncated PNG: no IEND chunk at the end ({len(data)} bytes)"], None
+        return ImageCheck([f"truncated PNG: no IEND chunk at the end ({len(data)} bytes)"], None, None)
     try:
         arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     except cv2.error as e:
-        return [f"cannot be decoded by OpenCV ({str(e).strip().splitlines()[-1]})"], None
+        return ImageCheck([f"cannot be decoded by OpenCV ({str(e).strip().splitlines()[-1]})"], None, None)
     if arr is None:
-        return [f"cannot be decoded by OpenCV ({len(data)} bytes)"], None
-    problems = []
-    channels = 1 if arr.ndim == 2 else arr.shape[2]
-    if is_seg:
-        if channels != 1:
-            problems.append(f"segmentation must be single-channel, got {channels} channels")
-    elif channels != 3:
-        problems.append(f"must have 3 channels (BGR), got {channels}")
-    if arr.dtype != np.uint8:
-        problems.append(f"must be 8-bit (uint8), got {arr.dtype}")
-    if size is not None and (arr.shape[1], arr.shape[0]) != size:
-        problems.append(f"size must be {size[0]}x{size[1]} (episode.json cameras), got {arr.shape[1]}x{arr.shape[0]}")
-    if is_seg and channels == 1 and arr.dtype == np.uint8:
+        return ImageCheck([f"cannot be decoded by OpenCV ({len(data)} bytes)"], None, None)
+    problems = _pixel_problems(arr.shape, arr.dtype, member, size)
+    if complaint is not None and not (complaint.startswith(_HARMLESS) or "(): " in complaint):
+        problems.insert(0, f"corrupt JPEG data: libjpeg reports \"{complaint}\" (OpenCV decodes it anyway, "
+                           f"to pixels the camera did not produce)")
+    if is_seg and arr.ndim == 2 and arr.dtype == np.uint8:
         top = int(arr.max())
         if top >= NUM_SEG_CLASSES:
             bad = np.unique(arr[arr >= NUM_SEG_CLASSES])
             problems.append(f"segmentation ids must be in 0..{NUM_SEG_CLASSES - 1} (CARLA tags), "
                             f"got {', '.join(str(int(b)) for b in bad[:5])}{' ...' if len(bad) > 5 else ''}")
-    return problems, arr
+    return ImageCheck(problems, (arr.shape[1], arr.shape[0]), arr)
+
+
+def _jpeg_complaint(data: bytes) -> str | None:
+    """What libjpeg-turbo says while entropy-decoding every scan of a JPEG (at 1/8 scale, to grey:
+    the IDCT of one coefficient per block is all that is left of the pixel work); None when it
+    decodes without a warning or an error."""
+    try:
+        simplejpeg.decode_jpeg(data, colorspace="GRAY", min_height=1, min_width=1, min_factor=8, strict=True)
+    except ValueError as e:
+        return str(e).strip() or "unknown error"
+    return None
+
+
+def _pixel_problems(shape: tuple[int, ...], dtype: np.dtype, member: str, size: tuple[int, int] | None) -> list[str]:
+    """Channels, sample type and size of a decoded (or header-described) image of ``member``."""
+    problems = []
+    channels = 1 if len(shape) == 2 else shape[2]
+    if member.startswith("seg_"):
+        if channels != 1:
+            problems.append(f"segmentation must be single-channel, got {channels} channels")
+    elif channels != 3:
+        problems.append(f"must have 3 channels (BGR), got {channels}")
+    if dtype != np.uint8:
+        problems.append(f"must be 8-bit (uint8), got {dtype}")
+    if size is not None and (shape[1], shape[0]) != size:
+        problems.append(f"size must be {size[0]}x{size[1]} (episode.json cameras), got {shape[1]}x{shape[0]}")
+    return problems
 
 
 def single_thread_cv() -> None:

@@ -10,10 +10,12 @@ Checks (``docs/raw-log-format.md`` § Validation defines them precisely):
 - measurement record against ``schemas/measurement.schema.json`` by the checker of
   :mod:`datakit.ingest.schemacheck` (compiled from the schema file itself), which also requires every
   number to be finite; plus ``frame`` equal to the file stem and ``speed <= max_speed_mps``;
-- every image decoded exactly once with ``cv2.imdecode(IMREAD_UNCHANGED)``: 0-byte, content not
-  matching the extension, truncated (JPEG without the FFD9 end-of-image marker, PNG without its
-  IEND chunk; OpenCV decodes a truncated JPEG partially without error), undecodable, wrong
-  size versus ``episode.json`` cameras, wrong channel count or dtype, segmentation ids > 22;
+- every image read and decoded once (:func:`datakit.media.check_image`; a camera JPEG is
+  entropy-decoded at 1/8 scale and judged by its header, a PNG decoded in full): 0-byte, content
+  not matching the extension, truncated (JPEG without the FFD9 end-of-image marker, PNG without
+  its IEND chunk; OpenCV decodes a truncated JPEG partially without error), undecodable, corrupt
+  JPEG data (libjpeg's warnings), wrong size versus ``episode.json`` cameras, wrong channel count
+  or dtype, segmentation ids > 22;
 - missing files: a frame lacking a member that other frames of its episode have;
 - timestamps strictly increasing and duplicate frames (same timestamp and location as the
   previous frame).
@@ -60,7 +62,7 @@ class ValidationConfig:
     # Members every episode must have; an episode lacking one entirely is quarantined whole.
     # Members an episode has are required in every one of its frames regardless.
     required_members: tuple[str, ...] = (CAMERAS[0],)
-    check_images: bool = True            # decode every image (False: presence checks only)
+    check_images: bool = True            # decode every image once (False: presence checks only)
     check_image_size: bool = True        # compare H×W with episode.json cameras (px)
     max_speed_mps: float = 100.0         # m/s, plausibility bound on |speed| (the schema's speed is signed)
     min_timestamp_step_s: float = 0.0    # s, a frame's timestamp must exceed the previous one by more
@@ -307,14 +309,14 @@ def _check_images(raw: RawFrame, members: list[str], sizes: dict[str, tuple[int,
         if not cfg.check_images:
             continue
         size = sizes.get(member)
-        problems, arr = check_image(data, ext, member, size, cfg.limits.max_image_pixels)
-        for p in problems:
+        checked = check_image(data, ext, member, size, cfg.limits.max_image_pixels)
+        for p in checked.problems:
             v.add(source, p)
-        if arr is not None and size is None and cfg.check_image_size:
+        if checked.size is not None and size is None and cfg.check_image_size:
             # no size in episode.json: the first decoded image of a member fixes it for the rest
-            sizes[member] = (arr.shape[1], arr.shape[0])
-        if cfg.keep_segmentation and member == SEG_MEMBER and arr is not None and not problems:
-            v.segmentation = arr
+            sizes[member] = checked.size
+        if cfg.keep_segmentation and member == SEG_MEMBER and checked.array is not None and not checked.problems:
+            v.segmentation = checked.array
 
 
 def validate_episode(ep: RawEpisode, cfg: ValidationConfig | None = None) -> EpisodeValidation:

@@ -4,7 +4,7 @@ Every shard listed in ``index.json`` is read once, sequentially, while its sha25
 computed on the fly; each sample's members are checked against the contract of
 ``docs/architecture.md`` (member names and order, the JSON parses and names its key, every image
 passes ingest's own check :func:`datakit.media.check_image`: type by magic bytes, not truncated,
-decodes with OpenCV, channels, segmentation tags in range) and against the offsets sidecar. Dataset-level
+decodes without corrupt data, channels, segmentation tags in range) and against the offsets sidecar. Dataset-level
 counts (``frames_ingested``, per-split frames, ``frames.parquet`` rows and their shard/position)
 are checked too. Problems are collected, never raised one at a time, so one run names every
 corrupt or missing shard.
@@ -132,9 +132,9 @@ class ShardCheck:
 def _check_image(name: str, suffix: str, data: bytes, problems: list[str]) -> bool:
     """The ingest validator's image check (magic bytes, truncation, decode, channels, tag range); True if decoded."""
     member, _, ext = suffix.partition(".")
-    found, img = check_image(data, ext.lower(), member, None)
-    problems.extend(f"{name}: {what}" for what in found)
-    return img is not None
+    checked = check_image(data, ext.lower(), member, None)
+    problems.extend(f"{name}: {what}" for what in checked.problems)
+    return checked.size is not None
 
 
 def _check_json(name: str, key: str, data: bytes, problems: list[str]) -> None:

@@ -196,6 +196,17 @@ def _truncate(path: Path) -> None:
     path.write_bytes(data[: len(data) * 2 // 3])
 
 
+def _flip_scan(path: Path, n: int = 40) -> None:
+    """Invert ``n`` bytes in the middle of a JPEG's entropy-coded data (after its last SOS header)."""
+    data = bytearray(path.read_bytes())
+    sos = data.rindex(b"\xff\xda")
+    start, end = sos + 2 + int.from_bytes(data[sos + 2:sos + 4], "big"), len(data) - 2
+    n = min(n, (end - start) // 2)
+    first = (start + end - n) // 2
+    data[first:first + n] = bytes(b ^ 0xFF for b in data[first:first + n])
+    path.write_bytes(bytes(data))
+
+
 def _resize(path: Path, factor: int = 2) -> None:
     img = cv2.imdecode(np.frombuffer(path.read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
     _write(path, cv2.resize(img, (img.shape[1] * factor, img.shape[0]), interpolation=cv2.INTER_NEAREST))
@@ -232,6 +243,8 @@ CORRUPTIONS: dict[str, tuple[Callable[[Path, int], None], str]] = {
     "empty_jpg": (lambda d, i: _image(d, CAMERAS[0], i).write_bytes(b""), "file is empty (0 bytes)"),
     "truncated_jpg": (lambda d, i: _truncate(_image(d, CAMERAS[0], i)), "truncated JPEG"),
     "truncated_png": (lambda d, i: _truncate(_image(d, SEG_MEMBER, i)), "truncated PNG"),
+    # issue 14: OpenCV decodes this without an error; libjpeg reports the corrupt data
+    "corrupt_jpg": (lambda d, i: _flip_scan(_image(d, CAMERAS[0], i)), "corrupt JPEG data"),
     "garbage_jpg": (lambda d, i: _image(d, CAMERAS[0], i).write_bytes(b"\x00garbage" * 50), "is not a JPEG file"),
     "wrong_size": (lambda d, i: _resize(_image(d, CAMERAS[0], i)), "size must be"),
     "seg_3ch": (lambda d, i: _seg_3ch(_image(d, SEG_MEMBER, i)), "segmentation must be single-channel, got 3"),

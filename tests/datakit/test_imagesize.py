@@ -46,11 +46,11 @@ def test_bombs_are_refused_by_their_header_before_any_decoder_runs() -> None:
     t0 = time.perf_counter()
     for data, ext, want in ((png, "png", "declares 30000x30000 px (900,000,000 pixels)"),
                             (jpg, "jpg", "declares 20000x20000 px (400,000,000 pixels)")):
-        problems, arr = check_image(data, ext, "rgb_front", None)
-        assert arr is None and problems[0].startswith(want)
+        problems, size, arr = check_image(data, ext, "rgb_front", None)
+        assert arr is None and size is None and problems[0].startswith(want)
         assert "more than max_image_pixels (67,108,864); not decoded" in problems[0]
     assert time.perf_counter() - t0 < 1.0            # a decode of either would take seconds and gigabytes
-    assert check_image(png_bomb(64, 64), "png", "rgb_front", None, max_pixels=1000)[0][0].startswith(
+    assert check_image(png_bomb(64, 64), "png", "rgb_front", None, max_pixels=1000).problems[0].startswith(
         "declares 64x64 px (4,096 pixels)")
 
 

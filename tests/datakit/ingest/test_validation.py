@@ -274,8 +274,8 @@ def test_truncated_jpeg_is_reported_before_decoding(keep):
     # OpenCV 4.x decodes a truncated JPEG partially without error, so the marker is checked first
     data = _encode(RGB, "jpg")
     cut = data[: int(len(data) * keep) if keep > 0 else keep]
-    problems, arr = check_image(cut, "jpg", "rgb_front", (32, 24))
-    assert problems == [f"truncated JPEG: no end-of-image marker FFD9 ({len(cut)} bytes)"] and arr is None
+    problems, size, arr = check_image(cut, "jpg", "rgb_front", (32, 24))
+    assert problems == [f"truncated JPEG: no end-of-image marker FFD9 ({len(cut)} bytes)"] and size is arr is None
 
 
 @pytest.mark.parametrize("data, ext, member, expected", [
@@ -295,15 +295,16 @@ def test_truncated_jpeg_is_reported_before_decoding(keep):
     (_encode(RGB, "jpg"), "bmp", "rgb_front", "unsupported image type .bmp"),
 ])
 def test_image_corruptions(data, ext, member, expected):
-    problems, _ = check_image(data, ext, member, (32, 24))
+    problems = check_image(data, ext, member, (32, 24)).problems
     assert any(expected in p for p in problems), problems
 
 
 def test_good_images_pass_and_return_the_array():
-    problems, arr = check_image(_encode(SEG, "png"), "png", SEG_MEMBER, (32, 24))
-    assert problems == [] and np.array_equal(arr, SEG)
-    problems, arr = check_image(_encode(RGB, "jpg") + b"\x00\x00", "jpg", "rgb_front", (32, 24))  # zero padding ok
-    assert problems == [] and arr.shape == (24, 32, 3)
+    problems, size, arr = check_image(_encode(SEG, "png"), "png", SEG_MEMBER, (32, 24))
+    assert problems == [] and size == (32, 24) and np.array_equal(arr, SEG)
+    # a JPEG camera image is judged from its header and an entropy decode: no pixels come back
+    problems, size, arr = check_image(_encode(RGB, "jpg") + b"\x00\x00", "jpg", "rgb_front", (32, 24))  # zero padding ok
+    assert problems == [] and size == (32, 24) and arr is None
 
 
 # ---- episodes on disk: every corruption kind ---------------------------------------------------------
@@ -445,17 +446,25 @@ def test_config_errors_name_the_option(kwargs, message):
 
 
 def test_each_image_is_decoded_exactly_once(episode_dir, monkeypatch):
-    import datakit.media as validation
+    # issue 14: a JPEG camera image is entropy-decoded once at 1/8 scale (simplejpeg), a PNG decoded
+    # once in full (OpenCV); a good JPEG never reaches OpenCV
+    import datakit.media as media
     calls = []
-    real = validation.cv2.imdecode
+    real_cv, real_sj = media.cv2.imdecode, media.simplejpeg.decode_jpeg
 
-    def counting(buf, flags):
-        calls.append(flags)
-        return real(buf, flags)
-    monkeypatch.setattr(validation.cv2, "imdecode", counting)
+    def counting_cv(buf, flags):
+        calls.append(("cv", flags))
+        return real_cv(buf, flags)
+
+    def counting_sj(data, **kw):
+        calls.append(("sj", kw["min_factor"]))
+        return real_sj(data, **kw)
+    monkeypatch.setattr(media.cv2, "imdecode", counting_cv)
+    monkeypatch.setattr(media.simplejpeg, "decode_jpeg", counting_sj)
     v = _validate(episode_dir)
     assert v.frames_ok == 6
-    assert len(calls) == 6 * (len(CAMERAS) + 1) and set(calls) == {cv2.IMREAD_UNCHANGED}
+    assert sorted(set(calls)) == [("cv", cv2.IMREAD_UNCHANGED), ("sj", 8)]
+    assert calls.count(("sj", 8)) == 6 * len(CAMERAS) and calls.count(("cv", cv2.IMREAD_UNCHANGED)) == 6
 
 
 def test_streaming_gives_the_same_verdicts(episode_dir):
