@@ -83,16 +83,31 @@ def format_bytes(n: float) -> str:
 def read_bytes_limited(path: Path, max_bytes: int, source: str, limit_name: str = "max_member_bytes") -> bytes:
     """A file's bytes, refused (without reading them) when it is larger than ``max_bytes``.
 
+    One ``open``, ``fstat`` and ``read`` of the size the file has (issue 14: a buffered ``read(max_bytes + 1)``
+    makes Python allocate ``max_bytes`` for every 10 KB image — 20 µs each).
+
     Raises:
         LimitExceeded: the file is larger than the limit (the message names ``source`` and ``limit_name``).
         OSError: the file cannot be read.
     """
-    size = os.stat(path).st_size
-    if size > max_bytes:
-        raise LimitExceeded(f"{source}: {format_bytes(size)}, larger than {limit_name} "
-                            f"({format_bytes(max_bytes)}); not read")
-    with open(path, "rb") as f:
-        data = f.read(max_bytes + 1)      # the file may grow between stat and read
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+    try:
+        size = os.fstat(fd).st_size
+        if size > max_bytes:
+            raise LimitExceeded(f"{source}: {format_bytes(size)}, larger than {limit_name} "
+                                f"({format_bytes(max_bytes)}); not read")
+        data = os.read(fd, size + 1)           # one byte more: the file may have grown since fstat
+        if len(data) != size:                  # it did, or shrank, or the read was short: read to the end
+            chunks, total = [data], len(data)
+            while total <= max_bytes:
+                chunk = os.read(fd, min(max_bytes + 1 - total, 1 << 20))
+                if not chunk:
+                    break
+                chunks.append(chunk)
+                total += len(chunk)
+            data = b"".join(chunks)
+    finally:
+        os.close(fd)
     if len(data) > max_bytes:
         raise LimitExceeded(f"{source}: larger than {limit_name} ({format_bytes(max_bytes)}); not read")
     return data

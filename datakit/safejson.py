@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import zlib
 from pathlib import Path
 from typing import Any, Callable
@@ -132,10 +133,21 @@ def parse_json(data: bytes | str, source: str, limits: Limits = DEFAULT_LIMITS,
         if "integer string conversion" in str(e):   # Python refuses integers of more than 4300 digits
             raise JSONDecodeProblem(f"{source}: holds an integer of more than 4300 digits, beyond 64 bits") from e
         raise JSONDecodeProblem(f"{source}: not valid JSON ({str(e).splitlines()[0][:120]})") from e
-    problem = tree_problem(value, limits.max_json_depth)
-    if problem is not None:
-        raise JSONDecodeProblem(f"{source}: {problem}")
+    if not _plainly_within(text, limits.max_json_depth):
+        problem = tree_problem(value, limits.max_json_depth)
+        if problem is not None:
+            raise JSONDecodeProblem(f"{source}: {problem}")
     return value
+
+
+_LONG_DIGITS = re.compile(r"[0-9]{19}")     # an integer beyond 64 bits (INT_BOUND) has at least 19 digits
+
+
+def _plainly_within(text: str, max_depth: int) -> bool:
+    """True when the text alone proves what :func:`tree_problem` checks: no more opening brackets than
+    ``max_depth`` (so no deeper nesting) and no run of 19 digits (so no integer beyond 64 bits). A raw
+    measurement passes in 2 µs instead of walking its tree (issue 14); anything else is walked."""
+    return text.count("[") + text.count("{") <= max_depth and _LONG_DIGITS.search(text) is None
 
 
 def read_json_file(path: Path, source: str, limits: Limits = DEFAULT_LIMITS) -> Any:

@@ -201,11 +201,12 @@ class NativeReader:
             meta = {**meta, "unmapped_sensors": others}
         ep = RawEpisode(episode=episode, meta=meta, source=str(folder), missing=missing, problems=problems)
         stems = set(measurements).union(*images.values())
+        dirs = {m: folder / m for m in (MEASUREMENTS_DIR, *images)}   # joined once, not per file (issue 14)
         for index in sorted(stems):
-            ep.frames.append(self._frame(folder, episode, index, measurements.get(index), images))
+            ep.frames.append(self._frame(dirs, episode, index, measurements.get(index), images))
         return ep
 
-    def _frame(self, folder: Path, episode: str, index: int, names: list[str] | None,
+    def _frame(self, dirs: dict[str, Path], episode: str, index: int, names: list[str] | None,
                images: dict[str, dict[int, list[str]]]) -> RawFrame:
         stem = f"{index:06d}"
         source = f"{episode}/{MEASUREMENTS_DIR}/{names[0] if names else stem + '.json'}"
@@ -216,7 +217,7 @@ class NativeReader:
         else:
             if len(names) > 1:
                 frame.problems.append(f"{source}: several measurement files for frame {index}: {', '.join(names)}")
-            value, problem = _read_json(folder / MEASUREMENTS_DIR / names[0], source, self.limits)
+            value, problem = _read_json(dirs[MEASUREMENTS_DIR] / names[0], source, self.limits)
             if problem is not None:
                 frame.problems.append(problem)
             else:
@@ -230,7 +231,7 @@ class NativeReader:
             if len(found) > 1:
                 frame.problems.append(f"{rel}: several {member} images for frame {index}: {', '.join(found)}")
             ext = name.rsplit(".", 1)[1].lower()
-            frame.images[member] = ImageRef(ext="jpg" if ext == "jpeg" else ext, path=folder / member / name,
+            frame.images[member] = ImageRef(ext="jpg" if ext == "jpeg" else ext, path=dirs[member] / name,
                                             source=rel)
         return frame
 

@@ -71,6 +71,24 @@ def test_files_are_refused_by_size_before_reading(tmp_path: Path) -> None:
     assert read_json_file(tmp_path / "z.json", "z", SMALL) == {"a": [1, 2]}
 
 
+def test_reads_ask_for_the_file_size_not_the_limit(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    small = tmp_path / "s.bin"
+    small.write_bytes(b"x" * 3000)
+    assert read_bytes_limited(small, 2**40, "s") == b"x" * 3000     # a read of the limit would need 1 TiB
+    assert read_bytes_limited(small, 3000, "s") == b"x" * 3000      # exactly at the limit
+    import datakit.limits as limits
+
+    real_fstat = limits.os.fstat
+
+    class Stale:                                   # the file grew after fstat looked at it
+        def __init__(self, fd: int) -> None:
+            self.st_size = real_fstat(fd).st_size - 1000
+    monkeypatch.setattr(limits.os, "fstat", Stale)
+    assert read_bytes_limited(small, 1 << 20, "s") == b"x" * 3000
+    with pytest.raises(LimitExceeded, match=r"^s: larger than max_member_bytes \(2.4 KiB\); not read"):
+        read_bytes_limited(small, 2500, "s")
+
+
 @settings(max_examples=150, deadline=None)
 @given(st.binary(max_size=300))
 def test_arbitrary_bytes_give_a_value_or_a_problem_never_another_error(data: bytes) -> None:
@@ -95,3 +113,24 @@ def test_any_json_value_round_trips_or_is_refused_for_its_shape(value: object) -
         assert json.dumps(parse_json(text, "f", Limits(max_json_depth=6))) == text
     except JSONDecodeProblem as e:
         assert "nests deeper" in str(e) or "beyond 64 bits" in str(e) or "more than 4300 digits" in str(e)
+
+
+_nested = st.recursive(st.one_of(st.integers(-2**70, 2**70), st.floats(allow_nan=False), st.text(max_size=4)),
+                       lambda inner: st.one_of(st.lists(inner, max_size=3), st.dictionaries(st.text(max_size=3), inner,
+                                                                                             max_size=3)),
+                       max_leaves=40)
+
+
+@settings(max_examples=200, deadline=None)
+@given(_nested, st.integers(1, 12))
+def test_the_text_shortcut_never_hides_a_tree_problem(value, depth) -> None:
+    from datakit.safejson import _plainly_within
+
+    text = json.dumps(value)
+    if _plainly_within(text, depth):
+        assert tree_problem(value, depth) is None
+    problem = tree_problem(value, depth)
+    try:
+        assert parse_json(text, "f", Limits(max_json_depth=depth)) == value and problem is None
+    except JSONDecodeProblem as e:
+        assert problem is not None and str(e) == f"f: {problem}"
