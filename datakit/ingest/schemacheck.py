@@ -1,7 +1,7 @@
 """The compiled JSON-Schema checker: measurement and episode records against ``schemas/*.schema.json``.
 
 The checker is compiled from the schema file itself into closures (no jsonschema call per frame): a
-bare predicate (:func:`_compile_valid`) is the fast path every record takes, and only a record it
+bare predicate (:func:`_compile_valid`, generated Python source) is the fast path every record takes, and only a record it
 rejects goes through the explaining checker (:func:`_compile`), which collects every problem as
 ``"<field> <what was expected>, got <what was found>"``. Numbers must also be finite and within
 ±``MAX_ABS_NUMBER`` (1e20) everywhere, including in fields the schema leaves open (JSON has no NaN,
@@ -239,129 +239,164 @@ def _compile(node: dict[str, Any], root: dict[str, Any]) -> Check:
 def _compile_valid(node: dict[str, Any], root: dict[str, Any]) -> Callable[[Any], bool]:
     """The same schema node as a bare predicate: the fast path taken for every frame.
 
-    Only a record it rejects goes through the explaining checker of :func:`_compile`; the
-    property tests hold the two to the same verdict.
+    The node is translated into the source of one Python function (nested checks inlined, no call per
+    field or array item: 27 → 9 µs per measurement record, issue 14) and compiled. Only a record it
+    rejects goes through the explaining checker of :func:`_compile`; the property tests hold the two
+    (and jsonschema) to the same verdict.
     """
-    if "$ref" in node:
-        node = {**root["$defs"][node["$ref"].removeprefix("#/$defs/")],
-                **{k: v for k, v in node.items() if k != "$ref"}}
-    preds: list[Callable[[Any], bool]] = []
-    types = node.get("type")
-    types = [types] if isinstance(types, str) else (types or [])
-    nullable = "null" in types
-    types = [t for t in types if t != "null"]
-    lo, hi, xlo = node.get("minimum"), node.get("maximum"), node.get("exclusiveMinimum")
-    lo = -math.inf if lo is None else lo
-    hi = math.inf if hi is None else hi
-    xlo = -math.inf if xlo is None else xlo
+    gen = _ValidGen(root)
+    gen.node(node, "v", 1)
+    source = "def valid(v):\n" + "\n".join(gen.lines) + "\n    return True\n"
+    namespace = dict(gen.consts, _all_finite=_all_finite)
+    exec(compile(source, f"<schema predicate {root.get('$id', '')}>", "exec"), namespace)  # noqa: S102
+    valid = namespace["valid"]
+    valid.source = source  # type: ignore[attr-defined]  # for debugging: print(_compile_valid(...).source)
+    return valid  # type: ignore[no-any-return]
 
-    bound = MAX_ABS_NUMBER
 
-    def number(v: Any) -> bool:
-        t = type(v)
-        if t is float or t is int:
-            return -bound <= v <= bound and lo <= v <= hi and v > xlo   # NaN fails every comparison
-        return False
+class _ValidGen:
+    """Emits the statements of :func:`_compile_valid`'s predicate: each check of a value held in a
+    local variable ``return False``s on failure, so nested nodes compose by plain nesting."""
 
-    if types == ["number"]:
-        preds.append(number)
-    elif types == ["integer"]:
-        preds.append(lambda v: number(v) and (type(v) is int or v.is_integer()))
-    elif types:
-        pytypes = {"string": (str,), "boolean": (bool,), "object": (dict,), "array": (list,)}
-        allowed = tuple(t for name in types for t in pytypes[name])
-        assert len(allowed) == len(types), f"type combination not supported by the fast path: {types}"
-        preds.append(lambda v: type(v) in allowed)
-    has_bounds = any(k in node for k in ("minimum", "maximum", "exclusiveMinimum"))
-    if has_bounds and not ({"number", "integer"} & set(types)):
-        preds.append(lambda v: type(v) not in (int, float) or number(v))  # bounds apply to numbers only
-    if "enum" in node:
-        options = tuple(node["enum"])
-        preds.append(lambda v: type(v) is not bool and v in options)  # NaN is in no tuple
-    if "const" in node:
-        const = node["const"]
-        preds.append(lambda v: v == const and type(v) is type(const))
-    if "pattern" in node:
-        search = re.compile(node["pattern"]).search
-        preds.append(lambda v: type(v) is not str or search(v) is not None)
-    has_container = False  # an object or array predicate checks the items
-    if "properties" in node or "required" in node or "additionalProperties" in node \
-            or "minProperties" in node or "anyOf" in node:
-        props = tuple((k, _compile_valid(v, root)) for k, v in node.get("properties", {}).items())
-        known = {k for k, _ in props}
-        required = tuple(node.get("required", ()))
+    def __init__(self, root: dict[str, Any]) -> None:
+        self.root = root
+        self.lines: list[str] = []
+        self.consts: dict[str, Any] = {}
+        self._n = 0
+
+    def name(self, prefix: str, value: Any = None) -> str:
+        self._n += 1
+        name = f"_{prefix}{self._n}"
+        if value is not None:
+            self.consts[name] = value
+        return name
+
+    def emit(self, depth: int, line: str) -> None:
+        self.lines.append("    " * depth + line)
+
+    def number(self, x: str, lo: Any, hi: Any, xlo: Any) -> str:
+        """The expression: ``x`` is an int or float, within ±MAX_ABS_NUMBER and the node's bounds (NaN fails)."""
+        conds = [f"(type({x}) is float or type({x}) is int)", f"-{MAX_ABS_NUMBER!r} <= {x} <= {MAX_ABS_NUMBER!r}"]
+        if lo is not None:
+            conds.append(f"{x} >= {lo!r}")
+        if hi is not None:
+            conds.append(f"{x} <= {hi!r}")
+        if xlo is not None:
+            conds.append(f"{x} > {xlo!r}")
+        return " and ".join(conds)
+
+    def node(self, node: dict[str, Any], x: str, d: int) -> None:
+        if "$ref" in node:
+            node = {**self.root["$defs"][node["$ref"].removeprefix("#/$defs/")],
+                    **{k: v for k, v in node.items() if k != "$ref"}}
+        types = node.get("type")
+        types = [types] if isinstance(types, str) else list(types or [])
+        nullable = "null" in types
+        types = [t for t in types if t != "null"]
+        if nullable and not types:
+            self.emit(d, f"if {x} is not None: return False")   # {"type": "null"}: nothing else passes
+            return
+        if nullable:
+            self.emit(d, f"if {x} is not None:")
+            d += 1
+        lo, hi, xlo = node.get("minimum"), node.get("maximum"), node.get("exclusiveMinimum")
+        number = self.number(x, lo, hi, xlo)
+        if types == ["number"]:
+            self.emit(d, f"if not ({number}): return False")
+        elif types == ["integer"]:
+            self.emit(d, f"if not ({number} and (type({x}) is int or {x}.is_integer())): return False")
+        elif types and not (types == ["object"] and _OBJECT_KEYS & set(node)
+                            or types == ["array"] and _ARRAY_KEYS & set(node)):   # else the container checks it
+            pytypes = {"string": (str,), "boolean": (bool,), "object": (dict,), "array": (list,)}
+            allowed = tuple(t for name in types for t in pytypes[name])
+            assert len(allowed) == len(types), f"type combination not supported by the fast path: {types}"
+            self.emit(d, f"if type({x}) not in {self.name('types', allowed)}: return False")
+        if (lo, hi, xlo) != (None, None, None) and not ({"number", "integer"} & set(types)):
+            self.emit(d, f"if type({x}) in (int, float) and not ({number}): return False")   # bounds: numbers only
+        if "enum" in node:
+            self.emit(d, f"if type({x}) is bool or {x} not in {self.name('enum', tuple(node['enum']))}: return False")
+        if "const" in node:
+            const = self.name("const", [node["const"]])
+            self.emit(d, f"if not ({x} == {const}[0] and type({x}) is type({const}[0])): return False")
+        if "pattern" in node:
+            search = self.name("search", re.compile(node["pattern"]).search)
+            self.emit(d, f"if type({x}) is str and {search}({x}) is None: return False")
+        has_container = False
+        if _OBJECT_KEYS & set(node):
+            self.object(node, x, d, types == ["object"])
+            has_container = True
+        if _ARRAY_KEYS & set(node):
+            self.array(node, x, d, types == ["array"])
+            has_container = True
+        if not has_container and (not types or "object" in types or "array" in types):
+            self.emit(d, f"if not _all_finite({x}): return False")   # unconstrained: every number finite
+
+    def object(self, node: dict[str, Any], x: str, d: int, only_objects: bool) -> None:
+        if only_objects:
+            self.emit(d, f"if type({x}) is not dict: return False")
+        else:
+            self.emit(d, f"if type({x}) is dict:")           # object keywords do not apply to other values
+            d += 1
+        if node.get("minProperties", 0):
+            self.emit(d, f"if len({x}) < {node['minProperties']!r}: return False")
+        for k in node.get("required", ()):
+            self.emit(d, f"if {k!r} not in {x}: return False")
+        alts = [tuple(alt["required"]) for alt in node.get("anyOf", ())]
+        if alts:
+            either = " or ".join("(" + " and ".join(f"{k!r} in {x}" for k in alt) + ")" for alt in alts) or "False"
+            self.emit(d, f"if not ({either}): return False")
+        props = node.get("properties", {})
+        for k, sub in props.items():
+            y = self.name("x")
+            self.emit(d, f"{y} = {x}.get({k!r}, _missing)")
+            self.emit(d, f"if {y} is not _missing:")
+            self.node(sub, y, d + 1)
+            self.emit(d + 1, "pass")
+        self.consts["_missing"] = _MISSING
         extra = node.get("additionalProperties", True)
-        extra_pred = _compile_valid(extra, root) if isinstance(extra, dict) else None
-        min_props = node.get("minProperties", 0)
-        alts = tuple(tuple(alt["required"]) for alt in node.get("anyOf", ()))
-        missing = object()
+        known = self.name("known", frozenset(props))
+        key, y = self.name("k"), self.name("x")
+        self.emit(d, f"for {key}, {y} in {x}.items():")
+        self.emit(d + 1, f"if {key} not in {known}:")
+        if extra is True:
+            self.emit(d + 2, f"if not _all_finite({y}): return False")
+        elif extra is False:
+            self.emit(d + 2, "return False")
+        else:
+            self.node(extra, y, d + 2)
+            self.emit(d + 2, "pass")
 
-        only_objects = types == ["object"]  # then this predicate is also the type check (see below)
+    def array(self, node: dict[str, Any], x: str, d: int, only_arrays: bool) -> None:
+        if only_arrays:
+            self.emit(d, f"if type({x}) is not list: return False")
+        else:
+            self.emit(d, f"if type({x}) is list:")            # array keywords do not apply to other values
+            d += 1
+        n_min, n_max = node.get("minItems", 0), node.get("maxItems")
+        if n_min:
+            self.emit(d, f"if len({x}) < {n_min!r}: return False")
+        if n_max is not None:
+            self.emit(d, f"if len({x}) > {n_max!r}: return False")
+        prefix = node.get("prefixItems", ())
+        for i, sub in enumerate(prefix):
+            y = self.name("x")
+            self.emit(d, f"if len({x}) > {i}:")
+            self.emit(d + 1, f"{y} = {x}[{i}]")
+            self.node(sub, y, d + 1)
+        if n_max is not None and n_max <= len(prefix):
+            return                                            # no item beyond the prefix
+        y = self.name("x")
+        self.emit(d, f"for {y} in {x}[{len(prefix)}:]:" if prefix else f"for {y} in {x}:")
+        if "items" in node:
+            self.node(node["items"], y, d + 1)
+            self.emit(d + 1, "pass")
+        else:
+            self.emit(d + 1, f"if not _all_finite({y}): return False")
 
-        def obj(v: Any) -> bool:
-            if type(v) is not dict:
-                return not only_objects  # object keywords do not apply to other values
-            if len(v) < min_props:
-                return False
-            for k in required:
-                if k not in v:
-                    return False
-            if alts and not any(all(k in v for k in alt) for alt in alts):
-                return False
-            for k, pred in props:
-                x = v.get(k, missing)
-                if x is not missing and not pred(x):
-                    return False
-            for k, x in v.items():
-                if k not in known:
-                    if extra is True:
-                        if not _all_finite(x):
-                            return False
-                    elif extra is False or not extra_pred(x):  # type: ignore[misc]
-                        return False
-            return True
-        preds.append(obj)
-        has_container = True
-    if "prefixItems" in node or "items" in node or "minItems" in node or "maxItems" in node:
-        prefix = tuple(_compile_valid(p, root) for p in node.get("prefixItems", ()))
-        items = _compile_valid(node["items"], root) if "items" in node else None
-        n_min, n_max = node.get("minItems", 0), node.get("maxItems", math.inf)
 
-        only_arrays = types == ["array"]
-
-        def arr(v: Any) -> bool:
-            if type(v) is not list:
-                return not only_arrays  # array keywords do not apply to other values
-            if not n_min <= len(v) <= n_max:
-                return False
-            for pred, x in zip(prefix, v):
-                if not pred(x):
-                    return False
-            rest = items or _all_finite
-            for x in v[len(prefix):]:
-                if not rest(x):
-                    return False
-            return True
-        preds.append(arr)
-        has_container = True
-
-    if not has_container and (not types or "object" in types or "array" in types):
-        preds.append(_all_finite)  # unconstrained items: still every number anywhere must be finite
-    elif len(preds) > 1 and types in (["object"], ["array"]):
-        preds = preds[1:]  # the object/array predicate checks the container type itself
-    if nullable and not types:
-        return lambda v: v is None  # {"type": "null"}: nothing else passes
-    if not preds:
-        return _all_finite  # no constraint but still: every number anywhere must be finite
-    if len(preds) == 1:
-        (only,) = preds
-    elif len(preds) == 2:
-        first, second = preds
-        only = lambda v: first(v) and second(v)  # noqa: E731
-    else:
-        chain = tuple(preds)
-        only = lambda v: all(p(v) for p in chain)  # noqa: E731
-    return (lambda v: v is None or only(v)) if nullable else only
+_MISSING = object()
+_OBJECT_KEYS = frozenset({"properties", "required", "additionalProperties", "minProperties", "anyOf"})
+_ARRAY_KEYS = frozenset({"prefixItems", "items", "minItems", "maxItems"})
 
 
 _CHECKERS: dict[str, tuple[Callable[[Any], bool], Check]] = {}
