@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import mmap
 import multiprocessing as mp
 import os
 import re
@@ -29,12 +30,19 @@ from datakit.safejson import finite_json
 from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, F, S, T, sample_key
 from datakit.store.frames import Col
 from datakit.store.quarantine import Quarantine
-from datakit.store.shards import PARTIAL_SUFFIX, EncodedSample, encode_sample
+from datakit.store.shards import PARTIAL_SUFFIX, EncodedSample, encode_sample, write_all
 from datakit.store.stats import StatsAccumulator, sample_numeric_fields
 
-__all__ = ["EpisodeResult", "process_episode", "episode_results", "content_digest", "episode_id_problem", "safe_meta"]
+__all__ = ["EpisodeResult", "process_episode", "episode_results", "content_digest", "record_json", "DIGEST_PREFIX",
+           "episode_id_problem", "safe_meta"]
 
 _SAMPLE_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False)   # compact, NaN refused
+_RECORD_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=True)    # record_json: NaN written as NaN
+_RECORD_JSON_ANY = json.JSONEncoder(separators=(",", ":"), allow_nan=True, default=repr)
+# the sample document's keys in their order, with the separators around them (_sample_json)
+_HEAD = "{" + _SAMPLE_JSON.encode(S.SCHEMA_VERSION) + ":" + _SAMPLE_JSON.encode(DATASET_SCHEMA_VERSION) + "," \
+    + _SAMPLE_JSON.encode(S.KEY) + ":"
+_SEP = {k: "," + _SAMPLE_JSON.encode(k) + ":" for k in (S.EPISODE, S.FRAME, S.MEASUREMENT, S.TARGETS)}
 
 
 @dataclass
@@ -114,13 +122,33 @@ def episode_id_problem(episode: str) -> str | None:
             f"keys and tar member names); rename the folder")
 
 
+DIGEST_PREFIX = "2-"    # content digests since issue 14 (measurements in record order); older ones are not compared
+
+
+def record_json(measurement: Any) -> str:
+    """A measurement's compact JSON in record order, as the sample JSON holds it (NaN, and a value JSON
+    has no type for, written anyway: this is also what the content digest hashes of quarantined frames)."""
+    return _record_json(measurement)[0]
+
+
+def _record_json(measurement: Any) -> tuple[str, bool]:
+    """:func:`record_json`, and whether it is the sample JSON's own encoding (no ``repr`` of a foreign value)."""
+    try:
+        return _RECORD_JSON.encode(measurement), True
+    except TypeError:
+        return _RECORD_JSON_ANY.encode(measurement), False
+
+
 def content_digest(ep: RawEpisode, data: list[dict[str, bytes]] | None = None,
-                   limits: Limits = DEFAULT_LIMITS) -> str:
+                   limits: Limits = DEFAULT_LIMITS, records: list[str] | None = None) -> str:
     """A sha256 of everything ingest took from one episode's raw input: metadata, each frame's
-    measurement, problems and image bytes (``data[i]`` when already read, else read here).
+    measurement (its compact JSON in record order), problems and image bytes (``data[i]`` when
+    already read, else read here; ``records[i]`` the frame's :func:`record_json` when already made).
 
     Equal raw input gives an equal digest whatever the workers; ``--resume`` compares it with the
-    journal's to refuse input that changed since the interrupted run (issue 13 §5).
+    journal's to refuse input that changed since the interrupted run (issue 13 §5). Whitespace
+    edits of a JSON file do not change it; reordering its keys does (the sample JSON keeps the
+    record's order, issue 14). The value starts with :data:`DIGEST_PREFIX`.
     """
     h = hashlib.sha256()
 
@@ -130,7 +158,9 @@ def content_digest(ep: RawEpisode, data: list[dict[str, bytes]] | None = None,
 
     put([ep.episode, ep.meta, ep.problems, ep.missing])
     for i, f in enumerate(ep.frames):
-        put([f.frame, f.source, f.measurement, f.problems, sorted(f.images)])
+        put([f.frame, f.source, f.problems, sorted(f.images)])
+        h.update((records[i] if records is not None else record_json(f.measurement)).encode("ascii"))
+        h.update(b"\0")
         for member in sorted(f.images):
             blob = (data[i] if data is not None and i < len(data) else {}).get(member)
             if blob is None:
@@ -139,7 +169,21 @@ def content_digest(ep: RawEpisode, data: list[dict[str, bytes]] | None = None,
                 except (LimitExceeded, OSError) as e:
                     blob = f"unreadable: {e}".encode("utf-8", "backslashreplace")
             h.update(hashlib.sha256(blob).digest())
-    return h.hexdigest()
+    return DIGEST_PREFIX + h.hexdigest()
+
+
+def _sample_json(key: str, episode: str, frame: int, record: str, targets: dict[str, Any]) -> bytes:
+    """The sample JSON document, byte-identical to ``_SAMPLE_JSON.encode`` of the whole document, with the
+    measurement's :func:`record_json` spliced in: each frame's measurement is encoded once (issue 14).
+
+    Raises:
+        ValueError: a number in the document is not finite (the frame is quarantined, not the run).
+    """
+    if "NaN" in record or "Infinity" in record:
+        record = _SAMPLE_JSON.encode(json.loads(record))   # raises for a non-finite number; a string "NaN" passes
+    enc = _SAMPLE_JSON.encode
+    return "".join((_HEAD, enc(key), _SEP[S.EPISODE], enc(episode), _SEP[S.FRAME], enc(frame),
+                    _SEP[S.MEASUREMENT], record, _SEP[S.TARGETS], enc(targets), "}")).encode("ascii")
 
 
 def process_episode(reader: Reader, root: Path, episode: str, validation: ValidationConfig,
@@ -199,11 +243,12 @@ def _process(root: Path, ep: RawEpisode, episode: str, meta: dict[str, Any], val
                                       if len(frame_problems) > 5 else [])
         return _quarantined_episode(root, episode, ep.source, meta, verdict.frames_seen, verdict.problems + extra,
                                     content_digest(ep, None, limits))
-    digest = content_digest(ep, [v.data for v in verdict.frames], limits)
+    encoded = [_record_json(raw.measurement) for raw in ep.frames]    # once per frame: digest and sample JSON
+    digest = content_digest(ep, [v.data for v in verdict.frames], limits, [text for text, _ in encoded])
     quarantine: list[dict[str, Any]] = []
     valid = []
     keys: set[str] = set()
-    for raw, v in zip(ep.frames, verdict.frames):
+    for raw, v, record in zip(ep.frames, verdict.frames, encoded):
         key = sample_key(episode, raw.frame)
         if v.ok and key in keys:   # the reader yields one frame per index; guard the tar anyway
             v.add(raw.source, f"frame index {raw.frame} occurs twice in the episode")
@@ -211,23 +256,26 @@ def _process(root: Path, ep: RawEpisode, episode: str, meta: dict[str, Any], val
             quarantine.append(Quarantine.frame_record(episode, raw.frame, v.file, v.reason, v.problems))
             continue
         keys.add(key)
-        valid.append((key, raw, v))
+        valid.append((key, raw, v, record))
     try:
-        targets = compute_targets([raw.measurement for _, raw, _ in valid], _episode_dt(meta),
+        targets = compute_targets([raw.measurement for _, raw, _, _ in valid], _episode_dt(meta),
                                   targets_cfg, meta.get("geo_reference"))
     except (SchemaError, ConfigError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
         return _quarantined_episode(root, episode, ep.source, meta, verdict.frames_seen,
                                     [f"{ep.source}: targets cannot be derived ({e})"], digest)
 
     samples, rows, stats = [], [], StatsAccumulator()
-    for (key, raw, v), tgt in zip(valid, targets):
+    for (key, raw, v, record), tgt in zip(valid, targets):
         m = raw.measurement
         members = [(f"{name}.{raw.images[name].ext.lower().replace('jpeg', 'jpg')}", v.data[name])
                    for name in IMAGE_MEMBERS if name in v.data]
-        doc = {S.SCHEMA_VERSION: DATASET_SCHEMA_VERSION, S.KEY: key, S.EPISODE: episode,
-               S.FRAME: raw.frame, S.MEASUREMENT: m, S.TARGETS: tgt}
         try:
-            members.append((JSON_MEMBER, _SAMPLE_JSON.encode(doc).encode()))
+            if record[1]:
+                document = _sample_json(key, episode, raw.frame, record[0], tgt)
+            else:                      # a value JSON has no type for: the encoder says so, as it always did
+                document = _SAMPLE_JSON.encode({S.SCHEMA_VERSION: DATASET_SCHEMA_VERSION, S.KEY: key, S.EPISODE: episode,
+                                                S.FRAME: raw.frame, S.MEASUREMENT: m, S.TARGETS: tgt}).encode()
+            members.append((JSON_MEMBER, document))
             sample = encode_sample(key, members)
         except ValueError as e:        # e.g. a target that came out non-finite: the frame, not the run
             v.add(raw.source, f"sample cannot be written ({e})")
@@ -255,28 +303,33 @@ def _init_worker(reader: Reader, root: Path, validation: ValidationConfig, targe
 
 def _work(episode: str) -> EpisodeResult:
     """One episode in a worker. The sample bytes travel through a spill file, not the result
-    pipe: one write here and one read in the main process cost far less CPU than pickling
+    pipe: one write here and one mapping in the main process cost far less CPU than pickling
     megabytes through a 64 KiB pipe, and the main process is the serial part of the run."""
     w = _WORKER
     res = process_episode(w["reader"], w["root"], episode, w["validation"], w["targets"])
     if res.samples:
         path = w["spill_dir"] / f".spill-{os.getpid()}-{episode}{PARTIAL_SUFFIX}"
         index, offset = [], 0
-        with open(path, "wb") as f:
-            for sample in res.samples:
-                f.write(sample.blob)
-                index.append((sample.key, offset, len(sample.blob), sample.members))
-                offset += len(sample.blob)
+        for sample in res.samples:
+            index.append((sample.key, offset, len(sample.blob), sample.members))
+            offset += len(sample.blob)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0), 0o644)
+        try:
+            write_all(fd, [sample.blob for sample in res.samples])    # one writev per episode (issue 14)
+        finally:
+            os.close(fd)
         res.samples, res.spill = [], (str(path), index)
     return res
 
 
 def _unspill(res: EpisodeResult) -> EpisodeResult:
-    """Load a worker's spill file back into ``res.samples`` (views into one buffer) and delete it."""
+    """Map a worker's spill file into ``res.samples`` (views of its pages, nothing copied) and delete it."""
     if res.spill is not None:
         path, index = res.spill
-        data = memoryview(Path(path).read_bytes())
-        os.unlink(path)
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            data = memoryview(mmap.mmap(f.fileno(), size, access=mmap.ACCESS_READ)) if size else memoryview(b"")
+        os.unlink(path)                # the mapping keeps the pages until the samples are written
         res.samples = [EncodedSample(key, data[o:o + n], members) for key, o, n, members in index]
         res.spill = None
     return res

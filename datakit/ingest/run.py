@@ -32,7 +32,7 @@ from datakit.errors import ConfigError, DatakitError, InputNotFoundError, Output
 from datakit.formats.base import NOT_READ_KEYS
 from datakit.formats.detect import AUTO, build_reader, detect_format
 from datakit.ingest.config import IngestConfig
-from datakit.ingest.episode import EpisodeResult, content_digest, episode_results
+from datakit.ingest.episode import DIGEST_PREFIX, EpisodeResult, content_digest, episode_results
 from datakit.ingest.journal import (Journal, ResumePlan, clean_shards_dir, iter_journal, journal_files, plan_resume,
                                     restart_journal)
 from datakit.limits import Limits
@@ -95,28 +95,38 @@ class _SplitShards:
         self._writer: ShardWriter | None = None
         self._current = ""
 
-    def add(self, sample: EncodedSample, episode: str) -> tuple[str, int]:
-        """Append a sample; returns (shard path relative to the dataset, position in the shard)."""
-        if self.cursor < self._starts[-1]:           # already in a complete shard (resume)
+    def add(self, samples: list[EncodedSample], episode: str) -> list[tuple[str, int]]:
+        """Append an episode's samples; returns each one's (shard path relative to the dataset, position in
+        the shard). The samples that go into one shard are written with one call (issue 14)."""
+        placed: list[tuple[str, int]] = []
+        i, n = 0, len(samples)
+        while i < n and self.cursor < self._starts[-1]:      # already in a complete shard (resume)
             j = bisect_right(self._starts, self.cursor) - 1
+            placed.append((self.shards[j].path, self.cursor - self._starts[j]))
             self.cursor += 1
-            return self.shards[j].path, self.cursor - 1 - self._starts[j]
-        w = self._writer
-        if w is not None and w.samples and w.bytes + len(sample.blob) > self.max_bytes:
-            self.finish()
-            w = None
-        if w is None:
-            path = self.paths.shard(self.split, len(self.shards))
-            self._current = path.relative_to(self.paths.root).as_posix()
-            self.on_open(self._current)          # journaled before its first byte exists
-            w = self._writer = ShardWriter(path, split=self.split, root=self.paths.root, fsync=self.fsync)
-        position = w.samples
-        w.add(sample, episode)
-        self.cursor += 1
-        current = self._current
-        if w.samples >= self.max_samples:
-            self.finish()
-        return current, position
+            i += 1
+        while i < n:
+            w = self._writer
+            if w is not None and w.samples and w.bytes + len(samples[i].blob) > self.max_bytes:
+                self.finish()
+                w = None
+            if w is None:
+                path = self.paths.shard(self.split, len(self.shards))
+                self._current = path.relative_to(self.paths.root).as_posix()
+                self.on_open(self._current)          # journaled before its first byte exists
+                w = self._writer = ShardWriter(path, split=self.split, root=self.paths.root, fsync=self.fsync)
+            start, size, end = w.samples, w.bytes, i   # the run that fits: up to max_samples and about max_bytes
+            while end < n and start + end - i < self.max_samples and (end == i or size + len(samples[end].blob)
+                                                                        <= self.max_bytes):
+                size += len(samples[end].blob)
+                end += 1
+            w.add_run(samples[i:end], episode)
+            placed += [(self._current, start + k) for k in range(end - i)]
+            self.cursor += end - i
+            i = end
+            if w.samples >= self.max_samples:
+                self.finish()
+        return placed
 
     def finish(self) -> None:
         """Close the open shard, if any."""
@@ -225,8 +235,8 @@ def _check_unchanged(cfg: IngestConfig, plan: ResumePlan) -> None:
     reader = build_reader(cfg.format, cfg.reader_options, cfg.limits)
     changed = []
     for rec in plan.episodes:
-        if not rec.get("digest"):
-            continue                      # a journal line without a digest (an older datakit): nothing to compare
+        if not str(rec.get("digest") or "").startswith(DIGEST_PREFIX):
+            continue                      # no digest, or one of an older datakit (before issue 14): nothing to compare
         try:
             now = content_digest(reader.read_episode(cfg.raw, rec["episode"]), None, cfg.limits)
         except Exception:  # noqa: BLE001 - unreadable now: it changed (it was read before)
@@ -280,11 +290,9 @@ class _Run:
     def write_episode(self, res: EpisodeResult, split: str) -> None:
         """Append one episode's samples to its split's shards and journal it."""
         town, weather = res.meta.get("town"), res.meta.get("weather")
-        rows = []
-        for sample, row in zip(res.samples, res.rows):
-            shard, position = self.writers[split].add(sample, res.episode)
-            rows.append({**row, Col.SPLIT: split, Col.TOWN: town, Col.WEATHER: weather,
-                         Col.SHARD: shard, Col.POSITION: position})
+        where = self.writers[split].add(res.samples, res.episode)
+        rows = [{**row, Col.SPLIT: split, Col.TOWN: town, Col.WEATHER: weather, Col.SHARD: shard,
+                 Col.POSITION: position} for row, (shard, position) in zip(res.rows, where)]
         entry = EpisodeEntry(split=split, town=town if isinstance(town, str) else None,
                              weather=weather if isinstance(weather, str) else None, source=res.source,
                              frames_seen=res.frames_seen, frames_ingested=len(res.samples),

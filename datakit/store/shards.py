@@ -36,6 +36,7 @@ __all__ = [
     "EncodedSample",
     "encode_sample",
     "tar_header",
+    "write_all",
     "offsets_path",
     "ShardWriter",
     "write_shard",
@@ -119,10 +120,13 @@ def encode_sample(key: str, members: Sequence[tuple[str, bytes]]) -> EncodedSamp
         The encoded sample.
 
     Raises:
-        ValueError: the key contains a dot, or a suffix repeats.
+        ValueError: the key contains a dot, a suffix repeats, a name is too long or not ASCII, or
+            a size does not fit a ustar header.
     """
     if "." in key:
         raise ValueError(f"sample key {key!r} must not contain '.'")
+    stem = key.encode("ascii") + b"."
+    stem_sum = sum(stem)
     parts: list[bytes] = []
     offsets: dict[str, tuple[int, int]] = {}
     pos = 0
@@ -130,13 +134,56 @@ def encode_sample(key: str, members: Sequence[tuple[str, bytes]]) -> EncodedSamp
         if suffix in offsets:
             raise ValueError(f"sample {key!r}: member {suffix!r} given twice")
         size = len(data)
-        parts.append(tar_header(f"{key}.{suffix}", size))
-        parts.append(data)
-        pad = _padding(size)
-        parts.append(pad)
+        raw_suffix, suffix_sum = _suffix_bytes(suffix)
+        name = stem + raw_suffix
+        if len(name) > _MAX_NAME or not 0 <= size <= _MAX_SIZE:
+            parts.append(tar_header(f"{key}.{suffix}", size))      # raises, naming the member
+        size_field = b"%011o\0" % size
+        # tar_header's bytes, with the name's checksum summed once per key (issue 14: 6 headers per frame)
+        chksum = _FIXED_SUM + stem_sum + suffix_sum + sum(size_field)
+        parts += (name.ljust(_MAX_NAME, b"\0"), _MODE_UID_GID, size_field, _MTIME, b"%06o\0 " % chksum, _TAIL,
+                  data, _PADS[size % BLOCK])
         offsets[suffix] = (pos + BLOCK, size)
-        pos += BLOCK + size + len(pad)
+        pos += BLOCK + size + (-size % BLOCK)
     return EncodedSample(key=key, blob=b"".join(parts), members=offsets)
+
+
+_PADS = [b"\0" * (-n % BLOCK) for n in range(BLOCK)]   # padding after n % 512 bytes of data
+_SUFFIXES: dict[str, tuple[bytes, int]] = {}
+
+
+def _suffix_bytes(suffix: str) -> tuple[bytes, int]:
+    """A member suffix as ASCII bytes and their byte sum (cached: the same six suffixes every frame)."""
+    found = _SUFFIXES.get(suffix)
+    if found is None:
+        raw = suffix.encode("ascii")
+        found = _SUFFIXES[suffix] = (raw, sum(raw))
+    return found
+
+
+def write_all(fd: int, buffers: Sequence[bytes | memoryview]) -> int:
+    """Write ``buffers`` to ``fd`` in order with as few ``writev`` calls as the OS allows; returns the bytes written.
+
+    One system call for a run of samples instead of one per sample (issue 14); partial writes are
+    continued, so nothing is lost when the kernel writes less than asked.
+    """
+    total = 0
+    views = [memoryview(b).cast("B") for b in buffers if len(b)]
+    while views:
+        batch = views[:_IOV_MAX]
+        n = os.writev(fd, batch)
+        total += n
+        done = 0
+        while done < len(batch) and n >= len(batch[done]):
+            n -= len(batch[done])
+            done += 1
+        views = views[done:]
+        if n:
+            views[0] = views[0][n:]
+    return total
+
+
+_IOV_MAX = min(os.sysconf("SC_IOV_MAX") if hasattr(os, "sysconf") and "SC_IOV_MAX" in os.sysconf_names else 16, 1024)
 
 
 def offsets_path(shard: Path) -> Path:
@@ -207,7 +254,7 @@ class ShardWriter:
     def __post_init__(self) -> None:
         self.path = Path(self.path)
         self._tmp = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
-        self._file = open(self._tmp, "wb")
+        self._file = open(self._tmp, "wb", buffering=0)     # samples are large: written as they come (write_all)
         self._sha = hashlib.sha256()
 
     @property
@@ -222,21 +269,26 @@ class ShardWriter:
 
     def add(self, sample: EncodedSample, episode: str | None = None) -> None:
         """Append one encoded sample; ``episode`` is recorded in the shard's episode list."""
-        self._file.write(sample.blob)
-        self._sha.update(sample.blob)
-        base = self._pos
-        self._samples.append({"key": sample.key, "members": {
-            suffix: [base + off, size] for suffix, (off, size) in sample.members.items()}})
-        self._pos += len(sample.blob)
-        if episode is not None and (not self._episodes or self._episodes[-1] != episode):
+        self.add_run([sample], episode)
+
+    def add_run(self, samples: Sequence[EncodedSample], episode: str | None = None) -> None:
+        """Append encoded samples in order with one ``writev`` (all of ``episode``, when given)."""
+        write_all(self._file.fileno(), [s.blob for s in samples])
+        update, entries, base = self._sha.update, self._samples, self._pos
+        for sample in samples:
+            update(sample.blob)
+            entries.append({"key": sample.key, "members": {
+                suffix: [base + off, size] for suffix, (off, size) in sample.members.items()}})
+            base += len(sample.blob)
+        self._pos = base
+        if samples and episode is not None and (not self._episodes or self._episodes[-1] != episode):
             self._episodes.append(episode)
 
     def close(self) -> ShardInfo:
         """Finish the shard: end blocks, sidecar, fsync, rename. Returns its index entry."""
-        self._file.write(_END_OF_ARCHIVE)
+        write_all(self._file.fileno(), [_END_OF_ARCHIVE])
         self._sha.update(_END_OF_ARCHIVE)
         size = self._pos + len(_END_OF_ARCHIVE)
-        self._file.flush()
         if self.fsync:
             os.fsync(self._file.fileno())
         self._file.close()

@@ -492,6 +492,28 @@ def test_resume_refuses_raw_input_that_changed_naming_the_episodes(tmp_path: Pat
     ingest(_cfg(raw, out, val_fraction=0.0, overwrite=True))           # as it is now: fine
 
 
+def test_resume_refuses_reordered_keys_and_does_not_compare_digests_of_an_older_datakit(tmp_path: Path) -> None:
+    # issue 14: the digest hashes each measurement in record order, the order its sample JSON keeps
+    raw = _raw(tmp_path / "raw")
+    out = tmp_path / "ds"
+    with pytest.raises(_Kill):
+        ingest(_cfg(raw, out, val_fraction=0.0), on_shard=_interrupt_after(6))
+    journal = (out / JOURNAL_FILE).read_text().splitlines()
+    assert all(json.loads(x)["digest"].startswith("2-") for x in journal if json.loads(x)["kind"] == "episode")
+    m = raw / "ep_a" / "measurements" / "000003.json"
+    record = json.loads(m.read_text())
+    m.write_text(json.dumps(dict(reversed(list(record.items())))))      # same values, keys reversed
+    with pytest.raises(ConfigError, match=r"the raw input of 1 episode\(s\) already written changed .*\(ep_a: content"):
+        ingest(_cfg(raw, out, val_fraction=0.0, resume=True))
+    lines = [json.loads(x) for x in journal]     # a journal of a datakit before issue 14: digests without "2-"
+    for rec in lines:
+        if rec["kind"] == "episode":
+            rec["digest"] = rec["digest"].removeprefix("2-")
+    (out / JOURNAL_FILE).write_text("".join(json.dumps(rec) + "\n" for rec in lines))
+    ingest(_cfg(raw, out, val_fraction=0.0, resume=True))              # not compared, as a journal without digests
+    assert load_index(out)["frames_ingested"] == len(EPISODES) * FRAMES
+
+
 def test_a_damaged_journal_record_is_not_trusted_its_work_is_redone(raw: Path, tmp_path: Path) -> None:
     ref = tmp_path / "ref"
     ingest(_cfg(raw, ref))
@@ -521,7 +543,7 @@ def test_disk_full_is_one_error_naming_the_output_and_resume(raw: Path, tmp_path
 
     def full(*_: Any, **__: Any) -> None:
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-    target = {"shard": (shards_module.ShardWriter, "add"), "journal": (journal_module.Journal, "episode"),
+    target = {"shard": (shards_module.ShardWriter, "add_run"), "journal": (journal_module.Journal, "episode"),
               "parquet": (frames_module, "write_frames")}[where]
     monkeypatch.setattr(*target, full)
     if where == "parquet":

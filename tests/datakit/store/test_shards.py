@@ -50,6 +50,23 @@ def test_tar_header_rejects_long_name_and_size() -> None:
         tar_header("x", 8**11)
 
 
+@settings(max_examples=60, deadline=None)
+@given(key=st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789_-", min_size=1, max_size=60),
+       members=st.dictionaries(st.text(alphabet="abcdefghij_.", min_size=1, max_size=20), st.binary(max_size=1100),
+                               min_size=1, max_size=4))
+def test_encoded_sample_is_what_tarfile_writes(key: str, members: dict[str, bytes]) -> None:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w", format=tarfile.USTAR_FORMAT) as tar:
+        for suffix, data in members.items():
+            info = tarfile.TarInfo(f"{key}.{suffix}")
+            info.size, info.mode, info.mtime = len(data), 0o644, 0
+            tar.addfile(info, io.BytesIO(data))
+    sample = encode_sample(key, list(members.items()))
+    assert sample.blob == buf.getvalue()[:len(sample.blob)] and len(buf.getvalue()) >= len(sample.blob) + 1024
+    for suffix, (offset, size) in sample.members.items():
+        assert sample.blob[offset:offset + size] == members[suffix]
+
+
 def test_encode_sample_rejects_dotted_key_and_repeated_member() -> None:
     with pytest.raises(ValueError, match="must not contain '.'"):
         encode_sample("a.b", [("json", b"{}")])
@@ -239,3 +256,24 @@ def test_swapped_offsets_are_caught_by_the_tar_headers(tmp_path: Path) -> None:
                                                     r"\(302 bytes\) at byte \d+, but the tar header there is "
                                                     r"'ep_000001\.rgb_front\.jpg' \(302 bytes\)"):
             f.check_headers(f.samples[0])
+
+
+def test_write_all_continues_partial_writes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+
+    from datakit.store import shards as shards_module
+    from datakit.store.shards import write_all
+
+    real = os.writev
+
+    def stingy(fd: int, buffers: list) -> int:     # the kernel may write less than it is given
+        return real(fd, [bytes(buffers[0][:7])])
+    monkeypatch.setattr(shards_module.os, "writev", stingy)
+    parts = [b"a" * 20, b"", memoryview(b"0123456789")[2:9], b"z" * 3]
+    path = tmp_path / "w.bin"
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT)
+    try:
+        assert write_all(fd, parts) == 30
+    finally:
+        os.close(fd)
+    assert path.read_bytes() == b"a" * 20 + b"2345678" + b"zzz"
