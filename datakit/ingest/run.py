@@ -43,7 +43,7 @@ from datakit.schema import DATASET_SCHEMA_VERSION
 from datakit.store.frames import Col, write_frames
 from datakit.store.index import DatasetPaths, EpisodeEntry, load_index, write_json
 from datakit.store.quarantine import Quarantine
-from datakit.store.shards import PARTIAL_SUFFIX, EncodedSample, ShardInfo, ShardWriter
+from datakit.store.shards import PARTIAL_SUFFIX, EncodedSample, ShardInfo, ShardWriter, close_shards
 from datakit.store.stats import StatsAccumulator
 
 __all__ = ["IngestSummary", "ingest"]
@@ -131,10 +131,23 @@ class _SplitShards:
     def finish(self) -> None:
         """Close the open shard, if any."""
         if self._writer is not None:
-            writer, self._writer = self._writer, None
-            info = writer.close()
-            self.shards.append(info)
-            self.on_done(info)
+            self.finished(self.detach().close())
+
+    @property
+    def writing(self) -> bool:
+        """A shard is open."""
+        return self._writer is not None
+
+    def detach(self) -> ShardWriter:
+        """Hand over the open shard to be closed elsewhere; :meth:`finished` takes its entry back."""
+        writer, self._writer = self._writer, None
+        assert writer is not None
+        return writer
+
+    def finished(self, info: ShardInfo) -> None:
+        """Record a closed shard (journaled as complete)."""
+        self.shards.append(info)
+        self.on_done(info)
 
     def abandon(self) -> None:
         """Drop the open shard unfinished (after a write error); raises nothing."""
@@ -315,11 +328,13 @@ class _Run:
                 the journal lists them, so ``--resume`` writes them again) and raise nothing.
         """
         try:
-            for w in self.writers.values():
-                if quiet:
+            if quiet:
+                for w in self.writers.values():
                     w.abandon()
-                else:
-                    w.finish()
+            else:   # every split's last shard at once: one wait for the disk (close_shards)
+                open_ = [w for w in self.writers.values() if w.writing]
+                for w, info in zip(open_, close_shards([w.detach() for w in open_])):
+                    w.finished(info)
         except OSError:
             if not quiet:
                 raise

@@ -19,6 +19,7 @@ import hashlib
 import json
 import os
 import tarfile
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +40,7 @@ __all__ = [
     "write_all",
     "offsets_path",
     "ShardWriter",
+    "close_shards",
     "write_shard",
     "read_shard",
     "load_offsets",
@@ -218,10 +220,9 @@ class ShardInfo:
                    offsets=d["offsets"])
 
 
-def _fsync_rename(tmp: Path, final: Path) -> None:
-    os.replace(tmp, final)
-    try:  # make the rename durable; not every filesystem lets us open a directory
-        fd = os.open(final.parent, os.O_RDONLY)
+def _fsync_dir(folder: Path) -> None:
+    try:  # make renames durable; not every filesystem lets us open a directory
+        fd = os.open(folder, os.O_RDONLY)
     except OSError:
         return
     try:
@@ -230,6 +231,53 @@ def _fsync_rename(tmp: Path, final: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def close_shards(writers: Sequence["ShardWriter"]) -> list[ShardInfo]:
+    """Finish several shards at once, as :meth:`ShardWriter.close` does each: end blocks, fsync, sidecar, rename.
+
+    The tars are fsynced concurrently (one thread each) and each directory once after the renames, so the
+    end of a run with a train and a val shard waits for the disk once, not four times (issue 14). Every tar
+    is durable before it is renamed; every sidecar is renamed before its tar.
+
+    Returns:
+        The shards' index entries, in the order given.
+    """
+    sizes = []
+    for w in writers:
+        write_all(w._file.fileno(), [_END_OF_ARCHIVE])
+        w._sha.update(_END_OF_ARCHIVE)
+        sizes.append(w._pos + len(_END_OF_ARCHIVE))
+    durable = [w for w in writers if w.fsync]
+    if len(durable) == 1:
+        os.fsync(durable[0]._file.fileno())
+    elif durable:
+        errors: list[BaseException] = []
+
+        def sync(fd: int) -> None:
+            try:
+                os.fsync(fd)
+            except BaseException as e:  # noqa: BLE001 - re-raised in the caller below
+                errors.append(e)
+        threads = [threading.Thread(target=sync, args=(w._file.fileno(),)) for w in durable]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        if errors:
+            raise errors[0]
+    infos = []
+    for w, size in zip(writers, sizes):
+        w._file.close()
+        side = offsets_path(w.path)
+        side_tmp = side.with_name(side.name + PARTIAL_SUFFIX)
+        side_tmp.write_text(json.dumps({"shard": w.path.name, "samples": w._samples}, separators=(",", ":")) + "\n")
+        os.replace(side_tmp, side)     # sidecar first: a shard under its final name has one
+        os.replace(w._tmp, w.path)
+        infos.append(w._info(size))
+    for folder in dict.fromkeys(w.path.parent for w in writers):
+        _fsync_dir(folder)
+    return infos
 
 
 @dataclass
@@ -286,25 +334,15 @@ class ShardWriter:
 
     def close(self) -> ShardInfo:
         """Finish the shard: end blocks, sidecar, fsync, rename. Returns its index entry."""
-        write_all(self._file.fileno(), [_END_OF_ARCHIVE])
-        self._sha.update(_END_OF_ARCHIVE)
-        size = self._pos + len(_END_OF_ARCHIVE)
-        if self.fsync:
-            os.fsync(self._file.fileno())
-        self._file.close()
-        side = offsets_path(self.path)
-        side_tmp = side.with_name(side.name + PARTIAL_SUFFIX)
-        side_tmp.write_text(json.dumps({"shard": self.path.name, "samples": self._samples},
-                                       separators=(",", ":")) + "\n")
-        os.replace(side_tmp, side)     # sidecar first: a shard under its final name has one
-        _fsync_rename(self._tmp, self.path)
+        return close_shards([self])[0]
 
+    def _info(self, size: int) -> ShardInfo:
         def rel(p: Path) -> str:
             return p.relative_to(self.root).as_posix() if self.root is not None else str(p)
 
         return ShardInfo(path=rel(self.path), split=self.split, samples=len(self._samples),
                          bytes=size, sha256=self._sha.hexdigest(), episodes=list(self._episodes),
-                         offsets=rel(side))
+                         offsets=rel(offsets_path(self.path)))
 
     def abort(self) -> None:
         """Drop the shard being written (removes the temporary file)."""

@@ -277,3 +277,34 @@ def test_write_all_continues_partial_writes(tmp_path: Path, monkeypatch: pytest.
     finally:
         os.close(fd)
     assert path.read_bytes() == b"a" * 20 + b"2345678" + b"zzz"
+
+
+def test_closing_shards_together_gives_what_closing_each_gives(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from datakit.store import shards as shards_module
+    from datakit.store.shards import close_shards
+
+    def fill(folder: Path) -> list[ShardWriter]:
+        folder.mkdir()
+        writers = [ShardWriter(folder / f"{split}-000000.tar", split=split, root=folder) for split in ("train", "val")]
+        for w, n in zip(writers, (3, 2)):
+            w.add_run([encode_sample(f"k{i}", [("json", b"{}" * (i + 1))]) for i in range(n)], episode="e")
+        return writers
+    alone = [w.close() for w in fill(tmp_path / "alone")]
+    synced: list[int] = []
+    real = shards_module.os.fsync
+    monkeypatch.setattr(shards_module.os, "fsync", lambda fd: (synced.append(fd), real(fd))[1])
+    together = close_shards(fill(tmp_path / "together"))
+    assert [i.to_dict() for i in together] == [i.to_dict() for i in alone]
+    assert len(synced) == 3                  # both tars, and their directory once
+    for info in together:
+        data = (tmp_path / "together" / info.path).read_bytes()
+        assert data == (tmp_path / "alone" / info.path).read_bytes() and hashlib.sha256(data).hexdigest() == info.sha256
+        assert (tmp_path / "together" / info.offsets).read_bytes() == (tmp_path / "alone" / info.offsets).read_bytes()
+    assert not list((tmp_path / "together").glob("*" + PARTIAL_SUFFIX))
+
+    def failing(fd: int) -> None:
+        raise OSError(5, "Input/output error")
+    monkeypatch.setattr(shards_module.os, "fsync", failing)
+    with pytest.raises(OSError, match="Input/output error"):
+        close_shards(fill(tmp_path / "failing"))
+    assert not list((tmp_path / "failing").glob("*.tar"))     # nothing renamed that is not durable
