@@ -22,6 +22,7 @@ incomplete shard of any split, and ends with exactly the output of an uninterrup
 from __future__ import annotations
 
 import json
+import threading
 import time
 from bisect import bisect_right
 from dataclasses import dataclass, field, replace
@@ -345,21 +346,62 @@ class _Run:
                 if not quiet:
                     raise
 
-    def finalise(self) -> tuple[dict[str, Any], int]:
+    def close_shards_behind(self) -> Callable[[], None]:
+        """Start closing every split's last shard in a thread (their fsyncs wait for the disk while
+        :meth:`finalise` writes the other files, issue 14); the function returned waits for it,
+        journals the shards and closes the journal, raising what closing raised."""
+        splits = [w for w in self.writers.values() if w.writing]
+        writers = [w.detach() for w in splits]
+        outcome: dict[str, Any] = {}
+
+        def close() -> None:
+            try:
+                outcome["infos"] = close_shards(writers)
+            except BaseException as e:  # noqa: BLE001 - re-raised by the caller's wait
+                outcome["error"] = e
+        thread = threading.Thread(target=close, name="datakit-close-shards")
+        thread.start()
+
+        def wait() -> None:
+            thread.join()
+            try:
+                if "error" in outcome:
+                    raise outcome["error"]
+                for w, info in zip(splits, outcome["infos"]):
+                    w.finished(info)
+            finally:
+                self.journal.close()
+        return wait
+
+    def finalise(self, shards_closed: Callable[[], None] = lambda: None) -> tuple[dict[str, Any], int]:
         """Write quarantine.jsonl, frames.parquet, stats.json and, last, index.json; drop the journal.
+
+        Args:
+            shards_closed: waits for the shards to be complete (:meth:`close_shards_behind`), called
+                before ``index.json`` is written (and when writing the other files fails).
 
         Returns:
             The index, and the number of quarantine records.
         """
         paths = self.paths
-        with Quarantine(paths.quarantine) as quarantine:    # streamed from the journal, episode order
-            def frame_rows() -> Iterator[dict[str, Any]]:
-                for _, rec in iter_journal(paths.journal):
-                    if rec.get("kind") == "episode":
-                        for q in rec["quarantine"]:
-                            quarantine.add(q)
-                        yield from rec["rows"]
-            ingested = write_frames(paths.frames, frame_rows())
+        try:
+            with Quarantine(paths.quarantine) as quarantine:    # streamed from the journal, episode order
+                def frame_rows() -> Iterator[dict[str, Any]]:
+                    for _, rec in iter_journal(paths.journal):
+                        if rec.get("kind") == "episode":
+                            for q in rec["quarantine"]:
+                                quarantine.add(q)
+                            yield from rec["rows"]
+                ingested = write_frames(paths.frames, frame_rows())
+            write_json(paths.stats, {"schema_version": DATASET_SCHEMA_VERSION, **self.stats["all"].summary(),
+                                     "splits": {s: self.stats[s].summary() for s in SPLITS}})
+        except BaseException:
+            try:
+                shards_closed()           # the shards stay complete (and journaled) for --resume
+            except OSError:
+                pass                      # the first error is the one to report
+            raise
+        shards_closed()
         entries = self.episodes.values()
         seen = sum(e.frames_seen for e in entries)
         assert seen == ingested + quarantine.frames, (seen, ingested, quarantine.frames)
@@ -367,8 +409,6 @@ class _Run:
         shards = [s for split in SPLITS for s in self.writers[split].shards]
         splits = {s: {"episodes": sum(1 for e in entries if e.split == s),
                       "frames": sum(e.frames_ingested for e in entries if e.split == s)} for s in SPLITS}
-        write_json(paths.stats, {"schema_version": DATASET_SCHEMA_VERSION, **self.stats["all"].summary(),
-                                 "splits": {s: self.stats[s].summary() for s in SPLITS}})
         index = {"schema_version": DATASET_SCHEMA_VERSION, "config": self.cfg.to_dict(runtime=False),
                  "frames_seen": seen, "frames_ingested": ingested, "frames_quarantined": quarantine.frames,
                  "episodes": {k: e.to_dict() for k, e in self.episodes.items()}, "splits": splits,
@@ -462,12 +502,14 @@ def _ingest_locked(cfg: IngestConfig, paths: DatasetPaths, order: list[str], t0:
     except OSError as e:
         if not isinstance(e, DatakitError):
             run.close_shards(quiet=True)      # the disk may be full: do not let closing mask the error
-        raise
-    finally:
         run.close_shards()
+        raise
+    except BaseException:
+        run.close_shards()
+        raise
 
-    # finalise: frames, quarantine, stats, then the index that marks the dataset complete
-    index, quarantined = run.finalise()
+    # finalise: frames, quarantine, stats while the last shards close, then the index that marks the dataset complete
+    index, quarantined = run.finalise(run.close_shards_behind())
     summary = _summary_from_index(cfg.out, index, time.perf_counter() - t0)
     summary.resumed_from = plan.start if cfg.resume else None
     summary.warnings = plan.warnings + _holdout_warnings(cfg, index["episodes"])
