@@ -374,18 +374,21 @@ def episode_results(make_reader: Callable[[], Reader], root: Path, episodes: lis
     # error instead of leaving the run waiting forever for its result
     pool = ProcessPoolExecutor(workers - 1, mp_context=ctx, initializer=_init_worker,
                                initargs=(make_reader(), root, validation, targets_cfg, spill_dir))
-    todo = iter(episodes)
     pending: deque[tuple[str, Future[EpisodeResult] | EpisodeResult]] = deque()   # episode order
-    in_pool = 0
+    in_pool, left = 0, len(episodes)       # episodes the workers hold; episodes nobody took yet (the last ones)
 
-    def feed(limit: int) -> None:          # the pool's share of the next episodes
-        nonlocal in_pool
-        while in_pool < limit and len(pending) < workers * prefetch:
-            e = next(todo, None)
-            if e is None:
-                return
-            pending.append((e, pool.submit(_work, e)))
-            in_pool += 1
+    def feed(limit: int) -> None:
+        """Give the workers episodes, up to ``limit`` in flight and their share of what is left (so
+        the last episodes are not all queued in the pool while this process has none)."""
+        nonlocal in_pool, left
+        while left and in_pool < limit and len(pending) < workers * prefetch \
+                and in_pool < -(-(in_pool + left) * (workers - 1) // workers):
+            e = episodes[-left]
+            try:
+                pending.append((e, pool.submit(_work, e)))
+            except BrokenProcessPool:
+                return                       # a worker died: the result it owes says which episode
+            in_pool, left = in_pool + 1, left - 1
     try:
         gc.freeze()      # forked workers: the collector must not write to every inherited page (copy-on-write)
         try:
@@ -395,12 +398,12 @@ def episode_results(make_reader: Callable[[], Reader], root: Path, episodes: lis
         import pyarrow.parquet  # noqa: F401  (needed at the end; imported while the workers start)
         while pending:
             episode, item = pending[0]
-            if isinstance(item, Future) and not item.done() and len(pending) < workers * prefetch:
-                e = next(todo, None)
-                if e is not None:            # rather than wait: read the next episode here
-                    pending.append((e, process_episode(reader, root, e, validation, targets_cfg)))
-                    feed((workers - 1) * prefetch)
-                    continue
+            if isinstance(item, Future) and not item.done() and left and len(pending) < workers * prefetch:
+                e = episodes[-left]              # rather than wait: read the next episode here
+                left -= 1
+                pending.append((e, process_episode(reader, root, e, validation, targets_cfg)))
+                feed((workers - 1) * prefetch)
+                continue
             pending.popleft()
             if isinstance(item, Future):
                 in_pool -= 1

@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import tarfile
 import threading
 from collections import OrderedDict
@@ -185,6 +186,7 @@ def write_all(fd: int, buffers: Sequence[bytes | memoryview]) -> int:
     return total
 
 
+_START_WRITEBACK = getattr(os, "posix_fadvise", None) if sys.platform.startswith("linux") else None
 _IOV_MAX = min(os.sysconf("SC_IOV_MAX") if hasattr(os, "sysconf") and "SC_IOV_MAX" in os.sysconf_names else 16, 1024)
 
 
@@ -321,7 +323,8 @@ class ShardWriter:
 
     def add_run(self, samples: Sequence[EncodedSample], episode: str | None = None) -> None:
         """Append encoded samples in order with one ``writev`` (all of ``episode``, when given)."""
-        write_all(self._file.fileno(), [s.blob for s in samples])
+        fd, start = self._file.fileno(), self._pos
+        write_all(fd, [s.blob for s in samples])
         update, entries, base = self._sha.update, self._samples, self._pos
         for sample in samples:
             update(sample.blob)
@@ -329,6 +332,10 @@ class ShardWriter:
                 suffix: [base + off, size] for suffix, (off, size) in sample.members.items()}})
             base += len(sample.blob)
         self._pos = base
+        if self.fsync and _START_WRITEBACK is not None and base > start:
+            # Linux: start writing these pages to disk now, so the fsync at close finds them written
+            # (issue 14: 14 ms → 0.3 ms for the last shard of a run; dirty pages stay cached)
+            _START_WRITEBACK(fd, start, base - start, os.POSIX_FADV_DONTNEED)
         if samples and episode is not None and (not self._episodes or self._episodes[-1] != episode):
             self._episodes.append(episode)
 

@@ -308,3 +308,19 @@ def test_closing_shards_together_gives_what_closing_each_gives(tmp_path: Path, m
     with pytest.raises(OSError, match="Input/output error"):
         close_shards(fill(tmp_path / "failing"))
     assert not list((tmp_path / "failing").glob("*.tar"))     # nothing renamed that is not durable
+
+
+@pytest.mark.parametrize("fsync", [True, False])
+def test_durable_shards_start_their_writeback_as_they_are_written(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                  fsync: bool) -> None:
+    from datakit.store import shards as shards_module
+
+    advised: list[tuple[int, int]] = []
+    monkeypatch.setattr(shards_module, "_START_WRITEBACK", lambda fd, start, n, advice: advised.append((start, n)))
+    w = ShardWriter(tmp_path / "train-000000.tar", fsync=fsync)
+    first = [encode_sample("a", [("json", b"{}")]), encode_sample("b", [("json", b"[]" * 300)])]
+    w.add_run(first, episode="e")
+    w.add(encode_sample("c", [("json", b"1")]), episode="e")
+    info = w.close()
+    sizes = [len(s.blob) for s in first]
+    assert advised == ([(0, sum(sizes)), (sum(sizes), info.bytes - 1024 - sum(sizes))] if fsync else [])
