@@ -343,27 +343,22 @@ def episode_results(make_reader: Callable[[], Reader], root: Path, episodes: lis
                     prefetch: int = 2, spill_dir: Path | None = None) -> Iterator[EpisodeResult]:
     """Stage: the result of each episode, in the order given.
 
-    With ``workers`` N > 1 this process is one of the N: N - 1 forked workers take episodes in
-    order, and whenever the next result to hand on is not ready this process reads the next
-    episode itself instead of waiting (issue 14: it only writes shards, a fraction of the work;
-    waiting left a core idle for most of a run).
-
     Args:
-        make_reader: builds the raw-format reader (called once here, and once for the pool).
+        make_reader: builds the raw-format reader (called once here, or once for the pool).
         root: the raw root.
         episodes: episode ids, in output order.
         validation: validation options (``keep_bytes`` on: the bytes validated are the bytes written).
         targets_cfg: how targets are derived.
-        workers: processes, this one included; 1 reads in this process only.
-        prefetch: episodes in flight per process (bounds memory).
+        workers: processes; 1 reads in this process.
+        prefetch: episodes in flight per worker (bounds memory).
         spill_dir: where workers leave each result's sample bytes (``.spill-*.partial`` files,
             removed as they are consumed); required with more than one worker.
 
     Raises:
         WorkerCrashError: a worker process died (killed, out of memory).
     """
-    reader = make_reader()
     if workers == 1 or len(episodes) <= 1:
+        reader = make_reader()
         for e in episodes:
             yield process_episode(reader, root, e, validation, targets_cfg)
         return
@@ -372,49 +367,32 @@ def episode_results(make_reader: Callable[[], Reader], root: Path, episodes: lis
     ctx = mp.get_context("fork" if "fork" in methods else "spawn")
     # ProcessPoolExecutor rather than Pool: a worker that dies (OOM killer) breaks the pool with an
     # error instead of leaving the run waiting forever for its result
-    pool = ProcessPoolExecutor(workers - 1, mp_context=ctx, initializer=_init_worker,
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                                initargs=(make_reader(), root, validation, targets_cfg, spill_dir))
-    pending: deque[tuple[str, Future[EpisodeResult] | EpisodeResult]] = deque()   # episode order
-    in_pool, left = 0, len(episodes)       # episodes the workers hold; episodes nobody took yet (the last ones)
-
-    def feed(limit: int) -> None:
-        """Give the workers episodes, up to ``limit`` in flight and their share of what is left (so
-        the last episodes are not all queued in the pool while this process has none)."""
-        nonlocal in_pool, left
-        while left and in_pool < limit and len(pending) < workers * prefetch \
-                and in_pool < -(-(in_pool + left) * (workers - 1) // workers):
-            e = episodes[-left]
-            try:
-                pending.append((e, pool.submit(_work, e)))
-            except BrokenProcessPool:
-                return                       # a worker died: the result it owes says which episode
-            in_pool, left = in_pool + 1, left - 1
     try:
+        todo = iter(episodes)
+        pending: deque[tuple[str, Future[EpisodeResult]]] = deque()
         gc.freeze()      # forked workers: the collector must not write to every inherited page (copy-on-write)
         try:
-            feed(workers - 1)                # one episode each first: the next one is this process's
+            for e in todo:
+                pending.append((e, pool.submit(_work, e)))
+                if len(pending) >= workers * prefetch:
+                    break
         finally:
             gc.unfreeze()
         import pyarrow.parquet  # noqa: F401  (needed at the end; imported while the workers start)
         while pending:
-            episode, item = pending[0]
-            if isinstance(item, Future) and not item.done() and left and len(pending) < workers * prefetch:
-                e = episodes[-left]              # rather than wait: read the next episode here
-                left -= 1
-                pending.append((e, process_episode(reader, root, e, validation, targets_cfg)))
-                feed((workers - 1) * prefetch)
-                continue
-            pending.popleft()
-            if isinstance(item, Future):
-                in_pool -= 1
-                try:
-                    item = _unspill(item.result())
-                except BrokenProcessPool as e:
-                    raise WorkerCrashError(f"a worker process died while reading episode {episode!r} (killed, "
-                                           f"or out of memory: try fewer --workers); continue with --resume") from e
-            feed((workers - 1) * prefetch)
-            if not in_pool:
-                pool.shutdown(wait=False)    # nothing more for the workers: they exit while results are written
-            yield item
+            episode, future = pending.popleft()
+            try:
+                result = _unspill(future.result())
+            except BrokenProcessPool as e:
+                raise WorkerCrashError(f"a worker process died while reading episode {episode!r} (killed, or "
+                                       f"out of memory: try fewer --workers); continue with --resume") from e
+            nxt = next(todo, None)
+            if nxt is not None:
+                pending.append((nxt, pool.submit(_work, nxt)))
+            elif not pending:
+                pool.shutdown(wait=False)    # nothing more for the workers: they exit while the last result is written
+            yield result
     finally:
         pool.shutdown(wait=True, cancel_futures=True)

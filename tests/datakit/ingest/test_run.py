@@ -181,39 +181,6 @@ def test_byte_identical_across_workers(raw: Path, tmp_path: Path) -> None:
     assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)
 
 
-def _slow_work(episode: str) -> Any:   # stands in for datakit.ingest.episode._work: a slow forked worker
-    import time
-
-    import datakit.ingest.episode as episode_module
-
-    time.sleep(0.3)
-    return episode_module._WORK(episode)
-
-
-@pytest.mark.parametrize("workers, prefetch", [(2, 1), (2, 2), (3, 1)])
-def test_the_main_process_reads_episodes_while_the_workers_are_busy(raw: Path, tmp_path: Path, workers: int,
-                                                                    prefetch: int,
-                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
-    # issue 14: with N workers the main process is one of the N, not a waiting writer
-    import datakit.ingest.episode as episode_module
-
-    ingest(_cfg(raw, tmp_path / "w1", workers=1))
-    here: list[str] = []
-    real = episode_module.process_episode
-
-    def counting(reader: Any, root: Path, episode: str, *args: Any) -> Any:
-        here.append(episode)               # only calls in this process are seen (workers are forked)
-        return real(reader, root, episode, *args)
-    monkeypatch.setattr(episode_module, "_WORK", episode_module._work, raising=False)
-    monkeypatch.setattr(episode_module, "_work", _slow_work)
-    monkeypatch.setattr(episode_module, "process_episode", counting)
-    ingest(_cfg(raw, tmp_path / "wn", workers=workers, prefetch=prefetch))
-    assert 1 <= len(here) < len(EPISODES) and len(set(here)) == len(here)
-    a, b = _files(tmp_path / "w1"), _files(tmp_path / "wn")
-    a.pop("config.json"), b.pop("config.json")
-    assert a == b
-
-
 class _Kill(Exception):
     pass
 
