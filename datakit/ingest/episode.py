@@ -63,6 +63,7 @@ class EpisodeResult:
     spill: tuple[str, list[tuple[str, int, int, dict[str, tuple[int, int]]]]] | None = None
     # ^ set by a worker: the samples' bytes are in this file, (key, offset, size, members) each
     digest: str = ""                      # content_digest of the raw input (the journal keeps it for --resume)
+    joined: memoryview | None = None      # the samples' blobs in one buffer, when they came from a spill file
 
 
 # ---- one episode (runs in a worker) -------------------------------------------------------------
@@ -334,7 +335,7 @@ def _unspill(res: EpisodeResult) -> EpisodeResult:
                               if size else b"")
         os.unlink(path)                # the mapping keeps the pages until the samples are written
         res.samples = [EncodedSample(key, data[o:o + n], members) for key, o, n, members in index]
-        res.spill = None
+        res.spill, res.joined = None, data
     return res
 
 

@@ -85,9 +85,10 @@ class _SplitShards:
 
     def __init__(self, paths: DatasetPaths, split: str, completed: list[ShardInfo], cursor: int,
                  on_open: Callable[[str], None], on_done: Callable[[ShardInfo], None], max_samples: int,
-                 max_bytes: int, fsync: bool) -> None:
+                 max_bytes: int, fsync: bool, hash_in_thread: bool = False) -> None:
         self.paths, self.split, self.on_open, self.on_done = paths, split, on_open, on_done
         self.max_samples, self.max_bytes, self.fsync = max_samples, max_bytes, fsync
+        self.hash_in_thread = hash_in_thread      # ShardWriter.hash_in_thread
         self.shards = list(completed)
         self._starts = [0]
         for s in completed:
@@ -96,11 +97,17 @@ class _SplitShards:
         self._writer: ShardWriter | None = None
         self._current = ""
 
-    def add(self, samples: list[EncodedSample], episode: str) -> list[tuple[str, int]]:
+    def add(self, samples: list[EncodedSample], episode: str,
+            joined: memoryview | None = None) -> list[tuple[str, int]]:
         """Append an episode's samples; returns each one's (shard path relative to the dataset, position in
-        the shard). The samples that go into one shard are written with one call (issue 14)."""
+        the shard). The samples that go into one shard are written with one call (issue 14); ``joined``
+        is their blobs as one buffer when they came in one (EpisodeResult.joined)."""
         placed: list[tuple[str, int]] = []
         i, n = 0, len(samples)
+        offsets = [0]
+        if joined is not None:
+            for sample in samples:
+                offsets.append(offsets[-1] + len(sample.blob))
         while i < n and self.cursor < self._starts[-1]:      # already in a complete shard (resume)
             j = bisect_right(self._starts, self.cursor) - 1
             placed.append((self.shards[j].path, self.cursor - self._starts[j]))
@@ -115,13 +122,14 @@ class _SplitShards:
                 path = self.paths.shard(self.split, len(self.shards))
                 self._current = path.relative_to(self.paths.root).as_posix()
                 self.on_open(self._current)          # journaled before its first byte exists
-                w = self._writer = ShardWriter(path, split=self.split, root=self.paths.root, fsync=self.fsync)
+                w = self._writer = ShardWriter(path, split=self.split, root=self.paths.root, fsync=self.fsync,
+                                               hash_in_thread=self.hash_in_thread)
             start, size, end = w.samples, w.bytes, i   # the run that fits: up to max_samples and about max_bytes
             while end < n and start + end - i < self.max_samples and (end == i or size + len(samples[end].blob)
                                                                         <= self.max_bytes):
                 size += len(samples[end].blob)
                 end += 1
-            w.add_run(samples[i:end], episode)
+            w.add_run(samples[i:end], episode, None if joined is None else joined[offsets[i]:offsets[end]])
             placed += [(self._current, start + k) for k in range(end - i)]
             self.cursor += end - i
             i = end
@@ -285,8 +293,11 @@ class _Run:
         restart_journal(paths, plan)     # before anything else is written: it marks the folder as ours
         write_json(paths.config, cfg.to_dict())
         self.journal = Journal(paths.journal)
+        # with workers this process is the serial part of the run: its hashing may use another core;
+        # with --workers 1 the whole run stays on one
         self.writers = {s: _SplitShards(paths, s, plan.shards[s], cursor[s], self.journal.open_shard,
-                                        self._shard_done, cfg.shard_samples, cfg.shard_bytes, cfg.fsync)
+                                        self._shard_done, cfg.shard_samples, cfg.shard_bytes, cfg.fsync,
+                                        hash_in_thread=cfg.workers > 1)
                         for s in SPLITS}
         self.frames_seen = sum(e.frames_seen for e in self.episodes.values())
 
@@ -304,7 +315,7 @@ class _Run:
     def write_episode(self, res: EpisodeResult, split: str) -> None:
         """Append one episode's samples to its split's shards and journal it."""
         town, weather = res.meta.get("town"), res.meta.get("weather")
-        where = self.writers[split].add(res.samples, res.episode)
+        where = self.writers[split].add(res.samples, res.episode, res.joined)
         rows = [{**row, Col.SPLIT: split, Col.TOWN: town, Col.WEATHER: weather, Col.SHARD: shard,
                  Col.POSITION: position} for row, (shard, position) in zip(res.rows, where)]
         entry = EpisodeEntry(split=split, town=town if isinstance(town, str) else None,

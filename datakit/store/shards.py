@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import queue
 import sys
 import tarfile
 import threading
@@ -248,7 +249,7 @@ def close_shards(writers: Sequence["ShardWriter"]) -> list[ShardInfo]:
     sizes = []
     for w in writers:
         write_all(w._file.fileno(), [_END_OF_ARCHIVE])
-        w._sha.update(_END_OF_ARCHIVE)
+        w._sha.update_all([_END_OF_ARCHIVE])
         sizes.append(w._pos + len(_END_OF_ARCHIVE))
     durable = [w for w in writers if w.fsync]
     if len(durable) == 1:
@@ -282,6 +283,46 @@ def close_shards(writers: Sequence["ShardWriter"]) -> list[ShardInfo]:
     return infos
 
 
+class _InlineHasher:
+    """The sha256 of a shard, computed as its bytes are written."""
+
+    def __init__(self) -> None:
+        self._sha = hashlib.sha256()
+
+    def update_all(self, chunks: Sequence[bytes | memoryview]) -> None:
+        for chunk in chunks:
+            self._sha.update(chunk)
+
+    def hexdigest(self) -> str:
+        return self._sha.hexdigest()
+
+
+class _Hasher(_InlineHasher):
+    """The sha256 of a shard, computed by a thread of its own from the chunks queued to it: hashlib
+    releases the GIL, so in the main process of a run with workers — the serial part of the run —
+    hashing an episode (≈ 9 ms for 9 MB) runs beside writing the next one and closing the shard
+    (issue 14). :meth:`hexdigest` waits for the queue to drain."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._queue: queue.SimpleQueue[list[bytes | memoryview] | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="datakit-shard-sha256", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while (chunks := self._queue.get()) is not None:
+            super().update_all(chunks)
+
+    def update_all(self, chunks: Sequence[bytes | memoryview]) -> None:
+        self._queue.put(list(chunks))
+
+    def hexdigest(self) -> str:
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+        return self._sha.hexdigest()
+
+
 @dataclass
 class ShardWriter:
     """Append encoded samples to one shard; :meth:`close` makes it appear under its final name.
@@ -295,6 +336,7 @@ class ShardWriter:
     split: str = ""                   # recorded in ShardInfo
     root: Path | None = None          # make ShardInfo paths relative to this directory
     fsync: bool = True                # fsync the tar before renaming (crash safety)
+    hash_in_thread: bool = False      # compute the sha256 in a thread beside the writes (see _Hasher)
     _file: Any = field(init=False, repr=False)
     _sha: Any = field(init=False, repr=False)
     _pos: int = field(init=False, default=0)
@@ -305,7 +347,7 @@ class ShardWriter:
         self.path = Path(self.path)
         self._tmp = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
         self._file = open(self._tmp, "wb", buffering=0)     # samples are large: written as they come (write_all)
-        self._sha = hashlib.sha256()
+        self._sha = _Hasher() if self.hash_in_thread else _InlineHasher()
 
     @property
     def samples(self) -> int:
@@ -321,13 +363,20 @@ class ShardWriter:
         """Append one encoded sample; ``episode`` is recorded in the shard's episode list."""
         self.add_run([sample], episode)
 
-    def add_run(self, samples: Sequence[EncodedSample], episode: str | None = None) -> None:
-        """Append encoded samples in order with one ``writev`` (all of ``episode``, when given)."""
+    def add_run(self, samples: Sequence[EncodedSample], episode: str | None = None,
+                joined: bytes | memoryview | None = None) -> None:
+        """Append encoded samples in order with one ``writev`` (all of ``episode``, when given).
+
+        ``joined``, when given, is the samples' blobs as one contiguous buffer (a worker's spill
+        file): it is written and hashed in one piece.
+        """
         fd, start = self._file.fileno(), self._pos
-        write_all(fd, [s.blob for s in samples])
-        update, entries, base = self._sha.update, self._samples, self._pos
+        blobs = [s.blob for s in samples] if joined is None else [joined]
+        assert joined is None or len(joined) == sum(len(s.blob) for s in samples)
+        write_all(fd, blobs)
+        self._sha.update_all(blobs)
+        entries, base = self._samples, self._pos
         for sample in samples:
-            update(sample.blob)
             entries.append({"key": sample.key, "members": {
                 suffix: [base + off, size] for suffix, (off, size) in sample.members.items()}})
             base += len(sample.blob)
@@ -353,6 +402,7 @@ class ShardWriter:
 
     def abort(self) -> None:
         """Drop the shard being written (removes the temporary file)."""
+        self._sha.hexdigest()             # a hashing thread ends
         if not self._file.closed:
             self._file.close()
         self._tmp.unlink(missing_ok=True)

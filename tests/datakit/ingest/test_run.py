@@ -173,12 +173,14 @@ def test_strict_fails_after_writing_quarantine(raw: Path, tmp_path: Path) -> Non
 
 # ---- determinism, resume --------------------------------------------------------------------------
 
-def test_byte_identical_across_workers(raw: Path, tmp_path: Path) -> None:
-    ingest(_cfg(raw, tmp_path / "w1", workers=1))
-    ingest(_cfg(raw, tmp_path / "w2", workers=2, prefetch=1))
+@pytest.mark.parametrize("shards", [{}, {"shard_samples": 7}, {"shard_samples": 1000, "shard_bytes": 40_000}])
+def test_byte_identical_across_workers(raw: Path, tmp_path: Path, shards: dict[str, Any]) -> None:
+    ingest(_cfg(raw, tmp_path / "w1", workers=1, **shards))
+    ingest(_cfg(raw, tmp_path / "w2", workers=2, prefetch=1, **shards))
     a, b = _files(tmp_path / "w1"), _files(tmp_path / "w2")
     a.pop("config.json"), b.pop("config.json")   # records the worker count; nothing else may differ
     assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)
+    assert len([k for k in a if k.endswith(".tar")]) > (2 if shards else 1)
 
 
 class _Kill(Exception):

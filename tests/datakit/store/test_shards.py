@@ -324,3 +324,17 @@ def test_durable_shards_start_their_writeback_as_they_are_written(tmp_path: Path
     info = w.close()
     sizes = [len(s.blob) for s in first]
     assert advised == ([(0, sum(sizes)), (sum(sizes), info.bytes - 1024 - sum(sizes))] if fsync else [])
+
+
+def test_hashing_in_a_thread_gives_the_same_shard(tmp_path: Path) -> None:
+    infos = []
+    for threaded in (False, True):
+        w = ShardWriter(tmp_path / f"{threaded}-000000.tar", hash_in_thread=threaded, root=tmp_path)
+        for i in range(4):
+            w.add_run([encode_sample(f"k{i}_{j}", [("json", bytes([i, j]) * 3000)]) for j in range(3)], episode=f"e{i}")
+        infos.append(w.close())
+    assert infos[0].sha256 == infos[1].sha256 == hashlib.sha256((tmp_path / infos[1].path).read_bytes()).hexdigest()
+    aborted = ShardWriter(tmp_path / "x-000000.tar", hash_in_thread=True)
+    aborted.add(encode_sample("k", [("json", b"{}")]))
+    aborted.abort()
+    assert not aborted._sha._thread.is_alive() and not list(tmp_path.glob("x-*"))
