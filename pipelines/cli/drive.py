@@ -1,0 +1,87 @@
+"""``datakit drive RUN``: closed-loop evaluation of a trained policy and the baselines (``docs/evaluation.md``)."""
+
+from __future__ import annotations
+
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from datakit.cli.common import OverwriteOpt, ProgressOpt, run_command
+from datakit.cli.progress import ProgressBar
+
+__all__ = ["app"]
+
+app = typer.Typer(add_completion=False)
+
+
+class Which(str, Enum):
+    best = "best"
+    latest = "latest"
+
+
+class Precision(str, Enum):
+    fp32 = "fp32"
+    fp64 = "fp64"
+
+
+class VideoFormat(str, Enum):
+    mp4 = "mp4"
+    gif = "gif"
+
+
+@app.command("drive")
+def drive(
+    run: Annotated[Path, typer.Argument(help="The policy's run directory (datakit train-apn --out RUN).")],
+    routes: Annotated[int, typer.Option("--routes", help="Routes of the evaluation set (paper: 15).")] = 15,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the evaluation set (routes, traffic, noise).")] = 0,
+    town: Annotated[str, typer.Option("--town", help="eval (the held-out SynthTownEval) or SynthTownNN.")] = "eval",
+    weather: Annotated[str, typer.Option("--weather", help="Weather preset (default: the held-out "
+                                                           "WetCloudySunset).")] = "",
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder (default "
+                                                                    "RUN/drive-<town>-s<seed>).")] = None,
+    route_length: Annotated[float, typer.Option("--route-length", help="m of route, at least.")] = 650.0,
+    vehicles: Annotated[int, typer.Option("--vehicles", help="Vehicles around the ego.")] = 20,
+    pedestrians: Annotated[int, typer.Option("--pedestrians", help="Pedestrians at the route.")] = 20,
+    target_speed: Annotated[Optional[float], typer.Option("--target-speed", help="Fixed speed in m/s (the paper: "
+                                                          "2.78 = 10 km/h); default: the APN's speed head.")] = None,
+    max_speed: Annotated[float, typer.Option("--max-speed", help="Clamp of the speed head, m/s.")] = 10.0,
+    jpeg_quality: Annotated[int, typer.Option("--jpeg-quality", help="JPEG quality of the camera (as logged).")]
+    = 90,
+    precision: Annotated[Precision, typer.Option("--precision", help="fp32, or fp64: results independent of "
+                                                 "--batch (slower).")] = Precision.fp32,
+    checkpoint: Annotated[Which, typer.Option("--checkpoint", help="best or latest checkpoint.")] = Which.best,
+    dataset: Annotated[Optional[Path], typer.Option("--dataset", help="The training dataset, if it moved.")] = None,
+    name: Annotated[str, typer.Option("--name", help="The policy's name in the logs (default: RUN's name).")] = "",
+    fps: Annotated[float, typer.Option("--fps", help="Simulation steps per s (0: the training data's).")] = 0.0,
+    max_frames: Annotated[int, typer.Option("--max-frames", help="Steps per route at most (0: the route's time "
+                                                                 "budget).")] = 0,
+    workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes.")] = 1,
+    batch: Annotated[int, typer.Option("--batch", "-k", help="Routes per worker stepping together.")] = 8,
+    record: Annotated[bool, typer.Option("--record", help="Write front.mp4 and topdown.png per route.")] = False,
+    record_format: Annotated[VideoFormat, typer.Option("--record-format", help="mp4 or gif.")] = VideoFormat.mp4,
+    baselines: Annotated[bool, typer.Option(help="Also drive the autopilot and straight baselines.")] = True,
+    n_boot: Annotated[int, typer.Option("--n-boot", help="Bootstrap resamples of the results.")] = 2000,
+    overwrite: OverwriteOpt = False,
+    progress: ProgressOpt = True,
+) -> None:
+    """Drive the trained policy (and the autopilot and straight baselines) on the held-out routes; score them."""
+    from pipelines.evaluate.drive import DriveConfig, run as drive_run
+    from pipelines.evaluate.metrics import print_table
+
+    cfg = run_command(lambda: DriveConfig(
+        run=str(run), out=str(out) if out else "", routes=routes, seed=seed, town=town, weather=weather,
+        route_length_m=route_length, vehicles=vehicles, pedestrians=pedestrians, target_speed=target_speed,
+        max_speed=max_speed, jpeg_quality=jpeg_quality, precision=precision.value, checkpoint=checkpoint.value,
+        dataset=str(dataset) if dataset else "", name=name, fps=fps, max_frames=max_frames, workers=workers,
+        batch=batch, record=record, record_format=record_format.value, baselines=baselines, n_boot=n_boot,
+        overwrite=overwrite))
+    with ProgressBar("drive", "routes", rate_of="steps", rate_unit="steps", enabled=progress, eta=True,
+                     formats={"policy": ""}, hidden=("steps",), policy="", steps=0) as bar:
+        def report(done: int, total: int, steps: int, policy: str) -> None:
+            bar.update(done, total, steps=steps, policy=policy)
+
+        summary = run_command(drive_run, cfg, progress=report if progress else None)
+    print_table(summary.table)
+    typer.echo(summary.line())

@@ -1,0 +1,231 @@
+"""A trained driving policy as the closed loop needs it: the ensemble, its input rules, its camera, from a run directory.
+
+:func:`load_policy` is the **one** place that reads the run format of ``datakit train-apn`` (``docs/training.md``
+§ The run directory): everything the agent must do to an observation so that it equals what training did —
+image size and preprocessing, the window (``history`` frames ``frame_skip`` apart), the ego-state scales and
+EKF noise, the camera the frames were logged with — is resolved here into a :class:`Policy`, so the agent
+(``pipelines/evaluate/agent.py``) never looks at a run directory or a dataset.
+
+What it reads:
+
+- ``RUN/best`` (or ``latest``) → ``checkpoints/step-NNNNNNN/model.pt``, through
+  :func:`pipelines.common.checkpoint.load_network`: must hold an ``ensemble`` (a policy with its APN);
+- ``RUN/config.json``: ``config.train.size`` (px), ``config.history``, ``config.frame_skip`` (the loader window
+  of training; absent → 1 frame, skip 1), ``dataset.path`` and ``dataset.index_sha256``;
+- the training dataset's ``index.json``: ``config.targets`` (``TargetsConfig``: ego-state scales, EKF noise),
+  the front camera every episode was logged with (``episodes[*].cameras.rgb_front``: size, fov, mount) and
+  the frame period ``dt``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from torch import nn
+
+from datakit.errors import CheckpointError, ConfigError, InputNotFoundError
+from datakit.ingest.targets import TargetsConfig
+from datakit.load import Preprocess
+from datakit.schema import CAMERAS
+from datakit.store.index import INDEX_FILE, load_index
+from pipelines.common.adapter import gray
+from pipelines.common.checkpoint import load_network, read_pointer
+from pipelines.common.rundir import RUN_FORMAT, RunDir, read_json
+from pipelines.evaluate.routelog import BASELINE_POLICIES
+
+__all__ = ["FRONT", "FrontCamera", "Policy", "load_policy", "POLICY_NETWORK"]
+
+FRONT = CAMERAS[0]            # the camera the ensemble reads (paper: front camera)
+POLICY_NETWORK = "ensemble"   # models.NETWORKS name of a trained policy (train-apn's checkpoints)
+_MOUNT_KEYS = ("x", "y", "z", "roll", "pitch", "yaw")
+
+
+@dataclass(frozen=True)
+class FrontCamera:
+    """The front camera as the training data was logged: size, horizontal fov, mount in the vehicle frame.
+
+    Native frame (``docs/raw-log-format.md``): x forward, y left, z up (m, z above the ground); roll, pitch,
+    yaw in deg, yaw counter-clockwise, pitch positive looking up — the ``episode.json`` ``cameras`` entry.
+    """
+
+    width: int                # px
+    height: int               # px
+    fov: float = 90.0         # deg, horizontal
+    x: float = 1.3            # m forward of the vehicle centre
+    y: float = 0.0            # m left
+    z: float = 2.3            # m above the ground
+    roll: float = 0.0         # deg
+    pitch: float = -10.0      # deg, positive looks up
+    yaw: float = 0.0          # deg, counter-clockwise
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "FrontCamera":
+        """From an ``episode.json`` camera entry ``{"width", "height", "fov", "mount": {x, y, z, roll, pitch, yaw}}``."""
+        mount = d.get("mount") or {}
+        return cls(width=int(d["width"]), height=int(d["height"]), fov=float(d.get("fov", 90.0)),
+                   **{k: float(mount[k]) for k in _MOUNT_KEYS if k in mount})
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``episode.json`` camera entry."""
+        return {"width": self.width, "height": self.height, "fov": self.fov,
+                "mount": {k: getattr(self, k) for k in _MOUNT_KEYS}}
+
+
+@dataclass
+class Policy:
+    """A trained ensemble and the rules its inputs were made by (see the module docstring for the sources)."""
+
+    name: str                       # the policy's name in route logs (the run directory's name by default)
+    run: Path                       # the run directory
+    checkpoint: str                 # the checkpoint folder driven, relative to the run
+    step: int                       # its optimiser step
+    network: nn.Module              # models.Ensemble in eval mode
+    size: int                       # px, side of the gray square frames the network reads
+    history: int                    # frames T of the window (MPN window, BRN stack), oldest first
+    frame_skip: int                 # logged frames between two window frames
+    preprocess: Preprocess          # the loader's image preprocessing of training (decode → gray → resize)
+    camera: FrontCamera             # the logged front camera (the closed loop renders exactly this)
+    targets: TargetsConfig          # ego-state normalisation and EKF noise of the dataset
+    dt: float                       # s, frame period of the training data
+    speed_head: bool                # the APN predicts a target speed
+    uses_ego: bool                  # the network reads the ego state (the MPN takes part)
+    dataset: str                    # the training dataset
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def combo(self) -> str:
+        """The ensemble's combination name (``models.COMBOS``)."""
+        return self.network.cfg.combo
+
+    def describe(self) -> dict[str, Any]:
+        """What was driven, as JSON (``drive.json``, ``results.json``)."""
+        return {"name": self.name, "run": str(Path(self.run).resolve()), "checkpoint": self.checkpoint,
+                "step": self.step,
+                "combo": self.combo, "merge": self.network.cfg.merge_kind, "size": self.size,
+                "history": self.history, "frame_skip": self.frame_skip, "preprocess": self.preprocess.to_dict(),
+                "camera": self.camera.to_dict(), "dt": self.dt, "speed_head": self.speed_head,
+                "dataset": self.dataset if "://" in self.dataset else str(Path(self.dataset).resolve())}
+
+
+def _stage_int(cfg: Mapping[str, Any], name: str, default: int, where: Path) -> int:
+    value = cfg.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise CheckpointError(f"{where}: config.{name} must be an integer ≥ 1, got {value!r}")
+    return value
+
+
+def _network_size(net: nn.Module) -> tuple[int, int] | None:
+    """(H, W) px the ensemble's encoders read, or None when it has none (the BRN reads any size)."""
+    cfg = net.cfg
+    for use, sub in ((cfg.use_mpn, cfg.mpn), (cfg.use_dpn, cfg.dpn)):
+        if use:
+            return tuple(sub.encoder.image_hw)  # type: ignore[return-value]
+    return None
+
+
+def _most_common(values: list[Any], what: str, index_path: Path) -> Any:
+    if not values:
+        raise ConfigError(f"{index_path}: no training episode records its {what}; the closed loop needs it to "
+                          f"present frames as training saw them (re-ingest from raw logs whose episode.json has it)")
+    counts = Counter(json.dumps(v, sort_keys=True) for v in values)
+    return json.loads(counts.most_common(1)[0][0])
+
+
+def _dataset_facts(dataset: str, want_sha: str | None, run: Path) -> tuple[TargetsConfig, FrontCamera, float]:
+    """TargetsConfig, front camera and frame period of the training episodes of ``dataset``."""
+    import hashlib
+
+    root = Path(dataset)
+    path = root / INDEX_FILE
+    if not path.exists():
+        raise InputNotFoundError(f"{path}: the run's training dataset is not there ({run}/config.json names it); "
+                                 f"pass --dataset DIR where it lives now")
+    if want_sha and hashlib.sha256(path.read_bytes()).hexdigest() != want_sha:
+        raise ConfigError(f"{path}: not the dataset the run was trained on (index.json sha256 differs from "
+                          f"{run}/config.json's {want_sha[:16]}…); point --dataset at that dataset")
+    index = load_index(root)
+    targets_doc = ((index.get("config") or {}).get("targets")) or {}
+    try:
+        targets = TargetsConfig(**targets_doc)
+    except TypeError as e:
+        raise ConfigError(f"{path}: config.targets does not read as a TargetsConfig: {e}") from e
+    episodes = [e for e in (index.get("episodes") or {}).values() if isinstance(e, Mapping)
+                and not e.get("quarantined")]
+    train = [e for e in episodes if e.get("split") == "train"] or episodes
+    cams = [(e.get("cameras") or {}).get(FRONT) for e in train]
+    cam_doc = _most_common([c for c in cams if c], f"front camera ({FRONT} in episodes[*].cameras)", path)
+    dts = [e.get("dt") for e in train if isinstance(e.get("dt"), (int, float)) and e.get("dt") > 0]
+    dt = float(_most_common(dts, "frame period (episodes[*].dt)", path))
+    try:
+        camera = FrontCamera.from_dict(cam_doc)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ConfigError(f"{path}: the front camera entry {cam_doc!r} lacks width/height: {e}") from e
+    return targets, camera, dt
+
+
+def load_policy(run_dir: Path | str, which: str = "best", dataset: str | None = None,
+                name: str | None = None) -> Policy:
+    """The trained policy of a ``datakit train-apn`` run directory, with every rule its inputs follow.
+
+    Args:
+        run_dir: the run directory.
+        which: ``"best"`` or ``"latest"`` checkpoint.
+        dataset: the training dataset, when it no longer lives where the run's ``config.json`` says
+            (it must be the same dataset: its ``index.json`` sha256 is checked).
+        name: the policy's name in the route logs (default: the run directory's name).
+
+    Returns:
+        The :class:`Policy` (network in eval mode on the CPU).
+
+    Raises:
+        InputNotFoundError: no run directory, or its dataset is not found.
+        CheckpointError: no checkpoint, a truncated or foreign one, a network that is not an ensemble (a
+            train-mpn/train-dpn run, which has no APN), a checkpoint for another image size than the run's
+            ``--size``, or a window that does not fit the network.
+        ConfigError: the dataset is another one, lacks its camera or frame period, or the name is a baseline's.
+    """
+    run = Path(run_dir)
+    net_name, net, stage = load_network(run, which)
+    doc = read_json(RunDir(run).config, "the run's config")
+    where = RunDir(run).config
+    if not isinstance(doc, dict) or doc.get("format") != RUN_FORMAT:
+        raise CheckpointError(f"{where}: not a datakit run's config")
+    if net_name != POLICY_NETWORK:
+        raise CheckpointError(f"{run}: a {doc.get('stage', '?')} run holding a trained {net_name}, not a policy: "
+                              f"drive needs a train-apn run (an {POLICY_NETWORK} with its trained APN)")
+    step_dir = read_pointer(RunDir(run), which)
+    assert step_dir is not None
+    train = stage.get("train") or {}
+    size = train.get("size")
+    if isinstance(size, bool) or not isinstance(size, int) or size < 8:
+        raise CheckpointError(f"{where}: config.train.size must be the image side in px, got {size!r}")
+    hw = _network_size(net)
+    if hw is not None and hw != (size, size):
+        raise CheckpointError(f"{step_dir / 'model.pt'}: holds an {POLICY_NETWORK} for {hw[0]}×{hw[1]} px images, "
+                              f"but the run trains at --size {size} ({where}): a checkpoint of another run?")
+    history = _stage_int(stage, "history", net.cfg.brn_frames, where)
+    frame_skip = _stage_int(stage, "frame_skip", 1, where)
+    if history < net.cfg.brn_frames:
+        raise CheckpointError(f"{where}: history {history} is shorter than the BRN's stack of {net.cfg.brn_frames} "
+                              f"frames")
+    ident = doc.get("dataset") or {}
+    data = str(dataset or ident.get("path") or "")
+    if not data:
+        raise CheckpointError(f"{where}: names no dataset (dataset.path); pass --dataset")
+    targets, camera, dt = _dataset_facts(data, ident.get("index_sha256"), run)
+    policy_name = name or run.resolve().name
+    if policy_name in BASELINE_POLICIES:
+        raise ConfigError(f"policy name {policy_name!r} is a baseline's ({', '.join(BASELINE_POLICIES)}); "
+                          f"pass --name")
+    if not math.isfinite(dt) or dt <= 0:
+        raise ConfigError(f"{data}: frame period {dt!r} s is not positive")
+    return Policy(name=policy_name, run=run, checkpoint=step_dir.relative_to(run).as_posix(),
+                  step=int(step_dir.name.split("-")[1]), network=net, size=size, history=history,
+                  frame_skip=frame_skip, preprocess=gray(size), camera=camera, targets=targets, dt=dt,
+                  speed_head=bool(net.cfg.apn.speed_head), uses_ego=bool(net.cfg.use_mpn), dataset=data,
+                  extra={"stage": doc.get("stage"), "run_id": doc.get("run_id")})

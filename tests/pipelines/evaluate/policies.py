@@ -1,0 +1,76 @@
+"""Tiny policy runs for the closed-loop tests, in the run-directory format of ``datakit train-apn``.
+
+``make_policy_run`` writes ``RUN/config.json`` (stage ``train-apn``, ``config.train.size``, ``history``,
+``frame_skip``, the dataset's identity) and one checkpoint holding an ``ensemble`` with ``best`` and ``latest``
+pointing at it — the files ``pipelines.evaluate.policy.load_policy`` reads — with the ensemble untrained or
+trained a few steps on the tiny dataset through the policy loader (``pipelines.common.adapter``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import models
+from models import APNConfig, EnsembleConfig, MPNConfig
+from models.encoder import EncoderConfig
+from pipelines.common.adapter import policy_inputs, policy_loader_config
+from pipelines.common.checkpoint import save_checkpoint, write_pointer
+from pipelines.common.rundir import RunDir, prepare_run_dir
+from pipelines.train.config import TrainConfig
+
+SIZE = 32
+
+
+def make_policy_run(dataset: Path, out: Path, combo: str = "brn", size: int = SIZE, history: int = 1,
+                    frame_skip: int = 1, steps: int = 0, speed_head: bool = True, seed: int = 0,
+                    config_size: int | None = None, network: str = "ensemble", **overrides: Any) -> Path:
+    """Write a policy run directory; ``steps`` > 0 trains the ensemble that many Adam steps first.
+
+    ``config_size`` writes another ``train.size`` into config.json than the network was built for (a
+    checkpoint of another image size); ``network`` other than ``ensemble`` writes that network instead.
+    """
+    torch.manual_seed(seed)
+    if network == "ensemble":
+        cfg: Any = EnsembleConfig.for_combo(combo, image_size=size, apn=APNConfig(speed_head=speed_head), **overrides)
+    else:
+        cfg = MPNConfig(encoder=EncoderConfig(image_size=size))     # e.g. a train-mpn run's network
+    net = models.build(network, cfg)
+    if steps and network == "ensemble":
+        _train(net, dataset, size, history, frame_skip, steps)
+    train = TrainConfig(dataset=str(dataset), out=str(out), size=config_size or size, epochs=1, workers=0)
+    stage = {"train": train.to_dict(), "history": history, "frame_skip": frame_skip, "combo": combo}
+    doc = prepare_run_dir(out, stage="train-apn", config=stage, dataset=str(dataset), resume=False,
+                          overwrite=False, world_size=1, mutable=())
+    run = RunDir(out)
+    step = max(steps, 1)
+    folder = save_checkpoint(run, step=step, model={"network": network, "config": cfg.to_dict(),
+                                                    "state_dict": net.state_dict()},
+                             trainer={"step": step}, meta={"run_id": doc["run_id"], "stage": "train-apn",
+                                                           "network": network, "epoch": 0, "world_size": 1})
+    write_pointer(run.best, folder, step=step, val_loss=1.0)
+    return out
+
+
+def _train(net: torch.nn.Module, dataset: Path, size: int, history: int, frame_skip: int, steps: int) -> None:
+    from datakit.load import Loader
+
+    cfg = policy_loader_config(str(dataset), "train", size, history=history, frame_skip=frame_skip, batch_size=8,
+                               workers=0, seed=0, shuffle=True)
+    opt = torch.optim.Adam(net.trainable_parameters(), lr=1e-3)
+    net.train()
+    done = 0
+    with Loader(cfg) as loader:
+        for batch in loader:
+            x = policy_inputs(batch)
+            out = net(x["images"], x["ego"], x["command"])
+            loss = net.apn.loss(out, x["waypoints"], x["valid"], x["speed"])["total"]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            done += 1
+            if done >= steps:
+                break
+    net.eval()
