@@ -109,7 +109,8 @@ class Policy:
                 "combo": self.combo, "merge": self.network.cfg.merge_kind, "size": self.size,
                 "history": self.history, "frame_skip": self.frame_skip, "preprocess": self.preprocess.to_dict(),
                 "camera": self.camera.to_dict(), "dt": self.dt, "speed_head": self.speed_head,
-                "dataset": self.dataset if "://" in self.dataset else str(Path(self.dataset).resolve())}
+                "dataset": self.dataset if "://" in self.dataset else str(Path(self.dataset).resolve()),
+                "camera_episodes": self.extra.get("camera_episodes"), "train_episodes": self.extra.get("train_episodes")}
 
 
 def _stage_int(cfg: Mapping[str, Any], name: str, default: int, where: Path) -> int:
@@ -136,8 +137,10 @@ def _most_common(values: list[Any], what: str, index_path: Path) -> Any:
     return json.loads(counts.most_common(1)[0][0])
 
 
-def _dataset_facts(dataset: str, want_sha: str | None, run: Path) -> tuple[TargetsConfig, FrontCamera, float]:
-    """TargetsConfig, front camera and frame period of the training episodes of ``dataset``."""
+def _dataset_facts(dataset: str, want_sha: str | None, run: Path
+                   ) -> tuple[TargetsConfig, FrontCamera, float, dict[str, Any]]:
+    """TargetsConfig, front camera (the most common one) and frame period of the training episodes of
+    ``dataset``, and how many of them share that camera."""
     import hashlib
 
     root = Path(dataset)
@@ -165,7 +168,8 @@ def _dataset_facts(dataset: str, want_sha: str | None, run: Path) -> tuple[Targe
         camera = FrontCamera.from_dict(cam_doc)
     except (KeyError, TypeError, ValueError) as e:
         raise ConfigError(f"{path}: the front camera entry {cam_doc!r} lacks width/height: {e}") from e
-    return targets, camera, dt
+    share = {"camera_episodes": sum(1 for c in cams if c == cam_doc), "train_episodes": len(train)}
+    return targets, camera, dt, share
 
 
 def load_policy(run_dir: Path | str, which: str = "best", dataset: str | None = None,
@@ -217,7 +221,7 @@ def load_policy(run_dir: Path | str, which: str = "best", dataset: str | None = 
     data = str(dataset or ident.get("path") or "")
     if not data:
         raise CheckpointError(f"{where}: names no dataset (dataset.path); pass --dataset")
-    targets, camera, dt = _dataset_facts(data, ident.get("index_sha256"), run)
+    targets, camera, dt, share = _dataset_facts(data, ident.get("index_sha256"), run)
     policy_name = name or run.resolve().name
     if policy_name in BASELINE_POLICIES:
         raise ConfigError(f"policy name {policy_name!r} is a baseline's ({', '.join(BASELINE_POLICIES)}); "
@@ -228,4 +232,4 @@ def load_policy(run_dir: Path | str, which: str = "best", dataset: str | None = 
                   step=int(step_dir.name.split("-")[1]), network=net, size=size, history=history,
                   frame_skip=frame_skip, preprocess=gray(size), camera=camera, targets=targets, dt=dt,
                   speed_head=bool(net.cfg.apn.speed_head), uses_ego=bool(net.cfg.use_mpn), dataset=data,
-                  extra={"stage": doc.get("stage"), "run_id": doc.get("run_id")})
+                  extra={"stage": doc.get("stage"), "run_id": doc.get("run_id"), **share})

@@ -44,7 +44,7 @@ from pipelines.evaluate.record import VIDEO_FILE, VideoRecorder, overlay, write_
 from pipelines.evaluate.routelog import (EVENTS_FILE, ROUTE_FILE, TOPDOWN_FILE, Event, RouteRecord, parse_event,
                                          write_events, write_route_record)
 
-__all__ = ["EndRules", "RouteJob", "RouteResult", "RecordConfig", "PolicyDriver", "drive_routes", "ROUTE_FILES",
+__all__ = ["EndRules", "EndMonitor", "RouteJob", "RouteResult", "RecordConfig", "PolicyDriver", "drive_routes", "ROUTE_FILES",
            "BLOCKED_MIN_PROGRESS_M", "front_camera_spec"]
 
 BLOCKED_MIN_PROGRESS_M = 0.5     # m of route progress that resets the blocked clock
@@ -136,13 +136,9 @@ class _Run:
     tmp: Path
     renderer: Renderer | None
     video: VideoRecorder | None
-    max_frames: int
+    monitor: EndMonitor
     started: float
-    mark_m: float                      # route progress at the last reset of the blocked clock
-    mark_t: float                      # s, when
-    seen: int = 0                      # events of world.event_log already checked
     path: list[tuple[float, float]] = field(default_factory=list)
-    extra_events: list[Event] = field(default_factory=list)
 
 
 def _first_line(e: BaseException) -> str:
@@ -150,31 +146,46 @@ def _first_line(e: BaseException) -> str:
     return f"{type(e).__name__}: {text[0][:300]}" if text else type(e).__name__
 
 
-def _end_of(run: _Run, rules: EndRules) -> tuple[str, str | None] | None:
-    """How the route ends after this step, with the failure text; None while it goes on."""
-    w = run.world
-    new = w.event_log[run.seen:]
-    run.seen = len(w.event_log)
-    if rules.stop_on_terminal:
-        for e in new:
-            if is_terminal(e):
-                if e.kind == "off_road":
-                    return "off_road", f"off road at t={e.t:.1f} s"
-                what = f"{e.actor_type} {e.actor_id}" if e.actor_id is not None else e.actor_type
-                return "collision", f"collision with {what} at t={e.t:.1f} s"
-    if w.done:
-        return "goal", None
-    if rules.end_on_route_deviation and any(e.kind == "route_deviation" for e in new):
-        return "route_deviation", f"more than {w.cfg.route_tolerance_m:g} m from the route at t={w.time:.1f} s"
-    if w.progress_m >= run.mark_m + BLOCKED_MIN_PROGRESS_M:
-        run.mark_m, run.mark_t = w.progress_m, w.time
-    if w.time - run.mark_t >= rules.blocked_s - 1e-9:
-        run.extra_events.append(_world_event(w, "blocked"))
-        return "blocked", f"no route progress for {rules.blocked_s:g} s"
-    if w.frame >= run.max_frames:
-        run.extra_events.append(_world_event(w, "timeout"))
-        return "timeout", f"time budget of {run.max_frames} steps ({run.max_frames * w.cfg.dt:.0f} s) ran out"
-    return None
+class EndMonitor:
+    """Watches one route's world after each step and says whether, and how, the route ends (table above).
+
+    Args:
+        world: the route's world (at frame 0).
+        rules: the end rules.
+        max_frames: the route's step budget (``Scenario.max_frames``, capped by ``rules.max_frames``).
+    """
+
+    def __init__(self, world: World, rules: EndRules, max_frames: int) -> None:
+        self.world, self.rules, self.max_frames = world, rules, max_frames
+        self.seen = len(world.event_log)               # events of world.event_log already looked at
+        self.mark_m, self.mark_t = world.progress_m, world.time   # progress at the last reset of the blocked clock
+        self.events: list[Event] = []                  # events the monitor adds (blocked, timeout)
+
+    def check(self) -> tuple[str, str | None] | None:
+        """``(end, failure text)`` when the route ends after this step, else None."""
+        w, rules = self.world, self.rules
+        new = w.event_log[self.seen:]
+        self.seen = len(w.event_log)
+        if rules.stop_on_terminal:
+            for e in new:
+                if is_terminal(e):
+                    if e.kind == "off_road":
+                        return "off_road", f"off road at t={e.t:.1f} s"
+                    what = f"{e.actor_type} {e.actor_id}" if e.actor_id is not None else e.actor_type
+                    return "collision", f"collision with {what} at t={e.t:.1f} s"
+        if w.done:
+            return "goal", None
+        if rules.end_on_route_deviation and any(e.kind == "route_deviation" for e in new):
+            return "route_deviation", f"more than {w.cfg.route_tolerance_m:g} m from the route at t={w.time:.1f} s"
+        if w.progress_m >= self.mark_m + BLOCKED_MIN_PROGRESS_M:
+            self.mark_m, self.mark_t = w.progress_m, w.time
+        if w.time - self.mark_t >= rules.blocked_s - 1e-9:
+            self.events.append(_world_event(w, "blocked"))
+            return "blocked", f"no route progress for {rules.blocked_s:g} s"
+        if w.frame >= self.max_frames:
+            self.events.append(_world_event(w, "timeout"))
+            return "timeout", f"time budget of {self.max_frames} steps ({self.max_frames * w.cfg.dt:.0f} s) ran out"
+        return None
 
 
 def _world_event(w: World, kind: str) -> Event:
@@ -187,7 +198,7 @@ def _events_of(run: _Run) -> list[Event]:
         event, problems = parse_event(e.to_dict())
         assert event is not None, problems          # the world's log is in the format by construction
         out.append(event)
-    return out + run.extra_events
+    return out + run.monitor.events
 
 
 def _start(job: RouteJob, driver: Driver, slot: int, rules: EndRules, record: RecordConfig | None) -> _Run:
@@ -206,8 +217,8 @@ def _start(job: RouteJob, driver: Driver, slot: int, rules: EndRules, record: Re
         video = VideoRecorder(tmp / VIDEO_FILE[record.fmt], record.fmt, 1.0 / sc.dt)
     max_frames = min(sc.max_frames, rules.max_frames) if rules.max_frames > 0 else sc.max_frames
     driver.reset(slot, world)
-    return _Run(job=job, world=world, tmp=tmp, renderer=renderer, video=video, max_frames=max_frames,
-                started=time.perf_counter(), mark_m=world.progress_m, mark_t=world.time,
+    return _Run(job=job, world=world, tmp=tmp, renderer=renderer, video=video,
+                monitor=EndMonitor(world, rules, max_frames), started=time.perf_counter(),
                 path=[(world.ego.x, world.ego.y)])
 
 
@@ -225,7 +236,7 @@ def _finish(run: _Run, driver: Driver, end: str, failure: str | None, record: Re
     record_ = RouteRecord(route=job.route, seed=job.seed, town=sc.town, weather=sc.weather,
                           planned_length_m=round(planned, 3), completed_m=round(w.completion * planned, 3),
                           driven_m=round(w.distance_m, 3), duration_s=round(w.time, 6), end=end, policy=driver.name,
-                          failure=failure, extra={"frames": w.frame, "max_frames": run.max_frames,
+                          failure=failure, extra={"frames": w.frame, "max_frames": run.monitor.max_frames,
                                                   "scenario": sc.index, "world_seed": sc.seed,
                                                   "route_length_m": sc.route_length_m,
                                                   "route_completion": round(w.completion, 6)})
@@ -296,7 +307,7 @@ def drive_routes(driver: Driver, jobs: Iterable[RouteJob], slots: int, rules: En
                                       record.scale if record is not None else 4))
             w.step(d.control)
             run.path.append((w.ego.x, w.ego.y))
-            reason = _end_of(run, rules)
+            reason = run.monitor.check()
             if reason is not None:
                 end(s, *reason)
         if on_steps is not None:

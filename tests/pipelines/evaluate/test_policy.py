@@ -1,0 +1,66 @@
+"""load_policy: what it reads from a train-apn run directory and its dataset, and what it refuses."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from datakit.errors import CheckpointError, ConfigError, InputNotFoundError
+from pipelines.evaluate.policy import load_policy
+from tests.pipelines.evaluate.policies import make_policy_run
+
+
+def test_reads_the_window_size_camera_and_targets(policy_run: Path, tiny_dataset: Path) -> None:
+    p = load_policy(policy_run)
+    assert (p.name, p.size, p.history, p.frame_skip, p.combo) == ("mpn+brn-tiny", 32, 2, 2, "mpn+brn")
+    assert p.speed_head and p.uses_ego and p.step == 2 and p.checkpoint == "checkpoints/step-0000002"
+    assert p.preprocess.to_dict()["resize"] == [32, 32] and p.preprocess.color == "gray"
+    index = json.loads((tiny_dataset / "index.json").read_text())
+    synth = [e["cameras"]["rgb_front"] for e in index["episodes"].values() if e["source"].find("synth") >= 0]
+    assert p.camera.to_dict() == synth[0]              # the most common camera of the training episodes
+    train = [e for e in index["episodes"].values() if e["split"] == "train"]
+    assert p.describe()["train_episodes"] == len(train) and p.describe()["camera_episodes"] <= len(train)
+    assert p.dt == pytest.approx(0.1) and p.targets.position_scale_m == 100.0
+    assert json.dumps(p.describe())                        # JSON-ready
+
+
+def test_a_run_without_a_trained_apn_is_refused(tiny_dataset: Path, tmp_path: Path) -> None:
+    run = make_policy_run(tiny_dataset, tmp_path / "mpn", network="mpn")
+    with pytest.raises(CheckpointError, match=r"trained mpn, not a policy: drive needs a train-apn run"):
+        load_policy(run)
+    empty = make_policy_run(tiny_dataset, tmp_path / "nockpt")
+    (empty / "best").unlink()
+    (empty / "latest").unlink()
+    with pytest.raises(CheckpointError, match=r"best: missing — the run has no best checkpoint"):
+        load_policy(empty)
+    with pytest.raises(InputNotFoundError, match="no run directory there"):
+        load_policy(tmp_path / "nothing")
+
+
+def test_a_checkpoint_of_another_image_size_is_refused(tiny_dataset: Path, tmp_path: Path) -> None:
+    run = make_policy_run(tiny_dataset, tmp_path / "mixed", combo="mpn+brn", size=32, config_size=64)
+    with pytest.raises(CheckpointError, match=r"holds an ensemble for 32×32 px images, but the run trains at "
+                                              r"--size 64"):
+        load_policy(run)
+
+
+def test_the_dataset_must_be_the_one_trained_on(tiny_dataset: Path, tmp_path: Path) -> None:
+    moved = tmp_path / "moved"
+    shutil.copytree(tiny_dataset, moved)
+    run = make_policy_run(moved, tmp_path / "run")
+    shutil.rmtree(moved)
+    with pytest.raises(InputNotFoundError, match=r"training dataset is not there .* pass --dataset"):
+        load_policy(run)
+    assert load_policy(run, dataset=str(tiny_dataset)).dataset == str(tiny_dataset)   # the same index.json
+    other = tmp_path / "other"
+    shutil.copytree(tiny_dataset, other)
+    index = json.loads((other / "index.json").read_text())
+    index["frames_seen"] += 1
+    (other / "index.json").write_text(json.dumps(index))
+    with pytest.raises(ConfigError, match="not the dataset the run was trained on"):
+        load_policy(run, dataset=str(other))
+    with pytest.raises(ConfigError, match="is a baseline's"):
+        load_policy(run, dataset=str(tiny_dataset), name="autopilot")
