@@ -1,0 +1,192 @@
+"""Feature ablation over the merge inputs (the paper's Table V): how much each embedding moves the waypoints.
+
+For every frame of a split, the trained ensemble embeds it (ℓ_t, ℓ_{t+1}, η_t, δ_t — those the
+combination uses), then captum's ``FeatureAblation`` zeroes one embedding at a time at the merge
+input (baseline 0, one feature group per embedding) and measures the change of each predicted
+waypoint; the ablation value of an embedding for a waypoint is ``|Δx| + |Δy|`` (m, paper Eq. 4),
+short term = w_near (5 m), long term = w_far (10 m). Values are averaged over the path points of each
+path type (Eq. 5): the frames whose routing command is a left turn, a right turn, straight through a
+junction, or lane following (the paper reports left, right and straight).
+
+The paper's ranking for reference (CARLA Town01, conv merge): η_t > ℓ_{t+1} > δ_t >> ℓ_t.
+
+Shape legend: B batch, P embeddings, D latent, K waypoints.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+import torch
+
+__all__ = ["EMBEDDING_SYMBOLS", "PAPER_ORDER", "PATH_TYPES", "PAPER_TABLE_V", "HORIZONS", "ablate_embeddings",
+           "AblationTable", "summarise", "along_path", "plot_along_path"]
+
+#: How the paper writes each embedding.
+EMBEDDING_SYMBOLS: dict[str, str] = {"dpn_latent": "δ_t", "eta": "η_t", "latent_t": "ℓ_t", "latent_next": "ℓ_{t+1}"}
+#: The paper's column order of Table V.
+PAPER_ORDER: tuple[str, ...] = ("dpn_latent", "eta", "latent_t", "latent_next")
+#: Path type → APN branches (``datakit.schema.BRANCHES``: 0 follow, 1 straight, 2 left, 3 right).
+PATH_TYPES: dict[str, tuple[int, ...]] = {"left": (2,), "right": (3,), "straight": (1,), "follow": (0,)}
+#: Table V of the paper (MPN+DPN+BRN, conv merge, CARLA Town01): path → horizon → embedding → value.
+PAPER_TABLE_V: dict[str, dict[str, dict[str, float]]] = {
+    "left": {"short": {"dpn_latent": 0.1164, "eta": 0.370, "latent_t": 0.0034, "latent_next": 0.237},
+             "long": {"dpn_latent": 0.0896, "eta": 0.382, "latent_t": 0.0037, "latent_next": 0.306}},
+    "right": {"short": {"dpn_latent": 0.129, "eta": 0.310, "latent_t": 0.0039, "latent_next": 0.237},
+              "long": {"dpn_latent": 0.093, "eta": 0.330, "latent_t": 0.0035, "latent_next": 0.364}},
+    "straight": {"short": {"dpn_latent": 0.124, "eta": 0.384, "latent_t": 0.0049, "latent_next": 0.234},
+                 "long": {"dpn_latent": 0.118, "eta": 0.358, "latent_t": 0.0046, "latent_next": 0.407}},
+}
+HORIZONS: tuple[str, ...] = ("short", "long")    # waypoint 0 (w_near, 5 m) and 1 (w_far, 10 m)
+
+
+def ablate_embeddings(decide: Any, embeddings: torch.Tensor, command: torch.Tensor) -> np.ndarray:
+    """``|Δx| + |Δy|`` of every waypoint when each embedding is zeroed at the merge input.
+
+    Args:
+        decide: ``Ensemble.decide`` (or any ``(embeddings (B, P, D), command (B,)) -> {"waypoints": (B, K, 2)}``).
+        embeddings: (B, P, D) the stacked embeddings of a batch.
+        command: (B,) branch indices.
+
+    Returns:
+        (B, P, K) float64 ablation values, m.
+    """
+    from captum.attr import FeatureAblation
+
+    b, p, d = embeddings.shape
+    mask = torch.arange(p, device=embeddings.device).view(1, p, 1).expand(1, p, d)   # one group per embedding
+    with torch.no_grad():
+        k = int(decide(embeddings, command)["waypoints"].shape[1])
+    out = np.zeros((b, p, k))
+    for w in range(k):
+        for axis in range(2):
+            def forward(e: torch.Tensor, c: torch.Tensor, w: int = w, axis: int = axis) -> torch.Tensor:
+                return decide(e, c)["waypoints"][:, w, axis]                        # (B,)
+            with torch.no_grad():
+                attr = FeatureAblation(forward).attribute(embeddings, baselines=0.0, feature_mask=mask,
+                                                          additional_forward_args=(command,))   # (B, P, D)
+            out[:, :, w] += attr[:, :, 0].abs().double().cpu().numpy()      # every element of a group is equal
+    return out
+
+
+@dataclass
+class AblationTable:
+    """Mean ablation value per path type × horizon × embedding, with the number of path points."""
+
+    embeddings: tuple[str, ...]                                  # in the ensemble's stacking order
+    values: dict[str, dict[str, dict[str, float]]]               # path → horizon → embedding → m
+    counts: dict[str, int]                                        # path → frames averaged
+    ranking: dict[str, list[str]] = field(default_factory=dict)  # path → embeddings, most important first
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"embeddings": list(self.embeddings), "symbols": {e: EMBEDDING_SYMBOLS[e] for e in self.embeddings},
+                "values": self.values, "counts": self.counts, "ranking": self.ranking,
+                "paper": {"table": "V", "values": PAPER_TABLE_V,
+                          "ranking": ["eta", "latent_next", "dpn_latent", "latent_t"],
+                          "note": "CARLA Town01, MPN+DPN+BRN with conv merge; a reference, not a comparable figure"}}
+
+    def to_text(self) -> str:
+        """The table as the paper prints it (columns δ_t, η_t, ℓ_t, ℓ_{t+1} where present)."""
+        cols = [e for e in PAPER_ORDER if e in self.embeddings]
+        lines = [f"{'path':<10}{'horizon':<8}{'n':>6}  " + "".join(f"{EMBEDDING_SYMBOLS[e]:>10}" for e in cols)]
+        for path, horizons in self.values.items():
+            for h in HORIZONS:
+                row = horizons[h]
+                lines.append(f"{path:<10}{h:<8}{self.counts[path]:>6}  " +
+                             "".join(f"{row[e]:>10.4f}" if row[e] == row[e] else f"{'–':>10}" for e in cols))
+        for path, order in self.ranking.items():
+            lines.append(f"ranking {path}: " + " > ".join(EMBEDDING_SYMBOLS[e] for e in order))
+        return "\n".join(lines)
+
+
+def summarise(values: np.ndarray, branches: np.ndarray, embeddings: Sequence[str]) -> AblationTable:
+    """Average per-frame ablation values over the path points of each path type (paper Eq. 5).
+
+    Args:
+        values: (N, P, K) per-frame ablation values (:func:`ablate_embeddings`), K ≥ 2.
+        branches: (N,) the branch of each frame.
+        embeddings: the P embedding names, stacking order.
+
+    Returns:
+        The table; a path type without frames has NaN values and count 0.
+    """
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    counts: dict[str, int] = {}
+    ranking: dict[str, list[str]] = {}
+    for path, members in PATH_TYPES.items():
+        rows = np.isin(branches, members)
+        counts[path] = int(rows.sum())
+        mean = values[rows].mean(axis=0) if rows.any() else np.full(values.shape[1:], np.nan)   # (P, K)
+        out[path] = {h: {e: float(mean[p, w]) for p, e in enumerate(embeddings)} for w, h in enumerate(HORIZONS)}
+        if rows.any():
+            total = mean[:, :2].sum(axis=1)                         # short + long
+            ranking[path] = [embeddings[p] for p in np.argsort(-total, kind="stable")]
+    return AblationTable(tuple(embeddings), out, counts, ranking)
+
+
+def along_path(values: np.ndarray, branches: np.ndarray, frames: np.ndarray, episode_of: np.ndarray,
+               turn: int, context: int = 30) -> tuple[np.ndarray, np.ndarray] | None:
+    """The frames around the longest run of ``turn`` (a branch) in one episode, for the along-path plot.
+
+    Returns:
+        ``(row indices into values, their branches)`` in frame order, or None when no frame turns so.
+    """
+    best: tuple[int, int] | None = None
+    n = len(branches)
+    i = 0
+    while i < n:
+        if branches[i] != turn:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and branches[j + 1] == turn and episode_of[j + 1] == episode_of[i] \
+                and frames[j + 1] == frames[j] + 1:
+            j += 1
+        if best is None or j - i > best[1] - best[0]:
+            best = (i, j)
+        i = j + 1
+    if best is None:
+        return None
+    lo, hi = best
+    ep = episode_of[lo]
+    while lo > 0 and best[0] - lo < context and episode_of[lo - 1] == ep:
+        lo -= 1
+    while hi + 1 < n and hi - best[1] < context and episode_of[hi + 1] == ep:
+        hi += 1
+    rows = np.arange(lo, hi + 1)
+    return rows, branches[rows]
+
+
+def plot_along_path(panels: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]], embeddings: Sequence[str],
+                    horizon: int = 1) -> bytes:
+    """PNG bytes of the along-path ablation plots (paper Fig. 6): one panel per (title, frames, values, branches).
+
+    ``values`` (n, P, K) of consecutive frames; the frames whose command is the panel's turn are shaded.
+    """
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = list(panels)
+    fig, axes = plt.subplots(1, max(len(panels), 1), figsize=(6.0 * max(len(panels), 1), 3.4), squeeze=False)
+    for ax, (title, frames, vals, branches) in zip(axes[0], panels):
+        turn = np.isin(branches, (2, 3))
+        for f, t in zip(frames, turn):
+            if t:
+                ax.axvspan(f - 0.5, f + 0.5, color="0.9", lw=0)
+        for p, e in enumerate(embeddings):
+            ax.plot(frames, vals[:, p, horizon], label=EMBEDDING_SYMBOLS[e], lw=1.4)
+        ax.set_title(title)
+        ax.set_xlabel("frame (shaded: turning)")
+        ax.set_ylabel(f"|Δx| + |Δy| of {'w_far' if horizon else 'w_near'}, m")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, metadata={"Software": None})
+    plt.close(fig)
+    return buf.getvalue()
