@@ -51,7 +51,8 @@ class Journal:
         self._file.flush()
 
     def close(self) -> None:
-        self._file.close()
+        if not self._file.closed:
+            self._file.close()
 
 
 @dataclass
@@ -72,19 +73,24 @@ def iter_journal(path: Path, problems: list[str] | None = None) -> Iterator[tupl
     """``(line, record)`` of each intact journal line, in order, up to the first line that is not.
 
     A last line cut by a crash is expected and ends the journal quietly; an unparsable line with
-    more lines after it means the journal was damaged: what follows it is not trusted either, and
-    ``problems`` (when given) gets one message saying so (the resumed run redoes that work).
+    more lines after it, or a line that parses but is not a record of the documented shape (an
+    edited or damaged journal), ends it too: what follows is not trusted either, and ``problems``
+    (when given) gets one message saying so (the resumed run redoes that work).
     """
-    with open(path) as f:
+    with open(path, encoding="utf-8", errors="replace") as f:
         for n, line in enumerate(f, 1):
+            parsed = False
             try:
                 rec = json.loads(line)
                 if not isinstance(rec, dict):
                     raise ValueError(f"a {type(rec).__name__}, not an object")
-            except ValueError as e:
+                parsed = True
+                _check_record(rec)
+            except (ValueError, KeyError, TypeError, RecursionError) as e:
                 rest = sum(1 for _ in f)
-                if problems is not None and rest:
-                    problems.append(f"{path}:{n}: unparsable journal line ({str(e)[:80]}); it and the {rest} "
+                if problems is not None and (rest or parsed):
+                    what = "damaged journal record" if parsed else "unparsable journal line"
+                    problems.append(f"{path}:{n}: {what} ({type(e).__name__}: {str(e)[:80]}); it and the {rest} "
                                     f"line(s) after it are ignored, their work is redone")
                 return
             yield line, rec
@@ -113,7 +119,7 @@ def plan_resume(paths: DatasetPaths, order: list[str]) -> ResumePlan:
                 now = order[i] if i < len(order) else "nothing"
                 raise ConfigError(f"cannot resume {paths.root}: the raw input changed since the interrupted "
                                   f"run (episode {i} was {rec['episode']!r}, now {now!r}); use --overwrite")
-            journaled.append({k: rec[k] for k in ("episode", "split", "samples", "entry", "stats")})
+            journaled.append({k: rec.get(k) for k in ("episode", "split", "samples", "entry", "stats", "digest")})
     plan = ResumePlan()
     for split in SPLITS:   # keep the leading run of shards that are numbered in order and intact
         for s in (s for s in shard_recs if s.split == split):
@@ -139,6 +145,25 @@ def plan_resume(paths: DatasetPaths, order: list[str]) -> ResumePlan:
     return plan
 
 
+def _check_record(rec: dict[str, Any]) -> None:
+    """Raise (KeyError/TypeError/ValueError) when a journal record lacks what a resume reads from it."""
+    if not isinstance(rec.get("kind"), str):
+        raise ValueError("a record needs a kind")
+    if rec["kind"] == "shard":
+        info = ShardInfo.from_dict(rec["shard"])
+        if not all(isinstance(v, str) for v in (info.path, info.split, info.sha256, info.offsets)):
+            raise TypeError("shard path/split/sha256/offsets must be strings")
+    elif rec["kind"] == "episode":
+        if not isinstance(rec["episode"], str) or rec["split"] not in SPLITS:
+            raise ValueError("episode id must be a string and split train or val")
+        if type(rec["samples"]) is not int or rec["samples"] < 0:
+            raise ValueError(f"samples must be an integer >= 0, got {rec['samples']!r}")
+        if not isinstance(rec["entry"], dict) or not isinstance(rec["stats"], dict):
+            raise TypeError("entry and stats must be objects")
+        if not isinstance(rec.get("rows", []), list) or not isinstance(rec.get("quarantine", []), list):
+            raise TypeError("rows and quarantine must be lists")
+
+
 def restart_journal(paths: DatasetPaths, plan: ResumePlan) -> None:
     """Rewrite the journal with only what the plan keeps (aside, then renamed: a crash loses nothing)."""
     tmp = paths.journal.with_name(paths.journal.name + PARTIAL_SUFFIX)
@@ -154,14 +179,26 @@ def restart_journal(paths: DatasetPaths, plan: ResumePlan) -> None:
     os.replace(tmp, paths.journal)
 
 
+def _every_record(path: Path) -> Iterator[dict[str, Any]]:
+    """Every line of the journal that parses as an object, damaged lines skipped (for ownership only)."""
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for line in f:
+            try:
+                rec = json.loads(line)
+            except (ValueError, RecursionError):
+                continue
+            if isinstance(rec, dict):
+                yield rec
+
+
 def journal_files(paths: DatasetPaths) -> set[Path]:
     """The shard-directory files the journal proves this run family wrote: every opened or finished
     shard, its sidecar and their temporaries (names datakit writes only, see ``DatasetPaths.own_shard_file``)."""
     out: set[Path] = set()
-    for _, rec in iter_journal(paths.journal):
+    for rec in _every_record(paths.journal):    # past a damaged line too: names are checked below
+        shard = rec.get("shard") if isinstance(rec.get("shard"), dict) else {}
         rels = ([rec.get("path")] if rec.get("kind") == "open" else
-                [rec.get("shard", {}).get("path"), rec.get("shard", {}).get("offsets")] if rec.get("kind") == "shard"
-                else [])
+                [shard.get("path"), shard.get("offsets")] if rec.get("kind") == "shard" else [])
         for rel in rels:
             if not isinstance(rel, str):
                 continue

@@ -29,6 +29,7 @@ import numpy as np
 
 from datakit.errors import ConfigError
 from datakit.formats.base import ImageRef, RawEpisode, RawFrame
+from datakit.limits import DEFAULT_LIMITS, LimitExceeded, Limits
 from datakit.schema import (
     CAMERAS,
     EPISODE_FILE,
@@ -61,13 +62,16 @@ class ValidationConfig:
     required_members: tuple[str, ...] = (CAMERAS[0],)
     check_images: bool = True            # decode every image (False: presence checks only)
     check_image_size: bool = True        # compare H×W with episode.json cameras (px)
-    max_speed_mps: float = 100.0         # m/s, plausibility bound on top of the schema's speed >= 0
+    max_speed_mps: float = 100.0         # m/s, plausibility bound on |speed| (the schema's speed is signed)
     min_timestamp_step_s: float = 0.0    # s, a frame's timestamp must exceed the previous one by more
     duplicate_location_tol_m: float = 1e-6  # m, locations closer than this count as the same
     keep_bytes: bool = False             # return the encoded bytes read (FrameValidation.data)
     keep_segmentation: bool = False      # return the decoded segmentation (FrameValidation.segmentation)
+    limits: Limits = DEFAULT_LIMITS      # file sizes and image pixels (ingest passes IngestConfig.limits)
 
     def __post_init__(self) -> None:
+        if isinstance(self.limits, dict):
+            self.limits = Limits.from_dict(self.limits)
         self.required_members = tuple(self.required_members)
         for m in self.required_members:
             if m not in IMAGE_MEMBERS:
@@ -258,8 +262,9 @@ def _check_sequence(raw: RawFrame, m: dict[str, Any], prev: Any, v: FrameValidat
     if is_json_type(idx, "integer") and idx != raw.frame:
         v.add(raw.source, f"frame must equal the file stem {raw.frame}, got {format_value(idx)}")
     speed = m.get(F.SPEED)
-    if type(speed) in (int, float) and math.isfinite(speed) and speed > cfg.max_speed_mps:
-        v.add(raw.source, f"speed must be <= {cfg.max_speed_mps} m/s (max_speed_mps), got {format_value(speed)}")
+    if type(speed) in (int, float) and math.isfinite(speed) and abs(speed) > cfg.max_speed_mps:
+        v.add(raw.source, f"speed must be within ±{cfg.max_speed_mps} m/s (max_speed_mps; negative: reversing), "
+                          f"got {format_value(speed)}")
     t = m.get(F.TIMESTAMP)
     if type(t) not in (int, float) or not math.isfinite(t):
         return prev  # reported by the schema check; the next frame compares with the last good one
@@ -287,7 +292,11 @@ def _check_images(raw: RawFrame, members: list[str], sizes: dict[str, tuple[int,
             continue
         source = ref.source or f"{folder}/{member}/{raw.frame:06d}.{ref.ext}"
         try:
-            data = ref.read()
+            data = ref.read(cfg.limits.max_member_bytes)
+        except LimitExceeded as e:
+            v.files.append(source)
+            v.problems.append(str(e) if str(e).startswith(source) else f"{source}: {e}")
+            continue
         except OSError as e:
             v.add(source, f"cannot be read ({e.strerror or e})")
             continue
@@ -298,7 +307,7 @@ def _check_images(raw: RawFrame, members: list[str], sizes: dict[str, tuple[int,
         if not cfg.check_images:
             continue
         size = sizes.get(member)
-        problems, arr = check_image(data, ext, member, size)
+        problems, arr = check_image(data, ext, member, size, cfg.limits.max_image_pixels)
         for p in problems:
             v.add(source, p)
         if arr is not None and size is None and cfg.check_image_size:
