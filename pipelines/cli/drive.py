@@ -57,6 +57,10 @@ def drive(
     fps: Annotated[float, typer.Option("--fps", help="Simulation steps per s (0: the training data's).")] = 0.0,
     max_frames: Annotated[int, typer.Option("--max-frames", help="Steps per route at most (0: the route's time "
                                                                  "budget).")] = 0,
+    stop_on_terminal: Annotated[bool, typer.Option(help="End a route at its first off-road or vehicle/static "
+                                                        "collision (the paper).")] = True,
+    end_on_route_deviation: Annotated[bool, typer.Option(help="End a route when the ego leaves it (the "
+                                                              "leaderboard).")] = True,
     workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes.")] = 1,
     batch: Annotated[int, typer.Option("--batch", "-k", help="Routes per worker stepping together.")] = 8,
     record: Annotated[bool, typer.Option("--record", help="Write front.mp4 and topdown.png per route.")] = False,
@@ -74,7 +78,8 @@ def drive(
         run=str(run), out=str(out) if out else "", routes=routes, seed=seed, town=town, weather=weather,
         route_length_m=route_length, vehicles=vehicles, pedestrians=pedestrians, target_speed=target_speed,
         max_speed=max_speed, jpeg_quality=jpeg_quality, precision=precision.value, checkpoint=checkpoint.value,
-        dataset=str(dataset) if dataset else "", name=name, fps=fps, max_frames=max_frames, workers=workers,
+        dataset=str(dataset) if dataset else "", name=name, fps=fps, max_frames=max_frames,
+        stop_on_terminal=stop_on_terminal, end_on_route_deviation=end_on_route_deviation, workers=workers,
         batch=batch, record=record, record_format=record_format.value, baselines=baselines, n_boot=n_boot,
         overwrite=overwrite))
     with ProgressBar("drive", "routes", rate_of="steps", rate_unit="steps", enabled=progress, eta=True,

@@ -19,9 +19,11 @@ Everything done to an observation is what training did to a logged frame (``docs
 - **control**: ``models.PIDController(PIDConfig(dt=control period))``; the target speed is the APN's speed
   head clamped to [0, ``max_speed``], or a fixed ``target_speed``.
 
-Each forward runs on exactly K rows (slots without a route are zeros), so a route's numbers do not depend on
-which routes share its batch (same shapes → the same sums, row for row). With ``precision="fp64"`` the
-network runs in float64 and its outputs are rounded to float32, which makes them independent of K as well.
+In float32 each forward runs on exactly K rows (slots without a route are zeros), so a route's numbers do not
+depend on which routes share its batch (same shapes → the same sums, row for row; measured). They do depend
+on K in the last bits (another batch size takes other kernels), which a closed loop can amplify. With
+``precision="fp64"`` the network runs in float64 on the live rows and its outputs are rounded to float32,
+which makes them independent of K as well (about 2× the forward time, and little gain from batching).
 """
 
 from __future__ import annotations
@@ -183,6 +185,7 @@ class Agent:
         self._frames = np.zeros((slots, t, 1, s, s), np.uint8)       # (K, T, 1, H, W) the batch, reused
         self._ego = np.zeros((slots, t, _EGO_DIM), np.float32)       # (K, T, S)
         self._command = np.zeros(slots, np.int64)                    # (K,)
+        self._waypoint_shape = (policy.network.cfg.apn.num_waypoints, 2)
         self._preprocess = policy.preprocess
 
     def reset(self, slot: int, geo_reference: Mapping[str, Any] | None = None) -> None:
@@ -225,31 +228,60 @@ class Agent:
         live: list[int] = []
         for slot, obs in inputs.items():
             try:
-                s = self._slots[slot]
-                s.history.push(self.frame(obs.image), self.ego_state(slot, obs.measurement))
-                s.history.window(self._frames[slot], self._ego[slot])
-                self._command[slot] = branch_of(obs.command)
+                self.observe(slot, obs)
                 live.append(slot)
             except Exception as e:
                 if errors is None:
                     raise
                 errors[slot] = e
-        idle = [i for i in range(self.k) if i not in live]
-        self._frames[idle], self._ego[idle], self._command[idle] = 0, 0.0, 0    # fixed shape: K rows always
-        waypoints, speed = self._forward()
+        waypoints, speed = self.forward(live)
         out = {}
         for slot in live:
             try:
-                out[slot] = self._control(slot, waypoints[slot], None if speed is None else float(speed[slot]),
-                                          float(inputs[slot].measurement[F.SPEED]))
+                out[slot] = self.control(slot, waypoints[slot], None if speed is None else float(speed[slot]),
+                                         float(inputs[slot].measurement[F.SPEED]))
             except Exception as e:
                 if errors is None:
                     raise
                 errors[slot] = e
         return out
 
-    def _control(self, slot: int, wp: np.ndarray, predicted: float | None, speed: float) -> AgentOutput:
-        """Target speed and PID for one route."""
+    def observe(self, slot: int, obs: AgentInput) -> None:
+        """Fold one route's observation into its history and write its row of the batch."""
+        self.push(slot, self.frame(obs.image), self.ego_state(slot, obs.measurement), obs.command)
+
+    def push(self, slot: int, frame: np.ndarray, ego: np.ndarray, command: int) -> None:
+        """Append a preprocessed frame (1, H, W) and ego state (6,) to the slot's history; fill its batch row."""
+        s = self._slots[slot]
+        s.history.push(frame, ego)
+        s.history.window(self._frames[slot], self._ego[slot])
+        self._command[slot] = branch_of(command)
+
+    def forward(self, live: Sequence[int]) -> tuple[np.ndarray, np.ndarray | None]:
+        """The ensemble on the batch: waypoints (K, Kw, 2) and speed (K,) or None, float64 arrays of float32
+        values; rows of slots not in ``live`` are meaningless.
+
+        fp32 runs all K rows (idle ones zeroed), so the shapes — and with them the sums — never depend on
+        which routes are live; fp64 runs the live rows only (its rounding to float32 hides the batch size).
+        """
+        live_set = set(live)
+        if self.dtype == torch.float64:
+            rows = np.array(sorted(live_set), np.int64)
+        else:
+            idle = [i for i in range(self.k) if i not in live_set]
+            self._frames[idle], self._ego[idle], self._command[idle] = 0, 0.0, 0    # fixed shape: K rows always
+            rows = np.arange(self.k)
+        waypoints = np.zeros((self.k, *self._waypoint_shape), np.float64)
+        speed = np.zeros(self.k, np.float64) if self.policy.speed_head else None
+        if len(rows):
+            wp, sp = self._forward(rows)
+            waypoints[rows] = wp
+            if speed is not None and sp is not None:
+                speed[rows] = sp
+        return waypoints, speed
+
+    def control(self, slot: int, wp: np.ndarray, predicted: float | None, speed: float) -> AgentOutput:
+        """Target speed (fixed, or the speed head clamped) and the PID for one route at ``speed`` m/s."""
         if self.cfg.target_speed is not None:
             target = self.cfg.target_speed
         else:
@@ -259,18 +291,16 @@ class Agent:
         return AgentOutput(waypoints=wp, target_speed=float(target), predicted_speed=predicted, steer=steer,
                            throttle=throttle, brake=brake, branch=int(self._command[slot]))
 
-    def _forward(self) -> tuple[np.ndarray, np.ndarray | None]:
-        """The ensemble on the K-row batch: waypoints (K, Kw, 2) float64 of float32 values, speed (K,) or None."""
+    def _forward(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The ensemble on the given rows of the batch buffers."""
+        frames = self._frames if len(rows) == self.k else self._frames[rows]
+        ego = self._ego if len(rows) == self.k else self._ego[rows]
+        command = self._command if len(rows) == self.k else self._command[rows]
         with torch.inference_mode():
-            images = torch.from_numpy(self._frames).to(self.dtype).div_(255.0)    # (K, T, 1, H, W) in [0, 1]
-            ego = torch.from_numpy(self._ego).to(self.dtype) if self.policy.uses_ego else None
-            out = self.network(images, ego, torch.from_numpy(self._command))
-            waypoints = out["waypoints"].to(torch.float32).to(torch.float64).numpy()
+            images = torch.from_numpy(frames).to(self.dtype).div_(255.0)          # (B, T, 1, H, W) in [0, 1]
+            ego_t = torch.from_numpy(ego).to(self.dtype) if self.policy.uses_ego else None
+            out = self.network(images, ego_t, torch.from_numpy(command))
+            waypoints = out["waypoints"].to(torch.float32).to(torch.float64).numpy()     # (B, Kw, 2)
             speed = out.get("speed")
             speed = None if speed is None else speed.to(torch.float32).to(torch.float64).numpy()
         return waypoints, speed
-
-    def outputs_of(self, inputs: Sequence[AgentInput]) -> list[AgentOutput]:
-        """:meth:`step` for slots 0 … n−1 (a convenience for K = 1 callers)."""
-        res = self.step(dict(enumerate(inputs)))
-        return [res[i] for i in range(len(inputs))]

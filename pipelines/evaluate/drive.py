@@ -70,6 +70,8 @@ class DriveConfig:
     timeout_speed: float = 1.0          # m/s: time budget = route length / this + 60 s
     max_frames: int = 0                 # steps, cap on every route (0: the time budget alone)
     blocked_s: float = 60.0             # s without route progress that end a route as blocked
+    stop_on_terminal: bool = True       # end at the first off-road / vehicle or static collision (the paper)
+    end_on_route_deviation: bool = True # end when the ego leaves its route by > 4 m (the leaderboard)
     target_speed: float | None = None   # m/s, fixed speed (paper: 10 km/h = 2.78); None → the APN speed head
     max_speed: float = MAX_SPEED_MPS    # m/s, clamp of the speed head
     jpeg_quality: int = 90              # JPEG quality of the front camera (as the training data was logged)
@@ -435,7 +437,8 @@ def run(cfg: DriveConfig, progress: Callable[..., None] | None = None) -> DriveS
                                      dataset=cfg.dataset, name=cfg.name, agent=agent)
     drivers = {name: _make_driver(spec, 1, policy).settings() if spec.kind == "policy"
                else make_baseline(spec.kind, dt).settings() for name, spec in specs.items()}
-    rules = EndRules(blocked_s=cfg.blocked_s, max_frames=cfg.max_frames)
+    rules = EndRules(blocked_s=cfg.blocked_s, stop_on_terminal=cfg.stop_on_terminal,
+                     end_on_route_deviation=cfg.end_on_route_deviation, max_frames=cfg.max_frames)
     out = cfg.out_dir()
     _check_out(out, cfg, policy)
     drive_doc = _prepare_out(out, cfg, _scenario_doc(cfg, scenarios, rules), drivers)
