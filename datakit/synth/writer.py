@@ -32,14 +32,17 @@ import cv2
 import numpy as np
 
 import datakit
+from datakit.outputs import refuse_foreign
 from datakit.errors import ConfigError, OutputNotWritableError
 from datakit.schema import CAMERAS, EPISODE_FILE, F, MEASUREMENTS_DIR, RAW_SCHEMA_VERSION, SEG_MEMBER
 from datakit.synth.autopilot import Autopilot, AutopilotConfig, SteerNoise
-from datakit.synth.render import WEATHERS, Renderer, default_cameras
+from datakit.synth.render import TRAIN_WEATHERS, Renderer, default_cameras
 from datakit.synth.route import random_route
 from datakit.synth.town import build_town
+from datakit.synth.traffic import TrafficConfig
 from datakit.synth.vehicle import Control
-from datakit.synth.world import GEO_REFERENCE, World, WorldConfig, default_npcs
+from datakit.synth.walkers import WalkerConfig
+from datakit.synth.world import GEO_REFERENCE, World, WorldConfig
 
 __all__ = ["SynthConfig", "EpisodeSummary", "SynthSummary", "episode_id", "make_episode", "synthesize",
            "BEHAVIORS", "COLLECTOR"]
@@ -68,6 +71,10 @@ class SynthConfig:
     image_format: str = "jpg"         # "jpg" | "png" for the rgb_* cameras (segmentation is always PNG)
     workers: int = 1                  # processes over episodes (output does not depend on it)
     steer_noise: float = 0.0          # 1/s, steering perturbations injected (logged control stays clean); 0 off
+    turn_bias: float = 0.0            # [0, 1): routes weight going straight at a junction by 1 - bias (more turns)
+    vehicles: int = 6                 # other vehicles alive around the ego (ahead, oncoming, crossing); more
+                                      # traffic, more stopped frames (docs/synth.md, "Training data")
+    pedestrians: int = 80             # pedestrians on the town's sidewalks
     overwrite: bool = False           # replace episode folders that already exist
 
     def __post_init__(self) -> None:
@@ -78,7 +85,10 @@ class SynthConfig:
                   ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "in 1..100"),
                   ("image_format", self.image_format in ("jpg", "png"), "'jpg' or 'png'"),
                   ("workers", self.workers >= 1, "≥ 1"),
-                  ("steer_noise", math.isfinite(self.steer_noise) and 0 <= self.steer_noise <= 2, "in 0..2 per s")]
+                  ("steer_noise", math.isfinite(self.steer_noise) and 0 <= self.steer_noise <= 2, "in 0..2 per s"),
+                  ("turn_bias", math.isfinite(self.turn_bias) and 0 <= self.turn_bias < 1, "in [0, 1)"),
+                  ("vehicles", 0 <= self.vehicles <= 60, "in 0..60"),
+                  ("pedestrians", 0 <= self.pedestrians <= 400, "in 0..400")]
         for name, ok, expected in checks:
             if not ok:
                 raise ConfigError(f"synth option {name} must be {expected}, got {getattr(self, name)!r}")
@@ -109,6 +119,7 @@ class EpisodeSummary:
     commands: dict[int, int]          # RoadOption → frames
     lights: dict[str, int]            # light state → frames
     lead_frames: int                  # frames with a lead vehicle within range
+    stopped_frames: int = 0           # frames at which the ego stands (speed < 0.1 m/s)
 
 
 @dataclass
@@ -134,10 +145,12 @@ class SynthSummary:
         for e in self.episodes:
             commands.update(e.commands)
             infractions.update(e.infractions)
-        inf = sum(infractions.values())
+        inf = sum(infractions.get(k, 0) for k in ("collisions", "red_lights", "off_road", "lane_invasions",
+                                                    "route_deviations"))
+        stopped = sum(e.stopped_frames for e in self.episodes) / max(self.frames, 1)
         return (f"synthesised {self.frames:,} frames in {len(self.episodes)} episodes to {self.out} "
                 f"({self.frames_per_s:.0f} frames/s; commands {dict(sorted(commands.items()))}; "
-                f"autopilot infractions: {inf})")
+                f"stopped {stopped:.0%}; autopilot infractions: {inf})")
 
 
 def episode_id(seed: int, index: int) -> str:
@@ -148,20 +161,22 @@ def episode_id(seed: int, index: int) -> str:
 def make_episode(cfg: SynthConfig, index: int) -> tuple[World, Autopilot, Renderer, dict[str, Any]]:
     """Build episode ``index``: its world, autopilot, renderer and episode.json metadata.
 
-    The episode's random choices (town layout, weather, behaviour, route, start, NPCs, light phases,
-    sensor noise) all come from one generator seeded with ``(cfg.seed, index)``.
+    The episode's random choices (town layout, weather, behaviour, route, start, traffic, light
+    phases, sensor noise) all come from one generator seeded with ``(cfg.seed, index)``. Layouts
+    and weathers are the training ones only: the evaluation town and weather are held out.
     """
     rng = np.random.default_rng([cfg.seed, index])
     town = build_town(index % cfg.towns)
-    weather = WEATHERS[int(rng.integers(len(WEATHERS)))]
+    weather = TRAIN_WEATHERS[int(rng.integers(len(TRAIN_WEATHERS)))]
     behavior = sorted(BEHAVIORS)[int(rng.integers(len(BEHAVIORS)))]
     pilot_cfg = BEHAVIORS[behavior]
     length = cfg.frames * cfg.dt * pilot_cfg.cruise_speed + 80.0
-    route = random_route(town, rng, length)
+    route = random_route(town, rng, length, turn_bias=cfg.turn_bias)
     start_s = float(rng.uniform(1.0, 8.0))
     start_speed = float(rng.uniform(0.0, pilot_cfg.cruise_speed))
-    npcs = default_npcs(route, rng, start_s)
-    world = World(town, route, WorldConfig(dt=cfg.dt), rng, npcs=npcs, start_s=start_s, start_speed=start_speed)
+    world_cfg = WorldConfig(dt=cfg.dt, traffic=TrafficConfig(vehicles=cfg.vehicles),
+                            walkers=WalkerConfig(count=cfg.pedestrians))
+    world = World(town, route, world_cfg, rng, start_s=start_s, start_speed=start_speed)
     cameras = default_cameras(cfg.size)
     renderer = Renderer(town, cameras, weather)
     meta = {
@@ -210,7 +225,7 @@ def _write_episode_single_thread(cfg: SynthConfig, index: int,
         (tmp / sub).mkdir(parents=True)
     commands: Counter[int] = Counter()
     lights: Counter[str] = Counter()
-    lead_frames = 0
+    lead_frames = stopped = 0
     noise = SteerNoise(cfg.steer_noise, np.random.default_rng([cfg.seed, index, 1]))
     for t in range(cfg.frames):
         control = pilot(world)
@@ -231,6 +246,7 @@ def _write_episode_single_thread(cfg: SynthConfig, index: int,
         commands[record[F.COMMAND]] += 1
         lights[obs.light_state] += 1
         lead_frames += obs.lead_distance is not None
+        stopped += obs.ego.speed < 0.1
         if t + 1 < cfg.frames:
             world.step(applied)   # the log above keeps the autopilot's own control (recovery targets)
         if progress is not None:
@@ -244,7 +260,7 @@ def _write_episode_single_thread(cfg: SynthConfig, index: int,
     tmp.rename(final)
     return EpisodeSummary(name, meta["town"], meta["weather"], meta["behavior"], cfg.frames,
                           round(world.distance_m, 3), round(world.route.length, 3), world.completion,
-                          world.infractions.to_dict(), dict(commands), dict(lights), lead_frames)
+                          world.infractions.to_dict(), dict(commands), dict(lights), lead_frames, stopped)
 
 
 def _worker(args: tuple[SynthConfig, int]) -> EpisodeSummary:
@@ -266,6 +282,29 @@ def _prepare_output(cfg: SynthConfig) -> None:
         raise OutputNotWritableError(
             f"--out {cfg.out} already holds {len(existing)} of these episodes (e.g. {existing[0]}); "
             f"pass --overwrite to replace them or choose another --out/--seed")
+    # --overwrite replaces only episodes synth wrote, and a killed run's temporaries of its own shape
+    names = [episode_id(cfg.seed, i) for i in range(cfg.episodes)]
+    refuse_foreign(cfg.out, [cfg.out / n for n in existing if not _own_episode(cfg.out / n)], "replace episodes")
+    refuse_foreign(cfg.out, [t for n in names if (t := cfg.out / f".{n}.partial").exists() and not _own_partial(t)],
+                   "clear unfinished episodes")
+
+
+_EPISODE_PARTS = frozenset((*CAMERAS, SEG_MEMBER, MEASUREMENTS_DIR, EPISODE_FILE))
+
+
+def _own_episode(folder: Path) -> bool:
+    """True for an episode folder ``datakit synth`` wrote (its episode.json says so, under this id)."""
+    try:
+        meta = json.loads((folder / EPISODE_FILE).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and isinstance(meta.get("synth"), dict) and meta.get("episode_id") == folder.name \
+        and _own_partial(folder)
+
+
+def _own_partial(folder: Path) -> bool:
+    """True for a folder holding nothing but the parts of an episode synth writes."""
+    return folder.is_dir() and all(p.name in _EPISODE_PARTS for p in folder.iterdir())
 
 
 def synthesize(cfg: SynthConfig, progress: Callable[[int], None] | None = None) -> SynthSummary:
