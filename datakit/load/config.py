@@ -39,6 +39,11 @@ class LoaderConfig:
     pad_history: bool = False                       # also windows whose history starts before the
     #                                                 episode (segment): those frames repeat its first
     #                                                 frame, so every frame is a current frame once
+    shards: tuple[str, ...] = ()                    # only the windows whose current frame lies in these
+    #                                                 shards (index.json paths or file names); their history
+    #                                                 may come from other shards: a caching worker's share
+    keys: tuple[str, ...] = ()                      # only the windows whose current frame is one of these
+    #                                                 sample keys (with shards: either selects a window)
     batch_size: int = 64                            # windows per batch
     drop_last: bool = False                         # drop each rank's final partial batch
     shuffle: bool = True                            # shuffle chunk order and samples (seeded by seed, epoch)
@@ -70,7 +75,7 @@ class LoaderConfig:
             self.preprocess = Preprocess.from_dict(self.preprocess)
         if not isinstance(self.preprocess, Preprocess):
             raise ConfigError(f"preprocess: expected a Preprocess, got {type(self.preprocess).__name__}")
-        for name in ("cameras", "measurements", "targets"):
+        for name in ("cameras", "measurements", "targets", "shards", "keys"):
             value = getattr(self, name)
             value = (value,) if isinstance(value, str) else tuple(value)
             if len(set(value)) != len(value) or not all(isinstance(v, str) and v for v in value):

@@ -31,7 +31,7 @@ from datakit.load.config import LoaderConfig
 from datakit.load.keys import FRAME, INDEX, KEY, MEASUREMENT_PREFIX, ROWS_N, SKIPPED, SLOT, TARGET_PREFIX
 from datakit.load.order import epoch_order
 from datakit.load.side import SideData
-from datakit.load.windows import WindowIndex, load_frame_table, member_offsets
+from datakit.load.windows import WindowIndex, load_frame_table, member_offsets, select_windows
 from datakit.schema import JSON_MEMBER, SEG_MEMBER
 from datakit.store.index import FRAMES_FILE, INDEX_FILE, STATS_FILE, load_index
 from datakit.store.shards import ShardCache
@@ -179,6 +179,8 @@ class Loader:
         index = load_index(source.root)
         table = load_frame_table(source.root, cfg.split, index)
         windows = WindowIndex(table, cfg.window, cfg.frame_skip, cfg.history - 1 if cfg.pad_history else 0)
+        if cfg.shards or cfg.keys:      # only the windows whose current frame is selected (caching workers)
+            windows = select_windows(windows, cfg.history - 1, cfg.shards, cfg.keys)  # type: ignore[assignment]
         images = (*cfg.cameras, *((SEG_MEMBER,) if cfg.seg else ()))
         wants_json = bool(cfg.measurements or cfg.targets)
         names = (*images, *((JSON_MEMBER,) if wants_json else ()))

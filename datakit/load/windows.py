@@ -24,13 +24,13 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from datakit.errors import IndexMismatchError, LoaderError
-from datakit.schema import JSON_MEMBER, sample_key
+from datakit.schema import JSON_MEMBER, parse_sample_key, sample_key
 from datakit.store.frames import Col, load_frames
 from datakit.store.index import DatasetPaths, load_index
 from datakit.store.shards import load_offsets
 from datakit.store.source import DatasetSource
 
-__all__ = ["FrameTable", "WindowIndex", "load_frame_table", "member_offsets"]
+__all__ = ["FrameTable", "WindowIndex", "WindowSubset", "select_windows", "load_frame_table", "member_offsets"]
 
 
 @dataclass(frozen=True)
@@ -182,6 +182,14 @@ class WindowIndex:
         rows = anchor[:, None] + self.step * (np.arange(self.length, dtype=np.int64) - self.pad)[None, :]
         return np.maximum(rows, start[:, None]) if self.pad else rows
 
+    def frame_rows(self, ids: np.ndarray, position: int) -> np.ndarray:
+        """(n,) frame row of window frame ``position`` (0 = oldest) of each window: one column of :meth:`rows`."""
+        ids = np.asarray(ids, np.int64)
+        s = self.segment(ids)
+        start = self.segment_start[s]
+        rows = start + (ids - self.offset[s]) + self.step * (position - self.pad)
+        return np.maximum(rows, start) if self.pad else rows
+
     def chunks(self, chunk_windows: int) -> np.ndarray:
         """(C, 2) ``[begin, end)`` window-id ranges: runs of ≤ ``chunk_windows`` windows of one segment."""
         out = []
@@ -190,6 +198,98 @@ class WindowIndex:
             starts = np.arange(begin, end, chunk_windows, dtype=np.int64)
             out.append(np.stack([starts, np.minimum(starts + chunk_windows, end)], axis=1))
         return np.concatenate(out) if out else np.zeros((0, 2), np.int64)
+
+
+class WindowSubset:
+    """Some windows of a :class:`WindowIndex`, renumbered ``0 … M-1`` in their original order.
+
+    Offers what the epoch order and the batch assembly use of a window index (``len``, ``rows``,
+    ``chunks``, ``table``, ``length``), so a loader reads the selection exactly as it reads a split:
+    the windows' frames (history frames included) come from wherever they lie.
+    """
+
+    def __init__(self, windows: WindowIndex, ids: np.ndarray) -> None:
+        self.base = windows
+        self.ids = np.asarray(ids, np.int64)          # (M,) original window ids, ascending
+        self.table, self.length, self.step, self.pad = windows.table, windows.length, windows.step, windows.pad
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def rows(self, ids: np.ndarray) -> np.ndarray:
+        """(n, length) frame rows of windows ``ids`` of the selection."""
+        return self.base.rows(self.ids[np.asarray(ids, np.int64)])
+
+    def chunks(self, chunk_windows: int) -> np.ndarray:
+        """(C, 2) ``[begin, end)`` ranges of selection ids: runs of ≤ ``chunk_windows`` windows that are
+        consecutive windows of one segment."""
+        if not len(self.ids):
+            return np.zeros((0, 2), np.int64)
+        seg = self.base.segment(self.ids)
+        new = np.ones(len(self.ids), bool)                             # (M,) a run of consecutive windows starts
+        new[1:] = (np.diff(self.ids) != 1) | (seg[1:] != seg[:-1])
+        bounds = np.append(np.flatnonzero(new), len(self.ids))
+        out = []
+        for begin, end in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
+            starts = np.arange(begin, end, chunk_windows, dtype=np.int64)
+            out.append(np.stack([starts, np.minimum(starts + chunk_windows, end)], axis=1))
+        return np.concatenate(out)
+
+
+def select_windows(windows: WindowIndex, position: int, shards: Sequence[str] = (),
+                   keys: Sequence[str] = ()) -> WindowSubset:
+    """The windows whose *current* frame (window frame ``position``) lies in ``shards`` or is one of ``keys``.
+
+    Only the current frame is tested: history (and future) frames may lie in other shards, e.g. the
+    previous shard, when an episode continues across a shard boundary. A caching worker reads its
+    shards this way; with ``pad_history`` and no future frames every frame of those shards is the
+    current frame of exactly one selected window.
+
+    Args:
+        windows: the split's window index.
+        position: index of the current frame inside a window (``history - 1``).
+        shards: shard paths as in ``index.json`` (``shards/train-000003.tar``) or their file names
+            (``train-000003.tar``, ``train-000003``).
+        keys: sample keys.
+
+    Raises:
+        LoaderError: a shard is not a shard of the split, or a key is not a frame of it.
+    """
+    table = windows.table
+    current = windows.frame_rows(np.arange(len(windows), dtype=np.int64), position)   # (N,) current rows
+    keep = np.zeros(len(windows), bool)
+    if shards:
+        names = {}
+        for i, p in enumerate(table.shards):
+            for alias in (p, Path(p).name, Path(p).name.removesuffix(".tar")):
+                names[alias] = i
+        unknown = [s for s in shards if s not in names]
+        if unknown:
+            raise LoaderError(f"shards: {', '.join(unknown[:3])} not among the {len(table.shards)} shards of split "
+                              f"{table.split!r}" + (f" ({Path(table.shards[0]).name} …)" if table.shards else ""))
+        wanted = np.zeros(len(table.shards), bool)
+        wanted[[names[s] for s in shards]] = True
+        keep |= wanted[table.shard[current]]
+    if keys:
+        episode = {e: i for i, e in enumerate(table.episodes)}
+        rows, missing = [], []
+        for k in keys:
+            ep, frame = parse_sample_key(k) if "_" in k else (k, -1)
+            e = episode.get(ep)
+            if e is None:
+                missing.append(k)
+                continue
+            lo, hi = int(table.episode_start[e]), int(table.episode_start[e + 1])
+            r = lo + int(np.searchsorted(table.frame[lo:hi], frame))
+            if r < hi and table.frame[r] == frame:
+                rows.append(r)
+            else:
+                missing.append(k)
+        if missing:
+            raise LoaderError(f"keys: {', '.join(repr(k) for k in missing[:3])} not among the frames of split "
+                              f"{table.split!r}")
+        keep |= np.isin(current, np.asarray(rows, np.int64))
+    return WindowSubset(windows, np.flatnonzero(keep))
 
 
 def member_offsets(source: DatasetSource, index: Mapping[str, Any], table: Any, names: Sequence[str]) -> dict[str, np.ndarray]:

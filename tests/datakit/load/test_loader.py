@@ -120,6 +120,32 @@ def test_pad_history_makes_every_frame_current_once(dataset):
     assert frames[:6].tolist() == [[0, 0, 0], [0, 0, 1], [0, 0, 2], [0, 1, 3], [0, 2, 4], [1, 3, 5]]
 
 
+def test_shards_and_keys_select_windows_by_their_current_frame(dataset):
+    cfg = dict(history=3, frame_skip=2, pad_history=True, shuffle=False, targets=(T.SPEED,))
+    every = list(Loader(_cfg(dataset, **cfg)))
+    frames_of = {k: f for b in every for k, f in zip(b["key"], b["frame"].tolist())}
+    index = json.loads((dataset / "index.json").read_text())
+    shard = index["shards"][1]                                  # an episode continues into it from shard 0
+    sidecar = json.loads((dataset / shard["offsets"]).read_text())
+    wanted = [s["key"] for s in sidecar["samples"]]
+    for name in (shard["path"], Path(shard["path"]).name, Path(shard["path"]).stem):
+        picked = list(Loader(_cfg(dataset, shards=(name,), **cfg)))
+        keys = [k for b in picked for k in b["key"]]
+        assert keys == wanted                                   # every sample of the shard, in shard order
+    # history frames come from the previous shard: the same frames as in the whole split's windows
+    assert all(f == frames_of[k] for b in picked for k, f in zip(b["key"], b["frame"].tolist()))
+    assert frames_of[wanted[0]][0] < frames_of[wanted[0]][-1]   # its first window really reaches back
+    some = [wanted[3], every[0]["key"][0]]
+    picked = list(Loader(_cfg(dataset, keys=tuple(some), **cfg)))
+    assert sorted(k for b in picked for k in b["key"]) == sorted(some)
+    both = Loader(_cfg(dataset, shards=(shard["path"],), keys=(every[0]["key"][0],), **cfg))
+    assert both.windows == len(wanted) + 1
+    with pytest.raises(LoaderError, match=r"shards: train-000099 not among the \d+ shards of split 'train'"):
+        Loader(_cfg(dataset, shards=("train-000099",), **cfg))
+    with pytest.raises(LoaderError, match=r"keys: 'nope_000001' not among the frames of split 'train'"):
+        Loader(_cfg(dataset, keys=("nope_000001",), **cfg))
+
+
 def test_pin_memory_pins_images_too_or_is_a_no_op_without_cuda(dataset, monkeypatch):
     pinned = []
     monkeypatch.setattr(torch.Tensor, "pin_memory", lambda self: pinned.append(self.shape) or self.clone())
