@@ -9,7 +9,9 @@ Inputs: ``images`` (B, T, C, H, W), the last frame being frame t. The MPN reads 
 (B, T, S); the DPN reads frame t; the BRN reads the last ``brn.frames`` frames stacked as channels
 (just frame t by default). Instead of recomputing the frozen networks, a dict may carry
 their precomputed outputs (``latent_t``, ``latent_next``, ``dpn_latent``, e.g. from the embedding cache)
-beside ``images``; the result is the same as computing them.
+beside ``images``; the result is the same as computing them. With ``freeze_brn`` (a BRN trained in an
+earlier run, frozen here) η_t may be given too (``eta``), and a dict holding every enabled embedding needs
+no images at all: merge and APN then train on cached vectors only.
 
 Shape legend: B batch, T time, C channels, H, W, S ego-state size, P embeddings, D latent, K waypoints.
 """
@@ -35,7 +37,8 @@ __all__ = ["COMBOS", "EMBEDDINGS", "PRECOMPUTED", "EnsembleConfig", "Ensemble"]
 #: Names of the embeddings in their stacking order: ℓ_t, ℓ_{t+1} (MPN), η_t (BRN), δ_t (DPN).
 EMBEDDINGS: tuple[str, ...] = ("latent_t", "latent_next", "eta", "dpn_latent")
 #: Keys a forward-input dict may carry instead of recomputing a frozen network, per network.
-PRECOMPUTED: dict[str, tuple[str, ...]] = {"mpn": ("latent_t", "latent_next"), "dpn": ("dpn_latent",)}
+PRECOMPUTED: dict[str, tuple[str, ...]] = {"mpn": ("latent_t", "latent_next"), "dpn": ("dpn_latent",),
+                                           "brn": ("eta",)}   # the BRN's only with freeze_brn
 IMAGES = "images"  # the key of the image window in a forward-input dict
 #: The paper's combinations, named by the networks whose embeddings are merged (the BRN always takes part).
 COMBOS: tuple[str, ...] = ("brn", "mpn+brn", "dpn+brn", "mpn+dpn+brn")
@@ -53,6 +56,7 @@ class EnsembleConfig:
     merge_kind: str = "conv"  # one of MERGE_KINDS
     merge_stack_hidden: tuple[int, int] | None = None  # stack merge: first two FC widths (None: MergeConfig's rule)
     merge_attention_dim: int | None = None  # attention merge: query/key width (None: D)
+    freeze_brn: bool = False  # the BRN was trained in an earlier run: frozen like the MPN/DPN, eta may be given
     mpn: MPNConfig = field(default_factory=MPNConfig)
     dpn: DPNConfig = field(default_factory=DPNConfig)
     brn: BRNConfig = field(default_factory=BRNConfig)
@@ -189,8 +193,9 @@ class EnsembleConfig:
 class Ensemble(nn.Module):
     """Frozen MPN/DPN + trainable BRN → embeddings (B, P, D) → merge → α_t (B, D) → APN → waypoints (B, K, 2)
 
-    The MPN and DPN have ``requires_grad`` False and stay in eval mode (batch-norm statistics frozen) even
-    after ``.train()``; load their trained weights with ``ensemble.mpn.load_state_dict(...)``.
+    The MPN and DPN (and the BRN with ``freeze_brn``) have ``requires_grad`` False and stay in eval mode
+    (batch-norm statistics frozen) even after ``.train()``; load their trained weights with
+    ``ensemble.mpn.load_state_dict(...)``.
     """
 
     def __init__(self, cfg: EnsembleConfig) -> None:
@@ -198,7 +203,7 @@ class Ensemble(nn.Module):
         self.cfg = cfg
         self.mpn = _freeze(MPN(cfg.mpn)) if cfg.use_mpn else None
         self.dpn = _freeze(DPN(cfg.dpn)) if cfg.use_dpn else None
-        self.brn = BRN(cfg.brn)
+        self.brn = _freeze(BRN(cfg.brn)) if cfg.freeze_brn else BRN(cfg.brn)
         self.merge = Merge(cfg.merge_config())
         self.apn = APN(cfg.apn)
 
@@ -207,16 +212,26 @@ class Ensemble(nn.Module):
         """Names of the P stacked embeddings, in order (index p of ``embeddings``)."""
         return self.cfg.embeddings
 
+    @property
+    def frozen(self) -> tuple[str, ...]:
+        """Names of the frozen sub-networks ("mpn", "dpn", and "brn" with ``freeze_brn``)."""
+        return tuple(n for n, on in (("mpn", self.mpn is not None), ("dpn", self.dpn is not None),
+                                     ("brn", self.cfg.freeze_brn)) if on)
+
+    @property
+    def precomputable(self) -> tuple[str, ...]:
+        """The embeddings a forward-input dict may carry instead of computing them (the frozen networks')."""
+        return tuple(name for net in self.frozen for name in PRECOMPUTED[net])
+
     def train(self, mode: bool = True) -> "Ensemble":
-        """Set the trainable parts' mode; the frozen MPN/DPN always stay in eval mode."""
+        """Set the trainable parts' mode; the frozen networks always stay in eval mode."""
         super().train(mode)
-        for frozen in (self.mpn, self.dpn):
-            if frozen is not None:
-                frozen.eval()
+        for name in self.frozen:
+            getattr(self, name).eval()
         return self
 
     def trainable_parameters(self) -> Iterator[nn.Parameter]:
-        """The parameters an optimiser should get: BRN, merge and APN."""
+        """The parameters an optimiser should get: BRN (unless frozen), merge and APN."""
         return (p for p in self.parameters() if p.requires_grad)
 
     def forward(
@@ -229,8 +244,9 @@ class Ensemble(nn.Module):
 
         Args:
             images: (B, T, C, H, W) frames in [0, 1] with frame t last; or a dict with ``images`` and any of the
-                precomputed frozen outputs ``latent_t`` and ``latent_next`` (both or neither, (B, D)) and
-                ``dpn_latent`` (B, D); missing ones are computed from the images.
+                precomputed frozen outputs ``latent_t`` and ``latent_next`` (both or neither, (B, D)),
+                ``dpn_latent`` (B, D) and, with ``freeze_brn``, ``eta`` (B, D); missing ones are computed from
+                the images, which may be left out when every enabled embedding is given.
             ego: (B, T, S) filtered ego state, needed only when the MPN latents are computed here.
             command: (B,) integer branch index (0 follow, 1 straight, 2 left, 3 right).
 
@@ -252,7 +268,8 @@ class Ensemble(nn.Module):
         """Every enabled embedding by name, each (B, D); the frozen ones without gradients. Args as `forward`."""
         given = dict(images) if isinstance(images, dict) else {IMAGES: images}
         frames = self._check_given(given)
-        b, d = frames.shape[0], self.cfg.apn.in_dim
+        b = frames.shape[0] if frames is not None else next(len(v) for k, v in given.items() if k != IMAGES)
+        d = self.cfg.apn.in_dim
         out: dict[str, torch.Tensor] = {}
         if self.mpn is not None:
             if "latent_t" in given:
@@ -264,11 +281,18 @@ class Ensemble(nn.Module):
         if self.dpn is not None:
             out["dpn_latent"] = given["dpn_latent"] if "dpn_latent" in given else self.dpn.embed(frames[:, -1])
         n = self.cfg.brn_frames
-        out["eta"] = self.brn(frames[:, -n:].flatten(1, 2))  # (B, n, C, H, W) -> (B, n·C, H, W) -> (B, D)
+        if "eta" in given:
+            out["eta"] = given["eta"]
+        elif self.cfg.freeze_brn:
+            with torch.no_grad():
+                out["eta"] = self.brn(frames[:, -n:].flatten(1, 2))  # (B, n, C, H, W) -> (B, n·C, H, W) -> (B, D)
+        else:
+            out["eta"] = self.brn(frames[:, -n:].flatten(1, 2))  # (B, n, C, H, W) -> (B, n·C, H, W) -> (B, D)
+        dtype = frames.dtype if frames is not None else torch.get_default_dtype()
         for name, vector in out.items():
             if tuple(vector.shape) != (b, d):
                 raise ValueError(f"Ensemble: {name} must have shape ({b}, {d}), got {tuple(vector.shape)}")
-            out[name] = vector.to(frames.dtype)  # cached latents are stored as fp16
+            out[name] = vector.to(dtype)  # cached latents are stored as fp16
         return out
 
     def decide(self, embeddings: torch.Tensor, command: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -279,21 +303,23 @@ class Ensemble(nn.Module):
         alpha = self.merge(embeddings)  # (B, P, D) -> (B, D)
         return {"alpha": alpha, **self.apn(alpha, command)}
 
-    def _check_given(self, given: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Validate a forward-input dict; returns the images (B, T, C, H, W)."""
-        allowed = {IMAGES}
-        if self.mpn is not None:
-            allowed.update(PRECOMPUTED["mpn"])
-        if self.dpn is not None:
-            allowed.update(PRECOMPUTED["dpn"])
+    def _check_given(self, given: dict[str, torch.Tensor]) -> torch.Tensor | None:
+        """Validate a forward-input dict; returns the images (B, T, C, H, W), or None when every embedding is given."""
+        allowed = {IMAGES, *self.precomputable}
         unexpected = sorted(set(given) - allowed)
         if unexpected:
+            why = ("; eta is computed by the BRN being trained (precompute it only with freeze_brn)"
+                   if "eta" in unexpected and not self.cfg.freeze_brn else "")
             raise ValueError(f"Ensemble: unexpected input(s) {unexpected} for embeddings {list(self.embedding_names)}; "
-                             f"allowed: {sorted(allowed)}")
-        if IMAGES not in given:
-            raise ValueError("Ensemble: the input dict needs 'images' (B, T, C, H, W): the BRN always reads them")
+                             f"allowed: {sorted(allowed)}{why}")
         if ("latent_t" in given) != ("latent_next" in given):
             raise ValueError("Ensemble: give both precomputed MPN latents 'latent_t' and 'latent_next', or neither")
+        lacking = [name for name in self.embedding_names if name not in given]
+        if IMAGES not in given:
+            if lacking:
+                raise ValueError(f"Ensemble: the input dict needs 'images' (B, T, C, H, W) to compute {lacking} "
+                                 f"(only the frozen networks' embeddings, {list(self.precomputable)}, may be given)")
+            return None
         frames = given[IMAGES]
         c, n = self.cfg.image_channels, self.cfg.brn_frames
         if frames.dim() != 5 or frames.shape[2] != c or frames.shape[1] < n:

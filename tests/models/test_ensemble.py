@@ -285,3 +285,46 @@ def test_speed_head_runs_and_trains_through_the_ensemble(combo: str) -> None:
     losses["speed"].backward()
     assert all(torch.isfinite(p.grad).all() for p in ens.trainable_parameters() if p.grad is not None)
     assert ens.brn.fc.weight.grad.abs().sum() > 0  # the speed target trains the BRN too
+
+
+# ---- a frozen BRN: eta precomputed, vectors only -------------------------------------------------------------
+
+
+def test_frozen_brn_takes_a_precomputed_eta_and_runs_from_vectors_only() -> None:
+    torch.manual_seed(0)
+    cfg = _cfg("mpn+dpn+brn", speed_head=True)
+    cfg.freeze_brn = True
+    ens = Ensemble(EnsembleConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))))   # round trip keeps the flag
+    assert ens.cfg.freeze_brn and ens.frozen == ("mpn", "dpn", "brn")
+    assert set(ens.precomputable) == {"latent_t", "latent_next", "dpn_latent", "eta"}
+    ens.train()
+    assert not ens.brn.training and ens.apn.training
+    assert not any(p.requires_grad for p in ens.brn.parameters())
+    trainable = {id(p) for p in ens.trainable_parameters()}
+    assert trainable == {id(p) for m in (ens.merge, ens.apn) for p in m.parameters()}
+    images, ego, command = _inputs()
+    ens.eval()
+    from_images = ens(images, ego, command)
+    vectors = {name: from_images[name].half() for name in ens.embedding_names}   # as the caches store them
+    ens.train()
+    from_vectors = ens(vectors, None, command)                                    # no images, no ego
+    assert from_vectors["waypoints"].dtype == torch.float32
+    torch.testing.assert_close(from_vectors["waypoints"], from_images["waypoints"], rtol=1e-2, atol=1e-2)
+    exact = ens({name: from_images[name] for name in ens.embedding_names}, None, command)
+    torch.testing.assert_close(exact["waypoints"], from_images["waypoints"], rtol=0, atol=0)
+    brn_before = {k: v.clone() for k, v in ens.brn.state_dict().items()}
+    opt = torch.optim.Adam(ens.trainable_parameters(), lr=1e-2)
+    ens.apn.loss(from_vectors, torch.zeros(B, 2, 2), None, torch.ones(B))["total"].backward()
+    opt.step()
+    assert all(torch.equal(v, brn_before[k]) for k, v in ens.brn.state_dict().items())
+    ens(images, ego, command)                                                     # eta from images: BN stats fixed
+    assert all(torch.equal(v, brn_before[k]) for k, v in ens.brn.state_dict().items())
+
+
+def test_eta_is_refused_from_outside_while_the_brn_trains() -> None:
+    ens = Ensemble(_cfg("dpn+brn"))
+    images, _, command = _inputs()
+    with pytest.raises(ValueError, match=r"unexpected input\(s\) \['eta'\].*precompute it only with freeze_brn"):
+        ens({"images": images, "eta": torch.zeros(B, 128)}, None, command)
+    with pytest.raises(ValueError, match=r"needs 'images' \(B, T, C, H, W\) to compute \['eta'\]"):
+        ens({"dpn_latent": torch.zeros(B, 128)}, None, command)
