@@ -11,6 +11,7 @@ import typer
 
 from datakit.cli import app as data_app
 from datakit.cli import set_verbose
+from pipelines.cli.cache import app as cache_app
 from pipelines.cli.models import app as models_app
 from pipelines.cli.report import app as report_app
 from pipelines.cli.train import app as train_app
@@ -28,6 +29,7 @@ app.add_typer(data_app)
 app.add_typer(models_app, name="models")
 app.add_typer(report_app)
 app.add_typer(train_app)
+app.add_typer(cache_app)
 
 
 @app.callback()

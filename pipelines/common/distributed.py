@@ -131,6 +131,8 @@ def convert_batchnorm(module: nn.Module, device: torch.device) -> nn.Module:
                               module.track_running_stats)
         out.load_state_dict(module.state_dict())
         out.train(module.training)
+        for name, p in out.named_parameters(recurse=False):     # a frozen network's batch norm stays frozen
+            p.requires_grad_(getattr(module, name).requires_grad)
         return out
     for name, child in module.named_children():
         module.add_module(name, convert_batchnorm(child, device))

@@ -11,6 +11,7 @@ RUN/
   curves.png           losses and the stage's metrics against step (pipelines.common.curves)
   samples/step-NNNNNNN.png  the stage's per-validation pictures (if it draws any)
   summary.json         written at the end: final and best validation with their steps, timings
+  eval-<split>.json    `datakit evaluate RUN`: open-loop metrics of the run's policy on a split
 ```
 A run directory never overlaps its dataset (``datakit.outputs.check_apart``); ``--overwrite`` replaces
 only a directory whose ``config.json`` carries the ``datakit-run`` marker and which holds nothing but
@@ -36,12 +37,13 @@ from datakit.store.index import INDEX_FILE
 from datakit.store.source import DatasetSource
 
 __all__ = ["RUN_FORMAT", "RunDir", "write_json_atomic", "read_json", "dataset_identity", "package_identity",
-           "prepare_run_dir", "config_differences", "flatten", "MetricsLog", "read_metrics", "STEP_DIR"]
+           "prepare_run_dir", "config_differences", "flatten", "MetricsLog", "read_metrics", "STEP_DIR", "EVAL_JSON"]
 
 RUN_FORMAT = "datakit-run"                 # config.json marker: this directory is a datakit run
 STEP_DIR = re.compile(r"^step-\d{7}$")     # checkpoints/step-NNNNNNN
 _SAMPLE_PNG = re.compile(r"^step-\d{7}\.png$")
 _TMP = re.compile(r"^\.tmp-.*$|.*\.tmp$")  # atomic-write leftovers of an interrupted run
+EVAL_JSON = re.compile(r"^eval-[A-Za-z0-9_-]+\.json$")   # datakit evaluate RUN --split S → eval-S.json
 
 
 @dataclass(frozen=True)
@@ -94,7 +96,7 @@ class RunDir:
                self.summary}
         found: list[Path] = []
         for p in self.root.iterdir():
-            if p not in own and not _TMP.match(p.name):
+            if p not in own and not _TMP.match(p.name) and not (EVAL_JSON.match(p.name) and p.is_file()):
                 found.append(p)
         if self.checkpoints.is_dir():
             found += [p for p in self.checkpoints.iterdir()
@@ -110,7 +112,7 @@ class RunDir:
                 shutil.rmtree(p)
         for p in self.root.iterdir():
             if p.is_file() and (p in (self.config, self.metrics, self.latest, self.best, self.curves, self.summary)
-                                or _TMP.match(p.name)):
+                                or _TMP.match(p.name) or EVAL_JSON.match(p.name)):
                 p.unlink()
 
 

@@ -83,6 +83,11 @@ class Stage:
     def check_data(self) -> None:
         """Refuse a dataset the stage cannot train on, before any loader starts (default: nothing to check)."""
 
+    def side_data(self, split: str) -> dict[str, Any]:
+        """Named ``SideData`` stores joined into the batches of ``split`` by sample key (the embedding cache;
+        called after :meth:`check_data`); default: none."""
+        return {}
+
     # -- a step --
     def inputs(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """The network's inputs and targets from a loader batch whose tensors are already on the device."""
@@ -250,8 +255,9 @@ class _Trainer:
         # One endless stream over the epochs (the workers prefetch across epoch ends instead of stalling
         # there); the loop finds each epoch's end from the loader's position.
         train_cfg = dataclasses.replace(stage.loader_config("train", training=True), infinite=True)
-        self.train_loader = Loader(self._loader_cfg(train_cfg))
-        self.val_loader = Loader(self._loader_cfg(stage.loader_config(cfg.val_split, training=False)))
+        self.train_loader = Loader(self._loader_cfg(train_cfg), side=stage.side_data("train"))
+        self.val_loader = Loader(self._loader_cfg(stage.loader_config(cfg.val_split, training=False)),
+                                 side=stage.side_data(cfg.val_split))
         self.doc = run_on_main(lambda: prepare_run_dir(
             Path(cfg.out), stage=stage.name, config=stage.cfg.to_dict(), dataset=cfg.dataset,
             cache_dir=cfg.cache_dir, resume=cfg.resume, overwrite=cfg.overwrite, world_size=self.ctx.world_size,
@@ -260,7 +266,8 @@ class _Trainer:
         self.parameters = sum(p.numel() for p in model.parameters())
         self.model = wrap_model(model, self.ctx, self.device)
         self.net = unwrap(self.model)
-        self.opt = _optimizer(cfg, self.net.parameters())
+        # frozen parts (the policy's MPN/DPN, a frozen BRN) have requires_grad False: not the optimiser's
+        self.opt = _optimizer(cfg, (p for p in self.net.parameters() if p.requires_grad))
         self.total = cfg.epochs * len(self.train_loader)
         if cfg.max_steps:
             self.total = min(self.total, cfg.max_steps)

@@ -1,0 +1,77 @@
+"""Options of ``datakit cache-embeddings`` (:class:`CacheConfig`)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+from datakit.errors import ConfigError
+from datakit.store.cachekey import VECTOR_DTYPES
+from pipelines.cache.components import MODELS
+from pipelines.common.checkpoint import WHICH
+from pipelines.common.device import DEVICES
+
+__all__ = ["CacheConfig"]
+
+
+@dataclass
+class CacheConfig:
+    """One caching run: which frozen network, over which dataset, into which directory, how."""
+
+    dataset: str = ""                  # processed dataset directory (local)
+    model: str = "mpn"                 # mpn | dpn | brn (MODELS)
+    checkpoint: str = ""               # the network's run directory (train-mpn, train-dpn, train-apn --combo brn)
+    which: str = "best"                # checkpoint pointer of that run: best | latest
+    splits: tuple[str, ...] = ()       # splits computed by this run (() = every split); the manifest is
+    #                                    written once every shard of the dataset is computed
+    out: str = ""                      # cache directory ("" → DATASET/cache/<model>-<base key[:16]>)
+    dtype: str = "fp16"                # storage dtype: fp16 | fp32
+    batch_size: int = 64               # windows per forward pass
+    workers: int = 1                   # caching processes on this machine, each on its own shards
+    loader_workers: int = 1            # decoding processes per caching process (0: in process)
+    threads: int = 0                   # torch threads per caching process (0: torch's default with one
+    #                                    process, 1 per process with --workers > 1)
+    device: str = "cpu"                # cpu | cuda | auto (the vectors are fp32 computations either way)
+    verify: int = 0                    # recompute this many random samples and compare with the cache
+    seed: int = 0                      # seed of the samples --verify draws
+    fsync: bool = True                 # fsync every file before its rename (crash safety)
+
+    def __post_init__(self) -> None:
+        self.dataset, self.checkpoint, self.out = str(self.dataset), str(self.checkpoint), str(self.out or "")
+        if not self.dataset:
+            raise ConfigError("DATASET: give a processed dataset directory")
+        if "://" in self.dataset:
+            raise ConfigError(f"{self.dataset}: cache-embeddings writes beside the shards; give a local dataset "
+                              f"directory")
+        if self.model not in MODELS:
+            raise ConfigError(f"--model: expected one of {', '.join(MODELS)}, got {self.model!r}")
+        if not self.checkpoint:
+            raise ConfigError(f"--checkpoint: give the {self.model} run directory")
+        if self.which not in WHICH:
+            raise ConfigError(f"--which: expected one of {', '.join(WHICH)}, got {self.which!r}")
+        if self.dtype not in VECTOR_DTYPES:
+            raise ConfigError(f"--dtype: expected one of {', '.join(VECTOR_DTYPES)}, got {self.dtype!r}")
+        if self.device not in DEVICES:
+            raise ConfigError(f"--device: expected one of {', '.join(DEVICES)}, got {self.device!r}")
+        splits = (self.splits,) if isinstance(self.splits, str) else tuple(self.splits)
+        if len(set(splits)) != len(splits) or not all(isinstance(s, str) and s for s in splits):
+            raise ConfigError(f"--split: expected distinct split names, got {list(splits)}")
+        self.splits = splits
+        for name, low in (("batch_size", 1), ("workers", 1), ("loader_workers", 0), ("threads", 0), ("verify", 0),
+                          ("seed", 0)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer ≥ {low}, got {value!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["splits"] = list(self.splits)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "CacheConfig":
+        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ConfigError(f"cache-embeddings: unknown option(s) {', '.join(unknown)}")
+        return cls(**dict(d))
