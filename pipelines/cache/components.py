@@ -43,7 +43,8 @@ from pipelines.common.adapter import gray
 from pipelines.common.checkpoint import WHICH, load_network, read_meta, read_pointer, tensor_digest
 from pipelines.common.rundir import RunDir
 
-__all__ = ["MODELS", "FIELDS", "FrozenNetwork", "load_frozen", "frozen_from_ensemble", "window_component",
+__all__ = ["MODELS", "FIELDS", "FrozenNetwork", "load_frozen", "frozen_from_ensemble", "policy_window",
+           "window_component",
            "expected_components", "open_frozen_cache", "cache_info"]
 
 #: The networks a cache can hold, by the name ``--model`` takes.
@@ -169,6 +170,20 @@ def frozen_from_ensemble(ensemble: nn.Module, stage_cfg: Mapping[str, Any], mode
                                   f"(config.sources.mpn.window); not a train-apn run of this datakit")
         history, skip = int(window["history"]), int(window.get("frame_skip", 1))
     return FrozenNetwork(model, module, size=size, history=history, frame_skip=skip, **info)
+
+
+def policy_window(stage_cfg: Mapping[str, Any]) -> dict[str, int]:
+    """``{"history", "frame_skip"}`` of the image window a train-apn run's policy reads when every network
+    runs on images (evaluation from images, the closed-loop agent): the MPN's window with the MPN, else
+    the BRN's stack. Read from the run's ``config.json["config"]`` (``sources.window``).
+
+    Raises:
+        CheckpointError: the config records no window (not a train-apn run).
+    """
+    window = (stage_cfg.get("sources") or {}).get("window")
+    if not window:
+        raise CheckpointError("config.json records no policy window (config.sources.window); not a train-apn run")
+    return {"history": int(window["history"]), "frame_skip": int(window["frame_skip"])}
 
 
 def window_component(net: FrozenNetwork) -> dict[str, Any]:

@@ -12,6 +12,7 @@ import typer
 from datakit.cli import app as data_app
 from datakit.cli import set_verbose
 from pipelines.cli.cache import app as cache_app
+from pipelines.cli.evaluate import app as evaluate_app
 from pipelines.cli.models import app as models_app
 from pipelines.cli.report import app as report_app
 from pipelines.cli.train import app as train_app
@@ -30,6 +31,7 @@ app.add_typer(models_app, name="models")
 app.add_typer(report_app)
 app.add_typer(train_app)
 app.add_typer(cache_app)
+app.add_typer(evaluate_app)
 
 
 @app.callback()

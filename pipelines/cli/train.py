@@ -184,3 +184,123 @@ def train_dpn(
     from pipelines.train.dpn import run
 
     _run("train-dpn", make, run, progress)
+
+
+# ---- train-apn (and --grid) ----------------------------------------------------------------------------
+
+def _names(text: str | None) -> tuple[str, ...]:
+    return tuple(s.strip() for s in (text or "").split(",") if s.strip())
+
+
+def _ints(text: str, option: str) -> tuple[int, ...]:
+    from datakit.errors import ConfigError
+
+    try:
+        return tuple(int(s) for s in _names(text))
+    except ValueError as e:
+        raise ConfigError(f"{option}: expected comma-separated integers, got {text!r}") from e
+
+
+@app.command("train-apn")
+def train_apn(
+    dataset: DatasetIn,
+    out: OutOpt,
+    combo: Annotated[str | None, typer.Option("--combo", help="brn, mpn+brn, dpn+brn or mpn+dpn+brn (with --grid: "
+                                                              "a comma-separated list, default all).")] = None,
+    merge: Annotated[str | None, typer.Option("--merge", help="conv, convex, stack or attention (with --grid: a "
+                                                              "comma-separated list, default all).")] = None,
+    mpn: Annotated[Path | None, typer.Option("--mpn", help="The MPN's run (default: the run the MPN cache "
+                                                           "records).")] = None,
+    dpn: Annotated[Path | None, typer.Option("--dpn", help="The DPN's run (default: the run the DPN cache "
+                                                           "records).")] = None,
+    mpn_cache: Annotated[Path | None, typer.Option("--mpn-cache", help="MPN cache directory (default: found "
+                                                                       "under DATASET/cache).")] = None,
+    dpn_cache: Annotated[Path | None, typer.Option("--dpn-cache", help="DPN cache directory (default: found "
+                                                                       "under DATASET/cache).")] = None,
+    init_brn: Annotated[Path | None, typer.Option("--init-brn", help="Warm-start the BRN from this BRN-only "
+                                                                     "train-apn run.")] = None,
+    freeze_brn: Annotated[Path | None, typer.Option("--freeze-brn", help="Freeze the BRN of this BRN-only run; "
+                                                                         "η from its cache, no image read.")] = None,
+    brn_cache: Annotated[Path | None, typer.Option("--brn-cache", help="That BRN's cache directory.")] = None,
+    which: Annotated[str, typer.Option("--which", help="Checkpoint of those runs: best or latest.")] = "best",
+    cache_dtype: Annotated[str, typer.Option("--cache-dtype", help="Storage dtype of the caches: fp16 or "
+                                                                   "fp32.")] = "fp16",
+    brn_frames: Annotated[int, typer.Option("--brn-frames", help="Frames the BRN stacks (authors: 1).")] = 1,
+    frame_skip: Annotated[int, typer.Option("--frame-skip", help="Logged frames between the BRN's frames "
+                                                                 "(0: the MPN's, else 1).")] = 0,
+    brn_stem: Annotated[int, typer.Option("--brn-stem", help="BRN stem width (paper: 64).")] = 64,
+    brn_widths: Annotated[str, typer.Option("--brn-widths", help="BRN stage widths (paper: "
+                                                                 "256,512,1024,2048).")] = "256,512,1024,2048",
+    speed_head: Annotated[bool, typer.Option("--speed-head/--no-speed-head", help="Predict a target speed "
+                                                                                   "too.")] = True,
+    speed_weight: Annotated[float, typer.Option("--speed-weight", help="Weight of the speed L1 term.")] = 0.1,
+    grid: Annotated[bool, typer.Option("--grid", help="Train every combination × merge × seed, each run in "
+                                                      "RUN/<combo>-<merge>-s<seed>/; writes RUN/grid.json.")]
+    = False,
+    seeds: Annotated[str, typer.Option("--seeds", help="With --grid: comma-separated seeds of every cell "
+                                                       "(default: --seed).")] = "",
+    size: SizeOpt = 256, epochs: EpochsOpt = 100, max_steps: MaxStepsOpt = 0, batch_size: BatchOpt = 128,
+    lr: LrOpt = 1e-4, optimizer: OptimOpt = Optimizer.adam, weight_decay: DecayOpt = 0.0,
+    schedule: ScheduleOpt = Schedule.plateau, plateau_patience: PatienceOpt = 5, plateau_factor: FactorOpt = 0.95,
+    grad_clip: ClipOpt = 0.0, seed: SeedOpt = 1337, workers: WorkersOpt = 2, device: DeviceOpt = Device.auto,
+    threads: ThreadsOpt = 0, val_every: ValEveryOpt = 0, log_every: LogEveryOpt = 10,
+    checkpoint_every: CkptEveryOpt = 0, keep: KeepOpt = 3, early_stop: EarlyOpt = 0, resume: ResumeOpt = False,
+    overwrite: OverwriteRunOpt = False, progress: ProgressOpt = True,
+) -> None:
+    """Train the policy (BRN + merge + APN; MPN/DPN vectors from their caches) — or, with --grid, all of them."""
+    train = dict(dataset=dataset, out=out, size=size, epochs=epochs, max_steps=max_steps, batch_size=batch_size,
+                 lr=lr, optimizer=optimizer, weight_decay=weight_decay, schedule=schedule,
+                 plateau_patience=plateau_patience, plateau_factor=plateau_factor, grad_clip=grad_clip, seed=seed,
+                 workers=workers, device=device, threads=threads, val_every=val_every, log_every=log_every,
+                 checkpoint_every=checkpoint_every, keep=keep, early_stop=early_stop, resume=resume,
+                 overwrite=overwrite)
+
+    def base(combo_name: str, merge_name: str) -> Any:
+        from datakit.errors import ConfigError
+        from models import APNConfig, BRNConfig
+        from pipelines.train.apn import TrainAPNConfig
+
+        try:
+            brn = BRNConfig(frames=brn_frames, stem_channels=brn_stem, widths=_ints(brn_widths, "--brn-widths"))
+            apn = APNConfig(speed_head=speed_head, speed_weight=speed_weight)
+        except ValueError as e:
+            raise ConfigError(f"--brn-*/--speed-weight: {e}") from e
+        default_brn = brn_stem == 64 and brn_widths == "256,512,1024,2048"
+        paths = {k: str(v) if v else "" for k, v in dict(mpn=mpn, dpn=dpn, mpn_cache=mpn_cache, dpn_cache=dpn_cache,
+                                                          init_brn=init_brn, freeze_brn=freeze_brn,
+                                                          brn_cache=brn_cache).items()}
+        return TrainAPNConfig(train=_train_config(**train), combo=combo_name, merge=merge_name, which=which,
+                              cache_dtype=cache_dtype, brn_frames=brn_frames, frame_skip=frame_skip,
+                              brn=None if default_brn else brn, apn=apn, **paths)
+
+    if not grid:
+        from pipelines.train.apn import run
+
+        _run("train-apn", lambda: base(combo or "mpn+dpn+brn", merge or "conv"), run, progress)
+        return
+
+    def make_grid() -> Any:
+        from models import COMBOS, MERGE_KINDS
+        from pipelines.train.grid import GridConfig
+
+        combos, merges = _names(combo) or COMBOS, _names(merge) or MERGE_KINDS
+        return GridConfig(base=base("mpn+dpn+brn", merges[0]), combos=combos, merges=merges,
+                          seeds=_ints(seeds, "--seeds") or (seed,))
+
+    cfg = run_command(make_grid)
+    from pipelines.train.grid import run as run_grid
+
+    shown = progress and _rank() == 0
+    with ProgressBar("train-apn grid", "steps", rate_of="samples", rate_unit="samples", enabled=shown,
+                     formats={"run": "d", "runs": "d", "loss": ".4g"}, hidden=("samples",), run=0, runs=0,
+                     loss=float("nan"), samples=0) as bar:
+        def report(run: int, runs: int, name: str, step: int, total: int, epoch: int, loss: float,
+                   samples: int) -> None:
+            bar.update(step, total, run=run, runs=runs, loss=loss, samples=samples)
+
+        summary = run_command(run_grid, cfg, progress=report if shown else None)
+    if _rank() == 0:
+        from pipelines.train.grid import format_grid
+
+        typer.echo(format_grid(summary.runs))
+        typer.echo(summary.line())

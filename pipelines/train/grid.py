@@ -1,0 +1,294 @@
+"""``datakit train-apn --grid``: every combination × merge × seed as independent train-apn runs, resumable.
+
+```
+RUN/
+  grid.json                      every planned run with its status and final/best validation metrics
+  grid.md                        the same as a table
+  brn-s1337/                     the BRN alone: no merge, one run per seed
+  mpn+brn-conv-s1337/            <combo>-<merge>-s<seed>: a train-apn run directory each
+  ...
+```
+The caches of the frozen networks are computed (or found complete: ``0 of N shards to compute``) once
+before the runs and shared by all of them. Runs are independent, so a killed grid rerun with
+``--resume`` skips the finished runs, resumes a half-done one from its latest checkpoint (the core's
+exact resume) and starts the rest. Every planned run is listed and reported, whatever its result:
+results vary with the seed, so several seeds per cell are reported side by side, never selected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+from datakit.errors import ConfigError, DatakitError, OutputNotWritableError, TrainingError
+from datakit.outputs import check_apart
+from models import COMBOS, MERGE_KINDS
+from pipelines.cache.config import CacheConfig
+from pipelines.cache.run import run as run_cache
+from pipelines.common.rundir import RunDir, config_differences, read_json, read_metrics, write_json_atomic
+from pipelines.train.apn import TrainAPNConfig, _uses
+from pipelines.train.apn import run as run_apn
+
+__all__ = ["GRID_FORMAT", "GRID_FILE", "GRID_TABLE", "GridConfig", "GridSummary", "PlannedRun", "plan_runs", "format_grid",
+           "run"]
+
+GRID_FORMAT = "datakit-grid"
+GRID_FILE = "grid.json"
+GRID_TABLE = "grid.md"
+_MUTABLE = ("base.train.workers", "base.train.threads", "base.train.device", "base.train.resume",
+            "base.train.overwrite", "base.train.log_every", "base.train.dataset", "base.train.cache_dir")
+_TABLE_METRICS = ("w5_l1", "w10_l1", "w10_epe", "speed_mae", "left.w10_l1", "right.w10_l1")
+
+
+@dataclass
+class GridConfig:
+    """A grid of train-apn runs: ``base`` for every run (``base.train.out`` is the grid's directory)."""
+
+    base: TrainAPNConfig = field(default_factory=TrainAPNConfig)
+    combos: tuple[str, ...] = COMBOS         # combinations trained
+    merges: tuple[str, ...] = MERGE_KINDS    # merges of every combination with more than one embedding
+    seeds: tuple[int, ...] = (1337,)         # seeds of every cell (each its own run)
+    caches: bool = True                      # compute (or find complete) the frozen networks' caches first
+
+    def __post_init__(self) -> None:
+        if isinstance(self.base, Mapping):
+            self.base = TrainAPNConfig.from_dict(self.base)
+        for name, choices in (("combos", COMBOS), ("merges", MERGE_KINDS)):
+            value = (getattr(self, name),) if isinstance(getattr(self, name), str) else tuple(getattr(self, name))
+            bad = [v for v in value if v not in choices]
+            if bad or not value or len(set(value)) != len(value):
+                raise ConfigError(f"--{name[:-1]}: expected distinct names from {','.join(choices)}, got "
+                                  f"{','.join(value)}")
+            setattr(self, name, tuple(v for v in choices if v in value))
+        seeds = (self.seeds,) if isinstance(self.seeds, int) else tuple(self.seeds)
+        if not seeds or len(set(seeds)) != len(seeds) or not all(isinstance(s, int) and s >= 0 for s in seeds):
+            raise ConfigError(f"--seeds: expected distinct integers ≥ 0, got {list(seeds)}")
+        self.seeds = seeds
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"base": self.base.to_dict(), "combos": list(self.combos), "merges": list(self.merges),
+                "seeds": list(self.seeds), "caches": self.caches}
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """One run of the grid."""
+
+    name: str
+    combo: str
+    merge: str
+    seed: int
+
+
+def plan_runs(cfg: GridConfig) -> list[PlannedRun]:
+    """Every run, in order: combination, merge, seed (the BRN alone once per seed: it has no merge)."""
+    out = []
+    for combo in cfg.combos:
+        merges = (cfg.merges[0],) if combo == "brn" else cfg.merges
+        for merge in merges:
+            for seed in cfg.seeds:
+                name = f"brn-s{seed}" if combo == "brn" else f"{combo}-{merge}-s{seed}"
+                out.append(PlannedRun(name, combo, merge, seed))
+    return out
+
+
+def _run_config(cfg: GridConfig, planned: PlannedRun, root: Path, resume: bool, overwrite: bool) -> TrainAPNConfig:
+    base, uses = cfg.base, _uses(planned.combo)
+    train = dataclasses.replace(base.train, out=str(root / planned.name), seed=planned.seed, resume=resume,
+                                overwrite=overwrite)
+    unused = {name: "" for name in ("mpn", "dpn", "mpn_cache", "dpn_cache") if not uses[name.split("_")[0]]}
+    return dataclasses.replace(base, train=train, combo=planned.combo, merge=planned.merge, model=None, sources={},
+                               **unused)
+
+
+# ---- the record --------------------------------------------------------------------------------------
+
+@dataclass
+class GridSummary:
+    """What the grid did; ``line()`` is the command's last line."""
+
+    out: str
+    runs: list[dict[str, Any]]
+    seconds: float
+    trained: int                       # runs trained (or resumed) by this invocation
+    skipped: int                       # runs found finished
+
+    def counts(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for r in self.runs:
+            out[r["status"]] = out.get(r["status"], 0) + 1
+        return out
+
+    def line(self) -> str:
+        counts = ", ".join(f"{n} {s}" for s, n in sorted(self.counts().items()))
+        return (f"train-apn --grid: {len(self.runs)} runs ({counts}; {self.trained} trained now, {self.skipped} "
+                f"finished before) in {self.seconds:,.0f} s → {Path(self.out) / GRID_FILE}")
+
+
+def _best_val(run: Path, step: int | None) -> dict[str, Any] | None:
+    if step is None or step < 0 or not RunDir(run).metrics.exists():
+        return None
+    rows = [r for r in read_metrics(RunDir(run).metrics) if r.get("split") == "val" and r.get("step") == step]
+    return {k: v for k, v in rows[-1].items() if k not in ("split", "step", "epoch")} if rows else None
+
+
+def _finished(run: Path) -> dict[str, Any] | None:
+    summary = RunDir(run).summary
+    return read_json(summary, "the run's summary") if summary.exists() else None
+
+
+def _entry(planned: PlannedRun, root: Path, status: str, error: str | None = None) -> dict[str, Any]:
+    run = root / planned.name
+    entry: dict[str, Any] = {"name": planned.name, "combo": planned.combo, "merge": None if planned.combo == "brn"
+                             else planned.merge, "seed": planned.seed, "dir": planned.name, "status": status,
+                             "error": error}
+    summary = _finished(run) if status == "done" else None
+    if summary is not None:
+        best = dict(summary.get("best") or {})
+        best["val"] = _best_val(run, best.get("step"))
+        entry.update(steps=summary["steps"], epochs=summary["epochs"], stopped=summary["stopped"],
+                     seconds=summary["seconds"], final=summary["final"], best=best)
+    return entry
+
+
+def _cell(v: Any) -> str:
+    return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else (
+        f"{v:.3f}" if isinstance(v, float) else str(v))
+
+
+def format_grid(runs: list[dict[str, Any]]) -> str:
+    """A markdown table: one row per planned run; final validation metrics (m, m/s) and the best step."""
+    head = ["run", "combo", "merge", "seed", "status", "steps", *(f"final {m}" for m in _TABLE_METRICS),
+            "best step", "best val loss"]
+    rows = []
+    for r in runs:
+        val = (r.get("final") or {}).get("val") or {}
+        best = r.get("best") or {}
+        rows.append([r["name"], r["combo"], r["merge"] or "—", r["seed"], r["status"], r.get("steps"),
+                     *(val.get(m) for m in _TABLE_METRICS), best.get("step"), best.get("val_loss")])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+class _Grid:
+    def __init__(self, cfg: GridConfig, progress: Callable[..., None] | None,
+                 on_step: Callable[..., None] | None) -> None:
+        self.cfg, self.progress, self.on_step = cfg, progress, on_step
+        self.root = Path(cfg.base.train.out)
+        self.planned = plan_runs(cfg)
+        self.entries: dict[str, dict[str, Any]] = {}
+
+    def prepare(self) -> dict[str, Any]:
+        """The grid directory: new, or (``--resume``) one whose grid.json holds this very grid."""
+        cfg, root = self.cfg, self.root
+        check_apart(root, {"the dataset": Path(cfg.base.train.dataset)})
+        doc = {"format": GRID_FORMAT, "version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+               "config": cfg.to_dict(), "caches": {}, "runs": []}
+        path = root / GRID_FILE
+        if path.exists():
+            saved = read_json(path, "the grid record")
+            if not isinstance(saved, dict) or saved.get("format") != GRID_FORMAT:
+                raise OutputNotWritableError(f"{path}: not a datakit grid record; choose another --out")
+            if not cfg.base.train.resume:
+                raise OutputNotWritableError(f"--out {root}: holds a grid; pass --resume to continue it")
+            diff = config_differences(saved["config"], doc["config"], _MUTABLE)
+            if diff:
+                raise ConfigError(f"{root}: cannot resume the grid with a changed config: " + "; ".join(diff))
+            doc["created"] = saved.get("created", doc["created"])
+        elif root.exists() and any(root.iterdir()):
+            raise OutputNotWritableError(f"--out {root}: not empty and holds no {GRID_FILE}; choose another --out")
+        root.mkdir(parents=True, exist_ok=True)
+        return doc
+
+    def caches(self) -> dict[str, Any]:
+        """The frozen networks' caches, once for every run (incremental: a complete one costs a plan)."""
+        base, out = self.cfg.base, {}
+        uses = {m: any(_uses(p.combo)[m] for p in self.planned) for m in ("mpn", "dpn")}
+        jobs = [(m, getattr(base, m), getattr(base, f"{m}_cache")) for m in ("mpn", "dpn") if uses[m] and getattr(base, m)]
+        if base.freeze_brn:
+            jobs.append(("brn", base.freeze_brn, base.brn_cache))
+        for model, checkpoint, where in jobs:
+            s = run_cache(CacheConfig(dataset=base.train.dataset, model=model, checkpoint=checkpoint,
+                                      which=base.which, out=where, dtype=base.cache_dtype,
+                                      loader_workers=base.train.workers,
+                                      threads=base.train.threads))
+            out[model] = {"dir": s.cache_dir, "key": s.key, "plan": s.plan}
+        return out
+
+    def write(self, doc: dict[str, Any]) -> None:
+        doc["runs"] = [self.entries[p.name] for p in self.planned]
+        doc["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        write_json_atomic(self.root / GRID_FILE, doc)
+        (self.root / GRID_TABLE).write_text(format_grid(doc["runs"]) + "\n")
+
+    def one(self, i: int, planned: PlannedRun) -> str:
+        """Train (or resume) one run; returns its status."""
+        run = RunDir(self.root / planned.name)
+        resume = run.config.exists() and run.latest.exists()
+        overwrite = run.root.exists() and any(run.root.iterdir()) and not resume
+        cfg = _run_config(self.cfg, planned, self.root, resume=resume, overwrite=overwrite)
+
+        def report(**kw: Any) -> None:
+            if self.progress is not None:
+                self.progress(run=i + 1, runs=len(self.planned), name=planned.name, **kw)
+
+        try:
+            run_apn(cfg, progress=report, on_step=self.on_step)
+        except TrainingError as e:              # this run diverged: recorded, the grid goes on
+            self.entries[planned.name] = _entry(planned, self.root, "failed", str(e))
+            return "failed"
+        return "done"
+
+    def run(self) -> GridSummary:
+        t0 = time.perf_counter()
+        doc = self.prepare()
+        finished = {p.name for p in self.planned if _finished(self.root / p.name) is not None}
+        for p in self.planned:
+            self.entries[p.name] = _entry(p, self.root, "done" if p.name in finished else "planned")
+        self.write(doc)
+        if self.cfg.caches:
+            doc["caches"] = self.caches()
+            self.write(doc)
+        trained = 0
+        for i, p in enumerate(self.planned):
+            if p.name in finished:
+                continue
+            self.entries[p.name] = _entry(p, self.root, "running")
+            self.write(doc)
+            try:
+                status = self.one(i, p)
+            except DatakitError as e:           # a user error (a stale cache, a bad option): stop the grid here
+                self.entries[p.name] = _entry(p, self.root, "failed", str(e))
+                self.write(doc)
+                raise
+            except BaseException:               # killed (KeyboardInterrupt) or a bug: the run stays "running"
+                self.write(doc)
+                raise
+            trained += 1
+            if status == "done":
+                self.entries[p.name] = _entry(p, self.root, "done")
+            self.write(doc)
+        return GridSummary(out=str(self.root), runs=doc["runs"], seconds=round(time.perf_counter() - t0, 2),
+                           trained=trained, skipped=len(finished))
+
+
+def run(cfg: GridConfig, progress: Callable[..., None] | None = None,
+        on_step: Callable[..., None] | None = None) -> GridSummary:
+    """Train every planned run of the grid into ``cfg.base.train.out`` (resumable, see the module docstring).
+
+    Args:
+        cfg: the grid.
+        progress: called after each step with ``run=, runs=, name=`` and the core's ``step, total, epoch,
+            loss, samples``.
+        on_step: passed to every run's training loop (tests).
+
+    Raises:
+        ConfigError, OutputNotWritableError, StaleCacheError …: a user error stops the grid (grid.json says
+            where); a run whose loss diverges is recorded as failed and the grid goes on.
+    """
+    return _Grid(cfg, progress, on_step).run()
