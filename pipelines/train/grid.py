@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -48,7 +48,7 @@ _TABLE_METRICS = ("w5_l1", "w10_l1", "w10_epe", "speed_mae", "left.w10_l1", "rig
 class GridConfig:
     """A grid of train-apn runs: ``base`` for every run (``base.train.out`` is the grid's directory)."""
 
-    base: TrainAPNConfig = field(default_factory=TrainAPNConfig)
+    base: TrainAPNConfig                     # every run's options; combo, merge and train.seed/out set per run
     combos: tuple[str, ...] = COMBOS         # combinations trained
     merges: tuple[str, ...] = MERGE_KINDS    # merges of every combination with more than one embedding
     seeds: tuple[int, ...] = (1337,)         # seeds of every cell (each its own run)
