@@ -16,13 +16,20 @@ import cv2
 import numpy as np
 
 from datakit.formats.base import RawFrame
+from datakit.imagesize import declared_size
+from datakit.limits import DEFAULT_LIMITS
 from datakit.schema import CAMERAS, IMAGE_MEMBERS, F, ROAD_OPTION
 
 __all__ = ["CARLA08_TO_ROAD_OPTION", "CONVENTIONS", "COLLECTOR_KEYS", "decide_convention", "command_of",
            "collector_to_native", "truthy", "rotate_image", "image_shape", "seg_list_png",
-           "estimate_geo_reference", "missing_of", "nominal_camera", "number_field", "EARTH_R", "NOMINAL_CAMERA_YAW"]
+           "estimate_geo_reference", "missing_of", "nominal_camera", "number_field", "brake_field", "flag_field",
+           "signed_speed", "EARTH_R", "NOMINAL_CAMERA_YAW", "SPEED_NOISE_MPS"]
 
 EARTH_R = 6378137.0   # m, as in docs/raw-log-format.md
+# m/s: CARLA's speedometer at standstill (measured on LBC's public sample route: |v| from 1e-10 to
+# 4e-5 m/s while stopped, of either sign). Readings below this are numerical noise and become 0.0;
+# anything larger is kept with its sign (negative: reversing or rolling back), docs/formats.md.
+SPEED_NOISE_MPS = 1e-4
 # Camera yaw in the body frame (deg, counter-clockwise) recorded when a format logs no mount (nominal).
 NOMINAL_CAMERA_YAW = dict(zip(CAMERAS, (0.0, 90.0, -90.0, 180.0)))   # front, left, right, rear
 
@@ -38,10 +45,32 @@ COLLECTOR_KEYS = frozenset({"throttle", "steer", "brake", "speed", "location", "
 
 
 def truthy(v: Any) -> bool:
-    """A logged flag: bools, numbers (-1 is the collector's "none"), or any non-zero element of a list."""
+    """A logged flag: bools, numbers (-1 is the collector's "none"), or any non-zero element of a list.
+
+    Never raises: a value that is none of these is False here (segmentation uses this), and
+    :func:`collector_to_native` reports it as a problem.
+    """
     if isinstance(v, (list, tuple, np.ndarray)):
-        return bool(np.any(np.asarray(v, dtype=float) != 0))
-    return bool(v) and v != -1
+        try:
+            return bool(np.any(np.asarray(v, dtype=float) != 0))
+        except (TypeError, ValueError, OverflowError):
+            return False
+    if isinstance(v, bool) or (isinstance(v, (int, float)) and math.isfinite(v)):
+        return bool(v) and v != -1
+    return False
+
+
+def _flag_problem(v: Any) -> bool:
+    """True when a logged flag is none of the kinds :func:`truthy` understands (→ a frame problem)."""
+    if isinstance(v, bool) or (isinstance(v, (int, float)) and math.isfinite(v)):
+        return False
+    if isinstance(v, (list, tuple, np.ndarray)):
+        try:
+            arr = np.asarray(v, dtype=float)
+        except (TypeError, ValueError, OverflowError):
+            return True
+        return not bool(np.all(np.isfinite(arr)))
+    return True
 
 
 def command_value(raw: dict[str, Any]) -> Any:
@@ -108,13 +137,50 @@ def number_field(raw: dict[str, Any], key: str, where: str, problems: list[str])
         return None
     v = raw[key]
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        problems.append(f"{where}: {key} must be a number, got {v!r}")
+        problems.append(f"{where}: {key} must be a number, got {_shown(v)}")
         return None
     return float(v)
 
 
+def brake_field(raw: dict[str, Any], key: str, where: str, problems: list[str]) -> float | None:
+    """A brake command as logged: a number in [0, 1], or the boolean TransFuser's and LBC's experts
+    write (``brake = self._should_brake()``; CARLA applies ``float(brake)``), mapped to 1.0 / 0.0."""
+    if key in raw and isinstance(raw[key], bool):
+        return 1.0 if raw[key] else 0.0
+    if key in raw and raw[key] is not None and not isinstance(raw[key], (int, float)):
+        problems.append(f"{where}: {key} must be a number in [0, 1] or a boolean, got {_shown(raw[key])}")
+        return None
+    return number_field(raw, key, where, problems)
+
+
+def flag_field(raw: dict[str, Any], key: str, where: str, problems: list[str]) -> bool | None:
+    """A logged flag: a boolean, or the integer 0/1 some loggers write; None when absent, a problem otherwise."""
+    if key not in raw:
+        return None
+    v = raw[key]
+    if isinstance(v, bool):
+        return v
+    if isinstance(v, (int, float)) and v in (0, 1):
+        return bool(v)
+    problems.append(f"{where}: {key} must be a boolean (true/false or 0/1), got {_shown(v)}")
+    return None
+
+
+def signed_speed(v: float, noise_mps: float = SPEED_NOISE_MPS) -> float:
+    """A signed forward speed with CARLA's standstill noise (``|v| < noise_mps``) set to 0.0."""
+    return 0.0 if abs(v) < noise_mps else v
+
+
+def _shown(v: Any) -> str:
+    if isinstance(v, (dict, list, tuple, np.ndarray)):
+        return f"a {type(v).__name__}"
+    text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def collector_to_native(raw: dict[str, Any], frame: int, tick: int, tick_s: float, convention: str, where: str,
-              heading: list[float] | None = None) -> tuple[dict[str, Any], list[str]]:
+              heading: list[float] | None = None,
+              speed_noise_mps: float = SPEED_NOISE_MPS) -> tuple[dict[str, Any], list[str]]:
     """Map one collector JSON record (CARLA frame) to a native measurement (right-handed, SI).
 
     Args:
@@ -126,6 +192,7 @@ def collector_to_native(raw: dict[str, Any], frame: int, tick: int, tick_s: floa
         where: source name for problems.
         heading: one-element list carrying the last valid yaw (deg) across frames; used while the
             heading vector is zero (standing still), updated otherwise.
+        speed_noise_mps: |speed| below this is standstill noise and becomes 0.0 (signed otherwise).
 
     Returns:
         ``(measurement, problems)``; fields absent from ``raw`` stay absent.
@@ -150,11 +217,14 @@ def collector_to_native(raw: dict[str, Any], frame: int, tick: int, tick_s: floa
             p.append(f"{where}: moving_direction is zero and no earlier heading: yaw unknown")
     speed = number_field(raw, "speed", where, p)
     if speed is not None:
-        m[F.SPEED] = speed
+        m[F.SPEED] = signed_speed(speed, speed_noise_mps) if math.isfinite(speed) else speed
     vel = _vec(raw, "velocity", 3, where, p)
     if vel is not None:
         m[F.VELOCITY] = [vel[0], -vel[1], vel[2]]
-    control = {k: v for k in ("steer", "throttle", "brake") if (v := number_field(raw, k, where, p)) is not None}
+    control = {k: v for k in ("steer", "throttle") if (v := number_field(raw, k, where, p)) is not None}
+    brake = brake_field(raw, "brake", where, p)
+    if brake is not None:
+        control["brake"] = brake
     if control:
         m[F.CONTROL] = control
     cmd = command_value(raw)
@@ -177,13 +247,19 @@ def collector_to_native(raw: dict[str, Any], frame: int, tick: int, tick_s: floa
             p.append(f"{where}: traffic_light_state must be red, yellow, green or -1, got {raw['traffic_light_state']!r}")
         else:
             affects = raw.get("affected_by_traffic_light", state != "none")
-            m[F.TRAFFIC_LIGHT] = {"state": state, "affects_ego": truthy(affects)}
+            if _flag_problem(affects):
+                p.append(f"{where}: affected_by_traffic_light must be a boolean, got {_shown(affects)}")
+            else:
+                m[F.TRAFFIC_LIGHT] = {"state": state, "affects_ego": truthy(affects)}
     if "dist_to_vehicle" in raw:
         d = number_field(raw, "dist_to_vehicle", where, p)
         if d is not None:
             m[F.LEAD_VEHICLE] = {"distance": None if d < 0 else d}
     if "collision" in raw:
-        m[F.EVENTS] = {"collision": truthy(raw["collision"])}
+        if _flag_problem(raw["collision"]):
+            p.append(f"{where}: collision must be a boolean, a number or a list of numbers, got {_shown(raw['collision'])}")
+        else:
+            m[F.EVENTS] = {"collision": truthy(raw["collision"])}
     imu = _vec(raw, "imu", 7, where, p)
     if imu is not None:
         ax, ay, az, gx, gy, gz, compass = imu
@@ -210,34 +286,42 @@ def rotate_image(data: bytes, k: int, flags: int) -> bytes:
 
 
 def image_shape(data: bytes) -> tuple[int, int] | None:
-    """(H, W) of an encoded image, or None when it does not decode."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    return None if img is None else (int(img.shape[0]), int(img.shape[1]))
+    """(H, W) of an encoded image from its header (never decoded), or None when it has none."""
+    header = declared_size(data)
+    return None if header is None else (header.height, header.width)
 
 
-def seg_list_png(values: Any, shape: tuple[int, int] | None, k: int, where: str) -> tuple[bytes | None, str | None]:
+def seg_list_png(values: Any, shape: tuple[int, int] | None, k: int, where: str,
+                 max_pixels: int = DEFAULT_LIMITS.max_image_pixels) -> tuple[bytes | None, str | None]:
     """Encode a flat list of class ids as a uint8 PNG of ``shape`` (else a square), rotated by ``k`` × 90°.
 
     Returns:
-        ``(png, None)`` or ``(None, problem)``.
+        ``(png, None)`` or ``(None, problem)``; never raises for any value.
     """
+    if not isinstance(values, (list, tuple, np.ndarray)):
+        return None, f"{where}: semseg must be a flat list of integer class ids, got {_shown(values)}"
     try:
         flat = np.asarray(values).reshape(-1)
-        if flat.dtype.kind not in "iuf" or (flat.dtype.kind == "f" and not np.all(np.mod(flat, 1) == 0)):
-            return None, f"{where}: semseg must be a list of integer class ids"
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         return None, f"{where}: semseg must be a flat list of integers"
+    if flat.size == 0:
+        return None, f"{where}: semseg is empty (expected H*W class ids)"
+    if flat.size > max_pixels:
+        return None, f"{where}: semseg has {flat.size:,} values, more than max_image_pixels ({max_pixels:,})"
+    if flat.dtype.kind not in "iuf" or (flat.dtype.kind == "f" and not np.all(np.mod(flat, 1) == 0)):
+        return None, f"{where}: semseg must be a list of integer class ids"
     if shape is None or shape[0] * shape[1] != flat.size:
         side = math.isqrt(flat.size)
         if side * side != flat.size:
             return None, (f"{where}: semseg has {flat.size} values, which is not H*W of the front image "
                           f"{shape} nor a square")
         shape = (side, side)
-    if flat.size and (flat.min() < 0 or flat.max() > 255):
+    if flat.min() < 0 or flat.max() > 255:
         return None, f"{where}: semseg class ids must be in 0..255 to fit a uint8 PNG, got {flat.min()}..{flat.max()}"
     img = np.ascontiguousarray(np.rot90(flat.astype(np.uint8).reshape(shape), k))
     ok, buf = cv2.imencode(".png", img)
-    assert ok
+    if not ok:
+        return None, f"{where}: semseg could not be encoded as a PNG"
     return buf.tobytes(), None
 
 
