@@ -10,8 +10,9 @@ What it reads:
 
 - ``RUN/best`` (or ``latest``) → ``checkpoints/step-NNNNNNN/model.pt``, through
   :func:`pipelines.common.checkpoint.load_network`: must hold an ``ensemble`` (a policy with its APN);
-- ``RUN/config.json``: ``config.train.size`` (px), ``config.history``, ``config.frame_skip`` (the loader window
-  of training; absent → 1 frame, skip 1), ``dataset.path`` and ``dataset.index_sha256``;
+- ``RUN/config.json``: ``config.train.size`` (px); ``config.sources.window`` = ``{"history", "frame_skip"}``, the
+  one image window every network of the policy read in training (the MPN cache's window when the MPN takes
+  part, else the BRN's stack; ``pipelines/train/apn.py``); ``dataset.path`` and ``dataset.index_sha256``;
 - the training dataset's ``index.json``: ``config.targets`` (``TargetsConfig``: ego-state scales, EKF noise),
   the front camera every episode was logged with (``episodes[*].cameras.rgb_front``: size, fov, mount) and
   the frame period ``dt``.
@@ -116,7 +117,7 @@ class Policy:
 def _stage_int(cfg: Mapping[str, Any], name: str, default: int, where: Path) -> int:
     value = cfg.get(name, default)
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise CheckpointError(f"{where}: config.{name} must be an integer ≥ 1, got {value!r}")
+        raise CheckpointError(f"{where}: config.sources.window.{name} must be an integer ≥ 1, got {value!r}")
     return value
 
 
@@ -212,11 +213,14 @@ def load_policy(run_dir: Path | str, which: str = "best", dataset: str | None = 
     if hw is not None and hw != (size, size):
         raise CheckpointError(f"{step_dir / 'model.pt'}: holds an {POLICY_NETWORK} for {hw[0]}×{hw[1]} px images, "
                               f"but the run trains at --size {size} ({where}): a checkpoint of another run?")
-    history = _stage_int(stage, "history", net.cfg.brn_frames, where)
-    frame_skip = _stage_int(stage, "frame_skip", 1, where)
+    window = (stage.get("sources") or {}).get("window") or {}
+    if not isinstance(window, Mapping):
+        raise CheckpointError(f"{where}: config.sources.window must be {{history, frame_skip}}, got {window!r}")
+    history = _stage_int(window, "history", net.cfg.brn_frames, where)
+    frame_skip = _stage_int(window, "frame_skip", int(stage.get("frame_skip") or 1), where)
     if history < net.cfg.brn_frames:
-        raise CheckpointError(f"{where}: history {history} is shorter than the BRN's stack of {net.cfg.brn_frames} "
-                              f"frames")
+        raise CheckpointError(f"{where}: the window of {history} frame(s) is shorter than the BRN's stack of "
+                              f"{net.cfg.brn_frames}")
     ident = doc.get("dataset") or {}
     data = str(dataset or ident.get("path") or "")
     if not data:

@@ -1,9 +1,11 @@
-"""Tiny policy runs for the closed-loop tests, in the run-directory format of ``datakit train-apn``.
+"""Policy runs in the run-directory format of ``datakit train-apn`` without its sources (for the tests whose
+subject is not training: any combination, window, size or head, in a second or two).
 
-``make_policy_run`` writes ``RUN/config.json`` (stage ``train-apn``, ``config.train.size``, ``history``,
-``frame_skip``, the dataset's identity) and one checkpoint holding an ``ensemble`` with ``best`` and ``latest``
-pointing at it — the files ``pipelines.evaluate.policy.load_policy`` reads — with the ensemble untrained or
-trained a few steps on the tiny dataset through the policy loader (``pipelines.common.adapter``).
+``make_policy_run`` writes ``RUN/config.json`` as ``pipelines/train/apn.py`` does (stage ``train-apn``,
+``config.train.size``, ``combo``, ``merge``, ``brn_frames``, ``frame_skip``, ``sources.window``, ``model``, the
+dataset's identity) and one checkpoint holding the ``ensemble`` with ``best`` and ``latest`` pointing at it,
+untrained or trained a few steps through the policy loader. Real ``train-apn`` runs are the
+``tests/pipelines/conftest.py`` fixtures (``policy_run``: MPN + DPN + BRN from caches).
 """
 
 from __future__ import annotations
@@ -41,7 +43,10 @@ def make_policy_run(dataset: Path, out: Path, combo: str = "brn", size: int = SI
     if steps and network == "ensemble":
         _train(net, dataset, size, history, frame_skip, steps)
     train = TrainConfig(dataset=str(dataset), out=str(out), size=config_size or size, epochs=1, workers=0)
-    stage = {"train": train.to_dict(), "history": history, "frame_skip": frame_skip, "combo": combo}
+    stage = {"train": train.to_dict(), "combo": combo, "merge": "conv", "brn_frames": cfg.brn.frames if
+             network == "ensemble" else 1, "frame_skip": frame_skip,
+             "sources": {"window": {"history": history, "frame_skip": frame_skip}},
+             "model": cfg.to_dict() if network == "ensemble" else None}
     doc = prepare_run_dir(out, stage="train-apn", config=stage, dataset=str(dataset), resume=False,
                           overwrite=False, world_size=1, mutable=())
     run = RunDir(out)
@@ -58,7 +63,7 @@ def _train(net: torch.nn.Module, dataset: Path, size: int, history: int, frame_s
     from datakit.load import Loader
 
     cfg = policy_loader_config(str(dataset), "train", size, history=history, frame_skip=frame_skip, batch_size=8,
-                               workers=0, seed=0, shuffle=True)
+                               workers=0, seed=0, shuffle=True, pad_history=True)
     opt = torch.optim.Adam(net.trainable_parameters(), lr=1e-3)
     net.train()
     done = 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import cv2
 import pytest
@@ -19,8 +20,9 @@ from pipelines.evaluate.rollout import EndMonitor, EndRules, RouteJob, drive_rou
 
 PNG = b"\x89PNG\r\n\x1a\n"
 # small routes with a little traffic, 60 steps at most: seconds, not minutes
-TINY = ["--routes", "2", "--route-length", "100", "--vehicles", "3", "--pedestrians", "3", "--max-frames", "60"]
-TINY_CFG = dict(routes=2, route_length_m=100.0, vehicles=3, pedestrians=3, max_frames=60)
+TINY = ["--name", "tiny", "--routes", "2", "--route-length", "100", "--vehicles", "3", "--pedestrians", "3",
+        "--max-frames", "60"]
+TINY_CFG = dict(name="tiny", routes=2, route_length_m=100.0, vehicles=3, pedestrians=3, max_frames=60)
 
 
 def _route_files(out: Path) -> dict[str, bytes]:
@@ -35,9 +37,9 @@ def test_a_tiny_trained_policy_drives_end_to_end(policy_run: Path, tmp_path: Pat
                               "--out", str(out), "--no-progress"])
     assert res.exit_code == 0, res.output
     assert "closed loop" in res.output and "drove 6 route(s)" in res.output and "(0 already there)" in res.output
-    assert "mpn+brn-tiny: RC" in res.output and str(out / "results.json") in res.output.replace("\n", "")
+    assert "tiny: RC" in res.output and str(out / "results.json") in res.output.replace("\n", "")
     plan = read_plan(out / "plan.json")
-    assert plan.policies == ("autopilot", "straight", "mpn+brn-tiny")
+    assert plan.policies == ("autopilot", "straight", "tiny")
     assert [(r.route, r.seed, r.town, r.weather) for r in plan.runs] == [
         ("r00", 0, "SynthTownEval", "WetCloudySunset"), ("r01", 0, "SynthTownEval", "WetCloudySunset")]
     logs = read_route_logs(out)
@@ -45,16 +47,16 @@ def test_a_tiny_trained_policy_drives_end_to_end(policy_run: Path, tmp_path: Pat
     for g in logs:
         assert (g.path / "topdown.png").read_bytes().startswith(PNG)
         assert g.path.name == f"{g.record.route}_s0" and g.path.parent.name == g.record.policy
-        if g.record.policy == "mpn+brn-tiny":
+        if g.record.policy == "tiny":
             assert g.record.driven_m > 1.0          # it moves at the fixed 2.78 m/s
             video = cv2.VideoCapture(str(g.path / "front.mp4"))
             assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == g.record.extra["frames"]
     results = json.loads((out / "results.json").read_text())
     assert results["penalty_version"].startswith("leaderboard-2.x")
-    assert [r["key"]["policy"] for r in results["table"]["rows"]] == ["autopilot", "straight", "mpn+brn-tiny"]
+    assert [r["key"]["policy"] for r in results["table"]["rows"]] == ["autopilot", "straight", "tiny"]
     assert all(r["n"] == 2 for r in results["table"]["rows"]) and len(results["runs"]) == 6
     drive_doc = json.loads((out / "drive.json").read_text())
-    assert drive_doc["drivers"]["mpn+brn-tiny"]["target_speed"] == 2.78 and drive_doc["format"] == "datakit-drive"
+    assert drive_doc["drivers"]["tiny"]["target_speed"] == 2.78 and drive_doc["format"] == "datakit-drive"
     before = _route_files(out)
     again = runner.invoke(app, ["drive", str(policy_run), *TINY, "--target-speed", "2.78", "--out", str(out),
                                 "--no-progress"])
@@ -73,11 +75,11 @@ def test_another_policy_in_the_same_folder_reuses_the_baselines(policy_run: Path
                                                                  tmp_path: Path) -> None:
     out = tmp_path / "eval"
     first = run(DriveConfig(run=str(policy_run), out=str(out), target_speed=2.78, **TINY_CFG))
-    second = run(DriveConfig(run=str(policy_run), out=str(out), target_speed=2.78, name="again", **TINY_CFG))
-    assert first.driven == {"autopilot": 2, "straight": 2, "mpn+brn-tiny": 2}
+    second = run(DriveConfig(run=str(policy_run), out=str(out), target_speed=2.78, **{**TINY_CFG, "name": "again"}))
+    assert first.driven == {"autopilot": 2, "straight": 2, "tiny": 2}
     assert second.driven == {"autopilot": 0, "straight": 0, "again": 2} and second.cached["autopilot"] == 2
-    assert read_plan(out / "plan.json").policies == ("autopilot", "straight", "again", "mpn+brn-tiny")
-    assert [r.key["policy"] for r in second.table.rows] == ["autopilot", "straight", "again", "mpn+brn-tiny"]
+    assert read_plan(out / "plan.json").policies == ("autopilot", "straight", "again", "tiny")
+    assert [r.key["policy"] for r in second.table.rows] == ["autopilot", "straight", "again", "tiny"]
     with pytest.raises(Exception, match="holds a drive of other routes"):
         run(DriveConfig(run=str(policy_run), out=str(out), target_speed=2.78, **{**TINY_CFG, "seed": 1}))
 
@@ -109,7 +111,7 @@ def test_a_route_that_crashes_the_agent_is_recorded_and_counts(policy_run: Path,
     logs = {g.record.route: g.record for g in read_route_logs(tmp_path / "eval")}
     assert logs["r01"].end == "agent_error" and logs["r01"].failure == "ValueError: GNSS fix is NaN"
     assert logs["r01"].duration_s == pytest.approx(0.5) and logs["r00"].end != "agent_error"   # r00 went on
-    row = summary.row("mpn+brn-tiny")
+    row = summary.row("tiny")
     assert row.n == 2 and row.ends == {"agent_error": 1, logs["r00"].end: 1}    # the failed route counts
 
 
@@ -166,13 +168,15 @@ def test_episode_ends_map_to_the_log_format(tmp_path: Path) -> None:
     assert end == "timeout" and "5 steps" in failure and m.events[0].kind == "timeout"
 
 
-def test_bad_input_is_one_line_and_writes_nothing(policy_run: Path, tiny_dataset: Path, tmp_path: Path) -> None:
+def test_bad_input_is_one_line_and_writes_nothing(policy_run: Path, policy_sources: Any, tiny_dataset: Path,
+                                                  tmp_path: Path) -> None:
     from tests.pipelines.evaluate.policies import make_policy_run
+    from tests.pipelines.evaluate.test_policy import other_size
 
     runner = CliRunner()
     cases = [
-        (make_policy_run(tiny_dataset, tmp_path / "mpn", network="mpn"), [], "trained mpn, not a policy"),
-        (make_policy_run(tiny_dataset, tmp_path / "mixed", combo="mpn+brn", config_size=64), [],
+        (policy_sources.mpn, [], "a train-mpn run holding a trained mpn, not a policy"),
+        (other_size(policy_run, tmp_path / "mixed"), [],
          "holds an ensemble for 32×32 px images, but the run trains at --size 64"),
         (policy_run, ["--vehicles", "500"], "EvalScenarioConfig.vehicles=500 cannot be placed"),
         (make_policy_run(tiny_dataset, tmp_path / "nospeed", speed_head=False), [], "no speed head"),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -13,12 +14,15 @@ from pipelines.evaluate.policy import load_policy
 from tests.pipelines.evaluate.policies import make_policy_run
 
 
-def test_reads_the_window_size_camera_and_targets(policy_run: Path, tiny_dataset: Path) -> None:
+def test_reads_the_window_size_camera_and_targets(policy_run: Path, policy_sources: Any) -> None:
+    """The train-apn run of MPN + DPN + BRN (tests/pipelines/conftest.py): MPN window of 2 frames 2 apart."""
     p = load_policy(policy_run)
-    assert (p.name, p.size, p.history, p.frame_skip, p.combo) == ("mpn+brn-tiny", 32, 2, 2, "mpn+brn")
-    assert p.speed_head and p.uses_ego and p.step == 2 and p.checkpoint == "checkpoints/step-0000002"
+    assert (p.name, p.size, p.history, p.frame_skip, p.combo) == ("run", 32, 2, 2, "mpn+dpn+brn")
+    best = json.loads((policy_run / "best").read_text())
+    assert p.speed_head and p.uses_ego and p.checkpoint == best["checkpoint"] and p.step == best["step"]
     assert p.preprocess.to_dict()["resize"] == [32, 32] and p.preprocess.color == "gray"
-    index = json.loads((tiny_dataset / "index.json").read_text())
+    assert p.dataset == str(policy_sources.dataset)
+    index = json.loads((policy_sources.dataset / "index.json").read_text())
     synth = [e["cameras"]["rgb_front"] for e in index["episodes"].values() if e["source"].find("synth") >= 0]
     assert p.camera.to_dict() == synth[0]              # the most common camera of the training episodes
     train = [e for e in index["episodes"].values() if e["split"] == "train"]
@@ -27,10 +31,10 @@ def test_reads_the_window_size_camera_and_targets(policy_run: Path, tiny_dataset
     assert json.dumps(p.describe())                        # JSON-ready
 
 
-def test_a_run_without_a_trained_apn_is_refused(tiny_dataset: Path, tmp_path: Path) -> None:
-    run = make_policy_run(tiny_dataset, tmp_path / "mpn", network="mpn")
-    with pytest.raises(CheckpointError, match=r"trained mpn, not a policy: drive needs a train-apn run"):
-        load_policy(run)
+def test_a_run_without_a_trained_apn_is_refused(policy_sources: Any, tiny_dataset: Path, tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match=r"a train-mpn run holding a trained mpn, not a policy: drive needs a "
+                                              r"train-apn run"):
+        load_policy(policy_sources.mpn)
     empty = make_policy_run(tiny_dataset, tmp_path / "nockpt")
     (empty / "best").unlink()
     (empty / "latest").unlink()
@@ -40,11 +44,19 @@ def test_a_run_without_a_trained_apn_is_refused(tiny_dataset: Path, tmp_path: Pa
         load_policy(tmp_path / "nothing")
 
 
-def test_a_checkpoint_of_another_image_size_is_refused(tiny_dataset: Path, tmp_path: Path) -> None:
-    run = make_policy_run(tiny_dataset, tmp_path / "mixed", combo="mpn+brn", size=32, config_size=64)
+def other_size(run: Path, out: Path, size: int = 64) -> Path:
+    """A copy of ``run`` whose config.json says another --size than its checkpoint was trained at."""
+    shutil.copytree(run, out)
+    doc = json.loads((out / "config.json").read_text())
+    doc["config"]["train"]["size"] = size
+    (out / "config.json").write_text(json.dumps(doc))
+    return out
+
+
+def test_a_checkpoint_of_another_image_size_is_refused(policy_run: Path, tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match=r"holds an ensemble for 32×32 px images, but the run trains at "
                                               r"--size 64"):
-        load_policy(run)
+        load_policy(other_size(policy_run, tmp_path / "mixed"))
 
 
 def test_the_dataset_must_be_the_one_trained_on(tiny_dataset: Path, tmp_path: Path) -> None:
