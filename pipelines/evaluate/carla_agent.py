@@ -52,7 +52,8 @@ except ImportError:
         def __init__(self, throttle: float = 0.0, steer: float = 0.0, brake: float = 0.0, hand_brake: bool = False,
                      reverse: bool = False, manual_gear_shift: bool = False, gear: int = 0) -> None:
             self.throttle, self.steer, self.brake = throttle, steer, brake
-            self.hand_brake, self.reverse, self.manual_gear_shift, self.gear = hand_brake, reverse, manual_gear_shift, gear
+            self.hand_brake, self.reverse = hand_brake, reverse
+            self.manual_gear_shift, self.gear = manual_gear_shift, gear
 
 try:                                              # the leaderboard's agent base class, when installed
     from leaderboard.autoagents.autonomous_agent import AutonomousAgent, Track  # type: ignore[import-not-found]

@@ -1,4 +1,4 @@
-"""A trained driving policy as the closed loop needs it: the ensemble, its input rules, its camera, from a run directory.
+"""A trained policy as the closed loop needs it: the ensemble, its input rules and its camera, from a run directory.
 
 :func:`load_policy` is the **one** place that reads the run format of ``datakit train-apn`` (``docs/training.md``
 § The run directory): everything the agent must do to an observation so that it equals what training did —
@@ -66,7 +66,8 @@ class FrontCamera:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "FrontCamera":
-        """From an ``episode.json`` camera entry ``{"width", "height", "fov", "mount": {x, y, z, roll, pitch, yaw}}``."""
+        """From an ``episode.json`` camera entry ``{"width", "height", "fov", "mount": {x, y, z, roll, pitch,
+        yaw}}``."""
         mount = d.get("mount") or {}
         return cls(width=int(d["width"]), height=int(d["height"]), fov=float(d.get("fov", 90.0)),
                    **{k: float(mount[k]) for k in _MOUNT_KEYS if k in mount})
@@ -111,7 +112,8 @@ class Policy:
                 "history": self.history, "frame_skip": self.frame_skip, "preprocess": self.preprocess.to_dict(),
                 "camera": self.camera.to_dict(), "dt": self.dt, "speed_head": self.speed_head,
                 "dataset": self.dataset if "://" in self.dataset else str(Path(self.dataset).resolve()),
-                "camera_episodes": self.extra.get("camera_episodes"), "train_episodes": self.extra.get("train_episodes")}
+                "camera_episodes": self.extra.get("camera_episodes"),
+                "train_episodes": self.extra.get("train_episodes")}
 
 
 def _stage_int(cfg: Mapping[str, Any], name: str, default: int, where: Path) -> int:

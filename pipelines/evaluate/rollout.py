@@ -44,8 +44,8 @@ from pipelines.evaluate.record import VIDEO_FILE, VideoRecorder, overlay, write_
 from pipelines.evaluate.routelog import (EVENTS_FILE, ROUTE_FILE, TOPDOWN_FILE, Event, RouteRecord, parse_event,
                                          write_events, write_route_record)
 
-__all__ = ["EndRules", "EndMonitor", "RouteJob", "RouteResult", "RecordConfig", "PolicyDriver", "drive_routes", "ROUTE_FILES",
-           "BLOCKED_MIN_PROGRESS_M", "front_camera_spec"]
+__all__ = ["EndRules", "EndMonitor", "RouteJob", "RouteResult", "RecordConfig", "PolicyDriver", "drive_routes",
+           "ROUTE_FILES", "BLOCKED_MIN_PROGRESS_M", "front_camera_spec"]
 
 BLOCKED_MIN_PROGRESS_M = 0.5     # m of route progress that resets the blocked clock
 # Everything a route directory may hold (what a resume or an overwrite may delete).
