@@ -341,10 +341,13 @@ def _worker(spec: _DriverSpec, slots: int, rules: EndRules, record: RecordConfig
         drive_routes(driver, jobs(), slots, rules, record, on_done=done, on_steps=steps)
         results.put(("exit", None))
     except BaseException as e:  # report, then die: the parent stops the drive with this error
+        import pickle
+
         try:
-            results.put(("error", (e, traceback.format_exc())))
+            pickle.dumps(e)
         except Exception:
-            results.put(("error", (RuntimeError(f"{type(e).__name__}: {e}"), traceback.format_exc())))
+            e = RuntimeError(f"{type(e).__name__}: {e}")
+        results.put(("error", (e, traceback.format_exc())))
 
 
 def _drive_pool(spec: _DriverSpec, jobs: list[RouteJob], cfg: DriveConfig, rules: EndRules,
@@ -376,9 +379,11 @@ def _drive_pool(spec: _DriverSpec, jobs: list[RouteJob], cfg: DriveConfig, rules
                 kind, payload = results.get(timeout=0.5)
             except queue.Empty:
                 dead = [p for p in procs if p.exitcode not in (None, 0)]
-                if dead:
-                    raise WorkerCrashError(f"a drive worker died (exit code {dead[0].exitcode}); the finished "
-                                           f"routes are kept: run the same command again to resume") from None
+                if dead or all(p.exitcode is not None for p in procs):
+                    code = dead[0].exitcode if dead else 0
+                    raise WorkerCrashError(f"a drive worker died (exit code {code}) before finishing its routes; "
+                                           f"the finished routes are kept: run the same command again to "
+                                           f"resume") from None
                 continue
             if kind == "steps":
                 on_steps(payload)

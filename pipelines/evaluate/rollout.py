@@ -139,6 +139,7 @@ class _Run:
     monitor: EndMonitor
     started: float
     path: list[tuple[float, float]] = field(default_factory=list)
+    error: Exception | None = None     # the driver failed to start this route (it ends as agent_error)
 
 
 def _first_line(e: BaseException) -> str:
@@ -216,10 +217,14 @@ def _start(job: RouteJob, driver: Driver, slot: int, rules: EndRules, record: Re
     if record is not None and record.video and driver.camera is not None:
         video = VideoRecorder(tmp / VIDEO_FILE[record.fmt], record.fmt, 1.0 / sc.dt)
     max_frames = min(sc.max_frames, rules.max_frames) if rules.max_frames > 0 else sc.max_frames
-    driver.reset(slot, world)
-    return _Run(job=job, world=world, tmp=tmp, renderer=renderer, video=video,
-                monitor=EndMonitor(world, rules, max_frames), started=time.perf_counter(),
-                path=[(world.ego.x, world.ego.y)])
+    run = _Run(job=job, world=world, tmp=tmp, renderer=renderer, video=video,
+               monitor=EndMonitor(world, rules, max_frames), started=time.perf_counter(),
+               path=[(world.ego.x, world.ego.y)])
+    try:
+        driver.reset(slot, world)
+    except Exception as e:
+        run.error = e
+    return run
 
 
 def _finish(run: _Run, driver: Driver, end: str, failure: str | None, record: RecordConfig | None) -> RouteResult:
@@ -286,7 +291,9 @@ def drive_routes(driver: Driver, jobs: Iterable[RouteJob], slots: int, rules: En
                 break
             slot = free.popleft()
             active[slot] = _start(job, driver, slot, rules, record)
-        if not active:
+            if active[slot].error is not None:
+                end(slot, "agent_error", _first_line(active[slot].error))
+        if not active:                 # every slot free after taking jobs: the stream is exhausted
             return done
         slots_now = sorted(active)
         images = {s: active[s].renderer.render(active[s].world)[FRONT] for s in slots_now

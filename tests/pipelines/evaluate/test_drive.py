@@ -197,3 +197,21 @@ def test_bad_input_is_one_line_and_writes_nothing(policy_run: Path, policy_sourc
     res = runner.invoke(app, ["drive", str(policy_run), *TINY, "--out", str(policy_run / "checkpoints" / "x"),
                               "--no-progress"])
     assert res.exit_code == 1 and "overlaps the run directory" in res.output
+
+
+class _Unstartable(AutopilotDriver):
+    name = "unstartable"
+
+    def reset(self, slot, world):  # type: ignore[no-untyped-def]
+        if slot == 0:
+            raise RuntimeError("no sensors")
+        super().reset(slot, world)
+
+
+def test_a_driver_that_cannot_start_a_route_records_it(tmp_path: Path) -> None:
+    scenarios = eval_scenarios(EvalScenarioConfig(routes=2, seed=0, route_length_m=100.0, vehicles=0, pedestrians=0))
+    jobs = [RouteJob(sc, f"r{i:02d}", 0, tmp_path / "u" / f"r{i:02d}_s0") for i, sc in enumerate(scenarios)]
+    done = drive_routes(_Unstartable(), jobs, slots=1, rules=EndRules(max_frames=5))
+    assert [r.end for r in done] == ["agent_error", "agent_error"]      # slot 0 serves both routes in turn
+    logs = read_route_logs(tmp_path)
+    assert [g.record.failure for g in logs] == ["RuntimeError: no sensors"] * 2 and logs[0].record.duration_s == 0
