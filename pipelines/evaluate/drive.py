@@ -350,6 +350,19 @@ def _worker(spec: _DriverSpec, slots: int, rules: EndRules, record: RecordConfig
         results.put(("error", (e, traceback.format_exc())))
 
 
+def _worker_context() -> Any:
+    """Workers start from a fresh fork server, never by forking this process: a process that has run torch
+    (or OpenCV) with several threads holds OpenMP thread-pool state a forked child deadlocks on. The server
+    imports the drive stack once, so each worker starts in a fraction of a second (the town is built per
+    worker, ~2 s)."""
+    methods = mp.get_all_start_methods()
+    if "forkserver" not in methods:
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["pipelines.evaluate.rollout", "pipelines.evaluate.drive"])
+    return ctx
+
+
 def _drive_pool(spec: _DriverSpec, jobs: list[RouteJob], cfg: DriveConfig, rules: EndRules,
                 record: RecordConfig | None, on_done: Callable[[RouteResult], None],
                 on_steps: Callable[[int], None], policy: Policy | None) -> None:
@@ -362,7 +375,7 @@ def _drive_pool(spec: _DriverSpec, jobs: list[RouteJob], cfg: DriveConfig, rules
         finally:
             undo()
         return
-    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    ctx = _worker_context()
     tasks, results = ctx.Queue(), ctx.Queue()
     for job in jobs:
         tasks.put(job)

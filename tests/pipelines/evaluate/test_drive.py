@@ -87,13 +87,15 @@ def test_another_policy_in_the_same_folder_reuses_the_baselines(policy_run: Path
 def test_same_seed_same_results_whatever_the_workers_and_the_batch(policy_run: Path, tmp_path: Path) -> None:
     cfg = dict(run=str(policy_run), target_speed=2.78, **{**TINY_CFG, "routes": 3, "max_frames": 40})
     files = {}
-    for name, opts in (("a", dict(workers=1, batch=2)), ("b", dict(workers=2, batch=2)),
+    for name, opts in (("a", dict(workers=1, batch=2)), ("again", dict(workers=1, batch=2)),
+                       ("b", dict(workers=2, batch=2, baselines=False)),
                        ("c", dict(workers=1, batch=1, precision="fp64", baselines=False)),
                        ("d", dict(workers=1, batch=3, precision="fp64", baselines=False))):
         run(DriveConfig(out=str(tmp_path / name), **cfg, **opts))
         files[name] = _route_files(tmp_path / name)
-    assert files["a"] == files["b"] and len(files["a"]) == 18      # 3 drivers × 3 routes × 2 files
-    assert files["c"] == files["d"] and len(files["c"]) == 6
+    assert files["a"] == files["again"] and len(files["a"]) == 18       # 3 drivers × 3 routes × 2 files
+    assert files["b"] == {k: v for k, v in files["a"].items() if k.startswith("tiny/")}   # 2 worker processes
+    assert files["c"] == files["d"] and len(files["c"]) == 6            # fp64: any K
 
 
 def test_a_route_that_crashes_the_agent_is_recorded_and_counts(policy_run: Path, tmp_path: Path,
