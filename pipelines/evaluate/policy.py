@@ -140,13 +140,28 @@ def _most_common(values: list[Any], what: str, index_path: Path) -> Any:
     return json.loads(counts.most_common(1)[0][0])
 
 
+def _find_dataset(dataset: Path, run: Path, want_sha: str | None) -> Path:
+    """Where the dataset is: as recorded, or — a relative path recorded from another working directory — the
+    first folder of that name beside the run or one of its parents whose ``index.json`` has the recorded sha256."""
+    import hashlib
+
+    if dataset.is_absolute() or (dataset / INDEX_FILE).exists() or not want_sha:
+        return dataset
+    for base in list(run.resolve().parents)[:4]:
+        candidate = base / dataset
+        index = candidate / INDEX_FILE
+        if index.is_file() and hashlib.sha256(index.read_bytes()).hexdigest() == want_sha:
+            return candidate
+    return dataset
+
+
 def _dataset_facts(dataset: str, want_sha: str | None, run: Path
-                   ) -> tuple[TargetsConfig, FrontCamera, float, dict[str, Any]]:
+                   ) -> tuple[TargetsConfig, FrontCamera, float, dict[str, Any], str]:
     """TargetsConfig, front camera (the most common one) and frame period of the training episodes of
     ``dataset``, and how many of them share that camera."""
     import hashlib
 
-    root = Path(dataset)
+    root = _find_dataset(Path(dataset), run, want_sha)
     path = root / INDEX_FILE
     if not path.exists():
         raise InputNotFoundError(f"{path}: the run's training dataset is not there ({run}/config.json names it); "
@@ -172,7 +187,7 @@ def _dataset_facts(dataset: str, want_sha: str | None, run: Path
     except (KeyError, TypeError, ValueError) as e:
         raise ConfigError(f"{path}: the front camera entry {cam_doc!r} lacks width/height: {e}") from e
     share = {"camera_episodes": sum(1 for c in cams if c == cam_doc), "train_episodes": len(train)}
-    return targets, camera, dt, share
+    return targets, camera, dt, share, str(root)
 
 
 def load_policy(run_dir: Path | str, which: str = "best", dataset: str | None = None,
@@ -227,7 +242,7 @@ def load_policy(run_dir: Path | str, which: str = "best", dataset: str | None = 
     data = str(dataset or ident.get("path") or "")
     if not data:
         raise CheckpointError(f"{where}: names no dataset (dataset.path); pass --dataset")
-    targets, camera, dt, share = _dataset_facts(data, ident.get("index_sha256"), run)
+    targets, camera, dt, share, data = _dataset_facts(data, ident.get("index_sha256"), run)
     policy_name = name or run.resolve().name
     if policy_name in BASELINE_POLICIES:
         raise ConfigError(f"policy name {policy_name!r} is a baseline's ({', '.join(BASELINE_POLICIES)}); "

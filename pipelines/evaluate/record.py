@@ -46,6 +46,8 @@ def overlay(image: np.ndarray, camera: Mapping[str, Any], waypoints: np.ndarray 
                 cv2.circle(big, (int(round(u)), int(round(v))), max(2, scale), (0, 255, 0), -1, cv2.LINE_AA)
     text = [COMMAND_NAMES.get(int(command), str(command)) if command is not None else "",
             f"v {speed:.1f} m/s" + (f" -> {target_speed:.1f}" if target_speed is not None else "")]
+    if waypoints is not None and len(waypoints):
+        text.append("wp " + " ".join(f"({x:.1f},{y:.1f})" for x, y in np.asarray(waypoints)))
     _caption(big, text)
     return big
 

@@ -76,3 +76,13 @@ def test_the_dataset_must_be_the_one_trained_on(tiny_dataset: Path, tmp_path: Pa
         load_policy(run, dataset=str(other))
     with pytest.raises(ConfigError, match="is a baseline's"):
         load_policy(run, dataset=str(tiny_dataset), name="autopilot")
+
+
+def test_a_relative_dataset_path_is_found_beside_the_run(tiny_dataset: Path, tmp_path: Path) -> None:
+    """``datakit train-apn dataset --out runs/x`` records ``dataset`` relative to where it ran."""
+    shutil.copytree(tiny_dataset, tmp_path / "dataset")
+    run = make_policy_run(tmp_path / "dataset", tmp_path / "runs" / "x")
+    doc = json.loads((run / "config.json").read_text())
+    doc["dataset"]["path"] = "dataset"
+    (run / "config.json").write_text(json.dumps(doc))
+    assert load_policy(run).dataset == str(tmp_path / "dataset")          # the one with the recorded sha256
