@@ -11,7 +11,8 @@ does the same work.
   clock, and per CPU-second of this process: ``route_steps_per_cpu_s``, what one core delivers when the
   machine is shared), and ``routes_per_min_paper``: the same rate in routes of the paper's protocol
   (0.65 km at 10 km/h = 2,340 steps at 10 Hz);
-- ``batched_speedup``: K = 8 against one route at a time (K = 1), at 64 px (target ≥ 3);
+- ``batched_speedup``: K = 8 against one route at a time (K = 1), at 64 px (target ≥ 3), wall clock;
+  ``batched_speedup_cpu`` the same per CPU-second (what other jobs on the machine disturb less);
 - ``workers_speedup``: ``datakit drive`` with 2 worker processes against 1 on twice the routes with the same
   K (so both do the same work, in full batches), wall clock, worker start-up included (target ≥ 1.7; needs
   two free cores: see ``load_average``);
@@ -189,6 +190,7 @@ def main() -> None:
         one = _stepping(runs[64], scenarios[: max(2, routes // 4)], steps, 1, root / "one")
         res["px64_one_at_a_time"] = one
         res["batched_speedup"] = round(res["px64"]["route_steps_per_s"] / one["route_steps_per_s"], 2)
+        res["batched_speedup_cpu"] = round(res["px64"]["route_steps_per_cpu_s"] / one["route_steps_per_cpu_s"], 2)
         # K = routes / 4: one worker drives four full waves, each of two workers two (the same K, the same work)
         batch = max(1, (2 * routes) // 4)
         t1 = _workers(runs[64], 2 * routes, steps, 1, batch, root / "w1")

@@ -353,13 +353,13 @@ def _worker(spec: _DriverSpec, slots: int, rules: EndRules, record: RecordConfig
 def _worker_context() -> Any:
     """Workers start from a fresh fork server, never by forking this process: a process that has run torch
     (or OpenCV) with several threads holds OpenMP thread-pool state a forked child deadlocks on. The server
-    imports the drive stack once, so each worker starts in a fraction of a second (the town is built per
-    worker, ~2 s)."""
+    imports the drive stack and builds the held-out town once (``pipelines.evaluate.warmup``), so a worker
+    starts in a fraction of a second."""
     methods = mp.get_all_start_methods()
     if "forkserver" not in methods:
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["pipelines.evaluate.rollout", "pipelines.evaluate.drive"])
+    ctx.set_forkserver_preload(["pipelines.evaluate.warmup"])
     return ctx
 
 
