@@ -1,10 +1,34 @@
-"""Benchmark of the embedding cache's data layer (``datakit.store.vectors``); prints one JSON object.
+"""Benchmark of the embedding cache: the caching stage, train-apn with and without caches, the data layer.
 
-On synthetic data (``datakit synth`` + ingest, four 256×256 cameras + segmentation logged; default
-8 episodes × 250 frames, shards of ``--shard-samples`` samples so that a shuffled batch touches many
-shard files, as it does at 1,000 samples per shard on a dataset of a million frames), two fp16
-caches are written beside the shards: ``mpn`` with fields ``latent_t`` and ``latent_t1`` and
-``dpn`` with ``delta``, 128 floats each (random vectors: the store does not care what they mean).
+Prints one JSON object. On synthetic data (``datakit synth`` + ingest, four 256×256 cameras +
+segmentation logged; default 8 episodes × 250 frames, a quarter of the episodes in ``val``, shards
+of ``--shard-samples`` samples so that a shuffled batch touches many shard files, as it does at 1,000
+samples per shard on a dataset of a million frames). One torch thread per process throughout.
+
+The stage (issue 10 §4), at each ``--sizes`` px (default 64 and 128), with the paper's networks
+(MPN history 4, DPN, BRN 2048 wide) whose runs are made with one training step (the speed depends
+on the shapes only):
+
+- ``cache_ratio_to_forward[size][model]``: ``datakit cache-embeddings`` samples/s (the whole run:
+  network load, plan, one loader worker decoding, forward, fp16 files, manifest) over the bare
+  forward pass of the same frozen network on tensors already in memory, batch 64 (target ≥ 0.85);
+  ``steady_ratio_to_forward`` the same between the first and the last shard written (no start-up;
+  shards of 200 samples); ``cpu_ratio_to_forward`` in CPU time of the caching process (its decoder
+  runs beside it), which other jobs disturb less. ``cache_sps`` has the rates, and ``decode_sps``
+  the caching loader alone: a network cheaper than decoding its input cannot reach its bare rate.
+- ``cached_vs_images_frozen_brn[size]``: train-apn steps/s with ``--freeze-brn`` (merge + APN on
+  the cached ℓ_t, ℓ_{t+1}, δ_t, η_t: no image read) over the same model running the MPN, DPN and
+  BRN forward on the images every step (target ≥ 20).
+- ``ensemble_overhead[size]``: train-apn step time of MPN+DPN+BRN over BRN alone (both train the
+  BRN on the images), ``cached`` with the MPN/DPN vectors from their caches (target ≤ 1.15) and
+  ``images`` with the MPN and DPN run on the images every step.
+  Training rates: batch ``--batch`` (32), one loader worker, ``steps`` timed steps after the first,
+  from the loop's own per-step callback (validation and the final checkpoint are outside).
+- ``stage_bytes_per_sample[size][model]``: bytes per sample of each cache's files (vectors with
+  their ``.npy`` headers; ``keys``: the keys sidecars).
+
+The data layer (``datakit.store.vectors``; random vectors, the store does not care what they mean),
+two fp16 caches ``mpn`` (``latent_t``, ``latent_t1``) and ``dpn`` (``delta``), D = 128:
 
 - ``side_data_ratio[config]``: loader samples/s with the three cached fields of the two stores
   attached (``Loader(cfg, side=...)``) over the same loader without them, 2 workers, whole epochs
@@ -26,8 +50,9 @@ caches are written beside the shards: ``mpn`` with fields ``latent_t`` and ``lat
 - ``write_s``, ``manifest_s``; ``rerun``: a second caching run on the unchanged dataset (its plan
   summary and seconds, plan + manifest); ``open_s``: opening each store (index of every key).
 
-``--quick`` (< 1 min once ``--data`` holds the generated data) uses 4 episodes × 150 frames and
-2 repeats. Usage: ``.venv/bin/python bench/cache.py [--quick]``.
+``--quick`` (a few minutes once ``--data`` holds the generated data) uses 4 episodes × 150 frames,
+64 px only, fewer training steps and 2 repeats. ``--only stage|data`` runs one part. Usage:
+``.venv/bin/python bench/cache.py [--quick]``.
 """
 
 from __future__ import annotations
@@ -37,38 +62,48 @@ import json
 import math
 import os
 import shutil
+import sys
 import time
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
-import numpy as np
-import psutil
+# run as a script, this file's folder comes first on sys.path and bench/models.py would shadow models/
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
-from datakit.ingest import IngestConfig, ingest
-from datakit.load.config import LoaderConfig
-from datakit.load.loader import Loader
-from datakit.load.preprocess import Preprocess
-from datakit.schema import CAMERAS, T
-from datakit.store.cachekey import dataset_shards, hash_arrays, make_components, preprocess_component
-from datakit.store.index import load_index
-from datakit.store.shards import load_offsets
-from datakit.store.vectors import MANIFEST_FILE, VectorStore, open_cache
-from datakit.store.vectorwriter import VectorWriter
-from datakit.synth import SynthConfig, synthesize
+import numpy as np  # noqa: E402
+import psutil  # noqa: E402
+import torch  # noqa: E402
+
+from datakit.ingest import IngestConfig, ingest  # noqa: E402
+from datakit.load.config import LoaderConfig  # noqa: E402
+from datakit.load.loader import Loader  # noqa: E402
+from datakit.load.preprocess import Preprocess  # noqa: E402
+from datakit.schema import CAMERAS, T  # noqa: E402
+from datakit.store.cachekey import dataset_shards, hash_arrays, make_components, preprocess_component  # noqa: E402
+from datakit.store.index import load_index  # noqa: E402
+from datakit.store.shards import load_offsets  # noqa: E402
+from datakit.store.vectors import MANIFEST_FILE, VectorStore, open_cache  # noqa: E402
+from datakit.store.vectorwriter import VectorWriter  # noqa: E402
+from datakit.synth import SynthConfig, synthesize  # noqa: E402
+from pipelines.train.config import TrainConfig  # noqa: E402
 
 BATCH, HISTORY, SIZE, DIM = 64, 4, 128, 128
 TARGETS = (T.WAYPOINTS, T.WAYPOINTS_VALID, T.BRANCH, T.SPEED, T.EGO_STATE)
 CACHES = {"mpn": ("latent_t", "latent_t1"), "dpn": ("delta",)}
 
 
-def _ensure_data(base: Path, episodes: int, frames: int, shard_samples: int) -> Path:
-    tag = base / f"e{episodes}-f{frames}-n{shard_samples}"
-    raw, ds = tag / "raw", tag / "ds"
-    if not (ds / "index.json").exists():
+def _ensure_data(base: Path, episodes: int, frames: int, shard_samples: int) -> tuple[Path, Path]:
+    """The dataset of the data layer (small shards) and of the stage (``STAGE_SHARD`` samples per shard)."""
+    tag = base / f"e{episodes}-f{frames}-v25"
+    raw, ds, ds1000 = tag / "raw", tag / f"ds-n{shard_samples}", tag / f"ds-n{STAGE_SHARD}"
+    if not (raw / ".done").exists():
         shutil.rmtree(tag, ignore_errors=True)
         synthesize(SynthConfig(out=raw, episodes=episodes, frames=frames, size=256, workers=2))
-        ingest(IngestConfig(raw=raw, out=ds, workers=2, shard_samples=shard_samples, val_fraction=0.0, fsync=False))
-    return ds
+        (raw / ".done").touch()
+    for out, n in ((ds, shard_samples), (ds1000, STAGE_SHARD)):
+        if not (out / "index.json").exists():
+            ingest(IngestConfig(raw=raw, out=out, workers=2, shard_samples=n, val_fraction=0.25, fsync=False))
+    return ds, ds1000
 
 
 def _loader_cfg(ds: Path, images: bool, workers: int) -> LoaderConfig:
@@ -181,38 +216,206 @@ def bytes_per_sample(ds: Path, stores: Mapping[str, VectorStore]) -> dict[str, d
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="4 episodes × 150 frames, 2 repeats")
-    ap.add_argument("--episodes", type=int, default=8)
-    ap.add_argument("--frames", type=int, default=250, help="frames per episode")
-    ap.add_argument("--shard-samples", type=int, default=32, help="samples per shard of the generated dataset")
-    ap.add_argument("--data", type=Path, default=Path("/tmp/datakit-bench-cache"))
-    ap.add_argument("--repeats", type=int, default=3, help="interleaved runs per measurement (best kept)")
-    ap.add_argument("--seconds", type=float, default=3.0, help="least time of each measured run")
-    args = ap.parse_args(argv)
-    if args.quick:
-        args.episodes, args.frames, args.repeats, args.seconds = 4, 150, 2, 1.0
-    t_start = time.perf_counter()
-    load_before = os.getloadavg()[0]
-    ds = _ensure_data(args.data, args.episodes, args.frames, args.shard_samples)
+
+# ---- the stage: cache-embeddings and train-apn ------------------------------------------------------
+
+STAGE_BATCH = 64                   # windows per forward pass of cache-embeddings and of the bare forward
+STAGE_SHARD = 200                  # samples per shard of the stage's dataset: a few shards even in --quick, so the
+#                                    rate between the first and the last shard written (no start-up) is measured
+MPN_HISTORY = 4                    # the authors' window
+
+
+def _runs(ds: Path, size: int, work: Path) -> dict[str, Path]:
+    """train-mpn, train-dpn and a BRN-only train-apn run at ``size``, one step each (only the shapes matter)."""
+    from pipelines.train.apn import TrainAPNConfig
+    from pipelines.train.apn import run as run_apn
+    from pipelines.train.dpn import TrainDPNConfig
+    from pipelines.train.dpn import run as run_dpn
+    from pipelines.train.mpn import TrainMPNConfig
+    from pipelines.train.mpn import run as run_mpn
+
+    def opts(out: Path) -> TrainConfig:
+        return TrainConfig(dataset=str(ds), out=str(out), size=size, max_steps=1, batch_size=4, workers=0,
+                           threads=1, schedule="constant", val_every=1)
+
+    runs = {m: work / f"{m}{size}" for m in ("mpn", "dpn", "brn")}
+    if not (runs["mpn"] / "summary.json").exists():
+        run_mpn(TrainMPNConfig(train=opts(runs["mpn"]), history=MPN_HISTORY, samples=0))
+    if not (runs["dpn"] / "summary.json").exists():
+        run_dpn(TrainDPNConfig(train=opts(runs["dpn"]), samples=0))
+    if not (runs["brn"] / "summary.json").exists():
+        run_apn(TrainAPNConfig(train=opts(runs["brn"]), combo="brn"))
+    return runs
+
+
+def _bare_forward_sps(net: Any, samples: int, size: int) -> tuple[float, float]:
+    """Samples/s and samples per CPU-second of the frozen network's forward alone on batches already in memory."""
+    t = net.history
+    frames = torch.rand(STAGE_BATCH, t, 1, size, size)                         # (B, T, 1, H, W) in [0, 1]
+    ego = torch.randn(STAGE_BATCH, t, 6)                                       # (B, T, S)
+    module = net.module
+
+    def step() -> None:
+        if net.model == "mpn":
+            module.embed(frames, ego)
+        elif net.model == "dpn":
+            module.embed(frames[:, -1])
+        else:
+            module(frames[:, -1:].flatten(1, 2))
+
+    with torch.inference_mode():
+        step()                                                                 # warm-up
+        n, t0, c0 = 0, time.perf_counter(), time.process_time()
+        while n < samples:
+            step()
+            n += STAGE_BATCH
+    return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
+
+
+def _decode_sps(net: Any, ds: Path) -> float:
+    """Samples/s of the caching loader alone (one worker): the windows of every split, decoded, nothing else."""
+    from pipelines.cache import loader_config
+
+    n, t0 = 0, time.perf_counter()
+    for split in load_index(ds)["splits"]:
+        with Loader(loader_config(net, str(ds), split, STAGE_BATCH, workers=1)) as loader:
+            n += sum(len(b["key"]) for b in loader)
+    return n / (time.perf_counter() - t0)
+
+
+def cache_stage(ds: Path, runs: Mapping[str, Path], size: int, work: Path) -> dict[str, Any]:
+    """cache-embeddings of each network over the dataset against its bare forward pass."""
+    from pipelines.cache import CacheConfig, load_frozen
+    from pipelines.cache import run as run_cache
+
+    out: dict[str, Any] = {}
+    for model in ("mpn", "dpn", "brn"):
+        where = work / f"cache-{model}{size}"
+        shutil.rmtree(where, ignore_errors=True)
+        stamps: list[tuple[float, int]] = []
+        c0 = time.process_time()
+        summary = run_cache(CacheConfig(dataset=str(ds), model=model, checkpoint=str(runs[model]), out=str(where),
+                                        batch_size=STAGE_BATCH, threads=1, loader_workers=1, fsync=False),
+                            progress=lambda done, total, samples: stamps.append((time.perf_counter(), samples)))
+        cpu = time.process_time() - c0                  # this process: setup, forward, writing (not the decoder)
+        stamps = [s for s in stamps if s[1] > 0]
+        steady = (stamps[-1][1] - stamps[0][1]) / max(stamps[-1][0] - stamps[0][0], 1e-9) if len(stamps) > 2 else 0
+        net = load_frozen(model, runs[model])
+        bare, bare_cpu = _bare_forward_sps(net, summary.samples, size)
+        decode = _decode_sps(net, ds)
+        out[model] = {"stage_sps": summary.samples_per_s, "steady_sps": round(steady, 1), "bare_sps": round(bare, 1),
+                      "decode_sps": round(decode, 1), "ratio": round(summary.samples_per_s / bare, 3),
+                      "cpu_ratio": round(summary.samples / cpu / bare_cpu, 3),
+                      "steady_ratio": round(steady / bare, 3),
+                      "steady_ratio_to_limit": round(steady / min(bare, decode), 3),
+                      "samples": summary.samples, "seconds": summary.seconds,
+                      "bytes_per_sample": summary.bytes_per_sample, "cache": str(where)}
+    return out
+
+
+def _images_stage(cfg: Any) -> Any:
+    """The same policy with every network run on the images each step (what the caches remove)."""
+    from pipelines.common.adapter import policy_inputs, policy_loader_config
+    from pipelines.train.apn import APNStage
+
+    class ImagesStage(APNStage):
+        def check_data(self) -> None:
+            super().check_data()                    # resolves the runs and the model (caches opened, unused)
+            self.stores = {}
+
+        def loader_config(self, split: str, training: bool) -> LoaderConfig:
+            t, w = self.train, self.cfg.sources["window"]
+            return policy_loader_config(t.dataset, split, t.size, history=w["history"], frame_skip=w["frame_skip"],
+                                        pad_history=True, batch_size=t.batch_size, workers=t.workers, seed=t.seed,
+                                        shuffle=training)
+
+        def inputs(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+            return policy_inputs(batch)
+
+        def _forward(self, model: Any, inputs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+            return model(inputs["images"], inputs["ego"], inputs["command"])
+
+    return ImagesStage(cfg)
+
+
+def _train_sps(ds: Path, runs: Mapping[str, Path], caches: Mapping[str, Any], size: int, work: Path, combo: str,
+               frozen: bool, images: bool, steps: int, batch: int) -> float:
+    """train-apn samples/s over ``steps`` steps after the first (the loop's per-step callback)."""
+    from pipelines.train.apn import APNStage, TrainAPNConfig
+    from pipelines.train.core import train
+
+    out = work / f"train-{combo.replace('+', '_')}{'-frozen' if frozen else ''}{'-images' if images else ''}{size}"
+    shutil.rmtree(out, ignore_errors=True)
+    uses = {m: m in combo.split("+") for m in ("mpn", "dpn")}
+    cfg = TrainAPNConfig(
+        train=TrainConfig(dataset=str(ds), out=str(out), size=size, max_steps=steps + 1, epochs=1000,
+                          batch_size=batch, workers=1, threads=1, schedule="constant", log_every=1000,
+                          val_every=10**6),          # validation and the checkpoint only after the last step
+        combo=combo, mpn=str(runs["mpn"]) if uses["mpn"] else "", dpn=str(runs["dpn"]) if uses["dpn"] else "",
+        mpn_cache=caches["mpn"]["cache"] if uses["mpn"] else "", dpn_cache=caches["dpn"]["cache"] if uses["dpn"] else "",
+        freeze_brn=str(runs["brn"]) if frozen else "", brn_cache=caches["brn"]["cache"] if frozen else "")
+    stage = _images_stage(cfg) if images else APNStage(cfg)
+    stamps: list[float] = []
+    train(stage, on_step=lambda step, net: stamps.append(time.perf_counter()))
+    shutil.rmtree(out, ignore_errors=True)
+    return batch * (len(stamps) - 1) / (stamps[-1] - stamps[0])
+
+
+def train_stage(ds: Path, runs: Mapping[str, Path], caches: Mapping[str, Any], size: int, work: Path,
+                steps: int, fast_steps: int, batch: int) -> dict[str, Any]:
+    sps = {}
+    for label, combo, frozen, images, n in (("brn", "brn", False, False, steps),
+                                           ("ensemble_cached", "mpn+dpn+brn", False, False, steps),
+                                           ("ensemble_images", "mpn+dpn+brn", False, True, steps),
+                                           ("frozen_cached", "mpn+dpn+brn", True, False, fast_steps),
+                                           ("frozen_images", "mpn+dpn+brn", True, True, steps)):
+        sps[label] = round(_train_sps(ds, runs, caches, size, work, combo, frozen, images, n, batch), 2)
+    return {"samples_per_s": sps,
+            "cached_vs_images_frozen_brn": round(sps["frozen_cached"] / sps["frozen_images"], 2),
+            "ensemble_overhead": {"cached": round(sps["brn"] / sps["ensemble_cached"], 3),
+                                  "images": round(sps["brn"] / sps["ensemble_images"], 3)}}
+
+
+def stage(ds: Path, sizes: Sequence[int], work: Path, steps: int, fast_steps: int, batch: int) -> dict[str, Any]:
+    torch.set_num_threads(1)
+    out: dict[str, Any] = {"cache_ratio_to_forward": {}, "steady_ratio_to_forward": {}, "cpu_ratio_to_forward": {},
+                           "cached_vs_images_frozen_brn": {}, "ensemble_overhead": {}, "stage_bytes_per_sample": {},
+                           "cache_sps": {}, "train_sps": {}}
+    for size in sizes:
+        runs = _runs(ds, size, work)
+        caches = cache_stage(ds, runs, size, work)
+        trained = train_stage(ds, runs, caches, size, work, steps, fast_steps, batch)
+        key = str(size)
+        out["cache_ratio_to_forward"][key] = {m: c["ratio"] for m, c in caches.items()}
+        out["steady_ratio_to_forward"][key] = {m: c["steady_ratio"] for m, c in caches.items()}
+        out["cpu_ratio_to_forward"][key] = {m: c["cpu_ratio"] for m, c in caches.items()}
+        out["stage_bytes_per_sample"][key] = {m: c["bytes_per_sample"] for m, c in caches.items()}
+        out["cache_sps"][key] = {m: {k: c[k] for k in ("stage_sps", "steady_sps", "bare_sps", "decode_sps",
+                                                        "steady_ratio_to_limit", "samples", "seconds")}
+                                 for m, c in caches.items()}
+        out["cached_vs_images_frozen_brn"][key] = trained["cached_vs_images_frozen_brn"]
+        out["ensemble_overhead"][key] = trained["ensemble_overhead"]
+        out["train_sps"][key] = trained["samples_per_s"]
+    return out
+
+
+def data_layer(ds: Path, repeats: int, seconds: float) -> dict[str, Any]:
+    """The vector store and the loader's side data, with random vectors (module docstring)."""
     written = write_caches(ds)
     again = rerun(ds)
     stores, open_s = _stores(ds)
     side = _side(stores)
-
     configs = {"images": True, "vectors_only": False}
     zero = {name: ZeroSide() for name in side}
     contenders = {"without": None, "with": side, "trivial_side": zero}
     rate = {c: {k: 0.0 for k in contenders} for c in configs}
     cpu = {c: {k: math.inf for k in contenders} for c in configs}
-    for _ in range(args.repeats):                      # interleaved: the contenders see the same machine
+    for _ in range(repeats):                           # interleaved: the contenders see the same machine
         for c, images in configs.items():
             for label, s in contenders.items():
-                r, ms = loader_rate(ds, images, s, args.seconds)
+                r, ms = loader_rate(ds, images, s, seconds)
                 rate[c][label], cpu[c][label] = max(rate[c][label], r), min(cpu[c][label], ms)
-    result = {
-        "frames": load_index(ds)["frames_ingested"], "shards": len(load_index(ds)["shards"]),
+    return {
         "batch": BATCH, "history": HISTORY, "workers": 2, "stores": {n: list(f) for n, f in CACHES.items()},
         "side_data_ratio": {c: round(rate[c]["with"] / rate[c]["without"], 3) for c in configs},
         "cpu_side_data_ratio": {c: round(cpu[c]["without"] / cpu[c]["with"], 3) for c in configs},
@@ -223,9 +426,42 @@ def main(argv: list[str] | None = None) -> int:
         "get_cpu_us_per_batch": get_us(ds, stores),
         "bytes_per_sample": bytes_per_sample(ds, stores),
         **written, "rerun": again, "open_s": round(open_s, 3),
-        "load_average": {"start": round(load_before, 2), "end": round(os.getloadavg()[0], 2)},
-        "seconds": round(time.perf_counter() - t_start, 1),
     }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="4 episodes × 150 frames, 64 px, few steps, 2 repeats")
+    ap.add_argument("--only", choices=("stage", "data"), help="run one part")
+    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--frames", type=int, default=250, help="frames per episode")
+    ap.add_argument("--shard-samples", type=int, default=32, help="samples per shard of the generated dataset")
+    ap.add_argument("--sizes", default="64,128", help="px the stage is measured at")
+    ap.add_argument("--steps", type=int, default=12, help="timed train-apn steps reading images")
+    ap.add_argument("--fast-steps", type=int, default=200, help="timed train-apn steps on cached vectors only")
+    ap.add_argument("--batch", type=int, default=32, help="train-apn batch")
+    ap.add_argument("--data", type=Path, default=Path("/tmp/datakit-bench-cache"))
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved runs per measurement (best kept)")
+    ap.add_argument("--seconds", type=float, default=3.0, help="least time of each measured run")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.episodes, args.frames, args.repeats, args.seconds = 4, 150, 2, 1.0
+        args.sizes, args.steps, args.fast_steps = "64", 5, 60
+    t_start = time.perf_counter()
+    load_before = os.getloadavg()[0]
+    ds, ds1000 = _ensure_data(args.data, args.episodes, args.frames, args.shard_samples)
+    index = load_index(ds)
+    result: dict[str, Any] = {"frames": index["frames_ingested"], "shards": len(index["shards"]),
+                              "stage_shards": len(load_index(ds1000)["shards"]),
+                              "splits": {k: v["frames"] for k, v in index["splits"].items()}, "threads": 1}
+    if args.only in (None, "stage"):
+        sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
+        work = args.data / f"stage-e{args.episodes}-f{args.frames}"
+        result.update(stage(ds1000, sizes, work, args.steps, args.fast_steps, args.batch))
+    if args.only in (None, "data"):
+        result.update(data_layer(ds, args.repeats, args.seconds))
+    result["load_average"] = {"start": round(load_before, 2), "end": round(os.getloadavg()[0], 2)}
+    result["seconds"] = round(time.perf_counter() - t_start, 1)
     print(json.dumps(result))
     return 0
 

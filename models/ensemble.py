@@ -224,10 +224,19 @@ class Ensemble(nn.Module):
         return tuple(name for net in self.frozen for name in PRECOMPUTED[net])
 
     def train(self, mode: bool = True) -> "Ensemble":
-        """Set the trainable parts' mode; the frozen networks always stay in eval mode."""
-        super().train(mode)
-        for name in self.frozen:
-            getattr(self, name).eval()
+        """Set the trainable parts' mode; the frozen networks always stay in eval mode.
+
+        Called before every training step: a frozen network (most of the modules) is set to eval again
+        only when its own flag says something switched it to training, instead of walking its
+        submodules every step (``nn.Module.train`` on the whole tree costs milliseconds per step).
+        """
+        self.training = mode
+        frozen = self.frozen
+        for name, child in self.named_children():
+            if name not in frozen:
+                child.train(mode)
+            elif child.training:
+                child.eval()
         return self
 
     def trainable_parameters(self) -> Iterator[nn.Parameter]:

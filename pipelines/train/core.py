@@ -267,7 +267,8 @@ class _Trainer:
         self.model = wrap_model(model, self.ctx, self.device)
         self.net = unwrap(self.model)
         # frozen parts (the policy's MPN/DPN, a frozen BRN) have requires_grad False: not the optimiser's
-        self.opt = _optimizer(cfg, (p for p in self.net.parameters() if p.requires_grad))
+        self.trainable = [p for p in self.net.parameters() if p.requires_grad]
+        self.opt = _optimizer(cfg, iter(self.trainable))
         self.total = cfg.epochs * len(self.train_loader)
         if cfg.max_steps:
             self.total = min(self.total, cfg.max_steps)
@@ -377,7 +378,7 @@ class _Trainer:
         self.scaler.scale(total).backward()
         self.scaler.unscale_(self.opt)
         clip = self.cfg.grad_clip if self.cfg.grad_clip > 0 else math.inf
-        gnorm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), clip)
+        gnorm = torch.nn.utils.clip_grad_norm_(self.trainable, clip)
         if not bool(torch.isfinite(total.detach()) & torch.isfinite(gnorm)):
             self._non_finite(terms, gnorm, batch, epoch)
         self.scaler.step(self.opt)

@@ -74,6 +74,9 @@ def test_frozen_networks_unchanged_by_an_optimiser_step() -> None:
     assert ens.brn.training and ens.apn.training
     assert not ens.mpn.training and not ens.dpn.training
     assert all(not m.training for m in ens.mpn.modules()) and all(not m.training for m in ens.dpn.modules())
+    ens.mpn.train()                                     # switched by hand: the next ens.train() undoes it
+    ens.train()
+    assert all(not m.training for m in ens.mpn.modules()) and ens.brn.training
     frozen_before = {k: v.clone() for k, v in {**_prefixed(ens.mpn, "mpn"), **_prefixed(ens.dpn, "dpn")}.items()}
     brn_before = {k: v.clone() for k, v in ens.brn.state_dict().items()}
     opt = torch.optim.AdamW(ens.parameters(), lr=1e-2, weight_decay=0.1)  # all parameters, on purpose
