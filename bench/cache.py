@@ -22,8 +22,9 @@ on the shapes only):
 - ``ensemble_overhead[size]``: train-apn step time of MPN+DPN+BRN over BRN alone (both train the
   BRN on the images), ``cached`` with the MPN/DPN vectors from their caches (target ≤ 1.15) and
   ``images`` with the MPN and DPN run on the images every step.
-  Training rates: batch ``--batch`` (32), one loader worker, ``steps`` timed steps after the first,
-  from the loop's own per-step callback (validation and the final checkpoint are outside).
+  Training rates: batch ``--batch`` (32), one loader worker, ``--steps`` timed steps after the first
+  (``--fast-steps`` on vectors only), from the loop's own per-step callback (validation and the final
+  checkpoint are outside), the five settings interleaved, best of ``--repeats``.
 - ``stage_bytes_per_sample[size][model]``: bytes per sample of each cache's files (vectors with
   their ``.npy`` headers; ``keys``: the keys sidecars).
 
@@ -362,21 +363,25 @@ def _train_sps(ds: Path, runs: Mapping[str, Path], caches: Mapping[str, Any], si
 
 
 def train_stage(ds: Path, runs: Mapping[str, Path], caches: Mapping[str, Any], size: int, work: Path,
-                steps: int, fast_steps: int, batch: int) -> dict[str, Any]:
-    sps = {}
-    for label, combo, frozen, images, n in (("brn", "brn", False, False, steps),
-                                           ("ensemble_cached", "mpn+dpn+brn", False, False, steps),
-                                           ("ensemble_images", "mpn+dpn+brn", False, True, steps),
-                                           ("frozen_cached", "mpn+dpn+brn", True, False, fast_steps),
-                                           ("frozen_images", "mpn+dpn+brn", True, True, steps)):
-        sps[label] = round(_train_sps(ds, runs, caches, size, work, combo, frozen, images, n, batch), 2)
+                steps: int, fast_steps: int, batch: int, repeats: int) -> dict[str, Any]:
+    """train-apn rates of the five settings, interleaved ``repeats`` times (best kept: the same machine for all)."""
+    settings = (("brn", "brn", False, False, steps), ("ensemble_cached", "mpn+dpn+brn", False, False, steps),
+                ("ensemble_images", "mpn+dpn+brn", False, True, steps),
+                ("frozen_cached", "mpn+dpn+brn", True, False, fast_steps),
+                ("frozen_images", "mpn+dpn+brn", True, True, steps))
+    sps = {label: 0.0 for label, *_ in settings}
+    for _ in range(repeats):
+        for label, combo, frozen, images, n in settings:
+            rate = _train_sps(ds, runs, caches, size, work, combo, frozen, images, n, batch)
+            sps[label] = round(max(sps[label], rate), 2)
     return {"samples_per_s": sps,
             "cached_vs_images_frozen_brn": round(sps["frozen_cached"] / sps["frozen_images"], 2),
             "ensemble_overhead": {"cached": round(sps["brn"] / sps["ensemble_cached"], 3),
                                   "images": round(sps["brn"] / sps["ensemble_images"], 3)}}
 
 
-def stage(ds: Path, sizes: Sequence[int], work: Path, steps: int, fast_steps: int, batch: int) -> dict[str, Any]:
+def stage(ds: Path, sizes: Sequence[int], work: Path, steps: int, fast_steps: int, batch: int,
+          repeats: int) -> dict[str, Any]:
     torch.set_num_threads(1)
     out: dict[str, Any] = {"cache_ratio_to_forward": {}, "steady_ratio_to_forward": {}, "cpu_ratio_to_forward": {},
                            "cached_vs_images_frozen_brn": {}, "ensemble_overhead": {}, "stage_bytes_per_sample": {},
@@ -384,7 +389,7 @@ def stage(ds: Path, sizes: Sequence[int], work: Path, steps: int, fast_steps: in
     for size in sizes:
         runs = _runs(ds, size, work)
         caches = cache_stage(ds, runs, size, work)
-        trained = train_stage(ds, runs, caches, size, work, steps, fast_steps, batch)
+        trained = train_stage(ds, runs, caches, size, work, steps, fast_steps, batch, repeats)
         key = str(size)
         out["cache_ratio_to_forward"][key] = {m: c["ratio"] for m, c in caches.items()}
         out["steady_ratio_to_forward"][key] = {m: c["steady_ratio"] for m, c in caches.items()}
@@ -446,7 +451,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.quick:
         args.episodes, args.frames, args.repeats, args.seconds = 4, 150, 2, 1.0
-        args.sizes, args.steps, args.fast_steps = "64", 5, 60
+        args.sizes, args.steps, args.fast_steps = "64", 8, 100
     t_start = time.perf_counter()
     load_before = os.getloadavg()[0]
     ds, ds1000 = _ensure_data(args.data, args.episodes, args.frames, args.shard_samples)
@@ -457,7 +462,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.only in (None, "stage"):
         sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
         work = args.data / f"stage-e{args.episodes}-f{args.frames}"
-        result.update(stage(ds1000, sizes, work, args.steps, args.fast_steps, args.batch))
+        result.update(stage(ds1000, sizes, work, args.steps, args.fast_steps, args.batch, args.repeats))
     if args.only in (None, "data"):
         result.update(data_layer(ds, args.repeats, args.seconds))
     result["load_average"] = {"start": round(load_before, 2), "end": round(os.getloadavg()[0], 2)}

@@ -224,6 +224,7 @@ class _Caching:
     def __init__(self, cfg: CacheConfig, ctx: DistContext, progress: Progress | None) -> None:
         self.cfg, self.ctx, self.progress = cfg, ctx, progress
         self.dataset = Path(cfg.dataset)
+        self._samples = 0                          # computed here so far (the progress bar's rate)
 
     def setup(self) -> None:
         cfg = self.cfg
@@ -264,8 +265,9 @@ class _Caching:
             done[0] += 1
             self._report(done[0], len(todo), n)
 
-        self._samples = 0
         self._report(0, len(todo), 0)
+        if not todo:
+            return 0
         if cfg.workers == 1:
             mine = assign_shards(todo, ctx.rank, parts)
             return compute_shards(self.net, self.writer, mine, self.split_of, cfg.batch_size, cfg.loader_workers,
@@ -273,7 +275,7 @@ class _Caching:
         return self._spawn(todo, parts, on_shard)
 
     def _report(self, done: int, total: int, n: int) -> None:
-        self._samples = getattr(self, "_samples", 0) + n
+        self._samples += n
         if self.progress is not None and self.ctx.main:
             self.progress(done=done, total=total, samples=self._samples)
 
@@ -403,8 +405,7 @@ def run(cfg: CacheConfig, progress: Progress | None = None) -> CacheSummary:
         job.setup()
         samples, error = 0, None
         try:
-            todo = job.todo()
-            samples = job.compute(todo) if todo else job._report(0, 0, 0) or 0
+            samples = job.compute(job.todo())
         except Exception as e:                      # reported to every rank, so none waits in a collective
             error = e
         mine = None if error is None else (type(error).__name__, str(error))

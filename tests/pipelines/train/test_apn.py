@@ -142,3 +142,33 @@ def test_bad_caches_and_checkpoints_are_one_line_errors(policy_sources, no_seg_d
                                            "--combo", "dpn+brn", *fast[2:], "--size", "16"]))
     assert "preprocessing: resize [32, 32] → [16, 16]" in line
     assert not any((tmp_path / f"r{i}").exists() for i in range(1, 6))        # refused before writing anything
+
+
+def _rank_main(rank: int, world: int, port: int, dataset: str, dpn: str, out: str) -> None:
+    import os
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
+                      LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    digests: list[str] = []
+    run_apn(TrainAPNConfig(train=apn_options(Path(dataset), Path(out), max_steps=3, batch_size=4), combo="dpn+brn",
+                           dpn=dpn, brn=tiny_brn(), apn=tiny_apn()),
+            on_step=lambda step, net: digests.append(tensor_digest(net.state_dict())))
+    Path(out, f"digests-rank{rank}.json.tmp").write_text(json.dumps(digests))
+
+
+def test_two_gloo_ranks_train_the_policy_in_step(policy_sources, tmp_path: Path) -> None:
+    import socket
+
+    import torch.multiprocessing as mp
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "ddp"
+    mp.spawn(_rank_main, args=(2, port, str(policy_sources.dataset), str(policy_sources.dpn), str(out)), nprocs=2,
+             join=True)
+    ranks = [json.loads((out / f"digests-rank{r}.json.tmp").read_text()) for r in (0, 1)]
+    assert len(ranks[0]) == 3 and ranks[0] == ranks[1]          # identical weights, the frozen DPN's included
+    _, ens, cfg = load_network(out, "latest")
+    assert tensor_digest(ens.dpn.state_dict()) == cfg["sources"]["dpn"]["weights"]   # frozen under DDP too
