@@ -34,7 +34,7 @@ from typing import Any, Mapping
 
 from torch import nn
 
-from datakit.errors import CheckpointError, ConfigError, InputNotFoundError, StaleCacheError
+from datakit.errors import CheckpointError, ConfigError, DatakitError, InputNotFoundError, StaleCacheError
 from datakit.load import Preprocess
 from datakit.store.cachekey import (VECTOR_DTYPES, cache_key, dataset_shards, describe_changes, make_components,
                                     preprocess_component)
@@ -266,14 +266,22 @@ def open_frozen_cache(dataset: Path, model: str, preprocess: Preprocess, dtype: 
         raise InputNotFoundError(f"{dataset / 'cache'}: no {model} cache; create it with datakit cache-embeddings "
                                  f"{dataset} --model {model} --checkpoint RUN")
     newest: tuple[Path, dict[str, Any], dict[str, Any]] | None = None
+    unusable: DatakitError | None = None
     for d in reversed(found):                                 # newest first: the first that matches is taken
-        m, recorded, rec_which = _recorded(d, model)
-        candidate = load_frozen(model, recorded, rec_which)
+        try:
+            m, recorded, rec_which = _recorded(d, model)
+            candidate = load_frozen(model, recorded, rec_which)
+        except (InputNotFoundError, CheckpointError, StaleCacheError) as e:   # its run is gone: try the next
+            unusable = unusable or e
+            continue
         expected = expected_components(candidate, preprocess, dtype, index)
         if cache_key(expected) == m["key"]:
             return VectorStore(d, expected), candidate
         newest = newest or (d, m, expected)
-    assert newest is not None
+    if newest is None:
+        assert unusable is not None
+        raise type(unusable)(f"{dataset / 'cache'}: no usable {model} cache: {unusable}; give the {model} run "
+                             f"(--{model} RUN) or recompute the cache")
     d, m, expected = newest
     changes = describe_changes(m["components"], expected) or ["cache key differs"]
     raise StaleCacheError(f"{d}: stale cache (no {model} cache under {dataset / 'cache'} matches): "
