@@ -353,7 +353,8 @@ def _train_sps(ds: Path, runs: Mapping[str, Path], caches: Mapping[str, Any], si
                           batch_size=batch, workers=1, threads=1, schedule="constant", log_every=1000,
                           val_every=10**6),          # validation and the checkpoint only after the last step
         combo=combo, mpn=str(runs["mpn"]) if uses["mpn"] else "", dpn=str(runs["dpn"]) if uses["dpn"] else "",
-        mpn_cache=caches["mpn"]["cache"] if uses["mpn"] else "", dpn_cache=caches["dpn"]["cache"] if uses["dpn"] else "",
+        mpn_cache=caches["mpn"]["cache"] if uses["mpn"] else "",
+        dpn_cache=caches["dpn"]["cache"] if uses["dpn"] else "",
         freeze_brn=str(runs["brn"]) if frozen else "", brn_cache=caches["brn"]["cache"] if frozen else "")
     stage = _images_stage(cfg) if images else APNStage(cfg)
     stamps: list[float] = []

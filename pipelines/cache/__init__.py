@@ -11,6 +11,7 @@ from pipelines.cache.components import (FIELDS, MODELS, FrozenNetwork, cache_inf
 from pipelines.cache.config import CacheConfig
 from pipelines.cache.run import CacheSummary, compute_shards, embed_batch, loader_config, run, verify_cache
 
-__all__ = ["MODELS", "FIELDS", "FrozenNetwork", "load_frozen", "frozen_from_ensemble", "policy_window", "window_component",
+__all__ = ["MODELS", "FIELDS", "FrozenNetwork", "load_frozen", "frozen_from_ensemble", "policy_window",
+           "window_component",
            "expected_components", "open_frozen_cache", "cache_info", "CacheConfig", "CacheSummary", "run",
            "embed_batch", "loader_config", "compute_shards", "verify_cache"]

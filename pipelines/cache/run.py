@@ -259,17 +259,18 @@ class _Caching:
         """This machine's share of ``todo`` (one process, or ``--workers`` spawned ones); samples computed."""
         cfg, ctx = self.cfg, self.ctx
         parts = ctx.world_size * cfg.workers
+        local = sum(len(assign_shards(todo, ctx.rank * cfg.workers + w, parts)) for w in range(cfg.workers))
         done = [0]
 
         def on_shard(_: str, n: int) -> None:
             done[0] += 1
-            self._report(done[0], len(todo), n)
+            self._report(done[0], local, n)
 
-        self._report(0, len(todo), 0)
+        self._report(0, local, 0)
         if not todo:
             return 0
         if cfg.workers == 1:
-            mine = assign_shards(todo, ctx.rank, parts)
+            mine = assign_shards(todo, ctx.rank, parts)         # the bar counts this process's shards
             return compute_shards(self.net, self.writer, mine, self.split_of, cfg.batch_size, cfg.loader_workers,
                                   self.device, on_shard)
         return self._spawn(todo, parts, on_shard)

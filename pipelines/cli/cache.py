@@ -1,4 +1,4 @@
-"""``datakit cache-embeddings``: parse, build the :class:`~pipelines.cache.CacheConfig`, run it (``docs/embedding-cache.md``).
+"""``datakit cache-embeddings``: parse, build the ``CacheConfig``, run it (``docs/embedding-cache.md``).
 
 Under ``torchrun --nproc-per-node N -m pipelines.cli cache-embeddings …`` every process computes its own
 shards; rank 0 draws the progress bar, writes the manifest and prints the summary line.

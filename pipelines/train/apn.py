@@ -222,7 +222,8 @@ class APNStage(Stage):
             return cfg.brn or BRNConfig(frames=cfg.brn_frames)
         where = cfg.freeze_brn or cfg.init_brn
         if cfg.brn is not None and cfg.brn.to_dict() != theirs.to_dict():
-            raise ConfigError(f"--brn-*: the BRN of {where} is {theirs.to_dict()}, this run asks for {cfg.brn.to_dict()}")
+            raise ConfigError(f"--brn-*: the BRN of {where} is {theirs.to_dict()}, this run asks for "
+                              f"{cfg.brn.to_dict()}")
         if cfg.brn_frames not in (1, theirs.frames):          # 1: the default, taken from the run
             raise ConfigError(f"--brn-frames {cfg.brn_frames}: the BRN of {where} stacks {theirs.frames} frame(s)")
         cfg.brn_frames = theirs.frames

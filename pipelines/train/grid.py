@@ -33,8 +33,8 @@ from pipelines.common.rundir import RunDir, config_differences, read_json, read_
 from pipelines.train.apn import TrainAPNConfig, _uses
 from pipelines.train.apn import run as run_apn
 
-__all__ = ["GRID_FORMAT", "GRID_FILE", "GRID_TABLE", "GridConfig", "GridSummary", "PlannedRun", "plan_runs", "format_grid",
-           "run"]
+__all__ = ["GRID_FORMAT", "GRID_FILE", "GRID_TABLE", "GridConfig", "GridSummary", "PlannedRun", "plan_runs",
+           "format_grid", "run"]
 
 GRID_FORMAT = "datakit-grid"
 GRID_FILE = "grid.json"
@@ -209,7 +209,8 @@ class _Grid:
         """The frozen networks' caches, once for every run (incremental: a complete one costs a plan)."""
         base, out = self.cfg.base, {}
         uses = {m: any(_uses(p.combo)[m] for p in self.planned) for m in ("mpn", "dpn")}
-        jobs = [(m, getattr(base, m), getattr(base, f"{m}_cache")) for m in ("mpn", "dpn") if uses[m] and getattr(base, m)]
+        jobs = [(m, getattr(base, m), getattr(base, f"{m}_cache")) for m in ("mpn", "dpn")
+                if uses[m] and getattr(base, m)]
         if base.freeze_brn:
             jobs.append(("brn", base.freeze_brn, base.brn_cache))
         for model, checkpoint, where in jobs:

@@ -9,7 +9,6 @@ import multiprocessing
 import os
 import signal
 import socket
-import shutil
 from pathlib import Path
 
 import numpy as np
