@@ -21,6 +21,7 @@ the names above, and deletes only those.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
@@ -36,7 +37,7 @@ from datakit.outputs import check_apart, refuse_foreign
 from datakit.store.index import INDEX_FILE
 from datakit.store.source import DatasetSource
 
-__all__ = ["RUN_FORMAT", "RunDir", "write_json_atomic", "read_json", "dataset_identity", "package_identity",
+__all__ = ["jsonable", "RUN_FORMAT", "RunDir", "write_json_atomic", "read_json", "dataset_identity", "package_identity",
            "prepare_run_dir", "config_differences", "flatten", "MetricsLog", "read_metrics", "STEP_DIR", "EVAL_JSON"]
 
 RUN_FORMAT = "datakit-run"                 # config.json marker: this directory is a datakit run
@@ -118,11 +119,25 @@ class RunDir:
 
 # ---- small JSON files -----------------------------------------------------------------------------
 
+def jsonable(v: Any) -> Any:
+    """``v`` with every non-finite float (NaN: a mean over nothing) as None, so it is valid JSON (``null``)."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, (list, tuple)):
+        return [jsonable(x) for x in v]
+    if isinstance(v, dict):
+        return {k: jsonable(x) for k, x in v.items()}
+    return v
+
+
 def write_json_atomic(path: Path, obj: Any, indent: int | None = 1) -> None:
-    """Write JSON to ``path`` through a temporary file and a rename: readers see the old or the new file."""
+    """Write JSON to ``path`` through a temporary file and a rename: readers see the old or the new file.
+
+    Non-finite floats are written as ``null`` (:func:`jsonable`): the file is always valid JSON.
+    """
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     with open(tmp, "w") as f:
-        json.dump(obj, f, indent=indent, allow_nan=True)
+        json.dump(jsonable(obj), f, indent=indent, allow_nan=False)
         f.write("\n")
         f.flush()
         os.fsync(f.fileno())

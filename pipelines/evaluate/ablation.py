@@ -10,19 +10,26 @@ junction, or lane following (the paper reports left, right and straight).
 
 The paper's ranking for reference (CARLA Town01, conv merge): η_t > ℓ_{t+1} > δ_t >> ℓ_t.
 
+``datakit ablate RUN [--dataset DS] [--split val]`` (:class:`AblateConfig`, :func:`run`) writes
+``RUN/ablation-<split>.json`` (the table, per-path counts, rankings, the paper's values beside),
+``RUN/ablation-<split>.txt`` and ``RUN/ablation-<split>.png`` (the along-path plots of the longest
+left and right turn of the split, turns shaded).
+
 Shape legend: B batch, P embeddings, D latent, K waypoints.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 import torch
 
-__all__ = ["EMBEDDING_SYMBOLS", "PAPER_ORDER", "PATH_TYPES", "PAPER_TABLE_V", "HORIZONS", "ablate_embeddings",
-           "AblationTable", "summarise", "along_path", "plot_along_path"]
+__all__ = ["EMBEDDING_SYMBOLS", "PAPER_ORDER", "PATH_TYPES", "PAPER_TABLE_V", "HORIZONS", "ABLATION_FORMAT",
+           "ablate_embeddings", "AblationTable", "summarise", "along_path", "plot_along_path", "AblateConfig", "run"]
+
+ABLATION_FORMAT = "datakit-ablation"
 
 #: How the paper writes each embedding.
 EMBEDDING_SYMBOLS: dict[str, str] = {"dpn_latent": "δ_t", "eta": "η_t", "latent_t": "ℓ_t", "latent_next": "ℓ_{t+1}"}
@@ -95,7 +102,8 @@ class AblationTable:
             for h in HORIZONS:
                 row = horizons[h]
                 lines.append(f"{path:<10}{h:<8}{self.counts[path]:>6}  " +
-                             "".join(f"{row[e]:>10.4f}" if row[e] == row[e] else f"{'–':>10}" for e in cols))
+                             "".join(f"{'–':>10}" if row[e] is None or row[e] != row[e] else f"{row[e]:>10.4f}"
+                                     for e in cols))
         for path, order in self.ranking.items():
             lines.append(f"ranking {path}: " + " > ".join(EMBEDDING_SYMBOLS[e] for e in order))
         return "\n".join(lines)
@@ -190,3 +198,88 @@ def plot_along_path(panels: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarr
     fig.savefig(buf, format="png", dpi=90, metadata={"Software": None})
     plt.close(fig)
     return buf.getvalue()
+
+
+# ---- the stage --------------------------------------------------------------------------------------
+
+@dataclass
+class AblateConfig:
+    """Options of ``datakit ablate RUN``."""
+
+    run: str = ""                      # a train-apn run (its ensemble is ablated)
+    dataset: str = ""                  # processed dataset ("" → the one the run was trained on)
+    split: str = "val"                 # the split whose frames are the path points
+    which: str = "best"                # checkpoint: best | latest
+    inputs: str = "images"             # images: embeddings computed online; caches: from the frozen networks' caches
+    batch_size: int = 64               # windows per forward pass
+    workers: int = 1                   # loader worker processes
+    max_windows: int = 0               # stop after this many windows (0: the whole split)
+    device: str = "auto"               # auto | cpu | cuda
+
+    def __post_init__(self) -> None:
+        from datakit.errors import ConfigError
+
+        self.run, self.dataset = str(self.run), str(self.dataset or "")
+        if not self.run:
+            raise ConfigError("RUN: give a train-apn run directory")
+        if self.inputs not in ("images", "caches"):
+            raise ConfigError(f"--inputs: expected images or caches, got {self.inputs!r}")
+        for name, low in (("batch_size", 1), ("workers", 0), ("max_windows", 0)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer ≥ {low}, got {value!r}")
+
+
+def run(cfg: AblateConfig) -> dict[str, Any]:
+    """Ablate every embedding of a policy over a split: the table, the along-path plots, written into RUN.
+
+    Returns:
+        The document written to ``RUN/ablation-<split>.json``.
+
+    Raises:
+        CheckpointError: not a train-apn run; ConfigError: a BRN-only policy (one embedding: nothing to rank).
+    """
+    import time
+
+    from datakit.errors import ConfigError
+    from pipelines.common.rundir import jsonable, write_json_atomic
+    from pipelines.evaluate.policyrun import open_policy_run, policy_batches
+
+    t0 = time.perf_counter()
+    pr = open_policy_run(cfg.run, cfg.which, cfg.dataset, cfg.device)
+    names = tuple(pr.net.embedding_names)
+    if len(names) < 2:
+        raise ConfigError(f"{pr.run.root}: a {pr.net.cfg.combo} policy merges one embedding; ablation needs two or "
+                          f"more (train mpn+brn, dpn+brn or mpn+dpn+brn)")
+    parts, branches, frames, keys = [], [], [], []
+    with torch.inference_mode():
+        for b in policy_batches(pr, cfg.split, cfg.inputs, cfg.batch_size, cfg.workers):
+            vectors = pr.net.embed(b.given, b.ego)
+            stacked = torch.stack([vectors[n] for n in names], dim=1)                  # P × (B, D) -> (B, P, D)
+            parts.append(ablate_embeddings(pr.net.decide, stacked, b.inputs["command"]))
+            branches.append(b.inputs["command"].cpu().numpy())
+            frames.append(b.batch["frame"][:, -1].numpy())
+            keys += list(b.batch["key"])
+            if cfg.max_windows and len(keys) >= cfg.max_windows:
+                break
+    values, branch, frame = np.concatenate(parts), np.concatenate(branches), np.concatenate(frames)
+    table = summarise(values, branch, names)
+    episodes = np.array([k.rpartition("_")[0] for k in keys])
+    _, episode_of = np.unique(episodes, return_inverse=True)
+    panels = []
+    for title, turn in (("left turn", 2), ("right turn", 3)):
+        found = along_path(values, branch, frame, episode_of, turn)
+        if found is not None:
+            rows, b = found
+            panels.append((f"{title} ({episodes[rows[0]]})", frame[rows], values[rows], b))
+    stem = pr.run.root / f"ablation-{cfg.split}"
+    if panels:
+        stem.with_suffix(".png").write_bytes(plot_along_path(panels, names))
+    doc = {"format": ABLATION_FORMAT, "version": 1, "run": str(pr.run.root), "combo": pr.net.cfg.combo,
+           "merge": pr.net.cfg.merge_kind, "checkpoint": {"which": cfg.which, "step": pr.step}, "split": cfg.split,
+           "inputs": cfg.inputs, "windows": len(keys), **table.to_dict(),
+           "plots": [p[0] for p in panels], "seconds": round(time.perf_counter() - t0, 3)}
+    doc = jsonable(doc)                  # NaN (a path type without frames) → null, in the file and the result
+    write_json_atomic(stem.with_suffix(".json"), doc)
+    stem.with_suffix(".txt").write_text(table.to_text() + "\n")
+    return doc

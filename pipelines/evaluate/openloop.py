@@ -27,20 +27,15 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Mapping
 
 import torch
 
-from datakit.errors import CheckpointError, ConfigError
-from datakit.load import Loader
+from datakit.errors import ConfigError
 from datakit.schema import BRANCHES
-from datakit.store.index import load_index
-from pipelines.cache.components import FIELDS, frozen_from_ensemble, open_frozen_cache, policy_window
-from pipelines.common.adapter import gray, policy_inputs, policy_loader_config
-from pipelines.common.checkpoint import load_network, read_meta, read_pointer
-from pipelines.common.device import resolve_device, set_threads
-from pipelines.common.rundir import RunDir, dataset_identity, read_json, write_json_atomic
+from pipelines.common.device import set_threads
+from pipelines.common.rundir import dataset_identity, jsonable, write_json_atomic
+from pipelines.evaluate.policyrun import open_policy_run, policy_batches
 
 __all__ = ["WAYPOINT_NAMES", "GROUPS", "METRICS", "openloop_begin", "openloop_add", "openloop_end", "flat_metrics",
            "format_openloop", "EVAL_FORMAT", "EvaluateConfig", "evaluate"]
@@ -189,16 +184,6 @@ class EvaluateConfig:
         return dataclasses.asdict(self)
 
 
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    return v
-
-
 def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     """Run a train-apn run's policy over ``cfg.split`` and compute its open-loop metrics.
 
@@ -212,51 +197,23 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     """
     t0 = time.perf_counter()
     set_threads(cfg.threads)
-    run = RunDir(Path(cfg.run))
-    name, net, stage_cfg = load_network(run.root, cfg.which)
-    if name != "ensemble" or "sources" not in stage_cfg:
-        raise CheckpointError(f"{run.root}: holds a {name} network; evaluate needs a train-apn run (a policy)")
-    doc = read_json(run.config, "the run's config")
-    dataset = cfg.dataset or doc["dataset"]["path"]
-    ident = dataset_identity(dataset)
-    device = resolve_device(cfg.device)
-    net.to(device).eval()
-    size, window = int(stage_cfg["train"]["size"]), policy_window(stage_cfg)
-    step = read_meta(read_pointer(run, cfg.which)).get("step")               # type: ignore[arg-type]
-    side: dict[str, Any] = {}
+    pr = open_policy_run(cfg.run, cfg.which, cfg.dataset, cfg.device)
     caches: dict[str, Any] = {}
-    if cfg.inputs == "caches":
-        index = load_index(Path(dataset))
-        for model in net.frozen:
-            frozen = frozen_from_ensemble(net, stage_cfg, model, run=str(run.root), which=cfg.which, step=step)
-            store, _ = open_frozen_cache(Path(dataset), model, gray(size), stage_cfg.get("cache_dtype", "fp16"),
-                                         index, net=frozen)
-            side.update({f: store.side(f) for f in FIELDS[model]})
-            caches[model] = {"dir": str(store.cache_dir), "key": store.key}
-        images = not net.cfg.freeze_brn
-        history, skip = (net.cfg.brn_frames if images else 1), int(stage_cfg.get("frame_skip") or 1)
-    else:
-        images, history, skip = True, window["history"], window["frame_skip"]
-    lc = policy_loader_config(dataset, cfg.split, size, history=history, frame_skip=skip, images=images,
-                              pad_history=True, batch_size=cfg.batch_size, workers=cfg.workers, shuffle=False)
-    acc = openloop_begin(device)
-    with Loader(lc, side=side) as loader, torch.inference_mode():
-        for batch in loader:
-            inputs = {k: v.to(device) for k, v in policy_inputs(batch).items()}
-            given = {f: batch[f][:, -1].to(device) for f in side}
-            if "images" in inputs:
-                given["images"] = inputs["images"]
-            ego = inputs["ego"] if cfg.inputs == "images" else None
-            out = net(given if side else given["images"], ego, inputs["command"])
-            openloop_add(acc, out["waypoints"], inputs["waypoints"], inputs["valid"], inputs["command"],
-                         out.get("speed"), inputs["speed"])
+    acc = openloop_begin(pr.device)
+    with torch.inference_mode():
+        for b in policy_batches(pr, cfg.split, cfg.inputs, cfg.batch_size, cfg.workers, caches):
+            out = pr.net(b.given, b.ego, b.inputs["command"])
+            x = b.inputs
+            openloop_add(acc, out["waypoints"], x["waypoints"], x["valid"], x["command"], out.get("speed"), x["speed"])
     metrics = openloop_end(acc)
-    result = {"format": EVAL_FORMAT, "version": 1, "run": str(run.root),
-              "checkpoint": {"which": cfg.which, "step": step}, "combo": net.cfg.combo, "merge": net.cfg.merge_kind,
-              "dataset": ident, "split": cfg.split, "inputs": cfg.inputs, "caches": caches,
+    net, (_, history, skip) = pr.net, pr.read_window(cfg.inputs)
+    result = {"format": EVAL_FORMAT, "version": 1, "run": str(pr.run.root),
+              "checkpoint": {"which": cfg.which, "step": pr.step}, "combo": net.cfg.combo,
+              "merge": net.cfg.merge_kind, "dataset": dataset_identity(pr.dataset), "split": cfg.split,
+              "inputs": cfg.inputs, "caches": caches,
               "window": {"history": history, "frame_skip": skip, "pad_history": True},
-              "metrics": _jsonable(metrics), "seconds": round(time.perf_counter() - t0, 3),
+              "metrics": jsonable(metrics), "seconds": round(time.perf_counter() - t0, 3),
               "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     if cfg.write:
-        write_json_atomic(run.root / f"eval-{cfg.split}.json", result)
+        write_json_atomic(pr.run.root / f"eval-{cfg.split}.json", result)
     return result

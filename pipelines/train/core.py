@@ -34,7 +34,8 @@ from pipelines.common.curves import draw_curves
 from pipelines.common.device import autocast, resolve_device, rng_state, seed_everything, set_rng_state, set_threads
 from pipelines.common.distributed import (DistContext, all_gather_objects, all_reduce_sum, init_distributed,
                                           run_on_main, shutdown, unwrap, wrap_model)
-from pipelines.common.rundir import MetricsLog, RunDir, dataset_identity, prepare_run_dir, write_json_atomic
+from pipelines.common.rundir import (MetricsLog, RunDir, dataset_identity, jsonable, prepare_run_dir,
+                                     write_json_atomic)
 from pipelines.train.config import MUTABLE, TrainConfig
 
 __all__ = ["Stage", "TrainSummary", "train", "Progress"]
@@ -220,16 +221,6 @@ def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]
     if device.type == "cpu":
         return dict(batch)
     return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, dict):
-        return {k: _jsonable(x) for k, x in v.items()}
-    return v
 
 
 class _Trainer:
@@ -429,7 +420,7 @@ class _Trainer:
                   "lr": self.schedule.lr, "samples_per_s": round(rate, 2)}
         self._last_loss, self._last_rate = record["total"], rate
         if self.ctx.main:
-            self.metrics.append(_jsonable(record))
+            self.metrics.append(jsonable(record))
         self._acc, self._acc_steps, self._log_t, self._log_samples = {}, 0, now, 0
 
     def _validate(self, epoch: int, scheduled: bool) -> bool:
@@ -467,9 +458,9 @@ class _Trainer:
             else:
                 s.bad_validations += 1
             self.schedule.after_validation(loss)
-        s.last_val_step, s.last_val = s.step, _jsonable(metrics)
+        s.last_val_step, s.last_val = s.step, jsonable(metrics)
         if self.ctx.main:
-            self.metrics.append(_jsonable({"split": "val", "step": s.step, "epoch": epoch, **metrics}))
+            self.metrics.append(jsonable({"split": "val", "step": s.step, "epoch": epoch, **metrics}))
             if first is not None:
                 self.run.samples.mkdir(exist_ok=True)
                 self.stage.artifacts(self.net, first, self.run, s.step)

@@ -65,3 +65,30 @@ def test_a_real_ensemble_ranks_its_embeddings() -> None:
     assert out.shape == (5, 4, 2) and np.isfinite(out).all() and (out >= 0).all() and out.sum() > 0
     again = ablate_embeddings(net.decide, e, torch.tensor([0, 1, 2, 3, 0]))
     np.testing.assert_array_equal(out, again)
+
+
+def test_ablate_command_on_a_trained_policy(policy_run, brn_run) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    result = CliRunner().invoke(app, ["ablate", str(policy_run), "--max-windows", "40", "--batch-size", "16"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads((policy_run / "ablation-val.json").read_text())
+    assert doc["format"] == "datakit-ablation" and doc["windows"] == 24       # the whole val split (24 frames)
+    assert set(doc["embeddings"]) == {"latent_t", "latent_next", "eta", "dpn_latent"}
+    assert sum(doc["counts"].values()) == doc["windows"]
+    seen = [p for p, n in doc["counts"].items() if n]
+    assert seen and all(doc["values"][p]["long"]["eta"] >= 0 for p in seen)
+    assert "ranking" in (policy_run / "ablation-val.txt").read_text() and result.stdout.startswith("path")
+    assert "ablate: " in result.stdout.splitlines()[-1]
+    again = CliRunner().invoke(app, ["ablate", str(policy_run), "--max-windows", "40", "--batch-size", "16",
+                                     "--inputs", "caches"])
+    assert again.exit_code == 0, again.output
+    cached = json.loads((policy_run / "ablation-val.json").read_text())
+    for p in seen:                      # the caches hold the same vectors (fp16): the same table, nearly
+        assert cached["values"][p]["long"]["eta"] == pytest.approx(doc["values"][p]["long"]["eta"], rel=0.05, abs=1e-3)
+    one = CliRunner().invoke(app, ["ablate", str(brn_run)])
+    assert one.exit_code == 1 and "merges one embedding; ablation needs two or more" in one.stderr
