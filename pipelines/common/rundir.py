@@ -44,7 +44,8 @@ RUN_FORMAT = "datakit-run"                 # config.json marker: this directory 
 STEP_DIR = re.compile(r"^step-\d{7}$")     # checkpoints/step-NNNNNNN
 _SAMPLE_PNG = re.compile(r"^step-\d{7}\.png$")
 _TMP = re.compile(r"^\.tmp-.*$|.*\.tmp$")  # atomic-write leftovers of an interrupted run
-EVAL_JSON = re.compile(r"^eval-[A-Za-z0-9_-]+\.json$")   # datakit evaluate RUN --split S → eval-S.json
+# what the analysis commands write into a run: evaluate RUN --split S → eval-S.json; ablate → ablation-S.{json,txt,png}
+EVAL_JSON = re.compile(r"^(eval-[A-Za-z0-9_-]+\.json|ablation-[A-Za-z0-9_-]+\.(json|txt|png))$")
 
 
 @dataclass(frozen=True)
