@@ -239,6 +239,10 @@ def train_apn(
     = False,
     seeds: Annotated[str, typer.Option("--seeds", help="With --grid: comma-separated seeds of every cell "
                                                        "(default: --seed).")] = "",
+    grid_brn: Annotated[str, typer.Option("--grid-brn", help="With --grid: the BRN of the MPN/DPN runs: train "
+                                                             "(from scratch), init (warm start from the grid's "
+                                                             "BRN-only run of the seed) or freeze (that BRN "
+                                                             "frozen, η cached: no image read).")] = "train",
     size: SizeOpt = 256, epochs: EpochsOpt = 100, max_steps: MaxStepsOpt = 0, batch_size: BatchOpt = 128,
     lr: LrOpt = 1e-4, optimizer: OptimOpt = Optimizer.adam, weight_decay: DecayOpt = 0.0,
     schedule: ScheduleOpt = Schedule.plateau, plateau_patience: PatienceOpt = 5, plateau_factor: FactorOpt = 0.95,
@@ -285,7 +289,7 @@ def train_apn(
 
         combos, merges = _names(combo) or COMBOS, _names(merge) or MERGE_KINDS
         return GridConfig(base=base("mpn+dpn+brn", merges[0]), combos=combos, merges=merges,
-                          seeds=_ints(seeds, "--seeds") or (seed,))
+                          seeds=_ints(seeds, "--seeds") or (seed,), brn=grid_brn)
 
     cfg = run_command(make_grid)
     from pipelines.train.grid import run as run_grid

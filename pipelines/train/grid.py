@@ -33,11 +33,12 @@ from pipelines.common.rundir import RunDir, config_differences, read_json, read_
 from pipelines.train.apn import TrainAPNConfig, _uses
 from pipelines.train.apn import run as run_apn
 
-__all__ = ["GRID_FORMAT", "GRID_FILE", "GRID_TABLE", "GridConfig", "GridSummary", "PlannedRun", "plan_runs",
-           "format_grid", "run"]
+__all__ = ["GRID_FORMAT", "GRID_FILE", "GRID_TABLE", "BRN_MODES", "GridConfig", "GridSummary", "PlannedRun",
+           "plan_runs", "brn_run_name", "format_grid", "run"]
 
 GRID_FORMAT = "datakit-grid"
 GRID_FILE = "grid.json"
+BRN_MODES: tuple[str, ...] = ("train", "init", "freeze")
 GRID_TABLE = "grid.md"
 _MUTABLE = ("base.train.workers", "base.train.threads", "base.train.device", "base.train.resume",
             "base.train.overwrite", "base.train.log_every", "base.train.dataset", "base.train.cache_dir")
@@ -53,6 +54,10 @@ class GridConfig:
     merges: tuple[str, ...] = MERGE_KINDS    # merges of every combination with more than one embedding
     seeds: tuple[int, ...] = (1337,)         # seeds of every cell (each its own run)
     caches: bool = True                      # compute (or find complete) the frozen networks' caches first
+    brn: str = "train"                       # the BRN of the runs with MPN/DPN: "train" from scratch with the APN;
+    #                                          "init": warm-started from the BRN-only run of the same seed (paper:
+    #                                          "a good initial policy for warm starting"); "freeze": that run's BRN
+    #                                          frozen, η from its cache (no image read: the fast path)
 
     def __post_init__(self) -> None:
         if isinstance(self.base, Mapping):
@@ -64,6 +69,11 @@ class GridConfig:
                 raise ConfigError(f"--{name[:-1]}: expected distinct names from {','.join(choices)}, got "
                                   f"{','.join(value)}")
             setattr(self, name, tuple(v for v in choices if v in value))
+        if self.brn not in BRN_MODES:
+            raise ConfigError(f"--brn: expected one of {', '.join(BRN_MODES)}, got {self.brn!r}")
+        if self.brn != "train" and ("brn" not in self.combos or self.base.init_brn or self.base.freeze_brn):
+            raise ConfigError(f"--brn {self.brn}: takes each seed's BRN-only run of this grid, so the grid must "
+                              f"train combo brn and no --init-brn/--freeze-brn may be given")
         seeds = (self.seeds,) if isinstance(self.seeds, int) else tuple(self.seeds)
         if not seeds or len(set(seeds)) != len(seeds) or not all(isinstance(s, int) and s >= 0 for s in seeds):
             raise ConfigError(f"--seeds: expected distinct integers ≥ 0, got {list(seeds)}")
@@ -71,7 +81,7 @@ class GridConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return {"base": self.base.to_dict(), "combos": list(self.combos), "merges": list(self.merges),
-                "seeds": list(self.seeds), "caches": self.caches}
+                "seeds": list(self.seeds), "caches": self.caches, "brn": self.brn}
 
 
 @dataclass(frozen=True)
@@ -91,7 +101,7 @@ def plan_runs(cfg: GridConfig) -> list[PlannedRun]:
         merges = (cfg.merges[0],) if combo == "brn" else cfg.merges
         for merge in merges:
             for seed in cfg.seeds:
-                name = f"brn-s{seed}" if combo == "brn" else f"{combo}-{merge}-s{seed}"
+                name = brn_run_name(seed) if combo == "brn" else f"{combo}-{merge}-s{seed}"
                 out.append(PlannedRun(name, combo, merge, seed))
     return out
 
@@ -101,8 +111,16 @@ def _run_config(cfg: GridConfig, planned: PlannedRun, root: Path, resume: bool, 
     train = dataclasses.replace(base.train, out=str(root / planned.name), seed=planned.seed, resume=resume,
                                 overwrite=overwrite)
     unused = {name: "" for name in ("mpn", "dpn", "mpn_cache", "dpn_cache") if not uses[name.split("_")[0]]}
+    brn: dict[str, str] = {}
+    if cfg.brn != "train" and planned.combo != "brn":       # this seed's BRN-only run of the grid
+        brn = {f"{cfg.brn}_brn": str(root / brn_run_name(planned.seed))}
     return dataclasses.replace(base, train=train, combo=planned.combo, merge=planned.merge, model=None, sources={},
-                               **unused)
+                               **unused, **brn)
+
+
+def brn_run_name(seed: int) -> str:
+    """The directory name of a grid's BRN-only run of ``seed``."""
+    return f"brn-s{seed}"
 
 
 # ---- the record --------------------------------------------------------------------------------------
@@ -182,6 +200,7 @@ class _Grid:
         self.root = Path(cfg.base.train.out)
         self.planned = plan_runs(cfg)
         self.entries: dict[str, dict[str, Any]] = {}
+        self.brn_caches: dict[str, dict[str, Any]] = {}     # BRN-only run → its η cache (brn="freeze")
 
     def prepare(self) -> dict[str, Any]:
         """The grid directory: new, or (``--resume``) one whose grid.json holds this very grid."""
@@ -223,6 +242,8 @@ class _Grid:
 
     def write(self, doc: dict[str, Any]) -> None:
         doc["runs"] = [self.entries[p.name] for p in self.planned]
+        if self.brn_caches:
+            doc.setdefault("caches", {})["brn"] = dict(sorted(self.brn_caches.items()))
         doc["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         write_json_atomic(self.root / GRID_FILE, doc)
         (self.root / GRID_TABLE).write_text(format_grid(doc["runs"]) + "\n")
@@ -238,6 +259,12 @@ class _Grid:
             if self.progress is not None:
                 self.progress(run=i + 1, runs=len(self.planned), name=planned.name, **kw)
 
+        if cfg.freeze_brn:                      # η of this seed's BRN: cached once (incremental afterwards)
+            base = self.cfg.base
+            c = run_cache(CacheConfig(dataset=base.train.dataset, model="brn", checkpoint=cfg.freeze_brn,
+                                      which=base.which, dtype=base.cache_dtype, loader_workers=base.train.workers,
+                                      threads=base.train.threads))
+            self.brn_caches[Path(cfg.freeze_brn).name] = {"dir": c.cache_dir, "key": c.key, "plan": c.plan}
         try:
             run_apn(cfg, progress=report, on_step=self.on_step)
         except TrainingError as e:              # this run diverged: recorded, the grid goes on

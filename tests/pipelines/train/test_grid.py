@@ -65,3 +65,27 @@ def test_a_grid_trains_end_to_end_and_a_killed_one_resumes(policy_sources, tmp_p
     assert len(table) == 2 + 3 and table[2].startswith("| brn-s7 | brn | — | 7 | done | 9 |")
     assert "cannot resume the grid with a changed config" in str(pytest.raises(
         Exception, run_grid, GridConfig(base=cfg.base, combos=("brn",), merges=("conv",), seeds=(7,))).value)
+
+
+@pytest.mark.parametrize("mode", ["freeze", "init"])
+def test_grid_brn_modes_take_each_seeds_brn_only_run(policy_sources, tmp_path: Path, mode: str) -> None:
+    out = tmp_path / "grid"
+    base = TrainAPNConfig(train=apn_options(policy_sources.dataset, out, max_steps=2), dpn=str(policy_sources.dpn),
+                          brn=tiny_brn(), apn=tiny_apn())
+    summary = run_grid(GridConfig(base=base, combos=("brn", "dpn+brn"), merges=("conv",), seeds=(3,), brn=mode))
+    assert [r["status"] for r in summary.runs] == ["done", "done"]
+    sources = json.loads((out / "dpn+brn-conv-s3" / "config.json").read_text())["config"]["sources"]
+    assert sources["brn"]["mode"] == ("frozen" if mode == "freeze" else "init")
+    assert Path(sources["brn"]["run"]).name == "brn-s3"
+    doc = json.loads((out / GRID_FILE).read_text())
+    assert ("brn" in doc["caches"]) == (mode == "freeze") and doc["config"]["brn"] == mode
+
+
+def test_grid_brn_modes_need_the_brn_only_runs() -> None:
+    from datakit.errors import ConfigError
+
+    base = TrainAPNConfig(train=apn_options(Path("ds"), Path("grid")))
+    with pytest.raises(ConfigError, match="--brn freeze: takes each seed's BRN-only run of this grid"):
+        GridConfig(base=base, combos=("dpn+brn",), brn="freeze")
+    with pytest.raises(ConfigError, match="--brn: expected one of train, init, freeze"):
+        GridConfig(base=base, brn="warm")
