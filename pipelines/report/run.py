@@ -12,8 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
-from datakit.errors import InputNotFoundError, OutputNotWritableError
-from datakit.outputs import check_apart, refuse_foreign
+from datakit.errors import ConfigError, InputNotFoundError, OutputNotWritableError
+from datakit.outputs import refuse_foreign
 from pipelines.report.config import ReportConfig
 from pipelines.report.html import GENERATOR, external_references, json_script, page
 from pipelines.report.section import Fragment, Section
@@ -65,7 +65,10 @@ def render_report(cfg: ReportConfig, sections: Sequence[Section] = SECTIONS) -> 
 
 
 def _check_output(cfg: ReportConfig) -> None:
-    check_apart(cfg.out, {"the report's input": cfg.root})
+    # The page may be written inside DIR (a study writes STUDY/report.html): no section reads an .html file,
+    # and an existing file is replaced only when it is a datakit report; DIR itself is never the output.
+    if cfg.out.resolve() == cfg.root.resolve():
+        raise ConfigError(f"--out {cfg.out} is DIR itself; give the report's file name, e.g. report.html")
     if cfg.out.is_dir():
         raise OutputNotWritableError(f"--out {cfg.out} is a folder; give the report's file name, e.g. report.html")
     if cfg.out.exists():

@@ -123,8 +123,10 @@ def test_nothing_to_report(tmp_path: Path) -> None:
 
 
 def test_outputs_are_guarded(study_copy: Path, tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="lies inside the report's input"):
-        run(ReportConfig(root=study_copy, out=study_copy / "report.html"))
+    inside = run(ReportConfig(root=study_copy, out=study_copy / "report.html", sample_frames=0))   # as a study does
+    again = run(ReportConfig(root=study_copy, out=study_copy / "report.html", sample_frames=0))    # reads no .html
+    assert inside.bytes == again.bytes and (study_copy / "report.html").read_bytes()
+    (study_copy / "report.html").unlink()
     foreign = tmp_path / "notes.html"
     foreign.write_text("<html>my notes</html>")
     with pytest.raises(OutputNotWritableError, match="refusing to replace notes.html with the report"):

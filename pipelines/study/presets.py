@@ -1,0 +1,102 @@
+"""The study's presets: how big each stage is, from a seconds-long test to the paper's protocol.
+
+Every preset documents its image size, frames, epochs and routes (``docs/study.md`` lists them in a
+table). ``micro`` is what the test suite runs; ``tiny`` is ``make demo`` (the whole pipeline on 2 cores
+in at most 10 minutes); ``small`` is an evening on a workstation; ``paper`` is the paper's protocol
+(256 px, 100 epochs, 15 routes of 0.65 km with 20 vehicles and 20 pedestrians, 3 seeds) and wants a GPU.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+from datakit.errors import ConfigError
+
+__all__ = ["Preset", "PRESETS", "preset"]
+
+
+@dataclass(frozen=True)
+class Preset:
+    """The sizes of one study."""
+
+    name: str
+    description: str
+    # data (synthetic town; unused with --dataset)
+    episodes: int                      # training episodes (their towns and weathers: the training ones)
+    frames: int                        # frames per episode (10 Hz)
+    camera_px: int                     # px, the logged camera side
+    towns: int                         # training town layouts
+    turn_bias: float                   # [0, 1): routes turn more (docs/synth.md)
+    steer_noise: float                 # 1/s steering perturbations (recovery data)
+    vehicles: int                      # traffic around the ego while logging
+    val_fraction: float                # share of episodes held out for validation
+    # networks and training
+    size: int                          # px the networks read (gray, square)
+    history: int                       # MPN window (frames)
+    frame_skip: int                    # logged frames between window frames
+    perception_epochs: int             # MPN and DPN epochs
+    perception_steps: int              # cap on their optimiser steps (0: none)
+    policy_epochs: int                 # train-apn epochs
+    policy_steps: int                  # cap on their optimiser steps (0: none)
+    batch_size: int                    # windows per step (perception); the policy uses 2×
+    narrow_brn: bool                   # a narrow BRN (stem 16, widths 32..256) instead of the paper's
+    grid_brn: str                      # train | init | freeze: the BRN of the MPN/DPN runs (docs/training.md)
+    combos: tuple[str, ...]            # combinations trained (the BRN alone is always one of them)
+    merges: tuple[str, ...]            # merges of every combination with more than one embedding
+    seeds: int                         # training seeds per cell (1337, 1338, …)
+    # evaluation
+    routes: int                        # closed-loop routes per policy (paper: 15)
+    route_length_m: float              # m, at least (paper: ≈ 650)
+    traffic: int                       # vehicles and pedestrians each (paper: 20 and 20)
+    max_frames: int                    # cap on the steps of a route (0: the time budget alone)
+    ablate_windows: int                # validation windows ablated (0: all)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["combos"], d["merges"] = list(self.combos), list(self.merges)
+        return d
+
+
+_ALL = ("brn", "mpn+brn", "dpn+brn", "mpn+dpn+brn")
+
+PRESETS: dict[str, Preset] = {p.name: p for p in (
+    Preset("micro", "the test suite: every stage for a few seconds each, numbers meaningless",
+           episodes=3, frames=30, camera_px=32, towns=1, turn_bias=0.5, steer_noise=0.0, vehicles=2,
+           val_fraction=0.34, size=32, history=2, frame_skip=1, perception_epochs=1, perception_steps=2,
+           policy_epochs=1, policy_steps=2, batch_size=8, narrow_brn=True, grid_brn="freeze",
+           combos=("brn", "mpn+dpn+brn"), merges=("conv",), seeds=1, routes=1, route_length_m=120.0, traffic=2,
+           max_frames=60, ablate_windows=16),
+    Preset("tiny", "make demo: the whole pipeline on 2 CPU cores in ≤ 10 minutes; a smoke test of the method",
+           episodes=10, frames=160, camera_px=64, towns=2, turn_bias=0.6, steer_noise=0.3, vehicles=4,
+           val_fraction=0.2, size=64, history=3, frame_skip=2, perception_epochs=2, perception_steps=120,
+           policy_epochs=4, policy_steps=0, batch_size=32, narrow_brn=True, grid_brn="freeze",
+           combos=_ALL, merges=("conv", "convex"), seeds=1, routes=3, route_length_m=250.0, traffic=8,
+           max_frames=900, ablate_windows=0),
+    Preset("small", "a workstation evening: 128 px, three seeds, 10 routes of 0.65 km",
+           episodes=60, frames=400, camera_px=128, towns=3, turn_bias=0.6, steer_noise=0.3, vehicles=6,
+           val_fraction=0.15, size=128, history=4, frame_skip=2, perception_epochs=20, perception_steps=0,
+           policy_epochs=20, policy_steps=0, batch_size=64, narrow_brn=False, grid_brn="init",
+           combos=_ALL, merges=("conv", "convex", "stack", "attention"), seeds=3, routes=10, route_length_m=650.0,
+           traffic=20, max_frames=0, ablate_windows=0),
+    Preset("paper", "the paper's protocol: 256 px, 100 epochs, 15 routes of 0.65 km, 20 + 20 actors (wants a GPU)",
+           episodes=300, frames=1000, camera_px=256, towns=4, turn_bias=0.5, steer_noise=0.3, vehicles=6,
+           val_fraction=0.1, size=256, history=4, frame_skip=4, perception_epochs=100, perception_steps=0,
+           policy_epochs=100, policy_steps=0, batch_size=64, narrow_brn=False, grid_brn="train",
+           combos=_ALL, merges=("conv", "convex", "stack", "attention"), seeds=3, routes=15, route_length_m=650.0,
+           traffic=20, max_frames=0, ablate_windows=0),
+)}
+
+
+def preset(name: str, seeds: int | None = None) -> Preset:
+    """The preset ``name``, with ``seeds`` training seeds per cell when given.
+
+    Raises:
+        ConfigError: an unknown preset or a seed count below 1.
+    """
+    if name not in PRESETS:
+        raise ConfigError(f"--preset: expected one of {', '.join(PRESETS)}, got {name!r}")
+    if seeds is not None and (not isinstance(seeds, int) or isinstance(seeds, bool) or seeds < 1):
+        raise ConfigError(f"--seeds: expected a count ≥ 1, got {seeds!r}")
+    p = PRESETS[name]
+    return p if seeds is None else replace(p, seeds=seeds)
