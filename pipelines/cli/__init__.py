@@ -15,6 +15,7 @@ from pipelines.cli.cache import app as cache_app
 from pipelines.cli.evaluate import app as evaluate_app
 from pipelines.cli.models import app as models_app
 from pipelines.cli.report import app as report_app
+from pipelines.cli.study import app as study_app
 from pipelines.cli.train import app as train_app
 
 __all__ = ["app", "main"]
@@ -32,6 +33,7 @@ app.add_typer(report_app)
 app.add_typer(train_app)
 app.add_typer(cache_app)
 app.add_typer(evaluate_app)
+app.add_typer(study_app)
 
 
 @app.callback()

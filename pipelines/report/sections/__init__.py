@@ -5,15 +5,15 @@ To add a section, write ``pipelines/report/sections/<name>.py`` defining ``SECTI
 """
 
 from pipelines.report.section import Section
-from pipelines.report.sections import closed_loop, dataset, provenance
+from pipelines.report.sections import ablation, closed_loop, dataset, grid, provenance, training
 
 __all__ = ["SECTIONS"]
 
 SECTIONS: tuple[Section, ...] = (
     dataset.SECTION,          # counts, class balance, quarantine, sample frames (index.json)
-    # training curves of every run: with the training stage (metrics.jsonl)
-    # the grid table, combination × merge: with the study
+    training.SECTION,         # every run, its final/best validation and curves (config.json + summary.json)
+    grid.SECTION,             # the headline table, combination × merge over routes × seeds (study results.json)
     closed_loop.SECTION,      # results per policy, every run (route.json + events.jsonl)
-    # ablation table and plots: with the ablation stage
+    ablation.SECTION,         # Table V and the along-path plots (ablation-<split>.json)
     provenance.SECTION,       # versions, config hashes, seeds, cache keys, penalty table (always)
 )

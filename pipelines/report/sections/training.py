@@ -1,0 +1,66 @@
+"""The training section: every run under DIR — its stage, steps, final and best validation — and its curves.
+
+Inputs: run directories (``config.json`` with the ``datakit-run`` marker and a ``summary.json``) under DIR; the
+curves are the runs' own ``curves.png`` (redrawn by the training core after every validation).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from pipelines.common.rundir import RUN_FORMAT
+from pipelines.report.config import ReportConfig
+from pipelines.report.figures import PNG_SIGNATURE, png_img
+from pipelines.report.html import Raw, details, table
+from pipelines.report.section import Fragment, Section, find_dirs_with
+
+__all__ = ["SECTION"]
+
+_METRICS = ("total", "w10_l1", "pred_msssim", "copy_msssim", "miou", "lead_acc", "light_acc")
+
+
+def _detect(root: Path) -> list[Path] | None:
+    runs = []
+    for d in find_dirs_with(root, "summary.json"):
+        try:
+            doc = json.loads((d / "config.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(doc, dict) and doc.get("format") == RUN_FORMAT:
+            runs.append(d)
+    return runs or None
+
+
+def _val(summary: dict[str, Any], which: str) -> dict[str, Any]:
+    v = summary.get(which) or {}
+    return v.get("val") or v.get("metrics") or {}
+
+
+def _num(v: Any) -> str:
+    return "–" if not isinstance(v, (int, float)) or isinstance(v, bool) else f"{v:.4g}"
+
+
+def _render(runs: list[Path], cfg: ReportConfig) -> Fragment:
+    rows, data, figures = [], [], []
+    for d in runs:
+        summary = json.loads((d / "summary.json").read_text())
+        stage = json.loads((d / "config.json").read_text()).get("stage", "?")
+        final, best = _val(summary, "final"), _val(summary, "best")
+        b = summary.get("best") or {}
+        rows.append((cfg.rel(d), stage, summary.get("steps"), summary.get("stopped", ""),
+                     *(_num(final.get(m)) for m in ("total", "w10_l1")), _num(b.get("step")), _num(b.get("val_loss"))))
+        data.append({"run": cfg.rel(d), "stage": stage, "steps": summary.get("steps"),
+                     "final": {m: final.get(m) for m in _METRICS if m in final},
+                     "best": {m: best.get(m) for m in _METRICS if m in best}})
+        curves = d / "curves.png"
+        if curves.is_file() and curves.read_bytes()[:8] == PNG_SIGNATURE:
+            figures.append(details(f"{cfg.rel(d)} ({stage})", png_img(curves.read_bytes(), f"curves of {cfg.rel(d)}")))
+    html = table(["run", "stage", "steps", "stopped", "final val loss", "final w10 L1", "best step", "best val loss"],
+                 rows, id="training-runs", numeric=[2, 4, 5, 6, 7],
+                 caption="every run under DIR; the final and the best validation (lowest loss) of each")
+    return Fragment(html=html + Raw("".join(figures)), data=data)
+
+
+SECTION = Section(name="training", title="Training", detect=_detect, render=_render)

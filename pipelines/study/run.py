@@ -1,0 +1,310 @@
+"""``datakit study``: the whole paper in one command, resumable at stage granularity (``docs/study.md``).
+
+Stages, in order (each one the library function its own command calls, so a study is exactly the
+commands a user would type, with the preset's sizes)::
+
+    synth      STUDY/raw/                    training towns and weathers (the evaluation town and weather
+                                             are held out by the synthetic town itself)
+    ingest     STUDY/dataset/                (or --dataset DS: an existing dataset, e.g. ingested CARLA logs)
+    train-mpn  STUDY/runs/mpn/               KARNet
+    train-dpn  STUDY/runs/dpn/               segmentation, lead distance, light (lead + light without seg)
+    grid       STUDY/runs/policies/          every combination × merge × seed (the BRN alone once per seed),
+                                             the MPN/DPN caches computed once first (datakit train-apn --grid)
+    evaluate   RUN/eval-val.json             open-loop metrics of every policy run
+    drive      STUDY/drive/                  closed loop of every policy run and the baselines on the held-out
+                                             town's routes (skipped with --dataset: it needs the CARLA agent)
+    ablate     RUN/ablation-val.*            Table V of every MPN+DPN+BRN conv run
+    results    STUDY/results.json            the headline table: each cell over routes × seeds, the paper beside
+    report     STUDY/report.html             everything, in one self-contained page
+
+``STUDY/study.json`` records the preset and each stage's state. A rerun skips the finished stages and
+resumes the unfinished one with that stage's own resume (ingest's journal, the training core's exact
+resume, the grid, the cache's shards, the drive's route directories); a rerun with another preset or
+other options is refused with the differences.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from datakit.errors import ConfigError, OutputNotWritableError
+from datakit.outputs import check_apart
+from pipelines.study.presets import Preset, preset
+
+__all__ = ["STUDY_FORMAT", "STAGES", "StudyConfig", "StudySummary", "run", "SEED0"]
+
+STUDY_FORMAT = "datakit-study"
+STUDY_FILE = "study.json"
+STAGES: tuple[str, ...] = ("synth", "ingest", "train-mpn", "train-dpn", "grid", "evaluate", "drive", "ablate",
+                           "results", "report")
+SEED0 = 1337                     # the first training seed (the authors'); a study's seeds are SEED0, SEED0 + 1, …
+_RUNTIME = ("workers", "device", "threads", "progress")     # may change between a run and its resume
+
+
+@dataclass
+class StudyConfig:
+    """Options of ``datakit study``."""
+
+    out: str = ""                      # the study folder
+    preset: str = "tiny"               # micro | tiny | small | paper (pipelines.study.presets)
+    seeds: int | None = None           # training seeds per cell (None: the preset's)
+    dataset: str = ""                  # an existing dataset instead of the synthetic town ("" → synthesise)
+    workers: int = 2                   # processes for synth/ingest/drive, loader workers for training
+    device: str = "auto"               # training device: auto | cpu | cuda
+    threads: int = 1                   # torch intra-op threads per process
+    eval_seed: int = 0                 # seed of the closed-loop route set
+
+    def __post_init__(self) -> None:
+        self.out, self.dataset = str(self.out), str(self.dataset or "")
+        if not self.out:
+            raise ConfigError("--out: give the study folder")
+        self.sizes                                         # validates preset and seeds
+        for name, low in (("workers", 1), ("threads", 0), ("eval_seed", 0)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer ≥ {low}, got {value!r}")
+        if self.dataset:
+            check_apart(Path(self.out), {"the dataset": Path(self.dataset)})
+
+    @property
+    def sizes(self) -> Preset:
+        return preset(self.preset, self.seeds)
+
+    @property
+    def root(self) -> Path:
+        return Path(self.out)
+
+    @property
+    def dataset_dir(self) -> Path:
+        return Path(self.dataset) if self.dataset else self.root / "dataset"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**dataclasses.asdict(self), "sizes": self.sizes.to_dict()}
+
+
+@dataclass
+class StudySummary:
+    """What the study did; ``line()`` is the command's last line."""
+
+    out: str
+    stages: dict[str, dict[str, Any]]
+    seconds: float
+    report: str = ""
+    skipped: list[str] = field(default_factory=list)       # stages finished before this invocation
+
+    def line(self) -> str:
+        done = sum(1 for s in self.stages.values() if s["status"] in ("done", "skipped"))
+        return (f"study: {done} of {len(self.stages)} stages ({len(self.skipped)} finished before) in "
+                f"{self.seconds:,.0f} s → {self.report or self.out}")
+
+
+Progress = Callable[..., None]       # progress(stage=, index=, stages=, **the stage's own progress fields)
+
+
+class _Study:
+    def __init__(self, cfg: StudyConfig, progress: Progress | None) -> None:
+        self.cfg, self.p, self.progress = cfg, cfg.sizes, progress
+        self.root = cfg.root
+        self.runs = self.root / "runs"
+        self.policies = self.runs / "policies"
+        self.drive_dir = self.root / "drive"
+        self.doc: dict[str, Any] = {}
+
+    # ---- the record ------------------------------------------------------------------------------------
+
+    def open(self) -> None:
+        path = self.root / STUDY_FILE
+        now = self.cfg.to_dict()
+        if path.exists():
+            saved = json.loads(path.read_text())
+            if not isinstance(saved, dict) or saved.get("format") != STUDY_FORMAT:
+                raise OutputNotWritableError(f"{path}: not a datakit study record; choose another --out")
+            old = {k: v for k, v in saved["config"].items() if k not in _RUNTIME}
+            new = {k: v for k, v in now.items() if k not in _RUNTIME}
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+            if diff:
+                raise ConfigError(f"{self.root}: holds a study with other options ({', '.join(diff)}); rerun it "
+                                  f"with the same options to continue, or choose another --out")
+            self.doc = saved
+            self.doc["config"] = now
+        else:
+            if self.root.exists() and any(self.root.iterdir()):
+                raise OutputNotWritableError(f"--out {self.root}: not empty and holds no {STUDY_FILE}; choose an "
+                                             f"empty or new folder")
+            self.root.mkdir(parents=True, exist_ok=True)
+            self.doc = {"format": STUDY_FORMAT, "version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                        "config": now, "stages": {s: {"status": "planned"} for s in STAGES}}
+        self.write()
+
+    def write(self) -> None:
+        from pipelines.common.rundir import write_json_atomic
+
+        self.doc["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        write_json_atomic(self.root / STUDY_FILE, self.doc)
+
+    # ---- the stages ------------------------------------------------------------------------------------
+
+    def seeds(self) -> tuple[int, ...]:
+        return tuple(SEED0 + i for i in range(self.p.seeds))
+
+    def train_options(self, out: Path, epochs: int, steps: int, batch: int, lr: float, **kw: Any) -> Any:
+        from pipelines.train.config import TrainConfig
+
+        resume = (out / "latest").exists()
+        return TrainConfig(dataset=str(self.cfg.dataset_dir), out=str(out), size=self.p.size, epochs=epochs,
+                           max_steps=steps, batch_size=batch, lr=lr, workers=min(self.cfg.workers, 2),
+                           threads=self.cfg.threads, device=self.cfg.device, keep=2, resume=resume,
+                           overwrite=out.exists() and not resume, **kw)
+
+    def synth(self) -> str:
+        from datakit.synth import SynthConfig, synthesize
+
+        if self.cfg.dataset:
+            return "skipped: --dataset given"
+        p, raw = self.p, self.root / "raw"
+        s = synthesize(SynthConfig(out=raw, episodes=p.episodes, frames=p.frames, size=p.camera_px, seed=0,
+                                   towns=p.towns, turn_bias=p.turn_bias, steer_noise=p.steer_noise,
+                                   vehicles=p.vehicles, workers=self.cfg.workers, overwrite=True))
+        return s.line()
+
+    def ingest(self) -> str:
+        from datakit.ingest import IngestConfig, ingest
+
+        if self.cfg.dataset:
+            return "skipped: --dataset given"
+        out = self.root / "dataset"
+        journal = out / ".ingest-journal.jsonl"
+        s = ingest(IngestConfig(raw=self.root / "raw", out=out, workers=self.cfg.workers,
+                                val_fraction=self.p.val_fraction, resume=journal.exists(),
+                                overwrite=(out / "index.json").exists() and not journal.exists()))
+        return s.line()
+
+    def train_mpn(self) -> str:
+        from pipelines.train.mpn import TrainMPNConfig, run as run_mpn
+
+        p = self.p
+        train = self.train_options(self.runs / "mpn", p.perception_epochs, p.perception_steps, p.batch_size, 1e-3)
+        return run_mpn(TrainMPNConfig(train=train, history=p.history, frame_skip=p.frame_skip)).line()
+
+    def train_dpn(self) -> str:
+        from datakit.store.index import load_index
+        from pipelines.train.dpn import TrainDPNConfig, run as run_dpn
+
+        p = self.p
+        missing = {m for e in load_index(self.cfg.dataset_dir)["episodes"].values() for m in e.get("missing") or []}
+        heads = ("lead", "light") if "seg_front" in missing else ("seg", "lead", "light")
+        train = self.train_options(self.runs / "dpn", p.perception_epochs, p.perception_steps, p.batch_size, 1e-3)
+        return run_dpn(TrainDPNConfig(train=train, heads=heads)).line()
+
+    def grid(self) -> str:
+        from models import APNConfig, BRNConfig
+        from pipelines.train.apn import TrainAPNConfig
+        from pipelines.train.grid import GridConfig, run as run_grid
+
+        p = self.p
+        resume = (self.policies / "grid.json").exists()
+        train = self.train_options(self.policies, p.policy_epochs, p.policy_steps, 2 * p.batch_size, 1e-4)
+        train = dataclasses.replace(train, resume=resume, overwrite=False)
+        brn = BRNConfig(stem_channels=16, widths=(32, 64, 128, 256)) if p.narrow_brn else None
+        base = TrainAPNConfig(train=train, mpn=str(self.runs / "mpn"), dpn=str(self.runs / "dpn"), brn=brn,
+                              apn=APNConfig(speed_head=True), frame_skip=p.frame_skip)
+        s = run_grid(GridConfig(base=base, combos=p.combos, merges=p.merges, seeds=self.seeds(), brn=p.grid_brn))
+        failed = [r["name"] for r in s.runs if r["status"] != "done"]
+        return s.line() + (f"; not finished: {', '.join(failed)}" if failed else "")
+
+    def policy_runs(self) -> list[Path]:
+        """Every planned policy run of the grid, in grid order (failed ones included: they are reported)."""
+        doc = json.loads((self.policies / "grid.json").read_text())
+        return [self.policies / r["dir"] for r in doc["runs"]]
+
+    def evaluate(self) -> str:
+        from pipelines.evaluate.openloop import EvaluateConfig, evaluate
+
+        done = 0
+        for run in self.policy_runs():
+            if (run / "summary.json").exists() and not (run / "eval-val.json").exists():
+                evaluate(EvaluateConfig(run=str(run), workers=min(self.cfg.workers, 2), threads=self.cfg.threads,
+                                        device=self.cfg.device))
+            done += (run / "eval-val.json").exists()
+        return f"open-loop metrics of {done} runs"
+
+    def drive(self) -> str:
+        from pipelines.evaluate.drive import DriveConfig, run as run_drive
+
+        if self.cfg.dataset:
+            return ("skipped: closed-loop driving needs the synthetic town the policy was trained in, or the "
+                    "CARLA agent for a CARLA dataset (docs/carla.md)")
+        p, driven = self.p, 0
+        for i, run in enumerate(self.policy_runs()):
+            if not (run / "summary.json").exists():
+                continue
+            run_drive(DriveConfig(run=str(run), out=str(self.drive_dir), routes=p.routes, seed=self.cfg.eval_seed,
+                                  route_length_m=p.route_length_m, vehicles=p.traffic, pedestrians=p.traffic,
+                                  max_frames=p.max_frames, workers=min(self.cfg.workers, 2),
+                                  batch=min(p.routes, 8), record=i == 0, baselines=True, name=run.name))
+            driven += 1
+        return f"{driven} policies × {p.routes} routes and the baselines → {self.drive_dir}"
+
+    def ablate(self) -> str:
+        from pipelines.evaluate.ablation import AblateConfig, run as run_ablate
+
+        done = []
+        for run in self.policy_runs():
+            full = run.name.startswith("mpn+dpn+brn-conv-")
+            if full and (run / "summary.json").exists() and not (run / "ablation-val.json").exists():
+                run_ablate(AblateConfig(run=str(run), max_windows=self.p.ablate_windows, device=self.cfg.device,
+                                        workers=min(self.cfg.workers, 2)))
+            if full and (run / "ablation-val.json").exists():
+                done.append(run.name)
+        return f"Table V of {len(done)} runs" if done else "skipped: no MPN+DPN+BRN conv run finished"
+
+    def results(self) -> str:
+        from pipelines.study.results import write_results
+
+        return write_results(self.root, self.policies, self.drive_dir if self.drive_dir.exists() else None)
+
+    def report(self) -> str:
+        from pipelines.report import ReportConfig
+        from pipelines.report import run as run_report
+
+        s = run_report(ReportConfig(root=self.root, out=self.root / "report.html", sample_frames=4))
+        self.doc["report"] = str(s.out)
+        return f"{s.out} ({s.bytes:,} bytes; sections {', '.join(s.sections)})"
+
+    # ---- the loop --------------------------------------------------------------------------------------
+
+    def run(self) -> StudySummary:
+        t0 = time.perf_counter()
+        self.open()
+        skipped = [s for s in STAGES if self.doc["stages"][s]["status"] == "done"]
+        for i, stage in enumerate(STAGES):
+            state = self.doc["stages"][stage]
+            if state["status"] == "done":
+                continue
+            if self.progress is not None:
+                self.progress(stage=stage, index=i, stages=len(STAGES))
+            state.update(status="running", started=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+            self.write()
+            s0 = time.perf_counter()
+            note = getattr(self, stage.replace("-", "_"))()       # an error leaves the stage "running": resumable
+            state.update(status="done", seconds=round(time.perf_counter() - s0, 1) + state.get("seconds", 0.0),
+                         note=note)
+            self.write()
+        return StudySummary(out=str(self.root), stages=self.doc["stages"], seconds=round(time.perf_counter() - t0, 1),
+                            report=self.doc.get("report", ""), skipped=skipped)
+
+
+def run(cfg: StudyConfig, progress: Progress | None = None) -> StudySummary:
+    """Run (or continue) the study in ``cfg.out``.
+
+    Raises:
+        ConfigError: bad options, or a study folder that holds a study with other options.
+        OutputNotWritableError: ``--out`` holds files of no study.
+        (any stage's own errors, with the stage left "running" in study.json for a rerun to resume)
+    """
+    return _Study(cfg, progress).run()
