@@ -14,8 +14,9 @@ does the same work.
 - ``batched_speedup``: K = 8 against one route at a time (K = 1), at 64 px (target ≥ 3), wall clock;
   ``batched_speedup_cpu`` the same per CPU-second (what other jobs on the machine disturb less);
 - ``workers_speedup``: ``datakit drive`` with 2 worker processes against 1 on twice the routes with the same
-  K (so both do the same work, in full batches), wall clock, worker start-up included (target ≥ 1.7; needs
-  two free cores: see ``load_average``);
+  K (so both do the same work, in full batches), wall clock, the workers' start included but not the fork
+  server's (once per process, ``first_drive_with_workers_s``) (target ≥ 1.7; needs two free cores: see
+  ``load_average``);
 - ``forward_ms_per_route``: the ensemble alone, CPU ms per route of a forward at K = 1 and K = 8 — its ratio
   bounds what batching can give;
 - ``profile_ms_per_route_step``: one step of K = 8 routes at 64 px split into render, JPEG encode, decode
@@ -194,9 +195,12 @@ def main() -> None:
         # K = routes / 4: one worker drives four full waves, each of two workers two (the same K, the same work)
         batch = max(1, (2 * routes) // 4)
         t1 = _workers(runs[64], 2 * routes, steps, 1, batch, root / "w1")
+        # the fork server starts once per process (torch import, the held-out town): paid by the first drive
+        # with workers, measured here on 2 routes × 5 steps, then excluded from the comparison
+        t_start = _workers(runs[64], 2, 5, 2, 1, root / "w0")
         t2 = _workers(runs[64], 2 * routes, steps, 2, batch, root / "w2")
         res["workers"] = {"one_s": round(t1, 2), "two_s": round(t2, 2), "routes": 2 * routes, "steps": steps,
-                          "batch": batch}
+                          "batch": batch, "first_drive_with_workers_s": round(t_start, 2)}
         res["workers_speedup"] = round(t1 / t2, 2)
         res["forward_ms_per_route"] = {f"px{size}": _forward_only(run_dir) for size, run_dir in runs.items()}
         res["profile_ms_per_route_step"] = _profile(runs[64], scenarios, max(10, steps // 3))
