@@ -37,8 +37,8 @@ def report(study: Path, tmp_path_factory: pytest.TempPathFactory) -> str:
 
 
 def test_registry_order_and_names() -> None:
-    assert [s.name for s in SECTIONS] == ["dataset", "closed-loop", "provenance"]
-    assert [s.always for s in SECTIONS] == [False, False, True]
+    assert [s.name for s in SECTIONS] == ["dataset", "training", "grid", "closed-loop", "ablation", "provenance"]
+    assert [s.always for s in SECTIONS] == [False] * 5 + [True]
 
 
 def test_study_report_is_self_contained(report: str) -> None:
@@ -118,7 +118,7 @@ def test_dataset_alone_and_evaluation_alone(study: Path, tmp_path: Path) -> None
 def test_nothing_to_report(tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
     with pytest.raises(InputNotFoundError, match="empty: nothing to report: no section found its inputs "
-                                                 "\\(dataset, closed-loop\\)"):
+                                                 "\\(dataset, training, grid, closed-loop, ablation\\)"):
         run(ReportConfig(root=tmp_path / "empty", out=tmp_path / "r.html"))
 
 
