@@ -1,0 +1,80 @@
+"""datakit study: the micro preset runs every stage end to end, a killed study continues, options are fixed."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from datakit.errors import ConfigError, DatakitError
+from pipelines.cli import app
+from pipelines.study import STAGES, StudyConfig, run
+from pipelines.study.presets import PRESETS
+
+
+class _Killed(DatakitError):
+    """Stands for a kill in the middle of a stage."""
+
+
+def test_presets_document_their_sizes() -> None:
+    assert list(PRESETS) == ["micro", "tiny", "small", "paper"]
+    paper = PRESETS["paper"]
+    assert (paper.size, paper.routes, paper.route_length_m, paper.traffic, paper.seeds) == (256, 15, 650.0, 20, 3)
+    with pytest.raises(ConfigError, match="--preset: expected one of micro, tiny, small, paper"):
+        StudyConfig(out="x", preset="huge")
+
+
+def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import pipelines.study.runner as runner
+
+    out = tmp_path / "study"
+    real_grid = runner._Study.grid
+
+    def killed_grid(self):                        # the grid stage dies after its caches and first run
+        raise _Killed("killed in the grid")
+    monkeypatch.setattr(runner._Study, "grid", killed_grid)
+    with pytest.raises(_Killed):
+        run(StudyConfig(out=str(out), preset="micro", workers=1))
+    doc = json.loads((out / "study.json").read_text())
+    assert [doc["stages"][s]["status"] for s in STAGES[:5]] == ["done"] * 4 + ["running"]
+    raw_time = (out / "raw").stat().st_mtime_ns
+    monkeypatch.setattr(runner._Study, "grid", real_grid)
+
+    summary = run(StudyConfig(out=str(out), preset="micro", workers=1))
+    assert summary.skipped == ["synth", "ingest", "train-mpn", "train-dpn"]        # not redone
+    assert (out / "raw").stat().st_mtime_ns == raw_time
+    assert all(s["status"] == "done" for s in summary.stages.values())
+    policies = out / "runs" / "policies"
+    assert json.loads((policies / "grid.json").read_text())["runs"][1]["name"] == "mpn+dpn+brn-conv-s1337"
+    assert (policies / "mpn+dpn+brn-conv-s1337" / "eval-val.json").exists()
+    assert (policies / "mpn+dpn+brn-conv-s1337" / "ablation-val.json").exists()
+    results = json.loads((out / "results.json").read_text())
+    cells = [r["cell"] for r in results["closed_loop"]["rows"]]
+    assert cells == ["autopilot", "straight", "brn", "mpn+dpn+brn · conv"]        # baselines first, every cell
+    assert results["closed_loop"]["rows"][3]["paper"]["rc_pct"] == 98.85
+    report = (out / "report.html").read_text()
+    for section in ("dataset", "training", "grid", "closed-loop", "ablation", "provenance"):
+        assert f'id="{section}"' in report
+    assert "http://" not in report and "https://" not in report
+
+    again = run(StudyConfig(out=str(out), preset="micro", workers=1))             # finished: nothing to do
+    assert again.skipped == list(STAGES)
+    with pytest.raises(ConfigError, match="holds a study with other options \\(preset, sizes\\)"):
+        run(StudyConfig(out=str(out), preset="tiny"))
+
+
+def test_study_from_an_existing_dataset_skips_driving(tiny_dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "study"
+    result = CliRunner().invoke(app, ["study", "--out", str(out), "--preset", "micro", "--dataset",
+                                      str(tiny_dataset), "-j", "1", "--no-progress"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads((out / "study.json").read_text())
+    assert doc["stages"]["synth"]["note"] == "skipped: --dataset given"
+    assert doc["stages"]["drive"]["note"].startswith("skipped: closed-loop driving needs")
+    assert json.loads((out / "results.json").read_text())["closed_loop"] is None
+    assert result.stdout.strip().splitlines()[-1].endswith(str(out / "report.html"))
+    inside = CliRunner().invoke(app, ["study", "--out", str(tiny_dataset / "study"), "--preset", "micro",
+                                      "--dataset", str(tiny_dataset)])
+    assert inside.exit_code == 1 and "lies inside the dataset" in inside.stderr
