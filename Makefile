@@ -1,4 +1,4 @@
-# Two entry points: `make demo` (synthesise → ingest → verify → render) and `make test`.
+# Two entry points: `make demo` (the whole study on the tiny preset, ending with the report's path) and `make test`.
 PYTHON ?= python3.11
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
@@ -18,7 +18,7 @@ $(VENV)/.installed: pyproject.toml
 venv: $(VENV)/.installed
 
 demo: venv
-	$(PY) -m pipelines.demo --out $(DEMO)
+	$(PY) -m pipelines.cli study --out $(DEMO) --preset tiny
 
 # The report's browser test (tests/pipelines/report/test_browser.py) needs Debian's chromium: installed here
 # when missing and this is root with apt-get; otherwise the rest runs and that test is skipped, saying why.

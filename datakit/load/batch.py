@@ -501,17 +501,15 @@ def fill_batches(jobs: Iterator[Job], plan: Plan, pool: BufferPool, worker: int,
 def attach_side(stream: Iterator[tuple[np.ndarray, dict[str, Any]]], plan: Plan) -> Iterator[dict[str, Any]]:
     """Stage: join each frame's vectors from every side store, by sample key → ``(B, L, D)``."""
     for rows, batch in stream:
-        if plan.side:
-            keys = [plan.key(int(r)) for r in rows.reshape(-1)]
-            for name, store in plan.side.items():
-                try:
-                    vectors = np.asarray(store.get(keys))
-                except MissingKeyError as e:
-                    raise MissingKeyError(f"side data {name!r}: {e}") from None
-                if vectors.ndim < 1 or len(vectors) != len(keys):
-                    raise LoaderError(f"side data {name!r}: get() returned shape {vectors.shape} "
-                                      f"for {len(keys)} keys")
-                batch[name] = np.ascontiguousarray(vectors.reshape(*rows.shape, -1))
+        flat = rows.reshape(-1)
+        for name, side in plan.side.items():         # RowSide bindings (datakit.load.side.bind_rows)
+            try:
+                vectors = np.asarray(side.take(flat))
+            except MissingKeyError as e:
+                raise MissingKeyError(f"side data {name!r}: {e}") from None
+            if vectors.ndim < 1 or len(vectors) != len(flat):
+                raise LoaderError(f"side data {name!r}: returned shape {vectors.shape} for {len(flat)} frames")
+            batch[name] = np.ascontiguousarray(vectors.reshape(*rows.shape, -1))
         yield batch
 
 

@@ -30,7 +30,7 @@ from datakit.load.batch import (BufferPool, FrameCache, Job, Members, Plan, atta
 from datakit.load.config import LoaderConfig
 from datakit.load.keys import FRAME, INDEX, KEY, MEASUREMENT_PREFIX, ROWS_N, SKIPPED, SLOT, TARGET_PREFIX
 from datakit.load.order import epoch_order
-from datakit.load.side import SideData
+from datakit.load.side import SideData, bind_rows
 from datakit.load.windows import WindowIndex, load_frame_table, member_offsets, select_windows
 from datakit.schema import JSON_MEMBER, SEG_MEMBER
 from datakit.store.index import FRAMES_FILE, INDEX_FILE, STATS_FILE, load_index
@@ -191,9 +191,16 @@ class Loader:
         clash = sorted(n for n in side if n in taken or n.startswith((MEASUREMENT_PREFIX, TARGET_PREFIX, "__")))
         if clash:
             raise ConfigError(f"side: name(s) {', '.join(clash)} clash with batch keys; rename them")
+        keys: list[str] = []
+
+        def keys_of_rows() -> list[str]:            # built once, shared by every store that binds rows
+            if not keys:
+                keys.extend(table.key(r) for r in range(len(table)))
+            return keys
+        bound = {name: bind_rows(store, keys_of_rows, table.key) for name, store in side.items()}
         self._plan = Plan(cfg=cfg, source=source, windows=windows, members=members,
                           widths=_measurement_widths(source, cfg.measurements), target_shapes={},
-                          side=side, rank=rank, world_size=world, files=ShardCache(source.open_shard))
+                          side=bound, rank=rank, world_size=world, files=ShardCache(source.open_shard))
         self._plan.target_shapes = target_shapes(self._plan) if len(table) else {}
         self._images = image_layout(self._plan) if len(table) and images else {}
         self._stream: _Stream | None = None

@@ -36,7 +36,7 @@ from datakit.errors import CacheCorruptError, ConfigError, InputNotFoundError, M
 from datakit.store.cachekey import VECTOR_DTYPES, base_key, cache_key, describe_changes
 from datakit.store.shards import PARTIAL_SUFFIX
 
-__all__ = [
+__all__ = ["BoundVectors", 
     "CACHE_FORMAT_NAME",
     "CACHE_DIR",
     "MARKER_FILE",
@@ -364,15 +364,20 @@ class VectorStore:
         if isinstance(g, int):
             raise MissingKeyError(f"{self.name} cache {self.cache_dir.name}: no vector for sample key "
                                   f"{keys[g]!r} ({len(self)} keys stored)")
-        grouped = np.empty((len(keys), self.fields[field]), self.dtype)   # (n, D), rows grouped by file
-        maps, rows = self._maps, g.rows
-        for number, start, end in g.runs:
+        return self._gather(g.order, g.rows, g.runs, field, dtype)
+
+    def _gather(self, order: np.ndarray, rows: np.ndarray, runs: list[tuple[int, int, int]], field: str,
+                dtype: Any) -> np.ndarray:
+        """Rows grouped by file (``runs``: (file, start, end)) gathered, then scattered back by ``order``."""
+        grouped = np.empty((len(rows), self.fields[field]), self.dtype)   # (n, D), rows grouped by file
+        maps = self._maps
+        for number, start, end in runs:
             m = maps.get((number, field))
             if m is None:
                 m = self._open(number, field)
             grouped[start:end] = m[rows[start:end]]
         out = np.empty_like(grouped, dtype=self.dtype if dtype is None else dtype)
-        out[g.order] = grouped                                        # back to key order
+        out[order] = grouped                                          # back to the caller's order
         return out
 
     def side(self, field: str, dtype: Any = None) -> "VectorField":
@@ -420,6 +425,35 @@ class VectorField:
     def get(self, keys: Sequence[str]) -> np.ndarray:
         """``(len(keys), D)`` vectors in key order; MissingKeyError naming an absent key."""
         return self.store.get(keys, self.field, self.dtype)
+
+    def bind(self, keys: Sequence[str]) -> "BoundVectors":
+        """Bound to the frame rows whose sample keys are ``keys`` (``datakit.load.side``): every key is
+        located once, so a batch costs one vectorised gather and no key lookup."""
+        return BoundVectors(self, keys)
+
+
+class BoundVectors:
+    """A :class:`VectorField` bound to a loader's frame rows: ``take(rows)`` → ``(len(rows), D)``."""
+
+    def __init__(self, field: VectorField, keys: Sequence[str]) -> None:
+        self.field, self.keys = field, keys
+        found, files, rows = field.store._index.locate(keys)          # (N,) each
+        self.found, self.files, self.rows = found, files.astype(np.int32), rows.astype(np.int64)
+
+    def take(self, rows: np.ndarray) -> np.ndarray:
+        rows = np.asarray(rows, np.int64)
+        ok = self.found[rows]
+        if not ok.all():
+            store = self.field.store
+            raise MissingKeyError(f"{store.name} cache {store.cache_dir.name}: no vector for sample key "
+                                  f"{self.keys[int(rows[int(np.argmin(ok))])]!r} ({len(store)} keys stored)")
+        files = self.files[rows]
+        order = np.argsort(files, kind="stable")                      # (n,) rows grouped by file
+        fs = files[order]
+        cuts = (np.flatnonzero(fs[1:] != fs[:-1]) + 1).tolist()
+        starts, ends = [0, *cuts], [*cuts, len(rows)]
+        runs = list(zip(fs[starts].tolist() if len(rows) else [], starts, ends))
+        return self.field.store._gather(order, self.rows[rows][order], runs, self.field.field, self.field.dtype)
 
 
 def find_caches(dataset: Path, name: str) -> list[Path]:

@@ -30,7 +30,7 @@ VIDEO_FILE = {"mp4": "front.mp4", "gif": "front.gif"}
 _EVENT_COLORS = {"collision": (40, 40, 230), "off_road": (0, 140, 255), "lane_invasion": (0, 215, 255),
                  "red_light": (200, 0, 200), "route_deviation": (160, 40, 120), "timeout": (0, 0, 0),
                  "blocked": (0, 0, 0)}          # BGR
-_MAX_SIDE = 900                                  # px, longest side of a top-down picture
+_MAX_SIDE = 720                                  # px, longest side of a top-down picture
 _MARGIN_M = 15.0                                 # m of map around the route
 
 

@@ -40,6 +40,8 @@ class Preset:
     policy_epochs: int                 # train-apn epochs
     policy_steps: int                  # cap on their optimiser steps (0: none)
     batch_size: int                    # windows per step (perception); the policy uses 2×
+    perception_lr: float               # MPN and DPN peak learning rate (authors: 1e-3)
+    policy_lr: float                   # train-apn peak learning rate (authors: 1e-4 over 100 epochs)
     narrow_brn: bool                   # a narrow BRN (stem 16, widths 32..256) instead of the paper's
     grid_brn: str                      # train | init | freeze: the BRN of the MPN/DPN runs (docs/training.md)
     combos: tuple[str, ...]            # combinations trained (the BRN alone is always one of them)
@@ -64,25 +66,29 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
     Preset("micro", "the test suite: every stage for a few seconds each, numbers meaningless",
            episodes=3, frames=30, camera_px=32, towns=1, turn_bias=0.5, steer_noise=0.0, vehicles=2,
            val_fraction=0.34, size=32, history=2, frame_skip=1, perception_epochs=1, perception_steps=2,
-           policy_epochs=1, policy_steps=2, batch_size=8, narrow_brn=True, grid_brn="freeze",
+           policy_epochs=1, policy_steps=2, batch_size=8, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
+           grid_brn="freeze",
            combos=("brn", "mpn+dpn+brn"), merges=("conv",), seeds=1, routes=1, route_length_m=120.0, traffic=2,
            max_frames=60, ablate_windows=16),
     Preset("tiny", "make demo: the whole pipeline on 2 CPU cores in ≤ 10 minutes; a smoke test of the method",
-           episodes=10, frames=160, camera_px=64, towns=2, turn_bias=0.6, steer_noise=0.3, vehicles=4,
-           val_fraction=0.2, size=64, history=3, frame_skip=2, perception_epochs=2, perception_steps=120,
-           policy_epochs=4, policy_steps=0, batch_size=32, narrow_brn=True, grid_brn="freeze",
+           episodes=16, frames=200, camera_px=64, towns=2, turn_bias=0.6, steer_noise=0.3, vehicles=4,
+           val_fraction=0.2, size=64, history=3, frame_skip=2, perception_epochs=3, perception_steps=150,
+           policy_epochs=20, policy_steps=0, batch_size=32, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
+           grid_brn="freeze",
            combos=_ALL, merges=("conv", "convex"), seeds=1, routes=3, route_length_m=250.0, traffic=8,
            max_frames=900, ablate_windows=0),
     Preset("small", "a workstation evening: 128 px, three seeds, 10 routes of 0.65 km",
            episodes=60, frames=400, camera_px=128, towns=3, turn_bias=0.6, steer_noise=0.3, vehicles=6,
            val_fraction=0.15, size=128, history=4, frame_skip=2, perception_epochs=20, perception_steps=0,
-           policy_epochs=20, policy_steps=0, batch_size=64, narrow_brn=False, grid_brn="init",
+           policy_epochs=20, policy_steps=0, batch_size=64, perception_lr=1e-3, policy_lr=3e-4, narrow_brn=False,
+           grid_brn="init",
            combos=_ALL, merges=("conv", "convex", "stack", "attention"), seeds=3, routes=10, route_length_m=650.0,
            traffic=20, max_frames=0, ablate_windows=0),
     Preset("paper", "the paper's protocol: 256 px, 100 epochs, 15 routes of 0.65 km, 20 + 20 actors (wants a GPU)",
            episodes=300, frames=1000, camera_px=256, towns=4, turn_bias=0.5, steer_noise=0.3, vehicles=6,
            val_fraction=0.1, size=256, history=4, frame_skip=4, perception_epochs=100, perception_steps=0,
-           policy_epochs=100, policy_steps=0, batch_size=64, narrow_brn=False, grid_brn="train",
+           policy_epochs=100, policy_steps=0, batch_size=64, perception_lr=1e-3, policy_lr=1e-4, narrow_brn=False,
+           grid_brn="train",
            combos=_ALL, merges=("conv", "convex", "stack", "attention"), seeds=3, routes=15, route_length_m=650.0,
            traffic=20, max_frames=0, ablate_windows=0),
 )}

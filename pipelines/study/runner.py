@@ -188,7 +188,8 @@ class _Study:
         from pipelines.train.mpn import TrainMPNConfig, run as run_mpn
 
         p = self.p
-        train = self.train_options(self.runs / "mpn", p.perception_epochs, p.perception_steps, p.batch_size, 1e-3)
+        train = self.train_options(self.runs / "mpn", p.perception_epochs, p.perception_steps, p.batch_size,
+                                   p.perception_lr)
         return run_mpn(TrainMPNConfig(train=train, history=p.history, frame_skip=p.frame_skip)).line()
 
     def train_dpn(self) -> str:
@@ -198,7 +199,8 @@ class _Study:
         p = self.p
         missing = {m for e in load_index(self.cfg.dataset_dir)["episodes"].values() for m in e.get("missing") or []}
         heads = ("lead", "light") if "seg_front" in missing else ("seg", "lead", "light")
-        train = self.train_options(self.runs / "dpn", p.perception_epochs, p.perception_steps, p.batch_size, 1e-3)
+        train = self.train_options(self.runs / "dpn", p.perception_epochs, p.perception_steps, p.batch_size,
+                                   p.perception_lr)
         return run_dpn(TrainDPNConfig(train=train, heads=heads)).line()
 
     def grid(self) -> str:
@@ -208,7 +210,7 @@ class _Study:
 
         p = self.p
         resume = (self.policies / "grid.json").exists()
-        train = self.train_options(self.policies, p.policy_epochs, p.policy_steps, 2 * p.batch_size, 1e-4)
+        train = self.train_options(self.policies, p.policy_epochs, p.policy_steps, 2 * p.batch_size, p.policy_lr)
         train = dataclasses.replace(train, resume=resume, overwrite=False)
         brn = BRNConfig(stem_channels=16, widths=(32, 64, 128, 256)) if p.narrow_brn else None
         base = TrainAPNConfig(train=train, mpn=str(self.runs / "mpn"), dpn=str(self.runs / "dpn"), brn=brn,

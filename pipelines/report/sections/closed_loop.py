@@ -18,7 +18,7 @@ from pipelines.evaluate import (LEADERBOARD_2X, PAPER_RESULTS, PLAN_FILE, TOPDOW
                                 read_route_logs)
 from pipelines.evaluate.metrics import ResultsTable
 from pipelines.report.config import ReportConfig
-from pipelines.report.figures import PNG_SIGNATURE, figure, figure_png, png_img
+from pipelines.report.figures import PNG_SIGNATURE, bgr_png, figure, figure_png, png_img
 from pipelines.report.html import Raw, esc, heading, note, table
 from pipelines.report.section import Fragment, Section, find_dirs_with
 
@@ -75,13 +75,28 @@ def _paper_table() -> str:
                          "not comparable one to one")
 
 
+_THUMB_PX = 360          # px, longest side of a route's top-down picture in the page (the file keeps its size)
+
+
 def _topdown(source: str | None) -> str:
     path = Path(source) / TOPDOWN_FILE if source else None
     if path is not None and path.is_file():
         data = path.read_bytes()
         if data.startswith(PNG_SIGNATURE):
-            return png_img(data, "top-down view of the route", cls="topdown")
+            return png_img(_thumbnail(data), "top-down view of the route", cls="topdown")
     return Raw('<span class="slot" data-slot="topdown"></span>')
+
+
+def _thumbnail(png: bytes) -> bytes:
+    """The picture shrunk to ``_THUMB_PX`` (area resampling; deterministic bytes): dozens of routes stay light."""
+    import cv2
+    import numpy as np
+
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    if img is None or max(img.shape[:2]) <= _THUMB_PX:
+        return png
+    k = _THUMB_PX / max(img.shape[:2])
+    return bgr_png(cv2.resize(img, None, fx=k, fy=k, interpolation=cv2.INTER_AREA))
 
 
 def _runs_table(runs: list[RouteMetrics]) -> str:

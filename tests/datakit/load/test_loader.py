@@ -331,6 +331,12 @@ def test_side_data_by_key(dataset):
     with pytest.raises(MissingKeyError, match=r"side data 'mpn': mpn cache: no vector for sample key 'ep00_000000'"):
         list(Loader(_cfg(dataset, shuffle=False), side={"mpn": partial}))
 
+    class GetOnly:                        # a store without bind(): looked up by key, batch by batch
+        def get(self, ks):
+            return side.get(ks)
+    by_key = next(iter(Loader(_cfg(dataset, history=2), side={"mpn": GetOnly()})))
+    assert np.array_equal(by_key["mpn"].numpy(), batch["mpn"].numpy())
+
 
 def test_remote_url_matches_local(dataset, tmp_path):
     import fsspec

@@ -302,6 +302,17 @@ def test_missing_key_names_the_cache_and_the_key(ds: Path) -> None:
         store.side("delta")
 
 
+def test_rows_bound_once_give_what_get_gives(ds: Path) -> None:
+    store = VectorStore(_cache(ds).cache_dir, _components(ds))
+    keys = sorted(store.sample_keys(14)) + ["ep9_000000"]          # a loader's rows: every key, one unknown
+    bound = store.side("latent_t", np.float32).bind(keys)
+    rows = np.array([3, 0, 7, 7, 12, 1])
+    np.testing.assert_array_equal(bound.take(rows), store.get([keys[r] for r in rows], "latent_t", np.float32))
+    assert bound.take(np.zeros(0, np.int64)).shape == (0, store.fields["latent_t"])
+    with pytest.raises(MissingKeyError, match=r"no vector for sample key 'ep9_000000' \(14 keys stored\)"):
+        bound.take(np.array([0, len(keys) - 1]))
+
+
 def test_side_data_in_a_loader_batch(tmp_path: Path) -> None:
     """The cache plugs into the Loader: batch[name] (B, L, D) holds each frame's vector, by key."""
     from datakit.load import Loader, LoaderConfig
