@@ -34,7 +34,8 @@ from pipelines.common.curves import draw_curves
 from pipelines.common.device import autocast, resolve_device, rng_state, seed_everything, set_rng_state, set_threads
 from pipelines.common.distributed import (DistContext, all_gather_objects, all_reduce_sum, init_distributed,
                                           run_on_main, shutdown, unwrap, wrap_model)
-from pipelines.common.rundir import MetricsLog, RunDir, dataset_identity, prepare_run_dir, write_json_atomic
+from pipelines.common.rundir import (MetricsLog, RunDir, dataset_identity, jsonable, prepare_run_dir,
+                                     write_json_atomic)
 from pipelines.train.config import MUTABLE, TrainConfig
 
 __all__ = ["Stage", "TrainSummary", "train", "Progress"]
@@ -82,6 +83,11 @@ class Stage:
 
     def check_data(self) -> None:
         """Refuse a dataset the stage cannot train on, before any loader starts (default: nothing to check)."""
+
+    def side_data(self, split: str) -> dict[str, Any]:
+        """Named ``SideData`` stores joined into the batches of ``split`` by sample key (the embedding cache;
+        called after :meth:`check_data`); default: none."""
+        return {}
 
     # -- a step --
     def inputs(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
@@ -217,16 +223,6 @@ def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]
     return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, dict):
-        return {k: _jsonable(x) for k, x in v.items()}
-    return v
-
-
 class _Trainer:
     def __init__(self, stage: Stage, ctx: DistContext, progress: Progress | None,
                  on_step: Callable[[int, nn.Module], None] | None) -> None:
@@ -250,8 +246,9 @@ class _Trainer:
         # One endless stream over the epochs (the workers prefetch across epoch ends instead of stalling
         # there); the loop finds each epoch's end from the loader's position.
         train_cfg = dataclasses.replace(stage.loader_config("train", training=True), infinite=True)
-        self.train_loader = Loader(self._loader_cfg(train_cfg))
-        self.val_loader = Loader(self._loader_cfg(stage.loader_config(cfg.val_split, training=False)))
+        self.train_loader = Loader(self._loader_cfg(train_cfg), side=stage.side_data("train"))
+        self.val_loader = Loader(self._loader_cfg(stage.loader_config(cfg.val_split, training=False)),
+                                 side=stage.side_data(cfg.val_split))
         self.doc = run_on_main(lambda: prepare_run_dir(
             Path(cfg.out), stage=stage.name, config=stage.cfg.to_dict(), dataset=cfg.dataset,
             cache_dir=cfg.cache_dir, resume=cfg.resume, overwrite=cfg.overwrite, world_size=self.ctx.world_size,
@@ -260,7 +257,9 @@ class _Trainer:
         self.parameters = sum(p.numel() for p in model.parameters())
         self.model = wrap_model(model, self.ctx, self.device)
         self.net = unwrap(self.model)
-        self.opt = _optimizer(cfg, self.net.parameters())
+        # frozen parts (the policy's MPN/DPN, a frozen BRN) have requires_grad False: not the optimiser's
+        self.trainable = [p for p in self.net.parameters() if p.requires_grad]
+        self.opt = _optimizer(cfg, iter(self.trainable))
         self.total = cfg.epochs * len(self.train_loader)
         if cfg.max_steps:
             self.total = min(self.total, cfg.max_steps)
@@ -370,7 +369,7 @@ class _Trainer:
         self.scaler.scale(total).backward()
         self.scaler.unscale_(self.opt)
         clip = self.cfg.grad_clip if self.cfg.grad_clip > 0 else math.inf
-        gnorm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), clip)
+        gnorm = torch.nn.utils.clip_grad_norm_(self.trainable, clip)
         if not bool(torch.isfinite(total.detach()) & torch.isfinite(gnorm)):
             self._non_finite(terms, gnorm, batch, epoch)
         self.scaler.step(self.opt)
@@ -421,7 +420,7 @@ class _Trainer:
                   "lr": self.schedule.lr, "samples_per_s": round(rate, 2)}
         self._last_loss, self._last_rate = record["total"], rate
         if self.ctx.main:
-            self.metrics.append(_jsonable(record))
+            self.metrics.append(jsonable(record))
         self._acc, self._acc_steps, self._log_t, self._log_samples = {}, 0, now, 0
 
     def _validate(self, epoch: int, scheduled: bool) -> bool:
@@ -459,9 +458,9 @@ class _Trainer:
             else:
                 s.bad_validations += 1
             self.schedule.after_validation(loss)
-        s.last_val_step, s.last_val = s.step, _jsonable(metrics)
+        s.last_val_step, s.last_val = s.step, jsonable(metrics)
         if self.ctx.main:
-            self.metrics.append(_jsonable({"split": "val", "step": s.step, "epoch": epoch, **metrics}))
+            self.metrics.append(jsonable({"split": "val", "step": s.step, "epoch": epoch, **metrics}))
             if first is not None:
                 self.run.samples.mkdir(exist_ok=True)
                 self.stage.artifacts(self.net, first, self.run, s.step)

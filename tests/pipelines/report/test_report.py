@@ -37,8 +37,8 @@ def report(study: Path, tmp_path_factory: pytest.TempPathFactory) -> str:
 
 
 def test_registry_order_and_names() -> None:
-    assert [s.name for s in SECTIONS] == ["dataset", "closed-loop", "provenance"]
-    assert [s.always for s in SECTIONS] == [False, False, True]
+    assert [s.name for s in SECTIONS] == ["dataset", "training", "grid", "closed-loop", "ablation", "provenance"]
+    assert [s.always for s in SECTIONS] == [False] * 5 + [True]
 
 
 def test_study_report_is_self_contained(report: str) -> None:
@@ -118,13 +118,15 @@ def test_dataset_alone_and_evaluation_alone(study: Path, tmp_path: Path) -> None
 def test_nothing_to_report(tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
     with pytest.raises(InputNotFoundError, match="empty: nothing to report: no section found its inputs "
-                                                 "\\(dataset, closed-loop\\)"):
+                                                 "\\(dataset, training, grid, closed-loop, ablation\\)"):
         run(ReportConfig(root=tmp_path / "empty", out=tmp_path / "r.html"))
 
 
 def test_outputs_are_guarded(study_copy: Path, tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="lies inside the report's input"):
-        run(ReportConfig(root=study_copy, out=study_copy / "report.html"))
+    inside = run(ReportConfig(root=study_copy, out=study_copy / "report.html", sample_frames=0))   # as a study does
+    again = run(ReportConfig(root=study_copy, out=study_copy / "report.html", sample_frames=0))    # reads no .html
+    assert inside.bytes == again.bytes and (study_copy / "report.html").read_bytes()
+    (study_copy / "report.html").unlink()
     foreign = tmp_path / "notes.html"
     foreign.write_text("<html>my notes</html>")
     with pytest.raises(OutputNotWritableError, match="refusing to replace notes.html with the report"):
