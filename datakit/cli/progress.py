@@ -27,19 +27,22 @@ class ProgressBar:
         formats: format spec of a counter (default ``","``: integers), e.g. ``{"loss": ".4f"}``.
         hidden: counters that feed the rate without being shown.
         eta: also show the estimated time remaining (needs a total).
+        rate: show the rate (off for counts too slow for a per-second figure, e.g. a study's stages).
         **counters: extra counters shown after the count, with their initial values.
     """
 
     def __init__(self, label: str, unit: str, *, rate_of: str | None = None, rate_unit: str | None = None,
                  enabled: bool = True, formats: Mapping[str, str] | None = None, hidden: tuple[str, ...] = (),
-                 eta: bool = False, **counters: float) -> None:
+                 eta: bool = False, rate: bool = True, **counters: float) -> None:
         self._rate_of = rate_of
         self._base: tuple[float, float] | None = None
         formats = dict(formats or {})
         columns: list[Any] = [TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn(unit)]
         columns += [TextColumn(f"{name} {{task.fields[{name}]:{formats[name]}}}" if name in formats
                                else f"{{task.fields[{name}]:,}} {name}") for name in counters if name not in hidden]
-        columns += [TextColumn(f"{{task.fields[rate]:,.0f}} {rate_unit or rate_of or unit}/s"), TimeElapsedColumn()]
+        if rate:
+            columns.append(TextColumn(f"{{task.fields[rate]:,.0f}} {rate_unit or rate_of or unit}/s"))
+        columns.append(TimeElapsedColumn())
         if eta:
             columns += [TextColumn("ETA"), TimeRemainingColumn()]
         self._progress = Progress(*columns, console=Console(stderr=True), disable=not enabled)

@@ -37,6 +37,12 @@ _ROT = ("roll", "pitch", "yaw")
 _CTRL = ("steer", "throttle", "brake")
 _ON_LANE_M = 2.5            # m from the lane centre within which the ego occupies its route's junction manoeuvre
 _CORRIDOR = 2.15            # m, as traffic.py: path centre line to an obstacle's centre
+# Off road = more than this share of the ego's footprint off the drivable area: the threshold of CARLA's
+# CoRL 2017 driving benchmark (its ``intersection_offroad`` metric, threshold 0.3), which CARLA-based
+# papers measure off-road with. A wheel over the curb in a tight corner is not off road.
+OFF_ROAD_AREA = 0.3
+# The footprint is sampled on this grid (along × across the ego, cell centres) to measure that share.
+_FOOTPRINT_GRID = (8, 4)
 
 
 @dataclass
@@ -328,6 +334,7 @@ class World:
         return state
 
     def _contacts(self, off_road: bool) -> list[tuple[int | None, str]]:
+        # off_road: some of the ego's footprint is off the drivable area (poles and buildings stand there)
         """(actor id or None, actor type) of everything the ego's box touches now."""
         p, e = self.params, self.ego
         box = (e.x, e.y, e.yaw, p.length, p.width)
@@ -359,9 +366,14 @@ class World:
     def _events(self, s_front_before: float, on_route: bool) -> Events:
         p, e = self.params, self.ego
         c, s = math.cos(e.yaw), math.sin(e.yaw)
-        corners = np.array([(e.x + c * dx - s * dy, e.y + s * dx + c * dy)
-                            for dx in (p.length / 2, -p.length / 2) for dy in (p.width / 2, -p.width / 2)])
-        off_road = not bool(self.town.is_drivable(corners).all())
+        n_lon, n_lat = _FOOTPRINT_GRID
+        lon = (np.arange(n_lon) + 0.5) / n_lon * p.length - p.length / 2       # (n_lon,) m, cell centres
+        lat = (np.arange(n_lat) + 0.5) / n_lat * p.width - p.width / 2         # (n_lat,) m
+        dx, dy = np.meshgrid(lon, lat, indexing="ij")
+        cells = np.stack([e.x + c * dx - s * dy, e.y + s * dx + c * dy], axis=-1)  # (n_lon, n_lat, 2) world m
+        drivable = self.town.is_drivable(cells)
+        off_road = float(1.0 - drivable.mean()) > OFF_ROAD_AREA
+        touches_off_road = not bool(drivable.all())
         in_junction = self.route.in_junction[self.route.index_at(self.route_s)]
         lane_invasion = (on_route and not in_junction
                          and abs(self.route_lateral) > LANE_WIDTH / 2 - p.width / 2 + 0.25)
@@ -372,7 +384,7 @@ class World:
                 if cr.junction and i not in self._passed_stops and s_front_before < cr.s_entry <= s_front:
                     self._passed_stops.add(i)
                     red_light = red_light or self.lights.state(cr.node, cr.approach, self.time) == "red"
-        contacts = self._contacts(off_road)
+        contacts = self._contacts(touches_off_road)
         self._log_collisions(contacts)
         if red_light:
             self._log("red_light")

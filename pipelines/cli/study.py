@@ -43,7 +43,7 @@ def study(
     from pipelines.study import STAGES, run
 
     cfg = run_command(make)
-    with ProgressBar("study", "stages", enabled=progress) as bar:
+    with ProgressBar("study", "stages", enabled=progress, rate=False) as bar:
         bar.update(completed=0, total=len(STAGES))
 
         def report(stage: str, index: int, stages: int, **_: Any) -> None:

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
 from datakit.schema import ROAD_OPTION
 from datakit.synth import NPC, Autopilot, Control, World, WorldConfig, random_route
-from datakit.synth.world import EARTH_RADIUS, GEO_REFERENCE
+from datakit.synth.town import LANE_WIDTH, ROAD_HALF
+from datakit.synth.world import EARTH_RADIUS, GEO_REFERENCE, OFF_ROAD_AREA
 
 from .conftest import make_world, quiet, straight_route, turn_route
 
@@ -22,6 +24,23 @@ def test_steering_off_the_road_is_detected(town) -> None:
     first_invasion = next(i for i, e in enumerate(events) if e.lane_invasion)
     first_off = next(i for i, e in enumerate(events) if e.off_road)
     assert first_invasion < first_off  # crossing the centre line comes before leaving the road
+
+
+def test_off_road_is_more_than_a_third_of_the_footprint_off_the_road_not_a_wheel_on_the_curb(town) -> None:
+    # CARLA's CoRL 2017 benchmark: off road when more than 30 % of the car is off the road
+    def off_road_with_overhang(share: float) -> bool:
+        world = make_world(town, straight_route(town))
+        e, width = world.ego, world.params.width
+        edge = ROAD_HALF - LANE_WIDTH / 2            # m from the lane centre to the road's right edge
+        right = e.yaw - math.pi / 2
+        shift = edge - width / 2 + share * width     # this share of the width hangs over the edge
+        world.ego = replace(e, x=e.x + shift * math.cos(right), y=e.y + shift * math.sin(right))
+        return world.step(Control(brake=1.0)).events.off_road
+
+    assert not off_road_with_overhang(0.0)
+    assert not off_road_with_overhang(OFF_ROAD_AREA - 0.15)       # a wheel over the curb
+    assert off_road_with_overhang(OFF_ROAD_AREA + 0.15)
+    assert off_road_with_overhang(0.9)
 
 
 def test_driving_into_a_stopped_vehicle_is_a_collision(town) -> None:
