@@ -23,6 +23,9 @@ sample JSON (one measurement field and two targets):
   networks (gray, 64 px, ``Preprocess(decode="auto")``: direct gray + libjpeg DCT scaling) over the
   same loader with ``decode="full"`` (full-resolution colour decode → gray → area resize), no
   segmentation, no JSON (target ≥ 3; issue 8 §5); ``reduced_decode_sps`` gives both rates;
+  ``reduced_decode_image_ratio`` is the same two decodes bare, one camera JPEG at a time in one
+  process (``cv2.imdecode`` colour → gray → area resize against ``IMREAD_REDUCED_GRAYSCALE_4``): the
+  machine's ceiling for ``reduced_decode_speedup`` (libjpeg-turbo's SIMD makes it differ by machine);
 - ``rss_growth``: peak RSS of the loading process tree (a subprocess and its 2 workers, sampled
   every 20 ms, one full epoch) on a dataset with 8× the frames / on the 1× dataset (target ≤ 1.2).
   The 8× raw input repeats the episodes under new ids (hard links), then is ingested normally.
@@ -116,6 +119,32 @@ def _loader_cfg(ds: Path, workers: int) -> LoaderConfig:
 def _network_cfg(ds: Path, decode: str) -> LoaderConfig:
     return LoaderConfig(dataset=str(ds), cameras=CAMERAS, batch_size=BATCH, workers=1, seed=1,
                         preprocess=Preprocess(color="gray", resize=(64, 64), decode=decode))
+
+
+def reduced_image_ratio(raw: Path, size: int, images: int = 200, repeats: int = 5) -> float:
+    """Full colour decode → gray → area resize to 64 px, over the reduced gray decode, per camera JPEG (bare)."""
+    files = sorted(raw.glob(f"*/{CAMERAS[0]}/*.jpg"))[:images]
+    data = [np.frombuffer(f.read_bytes(), np.uint8) for f in files]
+    factor = size // 64
+    flag = {2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4, 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
+    if factor not in flag:
+        return float("nan")
+
+    def full(b: np.ndarray) -> np.ndarray:
+        gray = cv2.cvtColor(cv2.imdecode(b, cv2.IMREAD_COLOR), cv2.COLOR_BGR2GRAY)
+        return cv2.resize(gray, (64, 64), interpolation=cv2.INTER_AREA)
+
+    def reduced(b: np.ndarray) -> np.ndarray:
+        return cv2.imdecode(b, flag[factor])
+
+    best = {"full": math.inf, "reduced": math.inf}
+    for _ in range(repeats):
+        for name, fn in (("full", full), ("reduced", reduced)):
+            t0 = time.perf_counter()
+            for b in data:
+                fn(b)
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return best["full"] / best["reduced"]
 
 
 def network_rate(ds: Path, decode: str, epochs: int = 2) -> float:
@@ -271,6 +300,8 @@ def main(argv: list[str] | None = None) -> int:
     raw, ds = _ensure_data(args.data, args.episodes, args.frames, args.size)
     big = _ensure_repeated(raw, args.data / f"e{args.episodes}-f{args.frames}-s{args.size}", 8)
     prepared = time.perf_counter() - t_start
+    cv2.setNumThreads(1)
+    image_ratio = reduced_image_ratio(raw, args.size)
 
     # Interleaved, best of `repeats`: the machine is shared, and the best run is the one least
     # disturbed by other processes (for every contender alike).
@@ -315,6 +346,7 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_vs_per_file": {w: round(per_file_cpu[w] / loader_cpu[w], 3) for w in (1, 2)},
         "reduced_decode_sps": {m: round(v, 1) for m, v in network.items()},
         "reduced_decode_speedup": round(network["auto"] / network["full"], 3),
+        "reduced_decode_image_ratio": round(image_ratio, 3),
         "rss_peak_mb": {"1x": round(rss_small, 1), "8x": round(rss_big, 1)},
         "rss_growth": round(rss_big / rss_small, 3),
         "prepare_s": round(prepared, 1),
