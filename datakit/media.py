@@ -52,9 +52,10 @@ def check_image(data: bytes, ext: str, member: str, size: tuple[int, int] | None
     header, and libjpeg-turbo entropy-decodes every scan at 1/8 scale to grey (simplejpeg, strict),
     which finds what a full decode finds — truncation, undecodable data — plus the corrupt data
     that OpenCV decodes without an error (``Corrupt JPEG data: 89 extraneous bytes before marker
-    0xd9`` from a few damaged bytes): such an image is a problem, ``corrupt JPEG data``. Only when
-    libjpeg-turbo complains is the JPEG decoded in full by OpenCV too, so what was undecodable before
-    is reported as before. A PNG is decoded in full (segmentation ids must be read).
+    0xd9`` from a few damaged bytes): such an image is a problem, ``corrupt JPEG data``, judged
+    without a further decode (which would print libjpeg's warning to stderr). Only when libjpeg-turbo
+    fails outright, or says something harmless, is the JPEG decoded in full by OpenCV, so what was
+    undecodable before is reported as before. A PNG is decoded in full (segmentation ids must be read).
 
     Args:
         data: the encoded bytes as logged.
@@ -91,9 +92,15 @@ def check_image(data: bytes, ext: str, member: str, size: tuple[int, int] | None
         assert header is not None  # pixels_problem refuses a missing header
         if header.marker in _FAST_SOF and header.bit_depth == 8 and header.channels in (1, 3):
             complaint = _jpeg_complaint(data)
+            shape = (header.height, header.width) + ((3,) if header.channels == 3 else ())
             if complaint is None:
-                shape = (header.height, header.width) + ((3,) if header.channels == 3 else ())
                 return ImageCheck(_pixel_problems(shape, np.dtype(np.uint8), member, size), shape[1::-1], None)
+            if _corrupt(complaint) and _decodes_despite(data):
+                # a warning, not an error: libjpeg (OpenCV's too) would decode it, printing the same
+                # warning to stderr — judged here without that decode, so a log with many damaged
+                # frames does not spill libjpeg's messages over the progress bar
+                problems = [_corrupt_problem(complaint), *_pixel_problems(shape, np.dtype(np.uint8), member, size)]
+                return ImageCheck(problems, shape[1::-1], None)
     elif not data.endswith(_PNG_IEND):
         return ImageCheck([f"truncated PNG: no IEND chunk at the end ({len(data)} bytes)"], None, None)
     try:
@@ -103,9 +110,8 @@ def check_image(data: bytes, ext: str, member: str, size: tuple[int, int] | None
     if arr is None:
         return ImageCheck([f"cannot be decoded by OpenCV ({len(data)} bytes)"], None, None)
     problems = _pixel_problems(arr.shape, arr.dtype, member, size)
-    if complaint is not None and not (complaint.startswith(_HARMLESS) or "(): " in complaint):
-        problems.insert(0, f"corrupt JPEG data: libjpeg reports \"{complaint}\" (OpenCV decodes it anyway, "
-                           f"to pixels the camera did not produce)")
+    if complaint is not None and _corrupt(complaint):
+        problems.insert(0, _corrupt_problem(complaint))
     if is_seg and arr.ndim == 2 and arr.dtype == np.uint8:
         top = int(arr.max())
         if top >= NUM_SEG_CLASSES:
@@ -113,6 +119,25 @@ def check_image(data: bytes, ext: str, member: str, size: tuple[int, int] | None
             problems.append(f"segmentation ids must be in 0..{NUM_SEG_CLASSES - 1} (CARLA tags), "
                             f"got {', '.join(str(int(b)) for b in bad[:5])}{' ...' if len(bad) > 5 else ''}")
     return ImageCheck(problems, (arr.shape[1], arr.shape[0]), arr)
+
+
+def _corrupt(complaint: str) -> bool:
+    """Whether a libjpeg complaint says the data is damaged (not a harmless note, not an API error)."""
+    return not (complaint.startswith(_HARMLESS) or "(): " in complaint)
+
+
+def _corrupt_problem(complaint: str) -> str:
+    return (f"corrupt JPEG data: libjpeg reports \"{complaint}\" (OpenCV decodes it anyway, "
+            f"to pixels the camera did not produce)")
+
+
+def _decodes_despite(data: bytes) -> bool:
+    """Whether libjpeg-turbo decodes the JPEG when its warnings are not errors (1/8 scale, grey)."""
+    try:
+        simplejpeg.decode_jpeg(data, colorspace="GRAY", min_height=1, min_width=1, min_factor=8, strict=False)
+    except ValueError:
+        return False
+    return True
 
 
 def _jpeg_complaint(data: bytes) -> str | None:

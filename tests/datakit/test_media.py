@@ -97,7 +97,7 @@ def _flip(data: bytes, first: int, n: int) -> bytes:
 
 # ---- the corrupt JPEG OpenCV decodes "successfully" -------------------------------------------------
 
-def test_flipped_bytes_in_the_scan_are_corrupt_data_opencv_decodes_anyway(town):
+def test_flipped_bytes_in_the_scan_are_corrupt_data_opencv_decodes_anyway(town, capfd):
     flagged = 0
     for data in town["baseline"]:
         first, end = _scan(data)
@@ -105,12 +105,14 @@ def test_flipped_bytes_in_the_scan_are_corrupt_data_opencv_decodes_anyway(town):
         for flag in (cv2.IMREAD_UNCHANGED, cv2.IMREAD_GRAYSCALE, cv2.IMREAD_REDUCED_GRAYSCALE_8):
             assert cv2.imdecode(np.frombuffer(bad, np.uint8), flag) is not None   # why OpenCV alone cannot tell
         assert reference_check(bad, "jpg", "rgb_front", SIZE)[0] == []            # and why it passed before
+        capfd.readouterr()                                   # OpenCV's decodes above print libjpeg's warning
         problems, size, arr = check_image(bad, "jpg", "rgb_front", SIZE)
         if problems:
             flagged += 1
             assert len(problems) == 1 and problems[0].startswith('corrupt JPEG data: libjpeg reports "')
             assert problems[0].endswith("(OpenCV decodes it anyway, to pixels the camera did not produce)")
-            assert size == SIZE and arr is not None                                # decoded in full to judge it
+            assert size == SIZE and arr is None            # judged from the header and the 1/8-scale decode
+        assert capfd.readouterr().err == ""                  # no libjpeg message over the user's progress bar
     # JPEG has no checksum: damage after which the Huffman decoder falls back into step is invisible to any
     # decoder (about 1 in 5 of such damages on town frames, docs/raw-log-format.md § Validation)
     assert flagged >= 2 * len(town["baseline"]) // 3, flagged
