@@ -1,4 +1,5 @@
-"""Every error datakit raises on purpose: one module, each subclassing a builtin.
+"""Every error datakit raises on purpose: one module, each subclassing a builtin (and the one check of
+unknown keys every config's ``from_dict`` makes, :func:`refuse_unknown_options`).
 
 Messages say what was expected, what was found and where, e.g.
 ``measurements/000123.json: speed must be finite, got NaN``.
@@ -6,7 +7,11 @@ Messages say what was expected, what was found and where, e.g.
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Any, Mapping
+
 __all__ = [
+    "refuse_unknown_options",
     "DatakitError",
     "ConfigError",
     "SchemaError",
@@ -107,3 +112,16 @@ class CheckpointError(DatakitError, ValueError):
 
 class TrainingError(DatakitError, RuntimeError):
     """Training cannot go on (a non-finite loss, a resume that would not continue the same run)."""
+
+
+def refuse_unknown_options(cls: type, options: Mapping[str, Any], what: str) -> None:
+    """Raise :class:`ConfigError` naming every key of ``options`` that is not a field of the dataclass ``cls``.
+
+    Args:
+        cls: the config dataclass ``options`` is meant for.
+        options: the parsed keys (a saved ``config.json``, a JSON file of the user's).
+        what: where they come from, the start of the message (``"train-mpn"``, ``"--agent-config X"``).
+    """
+    unknown = sorted(set(options) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise ConfigError(f"{what}: unknown option(s) {', '.join(unknown)}")

@@ -15,7 +15,7 @@ from typing import Iterable, Iterator, Mapping
 
 from datakit.errors import ConfigError, OutputNotWritableError, RunLockedError
 
-__all__ = ["check_apart", "refuse_foreign", "output_lock", "LOCK_FILE"]
+__all__ = ["check_apart", "refuse_foreign", "output_lock", "fsync_dir", "LOCK_FILE"]
 
 LOCK_FILE = ".datakit.lock"     # in an output folder while a command writes it; holds the writer's pid
 
@@ -118,4 +118,18 @@ def output_lock(folder: Path, command: str) -> Iterator[Path]:
             os.unlink(path)       # while still locked: a waiting run then locks a fresh file
         except OSError:
             pass
+        os.close(fd)
+
+
+def fsync_dir(folder: Path) -> None:
+    """Make the renames and creations in ``folder`` durable (a no-op where a directory cannot be opened)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
         os.close(fd)

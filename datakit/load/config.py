@@ -10,7 +10,7 @@ import warnings
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-from datakit.errors import ConfigError
+from datakit.errors import ConfigError, refuse_unknown_options
 from datakit.load.keys import TARGETS
 from datakit.load.order import UNEVEN, OrderConfig
 from datakit.load.preprocess import Preprocess
@@ -140,7 +140,5 @@ class LoaderConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "LoaderConfig":
         """Inverse of :meth:`to_dict`; unknown keys are a :class:`ConfigError`."""
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ConfigError(f"loader: unknown option(s) {', '.join(unknown)}")
+        refuse_unknown_options(cls, d, "loader")
         return cls(**dict(d))

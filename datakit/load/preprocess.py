@@ -24,13 +24,13 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any, Callable, Mapping
 
 import cv2
 import numpy as np
 
-from datakit.errors import ConfigError
+from datakit.errors import ConfigError, refuse_unknown_options
 from datakit.imagesize import declared_size
 from datakit.limits import Limits
 from datakit.media import decode_gray, decode_image, decode_seg, jpeg_reduction, single_thread_cv
@@ -156,10 +156,7 @@ class Preprocess:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "Preprocess":
         """Inverse of :meth:`to_dict`; unknown keys are a :class:`ConfigError`."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ConfigError(f"preprocess: unknown option(s) {', '.join(unknown)}")
+        refuse_unknown_options(cls, d, "preprocess")
         return cls(**dict(d))
 
     def fingerprint(self) -> str:

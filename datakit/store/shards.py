@@ -29,6 +29,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 from datakit.errors import ShardCorruptError
 from datakit.limits import Limits
+from datakit.outputs import fsync_dir
 from datakit.safejson import JSONDecodeProblem, read_json_file
 
 __all__ = [
@@ -223,19 +224,6 @@ class ShardInfo:
                    offsets=d["offsets"])
 
 
-def _fsync_dir(folder: Path) -> None:
-    try:  # make renames durable; not every filesystem lets us open a directory
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def close_shards(writers: Sequence["ShardWriter"]) -> list[ShardInfo]:
     """Finish several shards at once, as :meth:`ShardWriter.close` does each: end blocks, fsync, sidecar, rename.
 
@@ -279,7 +267,7 @@ def close_shards(writers: Sequence["ShardWriter"]) -> list[ShardInfo]:
         os.replace(w._tmp, w.path)
         infos.append(w._info(size))
     for folder in dict.fromkeys(w.path.parent for w in writers):
-        _fsync_dir(folder)
+        fsync_dir(folder)
     return infos
 
 

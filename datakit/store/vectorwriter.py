@@ -29,7 +29,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from datakit.errors import CacheCorruptError, ConfigError, OutputNotWritableError, SchemaError
-from datakit.outputs import check_apart, refuse_foreign
+from datakit.outputs import check_apart, fsync_dir, refuse_foreign
 from datakit.store.cachekey import (CACHE_FORMAT_VERSION, VECTOR_DTYPES, base_key, cache_key, canonical_json,
                                     check_components, describe_changes)
 from datakit.store.shards import PARTIAL_SUFFIX, load_offsets
@@ -73,19 +73,6 @@ def _size_is(path: Path, size: int) -> bool:
         return path.stat().st_size == size
     except OSError:
         return False
-
-
-def _fsync_dir(path: Path) -> None:
-    try:                                              # not every filesystem lets us open a directory
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _npy_header(dtype: np.dtype, shape: tuple[int, int]) -> bytes:
@@ -183,7 +170,7 @@ class ShardVectorWriter:
                   "fields": fields, "keys": self.keys}
         write_json_atomic(self.record_path, record)
         if self.owner.fsync:
-            _fsync_dir(self.owner.cache_dir)          # make the renames durable
+            fsync_dir(self.owner.cache_dir)          # make the renames durable
         self.closed = True
         return record
 

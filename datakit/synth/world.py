@@ -138,6 +138,15 @@ def _obb_overlap(a: tuple[float, float, float, float, float], b: tuple[float, fl
     return True
 
 
+def _footprint_cells(p: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+    """Body-frame (forward, left) centres of the ``_FOOTPRINT_GRID`` cells of a vehicle's footprint, m."""
+    n_lon, n_lat = _FOOTPRINT_GRID
+    lon = (np.arange(n_lon) + 0.5) / n_lon * p.length - p.length / 2       # (n_lon,) m, cell centres
+    lat = (np.arange(n_lat) + 0.5) / n_lat * p.width - p.width / 2         # (n_lat,) m
+    dx, dy = np.meshgrid(lon, lat, indexing="ij")                           # (n_lon, n_lat) each
+    return dx, dy
+
+
 class World:
     """One episode of the synthetic town.
 
@@ -183,6 +192,7 @@ class World:
         self._passed_stops: set[int] = set()    # crossing indices whose stop line the ego has passed
         self._junction_xy = town.nodes[town.junctions] if town.junctions else np.zeros((0, 2))
         self._junction_ids = list(town.junctions)
+        self._footprint = _footprint_cells(self.params)
         self.observation = self._observe(Events())
 
     # ---- public ---------------------------------------------------------------------------
@@ -366,10 +376,7 @@ class World:
     def _events(self, s_front_before: float, on_route: bool) -> Events:
         p, e = self.params, self.ego
         c, s = math.cos(e.yaw), math.sin(e.yaw)
-        n_lon, n_lat = _FOOTPRINT_GRID
-        lon = (np.arange(n_lon) + 0.5) / n_lon * p.length - p.length / 2       # (n_lon,) m, cell centres
-        lat = (np.arange(n_lat) + 0.5) / n_lat * p.width - p.width / 2         # (n_lat,) m
-        dx, dy = np.meshgrid(lon, lat, indexing="ij")
+        dx, dy = self._footprint
         cells = np.stack([e.x + c * dx - s * dy, e.y + s * dx + c * dy], axis=-1)  # (n_lon, n_lat, 2) world m
         drivable = self.town.is_drivable(cells)
         off_road = float(1.0 - drivable.mean()) > OFF_ROAD_AREA

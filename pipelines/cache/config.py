@@ -6,7 +6,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from datakit.errors import ConfigError
+from datakit.errors import ConfigError, refuse_unknown_options
 from datakit.store.cachekey import VECTOR_DTYPES
 from pipelines.cache.components import MODELS
 from pipelines.common.checkpoint import WHICH
@@ -71,7 +71,5 @@ class CacheConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "CacheConfig":
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ConfigError(f"cache-embeddings: unknown option(s) {', '.join(unknown)}")
+        refuse_unknown_options(cls, d, "cache-embeddings")
         return cls(**dict(d))

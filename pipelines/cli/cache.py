@@ -15,6 +15,7 @@ import typer
 
 from datakit.cli.common import ProgressOpt, run_command
 from datakit.cli.progress import ProgressBar
+from pipelines.cli.options import Device, Which
 
 __all__ = ["app"]
 
@@ -30,17 +31,6 @@ class Model(str, Enum):
 class Dtype(str, Enum):
     fp16 = "fp16"
     fp32 = "fp32"
-
-
-class Which(str, Enum):
-    best = "best"
-    latest = "latest"
-
-
-class CacheDevice(str, Enum):
-    cpu = "cpu"
-    cuda = "cuda"
-    auto = "auto"
 
 
 @app.command("cache-embeddings")
@@ -65,7 +55,7 @@ def cache_embeddings(
     batch_size: Annotated[int, typer.Option("--batch-size", "-b", help="Windows per forward pass.")] = 64,
     threads: Annotated[int, typer.Option("--threads", help="torch threads per caching process (0: default).")]
     = 0,
-    device: Annotated[CacheDevice, typer.Option("--device", help="cpu, cuda or auto.")] = CacheDevice.cpu,
+    device: Annotated[Device, typer.Option("--device", help="cpu, cuda or auto.")] = Device.cpu,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the samples --verify draws.")] = 0,
     progress: ProgressOpt = True,
 ) -> None:

@@ -10,15 +10,11 @@ import typer
 
 from datakit.cli.common import OverwriteOpt, ProgressOpt, run_command
 from datakit.cli.progress import ProgressBar
+from pipelines.cli.options import Which
 
 __all__ = ["app"]
 
 app = typer.Typer(add_completion=False)
-
-
-class Which(str, Enum):
-    best = "best"
-    latest = "latest"
 
 
 class Precision(str, Enum):

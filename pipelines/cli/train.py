@@ -7,24 +7,20 @@ only rank 0 draws the progress bar and prints the summary line.
 from __future__ import annotations
 
 import os
+from dataclasses import fields
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Any, Callable
+from typing import Annotated, Any, Callable, Mapping
 
 import typer
 
 from datakit.cli.common import ProgressOpt, run_command
 from datakit.cli.progress import ProgressBar
+from pipelines.cli.options import Device
 
 __all__ = ["app"]
 
 app = typer.Typer(add_completion=False)
-
-
-class Device(str, Enum):
-    auto = "auto"
-    cpu = "cpu"
-    cuda = "cuda"
 
 
 class Optimizer(str, Enum):
@@ -72,13 +68,16 @@ ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue the run in -
 OverwriteRunOpt = Annotated[bool, typer.Option("--overwrite", help="Replace a previous datakit run in --out.")]
 
 
-def _train_config(**options: Any) -> Any:
+def _train_config(options: Mapping[str, Any]) -> Any:
+    """The TrainConfig of a training command from its parameters (``locals()`` at its start): every
+    field of TrainConfig the command has an option for."""
     from pipelines.train.config import TrainConfig
 
+    train = {f.name: options[f.name] for f in fields(TrainConfig) if f.name in options}
     for name in ("optimizer", "schedule", "device"):
-        options[name] = options[name].value
-    options["dataset"], options["out"] = str(options["dataset"]), str(options["out"])
-    return TrainConfig(**options)
+        train[name] = train[name].value
+    train["dataset"], train["out"] = str(train["dataset"]), str(train["out"])
+    return TrainConfig(**train)
 
 
 def _rank() -> int:
@@ -118,19 +117,14 @@ def train_mpn(
     progress: ProgressOpt = True,
 ) -> None:
     """Train the MPN (KARNet world model): next gray front frames from T frames and ego states, 1 − MS-SSIM."""
-    train = dict(dataset=dataset, out=out, size=size, epochs=epochs, max_steps=max_steps, batch_size=batch_size,
-                 lr=lr, optimizer=optimizer, weight_decay=weight_decay, schedule=schedule,
-                 plateau_patience=plateau_patience, plateau_factor=plateau_factor, grad_clip=grad_clip, seed=seed,
-                 workers=workers, device=device, threads=threads, val_every=val_every, log_every=log_every,
-                 checkpoint_every=checkpoint_every, keep=keep, early_stop=early_stop, resume=resume,
-                 overwrite=overwrite)
+    options = dict(locals())       # the command's parameters: the shared ones become its TrainConfig
 
     def make() -> Any:
         from models import MPNConfig
         from models.encoder import EncoderConfig
         from pipelines.train.mpn import TrainMPNConfig
 
-        t = _train_config(**train)
+        t = _train_config(options)
         try:
             model = MPNConfig(encoder=EncoderConfig(image_size=size), latent_weight=latent_weight)
         except ValueError as e:
@@ -166,17 +160,12 @@ def train_dpn(
     progress: ProgressOpt = True,
 ) -> None:
     """Train the DPN: segmentation, lead-distance and traffic-light heads on the gray front camera."""
-    train = dict(dataset=dataset, out=out, size=size, epochs=epochs, max_steps=max_steps, batch_size=batch_size,
-                 lr=lr, optimizer=optimizer, weight_decay=weight_decay, schedule=schedule,
-                 plateau_patience=plateau_patience, plateau_factor=plateau_factor, grad_clip=grad_clip, seed=seed,
-                 workers=workers, device=device, threads=threads, val_every=val_every, log_every=log_every,
-                 checkpoint_every=checkpoint_every, keep=keep, early_stop=early_stop, resume=resume,
-                 overwrite=overwrite)
+    options = dict(locals())       # the command's parameters: the shared ones become its TrainConfig
 
     def make() -> Any:
         from pipelines.train.dpn import TrainDPNConfig
 
-        return TrainDPNConfig(train=_train_config(**train), heads=tuple(h.strip() for h in heads.split(",")
+        return TrainDPNConfig(train=_train_config(options), heads=tuple(h.strip() for h in heads.split(",")
                                                                         if h.strip()),
                               seg_weight=seg_weight, lead_weight=lead_weight, light_weight=light_weight,
                               class_weights=class_weights.value)
@@ -252,12 +241,7 @@ def train_apn(
     overwrite: OverwriteRunOpt = False, progress: ProgressOpt = True,
 ) -> None:
     """Train the policy (BRN + merge + APN; MPN/DPN vectors from their caches) — or, with --grid, all of them."""
-    train = dict(dataset=dataset, out=out, size=size, epochs=epochs, max_steps=max_steps, batch_size=batch_size,
-                 lr=lr, optimizer=optimizer, weight_decay=weight_decay, schedule=schedule,
-                 plateau_patience=plateau_patience, plateau_factor=plateau_factor, grad_clip=grad_clip, seed=seed,
-                 workers=workers, device=device, threads=threads, val_every=val_every, log_every=log_every,
-                 checkpoint_every=checkpoint_every, keep=keep, early_stop=early_stop, resume=resume,
-                 overwrite=overwrite)
+    options = dict(locals())       # the command's parameters: the shared ones become its TrainConfig
 
     def base(combo_name: str, merge_name: str) -> Any:
         from datakit.errors import ConfigError
@@ -273,7 +257,7 @@ def train_apn(
         paths = {k: str(v) if v else "" for k, v in dict(mpn=mpn, dpn=dpn, mpn_cache=mpn_cache, dpn_cache=dpn_cache,
                                                           init_brn=init_brn, freeze_brn=freeze_brn,
                                                           brn_cache=brn_cache).items()}
-        return TrainAPNConfig(train=_train_config(**train), combo=combo_name, merge=merge_name, which=which,
+        return TrainAPNConfig(train=_train_config(options), combo=combo_name, merge=merge_name, which=which,
                               cache_dtype=cache_dtype, brn_frames=brn_frames, frame_skip=frame_skip,
                               brn=None if default_brn else brn, apn=apn, **paths)
 

@@ -1,5 +1,5 @@
 """What every stage of ``pipelines`` shares: the batch → network contract, devices, DDP, run directories,
-checkpoints and figures."""
+checkpoints, figures and the search for directories holding a file."""
 
 from pipelines.common.checkpoint import (CHECKPOINT_FORMAT, META_FILE, MODEL_FILE, TRAINER_FILE, load_model_state,
                                          load_network, load_payload, prune_checkpoints, read_meta, read_pointer,

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from datakit.errors import CheckpointError, InputNotFoundError
+from datakit.outputs import fsync_dir
 from pipelines.common.rundir import RUN_FORMAT, STEP_DIR, RunDir, read_json, write_json_atomic
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "MODEL_FILE", "TRAINER_FILE", "META_FILE", "tensor_digest",
@@ -77,19 +78,6 @@ def _write_file(path: Path, data: bytes) -> None:
         os.fsync(f.fileno())
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def save_checkpoint(run: RunDir, *, step: int, model: Mapping[str, Any], trainer: Mapping[str, Any],
                     meta: Mapping[str, Any]) -> Path:
     """Write ``checkpoints/step-NNNNNNN/`` atomically, then point ``latest`` at it.
@@ -122,13 +110,13 @@ def save_checkpoint(run: RunDir, *, step: int, model: Mapping[str, Any], trainer
         doc = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **meta, "step": step,
                "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "files": files}
         write_json_atomic(tmp / META_FILE, doc)
-        _fsync_dir(tmp)
+        fsync_dir(tmp)
         old = None
         if final.exists():        # the same step of an earlier, interrupted pass over this run: replace it
             old = run.checkpoints / f".tmp-old-{final.name}-{os.getpid()}"
             os.replace(final, old)
         os.replace(tmp, final)
-        _fsync_dir(run.checkpoints)
+        fsync_dir(run.checkpoints)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
         write_pointer(run.latest, final, step=step)

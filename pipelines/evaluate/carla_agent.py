@@ -26,13 +26,13 @@ from __future__ import annotations
 import json
 import math
 from collections import deque
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from datakit.errors import ConfigError
+from datakit.errors import ConfigError, refuse_unknown_options
 from datakit.formats.carla import collector_to_native
 from datakit.ingest.kalman import geodetic_to_local
 from datakit.schema import F, ROAD_OPTION
@@ -110,9 +110,7 @@ class CarlaAgentConfig:
             doc = json.loads(p.read_text())
         except (OSError, ValueError) as e:
             raise ConfigError(f"--agent-config {path}: neither a run directory nor a JSON file ({e})") from e
-        unknown = sorted(set(doc) - {f.name for f in fields(cls)})
-        if unknown:
-            raise ConfigError(f"--agent-config {path}: unknown option(s) {', '.join(unknown)}")
+        refuse_unknown_options(cls, doc, f"--agent-config {path}")
         cfg = cls(**doc)
         if cfg.run and not Path(cfg.run).is_absolute():
             cfg.run = str((p.parent / cfg.run).resolve())

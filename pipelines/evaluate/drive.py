@@ -35,6 +35,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 from datakit.errors import ConfigError, OutputNotWritableError, WorkerCrashError
 from datakit.outputs import check_apart, refuse_foreign
 from datakit.synth import EVAL_TOWN_NAME, EVAL_WEATHER, EvalScenarioConfig, Scenario, eval_scenarios
+from pipelines.common.rundir import write_json_atomic
 from pipelines.evaluate.agent import MAX_SPEED_MPS, PRECISIONS, AgentConfig
 from pipelines.evaluate.baselines import BASELINES, Driver, make_baseline
 from pipelines.evaluate.metrics import ResultsTable, aggregate, metrics_of_logs
@@ -256,12 +257,6 @@ def _prepare_out(out: Path, cfg: DriveConfig, doc: dict[str, Any], drivers: Mapp
     return {"format": DRIVE_FORMAT, "version": 1, "scenarios": doc, "drivers": {**previous, **drivers}}
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(obj, indent=1, allow_nan=False) + "\n")
-    tmp.replace(path)
-
-
 def _write_plan(out: Path, drive_doc: dict[str, Any], scenarios: Sequence[Scenario], seed: int) -> None:
     """``plan.json``: every driver of this folder on every route, before anything is driven."""
     routes = []
@@ -271,7 +266,7 @@ def _write_plan(out: Path, drive_doc: dict[str, Any], scenarios: Sequence[Scenar
                        "planned_length_m": round(w.goal_s - w.start_s, 3)})
     policies = [*[b for b in BASELINES if b in drive_doc["drivers"]],
                 *sorted(p for p in drive_doc["drivers"] if p not in BASELINES)]
-    _write_json(out / PLAN_FILE, {"policies": policies, "routes": routes})
+    write_json_atomic(out / PLAN_FILE, {"policies": policies, "routes": routes})
 
 
 # ---- driving: one driver's pending routes over the workers ----------------------------------------------
@@ -420,7 +415,7 @@ def _drive_pool(spec: _DriverSpec, jobs: list[RouteJob], cfg: DriveConfig, rules
 def _results(out: Path, cfg: DriveConfig, drive_doc: dict[str, Any], timing: dict[str, Any]) -> ResultsTable:
     runs = metrics_of_logs(read_route_logs(out), read_plan(out / PLAN_FILE))
     table = aggregate(runs, ("policy",), n_boot=cfg.n_boot, seed=cfg.boot_seed)
-    _write_json(out / RESULTS_FILE, {"format": "datakit-drive-results", "version": 1,
+    write_json_atomic(out / RESULTS_FILE, {"format": "datakit-drive-results", "version": 1,
                                      "penalty_version": table.penalty_version, "table": table.to_dict(),
                                      "drivers": drive_doc["drivers"], "timing": timing,
                                      "runs": [m.to_dict() for m in runs]})
@@ -460,7 +455,7 @@ def run(cfg: DriveConfig, progress: Callable[..., None] | None = None) -> DriveS
     out = cfg.out_dir()
     _check_out(out, cfg, policy)
     drive_doc = _prepare_out(out, cfg, _scenario_doc(cfg, scenarios, rules), drivers)
-    _write_json(out / DRIVE_FILE, {**drive_doc, "config": cfg.to_dict()})
+    write_json_atomic(out / DRIVE_FILE, {**drive_doc, "config": cfg.to_dict()})
     _write_plan(out, drive_doc, scenarios, cfg.seed)
     record = RecordConfig(fmt=cfg.record_format) if cfg.record else None
     ids = _route_ids(len(scenarios))

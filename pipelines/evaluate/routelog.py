@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from datakit.errors import RouteLogError
+from pipelines.common.finddirs import find_dirs_with
 
 __all__ = [
     "ROUTE_FILE", "EVENTS_FILE", "PLAN_FILE", "TOPDOWN_FILE", "ROUTE_SCHEMA_VERSION",
@@ -340,22 +341,10 @@ def read_route_dir(path: Path | str) -> RouteLog:
     return RouteLog(path=path, record=record, events=tuple(events))
 
 
-_SKIP_DIRS = {"shards", "checkpoints", "__pycache__", "node_modules"}
-
-
 def find_route_dirs(root: Path | str, max_depth: int = 6) -> list[Path]:
     """Every directory at or under ``root`` holding a ``route.json``, sorted (hidden folders, ``shards/`` and
     ``checkpoints/`` are not searched; nor is anything below a route directory)."""
-    root = Path(root)
-    found = []
-    for here, dirs, files in os.walk(root):
-        depth = len(Path(here).relative_to(root).parts)
-        if ROUTE_FILE in files:
-            found.append(Path(here))
-            dirs[:] = []
-            continue
-        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and d not in _SKIP_DIRS and depth < max_depth)
-    return sorted(found)
+    return find_dirs_with(root, ROUTE_FILE, max_depth)
 
 
 def read_route_logs(root: Path | str) -> list[RouteLog]:

@@ -9,12 +9,12 @@ every string taken from the inputs, and returns the data it shows (embedded in t
 
 from __future__ import annotations
 
-import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from pipelines.common.finddirs import find_dirs_with
 from pipelines.report.config import ReportConfig
 
 __all__ = ["Fragment", "Section", "find_dirs_with"]
@@ -53,20 +53,3 @@ class Section:
             raise ValueError(f"section name {self.name!r} must match {_NAME.pattern}")
 
 
-_SKIP_DIRS = {"shards", "checkpoints", "__pycache__", "node_modules"}
-
-
-def find_dirs_with(root: Path, filename: str, max_depth: int = 6, below_match: bool = False) -> list[Path]:
-    """Directories at or under ``root`` holding ``filename``, sorted (hidden folders, ``shards/``,
-    ``checkpoints/`` not searched; a match's subfolders only when ``below_match``)."""
-    root = Path(root)
-    found = []
-    for here, dirs, files in os.walk(root):
-        depth = len(Path(here).relative_to(root).parts)
-        if filename in files:
-            found.append(Path(here))
-            if not below_match:
-                dirs[:] = []
-                continue
-        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and d not in _SKIP_DIRS and depth < max_depth)
-    return sorted(found)

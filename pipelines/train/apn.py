@@ -28,7 +28,7 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
-from datakit.errors import CheckpointError, ConfigError
+from datakit.errors import CheckpointError, ConfigError, refuse_unknown_options
 from datakit.load import LoaderConfig
 from datakit.store.cachekey import VECTOR_DTYPES
 from datakit.store.index import INDEX_FILE, load_index
@@ -127,9 +127,7 @@ class TrainAPNConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "TrainAPNConfig":
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ConfigError(f"train-apn: unknown option(s) {', '.join(unknown)}")
+        refuse_unknown_options(cls, d, "train-apn")
         return cls(**dict(d))
 
 

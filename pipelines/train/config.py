@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from datakit.errors import ConfigError
+from datakit.errors import ConfigError, refuse_unknown_options
 from pipelines.common.device import DEVICES
 
 __all__ = ["TrainConfig", "OPTIMIZERS", "SCHEDULES", "MUTABLE"]
@@ -88,7 +88,5 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "TrainConfig":
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ConfigError(f"train: unknown option(s) {', '.join(unknown)}")
+        refuse_unknown_options(cls, d, "train")
         return cls(**dict(d))

@@ -18,7 +18,7 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
-from datakit.errors import ConfigError
+from datakit.errors import ConfigError, refuse_unknown_options
 from datakit.load import IGNORE_INDEX, LoaderConfig
 from datakit.schema import SEG_MEMBER, T
 from datakit.store.index import INDEX_FILE, STATS_FILE, load_index, shard_entries
@@ -92,9 +92,7 @@ class TrainDPNConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "TrainDPNConfig":
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ConfigError(f"train-dpn: unknown option(s) {', '.join(unknown)}")
+        refuse_unknown_options(cls, d, "train-dpn")
         return cls(**dict(d))
 
 

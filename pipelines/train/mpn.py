@@ -18,7 +18,7 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
-from datakit.errors import ConfigError
+from datakit.errors import ConfigError, refuse_unknown_options
 from datakit.load import LoaderConfig
 from models import MPNConfig, build
 from models.encoder import EncoderConfig
@@ -72,9 +72,7 @@ class TrainMPNConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "TrainMPNConfig":
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ConfigError(f"train-mpn: unknown option(s) {', '.join(unknown)}")
+        refuse_unknown_options(cls, d, "train-mpn")
         return cls(**dict(d))
 
 

@@ -103,11 +103,8 @@ def test_windows_never_span_a_quarantined_frame(tmp_path):
        length=st.integers(1, 5), chunk=st.integers(1, 4), step=st.integers(1, 4))
 def test_windows_with_holes_count_and_stay_consecutive(frames, length, chunk, step):
     frames = [sorted(f) for f in frames if f] or [[0]]
-    starts = np.concatenate([[0], np.cumsum([len(f) for f in frames])]).astype(np.int64)
-    n = int(starts[-1])
-    table = FrameTable(split="train", episodes=tuple(f"e{i}" for i in range(len(frames))), episode_start=starts,
-                       frame=np.concatenate(frames).astype(np.int64), shard=np.zeros(n, np.int32),
-                       position=np.arange(n, dtype=np.int64), shards=("s.tar",), shard_samples=(n,))
+    table = _table_of(frames)
+    starts = table.episode_start
     win = WindowIndex(table, length, step)
     span = (length - 1) * step + 1
     assert len(win) == sum(max(0, k - span + 1) for f in frames for k in _segments(f))
@@ -131,11 +128,8 @@ def test_windows_with_holes_count_and_stay_consecutive(frames, length, chunk, st
        history=st.integers(1, 5), future=st.integers(0, 2), step=st.integers(1, 3))
 def test_padded_history_gives_every_frame_one_window(frames, history, future, step):
     frames = [sorted(f) for f in frames if f] or [[0]]
-    starts = np.concatenate([[0], np.cumsum([len(f) for f in frames])]).astype(np.int64)
-    n = int(starts[-1])
-    table = FrameTable(split="train", episodes=tuple(f"e{i}" for i in range(len(frames))), episode_start=starts,
-                       frame=np.concatenate(frames).astype(np.int64), shard=np.zeros(n, np.int32),
-                       position=np.arange(n, dtype=np.int64), shards=("s.tar",), shard_samples=(n,))
+    table = _table_of(frames)
+    n = len(table.frame)
     win = WindowIndex(table, history + future, step, pad=history - 1)
     assert len(win) == sum(max(0, k - future * step) for f in frames for k in _segments(f))
     rows = win.rows(np.arange(len(win)))
@@ -150,14 +144,20 @@ def test_padded_history_gives_every_frame_one_window(frames, history, future, st
     assert (rows == np.maximum(wanted, first[:, None])).all()           # before the segment: its first frame
 
 
-def _table(lengths):
-    starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+def _table_of(frames):
+    """A one-shard FrameTable of episodes holding these sorted frame numbers (one list per episode)."""
+    starts = np.concatenate([[0], np.cumsum([len(f) for f in frames])]).astype(np.int64)
     n = int(starts[-1])
-    return FrameTable(split="train", episodes=tuple(f"e{i:03d}" for i in range(len(lengths))),
-                      episode_start=starts, frame=np.concatenate([np.arange(k) for k in lengths]).astype(np.int64)
+    return FrameTable(split="train", episodes=tuple(f"e{i:03d}" for i in range(len(frames))),
+                      episode_start=starts, frame=np.concatenate([np.asarray(f, np.int64) for f in frames])
                       if n else np.zeros(0, np.int64), shard=np.zeros(n, np.int32),
                       position=np.arange(n, dtype=np.int64), shards=("shards/train-000000.tar",),
                       shard_samples=(n,))
+
+
+def _table(lengths):
+    """Episodes of these lengths, frames 0, 1, … without holes."""
+    return _table_of([range(k) for k in lengths])
 
 
 def test_same_seed_same_order_new_epoch_new_order():
