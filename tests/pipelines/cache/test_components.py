@@ -6,15 +6,16 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import pytest
 import torch
 
 from datakit.errors import CheckpointError, InputNotFoundError, StaleCacheError
-from datakit.store.cachekey import cache_key
+from datakit.vectors.key import cache_key
 from datakit.store.index import load_index
-from datakit.store.vectors import VectorStore, read_manifest
+from datakit.vectors.store import VectorStore, read_manifest
 from pipelines.cache import (expected_components, frozen_from_ensemble, load_frozen, open_frozen_cache,
                              window_component)
 from pipelines.common.adapter import gray
@@ -118,5 +119,9 @@ def test_wrong_network_and_no_cache_are_named(policy_sources, tmp_path: Path) ->
         load_frozen("mpn", src.dpn)
     with pytest.raises(CheckpointError, match="holds a mpn network; --model brn needs a train-apn --combo brn run"):
         load_frozen("brn", src.mpn)
+    # A copy without caches: the shared dataset gains a brn cache when another test's brn_run fixture runs first
+    # (found by running the suite in random order).
+    bare = tmp_path / "bare"
+    shutil.copytree(src.dataset, bare, ignore=shutil.ignore_patterns("cache"))
     with pytest.raises(InputNotFoundError, match="no brn cache; create it with datakit cache-embeddings"):
-        open_frozen_cache(src.dataset, "brn", gray(APN_SIZE), "fp16", load_index(src.dataset))
+        open_frozen_cache(bare, "brn", gray(APN_SIZE), "fp16", load_index(bare))

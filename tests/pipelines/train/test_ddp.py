@@ -1,5 +1,11 @@
-"""DDP on the CPU with gloo, two processes: identical weights on both ranks after every step, and a 2 × B run
-matching a 1 × 2B run (batch norm over the global batch) within float tolerance; resume needs the same world."""
+"""DDP on the CPU with gloo, two processes: identical weights on both ranks after every step (bit for bit: the
+same computation), and a 2 × B run matching a 1 × 2B run (batch norm over the global batch) within a tolerance
+derived from how far training moved; resume needs the same world.
+
+The two runs reduce the same sums in another order (two half-batches and an all-reduce against one batch), so
+they agree only to float rounding, and which rounding depends on the CPU's kernels (AVX2 vs AVX-512, Intel vs
+AMD). Nothing here compares them bit for bit: the first loss (same weights, same frames) to 1e-5 relative, and
+every later quantity relative to how much training changed it."""
 
 from __future__ import annotations
 
@@ -23,6 +29,7 @@ from tests.pipelines.train.conftest import mpn_config
 
 WINDOWS = 66         # train windows of 3 frames in the tiny dataset: one batch per epoch per rank below
 STEPS = 3
+GAP = 2e-2           # how far apart the two runs may end, as a fraction of how far training moved them
 
 
 def _cfg(dataset: Path, out: Path, batch: int, **kw):
@@ -60,7 +67,16 @@ def test_two_ranks_match_one_process_with_the_double_batch(tiny_dataset: Path, t
     assert doc["world_size"] == 2
 
     run_mpn(_cfg(tiny_dataset, one, WINDOWS))
-    assert _losses(two) == pytest.approx(_losses(one), rel=1e-5)
+    two_losses, one_losses = _losses(two), _losses(one)
+    assert len(two_losses) == len(one_losses) == STEPS
+    assert two_losses[0] == pytest.approx(one_losses[0], rel=1e-5)     # same weights: forward rounding only
+    for k in range(1, STEPS):
+        # After an update, the runs' weights differ by up to GAP of how far they moved (the bound below), so
+        # to first order their losses differ by up to GAP of how far the loss moved. (On an AMD EPYC the
+        # third loss differed by 2.8e-5 relative, 3e-4 of the loss's change; on the Intel machine far less.)
+        moved_loss = abs(one_losses[k] - one_losses[0])
+        assert abs(two_losses[k] - one_losses[k]) <= GAP * moved_loss + 1e-5 * abs(one_losses[k]), (
+            f"step {k}: loss {two_losses[k]} (2 ranks) vs {one_losses[k]} (1 process), the loss moved {moved_loss}")
     a, b = load_network(two, "latest")[1].state_dict(), load_network(one, "latest")[1].state_dict()
     seed_everything(1337)
     init = MPNStage(_cfg(tiny_dataset, one, WINDOWS)).build_model().state_dict()     # what training started from
@@ -71,7 +87,7 @@ def test_two_ranks_match_one_process_with_the_double_batch(tiny_dataset: Path, t
     # channels have a tiny spread, and torch's fp32 CPU batch norm gives a step-1 gradient 1.3e-3 (relative)
     # away from a float64 computation, while the 2-process GlobalBatchNorm one is 4e-6 away. Per-rank batch
     # statistics (no synced batch norm) fail the loss check above and the identical-weights check.
-    assert apart < 2e-2 * moved, f"the runs differ by {apart / moved:.3%} of how far training moved the weights"
+    assert apart < GAP * moved, f"the runs differ by {apart / moved:.3%} of how far training moved the weights"
 
     with pytest.raises(ConfigError, match=r"trained with 2 process\(es\), this resume has 1"):
         run_mpn(_cfg(tiny_dataset, two, WINDOWS // 2, resume=True))
