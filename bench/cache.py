@@ -28,7 +28,7 @@ on the shapes only):
 - ``stage_bytes_per_sample[size][model]``: bytes per sample of each cache's files (vectors with
   their ``.npy`` headers; ``keys``: the keys sidecars).
 
-The data layer (``datakit.store.vectors``; random vectors, the store does not care what they mean),
+The data layer (``datakit.vectors.store``; random vectors, the store does not care what they mean),
 two fp16 caches ``mpn`` (``latent_t``, ``latent_t1``) and ``dpn`` (``delta``), D = 128:
 
 - ``side_data_ratio[config]``: loader samples/s with the three cached fields of the two stores
@@ -80,11 +80,12 @@ from datakit.load.config import LoaderConfig  # noqa: E402
 from datakit.load.loader import Loader  # noqa: E402
 from datakit.load.preprocess import Preprocess  # noqa: E402
 from datakit.schema import CAMERAS, T  # noqa: E402
-from datakit.store.cachekey import dataset_shards, hash_arrays, make_components, preprocess_component  # noqa: E402
+from datakit.vectors.key import dataset_shards, hash_arrays, make_components, preprocess_component  # noqa: E402
 from datakit.store.index import load_index  # noqa: E402
 from datakit.store.shards import load_offsets  # noqa: E402
-from datakit.store.vectors import MANIFEST_FILE, VectorStore, open_cache  # noqa: E402
-from datakit.store.vectorwriter import VectorWriter  # noqa: E402
+from datakit.vectors import VectorStore, open_cache  # noqa: E402
+from datakit.vectors.store import MANIFEST_FILE  # noqa: E402
+from datakit.vectors.writer import VectorWriter  # noqa: E402
 from datakit.synth import SynthConfig, synthesize  # noqa: E402
 from pipelines.train.config import TrainConfig  # noqa: E402
 

@@ -49,11 +49,11 @@ sys.path.insert(0, str(ROOT))
 from datakit.ingest import IngestConfig, ingest  # noqa: E402
 from datakit.synth import EvalScenarioConfig, SynthConfig, eval_scenarios, synthesize  # noqa: E402
 from datakit.synth.world import GEO_REFERENCE  # noqa: E402
-from pipelines.evaluate.agent import AgentConfig  # noqa: E402
-from pipelines.evaluate.drive import DriveConfig, run  # noqa: E402
-from pipelines.evaluate.policy import load_policy  # noqa: E402
-from pipelines.evaluate.rollout import EndRules, PolicyDriver, RouteJob, drive_routes  # noqa: E402
-from tests.pipelines.evaluate.policies import make_policy_run  # noqa: E402
+from pipelines.drive.agent import AgentConfig  # noqa: E402
+from pipelines.drive.run import DriveConfig, run  # noqa: E402
+from pipelines.policy import load_policy  # noqa: E402
+from pipelines.drive.rollout import EndRules, PolicyDriver, RouteJob, drive_routes  # noqa: E402
+from tests.pipelines.policy.policies import make_policy_run  # noqa: E402
 
 PAPER_ROUTE_STEPS = 2340       # 650 m at 2.78 m/s, 10 Hz
 SPEED = 10.0 / 3.6             # m/s
@@ -106,8 +106,8 @@ def _profile(run_dir: Path, scenario_list: list[Any], steps: int, k: int = 8) ->
     """CPU ms per route and step of each part of the closed loop (K routes stepping together)."""
     from datakit.synth import Control, Renderer, weather_named
     from datakit.synth.scenario import town_by_name
-    from pipelines.evaluate.agent import Agent, encode_jpeg
-    from pipelines.evaluate.rollout import front_camera_spec
+    from pipelines.drive.agent import Agent, encode_jpeg
+    from pipelines.drive.rollout import front_camera_spec
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)

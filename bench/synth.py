@@ -30,7 +30,7 @@ import cv2
 
 from datakit.schema import CAMERAS, SEG_MEMBER
 from datakit.synth import Autopilot, EvalScenarioConfig, SynthConfig, eval_scenarios, make_episode, synthesize
-from datakit.synth.writer import _encode
+from datakit.synth.writer import encode_image
 
 TARGET_FPS = 50.0
 
@@ -55,8 +55,8 @@ def _breakdown(cfg: SynthConfig, frames: int, tmp: Path) -> dict[str, float]:
         t1 = time.process_time()
         images = renderer.render(world)
         t2 = time.process_time()
-        blobs = {cam: _encode(images[cam], "jpg", cfg.jpeg_quality) for cam in CAMERAS}
-        blobs[SEG_MEMBER] = _encode(images[SEG_MEMBER], "png", 0)
+        blobs = {cam: encode_image(images[cam], "jpg", cfg.jpeg_quality) for cam in CAMERAS}
+        blobs[SEG_MEMBER] = encode_image(images[SEG_MEMBER], "png", 0)
         text = json.dumps(record, separators=(",", ":"))
         t3 = time.process_time()
         for name, data in blobs.items():

@@ -11,8 +11,10 @@ problem record (→ quarantine) whose message names the limit, e.g.
 
 from __future__ import annotations
 
+import errno
 import math
 import os
+import stat
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
@@ -88,11 +90,15 @@ def read_bytes_limited(path: Path, max_bytes: int, source: str, limit_name: str 
 
     Raises:
         LimitExceeded: the file is larger than the limit (the message names ``source`` and ``limit_name``).
-        OSError: the file cannot be read.
+        OSError: the file cannot be read, or is not a regular file (``EINVAL``: a FIFO would block the reader).
     """
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+    # O_NONBLOCK: opening a FIFO planted at the name must not wait for a writer; it is refused below.
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NONBLOCK", 0))
     try:
-        size = os.fstat(fd).st_size
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise OSError(errno.EINVAL, "not a regular file (a FIFO, device or folder); not read", str(path))
+        size = st.st_size
         if size > max_bytes:
             raise LimitExceeded(f"{source}: {format_bytes(size)}, larger than {limit_name} "
                                 f"({format_bytes(max_bytes)}); not read")

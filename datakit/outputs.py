@@ -1,23 +1,31 @@
-"""The rules every command that writes follows: never write where its input lies, never delete what it did not write.
+"""The rules every command that writes follows: never write where its input lies, never write through a link,
+never delete what it did not write.
 
 A command checks its output against its inputs with :func:`check_apart` before touching anything,
 and removes only files it can prove it wrote: files listed in its own index or journal, under its
 own names (``docs/architecture.md`` § Outputs). Anything else found where it would write is
-reported with :func:`refuse_foreign` and left alone.
+reported with :func:`refuse_foreign` and left alone. Every file is written through :func:`atomic_path`
+(or :func:`write_atomic`): under :func:`temp_name` in the same folder, created exclusively without
+following a link, then renamed over the target — a reader sees the old or the new file, and a symbolic
+link planted at the target's name is replaced, never written through.
 """
 
 from __future__ import annotations
 
 import os
+import re
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator, Mapping
 
 from datakit.errors import ConfigError, OutputNotWritableError, RunLockedError
 
-__all__ = ["check_apart", "refuse_foreign", "output_lock", "fsync_dir", "LOCK_FILE"]
+__all__ = ["check_apart", "refuse_foreign", "output_lock", "fsync_dir", "LOCK_FILE", "TMP_SUFFIX", "TMP_RE",
+           "temp_name", "temporaries", "create_temp", "atomic_path", "write_atomic"]
 
 LOCK_FILE = ".datakit.lock"     # in an output folder while a command writes it; holds the writer's pid
+TMP_SUFFIX = ".partial"         # ``<name>.<pid>.partial``: a file being written; its owner removes leftovers
+TMP_RE = re.compile(r".+\.\d+\.partial")   # every temporary name :func:`temp_name` gives
 
 try:
     import fcntl
@@ -133,3 +141,81 @@ def fsync_dir(folder: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def temp_name(path: Path) -> Path:
+    """Where a file is written before its rename: ``<name>.<pid>.partial`` beside it (one per process)."""
+    path = Path(path)
+    return path.with_name(f"{path.name}.{os.getpid()}{TMP_SUFFIX}")
+
+
+def temporaries(path: Path) -> list[Path]:
+    """The leftovers of killed writers of ``path`` (its :func:`temp_name` of any pid, and the older
+    pid-less ``<name>.partial``), links included, sorted."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        return []
+    prefix = path.name + "."
+    return sorted(p for p in path.parent.iterdir()
+                  if p.name == path.name + TMP_SUFFIX
+                  or (p.name.startswith(prefix) and TMP_RE.fullmatch(p.name)
+                      and p.name[len(prefix):-len(TMP_SUFFIX)].isdigit()))
+
+
+def create_temp(path: Path) -> Path:
+    """Create ``path``'s :func:`temp_name` empty and exclusively, without following a link (a leftover of a
+    killed writer with the same pid, or a link planted there, is removed first); return it."""
+    tmp = temp_name(path)
+    try:
+        os.unlink(tmp)
+    except FileNotFoundError:
+        pass
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    os.close(os.open(tmp, flags, 0o644))
+    return tmp
+
+
+@contextmanager
+def atomic_path(path: Path, fsync: bool = True) -> Iterator[Path]:
+    """Yield the temporary path to write ``path`` under; on success it is renamed over ``path``.
+
+    The temporary name is created empty and exclusively, without following a link (a leftover of a
+    killed writer with the same pid, or a link planted there, is removed first), so whatever the
+    caller opens it with writes a new file. On an exception the temporary file is removed and
+    ``path`` is untouched.
+
+    Args:
+        path: the target; a file or a symbolic link at that name is replaced, never written into.
+        fsync: flush the written file to disk before the rename.
+    """
+    path = Path(path)
+    tmp = create_temp(path)
+    try:
+        yield tmp
+        if os.path.islink(tmp):      # the caller's writer must have written the file itself, not a link
+            raise OutputNotWritableError(f"{tmp}: became a symbolic link while being written; not renamed")
+        if fsync:
+            fd = os.open(tmp, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def write_atomic(path: Path, data: bytes, fsync: bool = True) -> None:
+    """Write ``data`` to ``path`` through :func:`atomic_path`."""
+    with atomic_path(path, fsync) as tmp:
+        fd = os.open(tmp, os.O_WRONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+        finally:
+            os.close(fd)

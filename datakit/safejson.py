@@ -1,4 +1,12 @@
-"""JSON from untrusted bytes: bounded size, nesting and integer range, and bounded gzip inflation.
+"""JSON in and out: untrusted bytes parsed within bounds, and the one file writer/reader pair of every command.
+
+Writing: :func:`write_json_atomic` is the only way datakit writes a JSON file (run configs, metrics
+summaries, manifests, index.json, drive and study files), through :func:`datakit.outputs.write_atomic`:
+a reader sees the old or the new file, never half of one, and a symbolic link at the target's name is
+replaced, never written through. Non-finite floats are
+written as ``null`` (a mean over nothing) unless ``nan="refuse"``. :func:`read_json` is its pair.
+
+Reading untrusted bytes: bounded size, nesting and integer range, and bounded gzip inflation.
 
 Every JSON document datakit reads from a file it did not just write — raw measurements,
 ``episode.json``, collector members, and a dataset's ``index.json``, sidecars, ``stats.json`` —
@@ -21,10 +29,12 @@ import zlib
 from pathlib import Path
 from typing import Any, Callable
 
+from datakit.errors import ConfigError, DatakitError, InputNotFoundError
 from datakit.limits import DEFAULT_LIMITS, LimitExceeded, Limits, format_bytes, read_bytes_limited
+from datakit.outputs import write_atomic
 
 __all__ = ["JSONDecodeProblem", "GZIP_MAGIC", "INT_BOUND", "inflate", "tree_problem", "parse_json",
-           "read_json_file", "finite_json"]
+           "read_json_file", "finite_json", "jsonable", "json_bytes", "write_json_atomic", "read_json"]
 
 GZIP_MAGIC = b"\x1f\x8b"
 INT_BOUND = 2**63 - 1             # largest integer magnitude accepted in a JSON document
@@ -180,3 +190,94 @@ def finite_json(value: Any) -> bool:
         elif t is list or t is tuple:
             stack.extend(v)
     return True
+
+
+# ---- the one writer/reader pair ---------------------------------------------------------------------
+
+def jsonable(v: Any) -> Any:
+    """``v`` with every non-finite float (NaN: a mean over nothing) as None, so it is valid JSON (``null``)."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, (list, tuple)):
+        return [jsonable(x) for x in v]
+    if isinstance(v, dict):
+        return {k: jsonable(x) for k, x in v.items()}
+    return v
+
+
+def json_bytes(obj: Any, indent: int | None = 1, nan: str = "null", where: str = "") -> bytes:
+    """The bytes :func:`write_json_atomic` writes: ``indent`` None is compact (no spaces), a newline at the end.
+
+    Raises:
+        ValueError: ``nan="refuse"`` and a value is NaN or infinite (the message names ``where``).
+    """
+    if nan not in ("null", "refuse"):
+        raise ValueError(f"nan must be 'null' or 'refuse', got {nan!r}")
+    try:
+        text = json.dumps(jsonable(obj) if nan == "null" else obj, indent=indent, allow_nan=False,
+                          separators=(",", ":") if indent is None else None)
+    except ValueError as e:   # json's own message names neither the file nor the cause
+        raise ValueError(f"{where}: not written, a value is NaN or infinite, which JSON cannot hold ({e})") from e
+    return (text + "\n").encode()
+
+
+def write_json_atomic(path: Path, obj: Any, indent: int | None = 1, nan: str = "null", fsync: bool = True) -> bytes:
+    """Write ``obj`` as JSON to ``path`` atomically (:func:`datakit.outputs.write_atomic`); returns the bytes.
+
+    Args:
+        path: the target; whatever is at that name (a file, a symbolic link) is replaced, never written into.
+        obj: the document.
+        indent: spaces per level, or None for compact JSON.
+        nan: ``"null"`` writes non-finite floats as null; ``"refuse"`` raises instead.
+        fsync: flush the file to disk before the rename (a durable write).
+
+    Raises:
+        ValueError: ``nan="refuse"`` and a value is not finite.
+        OSError: the folder cannot be written.
+    """
+    data = json_bytes(obj, indent, nan, str(path))
+    write_atomic(Path(path), data, fsync)
+    return data
+
+
+def read_json(path: Path, what: str, error: type[DatakitError] = ConfigError, limits: Limits = DEFAULT_LIMITS,
+              allow_nan: bool = False) -> Any:
+    """Read one JSON file datakit wrote (or a user edited): the pair of :func:`write_json_atomic`.
+
+    Bounded like every untrusted read (``limits``: size, nesting, integer range), regular files only (a
+    FIFO at the name is refused, not waited on), and NaN/Infinity literals refused unless ``allow_nan``
+    (datakit writes them as null, so one in a file was put there by someone else).
+
+    Args:
+        path: the file.
+        what: what it should be, for the message (``"the run's config"``).
+        error: the error raised for a damaged file (e.g. :class:`~datakit.errors.CacheCorruptError`).
+        limits: the bounds.
+        allow_nan: accept NaN/Infinity literals.
+
+    Raises:
+        InputNotFoundError: the file is missing.
+        error: unreadable, not a regular file, too large, not JSON, too deep, or holds NaN.
+    """
+    path = Path(path)
+    try:
+        data = read_bytes_limited(path, limits.max_json_bytes, str(path), "max_json_bytes")
+    except FileNotFoundError as e:
+        raise InputNotFoundError(f"{path}: missing ({what})") from e
+    except LimitExceeded as e:
+        raise error(f"{e} ({what})") from e
+    except OSError as e:
+        raise error(f"{path}: cannot read {what} ({e.strerror or e})") from e
+    loads: Callable[[str], Any] = json.loads if allow_nan else _loads_finite
+    try:
+        return parse_json(data, str(path), limits, loads=loads)
+    except JSONDecodeProblem as e:
+        raise error(f"{e} ({what}); truncated or edited?") from e
+
+
+def _refuse_constant(name: str) -> Any:
+    raise ValueError(f"holds {name}, which datakit never writes")
+
+
+def _loads_finite(text: str) -> Any:
+    return json.loads(text, parse_constant=_refuse_constant)

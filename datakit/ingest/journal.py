@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping
 
 from datakit.store.index import DatasetPaths
 from datakit.errors import ConfigError
+from datakit.outputs import atomic_path
 from datakit.store.shards import PARTIAL_SUFFIX, ShardInfo, offsets_path
 from datakit.ingest.splits import SPLITS
 
@@ -166,8 +166,7 @@ def _check_record(rec: dict[str, Any]) -> None:
 
 def restart_journal(paths: DatasetPaths, plan: ResumePlan) -> None:
     """Rewrite the journal with only what the plan keeps (aside, then renamed: a crash loses nothing)."""
-    tmp = paths.journal.with_name(paths.journal.name + PARTIAL_SUFFIX)
-    with open(tmp, "w") as out:
+    with atomic_path(paths.journal, fsync=False) as tmp, open(tmp, "w") as out:
         for s in (s for v in plan.shards.values() for s in v):
             out.write(json.dumps({"kind": "shard", "shard": s.to_dict()}) + "\n")
         if plan.start and paths.journal.exists():
@@ -176,7 +175,6 @@ def restart_journal(paths: DatasetPaths, plan: ResumePlan) -> None:
                 if rec.get("kind") == "episode" and kept < plan.start:
                     out.write(line)
                     kept += 1
-    os.replace(tmp, paths.journal)
 
 
 def _every_record(path: Path) -> Iterator[dict[str, Any]]:

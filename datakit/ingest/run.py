@@ -37,12 +37,12 @@ from datakit.ingest.episode import DIGEST_PREFIX, EpisodeResult, content_digest,
 from datakit.ingest.journal import (Journal, ResumePlan, clean_shards_dir, iter_journal, journal_files, plan_resume,
                                     restart_journal)
 from datakit.limits import Limits
-from datakit.outputs import check_apart, output_lock, refuse_foreign
-from datakit.safejson import JSONDecodeProblem, read_json_file
+from datakit.outputs import check_apart, output_lock, refuse_foreign, temporaries
+from datakit.safejson import JSONDecodeProblem, read_json_file, write_json_atomic
 from datakit.ingest.splits import SPLITS, split_by_field, split_by_fraction
 from datakit.schema import DATASET_SCHEMA_VERSION
 from datakit.store.frames import Col, write_frames
-from datakit.store.index import DatasetPaths, EpisodeEntry, load_index, write_json
+from datakit.store.index import DatasetPaths, EpisodeEntry, load_index
 from datakit.store.quarantine import Quarantine
 from datakit.store.shards import PARTIAL_SUFFIX, EncodedSample, ShardInfo, ShardWriter, close_shards
 from datakit.store.stats import StatsAccumulator
@@ -190,7 +190,7 @@ def _owned_files(paths: DatasetPaths) -> set[Path] | None:
         owned |= journal_files(paths)
     if not marked:
         return None
-    owned |= {q for p in paths.fixed for q in (p, p.with_name(p.name + PARTIAL_SUFFIX))}
+    owned |= {q for p in paths.fixed for q in (p, *temporaries(p))}
     if paths.shards.is_dir():    # a worker's spill file of a killed run (episode.py, `.spill-<pid>-<episode>`)
         owned |= {p for p in paths.shards.glob(".spill-*" + PARTIAL_SUFFIX)}
     return owned
@@ -291,7 +291,7 @@ class _Run:
             self._absorb(rec)
             cursor[rec["split"]] += rec["samples"]
         restart_journal(paths, plan)     # before anything else is written: it marks the folder as ours
-        write_json(paths.config, cfg.to_dict())
+        write_json_atomic(paths.config, cfg.to_dict(), nan="refuse", fsync=cfg.fsync)
         self.journal = Journal(paths.journal)
         # with workers this process is the serial part of the run: its hashing may use another core;
         # with --workers 1 the whole run stays on one
@@ -404,8 +404,9 @@ class _Run:
                                 quarantine.add(q)
                             yield from rec["rows"]
                 ingested = write_frames(paths.frames, frame_rows())
-            write_json(paths.stats, {"schema_version": DATASET_SCHEMA_VERSION, **self.stats["all"].summary(),
-                                     "splits": {s: self.stats[s].summary() for s in SPLITS}})
+            write_json_atomic(paths.stats, {"schema_version": DATASET_SCHEMA_VERSION, **self.stats["all"].summary(),
+                                     "splits": {s: self.stats[s].summary() for s in SPLITS}},
+                              nan="refuse", fsync=self.cfg.fsync)
         except BaseException:
             try:
                 shards_closed()           # the shards stay complete (and journaled) for --resume
@@ -424,7 +425,7 @@ class _Run:
                  "frames_seen": seen, "frames_ingested": ingested, "frames_quarantined": quarantine.frames,
                  "episodes": {k: e.to_dict() for k, e in self.episodes.items()}, "splits": splits,
                  "shards": [s.to_dict() for s in shards]}
-        write_json(paths.index, index)   # last: its presence marks a complete dataset
+        write_json_atomic(paths.index, index, nan="refuse", fsync=self.cfg.fsync)   # last: its presence marks a complete dataset
         paths.journal.unlink()
         return index, quarantine.records
 

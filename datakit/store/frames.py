@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from datakit.errors import IndexMismatchError, InputNotFoundError
+from datakit.outputs import atomic_path
 from datakit.store.index import DatasetPaths
-from datakit.store.shards import PARTIAL_SUFFIX
 
 __all__ = ["Col", "FRAME_COLUMNS", "write_frames", "load_frames"]
 
@@ -54,9 +53,8 @@ def write_frames(path: Path, rows: Iterable[Mapping[str, Any]]) -> int:
              Col.SPEED: pa.float64(), Col.LIGHT: pa.int64(), Col.LEAD_CLASS: pa.int64(), Col.SHARD: pa.string(),
              Col.POSITION: pa.int64()}
     schema = pa.schema([(c, types[c]) for c in FRAME_COLUMNS])
-    tmp = path.with_name(path.name + PARTIAL_SUFFIX)
     n = 0
-    with pq.ParquetWriter(tmp, schema) as writer:
+    with atomic_path(path, fsync=False) as tmp, pq.ParquetWriter(tmp, schema) as writer:
         batch: list[Mapping[str, Any]] = []
 
         def flush() -> None:
@@ -70,7 +68,6 @@ def write_frames(path: Path, rows: Iterable[Mapping[str, Any]]) -> int:
                 flush()
         if batch or n == 0:
             flush()
-    os.replace(tmp, path)
     return n
 
 

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 from __future__ import annotations
 
-import json
-import os
 import re
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -28,9 +26,10 @@ from typing import Any, Mapping
 
 from datakit.errors import IndexMismatchError, InputNotFoundError, SchemaError
 from datakit.limits import Limits
+from datakit.outputs import temporaries
 from datakit.safejson import JSONDecodeProblem, read_json_file
 from datakit.schema import DATASET_SCHEMA_VERSIONS
-from datakit.store.shards import PARTIAL_SUFFIX, ShardInfo
+from datakit.store.shards import ShardInfo
 
 __all__ = [
     "SHARDS_DIR",
@@ -43,7 +42,6 @@ __all__ = [
     "DatasetPaths",
     "EpisodeEntry",
     "shard_name",
-    "write_json",
     "load_index",
     "index_problems",
     "shard_entries",
@@ -111,7 +109,7 @@ class DatasetPaths:
     def present(self) -> list[Path]:
         """What is at the places an ingest run writes: its fixed files (and their temporaries), and
         everything inside ``shards/``, whoever wrote it."""
-        found = [q for p in self.fixed for q in (p, p.with_name(p.name + PARTIAL_SUFFIX)) if q.exists()]
+        found = [q for p in self.fixed for q in (p, *temporaries(p)) if q.exists() or q.is_symlink()]
         if self.shards.is_dir():
             found += sorted(self.shards.iterdir())
         return found
@@ -164,17 +162,6 @@ class EpisodeEntry:
     def from_dict(cls, d: Mapping[str, Any]) -> "EpisodeEntry":
         """Inverse of :meth:`to_dict` (``frames_quarantined`` is derived, not read)."""
         return cls(**{f.name: d[f.name] for f in fields(cls) if f.name in d})
-
-
-def write_json(path: Path, obj: Any, indent: int | None = 1) -> None:
-    """Write JSON atomically (temporary name, then rename); NaN/inf are refused."""
-    tmp = path.with_name(path.name + PARTIAL_SUFFIX)
-    try:
-        text = json.dumps(obj, indent=indent, allow_nan=False)
-    except ValueError as e:   # json's own message names neither the file nor the cause
-        raise ValueError(f"{path}: not written, a value is NaN or infinite, which JSON cannot hold ({e})") from e
-    tmp.write_text(text + "\n")
-    os.replace(tmp, path)
 
 
 def load_index(root: Path) -> dict[str, Any]:

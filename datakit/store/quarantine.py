@@ -9,7 +9,7 @@ from typing import Any, Iterator, Mapping
 
 from datakit.errors import IndexMismatchError, InputNotFoundError
 from datakit.store.index import DatasetPaths
-from datakit.store.shards import PARTIAL_SUFFIX
+from datakit.outputs import create_temp
 
 __all__ = ["Quarantine", "load_quarantine", "record_problem"]
 
@@ -23,7 +23,7 @@ class Quarantine:
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
-        self._tmp = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
+        self._tmp = create_temp(self.path)            # created exclusively, never through a link
         self._file = open(self._tmp, "w")
         self.records = 0           # lines written
         self.frames = 0            # frames quarantined (an episode record counts all its frames)

@@ -29,7 +29,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 from datakit.errors import ShardCorruptError
 from datakit.limits import Limits
-from datakit.outputs import fsync_dir
+from datakit.outputs import TMP_SUFFIX, fsync_dir
 from datakit.safejson import JSONDecodeProblem, read_json_file
 
 __all__ = [
@@ -53,7 +53,7 @@ __all__ = [
 
 BLOCK = 512                          # tar block size, bytes
 _END_OF_ARCHIVE = b"\0" * (2 * BLOCK)  # two zero blocks close a tar
-PARTIAL_SUFFIX = ".partial"          # temporary name of a shard (or sidecar) being written
+PARTIAL_SUFFIX = TMP_SUFFIX           # temporary name of a shard (or sidecar) being written (".partial")
 OFFSETS_SUFFIX = ".offsets.json"     # sidecar: shards/train-000000.tar → train-000000.offsets.json
 
 # Fixed parts of a ustar header, byte-identical to tarfile.TarInfo.tobuf(USTAR_FORMAT) for a

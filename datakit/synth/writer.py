@@ -45,7 +45,7 @@ from datakit.synth.walkers import WalkerConfig
 from datakit.synth.world import GEO_REFERENCE, World, WorldConfig
 
 __all__ = ["SynthConfig", "EpisodeSummary", "SynthSummary", "episode_id", "make_episode", "synthesize",
-           "BEHAVIORS", "COLLECTOR"]
+           "encode_image", "BEHAVIORS", "COLLECTOR"]
 
 COLLECTOR = "datakit-synth"
 # Behaviour presets of the autopilot (episode.json "behavior").
@@ -196,7 +196,8 @@ def make_episode(cfg: SynthConfig, index: int) -> tuple[World, Autopilot, Render
     return world, Autopilot(pilot_cfg), renderer, meta
 
 
-def _encode(image: np.ndarray, ext: str, quality: int) -> bytes:
+def encode_image(image: np.ndarray, ext: str, quality: int) -> bytes:
+    """A rendered image as the writer stores it: JPEG at ``quality`` (``ext="jpg"``), or PNG (fast level 1)."""
     params = [cv2.IMWRITE_JPEG_QUALITY, quality] if ext == "jpg" else [cv2.IMWRITE_PNG_COMPRESSION, 1]
     ok, buf = cv2.imencode(f".{ext}", image, params)
     assert ok, f"OpenCV failed to encode a {image.shape} image as {ext}"
@@ -237,9 +238,9 @@ def _write_episode_single_thread(cfg: SynthConfig, index: int,
         images = renderer.render(world)
         stem = f"{t:06d}"
         for cam in CAMERAS:
-            (tmp / cam / f"{stem}.{cfg.image_format}").write_bytes(_encode(images[cam], cfg.image_format,
+            (tmp / cam / f"{stem}.{cfg.image_format}").write_bytes(encode_image(images[cam], cfg.image_format,
                                                                             cfg.jpeg_quality))
-        (tmp / SEG_MEMBER / f"{stem}.png").write_bytes(_encode(images[SEG_MEMBER], "png", 0))
+        (tmp / SEG_MEMBER / f"{stem}.png").write_bytes(encode_image(images[SEG_MEMBER], "png", 0))
         obs.control = control.clipped()
         record = obs.to_measurement()
         (tmp / MEASUREMENTS_DIR / f"{stem}.json").write_text(json.dumps(record, separators=(",", ":")))

@@ -34,11 +34,10 @@ from typing import Any, Mapping
 
 from torch import nn
 
-from datakit.errors import CheckpointError, ConfigError, DatakitError, InputNotFoundError, StaleCacheError
+from datakit.errors import CheckpointError, ConfigError, InputNotFoundError
 from datakit.load import Preprocess
-from datakit.store.cachekey import (VECTOR_DTYPES, cache_key, dataset_shards, describe_changes, make_components,
-                                    preprocess_component)
-from datakit.store.vectors import VectorStore, find_caches, open_cache, read_manifest
+from datakit.vectors import VectorStore, open_cache
+from datakit.vectors.key import VECTOR_DTYPES, dataset_shards, make_components, preprocess_component
 from pipelines.common.adapter import gray
 from pipelines.common.checkpoint import WHICH, load_network, read_meta, read_pointer, tensor_digest
 from pipelines.common.rundir import RunDir
@@ -207,7 +206,7 @@ def expected_components(net: FrozenNetwork, preprocess: Preprocess, dtype: str,
         index: the dataset's parsed ``index.json`` (every shard and its sha256).
 
     Returns:
-        The components (``datakit.store.cachekey``): network class and config, weights digest,
+        The components (``datakit.vectors.key``): network class and config, weights digest,
         preprocessing fingerprint and options, window, dtype, format version, every shard's sha256.
     """
     if dtype not in VECTOR_DTYPES:
@@ -223,27 +222,16 @@ def cache_info(net: FrozenNetwork) -> dict[str, Any]:
     return {"model": net.model, "run": net.run, "which": net.which, "step": net.step}
 
 
-def _recorded(cache_dir: Path, model: str) -> tuple[dict[str, Any], Path, str]:
-    m = read_manifest(cache_dir)
-    info = m.get("info") or {}
-    if m.get("name") != model:
-        raise StaleCacheError(f"{cache_dir}: a {m.get('name')} cache, expected a {model} cache")
-    if not info.get("run"):
-        raise InputNotFoundError(f"{cache_dir}/manifest.json: records no checkpoint run (info.run); give the "
-                                 f"{model} run on the command line")
-    return m, Path(info["run"]), str(info.get("which", "best"))
-
-
 def open_frozen_cache(dataset: Path, model: str, preprocess: Preprocess, dtype: str, index: Mapping[str, Any],
                       run: Path | str | None = None, which: str = "best", cache_dir: Path | str | None = None,
                       net: FrozenNetwork | None = None) -> tuple[VectorStore, FrozenNetwork]:
     """Find, check and open the cache of ``model`` a reader needs; the network it was made with comes too.
 
     The checkpoint is ``net`` (a policy's own sub-network), or the ``run`` given on the command line,
-    or the one recorded in the cache's manifest (``cache_dir``'s, or else that of each ``model`` cache
-    under ``DATASET/cache/``, newest first) — always re-hashed from disk. The expected key is then
-    :func:`expected_components` of that network with the reader's ``preprocess`` and ``dtype`` and the
-    dataset's current ``index``; a cache whose key differs is refused naming what changed.
+    or the one recorded in each candidate cache's manifest (``info.run``), re-hashed from disk. The
+    expected key is :func:`expected_components` of that network with the reader's ``preprocess`` and
+    ``dtype`` and the dataset's current ``index``; the search and the stale-cache message are
+    :func:`datakit.vectors.open_cache`'s.
 
     Raises:
         InputNotFoundError: no cache of ``model`` there (the message says how to make one).
@@ -251,38 +239,20 @@ def open_frozen_cache(dataset: Path, model: str, preprocess: Preprocess, dtype: 
         CacheCorruptError: a listed file is missing or truncated.
         CheckpointError: the run is of another network, or damaged.
     """
-    dataset = Path(dataset)
     if net is None and run is not None:
         net = load_frozen(model, run, which)
-    if cache_dir is not None:
-        if net is None:
-            _, recorded, rec_which = _recorded(Path(cache_dir), model)
-            net = load_frozen(model, recorded, rec_which)
-        return VectorStore(Path(cache_dir), expected_components(net, preprocess, dtype, index)), net
+    where = Path(cache_dir) if cache_dir is not None else None
     if net is not None:
-        return open_cache(dataset, model, expected_components(net, preprocess, dtype, index)), net
-    found = find_caches(dataset, model)
-    if not found:
-        raise InputNotFoundError(f"{dataset / 'cache'}: no {model} cache; create it with datakit cache-embeddings "
-                                 f"{dataset} --model {model} --checkpoint RUN")
-    newest: tuple[Path, dict[str, Any], dict[str, Any]] | None = None
-    unusable: DatakitError | None = None
-    for d in reversed(found):                                 # newest first: the first that matches is taken
-        try:
-            m, recorded, rec_which = _recorded(d, model)
-            candidate = load_frozen(model, recorded, rec_which)
-        except (InputNotFoundError, CheckpointError, StaleCacheError) as e:   # its run is gone: try the next
-            unusable = unusable or e
-            continue
-        expected = expected_components(candidate, preprocess, dtype, index)
-        if cache_key(expected) == m["key"]:
-            return VectorStore(d, expected), candidate
-        newest = newest or (d, m, expected)
-    if newest is None:
-        assert unusable is not None
-        raise type(unusable)(f"{dataset / 'cache'}: no usable {model} cache: {unusable}; give the {model} run "
-                             f"(--{model} RUN) or recompute the cache")
-    d, m, expected = newest
-    changes = describe_changes(m["components"], expected) or ["cache key differs"]
-    raise StaleCacheError(f"{d}: stale cache (no {model} cache under {dataset / 'cache'} matches): "
-                          f"{'; '.join(changes)}; recompute it (datakit cache-embeddings)")
+        return open_cache(Path(dataset), model, expected_components(net, preprocess, dtype, index), where), net
+    recorded: list[FrozenNetwork] = []
+
+    def expected(manifest: Mapping[str, Any]) -> dict[str, Any]:        # the network each candidate records
+        info = manifest.get("info") or {}
+        if not info.get("run"):
+            raise InputNotFoundError(f"the cache's manifest records no checkpoint run (info.run); give the "
+                                     f"{model} run on the command line")
+        recorded.append(load_frozen(model, info["run"], str(info.get("which", "best"))))
+        return expected_components(recorded[-1], preprocess, dtype, index)
+
+    store = open_cache(Path(dataset), model, expected, where)
+    return store, recorded[-1]                  # the search stops at the first match: the last one loaded

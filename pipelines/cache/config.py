@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 from datakit.errors import ConfigError, refuse_unknown_options
-from datakit.store.cachekey import VECTOR_DTYPES
+from datakit.vectors.key import VECTOR_DTYPES
 from pipelines.cache.components import MODELS
 from pipelines.common.checkpoint import WHICH
 from pipelines.common.device import DEVICES

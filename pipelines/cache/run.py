@@ -2,7 +2,7 @@
 
 The stage (``docs/embedding-cache.md``): load the network from its run (weights re-hashed) → the expected
 key components (:func:`pipelines.cache.components.expected_components`) → plan which shards lack a
-complete file set for that key (``datakit.store.vectorwriter``) → compute them, each process (torchrun
+complete file set for that key (``datakit.vectors.writer``) → compute them, each process (torchrun
 rank × ``--workers``) its own disjoint shards, reading through the loader with ``shards=`` (a window's
 history may come from the previous shard) and ``pad_history`` (the history rule) → one process writes
 ``manifest.json`` once every shard of the dataset is on disk → ``--verify N`` recomputes N random
@@ -33,8 +33,8 @@ from datakit.schema import T
 from datakit.store.frames import Col, load_frames
 from datakit.store.index import INDEX_FILE, load_index
 from datakit.store.shards import load_offsets
-from datakit.store.vectors import VectorStore, check_vectors
-from datakit.store.vectorwriter import VectorWriter, assign_shards
+from datakit.vectors import VectorStore, check_vectors
+from datakit.vectors.writer import VectorWriter, assign_shards
 from pipelines.cache.components import FrozenNetwork, cache_info, expected_components, load_frozen
 from pipelines.cache.config import CacheConfig
 from pipelines.common.adapter import FRONT, unit_images

@@ -67,8 +67,8 @@ def drive(
     progress: ProgressOpt = True,
 ) -> None:
     """Drive the trained policy (and the autopilot and straight baselines) on the held-out routes; score them."""
-    from pipelines.evaluate.drive import DriveConfig, run as drive_run
-    from pipelines.evaluate.metrics import print_table
+    from pipelines.drive.run import DriveConfig, run as drive_run
+    from pipelines.scoring.metrics import print_table
 
     cfg = run_command(lambda: DriveConfig(
         run=str(run), out=str(out) if out else "", routes=routes, seed=seed, town=town, weather=weather,

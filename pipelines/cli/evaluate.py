@@ -46,7 +46,8 @@ def evaluate(
                               inputs=inputs.value, batch_size=batch_size, workers=workers, threads=threads,
                               device=device)
 
-    from pipelines.evaluate.openloop import evaluate as run_evaluate, format_openloop
+    from pipelines.common.waypoint_metrics import format_openloop
+    from pipelines.evaluate.openloop import evaluate as run_evaluate
 
     cfg = run_command(make)
     doc = run_command(run_evaluate, cfg)

@@ -32,7 +32,8 @@ from torch import nn
 
 from datakit.errors import CheckpointError, InputNotFoundError
 from datakit.outputs import fsync_dir
-from pipelines.common.rundir import RUN_FORMAT, STEP_DIR, RunDir, read_json, write_json_atomic
+from datakit.safejson import read_json, write_json_atomic
+from pipelines.common.rundir import RUN_FORMAT, STEP_DIR, RunDir
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "MODEL_FILE", "TRAINER_FILE", "META_FILE", "tensor_digest",
            "save_checkpoint", "write_pointer", "read_pointer", "read_meta", "load_payload", "load_model_state",

@@ -21,7 +21,6 @@ the names above, and deletes only those.
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import shutil
@@ -34,16 +33,17 @@ from typing import Any, Iterable, Mapping
 
 from datakit.errors import ConfigError, InputNotFoundError, OutputNotWritableError
 from datakit.outputs import check_apart, refuse_foreign
+from datakit.safejson import read_json, write_json_atomic
 from datakit.store.index import INDEX_FILE
 from datakit.store.source import DatasetSource
 
-__all__ = ["jsonable", "RUN_FORMAT", "RunDir", "write_json_atomic", "read_json", "dataset_identity", "package_identity",
+__all__ = ["RUN_FORMAT", "RunDir", "dataset_identity", "package_identity",
            "prepare_run_dir", "config_differences", "flatten", "MetricsLog", "read_metrics", "STEP_DIR", "EVAL_JSON"]
 
 RUN_FORMAT = "datakit-run"                 # config.json marker: this directory is a datakit run
 STEP_DIR = re.compile(r"^step-\d{7}$")     # checkpoints/step-NNNNNNN
 _SAMPLE_PNG = re.compile(r"^step-\d{7}\.png$")
-_TMP = re.compile(r"^\.tmp-.*$|.*\.tmp$")  # atomic-write leftovers of an interrupted run
+_TMP = re.compile(r"^\.tmp-.*$|.*\.tmp$|.+\.\d+\.partial$")  # atomic-write leftovers of an interrupted run
 # what the analysis commands write into a run: evaluate RUN --split S → eval-S.json; ablate → ablation-S.{json,txt,png}
 EVAL_JSON = re.compile(r"^(eval-[A-Za-z0-9_-]+\.json|ablation-[A-Za-z0-9_-]+\.(json|txt|png))$")
 
@@ -119,41 +119,6 @@ class RunDir:
 
 
 # ---- small JSON files -----------------------------------------------------------------------------
-
-def jsonable(v: Any) -> Any:
-    """``v`` with every non-finite float (NaN: a mean over nothing) as None, so it is valid JSON (``null``)."""
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, (list, tuple)):
-        return [jsonable(x) for x in v]
-    if isinstance(v, dict):
-        return {k: jsonable(x) for k, x in v.items()}
-    return v
-
-
-def write_json_atomic(path: Path, obj: Any, indent: int | None = 1) -> None:
-    """Write JSON to ``path`` through a temporary file and a rename: readers see the old or the new file.
-
-    Non-finite floats are written as ``null`` (:func:`jsonable`): the file is always valid JSON.
-    """
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(jsonable(obj), f, indent=indent, allow_nan=False)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def read_json(path: Path, what: str) -> Any:
-    """Parse a JSON file; a missing or unreadable one is an error naming ``what`` it should have been."""
-    try:
-        return json.loads(Path(path).read_text())
-    except FileNotFoundError as e:
-        raise InputNotFoundError(f"{path}: missing ({what})") from e
-    except (OSError, ValueError) as e:
-        raise ConfigError(f"{path}: not readable as JSON ({what}): {e}") from e
-
 
 # ---- where the inputs and the code come from ------------------------------------------------------
 

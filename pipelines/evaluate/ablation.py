@@ -26,27 +26,12 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 import torch
 
-__all__ = ["EMBEDDING_SYMBOLS", "PAPER_ORDER", "PATH_TYPES", "PAPER_TABLE_V", "HORIZONS", "ABLATION_FORMAT",
-           "ablate_embeddings", "AblationTable", "summarise", "along_path", "plot_along_path", "AblateConfig", "run"]
+from pipelines.scoring.reference import EMBEDDING_SYMBOLS, HORIZONS, PAPER_ORDER, PAPER_TABLE_V, PATH_TYPES
+
+__all__ = ["ABLATION_FORMAT", "ablate_embeddings", "AblationTable", "summarise", "along_path", "plot_along_path", "AblateConfig", "run"]
 
 ABLATION_FORMAT = "datakit-ablation"
 
-#: How the paper writes each embedding.
-EMBEDDING_SYMBOLS: dict[str, str] = {"dpn_latent": "δ_t", "eta": "η_t", "latent_t": "ℓ_t", "latent_next": "ℓ_{t+1}"}
-#: The paper's column order of Table V.
-PAPER_ORDER: tuple[str, ...] = ("dpn_latent", "eta", "latent_t", "latent_next")
-#: Path type → APN branches (``datakit.schema.BRANCHES``: 0 follow, 1 straight, 2 left, 3 right).
-PATH_TYPES: dict[str, tuple[int, ...]] = {"left": (2,), "right": (3,), "straight": (1,), "follow": (0,)}
-#: Table V of the paper (MPN+DPN+BRN, conv merge, CARLA Town01): path → horizon → embedding → value.
-PAPER_TABLE_V: dict[str, dict[str, dict[str, float]]] = {
-    "left": {"short": {"dpn_latent": 0.1164, "eta": 0.370, "latent_t": 0.0034, "latent_next": 0.237},
-             "long": {"dpn_latent": 0.0896, "eta": 0.382, "latent_t": 0.0037, "latent_next": 0.306}},
-    "right": {"short": {"dpn_latent": 0.129, "eta": 0.310, "latent_t": 0.0039, "latent_next": 0.237},
-              "long": {"dpn_latent": 0.093, "eta": 0.330, "latent_t": 0.0035, "latent_next": 0.364}},
-    "straight": {"short": {"dpn_latent": 0.124, "eta": 0.384, "latent_t": 0.0049, "latent_next": 0.234},
-                 "long": {"dpn_latent": 0.118, "eta": 0.358, "latent_t": 0.0046, "latent_next": 0.407}},
-}
-HORIZONS: tuple[str, ...] = ("short", "long")    # waypoint 0 (w_near, 5 m) and 1 (w_far, 10 m)
 
 
 def ablate_embeddings(decide: Any, embeddings: torch.Tensor, command: torch.Tensor) -> np.ndarray:
@@ -242,27 +227,32 @@ def run(cfg: AblateConfig) -> dict[str, Any]:
     import time
 
     from datakit.errors import ConfigError
-    from pipelines.common.rundir import jsonable, write_json_atomic
-    from pipelines.evaluate.policyrun import open_policy_run, policy_batches
+    from datakit.safejson import jsonable, write_json_atomic
+    from datakit.outputs import write_atomic
+    from pipelines.evaluate.batches import policy_batches
+    from pipelines.policy import load_policy
 
     t0 = time.perf_counter()
-    pr = open_policy_run(cfg.run, cfg.which, cfg.dataset, cfg.device)
-    names = tuple(pr.net.embedding_names)
+    policy = load_policy(cfg.run, cfg.which, device=cfg.device)
+    net = policy.network
+    names = tuple(net.embedding_names)
     if len(names) < 2:
-        raise ConfigError(f"{pr.run.root}: a {pr.net.cfg.combo} policy merges one embedding; ablation needs two or "
+        raise ConfigError(f"{policy.run}: a {net.cfg.combo} policy merges one embedding; ablation needs two or "
                           f"more (train mpn+brn, dpn+brn or mpn+dpn+brn)")
     parts, branches, frames, keys = [], [], [], []
     with torch.inference_mode():
-        for b in policy_batches(pr, cfg.split, cfg.inputs, cfg.batch_size, cfg.workers):
-            vectors = pr.net.embed(b.given, b.ego)
+        for b in policy_batches(policy, cfg.split, cfg.inputs, cfg.batch_size, cfg.workers, dataset=cfg.dataset):
+            vectors = net.embed(b.given, b.ego)
             stacked = torch.stack([vectors[n] for n in names], dim=1)                  # P × (B, D) -> (B, P, D)
-            parts.append(ablate_embeddings(pr.net.decide, stacked, b.inputs["command"]))
+            parts.append(ablate_embeddings(net.decide, stacked, b.inputs["command"]))
             branches.append(b.inputs["command"].cpu().numpy())
             frames.append(b.batch["frame"][:, -1].numpy())
             keys += list(b.batch["key"])
             if cfg.max_windows and len(keys) >= cfg.max_windows:
                 break
-    values, branch, frame = np.concatenate(parts), np.concatenate(branches), np.concatenate(frames)
+    cut = cfg.max_windows or len(keys)                 # the last batch may pass --max-windows: keep that many
+    values, branch, frame = np.concatenate(parts)[:cut], np.concatenate(branches)[:cut], np.concatenate(frames)[:cut]
+    keys = keys[:cut]
     table = summarise(values, branch, names)
     episodes = np.array([k.rpartition("_")[0] for k in keys])
     _, episode_of = np.unique(episodes, return_inverse=True)
@@ -272,14 +262,14 @@ def run(cfg: AblateConfig) -> dict[str, Any]:
         if found is not None:
             rows, b = found
             panels.append((f"{title} ({episodes[rows[0]]})", frame[rows], values[rows], b))
-    stem = pr.run.root / f"ablation-{cfg.split}"
+    stem = policy.run / f"ablation-{cfg.split}"
     if panels:
-        stem.with_suffix(".png").write_bytes(plot_along_path(panels, names))
-    doc = {"format": ABLATION_FORMAT, "version": 1, "run": str(pr.run.root), "combo": pr.net.cfg.combo,
-           "merge": pr.net.cfg.merge_kind, "checkpoint": {"which": cfg.which, "step": pr.step}, "split": cfg.split,
+        write_atomic(stem.with_suffix(".png"), plot_along_path(panels, names))
+    doc = {"format": ABLATION_FORMAT, "version": 1, "run": str(policy.run), "combo": net.cfg.combo,
+           "merge": net.cfg.merge_kind, "checkpoint": {"which": cfg.which, "step": policy.step}, "split": cfg.split,
            "inputs": cfg.inputs, "windows": len(keys), **table.to_dict(),
            "plots": [p[0] for p in panels], "seconds": round(time.perf_counter() - t0, 3)}
     doc = jsonable(doc)                  # NaN (a path type without frames) → null, in the file and the result
     write_json_atomic(stem.with_suffix(".json"), doc)
-    stem.with_suffix(".txt").write_text(table.to_text() + "\n")
+    write_atomic(stem.with_suffix(".txt"), (table.to_text() + "\n").encode())
     return doc

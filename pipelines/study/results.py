@@ -1,7 +1,7 @@
 """The study's headline table: every cell (combination × merge) over routes × training seeds, baselines first,
 the paper's CARLA Town02 numbers beside ours (labelled as a reference, not a comparable figure).
 
-Closed loop: the route logs of ``STUDY/drive/`` scored by :mod:`pipelines.evaluate.metrics` (every planned
+Closed loop: the route logs of ``STUDY/drive/`` scored by :mod:`pipelines.scoring.metrics` (every planned
 run counts), grouped by cell — a cell's runs are its routes × its training seeds, so the bootstrap
 interval shows the spread over seeds too; open loop: each cell's ``eval-val.json`` per seed and their
 mean; ablation: the MPN+DPN+BRN conv runs' Table V, per seed. Nothing is selected: a failed or missing
@@ -16,9 +16,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pipelines.common.rundir import write_json_atomic
-from pipelines.evaluate import BASELINE_POLICIES, PAPER_RESULTS, PLAN_FILE, aggregate, metrics_of_logs, read_plan
-from pipelines.evaluate import read_route_logs
+from datakit.safejson import write_json_atomic
+from pipelines.scoring import BASELINE_POLICIES, PAPER_RESULTS, PLAN_FILE, aggregate, metrics_of_logs, read_plan
+from pipelines.scoring import read_route_logs
 
 __all__ = ["RESULTS_FORMAT", "RESULTS_FILE", "cell_of", "write_results"]
 

@@ -142,7 +142,7 @@ class _Study:
         self.write()
 
     def write(self) -> None:
-        from pipelines.common.rundir import write_json_atomic
+        from datakit.safejson import write_json_atomic
 
         self.doc["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         write_json_atomic(self.root / STUDY_FILE, self.doc)
@@ -236,7 +236,7 @@ class _Study:
         return f"open-loop metrics of {done} runs"
 
     def drive(self) -> str:
-        from pipelines.evaluate.drive import DriveConfig, run as run_drive
+        from pipelines.drive.run import DriveConfig, run as run_drive
 
         if self.cfg.dataset:
             return ("skipped: closed-loop driving needs the synthetic town the policy was trained in, or the "

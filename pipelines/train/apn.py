@@ -10,12 +10,14 @@ Targets: the 5 m and 10 m waypoints with their validity mask, the branch from th
 target speed ``targets.speed_ahead`` (the logged speed 1 s later: waypoints at fixed path distances
 carry no speed, and the closed-loop PID needs one). Loss: masked L1 on the waypoints +
 ``apn.speed_weight`` × masked L1 on the speed (``APN.loss``). Validation: the loss terms and the
-open-loop metrics per command branch (``pipelines.evaluate.openloop``).
+open-loop metrics per command branch (``pipelines.common.waypoint_metrics``).
 
 The run directory is self-contained: its checkpoints hold the whole ``Ensemble`` (network
 ``"ensemble"``), the frozen MPN/DPN (and a frozen BRN) weights included, so
 ``load_network(RUN)`` gives a policy that drives from images alone; ``config.json`` records in
-``config.sources`` every run used, its weights digest, and each cache's directory and key.
+``config.sources`` every run used, its weights digest, each cache's directory and key, and the inputs the
+closed loop must reproduce (``sources.inputs``: the front camera, the frame period and the targets config of
+the training episodes), so a run copied without its dataset still drives (``pipelines.policy``).
 """
 
 from __future__ import annotations
@@ -30,15 +32,16 @@ from torch import nn
 
 from datakit.errors import CheckpointError, ConfigError, refuse_unknown_options
 from datakit.load import LoaderConfig
-from datakit.store.cachekey import VECTOR_DTYPES
+from datakit.vectors.key import VECTOR_DTYPES
 from datakit.store.index import INDEX_FILE, load_index
-from datakit.store.vectors import VectorStore
+from datakit.vectors.store import VectorStore
 from models import COMBOS, MERGE_KINDS, APNConfig, BRNConfig, Ensemble, EnsembleConfig
 from pipelines.cache.components import FIELDS, FrozenNetwork, open_frozen_cache
 from pipelines.common.adapter import gray, policy_inputs, policy_loader_config
 from pipelines.common.checkpoint import WHICH, load_network, tensor_digest
 from pipelines.common.distributed import unwrap
-from pipelines.evaluate.openloop import flat_metrics, openloop_add, openloop_begin, openloop_end
+from pipelines.common.waypoint_metrics import flat_metrics, openloop_add, openloop_begin, openloop_end
+from pipelines.policy import dataset_inputs
 from pipelines.train.config import TrainConfig
 from pipelines.train.core import Stage, TrainSummary, train
 
@@ -181,6 +184,8 @@ class APNStage(Stage):
             raise ConfigError(f"--brn-frames {brn.frames}: more than the MPN's window of {mpn.history} frames "
                               f"(one image window serves both in closed loop)")
         cfg.frame_skip = skip
+        # what the closed loop must present the policy with, so the run drives without its dataset
+        sources["inputs"] = dataset_inputs(index, dataset / INDEX_FILE)
         sources["window"] = ({"history": mpn.history, "frame_skip": mpn.frame_skip} if mpn else
                              {"history": brn.frames, "frame_skip": skip})
         try:

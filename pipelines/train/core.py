@@ -34,8 +34,8 @@ from pipelines.common.curves import draw_curves
 from pipelines.common.device import autocast, resolve_device, rng_state, seed_everything, set_rng_state, set_threads
 from pipelines.common.distributed import (DistContext, all_gather_objects, all_reduce_sum, init_distributed,
                                           run_on_main, shutdown, unwrap, wrap_model)
-from pipelines.common.rundir import (MetricsLog, RunDir, dataset_identity, jsonable, prepare_run_dir,
-                                     write_json_atomic)
+from datakit.safejson import jsonable, write_json_atomic
+from pipelines.common.rundir import MetricsLog, RunDir, dataset_identity, prepare_run_dir
 from pipelines.train.config import MUTABLE, TrainConfig
 
 __all__ = ["Stage", "TrainSummary", "train", "Progress"]

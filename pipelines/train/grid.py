@@ -29,7 +29,8 @@ from datakit.outputs import check_apart
 from models import COMBOS, MERGE_KINDS
 from pipelines.cache.config import CacheConfig
 from pipelines.cache.run import run as run_cache
-from pipelines.common.rundir import RunDir, config_differences, read_json, read_metrics, write_json_atomic
+from datakit.safejson import read_json, write_json_atomic
+from pipelines.common.rundir import RunDir, config_differences, read_metrics
 from pipelines.train.apn import TrainAPNConfig, _uses
 from pipelines.train.apn import run as run_apn
 

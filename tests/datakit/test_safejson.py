@@ -1,9 +1,11 @@
-"""Bounded JSON from untrusted bytes: size, nesting, 64-bit integers, gzip inflation (issue 13 §3, §4)."""
+"""Bounded JSON from untrusted bytes (size, nesting, 64-bit integers, gzip inflation), and the one atomic
+writer/reader pair: links replaced, never written through; FIFOs refused; damage named."""
 
 from __future__ import annotations
 
 import gzip
 import json
+import os
 import zlib
 from pathlib import Path
 
@@ -11,8 +13,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from datakit.errors import CacheCorruptError, ConfigError, InputNotFoundError
 from datakit.limits import Limits, LimitExceeded, read_bytes_limited
-from datakit.safejson import JSONDecodeProblem, finite_json, inflate, parse_json, read_json_file, tree_problem
+from datakit.safejson import (JSONDecodeProblem, finite_json, inflate, parse_json, read_json, read_json_file,
+                              tree_problem, write_json_atomic)
 
 SMALL = Limits(max_json_bytes=4096, max_json_depth=8)
 WIDE = Limits(max_json_bytes=2**20, max_json_depth=8)
@@ -82,7 +86,8 @@ def test_reads_ask_for_the_file_size_not_the_limit(tmp_path: Path, monkeypatch: 
 
     class Stale:                                   # the file grew after fstat looked at it
         def __init__(self, fd: int) -> None:
-            self.st_size = real_fstat(fd).st_size - 1000
+            st = real_fstat(fd)
+            self.st_size, self.st_mode = st.st_size - 1000, st.st_mode
     monkeypatch.setattr(limits.os, "fstat", Stale)
     assert read_bytes_limited(small, 1 << 20, "s") == b"x" * 3000
     with pytest.raises(LimitExceeded, match=r"^s: larger than max_member_bytes \(2.4 KiB\); not read"):
@@ -134,3 +139,50 @@ def test_the_text_shortcut_never_hides_a_tree_problem(value, depth) -> None:
         assert parse_json(text, "f", Limits(max_json_depth=depth)) == value and problem is None
     except JSONDecodeProblem as e:
         assert problem is not None and str(e) == f"f: {problem}"
+
+
+# ---- the one writer/reader pair ---------------------------------------------------------------------
+
+def test_write_then_read_round_trips_and_nan_is_null_or_refused(tmp_path: Path) -> None:
+    doc = {"a": [1, 2.5, "é"], "b": {"c": None}}
+    data = write_json_atomic(tmp_path / "x.json", doc)
+    assert (tmp_path / "x.json").read_bytes() == data and json.loads(data) == doc == read_json(tmp_path / "x.json", "x")
+    assert write_json_atomic(tmp_path / "c.json", doc, indent=None) == json.dumps(doc, separators=(",", ":")).encode() + b"\n"
+    write_json_atomic(tmp_path / "n.json", {"mean": float("nan")})
+    assert read_json(tmp_path / "n.json", "n") == {"mean": None}                  # a mean over nothing
+    with pytest.raises(ValueError, match=r"r\.json: not written, a value is NaN or infinite"):
+        write_json_atomic(tmp_path / "r.json", {"a": float("inf")}, nan="refuse")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.json", "n.json", "x.json"]   # no temporary left
+
+
+def test_the_writer_replaces_a_link_and_never_writes_through_it(tmp_path: Path) -> None:
+    user = tmp_path / "users-file.txt"
+    user.write_text("precious")
+    (tmp_path / "out.json").symlink_to(user)
+    write_json_atomic(tmp_path / "out.json", {"a": 1})
+    assert user.read_text() == "precious" and not (tmp_path / "out.json").is_symlink()
+    tmp = tmp_path / f"out.json.{os.getpid()}.partial"              # a link planted at the temporary name too
+    tmp.symlink_to(user)
+    write_json_atomic(tmp_path / "out.json", {"a": 2})
+    assert user.read_text() == "precious" and read_json(tmp_path / "out.json", "out") == {"a": 2}
+
+
+@pytest.mark.parametrize("content, message", [
+    ('{"a": NaN}', r"holds NaN, which datakit never writes"),
+    ('{"a": 1', r"not valid JSON .*\(the run's config\); truncated or edited\?"),
+    ("[" * 100 + "]" * 100, r"nests deeper than max_json_depth"),
+])
+def test_read_json_names_the_file_and_what_it_is(tmp_path: Path, content: str, message: str) -> None:
+    (tmp_path / "config.json").write_text(content)
+    with pytest.raises(ConfigError, match=message):
+        read_json(tmp_path / "config.json", "the run's config")
+
+
+def test_read_json_refuses_a_fifo_instead_of_hanging_and_names_a_missing_file(tmp_path: Path) -> None:
+    os.mkfifo(tmp_path / "metrics.json")
+    with pytest.raises(ConfigError, match=r"metrics\.json: cannot read the summary \(not a regular file"):
+        read_json(tmp_path / "metrics.json", "the summary")
+    with pytest.raises(InputNotFoundError, match=r"gone\.json: missing \(the summary\)"):
+        read_json(tmp_path / "gone.json", "the summary")
+    with pytest.raises(CacheCorruptError, match="cannot read the summary"):
+        read_json(tmp_path / "metrics.json", "the summary", error=CacheCorruptError)

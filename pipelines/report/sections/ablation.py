@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pipelines.evaluate.ablation import EMBEDDING_SYMBOLS, HORIZONS, PAPER_ORDER, PAPER_TABLE_V
+from pipelines.scoring.reference import EMBEDDING_SYMBOLS, HORIZONS, PAPER_ORDER, PAPER_TABLE_V
 from pipelines.report.config import ReportConfig
 from pipelines.report.figures import PNG_SIGNATURE, png_img
 from pipelines.report.html import Raw, heading, table

@@ -13,10 +13,10 @@ from pathlib import Path
 from typing import Any
 
 from datakit.errors import RouteLogError
-from pipelines.evaluate import (LEADERBOARD_2X, PAPER_RESULTS, PLAN_FILE, TOPDOWN_FILE, RouteMetrics, aggregate,
+from pipelines.scoring import (LEADERBOARD_2X, PAPER_RESULTS, PLAN_FILE, TOPDOWN_FILE, RouteMetrics, aggregate,
                                 find_route_dirs, format_ratio, format_summary, metrics_of_logs, read_plan,
                                 read_route_logs)
-from pipelines.evaluate.metrics import ResultsTable
+from pipelines.scoring.metrics import ResultsTable
 from pipelines.report.config import ReportConfig
 from pipelines.report.figures import PNG_SIGNATURE, bgr_png, figure, figure_png, png_img
 from pipelines.report.html import Raw, esc, heading, note, table

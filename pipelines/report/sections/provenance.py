@@ -14,7 +14,7 @@ from typing import Any, Iterable
 import datakit
 from datakit.errors import DatakitError
 from datakit.store.index import INDEX_FILE, load_index
-from pipelines.evaluate import EVENTS_FILE, LEADERBOARD_2X, ROUTE_FILE, find_route_dirs
+from pipelines.scoring import EVENTS_FILE, LEADERBOARD_2X, ROUTE_FILE, find_route_dirs
 from pipelines.report.config import ReportConfig
 from pipelines.report.html import Raw, heading, note, table
 from pipelines.report.section import Fragment, Section, find_dirs_with

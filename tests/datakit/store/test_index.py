@@ -13,7 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from datakit.store.frames import FRAME_COLUMNS, load_frames, write_frames
-from datakit.store.index import JOURNAL_FILE, DatasetPaths, load_index, write_json
+from datakit.safejson import write_json_atomic
+from datakit.store.index import JOURNAL_FILE, DatasetPaths, load_index
 from datakit.store.quarantine import Quarantine, load_quarantine
 from datakit.store.stats import StatsAccumulator, sample_numeric_fields
 from datakit.errors import IndexMismatchError, InputNotFoundError, SchemaError
@@ -33,20 +34,14 @@ def test_load_index_errors_say_what_and_where(tmp_path: Path) -> None:
     (tmp_path / "index.json").write_text("{")
     with pytest.raises(IndexMismatchError, match="index.json: not valid JSON"):
         load_index(tmp_path)
-    write_json(tmp_path / "index.json", {"schema_version": "1.0"})
+    write_json_atomic(tmp_path / "index.json", {"schema_version": "1.0"})
     with pytest.raises(IndexMismatchError, match="missing keys frames_seen, frames_ingested"):
         load_index(tmp_path)
-    write_json(tmp_path / "index.json", {**_INDEX, "schema_version": "0.1"})
+    write_json_atomic(tmp_path / "index.json", {**_INDEX, "schema_version": "0.1"})
     with pytest.raises(SchemaError, match="schema_version '0.1', this datakit reads '1.0'"):
         load_index(tmp_path)
-    write_json(tmp_path / "index.json", _INDEX)
+    write_json_atomic(tmp_path / "index.json", _INDEX)
     assert load_index(tmp_path) == _INDEX
-
-
-def test_write_json_refuses_nan(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match=r"x\.json: not written, a value is NaN or infinite"):
-        write_json(tmp_path / "x.json", {"a": float("nan")})
-    assert not (tmp_path / "x.json").exists()
 
 
 def test_frames_round_trip_with_nulls(tmp_path: Path) -> None:

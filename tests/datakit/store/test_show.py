@@ -142,5 +142,5 @@ def test_zeroed_json_member_and_bad_offsets_are_one_error(dataset: Path, tmp_pat
     k1 = doc["samples"][1]["key"]
     doc["samples"][1]["members"]["json"] = [10**12, 10**9]
     side.write_text(json.dumps(doc))
-    with pytest.raises(ShardCorruptError, match=rf"lies outside the \d+-byte shard"):
+    with pytest.raises(ShardCorruptError, match=r"lies outside the \d+-byte shard"):
         show_frame(ds, k1, tmp_path / "b.png")

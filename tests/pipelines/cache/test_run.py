@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 from datakit.ingest import IngestConfig, ingest
 from datakit.load import KEY, Loader
 from datakit.store.index import load_index
-from datakit.store.vectors import VectorStore, check_vectors, read_manifest
+from datakit.vectors import VectorStore, check_vectors, read_manifest
 from datakit.synth import SynthConfig, synthesize
 from pipelines.cache import CacheConfig, embed_batch, expected_components, load_frozen, loader_config, run
 from pipelines.cli import app
@@ -106,7 +106,7 @@ def test_a_rerun_computes_only_new_or_changed_shards(policy_sources, tmp_path: P
 
 
 def _killed_child(cfg: CacheConfig, after: int) -> None:
-    from datakit.store import vectorwriter
+    from datakit.vectors import writer as vectorwriter
 
     closes = [0]
     real = vectorwriter.ShardVectorWriter.close

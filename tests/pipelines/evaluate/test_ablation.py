@@ -7,7 +7,8 @@ import pytest
 import torch
 
 import models
-from pipelines.evaluate.ablation import PATH_TYPES, ablate_embeddings, along_path, plot_along_path, summarise
+from pipelines.evaluate.ablation import ablate_embeddings, along_path, plot_along_path, summarise
+from pipelines.scoring.reference import PATH_TYPES
 
 
 def _linear_decide(weights: torch.Tensor):

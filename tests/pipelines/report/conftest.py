@@ -10,7 +10,7 @@ import pytest
 
 from datakit.ingest import IngestConfig, ingest
 from datakit.synth import SynthConfig, synthesize
-from tests.pipelines.evaluate.logs import event, route, write_evaluation, write_route_dir
+from tests.pipelines.scoring.logs import event, route, write_evaluation, write_route_dir
 
 HOSTILE = '<script>alert("x")</script> see https://example.org/a?b=1&c=2'
 

@@ -12,12 +12,12 @@ from typer.testing import CliRunner
 
 from datakit.errors import ConfigError, InputNotFoundError, OutputNotWritableError, RouteLogError
 from pipelines.cli import app
-from pipelines.evaluate import LEADERBOARD_2X
+from pipelines.scoring import LEADERBOARD_2X
 from pipelines.report import SECTIONS, ReportConfig, external_references, run
 from pipelines.report.figures import PNG_SIGNATURE, bgr_png
 from pipelines.report.sections.dataset import quarantine_reasons, sample_keys
 from pipelines.report.sections.provenance import config_hash, seeds_of
-from tests.pipelines.evaluate.logs import route, write_route_dir
+from tests.pipelines.scoring.logs import route, write_route_dir
 from tests.pipelines.report.conftest import HOSTILE
 
 
@@ -206,3 +206,31 @@ def test_cli(study: Path, tmp_path: Path) -> None:
     assert result.output.strip().startswith("error: ") and "nothing to report" in result.output
     assert len(result.output.strip().splitlines()) == 1
     shutil.rmtree(empty)
+
+
+_NO_TORCH = """
+import sys
+sys.modules["torch"] = None        # any `import torch` now raises ImportError
+sys.modules["captum"] = None
+from pipelines.cli import app
+app(sys.argv[1:])
+"""
+
+
+def test_the_report_command_imports_no_torch(study_copy: Path, tmp_path: Path) -> None:
+    """``datakit report`` reads logs and JSON only: with torch unimportable it still writes every section."""
+    import subprocess
+    import sys
+
+    run_dir = study_copy / "eval" / "runs" / "brn-conv"       # an ablation table beside the run (datakit ablate's)
+    values = {p: {h: {"eta": 0.3, "dpn_latent": 0.1} for h in ("short", "long")} for p in ("left", "right")}
+    (run_dir / "ablation-val.json").write_text(json.dumps({
+        "format": "datakit-ablation", "version": 1, "run": str(run_dir), "combo": "dpn+brn", "merge": "conv",
+        "split": "val", "embeddings": ["dpn_latent", "eta"], "values": values, "counts": {"left": 3, "right": 2},
+        "ranking": {"left": ["eta", "dpn_latent"]}}))
+    out = tmp_path / "r.html"
+    done = subprocess.run([sys.executable, "-c", _NO_TORCH, "report", str(study_copy), "--out", str(out),
+                           "--sample-frames", "1"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr + done.stdout
+    html = out.read_text()
+    assert 'id="data-ablation"' in html and 'id="data-closed-loop"' in html and 'id="data-dataset"' in html

@@ -16,7 +16,7 @@ from pipelines.cache import FIELDS
 from pipelines.cli import app
 from pipelines.common.checkpoint import load_network, tensor_digest
 from pipelines.common.rundir import RunDir, read_metrics
-from pipelines.evaluate.openloop import GROUPS, METRICS
+from pipelines.common.waypoint_metrics import GROUPS, METRICS
 from pipelines.train.apn import APNStage, TrainAPNConfig
 from pipelines.train.apn import run as run_apn
 from tests.pipelines.conftest import APN_SIZE, apn_options, tiny_apn, tiny_brn

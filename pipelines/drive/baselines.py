@@ -9,7 +9,7 @@ scale (``docs/evaluation.md``):
 - ``straight``: constant waypoints straight ahead (5 m, 10 m) through the same PID as the policy, at the
   paper's fixed 10 km/h — a policy that ignores its camera.
 
-The trained policy's driver (:class:`pipelines.evaluate.rollout.PolicyDriver`) follows the same interface.
+The trained policy's driver (:class:`pipelines.drive.rollout.PolicyDriver`) follows the same interface.
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ from datakit.ingest.kalman import EgoFilter
 from datakit.ingest.targets import branch_of, normalise_ego_state
 from datakit.schema import F
 from models import PIDConfig, PIDController
-from pipelines.evaluate.policy import Policy
+from pipelines.policy import Policy
 
 __all__ = ["AgentConfig", "AgentInput", "AgentOutput", "Agent", "FrameHistory", "encode_jpeg", "PRECISIONS",
            "MAX_SPEED_MPS"]
@@ -161,7 +161,7 @@ class Agent:
     """The policy driving K routes; one batched forward per :meth:`step`.
 
     Args:
-        policy: the trained policy (:func:`~pipelines.evaluate.policy.load_policy`).
+        policy: the trained policy (:func:`~pipelines.policy.load.load_policy`).
         cfg: control period, speed protocol, JPEG quality, precision.
         slots: K, routes driven together.
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 from typing import Iterable
 
-from pipelines.evaluate.routelog import Event
+from pipelines.scoring.routelog import Event
 
 __all__ = ["MAX_ID_TIME_S", "MIN_AREA_OF_COLLISION_M", "MAX_AREA_OF_COLLISION_M", "time_order",
            "dedup_collisions"]

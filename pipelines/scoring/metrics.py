@@ -10,7 +10,7 @@ Definitions (``docs/evaluation.md``):
   (the paper's definition, ``/work/shared/paper/NOTES.md``). With 0 m driven it is undefined: ``None`` with
   the reason, never count / ε. The group value is pooled (Σ counts / Σ km over every run, so a run that
   drove nothing still adds its infractions), as the leaderboard's ``compute_global_statistics`` does.
-- **penalty** = Π factor(event) over the deduplicated events (:mod:`pipelines.evaluate.penalties`);
+- **penalty** = Π factor(event) over the deduplicated events (:mod:`pipelines.scoring.penalties`);
   **driving score** (%) = RC · penalty.
 """
 
@@ -25,9 +25,9 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from datakit.errors import ConfigError, RouteLogError
-from pipelines.evaluate.collisions import dedup_collisions
-from pipelines.evaluate.penalties import LEADERBOARD_2X, PenaltyTable
-from pipelines.evaluate.routelog import BASELINE_POLICIES, END_NOT_RUN, Event, Plan, RouteLog, RouteRecord
+from pipelines.scoring.collisions import dedup_collisions
+from pipelines.scoring.penalties import LEADERBOARD_2X, PenaltyTable
+from pipelines.scoring.routelog import BASELINE_POLICIES, END_NOT_RUN, Event, Plan, RouteLog, RouteRecord
 
 __all__ = ["IN_KEYS", "GROUP_FIELDS", "RouteMetrics", "route_metrics", "metrics_of_logs", "not_run_metrics",
            "Summary", "RatioSummary", "GroupRow", "ResultsTable", "aggregate", "format_summary", "format_ratio",

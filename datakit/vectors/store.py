@@ -8,13 +8,13 @@ Layout (``docs/embedding-cache.md``)::
       train-000000.keys.json       the shard's sample keys, its sha256, each field file's bytes + sha256
       manifest.json                written last: the cache key, every component, every file's rows/bytes/sha256
 
-Writing is :mod:`datakit.store.vectorwriter`. :class:`VectorStore` opens a cache only when its key
-equals the one recomputed from the expected components, else it refuses with
+Writing is :mod:`datakit.vectors.writer`, finding the cache a reader needs :mod:`datakit.vectors.lookup`.
+:class:`VectorStore` opens a cache only when its key equals the one recomputed from the expected components,
+else it refuses with
 :class:`StaleCacheError` naming what changed (no option turns this off), and serves each vector
 field as a :class:`VectorField`: a ``SideData`` for the loader (``get(keys) -> (len(keys), D)``,
-one vectorised gather per batch over memory-mapped files opened lazily). :func:`compare_vectors`
-and :func:`check_vectors` compare cached with recomputed vectors within the dtype's tolerance
-(``--verify N``).
+one vectorised gather per batch over memory-mapped files opened lazily). :mod:`datakit.vectors.compare`
+checks cached against recomputed vectors (``--verify N``).
 """
 
 from __future__ import annotations
@@ -33,8 +33,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from datakit.errors import CacheCorruptError, ConfigError, InputNotFoundError, MissingKeyError, StaleCacheError
-from datakit.store.cachekey import VECTOR_DTYPES, base_key, cache_key, describe_changes
-from datakit.store.shards import PARTIAL_SUFFIX
+from datakit.vectors.key import VECTOR_DTYPES, base_key, cache_key, describe_changes
+from datakit.safejson import read_json as read_json_file_checked
 
 __all__ = ["BoundVectors", 
     "CACHE_FORMAT_NAME",
@@ -47,13 +47,6 @@ __all__ = ["BoundVectors",
     "read_manifest",
     "VectorStore",
     "VectorField",
-    "find_caches",
-    "open_cache",
-    "TOLERANCE",
-    "tolerance",
-    "VectorComparison",
-    "compare_vectors",
-    "check_vectors",
 ]
 
 CACHE_FORMAT_NAME = "datakit-vector-cache"
@@ -71,27 +64,9 @@ _RECOMPUTE = "; recompute it (datakit cache-embeddings)"
 _NO_FD: dict[str, Any] = {"trackfd": False} if sys.version_info >= (3, 13) else {}
 
 
-def write_json_atomic(path: Path, obj: Any) -> bytes:
-    """Write compact JSON under a per-process temporary name, then rename; returns the bytes written."""
-    data = (json.dumps(obj, separators=(",", ":"), allow_nan=False, ensure_ascii=False) + "\n").encode()
-    tmp = path.with_name(f"{path.name}.{os.getpid()}{PARTIAL_SUFFIX}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-    return data
-
-
 def read_json(path: Path, what: str) -> Any:
-    """Parse a cache JSON file; FileNotFoundError passes through, anything else unreadable is CacheCorruptError."""
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise
-    except OSError as e:
-        raise CacheCorruptError(f"{path}: cannot read the {what} ({e.strerror})") from e
-    try:
-        return json.loads(data)
-    except ValueError as e:
-        raise CacheCorruptError(f"{path}: the {what} is not valid JSON ({e}); truncated or edited?") from e
+    """A cache JSON file (:func:`datakit.safejson.read_json`, bounded); damage is a CacheCorruptError."""
+    return read_json_file_checked(path, f"the {what}", error=CacheCorruptError)
 
 
 def default_cache_dir(dataset: Path, name: str, components: Mapping[str, Any]) -> Path:
@@ -454,118 +429,3 @@ class BoundVectors:
         starts, ends = [0, *cuts], [*cuts, len(rows)]
         runs = list(zip(fs[starts].tolist() if len(rows) else [], starts, ends))
         return self.field.store._gather(order, self.rows[rows][order], runs, self.field.field, self.field.dtype)
-
-
-def find_caches(dataset: Path, name: str) -> list[Path]:
-    """The finished ``name`` caches of a dataset (``DATASET/cache/<name>-<16 hex>/`` with a manifest), oldest first.
-
-    E.g. to find the checkpoint the newest one was made with (``read_manifest(d)["info"]``) and re-hash it.
-    """
-    own = re.compile(re.escape(name) + r"-[0-9a-f]{16}")
-    base = Path(dataset) / CACHE_DIR
-    found = [p for p in base.iterdir() if own.fullmatch(p.name) and (p / MANIFEST_FILE).is_file()] \
-        if base.is_dir() else []
-    return sorted(found, key=lambda p: ((p / MANIFEST_FILE).stat().st_mtime_ns, p.name))
-
-
-def open_cache(dataset: Path, name: str, expected: Mapping[str, Any], cache_dir: Path | None = None,
-               max_open: int = 256) -> VectorStore:
-    """Open the ``name`` cache of a dataset for the expected components (default location, or ``cache_dir``).
-
-    When the default directory (named by the expected components) does not exist, the dataset's
-    other ``name`` caches are compared with the expected components, so the error says what
-    changed (``checkpoint weights differ``) rather than only that nothing was found.
-
-    Raises:
-        StaleCacheError: only caches of other components exist; the message names the changes
-            against the most recently written one.
-        InputNotFoundError: no ``name`` cache at all.
-    """
-    where = Path(cache_dir) if cache_dir is not None else default_cache_dir(dataset, name, expected)
-    if cache_dir is not None or where.is_dir():
-        return VectorStore(where, expected, max_open=max_open)
-    others = find_caches(dataset, name)
-    if others:
-        m = read_manifest(others[-1])
-        changes = describe_changes(m["components"], expected) or ["cache key differs"]
-        raise StaleCacheError(f"{others[-1]}: stale cache (no {name} cache matches): {'; '.join(changes)}"
-                              f"{_RECOMPUTE}")
-    raise InputNotFoundError(f"{where}: no {name} cache in {Path(dataset) / CACHE_DIR}; create it with "
-                             f"datakit cache-embeddings")
-
-
-# ---- verifying against a recomputation -----------------------------------------------------------
-
-# (rtol, atol) per storage dtype for |cached − recomputed| ≤ atol + rtol·|recomputed|. fp16 rounds
-# to 11 significant bits (relative error ≤ 2^-11 ≈ 4.9e-4 in its normal range, ≤ 3e-8 absolute
-# below it); fp32 stores the value exactly. The rest of each bound is room for the recomputation
-# itself (another batch size, thread count, or cuDNN algorithm moves fp32 results by ~1e-6
-# relative); a recompute on another device with TF32 convolutions needs rtol ≈ 1e-3 given explicitly.
-TOLERANCE: dict[str, tuple[float, float]] = {"fp16": (1e-3, 1e-4), "fp32": (1e-4, 1e-5)}
-
-
-def tolerance(dtype: str) -> tuple[float, float]:
-    """``(rtol, atol)`` within which a cached vector of storage ``dtype`` equals its recomputation."""
-    if dtype not in TOLERANCE:
-        raise ConfigError(f"tolerance: dtype must be one of {', '.join(TOLERANCE)}, got {dtype!r}")
-    return TOLERANCE[dtype]
-
-
-@dataclass(frozen=True)
-class VectorComparison:
-    """How cached vectors compare with recomputed ones, row by row."""
-
-    rows: int                       # rows compared
-    bad: tuple[int, ...]            # rows with an element beyond tolerance
-    max_abs: float                  # largest |cached − recomputed|
-    max_excess: float               # largest |Δ| / (atol + rtol·|recomputed|); ≤ 1 passes
-    rtol: float
-    atol: float
-
-    @property
-    def ok(self) -> bool:
-        """True when every row is within tolerance."""
-        return not self.bad
-
-
-def compare_vectors(cached: Any, recomputed: Any, dtype: str, rtol: float | None = None,
-                    atol: float | None = None) -> VectorComparison:
-    """Compare ``(n, D)`` cached vectors with their recomputation within the tolerance of ``dtype``.
-
-    Non-finite values never pass. ``rtol``/``atol`` override :data:`TOLERANCE`.
-    """
-    r0, a0 = tolerance(dtype)
-    rtol, atol = (r0 if rtol is None else rtol), (a0 if atol is None else atol)
-    c = np.asarray(cached, dtype=np.float64)
-    r = np.asarray(recomputed, dtype=np.float64)
-    if c.shape != r.shape:
-        raise ConfigError(f"compare_vectors: cached {c.shape} and recomputed {r.shape} differ in shape")
-    c2, r2 = c.reshape(len(c), -1), r.reshape(len(r), -1)            # (n, D)
-    diff = np.abs(c2 - r2)
-    excess = diff / (atol + rtol * np.abs(r2))
-    excess[~(np.isfinite(c2) & np.isfinite(r2))] = np.inf
-    worst = excess.max(axis=1) if excess.size else np.zeros(len(c2))
-    finite = diff[np.isfinite(diff)]
-    return VectorComparison(rows=len(c2), bad=tuple(int(i) for i in np.flatnonzero(worst > 1)),
-                            max_abs=float(finite.max()) if finite.size else 0.0,
-                            max_excess=float(worst.max()) if len(worst) else 0.0, rtol=rtol, atol=atol)
-
-
-def check_vectors(cached: Any, recomputed: Any, dtype: str, keys: Sequence[str], where: str,
-                  rtol: float | None = None, atol: float | None = None) -> VectorComparison:
-    """:func:`compare_vectors`, raising when a row is beyond tolerance.
-
-    Args:
-        keys: the sample key of each row, for the message.
-        where: what was compared, e.g. ``"DATASET/cache/mpn-3fa2…: latent_t"``.
-
-    Raises:
-        CacheCorruptError: naming how many rows differ and the first few keys.
-    """
-    cmp = compare_vectors(cached, recomputed, dtype, rtol, atol)
-    if not cmp.ok:
-        names = ", ".join(repr(keys[i]) for i in cmp.bad[:3]) + (" …" if len(cmp.bad) > 3 else "")
-        raise CacheCorruptError(f"{where}: {len(cmp.bad)} of {cmp.rows} verified samples differ from their "
-                                f"recomputation beyond the {dtype} tolerance (rtol {cmp.rtol:g}, atol {cmp.atol:g}; "
-                                f"max |Δ| {cmp.max_abs:.3g}): {names}{_RECOMPUTE}")
-    return cmp

@@ -12,11 +12,11 @@ from typer.testing import CliRunner
 
 from datakit.synth import Control, EvalScenarioConfig, WorldEvent, eval_scenarios
 from pipelines.cli import app
-from pipelines.evaluate import read_plan, read_route_logs
-from pipelines.evaluate.agent import Agent
-from pipelines.evaluate.baselines import AutopilotDriver, Decision, Driver
-from pipelines.evaluate.drive import DriveConfig, run
-from pipelines.evaluate.rollout import EndMonitor, EndRules, RouteJob, drive_routes
+from pipelines.scoring import read_plan, read_route_logs
+from pipelines.drive.agent import Agent
+from pipelines.drive.baselines import AutopilotDriver, Decision, Driver
+from pipelines.drive.run import DriveConfig, run
+from pipelines.drive.rollout import EndMonitor, EndRules, RouteJob, drive_routes
 
 PNG = b"\x89PNG\r\n\x1a\n"
 # small routes with a little traffic, 60 steps at most: seconds, not minutes
@@ -172,8 +172,8 @@ def test_episode_ends_map_to_the_log_format(tmp_path: Path) -> None:
 
 def test_bad_input_is_one_line_and_writes_nothing(policy_run: Path, policy_sources: Any, tiny_dataset: Path,
                                                   tmp_path: Path) -> None:
-    from tests.pipelines.evaluate.policies import make_policy_run
-    from tests.pipelines.evaluate.test_policy import other_size
+    from tests.pipelines.policy.policies import make_policy_run
+    from tests.pipelines.policy.test_load import other_size
 
     runner = CliRunner()
     cases = [

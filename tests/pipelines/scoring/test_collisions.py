@@ -5,8 +5,8 @@ from __future__ import annotations
 from hypothesis import given
 from hypothesis import strategies as st
 
-from pipelines.evaluate import MAX_AREA_OF_COLLISION_M, MAX_ID_TIME_S, MIN_AREA_OF_COLLISION_M, dedup_collisions
-from pipelines.evaluate.routelog import Event
+from pipelines.scoring import MAX_AREA_OF_COLLISION_M, MAX_ID_TIME_S, MIN_AREA_OF_COLLISION_M, dedup_collisions
+from pipelines.scoring.routelog import Event
 
 
 def _c(t: float, x: float, actor: int | None = 5, kind: str = "collision", y: float = 0.0) -> Event:

@@ -12,7 +12,7 @@ import pytest
 from datakit.synth import Control
 from datakit.synth.scenario import EvalScenarioConfig, eval_scenarios
 from models.pid import PIDConfig, PIDController
-from pipelines.evaluate.rollout import EndMonitor, EndRules
+from pipelines.drive.rollout import EndMonitor, EndRules
 
 
 def _ideal_waypoints(world, ahead=(5.0, 10.0)) -> np.ndarray:

@@ -15,12 +15,12 @@ from datakit.schema import F
 from datakit.synth import Control, EvalScenarioConfig, Renderer, eval_scenarios, weather_named
 from datakit.synth.scenario import town_by_name
 from datakit.synth.world import EARTH_RADIUS, GEO_REFERENCE
-from pipelines.evaluate import carla_agent
-from pipelines.evaluate.agent import Agent, AgentConfig, AgentInput
-from pipelines.evaluate.carla_agent import (CarlaAgentConfig, CommandPlanner, DatakitAgent, camera_sensor,
+from pipelines.drive import carla_agent
+from pipelines.drive.agent import Agent, AgentConfig, AgentInput
+from pipelines.drive.carla_agent import (CarlaAgentConfig, CommandPlanner, DatakitAgent, camera_sensor,
                                             get_entry_point)
-from pipelines.evaluate.policy import FrontCamera
-from pipelines.evaluate.rollout import front_camera_spec
+from pipelines.policy import FrontCamera
+from pipelines.drive.rollout import front_camera_spec
 
 
 def _gps(xy: np.ndarray) -> list[dict[str, float]]:

@@ -10,10 +10,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from datakit.errors import DatakitError, RouteLogError
-from pipelines.evaluate import (Event, RouteRecord, find_route_dirs, read_events, read_plan, read_route_dir,
+from pipelines.scoring import (Event, RouteRecord, find_route_dirs, read_events, read_plan, read_route_dir,
                                 read_route_logs, read_route_record, write_events, write_route_record)
-from pipelines.evaluate.routelog import parse_event
-from tests.pipelines.evaluate.logs import event, route, write_route_dir
+from pipelines.scoring.routelog import parse_event
+from tests.pipelines.scoring.logs import event, route, write_route_dir
 
 
 def test_round_trip_through_plain_json(tmp_path: Path) -> None:

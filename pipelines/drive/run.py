@@ -5,7 +5,7 @@ the evaluation scenarios (and refuse what cannot be placed) → prepare the outp
 ``drive.json`` and ``plan.json`` **first** (every planned policy × route × seed, so nothing can be selected
 afterwards) → drive every route not already finished, for each driver (``autopilot``, ``straight``, the
 policy), in worker processes that each step K routes together → score the logs with the existing metrics
-(``pipelines.evaluate.metrics``) into ``results.json``.
+(``pipelines.scoring.metrics``) into ``results.json``.
 
 ```
 OUT/                             default RUN/drive-<town>-s<seed>/
@@ -35,15 +35,15 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 from datakit.errors import ConfigError, OutputNotWritableError, WorkerCrashError
 from datakit.outputs import check_apart, refuse_foreign
 from datakit.synth import EVAL_TOWN_NAME, EVAL_WEATHER, EvalScenarioConfig, Scenario, eval_scenarios
-from pipelines.common.rundir import write_json_atomic
-from pipelines.evaluate.agent import MAX_SPEED_MPS, PRECISIONS, AgentConfig
-from pipelines.evaluate.baselines import BASELINES, Driver, make_baseline
-from pipelines.evaluate.metrics import ResultsTable, aggregate, metrics_of_logs
-from pipelines.evaluate.policy import Policy, load_policy
-from pipelines.evaluate.record import VIDEO_FORMATS
-from pipelines.evaluate.rollout import (ROUTE_FILES, EndRules, PolicyDriver, RecordConfig, RouteJob, RouteResult,
+from datakit.safejson import write_json_atomic
+from pipelines.drive.agent import MAX_SPEED_MPS, PRECISIONS, AgentConfig
+from pipelines.drive.baselines import BASELINES, Driver, make_baseline
+from pipelines.scoring.metrics import ResultsTable, aggregate, metrics_of_logs
+from pipelines.policy import Policy, load_policy
+from pipelines.drive.record import VIDEO_FORMATS
+from pipelines.drive.rollout import (ROUTE_FILES, EndRules, PolicyDriver, RecordConfig, RouteJob, RouteResult,
                                         drive_routes)
-from pipelines.evaluate.routelog import PLAN_FILE, ROUTE_FILE, read_plan, read_route_logs
+from pipelines.scoring.routelog import PLAN_FILE, ROUTE_FILE, read_plan, read_route_logs
 
 __all__ = ["DriveConfig", "DriveSummary", "run", "DRIVE_FILE", "RESULTS_FILE", "DRIVE_FORMAT", "route_dir_name",
            "TOWN_ALIASES"]
@@ -348,13 +348,13 @@ def _worker(spec: _DriverSpec, slots: int, rules: EndRules, record: RecordConfig
 def _worker_context() -> Any:
     """Workers start from a fresh fork server, never by forking this process: a process that has run torch
     (or OpenCV) with several threads holds OpenMP thread-pool state a forked child deadlocks on. The server
-    imports the drive stack and builds the held-out town once (``pipelines.evaluate.warmup``), so a worker
+    imports the drive stack and builds the held-out town once (``pipelines.drive.warmup``), so a worker
     starts in a fraction of a second."""
     methods = mp.get_all_start_methods()
     if "forkserver" not in methods:
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["pipelines.evaluate.warmup"])
+    ctx.set_forkserver_preload(["pipelines.drive.warmup"])
     return ctx
 
 

@@ -2,7 +2,7 @@
 
 For users with CARLA (``docs/carla.md``)::
 
-    python leaderboard/leaderboard_evaluator.py --agent pipelines/evaluate/carla_agent.py --agent-config RUN …
+    python leaderboard/leaderboard_evaluator.py --agent pipelines/drive/carla_agent.py --agent-config RUN …
 
 It follows the leaderboard's ``AutonomousAgent`` interface (``leaderboard/autoagents/autonomous_agent.py``):
 ``setup(path_to_conf_file)`` loads the policy (the config is a run directory, or a JSON file
@@ -11,7 +11,7 @@ data logged it (size, fov, mount converted to CARLA's left-handed frame), an IMU
 ``run_step(input_data, timestamp)`` turns ``input_data[id] = (frame, data)`` — camera BGRA uint8 (H, W, 4),
 IMU ``[accel x, y, z, gyro x, y, z, compass]``, GNSS ``[lat, lon, alt]``, speedometer ``{"speed": m/s}`` —
 into the native measurement record with ``datakit.formats.carla`` (y and yaw flip; angular rates flip x and
-z), feeds :class:`~pipelines.evaluate.agent.Agent` (K = 1: JPEG at the logged quality, the run's
+z), feeds :class:`~pipelines.drive.agent.Agent` (K = 1: JPEG at the logged quality, the run's
 preprocessing, the ingest EKF, the PID) and returns a ``carla.VehicleControl``. The route comes from
 ``set_global_plan``; the command is the leaderboard's RoadOption of the plan point ahead (a route planner as
 LBC and TransFuser use: pop the points within 4 m, take the next one's option).
@@ -36,8 +36,8 @@ from datakit.errors import ConfigError, refuse_unknown_options
 from datakit.formats.carla import collector_to_native
 from datakit.ingest.kalman import geodetic_to_local
 from datakit.schema import F, ROAD_OPTION
-from pipelines.evaluate.agent import MAX_SPEED_MPS, Agent, AgentConfig, AgentInput
-from pipelines.evaluate.policy import FRONT, FrontCamera, Policy, load_policy
+from pipelines.drive.agent import MAX_SPEED_MPS, Agent, AgentConfig, AgentInput
+from pipelines.policy import FRONT, FrontCamera, Policy, load_policy
 
 try:                                              # the CARLA Python API, when installed
     import carla  # type: ignore[import-not-found]

@@ -1,6 +1,6 @@
 """What the fork server of ``datakit drive`` workers imports: the drive stack and the held-out town, built once.
 
-Every worker is forked from that server (``pipelines.evaluate.drive``), so it starts with torch, the models
+Every worker is forked from that server (``pipelines.drive.run``), so it starts with torch, the models
 and the evaluation town's maps already in memory instead of importing and rasterising them again (≈ 2 s per
 worker and driver). Importing this module has that one side effect on purpose; nothing else imports it.
 """
@@ -11,8 +11,8 @@ import cv2
 import torch
 
 from datakit.synth import build_eval_town
-from pipelines.evaluate import drive as _drive  # noqa: F401 - preloaded for the forked workers
-from pipelines.evaluate import rollout as _rollout  # noqa: F401
+import pipelines.drive.rollout  # noqa: F401 - preloaded for the forked workers
+import pipelines.drive.run  # noqa: F401
 
 # One thread before anything runs: a thread pool started here (OpenCV's, torch's OpenMP) would be inherited
 # half-alive by every fork and deadlock it on its first parallel call.

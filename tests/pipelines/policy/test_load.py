@@ -10,8 +10,8 @@ from typing import Any
 import pytest
 
 from datakit.errors import CheckpointError, ConfigError, InputNotFoundError
-from pipelines.evaluate.policy import load_policy
-from tests.pipelines.evaluate.policies import make_policy_run
+from pipelines.policy import load_policy
+from tests.pipelines.policy.policies import make_policy_run
 
 
 def test_reads_the_window_size_camera_and_targets(policy_run: Path, policy_sources: Any) -> None:
@@ -32,7 +32,7 @@ def test_reads_the_window_size_camera_and_targets(policy_run: Path, policy_sourc
 
 
 def test_a_run_without_a_trained_apn_is_refused(policy_sources: Any, tiny_dataset: Path, tmp_path: Path) -> None:
-    with pytest.raises(CheckpointError, match=r"a train-mpn run holding a trained mpn, not a policy: drive needs a "
+    with pytest.raises(CheckpointError, match=r"a train-mpn run holding a trained mpn, not a policy: give a "
                                               r"train-apn run"):
         load_policy(policy_sources.mpn)
     empty = make_policy_run(tiny_dataset, tmp_path / "nockpt")
@@ -86,3 +86,22 @@ def test_a_relative_dataset_path_is_found_beside_the_run(tiny_dataset: Path, tmp
     doc["dataset"]["path"] = "dataset"
     (run / "config.json").write_text(json.dumps(doc))
     assert load_policy(run).dataset == str(tmp_path / "dataset")          # the one with the recorded sha256
+
+
+def test_a_run_records_its_inputs_and_loads_without_its_dataset(policy_run: Path, policy_sources: Any,
+                                                                tmp_path: Path) -> None:
+    """train-apn writes the camera, frame period and targets into the run: a copy without the dataset drives."""
+    there = load_policy(policy_run)
+    copy = tmp_path / "elsewhere" / "run"
+    shutil.copytree(policy_run, copy)
+    doc = json.loads((copy / "config.json").read_text())
+    doc["dataset"]["path"] = str(tmp_path / "gone")                    # the dataset is not where it was
+    (copy / "config.json").write_text(json.dumps(doc))
+    moved = load_policy(copy)
+    assert (moved.camera, moved.dt, moved.targets) == (there.camera, there.dt, there.targets)
+    assert moved.describe()["camera_episodes"] == there.describe()["camera_episodes"]
+    recorded = doc["config"]["sources"]["inputs"]
+    recorded["camera"] = {"width": 32}                                 # a damaged record: named, not a traceback
+    (copy / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(ConfigError, match=r"config\.json: the policy's inputs .* do not read back: KeyError"):
+        load_policy(copy)

@@ -37,11 +37,11 @@ from datakit.synth import Control, Renderer, Scenario, World, is_terminal, weath
 from datakit.synth.render import CameraSpec
 from datakit.synth.scenario import town_by_name
 from datakit.synth.world import GEO_REFERENCE
-from pipelines.evaluate.agent import Agent, AgentConfig, AgentInput
-from pipelines.evaluate.baselines import Decision, Driver
-from pipelines.evaluate.policy import FRONT, FrontCamera, Policy
-from pipelines.evaluate.record import VIDEO_FILE, VideoRecorder, overlay, write_topdown
-from pipelines.evaluate.routelog import (EVENTS_FILE, ROUTE_FILE, TOPDOWN_FILE, Event, RouteRecord, parse_event,
+from pipelines.drive.agent import Agent, AgentConfig, AgentInput
+from pipelines.drive.baselines import Decision, Driver
+from pipelines.policy import FRONT, FrontCamera, Policy
+from pipelines.drive.record import VIDEO_FILE, VideoRecorder, overlay, write_topdown
+from pipelines.scoring.routelog import (EVENTS_FILE, ROUTE_FILE, TOPDOWN_FILE, Event, RouteRecord, parse_event,
                                          write_events, write_route_record)
 
 __all__ = ["EndRules", "EndMonitor", "RouteJob", "RouteResult", "RecordConfig", "PolicyDriver", "drive_routes",

@@ -15,10 +15,10 @@ from datakit.schema import CAMERAS, T, sample_key
 from datakit.store.show import load_sample
 from datakit.synth import SynthConfig, make_episode, synthesize
 from datakit.synth.world import GEO_REFERENCE
-from pipelines.evaluate.agent import Agent, AgentConfig, AgentInput, FrameHistory, encode_jpeg
-from pipelines.evaluate.policy import load_policy
-from pipelines.evaluate.rollout import front_camera_spec
-from tests.pipelines.evaluate.policies import make_policy_run
+from pipelines.drive.agent import Agent, AgentConfig, AgentInput, FrameHistory, encode_jpeg
+from pipelines.policy import load_policy
+from pipelines.drive.rollout import front_camera_spec
+from tests.pipelines.policy.policies import make_policy_run
 
 FRAMES = 12
 

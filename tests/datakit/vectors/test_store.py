@@ -21,13 +21,14 @@ from hypothesis import strategies as st
 
 from datakit.errors import (CacheCorruptError, ConfigError, InputNotFoundError, MissingKeyError,
                             OutputNotWritableError, SchemaError, StaleCacheError)
-from datakit.store.cachekey import (CACHE_FORMAT_VERSION, COMPONENTS, cache_key, canonical_json, dataset_shards,
+from datakit.vectors.key import (CACHE_FORMAT_VERSION, COMPONENTS, cache_key, canonical_json, dataset_shards,
                                     describe_changes, hash_arrays, make_components, preprocess_component)
 from datakit.store.index import load_index
 from datakit.store.shards import PARTIAL_SUFFIX, write_shard
-from datakit.store.vectors import (MANIFEST_FILE, VectorStore, check_vectors, compare_vectors, default_cache_dir,
-                                   find_caches, open_cache, read_manifest, tolerance)
-from datakit.store.vectorwriter import VectorWriter, assign_shards
+from datakit.vectors.compare import check_vectors, compare_vectors, tolerance
+from datakit.vectors.lookup import find_caches, open_cache
+from datakit.vectors.store import MANIFEST_FILE, VectorStore, default_cache_dir, read_manifest
+from datakit.vectors.writer import VectorWriter, assign_shards
 
 D = 8
 FIELDS = {"latent_t": D, "latent_t1": D}
@@ -216,9 +217,9 @@ def test_open_cache_finds_the_cache_and_names_what_changed_when_the_key_moved(ds
     assert writer.cache_dir == default_cache_dir(ds, "mpn", writer.components)
     assert open_cache(ds, "mpn", writer.components).key == writer.key
     other = {**writer.components, "weights": "0" * 64}          # another checkpoint: another directory
-    with pytest.raises(StaleCacheError, match="no mpn cache matches.*checkpoint weights differ"):
+    with pytest.raises(StaleCacheError, match=r"no mpn cache under .* matches\): checkpoint weights differ"):
         open_cache(ds, "mpn", other)
-    with pytest.raises(InputNotFoundError, match="no dpn cache in"):
+    with pytest.raises(InputNotFoundError, match="no dpn cache; create it with datakit cache-embeddings"):
         open_cache(ds, "dpn", writer.components)
     assert find_caches(ds, "mpn") == [writer.cache_dir] and find_caches(ds, "mp") == []
     assert read_manifest(find_caches(ds, "mpn")[-1])["info"] == {"checkpoint": "runs/mpn/last.pt"}
@@ -495,7 +496,7 @@ def test_damaged_files_and_edited_manifest_are_refused(ds: Path) -> None:
     with pytest.raises(CacheCorruptError, match="is not the key of its own components.*manifest was edited"):
         read_manifest(writer.cache_dir)
     (writer.cache_dir / MANIFEST_FILE).write_text('{"format": "datakit-vect')
-    with pytest.raises(CacheCorruptError, match="manifest.json: the cache manifest is not valid JSON"):
+    with pytest.raises(CacheCorruptError, match=r"manifest.json: not valid JSON .*\(the cache manifest\); truncated or edited"):
         read_manifest(writer.cache_dir)
     with pytest.raises(InputNotFoundError, match="no manifest, no such cache directory"):
         read_manifest(writer.cache_dir.parent / "absent")

@@ -30,11 +30,12 @@ import numpy as np
 
 from datakit.errors import CacheCorruptError, ConfigError, OutputNotWritableError, SchemaError
 from datakit.outputs import check_apart, fsync_dir, refuse_foreign
-from datakit.store.cachekey import (CACHE_FORMAT_VERSION, VECTOR_DTYPES, base_key, cache_key, canonical_json,
+from datakit.safejson import write_json_atomic
+from datakit.vectors.key import (CACHE_FORMAT_VERSION, VECTOR_DTYPES, base_key, cache_key, canonical_json,
                                     check_components, describe_changes)
 from datakit.store.shards import PARTIAL_SUFFIX, load_offsets
-from datakit.store.vectors import (CACHE_DIR, CACHE_FORMAT_NAME, FIELD_RE, KEYS_SUFFIX, MANIFEST_FILE, MARKER_FILE,
-                                   NAME_RE, OWN_FILE_RE, default_cache_dir, read_json, shard_stem, write_json_atomic)
+from datakit.vectors.store import (CACHE_DIR, CACHE_FORMAT_NAME, FIELD_RE, KEYS_SUFFIX, MANIFEST_FILE, MARKER_FILE,
+                                   NAME_RE, OWN_FILE_RE, default_cache_dir, read_json, shard_stem)
 
 __all__ = ["assign_shards", "CachePlan", "ShardVectorWriter", "VectorWriter"]
 
@@ -168,7 +169,7 @@ class ShardVectorWriter:
         record = {"shard": self.shard, "shard_sha256": self.owner.components["shards"][self.shard],
                   "base_key": self.owner.base_key, "dtype": self.owner.dtype_name, "rows": self.rows,
                   "fields": fields, "keys": self.keys}
-        write_json_atomic(self.record_path, record)
+        write_json_atomic(self.record_path, record, indent=None, nan="refuse", fsync=self.owner.fsync)
         if self.owner.fsync:
             fsync_dir(self.owner.cache_dir)          # make the renames durable
         self.closed = True
@@ -196,7 +197,7 @@ class VectorWriter:
 
     Args:
         dataset: the dataset directory (its offsets sidecars give each shard's keys and order).
-        components: the key components (:mod:`datakit.store.cachekey`); ``shards`` lists every
+        components: the key components (:mod:`datakit.vectors.key`); ``shards`` lists every
             shard to cache, normally ``dataset_shards(load_index(dataset))``.
         fields: the vector fields of each sample and their dimension, e.g. ``{"latent_t": 128}``.
         name: cache name, e.g. ``"mpn"``; the default directory is ``DATASET/cache/<name>-<base_key[:16]>``.
@@ -258,7 +259,7 @@ class VectorWriter:
             refuse_foreign(self.cache_dir, list(self.cache_dir.iterdir()), "write a cache there")
         try:
             self.cache_dir.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(marker, self._marker())
+            write_json_atomic(marker, self._marker(), indent=None, nan="refuse", fsync=self.fsync)
         except OSError as e:
             raise OutputNotWritableError(f"{self.cache_dir}: cannot create the cache directory ({e})") from e
 
@@ -355,7 +356,7 @@ class VectorWriter:
                     "dtype": self.dtype_name, "fields": self.fields,
                     "rows": sum(f["rows"] for f in files if f["field"] is None), "info": self.info,
                     "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "files": files}
-        write_json_atomic(self.cache_dir / MANIFEST_FILE, manifest)
+        write_json_atomic(self.cache_dir / MANIFEST_FILE, manifest, indent=None, nan="refuse", fsync=self.fsync)
         keep = {f["file"] for f in files}
         for p in self.cache_dir.iterdir():
             if OWN_FILE_RE.fullmatch(p.name) and p.name not in keep and p.is_file():
