@@ -38,12 +38,13 @@ __all__ = [
     "parse_sample_key",
 ]
 
-RAW_SCHEMA_VERSION = "1.1"      # schemas/measurement.schema.json, schemas/episode.schema.json
-DATASET_SCHEMA_VERSION = "1.1"  # schemas/sample.schema.json, index.json layout
-# Versions this datakit reads: 1.1 is additive to 1.0 (signed speed, target_speed, target_point;
-# docs/raw-log-format.md § Versions), so every 1.0 record is a valid 1.1 record.
-RAW_SCHEMA_VERSIONS: tuple[str, ...] = ("1.0", "1.1")
-DATASET_SCHEMA_VERSIONS: tuple[str, ...] = ("1.0", "1.1")
+RAW_SCHEMA_VERSION = "1.2"      # schemas/measurement.schema.json, schemas/episode.schema.json
+DATASET_SCHEMA_VERSION = "1.2"  # schemas/sample.schema.json, index.json layout
+# Versions this datakit reads: each is additive to the one before (1.1: signed speed, target_speed,
+# target_point; 1.2: route_options, and in samples the lane-centre targets of every branch;
+# docs/raw-log-format.md § Versions), so every older record is a valid newer record.
+RAW_SCHEMA_VERSIONS: tuple[str, ...] = ("1.0", "1.1", "1.2")
+DATASET_SCHEMA_VERSIONS: tuple[str, ...] = ("1.0", "1.1", "1.2")
 
 # Camera folder names in the native layout == member names in the shards (extension appended).
 CAMERAS: tuple[str, ...] = ("rgb_front", "rgb_left", "rgb_right", "rgb_rear")
@@ -90,12 +91,15 @@ class F:
     TARGET_SPEED = "target_speed"    # m/s, the speed the driving agent aimed for (1.1)
     TARGET_POINT = "target_point"    # [x, y, z] m, world frame: next sparse route target (1.1)
     ROUTE = "route"                  # [[x, y, z], ...] m, upcoming route waypoints, world frame
+    ROUTE_OPTIONS = "route_options"  # {straight|left|right: [[x, y, z], ...]} m, world frame: the lane centre
+    #                                  of each manoeuvre the next junction allows; {} = none within reach (1.2)
     TRAFFIC_LIGHT = "traffic_light"  # {state: red|yellow|green|none, affects_ego: bool}
     LEAD_VEHICLE = "lead_vehicle"    # {distance: m or null}
     EVENTS = "events"                # {collision: bool, lane_invasion: bool, red_light: bool, off_road: bool}
 
     REQUIRED = (FRAME, TIMESTAMP, LOCATION, ROTATION, SPEED, CONTROL, COMMAND)
-    OPTIONAL = (VELOCITY, IMU, GNSS, ROUTE, TRAFFIC_LIGHT, LEAD_VEHICLE, EVENTS, TARGET_SPEED, TARGET_POINT)
+    OPTIONAL = (VELOCITY, IMU, GNSS, ROUTE, ROUTE_OPTIONS, TRAFFIC_LIGHT, LEAD_VEHICLE, EVENTS, TARGET_SPEED,
+                TARGET_POINT)
 
 
 class S:
@@ -114,6 +118,9 @@ class T:
 
     WAYPOINTS = "waypoints"              # [[x, y] near, [x, y] far] m, ego frame (x forward, y left)
     WAYPOINTS_VALID = "waypoints_valid"  # [bool, bool]; False where the future path is too short
+    WAYPOINTS_SOURCE = "waypoints_source"  # "route" (the logged route's lane centre) | "driven" (the driven path)
+    BRANCH_WAYPOINTS = "branch_waypoints"  # 4 × [[x, y] near, [x, y] far] m, ego frame: every APN branch (1.2)
+    BRANCH_WAYPOINTS_VALID = "branch_waypoints_valid"  # 4 × [bool, bool]
     LEAD_CLASS = "lead_class"            # int 0..4, or absent when the source has no lead info
     LIGHT = "light"                      # int: 0 red/yellow, 1 green/none; absent when unknown
     BRANCH = "branch"                    # int 0..3 (BRANCHES)

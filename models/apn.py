@@ -28,6 +28,8 @@ class APNConfig:
     fc_sizes: tuple[int, ...] = (256, 128)  # hidden FC widths of each branch before h0 (ReLU between)
     speed_head: bool = False  # add a per-branch target-speed output (m/s) for the controller
     speed_weight: float = 0.1  # weight of the speed L1 term in APN.loss (only with speed_head)
+    all_branches: bool = True  # supervise every branch with its own manoeuvre's waypoints where the data has them
+    #                            (LBC's teacher); False: only the commanded branch, as the paper
 
     def __post_init__(self) -> None:
         for name in ("in_dim", "hidden", "num_branches", "num_waypoints"):
@@ -199,7 +201,8 @@ class APN(nn.Module):
 
         Returns:
             ``waypoints`` (B, K, 2) w_1..w_K in the ego frame (m), ``deltas`` (B, K, 2) the offsets
-            Δw_i = w_i − w_{i−1} (w_0 = (0, 0)), and ``speed`` (B,) target speed (m/s) with ``speed_head``.
+            Δw_i = w_i − w_{i−1} (w_0 = (0, 0)), ``branch_waypoints`` (B, N, K, 2) every branch's waypoints,
+            and ``speed`` (B,) target speed (m/s) with ``speed_head``.
 
         Raises:
             ValueError: wrong shapes, or a command outside 0..N−1.
@@ -220,7 +223,8 @@ class APN(nn.Module):
         all_deltas = torch.stack(steps, dim=2)  # (N, B, K, 2)
         rows = torch.arange(b, device=alpha.device)
         deltas = all_deltas[command, rows]  # gather each sample's branch: (B, K, 2)
-        out = {"waypoints": deltas.cumsum(dim=1), "deltas": deltas}  # (B, K, 2) each
+        out = {"waypoints": deltas.cumsum(dim=1), "deltas": deltas,  # (B, K, 2) each
+               "branch_waypoints": all_deltas.cumsum(dim=2).transpose(0, 1)}  # (N, B, K, 2) -> (B, N, K, 2)
         if self.to_speed is not None:
             out["speed"] = self.to_speed(x)[command, rows, 0]  # (N, B, 1) -> (B,)
         return out
@@ -261,24 +265,49 @@ class APN(nn.Module):
         valid: torch.Tensor | None = None,
         speed: torch.Tensor | None = None,
         speed_valid: torch.Tensor | None = None,
+        command: torch.Tensor | None = None,
+        branch_waypoints: torch.Tensor | None = None,
+        branch_valid: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Combine the heads by name: L1 on valid waypoints + ``speed_weight`` × L1 on valid speeds.
 
+        With ``all_branches`` and the targets of every branch (``branch_waypoints``, ``branch_valid``,
+        ``command``), the waypoint term of ``total`` is the L1 over every valid waypoint of every branch
+        (the commanded branch's row always holds ``waypoints``/``valid``, so a sample without branch
+        targets counts its commanded branch alone); ``waypoint`` stays the commanded branch's L1.
+
         Args:
             out: the dict returned by :meth:`forward`.
-            waypoints: (B, K, 2) target waypoints (m).
+            waypoints: (B, K, 2) target waypoints of the commanded branch (m).
             valid: (B, K) bool validity mask of the waypoint targets; None = all valid.
             speed: (B,) target speed (m/s), NaN where absent; required when the config has ``speed_head``.
             speed_valid: (B,) bool validity mask of the speed targets; None = wherever ``speed`` is finite.
+            command: (B,) the commanded branch of each sample (with ``branch_waypoints``).
+            branch_waypoints: (B, N, K, 2) every branch's target waypoints (NaN where absent).
+            branch_valid: (B, N, K) bool.
 
         Returns:
-            ``total``, ``waypoint`` and, with the speed head, ``speed`` (unweighted), scalars.
+            ``total``, ``waypoint`` and, with the speed head, ``speed`` (unweighted); ``branches`` (the L1
+            over every branch) when every branch is supervised; scalars.
 
         Raises:
             ValueError: ``speed_head`` is on and ``speed`` is missing, or a shape disagrees.
         """
         terms = {"waypoint": waypoint_l1(out["waypoints"], waypoints, valid)}
         total = terms["waypoint"]
+        if self.cfg.all_branches and branch_waypoints is not None and branch_valid is not None \
+                and command is not None:
+            b, n = branch_waypoints.shape[:2]
+            rows = torch.arange(b, device=waypoints.device)
+            target = branch_waypoints.clone()                                     # (B, N, K, 2)
+            mask = branch_valid.bool().clone()                                   # (B, N, K)
+            target[rows, command] = waypoints
+            mask[rows, command] = torch.ones_like(mask[:, 0]) if valid is None else valid.bool()
+            pred = out["branch_waypoints"]                                       # (B, N, K, 2)
+            terms["branches"] = waypoint_l1(pred.reshape(b * n, *pred.shape[2:]),
+                                            target.reshape(b * n, *target.shape[2:]),
+                                            mask.reshape(b * n, mask.shape[2]))
+            total = terms["branches"]
         if self.to_speed is not None:
             if speed is None:
                 raise ValueError("APN.loss: the config has speed_head=True, so a target speed (B,) is required")

@@ -7,6 +7,14 @@ km/h, so its gains are per km/h; here they are multiplied by 3.6 (km/h per m/s) 
 are the ones CARLA's controller would give. CARLA's lateral PID reads the signed angle between the vehicle's
 forward vector and the direction to the target waypoint in rad (``math.acos`` of the cosine), so its gains
 carry over unchanged.
+
+What it steers towards: with ``hold`` (the default, the authors' agent) the predicted waypoints are projected
+into the world with the car's pose when they are taken, and held there; the controller aims at the first held
+waypoint still ahead of the car and takes the next prediction only when the car has passed the last one. A
+prediction re-aimed every step (``hold="none"``, CARLA's local planner with a waypoint ``aim_distance``
+ahead) turns a policy's step-to-step jitter into steering, and pursues a point that slides along a curve, so
+the car cuts the inside of tight turns (measured on the held-out town's right turns with ideal waypoints:
+``docs/evaluation.md`` § The controller).
 """
 
 from __future__ import annotations
@@ -20,7 +28,7 @@ import numpy as np
 
 from models._config import check_non_negative, check_positive_int, dataclass_from_dict
 
-__all__ = ["PIDConfig", "PIDController", "KMH_PER_MS"]
+__all__ = ["PIDConfig", "PIDController", "KMH_PER_MS", "HOLD_MODES"]
 
 # Conventions: waypoints in the ego frame, x forward, y left, m (as the APN predicts them); heading error
 # in rad, positive when the aim point is to the left; steer in [-1, 1] with CARLA's sign, positive = right;
@@ -28,6 +36,9 @@ __all__ = ["PIDConfig", "PIDController", "KMH_PER_MS"]
 
 #: km/h per m/s: CARLA's longitudinal gains are per km/h of speed error, these are per m/s.
 KMH_PER_MS = 3.6
+#: What the controller aims at: ``all`` the held waypoints in turn, ``far`` the held far waypoint only, ``none``
+#: the current prediction every step.
+HOLD_MODES = ("all", "far", "none")
 
 
 @dataclass
@@ -57,23 +68,29 @@ class PIDConfig:
     max_throttle: float = 0.75  # [0, 1]
     max_brake: float = 0.3  # [0, 1]
     max_steer: float = 0.8  # [0, 1], |steer| limit
-    max_steer_rate: float = 0.1  # largest |Δsteer| per step
-    aim_distance: float = 4.0  # m: steer towards the first waypoint at least this far (else the farthest)
+    max_steer_rate: float = 2.0  # 1/s, largest |Δsteer| per second (CARLA's 0.1 per step at its 20 Hz)
+    aim_distance: float = 4.0  # m: hold "none" steers towards the first waypoint at least this far (else the farthest)
     stop_speed: float = 0.4  # m/s: a target speed below this means stop (brake, no throttle)
+    hold: str = "all"  # all | far | none: aim at world-held waypoints until passed (the authors'), or re-aim
+    reach_m: float = 1.5  # m: a held waypoint less than this ahead of the car (ego-frame x) is passed
 
     def __post_init__(self) -> None:
         for name in ("lateral_kp", "lateral_ki", "lateral_kd", "longitudinal_kp", "longitudinal_ki",
-                     "longitudinal_kd", "aim_distance", "stop_speed"):
+                     "longitudinal_kd", "aim_distance", "stop_speed", "reach_m", "max_steer_rate"):
             check_non_negative("PIDConfig", name, getattr(self, name))
         if isinstance(self.dt, bool) or not isinstance(self.dt, (int, float)) or not math.isfinite(self.dt) or (
             self.dt <= 0
         ):
             raise ValueError(f"PIDConfig.dt must be a positive period in s, got {self.dt!r}")
         check_positive_int("PIDConfig", "integral_window", self.integral_window)
-        for name in ("max_throttle", "max_brake", "max_steer", "max_steer_rate"):
+        for name in ("max_throttle", "max_brake", "max_steer"):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0 < value <= 1):
                 raise ValueError(f"PIDConfig.{name} must be a limit in (0, 1], got {value!r}")
+        if not self.max_steer_rate > 0:
+            raise ValueError(f"PIDConfig.max_steer_rate must be > 0 per second, got {self.max_steer_rate!r}")
+        if self.hold not in HOLD_MODES:
+            raise ValueError(f"PIDConfig.hold must be one of {', '.join(HOLD_MODES)}, got {self.hold!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict for config.json."""
@@ -121,12 +138,37 @@ class PIDController:
         self._lateral = _PID(c.lateral_kp, c.lateral_ki, c.lateral_kd, c.dt, c.integral_window)
         self._longitudinal = _PID(c.longitudinal_kp, c.longitudinal_ki, c.longitudinal_kd, c.dt, c.integral_window)
         self._steer = 0.0  # last command, for the rate limit
+        self._held: np.ndarray | None = None  # (K, 2) m, world: the waypoints being held (hold all | far)
 
     def reset(self) -> None:
-        """Forget the error history and the last steer (call at the start of each episode)."""
+        """Forget the error history, the held waypoints and the last steer (call at the start of each episode)."""
         self._lateral.reset()
         self._longitudinal.reset()
         self._steer = 0.0
+        self._held = None
+
+    def held_aim(self, waypoints: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
+        """The held waypoint aimed at now, in the ego frame; takes ``waypoints`` when every held one is passed.
+
+        Args:
+            waypoints: (K, 2) this step's predicted ego-frame waypoints, m.
+            pose: the car's world pose ``(x m, y m, yaw rad)`` (the agent's EKF estimate).
+
+        Returns:
+            (2,) the aim point, ego frame, m.
+        """
+        x, y, yaw = pose
+        c, s = math.cos(yaw), math.sin(yaw)
+        for fresh in (False, True):
+            if fresh or self._held is None:
+                wp = waypoints if self.cfg.hold == "all" else waypoints[-1:]            # (K, 2) or (1, 2)
+                self._held = np.stack([x + c * wp[:, 0] - s * wp[:, 1], y + s * wp[:, 0] + c * wp[:, 1]], axis=1)
+            d = self._held - (x, y)                                                     # (K, 2) world m
+            ego = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)   # (K, 2) ego m
+            ahead = np.flatnonzero(ego[:, 0] >= self.cfg.reach_m)
+            if ahead.size:
+                return ego[ahead[0]]
+        return ego[-1]                       # even the new prediction is within reach (standing still): its far end
 
     def aim_point(self, waypoints: np.ndarray) -> np.ndarray:
         """The waypoint steered towards: the first at least ``aim_distance`` m away, else the farthest.
@@ -141,20 +183,23 @@ class PIDController:
         far = np.flatnonzero(dist >= self.cfg.aim_distance)
         return waypoints[far[0] if far.size else int(np.argmax(dist))]
 
-    def step(self, waypoints: np.ndarray, speed: float, target_speed: float) -> tuple[float, float, float]:
+    def step(self, waypoints: np.ndarray, speed: float, target_speed: float,
+             pose: tuple[float, float, float] | None = None) -> tuple[float, float, float]:
         """One control step.
 
         Args:
             waypoints: (K, 2) ego-frame waypoints (x forward, y left), m.
             speed: current speed, m/s.
             target_speed: desired speed, m/s; below ``stop_speed`` the controller brakes to a stop.
+            pose: the car's world pose ``(x m, y m, yaw rad)``, needed to hold waypoints (``hold`` all | far).
 
         Returns:
             (steer in [-max_steer, max_steer], positive = right; throttle in [0, max_throttle];
             brake in [0, max_brake]).
 
         Raises:
-            ValueError: waypoints are not a finite (K, 2) array with K ≥ 1, or a speed is not finite.
+            ValueError: waypoints are not a finite (K, 2) array with K ≥ 1, a speed is not finite, or ``hold``
+                needs a pose and none (or a non-finite one) is given.
         """
         wp = np.asarray(waypoints, dtype=np.float64)
         if wp.ndim != 2 or wp.shape[0] < 1 or wp.shape[1] != 2:
@@ -165,12 +210,16 @@ class PIDController:
             raise ValueError(f"PIDController.step: speeds must be finite, got speed={speed}, "
                              f"target_speed={target_speed}")
         c = self.cfg
+        if c.hold != "none" and (pose is None or not all(math.isfinite(v) for v in pose)):
+            raise ValueError(f"PIDController.step: hold {c.hold!r} needs the car's finite world pose (x, y, yaw), "
+                             f"got {pose!r}")
 
         # lateral: heading error towards the aim point, rad, positive to the left
-        x, y = self.aim_point(wp)
+        x, y = self.aim_point(wp) if c.hold == "none" else self.held_aim(wp, pose)  # type: ignore[arg-type]
         heading_error = math.atan2(y, x) if math.hypot(x, y) > 1e-6 else 0.0
         steer = -self._lateral.step(heading_error)  # a left target needs a negative (CARLA) steer
-        steer = float(np.clip(steer, self._steer - c.max_steer_rate, self._steer + c.max_steer_rate))
+        rate = c.max_steer_rate * c.dt  # largest change this step
+        steer = float(np.clip(steer, self._steer - rate, self._steer + rate))
         steer = float(np.clip(steer, -c.max_steer, c.max_steer))
         self._steer = steer
 

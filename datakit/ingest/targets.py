@@ -20,8 +20,12 @@ from datakit.schema import BRANCH_OF_ROAD_OPTION, F, LEAD_BINS_M, NUM_LEAD_CLASS
 __all__ = [
     "TargetsConfig",
     "WAYPOINT_MODES",
+    "OPTION_BRANCHES",
     "compute_targets",
     "future_waypoints",
+    "path_waypoints",
+    "route_waypoints",
+    "branch_waypoints",
     "speed_ahead",
     "lead_class_of",
     "light_of",
@@ -29,7 +33,10 @@ __all__ = [
     "normalise_ego_state",
 ]
 
-WAYPOINT_MODES = ("distance", "time")
+WAYPOINT_MODES = ("route", "distance", "time")
+#: The manoeuvre names of ``route_options`` (raw 1.2) and the APN branch each one supervises.
+OPTION_BRANCHES: dict[str, int] = {"straight": 1, "left": 2, "right": 3}
+_FOLLOW = 0
 _RED_STATES = ("red", "yellow")   # paper: 0 = red/yellow, 1 = green/none
 _LENGTH_TOL_M = 1e-9              # round-off slack when the future path is exactly as long as asked
 
@@ -38,7 +45,9 @@ _LENGTH_TOL_M = 1e-9              # round-off slack when the future path is exac
 class TargetsConfig:
     """How the derived targets are computed (``docs/targets.md``)."""
 
-    mode: str = "distance"             # "distance": horizons are arc lengths (m) along the driven path; "time": s ahead
+    mode: str = "route"                # "route": arc lengths (m) along the route's lane centre (the planner's
+    #                                    waypoints, `route`), the driven path where a frame has none;
+    #                                    "distance": arc lengths along the driven path; "time": s ahead on it
     waypoint_distances: tuple[float, ...] = (5.0, 10.0)  # m along the future path (mode "distance"), near → far
     waypoint_times: tuple[float, ...] = (0.5, 1.0)       # s ahead (mode "time"), near → far
     max_gap_frames: float = 5.0        # frame periods (dt); a timestamp gap longer than this (quarantined frames)
@@ -75,7 +84,7 @@ class TargetsConfig:
     @property
     def horizons(self) -> tuple[float, ...]:
         """The waypoint horizons of the active mode (m or s)."""
-        return self.waypoint_distances if self.mode == "distance" else self.waypoint_times
+        return self.waypoint_times if self.mode == "time" else self.waypoint_distances
 
     def to_dict(self) -> dict[str, Any]:
         """The config as a JSON-ready dict (part of the resolved ingest config)."""
@@ -203,6 +212,115 @@ def speed_ahead(t: np.ndarray, speed: np.ndarray, horizon_s: float, max_gap_s: f
     return np.where(valid, ahead, 0.0), valid
 
 
+def _project(p: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """``path`` (M, 2) extended back to the foot of ``p`` on its first segment, and ``p``'s arc length on it.
+
+    The planner's waypoints start ahead of the car (synth: 2 m, CARLA's local planner: the next
+    waypoint), so the first segment's line is extended backwards until it passes the car: the arc length
+    of the car's projection is then ≥ 0 and the horizons count from where the car is along the lane.
+    None when the path has fewer than two distinct points.
+    """
+    keep = np.concatenate([[True], np.hypot(*np.diff(path, axis=0).T) > 1e-9])
+    path = path[keep]                                                   # (M', 2) no zero-length segments
+    if len(path) < 2:
+        return None
+    t0 = (path[1] - path[0]) / np.linalg.norm(path[1] - path[0])        # (2,) first segment's direction
+    behind = float(np.dot(p - path[0], t0))
+    if behind < 0.0:
+        path = np.concatenate([[path[0] + behind * t0], path])
+    seg = np.diff(path, axis=0)                                          # (M-1, 2)
+    length = np.hypot(seg[:, 0], seg[:, 1])                              # (M-1,)
+    u = np.clip(np.einsum("ij,ij->i", p - path[:-1], seg) / length ** 2, 0.0, 1.0)   # (M-1,) along each segment
+    foot = path[:-1] + u[:, None] * seg                                  # (M-1, 2)
+    i = int(np.argmin(np.hypot(*(foot - p).T)))
+    axis = np.concatenate([[0.0], np.cumsum(length)])                   # (M,) arc length
+    return path, float(axis[i] + u[i] * length[i])
+
+
+def path_waypoints(p: np.ndarray, yaw_rad: float, path: np.ndarray | None, horizons: Sequence[float]
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Ego-frame points ``horizons`` m along a lane-centre ``path`` past the car's projection on it.
+
+    This is the recovery label of CIL and the authors' (the planner's lane-centre waypoints): a car
+    that drifted 1 m left of its lane gets waypoints that bring it back, where the driven path would
+    hold the drift.
+
+    Args:
+        p: (2,) the car's world position, m.
+        yaw_rad: its heading, rad, counter-clockwise from +x.
+        path: (M, 2) world points of the lane centre ahead, in driving order (e.g. ``route``), or None.
+        horizons: K arc lengths, m.
+
+    Returns:
+        ``(waypoints (K, 2) m, ego frame x forward y left; valid (K,) bool)``: invalid (0.0) where the path
+        ends before the horizon, or everywhere without a path.
+    """
+    hs = np.asarray(horizons, dtype=np.float64)                          # (K,)
+    found = None if path is None or len(path) < 2 else _project(np.asarray(p, np.float64),
+                                                                  np.asarray(path, np.float64)[:, :2])
+    if found is None:
+        return np.zeros((len(hs), 2)), np.zeros(len(hs), dtype=bool)
+    line, s0 = found
+    axis = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
+    target = s0 + hs                                                     # (K,)
+    valid = target <= axis[-1] + _LENGTH_TOL_M
+    world = np.stack([np.interp(target, axis, line[:, 0]), np.interp(target, axis, line[:, 1])], axis=1)  # (K, 2)
+    d = world - p
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    ego = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)   # (K, 2)
+    ego[~valid] = 0.0
+    return ego, valid
+
+
+def route_waypoints(xy: np.ndarray, yaw_rad: np.ndarray, routes: Sequence[Any], horizons: Sequence[float]
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`path_waypoints` of every frame along its own ``route`` (None where a frame has none).
+
+    Returns:
+        ``(waypoints (N, K, 2), valid (N, K))``.
+    """
+    out = [path_waypoints(xy[i], float(yaw_rad[i]), None if r is None else np.asarray(r, np.float64), horizons)
+           for i, r in enumerate(routes)]
+    k = len(horizons)
+    if not out:
+        return np.zeros((0, k, 2)), np.zeros((0, k), dtype=bool)
+    return np.stack([w for w, _ in out]), np.stack([v for _, v in out])
+
+
+def branch_waypoints(p: np.ndarray, yaw_rad: float, branch: int, route: Any, options: Any,
+                     horizons: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """The waypoints of every APN branch at one frame: each manoeuvre's own lane centre (LBC's teacher).
+
+    - follow (0): the route, on frames whose command is to follow the lane; invalid elsewhere (the
+      follow branch never drives a junction turn);
+    - straight, left, right (1–3): the lane centre of that manoeuvre at the next junction
+      (``route_options``, raw 1.2); an empty ``route_options`` means no junction within its reach, so
+      every manoeuvre is the lane ahead (the route); a manoeuvre the junction does not allow is invalid;
+    - the commanded branch is always the route (the frame's ``waypoints``).
+
+    Without ``route_options`` (a source that does not log them) only the commanded branch is valid.
+
+    Returns:
+        ``(waypoints (4, K, 2) m ego frame, valid (4, K) bool)``.
+    """
+    k = len(horizons)
+    wps, valid = np.zeros((4, k, 2)), np.zeros((4, k), dtype=bool)
+    route_path = None if route is None else np.asarray(route, np.float64)
+
+    def put(b: int, path: Any) -> None:
+        wps[b], valid[b] = path_waypoints(p, yaw_rad, None if path is None else np.asarray(path, np.float64),
+                                          horizons)
+
+    if isinstance(options, dict):
+        for name, b in OPTION_BRANCHES.items():
+            if name in options:
+                put(b, options[name])
+            elif not options:
+                put(b, route_path)
+    put(branch, route_path)
+    return wps, valid
+
+
 # ---- ego state ----------------------------------------------------------------------------------
 
 def normalise_ego_state(state: np.ndarray, cfg: TargetsConfig) -> np.ndarray:
@@ -242,7 +360,10 @@ def compute_targets(measurements: Sequence[dict[str, Any]], dt: float, cfg: Targ
 
     Returns:
         One dict per input record with the keys of ``schema.T``: ``waypoints`` (K × [x, y] m,
-        ego frame, 0.0 where invalid), ``waypoints_valid``, ``branch``, ``speed``, ``ego_state``,
+        ego frame, 0.0 where invalid), ``waypoints_valid``, ``waypoints_source`` (``route``: the lane
+        centre of the logged route; ``driven``: the future driven path), ``branch_waypoints`` and
+        ``branch_waypoints_valid`` (4 × K, every APN branch; mode ``route`` on frames with a route),
+        ``branch``, ``speed``, ``ego_state``,
         ``speed_ahead`` where the episode lasts ``cfg.speed_ahead_s`` longer, and ``lead_class`` /
         ``light`` only when the record has ``lead_vehicle`` / ``traffic_light`` (absent otherwise,
         never guessed).
@@ -258,8 +379,14 @@ def compute_targets(measurements: Sequence[dict[str, Any]], dt: float, cfg: Targ
     if n == 0:
         return []
     t, xy, yaw, speed = pose_arrays(measurements, "the targets")
-    waypoints, valid = future_waypoints(xy, np.radians(yaw), t, cfg.horizons, cfg.mode,
-                                        max_gap_s=cfg.max_gap_frames * dt)
+    yaw_rad = np.radians(yaw)
+    driven_mode = "time" if cfg.mode == "time" else "distance"
+    waypoints, valid = future_waypoints(xy, yaw_rad, t, cfg.horizons, driven_mode, max_gap_s=cfg.max_gap_frames * dt)
+    routes = [m.get(F.ROUTE) for m in measurements] if cfg.mode == "route" else [None] * n
+    on_route = np.array([r is not None and len(r) >= 2 for r in routes], dtype=bool)       # (N,)
+    if on_route.any():                 # the lane centre where the frame logs its route, the driven path elsewhere
+        lane, lane_valid = route_waypoints(xy, yaw_rad, routes, cfg.horizons)
+        waypoints[on_route], valid[on_route] = lane[on_route], lane_valid[on_route]
     ego_state = normalise_ego_state(filter_episode(measurements, geo_reference, cfg.ekf), cfg)
     ahead, ahead_valid = speed_ahead(t, speed, cfg.speed_ahead_s, max_gap_s=cfg.max_gap_frames * dt)
 
@@ -267,13 +394,19 @@ def compute_targets(measurements: Sequence[dict[str, Any]], dt: float, cfg: Targ
     ahead_list, ahead_ok = ahead.tolist(), ahead_valid.tolist()
     out = []
     for i, m in enumerate(measurements):
+        branch = branch_of(m.get(F.COMMAND))
         targets: dict[str, Any] = {
             T.WAYPOINTS: wp_list[i],
             T.WAYPOINTS_VALID: valid_list[i],
-            T.BRANCH: branch_of(m.get(F.COMMAND)),
+            T.WAYPOINTS_SOURCE: "route" if on_route[i] else "driven",
+            T.BRANCH: branch,
             T.SPEED: speed_list[i],
             T.EGO_STATE: ego_list[i],
         }
+        if on_route[i]:
+            bw, bv = branch_waypoints(xy[i], float(yaw_rad[i]), branch, routes[i], m.get(F.ROUTE_OPTIONS),
+                                      cfg.horizons)
+            targets[T.BRANCH_WAYPOINTS], targets[T.BRANCH_WAYPOINTS_VALID] = bw.tolist(), bv.tolist()
         if ahead_ok[i]:
             targets[T.SPEED_AHEAD] = ahead_list[i]
         if m.get(F.LEAD_VEHICLE) is not None:

@@ -22,8 +22,8 @@ import torch
 
 from datakit.errors import LoaderError, MissingKeyError, SchemaError, ShardCorruptError
 from datakit.load.config import LoaderConfig
-from datakit.load.keys import (FRAME, INDEX, KEY, LIST_TARGETS, MEASUREMENT_PREFIX, ROWS_N, SKIPPED, SLOT,
-                               TARGET_PREFIX, TARGETS)
+from datakit.load.keys import (BRANCH_TARGETS, FRAME, INDEX, KEY, LIST_TARGETS, MEASUREMENT_PREFIX, N_BRANCHES,
+                               ROWS_N, SKIPPED, SLOT, TARGET_PREFIX, TARGETS)
 from datakit.load.order import num_batches
 from datakit.load.windows import WindowIndex
 from datakit.schema import JSON_MEMBER, SEG_MEMBER, S
@@ -543,6 +543,9 @@ def target_shapes(plan: Plan) -> dict[str, tuple[int, ...]]:
             shapes[name] = ()
             continue
         value = doc.get(S.TARGETS, {}).get(name)
+        if value is None and name in BRANCH_TARGETS:     # a frame without a route: every branch is like waypoints
+            like = doc.get(S.TARGETS, {}).get(BRANCH_TARGETS[name])
+            value = None if like is None else [like] * N_BRANCHES
         if value is None:
             raise SchemaError(f"sample {plan.key(0)}: target {name} is absent; cannot size it")
         shapes[name] = np.asarray(value).shape

@@ -24,7 +24,7 @@ import numpy as np
 from datakit.schema import T
 
 __all__ = ["KEY", "INDEX", "FRAME", "MEASUREMENT_PREFIX", "TARGET_PREFIX", "IGNORE_INDEX", "TARGETS",
-           "LIST_TARGETS", "SKIPPED", "SLOT", "ROWS_N"]
+           "LIST_TARGETS", "BRANCH_TARGETS", "N_BRANCHES", "SKIPPED", "SLOT", "ROWS_N"]
 
 KEY, INDEX, FRAME = "key", "index", "frame"     # batch keys of the window bookkeeping
 MEASUREMENT_PREFIX = "measurement."             # batch key of a measurement field: "measurement.speed"
@@ -36,7 +36,12 @@ TARGETS: dict[str, tuple[Any, Any]] = {
     T.LEAD_CLASS: (np.int64, IGNORE_INDEX), T.LIGHT: (np.int64, IGNORE_INDEX),
     T.BRANCH: (np.int64, IGNORE_INDEX), T.EGO_STATE: (np.float32, np.nan), T.SPEED: (np.float32, np.nan),
     T.SPEED_AHEAD: (np.float32, np.nan),
+    T.BRANCH_WAYPOINTS: (np.float32, np.nan), T.BRANCH_WAYPOINTS_VALID: (np.bool_, False),
 }
-LIST_TARGETS = (T.WAYPOINTS, T.WAYPOINTS_VALID, T.EGO_STATE)   # sized from the first sample
+LIST_TARGETS = (T.WAYPOINTS, T.WAYPOINTS_VALID, T.EGO_STATE, T.BRANCH_WAYPOINTS,
+                T.BRANCH_WAYPOINTS_VALID)   # sized from the first sample
+#: List targets a frame may lack (a frame without a logged route): sized from another target, N_BRANCHES ×.
+BRANCH_TARGETS: dict[str, str] = {T.BRANCH_WAYPOINTS: T.WAYPOINTS, T.BRANCH_WAYPOINTS_VALID: T.WAYPOINTS_VALID}
+N_BRANCHES = 4
 SKIPPED = "__skipped__"              # batch entry carrying skipped samples from a worker to the main process
 SLOT, ROWS_N = "__slot__", "__n__"   # batch entries naming the pool slot of a worker's batch

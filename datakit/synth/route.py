@@ -13,11 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datakit.schema import ROAD_OPTION
-from datakit.synth.lanes import PATH_STEP, lane_graph
+from datakit.schema import COMMAND_NAMES, ROAD_OPTION
+from datakit.synth.lanes import PATH_STEP, lane_graph, turn_command
 from datakit.synth.town import JUNCTION_HALF, Town
 
-__all__ = ["Crossing", "Route", "random_route", "route_through", "trail", "PATH_STEP"]
+__all__ = ["Crossing", "Route", "random_route", "route_through", "trail", "PATH_STEP", "OPTIONS_REACH_M"]
+
+OPTIONS_REACH_M = 24.0     # m: a junction closer than this ahead gets the lane centre of each of its manoeuvres
 
 
 @dataclass(frozen=True)
@@ -150,6 +152,42 @@ class Route:
         """Upcoming route waypoints (count, 2) in world m, ``spacing`` apart starting ahead of ``s``."""
         ss = np.minimum(s + spacing * np.arange(1, count + 1), self.length)
         return np.stack([np.interp(ss, self.s, self.xy[:, 0]), np.interp(ss, self.s, self.xy[:, 1])], axis=1)
+
+    def options(self, s: float, reach: float = OPTIONS_REACH_M, spacing: float = 2.0) -> dict[str, np.ndarray]:
+        """The lane centre of every manoeuvre the next junction allows, as the measurement's ``route_options``.
+
+        Every branch of the policy is supervised with the path of its own manoeuvre (LBC's teacher): for
+        the first junction not yet left whose stop line lies within ``reach`` m ahead of ``s``, each exit
+        but the U-turn gives the route up to the stop line, that exit's connector and the segment after,
+        sampled like :meth:`waypoints` (``spacing`` apart, starting ``spacing`` ahead of ``s``). Inside
+        the junction only the route's own manoeuvre remains (the car is committed). No junction within
+        reach: ``{}`` (every manoeuvre is the lane ahead, the route).
+
+        Returns:
+            ``{"straight" | "left" | "right": (n, 2) world m}``.
+        """
+        c = next((c for c in self.crossings if c.junction and c.s_exit > s), None)
+        if c is None or c.s_entry - s > reach:
+            return {}
+        count = int(round(reach / spacing))
+        if s >= c.s_entry:
+            return {COMMAND_NAMES[c.command].lower(): self.waypoints(s, count, spacing)}
+        graph = lane_graph(self.town)
+        j = self.piece_ids.index(c.piece)
+        before = graph.pieces[self.piece_ids[j - 1]]                     # the segment into the junction
+        a, node = before.nodes
+        lead = self.xy[(self.s > s) & (self.s < c.s_entry)]             # the route up to the stop line
+        out: dict[str, np.ndarray] = {}
+        for d, b in sorted(self.town.neighbors[node].items()):
+            if d == (c.approach + 2) % 4:
+                continue                                                 # no U-turns
+            path = np.concatenate([self.point_at(s)[None], lead, graph.connector(a, node, b).xy,
+                                   graph.segment(node, b).xy[1:]])
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+            at = np.minimum(spacing * np.arange(1, count + 1), arc[-1])
+            name = COMMAND_NAMES[turn_command(c.approach, d)].lower()
+            out[name] = np.stack([np.interp(at, arc, path[:, 0]), np.interp(at, arc, path[:, 1])], axis=1)
+        return out
 
     def next_crossing(self, s: float, junction_only: bool = True) -> Crossing | None:
         """The first crossing whose entry lies ahead of ``s`` (None when there is none)."""

@@ -86,6 +86,7 @@ class Observation:
     control: Control                      # control applied *from* this frame (set by the caller)
     command: int                          # RoadOption
     route: np.ndarray                     # (20, 2) m, upcoming route waypoints, world
+    route_options: dict[str, np.ndarray]  # manoeuvre → (n, 2) m, world: each exit of the next junction (Route.options)
     light_state: str                      # red | yellow | green | none
     light_affects_ego: bool
     light_node: int | None                # junction of the reported light
@@ -116,6 +117,7 @@ class Observation:
             F.CONTROL: dict(zip(_CTRL, (r6(self.control.steer), r6(self.control.throttle), r6(self.control.brake)))),
             F.COMMAND: int(self.command),
             F.ROUTE: [[r6(x), r6(y), 0.0] for x, y in self.route],
+            F.ROUTE_OPTIONS: {k: [[r6(x), r6(y), 0.0] for x, y in v] for k, v in self.route_options.items()},
             F.TRAFFIC_LIGHT: {"state": self.light_state, "affects_ego": bool(self.light_affects_ego)},
             F.LEAD_VEHICLE: {"distance": None if self.lead_distance is None else r6(self.lead_distance)},
             F.EVENTS: self.events.to_dict(),
@@ -437,6 +439,7 @@ class World:
         return Observation(
             frame=self.frame, timestamp=self.time, ego=e, control=Control(),
             command=self.route.command_at(self.route_s), route=self.route.waypoints(self.route_s),
+            route_options=self.route.options(self.route_s),
             light_state=light_state, light_affects_ego=bool(affects),
             light_node=crossing.node if visible and crossing is not None else None,
             lead_distance=gap, events=events, imu_accel=accel, imu_gyro=gyro, compass=compass,

@@ -27,6 +27,12 @@ class VideoFormat(str, Enum):
     gif = "gif"
 
 
+class Hold(str, Enum):
+    all = "all"
+    far = "far"
+    none = "none"
+
+
 @app.command("drive")
 def drive(
     run: Annotated[Path, typer.Argument(help="The policy's run directory (datakit train-apn --out RUN).")],
@@ -43,6 +49,9 @@ def drive(
     target_speed: Annotated[Optional[float], typer.Option("--target-speed", help="Fixed speed in m/s (the paper: "
                                                           "2.78 = 10 km/h); default: the APN's speed head.")] = None,
     max_speed: Annotated[float, typer.Option("--max-speed", help="Clamp of the speed head, m/s.")] = 10.0,
+    hold: Annotated[Hold, typer.Option("--hold", help="What the PID aims at: all (the predicted waypoints held in "
+                                       "the world until passed, the authors'), far (the far one only), none "
+                                       "(this step's prediction).")] = Hold.all,
     jpeg_quality: Annotated[int, typer.Option("--jpeg-quality", help="JPEG quality of the camera (as logged).")]
     = 90,
     precision: Annotated[Precision, typer.Option("--precision", help="fp32, or fp64: results independent of "
@@ -73,7 +82,7 @@ def drive(
     cfg = run_command(lambda: DriveConfig(
         run=str(run), out=str(out) if out else "", routes=routes, seed=seed, town=town, weather=weather,
         route_length_m=route_length, vehicles=vehicles, pedestrians=pedestrians, target_speed=target_speed,
-        max_speed=max_speed, jpeg_quality=jpeg_quality, precision=precision.value, checkpoint=checkpoint.value,
+        max_speed=max_speed, hold=hold.value, jpeg_quality=jpeg_quality, precision=precision.value, checkpoint=checkpoint.value,
         dataset=str(dataset) if dataset else "", name=name, fps=fps, max_frames=max_frames,
         stop_on_terminal=stop_on_terminal, end_on_route_deviation=end_on_route_deviation, workers=workers,
         batch=batch, record=record, record_format=record_format.value, baselines=baselines, n_boot=n_boot,

@@ -14,7 +14,8 @@ DPN           front gray + segmentation, lead, light        ``image`` (B, 1, H, 
                                                             ``lead`` (B,), ``light`` (B,) (−100 = absent)
 policy        front gray, ``history`` frames (BRN stack /   ``images`` (B, T, 1, H, W), ``ego`` (B, T, S),
 (BRN + APN,   MPN window), waypoints, validity, branch,     ``command`` (B,), ``waypoints`` (B, K, 2),
-ensemble)     target speed, ego state                       ``valid`` (B, K), ``speed`` (B,)
+ensemble)     target speed, ego state, every branch's       ``valid`` (B, K), ``speed`` (B,),
+              waypoints                                     ``branch_waypoints`` (B, N, K, 2), ``branch_valid``
 ============  ===========================================  ==============================================
 
 Shape legend: B batch, T time, H, W image, S ego-state size, K waypoints.
@@ -95,7 +96,8 @@ def dpn_inputs(batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
 
 # ---- the policy (BRN + merge + APN, with or without the MPN/DPN) -----------------------------------
 
-POLICY_TARGETS = (T.WAYPOINTS, T.WAYPOINTS_VALID, T.BRANCH, T.SPEED_AHEAD, T.EGO_STATE)
+POLICY_TARGETS = (T.WAYPOINTS, T.WAYPOINTS_VALID, T.BRANCH, T.SPEED_AHEAD, T.EGO_STATE, T.BRANCH_WAYPOINTS,
+                  T.BRANCH_WAYPOINTS_VALID)
 
 
 def policy_loader_config(dataset: str, split: str, size: int, history: int = 1, frame_skip: int = 1,
@@ -111,12 +113,16 @@ def policy_loader_config(dataset: str, split: str, size: int, history: int = 1, 
 def policy_inputs(batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
     """``images`` (B, T, 1, H, W) when read, ``ego`` (B, T, S), and the current frame's ``command`` (branch),
     ``waypoints`` (B, K, 2), ``valid`` (B, K) and ``speed`` (B,) targets; ``speed`` is the target speed
-    (``targets.speed_ahead``: the logged speed 1 s later, NaN where absent — ``models.speed_l1`` masks it)."""
+    (``targets.speed_ahead``: the logged speed 1 s later, NaN where absent — ``models.speed_l1`` masks it);
+    ``branch_waypoints`` (B, N, K, 2) and ``branch_valid`` (B, N, K), every branch's lane-centre targets
+    (all invalid in a dataset ingested without them)."""
     out = {"ego": batch[_target(T.EGO_STATE)].to(torch.float32),
            "command": batch[_target(T.BRANCH)][:, -1].to(torch.int64),
            "waypoints": batch[_target(T.WAYPOINTS)][:, -1].to(torch.float32),
            "valid": batch[_target(T.WAYPOINTS_VALID)][:, -1].to(torch.bool),
-           "speed": batch[_target(T.SPEED_AHEAD)][:, -1].to(torch.float32)}
+           "speed": batch[_target(T.SPEED_AHEAD)][:, -1].to(torch.float32),
+           "branch_waypoints": batch[_target(T.BRANCH_WAYPOINTS)][:, -1].to(torch.float32),
+           "branch_valid": batch[_target(T.BRANCH_WAYPOINTS_VALID)][:, -1].to(torch.bool)}
     if FRONT in batch:
         out["images"] = unit_images(batch[FRONT])
     return out

@@ -16,7 +16,8 @@ Everything done to an observation is what training did to a logged frame (``docs
   step's record, normalised by :func:`~datakit.ingest.targets.normalise_ego_state` relative to the route's
   first filtered state (training: the episode's);
 - **branch**: :func:`~datakit.ingest.targets.branch_of` of the command;
-- **control**: ``models.PIDController(PIDConfig(dt=control period))``; the target speed is the APN's speed
+- **control**: ``models.PIDController(PIDConfig(dt=control period, hold))``, holding the predicted waypoints in
+  the world by the EKF's pose until the car passes them (``hold="all"``, the authors'); the target speed is the APN's speed
   head clamped to [0, ``max_speed``], or a fixed ``target_speed``.
 
 In float32 each forward runs on exactly K rows (slots without a route are zeros), so a route's numbers do not
@@ -41,6 +42,7 @@ from datakit.ingest.kalman import EgoFilter
 from datakit.ingest.targets import branch_of, normalise_ego_state
 from datakit.schema import F
 from models import PIDConfig, PIDController
+from models.pid import HOLD_MODES
 from pipelines.policy import Policy
 
 __all__ = ["AgentConfig", "AgentInput", "AgentOutput", "Agent", "FrameHistory", "encode_jpeg", "PRECISIONS",
@@ -62,6 +64,9 @@ class AgentConfig:
     precision: str = "fp32"            # fp32 | fp64 (results independent of the batch size K, ~2× slower)
     steps_per_frame: int = 1           # control steps per logged frame of the training data: the window's
     #                                    frames are frame_skip × this steps apart (the training spacing in s)
+    hold: str = "all"                  # all | far | none: what the PID aims at (models.PIDConfig.hold): the
+    #                                    predicted waypoints held in the world until passed (the authors'), or
+    #                                    the current prediction every step
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt) and self.dt > 0):
@@ -76,6 +81,8 @@ class AgentConfig:
             raise ConfigError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if not (isinstance(self.steps_per_frame, int) and self.steps_per_frame >= 1):
             raise ConfigError(f"AgentConfig.steps_per_frame must be an integer ≥ 1, got {self.steps_per_frame!r}")
+        if self.hold not in HOLD_MODES:
+            raise ConfigError(f"--hold must be one of {', '.join(HOLD_MODES)}, got {self.hold!r}")
 
 
 @dataclass(frozen=True)
@@ -155,6 +162,7 @@ class _Slot:
         self.pid = PIDController(pid)
         self.ekf: EgoFilter | None = None
         self.first: np.ndarray | None = None
+        self.pose: tuple[float, float, float] | None = None     # the EKF's (x m, y m, yaw rad): the PID holds by it
 
 
 class Agent:
@@ -179,7 +187,7 @@ class Agent:
         self.policy, self.cfg, self.k = policy, cfg, slots
         self.dtype = torch.float64 if cfg.precision == "fp64" else torch.float32
         self.network = policy.network.to(self.dtype).eval()
-        self._pid = PIDConfig(dt=cfg.dt)
+        self._pid = PIDConfig(dt=cfg.dt, hold=cfg.hold)
         self._slots = [_Slot(policy, self._pid, cfg.steps_per_frame) for _ in range(slots)]
         t, s = policy.history, policy.size
         self._frames = np.zeros((slots, t, 1, s, s), np.uint8)       # (K, T, 1, H, W) the batch, reused
@@ -195,6 +203,7 @@ class Agent:
         s.pid.reset()
         s.ekf = EgoFilter(self.policy.targets.ekf, dict(geo_reference) if geo_reference else None)
         s.first = None
+        s.pose = None
 
     def frame(self, image: np.ndarray) -> np.ndarray:
         """The network's frame (1, H, W) uint8 of a BGR camera image: JPEG at the logged quality, then the
@@ -208,6 +217,7 @@ class Agent:
         if s.ekf is None:
             raise RuntimeError(f"Agent.step before reset of slot {slot}")
         state = s.ekf.update(dict(measurement))                                   # (4,) x, y, yaw, v
+        s.pose = (float(state[0]), float(state[1]), float(state[2]))
         if s.first is None:
             s.first = state.copy()
         return normalise_ego_state(np.stack([s.first, state]), self.policy.targets)[1]   # (6,)
@@ -287,7 +297,7 @@ class Agent:
         else:
             target = min(max(predicted if predicted is not None and math.isfinite(predicted) else 0.0, 0.0),
                          self.cfg.max_speed)
-        steer, throttle, brake = self._slots[slot].pid.step(wp, speed, target)
+        steer, throttle, brake = self._slots[slot].pid.step(wp, speed, target, self._slots[slot].pose)
         return AgentOutput(waypoints=wp, target_speed=float(target), predicted_speed=predicted, steer=steer,
                            throttle=throttle, brake=brake, branch=int(self._command[slot]))
 

@@ -89,31 +89,33 @@ class StraightDriver(Driver):
 
     name = "straight"
 
-    def __init__(self, dt: float, speed: float = STRAIGHT_SPEED_MPS) -> None:
-        self.dt, self.speed = dt, speed
+    def __init__(self, dt: float, speed: float = STRAIGHT_SPEED_MPS, hold: str = "all") -> None:
+        self.dt, self.speed, self.hold = dt, speed, hold
         self._pids: dict[int, PIDController] = {}
 
     def reset(self, slot: int, world: World) -> None:
-        self._pids[slot] = PIDController(PIDConfig(dt=self.dt))
+        self._pids[slot] = PIDController(PIDConfig(dt=self.dt, hold=self.hold))
 
     def act(self, worlds: Mapping[int, World], images: Mapping[int, np.ndarray]) -> dict[int, Decision | Exception]:
         out: dict[int, Decision | Exception] = {}
         for slot, w in worlds.items():
-            steer, throttle, brake = self._pids[slot].step(STRAIGHT_WAYPOINTS, w.ego.speed, self.speed)
+            e = w.ego                              # its pose: the world's (it reads no sensor at all)
+            steer, throttle, brake = self._pids[slot].step(STRAIGHT_WAYPOINTS, e.speed, self.speed, (e.x, e.y, e.yaw))
             out[slot] = Decision(Control(steer, throttle, brake), STRAIGHT_WAYPOINTS, self.speed)
         return out
 
     def settings(self) -> dict[str, Any]:
-        return {"waypoints": STRAIGHT_WAYPOINTS.tolist(), "target_speed": self.speed, "dt": self.dt}
+        return {"waypoints": STRAIGHT_WAYPOINTS.tolist(), "target_speed": self.speed, "dt": self.dt, "hold": self.hold}
 
 
 BASELINES: tuple[str, ...] = (AutopilotDriver.name, StraightDriver.name)
 
 
-def make_baseline(name: str, dt: float) -> Driver:
-    """The baseline driver called ``name`` (``BASELINES``) for a control period ``dt`` s."""
+def make_baseline(name: str, dt: float, hold: str = "all") -> Driver:
+    """The baseline driver called ``name`` (``BASELINES``) for a control period ``dt`` s (``hold``: the PID's aim,
+    the policy's)."""
     if name == AutopilotDriver.name:
         return AutopilotDriver()
     if name == StraightDriver.name:
-        return StraightDriver(dt)
+        return StraightDriver(dt, hold=hold)
     raise ValueError(f"no baseline {name!r}; baselines: {', '.join(BASELINES)}")

@@ -36,6 +36,7 @@ from datakit.errors import ConfigError, OutputNotWritableError, WorkerCrashError
 from datakit.outputs import check_apart, refuse_foreign
 from datakit.synth import EVAL_TOWN_NAME, EVAL_WEATHER, EvalScenarioConfig, Scenario, eval_scenarios
 from datakit.safejson import write_json_atomic
+from models.pid import HOLD_MODES
 from pipelines.drive.agent import MAX_SPEED_MPS, PRECISIONS, AgentConfig
 from pipelines.drive.baselines import BASELINES, Driver, make_baseline
 from pipelines.scoring.metrics import ResultsTable, aggregate, metrics_of_logs
@@ -75,6 +76,8 @@ class DriveConfig:
     end_on_route_deviation: bool = True # end when the ego leaves its route by > 4 m (the leaderboard)
     target_speed: float | None = None   # m/s, fixed speed (paper: 10 km/h = 2.78); None → the APN speed head
     max_speed: float = MAX_SPEED_MPS    # m/s, clamp of the speed head
+    hold: str = "all"                   # all | far | none: the PID aims at the predicted waypoints held in the
+    #                                     world until passed (the authors'), or at this step's prediction
     jpeg_quality: int = 90              # JPEG quality of the front camera (as the training data was logged)
     precision: str = "fp32"             # fp32 | fp64 (results independent of --batch, slower)
     checkpoint: str = "best"            # best | latest
@@ -105,7 +108,7 @@ class DriveConfig:
                     or not ok(value):
                 raise ConfigError(f"--{name.replace('_', '-')}: expected a number {what}, got {value!r}")
         for name, choices in (("precision", PRECISIONS), ("record_format", VIDEO_FORMATS),
-                              ("checkpoint", ("best", "latest"))):
+                              ("checkpoint", ("best", "latest")), ("hold", HOLD_MODES)):
             if getattr(self, name) not in choices:
                 raise ConfigError(f"--{name.replace('_', '-')}: expected one of {', '.join(choices)}, "
                                   f"got {getattr(self, name)!r}")
@@ -283,11 +286,12 @@ class _DriverSpec:
     dataset: str = ""
     name: str = ""
     agent: AgentConfig | None = None
+    hold: str = "all"
 
 
 def _make_driver(spec: _DriverSpec, slots: int, policy: Policy | None = None) -> Driver:
     if spec.kind != "policy":
-        return make_baseline(spec.kind, spec.dt)
+        return make_baseline(spec.kind, spec.dt, spec.hold)
     if policy is None:
         policy = load_policy(spec.run, spec.checkpoint, spec.dataset or None, spec.name or None)
     assert spec.agent is not None
@@ -444,12 +448,13 @@ def run(cfg: DriveConfig, progress: Callable[..., None] | None = None) -> DriveS
     scenarios, steps_per_frame = _scenarios(cfg, policy)
     dt = scenarios[0].dt
     agent = AgentConfig(dt=dt, target_speed=cfg.target_speed, max_speed=cfg.max_speed,
-                        jpeg_quality=cfg.jpeg_quality, precision=cfg.precision, steps_per_frame=steps_per_frame)
-    specs = {b: _DriverSpec(kind=b, dt=dt) for b in (BASELINES if cfg.baselines else ())}
+                        jpeg_quality=cfg.jpeg_quality, precision=cfg.precision, steps_per_frame=steps_per_frame,
+                        hold=cfg.hold)
+    specs = {b: _DriverSpec(kind=b, dt=dt, hold=cfg.hold) for b in (BASELINES if cfg.baselines else ())}
     specs[policy.name] = _DriverSpec(kind="policy", dt=dt, run=cfg.run, checkpoint=cfg.checkpoint,
                                      dataset=cfg.dataset, name=cfg.name, agent=agent)
     drivers = {name: _make_driver(spec, 1, policy).settings() if spec.kind == "policy"
-               else make_baseline(spec.kind, dt).settings() for name, spec in specs.items()}
+               else make_baseline(spec.kind, dt, cfg.hold).settings() for name, spec in specs.items()}
     rules = EndRules(blocked_s=cfg.blocked_s, stop_on_terminal=cfg.stop_on_terminal,
                      end_on_route_deviation=cfg.end_on_route_deviation, max_frames=cfg.max_frames)
     out = cfg.out_dir()

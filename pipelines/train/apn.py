@@ -271,7 +271,8 @@ class APNStage(Stage):
                ) -> dict[str, torch.Tensor]:
         apn = unwrap(model).apn
         speed = inputs["speed"] if apn.cfg.speed_head else None
-        return apn.loss(dict(out), inputs["waypoints"], inputs["valid"], speed)
+        return apn.loss(dict(out), inputs["waypoints"], inputs["valid"], speed, command=inputs["command"],
+                        branch_waypoints=inputs.get("branch_waypoints"), branch_valid=inputs.get("branch_valid"))
 
     def loss(self, model: nn.Module, inputs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         return self._terms(model, self._forward(model, inputs), inputs)

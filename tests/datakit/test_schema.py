@@ -38,10 +38,10 @@ def test_schema_is_valid_draft_2020_12_with_id_and_version(name):
     schema = load_json_schema(name)
     jsonschema.Draft202012Validator.check_schema(schema)
     assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"
-    assert schema["$id"] == f"https://datakit.dev/schemas/1.1/{name}.schema.json"
+    assert schema["$id"] == f"https://datakit.dev/schemas/1.2/{name}.schema.json"
     version = DATASET_SCHEMA_VERSION if name == "sample" else RAW_SCHEMA_VERSION
     readable = DATASET_SCHEMA_VERSIONS if name == "sample" else RAW_SCHEMA_VERSIONS
-    assert version == "1.1" and schema["properties"]["schema_version"]["enum"] == list(readable) == ["1.0", "1.1"]
+    assert version == "1.2" and schema["properties"]["schema_version"]["enum"] == list(readable) == ["1.0", "1.1", "1.2"]
 
 
 def test_measurement_fields_match_schema_constants():

@@ -35,12 +35,13 @@ def _cross_track(path: str, x: float, y: float) -> float:
     return abs(y) if path == "line" else abs(math.hypot(x, y - RADIUS) - RADIUS)
 
 
-def _drive(path: str, y0: float, v0: float, target_speed: float, seconds: float) -> tuple[np.ndarray, np.ndarray]:
+def _drive(path: str, y0: float, v0: float, target_speed: float, seconds: float,
+           hold: str = "all") -> tuple[np.ndarray, np.ndarray]:
     """Close the loop: waypoints 5 m and 10 m ahead on the path, in the ego frame → PID → bicycle model.
 
     Returns the cross-track error (m) and speed (m/s) at every step.
     """
-    pid = PIDController(PIDConfig())
+    pid = PIDController(PIDConfig(hold=hold))
     dt = pid.cfg.dt
     x, y, yaw, v = 0.0, y0, 0.0, v0  # m, m, rad, m/s
     errors, speeds = [], []
@@ -50,7 +51,7 @@ def _drive(path: str, y0: float, v0: float, target_speed: float, seconds: float)
         ahead = [_path_point(path, s + d) - (x, y) for d in (5.0, 10.0)]
         # world → ego frame (x forward, y left)
         waypoints = np.array([[c * q[0] + sn * q[1], -sn * q[0] + c * q[1]] for q in ahead])
-        steer, throttle, brake = pid.step(waypoints, v, target_speed)
+        steer, throttle, brake = pid.step(waypoints, v, target_speed, (x, y, yaw))
         wheel = -steer * MAX_WHEEL_ANGLE  # CARLA steer > 0 turns right, i.e. a negative yaw rate
         accel = 4.0 * throttle - 8.0 * brake - 0.05 * v  # m/s², with a little drag
         x, y = x + v * c * dt, y + v * sn * dt
@@ -61,17 +62,36 @@ def _drive(path: str, y0: float, v0: float, target_speed: float, seconds: float)
     return np.array(errors), np.array(speeds)
 
 
-def test_tracks_a_straight_line_from_an_offset() -> None:
-    errors, _ = _drive("line", y0=1.5, v0=5.0, target_speed=6.0, seconds=15.0)
+@pytest.mark.parametrize("hold", ["all", "none"])
+def test_tracks_a_straight_line_from_an_offset(hold: str) -> None:
+    errors, _ = _drive("line", y0=1.5, v0=5.0, target_speed=6.0, seconds=15.0, hold=hold)
     assert errors[:20].max() > 1.0  # it did start off the line
     assert errors[-100:].max() < 0.05  # m, converged onto it
 
 
-def test_tracks_a_curve() -> None:
-    errors, _ = _drive("curve", y0=0.0, v0=6.0, target_speed=6.0, seconds=15.0)  # 90 m of a 30 m-radius turn
-    assert errors.max() < 0.5  # m; aiming 5 m ahead cuts the corner a little
-    straight_errors, _ = _drive("line", y0=0.0, v0=6.0, target_speed=6.0, seconds=3.0)
+@pytest.mark.parametrize("hold, bound", [("all", 0.3), ("none", 0.5)])
+def test_tracks_a_curve(hold: str, bound: float) -> None:
+    errors, _ = _drive("curve", y0=0.0, v0=6.0, target_speed=6.0, seconds=15.0, hold=hold)  # 90 m of R 30 m
+    assert errors.max() < bound  # m; aiming ahead cuts the corner a little, held waypoints less
+    straight_errors, _ = _drive("line", y0=0.0, v0=6.0, target_speed=6.0, seconds=3.0, hold=hold)
     assert straight_errors.max() < 1e-6  # and a straight path needs no correction at all
+
+
+def test_held_waypoints_stay_in_the_world_until_passed() -> None:
+    pid = PIDController(PIDConfig(hold="all", reach_m=1.5))
+    first = np.array([[5.0, 1.0], [10.0, 2.0]])
+    assert pid.held_aim(first, (0.0, 0.0, 0.0)).tolist() == [5.0, 1.0]
+    # 2 m on, heading north-east: the held point is the same world point (5, 1) seen from the new pose
+    aim = pid.held_aim(np.array([[5.0, -3.0], [10.0, -6.0]]), (2.0, 0.0, math.pi / 4))
+    c = math.cos(math.pi / 4)
+    assert aim == pytest.approx([c * 3.0 + c * 1.0, -c * 3.0 + c * 1.0])
+    assert pid.held_aim(first, (4.0, 1.0, 0.0)).tolist() == pytest.approx([6.0, 1.0])   # the near one passed: far
+    retarget = pid.held_aim(first, (9.0, 2.0, 0.0))                                    # both passed: the new ones
+    assert retarget.tolist() == pytest.approx([5.0, 1.0])
+    far = PIDController(PIDConfig(hold="far"))
+    assert far.held_aim(first, (0.0, 0.0, 0.0)).tolist() == [10.0, 2.0]
+    with pytest.raises(ValueError, match=r"hold 'all' needs the car's finite world pose \(x, y, yaw\), got None"):
+        pid.step(first, 1.0, 1.0)
 
 
 def test_settles_on_the_target_speed() -> None:
@@ -133,7 +153,7 @@ def _step_response(control) -> np.ndarray:
 
 def _ours(cfg: PIDConfig):
     pid, ahead = PIDController(cfg), np.array([[5.0, 0.0], [10.0, 0.0]])
-    return lambda v, target: pid.step(ahead, v, target)[1:]
+    return lambda v, target: pid.step(ahead, v, target, (0.0, 0.0, 0.0))[1:]
 
 
 def _carlas():
@@ -161,7 +181,7 @@ def test_steer_equals_carlas_lateral_controller() -> None:
     # CARLA's error: the angle between the forward vector and the vector to the waypoint (acos, rad), negative when
     # the cross product's z is negative; in CARLA's left-handed frame (y right) that is a waypoint to the left
     lateral, past, expected = _CarlaPID(*CARLA_LATERAL), 0.0, []
-    pid, got = PIDController(), []
+    pid, got = PIDController(PIDConfig(hold="none")), []         # CARLA's: this step's waypoint
     for k in range(60):
         x, y_left = 6.0, 4.0 * math.sin(0.25 * k)  # an aim point swinging left and right, ego frame
         w = np.array([x, -y_left, 0.0])  # CARLA's frame: y to the right
@@ -182,8 +202,9 @@ def test_stop_target_brakes_to_standstill() -> None:
     assert speeds[-1] == 0.0
 
 
-def test_limits_and_steer_rate() -> None:
-    cfg = PIDConfig()
+@pytest.mark.parametrize("dt", [0.05, 0.1])
+def test_limits_and_steer_rate(dt: float) -> None:
+    cfg = PIDConfig(hold="none", dt=dt)
     pid = PIDController(cfg)
     hard_left = np.array([[0.5, 5.0], [0.5, 10.0]])  # almost 90° to the left
     steers = []
@@ -191,8 +212,9 @@ def test_limits_and_steer_rate() -> None:
         steer, throttle, brake = pid.step(hard_left, speed=0.0, target_speed=30.0)
         steers.append(steer)
         assert 0.0 <= throttle <= cfg.max_throttle and brake == 0.0
-    assert steers[0] == pytest.approx(-cfg.max_steer_rate)  # negative: a left turn in CARLA's convention
-    assert np.all(np.abs(np.diff(steers)) <= cfg.max_steer_rate + 1e-12)
+    per_step = cfg.max_steer_rate * dt  # the rate is per second: 0.1 per step at CARLA's 20 Hz, 0.2 at 10 Hz
+    assert steers[0] == pytest.approx(-per_step)  # negative: a left turn in CARLA's convention
+    assert np.all(np.abs(np.diff(steers)) <= per_step + 1e-12)
     assert min(steers) == pytest.approx(-cfg.max_steer)
     assert throttle == cfg.max_throttle
     _, throttle, brake = pid.step(hard_left, speed=30.0, target_speed=5.0)  # far too fast
@@ -202,12 +224,12 @@ def test_limits_and_steer_rate() -> None:
 def test_reset_forgets_history() -> None:
     pid = PIDController()
     wp = np.array([[5.0, 2.0], [10.0, 4.0]])
-    first = pid.step(wp, 3.0, 5.0)
-    for _ in range(5):
-        pid.step(wp, 3.0, 5.0)
-    assert pid.step(wp, 3.0, 5.0) != first
+    first = pid.step(wp, 3.0, 5.0, (0.0, 0.0, 0.0))
+    for i in range(5):
+        pid.step(wp, 3.0, 5.0, (0.5 * i, 0.0, 0.0))
+    assert pid.step(wp, 3.0, 5.0, (3.0, 0.0, 0.0)) != first
     pid.reset()
-    assert pid.step(wp, 3.0, 5.0) == first
+    assert pid.step(wp, 3.0, 5.0, (0.0, 0.0, 0.0)) == first
 
 
 def test_aim_point_is_the_first_far_enough_waypoint() -> None:
@@ -217,7 +239,7 @@ def test_aim_point_is_the_first_far_enough_waypoint() -> None:
 
 
 def test_bad_inputs_are_named() -> None:
-    pid = PIDController()
+    pid = PIDController(PIDConfig(hold="none"))
     with pytest.raises(ValueError, match=r"expected waypoints of shape \(K, 2\), got shape \(2, 3\)"):
         pid.step(np.zeros((2, 3)), 1.0, 1.0)
     with pytest.raises(ValueError, match="waypoints must be finite"):
@@ -234,6 +256,8 @@ def test_bad_inputs_are_named() -> None:
         ({"longitudinal_ki": float("nan")}, "PIDConfig.longitudinal_ki must be a finite number ≥ 0, got nan"),
         ({"max_brake": 1.5}, r"PIDConfig.max_brake must be a limit in \(0, 1\], got 1.5"),
         ({"integral_window": 0}, "PIDConfig.integral_window must be a positive int, got 0"),
+        ({"hold": "sometimes"}, "PIDConfig.hold must be one of all, far, none, got 'sometimes'"),
+        ({"max_steer_rate": 0.0}, "PIDConfig.max_steer_rate must be a finite number ≥ 0, got 0.0|must be > 0"),
     ],
 )
 def test_config_errors_name_the_option(kwargs: dict, message: str) -> None:

@@ -141,7 +141,7 @@ def test_fields_mapped_to_native_frame(series_a: tuple[Path, list]) -> None:
         "Town01", "ClearNoon", "normal", "navigation")
     assert meta["dt"] == pytest.approx(0.3) and meta["cameras"]["rgb_front"]["width"] == W
     assert meta["unmapped_keys"] == ["acceleration", "dist_to_walker", "obstacle", "vehicle_state", "walker_state"]
-    assert eps[0].missing == ["rgb_left", "rgb_right", "rgb_rear", F.TARGET_SPEED, F.TARGET_POINT]
+    assert eps[0].missing == ["rgb_left", "rgb_right", "rgb_rear", F.ROUTE_OPTIONS, F.TARGET_SPEED, F.TARGET_POINT]
     assert validate_episode(eps[0]).frames_ok == 4
 
 
@@ -169,7 +169,8 @@ def test_four_cameras_old_version_carla08_commands(tmp_path: Path) -> None:
     assert [f.measurement[F.COMMAND] for f in ep.frames] == [4, 4, 4, 1, 4]
     assert all(sorted(f.images) == ["rgb_front", "rgb_left", "rgb_rear", "rgb_right"] for f in ep.frames)
     assert ep.frames[0].images["rgb_rear"].read() == samples[0].images["back.jpeg"]
-    assert ep.missing == [SEG_MEMBER, F.VELOCITY, F.IMU, F.GNSS, F.TRAFFIC_LIGHT, F.TARGET_SPEED, F.TARGET_POINT]
+    assert ep.missing == [SEG_MEMBER, F.VELOCITY, F.IMU, F.GNSS, F.ROUTE_OPTIONS, F.TRAFFIC_LIGHT, F.TARGET_SPEED,
+                          F.TARGET_POINT]
     assert all(F.IMU not in f.measurement for f in ep.frames)
     forced = CollectorReader(CollectorConfig(command_convention="roadoption"))
     assert [f.measurement[F.COMMAND] for f in next(forced.iter_episodes(tmp_path)).frames] == [2, 2, 2, 3, 2]

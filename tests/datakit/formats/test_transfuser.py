@@ -49,7 +49,8 @@ def test_route_read_field_by_field(tmp_path: Path) -> None:
     assert meta["unmapped_sensors"] == ["topdown"]
     assert meta["unmapped_keys"] == ["vehicle_hazard", "waypoints"]
     assert sorted(meta["decoding"]) == ["gzip", "non-strict JSON"]
-    assert ep.missing == ["rgb_right", "rgb_rear", F.VELOCITY, F.IMU, F.GNSS, F.ROUTE, F.LEAD_VEHICLE, F.EVENTS]
+    assert ep.missing == ["rgb_right", "rgb_rear", F.VELOCITY, F.IMU, F.GNSS, F.ROUTE, F.ROUTE_OPTIONS, F.LEAD_VEHICLE,
+                          F.EVENTS]
     v = validate_episode(ep)
     assert v.ok and v.frames_ok == 6
 

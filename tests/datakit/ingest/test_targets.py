@@ -163,7 +163,8 @@ def test_optional_sources_stay_absent() -> None:
     assert (t[T.LEAD_CLASS], t[T.LIGHT], t[T.BRANCH], t[T.SPEED]) == (1, 0, 2, 3.5)
     bare = compute_targets(episode([(float(i), 0.0) for i in range(3)]), DT)[0]
     assert T.LEAD_CLASS not in bare and T.LIGHT not in bare
-    assert set(bare) == {T.WAYPOINTS, T.WAYPOINTS_VALID, T.BRANCH, T.SPEED, T.EGO_STATE}
+    assert set(bare) == {T.WAYPOINTS, T.WAYPOINTS_VALID, T.WAYPOINTS_SOURCE, T.BRANCH, T.SPEED, T.EGO_STATE}
+    assert bare[T.WAYPOINTS_SOURCE] == "driven"                       # no route logged: the driven path
 
 
 # ---- ego state ----------------------------------------------------------------------------------
