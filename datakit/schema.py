@@ -96,10 +96,12 @@ class F:
     TRAFFIC_LIGHT = "traffic_light"  # {state: red|yellow|green|none, affects_ego: bool}
     LEAD_VEHICLE = "lead_vehicle"    # {distance: m or null}
     EVENTS = "events"                # {collision: bool, lane_invasion: bool, red_light: bool, off_road: bool}
+    DRIVER = "driver"                # "expert" | "policy": who drove from this frame in an on-policy episode (1.2)
 
     REQUIRED = (FRAME, TIMESTAMP, LOCATION, ROTATION, SPEED, CONTROL, COMMAND)
     OPTIONAL = (VELOCITY, IMU, GNSS, ROUTE, ROUTE_OPTIONS, TRAFFIC_LIGHT, LEAD_VEHICLE, EVENTS, TARGET_SPEED,
                 TARGET_POINT)
+    PROVENANCE = (DRIVER,)           # how the frame was made, not what was sensed (never reported missing)
 
 
 class S:

@@ -116,7 +116,7 @@ def _example(name: str, size: int) -> tuple[Any, dict[str, Any]]:
     if name == "ensemble":
         return _combo_example(COMBOS[-1], size)  # the default config: all three networks, conv merge
     if name == "pid":
-        return PIDConfig(), {"waypoints": np.zeros((2, 2)), "speed": 0.0, "target_speed": 0.0}
+        return PIDConfig(), {"waypoints": np.zeros((2, 2)), "speed": 0.0, "target_speed": 0.0, "pose": (0.0, 0.0, 0.0)}
     raise AssertionError(f"no summary example for {name}")  # every registry name has one
 
 

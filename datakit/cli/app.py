@@ -1,10 +1,11 @@
-"""The data commands of ``datakit``: synth, ingest, verify, stats, show, inspect, export-zarr.
+"""The data commands of ``datakit``: ingest, verify, stats, show, inspect, export-zarr.
 
 Each is thin: it parses its options, builds the stage's config, calls one library function inside
 :func:`~datakit.cli.common.run_command` and prints a one-line summary; long work shows a
 :class:`~datakit.cli.progress.ProgressBar`. Library modules are imported inside the commands so
 ``datakit --help`` stays fast. The full ``datakit`` command (these plus models, training,
-caching, evaluation, study) is assembled in :mod:`pipelines.cli`.
+caching, evaluation, study, and ``synth``, which can drive a trained policy) is assembled in
+:mod:`pipelines.cli`.
 """
 
 from __future__ import annotations
@@ -23,49 +24,6 @@ from datakit.cli.progress import ProgressBar
 __all__ = ["app"]
 
 app = typer.Typer(add_completion=False)
-
-
-# ---- synth ---------------------------------------------------------------------------------
-
-
-class ImageFormat(str, Enum):
-    jpg = "jpg"
-    png = "png"
-
-
-@app.command("synth")
-def synth(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Folder to write episode folders into.")],
-    episodes: Annotated[int, typer.Option(help="Number of episodes.")] = 4,
-    frames: Annotated[int, typer.Option(help="Frames per episode.")] = 100,
-    size: Annotated[int, typer.Option(help="Camera image width = height, px.")] = 256,
-    seed: Annotated[int, typer.Option(help="Seed (≥ 0); same arguments give byte-identical files.")] = 0,
-    fps: Annotated[float, typer.Option(help="Frames per second of the log.")] = 10.0,
-    towns: Annotated[int, typer.Option(help="Distinct town layouts; episode e uses layout e % towns.")] = 2,
-    jpeg_quality: Annotated[int, typer.Option(help="JPEG quality 1..100 of the rgb cameras.")] = 90,
-    image_format: Annotated[ImageFormat, typer.Option("--format", help="Encoding of the rgb cameras.")]
-    = ImageFormat.jpg,
-    steer_noise: Annotated[float, typer.Option(
-        help="Steering perturbations per second (recovery data; the logged control stays the autopilot's).")] = 0.0,
-    turn_bias: Annotated[float, typer.Option(
-        help="In [0, 1): routes go straight at a junction with weight 1 − bias (more turns in the data).")] = 0.0,
-    vehicles: Annotated[int, typer.Option(help="Other vehicles around the ego (more traffic, more stops).")] = 6,
-    pedestrians: Annotated[int, typer.Option(help="Pedestrians on the sidewalks.")] = 80,
-    workers: Annotated[int, typer.Option("--workers", "-j", help="Processes over episodes.")] = 1,
-    overwrite: OverwriteOpt = False,
-    progress: ProgressOpt = True,
-) -> None:
-    """Drive the autopilot through the synthetic town and write rollouts in the native layout."""
-    from datakit.synth import SynthConfig, synthesize
-
-    cfg = run_command(lambda: SynthConfig(
-        out=out, episodes=episodes, frames=frames, size=size, seed=seed, fps=fps, towns=towns,
-        jpeg_quality=jpeg_quality, image_format=image_format.value, steer_noise=steer_noise,
-        turn_bias=turn_bias, vehicles=vehicles, pedestrians=pedestrians, workers=workers, overwrite=overwrite))
-    with ProgressBar("synth", "frames", enabled=progress) as bar:
-        bar.update(completed=0, total=cfg.episodes * cfg.frames)
-        summary = run_command(synthesize, cfg, progress=bar.advance)
-    typer.echo(summary.line())
 
 
 # ---- ingest --------------------------------------------------------------------------------

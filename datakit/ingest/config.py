@@ -37,6 +37,9 @@ class IngestConfig:
     split_seed: int = 0                  # seed of the fraction split
     split_by: str | None = None          # "town" | "weather": hold out episodes by this episode.json field
     holdout: tuple[str, ...] = ()        # values of split_by that go to val
+    train_only: tuple[str, ...] = ()     # glob patterns of episode ids that always go to train and take no part
+    #                                      in the fraction split (on-policy rounds: "*_r[0-9]*_e*"), so adding
+    #                                      them leaves every other episode's split as it was
     strict: bool = False                 # any quarantine makes the run fail (after writing everything)
     resume: bool = False                 # continue an interrupted run in `out`
     overwrite: bool = False              # replace an existing dataset in `out`
@@ -77,6 +80,9 @@ class IngestConfig:
             raise ConfigError(f"split_by must be one of {', '.join(SPLIT_FIELDS)}, got {self.split_by!r}")
         if self.split_by is not None and not self.holdout:
             raise ConfigError(f"split_by={self.split_by!r} needs holdout values (e.g. --holdout Town02)")
+        self.train_only = (self.train_only,) if isinstance(self.train_only, str) else tuple(self.train_only)
+        if not all(isinstance(p, str) and p for p in self.train_only):
+            raise ConfigError(f"train_only must be glob patterns of episode ids, got {self.train_only!r}")
         if self.holdout and self.split_by is None:
             raise ConfigError("holdout needs split_by (town or weather) to say which field it names")
         if self.resume and self.overwrite:

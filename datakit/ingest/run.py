@@ -21,6 +21,7 @@ incomplete shard of any split, and ends with exactly the output of an uninterrup
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import threading
 import time
@@ -39,7 +40,7 @@ from datakit.ingest.journal import (Journal, ResumePlan, clean_shards_dir, iter_
 from datakit.limits import Limits
 from datakit.outputs import check_apart, output_lock, refuse_foreign, temporaries
 from datakit.safejson import JSONDecodeProblem, read_json_file, write_json_atomic
-from datakit.ingest.splits import SPLITS, split_by_field, split_by_fraction
+from datakit.ingest.splits import SPLITS, TRAIN, split_by_field, split_by_fraction
 from datakit.schema import DATASET_SCHEMA_VERSION
 from datakit.store.frames import Col, write_frames
 from datakit.store.index import DatasetPaths, EpisodeEntry, load_index
@@ -495,7 +496,10 @@ def _ingest_locked(cfg: IngestConfig, paths: DatasetPaths, order: list[str], t0:
     # open the run: output cleared or resumed, config written, journal restarted
     plan = _prepare_output(cfg, paths, order)
     run = _Run(cfg, paths, plan, on_shard)
-    by_fraction = split_by_fraction(order, cfg.val_fraction, cfg.split_seed) if cfg.split_by is None else {}
+    pinned = {e for e in order if any(fnmatch.fnmatchcase(e, p) for p in cfg.train_only)}
+    by_fraction = split_by_fraction([e for e in order if e not in pinned], cfg.val_fraction, cfg.split_seed) \
+        if cfg.split_by is None else {}
+    by_fraction.update({e: TRAIN for e in pinned})
     if progress is not None:
         progress(run.frames_seen, plan.start, len(order))
 
@@ -506,8 +510,8 @@ def _ingest_locked(cfg: IngestConfig, paths: DatasetPaths, order: list[str], t0:
                               paths.shards)
     try:
         for n, res in enumerate(results, plan.start + 1):
-            split = (split_by_field(res.meta, cfg.split_by, cfg.holdout) if cfg.split_by is not None
-                     else by_fraction[res.episode])
+            split = (split_by_field(res.meta, cfg.split_by, cfg.holdout)
+                     if cfg.split_by is not None and res.episode not in pinned else by_fraction[res.episode])
             run.write_episode(res, split)
             if progress is not None:
                 progress(run.frames_seen, n, len(order))

@@ -226,7 +226,7 @@ def _project(p: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, float] | None
         return None
     t0 = (path[1] - path[0]) / np.linalg.norm(path[1] - path[0])        # (2,) first segment's direction
     behind = float(np.dot(p - path[0], t0))
-    if behind < 0.0:
+    if behind < -1e-6:                       # (a car as good as on the first point needs no extension)
         path = np.concatenate([[path[0] + behind * t0], path])
     seg = np.diff(path, axis=0)                                          # (M-1, 2)
     length = np.hypot(seg[:, 0], seg[:, 1])                              # (M-1,)
@@ -389,6 +389,9 @@ def compute_targets(measurements: Sequence[dict[str, Any]], dt: float, cfg: Targ
         waypoints[on_route], valid[on_route] = lane[on_route], lane_valid[on_route]
     ego_state = normalise_ego_state(filter_episode(measurements, geo_reference, cfg.ekf), cfg)
     ahead, ahead_valid = speed_ahead(t, speed, cfg.speed_ahead_s, max_gap_s=cfg.max_gap_frames * dt)
+    for i, m in enumerate(measurements):     # on-policy frames: the logged speeds are the policy's, not the expert's
+        if m.get(F.DRIVER) is not None and m.get(F.TARGET_SPEED) is not None:
+            ahead[i], ahead_valid[i] = float(m[F.TARGET_SPEED]), True
 
     wp_list, valid_list, ego_list, speed_list = waypoints.tolist(), valid.tolist(), ego_state.tolist(), speed.tolist()
     ahead_list, ahead_ok = ahead.tolist(), ahead_valid.tolist()

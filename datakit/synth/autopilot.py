@@ -44,6 +44,7 @@ class Autopilot:
 
     def __init__(self, cfg: AutopilotConfig | None = None) -> None:
         self.cfg = cfg or AutopilotConfig()
+        self.target_speed = 0.0      # m/s: the speed its plan reaches a second ahead (the logged target_speed)
 
     def __call__(self, world: World) -> Control:
         """The control for the world's current frame."""
@@ -94,6 +95,7 @@ class Autopilot:
         wheel = math.atan2(2 * p.wheelbase * math.sin(alpha), ld)
         steer = max(-1.0, min(1.0, -wheel / math.radians(p.max_steer_deg)))  # CARLA's sign: right is positive
         acc = self.target_accel(world)
+        self.target_speed = max(0.0, e.speed + acc * 1.0)            # what it aims for, 1 s ahead
         coast = world.model.longitudinal_accel(Control(), e.speed)  # drag + rolling resistance
         if e.speed < 0.3 and acc < 0.3:
             return Control(steer=steer, throttle=0.0, brake=1.0 if acc < 0 else 0.3)

@@ -26,7 +26,7 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Protocol
 
 import cv2
 import numpy as np
@@ -44,8 +44,8 @@ from datakit.synth.vehicle import Control
 from datakit.synth.walkers import WalkerConfig
 from datakit.synth.world import GEO_REFERENCE, World, WorldConfig
 
-__all__ = ["SynthConfig", "EpisodeSummary", "SynthSummary", "episode_id", "make_episode", "synthesize",
-           "encode_image", "BEHAVIORS", "COLLECTOR"]
+__all__ = ["SynthConfig", "EpisodeSummary", "SynthSummary", "EpisodeDriver", "DriverFactory", "episode_id",
+           "make_episode", "synthesize", "encode_image", "BEHAVIORS", "COLLECTOR"]
 
 COLLECTOR = "datakit-synth"
 # Behaviour presets of the autopilot (episode.json "behavior").
@@ -76,6 +76,13 @@ class SynthConfig:
                                       # traffic, more stopped frames (docs/synth.md, "Training data")
     pedestrians: int = 80             # pedestrians on the town's sidewalks
     overwrite: bool = False           # replace episode folders that already exist
+    # on-policy data (DAgger): a trained policy drives, the autopilot labels every frame and takes over
+    driver: str = ""                  # the driving policy's run (datakit train-apn); "" → the autopilot drives
+    dagger_round: int = 0             # ≥ 1 with a driver: episodes synth_s{seed}_r{round}_e{NNNN}, own draws
+    takeover_m: float = 0.8           # m off the lane centre at which the autopilot takes over
+    takeover_s: float = 1.0           # s the autopilot drives once it took over
+    driver_speed: float = 10.0 / 3.6  # m/s, the policy's fixed speed (the evaluation protocol); 0 → its speed head
+    driver_hold: str = "all"          # what the policy's PID aims at (models.PIDConfig.hold)
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
@@ -88,7 +95,13 @@ class SynthConfig:
                   ("steer_noise", math.isfinite(self.steer_noise) and 0 <= self.steer_noise <= 2, "in 0..2 per s"),
                   ("turn_bias", math.isfinite(self.turn_bias) and 0 <= self.turn_bias < 1, "in [0, 1)"),
                   ("vehicles", 0 <= self.vehicles <= 60, "in 0..60"),
-                  ("pedestrians", 0 <= self.pedestrians <= 400, "in 0..400")]
+                  ("pedestrians", 0 <= self.pedestrians <= 400, "in 0..400"),
+                  ("dagger_round", 0 <= self.dagger_round <= 999 and (self.dagger_round == 0) == (not self.driver),
+                   "in 1..999 with --driver, 0 without"),
+                  ("takeover_m", math.isfinite(self.takeover_m) and 0 < self.takeover_m <= 4, "in (0, 4] m"),
+                  ("takeover_s", math.isfinite(self.takeover_s) and 0 <= self.takeover_s <= 30, "in 0..30 s"),
+                  ("driver_speed", math.isfinite(self.driver_speed) and 0 <= self.driver_speed <= 15,
+                   "in 0..15 m/s")]
         for name, ok, expected in checks:
             if not ok:
                 raise ConfigError(f"synth option {name} must be {expected}, got {getattr(self, name)!r}")
@@ -120,6 +133,8 @@ class EpisodeSummary:
     lights: dict[str, int]            # light state → frames
     lead_frames: int                  # frames with a lead vehicle within range
     stopped_frames: int = 0           # frames at which the ego stands (speed < 0.1 m/s)
+    policy_frames: int = 0            # on-policy episodes: frames the policy drove (the rest: the expert took over)
+    takeovers: int = 0                # on-policy episodes: how often the expert took over
 
 
 @dataclass
@@ -153,9 +168,10 @@ class SynthSummary:
                 f"stopped {stopped:.0%}; autopilot infractions: {inf})")
 
 
-def episode_id(seed: int, index: int) -> str:
-    """The folder name of episode ``index`` for ``seed``: ``synth_s{seed}_e{index:04d}`` (no dots)."""
-    return f"synth_s{seed}_e{index:04d}"
+def episode_id(seed: int, index: int, dagger_round: int = 0) -> str:
+    """The folder name of episode ``index`` for ``seed``: ``synth_s{seed}_e{index:04d}``, or for on-policy round
+    ``r`` ``synth_s{seed}_r{r}_e{index:04d}`` (no dots; a round's episodes sort after the expert's of the seed)."""
+    return f"synth_s{seed}_e{index:04d}" if dagger_round == 0 else f"synth_s{seed}_r{dagger_round}_e{index:04d}"
 
 
 def make_episode(cfg: SynthConfig, index: int) -> tuple[World, Autopilot, Renderer, dict[str, Any]]:
@@ -165,7 +181,7 @@ def make_episode(cfg: SynthConfig, index: int) -> tuple[World, Autopilot, Render
     phases, sensor noise) all come from one generator seeded with ``(cfg.seed, index)``. Layouts
     and weathers are the training ones only: the evaluation town and weather are held out.
     """
-    rng = np.random.default_rng([cfg.seed, index])
+    rng = np.random.default_rng([cfg.seed, index] if cfg.dagger_round == 0 else [cfg.seed, index, cfg.dagger_round])
     town = build_town(index % cfg.towns)
     weather = TRAIN_WEATHERS[int(rng.integers(len(TRAIN_WEATHERS)))]
     behavior = sorted(BEHAVIORS)[int(rng.integers(len(BEHAVIORS)))]
@@ -181,10 +197,10 @@ def make_episode(cfg: SynthConfig, index: int) -> tuple[World, Autopilot, Render
     renderer = Renderer(town, cameras, weather)
     meta = {
         "schema_version": RAW_SCHEMA_VERSION,
-        "episode_id": episode_id(cfg.seed, index),
+        "episode_id": episode_id(cfg.seed, index, cfg.dagger_round),
         "town": town.name,
         "weather": weather.name,
-        "agent": "autopilot",
+        "agent": "policy" if cfg.driver else "autopilot",
         "behavior": behavior,
         "dt": cfg.dt,
         "fps": cfg.fps,
@@ -204,17 +220,32 @@ def encode_image(image: np.ndarray, ext: str, quality: int) -> bytes:
     return buf.tobytes()
 
 
-def _write_episode(cfg: SynthConfig, index: int, progress: Callable[[int], None] | None = None) -> EpisodeSummary:
+def _write_episode(cfg: SynthConfig, index: int, progress: Callable[[int], None] | None = None,
+                   driver: "EpisodeDriver | None" = None) -> EpisodeSummary:
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)  # one core per episode; parallelism comes from --workers
     try:
-        return _write_episode_single_thread(cfg, index, progress)
+        return _write_episode_single_thread(cfg, index, progress, driver)
     finally:
         cv2.setNumThreads(threads)
 
 
-def _write_episode_single_thread(cfg: SynthConfig, index: int,
-                                 progress: Callable[[int], None] | None) -> EpisodeSummary:
+class _Takeover:
+    """When the autopilot drives an on-policy episode: from the frame the car is ``takeover_m`` off its lane
+    centre, for ``takeover_s`` (DAgger's expert intervention, so the episode keeps visiting useful states)."""
+
+    def __init__(self, cfg: SynthConfig) -> None:
+        self.cfg, self.until, self.count = cfg, -1.0, 0
+
+    def expert_drives(self, world: World) -> bool:
+        if abs(world.route_lateral) > self.cfg.takeover_m and world.time >= self.until:
+            self.until = world.time + self.cfg.takeover_s
+            self.count += 1
+        return world.time < self.until
+
+
+def _write_episode_single_thread(cfg: SynthConfig, index: int, progress: Callable[[int], None] | None,
+                                 driver: "EpisodeDriver | None" = None) -> EpisodeSummary:
     world, pilot, renderer, meta = make_episode(cfg, index)
     name = meta["episode_id"]
     final = cfg.out / name
@@ -226,16 +257,20 @@ def _write_episode_single_thread(cfg: SynthConfig, index: int,
         (tmp / sub).mkdir(parents=True)
     commands: Counter[int] = Counter()
     lights: Counter[str] = Counter()
-    lead_frames = stopped = 0
+    lead_frames = stopped = policy_frames = 0
     noise = SteerNoise(cfg.steer_noise, np.random.default_rng([cfg.seed, index, 1]))
+    takeover = _Takeover(cfg)
+    if driver is not None:
+        driver.reset(world)
     for t in range(cfg.frames):
-        control = pilot(world)
+        control = pilot(world)                 # the expert's control at every frame: the logged label
         obs = world.observation
-        applied = control.clipped()
+        images = renderer.render(world)
+        by_policy = driver is not None and not takeover.expert_drives(world)
+        applied = driver.act(world, images).clipped() if by_policy else control.clipped()
         perturbation = noise(world.time, cfg.dt)
         if perturbation:
             applied = Control(applied.steer + perturbation, applied.throttle, applied.brake).clipped()
-        images = renderer.render(world)
         stem = f"{t:06d}"
         for cam in CAMERAS:
             (tmp / cam / f"{stem}.{cfg.image_format}").write_bytes(encode_image(images[cam], cfg.image_format,
@@ -243,6 +278,10 @@ def _write_episode_single_thread(cfg: SynthConfig, index: int,
         (tmp / SEG_MEMBER / f"{stem}.png").write_bytes(encode_image(images[SEG_MEMBER], "png", 0))
         obs.control = control.clipped()
         record = obs.to_measurement()
+        record[F.TARGET_SPEED] = round(pilot.target_speed, 6)
+        if driver is not None:
+            record[F.DRIVER] = "policy" if by_policy else "expert"
+            policy_frames += by_policy
         (tmp / MEASUREMENTS_DIR / f"{stem}.json").write_text(json.dumps(record, separators=(",", ":")))
         commands[record[F.COMMAND]] += 1
         lights[obs.light_state] += 1
@@ -255,17 +294,51 @@ def _write_episode_single_thread(cfg: SynthConfig, index: int,
     meta["synth"] = {"seed": cfg.seed, "episode_index": index, "steer_noise": cfg.steer_noise,
                      "route_length_m": round(world.route.length, 3), "route_completion": round(world.completion, 6),
                      "infractions": world.infractions.to_dict()}
+    if driver is not None:
+        meta["synth"]["driver"] = {**driver.describe(), "dagger_round": cfg.dagger_round,
+                                   "takeover_m": cfg.takeover_m, "takeover_s": cfg.takeover_s,
+                                   "takeovers": takeover.count, "policy_frames": policy_frames}
     (tmp / EPISODE_FILE).write_text(json.dumps(meta, indent=2) + "\n")
     if final.exists():
         shutil.rmtree(final)
     tmp.rename(final)
     return EpisodeSummary(name, meta["town"], meta["weather"], meta["behavior"], cfg.frames,
                           round(world.distance_m, 3), round(world.route.length, 3), world.completion,
-                          world.infractions.to_dict(), dict(commands), dict(lights), lead_frames, stopped)
+                          world.infractions.to_dict(), dict(commands), dict(lights), lead_frames, stopped,
+                          policy_frames, takeover.count)
 
 
-def _worker(args: tuple[SynthConfig, int]) -> EpisodeSummary:
-    return _write_episode(*args)
+class EpisodeDriver(Protocol):
+    """What drives the ego of an on-policy episode (a trained policy: ``pipelines.drive.collect``).
+
+    ``reset`` starts an episode in ``world``; ``act`` returns the control for the world's current frame from
+    the rendered camera images (``{camera: BGR uint8}``); ``describe`` says what drives (``episode.json``).
+    """
+
+    def reset(self, world: World) -> None: ...
+
+    def act(self, world: World, images: dict[str, np.ndarray]) -> Control: ...
+
+    def describe(self) -> dict[str, Any]: ...
+
+
+#: Builds the :class:`EpisodeDriver` of ``SynthConfig.driver`` (a picklable callable: workers build their own).
+DriverFactory = Callable[[SynthConfig], EpisodeDriver]
+_DRIVERS: dict[tuple[int, str], EpisodeDriver] = {}      # per process: one driver per factory, built once
+
+
+def _driver(factory: DriverFactory | None, cfg: SynthConfig) -> EpisodeDriver | None:
+    if factory is None:
+        return None
+    key = (id(type(factory)), repr(factory))
+    if key not in _DRIVERS:
+        _DRIVERS[key] = factory(cfg)
+    return _DRIVERS[key]
+
+
+def _worker(args: tuple[SynthConfig, int, DriverFactory | None]) -> EpisodeSummary:
+    cfg, index, factory = args
+    return _write_episode(cfg, index, None, _driver(factory, cfg))
 
 
 def _prepare_output(cfg: SynthConfig) -> None:
@@ -278,13 +351,14 @@ def _prepare_output(cfg: SynthConfig) -> None:
         probe.unlink()
     except OSError as e:
         raise OutputNotWritableError(f"--out {cfg.out}: cannot create or write the folder ({e.strerror})") from e
-    existing = [episode_id(cfg.seed, i) for i in range(cfg.episodes) if (cfg.out / episode_id(cfg.seed, i)).exists()]
+    ids = [episode_id(cfg.seed, i, cfg.dagger_round) for i in range(cfg.episodes)]
+    existing = [e for e in ids if (cfg.out / e).exists()]
     if existing and not cfg.overwrite:
         raise OutputNotWritableError(
             f"--out {cfg.out} already holds {len(existing)} of these episodes (e.g. {existing[0]}); "
             f"pass --overwrite to replace them or choose another --out/--seed")
     # --overwrite replaces only episodes synth wrote, and a killed run's temporaries of its own shape
-    names = [episode_id(cfg.seed, i) for i in range(cfg.episodes)]
+    names = ids
     refuse_foreign(cfg.out, [cfg.out / n for n in existing if not _own_episode(cfg.out / n)], "replace episodes")
     refuse_foreign(cfg.out, [t for n in names if (t := cfg.out / f".{n}.partial").exists() and not _own_partial(t)],
                    "clear unfinished episodes")
@@ -308,13 +382,16 @@ def _own_partial(folder: Path) -> bool:
     return folder.is_dir() and all(p.name in _EPISODE_PARTS for p in folder.iterdir())
 
 
-def synthesize(cfg: SynthConfig, progress: Callable[[int], None] | None = None) -> SynthSummary:
+def synthesize(cfg: SynthConfig, progress: Callable[[int], None] | None = None,
+               driver: DriverFactory | None = None) -> SynthSummary:
     """Write ``cfg.episodes`` autopilot rollouts of ``cfg.frames`` frames into ``cfg.out``.
 
     Args:
         cfg: the options.
         progress: called with the number of frames just written (per frame with one worker,
             per episode with several).
+        driver: builds what drives the ego when ``cfg.driver`` names a policy (the autopilot then only
+            labels every frame and takes over when the car leaves its lane; ``pipelines.drive.collect``).
 
     Returns:
         A summary with one :class:`EpisodeSummary` per episode, in episode order.
@@ -322,17 +399,22 @@ def synthesize(cfg: SynthConfig, progress: Callable[[int], None] | None = None) 
     Raises:
         OutputNotWritableError: ``cfg.out`` is a file, cannot be written, or already holds these
             episodes and ``cfg.overwrite`` is False.
+        ConfigError: ``cfg.driver`` is set and no ``driver`` factory is given.
     """
+    if bool(cfg.driver) != (driver is not None):
+        raise ConfigError(f"synth --driver {cfg.driver!r}: an on-policy episode needs the policy's driver (run it "
+                          f"with the datakit command, which has the drive stack), and only then")
     _prepare_output(cfg)
-    (cfg.out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    name = "config.json" if cfg.dagger_round == 0 else f"config-r{cfg.dagger_round}.json"   # each round its own
+    (cfg.out / name).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
     start = time.perf_counter()
     summary = SynthSummary(cfg.out)
     if cfg.workers == 1 or cfg.episodes == 1:
-        summary.episodes = [_write_episode(cfg, i, progress) for i in range(cfg.episodes)]
+        summary.episodes = [_write_episode(cfg, i, progress, _driver(driver, cfg)) for i in range(cfg.episodes)]
     else:
         results: dict[int, EpisodeSummary] = {}
         with mp.get_context("spawn").Pool(min(cfg.workers, cfg.episodes)) as pool:
-            jobs = [(cfg, i) for i in range(cfg.episodes)]
+            jobs = [(cfg, i, driver) for i in range(cfg.episodes)]
             for i, ep in zip(range(cfg.episodes), pool.imap(_worker, jobs)):
                 results[i] = ep
                 if progress is not None:

@@ -17,6 +17,7 @@ from pipelines.cli.evaluate import app as evaluate_app
 from pipelines.cli.models import app as models_app
 from pipelines.cli.report import app as report_app
 from pipelines.cli.study import app as study_app
+from pipelines.cli.synth import app as synth_app
 from pipelines.cli.train import app as train_app
 
 __all__ = ["app", "main"]
@@ -28,6 +29,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
+app.add_typer(synth_app)
 app.add_typer(data_app)
 app.add_typer(models_app, name="models")
 app.add_typer(report_app)

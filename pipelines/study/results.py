@@ -1,12 +1,16 @@
 """The study's headline table: every cell (combination × merge) over routes × training seeds, baselines first,
 the paper's CARLA Town02 numbers beside ours (labelled as a reference, not a comparable figure).
 
-Closed loop: the route logs of ``STUDY/drive/`` scored by :mod:`pipelines.scoring.metrics` (every planned
-run counts), grouped by cell — a cell's runs are its routes × its training seeds, so the bootstrap
-interval shows the spread over seeds too; open loop: each cell's ``eval-val.json`` per seed and their
-mean; ablation: the MPN+DPN+BRN conv runs' Table V, per seed. Nothing is selected: a failed or missing
-run is listed with its status. ``STUDY/results.json`` and ``STUDY/results.md`` are pure functions of those
-files (rerun ``results`` after editing nothing gives the same bytes).
+Closed loop: the route logs of every evaluation seed's folder ``STUDY/drive/s<seed>/`` scored by
+:mod:`pipelines.scoring.metrics` (every planned run counts), grouped by cell — a cell's runs are its routes ×
+evaluation seeds × training seeds, so the bootstrap interval shows the spread over seeds too — at the
+protocol's fixed speed (the authors' 10 km/h, baselines the same), and ``STUDY/drive-speed/`` the same
+policies at their speed head's speed (a second column); the on-policy rounds (DAgger): what each collected
+(the policy's share of the frames, takeovers per km) and how its driver drove; open loop: each cell's
+``eval-val.json`` per seed and their mean; ablation: the MPN+DPN+BRN conv runs' Table V, per seed. Nothing is
+selected: a failed or missing run is listed with its status, and "best" is the cell with the highest closed-loop
+RC, never an open-loop figure. ``STUDY/results.json`` and ``STUDY/results.md`` are pure functions of those files
+(rerun ``results`` after editing nothing gives the same bytes).
 """
 
 from __future__ import annotations
@@ -65,17 +69,44 @@ def _ablation(runs: list[dict[str, Any]], root: Path) -> dict[str, Any]:
     return out
 
 
-def _closed_loop(drive: Path, policy_cell: dict[str, str]) -> dict[str, Any] | None:
-    if not (drive / PLAN_FILE).exists():
+def _plans(drive: Path) -> list[Path]:
+    """The drive folders under ``drive`` (one per evaluation seed, or ``drive`` itself), in name order."""
+    return sorted({p.parent for p in drive.rglob(PLAN_FILE)}) if drive.is_dir() else []
+
+
+def _closed_loop(drive: Path | None, policy_cell: dict[str, str]) -> dict[str, Any] | None:
+    folders = _plans(drive) if drive is not None else []
+    if not folders:
         return None
-    runs = metrics_of_logs(read_route_logs(drive), read_plan(drive / PLAN_FILE))
+    runs = [m for d in folders for m in metrics_of_logs(read_route_logs(d), read_plan(d / PLAN_FILE))]
     by_cell = [dataclasses.replace(m, policy=policy_cell.get(m.policy, m.policy)) for m in runs]
     table = aggregate(by_cell, ("policy",))
     rows = []
     for row in table.to_dict()["rows"]:
         cell = row["key"]["policy"]
         rows.append({"cell": cell, "baseline": cell in BASELINE_POLICIES, "paper": _paper(cell), **row})
-    return {"penalty_version": table.penalty_version, "bootstrap": table.to_dict()["bootstrap"], "rows": rows}
+    return {"penalty_version": table.penalty_version, "bootstrap": table.to_dict()["bootstrap"], "rows": rows,
+            "folders": [str(d) for d in folders]}
+
+
+def _best(closed: dict[str, Any] | None, cells: set[str]) -> str | None:
+    """The cell with the highest mean closed-loop RC (ties: the first in table order); None without a drive."""
+    rows = [r for r in (closed or {}).get("rows", []) if r["cell"] in cells and r["rc_pct"]["mean"] is not None]
+    return max(rows, key=lambda r: r["rc_pct"]["mean"])["cell"] if rows else None
+
+
+def _rounds(rounds: list[dict[str, Any]], closed: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """Each on-policy round: what it collected and the closed loop of the policy that collected it."""
+    by_name = {r["cell"]: r for r in (closed or {}).get("rows", [])}
+    out = []
+    for r in rounds:
+        frames, km = r.get("frames") or 0, r.get("driven_km") or 0.0
+        row = by_name.get(r["driver_name"])
+        out.append({**r, "policy_share": r.get("policy_frames", 0) / frames if frames else None,
+                    "takeovers_per_km": r.get("takeovers", 0) / km if km else None,
+                    "driver_rc_pct": None if row is None else row["rc_pct"]["mean"],
+                    "driver_in_per_km": None if row is None else row["in_per_km"].get("pooled")})
+    return out
 
 
 def _fmt(v: Any, digits: int = 2) -> str:
@@ -84,17 +115,34 @@ def _fmt(v: Any, digits: int = 2) -> str:
 
 def _markdown(doc: dict[str, Any]) -> str:
     lines = ["# Study results", ""]
-    cl = doc["closed_loop"]
+    cl, speed = doc["closed_loop"], {r["cell"]: r for r in (doc.get("closed_loop_speed_head") or {}).get("rows", [])}
     if cl:
-        lines += [f"Closed loop (penalty table {cl['penalty_version']}; mean [95% bootstrap] over routes × seeds):",
-                  "", "| cell | runs | RC % | IN/km | DS % | paper RC % | paper IN/km |", "|---|---|---|---|---|---|---|"]
+        lines += [f"Closed loop at the protocol's fixed {doc['target_speed_mps'] * 3.6:.0f} km/h, policies and baselines "
+                  f"(penalty table {cl['penalty_version']}; mean [95% bootstrap] over routes × evaluation seeds × "
+                  f"training seeds); the last column drives the same policies at their speed head's speed:", "",
+                  "| cell | runs | RC % | IN/km | DS % | paper RC % | paper IN/km | RC % speed head |",
+                  "|---|---|---|---|---|---|---|---|"]
         for r in cl["rows"]:
+            if r["cell"] not in doc["cells"] and not r["baseline"]:
+                continue
             rc, ds, ipk, paper = r["rc_pct"], r["ds_pct"], r["in_per_km"], r["paper"] or {}
             ci = f" [{_fmt(rc['ci95'][0], 1)}, {_fmt(rc['ci95'][1], 1)}]" if rc.get("ci95") else ""
+            sh = speed.get(r["cell"])
             lines.append(f"| {r['cell']} | {r['n']} | {_fmt(rc['mean'], 1)}{ci} | {_fmt(ipk.get('pooled'))} | "
-                         f"{_fmt(ds['mean'], 1)} | {_fmt(paper.get('rc_pct'))} | {_fmt(paper.get('in_per_km'))} |")
-        lines += ["", "Paper: CARLA Town02, 15 runs per model, best-5 summary — a reference, not a comparable "
-                      "figure.", ""]
+                         f"{_fmt(ds['mean'], 1)} | {_fmt(paper.get('rc_pct'))} | {_fmt(paper.get('in_per_km'))} | "
+                         f"{_fmt(sh['rc_pct']['mean'], 1) if sh else '–'} |")
+        lines += ["", f"Best cell by closed-loop RC: {doc['best'] or '–'}.",
+                  "Paper: CARLA Town02, averages over 15 runs per model — a reference, not a comparable figure.", ""]
+    if doc.get("dagger"):
+        lines += ["On-policy rounds (DAgger: the driver is the previous round's BRN-only policy; the autopilot labels "
+                  "every frame and takes over when the car leaves its lane):", "",
+                  "| round | driver | episodes | policy share of frames | takeovers / km | driver RC % |",
+                  "|---|---|---|---|---|---|"]
+        for r in doc["dagger"]:
+            share = "–" if r["policy_share"] is None else f"{100 * r['policy_share']:.0f} %"
+            lines.append(f"| {r['round']} | {r['driver_name']} | {r.get('episodes', '–')} | {share} | "
+                         f"{_fmt(r['takeovers_per_km'], 1)} | {_fmt(r['driver_rc_pct'], 1)} |")
+        lines.append("")
     lines += ["Open loop (validation split, mean over seeds; m, m/s):", "",
               "| cell | seeds | " + " | ".join(_OPEN_LOOP) + " |", "|---|---|" + "---|" * len(_OPEN_LOOP)]
     for cell, v in doc["open_loop"].items():
@@ -103,8 +151,17 @@ def _markdown(doc: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_results(study: Path, policies: Path, drive: Path | None) -> str:
+def write_results(study: Path, policies: Path, drive: Path | None, speed_drive: Path | None = None,
+                  rounds: list[dict[str, Any]] | None = None, target_speed: float = 10.0 / 3.6) -> str:
     """Compute and write ``STUDY/results.json`` and ``results.md``; returns a one-line note.
+
+    Args:
+        study: the study folder.
+        policies: the evaluated grid (the last round's).
+        drive: the fixed-speed drives (one folder per evaluation seed inside), or None.
+        speed_drive: the speed-head drives, or None.
+        rounds: the on-policy rounds as the study recorded them.
+        target_speed: m/s, the fixed speed of ``drive``.
 
     Raises:
         RouteLogError: a route log under ``drive`` is malformed (no run is skipped).
@@ -112,12 +169,15 @@ def write_results(study: Path, policies: Path, drive: Path | None) -> str:
     grid = json.loads((policies / "grid.json").read_text())
     runs = grid["runs"]
     policy_cell = {r["name"]: cell_of(r) for r in runs}
-    doc = {"format": RESULTS_FORMAT, "version": 1,
+    cells = {cell_of(r) for r in runs}
+    closed = _closed_loop(drive, policy_cell)
+    doc = {"format": RESULTS_FORMAT, "version": 2, "target_speed_mps": target_speed,
            "runs": [{k: r.get(k) for k in ("name", "combo", "merge", "seed", "status", "dir")} for r in runs],
-           "closed_loop": _closed_loop(drive, policy_cell) if drive is not None else None,
+           "cells": sorted(cells), "closed_loop": closed,
+           "closed_loop_speed_head": _closed_loop(speed_drive, policy_cell),
+           "best": _best(closed, cells), "dagger": _rounds(rounds or [], closed),
            "open_loop": _open_loop(runs, policies), "ablation": _ablation(runs, policies),
            "paper": [r.to_dict() for r in PAPER_RESULTS]}
     write_json_atomic(study / RESULTS_FILE, doc)
     (study / "results.md").write_text(_markdown(doc))
-    cells = len({cell_of(r) for r in runs})
-    return f"{cells} cells × {len({r['seed'] for r in runs})} seeds → {study / RESULTS_FILE}"
+    return f"{len(cells)} cells × {len({r['seed'] for r in runs})} seeds → {study / RESULTS_FILE}"

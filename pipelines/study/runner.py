@@ -10,9 +10,15 @@ commands a user would type, with the preset's sizes)::
     train-dpn  STUDY/runs/dpn/               segmentation, lead distance, light (lead + light without seg)
     grid       STUDY/runs/policies/          every combination × merge × seed (the BRN alone once per seed),
                                              the MPN/DPN caches computed once first (datakit train-apn --grid)
-    evaluate   RUN/eval-val.json             open-loop metrics of every policy run
-    drive      STUDY/drive/                  closed loop of every policy run and the baselines on the held-out
-                                             town's routes (skipped with --dataset: it needs the CARLA agent)
+    dagger-K   STUDY/raw/…_rK_…, dataset,    on-policy round K (DAgger): the last grid's BRN-only policy of the
+               STUDY/runs/policies-rK/       first seed drives the training towns (datakit synth --driver), the
+                                             autopilot labels and takes over; re-ingest (the caches update only
+                                             the shards that changed); the grid again, its BRN warm-started
+    evaluate   RUN/eval-val.json             open-loop metrics of every policy run (of the last grid)
+    drive      STUDY/drive/s<seed>/          closed loop of every policy run and the baselines on the held-out
+                                             town's routes at the protocol's fixed speed, each round's driver too;
+               STUDY/drive-speed/s<seed>/    the policies again at their speed head's speed (the second column);
+                                             skipped with --dataset (it needs the CARLA agent)
     ablate     RUN/ablation-val.*            Table V of every MPN+DPN+BRN conv run
     results    STUDY/results.json            the headline table: each cell over routes × seeds, the paper beside
     report     STUDY/report.html             everything, in one self-contained page
@@ -36,12 +42,20 @@ from datakit.errors import ConfigError, OutputNotWritableError
 from datakit.outputs import check_apart
 from pipelines.study.presets import Preset, preset
 
-__all__ = ["STUDY_FORMAT", "STAGES", "StudyConfig", "StudySummary", "run", "SEED0"]
+__all__ = ["STUDY_FORMAT", "STAGES", "StudyConfig", "StudySummary", "run", "SEED0", "stages", "DAGGER_EPISODES"]
 
 STUDY_FORMAT = "datakit-study"
 STUDY_FILE = "study.json"
 STAGES: tuple[str, ...] = ("synth", "ingest", "train-mpn", "train-dpn", "grid", "evaluate", "drive", "ablate",
                            "results", "report")
+DAGGER_EPISODES = "*_r[0-9]*_e*"   # the on-policy rounds' episode ids (datakit.synth.episode_id): always train
+
+
+def stages(p: Preset) -> tuple[str, ...]:
+    """The stages of a study of preset ``p``: :data:`STAGES` with one ``dagger-K`` per on-policy round."""
+    rounds = tuple(f"dagger-{k}" for k in range(1, p.dagger_rounds + 1))
+    i = STAGES.index("grid") + 1
+    return (*STAGES[:i], *rounds, *STAGES[i:])
 SEED0 = 1337                     # the first training seed (the authors'); a study's seeds are SEED0, SEED0 + 1, …
 _RUNTIME = ("workers", "device", "threads", "progress")     # may change between a run and its resume
 
@@ -111,9 +125,16 @@ class _Study:
         self.cfg, self.p, self.progress = cfg, cfg.sizes, progress
         self.root = cfg.root
         self.runs = self.root / "runs"
-        self.policies = self.runs / "policies"
+        self.rounds = 0 if cfg.dataset else self.p.dagger_rounds  # on-policy rounds need the synthetic town
+        self.policies = self.grid_dir(self.rounds)                # the last grid: what is evaluated and reported
         self.drive_dir = self.root / "drive"
+        self.speed_dir = self.root / "drive-speed"
+        self.stages = stages(self.p)
         self.doc: dict[str, Any] = {}
+
+    def grid_dir(self, round_: int) -> Path:
+        """The grid of on-policy round ``round_`` (0: the expert data's)."""
+        return self.runs / ("policies" if round_ == 0 else f"policies-r{round_}")
 
     # ---- the record ------------------------------------------------------------------------------------
 
@@ -138,7 +159,7 @@ class _Study:
                                              f"empty or new folder")
             self.root.mkdir(parents=True, exist_ok=True)
             self.doc = {"format": STUDY_FORMAT, "version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                        "config": now, "stages": {s: {"status": "planned"} for s in STAGES}}
+                        "config": now, "stages": {s: {"status": "planned"} for s in self.stages}}
         self.write()
 
     def write(self) -> None:
@@ -180,7 +201,7 @@ class _Study:
         out = self.root / "dataset"
         journal = out / ".ingest-journal.jsonl"
         s = ingest(IngestConfig(raw=self.root / "raw", out=out, workers=self.cfg.workers,
-                                val_fraction=self.p.val_fraction, resume=journal.exists(),
+                                val_fraction=self.p.val_fraction, resume=journal.exists(), train_only=(DAGGER_EPISODES,),
                                 overwrite=(out / "index.json").exists() and not journal.exists()))
         return s.line()
 
@@ -203,21 +224,61 @@ class _Study:
                                    p.perception_lr)
         return run_dpn(TrainDPNConfig(train=train, heads=heads)).line()
 
-    def grid(self) -> str:
+    def grid(self, round_: int = 0) -> str:
         from models import APNConfig, BRNConfig
         from pipelines.train.apn import TrainAPNConfig
         from pipelines.train.grid import GridConfig, run as run_grid
 
-        p = self.p
-        resume = (self.policies / "grid.json").exists()
-        train = self.train_options(self.policies, p.policy_epochs, p.policy_steps, 2 * p.batch_size, p.policy_lr)
+        p, out = self.p, self.grid_dir(round_)
+        resume = (out / "grid.json").exists()
+        epochs = p.policy_epochs if round_ == 0 else p.dagger_epochs
+        train = self.train_options(out, epochs, p.policy_steps, 2 * p.batch_size, p.policy_lr)
         train = dataclasses.replace(train, resume=resume, overwrite=False)
         brn = BRNConfig(stem_channels=16, widths=(32, 64, 128, 256)) if p.narrow_brn else None
         base = TrainAPNConfig(train=train, mpn=str(self.runs / "mpn"), dpn=str(self.runs / "dpn"), brn=brn,
                               apn=APNConfig(speed_head=True), frame_skip=p.frame_skip)
-        s = run_grid(GridConfig(base=base, combos=p.combos, merges=p.merges, seeds=self.seeds(), brn=p.grid_brn))
+        s = run_grid(GridConfig(base=base, combos=p.combos, merges=p.merges, seeds=self.seeds(), brn=p.grid_brn,
+                                warm=str(self.grid_dir(round_ - 1)) if round_ else ""))
         failed = [r["name"] for r in s.runs if r["status"] != "done"]
         return s.line() + (f"; not finished: {', '.join(failed)}" if failed else "")
+
+    def collector(self, round_: int) -> Path:
+        """The policy that drives on-policy round ``round_``: the previous grid's BRN-only run of the first seed."""
+        from pipelines.train.grid import brn_run_name
+
+        return self.grid_dir(round_ - 1) / brn_run_name(SEED0)
+
+    def dagger(self, round_: int) -> str:
+        """On-policy round ``round_``: collect (the collector drives, the autopilot labels), re-ingest, retrain."""
+        from datakit.synth import SynthConfig, synthesize
+        from pipelines.drive.collect import PolicyDriverFactory
+
+        p, state = self.p, self.doc["stages"][f"dagger-{round_}"]
+        if self.cfg.dataset:
+            return "skipped: --dataset given (on-policy rounds drive the synthetic town the data came from)"
+        done = state.setdefault("steps", [])
+        if "collect" not in done:
+            cfg = SynthConfig(out=self.root / "raw", episodes=p.dagger_episodes, frames=p.frames, size=p.camera_px,
+                              seed=0, towns=p.towns, turn_bias=p.turn_bias, vehicles=p.vehicles,
+                              workers=self.cfg.workers, overwrite=True, driver=str(self.collector(round_)),
+                              dagger_round=round_, driver_speed=p.target_speed)
+            s = synthesize(cfg, driver=PolicyDriverFactory.for_config(cfg))
+            frames = sum(e.frames for e in s.episodes)
+            state["collected"] = {"episodes": len(s.episodes), "frames": frames,
+                                  "policy_frames": sum(e.policy_frames for e in s.episodes),
+                                  "takeovers": sum(e.takeovers for e in s.episodes),
+                                  "driven_km": round(sum(e.distance_m for e in s.episodes) / 1000, 4),
+                                  "collector": str(self.collector(round_).relative_to(self.root))}
+            done.append("collect")
+            self.write()
+        if "ingest" not in done:
+            self.ingest()
+            done.append("ingest")
+            self.write()
+        c = state["collected"]
+        return (f"round {round_}: {c['episodes']} episodes, the policy drove {c['policy_frames'] / max(c['frames'], 1):.0%} "
+                f"of {c['frames']} frames ({c['takeovers']} takeovers, {c['takeovers'] / max(c['driven_km'], 1e-9):.1f} "
+                f"per km); " + self.grid(round_))
 
     def policy_runs(self) -> list[Path]:
         """Every planned policy run of the grid, in grid order (failed ones included: they are reported)."""
@@ -242,15 +303,22 @@ class _Study:
             return ("skipped: closed-loop driving needs the synthetic town the policy was trained in, or the "
                     "CARLA agent for a CARLA dataset (docs/carla.md)")
         p, driven = self.p, 0
-        for i, run in enumerate(self.policy_runs()):
-            if not (run / "summary.json").exists():
-                continue
-            run_drive(DriveConfig(run=str(run), out=str(self.drive_dir), routes=p.routes, seed=self.cfg.eval_seed,
-                                  route_length_m=p.route_length_m, vehicles=p.traffic, pedestrians=p.traffic,
-                                  max_frames=p.max_frames, workers=min(self.cfg.workers, 2),
-                                  batch=min(p.routes, 8), record=i == 0, baselines=True, name=run.name))
-            driven += 1
-        return f"{driven} policies × {p.routes} routes and the baselines → {self.drive_dir}"
+        finished = [run for run in self.policy_runs() if (run / "summary.json").exists()]
+        rounds = [(self.collector(k), f"{self.collector(k).name}-r{k - 1}") for k in range(1, self.rounds + 1)]
+        for seed in range(p.eval_seeds):
+            jobs = [(run, run.name, p.target_speed, self.drive_dir) for run in finished]
+            jobs += [(run, name, p.target_speed, self.drive_dir) for run, name in rounds]
+            if p.speed_head:
+                jobs += [(run, run.name, None, self.speed_dir) for run in finished]
+            for i, (run, name, speed, root) in enumerate(jobs):
+                run_drive(DriveConfig(run=str(run), out=str(root / f"s{seed}"), routes=p.routes,
+                                      seed=self.cfg.eval_seed + seed, route_length_m=p.route_length_m,
+                                      vehicles=p.traffic, pedestrians=p.traffic, max_frames=p.max_frames,
+                                      workers=min(self.cfg.workers, 2), batch=min(p.routes, 8),
+                                      record=i == 0 and seed == 0, baselines=True, name=name, target_speed=speed))
+                driven += 1
+        return (f"{driven} drives of {p.routes} routes × {p.eval_seeds} seed(s) (policies, each round's driver, "
+                f"baselines) → {self.drive_dir}")
 
     def ablate(self) -> str:
         from pipelines.evaluate.ablation import AblateConfig, run as run_ablate
@@ -268,7 +336,14 @@ class _Study:
     def results(self) -> str:
         from pipelines.study.results import write_results
 
-        return write_results(self.root, self.policies, self.drive_dir if self.drive_dir.exists() else None)
+        return write_results(self.root, self.policies, self.drive_dir if self.drive_dir.exists() else None,
+                             self.speed_dir if self.speed_dir.exists() else None, self.dagger_rounds(),
+                             self.p.target_speed)
+
+    def dagger_rounds(self) -> list[dict[str, Any]]:
+        """Each on-policy round as study.json recorded it (what it collected, with which driver)."""
+        return [{"round": k, "driver_name": f"{self.collector(k).name}-r{k - 1}",
+                 **self.doc["stages"][f"dagger-{k}"].get("collected", {})} for k in range(1, self.rounds + 1)]
 
     def report(self) -> str:
         from pipelines.report import ReportConfig
@@ -283,17 +358,19 @@ class _Study:
     def run(self) -> StudySummary:
         t0 = time.perf_counter()
         self.open()
-        skipped = [s for s in STAGES if self.doc["stages"][s]["status"] == "done"]
-        for i, stage in enumerate(STAGES):
+        skipped = [s for s in self.stages if self.doc["stages"][s]["status"] == "done"]
+        for i, stage in enumerate(self.stages):
             state = self.doc["stages"][stage]
             if state["status"] == "done":
                 continue
             if self.progress is not None:
-                self.progress(stage=stage, index=i, stages=len(STAGES))
+                self.progress(stage=stage, index=i, stages=len(self.stages))
             state.update(status="running", started=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
             self.write()
             s0 = time.perf_counter()
-            note = getattr(self, stage.replace("-", "_"))()       # an error leaves the stage "running": resumable
+            name, _, k = stage.partition("-")
+            # an error leaves the stage "running": resumable
+            note = self.dagger(int(k)) if name == "dagger" else getattr(self, stage.replace("-", "_"))()
             state.update(status="done", seconds=round(time.perf_counter() - s0, 1) + state.get("seconds", 0.0),
                          note=note)
             self.write()

@@ -59,6 +59,8 @@ class GridConfig:
     #                                          "init": warm-started from the BRN-only run of the same seed (paper:
     #                                          "a good initial policy for warm starting"); "freeze": that run's BRN
     #                                          frozen, η from its cache (no image read: the fast path)
+    warm: str = ""                           # an earlier grid (e.g. the previous on-policy round's): each BRN-only
+    #                                          run starts from the BRN of that grid's BRN-only run of its seed
 
     def __post_init__(self) -> None:
         if isinstance(self.base, Mapping):
@@ -75,6 +77,9 @@ class GridConfig:
         if self.brn != "train" and ("brn" not in self.combos or self.base.init_brn or self.base.freeze_brn):
             raise ConfigError(f"--brn {self.brn}: takes each seed's BRN-only run of this grid, so the grid must "
                               f"train combo brn and no --init-brn/--freeze-brn may be given")
+        self.warm = str(self.warm or "")
+        if self.warm and "brn" not in self.combos:
+            raise ConfigError(f"--warm {self.warm}: warm-starts the grid's BRN-only runs, and it trains none")
         seeds = (self.seeds,) if isinstance(self.seeds, int) else tuple(self.seeds)
         if not seeds or len(set(seeds)) != len(seeds) or not all(isinstance(s, int) and s >= 0 for s in seeds):
             raise ConfigError(f"--seeds: expected distinct integers ≥ 0, got {list(seeds)}")
@@ -82,7 +87,7 @@ class GridConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return {"base": self.base.to_dict(), "combos": list(self.combos), "merges": list(self.merges),
-                "seeds": list(self.seeds), "caches": self.caches, "brn": self.brn}
+                "seeds": list(self.seeds), "caches": self.caches, "brn": self.brn, "warm": self.warm}
 
 
 @dataclass(frozen=True)
@@ -115,6 +120,8 @@ def _run_config(cfg: GridConfig, planned: PlannedRun, root: Path, resume: bool, 
     brn: dict[str, str] = {}
     if cfg.brn != "train" and planned.combo != "brn":       # this seed's BRN-only run of the grid
         brn = {f"{cfg.brn}_brn": str(root / brn_run_name(planned.seed))}
+    if cfg.warm and planned.combo == "brn":                 # the earlier grid's BRN of this seed
+        brn = {"init_brn": str(Path(cfg.warm) / brn_run_name(planned.seed))}
     return dataclasses.replace(base, train=train, combo=planned.combo, merge=planned.merge, model=None, sources={},
                                **unused, **brn)
 

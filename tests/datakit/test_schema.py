@@ -47,7 +47,7 @@ def test_schema_is_valid_draft_2020_12_with_id_and_version(name):
 def test_measurement_fields_match_schema_constants():
     schema = load_json_schema("measurement")
     assert tuple(schema["required"]) == F.REQUIRED
-    assert set(schema["properties"]) == {*F.REQUIRED, *F.OPTIONAL, "schema_version"}
+    assert set(schema["properties"]) == {*F.REQUIRED, *F.OPTIONAL, *F.PROVENANCE, "schema_version"}
     assert schema["properties"][F.COMMAND]["enum"] == sorted(ROAD_OPTION.values())
     assert tuple(schema["properties"][F.TRAFFIC_LIGHT]["properties"]["state"]["enum"]) == LIGHT_STATES
     control = schema["properties"][F.CONTROL]["properties"]

@@ -23,8 +23,9 @@ def test_apn_smoke(speed_head: bool) -> None:
     alpha = torch.randn(6, D, requires_grad=True)
     command = torch.tensor([0, 1, 2, 3, 0, 2])
     out = apn(alpha, command)
-    assert set(out) == {"waypoints", "deltas"} | ({"speed"} if speed_head else set())
+    assert set(out) == {"waypoints", "deltas", "branch_waypoints"} | ({"speed"} if speed_head else set())
     assert out["waypoints"].shape == (6, 2, 2) and out["deltas"].shape == (6, 2, 2)
+    assert out["branch_waypoints"].shape == (6, 4, 2, 2)
     if speed_head:
         assert out["speed"].shape == (6,)
     assert all(torch.isfinite(v).all() for v in out.values())
@@ -48,7 +49,7 @@ def test_batched_selection_equals_running_each_sample_through_its_branch() -> No
     out = apn(alpha, command)
     for i, c in enumerate(command.tolist()):
         single = apn.forward_branch(alpha[i : i + 1], c)
-        for key in out:
+        for key in single:
             torch.testing.assert_close(out[key][i : i + 1], single[key], rtol=1e-5, atol=1e-6)
 
 
@@ -76,7 +77,8 @@ def test_changing_one_command_changes_only_that_sample() -> None:
     changed = command.clone()
     changed[2] = 3
     after = apn(alpha, changed)
-    for key in before:
+    torch.testing.assert_close(after["branch_waypoints"], before["branch_waypoints"], rtol=0, atol=0)  # every branch
+    for key in ("waypoints", "deltas", "speed"):
         others = [0, 1, 3, 4]
         torch.testing.assert_close(after[key][others], before[key][others], rtol=0, atol=0)
         assert not torch.allclose(after[key][2], before[key][2])
@@ -192,3 +194,30 @@ def test_config_validation_and_round_trip() -> None:
         APNConfig(speed_weight=float("nan"))
     cfg = APNConfig(fc_sizes=(10, 20), speed_head=True)
     assert APNConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_every_branch_is_supervised_where_it_has_a_target() -> None:
+    """LBC's teacher: the loss reaches every branch with a target; the commanded row is always the frame's."""
+    torch.manual_seed(0)
+    apn = APN(APNConfig(in_dim=8, hidden=8, fc_sizes=(16,)))
+    alpha, command = torch.randn(3, 8), torch.tensor([0, 2, 3])
+    out = apn(alpha, command)
+    assert out["branch_waypoints"].shape == (3, 4, 2, 2)
+    assert torch.equal(out["branch_waypoints"][torch.arange(3), command], out["waypoints"])
+    target, valid = torch.zeros(3, 2, 2), torch.ones(3, 2, dtype=torch.bool)
+    none = apn.loss(out, target, valid, command=command, branch_waypoints=torch.full((3, 4, 2, 2), float("nan")),
+                    branch_valid=torch.zeros(3, 4, 2, dtype=torch.bool))
+    assert torch.allclose(none["total"], none["waypoint"])             # no branch targets: the commanded alone
+    every = apn.loss(out, target, valid, command=command, branch_waypoints=torch.zeros(3, 4, 2, 2),
+                     branch_valid=torch.ones(3, 4, 2, dtype=torch.bool))
+    expected = out["branch_waypoints"].abs().mean()
+    assert torch.allclose(every["total"], expected) and torch.allclose(every["branches"], expected)
+    alpha.requires_grad_(True)
+    out = apn(alpha, torch.zeros(3, dtype=torch.long))
+    apn.loss(out, target, valid, command=torch.zeros(3, dtype=torch.long),
+             branch_waypoints=torch.ones(3, 4, 2, 2), branch_valid=torch.ones(3, 4, 2, dtype=torch.bool))["total"].backward()
+    assert all(apn.to_delta.weight.grad[b].abs().sum() > 0 for b in range(4))   # every branch learns
+    only = APN(APNConfig(in_dim=8, hidden=8, fc_sizes=(16,), all_branches=False))
+    terms = only.loss(only(alpha.detach(), command), target, valid, command=command,
+                      branch_waypoints=torch.zeros(3, 4, 2, 2), branch_valid=torch.ones(3, 4, 2, dtype=torch.bool))
+    assert "branches" not in terms                                     # the paper's: the commanded branch only

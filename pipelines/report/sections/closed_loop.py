@@ -1,7 +1,9 @@
 """The closed-loop section: results per policy (RC, IN/km, driving score with 95% intervals, baselines first,
 the paper's numbers beside them), the penalty table, and every run with how it ended.
 
-Inputs: the route directories under DIR (``docs/evaluation.md``) and ``plan.json`` when there is one. The
+Inputs: the route directories under DIR (``docs/evaluation.md``) and ``plan.json`` when there is one: one block
+per drive folder (a folder holding a ``plan.json``, e.g. a study's ``drive/s0``, ``drive/s1`` and
+``drive-speed/s0``: each its own route set or protocol), or the route directories found when there is none. The
 top-down picture of a route is the route directory's ``topdown.png`` when the drive stage wrote one; until
 then its cell is an empty slot (``<span class="slot" data-slot="topdown">``).
 """
@@ -34,18 +36,23 @@ class ClosedLoopInputs:
     plan: Path | None
 
 
-def _detect(root: Path) -> ClosedLoopInputs | None:
+def _detect(root: Path) -> list[ClosedLoopInputs] | None:
     routes = find_route_dirs(root)
     if not routes:
         return None
     plans = [d / PLAN_FILE for d in find_dirs_with(root, PLAN_FILE, max_depth=3)]
-    if len(plans) > 1:
-        raise RouteLogError(f"{root}: {len(plans)} {PLAN_FILE} files ({', '.join(str(p) for p in plans[:3])}); "
-                            f"report one evaluation folder at a time")
-    return ClosedLoopInputs(root=root, routes=tuple(routes), plan=plans[0] if plans else None)
+    if not plans:
+        return [ClosedLoopInputs(root=root, routes=tuple(routes), plan=None)]
+    folders = sorted(p.parent for p in plans)
+    outside = [r for r in routes if not any(f == r or f in r.parents for f in folders)]
+    if outside:
+        raise RouteLogError(f"{outside[0]}: a route log outside every drive folder with a {PLAN_FILE} "
+                            f"({', '.join(str(f) for f in folders[:3])}); report one evaluation at a time")
+    return [ClosedLoopInputs(root=f, routes=tuple(r for r in routes if f == r or f in r.parents), plan=f / PLAN_FILE)
+            for f in folders]
 
 
-def _results_table(results: ResultsTable) -> str:
+def _results_table(results: ResultsTable, suffix: str = "") -> str:
     rows = []
     for r in results.rows:
         policy = esc(r.key["policy"]) + (Raw(" <em>(baseline)</em>") if r.baseline else "")
@@ -57,7 +64,7 @@ def _results_table(results: ResultsTable) -> str:
                      per_run, format_summary(r.ds_pct), format_summary(r.penalty, 3),
                      ", ".join(f"{k} {v}" for k, v in r.ends.items())))
     return table(["policy", "runs", "routes × seeds", "RC %", "IN/km pooled", "IN/km per run", "DS %", "penalty",
-                  "ends"], rows, id="closed-loop-results", numeric=range(1, 8),
+                  "ends"], rows, id=f"closed-loop-results{suffix}", numeric=range(1, 8),
                  caption="mean ± std [95% bootstrap interval] over runs; IN/km pooled = Σ infractions / Σ km")
 
 
@@ -99,7 +106,7 @@ def _thumbnail(png: bytes) -> bytes:
     return bgr_png(cv2.resize(img, None, fx=k, fy=k, interpolation=cv2.INTER_AREA))
 
 
-def _runs_table(runs: list[RouteMetrics]) -> str:
+def _runs_table(runs: list[RouteMetrics], suffix: str = "") -> str:
     rows = []
     for m in runs:
         ipk = f"{m.in_per_km:.2f}" if m.in_per_km is not None else Raw(f"n/a: {esc(m.in_per_km_note)}")
@@ -107,7 +114,7 @@ def _runs_table(runs: list[RouteMetrics]) -> str:
                      f"{m.driven_km:.3f}", m.in_count, ipk, f"{m.penalty:.3f}", f"{m.ds_pct:.1f}",
                      ", ".join(f"{k} {v}" for k, v in m.counts.items()), m.collisions_merged, _topdown(m.source)))
     return table(["policy", "route", "seed", "town", "weather", "end", "failure", "RC %", "km", "IN", "IN/km",
-                  "penalty", "DS %", "infractions", "merged", "top-down"], rows, id="closed-loop-routes",
+                  "penalty", "DS %", "infractions", "merged", "top-down"], rows, id=f"closed-loop-routes{suffix}",
                  numeric=[2, 7, 8, 9, 10, 11, 12, 14], caption="every run (nothing selected): how it ended")
 
 
@@ -128,7 +135,8 @@ def _strip_figure(runs: list[RouteMetrics], policies: list[str]) -> str:
                f"<figcaption>every run per policy</figcaption></figure>\n")
 
 
-def _render(inputs: ClosedLoopInputs, cfg: ReportConfig) -> Fragment:
+def _block(inputs: ClosedLoopInputs, cfg: ReportConfig, suffix: str) -> tuple[list[str], dict[str, Any]]:
+    """One drive folder: its results table, figure, every run; and the block's data."""
     plan = read_plan(inputs.plan) if inputs.plan else None
     runs = metrics_of_logs(read_route_logs(inputs.root), plan, LEADERBOARD_2X)
     results = aggregate(runs, ("policy",), n_boot=cfg.n_boot, seed=cfg.seed, table=LEADERBOARD_2X)
@@ -140,17 +148,28 @@ def _render(inputs: ClosedLoopInputs, cfg: ReportConfig) -> Fragment:
     if results.baselines_missing:
         parts.append(note(f"baselines missing: {', '.join(results.baselines_missing)} — evaluate them on the same "
                           f"routes so the numbers have a scale"))
-    parts += [_results_table(results),
+    parts += [_results_table(results, suffix),
               note(f"penalty table {results.penalty_version}; bootstrap {results.n_boot} resamples of runs, "
                    f"seed {results.seed}"),
               _strip_figure(runs, [str(r.key["policy"]) for r in results.rows]),
-              Raw('<div class="row">' + _penalty_table(results) + _paper_table() + "</div>\n"),
-              heading(3, "runs"), _runs_table(runs)]
+              heading(3, "runs"), _runs_table(runs, suffix)]
     shown = [replace(m, source=cfg.rel(m.source) if m.source else None).to_dict() for m in runs]
-    data: dict[str, Any] = {"results": results.to_dict(), "runs": shown,
-                            "paper": [r.to_dict() for r in PAPER_RESULTS],
-                            "plan": cfg.rel(inputs.plan) if inputs.plan else None}
-    return Fragment(html="".join(parts), data=data)
+    return parts, {"folder": cfg.rel(inputs.root), "results": results.to_dict(), "runs": shown,
+                   "plan": cfg.rel(inputs.plan) if inputs.plan else None}
+
+
+def _render(inputs: list[ClosedLoopInputs], cfg: ReportConfig) -> Fragment:
+    parts: list[str] = []
+    blocks = []
+    for i, one in enumerate(inputs):
+        if len(inputs) > 1:
+            parts.append(heading(3, f"drive {cfg.rel(one.root)}"))
+        html, data = _block(one, cfg, "" if i == 0 else f"-{i + 1}")
+        parts += html
+        blocks.append(data)
+    first = aggregate([], ("policy",), table=LEADERBOARD_2X)
+    parts.append(Raw('<div class="row">' + _penalty_table(first) + _paper_table() + "</div>\n"))
+    return Fragment(html="".join(parts), data={"folders": blocks, "paper": [r.to_dict() for r in PAPER_RESULTS]})
 
 
 SECTION = Section(name="closed-loop", title="Closed loop", detect=_detect, render=_render)

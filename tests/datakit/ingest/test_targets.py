@@ -12,8 +12,8 @@ from hypothesis import strategies as st
 
 from datakit.errors import ConfigError, SchemaError
 from datakit.schema import BRANCH_OF_ROAD_OPTION, ROAD_OPTION, F, T
-from datakit.ingest.targets import (TargetsConfig, branch_of, compute_targets, future_waypoints, lead_class_of,
-                                    light_of, speed_ahead)
+from datakit.ingest.targets import (TargetsConfig, branch_of, branch_waypoints, compute_targets, future_waypoints,
+                                    lead_class_of, light_of, path_waypoints, speed_ahead)
 
 DT = 0.1
 
@@ -265,3 +265,74 @@ def test_rotation_and_translation_invariance(seed: int, angle: float, pivot: tup
 
 def test_branch_map_is_total_over_road_options() -> None:
     assert set(ROAD_OPTION.values()) == set(BRANCH_OF_ROAD_OPTION)
+
+
+# ---- lane-centre (route) waypoints and every branch ---------------------------------------------------
+
+def _lane(y: float = 0.0, start: float = 2.0, n: int = 20) -> list[list[float]]:
+    """A route as synth logs it: points 2 m apart along y = ``y`` heading east, starting ``start`` m ahead."""
+    return [[start + 2.0 * i, y, 0.0] for i in range(n)]
+
+
+def test_route_labels_bring_a_drifted_car_back_where_driven_labels_keep_the_drift() -> None:
+    """The recovery label (CIL; the authors' planner waypoints): the lane centre, not the driven path."""
+    offsets = 0.8 * np.sin(np.linspace(0.0, 3.0, 40))                   # a car weaving around y = 0 (steer noise)
+    pts = [(1.0 * i, float(o)) for i, o in enumerate(offsets)]
+    routes = [_lane(0.0, start=x + 2.0) for x, _ in pts]
+    eps = [rec(i, x, y, route=r) for i, ((x, y), r) in enumerate(zip(pts, routes))]
+    lane = compute_targets(eps, DT)
+    driven = compute_targets(eps, DT, TargetsConfig(mode="distance"))
+    assert all(t[T.WAYPOINTS_SOURCE] == "route" for t in lane) and all(t[T.WAYPOINTS_SOURCE] == "driven"
+                                                                       for t in driven)
+    y_lane = np.array([t[T.WAYPOINTS][0][1] for t in lane[:25]])         # w5 lateral, ego frame (yaw 0)
+    y_driven = np.array([t[T.WAYPOINTS][0][1] for t in driven[:25]])
+    np.testing.assert_allclose(y_lane, -offsets[:25], atol=1e-9)         # exactly back onto the centre line
+    slope = np.polyfit(offsets[:25], y_driven, 1)[0]
+    assert slope > -0.5                                                   # the driven path holds the drift
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-3.0, 3.0), st.floats(-40.0, 40.0), st.floats(-5.0, 1.5), st.floats(0.5, 4.0))
+def test_path_waypoints_on_a_straight_lane_are_exact(offset: float, yaw_deg: float, start: float,
+                                                    spacing: float) -> None:
+    path = np.array([[start + spacing * i, 0.0] for i in range(int(40 / spacing) + 2)])
+    wp, ok = path_waypoints(np.array([0.0, offset]), math.radians(yaw_deg), path, (5.0, 10.0))
+    assert ok.all()
+    world = np.array([[5.0, 0.0], [10.0, 0.0]]) - (0.0, offset)          # the foot of the car is x = 0
+    c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+    expected = np.stack([c * world[:, 0] + s * world[:, 1], -s * world[:, 0] + c * world[:, 1]], axis=1)
+    np.testing.assert_allclose(wp, expected, atol=1e-9)
+
+
+def test_path_waypoints_mask_what_the_path_does_not_reach() -> None:
+    wp, ok = path_waypoints(np.zeros(2), 0.0, np.array([[2.0, 0.0], [4.0, 0.0], [6.0, 0.0], [6.0, 0.0]]), (5.0, 10.0))
+    assert ok.tolist() == [True, False] and wp[1].tolist() == [0.0, 0.0]
+    assert path_waypoints(np.zeros(2), 0.0, None, (5.0,))[1].tolist() == [False]
+    assert path_waypoints(np.zeros(2), 0.0, np.array([[1.0, 1.0]]), (5.0,))[1].tolist() == [False]
+
+
+def test_every_branch_gets_its_own_manoeuvre() -> None:
+    """LBC's teacher: each branch supervised with its manoeuvre's lane centre where the junction allows it."""
+    straight, left = _lane(0.0), [[2.0, 0.0, 0.0], [4.0, 0.0, 0.0]] + [[4.0, 2.0 * i, 0.0] for i in range(1, 12)]
+    p = np.zeros(2)
+    wps, ok = branch_waypoints(p, 0.0, 0, straight, {"straight": straight, "left": left}, (5.0, 10.0))
+    assert ok.tolist() == [[True, True], [True, True], [True, True], [False, False]]   # no right turn there
+    np.testing.assert_allclose(wps[2], [[4.0, 1.0], [4.0, 6.0]], atol=1e-9)            # left: 4 m on, then north
+    np.testing.assert_allclose(wps[0], wps[1])                                          # follow = the route
+    wps, ok = branch_waypoints(p, 0.0, 2, left, {"left": left}, (5.0, 10.0))            # in the junction: its own
+    assert ok.tolist() == [[False, False], [False, False], [True, True], [False, False]]
+    wps, ok = branch_waypoints(p, 0.0, 0, straight, {}, (5.0, 10.0))                    # no junction within reach
+    assert ok.all() and all(np.allclose(wps[b], wps[0]) for b in range(4))
+    wps, ok = branch_waypoints(p, 0.0, 3, straight, None, (5.0, 10.0))                  # a source without options
+    assert ok.tolist() == [[False, False], [False, False], [False, False], [True, True]]
+
+
+def test_compute_targets_writes_the_branch_targets_and_the_on_policy_speed() -> None:
+    eps = [rec(i, float(i), 0.0, route=_lane(0.0, start=i + 2.0), route_options={}, speed=2.0,
+               target_speed=6.5, **({"driver": "policy"} if i < 3 else {})) for i in range(30)]
+    out = compute_targets(eps, DT)
+    assert np.array(out[0][T.BRANCH_WAYPOINTS]).shape == (4, 2, 2) and all(all(v) for v in out[0][
+        T.BRANCH_WAYPOINTS_VALID])
+    assert [t[T.SPEED_AHEAD] for t in out[:4]] == [6.5, 6.5, 6.5, 2.0]   # the expert's aim, where the policy drove
+    bare = compute_targets(episode([(float(i), 0.0) for i in range(3)]), DT)[0]
+    assert T.BRANCH_WAYPOINTS not in bare                                 # no route: nothing to supervise them with

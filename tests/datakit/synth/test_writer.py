@@ -79,7 +79,7 @@ def test_every_measurement_validates(synth_run) -> None:
             rec = json.loads((out / ep.episode_id / "measurements" / f"{t:06d}.json").read_text())
             jsonschema.validate(rec, schema)
             assert all(name in rec for name in F.REQUIRED)
-            assert set(rec) <= set(F.REQUIRED) | set(F.OPTIONAL)
+            assert set(rec) <= set(F.REQUIRED) | set(F.OPTIONAL) | set(F.PROVENANCE)
             assert _finite(rec), f"{ep.episode_id}/{t}: non-finite value"
             assert rec[F.FRAME] == t and rec[F.COMMAND] in commands
             assert 1 <= len(rec[F.ROUTE]) <= 20

@@ -86,12 +86,18 @@ def test_real_batch_through_forward_loss_backward(name: str, tiny_dataset: Path)
 
 
 def test_pid_takes_the_apn_waypoints(tiny_dataset: Path) -> None:
-    """The PID (numpy, not a torch module) steers towards real target waypoints of a batch."""
+    """The PID (numpy, not a torch module) steers towards real target waypoints of a batch; every branch's targets
+    come along, the commanded branch's equal to the frame's waypoints."""
     x = policy_inputs(_first(policy_loader_config(tiny_dataset, "train", SIZE, batch_size=BATCH, shuffle=False)))
+    rows = torch.arange(len(x["command"]))
+    assert x["branch_waypoints"].shape == (BATCH, 4, 2, 2) and x["branch_valid"].shape == (BATCH, 4, 2)
+    mine = x["branch_valid"][rows, x["command"]]
+    assert torch.equal(mine, x["valid"])
+    assert torch.equal(x["branch_waypoints"][rows, x["command"]][mine], x["waypoints"][mine])
     pid = models.build("pid")
     for wp, ok in zip(x["waypoints"].numpy(), x["valid"].numpy()):
         if ok.all():
-            steer, throttle, brake = pid.step(wp, speed=0.0, target_speed=3.0)
+            steer, throttle, brake = pid.step(wp, speed=0.0, target_speed=3.0, pose=(0.0, 0.0, 0.0))
             assert -1 <= steer <= 1 and throttle > 0 and brake == 0
             break
     else:

@@ -68,7 +68,7 @@ def test_dataset_section(report: str) -> None:
 
 
 def test_closed_loop_section(report: str) -> None:
-    data = _data(report, "closed-loop")
+    data = _data(report, "closed-loop")["folders"][0]
     rows = data["results"]["rows"]
     assert [r["key"]["policy"] for r in rows] == ["autopilot", "straight", HOSTILE, "brn-conv<b>"]
     assert data["results"]["penalty"]["version"] == LEADERBOARD_2X.version

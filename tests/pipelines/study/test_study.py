@@ -10,7 +10,8 @@ from typer.testing import CliRunner
 
 from datakit.errors import ConfigError, DatakitError
 from pipelines.cli import app
-from pipelines.study import STAGES, StudyConfig, run
+from pipelines.study import StudyConfig, run
+from pipelines.study.runner import stages
 from pipelines.study.presets import PRESETS
 
 
@@ -31,36 +32,67 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
 
     out = tmp_path / "study"
     real_grid = runner._Study.grid
+    micro = stages(PRESETS["micro"])
+    assert micro[4:6] == ("grid", "dagger-1")                  # one on-policy round after the first grid
 
-    def killed_grid(self):                        # the grid stage dies after its caches and first run
-        raise _Killed("killed in the grid")
+    def killed_grid(self, round_=0):              # the grid stage dies after its caches and first run
+        raise _Killed(f"killed in the grid of round {round_}")
     monkeypatch.setattr(runner._Study, "grid", killed_grid)
     with pytest.raises(_Killed):
         run(StudyConfig(out=str(out), preset="micro", workers=1))
     doc = json.loads((out / "study.json").read_text())
-    assert [doc["stages"][s]["status"] for s in STAGES[:5]] == ["done"] * 4 + ["running"]
-    raw_time = (out / "raw").stat().st_mtime_ns
+    assert [doc["stages"][s]["status"] for s in micro[:5]] == ["done"] * 4 + ["running"]
+    expert_time = (out / "raw" / "synth_s0_e0000").stat().st_mtime_ns
+
+    def killed_round(self, round_=0):             # round 0's grid trains; round 1 dies in its grid
+        if round_:
+            raise _Killed("killed in the round's grid")
+        return real_grid(self, round_)
+    monkeypatch.setattr(runner._Study, "grid", killed_round)
+    with pytest.raises(_Killed):
+        run(StudyConfig(out=str(out), preset="micro", workers=1))
+    doc = json.loads((out / "study.json").read_text())
+    assert doc["stages"]["dagger-1"]["status"] == "running" and doc["stages"]["dagger-1"]["steps"] == ["collect", "ingest"]
+    collected = out / "raw" / "synth_s0_r1_e0000"
+    round_time = collected.stat().st_mtime_ns
+    episode = json.loads((collected / "episode.json").read_text())
+    assert episode["agent"] == "policy" and episode["synth"]["driver"]["dagger_round"] == 1
+    first = json.loads((collected / "measurements" / "000000.json").read_text())
+    assert first["driver"] in ("policy", "expert") and first["target_speed"] >= 0
+    index = json.loads((out / "dataset" / "index.json").read_text())
+    assert index["episodes"]["synth_s0_r1_e0000"]["split"] == "train"          # on-policy data: always train
     monkeypatch.setattr(runner._Study, "grid", real_grid)
 
     summary = run(StudyConfig(out=str(out), preset="micro", workers=1))
-    assert summary.skipped == ["synth", "ingest", "train-mpn", "train-dpn"]        # not redone
-    assert (out / "raw").stat().st_mtime_ns == raw_time
+    assert summary.skipped == ["synth", "ingest", "train-mpn", "train-dpn", "grid"]        # not redone
+    assert (out / "raw" / "synth_s0_e0000").stat().st_mtime_ns == expert_time
+    assert collected.stat().st_mtime_ns == round_time                                   # nor the round's collection
     assert all(s["status"] == "done" for s in summary.stages.values())
-    policies = out / "runs" / "policies"
+    policies = out / "runs" / "policies-r1"                                              # the last round's grid
+    assert json.loads((policies / "grid.json").read_text())["config"]["warm"] == str(out / "runs" / "policies")
     assert json.loads((policies / "grid.json").read_text())["runs"][1]["name"] == "mpn+dpn+brn-conv-s1337"
     assert (policies / "mpn+dpn+brn-conv-s1337" / "eval-val.json").exists()
     assert (policies / "mpn+dpn+brn-conv-s1337" / "ablation-val.json").exists()
     results = json.loads((out / "results.json").read_text())
     cells = [r["cell"] for r in results["closed_loop"]["rows"]]
-    assert cells == ["autopilot", "straight", "brn", "mpn+dpn+brn · conv"]        # baselines first, every cell
-    assert results["closed_loop"]["rows"][3]["paper"]["rc_pct"] == 98.85
+    assert cells[:2] == ["autopilot", "straight"]                                   # baselines first, every cell,
+    assert set(cells[2:]) == {"brn", "mpn+dpn+brn · conv", "brn-s1337-r0"}          # and round 1's driver
+    by_cell = {r["cell"]: r for r in results["closed_loop"]["rows"]}
+    assert by_cell["mpn+dpn+brn · conv"]["paper"]["rc_pct"] == 98.85
+    assert [r["cell"] for r in results["closed_loop_speed_head"]["rows"]][2:] == ["brn", "mpn+dpn+brn · conv"]
+    (dagger,) = results["dagger"]
+    assert dagger["round"] == 1 and dagger["driver_name"] == "brn-s1337-r0" and dagger["driver_rc_pct"] is not None
+    assert 0 <= dagger["policy_share"] <= 1 and dagger["takeovers_per_km"] >= 0
+    assert results["best"] in ("brn", "mpn+dpn+brn · conv")
+    markdown = (out / "results.md").read_text()
+    assert "On-policy rounds" in markdown and "RC % speed head" in markdown
     report = (out / "report.html").read_text()
     for section in ("dataset", "training", "grid", "closed-loop", "ablation", "provenance"):
         assert f'id="{section}"' in report
     assert "http://" not in report and "https://" not in report
 
     again = run(StudyConfig(out=str(out), preset="micro", workers=1))             # finished: nothing to do
-    assert again.skipped == list(STAGES)
+    assert again.skipped == list(micro)
     with pytest.raises(ConfigError, match="holds a study with other options \\(preset, sizes\\)"):
         run(StudyConfig(out=str(out), preset="tiny"))
 
@@ -73,6 +105,7 @@ def test_study_from_an_existing_dataset_skips_driving(tiny_dataset: Path, tmp_pa
     doc = json.loads((out / "study.json").read_text())
     assert doc["stages"]["synth"]["note"] == "skipped: --dataset given"
     assert doc["stages"]["drive"]["note"].startswith("skipped: closed-loop driving needs")
+    assert doc["stages"]["dagger-1"]["note"].startswith("skipped: --dataset given")
     assert json.loads((out / "results.json").read_text())["closed_loop"] is None
     assert result.stdout.strip().splitlines()[-1].endswith(str(out / "report.html"))
     inside = CliRunner().invoke(app, ["study", "--out", str(tiny_dataset / "study"), "--preset", "micro",

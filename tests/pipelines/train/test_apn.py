@@ -45,7 +45,9 @@ def test_a_policy_run_is_self_contained_and_records_its_sources(policy_sources, 
     assert [r["step"] for r in val] == [9, 18]
     flat = {m if g == "all" else f"{g}.{m}" for g in GROUPS for m in METRICS}
     assert flat <= set(val[-1]) and {"total", "waypoint", "speed"} <= set(val[-1])
-    assert val[-1]["n"] == 24 and val[-1]["follow.n"] == 24 and val[-1]["w10_l1"] is None   # short val episode
+    # the val episode is short, but its route goes on: lane-centre targets reach 10 m on every frame
+    assert val[-1]["n"] == 24 and val[-1]["follow.n"] == 24 and val[-1]["w10_n"] == 24 and val[-1]["w10_l1"] > 0
+    assert "branches" in val[-1]                                  # every branch supervised
     summary = json.loads(RunDir(policy_run).summary.read_text())
     assert summary["network"] == "ensemble" and summary["steps"] == 18
 
