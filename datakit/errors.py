@@ -31,6 +31,7 @@ __all__ = [
     "RunLockedError",
     "CheckpointError",
     "TrainingError",
+    "RunFileError",
 ]
 
 
@@ -108,6 +109,12 @@ class RunLockedError(DatakitError, RuntimeError):
 
 class CheckpointError(DatakitError, ValueError):
     """A checkpoint or run directory is missing, truncated, corrupt, or holds another network or size."""
+
+
+class RunFileError(DatakitError, ValueError):
+    """A file a command wrote for a later one (``grid.json``, ``study.json``, ``drive.json``, ``summary.json``,
+    ``eval-*.json``, ``results.json``, …) is torn, wrongly typed, holds NaN, or names a path outside its folder;
+    the message names the file and the field."""
 
 
 class TrainingError(DatakitError, RuntimeError):

@@ -12,8 +12,11 @@ link planted at the target's name is replaced, never written through.
 
 from __future__ import annotations
 
+import errno
 import os
 import re
+import shutil
+import stat
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator, Mapping
@@ -21,7 +24,8 @@ from typing import Iterable, Iterator, Mapping
 from datakit.errors import ConfigError, OutputNotWritableError, RunLockedError
 
 __all__ = ["check_apart", "refuse_foreign", "output_lock", "fsync_dir", "LOCK_FILE", "TMP_SUFFIX", "TMP_RE",
-           "temp_name", "temporaries", "create_temp", "atomic_path", "write_atomic"]
+           "temp_name", "temporaries", "create_temp", "atomic_path", "write_atomic", "append_bytes", "is_link",
+           "remove_own", "write_failures"]
 
 LOCK_FILE = ".datakit.lock"     # in an output folder while a command writes it; holds the writer's pid
 TMP_SUFFIX = ".partial"         # ``<name>.<pid>.partial``: a file being written; its owner removes leftovers
@@ -219,3 +223,85 @@ def write_atomic(path: Path, data: bytes, fsync: bool = True) -> None:
                 view = view[os.write(fd, view):]
         finally:
             os.close(fd)
+
+
+def append_bytes(path: Path, data: bytes) -> None:
+    """Append ``data`` to the file datakit keeps at ``path`` (created if absent), never through a link.
+
+    A log that grows line by line (``metrics.jsonl``) cannot be replaced whole at every line; it is opened
+    with ``O_APPEND | O_NOFOLLOW`` instead, so a link planted at its name is refused, not written into.
+
+    Raises:
+        OutputNotWritableError: ``path`` is a symbolic link, a FIFO, a device or a folder.
+        OSError: the file cannot be written (disk full, …).
+    """
+    path = Path(path)
+    flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0) \
+        | getattr(os, "O_NONBLOCK", 0)
+    try:
+        fd = os.open(path, flags, 0o644)
+    except OSError as e:
+        if e.errno in (errno.ELOOP, errno.EISDIR, errno.ENXIO) or os.path.islink(path):
+            raise OutputNotWritableError(f"{path}: is a symbolic link or not a regular file; datakit never writes "
+                                         f"through a link — move it away and rerun") from e
+        raise
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise OutputNotWritableError(f"{path}: not a regular file (a FIFO or device); move it away and rerun")
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+    finally:
+        os.close(fd)
+
+
+def is_link(path: Path) -> bool:
+    """True when ``path`` itself is a symbolic link (whatever it points at, or if it dangles)."""
+    return os.path.islink(path)
+
+
+def remove_own(path: Path) -> bool:
+    """Delete a file or folder datakit wrote, never following a link: a link found at ``path`` is left alone.
+
+    A folder is removed with everything in it, links inside it removed as links (their targets untouched).
+    The caller has already proved that ``path`` is its own (its index, journal or names; see the module).
+
+    Returns:
+        True when something was removed.
+    """
+    path = Path(path)
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return False
+    if stat.S_ISLNK(st.st_mode):
+        return False
+    if stat.S_ISDIR(st.st_mode):
+        shutil.rmtree(path)
+    else:
+        os.unlink(path)
+    return True
+
+
+@contextmanager
+def write_failures(out: Path, what: str, then: str) -> Iterator[None]:
+    """Turn a failed write (disk full, quota, permissions) into one line saying what failed and how to go on.
+
+    Every command that writes says the same as ingest: ``OUT: writing <what> failed (No space left on device:
+    FILE); free space or fix the output, then <then>``. Errors datakit raises on purpose pass unchanged.
+
+    Args:
+        out: the output folder.
+        what: what was being written (``"the cache"``).
+        then: how to continue (``"rerun the same command: finished shards are kept"``).
+    """
+    from datakit.errors import DatakitError
+
+    try:
+        yield
+    except DatakitError:
+        raise
+    except OSError as e:
+        raise OutputNotWritableError(f"{out}: writing {what} failed ({e.strerror or e}"
+                                     f"{': ' + str(e.filename) if e.filename else ''}); free space or fix the "
+                                     f"output, then {then}") from e

@@ -34,7 +34,8 @@ from datakit.limits import DEFAULT_LIMITS, LimitExceeded, Limits, format_bytes, 
 from datakit.outputs import write_atomic
 
 __all__ = ["JSONDecodeProblem", "GZIP_MAGIC", "INT_BOUND", "inflate", "tree_problem", "parse_json",
-           "read_json_file", "finite_json", "jsonable", "json_bytes", "write_json_atomic", "read_json"]
+           "read_json_file", "finite_json", "jsonable", "json_bytes", "write_json_atomic", "read_json",
+           "loads_finite"]
 
 GZIP_MAGIC = b"\x1f\x8b"
 INT_BOUND = 2**63 - 1             # largest integer magnitude accepted in a JSON document
@@ -268,7 +269,7 @@ def read_json(path: Path, what: str, error: type[DatakitError] = ConfigError, li
         raise error(f"{e} ({what})") from e
     except OSError as e:
         raise error(f"{path}: cannot read {what} ({e.strerror or e})") from e
-    loads: Callable[[str], Any] = json.loads if allow_nan else _loads_finite
+    loads: Callable[[str], Any] = json.loads if allow_nan else loads_finite
     try:
         return parse_json(data, str(path), limits, loads=loads)
     except JSONDecodeProblem as e:
@@ -279,5 +280,6 @@ def _refuse_constant(name: str) -> Any:
     raise ValueError(f"holds {name}, which datakit never writes")
 
 
-def _loads_finite(text: str) -> Any:
+def loads_finite(text: str) -> Any:
+    """``json.loads`` refusing NaN and Infinity literals (datakit writes them as null)."""
     return json.loads(text, parse_constant=_refuse_constant)

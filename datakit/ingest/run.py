@@ -37,7 +37,7 @@ from datakit.ingest.episode import DIGEST_PREFIX, EpisodeResult, content_digest,
 from datakit.ingest.journal import (Journal, ResumePlan, clean_shards_dir, iter_journal, journal_files, plan_resume,
                                     restart_journal)
 from datakit.limits import Limits
-from datakit.outputs import check_apart, output_lock, refuse_foreign, temporaries
+from datakit.outputs import check_apart, output_lock, refuse_foreign, temporaries, write_failures
 from datakit.safejson import JSONDecodeProblem, read_json_file, write_json_atomic
 from datakit.ingest.splits import SPLITS, split_by_field, split_by_fraction
 from datakit.schema import DATASET_SCHEMA_VERSION
@@ -480,14 +480,8 @@ def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
         return _summary_from_index(cfg.out, load_index(cfg.out), time.perf_counter() - t0)
     _create_output(cfg, paths)
     with output_lock(cfg.out, "ingest"):      # a second run of the same --out fails here, naming this one
-        try:
+        with write_failures(cfg.out, "the dataset", "continue with --resume"):   # disk full, quota, permissions
             return _ingest_locked(cfg, paths, order, t0, progress, on_shard)
-        except DatakitError:                  # already says what went wrong (some are OSErrors too)
-            raise
-        except OSError as e:                  # writing failed: disk full, quota, permissions
-            raise OutputNotWritableError(f"{cfg.out}: writing the dataset failed ({e.strerror or e}"
-                                         f"{': ' + str(e.filename) if e.filename else ''}); free space or fix "
-                                         f"the output, then continue with --resume") from e
 
 
 def _ingest_locked(cfg: IngestConfig, paths: DatasetPaths, order: list[str], t0: float,

@@ -11,7 +11,11 @@ Layout (``docs/embedding-cache.md``)::
 Writing is :mod:`datakit.vectors.writer`, finding the cache a reader needs :mod:`datakit.vectors.lookup`.
 :class:`VectorStore` opens a cache only when its key equals the one recomputed from the expected components,
 else it refuses with
-:class:`StaleCacheError` naming what changed (no option turns this off), and serves each vector
+:class:`StaleCacheError` naming what changed (no option turns this off); it re-hashes every listed file against
+the manifest's sha256 as it opens (issue 20 §2: vectors swapped between shards, flipped bytes or another
+network's vectors copied over a field are refused, naming the file — measured in ``bench/cache.py``,
+``open_verify_share_of_epoch``), and every path the manifest holds must be the file name datakit gives that
+shard and field (:func:`datakit.runfiles.inside`). It serves each vector
 field as a :class:`VectorField`: a ``SideData`` for the loader (``get(keys) -> (len(keys), D)``,
 one vectorised gather per batch over memory-mapped files opened lazily). :mod:`datakit.vectors.compare`
 checks cached against recomputed vectors (``--verify N``).
@@ -24,6 +28,7 @@ import json
 import mmap
 import os
 import re
+import stat
 import sys
 import weakref
 from dataclasses import dataclass
@@ -33,8 +38,10 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from datakit.errors import CacheCorruptError, ConfigError, InputNotFoundError, MissingKeyError, StaleCacheError
+from datakit.limits import DEFAULT_LIMITS, LimitExceeded, read_bytes_limited
+from datakit.runfiles import ANY, Enum, Int, List, Map, Obj, Opt, Spec, Str, check, inside, read_record
+from datakit.safejson import JSONDecodeProblem, parse_json
 from datakit.vectors.key import VECTOR_DTYPES, base_key, cache_key, describe_changes
-from datakit.safejson import read_json as read_json_file_checked
 
 __all__ = ["BoundVectors", 
     "CACHE_FORMAT_NAME",
@@ -45,6 +52,10 @@ __all__ = ["BoundVectors",
     "default_cache_dir",
     "shard_stem",
     "read_manifest",
+    "MANIFEST",
+    "KEYS_RECORD",
+    "field_file",
+    "keys_file",
     "VectorStore",
     "VectorField",
 ]
@@ -56,17 +67,44 @@ MANIFEST_FILE = "manifest.json"
 KEYS_SUFFIX = ".keys.json"
 NAME_RE = re.compile(r"[A-Za-z0-9_-]+")        # cache names and shard stems (no dots)
 FIELD_RE = re.compile(r"[A-Za-z0-9_]+")        # field names
-# Every file name a cache directory gets from datakit; nothing else there is ever deleted.
-OWN_FILE_RE = re.compile(r"[A-Za-z0-9_-]+\.(keys\.json|[A-Za-z0-9_]+\.npy)(\.\d+)?(\.partial)?"
-                         r"|(cache|manifest)\.json\.\d+\.partial")
 _RECOMPUTE = "; recompute it (datakit cache-embeddings)"
 # Python ≥ 3.13 can map a file without keeping a descriptor open; before, each map holds one.
 _NO_FD: dict[str, Any] = {"trackfd": False} if sys.version_info >= (3, 13) else {}
 
 
-def read_json(path: Path, what: str) -> Any:
-    """A cache JSON file (:func:`datakit.safejson.read_json`, bounded); damage is a CacheCorruptError."""
-    return read_json_file_checked(path, f"the {what}", error=CacheCorruptError)
+_SHA256 = Str(re.compile(r"[0-9a-f]{64}"), what="a sha256 (64 hex digits)")
+_FILE_NAME = Str(re.compile(r"[A-Za-z0-9_-]+\.(keys\.json|[A-Za-z0-9_]+\.npy)"),
+                 what="a cache file name (<shard>.keys.json or <shard>.<field>.npy)")
+_FIELDS = Map(Int(1), key=Str(FIELD_RE, what="a field name (letters, digits, '_')"))
+#: What the readers of ``manifest.json`` rely on (``datakit.runfiles``); paths are checked again where followed.
+MANIFEST = Obj({"format": Enum((CACHE_FORMAT_NAME,)), "key": Str(nonempty=True),
+                "components": Obj({"shards": Map(Str())}), "name": Str(NAME_RE, what="a cache name"),
+                "dtype": Enum(tuple(VECTOR_DTYPES)), "fields": _FIELDS,
+                "files": List(Obj({"file": _FILE_NAME, "shard": Str(nonempty=True),
+                                   "field": Opt(Str(FIELD_RE, what="a field name")), "rows": Int(0), "bytes": Int(0),
+                                   "sha256": _SHA256}))},
+               {"info": Obj(), "rows": Int(0), "base_key": Str()})
+#: A shard's ``.keys.json`` record (what the writer reuses a shard by).
+KEYS_RECORD = Obj({"shard": Str(nonempty=True), "shard_sha256": Str(), "base_key": Str(), "dtype": Str(),
+                   "rows": Int(0), "fields": Map(Obj({"file": _FILE_NAME, "dim": Int(1), "bytes": Int(0),
+                                                      "sha256": _SHA256}), key=Str(FIELD_RE)),
+                   "keys": List(Str())})
+
+
+def read_json(path: Path, what: str, spec: Spec = ANY) -> Any:
+    """A cache JSON file (:func:`datakit.runfiles.read_record`: bounded, checked against ``spec``); damage is a
+    CacheCorruptError naming the file and field."""
+    return read_record(path, f"the {what}", spec, error=CacheCorruptError)
+
+
+def keys_file(shard: str) -> str:
+    """The name of a shard's keys record: ``shards/train-000003.tar`` → ``train-000003.keys.json``."""
+    return f"{shard_stem(shard)}{KEYS_SUFFIX}"
+
+
+def field_file(shard: str, field: str) -> str:
+    """The name of a shard's vectors of one field: ``train-000003.latent_t.npy``."""
+    return f"{shard_stem(shard)}.{field}.npy"
 
 
 def default_cache_dir(dataset: Path, name: str, components: Mapping[str, Any]) -> Path:
@@ -103,6 +141,7 @@ def read_manifest(cache_dir: Path) -> dict[str, Any]:
     if not isinstance(m, dict) or m.get("format") != CACHE_FORMAT_NAME or "components" not in m:
         raise CacheCorruptError(f"{path}: not a datakit vector-cache manifest (format "
                                 f"{m.get('format') if isinstance(m, dict) else None!r})")
+    check(m, MANIFEST, str(path), CacheCorruptError)
     try:
         own = cache_key(m["components"])
     except ConfigError as e:
@@ -195,6 +234,32 @@ def _shared_index(parts: list[np.ndarray], shapes: list[int]) -> _KeyIndex:
     return index
 
 
+def _check_listed(path: Path, listed: Mapping[str, Any]) -> None:
+    """A file the manifest lists: a regular file of the listed size whose sha256 is the listed one (read whole:
+    the vectors a reader is about to use are the vectors that were cached, not a copy of another shard's)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise CacheCorruptError(f"{path}: missing (listed in {MANIFEST_FILE} with {listed['rows']} rows)"
+                                f"{_RECOMPUTE}") from None
+    except OSError as e:
+        raise CacheCorruptError(f"{path}: unreadable ({e.strerror or e}){_RECOMPUTE}") from e
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise CacheCorruptError(f"{path}: not a regular file (a FIFO, device or folder); delete it{_RECOMPUTE}")
+        if st.st_size != listed["bytes"]:
+            what = "truncated" if st.st_size < listed["bytes"] else "longer than listed"
+            raise CacheCorruptError(f"{path}: {what}: {st.st_size} of {listed['bytes']} bytes (listed in "
+                                    f"{MANIFEST_FILE}){_RECOMPUTE}")
+        digest = hashlib.file_digest(f, "sha256").hexdigest()
+    if digest != listed["sha256"]:
+        raise CacheCorruptError(f"{path}: sha256 {digest[:16]}… differs from {MANIFEST_FILE} "
+                                f"({listed['sha256'][:16]}…): changed after caching (flipped bytes, another "
+                                f"shard's or network's vectors); delete it and rerun datakit cache-embeddings, "
+                                f"which recomputes that shard")
+
+
 def _npy_offset(path: Path, shape: tuple[int, int], dtype: np.dtype) -> int:
     """Byte offset of the data of a ``.npy`` file whose header must say C-order ``dtype`` of ``shape``."""
     with open(path, "rb") as f:
@@ -252,17 +317,15 @@ class VectorStore:
 
     def _build_index(self, m: Mapping[str, Any]) -> None:
         by_shard: dict[str, dict[str | None, Mapping[str, Any]]] = {}
-        for f in m["files"]:
-            path = self.cache_dir / f["file"]
-            try:
-                size = path.stat().st_size
-            except FileNotFoundError:
-                raise CacheCorruptError(f"{path}: missing (listed in {MANIFEST_FILE} with {f['rows']} rows)"
-                                        f"{_RECOMPUTE}") from None
-            if size != f["bytes"]:
-                what = "truncated" if size < f["bytes"] else "longer than listed"
-                raise CacheCorruptError(f"{path}: {what}: {size} of {f['bytes']} bytes (listed in "
-                                        f"{MANIFEST_FILE}){_RECOMPUTE}")
+        where = self.cache_dir / MANIFEST_FILE
+        for i, f in enumerate(m["files"]):
+            name = keys_file(f["shard"]) if f["field"] is None else field_file(f["shard"], f["field"])
+            if f["file"] != name:           # another shard's (or field's) file listed here: a swap
+                raise CacheCorruptError(f"{where}: files[{i}] lists {f['file']} for shard {f['shard']}"
+                                        f"{'' if f['field'] is None else ' field ' + f['field']}, whose file is "
+                                        f"{name} (edited){_RECOMPUTE}")
+            path = inside(self.cache_dir, f["file"], f"{where}: files[{i}].file", CacheCorruptError)
+            _check_listed(path, f)
             by_shard.setdefault(f["shard"], {})[f["field"]] = f
         parts: list[np.ndarray] = []                 # each file's keys as bytes (not a list of str objects)
         for number, shard in enumerate(m["components"]["shards"]):
@@ -272,11 +335,18 @@ class VectorStore:
                 raise CacheCorruptError(f"{self.cache_dir / MANIFEST_FILE}: lists no {', '.join(lacking)} file "
                                         f"for shard {shard}")
             path = self.cache_dir / entry[None]["file"]
-            data = path.read_bytes()
+            try:
+                data = read_bytes_limited(path, entry[None]["bytes"], str(path), "the size manifest.json lists")
+            except (OSError, LimitExceeded) as e:
+                raise CacheCorruptError(f"{path}: unreadable keys record ({e}){_RECOMPUTE}") from e
             if hashlib.sha256(data).hexdigest() != entry[None]["sha256"]:
                 raise CacheCorruptError(f"{path}: sha256 differs from {MANIFEST_FILE} (edited or damaged)"
                                         f"{_RECOMPUTE}")
-            shard_keys = json.loads(data)["keys"]
+            try:
+                record = parse_json(data, str(path), DEFAULT_LIMITS)
+            except JSONDecodeProblem as e:
+                raise CacheCorruptError(f"{e}{_RECOMPUTE}") from e
+            shard_keys = check(record, Obj({"keys": List(Str())}), str(path), CacheCorruptError)["keys"]
             if len(shard_keys) != entry[None]["rows"]:
                 raise CacheCorruptError(f"{path}: {len(shard_keys)} keys, {MANIFEST_FILE} lists "
                                         f"{entry[None]['rows']} rows")
@@ -367,21 +437,15 @@ class VectorStore:
         return [k.decode() for k in self._index.keys[np.sort(pick)]]
 
     def verify_files(self) -> int:
-        """Re-hash every listed file against the manifest; returns the bytes read.
+        """Re-hash every listed file against the manifest (opening the store already did); returns the bytes read.
 
         Raises:
             CacheCorruptError: naming the first file whose sha256 differs.
         """
         total = 0
         for f in self.manifest["files"]:
-            path, sha = self.cache_dir / f["file"], hashlib.sha256()
-            with open(path, "rb") as fh:
-                while chunk := fh.read(1 << 20):
-                    sha.update(chunk)
-                    total += len(chunk)
-            if sha.hexdigest() != f["sha256"]:
-                raise CacheCorruptError(f"{path}: sha256 {sha.hexdigest()[:16]}… differs from {MANIFEST_FILE} "
-                                        f"({f['sha256'][:16]}…){_RECOMPUTE}")
+            _check_listed(self.cache_dir / f["file"], f)
+            total += f["bytes"]
         return total
 
     def close(self) -> None:

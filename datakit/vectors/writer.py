@@ -12,8 +12,10 @@ A caching run (``docs/embedding-cache.md``)::
 
 Each shard's ``.npy`` files are written as ``*.partial`` and renamed, then its ``.keys.json``
 record (which marks the shard complete), so a killed run leaves no half-written file under its
-final name and the rerun continues at shard granularity. Only files of datakit's own naming in a
-directory whose ``cache.json`` marks it as a cache are ever deleted (``datakit/outputs.py``).
+final name and the rerun continues at shard granularity. Only files a manifest of this cache listed (and the
+temporaries of datakit's writers of those names) are ever deleted, in a directory whose ``cache.json`` marks it
+as a cache, never through a link (``datakit/outputs.py``); one process writes a cache at a time
+(``datakit.outputs.output_lock``, taken by the caching stage).
 """
 
 from __future__ import annotations
@@ -29,13 +31,15 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from datakit.errors import CacheCorruptError, ConfigError, OutputNotWritableError, SchemaError
-from datakit.outputs import check_apart, fsync_dir, refuse_foreign
+from datakit.outputs import LOCK_FILE, check_apart, create_temp, fsync_dir, refuse_foreign, remove_own, temporaries
+from datakit.runfiles import problems_of
 from datakit.safejson import write_json_atomic
 from datakit.vectors.key import (CACHE_FORMAT_VERSION, VECTOR_DTYPES, base_key, cache_key, canonical_json,
                                     check_components, describe_changes)
-from datakit.store.shards import PARTIAL_SUFFIX, load_offsets
-from datakit.vectors.store import (CACHE_DIR, CACHE_FORMAT_NAME, FIELD_RE, KEYS_SUFFIX, MANIFEST_FILE, MARKER_FILE,
-                                   NAME_RE, OWN_FILE_RE, default_cache_dir, read_json, shard_stem)
+from datakit.store.shards import load_offsets
+from datakit.vectors.store import (CACHE_DIR, CACHE_FORMAT_NAME, FIELD_RE, KEYS_RECORD, MANIFEST,
+                                   MANIFEST_FILE, MARKER_FILE, NAME_RE, default_cache_dir, field_file, keys_file,
+                                   read_json, shard_stem)
 
 __all__ = ["assign_shards", "CachePlan", "ShardVectorWriter", "VectorWriter"]
 
@@ -99,14 +103,14 @@ class ShardVectorWriter:
         self.keys: list[str] = [s["key"] for s in load_offsets(owner.dataset / shard)]   # sidecar order
         self.rows = 0
         self.closed = False
-        self.record_path = owner.cache_dir / f"{shard_stem(shard)}{KEYS_SUFFIX}"
+        self.record_path = owner.cache_dir / keys_file(shard)
         self.record_path.unlink(missing_ok=True)     # ours (own name, marked dir): invalidate before replacing
         self._files: dict[str, tuple[Path, Path, Any, Any]] = {}
         for name, dim in owner.fields.items():
-            final = owner.cache_dir / f"{shard_stem(shard)}.{name}.npy"
-            tmp = final.with_name(f"{final.name}.{os.getpid()}{PARTIAL_SUFFIX}")   # per process: never shared
+            final = owner.cache_dir / field_file(shard, name)
+            tmp = create_temp(final)             # <final>.<pid>.partial, created anew: never through a link
             header = _npy_header(owner.dtype, (len(self.keys), dim))
-            f = open(tmp, "wb")
+            f = open(tmp, "r+b")
             f.write(header)
             self._files[name] = (final, tmp, f, hashlib.sha256(header))
 
@@ -256,7 +260,8 @@ class VectorWriter:
                                              f"choose another cache directory")
             return
         if self.cache_dir.is_dir():
-            refuse_foreign(self.cache_dir, list(self.cache_dir.iterdir()), "write a cache there")
+            refuse_foreign(self.cache_dir, [p for p in self.cache_dir.iterdir() if p.name != LOCK_FILE],
+                           "write a cache there")
         try:
             self.cache_dir.mkdir(parents=True, exist_ok=True)
             write_json_atomic(marker, self._marker(), indent=None, nan="refuse", fsync=self.fsync)
@@ -266,24 +271,32 @@ class VectorWriter:
     def _record(self, shard: str) -> dict[str, Any] | None:
         """The shard's ``.keys.json`` record if it matches this key and its field files have the recorded sizes."""
         try:
-            rec = read_json(self.cache_dir / f"{shard_stem(shard)}{KEYS_SUFFIX}", "keys record")
+            rec = read_json(self.cache_dir / keys_file(shard), "keys record")
         except (FileNotFoundError, CacheCorruptError):
             return None
-        ok = (isinstance(rec, dict) and rec.get("shard") == shard
-              and rec.get("shard_sha256") == self.components["shards"][shard]
-              and rec.get("base_key") == self.base_key and rec.get("dtype") == self.dtype_name
-              and {f: v.get("dim") for f, v in rec.get("fields", {}).items()} == self.fields
-              and len(rec.get("keys", ())) == rec.get("rows"))
+        if problems_of(rec, KEYS_RECORD):          # damaged or edited: the shard is recomputed
+            return None
+        ok = (rec["shard"] == shard and rec["shard_sha256"] == self.components["shards"][shard]
+              and rec["base_key"] == self.base_key and rec["dtype"] == self.dtype_name
+              and {f: v["dim"] for f, v in rec["fields"].items()} == self.fields
+              and all(v["file"] == field_file(shard, f) for f, v in rec["fields"].items())
+              and len(rec["keys"]) == rec["rows"])
         if not ok or not all(_size_is(self.cache_dir / v["file"], v["bytes"]) for v in rec["fields"].values()):
             return None
         return rec
 
     def _manifest(self) -> dict[str, Any] | None:
+        """The manifest found here if it is one of this cache (same base key) and undamaged, else None."""
         try:
             m = read_json(self.cache_dir / MANIFEST_FILE, "manifest")
         except (FileNotFoundError, CacheCorruptError):
             return None
-        return m if isinstance(m, dict) and m.get("base_key") == self.base_key else None
+        if problems_of(m, MANIFEST) or m.get("base_key") != self.base_key:
+            return None
+        if any(f["file"] != (keys_file(f["shard"]) if f["field"] is None else field_file(f["shard"], f["field"]))
+               for f in m["files"]):
+            return None
+        return m
 
     def plan(self) -> CachePlan:
         """Which shards need computing: those without a complete file set for this key.
@@ -335,6 +348,7 @@ class VectorWriter:
         plan = self.plan()
         if plan.manifest_current and not rehash:
             return self._manifest()  # type: ignore[return-value]
+        before = self._manifest()
         records = {s: self._record(s) for s in plan.shards}
         missing = [shard_stem(s) for s, r in records.items() if r is None]
         if missing:
@@ -344,9 +358,9 @@ class VectorWriter:
         files = []
         for shard, rec in records.items():
             assert rec is not None
-            keys_file = self.cache_dir / f"{shard_stem(shard)}{KEYS_SUFFIX}"
-            data = keys_file.read_bytes()
-            files.append({"file": keys_file.name, "shard": shard, "field": None, "rows": rec["rows"],
+            keys_path = self.cache_dir / keys_file(shard)
+            data = keys_path.read_bytes()
+            files.append({"file": keys_path.name, "shard": shard, "field": None, "rows": rec["rows"],
                           "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()})
             for name, f in rec["fields"].items():
                 files.append({"file": f["file"], "shard": shard, "field": name, "rows": rec["rows"],
@@ -357,11 +371,18 @@ class VectorWriter:
                     "rows": sum(f["rows"] for f in files if f["field"] is None), "info": self.info,
                     "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "files": files}
         write_json_atomic(self.cache_dir / MANIFEST_FILE, manifest, indent=None, nan="refuse", fsync=self.fsync)
-        keep = {f["file"] for f in files}
-        for p in self.cache_dir.iterdir():
-            if OWN_FILE_RE.fullmatch(p.name) and p.name not in keep and p.is_file():
-                p.unlink(missing_ok=True)
+        self._remove_unlisted(before, {f["file"] for f in files})
         return manifest
+
+    def _remove_unlisted(self, before: Mapping[str, Any] | None, keep: set[str]) -> None:
+        """Delete what the previous manifest listed and this one does not (shards no longer in the key), and the
+        temporaries datakit's killed writers left of every listed name; nothing else (issue 20 §1)."""
+        listed = {f["file"] for f in (before or {}).get("files", [])}
+        for name in sorted(listed - keep):
+            remove_own(self.cache_dir / name)
+        for name in sorted(listed | keep):
+            for tmp in temporaries(self.cache_dir / name):
+                remove_own(tmp)
 
 
 def _check_file(path: Path, rows: int, rec: Mapping[str, Any]) -> dict[str, Any]:

@@ -19,6 +19,7 @@ import dataclasses
 import multiprocessing as mp
 import queue as queue_mod
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -29,6 +30,7 @@ import torch
 from datakit import errors
 from datakit.errors import CacheCorruptError, ConfigError, DatakitError, InputNotFoundError, WorkerCrashError
 from datakit.load import KEY, TARGET_PREFIX, Loader, LoaderConfig
+from datakit.outputs import check_apart, output_lock, write_failures
 from datakit.schema import T
 from datakit.store.frames import Col, load_frames
 from datakit.store.index import INDEX_FILE, load_index
@@ -221,8 +223,8 @@ def _threads(cfg: CacheConfig) -> int:
 
 
 class _Caching:
-    def __init__(self, cfg: CacheConfig, ctx: DistContext, progress: Progress | None) -> None:
-        self.cfg, self.ctx, self.progress = cfg, ctx, progress
+    def __init__(self, cfg: CacheConfig, ctx: DistContext, progress: Progress | None, lock: ExitStack) -> None:
+        self.cfg, self.ctx, self.progress, self.lock = cfg, ctx, progress, lock
         self.dataset = Path(cfg.dataset)
         self._samples = 0                          # computed here so far (the progress bar's rate)
 
@@ -238,9 +240,16 @@ class _Caching:
         self.net = load_frozen(cfg.model, cfg.checkpoint, cfg.which)
         self.net.module.to(self.device)
         self.components = expected_components(self.net, self.net.preprocess, cfg.dtype, self.index)
+        if cfg.out:                                 # the default lies in DATASET/cache/, by design
+            check_apart(Path(cfg.out), {"--checkpoint RUN": Path(cfg.checkpoint)}, option="--out")
         holder: dict[str, VectorWriter] = {}
-        # rank 0 creates the directory and its marker first; the others then find it (no race on creation)
-        run_on_main(lambda: bool(holder.setdefault("w", self._writer())))
+        # rank 0 creates the directory and its marker first, and holds its output lock until the run ends (a
+        # second caching run of the same cache is refused); the others then find it (no race on creation)
+        def create() -> None:
+            holder["w"] = self._writer()
+            self.lock.enter_context(output_lock(holder["w"].cache_dir, "cache-embeddings"))
+
+        run_on_main(create)
         barrier()
         self.writer = holder.get("w") or self._writer()
         self.plan = self.writer.plan()
@@ -373,8 +382,9 @@ def _worker_main(cfg_dict: dict[str, Any], weights: str, cache_dir: str, todo: l
         net.module.to(device)
         split_of = {s["path"]: s["split"] for s in index["shards"]}
         mine = assign_shards(todo, part, parts)
-        n = compute_shards(net, writer, mine, split_of, cfg.batch_size, cfg.loader_workers, device,
-                           lambda shard, k: messages.put(("shard", shard, k)))
+        with _writing(writer):
+            n = compute_shards(net, writer, mine, split_of, cfg.batch_size, cfg.loader_workers, device,
+                               lambda shard, k: messages.put(("shard", shard, k)))
         messages.put(("done", n))
     except DatakitError as e:
         messages.put(("error", type(e).__name__, str(e)))
@@ -395,18 +405,23 @@ def run(cfg: CacheConfig, progress: Progress | None = None) -> CacheSummary:
     Raises:
         InputNotFoundError: no dataset or run there.
         CheckpointError: a run of another network, or a damaged checkpoint.
-        OutputNotWritableError: the cache directory holds another cache or foreign files.
+        OutputNotWritableError: the cache directory holds another cache or foreign files; writing failed
+            (disk full: the message says what ingest says).
+        RunLockedError: another process writes the same cache.
+        ConfigError: ``--out`` is, holds or lies inside the checkpoint's run or the dataset.
         CacheCorruptError: ``--verify`` found vectors that differ from their recomputation.
     """
     t0 = time.perf_counter()
     set_threads(_threads(cfg))
     ctx = init_distributed("cpu" if cfg.device == "cpu" else cfg.device)
+    lock = ExitStack()
     try:
-        job = _Caching(cfg, ctx, progress)
+        job = _Caching(cfg, ctx, progress, lock)
         job.setup()
         samples, error = 0, None
         try:
-            samples = job.compute(job.todo())
+            with _writing(job.writer):
+                samples = job.compute(job.todo())
         except Exception as e:                      # reported to every rank, so none waits in a collective
             error = e
         mine = None if error is None else (type(error).__name__, str(error))
@@ -419,6 +434,13 @@ def run(cfg: CacheConfig, progress: Progress | None = None) -> CacheSummary:
             cls = getattr(errors, name, None)
             raise (cls if isinstance(cls, type) and issubclass(cls, DatakitError) else errors.DatakitError)(
                 f"rank {rank}: {message}")
-        return job.finish(sum(s[0] for s in statuses), time.perf_counter() - t0)
+        with _writing(job.writer):
+            return job.finish(sum(s[0] for s in statuses), time.perf_counter() - t0)
     finally:
+        lock.close()
         shutdown(ctx)
+
+
+def _writing(writer: VectorWriter) -> Any:
+    """What a full disk (or a quota, a read-only folder) says while the cache is written: what ingest says."""
+    return write_failures(writer.cache_dir, "the cache", "rerun the same command: finished shards are kept")

@@ -14,6 +14,9 @@ A checkpoint is written into ``checkpoints/.tmp-step-NNNNNNN-<pid>/`` (each file
 final name, and only then is ``latest`` replaced (write + rename): a kill at any moment leaves the
 previous checkpoint and pointer usable. Nothing in these files is a pickled object (no code runs on
 load); ``meta.json`` records each file's size and sha256, so a truncated or altered file is named as such.
+A pointer names a folder of the run's own ``checkpoints/`` or nothing (:func:`datakit.runfiles.inside`); a
+checkpoint's network config is checked against its tensors on the ``meta`` device before anything is allocated
+(:func:`load_network`), so an edited config cannot make a reader build a network of gigabytes.
 """
 
 from __future__ import annotations
@@ -23,17 +26,20 @@ import hashlib
 import io
 import os
 import shutil
+import stat
 import time
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import torch
 from torch import nn
 
 from datakit.errors import CheckpointError, InputNotFoundError
-from datakit.outputs import fsync_dir
-from datakit.safejson import read_json, write_json_atomic
-from pipelines.common.rundir import RUN_FORMAT, STEP_DIR, RunDir
+from datakit.limits import LimitExceeded, read_bytes_limited
+from datakit.outputs import fsync_dir, remove_own
+from datakit.runfiles import Enum, Int, Map, Obj, Str, inside, read_record
+from datakit.safejson import write_json_atomic
+from pipelines.common.rundir import META_FILE, MODEL_FILE, STEP_DIR, TRAINER_FILE, RunDir, read_run_config
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "MODEL_FILE", "TRAINER_FILE", "META_FILE", "tensor_digest",
            "save_checkpoint", "write_pointer", "read_pointer", "read_meta", "load_payload", "load_model_state",
@@ -41,10 +47,11 @@ __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "MODEL_FILE", "TRAINER_FIL
 
 CHECKPOINT_FORMAT = "datakit-checkpoint"
 CHECKPOINT_VERSION = 1
-MODEL_FILE = "model.pt"
-TRAINER_FILE = "trainer.pt"
-META_FILE = "meta.json"
 WHICH = ("best", "latest")          # the pointers of a run directory
+_POINTER = Obj({"checkpoint": Str(nonempty=True)}, {"step": Int(0)})
+_META = Obj({"format": Enum((CHECKPOINT_FORMAT,)),
+             "files": Map(Obj({"bytes": Int(0), "sha256": Str(nonempty=True)}))},
+            {"step": Int(0), "world_size": Int(1), "run_id": Str(), "network": Str(), "stage": Str()})
 
 
 def tensor_digest(state_dict: Mapping[str, torch.Tensor]) -> str:
@@ -100,8 +107,7 @@ def save_checkpoint(run: RunDir, *, step: int, model: Mapping[str, Any], trainer
     tmp = run.checkpoints / f".tmp-{final.name}-{os.getpid()}"
     try:
         run.checkpoints.mkdir(parents=True, exist_ok=True)
-        if tmp.exists():
-            shutil.rmtree(tmp)
+        remove_own(tmp)                  # a leftover of this pid's killed writer (a link there stays, and fails)
         tmp.mkdir()
         files = {}
         for name, payload in ((MODEL_FILE, {"format": CHECKPOINT_FORMAT, **model}), (TRAINER_FILE, trainer)):
@@ -137,63 +143,76 @@ def write_pointer(path: Path, step_dir: Path, **extra: Any) -> None:
 
 
 def read_pointer(run: RunDir, which: str, missing_ok: bool = False) -> Path | None:
-    """The checkpoint folder ``latest`` or ``best`` points at.
+    """The checkpoint folder ``latest`` or ``best`` points at: a ``step-NNNNNNN`` folder of the run's own
+    ``checkpoints/``, never anything outside it (the pointer's path is data, not an order).
 
     Raises:
-        CheckpointError: the pointer is missing (unless ``missing_ok``), unreadable, or names no folder.
+        CheckpointError: the pointer is missing (unless ``missing_ok``), unreadable, damaged, or names
+            anything but a checkpoint folder of this run.
     """
     if which not in WHICH:
         raise CheckpointError(f"{run.root}: which checkpoint? expected one of {', '.join(WHICH)}, got {which!r}")
     path = run.latest if which == "latest" else run.best
-    if not path.exists():
+    if not path.exists() and not os.path.islink(path):
         if missing_ok:
             return None
         hint = " (no validation has run yet)" if which == "best" else ""
         raise CheckpointError(f"{path}: missing — the run has no {which} checkpoint{hint}")
-    try:
-        doc = read_json(path, f"the {which} pointer")
-        target = run.root / doc["checkpoint"]
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}: not a checkpoint pointer ({e})") from e
-    if not STEP_DIR.match(target.name) or not target.is_dir():
-        raise CheckpointError(f"{path}: points at {doc['checkpoint']}, which is not a checkpoint folder of the run")
+    doc = read_record(path, f"the {which} pointer", _POINTER, error=CheckpointError)
+    target = inside(run.root, doc["checkpoint"], f"{path}: checkpoint", CheckpointError)
+    rel = target.relative_to(run.root).parts
+    if len(rel) != 2 or rel[0] != run.checkpoints.name or not STEP_DIR.match(rel[1]) or not _real_dir(target):
+        raise CheckpointError(f"{path}: points at {doc['checkpoint']!r}, which is not a checkpoint folder of the run "
+                              f"(checkpoints/step-NNNNNNN)")
     return target
+
+
+def _real_dir(p: Path) -> bool:
+    try:
+        return stat.S_ISDIR(os.lstat(p).st_mode)
+    except OSError:
+        return False
 
 
 # ---- reading --------------------------------------------------------------------------------------
 
 def read_meta(step_dir: Path) -> dict[str, Any]:
-    """``meta.json`` of a checkpoint folder, checked for the format marker."""
+    """``meta.json`` of a checkpoint folder, bounded and checked (format marker, every file's bytes and sha256)."""
     path = Path(step_dir) / META_FILE
-    if not path.exists():
+    if not path.exists() and not os.path.islink(path):
         raise CheckpointError(f"{path}: missing — {step_dir} is not a complete checkpoint")
-    try:
-        doc = read_json(path, "checkpoint metadata")
-    except Exception as e:
-        raise CheckpointError(f"{path}: unreadable checkpoint metadata ({e})") from e
+    doc = read_record(path, "checkpoint metadata", error=CheckpointError)
     if not isinstance(doc, dict) or doc.get("format") != CHECKPOINT_FORMAT or not isinstance(doc.get("files"), dict):
         raise CheckpointError(f"{path}: not a datakit checkpoint (format {doc.get('format') if isinstance(doc, dict) else None!r})")
-    return doc
+    return read_record(path, "checkpoint metadata", _META, error=CheckpointError)
 
 
 def load_payload(step_dir: Path, name: str, meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """One file of a checkpoint, checked against ``meta.json`` (size, sha256) and loaded with ``weights_only=True``.
 
+    The file is read only as far as the size ``meta.json`` records (a regular file only: a FIFO is refused).
+
     Raises:
-        CheckpointError: the file is missing, truncated, altered, or not a torch checkpoint.
+        CheckpointError: the file is missing, not listed, truncated, longer, altered, or not a torch checkpoint.
     """
     meta = read_meta(step_dir) if meta is None else meta
     path = Path(step_dir) / name
-    if not path.exists():
-        raise CheckpointError(f"{path}: missing from the checkpoint")
-    data = path.read_bytes()
     want = meta["files"].get(name)
-    if want is not None:
-        if len(data) != want.get("bytes"):
-            raise CheckpointError(f"{path}: {len(data):,} bytes, the checkpoint wrote {want.get('bytes'):,} "
-                                  f"(truncated or replaced)")
-        if hashlib.sha256(data).hexdigest() != want.get("sha256"):
-            raise CheckpointError(f"{path}: sha256 differs from the one recorded in {META_FILE} (corrupt)")
+    if want is None:
+        raise CheckpointError(f"{path}: not listed in {META_FILE} (a checkpoint lists each of its files)")
+    try:
+        data = read_bytes_limited(path, want["bytes"], str(path), f"the {want['bytes']:,} bytes {META_FILE} lists")
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: missing from the checkpoint") from None
+    except LimitExceeded as e:
+        raise CheckpointError(f"{e} (replaced?)") from e
+    except OSError as e:
+        raise CheckpointError(f"{path}: cannot read the checkpoint file ({e.strerror or e})") from e
+    if len(data) != want["bytes"]:
+        raise CheckpointError(f"{path}: {len(data):,} bytes, the checkpoint wrote {want['bytes']:,} "
+                              f"(truncated or replaced)")
+    if hashlib.sha256(data).hexdigest() != want["sha256"]:
+        raise CheckpointError(f"{path}: sha256 differs from the one recorded in {META_FILE} (corrupt)")
     try:
         payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:  # truncated zip, pickled code refused by weights_only, …
@@ -258,10 +277,10 @@ def load_model_state(module: nn.Module, payload: Mapping[str, Any], where: Path,
 def _own_steps(run: RunDir, run_id: str) -> list[tuple[int, Path]]:
     """(step, folder) of the checkpoints this run wrote (its run_id in meta.json), oldest first."""
     out = []
-    if not run.checkpoints.is_dir():
+    if not _real_dir(run.checkpoints):
         return out
     for p in run.checkpoints.iterdir():
-        if not (p.is_dir() and STEP_DIR.match(p.name)):
+        if not (STEP_DIR.match(p.name) and _real_dir(p)):
             continue
         try:
             meta = read_meta(p)
@@ -284,7 +303,7 @@ def prune_checkpoints(run: RunDir, keep: int, run_id: str, protect: tuple[Path |
     removed = []
     for _, p in own:
         if p not in keepers:
-            shutil.rmtree(p, ignore_errors=True)
+            remove_own(p)
             removed.append(p)
     return removed
 
@@ -294,7 +313,7 @@ def remove_checkpoints_after(run: RunDir, step: int, run_id: str) -> list[Path]:
     removed = []
     for s, p in _own_steps(run, run_id):
         if s > step:
-            shutil.rmtree(p, ignore_errors=True)
+            remove_own(p)
             removed.append(p)
     return removed
 
@@ -322,11 +341,9 @@ def load_network(run_dir: Path | str, which: str = "best") -> tuple[str, nn.Modu
     run = RunDir(Path(run_dir))
     if not run.root.is_dir():
         raise InputNotFoundError(f"{run.root}: no run directory there")
-    if not run.config.exists():
+    if not run.config.exists() and not os.path.islink(run.config):
         raise CheckpointError(f"{run.config}: missing — {run.root} is not a datakit run")
-    doc = read_json(run.config, "the run's config")
-    if not isinstance(doc, dict) or doc.get("format") != RUN_FORMAT:
-        raise CheckpointError(f"{run.config}: not a datakit run's config (no {RUN_FORMAT!r} marker)")
+    doc = read_run_config(run)
     step_dir = read_pointer(run, which)
     assert step_dir is not None
     meta = read_meta(step_dir)
@@ -335,10 +352,60 @@ def load_network(run_dir: Path | str, which: str = "best") -> tuple[str, nn.Modu
     name, config = payload.get("network"), payload.get("config")
     if name not in models.NETWORKS:
         raise CheckpointError(f"{where}: network {name!r} is not one of {', '.join(models.NETWORKS)}")
+    if config is not None and not isinstance(config, Mapping):
+        raise CheckpointError(f"{where}: its config is a {type(config).__name__}, not a mapping")
+    state = payload.get("state_dict")
+    if not isinstance(state, Mapping) or not all(isinstance(t, torch.Tensor) for t in state.values()):
+        raise CheckpointError(f"{where}: no state_dict of tensors in the checkpoint")
+    _check_sizes(name, dict(config or {}), state, where)
     try:
         module = models.build(name, dict(config or {}))
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{where}: its {name} config does not build: {e}") from e
     load_model_state(module, payload, where, network=name, config=config)
     module.eval()
-    return name, module, dict(doc.get("config") or {})
+    return name, module, dict(doc["config"])
+
+
+def _int_leaves(value: Any, path: str = "") -> Iterator[tuple[str, int]]:
+    if isinstance(value, Mapping):
+        for k, v in value.items():
+            yield from _int_leaves(v, f"{path}.{k}" if path else str(k))
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            yield from _int_leaves(v, f"{path}[{i}]")
+    elif isinstance(value, int) and not isinstance(value, bool):
+        yield path, value
+
+
+def _check_sizes(name: str, config: dict[str, Any], state: Mapping[str, torch.Tensor], where: Path) -> None:
+    """Refuse a network config its checkpoint's tensors do not fit, before anything is allocated (issue 20 §3).
+
+    No size in a network's config (a width, a channel count, a number of layers, an image side) exceeds
+    the number of values its tensors hold, so a larger integer is an edit and is refused outright; the
+    network is then built on the ``meta`` device (shapes, no memory) and its tensors compared with the file's.
+    """
+    import models
+
+    total = sum(t.numel() for t in state.values())
+    big = next(((k, v) for k, v in _int_leaves(config) if abs(v) > max(total, 1)), None)
+    if big is not None:
+        raise CheckpointError(f"{where}: config {big[0]} = {big[1]:,} is more than the {total:,} values its "
+                              f"tensors hold: not the config these weights were trained with (edited?)")
+    try:
+        with torch.device("meta"):
+            shell = models.build(name, config)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{where}: its {name} config does not build: {e}") from e
+    if not isinstance(shell, nn.Module):
+        raise CheckpointError(f"{where}: network {name!r} has no weights to load")
+    mine = shell.state_dict()
+    for k, t in mine.items():
+        if k in state and tuple(state[k].shape) != tuple(t.shape):
+            raise CheckpointError(f"{where}: its config builds {k} as {tuple(t.shape)}, the file holds "
+                                  f"{tuple(state[k].shape)}: config and weights disagree (edited?)")
+    if set(mine) != set(state):
+        missing, unexpected = sorted(set(mine) - set(state)), sorted(set(state) - set(mine))
+        parts = [f"{len(missing)} missing (first {missing[0]})"] if missing else []
+        parts += [f"{len(unexpected)} unexpected (first {unexpected[0]})"] if unexpected else []
+        raise CheckpointError(f"{where}: the tensors do not match a {name} of its config: {', '.join(parts)}")

@@ -196,6 +196,19 @@ class APNStage(Stage):
             raise ConfigError(f"train-apn: {e}") from e
         cfg.sources = sources
 
+    def input_paths(self) -> dict[str, Path | str]:
+        """The runs and caches the policy is made from: those given and those the caches' manifests led to."""
+        cfg = self.cfg
+        paths: dict[str, Path | str] = {f"--{name.replace('_', '-')} {getattr(cfg, name)}": getattr(cfg, name)
+                                        for name in (*_OPTIONS, "init_brn", "freeze_brn", "brn_cache")
+                                        if getattr(cfg, name)}
+        for model, net in self.frozen.items():
+            if net.run:
+                paths[f"the {model.upper()} run {net.run}"] = net.run
+        for model, store in self.stores.items():
+            paths[f"the {model.upper()} cache {store.cache_dir}"] = store.cache_dir
+        return paths
+
     def _source(self, net: FrozenNetwork, store: VectorStore | None, dataset: Path) -> dict[str, Any]:
         out: dict[str, Any] = {"run": net.run, "which": net.which, "step": net.step, "weights": net.weights}
         if store is not None:

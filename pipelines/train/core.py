@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
@@ -27,6 +28,7 @@ from torch import nn
 
 from datakit.errors import CheckpointError, ConfigError, TrainingError
 from datakit.load import KEY, Loader, LoaderConfig
+from datakit.outputs import remove_own
 from pipelines.common.checkpoint import (MODEL_FILE, TRAINER_FILE, load_model_state, load_payload, prune_checkpoints,
                                          read_meta, read_pointer, remove_checkpoints_after, save_checkpoint,
                                          write_pointer)
@@ -83,6 +85,11 @@ class Stage:
 
     def check_data(self) -> None:
         """Refuse a dataset the stage cannot train on, before any loader starts (default: nothing to check)."""
+
+    def input_paths(self) -> dict[str, Path | str]:
+        """Every path besides the dataset the stage reads, by how the user named it (called after
+        :meth:`check_data`); the run directory may not be, hold or lie inside any of them (default: none)."""
+        return {}
 
     def side_data(self, split: str) -> dict[str, Any]:
         """Named ``SideData`` stores joined into the batches of ``split`` by sample key (the embedding cache;
@@ -231,6 +238,7 @@ class _Trainer:
         self.run = RunDir(Path(self.cfg.out))
         self.metrics = MetricsLog(self.run.metrics)
         self.state = _State()
+        self.lock = ExitStack()          # rank 0 holds the run directory's output lock until close()
         self.timings: dict[str, Any] = {"train_s": 0.0, "val_s": 0.0, "checkpoint_s": [], "setup_s": 0.0,
                                         "val_cpu_s": 0.0}
 
@@ -252,7 +260,7 @@ class _Trainer:
         self.doc = run_on_main(lambda: prepare_run_dir(
             Path(cfg.out), stage=stage.name, config=stage.cfg.to_dict(), dataset=cfg.dataset,
             cache_dir=cfg.cache_dir, resume=cfg.resume, overwrite=cfg.overwrite, world_size=self.ctx.world_size,
-            mutable=MUTABLE))
+            mutable=MUTABLE, inputs=stage.input_paths(), lock=self.lock))
         model = stage.build_model().to(self.device)
         self.parameters = sum(p.numel() for p in model.parameters())
         self.model = wrap_model(model, self.ctx, self.device)
@@ -302,14 +310,15 @@ class _Trainer:
             self.metrics.truncate_after(self.state.step)
             remove_checkpoints_after(self.run, self.state.step, self.doc["run_id"])
             if self.run.samples.is_dir():
-                for p in self.run.samples.glob("step-*.png"):
-                    if int(p.stem[5:]) > self.state.step:
-                        p.unlink()
+                for p in self.run.samples.iterdir():
+                    if p.suffix == ".png" and p.stem[:5] == "step-" and p.stem[5:].isdigit() \
+                            and int(p.stem[5:]) > self.state.step:
+                        remove_own(p)
             best = self.run.step_dir(self.state.best_step)
             if self.state.best_step >= 0 and best.is_dir():
                 write_pointer(self.run.best, best, step=self.state.best_step, val_loss=self.state.best_val)
             else:        # pruned by the interrupted pass after a later best: back when the replay reaches it
-                self.run.best.unlink(missing_ok=True)
+                remove_own(self.run.best)
 
         run_on_main(tidy)
         set_rng_state(rng)
@@ -526,6 +535,7 @@ class _Trainer:
             loader = getattr(self, name, None)
             if loader is not None:
                 loader.close()
+        self.lock.close()
 
 
 def train(stage: Stage, progress: Progress | None = None,

@@ -20,16 +20,18 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from datakit.errors import ConfigError, DatakitError, OutputNotWritableError, TrainingError
-from datakit.outputs import check_apart
+from datakit.errors import ConfigError, DatakitError, OutputNotWritableError, RunFileError, TrainingError
+from datakit.outputs import LOCK_FILE, check_apart, output_lock, write_atomic
+from datakit.runfiles import NAME, Enum, Int, List, Num, Obj, Opt, Str, read_record
 from models import COMBOS, MERGE_KINDS
 from pipelines.cache.config import CacheConfig
 from pipelines.cache.run import run as run_cache
-from datakit.safejson import read_json, write_json_atomic
+from datakit.safejson import write_json_atomic
 from pipelines.common.rundir import RunDir, config_differences, read_metrics
 from pipelines.train.apn import TrainAPNConfig, _uses
 from pipelines.train.apn import run as run_apn
@@ -44,6 +46,13 @@ GRID_TABLE = "grid.md"
 _MUTABLE = ("base.train.workers", "base.train.threads", "base.train.device", "base.train.resume",
             "base.train.overwrite", "base.train.log_every", "base.train.dataset", "base.train.cache_dir")
 _TABLE_METRICS = ("w5_l1", "w10_l1", "w10_epe", "speed_mae", "left.w10_l1", "right.w10_l1")
+#: What the grid's readers rely on: a run's summary.json, and grid.json (its runs' ``dir`` is a plain name inside
+#: the grid, checked again where it is followed: ``datakit.runfiles.inside``).
+SUMMARY = Obj({"steps": Int(0), "epochs": Num(0), "stopped": Str(), "seconds": Num(0), "final": Obj(),
+               "best": Obj(optional={"step": Int(-1), "val_loss": Opt(Num())})})
+GRID_RUN = Obj({"name": NAME, "combo": Enum(COMBOS), "merge": Opt(Str()), "seed": Int(0), "dir": NAME,
+                "status": Str()})
+GRID_RECORD = Obj({"format": Enum((GRID_FORMAT,)), "config": Obj(), "runs": List(GRID_RUN)}, {"caches": Obj()})
 
 
 @dataclass
@@ -157,7 +166,7 @@ def _best_val(run: Path, step: int | None) -> dict[str, Any] | None:
 
 def _finished(run: Path) -> dict[str, Any] | None:
     summary = RunDir(run).summary
-    return read_json(summary, "the run's summary") if summary.exists() else None
+    return read_record(summary, "the run's summary", SUMMARY, RunFileError) if summary.exists() else None
 
 
 def _entry(planned: PlannedRun, root: Path, status: str, error: str | None = None) -> dict[str, Any]:
@@ -203,26 +212,33 @@ class _Grid:
         self.entries: dict[str, dict[str, Any]] = {}
         self.brn_caches: dict[str, dict[str, Any]] = {}     # BRN-only run → its η cache (brn="freeze")
 
-    def prepare(self) -> dict[str, Any]:
-        """The grid directory: new, or (``--resume``) one whose grid.json holds this very grid."""
+    def prepare(self, lock: ExitStack) -> dict[str, Any]:
+        """The grid directory: new, or (``--resume``) one whose grid.json holds this very grid; locked into ``lock``."""
         cfg, root = self.cfg, self.root
-        check_apart(root, {"the dataset": Path(cfg.base.train.dataset)})
+        base = cfg.base
+        inputs = {f"--{n.replace('_', '-')} {getattr(base, n)}": Path(getattr(base, n)) for n in
+                  ("mpn", "dpn", "mpn_cache", "dpn_cache", "init_brn", "freeze_brn", "brn_cache") if getattr(base, n)}
+        check_apart(root, {"the dataset": Path(base.train.dataset), **inputs})
         doc = {"format": GRID_FORMAT, "version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                "config": cfg.to_dict(), "caches": {}, "runs": []}
+        if root.exists() and not root.is_dir():
+            raise OutputNotWritableError(f"--out {root}: is a file, expected the grid's folder")
+        root.mkdir(parents=True, exist_ok=True)
+        lock.enter_context(output_lock(root, "train-apn --grid"))
         path = root / GRID_FILE
-        if path.exists():
-            saved = read_json(path, "the grid record")
+        if path.exists() or path.is_symlink():
+            saved = read_record(path, "the grid record", error=RunFileError)
             if not isinstance(saved, dict) or saved.get("format") != GRID_FORMAT:
                 raise OutputNotWritableError(f"{path}: not a datakit grid record; choose another --out")
+            saved = read_record(path, "the grid record", GRID_RECORD, RunFileError)
             if not cfg.base.train.resume:
                 raise OutputNotWritableError(f"--out {root}: holds a grid; pass --resume to continue it")
             diff = config_differences(saved["config"], doc["config"], _MUTABLE)
             if diff:
                 raise ConfigError(f"{root}: cannot resume the grid with a changed config: " + "; ".join(diff))
             doc["created"] = saved.get("created", doc["created"])
-        elif root.exists() and any(root.iterdir()):
+        elif any(p.name != LOCK_FILE for p in root.iterdir()):
             raise OutputNotWritableError(f"--out {root}: not empty and holds no {GRID_FILE}; choose another --out")
-        root.mkdir(parents=True, exist_ok=True)
         return doc
 
     def caches(self) -> dict[str, Any]:
@@ -247,7 +263,7 @@ class _Grid:
             doc.setdefault("caches", {})["brn"] = dict(sorted(self.brn_caches.items()))
         doc["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         write_json_atomic(self.root / GRID_FILE, doc)
-        (self.root / GRID_TABLE).write_text(format_grid(doc["runs"]) + "\n")
+        write_atomic(self.root / GRID_TABLE, (format_grid(doc["runs"]) + "\n").encode())
 
     def one(self, i: int, planned: PlannedRun) -> str:
         """Train (or resume) one run; returns its status."""
@@ -274,8 +290,12 @@ class _Grid:
         return "done"
 
     def run(self) -> GridSummary:
+        with ExitStack() as lock:       # one writer of the grid at a time; each run locks its own folder too
+            return self._run(lock)
+
+    def _run(self, lock: ExitStack) -> GridSummary:
         t0 = time.perf_counter()
-        doc = self.prepare()
+        doc = self.prepare(lock)
         finished = {p.name for p in self.planned if _finished(self.root / p.name) is not None}
         for p in self.planned:
             self.entries[p.name] = _entry(p, self.root, "done" if p.name in finished else "planned")

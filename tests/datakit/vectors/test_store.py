@@ -481,14 +481,15 @@ def test_damaged_files_and_edited_manifest_are_refused(ds: Path) -> None:
     data = bytearray(path.read_bytes())
     data[-1] ^= 0xFF                                                    # same size, other bytes
     path.write_bytes(bytes(data))
-    store = VectorStore(writer.cache_dir, writer.components)           # sizes match: opening stays cheap
     with pytest.raises(CacheCorruptError, match="train-000000.latent_t.npy: sha256 .* differs from manifest.json"):
-        store.verify_files()
+        VectorStore(writer.cache_dir, writer.components)               # sizes match: opening re-hashes anyway
     with pytest.raises(CacheCorruptError, match="train-000000.latent_t.npy: differs from the record written with it"):
         VectorWriter(ds, writer.components, FIELDS, name="mpn", fsync=False).write_manifest(rehash=True)
+    data[-1] ^= 0xFF
+    path.write_bytes(bytes(data))                                       # back as cached
     keys = writer.cache_dir / "train-000003.keys.json"
     keys.write_text(keys.read_text().replace("ep2_000001", "ep2_00000X"))
-    with pytest.raises(CacheCorruptError, match="train-000003.keys.json: sha256 differs from manifest.json"):
+    with pytest.raises(CacheCorruptError, match="train-000003.keys.json: sha256 .*differs from manifest.json"):
         VectorStore(writer.cache_dir, writer.components)
     m = json.loads((writer.cache_dir / MANIFEST_FILE).read_text())
     m["components"]["weights"] = "0" * 64

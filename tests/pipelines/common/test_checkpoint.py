@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
 from pathlib import Path
 
@@ -102,10 +103,15 @@ def test_errors_name_the_file_and_what_is_wrong(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="sha256 differs"):
         load_network(run.root, "latest")
     meta = json.loads((folder / "meta.json").read_text())
-    meta["files"].pop(MODEL_FILE)                                 # no record to check against: torch.load fails
-    (folder / "meta.json").write_text(json.dumps(meta))
+    meta["files"][MODEL_FILE]["bytes"] = len(data) // 2           # record and file agree, the bytes do not load
     model_pt.write_bytes(data[: len(data) // 2])
+    meta["files"][MODEL_FILE]["sha256"] = hashlib.sha256(model_pt.read_bytes()).hexdigest()
+    (folder / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="not a loadable checkpoint"):
+        load_network(run.root, "latest")
+    meta["files"].pop(MODEL_FILE)                                 # no record: not read at all (its size unbounded)
+    (folder / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=r"model\.pt: not listed in meta\.json"):
         load_network(run.root, "latest")
 
 
