@@ -1,11 +1,14 @@
 """Image bytes as logged: decoding (to RGB, gray or segmentation tags) and the checks ingest and verify share.
 
 Every stage that turns JPEG/PNG bytes into arrays goes through this module, so an image is judged
-the same way at ingest (:func:`check_image`), in ``datakit verify`` and in the loader.
+the same way at ingest (:func:`check_image`), in ``datakit verify`` and in the loader; an image *file* a
+command reads (a report's ``topdown.png``, ``curves.png``) comes through :func:`read_image_file`, within the
+ingest's bounds.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import NamedTuple
 
 import cv2
@@ -13,11 +16,11 @@ import numpy as np
 import simplejpeg
 
 from datakit.imagesize import declared_size, pixels_problem
-from datakit.limits import DEFAULT_LIMITS
+from datakit.limits import DEFAULT_LIMITS, LimitExceeded, Limits, read_bytes_limited
 from datakit.schema import NUM_SEG_CLASSES
 
 __all__ = ["ImageCheck", "check_image", "decode_image", "decode_seg", "decode_gray", "jpeg_reduction",
-           "single_thread_cv"]
+           "single_thread_cv", "read_image_file"]
 
 _CV_THREADS_SET = False
 
@@ -119,6 +122,23 @@ def check_image(data: bytes, ext: str, member: str, size: tuple[int, int] | None
             problems.append(f"segmentation ids must be in 0..{NUM_SEG_CLASSES - 1} (CARLA tags), "
                             f"got {', '.join(str(int(b)) for b in bad[:5])}{' ...' if len(bad) > 5 else ''}")
     return ImageCheck(problems, (arr.shape[1], arr.shape[0]), arr)
+
+
+def read_image_file(path: Path | str, limits: Limits = DEFAULT_LIMITS) -> bytes:
+    """An image file's bytes, refused before they are decoded unless it is a regular file within
+    ``limits.max_member_bytes`` whose header declares at most ``limits.max_image_pixels`` (issue 20 §3: a 2.6 MB
+    PNG may declare 30000×30000 px, 2.7 GB decoded).
+
+    Raises:
+        LimitExceeded: too large, no readable image header, or too many pixels declared (the message names the file
+            and the limit).
+        OSError: missing, unreadable, or not a regular file (a FIFO is refused, not waited on).
+    """
+    data = read_bytes_limited(Path(path), limits.max_member_bytes, str(path))
+    problem = pixels_problem(declared_size(data), len(data), limits.max_image_pixels)
+    if problem is not None:
+        raise LimitExceeded(f"{path}: {problem}")
+    return data
 
 
 def _corrupt(complaint: str) -> bool:

@@ -169,9 +169,14 @@ def show(
     key: Annotated[str, typer.Option("--key", "-k", help="Sample key {episode}_{frame:06d}.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output image (.png).")] = Path("frame.png"),
 ) -> None:
-    """Render one frame: four cameras, segmentation overlay, projected waypoints, command/light/lead/speed."""
-    from datakit.store.show import show_frame
+    """Render one frame: four cameras, segmentation overlay, projected waypoints, command/light/lead/speed.
 
+    What ``datakit verify`` would say about the frame and its shard is printed first, one warning per line."""
+    from datakit.store.show import check_sample, show_frame
+
+    for problem in run_command(check_sample, dataset, key):
+        typer.echo(f"warning: {problem} (what `datakit verify {dataset}` reports; the frame shown is damaged)",
+                   err=True)
     width, height = run_command(show_frame, dataset, key, out)
     typer.echo(f"wrote {out} ({width}x{height})")
 

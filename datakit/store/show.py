@@ -12,13 +12,18 @@ so the rendering is ``(2·H, 3·W, 3)`` BGR. The two target waypoints (ego frame
 plane z = 0) are projected into the front view with a pinhole model built from the front camera's
 ``width``, ``height``, ``fov`` and ``mount`` in the episode metadata (``index.json: episodes``);
 when the dataset carries no camera metadata the default in :data:`DEFAULT_FRONT_CAMERA` is used and
-the text panel says so (``docs/targets.md``).
+the text panel says so (``docs/targets.md``). :func:`check_sample` says what ``datakit verify`` would say about
+the sample shown — its images judged by ingest's own check, its shard against ``index.json`` — so a damaged
+frame (a flipped bit that OpenCV decodes through) is never shown without a word (issue 20 §2).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
+import stat
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -32,11 +37,13 @@ from datakit.errors import MissingKeyError, OutputNotWritableError, ShardCorrupt
 from datakit.schema import BRANCHES, CAMERAS, JSON_MEMBER, NUM_SEG_CLASSES, SEG_MEMBER, F, S, T, parse_sample_key
 from datakit.imagesize import declared_size, pixels_problem
 from datakit.limits import DEFAULT_LIMITS
+from datakit.media import check_image
+from datakit.outputs import write_atomic
 from datakit.store.shards import ShardFile
 from datakit.schema import COMMAND_NAMES, LEAD_CLASS_NAMES
 
 __all__ = ["CARLA_PALETTE", "DEFAULT_FRONT_CAMERA", "load_sample", "project_ground_points",
-           "render_sample", "show_frame"]
+           "render_sample", "show_frame", "check_sample"]
 
 # CARLA's semantic-segmentation palette (CityScapes colours), tag → RGB, tags 0..22.
 CARLA_PALETTE = np.array([
@@ -295,7 +302,46 @@ def show_frame(dataset: Path | str, key: str, out: Path | str) -> tuple[int, int
             ok = False
         if not ok:
             raise OutputNotWritableError(f"{out}: cannot encode an image with extension {out.suffix!r}; use .png")
-        out.write_bytes(buf.tobytes())
+        write_atomic(out, buf.tobytes())           # replaces the name: never written through a link
+    except OutputNotWritableError:
+        raise
     except OSError as e:
         raise OutputNotWritableError(f"{out}: cannot write the rendering ({e})") from e
     return img.shape[1], img.shape[0]
+
+
+def check_sample(dataset: Path | str, key: str) -> list[str]:
+    """What ``datakit verify`` would say about the sample ``key`` and its shard (empty when nothing).
+
+    Each image member is judged by ingest's check (:func:`datakit.media.check_image`: magic bytes,
+    truncation, undecodable or corrupt data, channels, tag range), and the sample's shard is hashed against
+    its ``index.json`` entry (size, sha256) — a flipped bit that every decoder reads through still changes it.
+
+    Raises:
+        MissingKeyError, ShardCorruptError: as :func:`load_sample`.
+    """
+    root = Path(dataset)
+    members, index = load_sample(root, key)
+    problems = []
+    for suffix, data in members.items():
+        member, _, ext = suffix.partition(".")
+        if ext.lower() in ("jpg", "jpeg", "png"):
+            problems += [f"{key}.{suffix}: {p}" for p in check_image(bytes(data), ext.lower(), member, None).problems]
+    frames = load_frames(root)
+    row = pc.index(frames.column(Col.KEY), key).as_py()
+    shard = str(frames.column(Col.SHARD)[row].as_py())
+    entry = next((e for e in index["shards"] if e["path"] == shard or Path(e["path"]).name == Path(shard).name), None)
+    if entry is not None:
+        sha, size = hashlib.sha256(), 0
+        fd = os.open(root / entry["path"], os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+        with os.fdopen(fd, "rb") as f:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                return [*problems, f"{entry['path']}: not a regular file"]
+            while chunk := f.read(1 << 20):
+                sha.update(chunk)
+                size += len(chunk)
+        if size != entry.get("bytes"):
+            problems.append(f"{entry['path']}: size is {size:,} bytes, index.json says {entry.get('bytes')!r}")
+        if sha.hexdigest() != entry.get("sha256"):
+            problems.append(f"{entry['path']}: sha256 is {sha.hexdigest()}, index.json says {entry.get('sha256')!r}")
+    return problems

@@ -2,18 +2,19 @@
 step) and the per-validation sample grids of ``samples/``.
 
 ``curves.png`` is drawn from ``metrics.jsonl`` alone (the figure is a pure function of the log), with matplotlib's Agg
-canvas and no pyplot state, written through a temporary file and a rename.
+canvas and no pyplot state, written through ``datakit.outputs.atomic_path`` (a temporary file and a rename: a
+link planted at either name is replaced, never written through).
 """
 
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Any, Sequence
 
 import torch
 
+from datakit.outputs import atomic_path
 from pipelines.common.rundir import read_metrics
 
 __all__ = ["draw_curves", "draw_grid"]
@@ -82,10 +83,8 @@ def draw_curves(metrics: Path, out: Path, panels: Sequence[tuple[str, ...]] = ()
             ax.legend(fontsize=8)
     if title:
         fig.suptitle(title)
-    tmp = out.with_name(f"{out.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
+    with atomic_path(Path(out), fsync=False) as tmp, open(tmp, "r+b") as f:
         fig.savefig(f, format="png")
-    os.replace(tmp, out)
     return out
 
 
@@ -114,8 +113,6 @@ def draw_grid(out: Path, columns: Sequence[tuple[str, torch.Tensor, str, float]]
         ax.set_title(label, fontsize=8)
     fig.suptitle(title, fontsize=8)
     out = Path(out)
-    tmp = out.with_name(f"{out.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
+    with atomic_path(out, fsync=False) as tmp, open(tmp, "r+b") as f:
         fig.savefig(f, format="png")
-    os.replace(tmp, out)
     return out

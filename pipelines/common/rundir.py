@@ -38,14 +38,14 @@ from datakit.errors import CheckpointError, ConfigError, InputNotFoundError, Out
 from datakit.limits import DEFAULT_LIMITS, LimitExceeded, read_bytes_limited
 from datakit.outputs import (LOCK_FILE, append_bytes, check_apart, is_link, output_lock, refuse_foreign,
                              remove_own, write_atomic)
-from datakit.runfiles import Enum, Int, List, Obj, Str, check, read_lines, read_record
+from datakit.runfiles import Enum, Int, List, Num, Obj, Opt, Str, check, read_lines, read_record
 from datakit.safejson import write_json_atomic
 from datakit.store.index import INDEX_FILE
 from datakit.store.source import DatasetSource
 
 __all__ = ["RUN_FORMAT", "RunDir", "dataset_identity", "package_identity", "read_run_config", "RUN_CONFIG",
            "prepare_run_dir", "config_differences", "flatten", "MetricsLog", "read_metrics", "STEP_DIR", "EVAL_JSON",
-           "MODEL_FILE", "TRAINER_FILE", "META_FILE", "METRICS_LINE", "MAX_SIDE_PX", "MAX_WINDOW"]
+           "MODEL_FILE", "TRAINER_FILE", "META_FILE", "METRICS_LINE", "SUMMARY", "MAX_SIDE_PX", "MAX_WINDOW"]
 
 RUN_FORMAT = "datakit-run"                 # config.json marker: this directory is a datakit run
 STEP_DIR = re.compile(r"^step-\d{7}$")     # checkpoints/step-NNNNNNN
@@ -74,6 +74,10 @@ RUN_CONFIG = Obj({"format": Enum((RUN_FORMAT,)), "stage": Str(nonempty=True),
 _RESUMABLE = Obj({"run_id": Str(nonempty=True), "world_size": Int(1), "dataset": Obj({"index_sha256": Str()})})
 #: What every ``metrics.jsonl`` line must be: the readers select by split and step.
 METRICS_LINE = Obj({"split": Enum(("train", "val")), "step": Int(0)})
+#: What the readers of a run's ``summary.json`` rely on (the grid, the report).
+SUMMARY = Obj({"steps": Int(0), "epochs": Num(0), "stopped": Str(), "seconds": Num(0),
+               "final": Obj(optional={"step": Int(-1), "val": Opt(Obj())}),
+               "best": Obj(optional={"step": Int(-1), "val_loss": Opt(Num())})})
 # what the analysis commands write into a run: evaluate RUN --split S → eval-S.json; ablate → ablation-S.{json,txt,png}
 EVAL_JSON = re.compile(r"^(eval-[A-Za-z0-9_-]+\.json|ablation-[A-Za-z0-9_-]+\.(json|txt|png))$")
 

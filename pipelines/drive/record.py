@@ -19,6 +19,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import cv2
 import numpy as np
 
+from datakit.outputs import write_atomic
 from datakit.schema import COMMAND_NAMES
 from datakit.store.show import project_ground_points
 from datakit.synth import Town
@@ -157,4 +158,4 @@ def write_topdown(path: Path, town: Town, route_xy: np.ndarray, path_xy: Sequenc
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise OSError(f"{path}: OpenCV could not encode the top-down picture")
-    Path(path).write_bytes(buf.tobytes())
+    write_atomic(Path(path), buf.tobytes())

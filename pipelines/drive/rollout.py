@@ -24,7 +24,6 @@ killed drive leaves no half route under its final name (and a resumed one skips 
 from __future__ import annotations
 
 import os
-import shutil
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -33,6 +32,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 
+from datakit.outputs import remove_own
 from datakit.synth import Control, Renderer, Scenario, World, is_terminal, weather_named
 from datakit.synth.render import CameraSpec
 from datakit.synth.scenario import town_by_name
@@ -205,8 +205,7 @@ def _events_of(run: _Run) -> list[Event]:
 def _start(job: RouteJob, driver: Driver, slot: int, rules: EndRules, record: RecordConfig | None) -> _Run:
     sc = job.scenario
     tmp = job.out.parent / f".{job.out.name}.partial"
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    remove_own(tmp)                    # an earlier pass's leftover (a link there is left alone, and mkdir fails)
     tmp.mkdir(parents=True)
     world = sc.world()
     renderer = None
@@ -246,8 +245,7 @@ def _finish(run: _Run, driver: Driver, end: str, failure: str | None, record: Re
                                                   "route_length_m": sc.route_length_m,
                                                   "route_completion": round(w.completion, 6)})
     write_route_record(run.tmp / ROUTE_FILE, record_)
-    if job.out.exists():               # an unfinished directory of an earlier pass (no route.json): replace it
-        shutil.rmtree(job.out)
+    remove_own(job.out)                # an unfinished directory of an earlier pass (no route.json): replace it
     os.replace(run.tmp, job.out)
     return RouteResult(out=job.out, end=end, steps=w.frame, seconds=time.perf_counter() - run.started,
                        completion=w.completion)

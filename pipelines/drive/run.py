@@ -17,23 +17,28 @@ OUT/                             default RUN/drive-<town>-s<seed>/
   results.json                   the aggregate table (penalty-table version, bootstrap), every run's metrics
 ```
 Re-running with the same routes skips finished route directories (resume at route granularity); another
-policy driven into the same ``--out`` is added to the plan and reuses the baselines already there.
+policy driven into the same ``--out`` is added to the plan and reuses the baselines already there. One drive
+writes a folder at a time (``datakit.outputs.output_lock``); ``drive.json`` is read back checked
+(``datakit.runfiles``: its driver names are plain folder names of OUT); ``--overwrite`` deletes only the files
+and route directories a drive writes, and a symbolic link anywhere in OUT stops the drive before anything is
+written (no route is ever written, nor anything deleted, through a link).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import multiprocessing as mp
 import queue
 import time
 import traceback
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
-from datakit.errors import ConfigError, OutputNotWritableError, WorkerCrashError
-from datakit.outputs import check_apart, refuse_foreign
+from datakit.errors import ConfigError, OutputNotWritableError, RunFileError, WorkerCrashError
+from datakit.outputs import LOCK_FILE, check_apart, is_link, output_lock, refuse_foreign, remove_own, write_failures
+from datakit.runfiles import NAME, Enum, Map, Obj, inside, read_record
 from datakit.synth import EVAL_TOWN_NAME, EVAL_WEATHER, EvalScenarioConfig, Scenario, eval_scenarios
 from datakit.safejson import write_json_atomic
 from pipelines.drive.agent import MAX_SPEED_MPS, PRECISIONS, AgentConfig
@@ -52,6 +57,8 @@ DRIVE_FILE = "drive.json"
 RESULTS_FILE = "results.json"
 DRIVE_FORMAT = "datakit-drive"
 TOWN_ALIASES = {"eval": EVAL_TOWN_NAME}    # --town eval = the held-out layout
+#: What a later drive into the same folder relies on in drive.json (driver names: folders of OUT).
+DRIVE_RECORD = Obj({"format": Enum((DRIVE_FORMAT,)), "scenarios": Obj(), "drivers": Map(Obj(), key=NAME)})
 
 
 @dataclass
@@ -203,16 +210,22 @@ def _check_out(out: Path, cfg: DriveConfig, policy: Policy) -> None:
 
 
 def _own_entries(out: Path, drivers: Sequence[str]) -> tuple[list[Path], list[Path]]:
-    """(files and route directories a drive wrote here, anything else) — what an overwrite may delete."""
+    """(files and route directories a drive wrote here, anything else) — what an overwrite may delete. A
+    symbolic link is never a drive's, wherever it is."""
     own, foreign = [], []
     for p in out.iterdir():
-        if p.is_file() and p.name in (DRIVE_FILE, PLAN_FILE, RESULTS_FILE):
+        if p.name == LOCK_FILE:
+            continue
+        if is_link(p):
+            foreign.append(p)
+        elif p.is_file() and p.name in (DRIVE_FILE, PLAN_FILE, RESULTS_FILE):
             own.append(p)
         elif p.is_dir() and p.name in drivers:
             for r in p.iterdir():
                 name = r.name[1:-len(".partial")] if r.name.startswith(".") and r.name.endswith(".partial") else r.name
-                files = list(r.iterdir()) if r.is_dir() else []
-                if r.is_dir() and name.startswith("r") and all(f.is_file() and f.name in ROUTE_FILES for f in files):
+                files = list(r.iterdir()) if r.is_dir() and not is_link(r) else []
+                if not is_link(r) and r.is_dir() and name.startswith("r") and \
+                        all(f.is_file() and not is_link(f) and f.name in ROUTE_FILES for f in files):
                     own.append(r)
                 else:
                     foreign.append(r)
@@ -221,39 +234,54 @@ def _own_entries(out: Path, drivers: Sequence[str]) -> tuple[list[Path], list[Pa
     return own, foreign
 
 
-def _prepare_out(out: Path, cfg: DriveConfig, doc: dict[str, Any], drivers: Mapping[str, dict[str, Any]]) -> dict:
-    """Create or reuse OUT; returns the drive.json to write (earlier drivers kept when the routes agree)."""
-    import shutil
+def _links(out: Path) -> list[Path]:
+    """The symbolic links in OUT and in its driver folders (a drive writes and deletes through none of them)."""
+    found = []
+    for p in out.iterdir():
+        if is_link(p):
+            found.append(p)
+        elif p.is_dir():
+            found += [r for r in p.iterdir() if is_link(r)]
+    return found
 
+
+def _prepare_out(out: Path, cfg: DriveConfig, doc: dict[str, Any], drivers: Mapping[str, dict[str, Any]]) -> dict:
+    """Reuse (or start) OUT, which the caller has created and locked; returns the drive.json to write (earlier
+    drivers kept when the routes agree)."""
     previous: dict[str, Any] = {}
-    if out.exists() and not out.is_dir():
-        raise OutputNotWritableError(f"--out {out}: is a file, expected a folder")
-    if out.is_dir() and any(out.iterdir()):
+    if any(p.name != LOCK_FILE for p in out.iterdir()):
         marker = out / DRIVE_FILE
-        saved = json.loads(marker.read_text()) if marker.is_file() else None
+        saved = None
+        if marker.is_file() and not is_link(marker):
+            saved = read_record(marker, "the drive's record", error=RunFileError)
+            if isinstance(saved, dict) and saved.get("format") == DRIVE_FORMAT:
+                saved = read_record(marker, "the drive's record", DRIVE_RECORD, RunFileError)
         if not isinstance(saved, dict) or saved.get("format") != DRIVE_FORMAT:
-            refuse_foreign(out, list(out.iterdir()), f"write a drive into {out} (no {DRIVE_FILE} of an earlier drive)")
-        own, foreign = _own_entries(out, list(saved.get("drivers", {})))
+            refuse_foreign(out, [p for p in out.iterdir() if p.name != LOCK_FILE],
+                           f"write a drive into {out} (no {DRIVE_FILE} of an earlier drive)")
+        refuse_foreign(out, _links(out), "drive into a folder holding symbolic links (a drive writes and deletes "
+                                         "through no link)")
+        own, foreign = _own_entries(out, list(saved["drivers"]))
         if cfg.overwrite:
             refuse_foreign(out, foreign, "overwrite the earlier drive")
             for p in own:
-                shutil.rmtree(p) if p.is_dir() else p.unlink()
-            for name in saved.get("drivers", {}):
-                if (out / name).is_dir() and not any((out / name).iterdir()):
-                    (out / name).rmdir()
+                remove_own(p)
+            for name in saved["drivers"]:
+                folder = inside(out, name, f"{out / DRIVE_FILE}: drivers", RunFileError)
+                if folder.is_dir() and not is_link(folder) and not any(folder.iterdir()):
+                    folder.rmdir()
         else:
-            if saved.get("scenarios") != doc:
+            if saved["scenarios"] != doc:
                 raise ConfigError(f"--out {out}: holds a drive of other routes or end rules (seed, town, routes, "
                                   f"traffic, fps, max frames or blocked time differ); choose another --out or "
                                   f"pass --overwrite")
-            previous = dict(saved.get("drivers", {}))
+            previous = dict(saved["drivers"])
             for name, settings in drivers.items():
                 if name in previous and previous[name] != settings:
                     diff = sorted(k for k in set(settings) | set(previous[name])
                                   if settings.get(k) != previous[name].get(k))
                     raise ConfigError(f"--out {out}: {name!r} was driven there with other settings "
                                       f"({', '.join(diff)}); choose another --name or --out, or pass --overwrite")
-    out.mkdir(parents=True, exist_ok=True)
     return {"format": DRIVE_FORMAT, "version": 1, "scenarios": doc, "drivers": {**previous, **drivers}}
 
 
@@ -437,7 +465,10 @@ def run(cfg: DriveConfig, progress: Callable[..., None] | None = None) -> DriveS
         ConfigError: bad options, a policy without a speed head and no ``--target-speed``, a town that cannot
             place the requested actors, an ``--out`` that overlaps the run or the dataset or holds a drive of
             other routes.
-        OutputNotWritableError: ``--out`` holds files a drive did not write.
+        OutputNotWritableError: ``--out`` holds files a drive did not write, or a symbolic link; writing failed
+            (disk full: the message says what ingest says).
+        RunLockedError: another drive writes ``--out``.
+        RunFileError: a damaged ``drive.json``.
         WorkerCrashError: a worker process died (finished routes are kept; rerun to resume).
     """
     policy = load_policy(cfg.run, cfg.checkpoint, cfg.dataset or None, cfg.name or None)
@@ -454,6 +485,20 @@ def run(cfg: DriveConfig, progress: Callable[..., None] | None = None) -> DriveS
                      end_on_route_deviation=cfg.end_on_route_deviation, max_frames=cfg.max_frames)
     out = cfg.out_dir()
     _check_out(out, cfg, policy)
+    if out.exists() and not out.is_dir():
+        raise OutputNotWritableError(f"--out {out}: is a file, expected a folder")
+    with ExitStack() as stack:
+        with write_failures(out, "the drive's folder", "fix the output and run again"):
+            out.mkdir(parents=True, exist_ok=True)
+        stack.enter_context(output_lock(out, "drive"))          # a second drive into OUT is refused
+        stack.enter_context(write_failures(out, "the drive", "rerun the same command: finished routes are kept"))
+        return _drive(cfg, out, policy, scenarios, specs, drivers, rules, progress)
+
+
+def _drive(cfg: DriveConfig, out: Path, policy: Policy, scenarios: Sequence[Scenario],
+           specs: Mapping[str, _DriverSpec], drivers: Mapping[str, dict[str, Any]], rules: EndRules,
+           progress: Callable[..., None] | None) -> DriveSummary:
+    """The locked part of :func:`run`: OUT's records first, then every pending route, then the results."""
     drive_doc = _prepare_out(out, cfg, _scenario_doc(cfg, scenarios, rules), drivers)
     write_json_atomic(out / DRIVE_FILE, {**drive_doc, "config": cfg.to_dict()})
     _write_plan(out, drive_doc, scenarios, cfg.seed)

@@ -35,19 +35,26 @@ from torch import nn
 
 from datakit.errors import CheckpointError, ConfigError, InputNotFoundError
 from datakit.ingest.targets import TargetsConfig
+from datakit.limits import DEFAULT_LIMITS, LimitExceeded, read_bytes_limited
 from datakit.load import Preprocess
-from datakit.safejson import read_json
+from datakit.runfiles import Int, Num, Obj, check
 from datakit.store.index import INDEX_FILE, load_index
 from pipelines.common.adapter import gray
 from pipelines.common.checkpoint import load_network, read_pointer
 from pipelines.common.device import resolve_device
-from pipelines.common.rundir import RUN_FORMAT, RunDir
+from pipelines.common.rundir import MAX_SIDE_PX, RunDir, read_run_config
 from pipelines.policy.camera import FRONT, FrontCamera
 from pipelines.scoring.routelog import BASELINE_POLICIES
 
 __all__ = ["POLICY_NETWORK", "Policy", "load_policy", "dataset_inputs"]
 
 POLICY_NETWORK = "ensemble"   # models.NETWORKS name of a trained policy (train-apn's checkpoints)
+#: The recorded inputs the closed loop renders and steps by, bounded (issue 20 §3): a camera of at most the
+#: ingest's pixels, a frame period the simulation can step (s).
+INPUTS = Obj({"camera": Obj({"width": Int(1, MAX_SIDE_PX), "height": Int(1, MAX_SIDE_PX)},
+                            {"fov": Num(1.0, 179.0), "mount": Obj(optional={k: Num(-1e3, 1e3) for k in
+                                                                           ("x", "y", "z", "roll", "pitch", "yaw")})}),
+               "dt": Num(1e-3, 10.0), "targets": Obj()})
 
 
 @dataclass
@@ -140,9 +147,19 @@ def _find_dataset(dataset: Path, run: Path, want_sha: str | None) -> Path:
     for base in list(run.resolve().parents)[:4]:
         candidate = base / dataset
         index = candidate / INDEX_FILE
-        if index.is_file() and hashlib.sha256(index.read_bytes()).hexdigest() == want_sha:
+        if index.is_file() and _sha256(index) == want_sha:
             return candidate
     return dataset
+
+
+def _sha256(index: Path) -> str:
+    """sha256 of a dataset's ``index.json`` read within the JSON bound (a FIFO is refused, not waited on)."""
+    try:
+        return hashlib.sha256(read_bytes_limited(index, DEFAULT_LIMITS.max_json_bytes, str(index),
+                                                 "max_json_bytes")).hexdigest()
+    except (OSError, LimitExceeded) as e:
+        raise InputNotFoundError(f"{index}: cannot be read ({getattr(e, 'strerror', None) or e}); not a processed "
+                                 f"dataset") from e
 
 
 def _inputs_from_dataset(dataset: str, want_sha: str | None, run: Path) -> tuple[dict[str, Any], str]:
@@ -152,13 +169,14 @@ def _inputs_from_dataset(dataset: str, want_sha: str | None, run: Path) -> tuple
     if not path.exists():
         raise InputNotFoundError(f"{path}: the run's training dataset is not there ({run}/config.json names it); "
                                  f"pass --dataset DIR where it lives now")
-    if want_sha and hashlib.sha256(path.read_bytes()).hexdigest() != want_sha:
+    if want_sha and _sha256(path) != want_sha:
         raise ConfigError(f"{path}: not the dataset the run was trained on (index.json sha256 differs from "
                           f"{run}/config.json's {want_sha[:16]}…); point --dataset at that dataset")
     return dataset_inputs(load_index(root), path), str(root)
 
 
 def _read_inputs(doc: Mapping[str, Any], where: Path | str) -> tuple[FrontCamera, TargetsConfig, float]:
+    check(doc, INPUTS, f"{where}: config.sources.inputs", ConfigError)
     try:
         camera = FrontCamera.from_dict(doc["camera"])
         targets = TargetsConfig(**doc["targets"])
@@ -226,9 +244,7 @@ def load_policy(run_dir: Path | str, which: str = "best", dataset: str | None = 
     run = Path(run_dir)
     net_name, net, stage = load_network(run, which)
     where = RunDir(run).config
-    doc = read_json(where, "the run's config")
-    if not isinstance(doc, dict) or doc.get("format") != RUN_FORMAT:
-        raise CheckpointError(f"{where}: not a datakit run's config")
+    doc = read_run_config(RunDir(run))
     if net_name != POLICY_NETWORK:
         raise CheckpointError(f"{run}: a {doc.get('stage', '?')} run holding a trained {net_name}, not a policy: "
                               f"give a train-apn run (an {POLICY_NETWORK} with its trained APN)")

@@ -1,7 +1,9 @@
 """Figures inlined in the report: matplotlib (Agg, no pyplot state) and image arrays, as PNG ``data:`` URIs.
 
 Output is a function of the inputs: fixed style settings (not the user's matplotlibrc), no ``Software``
-or date metadata in the PNG, images encoded by OpenCV with fixed parameters.
+or date metadata in the PNG, images encoded by OpenCV with fixed parameters. A picture file under DIR is read
+within the ingest's bounds (:func:`datakit.media.read_image_file`: file size, declared pixels; a FIFO refused);
+one beyond them is named in a note where it would have been, never decoded.
 """
 
 from __future__ import annotations
@@ -9,11 +11,14 @@ from __future__ import annotations
 import base64
 import io
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any, Iterator
 
-from pipelines.report.html import Raw, esc
+from datakit.media import read_image_file
+from pipelines.report.config import ReportConfig
+from pipelines.report.html import Raw, esc, note
 
-__all__ = ["PNG_SIGNATURE", "png_img", "figure", "figure_png", "bgr_png"]
+__all__ = ["PNG_SIGNATURE", "png_img", "png_file", "figure", "figure_png", "bgr_png"]
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -29,6 +34,31 @@ def png_img(png: bytes, alt: Any, cls: str | None = None, width: int | None = No
     uri = "data:image/png;base64," + base64.b64encode(png).decode("ascii")
     extra = (f' class="{esc(cls)}"' if cls else "") + (f' width="{int(width)}"' if width else "")
     return Raw(f'<img src="{uri}" alt="{esc(alt)}"{extra}>')
+
+
+def png_file(path: Path, alt: Any, cfg: ReportConfig, cls: str | None = None, max_px: int | None = None) -> Raw:
+    """An ``<img>`` of a PNG file under DIR, read within the ingest's bounds and shrunk to ``max_px`` (longest
+    side) when given; a note naming the file and the reason where it cannot be shown."""
+    try:
+        data = read_image_file(path)
+    except (OSError, ValueError) as e:
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+        return note(f"{cfg.rel(path)}: not shown ({cfg.scrub(reason)})")
+    if not data.startswith(PNG_SIGNATURE):
+        return note(f"{cfg.rel(path)}: not shown (not a PNG file)")
+    return png_img(_shrunk(data, max_px) if max_px else data, alt, cls=cls)
+
+
+def _shrunk(png: bytes, max_px: int) -> bytes:
+    """The picture shrunk to ``max_px`` (area resampling; deterministic bytes): dozens of routes stay light."""
+    import cv2
+    import numpy as np
+
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    if img is None or max(img.shape[:2]) <= max_px:
+        return png
+    k = max_px / max(img.shape[:2])
+    return bgr_png(cv2.resize(img, None, fx=k, fy=k, interpolation=cv2.INTER_AREA))
 
 
 @contextmanager

@@ -12,6 +12,7 @@ from __future__ import annotations
 import html
 import json
 import re
+from html.parser import HTMLParser
 from typing import Any, Iterable, Sequence
 
 __all__ = ["Raw", "esc", "table", "json_script", "details", "note", "heading", "page", "external_references",
@@ -130,22 +131,52 @@ def page(title: str, body: Sequence[tuple[str, str, str]], data: Sequence[str] =
 
 
 _SCHEME = re.compile(r"(?i)\b(?:https?|ftp|wss?)://")
-_TAG = re.compile(r"<[a-zA-Z][^>]*>")            # our own tags: text from the inputs holds no raw "<"
-_ATTR = re.compile(r"""(?i)\s(?:src|href|srcset|action|poster|data|background)\s*=\s*["']?([^"'\s>]*)""")
-_STYLE_BLOCK = re.compile(r"(?is)<style[^>]*>(.*?)</style>|\sstyle\s*=\s*\"([^\"]*)\"")
+_URL_ATTRS = frozenset({"src", "href", "srcset", "action", "poster", "data", "background", "formaction", "cite",
+                        "longdesc", "manifest", "icon", "ping", "xlink:href"})
 _CSS_URL = re.compile(r"(?i)url\(\s*['\"]?([^'\")]*)")
+
+
+class _References(HTMLParser):
+    """Walks the page as a browser parses it: only real attributes of real tags count (the text of an
+    attribute value, e.g. a run folder named ``mpn src=x`` in an ``alt``, is not an attribute)."""
+
+    def __init__(self) -> None:
+        super().__init__(convert_charrefs=True)
+        self.found: list[str] = []
+        self._style = False
+
+    def _css(self, css: str) -> None:
+        self.found += [m.group(0) for m in _CSS_URL.finditer(css) if not m.group(1).startswith("data:")]
+        self.found += ["@import"] * css.lower().count("@import")
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        for name, value in attrs:
+            v = (value or "").strip()
+            if name in _URL_ATTRS and not v.startswith(("data:", "#")):
+                self.found.append(f'{name}="{v}')
+            elif name == "style":
+                self._css(v)
+        self._style = tag == "style"
+
+    def handle_startendtag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        self.handle_starttag(tag, attrs)
+        self._style = False
+
+    def handle_endtag(self, tag: str) -> None:
+        self._style = False
+
+    def handle_data(self, data: str) -> None:
+        if self._style:
+            self._css(data)
 
 
 def external_references(text: str) -> list[str]:
     """Everything in an HTML text that could make a browser fetch something: URLs with a network scheme
     anywhere, tag attributes (``src``, ``href``, …) that are neither ``data:`` nor ``#anchor``, and CSS
-    ``url()`` other than ``data:`` or ``@import`` in styles."""
+    ``url()`` other than ``data:`` or ``@import`` in styles. The tags are parsed as a browser parses them
+    (:class:`html.parser.HTMLParser`), so text inside an attribute's value is never taken for an attribute."""
     found = [m.group(0) for m in _SCHEME.finditer(text)]
-    for tag in _TAG.finditer(text):
-        found += [m.group(0).strip() for m in _ATTR.finditer(tag.group(0))
-                  if not m.group(1).startswith(("data:", "#"))]
-    for block in _STYLE_BLOCK.finditer(text):
-        css = block.group(1) or block.group(2) or ""
-        found += [m.group(0) for m in _CSS_URL.finditer(css) if not m.group(1).startswith("data:")]
-        found += ["@import"] * css.lower().count("@import")
-    return found
+    parser = _References()
+    parser.feed(text)
+    parser.close()
+    return found + parser.found

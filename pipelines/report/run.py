@@ -8,12 +8,13 @@ depends on the clock, the path of DIR or directory listing order.
 from __future__ import annotations
 
 import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
 from datakit.errors import ConfigError, InputNotFoundError, OutputNotWritableError
-from datakit.outputs import refuse_foreign
+from datakit.outputs import is_link, refuse_foreign, write_atomic
 from pipelines.report.config import ReportConfig
 from pipelines.report.html import GENERATOR, external_references, json_script, page
 from pipelines.report.section import Fragment, Section
@@ -66,16 +67,27 @@ def render_report(cfg: ReportConfig, sections: Sequence[Section] = SECTIONS) -> 
 
 def _check_output(cfg: ReportConfig) -> None:
     # The page may be written inside DIR (a study writes STUDY/report.html): no section reads an .html file,
-    # and an existing file is replaced only when it is a datakit report; DIR itself is never the output.
+    # and an existing file is replaced only when it is a datakit report (never a link, a FIFO or a folder);
+    # DIR itself is never the output.
     if cfg.out.resolve() == cfg.root.resolve():
         raise ConfigError(f"--out {cfg.out} is DIR itself; give the report's file name, e.g. report.html")
-    if cfg.out.is_dir():
+    if cfg.out.is_dir() and not is_link(cfg.out):
         raise OutputNotWritableError(f"--out {cfg.out} is a folder; give the report's file name, e.g. report.html")
-    if cfg.out.exists():
-        with open(cfg.out, "rb") as f:
-            head = f.read(4096)
-        if f'<meta name="generator" content="{GENERATOR}">'.encode() not in head:
+    if is_link(cfg.out) or cfg.out.exists():
+        if is_link(cfg.out) or f'<meta name="generator" content="{GENERATOR}">'.encode() not in _head(cfg.out):
             refuse_foreign(cfg.out.parent, [cfg.out], f"replace {cfg.out.name} with the report")
+
+
+def _head(path: Path, size: int = 4096) -> bytes:
+    """The first bytes of a regular file (empty for anything else: a FIFO is not waited on)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOFOLLOW", 0))
+    except OSError:
+        return b""
+    try:
+        return os.read(fd, size) if stat.S_ISREG(os.fstat(fd).st_mode) else b""
+    finally:
+        os.close(fd)
 
 
 def run(cfg: ReportConfig) -> ReportSummary:
@@ -90,20 +102,21 @@ def run(cfg: ReportConfig) -> ReportSummary:
     Raises:
         InputNotFoundError: DIR is missing or holds nothing any section reads.
         ConfigError: the output lies inside DIR (or is DIR).
-        OutputNotWritableError: the output exists and is not a datakit report, or cannot be written.
+        OutputNotWritableError: the output exists and is not a datakit report (a link is not), or cannot be written.
         RouteLogError: a route log is malformed (no run is skipped).
+        RunFileError: a run file a section reads is damaged (one line naming the file and the field).
     """
     if not cfg.root.is_dir():
         raise InputNotFoundError(f"{cfg.root}: not a folder; give a dataset, run, evaluation or study folder")
     _check_output(cfg)
     text, names = render_report(cfg)
     data = text.encode("utf-8")
-    tmp = cfg.out.with_name(cfg.out.name + ".partial")
     try:
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_bytes(data)
-        os.replace(tmp, cfg.out)
+        write_atomic(cfg.out, data)              # replaces the name: never written through a link
+    except OutputNotWritableError:
+        raise
     except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise OutputNotWritableError(f"{cfg.out}: cannot write the report ({e})") from e
+        raise OutputNotWritableError(f"{cfg.out}: writing the report failed ({e.strerror or e}); free space or fix "
+                                     f"the output, then run again") from e
     return ReportSummary(out=cfg.out, sections=names, bytes=len(data))

@@ -10,19 +10,23 @@ Layout (``docs/evaluation.md``)::
         topdown.png                  optional: the top-down picture of the route (shown by the report)
 
 Readers validate every field, collect every problem and raise one :class:`~datakit.errors.RouteLogError`
-line naming the file and line (``route_07_s1/events.jsonl:3: kind 'colision' is not one of …``).
+line naming the file and line (``route_07_s1/events.jsonl:3: kind 'colision' is not one of …``). Every file is
+read within the bounds of untrusted input (``datakit.limits``: size, nesting, 64-bit integers; a FIFO or a
+device at a name is refused, not waited on) and written through ``datakit.outputs.write_atomic``.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-from datakit.errors import RouteLogError
+from datakit.errors import InputNotFoundError, RouteLogError
+from datakit.limits import DEFAULT_LIMITS, LimitExceeded, read_bytes_limited
+from datakit.outputs import write_atomic
+from datakit.safejson import JSONDecodeProblem, parse_json, read_json
 from pipelines.common.finddirs import find_dirs_with
 
 __all__ = [
@@ -151,19 +155,20 @@ def read_events(path: Path | str) -> list[Event]:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        data = read_bytes_limited(path, DEFAULT_LIMITS.max_member_bytes, str(path))
+        text = data.decode("utf-8")
     except FileNotFoundError:
         raise RouteLogError(f"{path}: missing; every route writes its event log, empty when nothing happened") from None
-    except (OSError, UnicodeDecodeError) as e:
+    except (OSError, UnicodeDecodeError, LimitExceeded) as e:
         raise RouteLogError(f"{path}: unreadable ({e})") from e
     events, problems = [], []
     for n, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         try:
-            obj = json.loads(line)
-        except ValueError as e:
-            problems.append(f"line {n}: not valid JSON ({e})")
+            obj = parse_json(line, f"line {n}")          # bounded; NaN parses, the validator names it
+        except JSONDecodeProblem as e:
+            problems.append(str(e))
             continue
         event, bad = parse_event(obj)
         problems += [f"line {n}: {p}" for p in bad]
@@ -176,10 +181,8 @@ def read_events(path: Path | str) -> list[Event]:
 
 def write_events(path: Path | str, events: Iterable[Event]) -> None:
     """Write an ``events.jsonl`` (one compact JSON object per line), atomically."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text("".join(json.dumps(e.to_dict(), separators=(",", ":"), allow_nan=False) + "\n" for e in events))
-    os.replace(tmp, path)
+    text = "".join(json.dumps(e.to_dict(), separators=(",", ":"), allow_nan=False) + "\n" for e in events)
+    write_atomic(Path(path), text.encode("utf-8"))
 
 
 # ---- route.json -----------------------------------------------------------------------------------
@@ -255,14 +258,10 @@ def parse_route_record(obj: Any) -> tuple[RouteRecord | None, list[str]]:
 
 
 def _load_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
+    try:                      # bounded; NaN parses, the validators name the field that holds it
+        return read_json(path, "a route log", error=RouteLogError, allow_nan=True)
+    except InputNotFoundError:
         raise RouteLogError(f"{path}: missing") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise RouteLogError(f"{path}: unreadable ({e})") from e
-    except ValueError as e:
-        raise RouteLogError(f"{path}: not valid JSON ({e})") from e
 
 
 def read_route_record(path: Path | str) -> RouteRecord:
@@ -281,10 +280,7 @@ def read_route_record(path: Path | str) -> RouteRecord:
 
 def write_route_record(path: Path | str, record: RouteRecord) -> None:
     """Write a ``route.json``, atomically."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(record.to_dict(), indent=1, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    write_atomic(Path(path), (json.dumps(record.to_dict(), indent=1, allow_nan=False) + "\n").encode("utf-8"))
 
 
 # ---- one route directory ------------------------------------------------------------------------

@@ -12,10 +12,12 @@ files (rerun ``results`` after editing nothing gives the same bytes).
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
+from datakit.errors import RunFileError
+from datakit.outputs import write_atomic
+from datakit.runfiles import Obj, read_record
 from datakit.safejson import write_json_atomic
 from pipelines.scoring import BASELINE_POLICIES, PAPER_RESULTS, PLAN_FILE, aggregate, metrics_of_logs, read_plan
 from pipelines.scoring import read_route_logs
@@ -25,6 +27,9 @@ __all__ = ["RESULTS_FORMAT", "RESULTS_FILE", "cell_of", "write_results"]
 RESULTS_FORMAT = "datakit-study-results"
 RESULTS_FILE = "results.json"
 _OPEN_LOOP = ("w5_l1", "w10_l1", "w10_epe", "speed_mae")
+#: What the table reads of a run's ``eval-val.json`` and ``ablation-val.json``.
+EVAL_RECORD = Obj({"metrics": Obj({"all": Obj()})})
+ABLATION_RECORD = Obj({"values": Obj(), "counts": Obj(), "ranking": Obj()})
 
 
 def cell_of(run: dict[str, Any]) -> str:
@@ -40,27 +45,28 @@ def _paper(cell: str) -> dict[str, Any] | None:
     return None
 
 
-def _open_loop(runs: list[dict[str, Any]], root: Path) -> dict[str, dict[str, Any]]:
+def _open_loop(runs: list[dict[str, Any]], dirs: list[Path]) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
-    for r in runs:
+    for r, d in zip(runs, dirs):
         cell = out.setdefault(cell_of(r), {"seeds": {}, "mean": {}})
-        path = root / r["dir"] / "eval-val.json"
-        metrics = json.loads(path.read_text())["metrics"]["all"] if path.exists() else None
+        path = d / "eval-val.json"
+        metrics = read_record(path, "open-loop metrics", EVAL_RECORD, RunFileError)["metrics"]["all"] \
+            if path.exists() else None
         cell["seeds"][str(r["seed"])] = None if metrics is None else {m: metrics.get(m) for m in _OPEN_LOOP}
     for cell in out.values():
         values = [v for v in cell["seeds"].values() if v is not None]
         for m in _OPEN_LOOP:
-            xs = [v[m] for v in values if v.get(m) is not None]
+            xs = [v[m] for v in values if isinstance(v.get(m), (int, float)) and not isinstance(v.get(m), bool)]
             cell["mean"][m] = sum(xs) / len(xs) if xs else None
     return out
 
 
-def _ablation(runs: list[dict[str, Any]], root: Path) -> dict[str, Any]:
+def _ablation(runs: list[dict[str, Any]], dirs: list[Path]) -> dict[str, Any]:
     out = {}
-    for r in runs:
-        path = root / r["dir"] / "ablation-val.json"
+    for r, d in zip(runs, dirs):
+        path = d / "ablation-val.json"
         if path.exists():
-            doc = json.loads(path.read_text())
+            doc = read_record(path, "the ablation table", ABLATION_RECORD, RunFileError)
             out[r["name"]] = {"values": doc["values"], "counts": doc["counts"], "ranking": doc["ranking"]}
     return out
 
@@ -108,16 +114,19 @@ def write_results(study: Path, policies: Path, drive: Path | None) -> str:
 
     Raises:
         RouteLogError: a route log under ``drive`` is malformed (no run is skipped).
+        RunFileError: a damaged ``grid.json``, ``eval-val.json`` or ``ablation-val.json``.
     """
-    grid = json.loads((policies / "grid.json").read_text())
+    from pipelines.train.grid import read_grid
+
+    grid, dirs = read_grid(policies)
     runs = grid["runs"]
     policy_cell = {r["name"]: cell_of(r) for r in runs}
     doc = {"format": RESULTS_FORMAT, "version": 1,
            "runs": [{k: r.get(k) for k in ("name", "combo", "merge", "seed", "status", "dir")} for r in runs],
            "closed_loop": _closed_loop(drive, policy_cell) if drive is not None else None,
-           "open_loop": _open_loop(runs, policies), "ablation": _ablation(runs, policies),
+           "open_loop": _open_loop(runs, dirs), "ablation": _ablation(runs, dirs),
            "paper": [r.to_dict() for r in PAPER_RESULTS]}
     write_json_atomic(study / RESULTS_FILE, doc)
-    (study / "results.md").write_text(_markdown(doc))
+    write_atomic(study / "results.md", _markdown(doc).encode())
     cells = len({cell_of(r) for r in runs})
     return f"{cells} cells × {len({r['seed'] for r in runs})} seeds → {study / RESULTS_FILE}"

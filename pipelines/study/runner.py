@@ -20,20 +20,23 @@ commands a user would type, with the preset's sizes)::
 ``STUDY/study.json`` records the preset and each stage's state. A rerun skips the finished stages and
 resumes the unfinished one with that stage's own resume (ingest's journal, the training core's exact
 resume, the grid, the cache's shards, the drive's route directories); a rerun with another preset or
-other options is refused with the differences.
+other options is refused with the differences. One study writes a folder at a time
+(``datakit.outputs.output_lock``); ``study.json`` and the grid's ``grid.json`` are read back checked
+(``datakit.runfiles``: a run's ``dir`` must be a folder inside the grid); a failed write (a full disk) says
+what ingest says.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from datakit.errors import ConfigError, OutputNotWritableError
-from datakit.outputs import check_apart
+from datakit.errors import ConfigError, OutputNotWritableError, RunFileError
+from datakit.outputs import LOCK_FILE, check_apart, output_lock, write_failures
+from datakit.runfiles import Enum, Obj, read_record
 from pipelines.study.presets import Preset, preset
 
 __all__ = ["STUDY_FORMAT", "STAGES", "StudyConfig", "StudySummary", "run", "SEED0"]
@@ -44,6 +47,9 @@ STAGES: tuple[str, ...] = ("synth", "ingest", "train-mpn", "train-dpn", "grid", 
                            "results", "report")
 SEED0 = 1337                     # the first training seed (the authors'); a study's seeds are SEED0, SEED0 + 1, …
 _RUNTIME = ("workers", "device", "threads", "progress")     # may change between a run and its resume
+#: What a rerun relies on in study.json.
+STUDY_RECORD = Obj({"format": Enum((STUDY_FORMAT,)), "config": Obj(),
+                    "stages": Obj({s: Obj({"status": Enum(("planned", "running", "done"))}) for s in STAGES})})
 
 
 @dataclass
@@ -120,10 +126,11 @@ class _Study:
     def open(self) -> None:
         path = self.root / STUDY_FILE
         now = self.cfg.to_dict()
-        if path.exists():
-            saved = json.loads(path.read_text())
+        if path.exists() or path.is_symlink():
+            saved = read_record(path, "the study record", error=RunFileError)
             if not isinstance(saved, dict) or saved.get("format") != STUDY_FORMAT:
                 raise OutputNotWritableError(f"{path}: not a datakit study record; choose another --out")
+            saved = read_record(path, "the study record", STUDY_RECORD, RunFileError)
             old = {k: v for k, v in saved["config"].items() if k not in _RUNTIME}
             new = {k: v for k, v in now.items() if k not in _RUNTIME}
             diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
@@ -133,10 +140,9 @@ class _Study:
             self.doc = saved
             self.doc["config"] = now
         else:
-            if self.root.exists() and any(self.root.iterdir()):
+            if any(p.name != LOCK_FILE for p in self.root.iterdir()):
                 raise OutputNotWritableError(f"--out {self.root}: not empty and holds no {STUDY_FILE}; choose an "
                                              f"empty or new folder")
-            self.root.mkdir(parents=True, exist_ok=True)
             self.doc = {"format": STUDY_FORMAT, "version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                         "config": now, "stages": {s: {"status": "planned"} for s in STAGES}}
         self.write()
@@ -221,8 +227,9 @@ class _Study:
 
     def policy_runs(self) -> list[Path]:
         """Every planned policy run of the grid, in grid order (failed ones included: they are reported)."""
-        doc = json.loads((self.policies / "grid.json").read_text())
-        return [self.policies / r["dir"] for r in doc["runs"]]
+        from pipelines.train.grid import read_grid
+
+        return read_grid(self.policies)[1]
 
     def evaluate(self) -> str:
         from pipelines.evaluate.openloop import EvaluateConfig, evaluate
@@ -281,6 +288,15 @@ class _Study:
     # ---- the loop --------------------------------------------------------------------------------------
 
     def run(self) -> StudySummary:
+        if self.root.exists() and not self.root.is_dir():
+            raise OutputNotWritableError(f"--out {self.root}: is a file, expected the study folder")
+        with write_failures(self.root, "the study", "fix the output and run again"):
+            self.root.mkdir(parents=True, exist_ok=True)
+        with output_lock(self.root, "study"), \
+                write_failures(self.root, "the study", "rerun the same command: finished stages are kept"):
+            return self._run()
+
+    def _run(self) -> StudySummary:
         t0 = time.perf_counter()
         self.open()
         skipped = [s for s in STAGES if self.doc["stages"][s]["status"] == "done"]
@@ -306,7 +322,9 @@ def run(cfg: StudyConfig, progress: Progress | None = None) -> StudySummary:
 
     Raises:
         ConfigError: bad options, or a study folder that holds a study with other options.
-        OutputNotWritableError: ``--out`` holds files of no study.
+        OutputNotWritableError: ``--out`` holds files of no study; writing failed (disk full: what ingest says).
+        RunLockedError: another study writes ``--out``.
+        RunFileError: a damaged ``study.json`` or ``grid.json``.
         (any stage's own errors, with the stage left "running" in study.json for a rerun to resume)
     """
     return _Study(cfg, progress).run()

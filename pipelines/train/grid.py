@@ -27,17 +27,17 @@ from typing import Any, Callable, Mapping
 
 from datakit.errors import ConfigError, DatakitError, OutputNotWritableError, RunFileError, TrainingError
 from datakit.outputs import LOCK_FILE, check_apart, output_lock, write_atomic
-from datakit.runfiles import NAME, Enum, Int, List, Num, Obj, Opt, Str, read_record
+from datakit.runfiles import NAME, Enum, Int, List, Obj, Opt, Str, inside, read_record
 from models import COMBOS, MERGE_KINDS
 from pipelines.cache.config import CacheConfig
 from pipelines.cache.run import run as run_cache
 from datakit.safejson import write_json_atomic
-from pipelines.common.rundir import RunDir, config_differences, read_metrics
+from pipelines.common.rundir import SUMMARY, RunDir, config_differences, read_metrics
 from pipelines.train.apn import TrainAPNConfig, _uses
 from pipelines.train.apn import run as run_apn
 
 __all__ = ["GRID_FORMAT", "GRID_FILE", "GRID_TABLE", "BRN_MODES", "GridConfig", "GridSummary", "PlannedRun",
-           "plan_runs", "brn_run_name", "format_grid", "run"]
+           "plan_runs", "brn_run_name", "format_grid", "run", "read_grid", "SUMMARY", "GRID_RECORD"]
 
 GRID_FORMAT = "datakit-grid"
 GRID_FILE = "grid.json"
@@ -46,10 +46,8 @@ GRID_TABLE = "grid.md"
 _MUTABLE = ("base.train.workers", "base.train.threads", "base.train.device", "base.train.resume",
             "base.train.overwrite", "base.train.log_every", "base.train.dataset", "base.train.cache_dir")
 _TABLE_METRICS = ("w5_l1", "w10_l1", "w10_epe", "speed_mae", "left.w10_l1", "right.w10_l1")
-#: What the grid's readers rely on: a run's summary.json, and grid.json (its runs' ``dir`` is a plain name inside
-#: the grid, checked again where it is followed: ``datakit.runfiles.inside``).
-SUMMARY = Obj({"steps": Int(0), "epochs": Num(0), "stopped": Str(), "seconds": Num(0), "final": Obj(),
-               "best": Obj(optional={"step": Int(-1), "val_loss": Opt(Num())})})
+#: What grid.json's readers rely on (its runs' ``dir`` is a plain name inside the grid, checked again where it is
+#: followed: ``datakit.runfiles.inside``); a run's summary.json is ``pipelines.common.rundir.SUMMARY``.
 GRID_RUN = Obj({"name": NAME, "combo": Enum(COMBOS), "merge": Opt(Str()), "seed": Int(0), "dir": NAME,
                 "status": Str()})
 GRID_RECORD = Obj({"format": Enum((GRID_FORMAT,)), "config": Obj(), "runs": List(GRID_RUN)}, {"caches": Obj()})
@@ -181,6 +179,20 @@ def _entry(planned: PlannedRun, root: Path, status: str, error: str | None = Non
         entry.update(steps=summary["steps"], epochs=summary["epochs"], stopped=summary["stopped"],
                      seconds=summary["seconds"], final=summary["final"], best=best)
     return entry
+
+
+def read_grid(root: Path | str) -> tuple[dict[str, Any], list[Path]]:
+    """A grid's ``grid.json``, checked (:data:`GRID_RECORD`), and the folder of each planned run in grid order:
+    ``runs[].dir`` is a plain name of a folder inside the grid, never a path elsewhere (issue 20 §1).
+
+    Raises:
+        InputNotFoundError: no ``grid.json`` there.
+        RunFileError: a damaged record, or a ``dir`` that is absolute, climbs out with ``..`` or leads outside.
+    """
+    root = Path(root)
+    path = root / GRID_FILE
+    doc = read_record(path, "the grid record", GRID_RECORD, RunFileError)
+    return doc, [inside(root, r["dir"], f"{path}: runs[{i}].dir", RunFileError) for i, r in enumerate(doc["runs"])]
 
 
 def _cell(v: Any) -> str:

@@ -18,7 +18,7 @@ from pipelines.scoring import (LEADERBOARD_2X, PAPER_RESULTS, PLAN_FILE, TOPDOWN
                                 read_route_logs)
 from pipelines.scoring.metrics import ResultsTable
 from pipelines.report.config import ReportConfig
-from pipelines.report.figures import PNG_SIGNATURE, bgr_png, figure, figure_png, png_img
+from pipelines.report.figures import figure, figure_png, png_file, png_img
 from pipelines.report.html import Raw, esc, heading, note, table
 from pipelines.report.section import Fragment, Section, find_dirs_with
 
@@ -78,34 +78,20 @@ def _paper_table() -> str:
 _THUMB_PX = 360          # px, longest side of a route's top-down picture in the page (the file keeps its size)
 
 
-def _topdown(source: str | None) -> str:
+def _topdown(source: str | None, cfg: ReportConfig) -> str:
     path = Path(source) / TOPDOWN_FILE if source else None
-    if path is not None and path.is_file():
-        data = path.read_bytes()
-        if data.startswith(PNG_SIGNATURE):
-            return png_img(_thumbnail(data), "top-down view of the route", cls="topdown")
+    if path is not None and (path.exists() or path.is_symlink()):
+        return png_file(path, "top-down view of the route", cfg, cls="topdown", max_px=_THUMB_PX)
     return Raw('<span class="slot" data-slot="topdown"></span>')
 
 
-def _thumbnail(png: bytes) -> bytes:
-    """The picture shrunk to ``_THUMB_PX`` (area resampling; deterministic bytes): dozens of routes stay light."""
-    import cv2
-    import numpy as np
-
-    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
-    if img is None or max(img.shape[:2]) <= _THUMB_PX:
-        return png
-    k = _THUMB_PX / max(img.shape[:2])
-    return bgr_png(cv2.resize(img, None, fx=k, fy=k, interpolation=cv2.INTER_AREA))
-
-
-def _runs_table(runs: list[RouteMetrics]) -> str:
+def _runs_table(runs: list[RouteMetrics], cfg: ReportConfig) -> str:
     rows = []
     for m in runs:
         ipk = f"{m.in_per_km:.2f}" if m.in_per_km is not None else Raw(f"n/a: {esc(m.in_per_km_note)}")
         rows.append((m.policy, m.route, m.seed, m.town, m.weather, m.end, m.failure or "", f"{m.rc_pct:.1f}",
                      f"{m.driven_km:.3f}", m.in_count, ipk, f"{m.penalty:.3f}", f"{m.ds_pct:.1f}",
-                     ", ".join(f"{k} {v}" for k, v in m.counts.items()), m.collisions_merged, _topdown(m.source)))
+                     ", ".join(f"{k} {v}" for k, v in m.counts.items()), m.collisions_merged, _topdown(m.source, cfg)))
     return table(["policy", "route", "seed", "town", "weather", "end", "failure", "RC %", "km", "IN", "IN/km",
                   "penalty", "DS %", "infractions", "merged", "top-down"], rows, id="closed-loop-routes",
                  numeric=[2, 7, 8, 9, 10, 11, 12, 14], caption="every run (nothing selected): how it ended")
@@ -145,7 +131,7 @@ def _render(inputs: ClosedLoopInputs, cfg: ReportConfig) -> Fragment:
                    f"seed {results.seed}"),
               _strip_figure(runs, [str(r.key["policy"]) for r in results.rows]),
               Raw('<div class="row">' + _penalty_table(results) + _paper_table() + "</div>\n"),
-              heading(3, "runs"), _runs_table(runs)]
+              heading(3, "runs"), _runs_table(runs, cfg)]
     shown = [replace(m, source=cfg.rel(m.source) if m.source else None).to_dict() for m in runs]
     data: dict[str, Any] = {"results": results.to_dict(), "runs": shown,
                             "paper": [r.to_dict() for r in PAPER_RESULTS],

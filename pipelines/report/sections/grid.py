@@ -1,13 +1,15 @@
 """The grid section: the study's headline table — RC, IN/km and driving score with 95% intervals per
 combination × merge over routes × seeds, baselines first, the paper's numbers beside (a reference) — and the
-open-loop table per cell. Input: ``results.json`` of ``datakit study`` (``pipelines.study.results``)."""
+open-loop table per cell. Input: ``results.json`` of ``datakit study`` (``pipelines.study.results``), read checked
+(``datakit.runfiles``: every value the tables print has the type it is printed as)."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
+from datakit.errors import RunFileError
+from datakit.runfiles import Bool, Enum, Int, List, Map, Num, Obj, Opt, Str, read_record
 from pipelines.report.config import ReportConfig
 from pipelines.report.html import Raw, esc, note, table
 from pipelines.report.section import Fragment, Section, find_dirs_with
@@ -15,14 +17,24 @@ from pipelines.report.section import Fragment, Section, find_dirs_with
 __all__ = ["SECTION"]
 
 RESULTS_FORMAT = "datakit-study-results"
+_VALUE = Opt(Num())
+_SUMMARY = Obj(optional={"mean": _VALUE, "pooled": _VALUE, "ci95": Opt(List(_VALUE, 2))})
+#: What the section prints of ``results.json``.
+RESULTS = Obj({"format": Enum((RESULTS_FORMAT,)),
+               "closed_loop": Opt(Obj({"penalty_version": Str(),
+                                       "rows": List(Obj({"cell": Str(), "baseline": Bool(), "n": Int(0),
+                                                         "routes": Int(0), "seeds": Int(0), "rc_pct": _SUMMARY,
+                                                         "in_per_km": _SUMMARY, "ds_pct": _SUMMARY},
+                                                        {"paper": Opt(Obj(optional={"rc_pct": _VALUE,
+                                                                                    "in_per_km": _VALUE}))}))})),
+               "open_loop": Map(Obj({"seeds": Obj(), "mean": Map(_VALUE)}))},
+              {"runs": List(Obj({"name": Str(), "combo": Str(), "merge": Opt(Str()), "seed": Int(0),
+                                 "status": Str()}))})
 
 
 def _detect(root: Path) -> Path | None:
     for d in find_dirs_with(root, "results.json", max_depth=2):
-        try:
-            doc = json.loads((d / "results.json").read_text())
-        except (OSError, ValueError):
-            continue
+        doc = read_record(d / "results.json", "the study's results", error=RunFileError)
         if isinstance(doc, dict) and doc.get("format") == RESULTS_FORMAT:
             return d / "results.json"
     return None
@@ -34,11 +46,11 @@ def _f(v: Any, digits: int = 1) -> str:
 
 def _ci(s: dict[str, Any], digits: int = 1) -> str:
     ci = s.get("ci95")
-    return _f(s.get("mean"), digits) + (f" [{_f(ci[0], digits)}, {_f(ci[1], digits)}]" if ci else "")
+    return _f(s.get("mean"), digits) + (f" [{_f(ci[0], digits)}, {_f(ci[1], digits)}]" if ci and len(ci) == 2 else "")
 
 
 def _render(path: Path, cfg: ReportConfig) -> Fragment:
-    doc = json.loads(path.read_text())
+    doc = read_record(path, "the study's results", RESULTS, RunFileError)
     parts = []
     cl = doc.get("closed_loop")
     if cl:
@@ -49,7 +61,7 @@ def _render(path: Path, cfg: ReportConfig) -> Fragment:
             ipk = r["in_per_km"]
             rows.append((Raw(name), r["n"], f"{r['routes']} × {r['seeds']}", _ci(r["rc_pct"]),
                          _f(ipk.get("pooled"), 2) + (f" [{_f(ipk['ci95'][0], 2)}, {_f(ipk['ci95'][1], 2)}]"
-                                                     if ipk.get("ci95") else ""),
+                                                     if ipk.get("ci95") and len(ipk["ci95"]) == 2 else ""),
                          _ci(r["ds_pct"]), _f(paper.get("rc_pct"), 2), _f(paper.get("in_per_km"), 2)))
         parts.append(table(["cell", "runs", "routes × seeds", "RC %", "IN/km", "DS %", "paper RC %", "paper IN/km"],
                            rows, id="grid-results", numeric=range(1, 8),
@@ -61,7 +73,7 @@ def _render(path: Path, cfg: ReportConfig) -> Fragment:
     ol = doc.get("open_loop") or {}
     metrics = ("w5_l1", "w10_l1", "w10_epe", "speed_mae")
     parts.append(table(["cell", "seeds", *metrics],
-                       [(c, len(v["seeds"]), *(_f(v["mean"][m], 3) for m in metrics)) for c, v in ol.items()],
+                       [(c, len(v["seeds"]), *(_f(v["mean"].get(m), 3) for m in metrics)) for c, v in ol.items()],
                        id="grid-open-loop", numeric=range(1, 6),
                        caption="open loop on the validation split: mean over the cell's seeds (m; m/s)"))
     status = [(r["name"], r["combo"], r["merge"] or "–", r["seed"], r["status"]) for r in doc.get("runs", [])]

@@ -13,6 +13,8 @@ from typing import Any, Iterable
 
 import datakit
 from datakit.errors import DatakitError
+from datakit.limits import DEFAULT_LIMITS, LimitExceeded, read_bytes_limited
+from datakit.safejson import JSONDecodeProblem, parse_json
 from datakit.store.index import INDEX_FILE, load_index
 from pipelines.scoring import EVENTS_FILE, LEADERBOARD_2X, ROUTE_FILE, find_route_dirs
 from pipelines.report.config import ReportConfig
@@ -77,14 +79,36 @@ def _files(root: Path, name: str) -> list[Path]:
     return [d / name for d in find_dirs_with(root, name, below_match=True)]
 
 
+def _read(path: Path, limit: int = DEFAULT_LIMITS.max_json_bytes) -> bytes:
+    """A file's bytes within ``limit`` (regular files only: a FIFO is refused, not waited on).
+
+    Raises:
+        RunFileError: too large, not a regular file, or unreadable (the message names the file).
+    """
+    from datakit.errors import RunFileError
+
+    try:
+        return read_bytes_limited(path, limit, str(path), "max_json_bytes")
+    except (OSError, LimitExceeded) as e:
+        raise RunFileError(f"{path}: cannot be read for the provenance ({getattr(e, 'strerror', None) or e})") from e
+
+
+def _parsed(raw: bytes, path: Path) -> Any:
+    """The JSON value of ``raw`` (bounded in depth and integers), or None when it is not JSON."""
+    try:
+        return parse_json(raw, str(path))
+    except JSONDecodeProblem:
+        return None
+
+
 def _configs(root: Path, cfg: ReportConfig) -> list[dict[str, Any]]:
     out = []
     for path in _files(root, CONFIG_FILE):
-        raw = path.read_bytes()
-        try:
-            obj = json.loads(raw)
+        raw = _read(path)
+        obj = _parsed(raw, path)
+        if obj is not None:
             out.append({"path": cfg.rel(path), "sha256": config_hash(obj), "seeds": seeds_of(obj), "json": True})
-        except ValueError:
+        else:
             out.append({"path": cfg.rel(path), "sha256": hashlib.sha256(raw).hexdigest(), "seeds": [], "json": False})
     return out
 
@@ -106,11 +130,8 @@ def _datasets(root: Path, cfg: ReportConfig) -> list[dict[str, Any]]:
 def _cache_keys(root: Path, cfg: ReportConfig) -> list[dict[str, Any]]:
     out = []
     for path in _files(root, MANIFEST_FILE):
-        raw = path.read_bytes()
-        try:
-            obj = json.loads(raw)
-        except ValueError:
-            obj = None
+        raw = _read(path)
+        obj = _parsed(raw, path)
         key = next((str(obj[k]) for k in _KEY_FIELDS if isinstance(obj, dict) and k in obj), None)
         out.append({"path": cfg.rel(path), "key": key, "sha256": hashlib.sha256(raw).hexdigest()})
     return out
@@ -124,7 +145,8 @@ def _route_logs(root: Path, cfg: ReportConfig) -> dict[str, Any] | None:
     for d in dirs:
         for name in (ROUTE_FILE, EVENTS_FILE):
             p = d / name
-            h.update(f"{cfg.rel(p)}\0".encode() + (p.read_bytes() if p.is_file() else b"") + b"\0")
+            data = _read(p, DEFAULT_LIMITS.max_member_bytes) if p.exists() or p.is_symlink() else b""
+            h.update(f"{cfg.rel(p)}\0".encode() + data + b"\0")
     return {"route_dirs": len(dirs), "digest": h.hexdigest(), "penalty_table": LEADERBOARD_2X.version}
 
 

@@ -1,18 +1,20 @@
 """The training section: every run under DIR — its stage, steps, final and best validation — and its curves.
 
 Inputs: run directories (``config.json`` with the ``datakit-run`` marker and a ``summary.json``) under DIR; the
-curves are the runs' own ``curves.png`` (redrawn by the training core after every validation).
+curves are the runs' own ``curves.png`` (redrawn by the training core after every validation). Both JSON files
+are read checked (``datakit.runfiles``): a damaged one stops the report with one line naming it.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
-from pipelines.common.rundir import RUN_FORMAT
+from datakit.errors import RunFileError
+from datakit.runfiles import Obj, Str, read_record
+from pipelines.common.rundir import RUN_FORMAT, SUMMARY
 from pipelines.report.config import ReportConfig
-from pipelines.report.figures import PNG_SIGNATURE, png_img
+from pipelines.report.figures import png_file
 from pipelines.report.html import Raw, details, table
 from pipelines.report.section import Fragment, Section, find_dirs_with
 
@@ -24,10 +26,10 @@ _METRICS = ("total", "w10_l1", "pred_msssim", "copy_msssim", "miou", "lead_acc",
 def _detect(root: Path) -> list[Path] | None:
     runs = []
     for d in find_dirs_with(root, "summary.json"):
-        try:
-            doc = json.loads((d / "config.json").read_text())
-        except (OSError, ValueError):
-            continue
+        config = d / "config.json"
+        if not config.exists() and not config.is_symlink():
+            continue                           # a summary.json of something else
+        doc = read_record(config, "the run's config", error=RunFileError)
         if isinstance(doc, dict) and doc.get("format") == RUN_FORMAT:
             runs.append(d)
     return runs or None
@@ -35,7 +37,8 @@ def _detect(root: Path) -> list[Path] | None:
 
 def _val(summary: dict[str, Any], which: str) -> dict[str, Any]:
     v = summary.get(which) or {}
-    return v.get("val") or v.get("metrics") or {}
+    found = v.get("val") or v.get("metrics") or {}
+    return found if isinstance(found, dict) else {}
 
 
 def _num(v: Any) -> str:
@@ -45,8 +48,8 @@ def _num(v: Any) -> str:
 def _render(runs: list[Path], cfg: ReportConfig) -> Fragment:
     rows, data, figures = [], [], []
     for d in runs:
-        summary = json.loads((d / "summary.json").read_text())
-        stage = json.loads((d / "config.json").read_text()).get("stage", "?")
+        summary = read_record(d / "summary.json", "the run's summary", SUMMARY, RunFileError)
+        stage = read_record(d / "config.json", "the run's config", Obj({"stage": Str()}), RunFileError)["stage"]
         final, best = _val(summary, "final"), _val(summary, "best")
         b = summary.get("best") or {}
         rows.append((cfg.rel(d), stage, summary.get("steps"), summary.get("stopped", ""),
@@ -55,8 +58,8 @@ def _render(runs: list[Path], cfg: ReportConfig) -> Fragment:
                      "final": {m: final.get(m) for m in _METRICS if m in final},
                      "best": {m: best.get(m) for m in _METRICS if m in best}})
         curves = d / "curves.png"
-        if curves.is_file() and curves.read_bytes()[:8] == PNG_SIGNATURE:
-            figures.append(details(f"{cfg.rel(d)} ({stage})", png_img(curves.read_bytes(), f"curves of {cfg.rel(d)}")))
+        if curves.exists() or curves.is_symlink():
+            figures.append(details(f"{cfg.rel(d)} ({stage})", png_file(curves, f"curves of {cfg.rel(d)}", cfg)))
     html = table(["run", "stage", "steps", "stopped", "final val loss", "final w10 L1", "best step", "best val loss"],
                  rows, id="training-runs", numeric=[2, 4, 5, 6, 7],
                  caption="every run under DIR; the final and the best validation (lowest loss) of each")

@@ -103,5 +103,5 @@ def test_a_run_records_its_inputs_and_loads_without_its_dataset(policy_run: Path
     recorded = doc["config"]["sources"]["inputs"]
     recorded["camera"] = {"width": 32}                                 # a damaged record: named, not a traceback
     (copy / "config.json").write_text(json.dumps(doc))
-    with pytest.raises(ConfigError, match=r"config\.json: the policy's inputs .* do not read back: KeyError"):
+    with pytest.raises(ConfigError, match=r"config\.json: config\.sources\.inputs: camera\.height is missing"):
         load_policy(copy)
