@@ -51,9 +51,21 @@ two fp16 caches ``mpn`` (``latent_t``, ``latent_t1``) and ``dpn`` (``delta``), D
 - ``write_s``, ``manifest_s``; ``rerun``: a second caching run on the unchanged dataset (its plan
   summary and seconds, plan + manifest); ``open_s``: opening each store (index of every key).
 
+Checking cache contents on read (issue 20 §2: every listed file re-hashed against the manifest's sha256 when a
+store opens), at the tiny preset's sizes (``pipelines.study.presets``: 16 episodes × 200 frames at 64 px, MPN
+window 3 frames 2 apart, narrow BRN, batch 64, its grid's frozen BRN), with the three caches train-apn opens
+(``mpn``, ``dpn``, ``brn``, fp16, from one-step runs: only the shapes matter):
+
+- ``verify.open_verify_s``: re-hashing every file of the three caches (best of ``--repeats``, warm page cache
+  as in training); ``verify.open_s``: opening them as train-apn does (index + hashing);
+- ``verify.epoch_s``: one train-apn epoch (the training loop's own ``train_s``: validation excluded) of
+  MPN+DPN+BRN conv with the preset's frozen BRN (vectors only, the fastest epoch) and with the BRN trained on
+  the images;
+- ``verify.open_verify_share_of_epoch``: ``open_verify_s`` over each epoch (target ≤ 0.05).
+
 ``--quick`` (a few minutes once ``--data`` holds the generated data) uses 4 episodes × 150 frames,
-64 px only, fewer training steps and 2 repeats. ``--only stage|data`` runs one part. Usage:
-``.venv/bin/python bench/cache.py [--quick]``.
+64 px only, fewer training steps and 2 repeats (and 4 of the preset's 16 episodes for ``verify``).
+``--only stage|data|verify`` runs one part. Usage: ``.venv/bin/python bench/cache.py [--quick]``.
 """
 
 from __future__ import annotations
@@ -436,10 +448,85 @@ def data_layer(ds: Path, repeats: int, seconds: float) -> dict[str, Any]:
     }
 
 
+# ---- checking cache contents on read, against a train-apn epoch at the tiny preset's sizes -------------------
+
+def verify_part(base: Path, episodes: int, repeats: int) -> dict[str, Any]:
+    """The cost of re-hashing the caches train-apn opens, over one train-apn epoch (module docstring)."""
+    from models import APNConfig, BRNConfig
+    from pipelines.cache import CacheConfig
+    from pipelines.cache import run as run_cache
+    from pipelines.cache.components import open_frozen_cache
+    from pipelines.common.adapter import gray
+    from pipelines.study.presets import preset
+    from pipelines.train.apn import TrainAPNConfig
+    from pipelines.train.apn import run as run_apn
+    from pipelines.train.dpn import TrainDPNConfig
+    from pipelines.train.dpn import run as run_dpn
+    from pipelines.train.mpn import TrainMPNConfig
+    from pipelines.train.mpn import run as run_mpn
+
+    torch.set_num_threads(1)
+    p = preset("tiny")
+    root = base / f"tiny-preset-e{episodes}"
+    raw, ds, runs = root / "raw", root / "dataset", root / "runs"
+    if not (raw / ".done").exists():
+        shutil.rmtree(root, ignore_errors=True)
+        synthesize(SynthConfig(out=raw, episodes=episodes, frames=p.frames, size=p.camera_px, seed=0, towns=p.towns,
+                               turn_bias=p.turn_bias, steer_noise=p.steer_noise, vehicles=p.vehicles, workers=2))
+        (raw / ".done").touch()
+    if not (ds / "index.json").exists():
+        ingest(IngestConfig(raw=raw, out=ds, workers=2, val_fraction=p.val_fraction, fsync=False))
+    brn = BRNConfig(stem_channels=16, widths=(32, 64, 128, 256))
+
+    def opts(out: Path, **kw: Any) -> TrainConfig:
+        base_opts: dict[str, Any] = dict(dataset=str(ds), out=str(out), size=p.size, max_steps=1,
+                                         batch_size=2 * p.batch_size, workers=2, threads=1, schedule="constant",
+                                         lr=p.policy_lr)
+        return TrainConfig(**{**base_opts, **kw})
+
+    if not (runs / "mpn" / "summary.json").exists():
+        run_mpn(TrainMPNConfig(train=opts(runs / "mpn", batch_size=8), history=p.history, frame_skip=p.frame_skip,
+                               samples=0))
+    if not (runs / "dpn" / "summary.json").exists():
+        run_dpn(TrainDPNConfig(train=opts(runs / "dpn", batch_size=8), samples=0))
+    if not (runs / "brn" / "summary.json").exists():
+        run_apn(TrainAPNConfig(train=opts(runs / "brn", batch_size=8), combo="brn", brn=brn,
+                               apn=APNConfig(speed_head=True), frame_skip=p.frame_skip))
+    for m in ("mpn", "dpn", "brn"):
+        run_cache(CacheConfig(dataset=str(ds), model=m, checkpoint=str(runs / m), fsync=False, loader_workers=1))
+    index = load_index(ds)
+    stores = {m: open_frozen_cache(ds, m, gray(p.size), "fp16", index, run=runs / m)[0] for m in ("mpn", "dpn", "brn")}
+    cache_bytes = sum(f["bytes"] for s in stores.values() for f in s.manifest["files"])
+    verify_s = open_s = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for store in stores.values():
+            store.verify_files()
+        verify_s = min(verify_s, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        for m in stores:
+            open_frozen_cache(ds, m, gray(p.size), "fp16", index, run=runs / m)
+        open_s = min(open_s, time.perf_counter() - t0)
+    epoch: dict[str, float] = {}
+    for label, extra in (("frozen_brn", {"freeze_brn": str(runs / "brn")}), ("trained_brn", {"brn": brn})):
+        out = root / f"epoch-{label}"
+        shutil.rmtree(out, ignore_errors=True)
+        s = run_apn(TrainAPNConfig(train=opts(out, max_steps=0, epochs=1), combo="mpn+dpn+brn", merge="conv",
+                                   mpn=str(runs / "mpn"), dpn=str(runs / "dpn"), apn=APNConfig(speed_head=True),
+                                   frame_skip=p.frame_skip, **extra))
+        epoch[label] = float(s.timings["train_s"])
+    return {"verify": {"preset": "tiny", "episodes": episodes, "frames": index["frames_ingested"],
+                       "cache_bytes": cache_bytes, "open_verify_s": round(verify_s, 4), "open_s": round(open_s, 4),
+                       "hash_mb_per_s": round(cache_bytes / verify_s / 1e6, 1),
+                       "epoch_s": {k: round(v, 3) for k, v in epoch.items()},
+                       "open_verify_share_of_epoch": {k: round(verify_s / v, 4) for k, v in epoch.items()},
+                       "target": 0.05}}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="4 episodes × 150 frames, 64 px, few steps, 2 repeats")
-    ap.add_argument("--only", choices=("stage", "data"), help="run one part")
+    ap.add_argument("--only", choices=("stage", "data", "verify"), help="run one part")
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--frames", type=int, default=250, help="frames per episode")
     ap.add_argument("--shard-samples", type=int, default=32, help="samples per shard of the generated dataset")
@@ -456,6 +543,12 @@ def main(argv: list[str] | None = None) -> int:
         args.sizes, args.steps, args.fast_steps = "64", 8, 100
     t_start = time.perf_counter()
     load_before = os.getloadavg()[0]
+    if args.only == "verify":
+        result = verify_part(args.data, 4 if args.quick else 16, args.repeats)
+        result["load_average"] = {"start": round(load_before, 2), "end": round(os.getloadavg()[0], 2)}
+        result["seconds"] = round(time.perf_counter() - t_start, 1)
+        print(json.dumps(result))
+        return 0
     ds, ds1000 = _ensure_data(args.data, args.episodes, args.frames, args.shard_samples)
     index = load_index(ds)
     result: dict[str, Any] = {"frames": index["frames_ingested"], "shards": len(index["shards"]),
@@ -467,6 +560,8 @@ def main(argv: list[str] | None = None) -> int:
         result.update(stage(ds1000, sizes, work, args.steps, args.fast_steps, args.batch, args.repeats))
     if args.only in (None, "data"):
         result.update(data_layer(ds, args.repeats, args.seconds))
+    if args.only is None:
+        result.update(verify_part(args.data, 4 if args.quick else 16, args.repeats))
     result["load_average"] = {"start": round(load_before, 2), "end": round(os.getloadavg()[0], 2)}
     result["seconds"] = round(time.perf_counter() - t_start, 1)
     print(json.dumps(result))

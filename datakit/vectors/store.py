@@ -83,7 +83,8 @@ MANIFEST = Obj({"format": Enum((CACHE_FORMAT_NAME,)), "key": Str(nonempty=True),
                 "files": List(Obj({"file": _FILE_NAME, "shard": Str(nonempty=True),
                                    "field": Opt(Str(FIELD_RE, what="a field name")), "rows": Int(0), "bytes": Int(0),
                                    "sha256": _SHA256}))},
-               {"info": Obj(), "rows": Int(0), "base_key": Str()})
+               {"info": Obj(optional={"run": Str(), "which": Str(), "model": Str()}), "rows": Int(0),
+                "base_key": Str()})
 #: A shard's ``.keys.json`` record (what the writer reuses a shard by).
 KEYS_RECORD = Obj({"shard": Str(nonempty=True), "shard_sha256": Str(), "base_key": Str(), "dtype": Str(),
                    "rows": Int(0), "fields": Map(Obj({"file": _FILE_NAME, "dim": Int(1), "bytes": Int(0),

@@ -23,7 +23,6 @@ by feeding it ``input_data`` built from the synthetic town.
 
 from __future__ import annotations
 
-import json
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -32,8 +31,9 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from datakit.errors import ConfigError, refuse_unknown_options
+from datakit.errors import ConfigError, InputNotFoundError, refuse_unknown_options
 from datakit.formats.carla import collector_to_native
+from datakit.runfiles import Obj, read_record
 from datakit.ingest.kalman import geodetic_to_local
 from datakit.schema import F, ROAD_OPTION
 from pipelines.drive.agent import MAX_SPEED_MPS, Agent, AgentConfig, AgentInput
@@ -106,9 +106,9 @@ class CarlaAgentConfig:
         p = Path(path)
         if p.is_dir():
             return cls(run=str(p))
-        try:
-            doc = json.loads(p.read_text())
-        except (OSError, ValueError) as e:
+        try:                                # bounded, regular files only, an object (datakit.runfiles)
+            doc = read_record(p, "the agent config (a run directory or a JSON file)", Obj(), ConfigError)
+        except InputNotFoundError as e:
             raise ConfigError(f"--agent-config {path}: neither a run directory nor a JSON file ({e})") from e
         refuse_unknown_options(cls, doc, f"--agent-config {path}")
         cfg = cls(**doc)

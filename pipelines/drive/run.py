@@ -234,6 +234,15 @@ def _own_entries(out: Path, drivers: Sequence[str]) -> tuple[list[Path], list[Pa
     return own, foreign
 
 
+def _replaceable(route_dir: Path) -> bool:
+    """True when a route directory without a finished ``route.json`` may be replaced by driving the route again:
+    absent, or a real folder holding only regular files under a route directory's names."""
+    if not route_dir.exists() and not is_link(route_dir):
+        return True
+    return route_dir.is_dir() and not is_link(route_dir) and all(
+        f.is_file() and not is_link(f) and f.name in ROUTE_FILES for f in route_dir.iterdir())
+
+
 def _links(out: Path) -> list[Path]:
     """The symbolic links in OUT and in its driver folders (a drive writes and deletes through none of them)."""
     found = []
@@ -508,6 +517,8 @@ def _drive(cfg: DriveConfig, out: Path, policy: Policy, scenarios: Sequence[Scen
                       for rid, sc in zip(ids, scenarios)
                       if not (out / name / route_dir_name(rid, cfg.seed) / ROUTE_FILE).is_file()]
                for name in specs}
+    refuse_foreign(out, [j.out for jobs in pending.values() for j in jobs if not _replaceable(j.out)],
+                   "replace unfinished route directories holding what a drive does not write")
     total = sum(len(v) for v in pending.values())
     counts = {"done": 0, "steps": 0}
     timing: dict[str, Any] = {}

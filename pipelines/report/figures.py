@@ -42,7 +42,7 @@ def png_file(path: Path, alt: Any, cfg: ReportConfig, cls: str | None = None, ma
     try:
         data = read_image_file(path)
     except (OSError, ValueError) as e:
-        reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e).removeprefix(f"{path}: ")
         return note(f"{cfg.rel(path)}: not shown ({cfg.scrub(reason)})")
     if not data.startswith(PNG_SIGNATURE):
         return note(f"{cfg.rel(path)}: not shown (not a PNG file)")
