@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from datakit.errors import ConfigError, OutputNotWritableError
 from datakit.ingest import IngestConfig, ingest
-from datakit.outputs import check_apart
+from datakit.outputs import append_bytes, check_apart, remove_own, write_failures
 from datakit.store.zarrstore import ZarrExportConfig, export_zarr
 from pipelines.cli import app
 from tests.datakit.factories import write_native_root
@@ -54,6 +54,51 @@ def test_check_apart_follows_symlinks_and_allows_siblings(tmp_path: Path) -> Non
     with pytest.raises(ConfigError, match="is the raw input itself"):
         check_apart(tmp_path / "alias", {"the raw input": tmp_path / "in"})
     check_apart(tmp_path / "in-dataset", {"the raw input": tmp_path / "in"})   # a prefix, not a parent
+
+
+# ---- appends, deletions and failed writes never go through a link (issue 20 §1, §5) --------------------
+
+def test_append_bytes_appends_and_refuses_links_and_fifos(tmp_path: Path) -> None:
+    import os
+
+    log = tmp_path / "metrics.jsonl"
+    append_bytes(log, b"a\n")
+    append_bytes(log, b"b\n")
+    assert log.read_bytes() == b"a\nb\n"
+    victim = tmp_path / "victim"
+    victim.write_bytes(USER_BYTES)
+    (tmp_path / "link").symlink_to(victim)
+    with pytest.raises(OutputNotWritableError, match="symbolic link or not a regular file"):
+        append_bytes(tmp_path / "link", b"x")
+    os.mkfifo(tmp_path / "fifo")
+    with pytest.raises(OutputNotWritableError, match="not a regular file"):
+        append_bytes(tmp_path / "fifo", b"x")
+    assert victim.read_bytes() == USER_BYTES
+
+
+def test_remove_own_never_follows_a_link(tmp_path: Path) -> None:
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / USER_FILE).write_bytes(USER_BYTES)
+    (tmp_path / "link").symlink_to(victim)
+    assert remove_own(tmp_path / "link") is False and (tmp_path / "link").is_symlink()
+    own = tmp_path / "own"
+    own.mkdir()
+    (own / "inner").symlink_to(victim)            # a link inside a folder of ours: removed as a link
+    assert remove_own(own) is True and not own.exists()
+    assert (victim / USER_FILE).read_bytes() == USER_BYTES and remove_own(tmp_path / "absent") is False
+
+
+def test_write_failures_says_what_ingest_says(tmp_path: Path) -> None:
+    import errno
+
+    with pytest.raises(OutputNotWritableError, match=r"^OUT: writing the cache failed \(No space left on device: "
+                                                     r"f\.npy\); free space or fix the output, then rerun$"):
+        with write_failures(Path("OUT"), "the cache", "rerun"):
+            raise OSError(errno.ENOSPC, "No space left on device", "f.npy")
+    with pytest.raises(ConfigError):                 # datakit's own errors pass unchanged
+        with write_failures(Path("OUT"), "the cache", "rerun"):
+            raise ConfigError("x")
 
 
 # ---- ingest: every overlap, with a user's file that must survive ---------------------------------
