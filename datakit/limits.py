@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from datakit.errors import ConfigError
+from datakit.options import Int, check_options
 
 __all__ = ["Limits", "LimitExceeded", "DEFAULT_LIMITS", "read_bytes_limited", "MAX_FRAME", "MAX_EPISODE_ID", "MAX_ABS_NUMBER", "format_bytes"]
 
@@ -48,10 +49,7 @@ class Limits:
     max_numeric_leaves: int = 512          # numeric leaves of one measurement that enter stats.json
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ConfigError(f"limits.{f.name} must be an integer >= 1, got {value!r}")
+        check_options(self, **{f.name: Int(1, 1 << 40, option=f"limits.{f.name}") for f in fields(self)})
 
     def to_dict(self) -> dict[str, int]:
         """The limits as plain data (``config.json``)."""

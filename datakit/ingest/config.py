@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from datakit.errors import ConfigError
+from datakit.options import PROCESSES, SEED, Flag, Int, Real, check_options
 from datakit.formats import READERS
 from datakit.formats.detect import AUTO, reader_config
 from datakit.ingest.splits import SPLIT_FIELDS
@@ -65,14 +66,9 @@ class IngestConfig:
             raise ConfigError(f"format must be one of {AUTO}, {', '.join(sorted(READERS))}, got {self.format!r}")
         for name, options in self.reader_options.items():
             reader_config(name, options)   # raises ConfigError naming a bad option
-        for name in ("workers", "prefetch", "shard_samples", "shard_bytes"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
-        if not (isinstance(self.val_fraction, (int, float)) and 0 <= self.val_fraction < 1):
-            raise ConfigError(f"val_fraction must be a number in [0, 1), got {self.val_fraction!r}")
-        if not isinstance(self.split_seed, int) or isinstance(self.split_seed, bool):
-            raise ConfigError(f"split_seed must be an integer, got {self.split_seed!r}")
+        check_options(self, workers=PROCESSES, prefetch=Int(1, 1024), shard_samples=Int(1, 10_000_000),
+                      shard_bytes=Int(1, 1 << 40), val_fraction=Real(0, 1, high_open=True), split_seed=SEED,
+                      strict=Flag(), resume=Flag(), overwrite=Flag(), fsync=Flag())
         if self.split_by is not None and self.split_by not in SPLIT_FIELDS:
             raise ConfigError(f"split_by must be one of {', '.join(SPLIT_FIELDS)}, got {self.split_by!r}")
         if self.split_by is not None and not self.holdout:

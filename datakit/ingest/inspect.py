@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from datakit.errors import ConfigError, DatakitError
+from datakit.options import Int, check_options
 from datakit.formats.base import NOT_READ_KEYS
 from datakit.formats.detect import AUTO, detect_format
 from datakit.ingest.validation import validate_episode
@@ -31,12 +32,8 @@ class InspectConfig:
     max_episodes: int | None = None  # read at most this many episodes (None: all); frame counts cover those
 
     def __post_init__(self) -> None:
-        for name in ("validate", "max_problems"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                raise ConfigError(f"{name} must be an integer >= 0, got {v!r}")
-        if self.max_episodes is not None and (not isinstance(self.max_episodes, int) or self.max_episodes < 1):
-            raise ConfigError(f"max_episodes must be an integer >= 1 or None, got {self.max_episodes!r}")
+        check_options(self, validate=Int(0, 1_000_000), max_problems=Int(0, 1_000_000),
+                      max_episodes=Int(1, 10_000_000, none=True))
 
 
 @dataclass

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import multiprocessing as mp
 import warnings
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from datakit.errors import ConfigError, refuse_unknown_options
+from datakit.options import BATCH, SEED, WORKERS, Choice, Flag, Int, Real, check_options
 from datakit.load.keys import TARGETS
 from datakit.load.order import UNEVEN, OrderConfig
 from datakit.load.preprocess import Preprocess
@@ -89,18 +89,11 @@ class LoaderConfig:
             raise ConfigError(f"targets: {', '.join(bad)} unknown; choose from {', '.join(TARGETS)}")
         if not (self.cameras or self.seg or self.measurements or self.targets):
             raise ConfigError("cameras/seg/measurements/targets: nothing to load; ask for at least one member")
-        for name, low in (("history", 1), ("future", 0), ("frame_skip", 1), ("batch_size", 1),
-                          ("chunk_windows", 1),
-                          ("shuffle_buffer", 1), ("workers", 0), ("prefetch", 1), ("epoch", 0)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"{name}: expected an integer ≥ {low}, got {value!r}")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
-            raise ConfigError(f"seed: expected an integer ≥ 0, got {self.seed!r}")
-        if self.uneven not in UNEVEN:
-            raise ConfigError(f"uneven: expected one of {', '.join(UNEVEN)}, got {self.uneven!r}")
-        if not (isinstance(self.cache_mb, (int, float)) and math.isfinite(self.cache_mb) and self.cache_mb >= 0):
-            raise ConfigError(f"cache_mb: expected MiB ≥ 0, got {self.cache_mb!r}")
+        check_options(self, False, history=Int(1, 64), future=Int(0, 64), frame_skip=Int(1, 1000), batch_size=BATCH,
+                      chunk_windows=Int(1, 1_000_000), shuffle_buffer=Int(1, 10_000_000), workers=WORKERS,
+                      prefetch=Int(1, 64), epoch=Int(0, 10**9), seed=SEED, uneven=Choice(UNEVEN),
+                      cache_mb=Real(0, 1 << 20), infinite=Flag(), skip_corrupt=Flag(), pin_memory=Flag(),
+                      persistent_workers=Flag())
         if self.start_method and self.start_method not in mp.get_all_start_methods():
             raise ConfigError(f"start_method: expected one of {', '.join(mp.get_all_start_methods())}, "
                               f"got {self.start_method!r}")

@@ -26,6 +26,7 @@ from datakit.store.index import FRAMES_FILE, DatasetPaths, load_index
 from datakit.store.quarantine import load_quarantine
 from datakit.store.stats import load_stats
 from datakit.errors import ConfigError, DatakitError, ShardCorruptError
+from datakit.options import PROCESSES
 from datakit.schema import CAMERAS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
 from datakit.store.shards import OFFSETS_SUFFIX, PARTIAL_SUFFIX, load_offsets, offsets_path
 from datakit.media import check_image
@@ -302,8 +303,8 @@ def verify_dataset(path: Path | str, workers: int = 1,
         IndexMismatchError: ``index.json`` is not valid JSON of the documented shape.
         SchemaError: the dataset was written with another schema version.
     """
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ConfigError(f"verify: workers (--workers) must be an integer >= 1, got {workers!r}")
+    if PROCESSES.problem(workers):
+        raise ConfigError(f"--workers: {PROCESSES.problem(workers)}")
     root = Path(path)
     index = load_index(root)
     report = VerifyReport(dataset=str(root))

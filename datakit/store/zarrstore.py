@@ -35,6 +35,7 @@ import numpy as np
 from datakit.store.index import load_index, shard_entries
 from datakit.errors import (ConfigError, DatakitError, IndexMismatchError, InputNotFoundError, MissingKeyError,
                             OutputNotWritableError, ShardCorruptError)
+from datakit.options import Flag, Int, Names, check_options
 from datakit.media import decode_image, decode_seg
 from datakit.outputs import check_apart
 from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
@@ -74,12 +75,8 @@ class ZarrExportConfig:
 
     def __post_init__(self) -> None:
         self.splits = tuple(self.splits)
-        for name in ("chunk_frames", "field_chunk"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(f"{name} must be an integer >= 1, got {v!r}")
-        if not isinstance(self.zstd_level, int) or not 1 <= self.zstd_level <= 22:
-            raise ConfigError(f"zstd_level must be an integer in 1..22, got {self.zstd_level!r}")
+        check_options(self, chunk_frames=Int(1, 100_000), field_chunk=Int(1, 10_000_000), zstd_level=Int(1, 22),
+                      splits=Names(least=0), overwrite=Flag())
 
 
 @dataclass

@@ -19,7 +19,6 @@ its final name.
 from __future__ import annotations
 
 import json
-import math
 import multiprocessing as mp
 import shutil
 import time
@@ -34,6 +33,7 @@ import numpy as np
 import datakit
 from datakit.outputs import refuse_foreign
 from datakit.errors import ConfigError, OutputNotWritableError
+from datakit.options import PROCESSES, SEED, Choice, Flag, Int, Real, check_options
 from datakit.schema import CAMERAS, EPISODE_FILE, F, MEASUREMENTS_DIR, RAW_SCHEMA_VERSION, SEG_MEMBER
 from datakit.synth.autopilot import Autopilot, AutopilotConfig, SteerNoise
 from datakit.synth.render import TRAIN_WEATHERS, Renderer, default_cameras
@@ -79,19 +79,11 @@ class SynthConfig:
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
-        checks = [("episodes", self.episodes >= 1, "≥ 1"), ("frames", self.frames >= 1, "≥ 1"),
-                  ("size", 16 <= self.size <= 2048, "in 16..2048"), ("seed", self.seed >= 0, "≥ 0"),
-                  ("fps", math.isfinite(self.fps) and self.fps > 0, "> 0"), ("towns", self.towns >= 1, "≥ 1"),
-                  ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "in 1..100"),
-                  ("image_format", self.image_format in ("jpg", "png"), "'jpg' or 'png'"),
-                  ("workers", self.workers >= 1, "≥ 1"),
-                  ("steer_noise", math.isfinite(self.steer_noise) and 0 <= self.steer_noise <= 2, "in 0..2 per s"),
-                  ("turn_bias", math.isfinite(self.turn_bias) and 0 <= self.turn_bias < 1, "in [0, 1)"),
-                  ("vehicles", 0 <= self.vehicles <= 60, "in 0..60"),
-                  ("pedestrians", 0 <= self.pedestrians <= 400, "in 0..400")]
-        for name, ok, expected in checks:
-            if not ok:
-                raise ConfigError(f"synth option {name} must be {expected}, got {getattr(self, name)!r}")
+        check_options(self, episodes=Int(1, 100_000), frames=Int(1, 1_000_000), size=Int(16, 2048), seed=SEED,
+                      fps=Real(0, 1000, low_open=True), towns=Int(1, 1000), jpeg_quality=Int(1, 100),
+                      image_format=Choice(("jpg", "png"), option="--format"), workers=PROCESSES,
+                      steer_noise=Real(0, 2), turn_bias=Real(0, 1, high_open=True), vehicles=Int(0, 60),
+                      pedestrians=Int(0, 400), overwrite=Flag())
 
     @property
     def dt(self) -> float:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 from datakit.errors import ConfigError, refuse_unknown_options
+from datakit.options import BATCH, PROCESSES, SEED, THREADS, WORKERS, Choice, Flag, Int, Names, check_options
 from datakit.vectors.key import VECTOR_DTYPES
 from pipelines.cache.components import MODELS
 from pipelines.common.checkpoint import WHICH
@@ -32,7 +33,7 @@ class CacheConfig:
     loader_workers: int = 1            # decoding processes per caching process (0: in process)
     threads: int = 0                   # torch threads per caching process (0: torch's default with one
     #                                    process, 1 per process with --workers > 1)
-    device: str = "cpu"                # cpu | cuda | auto (the vectors are fp32 computations either way)
+    device: str = "auto"               # auto | cpu | cuda (the vectors are fp32 computations either way)
     verify: int = 0                    # recompute this many random samples and compare with the cache
     seed: int = 0                      # seed of the samples --verify draws
     fsync: bool = True                 # fsync every file before its rename (crash safety)
@@ -44,25 +45,13 @@ class CacheConfig:
         if "://" in self.dataset:
             raise ConfigError(f"{self.dataset}: cache-embeddings writes beside the shards; give a local dataset "
                               f"directory")
-        if self.model not in MODELS:
-            raise ConfigError(f"--model: expected one of {', '.join(MODELS)}, got {self.model!r}")
+        check_options(self, model=Choice(MODELS), which=Choice(WHICH), dtype=Choice(VECTOR_DTYPES),
+                      batch_size=BATCH, workers=PROCESSES, loader_workers=WORKERS, threads=THREADS,
+                      device=Choice(DEVICES), verify=Int(0, 1_000_000), seed=SEED, fsync=Flag())
         if not self.checkpoint:
             raise ConfigError(f"--checkpoint: give the {self.model} run directory")
-        if self.which not in WHICH:
-            raise ConfigError(f"--which: expected one of {', '.join(WHICH)}, got {self.which!r}")
-        if self.dtype not in VECTOR_DTYPES:
-            raise ConfigError(f"--dtype: expected one of {', '.join(VECTOR_DTYPES)}, got {self.dtype!r}")
-        if self.device not in DEVICES:
-            raise ConfigError(f"--device: expected one of {', '.join(DEVICES)}, got {self.device!r}")
-        splits = (self.splits,) if isinstance(self.splits, str) else tuple(self.splits)
-        if len(set(splits)) != len(splits) or not all(isinstance(s, str) and s for s in splits):
-            raise ConfigError(f"--split: expected distinct split names, got {list(splits)}")
-        self.splits = splits
-        for name, low in (("batch_size", 1), ("workers", 1), ("loader_workers", 0), ("threads", 0), ("verify", 0),
-                          ("seed", 0)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer ≥ {low}, got {value!r}")
+        self.splits = (self.splits,) if isinstance(self.splits, str) else tuple(self.splits)
+        check_options(self, splits=Names(least=0, option="--split"))
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

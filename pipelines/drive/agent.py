@@ -39,6 +39,7 @@ import torch
 from datakit.errors import ConfigError
 from datakit.ingest.kalman import EgoFilter
 from datakit.ingest.targets import branch_of, normalise_ego_state
+from datakit.options import Choice, Int, Real, check_options
 from datakit.schema import F
 from models import PIDConfig, PIDController
 from pipelines.policy import Policy
@@ -64,18 +65,10 @@ class AgentConfig:
     #                                    frames are frame_skip × this steps apart (the training spacing in s)
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.dt) and self.dt > 0):
-            raise ConfigError(f"AgentConfig.dt must be a period > 0 s, got {self.dt!r}")
-        if self.target_speed is not None and not (math.isfinite(self.target_speed) and self.target_speed >= 0):
-            raise ConfigError(f"--target-speed must be a speed ≥ 0 m/s, got {self.target_speed!r}")
-        if not (math.isfinite(self.max_speed) and self.max_speed > 0):
-            raise ConfigError(f"--max-speed must be > 0 m/s, got {self.max_speed!r}")
-        if not (isinstance(self.jpeg_quality, int) and 1 <= self.jpeg_quality <= 100):
-            raise ConfigError(f"--jpeg-quality must be in 1..100, got {self.jpeg_quality!r}")
-        if self.precision not in PRECISIONS:
-            raise ConfigError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-        if not (isinstance(self.steps_per_frame, int) and self.steps_per_frame >= 1):
-            raise ConfigError(f"AgentConfig.steps_per_frame must be an integer ≥ 1, got {self.steps_per_frame!r}")
+        check_options(self, dt=Real(0, 10, low_open=True, option="AgentConfig.dt"),
+                      target_speed=Real(0, 100, none=True), max_speed=Real(0, 100, low_open=True),
+                      jpeg_quality=Int(1, 100), precision=Choice(PRECISIONS),
+                      steps_per_frame=Int(1, 1000, option="AgentConfig.steps_per_frame"))
 
 
 @dataclass(frozen=True)
@@ -296,11 +289,12 @@ class Agent:
         frames = self._frames if len(rows) == self.k else self._frames[rows]
         ego = self._ego if len(rows) == self.k else self._ego[rows]
         command = self._command if len(rows) == self.k else self._command[rows]
+        dev = self.policy.device                                                  # the network's (--device)
         with torch.inference_mode():
-            images = torch.from_numpy(frames).to(self.dtype).div_(255.0)          # (B, T, 1, H, W) in [0, 1]
-            ego_t = torch.from_numpy(ego).to(self.dtype) if self.policy.uses_ego else None
-            out = self.network(images, ego_t, torch.from_numpy(command))
-            waypoints = out["waypoints"].to(torch.float32).to(torch.float64).numpy()     # (B, Kw, 2)
+            images = torch.from_numpy(frames).to(dev).to(self.dtype).div_(255.0)  # (B, T, 1, H, W) in [0, 1]
+            ego_t = torch.from_numpy(ego).to(dev).to(self.dtype) if self.policy.uses_ego else None
+            out = self.network(images, ego_t, torch.from_numpy(command).to(dev))
+            waypoints = out["waypoints"].to(torch.float32).cpu().to(torch.float64).numpy()     # (B, Kw, 2)
             speed = out.get("speed")
-            speed = None if speed is None else speed.to(torch.float32).to(torch.float64).numpy()
+            speed = None if speed is None else speed.to(torch.float32).cpu().to(torch.float64).numpy()
         return waypoints, speed

@@ -99,6 +99,7 @@ class CarlaAgentConfig:
     max_speed: float = MAX_SPEED_MPS       # m/s, clamp of the speed head
     jpeg_quality: int = 90                 # JPEG quality of the camera (as the training data was logged)
     fps: float = LEADERBOARD_FPS           # simulation frames per s (the PID's period is 1 / fps)
+    device: str = "cpu"                    # where the policy's network runs: cpu | cuda | auto
 
     @classmethod
     def read(cls, path: str | Path) -> "CarlaAgentConfig":
@@ -194,7 +195,8 @@ class DatakitAgent(AutonomousAgent):
         """Load the policy named by the agent config (a run directory or a JSON file)."""
         self.track = Track.SENSORS
         self.config = CarlaAgentConfig.read(path_to_conf_file)
-        self.policy: Policy = load_policy(self.config.run, self.config.checkpoint, self.config.dataset or None)
+        self.policy: Policy = load_policy(self.config.run, self.config.checkpoint, self.config.dataset or None,
+                                           device=self.config.device)
         dt = 1.0 / self.config.fps
         ratio = self.policy.dt / dt
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:

@@ -23,7 +23,6 @@ policy driven into the same ``--out`` is added to the plan and reuses the baseli
 from __future__ import annotations
 
 import json
-import math
 import multiprocessing as mp
 import queue
 import time
@@ -33,9 +32,12 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
 from datakit.errors import ConfigError, OutputNotWritableError, WorkerCrashError
+from datakit.options import PROCESSES, SEED, Choice, Flag, Int, Real, check_options
 from datakit.outputs import check_apart, refuse_foreign
 from datakit.synth import EVAL_TOWN_NAME, EVAL_WEATHER, EvalScenarioConfig, Scenario, eval_scenarios
 from datakit.safejson import write_json_atomic
+from pipelines.common.checkpoint import WHICH
+from pipelines.common.device import DEVICES
 from pipelines.drive.agent import MAX_SPEED_MPS, PRECISIONS, AgentConfig
 from pipelines.drive.baselines import BASELINES, Driver, make_baseline
 from pipelines.scoring.metrics import ResultsTable, aggregate, metrics_of_logs
@@ -78,6 +80,7 @@ class DriveConfig:
     jpeg_quality: int = 90              # JPEG quality of the front camera (as the training data was logged)
     precision: str = "fp32"             # fp32 | fp64 (results independent of --batch, slower)
     checkpoint: str = "best"            # best | latest
+    device: str = "auto"                # where the policy's network runs: auto | cpu | cuda (each worker loads it)
     dataset: str = ""                   # the training dataset, if it moved since training ("" → as recorded)
     name: str = ""                      # the policy's name in the logs ("" → the run directory's name)
     workers: int = 1                    # processes, each stepping `batch` routes together
@@ -93,22 +96,15 @@ class DriveConfig:
         self.run, self.out, self.dataset = str(self.run), str(self.out), str(self.dataset)
         if not self.run:
             raise ConfigError("RUN: give the policy's run directory (datakit train-apn --out RUN)")
-        for name, low in (("routes", 1), ("seed", 0), ("vehicles", 0), ("pedestrians", 0), ("max_frames", 0),
-                          ("workers", 1), ("batch", 1), ("n_boot", 1), ("boot_seed", 0)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer ≥ {low}, got {value!r}")
-        for name, ok, what in (("fps", lambda v: v >= 0, "≥ 0"), ("blocked_s", lambda v: v > 0, "> 0 s"),
-                               ("timeout_speed", lambda v: v > 0, "> 0 m/s")):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-                    or not ok(value):
-                raise ConfigError(f"--{name.replace('_', '-')}: expected a number {what}, got {value!r}")
-        for name, choices in (("precision", PRECISIONS), ("record_format", VIDEO_FORMATS),
-                              ("checkpoint", ("best", "latest"))):
-            if getattr(self, name) not in choices:
-                raise ConfigError(f"--{name.replace('_', '-')}: expected one of {', '.join(choices)}, "
-                                  f"got {getattr(self, name)!r}")
+        check_options(self, routes=Int(1, 10_000), seed=SEED, route_length_m=Real(1, 100_000, option="--route-length"),
+                      vehicles=Int(0, 1000), pedestrians=Int(0, 1000), fps=Real(0, 1000),
+                      timeout_speed=Real(0, 100, low_open=True), max_frames=Int(0, 10**8),
+                      blocked_s=Real(0, 86_400, low_open=True), stop_on_terminal=Flag(),
+                      end_on_route_deviation=Flag(), target_speed=Real(0, 100, none=True),
+                      max_speed=Real(0, 100, low_open=True), jpeg_quality=Int(1, 100), precision=Choice(PRECISIONS),
+                      checkpoint=Choice(WHICH), device=Choice(DEVICES), workers=PROCESSES, batch=Int(1, 4096),
+                      record=Flag(), record_format=Choice(VIDEO_FORMATS), baselines=Flag(), n_boot=Int(1, 1_000_000),
+                      boot_seed=SEED, overwrite=Flag())
         if self.name and ("/" in self.name or self.name.startswith(".") or self.name in BASELINES):
             raise ConfigError(f"--name {self.name!r}: a folder name that is not a baseline's "
                               f"({', '.join(BASELINES)})")
@@ -282,6 +278,7 @@ class _DriverSpec:
     checkpoint: str = "best"
     dataset: str = ""
     name: str = ""
+    device: str = "cpu"
     agent: AgentConfig | None = None
 
 
@@ -289,7 +286,7 @@ def _make_driver(spec: _DriverSpec, slots: int, policy: Policy | None = None) ->
     if spec.kind != "policy":
         return make_baseline(spec.kind, spec.dt)
     if policy is None:
-        policy = load_policy(spec.run, spec.checkpoint, spec.dataset or None, spec.name or None)
+        policy = load_policy(spec.run, spec.checkpoint, spec.dataset or None, spec.name or None, spec.device)
     assert spec.agent is not None
     return PolicyDriver(policy, spec.agent, slots)
 
@@ -440,14 +437,14 @@ def run(cfg: DriveConfig, progress: Callable[..., None] | None = None) -> DriveS
         OutputNotWritableError: ``--out`` holds files a drive did not write.
         WorkerCrashError: a worker process died (finished routes are kept; rerun to resume).
     """
-    policy = load_policy(cfg.run, cfg.checkpoint, cfg.dataset or None, cfg.name or None)
+    policy = load_policy(cfg.run, cfg.checkpoint, cfg.dataset or None, cfg.name or None, cfg.device)
     scenarios, steps_per_frame = _scenarios(cfg, policy)
     dt = scenarios[0].dt
     agent = AgentConfig(dt=dt, target_speed=cfg.target_speed, max_speed=cfg.max_speed,
                         jpeg_quality=cfg.jpeg_quality, precision=cfg.precision, steps_per_frame=steps_per_frame)
     specs = {b: _DriverSpec(kind=b, dt=dt) for b in (BASELINES if cfg.baselines else ())}
     specs[policy.name] = _DriverSpec(kind="policy", dt=dt, run=cfg.run, checkpoint=cfg.checkpoint,
-                                     dataset=cfg.dataset, name=cfg.name, agent=agent)
+                                     dataset=cfg.dataset, name=cfg.name, device=cfg.device, agent=agent)
     drivers = {name: _make_driver(spec, 1, policy).settings() if spec.kind == "policy"
                else make_baseline(spec.kind, dt).settings() for name, spec in specs.items()}
     rules = EndRules(blocked_s=cfg.blocked_s, stop_on_terminal=cfg.stop_on_terminal,

@@ -203,16 +203,17 @@ class AblateConfig:
 
     def __post_init__(self) -> None:
         from datakit.errors import ConfigError
+        from datakit.options import BATCH, WORKERS, Choice, Int, check_options
+        from pipelines.common.checkpoint import WHICH
+        from pipelines.common.device import DEVICES
 
         self.run, self.dataset = str(self.run), str(self.dataset or "")
         if not self.run:
             raise ConfigError("RUN: give a train-apn run directory")
-        if self.inputs not in ("images", "caches"):
-            raise ConfigError(f"--inputs: expected images or caches, got {self.inputs!r}")
-        for name, low in (("batch_size", 1), ("workers", 0), ("max_windows", 0)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer ≥ {low}, got {value!r}")
+        check_options(self, which=Choice(WHICH), inputs=Choice(("images", "caches")), batch_size=BATCH,
+                      workers=WORKERS, max_windows=Int(0, 10**9), device=Choice(DEVICES))
+        if not isinstance(self.split, str) or not self.split or not all(c.isalnum() or c in "_-" for c in self.split):
+            raise ConfigError(f"--split: expected a split name, got {self.split!r}")
 
 
 def run(cfg: AblateConfig) -> dict[str, Any]:

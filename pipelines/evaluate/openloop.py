@@ -15,8 +15,10 @@ from typing import Any
 import torch
 
 from datakit.errors import ConfigError
+from datakit.options import BATCH, THREADS, WORKERS, Choice, Flag, check_options
 from datakit.safejson import jsonable, write_json_atomic
-from pipelines.common.device import set_threads
+from pipelines.common.checkpoint import WHICH
+from pipelines.common.device import DEVICES, set_threads
 from pipelines.common.rundir import dataset_identity
 from pipelines.common.waypoint_metrics import openloop_add, openloop_begin, openloop_end
 from pipelines.evaluate.batches import policy_batches
@@ -51,14 +53,10 @@ class EvaluateConfig:
         self.run, self.dataset = str(self.run), str(self.dataset or "")
         if not self.run:
             raise ConfigError("RUN: give a train-apn run directory")
-        if self.inputs not in _MEMBERS:
-            raise ConfigError(f"--inputs: expected one of {', '.join(_MEMBERS)}, got {self.inputs!r}")
-        if not self.split or not all(c.isalnum() or c in "_-" for c in self.split):
+        check_options(self, which=Choice(WHICH), inputs=Choice(_MEMBERS), batch_size=BATCH, workers=WORKERS,
+                      threads=THREADS, device=Choice(DEVICES), write=Flag())
+        if not isinstance(self.split, str) or not self.split or not all(c.isalnum() or c in "_-" for c in self.split):
             raise ConfigError(f"--split: expected a split name, got {self.split!r}")
-        for name, low in (("batch_size", 1), ("workers", 0), ("threads", 0)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer ≥ {low}, got {value!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from datakit.errors import ConfigError
+from datakit.options import SEED, Int, check_options
 
 __all__ = ["ReportConfig"]
 
@@ -35,10 +36,7 @@ class ReportConfig:
         self.root, self.out = Path(self.root), Path(self.out)
         if self.out.suffix.lower() not in (".html", ".htm"):
             raise ConfigError(f"--out {self.out}: the report is one HTML file; give a name ending in .html")
-        if not 0 <= self.sample_frames <= 64:
-            raise ConfigError(f"--sample-frames must be in 0..64, got {self.sample_frames}")
-        if self.n_boot < 1:
-            raise ConfigError(f"--n-boot must be >= 1, got {self.n_boot}")
+        check_options(self, sample_frames=Int(0, 64), n_boot=Int(1, 1_000_000), seed=SEED)
 
     def rel(self, path: Path | str) -> str:
         """``path`` relative to ``root`` in POSIX form (``.`` for root itself): what the page shows, so the

@@ -33,6 +33,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 from datakit.errors import ConfigError, OutputNotWritableError
+from datakit.options import PROCESSES, SEED, THREADS, Choice, check_options
+from pipelines.common.device import DEVICES
 from datakit.outputs import check_apart
 from pipelines.study.presets import Preset, preset
 
@@ -54,8 +56,8 @@ class StudyConfig:
     preset: str = "tiny"               # micro | tiny | small | paper (pipelines.study.presets)
     seeds: int | None = None           # training seeds per cell (None: the preset's)
     dataset: str = ""                  # an existing dataset instead of the synthetic town ("" → synthesise)
-    workers: int = 2                   # processes for synth/ingest/drive, loader workers for training
-    device: str = "auto"               # training device: auto | cpu | cuda
+    workers: int = 2                   # processes for synth/ingest/drive, loader workers of every stage
+    device: str = "auto"               # where every network runs (training, caching, evaluation, driving)
     threads: int = 1                   # torch intra-op threads per process
     eval_seed: int = 0                 # seed of the closed-loop route set
 
@@ -64,10 +66,7 @@ class StudyConfig:
         if not self.out:
             raise ConfigError("--out: give the study folder")
         self.sizes                                         # validates preset and seeds
-        for name, low in (("workers", 1), ("threads", 0), ("eval_seed", 0)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer ≥ {low}, got {value!r}")
+        check_options(self, workers=PROCESSES, device=Choice(DEVICES), threads=THREADS, eval_seed=SEED)
         if self.dataset:
             check_apart(Path(self.out), {"the dataset": Path(self.dataset)})
 
@@ -157,7 +156,7 @@ class _Study:
 
         resume = (out / "latest").exists()
         return TrainConfig(dataset=str(self.cfg.dataset_dir), out=str(out), size=self.p.size, epochs=epochs,
-                           max_steps=steps, batch_size=batch, lr=lr, workers=min(self.cfg.workers, 2),
+                           max_steps=steps, batch_size=batch, lr=lr, workers=self.cfg.workers,
                            threads=self.cfg.threads, device=self.cfg.device, keep=2, resume=resume,
                            overwrite=out.exists() and not resume, **kw)
 
@@ -230,7 +229,7 @@ class _Study:
         done = 0
         for run in self.policy_runs():
             if (run / "summary.json").exists() and not (run / "eval-val.json").exists():
-                evaluate(EvaluateConfig(run=str(run), workers=min(self.cfg.workers, 2), threads=self.cfg.threads,
+                evaluate(EvaluateConfig(run=str(run), workers=self.cfg.workers, threads=self.cfg.threads,
                                         device=self.cfg.device))
             done += (run / "eval-val.json").exists()
         return f"open-loop metrics of {done} runs"
@@ -247,7 +246,7 @@ class _Study:
                 continue
             run_drive(DriveConfig(run=str(run), out=str(self.drive_dir), routes=p.routes, seed=self.cfg.eval_seed,
                                   route_length_m=p.route_length_m, vehicles=p.traffic, pedestrians=p.traffic,
-                                  max_frames=p.max_frames, workers=min(self.cfg.workers, 2),
+                                  max_frames=p.max_frames, workers=self.cfg.workers, device=self.cfg.device,
                                   batch=min(p.routes, 8), record=i == 0, baselines=True, name=run.name))
             driven += 1
         return f"{driven} policies × {p.routes} routes and the baselines → {self.drive_dir}"
@@ -260,7 +259,7 @@ class _Study:
             full = run.name.startswith("mpn+dpn+brn-conv-")
             if full and (run / "summary.json").exists() and not (run / "ablation-val.json").exists():
                 run_ablate(AblateConfig(run=str(run), max_windows=self.p.ablate_windows, device=self.cfg.device,
-                                        workers=min(self.cfg.workers, 2)))
+                                        workers=self.cfg.workers))
             if full and (run / "ablation-val.json").exists():
                 done.append(run.name)
         return f"Table V of {len(done)} runs" if done else "skipped: no MPN+DPN+BRN conv run finished"

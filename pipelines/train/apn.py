@@ -32,6 +32,7 @@ from torch import nn
 
 from datakit.errors import CheckpointError, ConfigError, refuse_unknown_options
 from datakit.load import LoaderConfig
+from datakit.options import Choice, Int, check_options
 from datakit.vectors.key import VECTOR_DTYPES
 from datakit.store.index import INDEX_FILE, load_index
 from datakit.vectors.store import VectorStore
@@ -84,10 +85,8 @@ class TrainAPNConfig:
     def __post_init__(self) -> None:
         if isinstance(self.train, Mapping):
             self.train = TrainConfig.from_dict(self.train)
-        if self.combo not in COMBOS:
-            raise ConfigError(f"--combo: expected one of {', '.join(COMBOS)}, got {self.combo!r}")
-        if self.merge not in MERGE_KINDS:
-            raise ConfigError(f"--merge: expected one of {', '.join(MERGE_KINDS)}, got {self.merge!r}")
+        check_options(self, combo=Choice(COMBOS), merge=Choice(MERGE_KINDS), which=Choice(WHICH),
+                      cache_dtype=Choice(VECTOR_DTYPES), brn_frames=Int(1, 16), frame_skip=Int(0, 1000))
         for name in ("mpn", "dpn", "mpn_cache", "dpn_cache", "init_brn", "freeze_brn", "brn_cache"):
             setattr(self, name, str(getattr(self, name) or ""))
         uses = _uses(self.combo)
@@ -99,14 +98,6 @@ class TrainAPNConfig:
             raise ConfigError("--init-brn/--freeze-brn: give one (warm-start the BRN, or freeze it)")
         if self.brn_cache and not self.freeze_brn:
             raise ConfigError("--brn-cache: only with --freeze-brn (a trained BRN reads the images)")
-        if self.which not in WHICH:
-            raise ConfigError(f"--which: expected one of {', '.join(WHICH)}, got {self.which!r}")
-        if self.cache_dtype not in VECTOR_DTYPES:
-            raise ConfigError(f"--cache-dtype: expected one of {', '.join(VECTOR_DTYPES)}, got {self.cache_dtype!r}")
-        for name, low in (("brn_frames", 1), ("frame_skip", 0)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer ≥ {low}, got {value!r}")
         try:
             if isinstance(self.brn, Mapping):
                 self.brn = BRNConfig.from_dict(dict(self.brn))

@@ -7,11 +7,11 @@ lr 1e-3, batch 64, reduce-on-plateau with patience 5 and factor 0.95, 100 epochs
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
 from datakit.errors import ConfigError, refuse_unknown_options
+from datakit.options import BATCH, PIXELS, SEED, THREADS, WORKERS, Choice, Flag, Int, Real, check_options
 from pipelines.common.device import DEVICES
 
 __all__ = ["TrainConfig", "OPTIMIZERS", "SCHEDULES", "MUTABLE"]
@@ -64,22 +64,15 @@ class TrainConfig:
             raise ConfigError("dataset: give a processed dataset directory")
         if not self.out:
             raise ConfigError("--out: give a run directory to write")
-        for name, low in (("size", 8), ("epochs", 1), ("max_steps", 0), ("batch_size", 1), ("plateau_patience", 0),
-                          ("seed", 0), ("workers", 0), ("threads", 0), ("val_every", 0), ("log_every", 1),
-                          ("checkpoint_every", 0), ("keep", 1), ("early_stop", 0)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer ≥ {low}, got {value!r}")
-        for name, ok, what in (("lr", lambda v: v > 0, "> 0"), ("weight_decay", lambda v: v >= 0, "≥ 0"),
-                               ("plateau_factor", lambda v: 0 < v < 1, "in (0, 1)"),
-                               ("grad_clip", lambda v: v >= 0, "≥ 0"), ("min_delta", lambda v: v >= 0, "≥ 0")):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-                    or not ok(value):
-                raise ConfigError(f"--{name.replace('_', '-')}: expected a number {what}, got {value!r}")
-        for name, choices in (("optimizer", OPTIMIZERS), ("schedule", SCHEDULES), ("device", DEVICES)):
-            if getattr(self, name) not in choices:
-                raise ConfigError(f"--{name}: expected one of {', '.join(choices)}, got {getattr(self, name)!r}")
+        check_options(self, size=PIXELS, epochs=Int(1, 1_000_000), max_steps=Int(0, 10**9), batch_size=BATCH,
+                      lr=Real(0, 10, low_open=True), optimizer=Choice(OPTIMIZERS), weight_decay=Real(0, 10),
+                      schedule=Choice(SCHEDULES), plateau_patience=Int(0, 1_000_000),
+                      plateau_factor=Real(0, 1, low_open=True, high_open=True), grad_clip=Real(0, 1e6), seed=SEED,
+                      workers=WORKERS, device=Choice(DEVICES), threads=THREADS, val_every=Int(0, 10**9),
+                      log_every=Int(1, 10**9), checkpoint_every=Int(0, 10**9), keep=Int(1, 10_000),
+                      early_stop=Int(0, 1_000_000), min_delta=Real(0, 1e6), resume=Flag(), overwrite=Flag())
+        if not isinstance(self.val_split, str) or not self.val_split:
+            raise ConfigError(f"--val-split: expected a split name, got {self.val_split!r}")
         if self.resume and self.overwrite:
             raise ConfigError("--resume/--overwrite: give one (continue the run, or replace it)")
 

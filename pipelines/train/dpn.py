@@ -20,6 +20,7 @@ from torch import nn
 
 from datakit.errors import ConfigError, refuse_unknown_options
 from datakit.load import IGNORE_INDEX, LoaderConfig
+from datakit.options import Choice, Int, Names, Real, check_options
 from datakit.schema import SEG_MEMBER, T
 from datakit.store.index import INDEX_FILE, STATS_FILE, load_index, shard_entries
 from datakit.store.shards import load_offsets
@@ -57,19 +58,11 @@ class TrainDPNConfig:
     def __post_init__(self) -> None:
         if isinstance(self.train, Mapping):
             self.train = TrainConfig.from_dict(self.train)
-        heads = (self.heads,) if isinstance(self.heads, str) else tuple(self.heads)
-        bad = [h for h in heads if h not in HEADS]
-        if bad or not heads or len(set(heads)) != len(heads):
-            raise ConfigError(f"--heads: expected distinct names from {','.join(HEADS)}, got {','.join(heads)}")
-        self.heads = tuple(h for h in HEADS if h in heads)
-        for name in ("seg_weight", "lead_weight", "light_weight"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ConfigError(f"--{name.replace('_', '-')}: expected a number ≥ 0, got {v!r}")
-        if self.class_weights not in CLASS_WEIGHTS:
-            raise ConfigError(f"--class-weights: expected one of {', '.join(CLASS_WEIGHTS)}, got {self.class_weights!r}")
-        if not isinstance(self.samples, int) or self.samples < 0:
-            raise ConfigError(f"--samples: expected an integer ≥ 0, got {self.samples!r}")
+        if isinstance(self.heads, str):
+            self.heads = (self.heads,)
+        check_options(self, heads=Names(HEADS), seg_weight=Real(0, 1e6), lead_weight=Real(0, 1e6),
+                      light_weight=Real(0, 1e6), class_weights=Choice(CLASS_WEIGHTS), samples=Int(0, 64))
+        self.heads = tuple(h for h in HEADS if h in self.heads)
         size = self.train.size
         try:
             if isinstance(self.model, Mapping):

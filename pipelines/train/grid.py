@@ -26,6 +26,7 @@ from typing import Any, Callable, Mapping
 
 from datakit.errors import ConfigError, DatakitError, OutputNotWritableError, TrainingError
 from datakit.outputs import check_apart
+from datakit.options import SEED, Choice, Flag, Names, check_options
 from models import COMBOS, MERGE_KINDS
 from pipelines.cache.config import CacheConfig
 from pipelines.cache.run import run as run_cache
@@ -63,21 +64,21 @@ class GridConfig:
     def __post_init__(self) -> None:
         if isinstance(self.base, Mapping):
             self.base = TrainAPNConfig.from_dict(self.base)
-        for name, choices in (("combos", COMBOS), ("merges", MERGE_KINDS)):
-            value = (getattr(self, name),) if isinstance(getattr(self, name), str) else tuple(getattr(self, name))
-            bad = [v for v in value if v not in choices]
-            if bad or not value or len(set(value)) != len(value):
-                raise ConfigError(f"--{name[:-1]}: expected distinct names from {','.join(choices)}, got "
-                                  f"{','.join(value)}")
-            setattr(self, name, tuple(v for v in choices if v in value))
-        if self.brn not in BRN_MODES:
-            raise ConfigError(f"--brn: expected one of {', '.join(BRN_MODES)}, got {self.brn!r}")
+        for name in ("combos", "merges"):
+            if isinstance(getattr(self, name), str):
+                setattr(self, name, (getattr(self, name),))
+        if isinstance(self.seeds, int) and not isinstance(self.seeds, bool):
+            self.seeds = (self.seeds,)
+        check_options(self, combos=Names(COMBOS, option="--combo"), merges=Names(MERGE_KINDS, option="--merge"),
+                      caches=Flag(), brn=Choice(BRN_MODES, option="--grid-brn"))
+        self.combos = tuple(v for v in COMBOS if v in self.combos)
+        self.merges = tuple(v for v in MERGE_KINDS if v in self.merges)
         if self.brn != "train" and ("brn" not in self.combos or self.base.init_brn or self.base.freeze_brn):
             raise ConfigError(f"--brn {self.brn}: takes each seed's BRN-only run of this grid, so the grid must "
                               f"train combo brn and no --init-brn/--freeze-brn may be given")
-        seeds = (self.seeds,) if isinstance(self.seeds, int) else tuple(self.seeds)
-        if not seeds or len(set(seeds)) != len(seeds) or not all(isinstance(s, int) and s >= 0 for s in seeds):
-            raise ConfigError(f"--seeds: expected distinct integers ≥ 0, got {list(seeds)}")
+        seeds = tuple(self.seeds) if isinstance(self.seeds, (list, tuple)) else ()
+        if not 1 <= len(seeds) <= 1000 or len(set(seeds)) != len(seeds) or any(SEED.problem(s) for s in seeds):
+            raise ConfigError(f"--seeds: expected 1 to 1000 distinct integers in 0..{SEED.high}, got {self.seeds!r}")
         self.seeds = seeds
 
     def to_dict(self) -> dict[str, Any]:
@@ -236,7 +237,7 @@ class _Grid:
         for model, checkpoint, where in jobs:
             s = run_cache(CacheConfig(dataset=base.train.dataset, model=model, checkpoint=checkpoint,
                                       which=base.which, out=where, dtype=base.cache_dtype,
-                                      loader_workers=base.train.workers,
+                                      loader_workers=base.train.workers, device=base.train.device,
                                       threads=base.train.threads))
             out[model] = {"dir": s.cache_dir, "key": s.key, "plan": s.plan}
         return out
@@ -264,7 +265,7 @@ class _Grid:
             base = self.cfg.base
             c = run_cache(CacheConfig(dataset=base.train.dataset, model="brn", checkpoint=cfg.freeze_brn,
                                       which=base.which, dtype=base.cache_dtype, loader_workers=base.train.workers,
-                                      threads=base.train.threads))
+                                      device=base.train.device, threads=base.train.threads))
             self.brn_caches[Path(cfg.freeze_brn).name] = {"dir": c.cache_dir, "key": c.key, "plan": c.plan}
         try:
             run_apn(cfg, progress=report, on_step=self.on_step)

@@ -20,6 +20,7 @@ from torch import nn
 
 from datakit.errors import ConfigError, refuse_unknown_options
 from datakit.load import LoaderConfig
+from datakit.options import Int, check_options
 from models import MPNConfig, build
 from models.encoder import EncoderConfig
 from pipelines.common.adapter import mpn_inputs, mpn_loader_config
@@ -45,10 +46,7 @@ class TrainMPNConfig:
     def __post_init__(self) -> None:
         if isinstance(self.train, Mapping):
             self.train = TrainConfig.from_dict(self.train)
-        for name, low in (("history", 1), ("frame_skip", 1), ("samples", 0)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer ≥ {low}, got {value!r}")
+        check_options(self, history=Int(1, 64), frame_skip=Int(1, 1000), samples=Int(0, 64))
         size = self.train.size
         try:
             if isinstance(self.model, Mapping):

@@ -76,5 +76,5 @@ def test_cli_text_json_and_errors(tmp_path: Path) -> None:
 
 
 def test_config_validation() -> None:
-    with pytest.raises(ConfigError, match="validate must be an integer >= 0"):
+    with pytest.raises(ConfigError, match="--validate: expected an integer in 0..1000000, got -1"):
         InspectConfig(validate=-1)

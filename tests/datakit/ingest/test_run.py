@@ -316,8 +316,8 @@ def test_time_waypoints_option_reaches_targets(raw: Path, tmp_path: Path) -> Non
 
 
 @pytest.mark.parametrize("kw, message", [
-    ({"workers": 0}, "workers must be an integer >= 1, got 0"),
-    ({"val_fraction": 1.0}, r"val_fraction must be a number in \[0, 1\), got 1.0"),
+    ({"workers": 0}, "--workers: expected an integer in 1..256, got 0"),
+    ({"val_fraction": 1.0}, r"--val-fraction: expected a number in \[0, 1\), got 1.0"),
     ({"split_by": "town"}, "split_by='town' needs holdout values"),
     ({"holdout": ("Town01",)}, "holdout needs split_by"),
     ({"split_by": "map", "holdout": ("x",)}, "split_by must be one of town, weather, got 'map'"),

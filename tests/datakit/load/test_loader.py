@@ -366,7 +366,7 @@ def test_config_errors_and_warning(dataset):
         LoaderConfig(dataset="x", cameras=("rgb_top",))
     with pytest.raises(ConfigError, match="targets: wheels unknown"):
         LoaderConfig(dataset="x", targets=("wheels",))
-    with pytest.raises(ConfigError, match="history: expected an integer ≥ 1, got 0"):
+    with pytest.raises(ConfigError, match="history: expected an integer in 1..64, got 0"):
         LoaderConfig(dataset="x", history=0)
     with pytest.raises(ConfigError, match="nothing to load"):
         LoaderConfig(dataset="x", cameras=())

@@ -138,7 +138,7 @@ def test_parallel_equals_serial(dataset: Path) -> None:
 def test_not_a_dataset_and_bad_workers(tmp_path: Path, dataset: Path) -> None:
     with pytest.raises(InputNotFoundError, match="no index.json"):
         verify_dataset(tmp_path)
-    with pytest.raises(ConfigError, match=r"verify: workers \(--workers\) must be an integer >= 1, got 0"):
+    with pytest.raises(ConfigError, match="--workers: expected an integer in 1..256, got 0"):
         verify_dataset(dataset, workers=0)
 
 

@@ -149,7 +149,7 @@ def test_errors(dataset: Path, store: Path, tmp_path: Path) -> None:
         export_zarr(dataset, store)
     with pytest.raises(InputNotFoundError, match="no index.json"):
         export_zarr(tmp_path, tmp_path / "x.zarr")
-    with pytest.raises(ConfigError, match="chunk_frames must be an integer >= 1"):
+    with pytest.raises(ConfigError, match="--chunk-frames: expected an integer in 1..100000, got 0"):
         ZarrExportConfig(chunk_frames=0)
     with pytest.raises(ConfigError, match="window must be an integer >= 1"):
         ZarrFrames(store, window=0)

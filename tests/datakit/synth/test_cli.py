@@ -20,7 +20,7 @@ def test_synth_user_errors_are_one_line(tmp_path) -> None:
     runner = CliRunner()
     result = runner.invoke(app, ["synth", "--out", str(tmp_path), "--size", "8", "--no-progress"])
     assert result.exit_code == 1
-    assert "error: synth option size must be in 16..2048, got 8" in result.output
+    assert "error: --size: expected an integer in 16..2048, got 8" in result.output
     assert "Traceback" not in result.output
     file = tmp_path / "f"
     file.write_text("")

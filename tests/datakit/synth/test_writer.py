@@ -118,9 +118,12 @@ def test_out_is_a_file(tmp_path) -> None:
 
 
 @pytest.mark.parametrize(("option", "value", "message"), [
-    ("episodes", 0, "episodes must be ≥ 1"), ("size", 8, "size must be in 16..2048"),
-    ("jpeg_quality", 0, "jpeg_quality must be in 1..100"), ("image_format", "bmp", "image_format must be"),
-    ("fps", float("nan"), "fps must be > 0"), ("seed", -1, "seed must be ≥ 0"),
+    ("episodes", 0, "--episodes: expected an integer in 1..100000, got 0"),
+    ("size", 8, "--size: expected an integer in 16..2048, got 8"),
+    ("jpeg_quality", 0, "--jpeg-quality: expected an integer in 1..100, got 0"),
+    ("image_format", "bmp", "--format: expected one of jpg, png, got 'bmp'"),
+    ("fps", float("nan"), r"--fps: expected a number in \(0, 1000\], got nan"),
+    ("seed", -1, "--seed: expected an integer in 0..4294967295, got -1"),
 ])
 def test_config_validation_names_the_option(tmp_path, option, value, message) -> None:
     with pytest.raises(ConfigError, match=message):
@@ -161,8 +164,9 @@ def test_turn_bias_gives_routes_more_turns(town) -> None:
 
 
 @pytest.mark.parametrize(("option", "value", "message"), [
-    ("turn_bias", 1.0, "turn_bias must be in \\[0, 1\\)"), ("vehicles", -1, "vehicles must be in 0..60"),
-    ("pedestrians", 1000, "pedestrians must be in 0..400"),
+    ("turn_bias", 1.0, "--turn-bias: expected a number in \\[0, 1\\), got 1.0"),
+    ("vehicles", -1, "--vehicles: expected an integer in 0..60, got -1"),
+    ("pedestrians", 1000, "--pedestrians: expected an integer in 0..400, got 1000"),
 ])
 def test_traffic_options_are_validated(tmp_path, option, value, message) -> None:
     with pytest.raises(ConfigError, match=message):
