@@ -16,13 +16,23 @@ from typing import Annotated
 
 import typer
 
-from datakit.cli.common import (ConventionOpt, DatasetArg, FormatOpt, FrameDtOpt, JsonOpt, JumpOpt, OverwriteOpt,
-                                ProgressOpt, RotateOpt, XYFrameOpt, reader_options, run_command)
+from datakit.cli.common import (ConventionOpt, FormatOpt, FrameDtOpt, JumpOpt, RotateOpt, XYFrameOpt, reader_options,
+                                run_command)
+from datakit.cli.options import (DatasetArg, JsonOpt, OverwriteOpt, ProgressOpt, input_dir, out_option,
+                                 workers_option)
 from datakit.cli.progress import ProgressBar
 
 __all__ = ["app"]
 
 app = typer.Typer(add_completion=False)
+
+SynthOut = out_option("Folder to write episode folders into.")
+IngestOut = out_option("Dataset directory to write.")
+EpisodeWorkers = workers_option("Processes over episodes.", low=1)
+VerifyWorkers = workers_option("Processes checking shards.", low=1)
+ShowOut = out_option("Output image (.png).")
+ZarrOut = out_option("Zarr store to create, e.g. dataset.zarr.")
+RawArg = input_dir("Raw-log root to look at.", "give a folder of raw logs (datakit synth --out, or CARLA logs)")
 
 
 # ---- synth ---------------------------------------------------------------------------------
@@ -35,7 +45,7 @@ class ImageFormat(str, Enum):
 
 @app.command("synth")
 def synth(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Folder to write episode folders into.")],
+    out: SynthOut,
     episodes: Annotated[int, typer.Option(help="Number of episodes.")] = 4,
     frames: Annotated[int, typer.Option(help="Frames per episode.")] = 100,
     size: Annotated[int, typer.Option(help="Camera image width = height, px.")] = 256,
@@ -51,7 +61,7 @@ def synth(
         help="In [0, 1): routes go straight at a junction with weight 1 − bias (more turns in the data).")] = 0.0,
     vehicles: Annotated[int, typer.Option(help="Other vehicles around the ego (more traffic, more stops).")] = 6,
     pedestrians: Annotated[int, typer.Option(help="Pedestrians on the sidewalks.")] = 80,
-    workers: Annotated[int, typer.Option("--workers", "-j", help="Processes over episodes.")] = 1,
+    workers: EpisodeWorkers = 1,
     overwrite: OverwriteOpt = False,
     progress: ProgressOpt = True,
 ) -> None:
@@ -84,14 +94,14 @@ class WaypointMode(str, Enum):
 @app.command("ingest")
 def ingest(
     raw: Annotated[Path, typer.Argument(help="Raw-log root: a folder of episode folders (or one).")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset directory to write.")],
+    out: IngestOut,
     fmt: FormatOpt = "auto",
     rotate_images: RotateOpt = None,
     jump_m: JumpOpt = None,
     command_convention: ConventionOpt = None,
     xy_frame: XYFrameOpt = None,
     frame_dt: FrameDtOpt = None,
-    workers: Annotated[int, typer.Option("--workers", "-j", help="Processes over episodes.")] = 1,
+    workers: EpisodeWorkers = 1,
     shard_samples: Annotated[int, typer.Option(help="Samples per shard, at most.")] = 1000,
     shard_bytes: Annotated[str, typer.Option(help="Bytes per shard, about (e.g. 512M, 1G).")] = "512M",
     val_fraction: Annotated[float, typer.Option(help="Share of episodes held out as val, by seeded hash.")] = 0.1,
@@ -129,7 +139,7 @@ def ingest(
 @app.command("verify")
 def verify(
     dataset: DatasetArg,
-    workers: Annotated[int, typer.Option("--workers", "-j", min=1, help="Processes checking shards.")] = 1,
+    workers: VerifyWorkers = 1,
     as_json: JsonOpt = False,
     progress: ProgressOpt = True,
 ) -> None:
@@ -167,7 +177,7 @@ def stats(dataset: DatasetArg, as_json: JsonOpt = False) -> None:
 def show(
     dataset: DatasetArg,
     key: Annotated[str, typer.Option("--key", "-k", help="Sample key {episode}_{frame:06d}.")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Output image (.png).")] = Path("frame.png"),
+    out: ShowOut = Path("frame.png"),
 ) -> None:
     """Render one frame: four cameras, segmentation overlay, projected waypoints, command/light/lead/speed."""
     from datakit.store.show import show_frame
@@ -181,7 +191,7 @@ def show(
 
 @app.command("inspect")
 def inspect(
-    raw: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Raw-log root to look at.")],
+    raw: RawArg,
     fmt: FormatOpt = "auto",
     validate: Annotated[int, typer.Option(help="Episodes run through the shared validator.")] = 3,
     max_problems: Annotated[int, typer.Option(help="Problems listed (all are counted).")] = 10,
@@ -192,6 +202,7 @@ def inspect(
     xy_frame: XYFrameOpt = None,
     frame_dt: FrameDtOpt = None,
     as_json: JsonOpt = False,
+    progress: ProgressOpt = True,
 ) -> None:
     """Show the detected format and why, episodes, frames, sensors present/missing and first problems; writes nothing."""
     from datakit.formats.detect import reader_config
@@ -201,22 +212,26 @@ def inspect(
                                             max_episodes=max_episodes))
     options = reader_options(rotate_images, jump_m, command_convention, xy_frame, frame_dt)
     configs = run_command(lambda: {name: reader_config(name, opts) for name, opts in options.items()})
-    report = run_command(inspect_raw, raw, cfg, configs)
+    with ProgressBar("inspect", "episodes", enabled=progress) as bar:
+        report = run_command(inspect_raw, raw, cfg, configs, progress=lambda done, total: bar.update(done, total))
     typer.echo(json.dumps(report.to_dict(), indent=1) if as_json else report.to_text())
 
 
 @app.command("export-zarr")
 def export_zarr(
     dataset: DatasetArg,
-    out: Annotated[Path, typer.Option("--out", "-o", help="Zarr store to create, e.g. dataset.zarr.")],
+    out: ZarrOut,
     chunk_frames: Annotated[int, typer.Option(help="Frames per image chunk.")] = 8,
     zstd_level: Annotated[int, typer.Option(help="zstd level, 1..22.")] = 3,
     splits: Annotated[str, typer.Option("--splits", help="Comma-separated splits to export (default all).")] = "",
     overwrite: OverwriteOpt = False,
+    progress: ProgressOpt = True,
 ) -> None:
     """Write a zarr v3 store (one group per episode, decoded images, numeric fields) for random access."""
     from datakit.store.zarrstore import ZarrExportConfig, export_zarr as run_export
 
     cfg = run_command(lambda: ZarrExportConfig(chunk_frames=chunk_frames, zstd_level=zstd_level, overwrite=overwrite,
                                                splits=tuple(x.strip() for x in splits.split(",") if x.strip())))
-    typer.echo(run_command(run_export, dataset, out, cfg).line())
+    with ProgressBar("export-zarr", "frames", enabled=progress) as bar:
+        summary = run_command(run_export, dataset, out, cfg, progress=lambda done, total: bar.update(done, total))
+    typer.echo(summary.line())

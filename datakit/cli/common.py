@@ -1,34 +1,35 @@
-"""What every command shares: the error boundary, the ``--verbose`` state and the option types.
+"""What every command shares: the error boundary, the ``--verbose`` state, the library's log on stderr.
 
 A command parses its options, builds the stage's config and calls one library function inside
-:func:`run_command`: a user error (:class:`~datakit.errors.DatakitError`) becomes one line on
-stderr and exit code 1; any other exception is a bug in datakit and also becomes one line (what
-failed, and how to report it) with exit code 1; ``--verbose`` adds the traceback to either.
+:func:`run_command`: a user error (:class:`~datakit.errors.DatakitError`) becomes one line on stderr and
+exit code 1 (:data:`~datakit.cli.options.EXIT_INPUT`); any other exception is a bug in datakit and also
+becomes one line (what failed, and how to report it) with exit code 70
+(:data:`~datakit.cli.options.EXIT_BUG`); ``--verbose`` adds the traceback to either. The library logs
+warnings (and, at INFO, each stage's summary line) through :mod:`logging` under the ``datakit``,
+``pipelines`` and ``models`` loggers; a command shows the warnings on stderr as ``warning: …`` lines
+(:func:`log_to_stderr`), a notebook user turns them up with ``logging.basicConfig(level=logging.INFO)``.
 """
 
 from __future__ import annotations
 
+import logging
 import traceback
-from pathlib import Path
 from typing import Annotated, Any, Callable, TypeVar
 
 import typer
 
+from datakit.cli.options import EXIT_BUG, EXIT_INPUT
 from datakit.errors import DatakitError
 
-__all__ = ["run_command", "set_verbose", "reader_options", "DatasetArg", "ProgressOpt", "JsonOpt", "OverwriteOpt",
-           "FormatOpt", "RotateOpt", "JumpOpt", "ConventionOpt", "XYFrameOpt", "FrameDtOpt"]
+__all__ = ["run_command", "set_verbose", "log_to_stderr", "reader_options", "LOGGERS", "FormatOpt", "RotateOpt",
+           "JumpOpt", "ConventionOpt", "XYFrameOpt", "FrameDtOpt"]
 
 _STATE = {"verbose": False}
 R = TypeVar("R")
+LOGGERS = ("datakit", "pipelines", "models")     # the library's loggers (each module's logging.getLogger(__name__))
 
-# Option types shared by several commands.
-DatasetArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Processed dataset directory.")]
-ProgressOpt = Annotated[bool, typer.Option(help="Show a progress bar on stderr.")]
-JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of text.")]
-OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="Replace what is already at the output.")]
-FormatOpt = Annotated[str, typer.Option("--format", help="Raw layout: auto, native, collector or transfuser.")]
 # Raw-reader flags shared by `inspect` and `ingest`; each applies to one format.
+FormatOpt = Annotated[str, typer.Option("--format", help="Raw layout: auto, native, collector or transfuser.")]
 RotateOpt = Annotated[int | None, typer.Option(help="collector: deg CCW to undo a rolled camera (0/90/180/270).")]
 JumpOpt = Annotated[float | None, typer.Option(help="collector: location jump (m) that starts an episode (20).")]
 ConventionOpt = Annotated[str | None, typer.Option(help="collector: command convention auto, roadoption or carla08.")]
@@ -36,17 +37,40 @@ XYFrameOpt = Annotated[str | None, typer.Option(help="transfuser: gps (x north, 
 FrameDtOpt = Annotated[float | None, typer.Option(help="transfuser: s between saved frames (0.5).")]
 
 
+class _Lines(logging.Handler):
+    """A library log record as one ``warning: …`` (or ``info: …``) line on the current stderr."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            typer.echo(f"{record.levelname.lower()}: {record.getMessage()}", err=True)
+        except Exception:  # a log line must never end a command
+            self.handleError(record)
+
+
+_HANDLER = _Lines()
+
+
+def log_to_stderr(verbose: bool = False) -> None:
+    """Show the library's warnings (with ``verbose``, its INFO lines too) on stderr, once per process."""
+    for name in LOGGERS:
+        log = logging.getLogger(name)
+        if _HANDLER not in log.handlers:
+            log.addHandler(_HANDLER)
+        log.setLevel(logging.INFO if verbose else logging.WARNING)
+
+
 def set_verbose(verbose: bool) -> None:
-    """Show tracebacks with errors (the root ``--verbose`` flag)."""
+    """Show tracebacks with errors and the library's INFO log lines (the root ``--verbose`` flag)."""
     _STATE["verbose"] = verbose
+    log_to_stderr(verbose)
 
 
 def run_command(fn: Callable[..., R], *args: Any, **kwargs: Any) -> R:
-    """Call a library function; turn any failure into one line on stderr and exit code 1.
+    """Call a library function; turn any failure into one line on stderr and a non-zero exit.
 
-    A :class:`~datakit.errors.DatakitError` is the user's to fix and is printed as it is; any other
-    exception is a datakit bug, printed with its type and a request to report it. ``--verbose``
-    adds the traceback.
+    A :class:`~datakit.errors.DatakitError` is the user's to fix and is printed as it is (exit 1); any
+    other exception is a datakit bug, printed with its type and a request to report it (exit 70).
+    ``--verbose`` adds the traceback.
     """
     try:
         return fn(*args, **kwargs)
@@ -54,14 +78,14 @@ def run_command(fn: Callable[..., R], *args: Any, **kwargs: Any) -> R:
         if _STATE["verbose"]:
             traceback.print_exc()
         typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(code=1) from e
+        raise typer.Exit(code=EXIT_INPUT) from e
     except Exception as e:  # the boundary: never a bare traceback on a user's terminal
         if _STATE["verbose"]:
             traceback.print_exc()
         what = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
         typer.echo(f"error: unexpected {type(e).__name__}{': ' + what if what else ''} — this is a datakit bug; "
                    f"please report it with the output of the same command run with `datakit -v`", err=True)
-        raise typer.Exit(code=1) from e
+        raise typer.Exit(code=EXIT_BUG) from e
 
 
 def reader_options(rotate_images: int | None = None, jump_m: float | None = None,

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from datakit.errors import ConfigError, DatakitError
 from datakit.options import Int, check_options
@@ -83,13 +83,15 @@ class InspectReport:
         return "\n".join(lines)
 
 
-def inspect_raw(root: Path, cfg: InspectConfig | None = None, configs: Mapping[str, Any] | None = None) -> InspectReport:
+def inspect_raw(root: Path, cfg: InspectConfig | None = None, configs: Mapping[str, Any] | None = None,
+                progress: Callable[[int, int], None] | None = None) -> InspectReport:
     """Read a raw-log root the way ingest would and summarise it; writes nothing.
 
     Args:
         root: the raw-log folder.
         cfg: what to check and show.
         configs: reader configs by format name (as for :func:`datakit.formats.detect.detect_format`).
+        progress: called as ``progress(episodes_done, episodes_total)`` after each episode read.
 
     Returns:
         The report.
@@ -107,7 +109,10 @@ def inspect_raw(root: Path, cfg: InspectConfig | None = None, configs: Mapping[s
     rules: Counter[str] = Counter()
     problems: list[str] = []
     not_read: dict[str, set[str]] = {}
-    for n, episode in enumerate(episodes[:cfg.max_episodes] if cfg.max_episodes else episodes):
+    todo = episodes[:cfg.max_episodes] if cfg.max_episodes else episodes
+    for n, episode in enumerate(todo):
+        if progress is not None:
+            progress(n, len(todo))
         try:
             ep = reader.read_episode(Path(root), episode)
         except (DatakitError, OSError) as e:          # as ingest would: a problem of that episode, not the end
@@ -134,6 +139,8 @@ def inspect_raw(root: Path, cfg: InspectConfig | None = None, configs: Mapping[s
         else:
             problems += [f"{episode}: {p}" for p in ep.problems]
             problems += [p for f in ep.frames for p in f.problems]
+    if progress is not None:
+        progress(len(todo), len(todo))
     report.sensors_present = dict(sorted(present.items()))
     report.missing = dict(missing)
     report.boundaries = dict(rules)

@@ -28,7 +28,7 @@ import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -304,7 +304,8 @@ def _own_store(path: Path) -> bool:
         doc["attributes"].get("format") == ZARR_FORMAT_NAME
 
 
-def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -> ZarrExportSummary:
+def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None,
+                progress: Callable[[int, int], None] | None = None) -> ZarrExportSummary:
     """Export a processed dataset to a zarr v3 store (one group per episode, consolidated metadata).
 
     The store is written under ``out + ".partial"`` and renamed when complete.
@@ -313,6 +314,7 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -
         dataset: the dataset directory (``index.json`` + shards).
         out: the store directory to create, e.g. ``dataset.zarr``.
         cfg: chunking, compression, splits.
+        progress: called as ``progress(frames_done, frames_total)`` while frames are written.
 
     Returns:
         What was written.
@@ -350,7 +352,7 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -
     except OSError as e:
         raise OutputNotWritableError(f"{out}: cannot be written ({e})") from e
     try:
-        listed, frames, skipped = _write_episodes(root, dataset, index, cfg)
+        listed, frames, skipped = _write_episodes(root, dataset, index, cfg, progress)
         root.attrs.update({"format": ZARR_FORMAT_NAME, "version": ZARR_LAYOUT_VERSION,
                            "dataset_schema_version": index.get("schema_version", DATASET_SCHEMA_VERSION),
                            "source": str(dataset.resolve()), "episodes": listed})
@@ -367,8 +369,8 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -
     return ZarrExportSummary(str(out), len(listed), frames, _dir_bytes(out), time.perf_counter() - t0, skipped)
 
 
-def _write_episodes(root: Any, dataset: Path, index: Mapping[str, Any],
-                    cfg: ZarrExportConfig) -> tuple[list[dict[str, Any]], int, list[str]]:
+def _write_episodes(root: Any, dataset: Path, index: Mapping[str, Any], cfg: ZarrExportConfig,
+                    progress: Callable[[int, int], None] | None = None) -> tuple[list[dict[str, Any]], int, list[str]]:
     """Write every episode group of the export; returns (episodes listed, frames, fields skipped)."""
     from zarr.codecs import ZstdCodec
 
@@ -378,6 +380,8 @@ def _write_episodes(root: Any, dataset: Path, index: Mapping[str, Any],
     writer: _EpisodeWriter | None = None
     frames = 0
     skipped: list[str] = []
+    total = sum(int(s.get("samples", 0)) for s in index.get("shards", [])
+                if isinstance(s, Mapping) and (not cfg.splits or s.get("split") in cfg.splits))
     for key, sample in _iter_samples(dataset, index, cfg.splits):
         episode, _ = parse_sample_key(key)
         if writer is None or episode != listed[-1]["episode"]:
@@ -393,6 +397,8 @@ def _write_episodes(root: Any, dataset: Path, index: Mapping[str, Any],
             listed.append({"episode": episode, "split": entry.get("split"), "frames": n})
         writer.add(key, sample)
         frames += 1
+        if progress is not None:
+            progress(frames, total)
     if writer is not None:
         writer.close()
         skipped += [f"{writer.group.attrs['episode']}: {s}" for s in writer.skipped]

@@ -13,9 +13,11 @@ from typing import Annotated, Any
 
 import typer
 
-from datakit.cli.common import ProgressOpt, run_command
+from datakit.cli.common import run_command
+from datakit.cli.configfile import build_config, config_option
+from datakit.cli.options import ProgressOpt, workers_option
 from datakit.cli.progress import ProgressBar
-from pipelines.cli.options import Device, Which
+from pipelines.cli.options import Device, DeviceOpt, VectorDtype, Which, WhichOpt
 
 __all__ = ["app"]
 
@@ -28,36 +30,36 @@ class Model(str, Enum):
     brn = "brn"
 
 
-class Dtype(str, Enum):
-    fp16 = "fp16"
-    fp32 = "fp32"
+CacheConfigFile = config_option(aliases={"splits": "split"})
+CacheWorkers = workers_option("Caching processes on this machine, each on its own shards.", low=1)
 
 
 @app.command("cache-embeddings")
 def cache_embeddings(
+    ctx: typer.Context,
     dataset: Annotated[Path, typer.Argument(help="Processed dataset directory (datakit ingest).")],
     model: Annotated[Model, typer.Option("--model", help="The frozen network: mpn, dpn, or brn (a BRN-only "
                                                          "policy's BRN, for train-apn --freeze-brn).")],
     checkpoint: Annotated[Path, typer.Option("--checkpoint", help="The network's run directory (train-mpn, "
                                                                   "train-dpn, train-apn --combo brn).")],
-    which: Annotated[Which, typer.Option("--which", help="Checkpoint of the run: best or latest.")] = Which.best,
+    which: WhichOpt = Which.best,
     split: Annotated[str, typer.Option("--split", help="Comma-separated splits to compute now (default: every "
                                                        "split; the manifest needs them all).")] = "",
-    out: Annotated[Path | None, typer.Option("--out", help="Cache directory (default: "
-                                                           "DATASET/cache/<model>-<key>).")] = None,
-    dtype: Annotated[Dtype, typer.Option("--dtype", help="Storage dtype of the vectors.")] = Dtype.fp16,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Cache directory (default: "
+                                                                 "DATASET/cache/<model>-<key>).")] = None,
+    dtype: Annotated[VectorDtype, typer.Option("--dtype", help="Storage dtype of the vectors.")] = VectorDtype.fp16,
     verify: Annotated[int, typer.Option("--verify", help="Recompute N random samples and compare with the "
                                                          "cache (within the dtype's tolerance).")] = 0,
-    workers: Annotated[int, typer.Option("--workers", "-j", help="Caching processes on this machine, each on "
-                                                                 "its own shards.")] = 1,
-    loader_workers: Annotated[int, typer.Option("--loader-workers", help="Decoding processes per caching "
-                                                                         "process.")] = 1,
+    workers: CacheWorkers = 1,
+    loader_workers: Annotated[int, typer.Option("--loader-workers", min=0, help="Decoding processes per caching "
+                                                                                "process (0: in process).")] = 1,
     batch_size: Annotated[int, typer.Option("--batch-size", "-b", help="Windows per forward pass.")] = 64,
     threads: Annotated[int, typer.Option("--threads", help="torch threads per caching process (0: default).")]
     = 0,
-    device: Annotated[Device, typer.Option("--device", help="cpu, cuda or auto.")] = Device.cpu,
+    device: DeviceOpt = Device.auto,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the samples --verify draws.")] = 0,
     progress: ProgressOpt = True,
+    config: CacheConfigFile = None,
 ) -> None:
     """Run a frozen network once over the dataset; store its vectors per input shard, keyed by content."""
 
@@ -70,7 +72,7 @@ def cache_embeddings(
                            loader_workers=loader_workers, batch_size=batch_size, threads=threads,
                            device=device.value, seed=seed)
 
-    cfg = run_command(make)
+    cfg = run_command(build_config, ctx, make)
     from pipelines.cache.run import run
 
     shown = progress and int(os.environ.get("RANK", "0")) == 0

@@ -8,9 +8,11 @@ from typing import Annotated, Optional
 
 import typer
 
-from datakit.cli.common import OverwriteOpt, ProgressOpt, run_command
+from datakit.cli.common import run_command
+from datakit.cli.configfile import build_config, config_option
+from datakit.cli.options import OverwriteOpt, ProgressOpt, workers_option
 from datakit.cli.progress import ProgressBar
-from pipelines.cli.options import Which
+from pipelines.cli.options import Device, DeviceOpt, Which, WhichOpt
 
 __all__ = ["app"]
 
@@ -27,8 +29,13 @@ class VideoFormat(str, Enum):
     gif = "gif"
 
 
+DriveConfigFile = config_option(aliases={"route_length_m": "route_length", "checkpoint": "which"})
+DriveWorkers = workers_option("Worker processes, each stepping --batch routes.", low=1)
+
+
 @app.command("drive")
 def drive(
+    ctx: typer.Context,
     run: Annotated[Path, typer.Argument(help="The policy's run directory (datakit train-apn --out RUN).")],
     routes: Annotated[int, typer.Option("--routes", help="Routes of the evaluation set (paper: 15).")] = 15,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the evaluation set (routes, traffic, noise).")] = 0,
@@ -47,7 +54,8 @@ def drive(
     = 90,
     precision: Annotated[Precision, typer.Option("--precision", help="fp32, or fp64: results independent of "
                                                  "--batch (slower).")] = Precision.fp32,
-    checkpoint: Annotated[Which, typer.Option("--checkpoint", help="best or latest checkpoint.")] = Which.best,
+    which: WhichOpt = Which.best,
+    device: DeviceOpt = Device.auto,
     dataset: Annotated[Optional[Path], typer.Option("--dataset", help="The training dataset, if it moved.")] = None,
     name: Annotated[str, typer.Option("--name", help="The policy's name in the logs (default: RUN's name).")] = "",
     fps: Annotated[float, typer.Option("--fps", help="Simulation steps per s (0: the training data's).")] = 0.0,
@@ -57,7 +65,7 @@ def drive(
                                                         "collision (the paper).")] = True,
     end_on_route_deviation: Annotated[bool, typer.Option(help="End a route when the ego leaves it (the "
                                                               "leaderboard).")] = True,
-    workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes.")] = 1,
+    workers: DriveWorkers = 1,
     batch: Annotated[int, typer.Option("--batch", "-k", help="Routes per worker stepping together.")] = 8,
     record: Annotated[bool, typer.Option("--record", help="Write front.mp4 and topdown.png per route.")] = False,
     record_format: Annotated[VideoFormat, typer.Option("--record-format", help="mp4 or gif.")] = VideoFormat.mp4,
@@ -65,15 +73,17 @@ def drive(
     n_boot: Annotated[int, typer.Option("--n-boot", help="Bootstrap resamples of the results.")] = 2000,
     overwrite: OverwriteOpt = False,
     progress: ProgressOpt = True,
+    config: DriveConfigFile = None,
 ) -> None:
     """Drive the trained policy (and the autopilot and straight baselines) on the held-out routes; score them."""
     from pipelines.drive.run import DriveConfig, run as drive_run
     from pipelines.scoring.metrics import print_table
 
-    cfg = run_command(lambda: DriveConfig(
+    cfg = run_command(build_config, ctx, lambda: DriveConfig(
         run=str(run), out=str(out) if out else "", routes=routes, seed=seed, town=town, weather=weather,
         route_length_m=route_length, vehicles=vehicles, pedestrians=pedestrians, target_speed=target_speed,
-        max_speed=max_speed, jpeg_quality=jpeg_quality, precision=precision.value, checkpoint=checkpoint.value,
+        max_speed=max_speed, jpeg_quality=jpeg_quality, precision=precision.value, checkpoint=which.value,
+        device=device.value,
         dataset=str(dataset) if dataset else "", name=name, fps=fps, max_frames=max_frames,
         stop_on_terminal=stop_on_terminal, end_on_route_deviation=end_on_route_deviation, workers=workers,
         batch=batch, record=record, record_format=record_format.value, baselines=baselines, n_boot=n_boot,

@@ -7,7 +7,8 @@ from typing import Annotated, Any
 
 import typer
 
-from datakit.cli.common import JsonOpt, run_command
+from datakit.cli.common import run_command
+from datakit.cli.options import JsonOpt
 from datakit.errors import ConfigError
 
 __all__ = ["app"]

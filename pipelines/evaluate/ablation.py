@@ -20,17 +20,20 @@ Shape legend: B batch, P embeddings, D latent, K waypoints.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Sequence
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 import torch
 
 from pipelines.scoring.reference import EMBEDDING_SYMBOLS, HORIZONS, PAPER_ORDER, PAPER_TABLE_V, PATH_TYPES
 
-__all__ = ["ABLATION_FORMAT", "ablate_embeddings", "AblationTable", "summarise", "along_path", "plot_along_path", "AblateConfig", "run"]
+__all__ = ["ABLATION_FORMAT", "ablate_embeddings", "AblationTable", "summarise", "along_path", "plot_along_path", "AblateConfig", "AblateSummary", "run"]
 
 ABLATION_FORMAT = "datakit-ablation"
+_log = logging.getLogger(__name__)
 
 
 
@@ -216,11 +219,33 @@ class AblateConfig:
             raise ConfigError(f"--split: expected a split name, got {self.split!r}")
 
 
-def run(cfg: AblateConfig) -> dict[str, Any]:
+@dataclass
+class AblateSummary:
+    """What ``datakit ablate`` computed: the document of ``RUN/ablation-<split>.json``; ``line()`` closes the command."""
+
+    doc: dict[str, Any]
+    path: Path
+
+    @property
+    def table(self) -> AblationTable:
+        d = self.doc
+        return AblationTable(tuple(d["embeddings"]), d["values"], d["counts"], d["ranking"])
+
+    def line(self) -> str:
+        d = self.doc
+        return (f"ablate: {d['windows']:,} windows of {d['split']} ({d['combo']}, {d['merge']}) in "
+                f"{d['seconds']:.1f} s → {self.path}")
+
+
+def run(cfg: AblateConfig, progress: Callable[[int, int], None] | None = None) -> AblateSummary:
     """Ablate every embedding of a policy over a split: the table, the along-path plots, written into RUN.
 
+    Args:
+        cfg: the run, split, inputs, device and how many windows.
+        progress: called as ``progress(windows_done, windows_total)`` after every batch.
+
     Returns:
-        The document written to ``RUN/ablation-<split>.json``.
+        The summary; its ``doc`` is written to ``RUN/ablation-<split>.json``.
 
     Raises:
         CheckpointError: not a train-apn run; ConfigError: a BRN-only policy (one embedding: nothing to rank).
@@ -242,13 +267,17 @@ def run(cfg: AblateConfig) -> dict[str, Any]:
                           f"more (train mpn+brn, dpn+brn or mpn+dpn+brn)")
     parts, branches, frames, keys = [], [], [], []
     with torch.inference_mode():
-        for b in policy_batches(policy, cfg.split, cfg.inputs, cfg.batch_size, cfg.workers, dataset=cfg.dataset):
+        batch = min(cfg.batch_size, cfg.max_windows) if cfg.max_windows else cfg.batch_size   # no window past the cap
+        for b in policy_batches(policy, cfg.split, cfg.inputs, batch, cfg.workers, dataset=cfg.dataset):
             vectors = net.embed(b.given, b.ego)
             stacked = torch.stack([vectors[n] for n in names], dim=1)                  # P × (B, D) -> (B, P, D)
             parts.append(ablate_embeddings(net.decide, stacked, b.inputs["command"]))
             branches.append(b.inputs["command"].cpu().numpy())
             frames.append(b.batch["frame"][:, -1].numpy())
             keys += list(b.batch["key"])
+            total = min(b.windows, cfg.max_windows) if cfg.max_windows else b.windows
+            if progress is not None:
+                progress(min(len(keys), total), total)
             if cfg.max_windows and len(keys) >= cfg.max_windows:
                 break
     cut = cfg.max_windows or len(keys)                 # the last batch may pass --max-windows: keep that many
@@ -273,4 +302,6 @@ def run(cfg: AblateConfig) -> dict[str, Any]:
     doc = jsonable(doc)                  # NaN (a path type without frames) → null, in the file and the result
     write_json_atomic(stem.with_suffix(".json"), doc)
     write_atomic(stem.with_suffix(".txt"), (table.to_text() + "\n").encode())
-    return doc
+    summary = AblateSummary(doc, stem.with_suffix(".json"))
+    _log.info(summary.line())
+    return summary

@@ -32,6 +32,7 @@ class PolicyBatch:
     ego: torch.Tensor | None                        # (B, T, S) when the MPN runs on images
     inputs: dict[str, torch.Tensor]                 # the adapter's policy inputs (command, waypoints, valid, speed)
     batch: dict[str, Any]                           # the loader batch (keys, frames)
+    windows: int = 0                                # windows of the split in all (what a progress bar counts to)
 
 
 def policy_batches(policy: Policy, split: str, inputs: str = "images", batch_size: int = 64, workers: int = 1,
@@ -71,4 +72,4 @@ def policy_batches(policy: Policy, split: str, inputs: str = "images", batch_siz
             if "images" in x:
                 given["images"] = x["images"]
             yield PolicyBatch(given=given if side else given["images"], ego=x["ego"] if inputs == "images" else None,
-                              inputs=x, batch=batch)
+                              inputs=x, batch=batch, windows=loader.windows)

@@ -8,9 +8,11 @@ closed-loop agent does, or from the caches with ``--cached`` — and writes ``RU
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, Callable
 
 import torch
 
@@ -24,12 +26,13 @@ from pipelines.common.waypoint_metrics import openloop_add, openloop_begin, open
 from pipelines.evaluate.batches import policy_batches
 from pipelines.policy import load_policy
 
-__all__ = ["EVAL_FORMAT", "EvaluateConfig", "evaluate"]
+__all__ = ["EVAL_FORMAT", "EvaluateConfig", "EvaluateSummary", "evaluate"]
 
 
 # ---- datakit evaluate RUN ---------------------------------------------------------------------------
 
 EVAL_FORMAT = "datakit-eval-openloop"
+_log = logging.getLogger(__name__)
 _MEMBERS = ("images", "caches")
 
 
@@ -62,11 +65,29 @@ class EvaluateConfig:
         return dataclasses.asdict(self)
 
 
-def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
+@dataclass
+class EvaluateSummary:
+    """What ``datakit evaluate`` computed: the document of ``RUN/eval-<split>.json``; ``line()`` closes the command."""
+
+    doc: dict[str, Any]
+    path: Path | None                  # where it was written (None with ``write=False``)
+
+    def line(self) -> str:
+        m = self.doc["metrics"]["all"]
+        w10 = "—" if m["w10_l1"] is None else f"{m['w10_l1']:.3f} m"
+        where = f" → {self.path}" if self.path is not None else ""
+        return f"evaluate: {m['n']:,} windows of {self.doc['split']}, w10 L1 {w10} in {self.doc['seconds']:.1f} s{where}"
+
+
+def evaluate(cfg: EvaluateConfig, progress: Callable[[int, int], None] | None = None) -> EvaluateSummary:
     """Run a train-apn run's policy over ``cfg.split`` and compute its open-loop metrics.
 
+    Args:
+        cfg: the run, split, inputs and device.
+        progress: called as ``progress(windows_done, windows_total)`` after every batch.
+
     Returns:
-        The document written to ``RUN/eval-<split>.json`` (``docs/evaluation.md`` § Open loop).
+        The summary; its ``doc`` is written to ``RUN/eval-<split>.json`` (``docs/evaluation.md`` § Open loop).
 
     Raises:
         InputNotFoundError: no run or dataset there.
@@ -79,11 +100,15 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     dataset = cfg.dataset or policy.dataset
     caches: dict[str, Any] = {}
     acc = openloop_begin(policy.device)
+    done = 0
     with torch.inference_mode():
         for b in policy_batches(policy, cfg.split, cfg.inputs, cfg.batch_size, cfg.workers, caches, dataset):
             out = policy.network(b.given, b.ego, b.inputs["command"])
             x = b.inputs
             openloop_add(acc, out["waypoints"], x["waypoints"], x["valid"], x["command"], out.get("speed"), x["speed"])
+            done += len(b.batch["key"])
+            if progress is not None:
+                progress(done, b.windows)
     metrics = openloop_end(acc)
     net, (_, history, skip) = policy.network, policy.read_window(cfg.inputs)
     result = {"format": EVAL_FORMAT, "version": 1, "run": str(policy.run),
@@ -93,6 +118,9 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
               "window": {"history": history, "frame_skip": skip, "pad_history": True},
               "metrics": jsonable(metrics), "seconds": round(time.perf_counter() - t0, 3),
               "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-    if cfg.write:
-        write_json_atomic(policy.run / f"eval-{cfg.split}.json", result)
-    return result
+    path = policy.run / f"eval-{cfg.split}.json" if cfg.write else None
+    if path is not None:
+        write_json_atomic(path, result)
+    summary = EvaluateSummary(result, path)
+    _log.info(summary.line())
+    return summary

@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from datakit.errors import ConfigError, InputNotFoundError, OutputNotWritableError
 from datakit.outputs import refuse_foreign
@@ -51,10 +51,16 @@ def detect_sections(root: Path, sections: Sequence[Section] = SECTIONS) -> list[
     return found
 
 
-def render_report(cfg: ReportConfig, sections: Sequence[Section] = SECTIONS) -> tuple[str, tuple[str, ...]]:
-    """The page's HTML and the names of the sections in it (nothing written)."""
-    rendered: list[tuple[Section, Fragment]] = [(s, s.render(inputs, cfg)) for s, inputs in
-                                                detect_sections(cfg.root.resolve(), sections)]
+def render_report(cfg: ReportConfig, sections: Sequence[Section] = SECTIONS,
+                  progress: Callable[[int, int], None] | None = None) -> tuple[str, tuple[str, ...]]:
+    """The page's HTML and the names of the sections in it (nothing written); ``progress(done, total)`` after
+    each section rendered."""
+    found = detect_sections(cfg.root.resolve(), sections)
+    rendered: list[tuple[Section, Fragment]] = []
+    for s, inputs in found:
+        rendered.append((s, s.render(inputs, cfg)))
+        if progress is not None:
+            progress(len(rendered), len(found))
     title = cfg.title or f"datakit report: {cfg.root.resolve().name}"
     text = page(title, [(s.name, s.title, f.html) for s, f in rendered],
                 [json_script(f"data-{s.name}", f.data) for s, f in rendered if f.data is not None])
@@ -78,11 +84,12 @@ def _check_output(cfg: ReportConfig) -> None:
             refuse_foreign(cfg.out.parent, [cfg.out], f"replace {cfg.out.name} with the report")
 
 
-def run(cfg: ReportConfig) -> ReportSummary:
+def run(cfg: ReportConfig, progress: Callable[[int, int], None] | None = None) -> ReportSummary:
     """Write the report of ``cfg.root`` to ``cfg.out``.
 
     Args:
         cfg: the report options.
+        progress: called as ``progress(sections_done, sections_total)`` while the sections render.
 
     Returns:
         What was written.
@@ -96,7 +103,7 @@ def run(cfg: ReportConfig) -> ReportSummary:
     if not cfg.root.is_dir():
         raise InputNotFoundError(f"{cfg.root}: not a folder; give a dataset, run, evaluation or study folder")
     _check_output(cfg)
-    text, names = render_report(cfg)
+    text, names = render_report(cfg, progress=progress)
     data = text.encode("utf-8")
     tmp = cfg.out.with_name(cfg.out.name + ".partial")
     try:

@@ -13,8 +13,8 @@ from pipelines.evaluate.openloop import EVAL_FORMAT, EvaluateConfig, evaluate
 
 
 def test_evaluate_from_images_equals_from_caches_and_writes_eval_json(policy_sources, policy_run) -> None:
-    from_images = evaluate(EvaluateConfig(run=str(policy_run), workers=0, write=False))
-    from_caches = evaluate(EvaluateConfig(run=str(policy_run), workers=0, inputs="caches", write=False))
+    from_images = evaluate(EvaluateConfig(run=str(policy_run), workers=0, write=False)).doc
+    from_caches = evaluate(EvaluateConfig(run=str(policy_run), workers=0, inputs="caches", write=False)).doc
     assert from_images["window"] == {"history": 2, "frame_skip": 2, "pad_history": True}
     assert from_caches["caches"]["mpn"]["dir"] == str(policy_sources.mpn_cache)
     for group, values in from_images["metrics"].items():
