@@ -344,7 +344,7 @@ def _train_sps(ds: Path, runs: Mapping[str, Path], caches: Mapping[str, Any], si
                frozen: bool, images: bool, steps: int, batch: int) -> float:
     """train-apn samples/s over ``steps`` steps after the first (the loop's per-step callback)."""
     from pipelines.train.apn import APNStage, TrainAPNConfig
-    from pipelines.train.core import train
+    from pipelines.train.loop import train
 
     out = work / f"train-{combo.replace('+', '_')}{'-frozen' if frozen else ''}{'-images' if images else ''}{size}"
     shutil.rmtree(out, ignore_errors=True)

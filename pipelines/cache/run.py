@@ -221,10 +221,27 @@ def _threads(cfg: CacheConfig) -> int:
 
 
 class _Caching:
+    """One caching run on this process (one rank under torchrun): :meth:`setup` reads the index, loads the
+    frozen network on the device and plans which shards still need vectors; the rest computes this process's
+    shards and (rank 0) writes the manifest.
+
+    Attributes set by :meth:`setup` (declared here): ``index`` (the dataset's index.json), ``split_of`` (shard
+    path → split), ``device``, ``net`` (the frozen network with its preprocessing), ``components`` (the cache
+    key's parts), ``writer`` (the cache directory's writer) and ``plan`` (what is still to compute).
+    """
+
     def __init__(self, cfg: CacheConfig, ctx: DistContext, progress: Progress | None) -> None:
         self.cfg, self.ctx, self.progress = cfg, ctx, progress
         self.dataset = Path(cfg.dataset)
         self._samples = 0                          # computed here so far (the progress bar's rate)
+        # set by setup()
+        self.index: dict[str, Any]
+        self.split_of: dict[str, str]
+        self.device: torch.device
+        self.net: FrozenNetwork
+        self.components: dict[str, Any]
+        self.writer: VectorWriter
+        self.plan: Any
 
     def setup(self) -> None:
         cfg = self.cfg

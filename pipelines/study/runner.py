@@ -106,6 +106,13 @@ Progress = Callable[..., None]       # progress(stage=, index=, stages=, **the s
 
 
 class _Study:
+    """One study folder: :meth:`open` makes or checks ``study.json``, :meth:`run` runs every stage not finished yet,
+    in order, each by its own library function with the preset's sizes (a method per stage, named after it).
+
+    Attributes: ``cfg``, ``p`` (the preset's sizes), ``root`` (the study folder) and its ``runs``, ``policies``
+    (the grid) and ``drive_dir`` folders, ``doc`` (study.json as held in memory), ``progress``.
+    """
+
     def __init__(self, cfg: StudyConfig, progress: Progress | None) -> None:
         self.cfg, self.p, self.progress = cfg, cfg.sizes, progress
         self.root = cfg.root

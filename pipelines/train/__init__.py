@@ -6,7 +6,7 @@
 
 from pipelines.train.apn import APNStage, TrainAPNConfig
 from pipelines.train.config import MUTABLE, OPTIMIZERS, SCHEDULES, TrainConfig
-from pipelines.train.core import Stage, TrainSummary, train
+from pipelines.train.loop import Stage, TrainSummary, train
 from pipelines.train.dpn import DPNStage, TrainDPNConfig
 from pipelines.train.grid import GridConfig, GridSummary
 from pipelines.train.mpn import MPNStage, TrainMPNConfig

@@ -44,7 +44,7 @@ from pipelines.common.distributed import unwrap
 from pipelines.common.waypoint_metrics import flat_metrics, openloop_add, openloop_begin, openloop_end
 from pipelines.policy import dataset_inputs
 from pipelines.train.config import TrainConfig
-from pipelines.train.core import Stage, TrainSummary, train
+from pipelines.train.loop import Stage, TrainSummary, train
 
 __all__ = ["TrainAPNConfig", "APNStage", "run", "IMAGES"]
 
@@ -133,7 +133,7 @@ def _relative(path: Path, dataset: Path) -> str:
 
 
 class APNStage(Stage):
-    """The policy on the training core (:class:`~pipelines.train.core.Stage`)."""
+    """The policy on the training core (:class:`~pipelines.train.loop.Stage`)."""
 
     name = "train-apn"
     network = "ensemble"
@@ -285,5 +285,5 @@ class APNStage(Stage):
 
 
 def run(cfg: TrainAPNConfig, progress: Any = None, on_step: Any = None) -> TrainSummary:
-    """Train the policy as ``cfg`` says into ``cfg.train.out`` (see :func:`pipelines.train.core.train`)."""
+    """Train the policy as ``cfg`` says into ``cfg.train.out`` (see :func:`pipelines.train.loop.train`)."""
     return train(APNStage(cfg), progress=progress, on_step=on_step)

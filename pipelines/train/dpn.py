@@ -33,7 +33,7 @@ from pipelines.common.curves import draw_grid
 from pipelines.common.distributed import unwrap
 from pipelines.common.rundir import RunDir
 from pipelines.train.config import TrainConfig
-from pipelines.train.core import Stage, TrainSummary, train
+from pipelines.train.loop import Stage, TrainSummary, train
 
 __all__ = ["HEADS", "CLASS_WEIGHTS", "TrainDPNConfig", "DPNStage", "run", "stats_class_weights"]
 
@@ -119,7 +119,7 @@ def _seg_present(dataset: str, split: str, cache_dir: str) -> bool:
 
 
 class DPNStage(Stage):
-    """The DPN on the training core (:class:`~pipelines.train.core.Stage`)."""
+    """The DPN on the training core (:class:`~pipelines.train.loop.Stage`)."""
 
     name = "train-dpn"
     network = "dpn"
@@ -224,7 +224,7 @@ class DPNStage(Stage):
 
 
 def run(cfg: TrainDPNConfig, progress: Any = None) -> TrainSummary:
-    """Train the DPN as ``cfg`` says into ``cfg.train.out`` (see :func:`pipelines.train.core.train`).
+    """Train the DPN as ``cfg`` says into ``cfg.train.out`` (see :func:`pipelines.train.loop.train`).
 
     With ``class_weights="stats"`` the lead and light class weights come from the dataset's
     ``stats.json`` (train split) and are written into the network config, so ``config.json`` and every

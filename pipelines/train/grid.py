@@ -196,6 +196,14 @@ def format_grid(runs: list[dict[str, Any]]) -> str:
 
 
 class _Grid:
+    """One grid of train-apn runs: :meth:`prepare` makes (or checks, on ``--resume``) the grid directory and its
+    grid.json, the frozen networks' caches are computed once, then every planned run is trained (or skipped when
+    finished) in plan order and its status and metrics recorded in ``entries`` (run name → its grid.json entry).
+
+    Attributes: ``cfg``, ``root`` (the grid directory), ``planned`` (every run, in order), ``entries``,
+    ``brn_caches`` (a BRN-only run's η cache, with ``brn="freeze"``), and the progress callbacks.
+    """
+
     def __init__(self, cfg: GridConfig, progress: Callable[..., None] | None,
                  on_step: Callable[..., None] | None) -> None:
         self.cfg, self.progress, self.on_step = cfg, progress, on_step

@@ -28,7 +28,7 @@ from pipelines.common.curves import draw_grid
 from pipelines.common.distributed import unwrap
 from pipelines.common.rundir import RunDir
 from pipelines.train.config import TrainConfig
-from pipelines.train.core import Stage, TrainSummary, train
+from pipelines.train.loop import Stage, TrainSummary, train
 
 __all__ = ["TrainMPNConfig", "MPNStage", "run"]
 
@@ -85,7 +85,7 @@ def _msssim(net: nn.Module, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 
 
 class MPNStage(Stage):
-    """KARNet on the training core (:class:`~pipelines.train.core.Stage`)."""
+    """KARNet on the training core (:class:`~pipelines.train.loop.Stage`)."""
 
     name = "train-mpn"
     network = "mpn"
@@ -136,5 +136,5 @@ class MPNStage(Stage):
 
 
 def run(cfg: TrainMPNConfig, progress: Any = None) -> TrainSummary:
-    """Train the MPN as ``cfg`` says into ``cfg.train.out`` (see :func:`pipelines.train.core.train`)."""
+    """Train the MPN as ``cfg`` says into ``cfg.train.out`` (see :func:`pipelines.train.loop.train`)."""
     return train(MPNStage(cfg), progress=progress)

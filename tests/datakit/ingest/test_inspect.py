@@ -66,7 +66,7 @@ def test_cli_text_json_and_errors(tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     assert "format transfuser" in res.output and "frames: 2" in res.output
     res = runner.invoke(app, ["inspect", str(tmp_path), "--json"])
-    assert res.exit_code == 0 and json.loads(res.output)["frames"] == 2
+    assert res.exit_code == 0 and json.loads(res.stdout)["frames"] == 2
     empty = tmp_path / "empty"
     empty.mkdir()
     res = runner.invoke(app, ["inspect", str(empty)])

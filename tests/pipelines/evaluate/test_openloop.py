@@ -28,12 +28,12 @@ def test_evaluate_from_images_equals_from_caches_and_writes_eval_json(policy_sou
 
     result = CliRunner().invoke(app, ["evaluate", str(policy_run), "-j", "0"])
     assert result.exit_code == 0, result.output
-    lines = result.output.strip().splitlines()
+    lines = result.stdout.strip().splitlines()
     assert lines[0].endswith("split val, from images") and lines[-1].startswith("evaluate: 24 windows of val")
     written = json.loads((policy_run / "eval-val.json").read_text())
     assert written["format"] == EVAL_FORMAT and written["metrics"] == from_images["metrics"]
     assert RunDir(policy_run).foreign() == []                                    # the run's own file
     as_json = CliRunner().invoke(app, ["evaluate", str(policy_run), "-j", "0", "--json", "--inputs", "caches"])
-    assert json.loads(as_json.output)["inputs"] == "caches"
+    assert json.loads(as_json.stdout)["inputs"] == "caches"
     bad = CliRunner().invoke(app, ["evaluate", str(policy_sources.mpn)])
     assert bad.exit_code == 1 and "a train-mpn run holding a trained mpn, not a policy: give a train-apn run" in bad.output

@@ -198,7 +198,7 @@ def test_cli(study: Path, tmp_path: Path) -> None:
     out = tmp_path / "cli.html"
     result = runner.invoke(app, ["report", str(study / "dataset"), "--out", str(out), "--sample-frames", "0"])
     assert result.exit_code == 0, result.output
-    assert result.output.strip().startswith(f"wrote {out}") and out.exists()
+    assert result.stdout.strip().startswith(f"wrote {out}") and out.exists()
     empty = tmp_path / "empty"
     empty.mkdir()
     result = runner.invoke(app, ["report", str(empty), "--out", str(tmp_path / "x.html")])

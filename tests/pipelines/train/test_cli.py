@@ -103,6 +103,16 @@ def test_disk_full_and_nan_stop_with_exit_1_and_keep_the_last_checkpoint(tiny_da
     assert json.loads(out.latest.read_text())["step"] == 2
     monkeypatch.undo()
 
-    line = _error(_invoke("train-mpn", tiny_dataset, "--out", tmp_path / "nan", "--lr", "1e30", "--max-steps", "4",
+    from pipelines.train.mpn import MPNStage
+
+    real_loss, calls = MPNStage.loss, []
+
+    def diverging(self, model, inputs):          # the third step's loss overflows (a learning rate far too high)
+        terms = real_loss(self, model, inputs)
+        calls.append(1)
+        return {k: v * float("inf") for k, v in terms.items()} if len(calls) == 3 else terms
+
+    monkeypatch.setattr(MPNStage, "loss", diverging)
+    line = _error(_invoke("train-mpn", tiny_dataset, "--out", tmp_path / "nan", "--max-steps", "4",
                           "--checkpoint-every", "1", *MPN))
     assert "is not finite" in line and "batch windows " in line and "the last good checkpoint is" in line

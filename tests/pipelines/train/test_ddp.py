@@ -22,7 +22,7 @@ from datakit.errors import ConfigError
 from pipelines.common.checkpoint import load_network, tensor_digest
 from pipelines.common.device import seed_everything
 from pipelines.common.rundir import RunDir, read_metrics
-from pipelines.train.core import train
+from pipelines.train.loop import train
 from pipelines.train.mpn import MPNStage
 from pipelines.train.mpn import run as run_mpn
 from tests.pipelines.train.conftest import mpn_config

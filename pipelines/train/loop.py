@@ -224,6 +224,18 @@ def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]
 
 
 class _Trainer:
+    """One training run of one stage on this process (one rank of DDP): :meth:`setup` builds the device, the
+    loaders, the run directory, the model, the optimiser and schedule (and restores them on ``--resume``);
+    :meth:`fit` runs the steps, validations and checkpoints to the end and returns the summary.
+
+    Attributes set by :meth:`setup` (declared here, so the class reads in one place): ``device``, the
+    ``train_loader`` (one endless stream over the epochs) and ``val_loader``, ``doc`` (the run's config.json),
+    ``parameters`` (count), ``model`` (DDP-wrapped on several ranks) and ``net`` (the bare network),
+    ``trainable``, ``opt``, ``total`` (steps of the whole run), ``schedule`` and ``scaler``. The ``_``
+    counters are :meth:`fit`'s: time and samples since the run (re)started, the loss terms accumulated since
+    the last metrics line.
+    """
+
     def __init__(self, stage: Stage, ctx: DistContext, progress: Progress | None,
                  on_step: Callable[[int, nn.Module], None] | None) -> None:
         self.stage, self.cfg, self.ctx = stage, stage.train, ctx
@@ -233,6 +245,28 @@ class _Trainer:
         self.state = _State()
         self.timings: dict[str, Any] = {"train_s": 0.0, "val_s": 0.0, "checkpoint_s": [], "setup_s": 0.0,
                                         "val_cpu_s": 0.0}
+        # set by setup()
+        self.device: torch.device
+        self.train_loader: Loader
+        self.val_loader: Loader
+        self.doc: dict[str, Any]
+        self.parameters: int
+        self.model: nn.Module
+        self.net: nn.Module
+        self.trainable: list[nn.Parameter]
+        self.opt: torch.optim.Optimizer
+        self.total: int
+        self.schedule: _Schedule
+        self.scaler: torch.amp.GradScaler
+        # fit()'s counters
+        self._t_start = self._cpu_start = 0.0                    # s, perf_counter / process_time at the start
+        self._first_step_s: float | None = None                  # s to the first step (setup, first batch)
+        self._first_step_cpu_s = 0.0
+        self._first_samples = 0
+        self._acc: dict[str, torch.Tensor] = {}                  # loss terms summed since the last log line
+        self._acc_steps, self._log_t, self._log_samples = 0, 0.0, 0
+        self._session_samples = 0                                # samples trained since this process started
+        self._last_loss, self._last_rate = math.nan, 0.0
 
     # -- setup: run dir, data, model, optimiser, resume --
     def setup(self) -> None:

@@ -12,7 +12,7 @@ import torch
 from datakit.errors import TrainingError
 from pipelines.common.checkpoint import MODEL_FILE, load_network, load_payload, read_pointer, tensor_digest
 from pipelines.common.rundir import RunDir, read_metrics
-from pipelines.train.core import train
+from pipelines.train.loop import train
 from pipelines.train.dpn import run as run_dpn
 from pipelines.train.mpn import MPNStage, TrainMPNConfig
 from pipelines.train.mpn import run as run_mpn
