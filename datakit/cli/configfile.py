@@ -33,10 +33,11 @@ _REST = "datakit.config.rest"   # ctx.meta: (file, {dotted key: value}) of the k
 C = TypeVar("C")
 
 
-def read_config_file(path: Path) -> dict[str, Any]:
+def read_config_file(path: Path, command: str = "") -> dict[str, Any]:
     """The mapping a ``--config`` file holds: YAML (``.yaml``/``.yml``) or JSON, bounded, no YAML aliases.
 
-    A datakit record (a run's ``config.json``, ``drive.json``, ``study.json``) gives its ``config`` section.
+    A datakit record (a run's ``config.json``, ``drive.json``, ``study.json``) gives its ``config`` section;
+    a run's config of another stage than ``command`` is refused.
 
     Raises:
         ConfigError: no such file, too large, not parseable, not a mapping, or nested too deep.
@@ -57,6 +58,9 @@ def read_config_file(path: Path) -> dict[str, Any]:
                           f"{type(doc).__name__}")
     if isinstance(doc.get("format"), str) and doc["format"].startswith("datakit-") and isinstance(doc.get("config"),
                                                                                                  dict):
+        if command and isinstance(doc.get("stage"), str) and doc["stage"] != command:
+            raise ConfigError(f"--config {path}: the config of a {doc['stage']} run; give it to datakit "
+                              f"{doc['stage']}, or write a config of datakit {command}'s options")
         doc = doc["config"]
     return doc
 
@@ -114,7 +118,7 @@ def config_option(lift: Sequence[str] = (), aliases: Mapping[str, str] | None = 
         if value is None:
             return
         try:
-            leaves = _leaves(read_config_file(value), value)
+            leaves = _leaves(read_config_file(value, ctx.info_name or ""), value)
         except ConfigError as e:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(code=1) from e

@@ -74,7 +74,7 @@ class GridConfig:
         self.combos = tuple(v for v in COMBOS if v in self.combos)
         self.merges = tuple(v for v in MERGE_KINDS if v in self.merges)
         if self.brn != "train" and ("brn" not in self.combos or self.base.init_brn or self.base.freeze_brn):
-            raise ConfigError(f"--brn {self.brn}: takes each seed's BRN-only run of this grid, so the grid must "
+            raise ConfigError(f"--grid-brn {self.brn}: takes each seed's BRN-only run of this grid, so the grid must "
                               f"train combo brn and no --init-brn/--freeze-brn may be given")
         seeds = tuple(self.seeds) if isinstance(self.seeds, (list, tuple)) else ()
         if not 1 <= len(seeds) <= 1000 or len(set(seeds)) != len(seeds) or any(SEED.problem(s) for s in seeds):

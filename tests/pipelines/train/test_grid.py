@@ -85,7 +85,7 @@ def test_grid_brn_modes_need_the_brn_only_runs() -> None:
     from datakit.errors import ConfigError
 
     base = TrainAPNConfig(train=apn_options(Path("ds"), Path("grid")))
-    with pytest.raises(ConfigError, match="--brn freeze: takes each seed's BRN-only run of this grid"):
+    with pytest.raises(ConfigError, match="--grid-brn freeze: takes each seed's BRN-only run of this grid"):
         GridConfig(base=base, combos=("dpn+brn",), brn="freeze")
-    with pytest.raises(ConfigError, match="--brn: expected one of train, init, freeze"):
+    with pytest.raises(ConfigError, match="--grid-brn: expected one of train, init, freeze"):
         GridConfig(base=base, brn="warm")
