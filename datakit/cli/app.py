@@ -128,9 +128,7 @@ def ingest(
     with ProgressBar("ingest", "episodes", rate_of="frames", enabled=progress, frames=0) as bar:
         summary = run_command(run_ingest, cfg, progress=lambda frames, done, total: bar.update(done, total,
                                                                                            frames=frames))
-    for w in summary.warnings:
-        typer.echo(f"warning: {w}", err=True)
-    typer.echo(summary.line())
+    typer.echo(summary.line())               # its warnings were logged (datakit.logs): `warning: …` on stderr
 
 
 # ---- verify / stats / show -----------------------------------------------------------------
@@ -151,9 +149,7 @@ def verify(
                              progress=lambda done, total, samples: bar.update(done, total, samples=samples))
     if as_json:
         typer.echo(json.dumps(report.to_dict(), indent=1))
-    else:
-        for w in report.warnings:
-            typer.echo(f"warning: {w}", err=True)
+    else:                                      # its warnings were logged (datakit.logs): `warning: …` on stderr
         for p in report.problems:
             typer.echo(f"corrupt: {p}", err=True)
         typer.echo(report.summary(), err=not report.ok)

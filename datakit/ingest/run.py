@@ -29,6 +29,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+from datakit.logs import logs_summary
 from datakit.errors import ConfigError, DatakitError, InputNotFoundError, OutputNotWritableError, StrictModeError
 from datakit.formats.base import NOT_READ_KEYS
 from datakit.formats.detect import AUTO, build_reader, detect_format
@@ -452,6 +453,7 @@ def _episode_order(cfg: IngestConfig) -> list[str]:
     return order
 
 
+@logs_summary
 def ingest(cfg: IngestConfig, progress: ProgressFn | None = None,
            on_shard: Callable[[ShardInfo], None] | None = None) -> IngestSummary:
     """Run ingest: raw logs in ``cfg.raw`` → a dataset directory in ``cfg.out``.

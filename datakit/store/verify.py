@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterator
 
+from datakit.logs import logs_summary
 from datakit.store.frames import Col, load_frames
 from datakit.store.index import FRAMES_FILE, DatasetPaths, load_index
 from datakit.store.quarantine import load_quarantine
@@ -284,6 +285,7 @@ def _verify_entry(args: tuple[str, str, dict[str, Any]]) -> tuple[str, ShardChec
 
 # ---- the dataset --------------------------------------------------------------------------------
 
+@logs_summary
 def verify_dataset(path: Path | str, workers: int = 1,
                    progress: Callable[[int, int, int], None] | None = None) -> VerifyReport:
     """Verify a processed dataset against its ``index.json``.

@@ -32,6 +32,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from datakit.logs import logs_summary
 from datakit.store.index import load_index, shard_entries
 from datakit.errors import (ConfigError, DatakitError, IndexMismatchError, InputNotFoundError, MissingKeyError,
                             OutputNotWritableError, ShardCorruptError)
@@ -304,6 +305,7 @@ def _own_store(path: Path) -> bool:
         doc["attributes"].get("format") == ZARR_FORMAT_NAME
 
 
+@logs_summary
 def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None,
                 progress: Callable[[int, int], None] | None = None) -> ZarrExportSummary:
     """Export a processed dataset to a zarr v3 store (one group per episode, consolidated metadata).

@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 import datakit
+from datakit.logs import logs_summary
 from datakit.outputs import refuse_foreign
 from datakit.errors import ConfigError, OutputNotWritableError
 from datakit.options import PROCESSES, SEED, Choice, Flag, Int, Real, check_options
@@ -300,6 +301,7 @@ def _own_partial(folder: Path) -> bool:
     return folder.is_dir() and all(p.name in _EPISODE_PARTS for p in folder.iterdir())
 
 
+@logs_summary
 def synthesize(cfg: SynthConfig, progress: Callable[[int], None] | None = None) -> SynthSummary:
     """Write ``cfg.episodes`` autopilot rollouts of ``cfg.frames`` frames into ``cfg.out``.
 

@@ -26,6 +26,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import torch
 
+from datakit.logs import logs_summary
 from datakit import errors
 from datakit.errors import CacheCorruptError, ConfigError, DatakitError, InputNotFoundError, WorkerCrashError
 from datakit.load import KEY, TARGET_PREFIX, Loader, LoaderConfig
@@ -399,6 +400,7 @@ def _worker_main(cfg_dict: dict[str, Any], weights: str, cache_dir: str, todo: l
         messages.put(("error", "DatakitError", f"caching worker {part}: unexpected {type(e).__name__}: {e}"))
 
 
+@logs_summary
 def run(cfg: CacheConfig, progress: Progress | None = None) -> CacheSummary:
     """Cache ``cfg.model``'s vectors over ``cfg.dataset`` (every process of a torchrun group takes part).
 

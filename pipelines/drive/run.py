@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
+from datakit.logs import logs_summary
 from datakit.errors import ConfigError, OutputNotWritableError, WorkerCrashError
 from datakit.options import PROCESSES, SEED, Choice, Flag, Int, Real, check_options
 from datakit.outputs import check_apart, refuse_foreign
@@ -419,6 +420,7 @@ def _results(out: Path, cfg: DriveConfig, drive_doc: dict[str, Any], timing: dic
     return table
 
 
+@logs_summary
 def run(cfg: DriveConfig, progress: Callable[..., None] | None = None) -> DriveSummary:
     """Drive the policy and the baselines on the evaluation routes; write the logs and the results.
 

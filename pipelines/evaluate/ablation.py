@@ -20,7 +20,6 @@ Shape legend: B batch, P embeddings, D latent, K waypoints.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
@@ -28,12 +27,12 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 import torch
 
+from datakit.logs import logs_summary
 from pipelines.scoring.reference import EMBEDDING_SYMBOLS, HORIZONS, PAPER_ORDER, PAPER_TABLE_V, PATH_TYPES
 
 __all__ = ["ABLATION_FORMAT", "ablate_embeddings", "AblationTable", "summarise", "along_path", "plot_along_path", "AblateConfig", "AblateSummary", "run"]
 
 ABLATION_FORMAT = "datakit-ablation"
-_log = logging.getLogger(__name__)
 
 
 
@@ -237,6 +236,7 @@ class AblateSummary:
                 f"{d['seconds']:.1f} s → {self.path}")
 
 
+@logs_summary
 def run(cfg: AblateConfig, progress: Callable[[int, int], None] | None = None) -> AblateSummary:
     """Ablate every embedding of a policy over a split: the table, the along-path plots, written into RUN.
 
@@ -303,5 +303,4 @@ def run(cfg: AblateConfig, progress: Callable[[int, int], None] | None = None) -
     write_json_atomic(stem.with_suffix(".json"), doc)
     write_atomic(stem.with_suffix(".txt"), (table.to_text() + "\n").encode())
     summary = AblateSummary(doc, stem.with_suffix(".json"))
-    _log.info(summary.line())
     return summary

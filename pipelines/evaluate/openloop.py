@@ -8,7 +8,6 @@ closed-loop agent does, or from the caches with ``--cached`` — and writes ``RU
 from __future__ import annotations
 
 import dataclasses
-import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +15,7 @@ from typing import Any, Callable
 
 import torch
 
+from datakit.logs import logs_summary
 from datakit.errors import ConfigError
 from datakit.options import BATCH, THREADS, WORKERS, Choice, Flag, check_options
 from datakit.safejson import jsonable, write_json_atomic
@@ -32,7 +32,6 @@ __all__ = ["EVAL_FORMAT", "EvaluateConfig", "EvaluateSummary", "evaluate"]
 # ---- datakit evaluate RUN ---------------------------------------------------------------------------
 
 EVAL_FORMAT = "datakit-eval-openloop"
-_log = logging.getLogger(__name__)
 _MEMBERS = ("images", "caches")
 
 
@@ -79,6 +78,7 @@ class EvaluateSummary:
         return f"evaluate: {m['n']:,} windows of {self.doc['split']}, w10 L1 {w10} in {self.doc['seconds']:.1f} s{where}"
 
 
+@logs_summary
 def evaluate(cfg: EvaluateConfig, progress: Callable[[int, int], None] | None = None) -> EvaluateSummary:
     """Run a train-apn run's policy over ``cfg.split`` and compute its open-loop metrics.
 
@@ -122,5 +122,4 @@ def evaluate(cfg: EvaluateConfig, progress: Callable[[int, int], None] | None = 
     if path is not None:
         write_json_atomic(path, result)
     summary = EvaluateSummary(result, path)
-    _log.info(summary.line())
     return summary

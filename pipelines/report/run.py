@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from datakit.logs import logs_summary
 from datakit.errors import ConfigError, InputNotFoundError, OutputNotWritableError
 from datakit.outputs import refuse_foreign
 from pipelines.report.config import ReportConfig
@@ -84,6 +85,7 @@ def _check_output(cfg: ReportConfig) -> None:
             refuse_foreign(cfg.out.parent, [cfg.out], f"replace {cfg.out.name} with the report")
 
 
+@logs_summary
 def run(cfg: ReportConfig, progress: Callable[[int, int], None] | None = None) -> ReportSummary:
     """Write the report of ``cfg.root`` to ``cfg.out``.
 

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from datakit.logs import logs_summary
 from datakit.errors import ConfigError, OutputNotWritableError
 from datakit.options import PROCESSES, SEED, THREADS, Choice, check_options
 from pipelines.common.device import DEVICES
@@ -307,6 +308,7 @@ class _Study:
                             report=self.doc.get("report", ""), skipped=skipped)
 
 
+@logs_summary
 def run(cfg: StudyConfig, progress: Progress | None = None) -> StudySummary:
     """Run (or continue) the study in ``cfg.out``.
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+from datakit.logs import logs_summary
 from datakit.errors import ConfigError, DatakitError, OutputNotWritableError, TrainingError
 from datakit.outputs import check_apart
 from datakit.options import SEED, Choice, Flag, Names, check_options
@@ -315,6 +316,7 @@ class _Grid:
                            trained=trained, skipped=len(finished))
 
 
+@logs_summary
 def run(cfg: GridConfig, progress: Callable[..., None] | None = None,
         on_step: Callable[..., None] | None = None) -> GridSummary:
     """Train every planned run of the grid into ``cfg.base.train.out`` (resumable, see the module docstring).

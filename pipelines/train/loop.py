@@ -25,6 +25,7 @@ from typing import Any, Callable, Iterator, Mapping
 import torch
 from torch import nn
 
+from datakit.logs import logs_summary
 from datakit.errors import CheckpointError, ConfigError, TrainingError
 from datakit.load import KEY, Loader, LoaderConfig
 from pipelines.common.checkpoint import (MODEL_FILE, TRAINER_FILE, load_model_state, load_payload, prune_checkpoints,
@@ -562,6 +563,7 @@ class _Trainer:
                 loader.close()
 
 
+@logs_summary
 def train(stage: Stage, progress: Progress | None = None,
           on_step: Callable[[int, nn.Module], None] | None = None) -> TrainSummary:
     """Train ``stage`` into its run directory (``stage.train.out``), resuming if asked; the whole run.
