@@ -267,22 +267,24 @@ def run(cfg: AblateConfig, progress: Callable[[int, int], None] | None = None) -
                           f"more (train mpn+brn, dpn+brn or mpn+dpn+brn)")
     parts, branches, frames, keys = [], [], [], []
     with torch.inference_mode():
-        batch = min(cfg.batch_size, cfg.max_windows) if cfg.max_windows else cfg.batch_size   # no window past the cap
-        for b in policy_batches(policy, cfg.split, cfg.inputs, batch, cfg.workers, dataset=cfg.dataset):
-            vectors = net.embed(b.given, b.ego)
-            stacked = torch.stack([vectors[n] for n in names], dim=1)                  # P × (B, D) -> (B, P, D)
-            parts.append(ablate_embeddings(net.decide, stacked, b.inputs["command"]))
-            branches.append(b.inputs["command"].cpu().numpy())
-            frames.append(b.batch["frame"][:, -1].numpy())
-            keys += list(b.batch["key"])
+        for b in policy_batches(policy, cfg.split, cfg.inputs, cfg.batch_size, cfg.workers, dataset=cfg.dataset):
+            n = len(b.batch["key"])
+            if cfg.max_windows:
+                n = min(n, cfg.max_windows - len(keys))          # the last batch: only the windows still wanted
+            given = b.given[:n] if isinstance(b.given, torch.Tensor) else {k: v[:n] for k, v in b.given.items()}
+            command = b.inputs["command"][:n]
+            vectors = net.embed(given, None if b.ego is None else b.ego[:n])
+            stacked = torch.stack([vectors[e] for e in names], dim=1)                  # P × (B, D) -> (B, P, D)
+            parts.append(ablate_embeddings(net.decide, stacked, command))
+            branches.append(command.cpu().numpy())
+            frames.append(b.batch["frame"][:n, -1].numpy())
+            keys += list(b.batch["key"][:n])
             total = min(b.windows, cfg.max_windows) if cfg.max_windows else b.windows
             if progress is not None:
-                progress(min(len(keys), total), total)
+                progress(len(keys), total)
             if cfg.max_windows and len(keys) >= cfg.max_windows:
                 break
-    cut = cfg.max_windows or len(keys)                 # the last batch may pass --max-windows: keep that many
-    values, branch, frame = np.concatenate(parts)[:cut], np.concatenate(branches)[:cut], np.concatenate(frames)[:cut]
-    keys = keys[:cut]
+    values, branch, frame = np.concatenate(parts), np.concatenate(branches), np.concatenate(frames)
     table = summarise(values, branch, names)
     episodes = np.array([k.rpartition("_")[0] for k in keys])
     _, episode_of = np.unique(episodes, return_inverse=True)

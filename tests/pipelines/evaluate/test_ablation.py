@@ -91,5 +91,10 @@ def test_ablate_command_on_a_trained_policy(policy_run, brn_run) -> None:
     cached = json.loads((policy_run / "ablation-val.json").read_text())
     for p in seen:                      # the caches hold the same vectors (fp16): the same table, nearly
         assert cached["values"][p]["long"]["eta"] == pytest.approx(doc["values"][p]["long"]["eta"], rel=0.05, abs=1e-3)
+    capped = CliRunner().invoke(app, ["ablate", str(policy_run), "--max-windows", "10", "--batch-size", "16"])
+    assert capped.exit_code == 0, capped.output                 # exactly 10 windows, not the first batch's 16
+    doc = json.loads((policy_run / "ablation-val.json").read_text())
+    assert doc["windows"] == 10 and sum(doc["counts"].values()) == 10
+    assert capped.stdout.splitlines()[-1].startswith("ablate: 10 windows of val")
     one = CliRunner().invoke(app, ["ablate", str(brn_run)])
     assert one.exit_code == 1 and "merges one embedding; ablation needs two or more" in one.stderr
