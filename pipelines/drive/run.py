@@ -37,6 +37,7 @@ from datakit.options import PROCESSES, SEED, Choice, Flag, Int, Real, check_opti
 from datakit.outputs import check_apart, refuse_foreign
 from datakit.synth import EVAL_TOWN_NAME, EVAL_WEATHER, EvalScenarioConfig, Scenario, eval_scenarios
 from datakit.safejson import write_json_atomic
+from models.pid import HOLD_MODES
 from pipelines.common.checkpoint import WHICH
 from pipelines.common.device import DEVICES
 from pipelines.drive.agent import MAX_SPEED_MPS, PRECISIONS, AgentConfig
@@ -78,6 +79,8 @@ class DriveConfig:
     end_on_route_deviation: bool = True # end when the ego leaves its route by > 4 m (the leaderboard)
     target_speed: float | None = None   # m/s, fixed speed (paper: 10 km/h = 2.78); None → the APN speed head
     max_speed: float = MAX_SPEED_MPS    # m/s, clamp of the speed head
+    hold: str = "all"                   # all | far | none: the PID aims at the predicted waypoints held in the
+    #                                     world until passed (the authors'), or at this step's prediction
     jpeg_quality: int = 90              # JPEG quality of the front camera (as the training data was logged)
     precision: str = "fp32"             # fp32 | fp64 (results independent of --batch, slower)
     checkpoint: str = "best"            # best | latest
@@ -103,6 +106,7 @@ class DriveConfig:
                       blocked_s=Real(0, 86_400, low_open=True), stop_on_terminal=Flag(),
                       end_on_route_deviation=Flag(), target_speed=Real(0, 100, none=True),
                       max_speed=Real(0, 100, low_open=True), jpeg_quality=Int(1, 100), precision=Choice(PRECISIONS),
+                      hold=Choice(HOLD_MODES),
                       checkpoint=Choice(WHICH), device=Choice(DEVICES), workers=PROCESSES, batch=Int(1, 4096),
                       record=Flag(), record_format=Choice(VIDEO_FORMATS), baselines=Flag(), n_boot=Int(1, 1_000_000),
                       boot_seed=SEED, overwrite=Flag())
@@ -281,11 +285,12 @@ class _DriverSpec:
     name: str = ""
     device: str = "cpu"
     agent: AgentConfig | None = None
+    hold: str = "all"
 
 
 def _make_driver(spec: _DriverSpec, slots: int, policy: Policy | None = None) -> Driver:
     if spec.kind != "policy":
-        return make_baseline(spec.kind, spec.dt)
+        return make_baseline(spec.kind, spec.dt, spec.hold)
     if policy is None:
         policy = load_policy(spec.run, spec.checkpoint, spec.dataset or None, spec.name or None, spec.device)
     assert spec.agent is not None
@@ -443,12 +448,13 @@ def run(cfg: DriveConfig, progress: Callable[..., None] | None = None) -> DriveS
     scenarios, steps_per_frame = _scenarios(cfg, policy)
     dt = scenarios[0].dt
     agent = AgentConfig(dt=dt, target_speed=cfg.target_speed, max_speed=cfg.max_speed,
-                        jpeg_quality=cfg.jpeg_quality, precision=cfg.precision, steps_per_frame=steps_per_frame)
-    specs = {b: _DriverSpec(kind=b, dt=dt) for b in (BASELINES if cfg.baselines else ())}
+                        jpeg_quality=cfg.jpeg_quality, precision=cfg.precision, steps_per_frame=steps_per_frame,
+                        hold=cfg.hold)
+    specs = {b: _DriverSpec(kind=b, dt=dt, hold=cfg.hold) for b in (BASELINES if cfg.baselines else ())}
     specs[policy.name] = _DriverSpec(kind="policy", dt=dt, run=cfg.run, checkpoint=cfg.checkpoint,
                                      dataset=cfg.dataset, name=cfg.name, device=cfg.device, agent=agent)
     drivers = {name: _make_driver(spec, 1, policy).settings() if spec.kind == "policy"
-               else make_baseline(spec.kind, dt).settings() for name, spec in specs.items()}
+               else make_baseline(spec.kind, dt, cfg.hold).settings() for name, spec in specs.items()}
     rules = EndRules(blocked_s=cfg.blocked_s, stop_on_terminal=cfg.stop_on_terminal,
                      end_on_route_deviation=cfg.end_on_route_deviation, max_frames=cfg.max_frames)
     out = cfg.out_dir()
