@@ -10,7 +10,6 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
-from torch import nn
 
 from models.apn import APN, APNConfig
 from models.brn import BRN, BRNConfig

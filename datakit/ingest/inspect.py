@@ -11,9 +11,10 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
-from datakit.errors import ConfigError, DatakitError
+from datakit.errors import DatakitError
+from datakit.options import Int, check_options
 from datakit.formats.base import NOT_READ_KEYS
 from datakit.formats.detect import AUTO, detect_format
 from datakit.ingest.validation import validate_episode
@@ -31,12 +32,8 @@ class InspectConfig:
     max_episodes: int | None = None  # read at most this many episodes (None: all); frame counts cover those
 
     def __post_init__(self) -> None:
-        for name in ("validate", "max_problems"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                raise ConfigError(f"{name} must be an integer >= 0, got {v!r}")
-        if self.max_episodes is not None and (not isinstance(self.max_episodes, int) or self.max_episodes < 1):
-            raise ConfigError(f"max_episodes must be an integer >= 1 or None, got {self.max_episodes!r}")
+        check_options(self, validate=Int(0, 1_000_000), max_problems=Int(0, 1_000_000),
+                      max_episodes=Int(1, 10_000_000, none=True))
 
 
 @dataclass
@@ -86,13 +83,15 @@ class InspectReport:
         return "\n".join(lines)
 
 
-def inspect_raw(root: Path, cfg: InspectConfig | None = None, configs: Mapping[str, Any] | None = None) -> InspectReport:
+def inspect_raw(root: Path, cfg: InspectConfig | None = None, configs: Mapping[str, Any] | None = None,
+                progress: Callable[[int, int], None] | None = None) -> InspectReport:
     """Read a raw-log root the way ingest would and summarise it; writes nothing.
 
     Args:
         root: the raw-log folder.
         cfg: what to check and show.
         configs: reader configs by format name (as for :func:`datakit.formats.detect.detect_format`).
+        progress: called as ``progress(episodes_done, episodes_total)`` after each episode read.
 
     Returns:
         The report.
@@ -110,7 +109,10 @@ def inspect_raw(root: Path, cfg: InspectConfig | None = None, configs: Mapping[s
     rules: Counter[str] = Counter()
     problems: list[str] = []
     not_read: dict[str, set[str]] = {}
-    for n, episode in enumerate(episodes[:cfg.max_episodes] if cfg.max_episodes else episodes):
+    todo = episodes[:cfg.max_episodes] if cfg.max_episodes else episodes
+    for n, episode in enumerate(todo):
+        if progress is not None:
+            progress(n, len(todo))
         try:
             ep = reader.read_episode(Path(root), episode)
         except (DatakitError, OSError) as e:          # as ingest would: a problem of that episode, not the end
@@ -137,6 +139,8 @@ def inspect_raw(root: Path, cfg: InspectConfig | None = None, configs: Mapping[s
         else:
             problems += [f"{episode}: {p}" for p in ep.problems]
             problems += [p for f in ep.frames for p in f.problems]
+    if progress is not None:
+        progress(len(todo), len(todo))
     report.sensors_present = dict(sorted(present.items()))
     report.missing = dict(missing)
     report.boundaries = dict(rules)

@@ -21,11 +21,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterator
 
+from datakit.logs import logs_summary
 from datakit.store.frames import Col, load_frames
 from datakit.store.index import FRAMES_FILE, DatasetPaths, load_index
 from datakit.store.quarantine import load_quarantine
 from datakit.store.stats import load_stats
 from datakit.errors import ConfigError, DatakitError, ShardCorruptError
+from datakit.options import PROCESSES
 from datakit.schema import CAMERAS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
 from datakit.store.shards import OFFSETS_SUFFIX, PARTIAL_SUFFIX, load_offsets, offsets_path
 from datakit.media import check_image
@@ -283,6 +285,7 @@ def _verify_entry(args: tuple[str, str, dict[str, Any]]) -> tuple[str, ShardChec
 
 # ---- the dataset --------------------------------------------------------------------------------
 
+@logs_summary
 def verify_dataset(path: Path | str, workers: int = 1,
                    progress: Callable[[int, int, int], None] | None = None) -> VerifyReport:
     """Verify a processed dataset against its ``index.json``.
@@ -302,8 +305,8 @@ def verify_dataset(path: Path | str, workers: int = 1,
         IndexMismatchError: ``index.json`` is not valid JSON of the documented shape.
         SchemaError: the dataset was written with another schema version.
     """
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ConfigError(f"verify: workers (--workers) must be an integer >= 1, got {workers!r}")
+    if PROCESSES.problem(workers):
+        raise ConfigError(f"--workers: {PROCESSES.problem(workers)}")
     root = Path(path)
     index = load_index(root)
     report = VerifyReport(dataset=str(root))

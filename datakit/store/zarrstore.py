@@ -28,13 +28,15 @@ import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from datakit.logs import logs_summary
 from datakit.store.index import load_index, shard_entries
 from datakit.errors import (ConfigError, DatakitError, IndexMismatchError, InputNotFoundError, MissingKeyError,
                             OutputNotWritableError, ShardCorruptError)
+from datakit.options import Flag, Int, Names, check_options
 from datakit.media import decode_image, decode_seg
 from datakit.outputs import check_apart
 from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
@@ -74,12 +76,8 @@ class ZarrExportConfig:
 
     def __post_init__(self) -> None:
         self.splits = tuple(self.splits)
-        for name in ("chunk_frames", "field_chunk"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(f"{name} must be an integer >= 1, got {v!r}")
-        if not isinstance(self.zstd_level, int) or not 1 <= self.zstd_level <= 22:
-            raise ConfigError(f"zstd_level must be an integer in 1..22, got {self.zstd_level!r}")
+        check_options(self, chunk_frames=Int(1, 100_000), field_chunk=Int(1, 10_000_000), zstd_level=Int(1, 22),
+                      splits=Names(least=0), overwrite=Flag())
 
 
 @dataclass
@@ -307,7 +305,9 @@ def _own_store(path: Path) -> bool:
         doc["attributes"].get("format") == ZARR_FORMAT_NAME
 
 
-def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -> ZarrExportSummary:
+@logs_summary
+def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None,
+                progress: Callable[[int, int], None] | None = None) -> ZarrExportSummary:
     """Export a processed dataset to a zarr v3 store (one group per episode, consolidated metadata).
 
     The store is written under ``out + ".partial"`` and renamed when complete.
@@ -316,6 +316,7 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -
         dataset: the dataset directory (``index.json`` + shards).
         out: the store directory to create, e.g. ``dataset.zarr``.
         cfg: chunking, compression, splits.
+        progress: called as ``progress(frames_done, frames_total)`` while frames are written.
 
     Returns:
         What was written.
@@ -353,7 +354,7 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -
     except OSError as e:
         raise OutputNotWritableError(f"{out}: cannot be written ({e})") from e
     try:
-        listed, frames, skipped = _write_episodes(root, dataset, index, cfg)
+        listed, frames, skipped = _write_episodes(root, dataset, index, cfg, progress)
         root.attrs.update({"format": ZARR_FORMAT_NAME, "version": ZARR_LAYOUT_VERSION,
                            "dataset_schema_version": index.get("schema_version", DATASET_SCHEMA_VERSION),
                            "source": str(dataset.resolve()), "episodes": listed})
@@ -370,8 +371,8 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None) -
     return ZarrExportSummary(str(out), len(listed), frames, _dir_bytes(out), time.perf_counter() - t0, skipped)
 
 
-def _write_episodes(root: Any, dataset: Path, index: Mapping[str, Any],
-                    cfg: ZarrExportConfig) -> tuple[list[dict[str, Any]], int, list[str]]:
+def _write_episodes(root: Any, dataset: Path, index: Mapping[str, Any], cfg: ZarrExportConfig,
+                    progress: Callable[[int, int], None] | None = None) -> tuple[list[dict[str, Any]], int, list[str]]:
     """Write every episode group of the export; returns (episodes listed, frames, fields skipped)."""
     from zarr.codecs import ZstdCodec
 
@@ -381,6 +382,8 @@ def _write_episodes(root: Any, dataset: Path, index: Mapping[str, Any],
     writer: _EpisodeWriter | None = None
     frames = 0
     skipped: list[str] = []
+    total = sum(int(s.get("samples", 0)) for s in index.get("shards", [])
+                if isinstance(s, Mapping) and (not cfg.splits or s.get("split") in cfg.splits))
     for key, sample in _iter_samples(dataset, index, cfg.splits):
         episode, _ = parse_sample_key(key)
         if writer is None or episode != listed[-1]["episode"]:
@@ -396,6 +399,8 @@ def _write_episodes(root: Any, dataset: Path, index: Mapping[str, Any],
             listed.append({"episode": episode, "split": entry.get("split"), "frames": n})
         writer.add(key, sample)
         frames += 1
+        if progress is not None:
+            progress(frames, total)
     if writer is not None:
         writer.close()
         skipped += [f"{writer.group.attrs['episode']}: {s}" for s in writer.skipped]

@@ -19,7 +19,6 @@ its final name.
 from __future__ import annotations
 
 import json
-import math
 import multiprocessing as mp
 import shutil
 import time
@@ -32,8 +31,10 @@ import cv2
 import numpy as np
 
 import datakit
+from datakit.logs import logs_summary
 from datakit.outputs import refuse_foreign
 from datakit.errors import ConfigError, OutputNotWritableError
+from datakit.options import PROCESSES, SEED, Choice, Flag, Int, Real, check_options
 from datakit.schema import CAMERAS, EPISODE_FILE, F, MEASUREMENTS_DIR, RAW_SCHEMA_VERSION, SEG_MEMBER
 from datakit.synth.autopilot import Autopilot, AutopilotConfig, SteerNoise
 from datakit.synth.render import TRAIN_WEATHERS, Renderer, default_cameras
@@ -82,29 +83,20 @@ class SynthConfig:
     takeover_m: float = 0.8           # m off the lane centre at which the autopilot takes over
     takeover_s: float = 1.0           # s the autopilot drives once it took over
     driver_speed: float = 10.0 / 3.6  # m/s, the policy's fixed speed (the evaluation protocol); 0 → its speed head
-    driver_hold: str = "all"          # what the policy's PID aims at (models.PIDConfig.hold)
+    driver_hold: str = "all"          # what the policy's PID aims at: all | far | none (models.PIDConfig.hold;
+    #                                   checked by the driver's factory, pipelines.drive.collect)
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
-        checks = [("episodes", self.episodes >= 1, "≥ 1"), ("frames", self.frames >= 1, "≥ 1"),
-                  ("size", 16 <= self.size <= 2048, "in 16..2048"), ("seed", self.seed >= 0, "≥ 0"),
-                  ("fps", math.isfinite(self.fps) and self.fps > 0, "> 0"), ("towns", self.towns >= 1, "≥ 1"),
-                  ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "in 1..100"),
-                  ("image_format", self.image_format in ("jpg", "png"), "'jpg' or 'png'"),
-                  ("workers", self.workers >= 1, "≥ 1"),
-                  ("steer_noise", math.isfinite(self.steer_noise) and 0 <= self.steer_noise <= 2, "in 0..2 per s"),
-                  ("turn_bias", math.isfinite(self.turn_bias) and 0 <= self.turn_bias < 1, "in [0, 1)"),
-                  ("vehicles", 0 <= self.vehicles <= 60, "in 0..60"),
-                  ("pedestrians", 0 <= self.pedestrians <= 400, "in 0..400"),
-                  ("dagger_round", 0 <= self.dagger_round <= 999 and (self.dagger_round == 0) == (not self.driver),
-                   "in 1..999 with --driver, 0 without"),
-                  ("takeover_m", math.isfinite(self.takeover_m) and 0 < self.takeover_m <= 4, "in (0, 4] m"),
-                  ("takeover_s", math.isfinite(self.takeover_s) and 0 <= self.takeover_s <= 30, "in 0..30 s"),
-                  ("driver_speed", math.isfinite(self.driver_speed) and 0 <= self.driver_speed <= 15,
-                   "in 0..15 m/s")]
-        for name, ok, expected in checks:
-            if not ok:
-                raise ConfigError(f"synth option {name} must be {expected}, got {getattr(self, name)!r}")
+        check_options(self, episodes=Int(1, 100_000), frames=Int(1, 1_000_000), size=Int(16, 2048), seed=SEED,
+                      fps=Real(0, 1000, low_open=True), towns=Int(1, 1000), jpeg_quality=Int(1, 100),
+                      image_format=Choice(("jpg", "png"), option="--format"), workers=PROCESSES,
+                      steer_noise=Real(0, 2), turn_bias=Real(0, 1, high_open=True), vehicles=Int(0, 60),
+                      pedestrians=Int(0, 400), overwrite=Flag(), dagger_round=Int(0, 999, option="--round"),
+                      takeover_m=Real(0, 4, low_open=True), takeover_s=Real(0, 30), driver_speed=Real(0, 15))
+        if (self.dagger_round == 0) != (not self.driver):
+            raise ConfigError(f"--round: an on-policy round (1..999) goes with --driver, and only with it; got "
+                              f"--round {self.dagger_round} and --driver {self.driver or '(none)'}")
 
     @property
     def dt(self) -> float:
@@ -382,6 +374,7 @@ def _own_partial(folder: Path) -> bool:
     return folder.is_dir() and all(p.name in _EPISODE_PARTS for p in folder.iterdir())
 
 
+@logs_summary
 def synthesize(cfg: SynthConfig, progress: Callable[[int], None] | None = None,
                driver: DriverFactory | None = None) -> SynthSummary:
     """Write ``cfg.episodes`` autopilot rollouts of ``cfg.frames`` frames into ``cfg.out``.

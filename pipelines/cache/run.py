@@ -27,6 +27,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import torch
 
+from datakit.logs import logs_summary
 from datakit import errors
 from datakit.errors import CacheCorruptError, ConfigError, DatakitError, InputNotFoundError, WorkerCrashError
 from datakit.load import KEY, TARGET_PREFIX, Loader, LoaderConfig
@@ -223,10 +224,27 @@ def _threads(cfg: CacheConfig) -> int:
 
 
 class _Caching:
+    """One caching run on this process (one rank under torchrun): :meth:`setup` reads the index, loads the
+    frozen network on the device and plans which shards still need vectors; the rest computes this process's
+    shards and (rank 0) writes the manifest.
+
+    Attributes set by :meth:`setup` (declared here): ``index`` (the dataset's index.json), ``split_of`` (shard
+    path → split), ``device``, ``net`` (the frozen network with its preprocessing), ``components`` (the cache
+    key's parts), ``writer`` (the cache directory's writer) and ``plan`` (what is still to compute).
+    """
+
     def __init__(self, cfg: CacheConfig, ctx: DistContext, progress: Progress | None, lock: ExitStack) -> None:
         self.cfg, self.ctx, self.progress, self.lock = cfg, ctx, progress, lock
         self.dataset = Path(cfg.dataset)
         self._samples = 0                          # computed here so far (the progress bar's rate)
+        # set by setup()
+        self.index: dict[str, Any]
+        self.split_of: dict[str, str]
+        self.device: torch.device
+        self.net: FrozenNetwork
+        self.components: dict[str, Any]
+        self.writer: VectorWriter
+        self.plan: Any
 
     def setup(self) -> None:
         cfg = self.cfg
@@ -392,6 +410,7 @@ def _worker_main(cfg_dict: dict[str, Any], weights: str, cache_dir: str, todo: l
         messages.put(("error", "DatakitError", f"caching worker {part}: unexpected {type(e).__name__}: {e}"))
 
 
+@logs_summary
 def run(cfg: CacheConfig, progress: Progress | None = None) -> CacheSummary:
     """Cache ``cfg.model``'s vectors over ``cfg.dataset`` (every process of a torchrun group takes part).
 

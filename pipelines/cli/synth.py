@@ -13,12 +13,16 @@ from typing import Annotated, Optional
 import typer
 
 from datakit.cli.common import OverwriteOpt, ProgressOpt, run_command
+from datakit.cli.options import out_option, workers_option
 from datakit.cli.progress import ProgressBar
 from pipelines.cli.drive import Hold
 
 __all__ = ["app"]
 
 app = typer.Typer(add_completion=False)
+
+SynthOut = out_option("Folder to write episode folders into.")
+EpisodeWorkers = workers_option("Processes over episodes.", low=1)
 
 
 class ImageFormat(str, Enum):
@@ -28,7 +32,7 @@ class ImageFormat(str, Enum):
 
 @app.command("synth")
 def synth(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Folder to write episode folders into.")],
+    out: SynthOut,
     episodes: Annotated[int, typer.Option(help="Number of episodes.")] = 4,
     frames: Annotated[int, typer.Option(help="Frames per episode.")] = 100,
     size: Annotated[int, typer.Option(help="Camera image width = height, px.")] = 256,
@@ -56,7 +60,7 @@ def synth(
                                                      "protocol, 10 km/h); 0: its speed head.")] = 10.0 / 3.6,
     hold: Annotated[Hold, typer.Option("--hold", help="With --driver: what the policy's PID aims at (as drive "
                                                       "--hold).")] = Hold.all,
-    workers: Annotated[int, typer.Option("--workers", "-j", help="Processes over episodes.")] = 1,
+    workers: EpisodeWorkers = 1,
     overwrite: OverwriteOpt = False,
     progress: ProgressOpt = True,
 ) -> None:

@@ -21,6 +21,7 @@ import numpy as np
 from datakit.errors import ConfigError
 from datakit.synth import Control, SynthConfig, World
 from datakit.synth.world import GEO_REFERENCE
+from models.pid import HOLD_MODES
 from pipelines.drive.agent import Agent, AgentConfig, AgentInput
 from pipelines.policy import FRONT, Policy, load_policy
 
@@ -64,6 +65,8 @@ class PolicyDriverFactory:
             CheckpointError: the run holds no policy; ConfigError: its camera or frame period is not the one
             these episodes are rendered with (the policy would see other images than it was trained on).
         """
+        if cfg.driver_hold not in HOLD_MODES:
+            raise ConfigError(f"--hold: expected one of {', '.join(HOLD_MODES)}, got {cfg.driver_hold!r}")
         policy = load_policy(cfg.driver, which)
         if (policy.camera.width, policy.camera.height) != (cfg.size, cfg.size):
             raise ConfigError(f"--driver {cfg.driver}: the policy was trained on {policy.camera.width}×"

@@ -21,14 +21,16 @@ Shape legend: B batch, P embeddings, D latent, K waypoints.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Sequence
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 import torch
 
+from datakit.logs import logs_summary
 from pipelines.scoring.reference import EMBEDDING_SYMBOLS, HORIZONS, PAPER_ORDER, PAPER_TABLE_V, PATH_TYPES
 
-__all__ = ["ABLATION_FORMAT", "ablate_embeddings", "AblationTable", "summarise", "along_path", "plot_along_path", "AblateConfig", "run"]
+__all__ = ["ABLATION_FORMAT", "ablate_embeddings", "AblationTable", "summarise", "along_path", "plot_along_path", "AblateConfig", "AblateSummary", "run"]
 
 ABLATION_FORMAT = "datakit-ablation"
 
@@ -203,23 +205,47 @@ class AblateConfig:
 
     def __post_init__(self) -> None:
         from datakit.errors import ConfigError
+        from datakit.options import BATCH, WORKERS, Choice, Int, check_options
+        from pipelines.common.checkpoint import WHICH
+        from pipelines.common.device import DEVICES
 
         self.run, self.dataset = str(self.run), str(self.dataset or "")
         if not self.run:
             raise ConfigError("RUN: give a train-apn run directory")
-        if self.inputs not in ("images", "caches"):
-            raise ConfigError(f"--inputs: expected images or caches, got {self.inputs!r}")
-        for name, low in (("batch_size", 1), ("workers", 0), ("max_windows", 0)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer ≥ {low}, got {value!r}")
+        check_options(self, which=Choice(WHICH), inputs=Choice(("images", "caches")), batch_size=BATCH,
+                      workers=WORKERS, max_windows=Int(0, 10**9), device=Choice(DEVICES))
+        if not isinstance(self.split, str) or not self.split or not all(c.isalnum() or c in "_-" for c in self.split):
+            raise ConfigError(f"--split: expected a split name, got {self.split!r}")
 
 
-def run(cfg: AblateConfig) -> dict[str, Any]:
+@dataclass
+class AblateSummary:
+    """What ``datakit ablate`` computed: the document of ``RUN/ablation-<split>.json``; ``line()`` closes the command."""
+
+    doc: dict[str, Any]
+    path: Path
+
+    @property
+    def table(self) -> AblationTable:
+        d = self.doc
+        return AblationTable(tuple(d["embeddings"]), d["values"], d["counts"], d["ranking"])
+
+    def line(self) -> str:
+        d = self.doc
+        return (f"ablate: {d['windows']:,} windows of {d['split']} ({d['combo']}, {d['merge']}) in "
+                f"{d['seconds']:.1f} s → {self.path}")
+
+
+@logs_summary
+def run(cfg: AblateConfig, progress: Callable[[int, int], None] | None = None) -> AblateSummary:
     """Ablate every embedding of a policy over a split: the table, the along-path plots, written into RUN.
 
+    Args:
+        cfg: the run, split, inputs, device and how many windows.
+        progress: called as ``progress(windows_done, windows_total)`` after every batch.
+
     Returns:
-        The document written to ``RUN/ablation-<split>.json``.
+        The summary; its ``doc`` is written to ``RUN/ablation-<split>.json``.
 
     Raises:
         CheckpointError: not a train-apn run; ConfigError: a BRN-only policy (one embedding: nothing to rank).
@@ -242,17 +268,23 @@ def run(cfg: AblateConfig) -> dict[str, Any]:
     parts, branches, frames, keys = [], [], [], []
     with torch.inference_mode():
         for b in policy_batches(policy, cfg.split, cfg.inputs, cfg.batch_size, cfg.workers, dataset=cfg.dataset):
-            vectors = net.embed(b.given, b.ego)
-            stacked = torch.stack([vectors[n] for n in names], dim=1)                  # P × (B, D) -> (B, P, D)
-            parts.append(ablate_embeddings(net.decide, stacked, b.inputs["command"]))
-            branches.append(b.inputs["command"].cpu().numpy())
-            frames.append(b.batch["frame"][:, -1].numpy())
-            keys += list(b.batch["key"])
+            n = len(b.batch["key"])
+            if cfg.max_windows:
+                n = min(n, cfg.max_windows - len(keys))          # the last batch: only the windows still wanted
+            given = b.given[:n] if isinstance(b.given, torch.Tensor) else {k: v[:n] for k, v in b.given.items()}
+            command = b.inputs["command"][:n]
+            vectors = net.embed(given, None if b.ego is None else b.ego[:n])
+            stacked = torch.stack([vectors[e] for e in names], dim=1)                  # P × (B, D) -> (B, P, D)
+            parts.append(ablate_embeddings(net.decide, stacked, command))
+            branches.append(command.cpu().numpy())
+            frames.append(b.batch["frame"][:n, -1].numpy())
+            keys += list(b.batch["key"][:n])
+            total = min(b.windows, cfg.max_windows) if cfg.max_windows else b.windows
+            if progress is not None:
+                progress(len(keys), total)
             if cfg.max_windows and len(keys) >= cfg.max_windows:
                 break
-    cut = cfg.max_windows or len(keys)                 # the last batch may pass --max-windows: keep that many
-    values, branch, frame = np.concatenate(parts)[:cut], np.concatenate(branches)[:cut], np.concatenate(frames)[:cut]
-    keys = keys[:cut]
+    values, branch, frame = np.concatenate(parts), np.concatenate(branches), np.concatenate(frames)
     table = summarise(values, branch, names)
     episodes = np.array([k.rpartition("_")[0] for k in keys])
     _, episode_of = np.unique(episodes, return_inverse=True)
@@ -272,4 +304,5 @@ def run(cfg: AblateConfig) -> dict[str, Any]:
     doc = jsonable(doc)                  # NaN (a path type without frames) → null, in the file and the result
     write_json_atomic(stem.with_suffix(".json"), doc)
     write_atomic(stem.with_suffix(".txt"), (table.to_text() + "\n").encode())
-    return doc
+    summary = AblateSummary(doc, stem.with_suffix(".json"))
+    return summary

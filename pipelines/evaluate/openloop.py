@@ -10,19 +10,23 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, Callable
 
 import torch
 
+from datakit.logs import logs_summary
 from datakit.errors import ConfigError
+from datakit.options import BATCH, THREADS, WORKERS, Choice, Flag, check_options
 from datakit.safejson import jsonable, write_json_atomic
-from pipelines.common.device import set_threads
+from pipelines.common.checkpoint import WHICH
+from pipelines.common.device import DEVICES, set_threads
 from pipelines.common.rundir import dataset_identity
 from pipelines.common.waypoint_metrics import openloop_add, openloop_begin, openloop_end
 from pipelines.evaluate.batches import policy_batches
 from pipelines.policy import load_policy
 
-__all__ = ["EVAL_FORMAT", "EvaluateConfig", "evaluate"]
+__all__ = ["EVAL_FORMAT", "EvaluateConfig", "EvaluateSummary", "evaluate"]
 
 
 # ---- datakit evaluate RUN ---------------------------------------------------------------------------
@@ -51,24 +55,39 @@ class EvaluateConfig:
         self.run, self.dataset = str(self.run), str(self.dataset or "")
         if not self.run:
             raise ConfigError("RUN: give a train-apn run directory")
-        if self.inputs not in _MEMBERS:
-            raise ConfigError(f"--inputs: expected one of {', '.join(_MEMBERS)}, got {self.inputs!r}")
-        if not self.split or not all(c.isalnum() or c in "_-" for c in self.split):
+        check_options(self, which=Choice(WHICH), inputs=Choice(_MEMBERS), batch_size=BATCH, workers=WORKERS,
+                      threads=THREADS, device=Choice(DEVICES), write=Flag())
+        if not isinstance(self.split, str) or not self.split or not all(c.isalnum() or c in "_-" for c in self.split):
             raise ConfigError(f"--split: expected a split name, got {self.split!r}")
-        for name, low in (("batch_size", 1), ("workers", 0), ("threads", 0)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer ≥ {low}, got {value!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
-def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
+@dataclass
+class EvaluateSummary:
+    """What ``datakit evaluate`` computed: the document of ``RUN/eval-<split>.json``; ``line()`` closes the command."""
+
+    doc: dict[str, Any]
+    path: Path | None                  # where it was written (None with ``write=False``)
+
+    def line(self) -> str:
+        m = self.doc["metrics"]["all"]
+        w10 = "—" if m["w10_l1"] is None else f"{m['w10_l1']:.3f} m"
+        where = f" → {self.path}" if self.path is not None else ""
+        return f"evaluate: {m['n']:,} windows of {self.doc['split']}, w10 L1 {w10} in {self.doc['seconds']:.1f} s{where}"
+
+
+@logs_summary
+def evaluate(cfg: EvaluateConfig, progress: Callable[[int, int], None] | None = None) -> EvaluateSummary:
     """Run a train-apn run's policy over ``cfg.split`` and compute its open-loop metrics.
 
+    Args:
+        cfg: the run, split, inputs and device.
+        progress: called as ``progress(windows_done, windows_total)`` after every batch.
+
     Returns:
-        The document written to ``RUN/eval-<split>.json`` (``docs/evaluation.md`` § Open loop).
+        The summary; its ``doc`` is written to ``RUN/eval-<split>.json`` (``docs/evaluation.md`` § Open loop).
 
     Raises:
         InputNotFoundError: no run or dataset there.
@@ -81,11 +100,15 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     dataset = cfg.dataset or policy.dataset
     caches: dict[str, Any] = {}
     acc = openloop_begin(policy.device)
+    done = 0
     with torch.inference_mode():
         for b in policy_batches(policy, cfg.split, cfg.inputs, cfg.batch_size, cfg.workers, caches, dataset):
             out = policy.network(b.given, b.ego, b.inputs["command"])
             x = b.inputs
             openloop_add(acc, out["waypoints"], x["waypoints"], x["valid"], x["command"], out.get("speed"), x["speed"])
+            done += len(b.batch["key"])
+            if progress is not None:
+                progress(done, b.windows)
     metrics = openloop_end(acc)
     net, (_, history, skip) = policy.network, policy.read_window(cfg.inputs)
     result = {"format": EVAL_FORMAT, "version": 1, "run": str(policy.run),
@@ -95,6 +118,8 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
               "window": {"history": history, "frame_skip": skip, "pad_history": True},
               "metrics": jsonable(metrics), "seconds": round(time.perf_counter() - t0, 3),
               "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-    if cfg.write:
-        write_json_atomic(policy.run / f"eval-{cfg.split}.json", result)
-    return result
+    path = policy.run / f"eval-{cfg.split}.json" if cfg.write else None
+    if path is not None:
+        write_json_atomic(path, result)
+    summary = EvaluateSummary(result, path)
+    return summary

@@ -11,8 +11,9 @@ import os
 import stat
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
+from datakit.logs import logs_summary
 from datakit.errors import ConfigError, InputNotFoundError, OutputNotWritableError
 from datakit.outputs import is_link, refuse_foreign, write_atomic
 from pipelines.report.config import ReportConfig
@@ -52,10 +53,16 @@ def detect_sections(root: Path, sections: Sequence[Section] = SECTIONS) -> list[
     return found
 
 
-def render_report(cfg: ReportConfig, sections: Sequence[Section] = SECTIONS) -> tuple[str, tuple[str, ...]]:
-    """The page's HTML and the names of the sections in it (nothing written)."""
-    rendered: list[tuple[Section, Fragment]] = [(s, s.render(inputs, cfg)) for s, inputs in
-                                                detect_sections(cfg.root.resolve(), sections)]
+def render_report(cfg: ReportConfig, sections: Sequence[Section] = SECTIONS,
+                  progress: Callable[[int, int], None] | None = None) -> tuple[str, tuple[str, ...]]:
+    """The page's HTML and the names of the sections in it (nothing written); ``progress(done, total)`` after
+    each section rendered."""
+    found = detect_sections(cfg.root.resolve(), sections)
+    rendered: list[tuple[Section, Fragment]] = []
+    for s, inputs in found:
+        rendered.append((s, s.render(inputs, cfg)))
+        if progress is not None:
+            progress(len(rendered), len(found))
     title = cfg.title or f"datakit report: {cfg.root.resolve().name}"
     text = page(title, [(s.name, s.title, f.html) for s, f in rendered],
                 [json_script(f"data-{s.name}", f.data) for s, f in rendered if f.data is not None])
@@ -90,11 +97,13 @@ def _head(path: Path, size: int = 4096) -> bytes:
         os.close(fd)
 
 
-def run(cfg: ReportConfig) -> ReportSummary:
+@logs_summary
+def run(cfg: ReportConfig, progress: Callable[[int, int], None] | None = None) -> ReportSummary:
     """Write the report of ``cfg.root`` to ``cfg.out``.
 
     Args:
         cfg: the report options.
+        progress: called as ``progress(sections_done, sections_total)`` while the sections render.
 
     Returns:
         What was written.
@@ -109,7 +118,7 @@ def run(cfg: ReportConfig) -> ReportSummary:
     if not cfg.root.is_dir():
         raise InputNotFoundError(f"{cfg.root}: not a folder; give a dataset, run, evaluation or study folder")
     _check_output(cfg)
-    text, names = render_report(cfg)
+    text, names = render_report(cfg, progress=progress)
     data = text.encode("utf-8")
     try:
         cfg.out.parent.mkdir(parents=True, exist_ok=True)

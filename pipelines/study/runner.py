@@ -41,8 +41,11 @@ from pathlib import Path
 from typing import Any, Callable
 
 from datakit.errors import ConfigError, OutputNotWritableError, RunFileError
+from datakit.logs import logs_summary
+from datakit.options import PROCESSES, SEED, THREADS, Choice, check_options
 from datakit.outputs import LOCK_FILE, check_apart, output_lock, write_failures
 from datakit.runfiles import Enum, Obj, read_record
+from pipelines.common.device import DEVICES
 from pipelines.study.presets import Preset, preset
 
 __all__ = ["STUDY_FORMAT", "STAGES", "StudyConfig", "StudySummary", "run", "SEED0", "stages", "DAGGER_EPISODES"]
@@ -74,8 +77,8 @@ class StudyConfig:
     preset: str = "tiny"               # micro | tiny | small | paper (pipelines.study.presets)
     seeds: int | None = None           # training seeds per cell (None: the preset's)
     dataset: str = ""                  # an existing dataset instead of the synthetic town ("" → synthesise)
-    workers: int = 2                   # processes for synth/ingest/drive, loader workers for training
-    device: str = "auto"               # training device: auto | cpu | cuda
+    workers: int = 2                   # processes for synth/ingest/drive, loader workers of every stage
+    device: str = "auto"               # where every network runs (training, caching, evaluation, driving)
     threads: int = 1                   # torch intra-op threads per process
     eval_seed: int = 0                 # seed of the closed-loop route set
 
@@ -84,10 +87,7 @@ class StudyConfig:
         if not self.out:
             raise ConfigError("--out: give the study folder")
         self.sizes                                         # validates preset and seeds
-        for name, low in (("workers", 1), ("threads", 0), ("eval_seed", 0)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"--{name.replace('_', '-')}: expected an integer ≥ {low}, got {value!r}")
+        check_options(self, workers=PROCESSES, device=Choice(DEVICES), threads=THREADS, eval_seed=SEED)
         if self.dataset:
             check_apart(Path(self.out), {"the dataset": Path(self.dataset)})
 
@@ -127,6 +127,13 @@ Progress = Callable[..., None]       # progress(stage=, index=, stages=, **the s
 
 
 class _Study:
+    """One study folder: :meth:`open` makes or checks ``study.json``, :meth:`run` runs every stage not finished yet,
+    in order, each by its own library function with the preset's sizes (a method per stage, named after it).
+
+    Attributes: ``cfg``, ``p`` (the preset's sizes), ``root`` (the study folder) and its ``runs``, ``policies``
+    (the grid) and ``drive_dir`` folders, ``doc`` (study.json as held in memory), ``progress``.
+    """
+
     def __init__(self, cfg: StudyConfig, progress: Progress | None) -> None:
         self.cfg, self.p, self.progress = cfg, cfg.sizes, progress
         self.root = cfg.root
@@ -184,7 +191,7 @@ class _Study:
 
         resume = (out / "latest").exists()
         return TrainConfig(dataset=str(self.cfg.dataset_dir), out=str(out), size=self.p.size, epochs=epochs,
-                           max_steps=steps, batch_size=batch, lr=lr, workers=min(self.cfg.workers, 2),
+                           max_steps=steps, batch_size=batch, lr=lr, workers=self.cfg.workers,
                            threads=self.cfg.threads, device=self.cfg.device, keep=2, resume=resume,
                            overwrite=out.exists() and not resume, **kw)
 
@@ -298,7 +305,7 @@ class _Study:
         done = 0
         for run in self.policy_runs():
             if (run / "summary.json").exists() and not (run / "eval-val.json").exists():
-                evaluate(EvaluateConfig(run=str(run), workers=min(self.cfg.workers, 2), threads=self.cfg.threads,
+                evaluate(EvaluateConfig(run=str(run), workers=self.cfg.workers, threads=self.cfg.threads,
                                         device=self.cfg.device))
             done += (run / "eval-val.json").exists()
         return f"open-loop metrics of {done} runs"
@@ -321,7 +328,8 @@ class _Study:
                 run_drive(DriveConfig(run=str(run), out=str(root / f"s{seed}"), routes=p.routes,
                                       seed=self.cfg.eval_seed + seed, route_length_m=p.route_length_m,
                                       vehicles=p.traffic, pedestrians=p.traffic, max_frames=p.max_frames,
-                                      workers=min(self.cfg.workers, 2), batch=min(p.routes, 8),
+                                      workers=self.cfg.workers, device=self.cfg.device,
+                                      batch=min(p.routes, 8),
                                       record=i == 0 and seed == 0, baselines=True, name=name, target_speed=speed))
                 driven += 1
         return (f"{driven} drives of {p.routes} routes × {p.eval_seeds} seed(s) (policies, each round's driver, "
@@ -335,7 +343,7 @@ class _Study:
             full = run.name.startswith("mpn+dpn+brn-conv-")
             if full and (run / "summary.json").exists() and not (run / "ablation-val.json").exists():
                 run_ablate(AblateConfig(run=str(run), max_windows=self.p.ablate_windows, device=self.cfg.device,
-                                        workers=min(self.cfg.workers, 2)))
+                                        workers=self.cfg.workers))
             if full and (run / "ablation-val.json").exists():
                 done.append(run.name)
         return f"Table V of {len(done)} runs" if done else "skipped: no MPN+DPN+BRN conv run finished"
@@ -394,6 +402,7 @@ class _Study:
                             report=self.doc.get("report", ""), skipped=skipped)
 
 
+@logs_summary
 def run(cfg: StudyConfig, progress: Progress | None = None) -> StudySummary:
     """Run (or continue) the study in ``cfg.out``.
 

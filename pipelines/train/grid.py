@@ -26,6 +26,8 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from datakit.errors import ConfigError, DatakitError, OutputNotWritableError, RunFileError, TrainingError
+from datakit.logs import logs_summary
+from datakit.options import SEED, Choice, Flag, Names, check_options
 from datakit.outputs import LOCK_FILE, check_apart, output_lock, write_atomic
 from datakit.runfiles import NAME, Enum, Int, List, Obj, Opt, Str, inside, read_record
 from models import COMBOS, MERGE_KINDS
@@ -72,24 +74,24 @@ class GridConfig:
     def __post_init__(self) -> None:
         if isinstance(self.base, Mapping):
             self.base = TrainAPNConfig.from_dict(self.base)
-        for name, choices in (("combos", COMBOS), ("merges", MERGE_KINDS)):
-            value = (getattr(self, name),) if isinstance(getattr(self, name), str) else tuple(getattr(self, name))
-            bad = [v for v in value if v not in choices]
-            if bad or not value or len(set(value)) != len(value):
-                raise ConfigError(f"--{name[:-1]}: expected distinct names from {','.join(choices)}, got "
-                                  f"{','.join(value)}")
-            setattr(self, name, tuple(v for v in choices if v in value))
-        if self.brn not in BRN_MODES:
-            raise ConfigError(f"--brn: expected one of {', '.join(BRN_MODES)}, got {self.brn!r}")
+        for name in ("combos", "merges"):
+            if isinstance(getattr(self, name), str):
+                setattr(self, name, (getattr(self, name),))
+        if isinstance(self.seeds, int) and not isinstance(self.seeds, bool):
+            self.seeds = (self.seeds,)
+        check_options(self, combos=Names(COMBOS, option="--combo"), merges=Names(MERGE_KINDS, option="--merge"),
+                      caches=Flag(), brn=Choice(BRN_MODES, option="--grid-brn"))
+        self.combos = tuple(v for v in COMBOS if v in self.combos)
+        self.merges = tuple(v for v in MERGE_KINDS if v in self.merges)
         if self.brn != "train" and ("brn" not in self.combos or self.base.init_brn or self.base.freeze_brn):
-            raise ConfigError(f"--brn {self.brn}: takes each seed's BRN-only run of this grid, so the grid must "
+            raise ConfigError(f"--grid-brn {self.brn}: takes each seed's BRN-only run of this grid, so the grid must "
                               f"train combo brn and no --init-brn/--freeze-brn may be given")
         self.warm = str(self.warm or "")
         if self.warm and "brn" not in self.combos:
             raise ConfigError(f"--warm {self.warm}: warm-starts the grid's BRN-only runs, and it trains none")
-        seeds = (self.seeds,) if isinstance(self.seeds, int) else tuple(self.seeds)
-        if not seeds or len(set(seeds)) != len(seeds) or not all(isinstance(s, int) and s >= 0 for s in seeds):
-            raise ConfigError(f"--seeds: expected distinct integers ≥ 0, got {list(seeds)}")
+        seeds = tuple(self.seeds) if isinstance(self.seeds, (list, tuple)) else ()
+        if not 1 <= len(seeds) <= 1000 or len(set(seeds)) != len(seeds) or any(SEED.problem(s) for s in seeds):
+            raise ConfigError(f"--seeds: expected 1 to 1000 distinct integers in 0..{SEED.high}, got {self.seeds!r}")
         self.seeds = seeds
 
     def to_dict(self) -> dict[str, Any]:
@@ -223,6 +225,14 @@ def format_grid(runs: list[dict[str, Any]]) -> str:
 
 
 class _Grid:
+    """One grid of train-apn runs: :meth:`prepare` makes (or checks, on ``--resume``) the grid directory and its
+    grid.json, the frozen networks' caches are computed once, then every planned run is trained (or skipped when
+    finished) in plan order and its status and metrics recorded in ``entries`` (run name → its grid.json entry).
+
+    Attributes: ``cfg``, ``root`` (the grid directory), ``planned`` (every run, in order), ``entries``,
+    ``brn_caches`` (a BRN-only run's η cache, with ``brn="freeze"``), and the progress callbacks.
+    """
+
     def __init__(self, cfg: GridConfig, progress: Callable[..., None] | None,
                  on_step: Callable[..., None] | None) -> None:
         self.cfg, self.progress, self.on_step = cfg, progress, on_step
@@ -271,7 +281,7 @@ class _Grid:
         for model, checkpoint, where in jobs:
             s = run_cache(CacheConfig(dataset=base.train.dataset, model=model, checkpoint=checkpoint,
                                       which=base.which, out=where, dtype=base.cache_dtype,
-                                      loader_workers=base.train.workers,
+                                      loader_workers=base.train.workers, device=base.train.device,
                                       threads=base.train.threads))
             out[model] = {"dir": s.cache_dir, "key": s.key, "plan": s.plan}
         return out
@@ -299,7 +309,7 @@ class _Grid:
             base = self.cfg.base
             c = run_cache(CacheConfig(dataset=base.train.dataset, model="brn", checkpoint=cfg.freeze_brn,
                                       which=base.which, dtype=base.cache_dtype, loader_workers=base.train.workers,
-                                      threads=base.train.threads))
+                                      device=base.train.device, threads=base.train.threads))
             self.brn_caches[Path(cfg.freeze_brn).name] = {"dir": c.cache_dir, "key": c.key, "plan": c.plan}
         try:
             run_apn(cfg, progress=report, on_step=self.on_step)
@@ -345,6 +355,7 @@ class _Grid:
                            trained=trained, skipped=len(finished))
 
 
+@logs_summary
 def run(cfg: GridConfig, progress: Callable[..., None] | None = None,
         on_step: Callable[..., None] | None = None) -> GridSummary:
     """Train every planned run of the grid into ``cfg.base.train.out`` (resumable, see the module docstring).
