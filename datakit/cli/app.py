@@ -17,7 +17,8 @@ from typing import Annotated
 import typer
 
 from datakit.cli.common import (ConventionOpt, DatasetArg, FormatOpt, FrameDtOpt, JsonOpt, JumpOpt, OverwriteOpt,
-                                ProgressOpt, RotateOpt, XYFrameOpt, reader_options, run_command)
+                                ProgressOpt, RotateOpt, XYFrameOpt, CameraOpt, CameraPresetOpt, reader_options,
+                                run_command)
 from datakit.cli.progress import ProgressBar
 
 __all__ = ["app"]
@@ -91,6 +92,8 @@ def ingest(
     command_convention: ConventionOpt = None,
     xy_frame: XYFrameOpt = None,
     frame_dt: FrameDtOpt = None,
+    camera_preset: CameraPresetOpt = None,
+    camera: CameraOpt = None,
     workers: Annotated[int, typer.Option("--workers", "-j", help="Processes over episodes.")] = 1,
     shard_samples: Annotated[int, typer.Option(help="Samples per shard, at most.")] = 1000,
     shard_bytes: Annotated[str, typer.Option(help="Bytes per shard, about (e.g. 512M, 1G).")] = "512M",
@@ -114,7 +117,8 @@ def ingest(
         shard_bytes=parse_bytes(shard_bytes), val_fraction=val_fraction, split_seed=split_seed,
         split_by=split_by.value if split_by else None, holdout=holdout, strict=strict, resume=resume,
         overwrite=overwrite, targets=TargetsConfig(mode=waypoints.value),
-        reader_options=reader_options(rotate_images, jump_m, command_convention, xy_frame, frame_dt)))
+        reader_options=reader_options(rotate_images, jump_m, command_convention, xy_frame, frame_dt, camera_preset,
+                                      camera)))
     with ProgressBar("ingest", "episodes", rate_of="frames", enabled=progress, frames=0) as bar:
         summary = run_command(run_ingest, cfg, progress=lambda frames, done, total: bar.update(done, total,
                                                                                            frames=frames))
@@ -168,11 +172,13 @@ def show(
     dataset: DatasetArg,
     key: Annotated[str, typer.Option("--key", "-k", help="Sample key {episode}_{frame:06d}.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output image (.png).")] = Path("frame.png"),
+    scale: Annotated[int, typer.Option("--scale", help="Draw every tile K times the camera's size (1-16), so "
+                                                       "small frames are readable.")] = 1,
 ) -> None:
     """Render one frame: four cameras, segmentation overlay, projected waypoints, command/light/lead/speed."""
     from datakit.store.show import show_frame
 
-    width, height = run_command(show_frame, dataset, key, out)
+    width, height = run_command(show_frame, dataset, key, out, scale)
     typer.echo(f"wrote {out} ({width}x{height})")
 
 

@@ -17,7 +17,7 @@ import typer
 from datakit.errors import DatakitError
 
 __all__ = ["run_command", "set_verbose", "reader_options", "DatasetArg", "ProgressOpt", "JsonOpt", "OverwriteOpt",
-           "FormatOpt", "RotateOpt", "JumpOpt", "ConventionOpt", "XYFrameOpt", "FrameDtOpt"]
+           "FormatOpt", "RotateOpt", "JumpOpt", "ConventionOpt", "XYFrameOpt", "FrameDtOpt", "CameraPresetOpt", "CameraOpt"]
 
 _STATE = {"verbose": False}
 R = TypeVar("R")
@@ -34,6 +34,12 @@ JumpOpt = Annotated[float | None, typer.Option(help="collector: location jump (m
 ConventionOpt = Annotated[str | None, typer.Option(help="collector: command convention auto, roadoption or carla08.")]
 XYFrameOpt = Annotated[str | None, typer.Option(help="transfuser: gps (x north, y east) or carla.")]
 FrameDtOpt = Annotated[float | None, typer.Option(help="transfuser: s between saved frames (0.5).")]
+CameraPresetOpt = Annotated[str | None, typer.Option(
+    "--camera-preset", help="The producer's camera mounts: lbc-2020, transfuser-2021, transfuser-2022 (transfuser "
+                            "logs) or collector (the paper's collector); without it mounts are nominal.")]
+CameraOpt = Annotated[list[str] | None, typer.Option(
+    "--camera", help="A camera mount NAME:x,y,z,roll,pitch,yaw,fov (m, deg) in CARLA's vehicle frame, as the "
+                     "agent's sensors() declares it; wins over the preset. Repeatable.")]
 
 
 def set_verbose(verbose: bool) -> None:
@@ -66,9 +72,30 @@ def run_command(fn: Callable[..., R], *args: Any, **kwargs: Any) -> R:
 
 def reader_options(rotate_images: int | None = None, jump_m: float | None = None,
                    command_convention: str | None = None, xy_frame: str | None = None,
-                   frame_dt: float | None = None) -> dict[str, dict[str, Any]]:
-    """Raw-reader options by format from the CLI flags that were given (shared by inspect and ingest)."""
+                   frame_dt: float | None = None, camera_preset: str | None = None,
+                   cameras: list[str] | None = None) -> dict[str, dict[str, Any]]:
+    """Raw-reader options by format from the CLI flags that were given (shared by inspect and ingest).
+
+    ``--camera-preset NAME`` goes to the reader of its producer's format, and so do the ``--camera``
+    overrides (``NAME:x,y,z,roll,pitch,yaw,fov``); without a preset they apply to whichever format is read.
+    """
+    from datakit.formats.cameras import PRESETS, check_camera_options, parse_camera
+    from datakit.formats.detect import ANY_FORMAT
+
     collector = {k: v for k, v in (("rotate_images", rotate_images), ("jump_m", jump_m),
                                    ("command_convention", command_convention)) if v is not None}
     transfuser = {k: v for k, v in (("xy_frame", xy_frame), ("dt", frame_dt)) if v is not None}
-    return {name: opts for name, opts in (("collector", collector), ("transfuser", transfuser)) if opts}
+    by_format = {"collector": collector, "transfuser": transfuser, ANY_FORMAT: {}}
+    overrides = {}
+    for text in cameras or []:
+        name, cam = parse_camera(text)
+        overrides[name] = [cam.x, cam.y, cam.z, cam.roll, cam.pitch, cam.yaw, cam.fov]
+    target = ANY_FORMAT
+    if camera_preset:
+        if camera_preset not in PRESETS:
+            check_camera_options(camera_preset, {}, "")              # raises, naming the presets
+        target = PRESETS[camera_preset].format
+        by_format[target]["camera_preset"] = camera_preset
+    if overrides:
+        by_format[target]["cameras"] = overrides
+    return {name: opts for name, opts in by_format.items() if opts}

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from typing import Any
+from typing import Any, Mapping
 
 import cv2
 import numpy as np
@@ -22,7 +22,7 @@ from datakit.schema import CAMERAS, IMAGE_MEMBERS, F, ROAD_OPTION
 
 __all__ = ["CARLA08_TO_ROAD_OPTION", "CONVENTIONS", "COLLECTOR_KEYS", "decide_convention", "command_of",
            "collector_to_native", "truthy", "rotate_image", "image_shape", "seg_list_png",
-           "estimate_geo_reference", "missing_of", "nominal_camera", "number_field", "brake_field", "flag_field",
+           "estimate_geo_reference", "missing_of", "mount_from_carla", "mount_to_carla", "number_field", "brake_field", "flag_field",
            "signed_speed", "EARTH_R", "NOMINAL_CAMERA_YAW", "SPEED_NOISE_MPS"]
 
 EARTH_R = 6378137.0   # m, as in docs/raw-log-format.md
@@ -349,7 +349,15 @@ def missing_of(frames: list[RawFrame]) -> list[str]:
     return missing
 
 
-def nominal_camera(camera: str, width: int, height: int, fov_deg: float) -> dict[str, Any]:
-    """An ``episode.json`` camera entry for a format that logs no mount: origin, nominal yaw (documented)."""
-    return {"width": width, "height": height, "fov": fov_deg,
-            "mount": {"x": 0.0, "y": 0.0, "z": 0.0, "roll": 0.0, "pitch": 0.0, "yaw": NOMINAL_CAMERA_YAW[camera]}}
+def mount_from_carla(x: float, y: float, z: float, roll: float, pitch: float, yaw: float) -> dict[str, float]:
+    """A camera mount as a CARLA agent declares it (left-handed vehicle frame: y right, yaw clockwise) → the
+    native ``episode.json`` mount (right-handed: y left, yaw counter-clockwise): y, roll and yaw flip; x, z
+    and pitch (positive up in both) stay. Its own inverse: :func:`mount_to_carla`."""
+    return {"x": float(x), "y": -float(y) + 0.0, "z": float(z), "roll": -float(roll) + 0.0, "pitch": float(pitch),
+            "yaw": -float(yaw) + 0.0}
+
+
+def mount_to_carla(mount: Mapping[str, float]) -> dict[str, float]:
+    """A native mount → CARLA's ``sensors()`` fields ``x, y, z, roll, pitch, yaw`` (inverse of
+    :func:`mount_from_carla`)."""
+    return mount_from_carla(mount["x"], mount["y"], mount["z"], mount["roll"], mount["pitch"], mount["yaw"])

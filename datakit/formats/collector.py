@@ -28,8 +28,9 @@ import numpy as np
 
 from datakit.errors import ConfigError, InputNotFoundError, NameCollisionError
 from datakit.formats.base import Detection, ImageRef, RawEpisode, RawFrame
+from datakit.formats.cameras import check_camera_options, resolve_cameras
 from datakit.formats.carla import (COLLECTOR_KEYS, CONVENTIONS, SPEED_NOISE_MPS, collector_to_native, command_value,
-                                   decide_convention, estimate_geo_reference, missing_of, nominal_camera,
+                                   decide_convention, estimate_geo_reference, missing_of,
                                    rotate_image, seg_list_png, truthy)
 from datakit.formats.jsondecode import (GZIP_MAGIC, JSONDecodeProblem, decode_jsonpickle, load_json_bytes,
                                         loads_lenient)
@@ -68,6 +69,9 @@ class CollectorConfig:
     tick_s: float = 0.1             # s per simulator tick (``fixed_delta_seconds`` in the configuration wins)
     ticks_per_sample: int = 3       # ticks between samples (``ticks_per_sample`` in the configuration wins)
     fov_deg: float = 90.0           # deg, camera FOV when the configuration has none (CARLA's default)
+    camera_preset: str = ""         # the collector's camera mount (datakit.formats.cameras.PRESETS); "" → nominal
+    cameras: dict[str, Any] = field(default_factory=dict)   # camera → [x, y, z, roll, pitch, yaw, fov] (CARLA
+    #                                 frame, --camera): wins over the preset
     speed_noise_mps: float = SPEED_NOISE_MPS   # m/s, |speed| below this is standstill noise → 0.0 (signed otherwise)
 
     def __post_init__(self) -> None:
@@ -87,6 +91,7 @@ class CollectorConfig:
             raise ConfigError(f"fov_deg must be in (0, 180] deg, got {self.fov_deg!r}")
         if not (isinstance(self.speed_noise_mps, (int, float)) and 0 <= self.speed_noise_mps < 1):
             raise ConfigError(f"speed_noise_mps must be in [0, 1) m/s, got {self.speed_noise_mps!r}")
+        check_camera_options(self.camera_preset, self.cameras, NAME)
 
 
 def parse_shard_name(name: str) -> dict[str, Any] | None:
@@ -464,11 +469,12 @@ class CollectorReader:
                 frame.problems.append(f"{smp.source}: could not be read ({type(e).__name__}: {e}); if the sample "
                                       f"is valid, this is a datakit bug: please report it")
             frames.append(frame)
-        return RawEpisode(ep_id, self._meta(s, ep_id, len(frames), step, tick_s, convention, conv_reason,
-                                            shape, frames, unmapped), s.sid, frames,
+        meta = self._meta(s, ep_id, len(frames), step, tick_s, convention, conv_reason, shape, frames, unmapped)
+        problems = [f"{s.sid}: {p}" for p in meta.pop("camera_problems", [])]
+        return RawEpisode(ep_id, meta, s.sid, frames,
                           missing=missing_of(frames), boundaries=[{"side": "start", "found": plan.start},
                                                                                  {"side": "end", **plan.end}],
-                          problems=[s.configuration_problem] if s.configuration_problem else [])
+                          problems=problems + ([s.configuration_problem] if s.configuration_problem else []))
 
     def _frame(self, frame: RawFrame, smp: _Sample, shape: dict[str, tuple[int, int] | None],
                heading: list[float], unmapped: set[str], tick_s: float, convention: str) -> None:
@@ -512,21 +518,26 @@ class CollectorReader:
               shape: dict[str, tuple[int, int] | None], frames: list[RawFrame], unmapped: set[str]) -> dict[str, Any]:
         cfg = s.configuration or {}
         rot = self.config.rotate_images in (90, 270)
-        cameras = {}
+        sizes = {}
         for cam in CAMERAS:
             hw = shape.get(cam)
             if hw is None or not any(cam in f.images for f in frames):
                 continue
             h, w = (hw[1], hw[0]) if rot else hw
             if 0 < w <= 65535 and 0 < h <= 65535:
-                cameras[cam] = nominal_camera(cam, w, h, float(cfg.get("fov", self.config.fov_deg)))
+                sizes[cam] = (w, h)
+        # the images were rotated counter-clockwise by rotate_images: that much of a rolled mount is undone
+        cameras, problems = resolve_cameras(sizes, self.config.camera_preset, self.config.cameras,
+                                            float(cfg.get("fov", self.config.fov_deg)), self.config.rotate_images)
         meta: dict[str, Any] = {
             "schema_version": RAW_SCHEMA_VERSION, "episode_id": ep_id, **s.name, "dt": round(step * tick_s, 9),
             "cameras": cameras, "collector": {"name": "paper-collector-webdataset", "version": "unknown"},
             "frames": n, "source_format": NAME, "shards": sorted({f.source.split(":")[0] for f in frames}),
             "command_convention": {"name": convention, "reason": reason},
-            "rotate_images": self.config.rotate_images, "camera_mount": "nominal (not logged)",
+            "rotate_images": self.config.rotate_images,
         }
+        if problems:
+            meta["camera_problems"] = problems
         if s.navigation_type:
             meta["navigation_type"] = s.navigation_type
         if s.configuration is not None:

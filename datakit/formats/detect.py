@@ -21,12 +21,16 @@ from datakit.formats.transfuser import TransfuserConfig
 from datakit.limits import Limits
 from datakit.schema import EPISODE_FILE
 
-__all__ = ["FORMATS", "AUTO", "make_reader", "reader_config", "build_reader", "detect_format", "detect_all",
+__all__ = ["FORMATS", "AUTO", "ANY_FORMAT", "make_reader", "reader_config", "build_reader", "detect_format", "detect_all",
            "outlier_share"]
 
 AUTO = "auto"
 FORMATS: tuple[str, ...] = tuple(READERS)  # native, collector, transfuser (datakit.formats.READERS)
 _CONFIG_TYPES: dict[str, type] = {"collector": CollectorConfig, "transfuser": TransfuserConfig}
+# Reader options for whichever format is read, when the flag does not say (``--camera`` without a preset):
+# merged into the detected reader's options by build_reader.
+ANY_FORMAT = "any"
+_ANY_OPTIONS = frozenset({"cameras"})
 
 
 def make_reader(name: str, config: Any = None, limits: Limits | None = None) -> Reader:
@@ -66,6 +70,13 @@ def reader_config(name: str, options: Mapping[str, Any] | None) -> Any:
     Raises:
         ConfigError: unknown format, an option the reader does not have, or an invalid value.
     """
+    if name == ANY_FORMAT:
+        unknown = sorted(set(options or {}) - _ANY_OPTIONS)
+        if unknown:
+            raise ConfigError(f"reader options: {ANY_FORMAT} takes only {', '.join(sorted(_ANY_OPTIONS))}, got "
+                              f"{', '.join(unknown)}")
+        TransfuserConfig(**(options or {}))          # validates the camera overrides
+        return None
     if name not in FORMATS:
         raise ConfigError(f"reader options: format must be one of {', '.join(FORMATS)}, got {name!r}")
     if not options:
@@ -93,7 +104,13 @@ def build_reader(name: str, options: Mapping[str, Mapping[str, Any]] | None = No
     Raises:
         ConfigError: options given for another format than ``name`` (they would be ignored), or invalid.
     """
-    options = options or {}
+    options = dict(options or {})
+    shared = options.pop(ANY_FORMAT, None)
+    if shared:
+        if name not in _CONFIG_TYPES:
+            raise ConfigError(f"--camera given, but the input is read as {name}, whose episode.json records its "
+                              f"camera mounts: drop --camera")
+        options[name] = {**shared, **(options.get(name) or {})}
     others = sorted(f for f, opts in options.items() if opts and f != name)
     if others:
         raise ConfigError(f"reader options for {', '.join(others)} given, but the input is read as {name}: "

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -26,8 +26,8 @@ import numpy as np
 
 from datakit.errors import ConfigError, InputNotFoundError, NameCollisionError
 from datakit.formats.base import Detection, ImageRef, RawEpisode, RawFrame
-from datakit.formats.carla import (SPEED_NOISE_MPS, brake_field, flag_field, missing_of, nominal_camera, number_field,
-                                   signed_speed)
+from datakit.formats.cameras import PRESETS, check_camera_options, resolve_cameras
+from datakit.formats.carla import SPEED_NOISE_MPS, brake_field, flag_field, missing_of, number_field, signed_speed
 from datakit.formats.jsondecode import JSONDecodeProblem, load_json_bytes
 from datakit.imagesize import declared_size, pixels_problem
 from datakit.limits import DEFAULT_LIMITS, LimitExceeded, Limits, read_bytes_limited
@@ -74,7 +74,10 @@ class TransfuserConfig:
 
     dt: float = 0.5          # s between saved frames (TransFuser: every 10th tick of a 20 Hz simulation)
     xy_frame: str = "gps"    # "gps": x north, y east, theta compass; "carla": CARLA x, y, yaw (rad)
-    fov_deg: float = 90.0    # deg, camera FOV recorded in the episode metadata (not logged by the format)
+    fov_deg: float = 90.0    # deg, FOV recorded for a camera of unknown (nominal) mount
+    camera_preset: str = ""  # the producer's camera mounts (datakit.formats.cameras.PRESETS); "" → nominal
+    cameras: dict[str, Any] = field(default_factory=dict)   # camera → [x, y, z, roll, pitch, yaw, fov] (CARLA
+    #                          frame, --camera): wins over the preset
     town: str = ""           # town when the route folder name has no "townNN"; empty: "unknown"
     weather: str = ""        # weather when the folder name has no "_wNN"; empty: "unknown"
     speed_noise_mps: float = SPEED_NOISE_MPS   # m/s, |speed| below this is CARLA's standstill noise → 0.0
@@ -88,6 +91,7 @@ class TransfuserConfig:
             raise ConfigError(f"fov_deg must be in (0, 180] deg, got {self.fov_deg!r}")
         if not (isinstance(self.speed_noise_mps, (int, float)) and 0 <= self.speed_noise_mps < 1):
             raise ConfigError(f"speed_noise_mps must be in [0, 1) m/s, got {self.speed_noise_mps!r}")
+        check_camera_options(self.camera_preset, self.cameras, NAME)
 
 
 _STEM = re.compile(r"[0-9]{1,8}")     # ASCII digits only ("٣".isdigit() is True); at most MAX_FRAME
@@ -230,6 +234,43 @@ def _seg_ref(path: Path, where: str, limits: Limits) -> tuple[ImageRef | None, s
     return ImageRef("png", data=buf.tobytes(), source=where), None
 
 
+def _tile_refs(path: Path, where: str, limits: Limits, tiles: tuple[str, ...],
+               seg: bool) -> tuple[dict[str, ImageRef], str | None]:
+    """One logged image of cameras side by side (TransFuser 2022's ``rgb/``: left|front|right) → a PNG per
+    camera (lossless: the tiles' pixels as logged); a segmentation image → its front tile's tags only.
+
+    The header is judged first (``max_image_pixels``, a width that is a whole number of tiles).
+    """
+    try:
+        data = read_bytes_limited(path, limits.max_member_bytes, where)
+    except LimitExceeded as e:
+        return {}, str(e)
+    except OSError as e:
+        return {}, f"{where}: cannot be read ({e.strerror or e})"
+    header = declared_size(data)
+    bomb = pixels_problem(header, len(data), limits.max_image_pixels)
+    if bomb is not None:
+        return {}, f"{where}: {bomb}"
+    if header is None or header.width % len(tiles):
+        return {}, (f"{where}: expected {len(tiles)} camera images side by side ({', '.join(tiles)}), but the width "
+                    f"{getattr(header, 'width', '?')} px is not a multiple of {len(tiles)}")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        return {}, f"{where}: image does not decode"
+    if seg and img.ndim == 3:
+        img = img[:, :, 2]                                     # BGR(A): the CARLA tag is in red
+    w = img.shape[1] // len(tiles)
+    out = {}
+    for i, member in enumerate(tiles):
+        if seg and member != _FRONT:
+            continue
+        ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[:, i * w:(i + 1) * w]))
+        if not ok:
+            return {}, f"{where}: tile {member} could not be encoded as a PNG"
+        out[SEG_MEMBER if seg else member] = ImageRef("png", data=buf.tobytes(), source=f"{where}[{member}]")
+    return out, None
+
+
 def _header(ref: ImageRef) -> Any:
     """The declared size of an image file (its first 64 KiB suffice for PNG and JPEG headers)."""
     try:
@@ -343,8 +384,9 @@ class TransfuserReader:
             self._images(frame, n, route, sensors)
             frames.append(frame)
         meta = self._meta(route, episode, frames, unmapped_sensors, unmapped_keys, notes)
+        problems = [f"{route}: {p}" for p in meta.pop("camera_problems", [])]
         return RawEpisode(episode, meta, str(route), frames, missing=missing_of(frames),
-                          problems=[] if frames else [f"{route}: measurements/ holds no readable frame"],
+                          problems=problems + ([] if frames else [f"{route}: measurements/ holds no readable frame"]),
                           boundaries=[{"side": "start", "found": [{"rule": "route_folder", "at": str(route)}]}])
 
     def _measurement(self, frame: RawFrame, path: Path, where: str, notes: set[str], unmapped_keys: set[str]) -> None:
@@ -367,12 +409,18 @@ class TransfuserReader:
         unmapped_keys.update(k if len(k) <= 64 else k[:61] + "..." for k in set(src) - _KNOWN_KEYS)
 
     def _images(self, frame: RawFrame, n: int, route: Path, sensors: dict[str, dict[int, Path]]) -> None:
+        tiles = PRESETS[self.config.camera_preset].tiles if self.config.camera_preset else ()
         for member, by_frame in sensors.items():
             img = by_frame.get(n)
             if img is None:
                 continue
             src_name = f"{route.name}/{img.parent.name}/{img.name}"
-            if member == SEG_MEMBER:
+            if tiles and member in (_FRONT, SEG_MEMBER):
+                refs, prob = _tile_refs(img, src_name, self.limits, tiles, seg=member == SEG_MEMBER)
+                if prob:
+                    frame.problems.append(prob)
+                frame.images.update(refs)
+            elif member == SEG_MEMBER:
                 ref, prob = _seg_ref(img, src_name, self.limits)
                 if prob:
                     frame.problems.append(prob)
@@ -385,21 +433,22 @@ class TransfuserReader:
               unmapped_keys: set[str], notes: set[str]) -> dict[str, Any]:
         town = re.search(r"town(\d+[A-Za-z]*)", f"{route.parent.name}/{route.name}", re.IGNORECASE)
         weather = re.search(r"_w(\d+)(?:_|$)", route.name)
-        cameras = {}
+        sizes = {}
         for cam in CAMERAS:
             # the first frame's image header gives the size (never decoded here: it may be a bomb)
             header = next((h for f in frames if cam in f.images and (h := _header(f.images[cam])) is not None), None)
-            if header is None or not (0 < header.width <= 65535 and 0 < header.height <= 65535):
-                continue
-            cameras[cam] = nominal_camera(cam, header.width, header.height, self.config.fov_deg)
+            if header is not None and 0 < header.width <= 65535 and 0 < header.height <= 65535:
+                sizes[cam] = (header.width, header.height)
+        cameras, problems = resolve_cameras(sizes, self.config.camera_preset, self.config.cameras, self.config.fov_deg)
         meta: dict[str, Any] = {
             "schema_version": RAW_SCHEMA_VERSION, "episode_id": episode,
             "town": f"Town{town.group(1)}" if town else (self.config.town or "unknown"),
             "weather": f"w{weather.group(1)}" if weather else (self.config.weather or "unknown"),
             "dt": self.config.dt, "cameras": cameras, "collector": {"name": "transfuser-lbc", "version": "unknown"},
             "frames": len(frames), "source_format": NAME, "xy_frame": self.config.xy_frame,
-            "camera_mount": "nominal (not logged)",
         }
+        if problems:
+            meta["camera_problems"] = problems
         if unmapped_sensors:
             meta["unmapped_sensors"] = unmapped_sensors
         if unmapped_keys:

@@ -28,7 +28,8 @@ import pyarrow.compute as pc
 
 from datakit.store.frames import Col, load_frames
 from datakit.store.index import load_index
-from datakit.errors import MissingKeyError, OutputNotWritableError, ShardCorruptError
+from datakit.errors import ConfigError, MissingKeyError, OutputNotWritableError, ShardCorruptError
+from datakit.formats.cameras import is_nominal, nominal_reason
 from datakit.schema import BRANCHES, CAMERAS, JSON_MEMBER, NUM_SEG_CLASSES, SEG_MEMBER, F, S, T, parse_sample_key
 from datakit.imagesize import declared_size, pixels_problem
 from datakit.limits import DEFAULT_LIMITS
@@ -189,19 +190,22 @@ def _text_lines(doc: Mapping[str, Any], mount_known: bool) -> list[str]:
     return lines
 
 
-def render_sample(members: Mapping[str, bytes], index: Mapping[str, Any]) -> np.ndarray:
+def render_sample(members: Mapping[str, bytes], index: Mapping[str, Any], scale: int = 1) -> np.ndarray:
     """Render one sample (its encoded members) as the mosaic described in the module docstring.
 
     Args:
         members: ``{suffix: bytes}`` of the sample (as a shard holds them).
         index: the dataset's ``index.json`` (for the front camera's metadata).
+        scale: every tile is drawn at ``scale`` times the front camera's size (pixels repeated), so small
+            frames stay readable; waypoints and text are drawn at the scaled size.
 
     Returns:
-        (2·H, 3·W, 3) uint8 BGR image, W×H the front camera's size.
+        (2·H·scale, 3·W·scale, 3) uint8 BGR image, W×H the front camera's size.
 
     Raises:
         ShardCorruptError: the JSON member is missing or does not parse, or the front image does
             not decode (the message ends in "run `datakit verify`").
+        ConfigError: the front camera's mount is nominal (not logged; waypoints cannot be projected).
     """
     raw = members.get(JSON_MEMBER)
     try:
@@ -214,9 +218,14 @@ def render_sample(members: Mapping[str, bytes], index: Mapping[str, Any]) -> np.
     front = _decode(_member(members, CAMERAS[0]), cv2.IMREAD_COLOR)
     if front is None:
         raise ShardCorruptError(f"the {CAMERAS[0]} image is missing or undecodable; run `datakit verify`")
+    if scale > 1:
+        front = cv2.resize(front, (front.shape[1] * scale, front.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
     h, w = front.shape[:2]
     episode = doc.get("episode") or parse_sample_key(key)[0]
     camera, mount_known = _front_camera(index, episode)
+    if mount_known and is_nominal(camera):
+        raise ConfigError(nominal_reason(CAMERAS[0], f"episode {episode}", "the waypoints cannot be projected into "
+                                                                          "its image"))
 
     # Front view with the target waypoints projected onto the ground.
     view = front.copy()
@@ -260,13 +269,14 @@ def render_sample(members: Mapping[str, bytes], index: Mapping[str, Any]) -> np.
     return np.vstack([np.hstack(top), np.hstack(bottom)])
 
 
-def show_frame(dataset: Path | str, key: str, out: Path | str) -> tuple[int, int]:
+def show_frame(dataset: Path | str, key: str, out: Path | str, scale: int = 1) -> tuple[int, int]:
     """Render the sample ``key`` of a dataset to an image file (PNG by the extension of ``out``).
 
     Args:
         dataset: the dataset directory.
         key: the sample key.
         out: output image path; its parent directory is created.
+        scale: integer magnification of every tile (1 to 16; see :func:`render_sample`).
 
     Returns:
         (width, height) of the written image in px.
@@ -276,12 +286,18 @@ def show_frame(dataset: Path | str, key: str, out: Path | str) -> tuple[int, int
         InputNotFoundError: ``dataset`` is not a dataset (no index.json or frames.parquet).
         ShardCorruptError: the sample's shard or members are damaged (names the dataset and key).
         OutputNotWritableError: the image cannot be written.
+        ConfigError: ``scale`` out of range, or the front camera's mount is nominal (the message names the
+            ingest flags that record the producer's mount).
     """
+    if isinstance(scale, bool) or not isinstance(scale, int) or not 1 <= scale <= 16:
+        raise ConfigError(f"--scale: expected an integer from 1 to 16, got {scale!r}")
     members, index = load_sample(dataset, key)
     try:
-        img = render_sample(members, index)
+        img = render_sample(members, index, scale)
     except ShardCorruptError as e:  # say which dataset and sample, so the fix can be found
         raise ShardCorruptError(f"{dataset}: sample {key}: {e} {dataset}") from e
+    except ConfigError as e:
+        raise ConfigError(f"{dataset}: {e}") from e
     except (TypeError, ValueError, KeyError, IndexError, AttributeError, OverflowError) as e:
         # a JSON member that parses but is not a datakit sample (wrong types): say so, not a traceback
         raise ShardCorruptError(f"{dataset}: sample {key}: the {JSON_MEMBER} member is not a datakit sample "

@@ -86,3 +86,23 @@ def drive(
         summary = run_command(drive_run, cfg, progress=report if progress else None)
     print_table(summary.table)
     typer.echo(summary.line())
+
+
+@app.command("serve-policy")
+def serve_policy(
+    run: Annotated[Path, typer.Argument(help="The policy's run directory (datakit train-apn --out RUN).")],
+    port: Annotated[int, typer.Option("--port", "-p", help="TCP port on 127.0.0.1 (loopback only).")] = 5555,
+    checkpoint: Annotated[Which, typer.Option("--checkpoint", help="best or latest checkpoint.")] = Which.best,
+    dataset: Annotated[Optional[Path], typer.Option("--dataset", help="The training dataset, if it moved (only "
+                                                                      "for runs that record no inputs).")] = None,
+    connections: Annotated[int, typer.Option("--connections", help="Serve this many leaderboard connections, "
+                                                                   "then exit (0: until Ctrl-C).")] = 0,
+) -> None:
+    """Serve the policy's CARLA agent on 127.0.0.1:PORT for pipelines/drive/thin_agent.py (docs/carla.md)."""
+    from pipelines.drive.server import ServeConfig, serve
+
+    cfg = run_command(lambda: ServeConfig(run=str(run), port=port, checkpoint=checkpoint.value,
+                                          dataset=str(dataset) if dataset else "", connections=connections))
+    served = run_command(serve, cfg, ready=lambda p: typer.echo(f"serving {run} on 127.0.0.1:{p} (Ctrl-C stops)",
+                                                               err=True))
+    typer.echo(f"serve-policy: {served} connection(s) served")

@@ -66,6 +66,8 @@ KeepOpt = Annotated[int, typer.Option("--keep", help="Newest checkpoints kept (p
 EarlyOpt = Annotated[int, typer.Option("--early-stop", help="Stop after N validations without improvement (0: off).")]
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its latest checkpoint.")]
 OverwriteRunOpt = Annotated[bool, typer.Option("--overwrite", help="Replace a previous datakit run in --out.")]
+TensorBoardOpt = Annotated[bool, typer.Option("--tensorboard", help="Also write TensorBoard event files beside "
+                                                                    "metrics.jsonl (pip install 'datakit[tensorboard]').")]
 
 
 def _train_config(options: Mapping[str, Any]) -> Any:
@@ -114,6 +116,7 @@ def train_mpn(
     seed: SeedOpt = 1337, workers: WorkersOpt = 2, device: DeviceOpt = Device.auto, threads: ThreadsOpt = 0,
     val_every: ValEveryOpt = 0, log_every: LogEveryOpt = 10, checkpoint_every: CkptEveryOpt = 0, keep: KeepOpt = 3,
     early_stop: EarlyOpt = 0, resume: ResumeOpt = False, overwrite: OverwriteRunOpt = False,
+    tensorboard: TensorBoardOpt = False,
     progress: ProgressOpt = True,
 ) -> None:
     """Train the MPN (KARNet world model): next gray front frames from T frames and ego states, 1 − MS-SSIM."""
@@ -157,6 +160,7 @@ def train_dpn(
     seed: SeedOpt = 1337, workers: WorkersOpt = 2, device: DeviceOpt = Device.auto, threads: ThreadsOpt = 0,
     val_every: ValEveryOpt = 0, log_every: LogEveryOpt = 10, checkpoint_every: CkptEveryOpt = 0, keep: KeepOpt = 3,
     early_stop: EarlyOpt = 0, resume: ResumeOpt = False, overwrite: OverwriteRunOpt = False,
+    tensorboard: TensorBoardOpt = False,
     progress: ProgressOpt = True,
 ) -> None:
     """Train the DPN: segmentation, lead-distance and traffic-light heads on the gray front camera."""
@@ -238,7 +242,7 @@ def train_apn(
     grad_clip: ClipOpt = 0.0, seed: SeedOpt = 1337, workers: WorkersOpt = 2, device: DeviceOpt = Device.auto,
     threads: ThreadsOpt = 0, val_every: ValEveryOpt = 0, log_every: LogEveryOpt = 10,
     checkpoint_every: CkptEveryOpt = 0, keep: KeepOpt = 3, early_stop: EarlyOpt = 0, resume: ResumeOpt = False,
-    overwrite: OverwriteRunOpt = False, progress: ProgressOpt = True,
+    overwrite: OverwriteRunOpt = False, tensorboard: TensorBoardOpt = False, progress: ProgressOpt = True,
 ) -> None:
     """Train the policy (BRN + merge + APN; MPN/DPN vectors from their caches) — or, with --grid, all of them."""
     options = dict(locals())       # the command's parameters: the shared ones become its TrainConfig

@@ -264,10 +264,19 @@ def _saved_run(run: RunDir, stage: str | None, action: str = "resume") -> dict[s
 # ---- metrics.jsonl ---------------------------------------------------------------------------------
 
 class MetricsLog:
-    """Append-only ``metrics.jsonl``: one JSON object per line, flushed as written."""
+    """Append-only ``metrics.jsonl``: one JSON object per line, flushed as written; ``mirror`` (an object with
+    ``append(record)`` and ``close()``, e.g. :class:`~pipelines.common.tensorboard.TensorBoardLog`) gets every
+    record too."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, mirror: Any = None) -> None:
         self.path = Path(path)
+        self.mirror = mirror
+
+    def close(self) -> None:
+        """Close the mirror (metrics.jsonl itself is closed after every line)."""
+        if self.mirror is not None:
+            self.mirror.close()
+            self.mirror = None
 
     def truncate_after(self, step: int) -> None:
         """Drop the lines of steps after ``step`` (written after the checkpoint a resume continues from)."""
@@ -281,6 +290,8 @@ class MetricsLog:
     def append(self, record: Mapping[str, Any]) -> None:
         with open(self.path, "a") as f:
             f.write(json.dumps(dict(record)) + "\n")
+        if self.mirror is not None:
+            self.mirror.append(record)
 
 
 def read_metrics(path: Path) -> list[dict[str, Any]]:

@@ -33,7 +33,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from datakit.errors import ConfigError, refuse_unknown_options
-from datakit.formats.carla import collector_to_native
+from datakit.formats.carla import collector_to_native, mount_to_carla
 from datakit.ingest.kalman import geodetic_to_local
 from datakit.schema import F, ROAD_OPTION
 from pipelines.drive.agent import MAX_SPEED_MPS, Agent, AgentConfig, AgentInput
@@ -120,9 +120,8 @@ class CarlaAgentConfig:
 def camera_sensor(camera: FrontCamera, sensor_id: str = FRONT) -> dict[str, Any]:
     """The leaderboard sensor entry of a logged front camera: CARLA's frame is left-handed (y right, yaw
     clockwise), so y, roll and yaw flip; x, z and pitch (positive up in both) stay."""
-    return {"type": "sensor.camera.rgb", "x": camera.x, "y": -camera.y, "z": camera.z, "roll": -camera.roll,
-            "pitch": camera.pitch, "yaw": -camera.yaw, "width": camera.width, "height": camera.height,
-            "fov": camera.fov, "id": sensor_id}
+    return {"type": "sensor.camera.rgb", **mount_to_carla(camera.to_dict()["mount"]), "width": camera.width,
+            "height": camera.height, "fov": camera.fov, "id": sensor_id}
 
 
 def native_measurement(frame: int, timestamp: float, imu: Sequence[float], gnss: Sequence[float], speed: float,
@@ -192,9 +191,19 @@ class DatakitAgent(AutonomousAgent):
 
     def setup(self, path_to_conf_file: str) -> None:
         """Load the policy named by the agent config (a run directory or a JSON file)."""
+        self.configure(CarlaAgentConfig.read(path_to_conf_file))
+
+    def configure(self, config: CarlaAgentConfig) -> None:
+        """Load the policy of ``config`` (what :meth:`setup` does with the file; ``datakit serve-policy`` calls
+        it with the options its client sent).
+
+        Raises:
+            ConfigError: a nominal camera mount, or a frame period that is not a whole number of steps.
+        """
         self.track = Track.SENSORS
-        self.config = CarlaAgentConfig.read(path_to_conf_file)
+        self.config = config
         self.policy: Policy = load_policy(self.config.run, self.config.checkpoint, self.config.dataset or None)
+        self.policy.camera.require_mount(self.config.run, "CARLA cannot be given the camera the policy was trained on")
         dt = 1.0 / self.config.fps
         ratio = self.policy.dt / dt
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
@@ -210,6 +219,20 @@ class DatakitAgent(AutonomousAgent):
         self._compass = 0.0
         self.last_command: int | None = None      # what the planner chose at the last tick (for overlays, tests)
         self.last_output: Any = None
+
+    @classmethod
+    def standalone(cls, config: CarlaAgentConfig) -> "DatakitAgent":
+        """The agent outside the leaderboard (``datakit serve-policy``): configured, no base-class setup, the plan
+        given with :meth:`set_plan`."""
+        agent = cls.__new__(cls)
+        agent._global_plan = agent._global_plan_world_coord = None
+        agent.configure(config)
+        return agent
+
+    def set_plan(self, plan_gps: list[Any]) -> None:
+        """The route as the leaderboard's ``set_global_plan`` leaves it (GPS points with RoadOptions, already
+        downsampled): what a thin agent on the leaderboard's side forwards."""
+        self._global_plan = list(plan_gps)
 
     @property
     def origin(self) -> dict[str, float] | None:

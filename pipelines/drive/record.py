@@ -1,6 +1,7 @@
 """What ``datakit drive --record`` writes per route: the front-camera video and the top-down picture.
 
-- ``front.mp4`` (OpenCV ``mp4v``) or ``front.gif`` (Pillow): the camera the policy saw, scaled up, with the
+- ``front.mp4`` (H.264, yuv420p, ``+faststart``, through PyAV: what every browser plays, so the report embeds
+  it) or ``front.gif`` (Pillow): the camera the policy saw, scaled up, with the
   predicted waypoints projected onto the ground (the pinhole model of ``datakit show``), the command, the
   speed and the target speed written on it;
 - ``topdown.png``: the town's map around the route, the planned route (blue), the driven path (green), the
@@ -13,6 +14,7 @@ Nothing here changes what is driven: recording reads the frames and the logs.
 
 from __future__ import annotations
 
+from fractions import Fraction
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -30,7 +32,9 @@ VIDEO_FILE = {"mp4": "front.mp4", "gif": "front.gif"}
 _EVENT_COLORS = {"collision": (40, 40, 230), "off_road": (0, 140, 255), "lane_invasion": (0, 215, 255),
                  "red_light": (200, 0, 200), "route_deviation": (160, 40, 120), "timeout": (0, 0, 0),
                  "blocked": (0, 0, 0)}          # BGR
-_MAX_SIDE = 720                                  # px, longest side of a top-down picture
+_MAX_SIDE = 960                                  # px, longest side of a top-down picture, at most ...
+_MIN_SIDE = 480                                  # px, ... and at least (small routes are drawn larger)
+_H264 = {"crf": "23", "preset": "veryfast", "threads": "1"}   # one thread: the same frames give the same bytes
 _MARGIN_M = 15.0                                 # m of map around the route
 
 
@@ -76,18 +80,31 @@ class VideoRecorder:
         if fmt not in VIDEO_FORMATS:
             raise ValueError(f"video format must be one of {', '.join(VIDEO_FORMATS)}, got {fmt!r}")
         self.path, self.fmt, self.fps = Path(path), fmt, fps
-        self._writer: cv2.VideoWriter | None = None
+        self._container: Any = None
+        self._stream: Any = None
         self._frames: list[Any] = []
+
+    def _open(self, h: int, w: int) -> None:
+        import av
+
+        self._container = av.open(str(self.path), "w", options={"movflags": "+faststart"})   # playable while loading
+        stream = self._container.add_stream("libx264", rate=Fraction(self.fps).limit_denominator(1000))
+        stream.width, stream.height, stream.pix_fmt = w + w % 2, h + h % 2, "yuv420p"       # 4:2:0 needs even sides
+        stream.options = dict(_H264)
+        self._stream = stream
 
     def add(self, frame: np.ndarray) -> None:
         """Append one BGR uint8 frame (all frames of a video have one size)."""
         if self.fmt == "mp4":
-            if self._writer is None:
-                h, w = frame.shape[:2]
-                self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
-                if not self._writer.isOpened():
-                    raise OSError(f"{self.path}: OpenCV cannot write MP4 here (record with --record-format gif)")
-            self._writer.write(frame)
+            import av
+
+            if self._container is None:
+                self._open(*frame.shape[:2])
+            h, w = self._stream.height, self._stream.width
+            if frame.shape[:2] != (h, w):                                    # odd sides: pad by a black pixel
+                frame = cv2.copyMakeBorder(frame, 0, h - frame.shape[0], 0, w - frame.shape[1], cv2.BORDER_CONSTANT)
+            for packet in self._stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="bgr24")):
+                self._container.mux(packet)
         else:
             from PIL import Image
 
@@ -95,9 +112,11 @@ class VideoRecorder:
 
     def close(self) -> None:
         """Finish the file."""
-        if self._writer is not None:
-            self._writer.release()
-            self._writer = None
+        if self._container is not None:
+            for packet in self._stream.encode():                           # flush the encoder
+                self._container.mux(packet)
+            self._container.close()
+            self._container = self._stream = None
         if self._frames:
             self._frames[0].save(self.path, save_all=True, append_images=self._frames[1:], loop=0,
                                  duration=int(round(1000 / self.fps)))
@@ -123,8 +142,9 @@ def topdown(town: Town, route_xy: np.ndarray, path_xy: np.ndarray, events: Itera
     u0, v0 = (int(np.clip(np.floor(c), 0, lim)) for c, lim in zip(corners[0, :2], (w_map, h_map)))
     u1, v1 = (int(np.clip(np.ceil(c), 0, lim)) for c, lim in zip(corners[1, :2], (w_map, h_map)))
     crop = town.colors[v0:max(v1, v0 + 1), u0:max(u1, u0 + 1)]
-    k = min(1.0, _MAX_SIDE / max(crop.shape[:2]))
-    img = cv2.resize(crop, None, fx=k, fy=k, interpolation=cv2.INTER_AREA)
+    side = max(crop.shape[:2])
+    k = min(_MAX_SIDE / side, max(1.0, _MIN_SIDE / side))                        # 480 to 960 px on its long side
+    img = cv2.resize(crop, None, fx=k, fy=k, interpolation=cv2.INTER_AREA if k < 1 else cv2.INTER_LINEAR)
     img = cv2.addWeighted(img, 0.6, np.full_like(img, 255), 0.4, 0.0)            # fade the map under the drawing
 
     def px(xy: np.ndarray) -> np.ndarray:

@@ -105,6 +105,7 @@ class PolicyDriver(Driver):
     def __init__(self, policy: Policy, cfg: AgentConfig, slots: int) -> None:
         self.name = policy.name
         self.policy, self.cfg = policy, cfg
+        policy.camera.require_mount(str(policy.run), "the closed loop cannot render the camera it was trained on")
         self.camera = front_camera_spec(policy.camera)
         self.camera_doc = policy.camera.to_dict()
         self.agent = Agent(policy, cfg, slots)

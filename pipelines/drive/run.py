@@ -434,13 +434,15 @@ def run(cfg: DriveConfig, progress: Callable[..., None] | None = None) -> DriveS
 
     Raises:
         CheckpointError: the run holds no trained policy (no ensemble, no checkpoint, another image size).
-        ConfigError: bad options, a policy without a speed head and no ``--target-speed``, a town that cannot
+        ConfigError: bad options, a policy trained on frames of a nominal camera mount (``--camera-preset``),
+            a policy without a speed head and no ``--target-speed``, a town that cannot
             place the requested actors, an ``--out`` that overlaps the run or the dataset or holds a drive of
             other routes.
         OutputNotWritableError: ``--out`` holds files a drive did not write.
         WorkerCrashError: a worker process died (finished routes are kept; rerun to resume).
     """
     policy = load_policy(cfg.run, cfg.checkpoint, cfg.dataset or None, cfg.name or None)
+    policy.camera.require_mount(cfg.run, "the closed loop cannot render the camera the policy was trained on")
     scenarios, steps_per_frame = _scenarios(cfg, policy)
     dt = scenarios[0].dt
     agent = AgentConfig(dt=dt, target_speed=cfg.target_speed, max_speed=cfg.max_speed,

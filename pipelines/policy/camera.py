@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from datakit.formats.cameras import MOUNT_SOURCE, is_nominal, nominal_reason
+from datakit.errors import ConfigError
 from datakit.schema import CAMERAS
 
 __all__ = ["FRONT", "FrontCamera"]
@@ -30,6 +32,21 @@ class FrontCamera:
     roll: float = 0.0         # deg
     pitch: float = -10.0      # deg, positive looks up
     yaw: float = 0.0          # deg, counter-clockwise
+    source: str = ""          # where the mount came from (``mount_source``: preset NAME, --camera, nominal); "" logged
+
+    @property
+    def nominal(self) -> bool:
+        """The mount is not known (the raw format does not log it and no preset or --camera gave it)."""
+        return is_nominal(self.to_dict())
+
+    def require_mount(self, where: str, what: str) -> None:
+        """Refuse a nominal mount in one line naming the ingest flags that give the real one.
+
+        Raises:
+            ConfigError: the mount is nominal.
+        """
+        if self.nominal:
+            raise ConfigError(nominal_reason(FRONT, where, what))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "FrontCamera":
@@ -37,9 +54,10 @@ class FrontCamera:
         yaw}}``."""
         mount = d.get("mount") or {}
         return cls(width=int(d["width"]), height=int(d["height"]), fov=float(d.get("fov", 90.0)),
-                   **{k: float(mount[k]) for k in _MOUNT_KEYS if k in mount})
+                   source=str(d.get(MOUNT_SOURCE) or ""), **{k: float(mount[k]) for k in _MOUNT_KEYS if k in mount})
 
     def to_dict(self) -> dict[str, Any]:
         """The ``episode.json`` camera entry."""
-        return {"width": self.width, "height": self.height, "fov": self.fov,
-                "mount": {k: getattr(self, k) for k in _MOUNT_KEYS}}
+        d = {"width": self.width, "height": self.height, "fov": self.fov,
+             "mount": {k: getattr(self, k) for k in _MOUNT_KEYS}}
+        return {**d, MOUNT_SOURCE: self.source} if self.source else d

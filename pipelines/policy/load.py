@@ -13,9 +13,10 @@ What it reads:
   :func:`pipelines.common.checkpoint.load_network`: must hold an ``ensemble`` (a policy with its APN);
 - ``RUN/config.json``: ``config.train.size`` (px); ``config.sources.window`` = ``{"history", "frame_skip"}``, the
   one image window every network of the policy read in training (the MPN cache's window when the MPN takes
-  part, else the BRN's stack; ``pipelines/train/apn.py``); ``config.sources.inputs`` = the front camera, the
-  frame period and the targets config of the training episodes (:func:`dataset_inputs`, written by train-apn),
-  so a run copied without its dataset still drives; ``dataset.path`` and ``dataset.index_sha256``;
+  part, else the BRN's stack; ``pipelines/train/apn.py``); ``config.sources.inputs`` = the front camera (its
+  mount and where the mount came from), the frame period, the targets config of the training episodes (ego-state
+  scales, EKF noise: :func:`dataset_inputs`) and the image preprocessing, written by train-apn, so a run copied
+  without its dataset still drives; ``dataset.path`` and ``dataset.index_sha256``;
 - only for a run that records no ``sources.inputs`` (older runs): the training dataset's ``index.json``,
   which must be the one trained on (its sha256 is checked).
 """
@@ -252,6 +253,10 @@ def load_policy(run_dir: Path | str, which: str = "best", dataset: str | None = 
     else:
         inputs, data = _inputs_from_dataset(data, ident.get("index_sha256"), run)
     camera, targets, dt = _read_inputs(inputs, where)
+    preprocess = gray(size)
+    if "preprocess" in inputs and inputs["preprocess"] != preprocess.to_dict():
+        raise CheckpointError(f"{where}: the run's frames were preprocessed as {inputs['preprocess']}, but this "
+                              f"datakit prepares {preprocess.to_dict()}: drive it with the datakit that trained it")
     policy_name = name or run.resolve().name
     if policy_name in BASELINE_POLICIES:
         raise ConfigError(f"policy name {policy_name!r} is a baseline's ({', '.join(BASELINE_POLICIES)}); "
@@ -259,7 +264,7 @@ def load_policy(run_dir: Path | str, which: str = "best", dataset: str | None = 
     dev = resolve_device(device)
     return Policy(name=policy_name, run=run, which=which, checkpoint=step_dir.relative_to(run).as_posix(),
                   step=int(step_dir.name.split("-")[1]), network=net.to(dev).eval(), stage_cfg=dict(stage),
-                  size=size, history=history, frame_skip=frame_skip, preprocess=gray(size), camera=camera,
+                  size=size, history=history, frame_skip=frame_skip, preprocess=preprocess, camera=camera,
                   targets=targets, dt=dt, speed_head=bool(net.cfg.apn.speed_head), uses_ego=bool(net.cfg.use_mpn),
                   dataset=data, device=dev,
                   extra={"stage": doc.get("stage"), "run_id": doc.get("run_id"),

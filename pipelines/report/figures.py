@@ -31,6 +31,17 @@ def png_img(png: bytes, alt: Any, cls: str | None = None, width: int | None = No
     return Raw(f'<img src="{uri}" alt="{esc(alt)}"{extra}>')
 
 
+MP4_BRAND = b"ftyp"                                   # bytes 4..8 of an MP4 (ISO BMFF) file
+
+
+def mp4_video(mp4: bytes, label: Any, width: int | None = None) -> Raw:
+    """A ``<video>`` holding H.264 MP4 bytes as a ``data:`` URI: plays offline in any browser (``label`` escaped)."""
+    uri = "data:video/mp4;base64," + base64.b64encode(mp4).decode("ascii")
+    extra = f' width="{int(width)}"' if width else ""
+    return Raw(f'<video controls muted loop playsinline preload="metadata" aria-label="{esc(label)}"{extra} '
+               f'src="{uri}"></video>')
+
+
 @contextmanager
 def figure(width_in: float, height_in: float, **subplots: Any) -> Iterator[tuple[Any, Any]]:
     """A matplotlib ``(Figure, axes)`` with the report's fixed style (Agg canvas, no global pyplot figure).

@@ -69,9 +69,9 @@ def json_script(id: str, data: Any) -> Raw:
     return Raw(f'<script type="application/json" id="{esc(id)}">{text}</script>\n')
 
 
-def details(summary: Any, body: str) -> Raw:
-    """A collapsed block: ``<details><summary>…</summary>body</details>``."""
-    return Raw(f"<details><summary>{_cell(summary)}</summary>\n{body}</details>\n")
+def details(summary: Any, body: str, open: bool = False) -> Raw:
+    """A block that folds: ``<details><summary>…</summary>body</details>`` (shown unfolded with ``open``)."""
+    return Raw(f"<details{' open' if open else ''}><summary>{_cell(summary)}</summary>\n{body}</details>\n")
 
 
 def note(text: Any) -> Raw:
@@ -103,6 +103,7 @@ td.num,th.num{text-align:right;font-variant-numeric:tabular-nums}
 figure{margin:.6em 1em .6em 0;display:inline-block;vertical-align:top}
 figcaption{font-size:12px;color:#444}
 img.topdown{max-width:160px}
+video{max-width:480px;display:block}
 .slot:empty::after{content:"(not written yet)";color:#999}
 details{margin:.5em 0}
 """

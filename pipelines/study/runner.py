@@ -194,14 +194,20 @@ class _Study:
 
     def train_dpn(self) -> str:
         from datakit.store.index import load_index
-        from pipelines.train.dpn import TrainDPNConfig, run as run_dpn
+        from pipelines.train.dpn import HEADS, TrainDPNConfig, run as run_dpn, unlabelled_heads
 
         p = self.p
         missing = {m for e in load_index(self.cfg.dataset_dir)["episodes"].values() for m in e.get("missing") or []}
-        heads = ("lead", "light") if "seg_front" in missing else ("seg", "lead", "light")
+        dropped = {"seg": "no segmentation"} if "seg_front" in missing else {}
+        dropped.update({h: "no label" for h in unlabelled_heads(str(self.cfg.dataset_dir), HEADS)})
+        heads = tuple(h for h in HEADS if h not in dropped)
+        note = "; heads left out: " + ", ".join(f"{h} ({why} in the dataset)" for h, why in dropped.items()) \
+            if dropped else ""
+        if not heads:
+            return "skipped: the dataset has no label for any DPN head" + note
         train = self.train_options(self.runs / "dpn", p.perception_epochs, p.perception_steps, p.batch_size,
                                    p.perception_lr)
-        return run_dpn(TrainDPNConfig(train=train, heads=heads)).line()
+        return run_dpn(TrainDPNConfig(train=train, heads=heads)).line() + note
 
     def grid(self) -> str:
         from models import APNConfig, BRNConfig
@@ -215,7 +221,10 @@ class _Study:
         brn = BRNConfig(stem_channels=16, widths=(32, 64, 128, 256)) if p.narrow_brn else None
         base = TrainAPNConfig(train=train, mpn=str(self.runs / "mpn"), dpn=str(self.runs / "dpn"), brn=brn,
                               apn=APNConfig(speed_head=True), frame_skip=p.frame_skip)
-        s = run_grid(GridConfig(base=base, combos=p.combos, merges=p.merges, seeds=self.seeds(), brn=p.grid_brn))
+        # a user's dataset (--dataset) is only read: the caches go under the study folder
+        caches = str(self.root / "cache") if self.cfg.dataset else ""
+        s = run_grid(GridConfig(base=base, combos=p.combos, merges=p.merges, seeds=self.seeds(), brn=p.grid_brn,
+                                cache_root=caches))
         failed = [r["name"] for r in s.runs if r["status"] != "done"]
         return s.line() + (f"; not finished: {', '.join(failed)}" if failed else "")
 

@@ -185,7 +185,7 @@ class APNStage(Stage):
                               f"(one image window serves both in closed loop)")
         cfg.frame_skip = skip
         # what the closed loop must present the policy with, so the run drives without its dataset
-        sources["inputs"] = dataset_inputs(index, dataset / INDEX_FILE)
+        sources["inputs"] = {**dataset_inputs(index, dataset / INDEX_FILE), "preprocess": gray(t.size).to_dict()}
         sources["window"] = ({"history": mpn.history, "frame_skip": mpn.frame_skip} if mpn else
                              {"history": brn.frames, "frame_skip": skip})
         try:

@@ -23,7 +23,7 @@ SCHEDULES: tuple[str, ...] = ("constant", "cosine", "plateau")
 #: how many checkpoints to keep, and where/how fast it runs. Everything else must equal the saved run.
 MUTABLE: tuple[str, ...] = ("train.epochs", "train.max_steps", "train.log_every", "train.keep", "train.workers",
                             "train.threads", "train.device", "train.resume", "train.overwrite", "train.dataset",
-                            "train.out", "train.cache_dir")
+                            "train.out", "train.cache_dir", "train.tensorboard")
 
 
 @dataclass
@@ -57,6 +57,7 @@ class TrainConfig:
     cache_dir: str = ""                # local mirror of a remote dataset ("" → ~/.cache/datakit)
     resume: bool = False               # continue the run in `out` from its latest checkpoint
     overwrite: bool = False            # replace a previous datakit run in `out`
+    tensorboard: bool = False          # also write TensorBoard event files beside metrics.jsonl (the extra)
 
     def __post_init__(self) -> None:
         self.dataset, self.out = str(self.dataset), str(self.out)
@@ -64,6 +65,10 @@ class TrainConfig:
             raise ConfigError("dataset: give a processed dataset directory")
         if not self.out:
             raise ConfigError("--out: give a run directory to write")
+        if self.tensorboard:
+            from pipelines.common.tensorboard import require_tensorboard
+
+            require_tensorboard()
         for name, low in (("size", 8), ("epochs", 1), ("max_steps", 0), ("batch_size", 1), ("plateau_patience", 0),
                           ("seed", 0), ("workers", 0), ("threads", 0), ("val_every", 0), ("log_every", 1),
                           ("checkpoint_every", 0), ("keep", 1), ("early_stop", 0)):

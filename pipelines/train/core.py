@@ -267,6 +267,10 @@ class _Trainer:
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=False)   # bf16 needs no loss scaling
         if cfg.resume:
             self._resume()
+        if cfg.tensorboard and self.ctx.main:
+            from pipelines.common.tensorboard import TensorBoardLog
+
+            self.metrics.mirror = TensorBoardLog(self.run.root, purge_step=self.state.step + 1 if cfg.resume else None)
         self.timings["setup_s"] = time.perf_counter() - t0
 
     def _loader_cfg(self, lc: LoaderConfig) -> LoaderConfig:
@@ -522,6 +526,7 @@ class _Trainer:
         return summary
 
     def close(self) -> None:
+        self.metrics.close()
         for name in ("train_loader", "val_loader"):
             loader = getattr(self, name, None)
             if loader is not None:

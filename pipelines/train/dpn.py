@@ -24,7 +24,7 @@ from datakit.schema import SEG_MEMBER, T
 from datakit.store.index import INDEX_FILE, STATS_FILE, load_index, shard_entries
 from datakit.store.shards import load_offsets
 from datakit.store.source import DatasetSource
-from datakit.store.stats import load_stats
+from datakit.store.stats import ABSENT, load_stats
 from models import DPNConfig, build
 from models.encoder import EncoderConfig
 from pipelines.common.adapter import dpn_inputs, dpn_loader_config
@@ -34,7 +34,7 @@ from pipelines.common.rundir import RunDir
 from pipelines.train.config import TrainConfig
 from pipelines.train.core import Stage, TrainSummary, train
 
-__all__ = ["HEADS", "CLASS_WEIGHTS", "TrainDPNConfig", "DPNStage", "run", "stats_class_weights"]
+__all__ = ["HEADS", "CLASS_WEIGHTS", "TrainDPNConfig", "DPNStage", "run", "stats_class_weights", "unlabelled_heads"]
 
 HEADS: tuple[str, ...] = ("seg", "lead", "light")
 CLASS_WEIGHTS: tuple[str, ...] = ("none", "stats")
@@ -113,6 +113,17 @@ def stats_class_weights(dataset: str, head: str, classes: int, cache_dir: str = 
     return tuple(round(w / mean, 6) for w in inv)
 
 
+def unlabelled_heads(dataset: str, heads: tuple[str, ...], cache_dir: str = "") -> list[str]:
+    """The class heads among ``heads`` whose target no train frame carries (``stats.json``: every label of the
+    train split is ``absent``, e.g. lead and light of TransFuser 2021 or LBC logs)."""
+    source = DatasetSource(dataset, cache_dir)
+    source.fetch(STATS_FILE)
+    stats = load_stats(source.root)
+    hist = (stats.get("splits", {}).get("train", {}).get("histograms") or stats.get("histograms", {}))
+    return [h for h in heads if h in _TARGET_OF
+            and not any(n > 0 for k, n in (hist.get(_TARGET_OF[h]) or {}).items() if k != ABSENT)]
+
+
 def _seg_present(dataset: str, split: str, cache_dir: str) -> bool:
     """Whether the split's samples carry the segmentation member (from the first shard's offsets sidecar)."""
     source = DatasetSource(dataset, cache_dir)
@@ -147,15 +158,20 @@ class DPNStage(Stage):
         return self.cfg.model.to_dict()
 
     def check_data(self) -> None:
-        if "seg" not in self.heads:
-            return
+        """Every head asked for has labels in the dataset; the message names the ``--heads`` that can train."""
         t = self.train
-        for split in ("train", t.val_split):
-            if not _seg_present(t.dataset, split, t.cache_dir):
-                rest = ",".join(h for h in self.heads if h != "seg") or "lead,light"
-                raise ConfigError(f"{t.dataset}: the {split} split has no {SEG_MEMBER} member (no segmentation "
-                                  f"labels), so the seg head cannot be trained; train the other heads with "
-                                  f"--heads {rest}")
+        no_seg = "seg" in self.heads and not all(_seg_present(t.dataset, split, t.cache_dir)
+                                                 for split in ("train", t.val_split))
+        empty = unlabelled_heads(t.dataset, self.heads, t.cache_dir)
+        rest = ",".join(h for h in self.heads if h not in empty and not (h == "seg" and no_seg))
+        fix = f"train the other heads with --heads {rest}" if rest else "no DPN head can be trained on this dataset"
+        if no_seg:
+            raise ConfigError(f"{t.dataset}: a split has no {SEG_MEMBER} member (no segmentation labels), so the "
+                              f"seg head cannot be trained; {fix}")
+        if empty:
+            raise ConfigError(f"{t.dataset}: no train frame has a {' or '.join(empty)} label (stats.json: all "
+                              f"absent; the raw format does not log it), so the {', '.join(empty)} head(s) would "
+                              f"train on nothing; {fix}")
 
     def loader_config(self, split: str, training: bool) -> LoaderConfig:
         t = self.train

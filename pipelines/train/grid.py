@@ -55,6 +55,8 @@ class GridConfig:
     merges: tuple[str, ...] = MERGE_KINDS    # merges of every combination with more than one embedding
     seeds: tuple[int, ...] = (1337,)         # seeds of every cell (each its own run)
     caches: bool = True                      # compute (or find complete) the frozen networks' caches first
+    cache_root: str = ""                     # folder of the grid's caches (<root>/mpn, dpn, brn-s<seed>); "" → the
+    #                                          dataset's cache/ (a study of a user's dataset writes none there)
     brn: str = "train"                       # the BRN of the runs with MPN/DPN: "train" from scratch with the APN;
     #                                          "init": warm-started from the BRN-only run of the same seed (paper:
     #                                          "a good initial policy for warm starting"); "freeze": that run's BRN
@@ -82,7 +84,7 @@ class GridConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return {"base": self.base.to_dict(), "combos": list(self.combos), "merges": list(self.merges),
-                "seeds": list(self.seeds), "caches": self.caches, "brn": self.brn}
+                "seeds": list(self.seeds), "caches": self.caches, "brn": self.brn, "cache_root": self.cache_root}
 
 
 @dataclass(frozen=True)
@@ -111,12 +113,20 @@ def _run_config(cfg: GridConfig, planned: PlannedRun, root: Path, resume: bool, 
     base, uses = cfg.base, _uses(planned.combo)
     train = dataclasses.replace(base.train, out=str(root / planned.name), seed=planned.seed, resume=resume,
                                 overwrite=overwrite)
+    caches = {f"{m}_cache": _cache_dir(cfg, m) for m in ("mpn", "dpn") if uses[m] and not getattr(base, f"{m}_cache")}
     unused = {name: "" for name in ("mpn", "dpn", "mpn_cache", "dpn_cache") if not uses[name.split("_")[0]]}
     brn: dict[str, str] = {}
     if cfg.brn != "train" and planned.combo != "brn":       # this seed's BRN-only run of the grid
         brn = {f"{cfg.brn}_brn": str(root / brn_run_name(planned.seed))}
+        if cfg.brn == "freeze":
+            brn["brn_cache"] = _cache_dir(cfg, brn_run_name(planned.seed))
     return dataclasses.replace(base, train=train, combo=planned.combo, merge=planned.merge, model=None, sources={},
-                               **unused, **brn)
+                               **{**caches, **unused}, **brn)
+
+
+def _cache_dir(cfg: GridConfig, name: str) -> str:
+    """The cache folder of ``name`` (mpn, dpn, brn-s<seed>) under ``cache_root``; "" → found in the dataset."""
+    return str(Path(cfg.cache_root) / name) if cfg.cache_root else ""
 
 
 def brn_run_name(seed: int) -> str:
@@ -235,7 +245,8 @@ class _Grid:
             jobs.append(("brn", base.freeze_brn, base.brn_cache))
         for model, checkpoint, where in jobs:
             s = run_cache(CacheConfig(dataset=base.train.dataset, model=model, checkpoint=checkpoint,
-                                      which=base.which, out=where, dtype=base.cache_dtype,
+                                      which=base.which, out=where or _cache_dir(self.cfg, model),
+                                      dtype=base.cache_dtype,
                                       loader_workers=base.train.workers,
                                       threads=base.train.threads))
             out[model] = {"dir": s.cache_dir, "key": s.key, "plan": s.plan}
@@ -263,7 +274,8 @@ class _Grid:
         if cfg.freeze_brn:                      # η of this seed's BRN: cached once (incremental afterwards)
             base = self.cfg.base
             c = run_cache(CacheConfig(dataset=base.train.dataset, model="brn", checkpoint=cfg.freeze_brn,
-                                      which=base.which, dtype=base.cache_dtype, loader_workers=base.train.workers,
+                                      which=base.which, out=cfg.brn_cache, dtype=base.cache_dtype,
+                                      loader_workers=base.train.workers,
                                       threads=base.train.threads))
             self.brn_caches[Path(cfg.freeze_brn).name] = {"dir": c.cache_dir, "key": c.key, "plan": c.plan}
         try:

@@ -3,7 +3,9 @@ the paper's numbers beside them), the penalty table, and every run with how it e
 
 Inputs: the route directories under DIR (``docs/evaluation.md``) and ``plan.json`` when there is one. The
 top-down picture of a route is the route directory's ``topdown.png`` when the drive stage wrote one; until
-then its cell is an empty slot (``<span class="slot" data-slot="topdown">``).
+then its cell is an empty slot (``<span class="slot" data-slot="topdown">``). Rollout videos (``front.mp4``,
+H.264, ``datakit drive --record``) are embedded as playable ``<video>`` elements, the first
+:data:`MAX_VIDEOS` of at most :data:`MAX_VIDEO_BYTES` each; the others are listed by path.
 """
 
 from __future__ import annotations
@@ -18,11 +20,15 @@ from pipelines.scoring import (LEADERBOARD_2X, PAPER_RESULTS, PLAN_FILE, TOPDOWN
                                 read_route_logs)
 from pipelines.scoring.metrics import ResultsTable
 from pipelines.report.config import ReportConfig
-from pipelines.report.figures import PNG_SIGNATURE, bgr_png, figure, figure_png, png_img
-from pipelines.report.html import Raw, esc, heading, note, table
+from pipelines.report.figures import MP4_BRAND, PNG_SIGNATURE, bgr_png, figure, figure_png, mp4_video, png_img
+from pipelines.report.html import Raw, details, esc, heading, note, table
 from pipelines.report.section import Fragment, Section, find_dirs_with
 
-__all__ = ["SECTION", "ClosedLoopInputs"]
+__all__ = ["SECTION", "ClosedLoopInputs", "MAX_VIDEOS", "MAX_VIDEO_BYTES", "VIDEO_NAME"]
+
+VIDEO_NAME = "front.mp4"             # pipelines.drive.record.VIDEO_FILE["mp4"] (the report imports no drive code)
+MAX_VIDEOS = 8                       # videos embedded in the page
+MAX_VIDEO_BYTES = 8 << 20            # bytes of one embedded video
 
 
 @dataclass(frozen=True)
@@ -99,6 +105,26 @@ def _thumbnail(png: bytes) -> bytes:
     return bgr_png(cv2.resize(img, None, fx=k, fy=k, interpolation=cv2.INTER_AREA))
 
 
+def _videos(runs: list[RouteMetrics], cfg: ReportConfig) -> str:
+    """The recorded rollouts: embedded H.264 players, the rest listed (a page of dozens of videos stays light)."""
+    found = [(m, Path(m.source) / VIDEO_NAME) for m in runs if m.source and (Path(m.source) / VIDEO_NAME).is_file()]
+    if not found:
+        return ""
+    shown, listed = [], []
+    for m, path in found:
+        data = path.read_bytes() if path.stat().st_size <= MAX_VIDEO_BYTES and len(shown) < MAX_VIDEOS else b""
+        label = f"{m.policy} {m.route} seed {m.seed}: {m.end}"
+        if data[4:8] == MP4_BRAND:
+            shown.append(f"<figure>{mp4_video(data, label)}<figcaption>{esc(label)}</figcaption></figure>")
+        else:
+            listed.append(cfg.rel(path))
+    body = '<div class="row">' + "".join(shown) + "</div>\n"
+    if listed:
+        body += note(f"{len(listed)} more video(s) not embedded (at most {MAX_VIDEOS}, {MAX_VIDEO_BYTES >> 20} MiB "
+                     f"each): {', '.join(listed[:10])}" + (" …" if len(listed) > 10 else ""))
+    return details(f"rollout videos ({len(found)})", body, open=True)
+
+
 def _runs_table(runs: list[RouteMetrics]) -> str:
     rows = []
     for m in runs:
@@ -145,7 +171,7 @@ def _render(inputs: ClosedLoopInputs, cfg: ReportConfig) -> Fragment:
                    f"seed {results.seed}"),
               _strip_figure(runs, [str(r.key["policy"]) for r in results.rows]),
               Raw('<div class="row">' + _penalty_table(results) + _paper_table() + "</div>\n"),
-              heading(3, "runs"), _runs_table(runs)]
+              heading(3, "runs"), _runs_table(runs), Raw(_videos(runs, cfg))]
     shown = [replace(m, source=cfg.rel(m.source) if m.source else None).to_dict() for m in runs]
     data: dict[str, Any] = {"results": results.to_dict(), "runs": shown,
                             "paper": [r.to_dict() for r in PAPER_RESULTS],

@@ -56,7 +56,8 @@ def _render(runs: list[Path], cfg: ReportConfig) -> Fragment:
                      "best": {m: best.get(m) for m in _METRICS if m in best}})
         curves = d / "curves.png"
         if curves.is_file() and curves.read_bytes()[:8] == PNG_SIGNATURE:
-            figures.append(details(f"{cfg.rel(d)} ({stage})", png_img(curves.read_bytes(), f"curves of {cfg.rel(d)}")))
+            figures.append(details(f"{cfg.rel(d)} ({stage})", png_img(curves.read_bytes(), f"curves of {cfg.rel(d)}"),
+                                   open=True))
     html = table(["run", "stage", "steps", "stopped", "final val loss", "final w10 L1", "best step", "best val loss"],
                  rows, id="training-runs", numeric=[2, 4, 5, 6, 7],
                  caption="every run under DIR; the final and the best validation (lowest loss) of each")

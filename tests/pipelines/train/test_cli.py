@@ -106,3 +106,18 @@ def test_disk_full_and_nan_stop_with_exit_1_and_keep_the_last_checkpoint(tiny_da
     line = _error(_invoke("train-mpn", tiny_dataset, "--out", tmp_path / "nan", "--lr", "1e30", "--max-steps", "4",
                           "--checkpoint-every", "1", *MPN))
     assert "is not finite" in line and "batch windows " in line and "the last good checkpoint is" in line
+
+
+def test_train_dpn_refuses_heads_the_dataset_has_no_labels_for(tmp_path: Path) -> None:
+    from datakit.ingest import IngestConfig, ingest
+    from tests.datakit.formats.writers import expert_drive, write_lbc_route
+
+    for r in range(2):        # LBC logs: no lead distance, no traffic light, no segmentation
+        write_lbc_route(tmp_path / "raw" / f"route_0{r}", expert_drive(12), size=(36, 64))
+    ds = tmp_path / "lbc"
+    ingest(IngestConfig(raw=tmp_path / "raw", out=ds, format="transfuser", val_fraction=0.5, fsync=False))
+    line = _error(_invoke("train-dpn", ds, "--out", tmp_path / "r", "--heads", "lead,light", *FAST))
+    assert "no train frame has a lead or light label" in line and "no DPN head can be trained" in line
+    line = _error(_invoke("train-dpn", ds, "--out", tmp_path / "r", *FAST))
+    assert "seg head cannot be trained" in line and "no DPN head can be trained" in line
+    assert not (tmp_path / "r").exists()
