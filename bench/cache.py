@@ -5,7 +5,7 @@ segmentation logged; default 8 episodes × 250 frames, a quarter of the episodes
 of ``--shard-samples`` samples so that a shuffled batch touches many shard files, as it does at 1,000
 samples per shard on a dataset of a million frames). One torch thread per process throughout.
 
-The stage (issue 10 §4), at each ``--sizes`` px (default 64 and 128), with the paper's networks
+The stage, at each ``--sizes`` px (default 64 and 128), with the paper's networks
 (MPN history 4, DPN, BRN 2048 wide) whose runs are made with one training step (the speed depends
 on the shapes only):
 

@@ -1,4 +1,4 @@
-"""Benchmark of reading the paper's collector format directly vs reading ingested datakit shards (issue 5 §6).
+"""Benchmark of reading the paper's collector format directly vs reading ingested datakit shards.
 
 Prints one JSON object. The same frames are read three ways, each decoding what a training step
 needs — the front RGB image (H×W×3 uint8), the segmentation (H×W uint8) and the measurements:

@@ -1,4 +1,4 @@
-"""Benchmark of `datakit ingest` (issue 3 §6, issue 14); prints one JSON object.
+"""Benchmark of `datakit ingest`; prints one JSON object.
 
 On synthetic data (default 4 episodes × 250 frames, four 256×256 cameras + front segmentation):
 
@@ -6,7 +6,7 @@ On synthetic data (default 4 episodes × 250 frames, four 256×256 cameras + fro
   (``cv2.imdecode(IMREAD_UNCHANGED)``) — the machine's decode limit;
 - ``ingest_1_worker_s`` / ``ingest_2_workers_s`` and frames/s: the whole ingest (validation,
   targets, shards, index files), in-process call, warm page cache;
-- ``ratio_to_decode_limit`` = ingest with 1 worker / decode limit (target ≤ 1.0, issue 14);
+- ``ratio_to_decode_limit`` = ingest with 1 worker / decode limit (target ≤ 1.0);
 - ``speedup_2_workers`` = 1-worker time / 2-worker time (target ≥ 0.9 × ``decode_speedup_2_processes``);
 - ``decode_speedup_2_processes``: the decode loop of the limit split over 2 processes (a pool forked
   before timing) vs 1 — what the machine gives two processes (≈ 2 when idle; lower when other jobs

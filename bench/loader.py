@@ -1,4 +1,4 @@
-"""Benchmark of ``datakit.load.loader`` (issue 4); prints one JSON object.
+"""Benchmark of ``datakit.load.loader``; prints one JSON object.
 
 On synthetic data (``datakit synth``: four 256×256 cameras + front segmentation; default
 8 episodes × 250 = 2,000 frames), batch 64, members = the four cameras, the segmentation and the
@@ -22,7 +22,7 @@ sample JSON (one measurement field and two targets):
 - ``reduced_decode_speedup``: loader samples/s (1 worker) of the four cameras decoded for the
   networks (gray, 64 px, ``Preprocess(decode="auto")``: direct gray + libjpeg DCT scaling) over the
   same loader with ``decode="full"`` (full-resolution colour decode → gray → area resize), no
-  segmentation, no JSON (target ≥ 3; issue 8 §5); ``reduced_decode_sps`` gives both rates;
+  segmentation, no JSON (target ≥ 3); ``reduced_decode_sps`` gives both rates;
   ``reduced_decode_image_ratio`` is the same two decodes bare, one camera JPEG at a time in one
   process (``cv2.imdecode`` colour → gray → area resize against ``IMREAD_REDUCED_GRAYSCALE_4``): the
   machine's ceiling for ``reduced_decode_speedup`` (libjpeg-turbo's SIMD makes it differ by machine);

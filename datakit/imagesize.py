@@ -1,7 +1,7 @@
 """What a PNG or JPEG says about itself in its header — width, height, channels — read without decoding.
 
 Checking the declared size first is what keeps a 2.6 MB PNG declaring 30000×30000 px (or a 3 KB
-JPEG declaring 20000×20000 px) from being decoded into gigabytes (issue 13 §3): the ingest
+JPEG declaring 20000×20000 px) from being decoded into gigabytes: the ingest
 validator (:func:`datakit.media.check_image`) and every reader that needs an image's shape use
 :func:`declared_size` and compare it with ``Limits.max_image_pixels`` before any decoder runs.
 """

@@ -1,4 +1,4 @@
-"""The resource limits every reader of untrusted input honours, defined once (issue 13 §3).
+"""The resource limits every reader of untrusted input honours, defined once.
 
 Raw logs are third-party data: a 2 MB ``.tar.gz`` may inflate to gigabytes, a 3 KB JPEG may declare
 20000×20000 pixels, a JSON file may nest thousands of levels. Each reader checks what it is about to
@@ -85,7 +85,7 @@ def format_bytes(n: float) -> str:
 def read_bytes_limited(path: Path, max_bytes: int, source: str, limit_name: str = "max_member_bytes") -> bytes:
     """A file's bytes, refused (without reading them) when it is larger than ``max_bytes``.
 
-    One ``open``, ``fstat`` and ``read`` of the size the file has (issue 14: a buffered ``read(max_bytes + 1)``
+    One ``open``, ``fstat`` and ``read`` of the size the file has (a buffered ``read(max_bytes + 1)``
     makes Python allocate ``max_bytes`` for every 10 KB image — 20 µs each).
 
     Raises:

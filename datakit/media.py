@@ -29,7 +29,7 @@ _JPEG_EOI = b"\xff\xd9"
 # JPEGs whose entropy-coded data is checked at 1/8 scale (below): 8-bit, grey or three components,
 # Huffman-coded baseline / extended / progressive (SOF0-2) — what cameras write and where OpenCV's and
 # simplejpeg's libjpeg-turbo agree. Anything else (CMYK, 12-bit, lossless, arithmetic) is decoded in full
-# by OpenCV, as before issue 14.
+# by OpenCV.
 _FAST_SOF = frozenset({0xC0, 0xC1, 0xC2})
 # libjpeg complaints that say nothing about the pixels: such a JPEG is judged by OpenCV's full decode.
 # TurboJPEG's own API errors name their function ("tj3Decompress8(): ...").
@@ -46,9 +46,9 @@ class ImageCheck(NamedTuple):
 
 def check_image(data: bytes, ext: str, member: str, size: tuple[int, int] | None,
                 max_pixels: int = DEFAULT_LIMITS.max_image_pixels) -> ImageCheck:
-    """Check one encoded image: header first (issue 13 §3: never decode a bomb), then one decode.
+    """Check one encoded image: header first (never decode a bomb), then one decode.
 
-    A JPEG camera image is not decoded in full (issue 14): its size and channels come from the
+    A JPEG camera image is not decoded in full: its size and channels come from the
     header, and libjpeg-turbo entropy-decodes every scan at 1/8 scale to grey (simplejpeg, strict),
     which finds what a full decode finds — truncation, undecodable data — plus the corrupt data
     that OpenCV decodes without an error (``Corrupt JPEG data: 89 extraneous bytes before marker

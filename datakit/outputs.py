@@ -82,7 +82,7 @@ def refuse_foreign(where: Path, foreign: Iterable[Path], action: str) -> None:
 
 @contextmanager
 def output_lock(folder: Path, command: str) -> Iterator[Path]:
-    """Hold an exclusive lock on an output folder while ``command`` writes it (issue 13 §4).
+    """Hold an exclusive lock on an output folder while ``command`` writes it.
 
     ``folder/.datakit.lock`` is locked with ``fcntl.flock`` (released by the kernel even when the
     process is killed) and holds the holder's pid and command. A second writer of the same

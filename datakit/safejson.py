@@ -12,7 +12,7 @@ Every JSON document datakit reads from a file it did not just write — raw meas
 ``episode.json``, collector members, and a dataset's ``index.json``, sidecars, ``stats.json`` —
 goes through :func:`parse_json` (or :func:`read_json_file`), so no input can make a reader recurse
 without bound, allocate without bound or raise anything but :class:`JSONDecodeProblem`, whose
-message names the source and, for a limit, the limit (issue 13 §3, §4):
+message names the source and, for a limit, the limit:
 
 - the document is at most ``Limits.max_json_bytes`` (gzip members are inflated incrementally and
   stopped at that size, :func:`inflate`);
@@ -156,7 +156,7 @@ _LONG_DIGITS = re.compile(r"[0-9]{19}")     # an integer beyond 64 bits (INT_BOU
 def _plainly_within(text: str, max_depth: int) -> bool:
     """True when the text alone proves what :func:`tree_problem` checks: no more opening brackets than
     ``max_depth`` (so no deeper nesting) and no run of 19 digits (so no integer beyond 64 bits). A raw
-    measurement passes in 2 µs instead of walking its tree (issue 14); anything else is walked."""
+    measurement passes in 2 µs instead of walking its tree; anything else is walked."""
     return text.count("[") + text.count("{") <= max_depth and _LONG_DIGITS.search(text) is None
 
 

@@ -70,7 +70,8 @@ NUM_LEAD_CLASSES = 5
 
 # Readable names of class values (stats tables, `datakit show`, reports).
 COMMAND_NAMES = {v: k for k, v in ROAD_OPTION.items()}             # RoadOption int → name
-LIGHT_NAMES: tuple[str, ...] = ("red/yellow", "green/none")        # light target 0, 1
+LIGHT_NAMES: tuple[str, ...] = ("red/yellow", "green/none")        # light target 0, 1 (paper: 0 red/yellow,
+#                                                                   1 green; no light → 1 is the authors' code)
 LEAD_CLASS_NAMES: tuple[str, ...] = ("0-10 m", "10-20 m", "20-30 m", "30-40 m", "40-100 m/none")  # lead_class 0..4
 
 
@@ -115,7 +116,7 @@ class T:
     WAYPOINTS = "waypoints"              # [[x, y] near, [x, y] far] m, ego frame (x forward, y left)
     WAYPOINTS_VALID = "waypoints_valid"  # [bool, bool]; False where the future path is too short
     LEAD_CLASS = "lead_class"            # int 0..4, or absent when the source has no lead info
-    LIGHT = "light"                      # int: 0 red/yellow, 1 green/none; absent when unknown
+    LIGHT = "light"                      # int: 0 red/yellow, 1 green or no light (the authors' code); absent when unknown
     BRANCH = "branch"                    # int 0..3 (BRANCHES)
     EGO_STATE = "ego_state"              # [px, py, vx, vy, cos(yaw), sin(yaw)] normalised EKF output
     SPEED = "speed"                      # m/s (copy of the measurement speed)

@@ -1,6 +1,6 @@
 """Reader of the paper's CARLA collector output: WebDataset shards ``{Town}_{Weather}_{behavior}_{NNNNNN}.tar``.
 
-Layout (issue 5 §2, ``docs/formats.md``)::
+Layout (``docs/formats.md``)::
 
     root/[{navigation_type}/]{Town}_{Weather}_{behavior}_{NNNNNN}.tar   plain or gzip tar (by content)
     root/[{navigation_type}/]{Town}_configuration.json                 optional collector settings
@@ -417,7 +417,7 @@ class CollectorReader:
 
         A plain shard is seeked; a gzip shard cannot seek, so one decompressing cursor is kept open
         and moved forward (episodes are read in order), reopened only to go back. Nothing is
-        decompressed whole (issue 13 §3): memory stays bounded by what the tar reader keeps.
+        decompressed whole: memory stays bounded by what the tar reader keeps.
         """
         if not is_gzip(shard):
             f = open(shard, "rb")

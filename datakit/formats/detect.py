@@ -183,7 +183,7 @@ def detect_format(root: Path, requested: str = AUTO,
     if "native" in matched and "transfuser" in matched:
         # Both accept measurements/ folders. Route folders (the transfuser match) lack episode.json by
         # definition, so with no episode.json anywhere it is TransFuser; with some it is native if the
-        # route-like folders are a few outliers of native episode folders (issue 13 §2), else mixed.
+        # route-like folders are a few outliers of native episode folders, else mixed.
         native = matched["native"][0]
         if not _has_episode_json(root, native):
             matched.pop("native")

@@ -4,13 +4,13 @@ Nothing here calls ``eval`` or imports ``jsonpickle``; a value this module does 
 :class:`JSONDecodeProblem` naming the file, which the readers turn into a frame problem (→ quarantine).
 Sizes, nesting and integer range are bounded by :mod:`datakit.safejson` (``Limits``).
 
-Non-strict JSON accepted (the variants Python/JS loggers produce, issue 5 §3, issue 13 §1):
+Non-strict JSON accepted (the variants Python/JS loggers produce):
 ``NaN``/``Infinity``/``-Infinity`` literals, ``//`` and ``/* */`` comments, trailing commas,
 single-quoted strings and the Python literals ``True``/``False``/``None``/``nan``/``inf`` — i.e.
 ``str(dict)`` as LBC's ``auto_pilot.py`` writes its measurements (``write_text(str(data))``), also
 under numpy 2, whose scalars print as ``np.float64(0.75)``/``np.True_`` (unwrapped to their value).
 
-jsonpickle values accepted (issue 5 §2): ``{"py/object": "numpy.ndarray", "dtype": d, "values": [...]}``
+jsonpickle values accepted: ``{"py/object": "numpy.ndarray", "dtype": d, "values": [...]}``
 (nested lists, or base64 bytes with ``shape``/``byteorder``), numpy scalars
 ``{"py/object": "numpy.float64", "value": x}``, ``{"py/tuple": [...]}``, and CARLA ``RoadOption``
 enums as ``{"py/reduce": [{"py/type": "...RoadOption"}, {"py/tuple": [v]}]}``. Any other ``py/…`` tag,

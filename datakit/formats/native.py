@@ -31,7 +31,7 @@ from datakit.schema import EPISODE_FILE, IMAGE_MEMBERS, MEASUREMENTS_DIR
 __all__ = ["NativeReader", "outlier_share", "is_native_majority"]
 
 # ASCII digits only: str.isdigit() and re's \d also accept "٣" or "３", which int() turns into a
-# frame number that collides with the real one (issue 13 §4).
+# frame number that collides with the real one.
 _IMAGE_NAME = re.compile(r"^([0-9]{6,})\.(jpg|jpeg|png)$", re.IGNORECASE)
 _MEASUREMENT_NAME = re.compile(r"^([0-9]{6,})\.json$")
 
@@ -201,7 +201,7 @@ class NativeReader:
             meta = {**meta, "unmapped_sensors": others}
         ep = RawEpisode(episode=episode, meta=meta, source=str(folder), missing=missing, problems=problems)
         stems = set(measurements).union(*images.values())
-        dirs = {m: folder / m for m in (MEASUREMENTS_DIR, *images)}   # joined once, not per file (issue 14)
+        dirs = {m: folder / m for m in (MEASUREMENTS_DIR, *images)}   # joined once, not per file
         for index in sorted(stems):
             ep.frames.append(self._frame(dirs, episode, index, measurements.get(index), images))
         return ep

@@ -1,4 +1,4 @@
-"""Streaming the samples of a collector shard — a plain or gzip tar — in bounded memory (issue 13 §3).
+"""Streaming the samples of a collector shard — a plain or gzip tar — in bounded memory.
 
 A shard is read as a stream (``tarfile`` mode ``r|``), sample by sample: members sharing a key
 form a sample; a member larger than ``Limits.max_member_bytes`` is skipped by the stream, a link or
@@ -45,7 +45,7 @@ def iter_shard_samples(fileobj: BinaryIO, name: str, limits: Limits = DEFAULT_LI
     larger than ``limits.max_member_bytes`` is not read (the stream skips it) and ``notes`` says so;
     a member that is a link or a special file is not read either, and noted — a sample made only
     of such members is still yielded (with its notes), so it is counted and quarantined rather
-    than lost (issue 13 §5). A read error (truncated, corrupt gzip, bad header) ends the stream
+    than lost. A read error (truncated, corrupt gzip, bad header) ends the stream
     with a last item ``("", {}, (0, 0), message, [])``.
     """
     key: str | None = None

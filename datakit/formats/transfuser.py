@@ -1,6 +1,6 @@
 """Reader of TransFuser / LBC-style route folders: per-sensor image folders plus ``measurements/NNNN.json[.gz]``.
 
-Layout (issue 5 §3, ``docs/formats.md``)::
+Layout (``docs/formats.md``)::
 
     root/**/<route>/                   any folder holding measurements/ (and no episode.json: that is native)
       rgb/ | rgb_front/ rgb_left/ rgb_right/ rgb_rear/   NNNN.png|.jpg, sizes vary, not always square
@@ -42,7 +42,7 @@ SENSOR_FOLDERS = {"rgb": _FRONT, "rgb_front": _FRONT, "rgb_left": _LEFT, "rgb_ri
                   "rgb_rear": _REAR, "rgb_back": _REAR,
                   "seg_front": SEG_MEMBER, "semantics": SEG_MEMBER, "semantics_front": SEG_MEMBER}
 _IMAGE_EXT = {".png": "png", ".jpg": "jpg", ".jpeg": "jpg"}
-# What the producers write, key → Python type as written (issue 13 §1: read each field as the
+# What the producers write, key → Python type as written (read each field as the
 # producing code writes it). Sources, all ``measurements/%04d.json`` every 10th tick at 20 Hz:
 # - LBC, 2020_CARLA_challenge ``leaderboard/team_code/auto_pilot.py`` ``AutoPilot.save``:
 #   ``(save_path/'measurements'/...).write_text(str(data))`` — a Python literal (``'brake': False``),

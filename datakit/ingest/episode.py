@@ -97,7 +97,7 @@ def _quarantined_episode(root: Path, episode: str, source: str, meta: dict[str, 
 
 def safe_meta(meta: Any) -> dict[str, Any]:
     """The episode metadata later stages may record (index.json, the journal): only JSON with finite
-    numbers, names as strings — whatever an unvalidated ``episode.json`` held (issue 13 §4)."""
+    numbers, names as strings — whatever an unvalidated ``episode.json`` held."""
     if not isinstance(meta, dict):
         return {}
     out: dict[str, Any] = {}
@@ -124,7 +124,7 @@ def episode_id_problem(episode: str) -> str | None:
             f"keys and tar member names); rename the folder")
 
 
-DIGEST_PREFIX = "2-"    # content digests since issue 14 (measurements in record order); older ones are not compared
+DIGEST_PREFIX = "2-"    # content digests hashing measurements in record order; older ones are not compared
 
 
 def record_json(measurement: Any) -> str:
@@ -148,9 +148,9 @@ def content_digest(ep: RawEpisode, data: list[dict[str, bytes]] | None = None,
     already read, else read here; ``records[i]`` the frame's :func:`record_json` when already made).
 
     Equal raw input gives an equal digest whatever the workers; ``--resume`` compares it with the
-    journal's to refuse input that changed since the interrupted run (issue 13 §5). Whitespace
+    journal's to refuse input that changed since the interrupted run. Whitespace
     edits of a JSON file do not change it; reordering its keys does (the sample JSON keeps the
-    record's order, issue 14). The value starts with :data:`DIGEST_PREFIX`.
+    record's order). The value starts with :data:`DIGEST_PREFIX`.
     """
     h = hashlib.sha256()
 
@@ -176,7 +176,7 @@ def content_digest(ep: RawEpisode, data: list[dict[str, bytes]] | None = None,
 
 def _sample_json(key: str, episode: str, frame: int, record: str, targets: dict[str, Any]) -> bytes:
     """The sample JSON document, byte-identical to ``_SAMPLE_JSON.encode`` of the whole document, with the
-    measurement's :func:`record_json` spliced in: each frame's measurement is encoded once (issue 14).
+    measurement's :func:`record_json` spliced in: each frame's measurement is encoded once.
 
     Raises:
         ValueError: a number in the document is not finite (the frame is quarantined, not the run).
@@ -317,7 +317,7 @@ def _work(episode: str) -> EpisodeResult:
             offset += len(sample.blob)
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0), 0o644)
         try:
-            write_all(fd, [sample.blob for sample in res.samples])    # one writev per episode (issue 14)
+            write_all(fd, [sample.blob for sample in res.samples])    # one writev per episode
         finally:
             os.close(fd)
         res.samples, res.spill = [], (str(path), index)

@@ -100,7 +100,7 @@ class _SplitShards:
     def add(self, samples: list[EncodedSample], episode: str,
             joined: memoryview | None = None) -> list[tuple[str, int]]:
         """Append an episode's samples; returns each one's (shard path relative to the dataset, position in
-        the shard). The samples that go into one shard are written with one call (issue 14); ``joined``
+        the shard). The samples that go into one shard are written with one call; ``joined``
         is their blobs as one buffer when they came in one (EpisodeResult.joined)."""
         placed: list[tuple[str, int]] = []
         i, n = 0, len(samples)
@@ -170,7 +170,7 @@ class _SplitShards:
 
 def _owned_files(paths: DatasetPaths) -> set[Path] | None:
     """The files at ``paths`` datakit can prove it wrote, or None when nothing marks the folder as
-    one of its datasets (issue 13: delete only what is listed in our own index or journal, under
+    one of its datasets (delete only what is listed in our own index or journal, under
     our own names)."""
     marked, owned = False, set()
     if paths.index.exists():
@@ -253,12 +253,12 @@ def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) ->
 
 def _check_unchanged(cfg: IngestConfig, plan: ResumePlan) -> None:
     """Refuse a resume whose kept episodes' raw input changed since the interrupted run (their
-    content digests differ from the journal's, issue 13 §5): the kept shards would be stale."""
+    content digests differ from the journal's): the kept shards would be stale."""
     reader = build_reader(cfg.format, cfg.reader_options, cfg.limits)
     changed = []
     for rec in plan.episodes:
         if not str(rec.get("digest") or "").startswith(DIGEST_PREFIX):
-            continue                      # no digest, or one of an older datakit (before issue 14): nothing to compare
+            continue                      # no digest, or one of a datakit before DIGEST_PREFIX: nothing to compare
         try:
             now = content_digest(reader.read_episode(cfg.raw, rec["episode"]), None, cfg.limits)
         except Exception:  # noqa: BLE001 - unreadable now: it changed (it was read before)
@@ -324,7 +324,7 @@ class _Run:
                              quarantined="; ".join(res.problems) or None, missing=res.missing,
                              cameras=res.meta.get("cameras"), dt=res.meta.get("dt"),
                              geo_reference=res.meta.get("geo_reference"),
-                             # issue 5: say exactly what was not used
+                             # say exactly what was not used
                              not_read={k: res.meta[k] for k in NOT_READ_KEYS if res.meta.get(k)})
         rec = {"episode": res.episode, "split": split, "samples": len(res.samples), "digest": res.digest,
                "entry": entry.to_dict(), "stats": res.stats, "rows": rows, "quarantine": res.quarantine}
@@ -359,7 +359,7 @@ class _Run:
 
     def close_shards_behind(self) -> Callable[[], None]:
         """Start closing every split's last shard in a thread (their fsyncs wait for the disk while
-        :meth:`finalise` writes the other files, issue 14); the function returned waits for it,
+        :meth:`finalise` writes the other files); the function returned waits for it,
         journals the shards and closes the journal, raising what closing raised."""
         splits = [w for w in self.writers.values() if w.writing]
         writers = [w.detach() for w in splits]

@@ -240,7 +240,7 @@ def _compile_valid(node: dict[str, Any], root: dict[str, Any]) -> Callable[[Any]
     """The same schema node as a bare predicate: the fast path taken for every frame.
 
     The node is translated into the source of one Python function (nested checks inlined, no call per
-    field or array item: 27 → 9 µs per measurement record, issue 14) and compiled. Only a record it
+    field or array item: 27 → 9 µs per measurement record) and compiled. Only a record it
     rejects goes through the explaining checker of :func:`_compile`; the property tests hold the two
     (and jsonschema) to the same verdict.
     """

@@ -30,7 +30,7 @@ __all__ = [
 ]
 
 WAYPOINT_MODES = ("distance", "time")
-_RED_STATES = ("red", "yellow")   # paper: 0 = red/yellow, 1 = green/none
+_RED_STATES = ("red", "yellow")   # 0 = red/yellow, 1 = green (paper) or no light (the authors' code)
 _LENGTH_TOL_M = 1e-9              # round-off slack when the future path is exactly as long as asked
 
 
@@ -100,7 +100,8 @@ def lead_class_of(lead_vehicle: dict[str, Any]) -> int:
 
 
 def light_of(traffic_light: dict[str, Any]) -> int:
-    """Traffic-light binary: 0 red/yellow, 1 green/none (the light state as logged)."""
+    """Traffic-light binary: 0 red/yellow, 1 green or no light (the paper names red/yellow and green; the
+    authors' code puts "no light" with green) — from the light state as logged."""
     return 0 if traffic_light.get("state") in _RED_STATES else 1
 
 

@@ -112,7 +112,7 @@ class Plan:
         m = self.members
         where = m.offsets[row].tolist()
         shard = self._shard(row, key)
-        if m.merged[row]:       # one pread for the run of members (issue 4: per-sample overhead)
+        if m.merged[row]:       # one pread for the run of members (per-sample overhead)
             begin, size = m.span[row].tolist()
             blob = memoryview(shard.read(begin, size, f"sample {key} {self.span_text}"))
             return [blob[o - begin:o - begin + n] for o, n in where]

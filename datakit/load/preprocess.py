@@ -76,7 +76,7 @@ _MAX_PIXELS = Limits().max_image_pixels
 def check_declared(data: Any) -> None:
     """Refuse bytes whose image header declares more than ``Limits.max_image_pixels`` (or has none), before
     any decoder allocates for them: a shard written by ingest never holds such an image (ingest checks
-    every header), so this guards against damaged or hand-made shards (issue 13 §3).
+    every header), so this guards against damaged or hand-made shards.
 
     Raises:
         ValueError: naming the declared size.
@@ -252,7 +252,7 @@ class Preprocess:
 
         Without crop, resize or rotation it decodes straight to the same array with no further
         steps: the loader calls it once per member and frame, where each Python call counts
-        (issue 4's per-sample overhead).
+        (the loader's per-sample overhead is dominated by such calls).
         """
         if self.crop is not None or self.resize is not None or self.rotate % 360.0 or self.decode == "full":
             return self.seg if seg else self.image

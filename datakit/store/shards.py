@@ -144,7 +144,7 @@ def encode_sample(key: str, members: Sequence[tuple[str, bytes]]) -> EncodedSamp
         if len(name) > _MAX_NAME or not 0 <= size <= _MAX_SIZE:
             parts.append(tar_header(f"{key}.{suffix}", size))      # raises, naming the member
         size_field = b"%011o\0" % size
-        # tar_header's bytes, with the name's checksum summed once per key (issue 14: 6 headers per frame)
+        # tar_header's bytes, with the name's checksum summed once per key (6 headers per frame)
         chksum = _FIXED_SUM + stem_sum + suffix_sum + sum(size_field)
         parts += (name.ljust(_MAX_NAME, b"\0"), _MODE_UID_GID, size_field, _MTIME, b"%06o\0 " % chksum, _TAIL,
                   data, _PADS[size % BLOCK])
@@ -169,7 +169,7 @@ def _suffix_bytes(suffix: str) -> tuple[bytes, int]:
 def write_all(fd: int, buffers: Sequence[bytes | memoryview]) -> int:
     """Write ``buffers`` to ``fd`` in order with as few ``writev`` calls as the OS allows; returns the bytes written.
 
-    One system call for a run of samples instead of one per sample (issue 14); partial writes are
+    One system call for a run of samples instead of one per sample; partial writes are
     continued, so nothing is lost when the kernel writes less than asked.
     """
     total = 0
@@ -228,7 +228,7 @@ def close_shards(writers: Sequence["ShardWriter"]) -> list[ShardInfo]:
     """Finish several shards at once, as :meth:`ShardWriter.close` does each: end blocks, fsync, sidecar, rename.
 
     The tars are fsynced concurrently (one thread each) and each directory once after the renames, so the
-    end of a run with a train and a val shard waits for the disk once, not four times (issue 14). Every tar
+    end of a run with a train and a val shard waits for the disk once, not four times. Every tar
     is durable before it is renamed; every sidecar is renamed before its tar.
 
     Returns:
@@ -289,7 +289,7 @@ class _Hasher(_InlineHasher):
     """The sha256 of a shard, computed by a thread of its own from the chunks queued to it: hashlib
     releases the GIL, so in the main process of a run with workers — the serial part of the run —
     hashing an episode (≈ 9 ms for 9 MB) runs beside writing the next one and closing the shard
-    (issue 14). :meth:`hexdigest` waits for the queue to drain."""
+   . :meth:`hexdigest` waits for the queue to drain."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -371,7 +371,7 @@ class ShardWriter:
         self._pos = base
         if self.fsync and _START_WRITEBACK is not None and base > start:
             # Linux: start writing these pages to disk now, so the fsync at close finds them written
-            # (issue 14: 14 ms → 0.3 ms for the last shard of a run; dirty pages stay cached)
+            # (14 ms → 0.3 ms for the last shard of a run; dirty pages stay cached)
             _START_WRITEBACK(fd, start, base - start, os.POSIX_FADV_DONTNEED)
         if samples and episode is not None and (not self._episodes or self._episodes[-1] != episode):
             self._episodes.append(episode)
@@ -567,7 +567,7 @@ class ShardFile:
         """Check that the tar header before each member of a sidecar entry names that member and its size.
 
         One 512-byte read per member: cheap next to the data, and what makes a reader that follows
-        a sidecar (``export-zarr``, ``show``) notice swapped or shifted offsets (issue 13 §5).
+        a sidecar (``export-zarr``, ``show``) notice swapped or shifted offsets.
 
         Raises:
             ShardCorruptError: a header names another member or size; the message names both.

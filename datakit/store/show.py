@@ -101,13 +101,29 @@ def _member(members: Mapping[str, bytes], name: str) -> bytes | None:
 
 # ---- geometry -----------------------------------------------------------------------------------
 
+def _rot_x(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _rot_y(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def project_ground_points(points_ego: np.ndarray, camera: Mapping[str, Any], width: int, height: int) -> np.ndarray:
     """Project ego-frame ground points into a pinhole camera.
 
     Args:
         points_ego: (K, 2) [x forward, y left] m on the ground plane z = 0.
-        camera: ``{"fov": deg, "mount": {x, y, z m, pitch, yaw deg}}`` in the vehicle frame
-            (yaw counter-clockwise, pitch positive looking up; roll is ignored).
+        camera: ``{"fov": deg, "mount": {x, y, z m, roll, pitch, yaw deg}}`` in the vehicle frame
+            (yaw counter-clockwise, pitch positive looking up, roll about the optical axis — the synthetic
+            town renderer's convention, ``datakit/synth/render.py``).
         width: image width in px.
         height: image height in px.
 
@@ -118,12 +134,10 @@ def project_ground_points(points_ego: np.ndarray, camera: Mapping[str, Any], wid
     fov = math.radians(float(camera.get("fov", DEFAULT_FRONT_CAMERA["fov"])))
     focal = width / (2.0 * math.tan(fov / 2.0))                       # px
     d = np.column_stack([points_ego[:, 0] - mount["x"], points_ego[:, 1] - mount["y"],
-                         np.full(len(points_ego), -float(mount["z"]))])  # (K, 3) camera → point
-    yaw, pitch = math.radians(mount["yaw"]), math.radians(mount["pitch"])
-    fwd = math.cos(yaw) * d[:, 0] + math.sin(yaw) * d[:, 1]
-    left = -math.sin(yaw) * d[:, 0] + math.cos(yaw) * d[:, 1]
-    depth = math.cos(pitch) * fwd + math.sin(pitch) * d[:, 2]          # along the optical axis
-    up = -math.sin(pitch) * fwd + math.cos(pitch) * d[:, 2]
+                         np.full(len(points_ego), -float(mount["z"]))])  # (K, 3) camera → point, vehicle frame
+    yaw, pitch, roll = (math.radians(float(mount.get(k, 0.0))) for k in ("yaw", "pitch", "roll"))
+    body = d @ (_rot_z(yaw) @ _rot_y(-pitch) @ _rot_x(roll))          # (K, 3) in the camera's x fwd, y left, z up
+    depth, left, up = body[:, 0], body[:, 1], body[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = np.column_stack([width / 2.0 - focal * left / depth, height / 2.0 - focal * up / depth])
     uv[depth <= 1e-6] = np.nan

@@ -25,7 +25,7 @@ ABSENT = "absent"    # histogram bin / label of frames whose source lacks the fi
 
 
 # A list longer than this is not summarised element-wise (an unknown 800 KB array must not become
-# 100,000 statistics fields, issue 13 §3); the schema's vectors (vec3, imu, ego_state) are far shorter.
+# 100,000 statistics fields); the schema's vectors (vec3, imu, ego_state) are far shorter.
 MAX_LIST_LEAVES = 64
 
 

@@ -471,8 +471,7 @@ def check_structure(path: Path | str, index: dict[str, Any] | None = None,
     """Cross-check ``index.json``, ``frames.parquet`` and the offsets sidecars without decoding anything.
 
     What a reader that follows the sidecars (``datakit export-zarr``) must know before it starts,
-    so a lost shard entry or swapped offsets stop it instead of producing half a store (issue 13
-    §5): every shard is listed once, exists with its size (and sha256 when ``hash_shards``), its
+    so a lost shard entry or swapped offsets stop it instead of producing half a store: every shard is listed once, exists with its size (and sha256 when ``hash_shards``), its
     sidecar lists its sample count with offsets inside the file and the tar header at each offset
     naming that member; ``frames.parquet`` rows point at exactly the sidecars' keys; the counts of
     the index, the parquet and the episodes agree; no ``.tar`` in ``shards/`` is unlisted.

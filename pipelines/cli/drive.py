@@ -40,8 +40,9 @@ def drive(
     route_length: Annotated[float, typer.Option("--route-length", help="m of route, at least.")] = 650.0,
     vehicles: Annotated[int, typer.Option("--vehicles", help="Vehicles around the ego.")] = 20,
     pedestrians: Annotated[int, typer.Option("--pedestrians", help="Pedestrians at the route.")] = 20,
-    target_speed: Annotated[Optional[float], typer.Option("--target-speed", help="Fixed speed in m/s (the paper: "
-                                                          "2.78 = 10 km/h); default: the APN's speed head.")] = None,
+    target_speed: Annotated[Optional[float], typer.Option(
+        "--target-speed", help="Fixed speed in m/s (the authors' code: 2.78 = 10 km/h); default: the APN's speed "
+                               "head.")] = None,
     max_speed: Annotated[float, typer.Option("--max-speed", help="Clamp of the speed head, m/s.")] = 10.0,
     jpeg_quality: Annotated[int, typer.Option("--jpeg-quality", help="JPEG quality of the camera (as logged).")]
     = 90,

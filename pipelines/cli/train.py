@@ -105,9 +105,11 @@ def train_mpn(
     dataset: DatasetIn,
     out: OutOpt,
     size: SizeOpt = 256,
-    history: Annotated[int, typer.Option("--history", help="Frames T per window (authors: 4).")] = 4,
+    history: Annotated[int, typer.Option("--history", help="Input frames T per window (T + 1 are read: each "
+                                                           "input's next frame is its target). The authors' "
+                                                           "sequences of 4 frames are 3 inputs: --history 3.")] = 4,
     frame_skip: Annotated[int, typer.Option("--frame-skip", help="Logged frames between window frames "
-                                                                 "(authors: 4).")] = 1,
+                                                                 "(the authors' code: 4).")] = 1,
     latent_weight: Annotated[float, typer.Option("--latent-weight", help="Weight of the latent-consistency "
                                                                          "term.")] = 0.0,
     epochs: EpochsOpt = 100, max_steps: MaxStepsOpt = 0, batch_size: BatchOpt = 64, lr: LrOpt = 1e-3,

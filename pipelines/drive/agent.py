@@ -56,7 +56,7 @@ class AgentConfig:
     """How the agent drives a policy."""
 
     dt: float                          # s, control period (the simulator's step; the PID's dt)
-    target_speed: float | None = None  # m/s, fixed target speed (paper: 10 km/h ≈ 2.78); None → APN speed head
+    target_speed: float | None = None  # m/s, fixed target speed (the authors' code: 10 km/h ≈ 2.78); None → APN speed head
     max_speed: float = MAX_SPEED_MPS   # m/s, upper clamp of the speed head
     jpeg_quality: int = 90             # 1..100, JPEG quality the front camera is encoded at (as logged)
     precision: str = "fp32"            # fp32 | fp64 (results independent of the batch size K, ~2× slower)

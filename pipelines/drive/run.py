@@ -60,7 +60,7 @@ class DriveConfig:
 
     run: str = ""                       # the policy's run directory (datakit train-apn)
     out: str = ""                       # output folder ("" → RUN/drive-<town>-s<seed>)
-    routes: int = 15                    # routes of the evaluation set (paper: 15 runs per model)
+    routes: int = 15                    # routes of the evaluation set (paper: averages over 15 runs per model)
     seed: int = 0                       # seed of the evaluation set (routes, lights, traffic, sensor noise)
     town: str = "eval"                  # "eval" (the held-out SynthTownEval) or a layout name SynthTownNN
     weather: str = ""                   # "" → the held-out WetCloudySunset
@@ -73,7 +73,7 @@ class DriveConfig:
     blocked_s: float = 60.0             # s without route progress that end a route as blocked
     stop_on_terminal: bool = True       # end at the first off-road / vehicle or static collision (the paper)
     end_on_route_deviation: bool = True # end when the ego leaves its route by > 4 m (the leaderboard)
-    target_speed: float | None = None   # m/s, fixed speed (paper: 10 km/h = 2.78); None → the APN speed head
+    target_speed: float | None = None   # m/s, fixed speed (the authors' code: 10 km/h = 2.78); None → the APN speed head
     max_speed: float = MAX_SPEED_MPS    # m/s, clamp of the speed head
     jpeg_quality: int = 90              # JPEG quality of the front camera (as the training data was logged)
     precision: str = "fp32"             # fp32 | fp64 (results independent of --batch, slower)

@@ -8,7 +8,8 @@ short term = w_near (5 m), long term = w_far (10 m). Values are averaged over th
 path type (Eq. 5): the frames whose routing command is a left turn, a right turn, straight through a
 junction, or lane following (the paper reports left, right and straight).
 
-The paper's ranking for reference (CARLA Town01, conv merge): η_t > ℓ_{t+1} > δ_t >> ℓ_t.
+The paper's ranking for reference (conv merge; the paper names no town, the authors' code ablates on Town01 data):
+η_t > ℓ_{t+1} > δ_t >> ℓ_t.
 
 ``datakit ablate RUN [--dataset DS] [--split val]`` (:class:`AblateConfig`, :func:`run`) writes
 ``RUN/ablation-<split>.json`` (the table, per-path counts, rankings, the paper's values beside),
@@ -77,7 +78,8 @@ class AblationTable:
                 "values": self.values, "counts": self.counts, "ranking": self.ranking,
                 "paper": {"table": "V", "values": PAPER_TABLE_V,
                           "ranking": ["eta", "latent_next", "dpn_latent", "latent_t"],
-                          "note": "CARLA Town01, MPN+DPN+BRN with conv merge; a reference, not a comparable figure"}}
+                          "note": "the paper's Table V (MPN+DPN+BRN, conv merge; CARLA Town01 in the authors' code); "
+                                  "a reference, not a comparable figure"}}
 
     def to_text(self) -> str:
         """The table as the paper prints it (columns δ_t, η_t, ℓ_t, ℓ_{t+1} where present)."""

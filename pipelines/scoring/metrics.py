@@ -7,7 +7,8 @@ Definitions (``docs/evaluation.md``):
   the leaderboard's ``score_route``).
 - **IN/km** = (collisions with vehicles or pedestrians + lane invasions + off-road events) / km driven
   (odometer), after collision deduplication; red lights, stop signs and static collisions are not in it
-  (the paper's definition, ``/work/shared/paper/NOTES.md``). With 0 m driven it is undefined: ``None`` with
+  (the paper's definition, its § Results: "collisions with vehicles, pedestrians, lane deviations, and off-road
+  excursions"; the authors' public code counts lane invasions only). With 0 m driven it is undefined: ``None`` with
   the reason, never count / ε. The group value is pooled (Σ counts / Σ km over every run, so a run that
   drove nothing still adds its infractions), as the leaderboard's ``compute_global_statistics`` does.
 - **penalty** = Π factor(event) over the deduplicated events (:mod:`pipelines.scoring.penalties`);

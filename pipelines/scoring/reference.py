@@ -1,9 +1,11 @@
 """The paper's numbers, shown beside ours (a scale, not a target): the closed-loop results and Table V's ablation.
 
 Manjunatha & Tsiotras, "Beyond One Model Fits All": CARLA Town02, weather unseen in training, 20 vehicles and
-20 pedestrians, random start/goal about 0.65 km apart, averages over 15 runs; RC in %, IN/km as in
-:mod:`pipelines.scoring.metrics` (§ Metrics). Their summary kept the 5 best episodes and counted only lane
-invasions (``/work/shared/paper/NOTES.md``), so the numbers are not comparable one to one with ours.
+20 pedestrians, random start/goal about 0.65 km apart; the paper reports averages over fifteen runs, and
+its IN/km counts collisions with vehicles and pedestrians, lane deviations and off-road excursions — the
+definition our tables follow (:mod:`pipelines.scoring.metrics`). The authors' public code differs from the
+paper: its summary keeps the 5 best episodes and counts lane invasions only. Either way the numbers come
+from CARLA, ours from the synthetic town: a scale, not comparable one to one.
 """
 
 from __future__ import annotations
@@ -47,7 +49,8 @@ EMBEDDING_SYMBOLS: dict[str, str] = {"dpn_latent": "δ_t", "eta": "η_t", "laten
 PAPER_ORDER: tuple[str, ...] = ("dpn_latent", "eta", "latent_t", "latent_next")
 #: Path type → APN branches (``datakit.schema.BRANCHES``: 0 follow, 1 straight, 2 left, 3 right).
 PATH_TYPES: dict[str, tuple[int, ...]] = {"left": (2,), "right": (3,), "straight": (1,), "follow": (0,)}
-#: Table V of the paper (MPN+DPN+BRN, conv merge, CARLA Town01): path → horizon → embedding → value.
+#: Table V of the paper (MPN+DPN+BRN, conv merge; the paper names no town, the authors' code used Town01 data):
+#: path → horizon → embedding → value.
 PAPER_TABLE_V: dict[str, dict[str, dict[str, float]]] = {
     "left": {"short": {"dpn_latent": 0.1164, "eta": 0.370, "latent_t": 0.0034, "latent_next": 0.237},
              "long": {"dpn_latent": 0.0896, "eta": 0.382, "latent_t": 0.0037, "latent_next": 0.306}},

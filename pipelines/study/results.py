@@ -93,7 +93,7 @@ def _markdown(doc: dict[str, Any]) -> str:
             ci = f" [{_fmt(rc['ci95'][0], 1)}, {_fmt(rc['ci95'][1], 1)}]" if rc.get("ci95") else ""
             lines.append(f"| {r['cell']} | {r['n']} | {_fmt(rc['mean'], 1)}{ci} | {_fmt(ipk.get('pooled'))} | "
                          f"{_fmt(ds['mean'], 1)} | {_fmt(paper.get('rc_pct'))} | {_fmt(paper.get('in_per_km'))} |")
-        lines += ["", "Paper: CARLA Town02, 15 runs per model, best-5 summary — a reference, not a comparable "
+        lines += ["", "Paper: CARLA Town02, averages over 15 runs per model (the authors' code: best 5) — a reference, not a comparable "
                       "figure.", ""]
     lines += ["Open loop (validation split, mean over seeds; m, m/s):", "",
               "| cell | seeds | " + " | ".join(_OPEN_LOOP) + " |", "|---|---|" + "---|" * len(_OPEN_LOOP)]

@@ -1,6 +1,6 @@
 """The options every training stage shares (:class:`TrainConfig`), embedded as ``train`` in each stage's config.
 
-Defaults follow the authors' code where the paper is silent (``/work/shared/paper/NOTES.md``): Adam,
+Defaults follow the authors' public code where the paper is silent (docs/training.md): Adam,
 lr 1e-3, batch 64, reduce-on-plateau with patience 5 and factor 0.95, 100 epochs, seed 1337.
 """
 

@@ -37,8 +37,9 @@ class TrainMPNConfig:
     """``datakit train-mpn``: the shared training options, the window, and the network."""
 
     train: TrainConfig = field(default_factory=TrainConfig)
-    history: int = 4                  # frames T per window (authors: sequences of 4)
-    frame_skip: int = 1               # logged frames from one window frame to the next (authors: 4)
+    history: int = 4                  # input frames T per window (+1 read as the last target); the authors'
+    #                                   sequences of 4 frames are 3 inputs (docs/models.md § What the paper says)
+    frame_skip: int = 1               # logged frames from one window frame to the next (the authors' code: 4)
     model: MPNConfig | None = None    # the network; None → MPNConfig at train.size (gray, latent 128)
     samples: int = 4                  # fixed validation windows drawn in samples/step-NNNNNNN.png (0: none)
 

@@ -243,7 +243,7 @@ CORRUPTIONS: dict[str, tuple[Callable[[Path, int], None], str]] = {
     "empty_jpg": (lambda d, i: _image(d, CAMERAS[0], i).write_bytes(b""), "file is empty (0 bytes)"),
     "truncated_jpg": (lambda d, i: _truncate(_image(d, CAMERAS[0], i)), "truncated JPEG"),
     "truncated_png": (lambda d, i: _truncate(_image(d, SEG_MEMBER, i)), "truncated PNG"),
-    # issue 14: OpenCV decodes this without an error; libjpeg reports the corrupt data
+    # OpenCV decodes this without an error; libjpeg reports the corrupt data
     "corrupt_jpg": (lambda d, i: _flip_scan(_image(d, CAMERAS[0], i)), "corrupt JPEG data"),
     "garbage_jpg": (lambda d, i: _image(d, CAMERAS[0], i).write_bytes(b"\x00garbage" * 50), "is not a JPEG file"),
     "wrong_size": (lambda d, i: _resize(_image(d, CAMERAS[0], i)), "size must be"),

@@ -1,4 +1,4 @@
-"""Hostile input for the readers' fuzz tests (issue 13 §4): arbitrary JSON values, and one check that a
+"""Hostile input for the readers' fuzz tests: arbitrary JSON values, and one check that a
 reader, the shared validator and the per-episode ingest step turn whatever they are given into
 problem records, never an exception."""
 

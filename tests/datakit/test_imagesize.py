@@ -1,4 +1,4 @@
-"""Image headers read without decoding: what a PNG/JPEG declares, and bombs judged by it (issue 13 §3)."""
+"""Image headers read without decoding: what a PNG/JPEG declares, and bombs judged by it."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Tests of datakit.media.check_image (issue 14): JPEGs validated at entropy-decode cost, corrupt data found,
+"""Tests of datakit.media.check_image: JPEGs validated at entropy-decode cost, corrupt data found,
 and nothing the full OpenCV decode of before caught escapes."""
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ SIZE = (256, 256)
 
 
 def reference_check(data: bytes, ext: str, member: str, size: tuple[int, int] | None) -> tuple[list[str], np.ndarray | None]:
-    """The image check as it was before issue 14 (every image decoded in full by OpenCV), kept as the oracle."""
+    """The image check decoding every image in full with OpenCV, kept as the oracle."""
     if not data:
         return ["file is empty (0 bytes)"], None
     magic = {"jpg": b"\xff\xd8\xff", "png": b"\x89PNG\r\n\x1a\n"}[ext]

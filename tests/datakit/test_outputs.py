@@ -1,4 +1,4 @@
-"""Outputs never overwrite inputs, and datakit deletes only what it can prove it wrote (issue 13 §0)."""
+"""Outputs never overwrite inputs, and datakit deletes only what it can prove it wrote."""
 
 from __future__ import annotations
 

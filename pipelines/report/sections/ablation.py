@@ -45,7 +45,7 @@ def _render(paths: list[Path], cfg: ReportConfig) -> Fragment:
                          for p, order in doc.get("ranking", {}).items())
         parts.append(heading(3, f"{cfg.rel(path.parent)} ({doc['combo']}, {doc['merge']}), split {doc['split']}"))
         parts.append(table(head, rows, numeric=range(2, len(head)),
-                           caption=f"ranking — {rank or 'none'}; paper (CARLA Town01): η_t > ℓ_{{t+1}} > δ_t >> ℓ_t"))
+                           caption=f"ranking — {rank or 'none'}; paper (the authors' code: CARLA Town01): η_t > ℓ_{{t+1}} > δ_t >> ℓ_t"))
         png = path.with_suffix(".png")
         if png.is_file() and png.read_bytes()[:8] == PNG_SIGNATURE:
             parts.append(png_img(png.read_bytes(), "ablation along the path of a left and a right turn"))

@@ -77,7 +77,9 @@ def _penalty_table(results: ResultsTable) -> str:
 def _paper_table() -> str:
     rows = [(r.combo, r.merge, f"{r.rc_pct:.2f}", f"{r.in_per_km:.2f}", r.where) for r in PAPER_RESULTS]
     return table(["embeddings", "merge", "RC %", "IN/km", "where"], rows, id="closed-loop-paper", numeric=[2, 3],
-                 caption="the paper's numbers (CARLA Town02, 15 runs, best-5 summary, lane invasions only): a scale, "
+                 caption="the paper's numbers (CARLA Town02, averages over 15 runs; our tables follow its "
+                         "definitions, the authors' public code keeps the best 5 episodes and counts lane invasions "
+                         "only): a scale, "
                          "not comparable one to one")
 
 

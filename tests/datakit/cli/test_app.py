@@ -1,4 +1,4 @@
-"""The data commands on hostile input: one line naming the input, exit 1, never a traceback (issue 13 §4)."""
+"""The data commands on hostile input: one line naming the input, exit 1, never a traceback."""
 
 from __future__ import annotations
 

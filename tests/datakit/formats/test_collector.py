@@ -355,7 +355,7 @@ def test_cli_ingest_auto_detects_and_passes_reader_options(tmp_path: Path) -> No
     assert res.exit_code == 1 and "reader options for transfuser given, but the input is read as collector" in res.output
 
 
-# ---- hostile input (issue 13 §3, §4, §5) ------------------------------------------------------------
+# ---- hostile input ------------------------------------------------------------
 
 import io                                                              # noqa: E402
 import json                                                            # noqa: E402

@@ -108,7 +108,7 @@ def test_build_reader_refuses_options_of_another_format() -> None:
         build_reader("transfuser", {"collector": {"rotate_images": 90}})
 
 
-# ---- a damaged native episode among many: decided by the majority (issue 13 §2) -----------------
+# ---- a damaged native episode among many: decided by the majority -----------------
 
 def test_one_native_folder_without_episode_json_is_an_outlier_not_a_refusal(tmp_path: Path) -> None:
     import json

@@ -79,7 +79,7 @@ def test_roadoption_enum_and_gzip_bytes() -> None:
         load_json_bytes(b"{'a': ", "m.json")
 
 
-# ---- what real loggers write, and what hostile input holds (issue 13 §1, §4) ---------------------
+# ---- what real loggers write, and what hostile input holds ---------------------
 
 def test_python_reprs_of_lbc_str_dict_under_numpy_1_and_2() -> None:
     data = {"x": np.float64(-226.5), "speed": np.float64(-4.4e-08), "brake": False, "target_speed": 4,

@@ -180,7 +180,7 @@ def test_missing_member_folder_is_listed(raw):
         "ep_b/rgb_rear/: camera declared in episode.json has no image in any frame"]
 
 
-# ---- hostile input (issue 13 §4): every failure of a frame is a problem record ---------------------
+# ---- hostile input: every failure of a frame is a problem record ---------------------
 
 import shutil                                                         # noqa: E402
 

@@ -153,7 +153,7 @@ def test_image_without_measurement_is_a_frame_and_stray_files_are_reported(tmp_p
     assert v.frames_seen == 3 and v.frames_ok == 2
 
 
-# ---- the producers' own conventions (issue 13 §1) -----------------------------------------------
+# ---- the producers' own conventions -----------------------------------------------
 
 def _kept(out: Path) -> tuple[int, int, list[dict]]:
     import json
@@ -248,7 +248,7 @@ def test_wrong_kinds_are_problems_naming_the_field(tmp_path: Path, key: str, val
     assert [f.problems for f in (ep.frames[0], ep.frames[2])] == [[], []]
 
 
-# ---- hostile input (issue 13 §3, §4, §5) ------------------------------------------------------------
+# ---- hostile input ------------------------------------------------------------
 
 import gzip                                                            # noqa: E402
 import shutil                                                          # noqa: E402

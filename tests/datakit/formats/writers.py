@@ -211,7 +211,7 @@ def write_transfuser_route(route: Path, n: int, *, cameras: tuple[str, ...] = ("
     return records
 
 
-# ---- TransFuser / LBC as their experts write them (issue 13 §1) --------------------------------
+# ---- TransFuser / LBC as their experts write them --------------------------------
 # Reproduced from the producers' public source, not from datakit's own conventions:
 # - LBC, 2020_CARLA_challenge leaderboard/team_code/auto_pilot.py AutoPilot.save:
 #   ``(self.save_path / 'measurements' / ('%04d.json' % frame)).write_text(str(data))`` — a Python

@@ -1,5 +1,5 @@
 """Tests of datakit.ingest.episode: the sample JSON built around each measurement's one encoding, the content
-digest (issue 14) and the spill files workers hand samples over with."""
+digest and the spill files workers hand samples over with."""
 
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ _records = st.dictionaries(st.text(max_size=6), st.recursive(_leaf, lambda inner
 
 
 def _document(key: str, episode: str, frame: int, m: object, tgt: object) -> bytes:
-    """The sample JSON as ingest encoded it before issue 14: the whole document in one call."""
+    """The sample JSON as ingest encoded it before each measurement was encoded once: the whole document in one call."""
     return _SAMPLE_JSON.encode({S.SCHEMA_VERSION: DATASET_SCHEMA_VERSION, S.KEY: key, S.EPISODE: episode,
                                 S.FRAME: frame, S.MEASUREMENT: m, S.TARGETS: tgt}).encode()
 

@@ -466,7 +466,7 @@ def test_dead_worker_is_an_error_and_resumable(raw: Path, tmp_path: Path, monkey
     assert _files(out) == _files(ref)
 
 
-# ---- hostile conditions of a run (issue 13 §4, §5) ------------------------------------------------
+# ---- hostile conditions of a run ------------------------------------------------
 
 def test_resume_refuses_raw_input_that_changed_naming_the_episodes(tmp_path: Path) -> None:
     raw = _raw(tmp_path / "raw")
@@ -495,7 +495,7 @@ def test_resume_refuses_raw_input_that_changed_naming_the_episodes(tmp_path: Pat
 
 
 def test_resume_refuses_reordered_keys_and_does_not_compare_digests_of_an_older_datakit(tmp_path: Path) -> None:
-    # issue 14: the digest hashes each measurement in record order, the order its sample JSON keeps
+    # the digest hashes each measurement in record order, the order its sample JSON keeps
     raw = _raw(tmp_path / "raw")
     out = tmp_path / "ds"
     with pytest.raises(_Kill):
@@ -507,7 +507,7 @@ def test_resume_refuses_reordered_keys_and_does_not_compare_digests_of_an_older_
     m.write_text(json.dumps(dict(reversed(list(record.items())))))      # same values, keys reversed
     with pytest.raises(ConfigError, match=r"the raw input of 1 episode\(s\) already written changed .*\(ep_a: content"):
         ingest(_cfg(raw, out, val_fraction=0.0, resume=True))
-    lines = [json.loads(x) for x in journal]     # a journal of a datakit before issue 14: digests without "2-"
+    lines = [json.loads(x) for x in journal]     # a journal of an older datakit: digests without "2-"
     for rec in lines:
         if rec["kind"] == "episode":
             rec["digest"] = rec["digest"].removeprefix("2-")

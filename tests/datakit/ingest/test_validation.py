@@ -446,7 +446,7 @@ def test_config_errors_name_the_option(kwargs, message):
 
 
 def test_each_image_is_decoded_exactly_once(episode_dir, monkeypatch):
-    # issue 14: a JPEG camera image is entropy-decoded once at 1/8 scale (simplejpeg), a PNG decoded
+    # a JPEG camera image is entropy-decoded once at 1/8 scale (simplejpeg), a PNG decoded
     # once in full (OpenCV); a good JPEG never reaches OpenCV
     import datakit.media as media
     calls = []

@@ -129,7 +129,7 @@ def test_decoder_equals_image_and_seg(pre):
         seg(jpg)
 
 
-# ---- decoding only what the network needs (issue 8 §5) -------------------------------------------
+# ---- decoding only what the network needs -------------------------------------------
 
 def _town_jpegs(tmp_path, size=256, frames=12):
     from datakit.synth import SynthConfig, synthesize

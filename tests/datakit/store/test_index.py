@@ -139,7 +139,7 @@ def test_split_by_field() -> None:
     assert split_by_field({"town": "Town01"}, "town", ("Town02",)) == "train"
 
 
-# ---- an edited or damaged index is refused naming the field (issue 13 §4) ----------------------------
+# ---- an edited or damaged index is refused naming the field ----------------------------
 
 @pytest.mark.parametrize("change, message", [
     ({"shards": "oops"}, "shards must be a list of shard entries, got a string 'oops'"),

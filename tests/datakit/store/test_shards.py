@@ -212,7 +212,7 @@ def test_webdataset_reads_in_memory_stream(tmp_path: Path) -> None:
         assert [m.name for m in tar][-1] == "ep_000001.json"
 
 
-# ---- damaged sidecars (issue 13 §3, §5) ---------------------------------------------------------------
+# ---- damaged sidecars ---------------------------------------------------------------
 
 def _one_shard(tmp_path: Path) -> Path:
     return Path(write_shard(tmp_path / "t.tar", [(f"ep_{i:06d}", [("rgb_front.jpg", b"\xff\xd8" + bytes([i]) * 300),

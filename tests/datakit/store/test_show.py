@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pipelines.cli import app
-from datakit.errors import MissingKeyError, ShardCorruptError
+from datakit.errors import ConfigError, MissingKeyError, ShardCorruptError
 from datakit.schema import CAMERAS, SEG_MEMBER
 from datakit.store.show import (
     CARLA_PALETTE,
@@ -144,3 +144,38 @@ def test_zeroed_json_member_and_bad_offsets_are_one_error(dataset: Path, tmp_pat
     side.write_text(json.dumps(doc))
     with pytest.raises(ShardCorruptError, match=r"lies outside the \d+-byte shard"):
         show_frame(ds, k1, tmp_path / "b.png")
+
+
+def test_roll_turns_the_projection_about_the_image_centre() -> None:
+    pts = np.array([[8.0, 0.0], [12.0, 1.5], [6.0, -2.0]])
+    level = project_ground_points(pts, CAM, W, H) - (W / 2, H / 2)
+    rolled = project_ground_points(pts, {**CAM, "mount": {**CAM["mount"], "roll": 90.0}}, W, H) - (W / 2, H / 2)
+    np.testing.assert_allclose(np.hypot(*rolled.T), np.hypot(*level.T), rtol=1e-9)    # a turn, not a stretch
+    # native roll +90 (right-hand about the forward axis): the camera's right side points down, so the
+    # ground below the horizon appears on the image's right
+    assert rolled[0, 0] > 0 and abs(rolled[0, 1]) < 1e-9
+
+
+def test_scale_magnifies_every_tile(dataset: Path, tmp_path: Path) -> None:
+    assert show_frame(dataset, "ep2_000001", tmp_path / "f.png", scale=3) == (9 * SIZE, 6 * SIZE)
+    with pytest.raises(ConfigError, match="--scale: expected an integer from 1 to 16, got 0"):
+        show_frame(dataset, "ep2_000001", tmp_path / "f.png", scale=0)
+    res = CliRunner().invoke(app, ["show", str(dataset), "--key", "ep0_000003", "--out", str(tmp_path / "g.png"),
+                                   "--scale", "2"])
+    assert res.exit_code == 0 and "(192x128)" in res.output
+
+
+def test_a_nominal_mount_is_refused_in_one_line_naming_the_flags(tmp_path: Path) -> None:
+    from datakit.ingest import IngestConfig, ingest
+    from tests.datakit.formats.writers import expert_drive, write_lbc_route
+
+    write_lbc_route(tmp_path / "raw" / "route_00", expert_drive(12))
+    out = tmp_path / "ds"
+    ingest(IngestConfig(raw=tmp_path / "raw", out=out, format="transfuser", val_fraction=0.0, fsync=False))
+    res = CliRunner().invoke(app, ["show", str(out), "--key", "route_00_000003", "--out", str(tmp_path / "f.png")])
+    assert res.exit_code == 1 and len(res.output.strip().splitlines()) == 1
+    assert "rgb_front camera's mount is nominal" in res.output and "--camera-preset lbc-2020" in res.output
+    write_lbc_route(tmp_path / "raw2" / "route_00", expert_drive(12), size=(144, 256))      # LBC's own size
+    ingest(IngestConfig(raw=tmp_path / "raw2", out=tmp_path / "ds2", format="transfuser", val_fraction=0.0,
+                        fsync=False, reader_options={"transfuser": {"camera_preset": "lbc-2020"}}))
+    assert show_frame(tmp_path / "ds2", "route_00_000003", tmp_path / "g.png", scale=2) == (3 * 512, 2 * 288)

@@ -205,7 +205,7 @@ def test_malformed_sidecar_is_named(dataset: Path) -> None:
             "('samples' is not a list)") in messages
 
 
-# ---- what an edited dataset hides (issue 13 §4) --------------------------------------------------------
+# ---- what an edited dataset hides --------------------------------------------------------
 
 def test_nan_counts_are_refused_naming_the_field(dataset: Path) -> None:
     from datakit.errors import IndexMismatchError

@@ -179,7 +179,7 @@ def test_summary_line_reports_fields_not_stored_as_arrays(store: Path) -> None:
     assert all(group[f"episodes/{e}"].attrs["skipped"] == [] for e in ("ep_a", "ep_b"))
 
 
-# ---- an inconsistent dataset is refused, not half exported (issue 13 §5) ----------------------------------
+# ---- an inconsistent dataset is refused, not half exported ----------------------------------
 
 def _copy(dataset: Path, tmp_path: Path) -> Path:
     import shutil

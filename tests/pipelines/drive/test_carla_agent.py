@@ -98,3 +98,11 @@ def test_agent_config_errors(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="unknown option"):
         CarlaAgentConfig.read(bad)
     assert CarlaAgentConfig.read(tmp_path).run == str(tmp_path)
+
+
+def test_a_policy_of_a_nominal_camera_is_refused_naming_the_flags(policy_run: Path, tmp_path: Path) -> None:
+    from tests.pipelines.policy.policies import nominal_camera_copy
+
+    run = nominal_camera_copy(policy_run, tmp_path / "nominal")
+    with pytest.raises(ConfigError, match="CARLA cannot be given the camera .* --camera-preset lbc-2020"):
+        DatakitAgent().setup(str(run))

@@ -51,6 +51,11 @@ def test_a_tiny_trained_policy_drives_end_to_end(policy_run: Path, tmp_path: Pat
             assert g.record.driven_m > 1.0          # it moves at the fixed 2.78 m/s
             video = cv2.VideoCapture(str(g.path / "front.mp4"))
             assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == g.record.extra["frames"]
+            import av
+
+            with av.open(str(g.path / "front.mp4")) as container:      # H.264 4:2:0: what browsers play
+                stream = container.streams.video[0]
+                assert (stream.codec_context.name, stream.codec_context.pix_fmt) == ("h264", "yuv420p")
     results = json.loads((out / "results.json").read_text())
     assert results["penalty_version"].startswith("leaderboard-2.x")
     assert [r["key"]["policy"] for r in results["table"]["rows"]] == ["autopilot", "straight", "tiny"]
@@ -68,7 +73,9 @@ def test_a_tiny_trained_policy_drives_end_to_end(policy_run: Path, tmp_path: Pat
     html = tmp_path / "report.html"
     rep = runner.invoke(app, ["report", str(out), "--out", str(html), "--n-boot", "50"])
     assert rep.exit_code == 0, rep.output
-    assert html.read_text().count('class="topdown"') == 6
+    page = html.read_text()
+    assert page.count('class="topdown"') == 6
+    assert page.count("<video") == 2 and page.count('src="data:video/mp4;base64,') == 2   # the policy's 2 routes
 
 
 def test_another_policy_in_the_same_folder_reuses_the_baselines(policy_run: Path, tiny_dataset: Path,
@@ -217,3 +224,13 @@ def test_a_driver_that_cannot_start_a_route_records_it(tmp_path: Path) -> None:
     assert [r.end for r in done] == ["agent_error", "agent_error"]      # slot 0 serves both routes in turn
     logs = read_route_logs(tmp_path)
     assert [g.record.failure for g in logs] == ["RuntimeError: no sensors"] * 2 and logs[0].record.duration_s == 0
+
+
+def test_drive_refuses_a_nominal_camera_in_one_line(policy_run: Path, tmp_path: Path) -> None:
+    from tests.pipelines.policy.policies import nominal_camera_copy
+
+    run = nominal_camera_copy(policy_run, tmp_path / "nominal")
+    res = CliRunner().invoke(app, ["drive", str(run), *TINY, "--out", str(tmp_path / "eval"), "--no-progress"])
+    assert res.exit_code == 1 and len(res.output.strip().splitlines()) == 1, res.output
+    assert "mount is nominal" in res.output and "--camera-preset" in res.output and "LinAlgError" not in res.output
+    assert not (tmp_path / "eval").exists()

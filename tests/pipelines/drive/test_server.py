@@ -21,6 +21,7 @@ from pipelines.drive import server, thin_agent
 from pipelines.drive.carla_agent import DatakitAgent
 from pipelines.drive.rollout import front_camera_spec
 from tests.pipelines.drive.test_carla_agent import _gps, _input_data
+from tests.pipelines.policy.policies import nominal_camera_copy
 
 THIN = Path(thin_agent.__file__)
 
@@ -112,11 +113,6 @@ def test_the_thin_agent_refuses_a_remote_host(tmp_path: Path) -> None:
 def test_serve_policy_refuses_a_nominal_camera_before_listening(policy_run: Path, tmp_path: Path) -> None:
     from datakit.errors import ConfigError
 
-    run = tmp_path / "nominal"
-    shutil.copytree(policy_run, run)
-    doc = json.loads((run / "config.json").read_text())
-    cam = doc["config"]["sources"]["inputs"]["camera"]
-    cam["mount"]["z"], cam["mount_source"] = 0.0, "nominal"
-    (run / "config.json").write_text(json.dumps(doc))
+    run = nominal_camera_copy(policy_run, tmp_path / "nominal")
     with pytest.raises(ConfigError, match="mount is nominal .* re-ingest the raw logs with --camera-preset"):
         server.serve(server.ServeConfig(run=str(run), port=0, connections=1))

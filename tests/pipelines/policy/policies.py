@@ -79,3 +79,18 @@ def _train(net: torch.nn.Module, dataset: Path, size: int, history: int, frame_s
             if done >= steps:
                 break
     net.eval()
+
+
+def nominal_camera_copy(run: Path, out: Path) -> Path:
+    """A copy of a train-apn run whose recorded front camera is nominal (as a run trained on logs ingested
+    without ``--camera-preset`` records it): what ``drive``, the CARLA agent and ``serve-policy`` refuse."""
+    import json
+    import shutil
+
+    shutil.copytree(run, out)
+    doc = json.loads((out / "config.json").read_text())
+    cam = doc["config"]["sources"]["inputs"]["camera"]
+    cam["mount"] = {"x": 0.0, "y": 0.0, "z": 0.0, "roll": 0.0, "pitch": 0.0, "yaw": 0.0}
+    cam["mount_source"] = "nominal"
+    (out / "config.json").write_text(json.dumps(doc))
+    return out

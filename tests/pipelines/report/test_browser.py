@@ -54,3 +54,38 @@ def test_report_renders_in_chromium(study: Path, tmp_path: Path) -> None:
         assert f'id="{ident}"' in dom.stdout
     assert dom.stdout.count("<table") >= 10 and "<caption>frames per town</caption>" in dom.stdout
     assert dom.stdout.count('src="data:image/png;base64,') >= 6   # balance figure, 4 frames, strip plot
+
+
+# Appended to a copy of the page only: the report itself carries no script.
+_PROBE = """<script>
+var v = document.querySelector('video');
+v.addEventListener('loadedmetadata', function () { document.title = 'duration=' + v.duration; });
+v.addEventListener('error', function () { document.title = 'error=' + (v.error && v.error.code); });
+</script>"""
+
+
+def test_the_report_video_plays_in_chromium(study_copy: Path, tmp_path: Path) -> None:
+    import re
+
+    import numpy as np
+
+    from pipelines.drive.record import VideoRecorder
+
+    route_dir = sorted(study_copy.rglob("route.json"))[0].parent
+    rec = VideoRecorder(route_dir / "front.mp4", "mp4", 10.0)
+    for i in range(20):                                     # 2 s; odd sides, padded for 4:2:0
+        frame = np.zeros((97, 129, 3), np.uint8)
+        frame[:, : 6 * i] = (40, 200, 90)
+        rec.add(frame)
+    rec.close()
+    out = tmp_path / "report.html"
+    run(ReportConfig(root=study_copy, out=out, n_boot=50))
+    html = out.read_text()
+    assert html.count("<video") == 1 and "rollout videos (1)" in html
+    probe = tmp_path / "probe.html"
+    probe.write_text(html.replace("</body>", _PROBE + "</body>"))
+    dom = _browser(probe.resolve().as_uri(), tmp_path / "profile3", "--virtual-time-budget=15000", "--dump-dom")
+    title = re.search(r"<title>([^<]*)</title>", dom.stdout)
+    assert title is not None, dom.stderr[-2000:]
+    assert title.group(1).startswith("duration="), title.group(1)
+    assert float(title.group(1).split("=")[1]) == pytest.approx(2.0, abs=0.2)

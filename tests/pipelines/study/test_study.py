@@ -67,9 +67,12 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
 
 def test_study_from_an_existing_dataset_skips_driving(tiny_dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "study"
+    before = sorted(p.relative_to(tiny_dataset).as_posix() for p in tiny_dataset.rglob("*"))
     result = CliRunner().invoke(app, ["study", "--out", str(out), "--preset", "micro", "--dataset",
                                       str(tiny_dataset), "-j", "1", "--no-progress"])
     assert result.exit_code == 0, result.output
+    assert sorted(p.relative_to(tiny_dataset).as_posix() for p in tiny_dataset.rglob("*")) == before  # only read
+    assert {"mpn", "dpn"} <= {p.name for p in (out / "cache").iterdir()}          # the caches: under the study
     doc = json.loads((out / "study.json").read_text())
     assert doc["stages"]["synth"]["note"] == "skipped: --dataset given"
     assert doc["stages"]["drive"]["note"].startswith("skipped: closed-loop driving needs")
