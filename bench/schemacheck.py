@@ -14,7 +14,8 @@ every frame), parsed once. Per record, timed over every record, best of ``--repe
 ``ratio_valid`` = fastjsonschema + finite / datakit (< 1: fastjsonschema is faster). The decision rule: switch
 to fastjsonschema only when it is within 10 % (ratio ≤ 1.1) *and* its messages are as clear (every problem of
 a record, each with the value found).
-Usage: ``.venv/bin/python bench/schemacheck.py [--frames N] [--repeats R]``.
+Usage: ``.venv/bin/pip install -e '.[bench]'`` (fastjsonschema), then
+``.venv/bin/python bench/schemacheck.py [--frames N] [--repeats R]``.
 """
 
 from __future__ import annotations
