@@ -234,3 +234,24 @@ def test_drive_refuses_a_nominal_camera_in_one_line(policy_run: Path, tmp_path: 
     assert res.exit_code == 1 and len(res.output.strip().splitlines()) == 1, res.output
     assert "mount is nominal" in res.output and "--camera-preset" in res.output and "LinAlgError" not in res.output
     assert not (tmp_path / "eval").exists()
+
+
+def test_every_preset_front_camera_renders_in_the_town() -> None:
+    """A policy trained on preset-ingested CARLA logs gets its camera in the closed loop (no singular
+    ground homography, the LinAlgError a camera at z = 0 gave)."""
+    from datakit.formats.cameras import PRESETS
+    from datakit.synth import EvalScenarioConfig, Renderer, eval_scenarios, weather_named
+    from datakit.synth.scenario import town_by_name
+    from pipelines.drive.rollout import front_camera_spec
+    from pipelines.policy import FrontCamera
+
+    sc = eval_scenarios(EvalScenarioConfig(routes=1, seed=0, route_length_m=100.0, vehicles=0, pedestrians=0))[0]
+    world = sc.world()
+    for p in PRESETS.values():
+        cam = p.cameras["rgb_front"]
+        camera = FrontCamera.from_dict(cam.entry(cam.width, cam.height, f"preset {p.name}",
+                                                 90.0 if p.name == "collector" else 0.0))
+        assert not camera.nominal
+        image = Renderer(town_by_name(sc.town), [front_camera_spec(camera)], weather_named(sc.weather),
+                         seg_camera=None).render(world)["rgb_front"]
+        assert image.shape == (cam.height, cam.width, 3) and image.std() > 0, p.name
