@@ -199,6 +199,7 @@ def _serve_connection(conn: socket.socket, cfg: ServeConfig) -> None:
     try:
         while True:
             try:
+                header: Mapping[str, Any] = {}
                 header, payload = _read_message(conn)
                 op = header.get("op")
                 if op == "close":
@@ -212,6 +213,9 @@ def _serve_connection(conn: socket.socket, cfg: ServeConfig) -> None:
                     return
             except DatakitError as e:                     # the policy's own refusals (a nominal camera, …)
                 _send(conn, {"ok": False, "error": str(e).splitlines()[0]})
+            except (TypeError, ValueError, ArithmeticError) as e:   # a value of the wrong kind (fps "abc", …)
+                what = (str(e).strip().splitlines() or [""])[0][:200]
+                _send(conn, {"ok": False, "error": f"{header.get('op')}: {type(e).__name__}: {what}"})
     except (ConnectionError, OSError):
         return
     finally:

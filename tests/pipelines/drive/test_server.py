@@ -94,7 +94,8 @@ def _raw(port: int, header: dict, payload: bytes = b"", length: int | None = Non
 
 
 def test_bad_requests_get_one_line_errors_and_the_server_goes_on(policy_run: Path) -> None:
-    port, thread = _start(policy_run, connections=4)
+    port, thread = _start(policy_run, connections=5)
+    assert "hello: TypeError" in _raw(port, {"op": "hello", "protocol": 1, "config": {"fps": "abc"}})["error"]
     assert "say hello first" in _raw(port, {"op": "step"})["error"]
     assert "protocol 9" in _raw(port, {"op": "hello", "protocol": 9})["error"]
     assert "more than 1048576" in _raw(port, {"op": "hello"}, length=1 << 30)["error"]      # never allocated

@@ -58,6 +58,8 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
     for section in ("dataset", "training", "grid", "closed-loop", "ablation", "provenance"):
         assert f'id="{section}"' in report
     assert "http://" not in report and "https://" not in report
+    assert "<details open><summary>runs/mpn (train-mpn)</summary>" in report          # curves shown open
+    assert report.count('<video controls') >= 1 and 'src="data:video/mp4;base64,' in report   # the recorded policy
 
     again = run(StudyConfig(out=str(out), preset="micro", workers=1))             # finished: nothing to do
     assert again.skipped == list(STAGES)
