@@ -40,7 +40,7 @@ from datakit.limits import Limits
 from datakit.outputs import check_apart, output_lock, refuse_foreign, temporaries
 from datakit.safejson import JSONDecodeProblem, read_json_file, write_json_atomic
 from datakit.ingest.splits import SPLITS, split_by_field, split_by_fraction
-from datakit.schema import DATASET_SCHEMA_VERSION
+from datakit.schema import CAMERAS, DATASET_SCHEMA_VERSION
 from datakit.store.frames import Col, write_frames
 from datakit.store.index import DatasetPaths, EpisodeEntry, load_index
 from datakit.store.quarantine import Quarantine
@@ -524,11 +524,25 @@ def _ingest_locked(cfg: IngestConfig, paths: DatasetPaths, order: list[str], t0:
     index, quarantined = run.finalise(run.close_shards_behind())
     summary = _summary_from_index(cfg.out, index, time.perf_counter() - t0)
     summary.resumed_from = plan.start if cfg.resume else None
-    summary.warnings = plan.warnings + _holdout_warnings(cfg, index["episodes"])
+    summary.warnings = plan.warnings + _holdout_warnings(cfg, index["episodes"]) + _nominal_warnings(index["episodes"])
     if cfg.strict and quarantined:
         raise StrictModeError(f"--strict: {index['frames_quarantined']:,} frame(s) quarantined "
                               f"({summary.episodes_quarantined} whole episode(s)); see {paths.quarantine}")
     return summary
+
+
+def _nominal_warnings(episodes: dict[str, dict[str, Any]]) -> list[str]:
+    """Kept episodes whose front camera mount is nominal: said now, not first when ``drive`` refuses them."""
+    from datakit.formats.cameras import PRESETS, is_nominal
+
+    front = CAMERAS[0]
+    n = sum(1 for e in episodes.values() if not e.get("quarantined")
+            and isinstance((e.get("cameras") or {}).get(front), dict) and is_nominal(e["cameras"][front]))
+    if not n:
+        return []
+    return [f"{n} episode(s) have a nominal {front} mount (the raw format does not log it): datakit show, drive "
+            f"and the CARLA agent refuse them; ingest with --camera-preset {'|'.join(PRESETS)} or --camera "
+            f"{front}:x,y,z,roll,pitch,yaw,fov for the producer's mount (docs/formats.md § Camera mounts)"]
 
 
 def _holdout_warnings(cfg: IngestConfig, episodes: dict[str, dict[str, Any]]) -> list[str]:

@@ -171,11 +171,12 @@ def test_a_nominal_mount_is_refused_in_one_line_naming_the_flags(tmp_path: Path)
 
     write_lbc_route(tmp_path / "raw" / "route_00", expert_drive(12))
     out = tmp_path / "ds"
-    ingest(IngestConfig(raw=tmp_path / "raw", out=out, format="transfuser", val_fraction=0.0, fsync=False))
+    summary = ingest(IngestConfig(raw=tmp_path / "raw", out=out, format="transfuser", val_fraction=0.0, fsync=False))
+    assert any("1 episode(s) have a nominal rgb_front mount" in w and "--camera-preset" in w for w in summary.warnings)
     res = CliRunner().invoke(app, ["show", str(out), "--key", "route_00_000003", "--out", str(tmp_path / "f.png")])
     assert res.exit_code == 1 and len(res.output.strip().splitlines()) == 1
     assert "rgb_front camera's mount is nominal" in res.output and "--camera-preset lbc-2020" in res.output
     write_lbc_route(tmp_path / "raw2" / "route_00", expert_drive(12), size=(144, 256))      # LBC's own size
-    ingest(IngestConfig(raw=tmp_path / "raw2", out=tmp_path / "ds2", format="transfuser", val_fraction=0.0,
-                        fsync=False, reader_options={"transfuser": {"camera_preset": "lbc-2020"}}))
+    assert not ingest(IngestConfig(raw=tmp_path / "raw2", out=tmp_path / "ds2", format="transfuser", val_fraction=0.0,
+                        fsync=False, reader_options={"transfuser": {"camera_preset": "lbc-2020"}})).warnings
     assert show_frame(tmp_path / "ds2", "route_00_000003", tmp_path / "g.png", scale=2) == (3 * 512, 2 * 288)
