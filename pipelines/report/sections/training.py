@@ -1,7 +1,9 @@
 """The training section: every run under DIR — its stage, steps, final and best validation — and its curves.
 
 Inputs: run directories (``config.json`` with the ``datakit-run`` marker and a ``summary.json``) under DIR; the
-curves are the runs' own ``curves.png`` (redrawn by the training core after every validation).
+curves are the runs' own ``curves.png`` (redrawn by the training core after every validation), shown open. A DPN
+run trained without some heads says which; in a study (``DIR/study.json``) also why — the dataset had no labels
+for them — as the study's train-dpn stage recorded it.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from typing import Any
 from pipelines.common.rundir import RUN_FORMAT
 from pipelines.report.config import ReportConfig
 from pipelines.report.figures import PNG_SIGNATURE, png_img
-from pipelines.report.html import Raw, details, table
+from pipelines.report.html import Raw, details, note, table
 from pipelines.report.section import Fragment, Section, find_dirs_with
 
 __all__ = ["SECTION"]
@@ -31,6 +33,42 @@ def _detect(root: Path) -> list[Path] | None:
         if isinstance(doc, dict) and doc.get("format") == RUN_FORMAT:
             runs.append(d)
     return runs or None
+
+
+_DPN_HEADS = ("seg", "lead", "light")        # pipelines.train.dpn.HEADS (the report imports no training code)
+_LEFT_OUT = "heads left out: "               # how the study's train-dpn note names them
+
+
+def _left_out_why(root: Path) -> str:
+    """What the study recorded about DPN heads it left out ("" outside a study or when none were)."""
+    from datakit.safejson import JSONDecodeProblem, read_json_file
+
+    path = root / "study.json"
+    if not path.is_file():
+        return ""
+    try:
+        doc = read_json_file(path, "study.json")
+        text = str(((doc.get("stages") or {}).get("train-dpn") or {}).get("note") or "")
+    except (OSError, JSONDecodeProblem, AttributeError):
+        return ""
+    return text.split(_LEFT_OUT, 1)[1] if _LEFT_OUT in text else ""
+
+
+def _heads_note(runs: list[Path], cfg: ReportConfig) -> str:
+    notes = []
+    for d in runs:
+        try:
+            doc = json.loads((d / "config.json").read_text())
+        except (OSError, ValueError):
+            continue
+        heads = (doc.get("config") or {}).get("heads") if doc.get("stage") == "train-dpn" else None
+        if isinstance(heads, list) and set(_DPN_HEADS) - set(heads):
+            missing = ", ".join(h for h in _DPN_HEADS if h not in heads)
+            notes.append(f"{cfg.rel(d)}: trained heads {', '.join(map(str, heads))}; not trained: {missing}")
+    why = _left_out_why(cfg.root)
+    if notes and why:
+        notes.append(f"the study left them out: {why}")
+    return "".join(note(n) for n in notes)
 
 
 def _val(summary: dict[str, Any], which: str) -> dict[str, Any]:
@@ -61,7 +99,7 @@ def _render(runs: list[Path], cfg: ReportConfig) -> Fragment:
     html = table(["run", "stage", "steps", "stopped", "final val loss", "final w10 L1", "best step", "best val loss"],
                  rows, id="training-runs", numeric=[2, 4, 5, 6, 7],
                  caption="every run under DIR; the final and the best validation (lowest loss) of each")
-    return Fragment(html=html + Raw("".join(figures)), data=data)
+    return Fragment(html=html + Raw(_heads_note(runs, cfg) + "".join(figures)), data=data)
 
 
 SECTION = Section(name="training", title="Training", detect=_detect, render=_render)

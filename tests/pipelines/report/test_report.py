@@ -234,3 +234,21 @@ def test_the_report_command_imports_no_torch(study_copy: Path, tmp_path: Path) -
     assert done.returncode == 0, done.stderr + done.stdout
     html = out.read_text()
     assert 'id="data-ablation"' in html and 'id="data-closed-loop"' in html and 'id="data-dataset"' in html
+
+
+def test_a_dpn_trained_without_some_heads_says_which_and_why(tmp_path: Path) -> None:
+    from pipelines.common.rundir import RUN_FORMAT
+
+    root = tmp_path / "study"
+    run_dir = root / "runs" / "dpn"
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text(json.dumps({"format": RUN_FORMAT, "stage": "train-dpn",
+                                                     "config": {"heads": ["seg"]}}))
+    (run_dir / "summary.json").write_text(json.dumps({"steps": 4, "final": {"val": {"total": 1.0}}}))
+    (root / "study.json").write_text(json.dumps({"stages": {"train-dpn": {
+        "note": "train-dpn: 4 steps; heads left out: lead (no label in the dataset), light (no label in the dataset)"}}}))
+    out = tmp_path / "r.html"
+    run(ReportConfig(root=root, out=out, n_boot=10))
+    html = out.read_text()
+    assert "runs/dpn: trained heads seg; not trained: lead, light" in html
+    assert "the study left them out: lead (no label in the dataset), light (no label in the dataset)" in html
