@@ -84,7 +84,8 @@ class GridConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return {"base": self.base.to_dict(), "combos": list(self.combos), "merges": list(self.merges),
-                "seeds": list(self.seeds), "caches": self.caches, "brn": self.brn, "cache_root": self.cache_root}
+                "seeds": list(self.seeds), "caches": self.caches, "brn": self.brn,
+                **({"cache_root": self.cache_root} if self.cache_root else {})}   # grids before it resume unchanged
 
 
 @dataclass(frozen=True)
