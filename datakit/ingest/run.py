@@ -42,7 +42,7 @@ from datakit.limits import Limits
 from datakit.outputs import check_apart, output_lock, refuse_foreign, temporaries, write_failures
 from datakit.safejson import JSONDecodeProblem, read_json_file, write_json_atomic
 from datakit.ingest.splits import SPLITS, TRAIN, split_by_field, split_by_fraction
-from datakit.schema import DATASET_SCHEMA_VERSION
+from datakit.schema import CAMERAS, DATASET_SCHEMA_VERSION
 from datakit.store.frames import Col, write_frames
 from datakit.store.index import DatasetPaths, EpisodeEntry, load_index
 from datakit.store.quarantine import Quarantine
@@ -102,7 +102,7 @@ class _SplitShards:
     def add(self, samples: list[EncodedSample], episode: str,
             joined: memoryview | None = None) -> list[tuple[str, int]]:
         """Append an episode's samples; returns each one's (shard path relative to the dataset, position in
-        the shard). The samples that go into one shard are written with one call (issue 14); ``joined``
+        the shard). The samples that go into one shard are written with one call; ``joined``
         is their blobs as one buffer when they came in one (EpisodeResult.joined)."""
         placed: list[tuple[str, int]] = []
         i, n = 0, len(samples)
@@ -172,7 +172,7 @@ class _SplitShards:
 
 def _owned_files(paths: DatasetPaths) -> set[Path] | None:
     """The files at ``paths`` datakit can prove it wrote, or None when nothing marks the folder as
-    one of its datasets (issue 13: delete only what is listed in our own index or journal, under
+    one of its datasets (delete only what is listed in our own index or journal, under
     our own names)."""
     marked, owned = False, set()
     if paths.index.exists():
@@ -255,12 +255,12 @@ def _prepare_output(cfg: IngestConfig, paths: DatasetPaths, order: list[str]) ->
 
 def _check_unchanged(cfg: IngestConfig, plan: ResumePlan) -> None:
     """Refuse a resume whose kept episodes' raw input changed since the interrupted run (their
-    content digests differ from the journal's, issue 13 §5): the kept shards would be stale."""
+    content digests differ from the journal's): the kept shards would be stale."""
     reader = build_reader(cfg.format, cfg.reader_options, cfg.limits)
     changed = []
     for rec in plan.episodes:
         if not str(rec.get("digest") or "").startswith(DIGEST_PREFIX):
-            continue                      # no digest, or one of an older datakit (before issue 14): nothing to compare
+            continue                      # no digest, or one of a datakit before DIGEST_PREFIX: nothing to compare
         try:
             now = content_digest(reader.read_episode(cfg.raw, rec["episode"]), None, cfg.limits)
         except Exception:  # noqa: BLE001 - unreadable now: it changed (it was read before)
@@ -326,7 +326,7 @@ class _Run:
                              quarantined="; ".join(res.problems) or None, missing=res.missing,
                              cameras=res.meta.get("cameras"), dt=res.meta.get("dt"),
                              geo_reference=res.meta.get("geo_reference"),
-                             # issue 5: say exactly what was not used
+                             # say exactly what was not used
                              not_read={k: res.meta[k] for k in NOT_READ_KEYS if res.meta.get(k)})
         rec = {"episode": res.episode, "split": split, "samples": len(res.samples), "digest": res.digest,
                "entry": entry.to_dict(), "stats": res.stats, "rows": rows, "quarantine": res.quarantine}
@@ -361,7 +361,7 @@ class _Run:
 
     def close_shards_behind(self) -> Callable[[], None]:
         """Start closing every split's last shard in a thread (their fsyncs wait for the disk while
-        :meth:`finalise` writes the other files, issue 14); the function returned waits for it,
+        :meth:`finalise` writes the other files); the function returned waits for it,
         journals the shards and closes the journal, raising what closing raised."""
         splits = [w for w in self.writers.values() if w.writing]
         writers = [w.detach() for w in splits]
@@ -524,11 +524,25 @@ def _ingest_locked(cfg: IngestConfig, paths: DatasetPaths, order: list[str], t0:
     index, quarantined = run.finalise(run.close_shards_behind())
     summary = _summary_from_index(cfg.out, index, time.perf_counter() - t0)
     summary.resumed_from = plan.start if cfg.resume else None
-    summary.warnings = plan.warnings + _holdout_warnings(cfg, index["episodes"])
+    summary.warnings = plan.warnings + _holdout_warnings(cfg, index["episodes"]) + _nominal_warnings(index["episodes"])
     if cfg.strict and quarantined:
         raise StrictModeError(f"--strict: {index['frames_quarantined']:,} frame(s) quarantined "
                               f"({summary.episodes_quarantined} whole episode(s)); see {paths.quarantine}")
     return summary
+
+
+def _nominal_warnings(episodes: dict[str, dict[str, Any]]) -> list[str]:
+    """Kept episodes whose front camera mount is nominal: said now, not first when ``drive`` refuses them."""
+    from datakit.formats.cameras import PRESETS, is_nominal
+
+    front = CAMERAS[0]
+    n = sum(1 for e in episodes.values() if not e.get("quarantined")
+            and isinstance((e.get("cameras") or {}).get(front), dict) and is_nominal(e["cameras"][front]))
+    if not n:
+        return []
+    return [f"{n} episode(s) have a nominal {front} mount (the raw format does not log it): datakit show, drive "
+            f"and the CARLA agent refuse them; ingest with --camera-preset {'|'.join(PRESETS)} or --camera "
+            f"{front}:x,y,z,roll,pitch,yaw,fov for the producer's mount (docs/formats.md § Camera mounts)"]
 
 
 def _holdout_warnings(cfg: IngestConfig, episodes: dict[str, dict[str, Any]]) -> list[str]:

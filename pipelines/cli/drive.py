@@ -53,8 +53,9 @@ def drive(
     route_length: Annotated[float, typer.Option("--route-length", help="m of route, at least.")] = 650.0,
     vehicles: Annotated[int, typer.Option("--vehicles", help="Vehicles around the ego.")] = 20,
     pedestrians: Annotated[int, typer.Option("--pedestrians", help="Pedestrians at the route.")] = 20,
-    target_speed: Annotated[Optional[float], typer.Option("--target-speed", help="Fixed speed in m/s (the paper: "
-                                                          "2.78 = 10 km/h); default: the APN's speed head.")] = None,
+    target_speed: Annotated[Optional[float], typer.Option(
+        "--target-speed", help="Fixed speed in m/s (the authors' code: 2.78 = 10 km/h); default: the APN's speed "
+                               "head.")] = None,
     max_speed: Annotated[float, typer.Option("--max-speed", help="Clamp of the speed head, m/s.")] = 10.0,
     hold: Annotated[Hold, typer.Option("--hold", help="What the PID aims at: all (the predicted waypoints held in "
                                        "the world until passed, the authors'), far (the far one only), none "
@@ -105,3 +106,23 @@ def drive(
         summary = run_command(drive_run, cfg, progress=report if progress else None)
     print_table(summary.table)
     typer.echo(summary.line())
+
+
+@app.command("serve-policy")
+def serve_policy(
+    run: Annotated[Path, typer.Argument(help="The policy's run directory (datakit train-apn --out RUN).")],
+    port: Annotated[int, typer.Option("--port", "-p", help="TCP port on 127.0.0.1 (loopback only).")] = 5555,
+    checkpoint: Annotated[Which, typer.Option("--checkpoint", help="best or latest checkpoint.")] = Which.best,
+    dataset: Annotated[Optional[Path], typer.Option("--dataset", help="The training dataset, if it moved (only "
+                                                                      "for runs that record no inputs).")] = None,
+    connections: Annotated[int, typer.Option("--connections", help="Serve this many leaderboard connections, "
+                                                                   "then exit (0: until Ctrl-C).")] = 0,
+) -> None:
+    """Serve the policy's CARLA agent on 127.0.0.1:PORT for pipelines/drive/thin_agent.py (docs/carla.md)."""
+    from pipelines.drive.server import ServeConfig, serve
+
+    cfg = run_command(lambda: ServeConfig(run=str(run), port=port, checkpoint=checkpoint.value,
+                                          dataset=str(dataset) if dataset else "", connections=connections))
+    served = run_command(serve, cfg, ready=lambda p: typer.echo(f"serving {run} on 127.0.0.1:{p} (Ctrl-C stops)",
+                                                               err=True))
+    typer.echo(f"serve-policy: {served} connection(s) served")

@@ -78,6 +78,8 @@ CacheDirOpt = Annotated[Path | None, typer.Option("--cache-dir", help="Local mir
 SamplesOpt = Annotated[int, typer.Option("--samples", help="Fixed validation windows drawn in samples/*.png.")]
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its latest checkpoint.")]
 OverwriteRunOpt = Annotated[bool, typer.Option("--overwrite", help="Replace a previous datakit run in --out.")]
+TensorBoardOpt = Annotated[bool, typer.Option("--tensorboard", help="Also write TensorBoard event files beside "
+                                                                    "metrics.jsonl (pip install 'datakit[tensorboard]').")]
 
 
 def _train_config(p: Mapping[str, Any]) -> Any:
@@ -128,9 +130,11 @@ def train_mpn(
     dataset: DatasetIn,
     out: OutOpt,
     size: SizeOpt = 256,
-    history: Annotated[int, typer.Option("--history", help="Frames T per window (authors: 4).")] = 4,
+    history: Annotated[int, typer.Option("--history", help="Input frames T per window (T + 1 are read: each "
+                                                           "input's next frame is its target). The authors' "
+                                                           "sequences of 4 frames are 3 inputs: --history 3.")] = 4,
     frame_skip: Annotated[int, typer.Option("--frame-skip", help="Logged frames between window frames "
-                                                                 "(authors: 4).")] = 1,
+                                                                 "(the authors' code: 4).")] = 1,
     latent_weight: Annotated[float, typer.Option("--latent-weight", help="Weight of the latent-consistency "
                                                                          "term.")] = 0.0,
     epochs: EpochsOpt = 100, max_steps: MaxStepsOpt = 0, batch_size: BatchOpt = 64, lr: LrOpt = 1e-3,
@@ -140,7 +144,8 @@ def train_mpn(
     val_every: ValEveryOpt = 0, val_split: ValSplitOpt = "val", log_every: LogEveryOpt = 10,
     checkpoint_every: CkptEveryOpt = 0, keep: KeepOpt = 3, early_stop: EarlyOpt = 0, min_delta: MinDeltaOpt = 0.0,
     cache_dir: CacheDirOpt = None, samples: SamplesOpt = 4, resume: ResumeOpt = False,
-    overwrite: OverwriteRunOpt = False, progress: ProgressOpt = True, config: MPNConfigFile = None,
+    overwrite: OverwriteRunOpt = False, tensorboard: TensorBoardOpt = False, progress: ProgressOpt = True,
+    config: MPNConfigFile = None,
 ) -> None:
     """Train the MPN (KARNet world model): next gray front frames from T frames and ego states, 1 − MS-SSIM."""
 
@@ -184,7 +189,8 @@ def train_dpn(
     val_every: ValEveryOpt = 0, val_split: ValSplitOpt = "val", log_every: LogEveryOpt = 10,
     checkpoint_every: CkptEveryOpt = 0, keep: KeepOpt = 3, early_stop: EarlyOpt = 0, min_delta: MinDeltaOpt = 0.0,
     cache_dir: CacheDirOpt = None, samples: SamplesOpt = 4, resume: ResumeOpt = False,
-    overwrite: OverwriteRunOpt = False, progress: ProgressOpt = True, config: DPNConfigFile = None,
+    overwrite: OverwriteRunOpt = False, tensorboard: TensorBoardOpt = False, progress: ProgressOpt = True,
+    config: DPNConfigFile = None,
 ) -> None:
     """Train the DPN: segmentation, lead-distance and traffic-light heads on the gray front camera."""
 
@@ -265,7 +271,7 @@ def train_apn(
     threads: ThreadsOpt = 0, val_every: ValEveryOpt = 0, val_split: ValSplitOpt = "val", log_every: LogEveryOpt = 10,
     checkpoint_every: CkptEveryOpt = 0, keep: KeepOpt = 3, early_stop: EarlyOpt = 0, min_delta: MinDeltaOpt = 0.0,
     cache_dir: CacheDirOpt = None, resume: ResumeOpt = False, overwrite: OverwriteRunOpt = False,
-    progress: ProgressOpt = True, config: APNConfigFile = None,
+    tensorboard: TensorBoardOpt = False, progress: ProgressOpt = True, config: APNConfigFile = None,
 ) -> None:
     """Train the policy (BRN + merge + APN; MPN/DPN vectors from their caches) — or, with --grid, all of them."""
 

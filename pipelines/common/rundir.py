@@ -354,10 +354,19 @@ def _saved_run(run: RunDir, stage: str | None, action: str = "resume") -> dict[s
 # ---- metrics.jsonl ---------------------------------------------------------------------------------
 
 class MetricsLog:
-    """Append-only ``metrics.jsonl``: one JSON object per line, appended as written (never through a link)."""
+    """Append-only ``metrics.jsonl``: one JSON object per line, appended as written (never through a link);
+    ``mirror`` (an object with ``append(record)`` and ``close()``, e.g.
+    :class:`~pipelines.common.tensorboard.TensorBoardLog`) gets every record too."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, mirror: Any = None) -> None:
         self.path = Path(path)
+        self.mirror = mirror
+
+    def close(self) -> None:
+        """Close the mirror (metrics.jsonl itself is closed after every line)."""
+        if self.mirror is not None:
+            self.mirror.close()
+            self.mirror = None
 
     def truncate_after(self, step: int) -> None:
         """Drop the lines of steps after ``step`` (written after the checkpoint a resume continues from)."""
@@ -368,6 +377,8 @@ class MetricsLog:
 
     def append(self, record: Mapping[str, Any]) -> None:
         append_bytes(self.path, (json.dumps(dict(record)) + "\n").encode())
+        if self.mirror is not None:
+            self.mirror.append(record)
 
 
 def read_metrics(path: Path) -> list[dict[str, Any]]:

@@ -71,7 +71,7 @@ class DriveConfig:
 
     run: str = ""                       # the policy's run directory (datakit train-apn)
     out: str = ""                       # output folder ("" → RUN/drive-<town>-s<seed>)
-    routes: int = 15                    # routes of the evaluation set (paper: 15 runs per model)
+    routes: int = 15                    # routes of the evaluation set (paper: averages over 15 runs per model)
     seed: int = 0                       # seed of the evaluation set (routes, lights, traffic, sensor noise)
     town: str = "eval"                  # "eval" (the held-out SynthTownEval) or a layout name SynthTownNN
     weather: str = ""                   # "" → the held-out WetCloudySunset
@@ -84,7 +84,7 @@ class DriveConfig:
     blocked_s: float = 60.0             # s without route progress that end a route as blocked
     stop_on_terminal: bool = True       # end at the first off-road / vehicle or static collision (the paper)
     end_on_route_deviation: bool = True # end when the ego leaves its route by > 4 m (the leaderboard)
-    target_speed: float | None = None   # m/s, fixed speed (paper: 10 km/h = 2.78); None → the APN speed head
+    target_speed: float | None = None   # m/s, fixed speed (the authors' code: 10 km/h = 2.78); None → the APN speed head
     max_speed: float = MAX_SPEED_MPS    # m/s, clamp of the speed head
     hold: str = "all"                   # all | far | none: the PID aims at the predicted waypoints held in the
     #                                     world until passed (the authors'), or at this step's prediction
@@ -475,7 +475,8 @@ def run(cfg: DriveConfig, progress: Callable[..., None] | None = None) -> DriveS
 
     Raises:
         CheckpointError: the run holds no trained policy (no ensemble, no checkpoint, another image size).
-        ConfigError: bad options, a policy without a speed head and no ``--target-speed``, a town that cannot
+        ConfigError: bad options, a policy trained on frames of a nominal camera mount (``--camera-preset``),
+            a policy without a speed head and no ``--target-speed``, a town that cannot
             place the requested actors, an ``--out`` that overlaps the run or the dataset or holds a drive of
             other routes.
         OutputNotWritableError: ``--out`` holds files a drive did not write, or a symbolic link; writing failed
@@ -485,6 +486,7 @@ def run(cfg: DriveConfig, progress: Callable[..., None] | None = None) -> DriveS
         WorkerCrashError: a worker process died (finished routes are kept; rerun to resume).
     """
     policy = load_policy(cfg.run, cfg.checkpoint, cfg.dataset or None, cfg.name or None, cfg.device)
+    policy.camera.require_mount(cfg.run, "the closed loop cannot render the camera the policy was trained on")
     scenarios, steps_per_frame = _scenarios(cfg, policy)
     dt = scenarios[0].dt
     agent = AgentConfig(dt=dt, target_speed=cfg.target_speed, max_speed=cfg.max_speed,

@@ -139,7 +139,7 @@ def _markdown(doc: dict[str, Any]) -> str:
                          f"{_fmt(ds['mean'], 1)} | {_fmt(paper.get('rc_pct'))} | {_fmt(paper.get('in_per_km'))} | "
                          f"{_fmt(sh['rc_pct']['mean'], 1) if sh else '–'} |")
         lines += ["", f"Best cell by closed-loop RC: {doc['best'] or '–'}.",
-                  "Paper: CARLA Town02, averages over 15 runs per model — a reference, not a comparable figure.", ""]
+                  "Paper: CARLA Town02, averages over 15 runs per model (the authors' code summarised the best 5) — a reference, not a comparable figure.", ""]
     if doc.get("dagger"):
         lines += ["On-policy rounds (DAgger: the driver is the previous round's BRN-only policy; the autopilot labels "
                   "every frame and takes over when the car leaves its lane):", "",

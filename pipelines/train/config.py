@@ -1,6 +1,6 @@
 """The options every training stage shares (:class:`TrainConfig`), embedded as ``train`` in each stage's config.
 
-Defaults follow the authors' code where the paper is silent (``/work/shared/paper/NOTES.md``): Adam,
+Defaults follow the authors' public code where the paper is silent (docs/training.md): Adam,
 lr 1e-3, batch 64, reduce-on-plateau with patience 5 and factor 0.95, 100 epochs, seed 1337.
 """
 
@@ -23,7 +23,7 @@ SCHEDULES: tuple[str, ...] = ("constant", "cosine", "plateau")
 #: how many checkpoints to keep, and where/how fast it runs. Everything else must equal the saved run.
 MUTABLE: tuple[str, ...] = ("train.epochs", "train.max_steps", "train.log_every", "train.keep", "train.workers",
                             "train.threads", "train.device", "train.resume", "train.overwrite", "train.dataset",
-                            "train.out", "train.cache_dir")
+                            "train.out", "train.cache_dir", "train.tensorboard")
 
 
 @dataclass
@@ -57,6 +57,7 @@ class TrainConfig:
     cache_dir: str = ""                # local mirror of a remote dataset ("" → ~/.cache/datakit)
     resume: bool = False               # continue the run in `out` from its latest checkpoint
     overwrite: bool = False            # replace a previous datakit run in `out`
+    tensorboard: bool = False          # also write TensorBoard event files beside metrics.jsonl (the extra)
 
     def __post_init__(self) -> None:
         self.dataset, self.out = str(self.dataset), str(self.out)
@@ -64,6 +65,10 @@ class TrainConfig:
             raise ConfigError("dataset: give a processed dataset directory")
         if not self.out:
             raise ConfigError("--out: give a run directory to write")
+        if self.tensorboard:
+            from pipelines.common.tensorboard import require_tensorboard
+
+            require_tensorboard()
         check_options(self, size=PIXELS, epochs=Int(1, 1_000_000), max_steps=Int(0, 10**9), batch_size=BATCH,
                       lr=Real(0, 10, low_open=True), optimizer=Choice(OPTIMIZERS), weight_decay=Real(0, 10),
                       schedule=Choice(SCHEDULES), plateau_patience=Int(0, 1_000_000),

@@ -5,7 +5,9 @@ Inputs: the route directories under DIR (``docs/evaluation.md``) and ``plan.json
 per drive folder (a folder holding a ``plan.json``, e.g. a study's ``drive/s0``, ``drive/s1`` and
 ``drive-speed/s0``: each its own route set or protocol), or the route directories found when there is none. The
 top-down picture of a route is the route directory's ``topdown.png`` when the drive stage wrote one; until
-then its cell is an empty slot (``<span class="slot" data-slot="topdown">``).
+then its cell is an empty slot (``<span class="slot" data-slot="topdown">``). Rollout videos (``front.mp4``,
+H.264, ``datakit drive --record``) are embedded as playable ``<video>`` elements, the first
+:data:`MAX_VIDEOS` of at most :data:`MAX_VIDEO_BYTES` each; the others are listed by path.
 """
 
 from __future__ import annotations
@@ -20,11 +22,15 @@ from pipelines.scoring import (LEADERBOARD_2X, PAPER_RESULTS, PLAN_FILE, TOPDOWN
                                 read_route_logs)
 from pipelines.scoring.metrics import ResultsTable
 from pipelines.report.config import ReportConfig
-from pipelines.report.figures import figure, figure_png, png_file, png_img
-from pipelines.report.html import Raw, esc, heading, note, table
+from pipelines.report.figures import MP4_BRAND, figure, figure_png, mp4_video, png_file, png_img
+from pipelines.report.html import Raw, details, esc, heading, note, table
 from pipelines.report.section import Fragment, Section, find_dirs_with
 
-__all__ = ["SECTION", "ClosedLoopInputs"]
+__all__ = ["SECTION", "ClosedLoopInputs", "MAX_VIDEOS", "MAX_VIDEO_BYTES", "VIDEO_NAME"]
+
+VIDEO_NAME = "front.mp4"             # pipelines.drive.record.VIDEO_FILE["mp4"] (the report imports no drive code)
+MAX_VIDEOS = 8                       # videos embedded in the page
+MAX_VIDEO_BYTES = 8 << 20            # bytes of one embedded video
 
 
 @dataclass(frozen=True)
@@ -78,7 +84,9 @@ def _penalty_table(results: ResultsTable) -> str:
 def _paper_table() -> str:
     rows = [(r.combo, r.merge, f"{r.rc_pct:.2f}", f"{r.in_per_km:.2f}", r.where) for r in PAPER_RESULTS]
     return table(["embeddings", "merge", "RC %", "IN/km", "where"], rows, id="closed-loop-paper", numeric=[2, 3],
-                 caption="the paper's numbers (CARLA Town02, 15 runs, best-5 summary, lane invasions only): a scale, "
+                 caption="the paper's numbers (CARLA Town02, averages over 15 runs; our tables follow its "
+                         "definitions, the authors' public code keeps the best 5 episodes and counts lane invasions "
+                         "only): a scale, "
                          "not comparable one to one")
 
 
@@ -90,6 +98,26 @@ def _topdown(source: str | None, cfg: ReportConfig) -> str:
     if path is not None and (path.exists() or path.is_symlink()):
         return png_file(path, "top-down view of the route", cfg, cls="topdown", max_px=_THUMB_PX)
     return Raw('<span class="slot" data-slot="topdown"></span>')
+
+
+def _videos(runs: list[RouteMetrics], cfg: ReportConfig) -> str:
+    """The recorded rollouts: embedded H.264 players, the rest listed (a page of dozens of videos stays light)."""
+    found = [(m, Path(m.source) / VIDEO_NAME) for m in runs if m.source and (Path(m.source) / VIDEO_NAME).is_file()]
+    if not found:
+        return ""
+    shown, listed = [], []
+    for m, path in found:
+        data = path.read_bytes() if path.stat().st_size <= MAX_VIDEO_BYTES and len(shown) < MAX_VIDEOS else b""
+        label = f"{m.policy} {m.route} seed {m.seed}: {m.end}"
+        if data[4:8] == MP4_BRAND:
+            shown.append(f"<figure>{mp4_video(data, label)}<figcaption>{esc(label)}</figcaption></figure>")
+        else:
+            listed.append(cfg.rel(path))
+    body = '<div class="row">' + "".join(shown) + "</div>\n"
+    if listed:
+        body += note(f"{len(listed)} more video(s) not embedded (at most {MAX_VIDEOS}, {MAX_VIDEO_BYTES >> 20} MiB "
+                     f"each): {', '.join(listed[:10])}" + (" …" if len(listed) > 10 else ""))
+    return details(f"rollout videos ({len(found)})", body, open=True)
 
 
 def _runs_table(runs: list[RouteMetrics], cfg: ReportConfig, suffix: str = "") -> str:
@@ -138,7 +166,7 @@ def _block(inputs: ClosedLoopInputs, cfg: ReportConfig, suffix: str) -> tuple[li
               note(f"penalty table {results.penalty_version}; bootstrap {results.n_boot} resamples of runs, "
                    f"seed {results.seed}"),
               _strip_figure(runs, [str(r.key["policy"]) for r in results.rows]),
-              heading(3, "runs"), _runs_table(runs, cfg, suffix)]
+              heading(3, "runs"), _runs_table(runs, cfg, suffix), Raw(_videos(runs, cfg))]
     shown = [replace(m, source=cfg.rel(m.source) if m.source else None).to_dict() for m in runs]
     return parts, {"folder": cfg.rel(inputs.root), "results": results.to_dict(), "runs": shown,
                    "plan": cfg.rel(inputs.plan) if inputs.plan else None}
