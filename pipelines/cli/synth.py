@@ -12,8 +12,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from datakit.cli.common import OverwriteOpt, ProgressOpt, run_command
-from datakit.cli.options import out_option, workers_option
+from datakit.cli.common import run_command
+from datakit.cli.options import OverwriteOpt, ProgressOpt, out_option, workers_option
 from datakit.cli.progress import ProgressBar
 from pipelines.cli.drive import Hold
 

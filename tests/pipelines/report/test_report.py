@@ -244,7 +244,8 @@ def test_a_dpn_trained_without_some_heads_says_which_and_why(tmp_path: Path) -> 
     run_dir.mkdir(parents=True)
     (run_dir / "config.json").write_text(json.dumps({"format": RUN_FORMAT, "stage": "train-dpn",
                                                      "config": {"heads": ["seg"]}}))
-    (run_dir / "summary.json").write_text(json.dumps({"steps": 4, "final": {"val": {"total": 1.0}}}))
+    (run_dir / "summary.json").write_text(json.dumps({"steps": 4, "epochs": 1, "stopped": "epochs", "seconds": 1.0,
+                                                      "final": {"val": {"total": 1.0}}, "best": {"step": 4}}))
     (root / "study.json").write_text(json.dumps({"stages": {"train-dpn": {
         "note": "train-dpn: 4 steps; heads left out: lead (no label in the dataset), light (no label in the dataset)"}}}))
     out = tmp_path / "r.html"
