@@ -11,7 +11,10 @@ from torch import nn
 
 from models._config import check_non_negative, check_positive_int, dataclass_from_dict
 
-__all__ = ["APNConfig", "APN", "waypoint_l1", "speed_l1"]
+__all__ = ["APNConfig", "APN", "waypoint_l1", "speed_l1", "STOP_MPS", "SPEED_SCALE_MPS"]
+
+STOP_MPS = 0.5         # m/s: a target speed below this is a stop (the PID brakes below 0.4)
+SPEED_SCALE_MPS = 10.0  # m/s: the measured speed enters the speed head divided by this
 
 # Shape legend: B batch, D latent width (α_t), N branches, H GRU hidden, K waypoints.
 # Branch order (paper; datakit.schema.BRANCHES): 0 follow lane, 1 straight, 2 left, 3 right.
@@ -30,6 +33,9 @@ class APNConfig:
     speed_weight: float = 0.1  # weight of the speed L1 term in APN.loss (only with speed_head)
     all_branches: bool = True  # supervise every branch with its own manoeuvre's waypoints where the data has them
     #                            (LBC's teacher); False: only the commanded branch, as the paper
+    speed_input: bool = False  # the speed head also reads the measured speed (CILRS): it knows how fast the car goes
+    stop_weight: float = 1.0   # weight of the speed L1 on frames whose target is a stop (< STOP_MPS): a head that
+    #                            sees few of them learns to keep driving
 
     def __post_init__(self) -> None:
         for name in ("in_dim", "hidden", "num_branches", "num_waypoints"):
@@ -38,6 +44,7 @@ class APNConfig:
         for width in self.fc_sizes:
             check_positive_int("APNConfig", "fc_sizes", width)
         check_non_negative("APNConfig", "speed_weight", self.speed_weight)
+        check_non_negative("APNConfig", "stop_weight", self.stop_weight)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict for config.json."""
@@ -82,13 +89,15 @@ def waypoint_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | 
     return err.sum() / (mask.sum() * 2).clamp(min=1.0)
 
 
-def speed_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
-    """Mean L1 error over the samples whose target speed exists, m/s.
+def speed_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None,
+             stop_weight: float = 1.0) -> torch.Tensor:
+    """Mean L1 error over the samples whose target speed exists, m/s; stops (target < ``STOP_MPS``) weighted.
 
     Args:
         pred: (B,) predicted target speeds.
         target: (B,) target speeds; NaN where absent (the loader's fill value).
         valid: (B,) bool, False where the target does not exist; None = wherever the target is finite.
+        stop_weight: weight of a sample whose target is a stop (the weighted mean: Σ w·|Δ| / Σ w).
 
     Returns:
         A scalar; 0 (still attached to the graph) when no target is valid.
@@ -106,8 +115,9 @@ def speed_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | Non
     valid = valid.bool()
     # select, don't multiply: a NaN target must reach neither the sum nor the gradient
     target = torch.where(valid, target, pred.detach())  # (B,) absent targets replaced by the prediction
-    err = torch.where(valid, (pred - target).abs(), torch.zeros_like(pred))  # (B,)
-    return err.sum() / valid.sum().clamp(min=1).to(pred.dtype)
+    weight = torch.where(valid, torch.where(target < STOP_MPS, stop_weight, 1.0), 0.0).to(pred.dtype)   # (B,)
+    err = torch.where(valid, (pred - target).abs(), torch.zeros_like(pred)) * weight  # (B,)
+    return err.sum() / weight.sum().clamp(min=1e-12 if stop_weight > 0 else 1.0)
 
 
 # ---- blocks ------------------------------------------------------------------------------------
@@ -180,7 +190,7 @@ class APN(nn.Module):
         self.to_h0 = _BranchLinear(n, widths[-1], cfg.hidden)
         self.gru = _BranchGRUCell(n, 2, cfg.hidden)  # input: the previous waypoint (x, y)
         self.to_delta = _BranchLinear(n, cfg.hidden, 2)  # output: Δw_i (x, y), m
-        self.to_speed = _BranchLinear(n, widths[-1], 1) if cfg.speed_head else None
+        self.to_speed = _BranchLinear(n, widths[-1] + int(cfg.speed_input), 1) if cfg.speed_head else None
 
     def _check(self, alpha: torch.Tensor, command: torch.Tensor) -> None:
         if alpha.ndim != 2 or alpha.shape[1] != self.cfg.in_dim:
@@ -192,12 +202,24 @@ class APN(nn.Module):
             raise ValueError(f"APN: command must be a branch index in 0..{self.cfg.num_branches - 1}, "
                              f"got values {sorted(set(command.tolist()))}")
 
-    def forward(self, alpha: torch.Tensor, command: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _speed_features(self, x: torch.Tensor, speed: torch.Tensor | None) -> torch.Tensor:
+        """The speed head's input: the branch features, and with ``speed_input`` the measured speed / 10 m/s."""
+        if not self.cfg.speed_input:
+            return x
+        if speed is None:
+            raise ValueError("APN: the config has speed_input=True, so the measured speed (B,) is required")
+        v = (speed.to(x.dtype) / SPEED_SCALE_MPS).nan_to_num(0.0)          # (B,)
+        v = v.expand(*x.shape[:-1]) if x.ndim == 3 else v                   # (N, B) or (B,)
+        return torch.cat([x, v.unsqueeze(-1)], dim=-1)                      # (..., F + 1)
+
+    def forward(self, alpha: torch.Tensor, command: torch.Tensor,
+                speed: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Predict the waypoints of each sample's command branch.
 
         Args:
             alpha: (B, D) merged embedding α_t.
             command: (B,) integer branch index, 0 follow lane, 1 straight, 2 left, 3 right.
+            speed: (B,) the measured speed, m/s (the speed head's input with ``speed_input``).
 
         Returns:
             ``waypoints`` (B, K, 2) w_1..w_K in the ego frame (m), ``deltas`` (B, K, 2) the offsets
@@ -226,15 +248,17 @@ class APN(nn.Module):
         out = {"waypoints": deltas.cumsum(dim=1), "deltas": deltas,  # (B, K, 2) each
                "branch_waypoints": all_deltas.cumsum(dim=2).transpose(0, 1)}  # (N, B, K, 2) -> (B, N, K, 2)
         if self.to_speed is not None:
-            out["speed"] = self.to_speed(x)[command, rows, 0]  # (N, B, 1) -> (B,)
+            out["speed"] = self.to_speed(self._speed_features(x, speed))[command, rows, 0]  # (N, B, 1) -> (B,)
         return out
 
-    def forward_branch(self, alpha: torch.Tensor, branch: int) -> dict[str, torch.Tensor]:
+    def forward_branch(self, alpha: torch.Tensor, branch: int,
+                       speed: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Run one branch on every sample, e.g. to compare what each command would do for one input.
 
         Args:
             alpha: (B, D) merged embedding α_t.
             branch: the branch index, 0..N−1.
+            speed: (B,) the measured speed (with ``speed_input``).
 
         Returns:
             The same keys and shapes as :meth:`forward`.
@@ -255,7 +279,7 @@ class APN(nn.Module):
         stacked = torch.stack(steps, dim=1)  # (B, K, 2)
         out = {"waypoints": stacked.cumsum(dim=1), "deltas": stacked}
         if self.to_speed is not None:
-            out["speed"] = self.to_speed.select(branch, x)[:, 0]  # (B,)
+            out["speed"] = self.to_speed.select(branch, self._speed_features(x, speed))[:, 0]  # (B,)
         return out
 
     def loss(
@@ -311,6 +335,6 @@ class APN(nn.Module):
         if self.to_speed is not None:
             if speed is None:
                 raise ValueError("APN.loss: the config has speed_head=True, so a target speed (B,) is required")
-            terms["speed"] = speed_l1(out["speed"], speed, speed_valid)
+            terms["speed"] = speed_l1(out["speed"], speed, speed_valid, self.cfg.stop_weight)
             total = total + self.cfg.speed_weight * terms["speed"]
         return {"total": total, **terms}

@@ -248,6 +248,7 @@ class Ensemble(nn.Module):
         images: torch.Tensor | dict[str, torch.Tensor],
         ego: torch.Tensor | None,
         command: torch.Tensor,
+        speed: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Predict waypoints.
 
@@ -258,6 +259,7 @@ class Ensemble(nn.Module):
                 the images, which may be left out when every enabled embedding is given.
             ego: (B, T, S) filtered ego state, needed only when the MPN latents are computed here.
             command: (B,) integer branch index (0 follow, 1 straight, 2 left, 3 right).
+            speed: (B,) the measured speed, m/s (the APN speed head's input with ``apn.speed_input``).
 
         Returns:
             ``waypoints`` (B, K, 2), ``deltas`` (B, K, 2), ``speed`` (B,) with the APN speed head, ``alpha``
@@ -269,7 +271,7 @@ class Ensemble(nn.Module):
         """
         vectors = self.embed(images, ego)
         embeddings = torch.stack([vectors[name] for name in self.embedding_names], dim=1)  # P × (B, D) -> (B, P, D)
-        return {**vectors, "embeddings": embeddings, **self.decide(embeddings, command)}
+        return {**vectors, "embeddings": embeddings, **self.decide(embeddings, command, speed)}
 
     def embed(
         self, images: torch.Tensor | dict[str, torch.Tensor], ego: torch.Tensor | None = None
@@ -304,13 +306,17 @@ class Ensemble(nn.Module):
             out[name] = vector.to(dtype)  # cached latents are stored as fp16
         return out
 
-    def decide(self, embeddings: torch.Tensor, command: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Merge stacked embeddings (B, P, D) and predict: ``alpha`` (B, D) plus the APN's outputs.
+    def decide(self, embeddings: torch.Tensor, command: torch.Tensor,
+               speed: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Merge stacked embeddings (B, P, D) and predict: ``alpha`` (B, D) plus the APN's outputs (``speed``: the
+        measured speed, (B,) m/s, for a speed head that reads it).
 
         The ablation calls this directly with one embedding zeroed.
         """
         alpha = self.merge(embeddings)  # (B, P, D) -> (B, D)
-        return {"alpha": alpha, **self.apn(alpha, command)}
+        if speed is None and self.apn.cfg.speed_input:      # waypoints only (the ablation): the head reads 0
+            speed = alpha.new_zeros(alpha.shape[0])
+        return {"alpha": alpha, **self.apn(alpha, command, speed)}
 
     def _check_given(self, given: dict[str, torch.Tensor]) -> torch.Tensor | None:
         """Validate a forward-input dict; returns the images (B, T, C, H, W), or None when every embedding is given."""

@@ -2,7 +2,8 @@
 
 Each of T frames is encoded to ℓ_i; ℓ_i concatenated with that frame's filtered ego state (the Kalman-filter
 output computed at ingest) passes a linear layer, a GRU and a linear layer that predict ℓ_{i+1|i}; the decoder
-reconstructs frame i+1 from it. Loss: 1 − MS-SSIM between predicted and true next frames, plus an optional
+reconstructs frame i+1 from it (with ``residual``: the decoder's output is the change from frame i, in logits, so
+an untrained model copies the last frame and training has to beat that). Loss: 1 − MS-SSIM between predicted and true next frames, plus an optional
 latent-consistency term. Trained offline, then frozen; `embed` gives the vectors the embedding cache stores.
 
 MS-SSIM rule (pytorch-msssim needs enough resolution for its scales; see `msssim_settings`):
@@ -83,6 +84,9 @@ class MPNConfig:
     gru_hidden: int = 128  # GRU hidden size
     ego_norm: bool = True  # BatchNorm1d on the ego state so metres and m/s enter at unit scale
     latent_weight: float = 0.0  # weight of the latent-consistency MSE (predicted vs encoded next latent)
+    residual: bool = False  # the decoder predicts the change from frame i (in logits) instead of frame i + 1 itself:
+    #                         the prediction starts at copying the last frame (KARNet decodes the frame; see
+    #                         docs/models.md § MPN)
     msssim_window: int | None = None  # px, Gaussian window; None: chosen from the image size (module docstring)
     msssim_levels: int | None = None  # MS-SSIM scales (1 = plain SSIM); None: chosen from the image size
 
@@ -123,7 +127,13 @@ class MPN(nn.Module):
         self.cfg = cfg
         enc = cfg.encoder
         self.encoder = Encoder(enc)
-        self.decoder = Decoder(enc, out_channels=enc.in_channels, final_activation="sigmoid")
+        self.decoder = Decoder(enc, out_channels=enc.in_channels,
+                               final_activation="none" if cfg.residual else "sigmoid")
+        if cfg.residual:              # start exactly at "frame i + 1 = frame i": the last layer adds nothing yet
+            last = [m for m in self.decoder.modules() if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d))][-1]
+            nn.init.zeros_(last.weight)
+            if last.bias is not None:
+                nn.init.zeros_(last.bias)
         self.ego_norm = nn.BatchNorm1d(cfg.ego_dim) if cfg.ego_norm else nn.Identity()
         self.fuse = nn.Linear(enc.latent_dim + cfg.ego_dim, cfg.fusion_dim)
         self.gru = nn.GRU(cfg.fusion_dim, cfg.gru_hidden, batch_first=True)
@@ -163,6 +173,8 @@ class MPN(nn.Module):
         """
         latents, pred = self._predict_next(frames, ego)
         recon = self.decoder(pred.flatten(0, 1)).view(frames.shape)  # (B*T, D) -> (B*T, C, H, W) -> (B, T, C, H, W)
+        if self.cfg.residual:                                        # frame i + 1 = σ(logit(frame i) + Δ)
+            recon = torch.sigmoid(torch.logit(frames.clamp(1e-3, 1 - 1e-3)) + recon)  # (B, T, C, H, W)
         return {
             "latent_t": latents[:, -1],  # (B, D)
             "latent_next": pred[:, -1],  # (B, D)

@@ -10,7 +10,7 @@ from datakit.synth.autopilot import Autopilot, AutopilotConfig, SteerNoise
 from datakit.synth.events import ACTOR_TYPES, EVENT_KINDS, CollisionFilter, Events, Infractions, WorldEvent
 from datakit.synth.lanes import LaneGraph, Piece, lane_graph
 from datakit.synth.lights import LightTiming, TrafficLights
-from datakit.synth.render import (EVAL_WEATHER, TRAIN_WEATHERS, WEATHERS, CameraSpec, Renderer, Weather,
+from datakit.synth.render import (EVAL_WEATHER, EVAL_WEATHERS, TRAIN_WEATHERS, WEATHERS, CameraSpec, Renderer, Weather,
                                   default_cameras, front_camera, weather_named)
 from datakit.synth.route import Crossing, Route, random_route, route_through, trail
 from datakit.synth.scenario import EvalScenarioConfig, Scenario, eval_scenarios, is_terminal
@@ -27,7 +27,7 @@ __all__ = [
     "ACTOR_TYPES", "EVENT_KINDS", "CollisionFilter", "Events", "Infractions", "WorldEvent",
     "LaneGraph", "Piece", "lane_graph",
     "LightTiming", "TrafficLights",
-    "CameraSpec", "Renderer", "Weather", "WEATHERS", "TRAIN_WEATHERS", "EVAL_WEATHER", "default_cameras",
+    "CameraSpec", "Renderer", "Weather", "WEATHERS", "TRAIN_WEATHERS", "EVAL_WEATHER", "EVAL_WEATHERS", "default_cameras",
     "front_camera", "weather_named",
     "Crossing", "Route", "random_route", "route_through", "trail",
     "EvalScenarioConfig", "Scenario", "eval_scenarios", "is_terminal",

@@ -24,7 +24,7 @@ from datakit.schema import CAMERAS, SEG_MEMBER
 from datakit.synth.town import DIRS, JUNCTION_HALF, LANE_WIDTH, TAG, Town, light_pole_xy, sign_post_xy
 from datakit.synth.world import World
 
-__all__ = ["CameraSpec", "Weather", "WEATHERS", "TRAIN_WEATHERS", "EVAL_WEATHER", "weather_named",
+__all__ = ["CameraSpec", "Weather", "WEATHERS", "TRAIN_WEATHERS", "EVAL_WEATHER", "EVAL_WEATHERS", "weather_named",
            "default_cameras", "front_camera", "Renderer"]
 
 _NEAR = 0.15          # m, near clipping plane
@@ -97,7 +97,12 @@ TRAIN_WEATHERS: tuple[Weather, ...] = (
 # Held out for closed-loop evaluation (the paper drives under a weather unseen in training): a wet,
 # overcast sunset between the training presets in light and fog, with the sun from a new side.
 EVAL_WEATHER = Weather("WetCloudySunset", (0.7, 0.76, 0.9), (140, 118, 105), (132, 150, 186), 90.0, 250.0)
-WEATHERS: tuple[Weather, ...] = (*TRAIN_WEATHERS, EVAL_WEATHER)   # every preset, for lookup by name
+# More held-out lighting (the paper varies weather and daylight): a dim, misty dusk with a low sun from the south.
+EVAL_WEATHERS: tuple[Weather, ...] = (
+    EVAL_WEATHER,
+    Weather("SoftRainDusk", (0.55, 0.6, 0.72), (110, 95, 90), (104, 112, 140), 75.0, 280.0),
+)
+WEATHERS: tuple[Weather, ...] = (*TRAIN_WEATHERS, *EVAL_WEATHERS)   # every preset, for lookup by name
 
 
 def weather_named(name: str) -> Weather:

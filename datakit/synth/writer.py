@@ -40,7 +40,7 @@ from datakit.synth.autopilot import Autopilot, AutopilotConfig, SteerNoise
 from datakit.synth.render import TRAIN_WEATHERS, Renderer, default_cameras
 from datakit.synth.route import random_route
 from datakit.synth.town import build_town
-from datakit.synth.traffic import TrafficConfig
+from datakit.synth.traffic import NPC, TrafficConfig
 from datakit.synth.vehicle import Control
 from datakit.synth.walkers import WalkerConfig
 from datakit.synth.world import GEO_REFERENCE, World, WorldConfig
@@ -76,6 +76,9 @@ class SynthConfig:
     vehicles: int = 6                 # other vehicles alive around the ego (ahead, oncoming, crossing); more
                                       # traffic, more stopped frames (docs/synth.md, "Training data")
     pedestrians: int = 80             # pedestrians on the town's sidewalks
+    lead_start: float = 0.0           # [0, 1]: share of episodes that start behind a slower vehicle 12-40 m ahead
+    #                                   in the ego's lane (lead-distance labels: 20 s episodes rarely catch up
+    #                                   with a lead placed out of view)
     overwrite: bool = False           # replace episode folders that already exist
     # on-policy data (DAgger): a trained policy drives, the autopilot labels every frame and takes over
     driver: str = ""                  # the driving policy's run (datakit train-apn); "" → the autopilot drives
@@ -92,7 +95,8 @@ class SynthConfig:
                       fps=Real(0, 1000, low_open=True), towns=Int(1, 1000), jpeg_quality=Int(1, 100),
                       image_format=Choice(("jpg", "png"), option="--format"), workers=PROCESSES,
                       steer_noise=Real(0, 2), turn_bias=Real(0, 1, high_open=True), vehicles=Int(0, 60),
-                      pedestrians=Int(0, 400), overwrite=Flag(), dagger_round=Int(0, 999, option="--round"),
+                      pedestrians=Int(0, 400), lead_start=Real(0, 1), overwrite=Flag(),
+                      dagger_round=Int(0, 999, option="--round"),
                       takeover_m=Real(0, 4, low_open=True), takeover_s=Real(0, 30), driver_speed=Real(0, 15))
         if (self.dagger_round == 0) != (not self.driver):
             raise ConfigError(f"--round: an on-policy round (1..999) goes with --driver, and only with it; got "
@@ -184,7 +188,13 @@ def make_episode(cfg: SynthConfig, index: int) -> tuple[World, Autopilot, Render
     start_speed = float(rng.uniform(0.0, pilot_cfg.cruise_speed))
     world_cfg = WorldConfig(dt=cfg.dt, traffic=TrafficConfig(vehicles=cfg.vehicles),
                             walkers=WalkerConfig(count=cfg.pedestrians))
-    world = World(town, route, world_cfg, rng, start_s=start_s, start_speed=start_speed)
+    lead_rng = np.random.default_rng([cfg.seed, index, 2, cfg.dagger_round])   # its own stream: the rest stays put
+    npcs = None
+    if cfg.vehicles and lead_rng.random() < cfg.lead_start:
+        gap = float(lead_rng.uniform(12.0, 40.0))
+        npcs = [NPC(s=start_s + gap, cruise=float(lead_rng.uniform(3.0, 0.8 * pilot_cfg.cruise_speed)),
+                    speed=min(start_speed, 5.0))]
+    world = World(town, route, world_cfg, rng, npcs=npcs, start_s=start_s, start_speed=start_speed)
     cameras = default_cameras(cfg.size)
     renderer = Renderer(town, cameras, weather)
     meta = {

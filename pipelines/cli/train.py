@@ -137,6 +137,8 @@ def train_mpn(
                                                                  "(the authors' code: 4).")] = 1,
     latent_weight: Annotated[float, typer.Option("--latent-weight", help="Weight of the latent-consistency "
                                                                          "term.")] = 0.0,
+    residual: Annotated[bool, typer.Option("--residual", help="Decode the change from the last frame (the "
+                                                              "prediction starts at copying it).")] = False,
     epochs: EpochsOpt = 100, max_steps: MaxStepsOpt = 0, batch_size: BatchOpt = 64, lr: LrOpt = 1e-3,
     optimizer: OptimOpt = Optimizer.adam, weight_decay: DecayOpt = 0.0, schedule: ScheduleOpt = Schedule.plateau,
     plateau_patience: PatienceOpt = 5, plateau_factor: FactorOpt = 0.95, grad_clip: ClipOpt = 0.0,
@@ -156,7 +158,7 @@ def train_mpn(
 
         t = _train_config(ctx.params)
         try:
-            model = MPNConfig(encoder=EncoderConfig(image_size=size), latent_weight=latent_weight)
+            model = MPNConfig(encoder=EncoderConfig(image_size=size), latent_weight=latent_weight, residual=residual)
         except ValueError as e:
             from datakit.errors import ConfigError
 

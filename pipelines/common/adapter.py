@@ -96,7 +96,7 @@ def dpn_inputs(batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
 
 # ---- the policy (BRN + merge + APN, with or without the MPN/DPN) -----------------------------------
 
-POLICY_TARGETS = (T.WAYPOINTS, T.WAYPOINTS_VALID, T.BRANCH, T.SPEED_AHEAD, T.EGO_STATE, T.BRANCH_WAYPOINTS,
+POLICY_TARGETS = (T.WAYPOINTS, T.WAYPOINTS_VALID, T.BRANCH, T.SPEED_AHEAD, T.SPEED, T.EGO_STATE, T.BRANCH_WAYPOINTS,
                   T.BRANCH_WAYPOINTS_VALID)
 
 
@@ -115,12 +115,14 @@ def policy_inputs(batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
     ``waypoints`` (B, K, 2), ``valid`` (B, K) and ``speed`` (B,) targets; ``speed`` is the target speed
     (``targets.speed_ahead``: the logged speed 1 s later, NaN where absent — ``models.speed_l1`` masks it);
     ``branch_waypoints`` (B, N, K, 2) and ``branch_valid`` (B, N, K), every branch's lane-centre targets
-    (all invalid in a dataset ingested without them)."""
+    (all invalid in a dataset ingested without them); ``measured_speed`` (B,) the logged speed (an input of a
+    speed head that reads it)."""
     out = {"ego": batch[_target(T.EGO_STATE)].to(torch.float32),
            "command": batch[_target(T.BRANCH)][:, -1].to(torch.int64),
            "waypoints": batch[_target(T.WAYPOINTS)][:, -1].to(torch.float32),
            "valid": batch[_target(T.WAYPOINTS_VALID)][:, -1].to(torch.bool),
            "speed": batch[_target(T.SPEED_AHEAD)][:, -1].to(torch.float32),
+           "measured_speed": batch[_target(T.SPEED)][:, -1].to(torch.float32),
            "branch_waypoints": batch[_target(T.BRANCH_WAYPOINTS)][:, -1].to(torch.float32),
            "branch_valid": batch[_target(T.BRANCH_WAYPOINTS_VALID)][:, -1].to(torch.bool)}
     if FRONT in batch:

@@ -184,6 +184,7 @@ class Agent:
         self._frames = np.zeros((slots, t, 1, s, s), np.uint8)       # (K, T, 1, H, W) the batch, reused
         self._ego = np.zeros((slots, t, _EGO_DIM), np.float32)       # (K, T, S)
         self._command = np.zeros(slots, np.int64)                    # (K,)
+        self._speed = np.zeros(slots, np.float32)                    # (K,) m/s measured (a speed head's input)
         self._waypoint_shape = (policy.network.cfg.apn.num_waypoints, 2)
         self._preprocess = policy.preprocess
 
@@ -250,6 +251,7 @@ class Agent:
     def observe(self, slot: int, obs: AgentInput) -> None:
         """Fold one route's observation into its history and write its row of the batch."""
         self.push(slot, self.frame(obs.image), self.ego_state(slot, obs.measurement), obs.command)
+        self._speed[slot] = float(obs.measurement[F.SPEED])
 
     def push(self, slot: int, frame: np.ndarray, ego: np.ndarray, command: int) -> None:
         """Append a preprocessed frame (1, H, W) and ego state (6,) to the slot's history; fill its batch row."""
@@ -271,6 +273,7 @@ class Agent:
         else:
             idle = [i for i in range(self.k) if i not in live_set]
             self._frames[idle], self._ego[idle], self._command[idle] = 0, 0.0, 0    # fixed shape: K rows always
+            self._speed[idle] = 0.0
             rows = np.arange(self.k)
         waypoints = np.zeros((self.k, *self._waypoint_shape), np.float64)
         speed = np.zeros(self.k, np.float64) if self.policy.speed_head else None
@@ -297,11 +300,13 @@ class Agent:
         frames = self._frames if len(rows) == self.k else self._frames[rows]
         ego = self._ego if len(rows) == self.k else self._ego[rows]
         command = self._command if len(rows) == self.k else self._command[rows]
+        speed_in = self._speed if len(rows) == self.k else self._speed[rows]
         dev = self.policy.device                                                  # the network's (--device)
         with torch.inference_mode():
             images = torch.from_numpy(frames).to(dev).to(self.dtype).div_(255.0)  # (B, T, 1, H, W) in [0, 1]
             ego_t = torch.from_numpy(ego).to(dev).to(self.dtype) if self.policy.uses_ego else None
-            out = self.network(images, ego_t, torch.from_numpy(command).to(dev))
+            out = self.network(images, ego_t, torch.from_numpy(command).to(dev),
+                               torch.from_numpy(speed_in).to(dev).to(self.dtype))
             waypoints = out["waypoints"].to(torch.float32).cpu().to(torch.float64).numpy()     # (B, Kw, 2)
             speed = out.get("speed")
             speed = None if speed is None else speed.to(torch.float32).cpu().to(torch.float64).numpy()

@@ -103,7 +103,7 @@ def evaluate(cfg: EvaluateConfig, progress: Callable[[int, int], None] | None = 
     done = 0
     with torch.inference_mode():
         for b in policy_batches(policy, cfg.split, cfg.inputs, cfg.batch_size, cfg.workers, caches, dataset):
-            out = policy.network(b.given, b.ego, b.inputs["command"])
+            out = policy.network(b.given, b.ego, b.inputs["command"], b.inputs["measured_speed"])
             x = b.inputs
             openloop_add(acc, out["waypoints"], x["waypoints"], x["valid"], x["command"], out.get("speed"), x["speed"])
             done += len(b.batch["key"])

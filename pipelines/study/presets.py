@@ -30,10 +30,12 @@ class Preset:
     turn_bias: float                   # [0, 1): routes turn more (docs/synth.md)
     steer_noise: float                 # 1/s steering perturbations (recovery data)
     vehicles: int                      # traffic around the ego while logging
+    lead_start: float                  # share of episodes that start behind a slower lead 12-40 m ahead
     val_fraction: float                # share of episodes held out for validation
     # networks and training
     size: int                          # px the networks read (gray, square)
     history: int                       # MPN window (frames)
+    mpn_residual: bool                 # the MPN decodes the change from the last frame (MPNConfig.residual)
     frame_skip: int                    # logged frames between window frames
     perception_epochs: int             # MPN and DPN epochs
     perception_steps: int              # cap on their optimiser steps (0: none)
@@ -72,7 +74,8 @@ _ALL = ("brn", "mpn+brn", "dpn+brn", "mpn+dpn+brn")
 PRESETS: dict[str, Preset] = {p.name: p for p in (
     Preset("micro", "the test suite: every stage for a few seconds each, numbers meaningless",
            episodes=3, frames=30, camera_px=32, towns=1, turn_bias=0.5, steer_noise=0.0, vehicles=2,
-           val_fraction=0.34, size=32, history=2, frame_skip=1, perception_epochs=1, perception_steps=2,
+           lead_start=0.5, val_fraction=0.34, size=32, history=2, mpn_residual=True, frame_skip=1,
+           perception_epochs=1, perception_steps=2,
            policy_epochs=1, policy_steps=2, batch_size=8, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
            grid_brn="freeze",
            combos=("brn", "mpn+dpn+brn"), merges=("conv",), seeds=1, dagger_rounds=1, dagger_episodes=1,
@@ -80,7 +83,8 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
            target_speed=10.0 / 3.6, speed_head=True, ablate_windows=16),
     Preset("tiny", "make demo: the whole pipeline on 2 CPU cores in ≤ 10 minutes; a smoke test of the method",
            episodes=16, frames=200, camera_px=64, towns=2, turn_bias=0.6, steer_noise=0.3, vehicles=4,
-           val_fraction=0.2, size=64, history=3, frame_skip=2, perception_epochs=3, perception_steps=150,
+           lead_start=0.5, val_fraction=0.2, size=64, history=3, mpn_residual=True, frame_skip=2,
+           perception_epochs=3, perception_steps=150,
            policy_epochs=20, policy_steps=0, batch_size=32, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
            grid_brn="freeze",
            combos=_ALL, merges=("conv",), seeds=1, dagger_rounds=2, dagger_episodes=8, dagger_epochs=10,
@@ -88,7 +92,8 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
            speed_head=True, ablate_windows=0),
     Preset("small", "a workstation evening: 128 px, three seeds, 10 routes of 0.65 km",
            episodes=60, frames=400, camera_px=128, towns=3, turn_bias=0.6, steer_noise=0.3, vehicles=6,
-           val_fraction=0.15, size=128, history=4, frame_skip=2, perception_epochs=20, perception_steps=0,
+           lead_start=0.5, val_fraction=0.15, size=128, history=4, mpn_residual=True, frame_skip=2,
+           perception_epochs=20, perception_steps=0,
            policy_epochs=20, policy_steps=0, batch_size=64, perception_lr=1e-3, policy_lr=3e-4, narrow_brn=False,
            grid_brn="init",
            combos=_ALL, merges=("conv", "convex", "stack", "attention"), seeds=3, dagger_rounds=2,
@@ -96,7 +101,8 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
            max_frames=0, target_speed=10.0 / 3.6, speed_head=True, ablate_windows=0),
     Preset("paper", "the paper's protocol: 256 px, 100 epochs, 15 routes of 0.65 km, 20 + 20 actors (wants a GPU)",
            episodes=300, frames=1000, camera_px=256, towns=4, turn_bias=0.5, steer_noise=0.3, vehicles=6,
-           val_fraction=0.1, size=256, history=4, frame_skip=4, perception_epochs=100, perception_steps=0,
+           lead_start=0.0, val_fraction=0.1, size=256, history=3, mpn_residual=False, frame_skip=4,
+           perception_epochs=100, perception_steps=0,
            policy_epochs=100, policy_steps=0, batch_size=64, perception_lr=1e-3, policy_lr=1e-4, narrow_brn=False,
            grid_brn="init",
            combos=_ALL, merges=("conv", "convex", "stack", "attention"), seeds=3, dagger_rounds=0, dagger_episodes=0,

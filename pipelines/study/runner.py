@@ -203,7 +203,8 @@ class _Study:
         p, raw = self.p, self.root / "raw"
         s = synthesize(SynthConfig(out=raw, episodes=p.episodes, frames=p.frames, size=p.camera_px, seed=0,
                                    towns=p.towns, turn_bias=p.turn_bias, steer_noise=p.steer_noise,
-                                   vehicles=p.vehicles, workers=self.cfg.workers, overwrite=True))
+                                   vehicles=p.vehicles, lead_start=p.lead_start, workers=self.cfg.workers,
+                                   overwrite=True))
         return s.line()
 
     def ingest(self) -> str:
@@ -214,7 +215,8 @@ class _Study:
         out = self.root / "dataset"
         journal = out / ".ingest-journal.jsonl"
         s = ingest(IngestConfig(raw=self.root / "raw", out=out, workers=self.cfg.workers,
-                                val_fraction=self.p.val_fraction, resume=journal.exists(), train_only=(DAGGER_EPISODES,),
+                                val_fraction=self.p.val_fraction, resume=journal.exists(),
+                                train_only=(DAGGER_EPISODES,),
                                 overwrite=(out / "index.json").exists() and not journal.exists()))
         return s.line()
 
@@ -224,7 +226,11 @@ class _Study:
         p = self.p
         train = self.train_options(self.runs / "mpn", p.perception_epochs, p.perception_steps, p.batch_size,
                                    p.perception_lr)
-        return run_mpn(TrainMPNConfig(train=train, history=p.history, frame_skip=p.frame_skip)).line()
+        from models import MPNConfig
+        from models.encoder import EncoderConfig
+
+        model = MPNConfig(encoder=EncoderConfig(image_size=p.size), residual=p.mpn_residual)
+        return run_mpn(TrainMPNConfig(train=train, history=p.history, frame_skip=p.frame_skip, model=model)).line()
 
     def train_dpn(self) -> str:
         from datakit.store.index import load_index
@@ -255,10 +261,13 @@ class _Study:
         train = dataclasses.replace(train, resume=resume, overwrite=False)
         brn = BRNConfig(stem_channels=16, widths=(32, 64, 128, 256)) if p.narrow_brn else None
         base = TrainAPNConfig(train=train, mpn=str(self.runs / "mpn"), dpn=str(self.runs / "dpn"), brn=brn,
-                              apn=APNConfig(speed_head=True), frame_skip=p.frame_skip)
+                              apn=APNConfig(speed_head=True, speed_input=True, stop_weight=5.0),
+                              frame_skip=p.frame_skip)
         # a user's dataset (--dataset) is only read: the caches go under the study folder
         caches = str(self.root / "cache") if self.cfg.dataset else ""
-        s = run_grid(GridConfig(base=base, combos=p.combos, merges=p.merges, seeds=self.seeds(), brn=p.grid_brn,
+        # a grid before the last round only trains what drives the next round: the BRN-only policy
+        combos = p.combos if round_ == self.rounds else ("brn",)
+        s = run_grid(GridConfig(base=base, combos=combos, merges=p.merges, seeds=self.seeds(), brn=p.grid_brn,
                                 warm=str(self.grid_dir(round_ - 1)) if round_ else "", cache_root=caches))
         failed = [r["name"] for r in s.runs if r["status"] != "done"]
         return s.line() + (f"; not finished: {', '.join(failed)}" if failed else "")
@@ -281,7 +290,8 @@ class _Study:
         if "collect" not in done:
             cfg = SynthConfig(out=self.root / "raw", episodes=p.dagger_episodes, frames=p.frames, size=p.camera_px,
                               seed=0, towns=p.towns, turn_bias=p.turn_bias, vehicles=p.vehicles,
-                              workers=self.cfg.workers, overwrite=True, driver=str(self.collector(round_)),
+                              lead_start=p.lead_start, workers=self.cfg.workers, overwrite=True,
+                              driver=str(self.collector(round_)),
                               dagger_round=round_, driver_speed=p.target_speed)
             s = synthesize(cfg, driver=PolicyDriverFactory.for_config(cfg))
             frames = sum(e.frames for e in s.episodes)
@@ -297,9 +307,10 @@ class _Study:
             done.append("ingest")
             self.write()
         c = state["collected"]
-        return (f"round {round_}: {c['episodes']} episodes, the policy drove {c['policy_frames'] / max(c['frames'], 1):.0%} "
-                f"of {c['frames']} frames ({c['takeovers']} takeovers, {c['takeovers'] / max(c['driven_km'], 1e-9):.1f} "
-                f"per km); " + self.grid(round_))
+        share = c["policy_frames"] / max(c["frames"], 1)
+        per_km = c["takeovers"] / max(c["driven_km"], 1e-9)
+        return (f"round {round_}: {c['episodes']} episodes, the policy drove {share:.0%} of {c['frames']} frames "
+                f"({c['takeovers']} takeovers, {per_km:.1f} per km); " + self.grid(round_))
 
     def policy_runs(self) -> list[Path]:
         """Every planned policy run of the grid, in grid order (failed ones included: they are reported)."""
@@ -319,6 +330,7 @@ class _Study:
         return f"open-loop metrics of {done} runs"
 
     def drive(self) -> str:
+        from datakit.synth import EVAL_WEATHERS
         from pipelines.drive.run import DriveConfig, run as run_drive
 
         if self.cfg.dataset:
@@ -332,9 +344,11 @@ class _Study:
             jobs += [(run, name, p.target_speed, self.drive_dir) for run, name in rounds]
             if p.speed_head:
                 jobs += [(run, run.name, None, self.speed_dir) for run in finished]
+            weather = EVAL_WEATHERS[seed % len(EVAL_WEATHERS)].name      # each seed another held-out light
             for i, (run, name, speed, root) in enumerate(jobs):
                 run_drive(DriveConfig(run=str(run), out=str(root / f"s{seed}"), routes=p.routes,
-                                      seed=self.cfg.eval_seed + seed, route_length_m=p.route_length_m,
+                                      seed=self.cfg.eval_seed + seed, weather=weather,
+                                      route_length_m=p.route_length_m,
                                       vehicles=p.traffic, pedestrians=p.traffic, max_frames=p.max_frames,
                                       workers=self.cfg.workers, device=self.cfg.device,
                                       batch=min(p.routes, 8),

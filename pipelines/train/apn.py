@@ -77,7 +77,7 @@ class TrainAPNConfig:
     frame_skip: int = 0                # logged frames between the stacked frames; 0 → the MPN's with the MPN
     #                                    (one image window serves both in closed loop), else 1
     brn: BRNConfig | None = None       # the BRN; None → the paper's (BRNConfig(frames=brn_frames)), or the run's
-    apn: APNConfig | None = None       # the APN; None → APNConfig(speed_head=True) (speed_weight 0.1)
+    apn: APNConfig | None = None       # the APN; None → a speed head reading the measured speed, stops weighted 5×
     # resolved by the stage before the run directory is written (config.json holds them):
     model: EnsembleConfig | None = None               # the whole policy, the frozen networks' configs included
     sources: dict[str, Any] = field(default_factory=dict)   # runs, weight digests, caches and keys used
@@ -108,7 +108,7 @@ class TrainAPNConfig:
         except ValueError as e:
             raise ConfigError(f"train-apn: {e}") from e
         if self.apn is None:
-            self.apn = APNConfig(speed_head=True)
+            self.apn = APNConfig(speed_head=True, speed_input=True, stop_weight=5.0)
         if self.brn is not None and self.brn.frames != self.brn_frames:
             raise ConfigError(f"--brn-frames {self.brn_frames}: the BRN config stacks {self.brn.frames} frame(s)")
 
@@ -269,7 +269,7 @@ class APNStage(Stage):
 
     def _forward(self, model: nn.Module, inputs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         given = {k: inputs[k] for k in (IMAGES, *(f for m in self.stores for f in FIELDS[m])) if k in inputs}
-        return model(given, None, inputs["command"])
+        return model(given, None, inputs["command"], inputs["measured_speed"])
 
     def _terms(self, model: nn.Module, out: Mapping[str, torch.Tensor], inputs: Mapping[str, torch.Tensor]
                ) -> dict[str, torch.Tensor]:

@@ -221,3 +221,19 @@ def test_every_branch_is_supervised_where_it_has_a_target() -> None:
     terms = only.loss(only(alpha.detach(), command), target, valid, command=command,
                       branch_waypoints=torch.zeros(3, 4, 2, 2), branch_valid=torch.ones(3, 4, 2, dtype=torch.bool))
     assert "branches" not in terms                                     # the paper's: the commanded branch only
+
+
+def test_the_speed_head_reads_the_measured_speed_and_weights_stops() -> None:
+    """CILRS: the head knows how fast the car goes; a stop costs ``stop_weight`` times a moving frame."""
+    torch.manual_seed(0)
+    apn = APN(APNConfig(in_dim=8, hidden=8, fc_sizes=(16,), speed_head=True, speed_input=True, stop_weight=5.0))
+    alpha, command = torch.randn(4, 8), torch.tensor([0, 1, 2, 3])
+    slow, fast = apn(alpha, command, torch.zeros(4))["speed"], apn(alpha, command, torch.full((4,), 8.0))["speed"]
+    assert not torch.allclose(slow, fast)                                  # the measured speed reaches the head
+    with pytest.raises(ValueError, match="speed_input=True, so the measured speed"):
+        apn(alpha, command)
+    single = apn.forward_branch(alpha[2:3], 2, torch.full((1,), 8.0))["speed"]
+    torch.testing.assert_close(single, fast[2:3], rtol=1e-5, atol=1e-6)
+    pred, target = torch.tensor([1.0, 1.0]), torch.tensor([0.0, 2.0])      # a stop and a moving frame, |Δ| 1 each
+    assert speed_l1(pred, target, stop_weight=5.0) == pytest.approx(1.0)   # weighted mean of equal errors
+    assert speed_l1(torch.tensor([1.0, 2.0]), target, stop_weight=5.0) == pytest.approx(5 / 6)   # the stop dominates

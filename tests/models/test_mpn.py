@@ -169,3 +169,14 @@ def test_mpn_learns_to_predict_the_next_frame(moving_sequences):
     first, last = sum(history[:3]) / 3, sum(history[-3:]) / 3
     assert last < 0.5 * first, f"1 − MS-SSIM went from {first:.3f} to {last:.3f}"
     assert last < min(copy_baseline, blind_baseline), (last, copy_baseline, blind_baseline)
+
+
+def test_a_residual_mpn_starts_at_copying_the_last_frame() -> None:
+    """With ``residual`` the decoder predicts the change: before training, frame i + 1 = frame i."""
+    torch.manual_seed(0)
+    net = MPN(MPNConfig(encoder=EncoderConfig(image_size=32), residual=True)).eval()
+    frames = torch.rand(2, 3, 1, 32, 32)
+    out = net(frames, torch.zeros(2, 3, 6))
+    torch.testing.assert_close(out["recon_next"], frames.clamp(1e-3, 1 - 1e-3), rtol=0, atol=1e-6)
+    out["recon_next"].sum().backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in net.decoder.parameters())   # it can learn
