@@ -35,6 +35,9 @@ def study(
                                                          "paper (docs/study.md).")] = "tiny",
     seeds: Annotated[int | None, typer.Option("--seeds", help="Training seeds per cell (default: the "
                                                               "preset's).")] = None,
+    brn_frames: Annotated[int | None, typer.Option("--brn-frames", help="Frames the BRN stacks, up to the MPN's "
+                                                                         "window (default: the preset's; the "
+                                                                         "paper: 3).")] = None,
     dataset: Annotated[Path | None, typer.Option("--dataset", help="Start from this processed dataset instead of "
                                                                    "the synthetic town (closed loop is then "
                                                                    "skipped).")] = None,
@@ -50,8 +53,9 @@ def study(
     def make() -> Any:
         from pipelines.study import StudyConfig
 
-        return StudyConfig(out=str(out), preset=preset, seeds=seeds, dataset=str(dataset) if dataset else "",
-                           workers=workers, device=device.value, threads=threads, eval_seed=eval_seed)
+        return StudyConfig(out=str(out), preset=preset, seeds=seeds, brn_frames=brn_frames,
+                           dataset=str(dataset) if dataset else "", workers=workers, device=device.value,
+                           threads=threads, eval_seed=eval_seed)
 
     from pipelines.study import STAGES, run
 

@@ -45,6 +45,7 @@ class Preset:
     perception_lr: float               # MPN and DPN peak learning rate (authors: 1e-3)
     policy_lr: float                   # train-apn peak learning rate (authors: 1e-4 over 100 epochs)
     narrow_brn: bool                   # a narrow BRN (stem 16, widths 32..256) instead of the paper's
+    brn_frames: int                    # frames the BRN stacks, ≤ history (the paper: 3; the authors' code: 1)
     grid_brn: str                      # train | init | freeze: the BRN of the MPN/DPN runs (docs/training.md)
     combos: tuple[str, ...]            # combinations trained (the BRN alone is always one of them)
     merges: tuple[str, ...]            # merges of every combination with more than one embedding
@@ -74,20 +75,20 @@ _ALL = ("brn", "mpn+brn", "dpn+brn", "mpn+dpn+brn")
 PRESETS: dict[str, Preset] = {p.name: p for p in (
     Preset("micro", "the test suite: every stage for a few seconds each, numbers meaningless",
            episodes=3, frames=30, camera_px=32, towns=1, turn_bias=0.5, steer_noise=0.0, vehicles=2,
-           lead_start=0.5, val_fraction=0.34, size=32, history=2, mpn_residual=True, frame_skip=1,
+           lead_start=0.5, val_fraction=0.34, size=32, history=3, mpn_residual=True, frame_skip=1,
            perception_epochs=1, perception_steps=2,
            policy_epochs=1, policy_steps=2, batch_size=8, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
-           grid_brn="freeze",
+           brn_frames=1, grid_brn="freeze",
            combos=("brn", "mpn+dpn+brn"), merges=("conv",), seeds=1, dagger_rounds=1, dagger_episodes=1,
            dagger_epochs=1, routes=1, eval_seeds=1, route_length_m=120.0, traffic=2, max_frames=60,
            target_speed=10.0 / 3.6, speed_head=True, ablate_windows=16),
     Preset("tiny", "make demo: the whole pipeline on 2 CPU cores in ≤ 10 minutes; a smoke test of the method",
            episodes=16, frames=200, camera_px=64, towns=2, turn_bias=0.6, steer_noise=0.3, vehicles=4,
            lead_start=0.5, val_fraction=0.2, size=64, history=3, mpn_residual=True, frame_skip=2,
-           perception_epochs=3, perception_steps=150,
-           policy_epochs=20, policy_steps=0, batch_size=32, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
-           grid_brn="freeze",
-           combos=_ALL, merges=("conv",), seeds=1, dagger_rounds=2, dagger_episodes=8, dagger_epochs=10,
+           perception_epochs=3, perception_steps=100,
+           policy_epochs=12, policy_steps=0, batch_size=32, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
+           brn_frames=1, grid_brn="freeze",
+           combos=_ALL, merges=("conv",), seeds=1, dagger_rounds=2, dagger_episodes=8, dagger_epochs=8,
            routes=8, eval_seeds=2, route_length_m=250.0, traffic=8, max_frames=0, target_speed=10.0 / 3.6,
            speed_head=True, ablate_windows=0),
     Preset("small", "a workstation evening: 128 px, three seeds, 10 routes of 0.65 km",
@@ -95,7 +96,7 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
            lead_start=0.5, val_fraction=0.15, size=128, history=4, mpn_residual=True, frame_skip=2,
            perception_epochs=20, perception_steps=0,
            policy_epochs=20, policy_steps=0, batch_size=64, perception_lr=1e-3, policy_lr=3e-4, narrow_brn=False,
-           grid_brn="init",
+           brn_frames=1, grid_brn="init",
            combos=_ALL, merges=("conv", "convex", "stack", "attention"), seeds=3, dagger_rounds=2,
            dagger_episodes=30, dagger_epochs=10, routes=10, eval_seeds=2, route_length_m=650.0, traffic=20,
            max_frames=0, target_speed=10.0 / 3.6, speed_head=True, ablate_windows=0),
@@ -104,22 +105,26 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
            lead_start=0.0, val_fraction=0.1, size=256, history=3, mpn_residual=False, frame_skip=4,
            perception_epochs=100, perception_steps=0,
            policy_epochs=100, policy_steps=0, batch_size=64, perception_lr=1e-3, policy_lr=1e-4, narrow_brn=False,
-           grid_brn="init",
+           brn_frames=3, grid_brn="init",
            combos=_ALL, merges=("conv", "convex", "stack", "attention"), seeds=3, dagger_rounds=0, dagger_episodes=0,
-           dagger_epochs=0, routes=15, eval_seeds=1, route_length_m=650.0, traffic=20, max_frames=0,
+           dagger_epochs=0, routes=15, eval_seeds=2, route_length_m=650.0, traffic=20, max_frames=0,
            target_speed=10.0 / 3.6, speed_head=True, ablate_windows=0),
 )}
 
 
-def preset(name: str, seeds: int | None = None) -> Preset:
-    """The preset ``name``, with ``seeds`` training seeds per cell when given.
+def preset(name: str, seeds: int | None = None, brn_frames: int | None = None) -> Preset:
+    """The preset ``name``, with ``seeds`` training seeds per cell and a ``brn_frames`` frame stack when given.
 
     Raises:
-        ConfigError: an unknown preset or a seed count below 1.
+        ConfigError: an unknown preset, a seed count below 1, or a frame stack outside 1..the MPN's window.
     """
     if name not in PRESETS:
         raise ConfigError(f"--preset: expected one of {', '.join(PRESETS)}, got {name!r}")
     if seeds is not None and (not isinstance(seeds, int) or isinstance(seeds, bool) or seeds < 1):
         raise ConfigError(f"--seeds: expected a count ≥ 1, got {seeds!r}")
     p = PRESETS[name]
-    return p if seeds is None else replace(p, seeds=seeds)
+    if brn_frames is not None and (not isinstance(brn_frames, int) or isinstance(brn_frames, bool)
+                                   or not 1 <= brn_frames <= p.history):
+        raise ConfigError(f"--brn-frames: expected 1..{p.history} (the {name} preset's MPN window: one image window "
+                          f"serves both in closed loop), got {brn_frames!r}")
+    return replace(p, **{k: v for k, v in (("seeds", seeds), ("brn_frames", brn_frames)) if v is not None})

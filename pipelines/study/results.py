@@ -96,6 +96,39 @@ def _closed_loop(drive: Path | None, policy_cell: dict[str, str]) -> dict[str, A
             "folders": [str(d) for d in folders]}
 
 
+def _red_per_km(row: dict[str, Any] | None) -> float | None:
+    """Red lights run per km of a results row (what a speed head that stops at red lights lowers)."""
+    if row is None:
+        return None
+    km = (row.get("in_per_km") or {}).get("km")
+    return (row.get("counts") or {}).get("red_light", 0) / km if km else None
+
+
+def _perception(mpn: Path | None, dpn: Path | None) -> dict[str, Any]:
+    """The frozen networks against what doing nothing scores, at the checkpoint the later stages freeze (``best``,
+    as caches and policies take it; the last validation where a run has no best): the MPN's predicted next frame
+    against copying the last one (MS-SSIM), the DPN's lead and light accuracies against the majority class."""
+    from datakit.errors import RunFileError
+    from datakit.runfiles import read_record
+    from pipelines.common.rundir import SUMMARY, read_metrics
+
+    out: dict[str, Any] = {}
+    for name, run, keys in (("mpn", mpn, ("pred_msssim", "copy_msssim")),
+                            ("dpn", dpn, ("lead_acc", "lead_majority", "light_acc", "light_majority", "miou"))):
+        path = None if run is None else run / "summary.json"
+        if path is None or not path.exists():
+            continue
+        summary = read_record(path, "the run's summary", SUMMARY, RunFileError)
+        val, step = (summary["final"] or {}).get("val") or {}, (summary["final"] or {}).get("step")
+        best = (summary.get("best") or {}).get("step")
+        if best is not None and best != step and (run / "metrics.jsonl").exists():
+            rows = [r for r in read_metrics(run / "metrics.jsonl") if r.get("split") == "val" and r.get("step") == best]
+            if rows:
+                val, step = rows[-1], best
+        out[name] = {"step": step, **{k: val.get(k) for k in keys}}
+    return out
+
+
 def _best(closed: dict[str, Any] | None, cells: set[str]) -> str | None:
     """The cell with the highest mean closed-loop RC (ties: the first in table order); None without a drive."""
     rows = [r for r in (closed or {}).get("rows", []) if r["cell"] in cells and r["rc_pct"]["mean"] is not None]
@@ -122,13 +155,15 @@ def _fmt(v: Any, digits: int = 2) -> str:
 
 def _markdown(doc: dict[str, Any]) -> str:
     lines = ["# Study results", ""]
-    cl, speed = doc["closed_loop"], {r["cell"]: r for r in (doc.get("closed_loop_speed_head") or {}).get("rows", [])}
+    cl = doc["closed_loop"]
+    speed = {r["cell"]: r for r in (doc.get("closed_loop_speed_head") or {}).get("rows", [])}
     if cl:
-        lines += [f"Closed loop at the protocol's fixed {doc['target_speed_mps'] * 3.6:.0f} km/h, policies and baselines "
-                  f"(penalty table {cl['penalty_version']}; mean [95% bootstrap] over routes × evaluation seeds × "
-                  f"training seeds); the last column drives the same policies at their speed head's speed:", "",
-                  "| cell | runs | RC % | IN/km | DS % | paper RC % | paper IN/km | RC % speed head |",
-                  "|---|---|---|---|---|---|---|---|"]
+        kmh = doc["target_speed_mps"] * 3.6
+        lines += [f"Closed loop at the protocol's fixed {kmh:.0f} km/h, policies and baselines (penalty table "
+                  f"{cl['penalty_version']}; mean [95% bootstrap] over routes × evaluation seeds × training seeds); "
+                  f"the last columns drive the same policies at their speed head's speed:", "",
+                  "| cell | runs | RC % | IN/km | DS % | paper RC % | paper IN/km | RC % speed head "
+                  "| red lights/km speed head |", "|---|---|---|---|---|---|---|---|---|"]
         for r in cl["rows"]:
             if r["cell"] not in doc["cells"] and not r["baseline"]:
                 continue
@@ -137,9 +172,10 @@ def _markdown(doc: dict[str, Any]) -> str:
             sh = speed.get(r["cell"])
             lines.append(f"| {r['cell']} | {r['n']} | {_fmt(rc['mean'], 1)}{ci} | {_fmt(ipk.get('pooled'))} | "
                          f"{_fmt(ds['mean'], 1)} | {_fmt(paper.get('rc_pct'))} | {_fmt(paper.get('in_per_km'))} | "
-                         f"{_fmt(sh['rc_pct']['mean'], 1) if sh else '–'} |")
+                         f"{_fmt(sh['rc_pct']['mean'], 1) if sh else '–'} | {_fmt(_red_per_km(sh))} |")
         lines += ["", f"Best cell by closed-loop RC: {doc['best'] or '–'}.",
-                  "Paper: CARLA Town02, averages over 15 runs per model (the authors' code summarised the best 5) — a reference, not a comparable figure.", ""]
+                  "Paper: CARLA Town02, averages over 15 runs per model (the authors' code summarised the best 5) "
+                  "— a reference, not a comparable figure.", ""]
     if doc.get("dagger"):
         lines += ["On-policy rounds (DAgger: the driver is the previous round's BRN-only policy; the autopilot labels "
                   "every frame and takes over when the car leaves its lane):", "",
@@ -150,6 +186,19 @@ def _markdown(doc: dict[str, Any]) -> str:
             lines.append(f"| {r['round']} | {r['driver_name']} | {r.get('episodes', '–')} | {share} | "
                          f"{_fmt(r['takeovers_per_km'], 1)} | {_fmt(r['driver_rc_pct'], 1)} |")
         lines.append("")
+    per = doc.get("perception") or {}
+    if per:
+        mpn, dpn = per.get("mpn") or {}, per.get("dpn") or {}
+        lines += ["Perception (validation at the checkpoint the policies freeze, beside doing nothing):", "",
+                  "| network | step | metric | ours | baseline |", "|---|---|---|---|---|"]
+        if mpn:
+            lines.append(f"| MPN | {mpn.get('step', '–')} | next-frame MS-SSIM | {_fmt(mpn.get('pred_msssim'), 3)} | "
+                         f"copy the last frame {_fmt(mpn.get('copy_msssim'), 3)} |")
+        for head in ("lead", "light"):
+            if dpn.get(f"{head}_acc") is not None:
+                lines.append(f"| DPN | {dpn.get('step', '–')} | {head} accuracy | {_fmt(dpn[f'{head}_acc'], 3)} | "
+                             f"majority class {_fmt(dpn.get(f'{head}_majority'), 3)} |")
+        lines.append("")
     lines += ["Open loop (validation split, mean over seeds; m, m/s):", "",
               "| cell | seeds | " + " | ".join(_OPEN_LOOP) + " |", "|---|---|" + "---|" * len(_OPEN_LOOP)]
     for cell, v in doc["open_loop"].items():
@@ -159,7 +208,8 @@ def _markdown(doc: dict[str, Any]) -> str:
 
 
 def write_results(study: Path, policies: Path, drive: Path | None, speed_drive: Path | None = None,
-                  rounds: list[dict[str, Any]] | None = None, target_speed: float = 10.0 / 3.6) -> str:
+                  rounds: list[dict[str, Any]] | None = None, target_speed: float = 10.0 / 3.6,
+                  mpn: Path | None = None, dpn: Path | None = None) -> str:
     """Compute and write ``STUDY/results.json`` and ``results.md``; returns a one-line note.
 
     Args:
@@ -169,6 +219,7 @@ def write_results(study: Path, policies: Path, drive: Path | None, speed_drive: 
         speed_drive: the speed-head drives, or None.
         rounds: the on-policy rounds as the study recorded them.
         target_speed: m/s, the fixed speed of ``drive``.
+        mpn, dpn: the frozen networks' runs (their validation beside doing nothing), or None.
 
     Raises:
         RouteLogError: a route log under ``drive`` is malformed (no run is skipped).
@@ -185,7 +236,7 @@ def write_results(study: Path, policies: Path, drive: Path | None, speed_drive: 
            "runs": [{k: r.get(k) for k in ("name", "combo", "merge", "seed", "status", "dir")} for r in runs],
            "cells": sorted(cells), "closed_loop": closed,
            "closed_loop_speed_head": _closed_loop(speed_drive, policy_cell),
-           "best": _best(closed, cells), "dagger": _rounds(rounds or [], closed),
+           "best": _best(closed, cells), "dagger": _rounds(rounds or [], closed), "perception": _perception(mpn, dpn),
            "open_loop": _open_loop(runs, dirs), "ablation": _ablation(runs, dirs),
            "paper": [r.to_dict() for r in PAPER_RESULTS]}
     write_json_atomic(study / RESULTS_FILE, doc)

@@ -76,6 +76,7 @@ class StudyConfig:
     out: str = ""                      # the study folder
     preset: str = "tiny"               # micro | tiny | small | paper (pipelines.study.presets)
     seeds: int | None = None           # training seeds per cell (None: the preset's)
+    brn_frames: int | None = None      # frames the BRN stacks (None: the preset's; the paper: 3)
     dataset: str = ""                  # an existing dataset instead of the synthetic town ("" → synthesise)
     workers: int = 2                   # processes for synth/ingest/drive, loader workers of every stage
     device: str = "auto"               # where every network runs (training, caching, evaluation, driving)
@@ -93,7 +94,7 @@ class StudyConfig:
 
     @property
     def sizes(self) -> Preset:
-        return preset(self.preset, self.seeds)
+        return preset(self.preset, self.seeds, self.brn_frames)
 
     @property
     def root(self) -> Path:
@@ -259,10 +260,10 @@ class _Study:
         epochs = p.policy_epochs if round_ == 0 else p.dagger_epochs
         train = self.train_options(out, epochs, p.policy_steps, 2 * p.batch_size, p.policy_lr)
         train = dataclasses.replace(train, resume=resume, overwrite=False)
-        brn = BRNConfig(stem_channels=16, widths=(32, 64, 128, 256)) if p.narrow_brn else None
+        brn = BRNConfig(frames=p.brn_frames, stem_channels=16, widths=(32, 64, 128, 256)) if p.narrow_brn else None
         base = TrainAPNConfig(train=train, mpn=str(self.runs / "mpn"), dpn=str(self.runs / "dpn"), brn=brn,
                               apn=APNConfig(speed_head=True, speed_input=True, stop_weight=5.0),
-                              frame_skip=p.frame_skip)
+                              frame_skip=p.frame_skip, brn_frames=p.brn_frames)
         # a user's dataset (--dataset) is only read: the caches go under the study folder
         caches = str(self.root / "cache") if self.cfg.dataset else ""
         # a grid before the last round only trains what drives the next round: the BRN-only policy
@@ -331,31 +332,33 @@ class _Study:
 
     def drive(self) -> str:
         from datakit.synth import EVAL_WEATHERS
-        from pipelines.drive.run import DriveConfig, run as run_drive
+        from pipelines.drive.run import DriveConfig
 
         if self.cfg.dataset:
             return ("skipped: closed-loop driving needs the synthetic town the policy was trained in, or the "
                     "CARLA agent for a CARLA dataset (docs/carla.md)")
-        p, driven = self.p, 0
+        p = self.p
         finished = [run for run in self.policy_runs() if (run / "summary.json").exists()]
         rounds = [(self.collector(k), f"{self.collector(k).name}-r{k - 1}") for k in range(1, self.rounds + 1)]
+        folders: dict[str, list[DriveConfig]] = {}      # one drive folder per protocol and evaluation seed
         for seed in range(p.eval_seeds):
+            weather = EVAL_WEATHERS[seed % len(EVAL_WEATHERS)].name      # each seed another held-out light
             jobs = [(run, run.name, p.target_speed, self.drive_dir) for run in finished]
             jobs += [(run, name, p.target_speed, self.drive_dir) for run, name in rounds]
             if p.speed_head:
                 jobs += [(run, run.name, None, self.speed_dir) for run in finished]
-            weather = EVAL_WEATHERS[seed % len(EVAL_WEATHERS)].name      # each seed another held-out light
-            for i, (run, name, speed, root) in enumerate(jobs):
-                run_drive(DriveConfig(run=str(run), out=str(root / f"s{seed}"), routes=p.routes,
-                                      seed=self.cfg.eval_seed + seed, weather=weather,
-                                      route_length_m=p.route_length_m,
-                                      vehicles=p.traffic, pedestrians=p.traffic, max_frames=p.max_frames,
-                                      workers=self.cfg.workers, device=self.cfg.device,
-                                      batch=min(p.routes, 8),
-                                      record=i == 0 and seed == 0, baselines=True, name=name, target_speed=speed))
-                driven += 1
-        return (f"{driven} drives of {p.routes} routes × {p.eval_seeds} seed(s) (policies, each round's driver, "
-                f"baselines) → {self.drive_dir}")
+            for run, name, speed, root in jobs:
+                out, first = str(root / f"s{seed}"), not folders        # the first drive records its videos
+                folders.setdefault(out, []).append(DriveConfig(
+                    run=str(run), out=out, routes=p.routes, seed=self.cfg.eval_seed + seed, weather=weather,
+                    route_length_m=p.route_length_m, vehicles=p.traffic, pedestrians=p.traffic,
+                    max_frames=p.max_frames, workers=1, device=self.cfg.device, batch=min(p.routes, 8),
+                    record=first, baselines=True, name=name, target_speed=speed))
+        _drive_folders(list(folders.values()), self.cfg.workers)
+        n = sum(len(v) for v in folders.values())
+        return (f"{n} drives of {p.routes} routes in {len(folders)} folders (policies at {p.target_speed:.2f} m/s "
+                f"and at their speed heads', each round's driver, baselines; {p.eval_seeds} evaluation seed(s)) → "
+                f"{self.drive_dir}")
 
     def ablate(self) -> str:
         from pipelines.evaluate.ablation import AblateConfig, run as run_ablate
@@ -375,7 +378,7 @@ class _Study:
 
         return write_results(self.root, self.policies, self.drive_dir if self.drive_dir.exists() else None,
                              self.speed_dir if self.speed_dir.exists() else None, self.dagger_rounds(),
-                             self.p.target_speed)
+                             self.p.target_speed, self.runs / "mpn", self.runs / "dpn")
 
     def dagger_rounds(self) -> list[dict[str, Any]]:
         """Each on-policy round as study.json recorded it (what it collected, with which driver)."""
@@ -425,6 +428,29 @@ class _Study:
 
 
 @logs_summary
+def _drive_folder(configs: list[Any]) -> None:
+    """The drives of one folder, in order (a folder has one writer at a time)."""
+    from pipelines.drive.run import run as run_drive
+
+    for cfg in configs:
+        run_drive(cfg)
+
+
+def _drive_folders(folders: list[list[Any]], processes: int) -> None:
+    """Every folder's drives; folders side by side in up to ``processes`` processes (one route batch each: a
+    drive of 8 routes keeps one core busy, and the folders are independent)."""
+    if processes <= 1 or len(folders) <= 1:
+        for configs in folders:
+            _drive_folder(configs)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=min(processes, len(folders)), mp_context=mp.get_context("spawn")) as pool:
+        for done in [pool.submit(_drive_folder, configs) for configs in folders]:
+            done.result()                                  # a drive's error stops the stage, as in one process
+
+
 def run(cfg: StudyConfig, progress: Progress | None = None) -> StudySummary:
     """Run (or continue) the study in ``cfg.out``.
 

@@ -4,7 +4,8 @@ Heads: segmentation (23 CARLA tags), lead-vehicle distance class (5) and traffic
 weighted sum of the three cross-entropies (``--seg-weight`` …; optional inverse-frequency class
 weights for lead and light from ``stats.json``); absent labels (−100) are ignored. A head left out of
 ``--heads`` gets weight 0 (its layers stay in the network, untrained). Validation: the loss terms,
-per-class IoU and mIoU, pixel accuracy, lead and light accuracy and confusion matrices;
+per-class IoU and mIoU, pixel accuracy, lead and light accuracy beside the majority class's (``lead_majority``,
+``light_majority``: always answering the most common true class) and confusion matrices;
 ``samples/step-NNNNNNN.png`` shows image, true and predicted segmentation of fixed validation frames.
 """
 
@@ -222,6 +223,8 @@ class DPNStage(Stage):
                 metrics["pixel_acc"] = correct / total if total else None
             else:
                 metrics[f"{h}_acc"] = correct / total if total else None
+                # always answering the most common true class: what an accuracy must beat to mean anything
+                metrics[f"{h}_majority"] = float(cm.sum(1).max()) / total if total else None
                 metrics[f"{h}_confusion"] = cm.to(torch.int64).tolist()
         return metrics
 

@@ -39,7 +39,7 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
         raise _Killed(f"killed in the grid of round {round_}")
     monkeypatch.setattr(runner._Study, "grid", killed_grid)
     with pytest.raises(_Killed):
-        run(StudyConfig(out=str(out), preset="micro", workers=1))
+        run(StudyConfig(out=str(out), preset="micro", workers=1, brn_frames=3))
     doc = json.loads((out / "study.json").read_text())
     assert [doc["stages"][s]["status"] for s in micro[:5]] == ["done"] * 4 + ["running"]
     expert_time = (out / "raw" / "synth_s0_e0000").stat().st_mtime_ns
@@ -50,7 +50,7 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
         return real_grid(self, round_)
     monkeypatch.setattr(runner._Study, "grid", killed_round)
     with pytest.raises(_Killed):
-        run(StudyConfig(out=str(out), preset="micro", workers=1))
+        run(StudyConfig(out=str(out), preset="micro", workers=1, brn_frames=3))
     doc = json.loads((out / "study.json").read_text())
     assert doc["stages"]["dagger-1"]["status"] == "running" and doc["stages"]["dagger-1"]["steps"] == ["collect", "ingest"]
     collected = out / "raw" / "synth_s0_r1_e0000"
@@ -63,7 +63,7 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
     assert index["episodes"]["synth_s0_r1_e0000"]["split"] == "train"          # on-policy data: always train
     monkeypatch.setattr(runner._Study, "grid", real_grid)
 
-    summary = run(StudyConfig(out=str(out), preset="micro", workers=1))
+    summary = run(StudyConfig(out=str(out), preset="micro", workers=2, brn_frames=3))   # drive folders side by side
     assert summary.skipped == ["synth", "ingest", "train-mpn", "train-dpn", "grid"]        # not redone
     assert (out / "raw" / "synth_s0_e0000").stat().st_mtime_ns == expert_time
     assert collected.stat().st_mtime_ns == round_time                                   # nor the round's collection
@@ -72,6 +72,9 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
     assert json.loads((policies / "grid.json").read_text())["config"]["warm"] == str(out / "runs" / "policies")
     assert json.loads((policies / "grid.json").read_text())["runs"][1]["name"] == "mpn+dpn+brn-conv-s1337"
     assert (policies / "mpn+dpn+brn-conv-s1337" / "eval-val.json").exists()
+    for name in ("brn-s1337", "mpn+dpn+brn-conv-s1337"):      # the paper's 3-frame BRN through the whole chain
+        assert json.loads((policies / name / "config.json").read_text())["config"]["brn"]["frames"] == 3
+        assert any((out / "drive" / "s0" / name).iterdir())                      # and drove
     assert (policies / "mpn+dpn+brn-conv-s1337" / "ablation-val.json").exists()
     results = json.loads((out / "results.json").read_text())
     cells = [r["cell"] for r in results["closed_loop"]["rows"]]
@@ -86,6 +89,10 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
     assert results["best"] in ("brn", "mpn+dpn+brn · conv")
     markdown = (out / "results.md").read_text()
     assert "On-policy rounds" in markdown and "RC % speed head" in markdown
+    mpn_summary = json.loads((out / "runs" / "mpn" / "summary.json").read_text())   # the checkpoint frozen later
+    assert results["perception"]["mpn"]["step"] == (mpn_summary["best"] or mpn_summary["final"])["step"]
+    assert {"lead_acc", "lead_majority", "light_acc", "light_majority"} <= set(results["perception"]["dpn"])
+    assert "copy the last frame" in markdown and "majority class" in markdown
     report = (out / "report.html").read_text()
     for section in ("dataset", "training", "grid", "closed-loop", "ablation", "provenance"):
         assert f'id="{section}"' in report
@@ -93,10 +100,12 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
     assert "<details open><summary>runs/mpn (train-mpn)</summary>" in report          # curves shown open
     assert report.count('<video controls') >= 1 and 'src="data:video/mp4;base64,' in report   # the recorded policy
 
-    again = run(StudyConfig(out=str(out), preset="micro", workers=1))             # finished: nothing to do
+    again = run(StudyConfig(out=str(out), preset="micro", workers=1, brn_frames=3))             # finished: nothing to do
     assert again.skipped == list(micro)
     with pytest.raises(ConfigError, match="holds a study with other options \\(preset, sizes\\)"):
-        run(StudyConfig(out=str(out), preset="tiny"))
+        run(StudyConfig(out=str(out), preset="tiny", brn_frames=3))
+    with pytest.raises(ConfigError, match="--brn-frames: expected 1..3"):
+        StudyConfig(out=str(out), preset="micro", brn_frames=4)
 
 
 def test_study_from_an_existing_dataset_skips_driving(tiny_dataset: Path, tmp_path: Path) -> None:

@@ -130,6 +130,7 @@ def test_dpn_overfits_a_few_batches_and_reports_its_metrics(tiny_dataset: Path, 
     assert summary.final["step"] == 30 and len(val["iou"]) == 23 and 0 <= val["miou"] <= 1
     assert len(val["lead_confusion"]) == 5 and len(val["light_confusion"]) == 2
     assert 0 <= val["lead_acc"] <= 1 and 0 <= val["light_acc"] <= 1
+    assert 0 < val["lead_majority"] <= 1 and 0 < val["light_majority"] <= 1             # the bar to beat
     assert RunDir(out).sample_png(30).exists()
 
 
