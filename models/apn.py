@@ -36,6 +36,9 @@ class APNConfig:
     speed_input: bool = False  # the speed head also reads the measured speed (CILRS): it knows how fast the car goes
     stop_weight: float = 1.0   # weight of the speed L1 on frames whose target is a stop (< STOP_MPS): a head that
     #                            sees few of them learns to keep driving
+    step_prior_m: float = 5.0  # each GRU step predicts Δw_i − (step_prior_m, 0): the network starts at "straight
+    #                            ahead at the waypoints' spacing" instead of at the origin (0: the raw offset)
+    speed_unit_mps: float = SPEED_SCALE_MPS  # the speed head's output is in this unit (its input's: measured / 10)
 
     def __post_init__(self) -> None:
         for name in ("in_dim", "hidden", "num_branches", "num_waypoints"):
@@ -45,6 +48,9 @@ class APNConfig:
             check_positive_int("APNConfig", "fc_sizes", width)
         check_non_negative("APNConfig", "speed_weight", self.speed_weight)
         check_non_negative("APNConfig", "stop_weight", self.stop_weight)
+        check_non_negative("APNConfig", "step_prior_m", self.step_prior_m)
+        if not self.speed_unit_mps > 0:
+            raise ValueError(f"APNConfig: speed_unit_mps must be > 0, got {self.speed_unit_mps!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict for config.json."""
@@ -189,8 +195,21 @@ class APN(nn.Module):
         self.fc = nn.ModuleList(_BranchLinear(n, a, b) for a, b in zip(widths[:-1], widths[1:]))
         self.to_h0 = _BranchLinear(n, widths[-1], cfg.hidden)
         self.gru = _BranchGRUCell(n, 2, cfg.hidden)  # input: the previous waypoint (x, y)
-        self.to_delta = _BranchLinear(n, cfg.hidden, 2)  # output: Δw_i (x, y), m
+        self.to_delta = _BranchLinear(n, cfg.hidden, 2)  # output: Δw_i − prior (x, y), m
         self.to_speed = _BranchLinear(n, widths[-1] + int(cfg.speed_input), 1) if cfg.speed_head else None
+        self.register_buffer("prior", torch.tensor([cfg.step_prior_m, 0.0]), persistent=False)  # (2,)
+
+    def _delta(self, h: torch.Tensor, branch: int | None = None) -> torch.Tensor:
+        """Δw_i of the GRU state h: (N, B, H) → (N, B, 2), or one branch's (B, H) → (B, 2)."""
+        out = self.to_delta(h) if branch is None else self.to_delta.select(branch, h)
+        return out + self.prior.to(out.dtype)
+
+    def _speed(self, x: torch.Tensor, speed: torch.Tensor | None, branch: int | None = None) -> torch.Tensor:
+        """Target speed (m/s) of the branch features: (N, B, F) → (N, B, 1), or one branch's (B, F) → (B, 1)."""
+        assert self.to_speed is not None
+        f = self._speed_features(x, speed)
+        out = self.to_speed(f) if branch is None else self.to_speed.select(branch, f)
+        return out * self.cfg.speed_unit_mps
 
     def _check(self, alpha: torch.Tensor, command: torch.Tensor) -> None:
         if alpha.ndim != 2 or alpha.shape[1] != self.cfg.in_dim:
@@ -239,7 +258,7 @@ class APN(nn.Module):
         steps = []
         for _ in range(self.cfg.num_waypoints):  # K steps of the GRU, not a loop over samples
             h = self.gru(w, h)  # (N, B, H)
-            delta = self.to_delta(h)  # (N, B, 2)
+            delta = self._delta(h)  # (N, B, 2)
             w = w + delta
             steps.append(delta)
         all_deltas = torch.stack(steps, dim=2)  # (N, B, K, 2)
@@ -248,7 +267,7 @@ class APN(nn.Module):
         out = {"waypoints": deltas.cumsum(dim=1), "deltas": deltas,  # (B, K, 2) each
                "branch_waypoints": all_deltas.cumsum(dim=2).transpose(0, 1)}  # (N, B, K, 2) -> (B, N, K, 2)
         if self.to_speed is not None:
-            out["speed"] = self.to_speed(self._speed_features(x, speed))[command, rows, 0]  # (N, B, 1) -> (B,)
+            out["speed"] = self._speed(x, speed)[command, rows, 0]  # (N, B, 1) -> (B,)
         return out
 
     def forward_branch(self, alpha: torch.Tensor, branch: int,
@@ -273,13 +292,13 @@ class APN(nn.Module):
         steps = []
         for _ in range(self.cfg.num_waypoints):
             h = self.gru.select(branch, w, h)  # (B, H)
-            delta = self.to_delta.select(branch, h)  # (B, 2)
+            delta = self._delta(h, branch)  # (B, 2)
             w = w + delta
             steps.append(delta)
         stacked = torch.stack(steps, dim=1)  # (B, K, 2)
         out = {"waypoints": stacked.cumsum(dim=1), "deltas": stacked}
         if self.to_speed is not None:
-            out["speed"] = self.to_speed.select(branch, self._speed_features(x, speed))[:, 0]  # (B,)
+            out["speed"] = self._speed(x, speed, branch)[:, 0]  # (B,)
         return out
 
     def loss(

@@ -76,7 +76,7 @@ class SynthConfig:
     vehicles: int = 6                 # other vehicles alive around the ego (ahead, oncoming, crossing); more
                                       # traffic, more stopped frames (docs/synth.md, "Training data")
     pedestrians: int = 80             # pedestrians on the town's sidewalks
-    lead_start: float = 0.0           # [0, 1]: share of episodes that start behind a slower vehicle 12-40 m ahead
+    lead_start: float = 0.0           # [0, 1]: share of episodes that start behind a slower vehicle 6-30 m ahead
     #                                   in the ego's lane (lead-distance labels: 20 s episodes rarely catch up
     #                                   with a lead placed out of view)
     overwrite: bool = False           # replace episode folders that already exist
@@ -191,9 +191,10 @@ def make_episode(cfg: SynthConfig, index: int) -> tuple[World, Autopilot, Render
     lead_rng = np.random.default_rng([cfg.seed, index, 2, cfg.dagger_round])   # its own stream: the rest stays put
     npcs = None
     if cfg.vehicles and lead_rng.random() < cfg.lead_start:
-        gap = float(lead_rng.uniform(12.0, 40.0))
+        gap = float(lead_rng.uniform(6.0, 30.0))
+        tone = lead_rng.integers(30, 230, 3)           # a body colour drawn as the traffic's (not one dark red)
         npcs = [NPC(s=start_s + gap, cruise=float(lead_rng.uniform(3.0, 0.8 * pilot_cfg.cruise_speed)),
-                    speed=min(start_speed, 5.0))]
+                    speed=min(start_speed, 5.0), color=(int(tone[0]), int(tone[1]), int(tone[2])))]
     world = World(town, route, world_cfg, rng, npcs=npcs, start_s=start_s, start_speed=start_speed)
     cameras = default_cameras(cfg.size)
     renderer = Renderer(town, cameras, weather)

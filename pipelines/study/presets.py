@@ -30,7 +30,7 @@ class Preset:
     turn_bias: float                   # [0, 1): routes turn more (docs/synth.md)
     steer_noise: float                 # 1/s steering perturbations (recovery data)
     vehicles: int                      # traffic around the ego while logging
-    lead_start: float                  # share of episodes that start behind a slower lead 12-40 m ahead
+    lead_start: float                  # share of episodes that start behind a slower lead 6-30 m ahead
     val_fraction: float                # share of episodes held out for validation
     # networks and training
     size: int                          # px the networks read (gray, square)

@@ -111,9 +111,22 @@ def test_apn_overfits_one_batch() -> None:
         first = first if first is not None else losses["waypoint"].item()
     with torch.no_grad():
         out = apn(alpha, command)
-    assert first > 2.0
+    assert first > 1.0                       # the prior starts it straight ahead; the bends are left to learn
     assert float(waypoint_l1(out["waypoints"], target)) < 0.1  # m
     assert float((out["speed"] - speed).abs().mean()) < 0.2  # m/s
+
+
+def test_apn_starts_straight_ahead_at_the_waypoint_spacing() -> None:
+    torch.manual_seed(0)
+    alpha, command = torch.randn(64, D), torch.arange(64) % 4
+    with torch.no_grad():
+        prior = APN(APNConfig(in_dim=D, speed_head=True))(alpha, command)
+        raw = APN(APNConfig(in_dim=D, step_prior_m=0.0))(alpha, command)
+    ahead = torch.tensor([[5.0, 0.0], [10.0, 0.0]])
+    assert float((prior["waypoints"] - ahead).abs().mean()) < 1.0 < float((raw["waypoints"] - ahead).abs().mean())
+    assert torch.allclose(prior["deltas"].mean(dim=(0, 1)), torch.tensor([5.0, 0.0]), atol=1.0)
+    with pytest.raises(ValueError, match="speed_unit_mps must be > 0"):
+        APNConfig(speed_unit_mps=0.0)
 
 
 def test_waypoint_l1_ignores_invalid_targets_even_if_nan() -> None:
