@@ -171,8 +171,9 @@ class NativeReader:
                 problem = f"{episode}/{EPISODE_FILE}: missing (every episode folder needs one)"
                 folders, others = self.folder_counts(root)
                 if is_native_majority(folders, others) and (folder / MEASUREMENTS_DIR).is_dir():
-                    # the other folders outvote this one (how auto-detection chose native, detect.py)
-                    problem = (f"{episode}: looks like transfuser among {others} native episode(s) "
+                    # the other folders outvote this one (how auto-detection chose native, detect.py); no count in
+                    # the message: an episode's record depends on its own input only (an append equals a one-shot)
+                    problem = (f"{episode}: looks like transfuser among native episodes "
                                f"(measurements/ but no {EPISODE_FILE}); {EPISODE_FILE}: missing, every native "
                                f"episode folder needs one")
             problems.append(problem)

@@ -16,11 +16,14 @@ from datakit.ingest.targets import TargetsConfig
 from datakit.ingest.validation import ValidationConfig
 from datakit.limits import Limits
 
-__all__ = ["IngestConfig", "parse_bytes"]
+__all__ = ["IngestConfig", "parse_bytes", "parse_part", "ENGINES"]
 
 # Options that change how a run goes, not what it writes: left out of index.json's config.
 _RUNTIME_FIELDS = ("workers", "prefetch", "fsync", "strict", "resume", "overwrite")
-_ACTION_FIELDS = ("resume", "overwrite")             # not even recorded in config.json
+# not even recorded in config.json: what the run does, not how its output is made (docs/scale-out.md)
+_ACTION_FIELDS = ("resume", "overwrite", "plan", "part", "merge", "append", "allow_mixed_platforms", "engine",
+                  "parts")
+ENGINES: tuple[str, ...] = ("local", "ray")
 
 
 @dataclass
@@ -45,6 +48,14 @@ class IngestConfig:
     resume: bool = False                 # continue an interrupted run in `out`
     overwrite: bool = False              # replace an existing dataset in `out`
     fsync: bool = True                   # fsync each shard before renaming it (crash safety)
+    # partitioned ingest and appends (docs/scale-out.md): at most one of plan/part/merge/append/engine ray
+    plan: int = 0                        # > 0: only write OUT/.parts/plan.json for this many parts
+    part: tuple[int, int] | None = None  # (i, N): run part i of the plan's N (a pure, idempotent job)
+    merge: bool = False                  # merge the plan's committed parts into OUT (RAW is the plan's)
+    append: bool = False                 # add RAW's episodes that OUT lacks to the dataset in OUT
+    allow_mixed_platforms: bool = False  # merge parts whose platform fingerprints differ
+    engine: str = "local"                # "ray": plan, run the parts as Ray tasks, merge
+    parts: int = 0                       # parts of --engine ray (0: 4 per CPU of the cluster)
     validation: ValidationConfig = field(default_factory=ValidationConfig)
     targets: TargetsConfig = field(default_factory=TargetsConfig)
     # options of the raw reader by format, e.g. {"collector": {"rotate_images": 90}} (docs/formats.md)
@@ -83,6 +94,28 @@ class IngestConfig:
             raise ConfigError("holdout needs split_by (town or weather) to say which field it names")
         if self.resume and self.overwrite:
             raise ConfigError("resume and overwrite exclude each other: continue a run, or replace it")
+        check_options(self, plan=Int(0, 1_000_000), parts=Int(0, 1_000_000), merge=Flag(), append=Flag(),
+                      allow_mixed_platforms=Flag())
+        if self.engine not in ENGINES:
+            raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if isinstance(self.part, str):
+            self.part = parse_part(self.part)
+        if self.part is not None:
+            i, n = self.part
+            if not (isinstance(i, int) and isinstance(n, int) and 0 <= i < n):
+                raise ConfigError(f"part must be i/N with 0 <= i < N, got {i}/{n}")
+            self.part = (i, n)
+        modes = [name for name, on in (("plan", self.plan > 0), ("part", self.part is not None),
+                                       ("merge", self.merge), ("append", self.append),
+                                       ("engine ray", self.engine == "ray")) if on]
+        if len(modes) > 1:
+            raise ConfigError(f"{' and '.join(modes)} exclude each other: plan, run a part, merge, append or "
+                              f"run on Ray, one at a time")
+        if self.parts and self.engine != "ray":
+            raise ConfigError("parts is the number of parts of --engine ray; with the local engine use --plan N")
+        if self.overwrite and (self.part is not None or self.append):
+            raise ConfigError(f"overwrite does not go with {'part' if self.part is not None else 'append'}: "
+                              f"a part never replaces a dataset, an append adds to one")
 
     def to_dict(self, runtime: bool = True) -> dict[str, Any]:
         """The resolved config as JSON-ready data; ``runtime=False`` keeps only what shapes the output."""
@@ -102,6 +135,18 @@ class IngestConfig:
                 value = value.to_dict()
             d[f.name] = value
         return json.loads(json.dumps(d))   # tuples → lists, exactly as it reads back
+
+
+def parse_part(text: str) -> tuple[int, int]:
+    """``"3/8"`` → ``(3, 8)`` (``--part i/N``; SLURM's ``$SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT``).
+
+    Raises:
+        ConfigError: not two integers with ``0 <= i < N``.
+    """
+    i, sep, n = str(text).strip().partition("/")
+    if not (sep and i.strip().isdigit() and n.strip().isdigit() and int(i) < int(n)):
+        raise ConfigError(f"part must be i/N with 0 <= i < N (e.g. 0/8), got {text!r}")
+    return int(i), int(n)
 
 
 _UNITS = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}

@@ -6,10 +6,12 @@ inputs, so re-ingesting (or resuming) assigns every episode to the same split.
 
 from __future__ import annotations
 
+import fnmatch
 import hashlib
 from typing import Any, Iterable, Mapping, Sequence
 
-__all__ = ["TRAIN", "VAL", "SPLITS", "SPLIT_FIELDS", "episode_hash", "split_by_fraction", "split_by_field"]
+__all__ = ["TRAIN", "VAL", "SPLITS", "SPLIT_FIELDS", "episode_hash", "split_by_fraction", "split_by_field",
+           "assign_splits"]
 
 TRAIN = "train"
 VAL = "val"
@@ -52,3 +54,18 @@ def split_by_fraction(episodes: Iterable[str], fraction: float, seed: int) -> di
 def split_by_field(meta: Mapping[str, Any], field: str, holdout: Sequence[str]) -> str:
     """``"val"`` when the episode's ``field`` (e.g. town) is one of the held-out values, else ``"train"``."""
     return VAL if str(meta.get(field)) in holdout else TRAIN
+
+
+def assign_splits(order: Sequence[str], fraction: float, seed: int, train_only: Sequence[str],
+                  by_field: bool) -> dict[str, str | None]:
+    """The split of every episode that the episode ids decide: pinned ones (``train_only`` glob patterns) to
+    train, the others by :func:`split_by_fraction` over every unpinned id; None for each one left to
+    :func:`split_by_field` (``by_field``: its metadata decides, when it is read).
+
+    The same function decides a one-shot ingest, a plan of parts and an append, so the three agree.
+    """
+    pinned = {e for e in order if any(fnmatch.fnmatchcase(e, p) for p in train_only)}
+    out: dict[str, str | None] = ({e: None for e in order} if by_field else
+                                  dict(split_by_fraction([e for e in order if e not in pinned], fraction, seed)))
+    out.update({e: TRAIN for e in pinned})
+    return {e: out[e] for e in order}

@@ -9,6 +9,7 @@ Layout (``docs/dataset-format.md``)::
       frames.parquet                        one row per ingested frame
       stats.json                            per-field mean/std/min/max, class histograms
       quarantine.jsonl                      one JSON line per quarantined frame or episode
+      episodes.jsonl                        per episode: split, samples, content digest, statistics state
       config.json                           the resolved IngestConfig
 
 ``index.json`` is written last, so its presence marks a complete dataset.
@@ -38,6 +39,7 @@ __all__ = [
     "STATS_FILE",
     "QUARANTINE_FILE",
     "CONFIG_FILE",
+    "EPISODES_FILE",
     "JOURNAL_FILE",
     "DatasetPaths",
     "EpisodeEntry",
@@ -53,6 +55,7 @@ FRAMES_FILE = "frames.parquet"
 STATS_FILE = "stats.json"
 QUARANTINE_FILE = "quarantine.jsonl"
 CONFIG_FILE = "config.json"
+EPISODES_FILE = "episodes.jsonl"         # per-episode records an append continues from (datakit.ingest.records)
 JOURNAL_FILE = ".ingest-journal.jsonl"   # progress of an unfinished ingest run; removed at the end
 # How much a dataset's own JSON files (index.json, sidecars, stats.json) may hold: large enough for
 # millions of frames, small enough that a damaged file cannot exhaust memory.
@@ -94,6 +97,10 @@ class DatasetPaths:
         return self.root / CONFIG_FILE
 
     @property
+    def episodes(self) -> Path:
+        return self.root / EPISODES_FILE
+
+    @property
     def journal(self) -> Path:
         return self.root / JOURNAL_FILE
 
@@ -104,7 +111,7 @@ class DatasetPaths:
     @property
     def fixed(self) -> tuple[Path, ...]:
         """The dataset's files of fixed name (everything but the shards)."""
-        return (self.index, self.frames, self.stats, self.quarantine, self.config, self.journal)
+        return (self.index, self.frames, self.stats, self.quarantine, self.episodes, self.config, self.journal)
 
     def present(self) -> list[Path]:
         """What is at the places an ingest run writes: its fixed files (and their temporaries), and

@@ -127,7 +127,7 @@ def test_one_native_folder_without_episode_json_is_an_outlier_not_a_refusal(tmp_
     assert (summary.frames_ingested, summary.frames_quarantined, summary.episodes_quarantined) == (27, 3, 1)
     (rec,) = [json.loads(x) for x in (out / "quarantine.jsonl").read_text().splitlines()]
     assert rec["episode"] == "ep_0004" and rec["frame"] is None and rec["frames"] == 3
-    assert rec["reason"].startswith("ep_0004: looks like transfuser among 9 native episode(s) "
+    assert rec["reason"].startswith("ep_0004: looks like transfuser among native episodes "
                                     "(measurements/ but no episode.json); episode.json: missing")
 
 

@@ -549,7 +549,7 @@ def test_disk_full_is_one_error_naming_the_output_and_resume(raw: Path, tmp_path
               "parquet": (frames_module, "write_frames")}[where]
     monkeypatch.setattr(*target, full)
     if where == "parquet":
-        import datakit.ingest.run as run_module
+        import datakit.ingest.writer as run_module
         monkeypatch.setattr(run_module, "write_frames", full)
     out = tmp_path / "ds"
     with pytest.raises(OutputNotWritableError, match=rf"{out}: writing the dataset failed \(No space left on device\); "
