@@ -27,7 +27,6 @@ __all__ = ["app"]
 
 app = typer.Typer(add_completion=False)
 
-IngestOut = out_option("Dataset directory to write.")
 EpisodeWorkers = workers_option("Processes over episodes.", low=1)
 VerifyWorkers = workers_option("Processes checking shards.", low=1)
 ShowOut = out_option("Output image (.png).")
@@ -44,14 +43,28 @@ class SplitField(str, Enum):
 
 
 class WaypointMode(str, Enum):
+    route = "route"
     distance = "distance"
     time = "time"
 
 
+# Options that shape the dataset: a part and the merge take them from the plan (--plan fixes them)
+_SHAPING = ("fmt", "rotate_images", "jump_m", "command_convention", "xy_frame", "frame_dt", "camera_preset", "camera",
+            "shard_samples", "shard_bytes", "val_fraction", "split_seed", "split_by", "holdout", "waypoints",
+            "train_only")
+
+
+class Engine(str, Enum):
+    local = "local"
+    ray = "ray"
+
+
 @app.command("ingest")
 def ingest(
-    raw: Annotated[Path, typer.Argument(help="Raw-log root: a folder of episode folders (or one).")],
-    out: IngestOut,
+    ctx: typer.Context,
+    raw: Annotated[Path, typer.Argument(help="Raw-log root: a folder of episode folders (or one); with --merge, "
+                                             "the dataset.")],
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Dataset directory to write.")] = None,
     fmt: FormatOpt = "auto",
     rotate_images: RotateOpt = None,
     jump_m: JumpOpt = None,
@@ -67,28 +80,73 @@ def ingest(
     split_seed: Annotated[int, typer.Option(help="Seed of the fraction split.")] = 0,
     split_by: Annotated[SplitField | None, typer.Option(help="Hold out episodes by this episode.json field.")] = None,
     holdout: Annotated[str, typer.Option(help="Comma-separated values of --split-by that go to val.")] = "",
-    waypoints: Annotated[WaypointMode, typer.Option(help="Waypoint horizons: arc length (m) or time (s).")]
-    = WaypointMode.distance,
+    train_only: Annotated[list[str] | None, typer.Option(
+        help="Glob of episode ids that always go to train, outside the fraction split (repeatable).")] = None,
+    waypoints: Annotated[WaypointMode, typer.Option(
+        help="Waypoint targets: the route's lane centre (m, the default), the driven path by arc length (m) or "
+             "time (s).")] = WaypointMode.route,
     strict: Annotated[bool, typer.Option("--strict", help="Fail (exit 1) if anything is quarantined.")] = False,
     resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run in --out.")] = False,
     overwrite: OverwriteOpt = False,
+    plan: Annotated[int, typer.Option(help="Only plan N parts (OUT/.parts/plan.json); then --part, --merge.",
+                                      min=0)] = 0,
+    part: Annotated[str | None, typer.Option(help="Run part i of the plan's N: i/N (e.g. "
+                                                  "$SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT).")] = None,
+    merge: Annotated[bool, typer.Option("--merge", help="Merge the plan's committed parts (RAW is the dataset).")]
+    = False,
+    append: Annotated[bool, typer.Option("--append", help="Add the episodes of RAW that the dataset in --out "
+                                                          "lacks.")] = False,
+    allow_mixed_platforms: Annotated[bool, typer.Option("--allow-mixed-platforms",
+                                                        help="Merge parts made on different platforms.")] = False,
+    engine: Annotated[Engine, typer.Option(help="local, or ray: plan, run the parts as Ray tasks, merge.")]
+    = Engine.local,
+    parts: Annotated[int, typer.Option(help="Parts of --engine ray (0: 4 per CPU of the cluster).", min=0)] = 0,
     progress: ProgressOpt = True,
 ) -> None:
     """Validate raw logs, quarantine bad frames, derive targets and write WebDataset shards + index."""
     from datakit.ingest import IngestConfig, ingest as run_ingest, parse_bytes
     from datakit.ingest.targets import TargetsConfig
 
-    cfg = run_command(lambda: IngestConfig(
-        raw=raw, out=out, format=fmt, workers=workers, shard_samples=shard_samples,
-        shard_bytes=parse_bytes(shard_bytes), val_fraction=val_fraction, split_seed=split_seed,
-        split_by=split_by.value if split_by else None, holdout=holdout, strict=strict, resume=resume,
-        overwrite=overwrite, targets=TargetsConfig(mode=waypoints.value),
-        reader_options=reader_options(rotate_images, jump_m, command_convention, xy_frame, frame_dt, camera_preset,
-                                      camera)))
+    dataset = out if out is not None else raw if merge else None
+    if dataset is None:
+        typer.echo("error: --out DATASET is required (the dataset directory to write)", err=True)
+        raise typer.Exit(code=2)
+    runtime = dict(workers=workers, strict=strict, resume=resume, overwrite=overwrite, merge=merge,
+                   allow_mixed_platforms=allow_mixed_platforms)
+    if part is not None or merge:
+        cfg = run_command(_from_plan, ctx, dataset, None if merge else raw, part, runtime)
+    else:
+        cfg = run_command(lambda: IngestConfig(
+            raw=raw, out=dataset, format=fmt, shard_samples=shard_samples, shard_bytes=parse_bytes(shard_bytes),
+            val_fraction=val_fraction, split_seed=split_seed, split_by=split_by.value if split_by else None,
+            holdout=holdout, train_only=tuple(train_only or ()), targets=TargetsConfig(mode=waypoints.value),
+            plan=plan, append=append, engine=engine.value, parts=parts,
+            reader_options=reader_options(rotate_images, jump_m, command_convention, xy_frame, frame_dt,
+                                          camera_preset, camera), **runtime))
     with ProgressBar("ingest", "episodes", rate_of="frames", enabled=progress, frames=0) as bar:
         summary = run_command(run_ingest, cfg, progress=lambda frames, done, total: bar.update(done, total,
                                                                                            frames=frames))
     typer.echo(summary.line())               # its warnings were logged (datakit.logs): `warning: …` on stderr
+
+
+def _from_plan(ctx: typer.Context, dataset: Path, raw: Path | None, part: str | None,
+               runtime: dict[str, object]) -> object:
+    """The config of a part or the merge: the plan's options (an option that shapes the output, given here too,
+    is refused: it would not be the plan's)."""
+    from datakit.errors import ConfigError
+    from datakit.ingest.config import parse_part
+    from datakit.ingest.partition import config_from_plan
+    from datakit.ingest.plan import load_plan
+
+    given = [p.opts[0] for p in ctx.command.params if p.name in _SHAPING
+             and getattr(ctx.get_parameter_source(p.name), "name", "") in ("COMMANDLINE", "ENVIRONMENT")]
+    if given:
+        raise ConfigError(f"{', '.join(given)}: a part and the merge take the plan's options "
+                          f"({dataset}/.parts/plan.json); give them to --plan")
+    doc = load_plan(dataset)
+    extra = {"raw": raw} if raw is not None else {}
+    return config_from_plan(doc, dataset, **runtime, **extra,
+                            **({"part": parse_part(part)} if part is not None else {}))
 
 
 # ---- verify / stats / show -----------------------------------------------------------------

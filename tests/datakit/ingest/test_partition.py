@@ -353,3 +353,32 @@ def test_a_part_changes_nothing_outside_parts(raw: Path, tmp_path: Path) -> None
     ingest(_cfg(raw, out, part=(1, 2)))
     assert sorted(p.name for p in out.iterdir() if p.name != ".datakit.lock") == [".parts", "shards"]
     shutil.rmtree(parts_dir(out))
+
+
+# ---- the command ------------------------------------------------------------------------------------------
+
+def test_cli_plan_parts_merge_and_append(raw: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "ds"
+    shaping = ["--shard-samples", "4", "--shard-bytes", str(3 * 8 * 1024), "--val-fraction", "0.3",
+               "--train-only", PINNED[0], "--no-progress"]
+    r = runner.invoke(app, ["ingest", str(raw), "--out", str(out), "--plan", "2", *shaping])
+    assert r.exit_code == 0 and "planned 8 episodes in 2 part(s)" in r.output, r.output
+    r = runner.invoke(app, ["ingest", str(raw), "--out", str(out), "--part", "0/2", "--shard-samples", "9"])
+    assert r.exit_code == 1 and "--shard-samples: a part and the merge take the plan's options" in r.output, r.output
+    for i in range(2):
+        r = runner.invoke(app, ["ingest", str(raw), "--out", str(out), "--part", f"{i}/2", "--no-progress"])
+        assert r.exit_code == 0 and f"committed part {i}/2" in r.output, r.output
+    r = runner.invoke(app, ["ingest", "--merge", str(out), "--no-progress"])
+    assert r.exit_code == 0 and "ingested" in r.output, r.output
+    one = tmp_path / "one"
+    assert runner.invoke(app, ["ingest", str(raw), "--out", str(one), *shaping]).exit_code == 0
+    assert _files(out) == _files(one)
+    r = runner.invoke(app, ["ingest", str(raw), "--out", str(out), "--append", *shaping])
+    assert r.exit_code == 0 and "ingested" in r.output, r.output
+    r = runner.invoke(app, ["ingest", str(raw), "--part", "0/2"])
+    assert r.exit_code == 2 and "--out DATASET is required" in r.output
