@@ -12,8 +12,9 @@ commands a user would type, with the preset's sizes)::
                                              the MPN/DPN caches computed once first (datakit train-apn --grid)
     dagger-K   STUDY/raw/…_rK_…, dataset,    on-policy round K (DAgger): the last grid's BRN-only policy of the
                STUDY/runs/policies-rK/       first seed drives the training towns (datakit synth --driver), the
-                                             autopilot labels and takes over; re-ingest (the caches update only
-                                             the shards that changed); the grid again, its BRN warm-started
+                                             autopilot labels and takes over; appended to the dataset (ingest
+                                             --append: its full shards untouched, the caches recompute only the
+                                             shards that changed); the grid again, its BRN warm-started
     evaluate   RUN/eval-val.json             open-loop metrics of every policy run (of the last grid)
     drive      STUDY/drive/s<seed>/          closed loop of every policy run and the baselines on the held-out
                                              town's routes at the protocol's fixed speed, each round's driver too;
@@ -292,8 +293,11 @@ class _Study:
                                   "collector": str(self.collector(round_).relative_to(self.root))}
             done.append("collect")
             self.write()
-        if "ingest" not in done:
-            self.ingest()
+        if "ingest" not in done:   # appended: the expert shards stay as they are, the caches recompute only the rest
+            from datakit.ingest import IngestConfig, ingest
+
+            ingest(IngestConfig(raw=self.root / "raw", out=self.root / "dataset", workers=self.cfg.workers,
+                                val_fraction=self.p.val_fraction, train_only=(DAGGER_EPISODES,), append=True))
             done.append("ingest")
             self.write()
         c = state["collected"]

@@ -105,6 +105,21 @@ def test_a_rerun_computes_only_new_or_changed_shards(policy_sources, tmp_path: P
     assert read_manifest(Path(more.cache_dir))["rows"] == 48
 
 
+def test_after_an_append_only_the_extended_and_new_shards_are_computed(policy_sources, tmp_path: Path) -> None:
+    ds = _small_dataset(tmp_path, seed=5, episodes=2)                # 32 frames: shards of 10, 10, 10, 2
+    cfg = CacheConfig(dataset=str(ds), model="dpn", checkpoint=str(policy_sources.dpn), fsync=False, loader_workers=0)
+    first = run(cfg)
+    full = {p: os.stat(ds / "shards" / p).st_ino for p in ("train-000000.tar", "train-000001.tar", "train-000002.tar")}
+    kept = {p.name: p.stat().st_mtime_ns for p in Path(first.cache_dir).glob("train-00000[012].*")}
+    synthesize(SynthConfig(out=tmp_path / "raw", episodes=1, frames=16, size=32, seed=6, workers=1))
+    ingest(IngestConfig(raw=tmp_path / "raw", out=ds, val_fraction=0.0, fsync=False, shard_samples=10, append=True))
+    assert {p: os.stat(ds / "shards" / p).st_ino for p in full} == full      # the full shards: the same files
+    more = run(cfg)                                                          # shard 3 extended, shard 4 new
+    assert (more.plan, more.computed, more.samples) == ("2 of 5 shards to compute (3 reused)", 2, 18)
+    assert {p.name: p.stat().st_mtime_ns for p in Path(first.cache_dir).glob("train-00000[012].*")} == kept
+    assert read_manifest(Path(more.cache_dir))["rows"] == 48
+
+
 def _killed_child(cfg: CacheConfig, after: int) -> None:
     from datakit.vectors import writer as vectorwriter
 

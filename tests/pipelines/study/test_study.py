@@ -43,6 +43,7 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
     doc = json.loads((out / "study.json").read_text())
     assert [doc["stages"][s]["status"] for s in micro[:5]] == ["done"] * 4 + ["running"]
     expert_time = (out / "raw" / "synth_s0_e0000").stat().st_mtime_ns
+    expert_episodes = list(json.loads((out / "dataset" / "index.json").read_text())["episodes"])
 
     def killed_round(self, round_=0):             # round 0's grid trains; round 1 dies in its grid
         if round_:
@@ -61,6 +62,8 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
     assert first["driver"] in ("policy", "expert") and first["target_speed"] >= 0
     index = json.loads((out / "dataset" / "index.json").read_text())
     assert index["episodes"]["synth_s0_r1_e0000"]["split"] == "train"          # on-policy data: always train
+    appended = list(index["episodes"])                                       # the round appended after them
+    assert appended[:len(expert_episodes)] == expert_episodes and "synth_s0_r1_e0000" in appended
     monkeypatch.setattr(runner._Study, "grid", real_grid)
 
     summary = run(StudyConfig(out=str(out), preset="micro", workers=1))
