@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 DEMO   ?= demo_out
 
-.PHONY: venv demo test chromium clean
+.PHONY: venv demo test chromium slurm clean
 
 # torch==2.13.0 goes first: it is the CPU build on this disk; any later unpinned
 # torch requirement is then already satisfied and no CUDA build is pulled.
@@ -12,7 +12,7 @@ $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -e '.[test,scale]'
 	touch $@
 
 venv: $(VENV)/.installed
@@ -29,7 +29,16 @@ chromium:
 	    { apt-get update -q >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null 2>&1; }; }; } || \
 	echo "chromium could not be installed: the report's browser test will be skipped"
 
-test: venv chromium
+# The SLURM recipe's test (tests/datakit/ingest/test_slurm.py) needs Debian's slurm-wlm (munged, slurmctld,
+# slurmd, sbatch): installed here the same way; otherwise that test is skipped, saying why.
+slurm:
+	@command -v slurmctld >/dev/null 2>&1 || \
+	{ test "$$(id -u)" = 0 && command -v apt-get >/dev/null 2>&1 && \
+	  { DEBIAN_FRONTEND=noninteractive apt-get install -y -q slurm-wlm >/dev/null 2>&1 || \
+	    { apt-get update -q >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -q slurm-wlm >/dev/null 2>&1; }; }; } || \
+	echo "slurm-wlm could not be installed: the SLURM recipe's test will be skipped"
+
+test: venv chromium slurm
 	$(PY) -m pytest -n 2 tests
 
 clean:
