@@ -64,7 +64,8 @@ def ingest(
     ctx: typer.Context,
     raw: Annotated[Path, typer.Argument(help="Raw-log root: a folder of episode folders (or one); with --merge, "
                                              "the dataset.")],
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="Dataset directory to write.")] = None,
+    out: Annotated[str | None, typer.Option("--out", "-o", help="Dataset directory to write (s3://…: written "
+                                                                "here first, then published there).")] = None,
     fmt: FormatOpt = "auto",
     rotate_images: RotateOpt = None,
     jump_m: JumpOpt = None,
@@ -107,7 +108,10 @@ def ingest(
     from datakit.ingest import IngestConfig, ingest as run_ingest, parse_bytes
     from datakit.ingest.targets import TargetsConfig
 
-    dataset = out if out is not None else raw if merge else None
+    from datakit.store.publish import is_remote
+
+    url = out if out is not None and is_remote(out) else None
+    dataset = _staging(url) if url else Path(out) if out is not None else raw if merge else None
     if dataset is None:
         typer.echo("error: --out DATASET is required (the dataset directory to write)", err=True)
         raise typer.Exit(code=2)
@@ -127,6 +131,26 @@ def ingest(
         summary = run_command(run_ingest, cfg, progress=lambda frames, done, total: bar.update(done, total,
                                                                                            frames=frames))
     typer.echo(summary.line())               # its warnings were logged (datakit.logs): `warning: …` on stderr
+    if url and (dataset / "index.json").exists():
+        _publish_staged(dataset, url, progress)
+
+
+def _staging(url: str) -> Path:
+    """Where ``--out s3://…`` is written before it is published (one folder per URL, so --resume finds it)."""
+    import hashlib
+
+    return Path.home() / ".cache" / "datakit" / "stage" / hashlib.sha256(url.encode()).hexdigest()[:16]
+
+
+def _publish_staged(dataset: Path, url: str, progress: bool) -> None:
+    import shutil
+
+    from datakit.store.publish import publish
+
+    with ProgressBar("publish", "files", enabled=progress) as bar:
+        summary = run_command(publish, dataset, url, progress=lambda done, total: bar.update(done, total))
+    typer.echo(summary.line())
+    shutil.rmtree(dataset)               # the staged copy: datakit's own folder under its cache
 
 
 def _from_plan(ctx: typer.Context, dataset: Path, raw: Path | None, part: str | None,
@@ -150,6 +174,21 @@ def _from_plan(ctx: typer.Context, dataset: Path, raw: Path | None, part: str | 
 
 
 # ---- verify / stats / show -----------------------------------------------------------------
+
+
+@app.command("publish")
+def publish(
+    dataset: DatasetArg,
+    url: Annotated[str, typer.Argument(help="Where to publish: s3://bucket/prefix (credentials and endpoint from "
+                                            "AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_ENDPOINT_URL).")],
+    progress: ProgressOpt = True,
+) -> None:
+    """Upload a finished dataset to object storage: shards, the small files, index.json last and create-only."""
+    from datakit.store.publish import publish as run_publish
+
+    with ProgressBar("publish", "files", enabled=progress) as bar:
+        summary = run_command(run_publish, dataset, url, progress=lambda done, total: bar.update(done, total))
+    typer.echo(summary.line())
 
 
 @app.command("verify")

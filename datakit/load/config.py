@@ -58,6 +58,8 @@ class LoaderConfig:
     skip_corrupt: bool = False                      # skip unreadable samples (counted, reported) instead of raising
     cache_mb: float = 64.0                          # MiB of decoded frames kept per worker when windows overlap
     cache_dir: str = ""                             # local mirror of a remote dataset ("" → ~/.cache/datakit)
+    remote_sha256: bool = False                     # check every shard fetched from a remote dataset by its
+    #                                                 sha256 too (its size is always checked)
     rank: int | None = None                         # None → torch.distributed's rank (0 when not initialised)
     world_size: int | None = None                   # None → torch.distributed's world size (1 when not)
     pin_memory: bool = False                        # pin every batch tensor, images included (CUDA only;
@@ -93,7 +95,7 @@ class LoaderConfig:
                       chunk_windows=Int(1, 1_000_000), shuffle_buffer=Int(1, 10_000_000), workers=WORKERS,
                       prefetch=Int(1, 64), epoch=Int(0, 10**9), seed=SEED, uneven=Choice(UNEVEN),
                       cache_mb=Real(0, 1 << 20), infinite=Flag(), skip_corrupt=Flag(), pin_memory=Flag(),
-                      persistent_workers=Flag())
+                      persistent_workers=Flag(), remote_sha256=Flag())
         if self.start_method and self.start_method not in mp.get_all_start_methods():
             raise ConfigError(f"start_method: expected one of {', '.join(mp.get_all_start_methods())}, "
                               f"got {self.start_method!r}")

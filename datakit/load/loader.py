@@ -173,7 +173,7 @@ class Loader:
 
     def __init__(self, cfg: LoaderConfig, side: Mapping[str, SideData] | None = None) -> None:
         self.cfg = cfg
-        source = DatasetSource(cfg.dataset, cfg.cache_dir)
+        source = DatasetSource(cfg.dataset, cfg.cache_dir, verify_sha256=cfg.remote_sha256)
         for rel in (INDEX_FILE, FRAMES_FILE):
             source.fetch(rel)
         index = load_index(source.root)
