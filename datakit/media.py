@@ -20,7 +20,7 @@ from datakit.limits import DEFAULT_LIMITS, LimitExceeded, Limits, read_bytes_lim
 from datakit.schema import NUM_SEG_CLASSES
 
 __all__ = ["ImageCheck", "check_image", "decode_image", "decode_seg", "decode_gray", "jpeg_reduction",
-           "single_thread_cv", "read_image_file"]
+           "single_thread_cv", "read_image_file", "decoder_identity"]
 
 _CV_THREADS_SET = False
 
@@ -193,6 +193,13 @@ def single_thread_cv() -> None:
     if not _CV_THREADS_SET:
         cv2.setNumThreads(1)
         _CV_THREADS_SET = True
+
+
+def decoder_identity() -> str:
+    """Which decoder turns stored image bytes into the pixels the loader feeds a network: part of the
+    preprocessing fingerprint, so a cache of vectors made from another decoder's pixels (another OpenCV, or a
+    GPU decoder one day) fails the cache's key check instead of being used."""
+    return f"opencv-imdecode {cv2.__version__}"
 
 
 def decode_image(data: bytes, color: str = "rgb") -> np.ndarray:

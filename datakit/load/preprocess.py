@@ -33,7 +33,7 @@ import numpy as np
 from datakit.errors import ConfigError, refuse_unknown_options
 from datakit.imagesize import declared_size
 from datakit.limits import Limits
-from datakit.media import decode_gray, decode_image, decode_seg, jpeg_reduction, single_thread_cv
+from datakit.media import decode_gray, decode_image, decode_seg, decoder_identity, jpeg_reduction, single_thread_cv
 
 __all__ = ["COLORS", "DECODES", "PREPROCESS_VERSION", "Preprocess"]
 
@@ -160,12 +160,13 @@ class Preprocess:
         return cls(**dict(d))
 
     def fingerprint(self) -> str:
-        """A stable 16-hex-digit hash of this config (and :data:`PREPROCESS_VERSION`) only.
+        """A stable 16-hex-digit hash of this config, :data:`PREPROCESS_VERSION` and the image decoder's identity
+        (:func:`datakit.media.decoder_identity`).
 
         Equal configs give equal fingerprints across processes and runs; any change of an option
         changes it.
         """
-        doc = {"version": PREPROCESS_VERSION, **self.to_dict()}
+        doc = {"version": PREPROCESS_VERSION, "decoder": decoder_identity(), **self.to_dict()}
         text = json.dumps(doc, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 

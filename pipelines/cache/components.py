@@ -36,6 +36,7 @@ from torch import nn
 
 from datakit.errors import CheckpointError, ConfigError, InputNotFoundError
 from datakit.load import Preprocess
+from datakit.media import decoder_identity
 from datakit.vectors import VectorStore, open_cache
 from datakit.vectors.key import VECTOR_DTYPES, dataset_shards, make_components, preprocess_component
 from pipelines.common.adapter import gray
@@ -213,7 +214,8 @@ def expected_components(net: FrozenNetwork, preprocess: Preprocess, dtype: str,
         raise ConfigError(f"--dtype: expected one of {', '.join(VECTOR_DTYPES)}, got {dtype!r}")
     network = {"class": type(net.module).__name__, "config": net.module.cfg.to_dict()}
     return make_components(network=network, weights=net.weights,
-                           preprocess=preprocess_component(preprocess.fingerprint(), preprocess.to_dict()),
+                           preprocess=preprocess_component(preprocess.fingerprint(),
+                                                           {**preprocess.to_dict(), "decoder": decoder_identity()}),
                            window=window_component(net), dtype=dtype, shards=dataset_shards(index))
 
 

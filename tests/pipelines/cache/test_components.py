@@ -59,6 +59,7 @@ def _other_config(net):
     ("weights", "stale cache.*checkpoint weights differ"),
     ("network", r"network: config.latent_weight 0.0 → 0.5"),
     ("preprocess", r"preprocessing: resize \[32, 32\] → \[16, 16\]"),
+    ("decoder", r"preprocessing: decoder opencv-imdecode [0-9.]+ → a-gpu-decoder 1\.0"),
     ("window", r"window: history 2 → 3"),
     ("frame_skip", r"window: frame_skip 2 → 1"),
     ("dtype", r"dtype fp16 → fp32"),
@@ -67,8 +68,15 @@ def _other_config(net):
     ("dataset", r"the cache was made from another dataset \(none of its 6 shard\(s\) is among this dataset's 6\)"),
     ("format", r"cache format version 1 → 2"),
 ])
-def test_a_stale_cache_is_refused_naming_the_component(policy_sources, change: str, message: str) -> None:
+def test_a_stale_cache_is_refused_naming_the_component(policy_sources, change: str, message: str,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     src = policy_sources
+    if change == "decoder":      # a cache made from another decoder's pixels does not pass the key check
+        import pipelines.cache.components as components
+        from datakit.load import preprocess
+
+        for module in (components, preprocess):
+            monkeypatch.setattr(module, "decoder_identity", lambda: "a-gpu-decoder 1.0")
     net = load_frozen("mpn", src.mpn)
     index, pre, dtype = load_index(src.dataset), gray(APN_SIZE), "fp16"
     if change == "weights":
