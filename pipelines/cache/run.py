@@ -3,7 +3,8 @@
 The stage (``docs/embedding-cache.md``): load the network from its run (weights re-hashed) → the expected
 key components (:func:`pipelines.cache.components.expected_components`) → plan which shards lack a
 complete file set for that key (``datakit.vectors.writer``) → compute them, each process (torchrun
-rank × ``--workers``) its own disjoint shards, reading through the loader with ``shards=`` (a window's
+rank × ``--workers``) claiming its next shard when it finished the last (:mod:`pipelines.cache.claims`: a slow
+process costs at most one shard), reading through the loader with ``shards=`` (a window's
 history may come from the previous shard) and ``pad_history`` (the history rule) → one process writes
 ``manifest.json`` once every shard of the dataset is on disk → ``--verify N`` recomputes N random
 samples and compares them with the cache.
@@ -37,7 +38,8 @@ from datakit.store.frames import Col, load_frames
 from datakit.store.index import INDEX_FILE, load_index
 from datakit.store.shards import load_offsets
 from datakit.vectors import VectorStore, check_vectors
-from datakit.vectors.writer import VectorWriter, assign_shards
+from datakit.vectors.writer import VectorWriter
+from pipelines.cache.claims import Claims, group_claims, local_claims
 from pipelines.cache.components import FrozenNetwork, cache_info, expected_components, load_frozen
 from pipelines.cache.config import CacheConfig
 from pipelines.common.adapter import FRONT, unit_images
@@ -282,40 +284,46 @@ class _Caching:
         wanted = set(self.cfg.splits) or set(self.split_of.values())
         return [s for s in self.plan.compute if self.split_of[s] in wanted]
 
+    def claims(self, todo: list[str]) -> Claims:
+        """Where this rank gets its next shard: the group's counter under torchrun, its own otherwise."""
+        return group_claims(todo) if self.ctx.distributed else local_claims(todo)
+
     def compute(self, todo: list[str]) -> int:
-        """This machine's share of ``todo`` (one process, or ``--workers`` spawned ones); samples computed."""
-        cfg, ctx = self.cfg, self.ctx
-        parts = ctx.world_size * cfg.workers
-        local = sum(len(assign_shards(todo, ctx.rank * cfg.workers + w, parts)) for w in range(cfg.workers))
+        """This machine's shards of ``todo``, each claimed when the last one is done (one process, or
+        ``--workers`` spawned ones asking this one); samples computed."""
+        cfg = self.cfg
+        claims = self.claims(todo)
         done = [0]
 
         def on_shard(_: str, n: int) -> None:
             done[0] += 1
-            self._report(done[0], local, n)
+            self._report(done[0], len(todo), n)
 
-        self._report(0, local, 0)
+        self._report(0, len(todo), 0)
         if not todo:
             return 0
         if cfg.workers == 1:
-            mine = assign_shards(todo, ctx.rank, parts)         # the bar counts this process's shards
-            return compute_shards(self.net, self.writer, mine, self.split_of, cfg.batch_size, cfg.loader_workers,
-                                  self.device, on_shard)
-        return self._spawn(todo, parts, on_shard)
+            samples = 0
+            while (shard := claims.next()) is not None:
+                samples += compute_shards(self.net, self.writer, [shard], self.split_of, cfg.batch_size,
+                                          cfg.loader_workers, self.device, on_shard)
+            return samples
+        return self._spawn(claims, on_shard)
 
     def _report(self, done: int, total: int, n: int) -> None:
         self._samples += n
         if self.progress is not None and self.ctx.main:
             self.progress(done=done, total=total, samples=self._samples)
 
-    def _spawn(self, todo: list[str], parts: int, on_shard: Callable[[str, int], None]) -> int:
-        cfg, ctx = self.cfg, self.ctx
+    def _spawn(self, claims: Claims, on_shard: Callable[[str, int], None]) -> int:
+        cfg = self.cfg
         context = mp.get_context("spawn")          # fresh interpreters: no OpenMP state forked mid-use
         messages = context.Queue()
+        inboxes = [context.Queue() for _ in range(cfg.workers)]
         procs = []
         for w in range(cfg.workers):
-            part = ctx.rank * cfg.workers + w
             p = context.Process(target=_worker_main, args=(cfg.to_dict(), self.components["weights"],
-                                                             str(self.writer.cache_dir), todo, part, parts, messages))
+                                                             str(self.writer.cache_dir), w, messages, inboxes[w]))
             p.start()
             procs.append(p)
         samples, finished, failure = 0, 0, None
@@ -329,7 +337,9 @@ class _Caching:
                         failure = WorkerCrashError(f"caching worker {dead[0][0]} died (exit code {dead[0][1]}); "
                                                    f"rerun to continue: finished shards are kept")
                     continue
-                if msg[0] == "shard":
+                if msg[0] == "claim":                # a worker is free: its next shard (None: no more)
+                    inboxes[msg[1]].put(claims.next())
+                elif msg[0] == "shard":
                     on_shard(msg[1], msg[2])
                 elif msg[0] == "done":
                     samples += msg[1]
@@ -382,9 +392,9 @@ def _bytes_per_sample(manifest: Mapping[str, Any]) -> dict[str, float]:
     return {k: round(v / rows, 1) for k, v in out.items()}
 
 
-def _worker_main(cfg_dict: dict[str, Any], weights: str, cache_dir: str, todo: list[str], part: int, parts: int,
-                 messages: Any) -> None:
-    """A spawned caching process: its share of the shards, reporting each one on ``messages``."""
+def _worker_main(cfg_dict: dict[str, Any], weights: str, cache_dir: str, worker: int, messages: Any,
+                 inbox: Any) -> None:
+    """A spawned caching process: it claims shards from its parent one at a time, reporting each one on ``messages``."""
     try:
         cfg = CacheConfig.from_dict(cfg_dict)
         set_threads(_threads(cfg))
@@ -399,15 +409,20 @@ def _worker_main(cfg_dict: dict[str, Any], weights: str, cache_dir: str, todo: l
         device = resolve_device(cfg.device)
         net.module.to(device)
         split_of = {s["path"]: s["split"] for s in index["shards"]}
-        mine = assign_shards(todo, part, parts)
+        n = 0
         with _writing(writer):
-            n = compute_shards(net, writer, mine, split_of, cfg.batch_size, cfg.loader_workers, device,
-                               lambda shard, k: messages.put(("shard", shard, k)))
+            while True:
+                messages.put(("claim", worker))
+                shard = inbox.get()
+                if shard is None:
+                    break
+                n += compute_shards(net, writer, [shard], split_of, cfg.batch_size, cfg.loader_workers, device,
+                                    lambda shard, k: messages.put(("shard", shard, k)))
         messages.put(("done", n))
     except DatakitError as e:
         messages.put(("error", type(e).__name__, str(e)))
     except Exception as e:                      # a bug: still one line in the parent
-        messages.put(("error", "DatakitError", f"caching worker {part}: unexpected {type(e).__name__}: {e}"))
+        messages.put(("error", "DatakitError", f"caching worker {worker}: unexpected {type(e).__name__}: {e}"))
 
 
 @logs_summary
