@@ -13,7 +13,9 @@ from pipelines.cache.components import MODELS
 from pipelines.common.checkpoint import WHICH
 from pipelines.common.device import DEVICES
 
-__all__ = ["CacheConfig"]
+__all__ = ["CacheConfig", "ENGINES"]
+
+ENGINES: tuple[str, ...] = ("local", "ray")
 
 
 @dataclass
@@ -37,6 +39,8 @@ class CacheConfig:
     verify: int = 0                    # recompute this many random samples and compare with the cache
     seed: int = 0                      # seed of the samples --verify draws
     fsync: bool = True                 # fsync every file before its rename (crash safety)
+    engine: str = "local"              # local (this machine's processes, torchrun ranks) | ray (a pool of actors)
+    actors: int = 0                    # Ray actors with --engine ray (0: one per CPU of the cluster)
 
     def __post_init__(self) -> None:
         self.dataset, self.checkpoint, self.out = str(self.dataset), str(self.checkpoint), str(self.out or "")
@@ -47,7 +51,8 @@ class CacheConfig:
                               f"directory")
         check_options(self, model=Choice(MODELS), which=Choice(WHICH), dtype=Choice(VECTOR_DTYPES),
                       batch_size=BATCH, workers=PROCESSES, loader_workers=WORKERS, threads=THREADS,
-                      device=Choice(DEVICES), verify=Int(0, 1_000_000), seed=SEED, fsync=Flag())
+                      device=Choice(DEVICES), verify=Int(0, 1_000_000), seed=SEED, fsync=Flag(),
+                      engine=Choice(ENGINES), actors=Int(0, 4096))
         if not self.checkpoint:
             raise ConfigError(f"--checkpoint: give the {self.model} run directory")
         self.splits = (self.splits,) if isinstance(self.splits, str) else tuple(self.splits)

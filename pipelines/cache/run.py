@@ -47,7 +47,8 @@ from pipelines.common.device import resolve_device, set_threads
 from pipelines.common.distributed import (DistContext, all_gather_objects, barrier, init_distributed, run_on_main,
                                           shutdown)
 
-__all__ = ["CacheSummary", "run", "embed_batch", "loader_config", "compute_shards", "verify_cache", "Progress"]
+__all__ = ["CacheSummary", "run", "embed_batch", "loader_config", "compute_shards", "verify_cache", "Progress",
+           "caching_job"]
 
 #: ``progress(done=, total=, samples=)``: shards written so far of the ones to compute, samples computed.
 Progress = Callable[..., None]
@@ -297,9 +298,9 @@ class _Caching:
 
         def on_shard(_: str, n: int) -> None:
             done[0] += 1
-            self._report(done[0], len(todo), n)
+            self.report(done[0], len(todo), n)
 
-        self._report(0, len(todo), 0)
+        self.report(0, len(todo), 0)
         if not todo:
             return 0
         if cfg.workers == 1:
@@ -310,7 +311,8 @@ class _Caching:
             return samples
         return self._spawn(claims, on_shard)
 
-    def _report(self, done: int, total: int, n: int) -> None:
+    def report(self, done: int, total: int, n: int) -> None:
+        """Count ``n`` more samples and show ``done`` of ``total`` shards (on rank 0)."""
         self._samples += n
         if self.progress is not None and self.ctx.main:
             self.progress(done=done, total=total, samples=self._samples)
@@ -425,6 +427,14 @@ def _worker_main(cfg_dict: dict[str, Any], weights: str, cache_dir: str, worker:
         messages.put(("error", "DatakitError", f"caching worker {worker}: unexpected {type(e).__name__}: {e}"))
 
 
+def caching_job(cfg: CacheConfig, ctx: DistContext, progress: Progress | None, lock: ExitStack) -> "_Caching":
+    """A caching run set up (network loaded, cache folder locked by ``lock``, plan made): what another engine
+    (``--engine ray``: :mod:`pipelines.cache.rayactors`) drives with :meth:`todo`, ``report`` and ``finish``."""
+    job = _Caching(cfg, ctx, progress, lock)
+    job.setup()
+    return job
+
+
 @logs_summary
 def run(cfg: CacheConfig, progress: Progress | None = None) -> CacheSummary:
     """Cache ``cfg.model``'s vectors over ``cfg.dataset`` (every process of a torchrun group takes part).
@@ -445,6 +455,9 @@ def run(cfg: CacheConfig, progress: Progress | None = None) -> CacheSummary:
         ConfigError: ``--out`` is, holds or lies inside the checkpoint's run or the dataset.
         CacheCorruptError: ``--verify`` found vectors that differ from their recomputation.
     """
+    if cfg.engine == "ray":
+        from pipelines.cache.rayactors import run_on_ray
+        return run_on_ray(cfg, progress, cfg.actors)
     t0 = time.perf_counter()
     set_threads(_threads(cfg))
     ctx = init_distributed("cpu" if cfg.device == "cpu" else cfg.device)

@@ -58,6 +58,10 @@ def cache_embeddings(
     = 0,
     device: DeviceOpt = Device.auto,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the samples --verify draws.")] = 0,
+    engine: Annotated[str, typer.Option("--engine", help="local, or ray: a pool of Ray actors (RAY_ADDRESS or a "
+                                                         "local cluster).")] = "local",
+    actors: Annotated[int, typer.Option("--actors", min=0, help="Ray actors with --engine ray (0: one per "
+                                                                "CPU).")] = 0,
     progress: ProgressOpt = True,
     config: CacheConfigFile = None,
 ) -> None:
@@ -70,7 +74,7 @@ def cache_embeddings(
                            splits=tuple(s.strip() for s in split.split(",") if s.strip()),
                            out=str(out) if out else "", dtype=dtype.value, verify=verify, workers=workers,
                            loader_workers=loader_workers, batch_size=batch_size, threads=threads,
-                           device=device.value, seed=seed)
+                           device=device.value, seed=seed, engine=engine, actors=actors)
 
     cfg = run_command(build_config, ctx, make)
     from pipelines.cache.run import run
