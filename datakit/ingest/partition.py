@@ -184,12 +184,13 @@ def run_part(cfg: IngestConfig, plan: Mapping[str, Any] | None = None) -> PartSu
 # ---- merge ----------------------------------------------------------------------------------------
 
 def _part_stream(out: Path, plan: Mapping[str, Any], docs: list[dict[str, Any]], start: int) -> Iterator[Item]:
-    """Stage: the episodes of every part from episode ``start`` on, in plan order."""
+    """Stage: the episodes of every part from episode ``start`` on, in plan order, each part's samples hashed
+    as they are handed out (a part a resume starts inside was hashed whole first, by the merge)."""
     for doc in docs:
         a, b = doc["range"]
         if b <= start:
             continue
-        yield from part_items(out, doc, skip=max(0, start - a))
+        yield from part_items(out, doc, skip=max(0, start - a), verify=True)
 
 
 def _remove_parts(out: Path) -> None:
@@ -226,7 +227,7 @@ def merge(cfg: IngestConfig, progress: ProgressFn | None = None,
 
 def _merge_locked(cfg: IngestConfig, paths: DatasetPaths, plan: Mapping[str, Any], t0: float,
                   progress: ProgressFn | None, on_shard: Callable[[ShardInfo], None] | None) -> IngestSummary:
-    docs = check_parts(cfg.out, plan, cfg.allow_mixed_platforms)
+    docs = check_parts(cfg.out, plan, cfg.allow_mixed_platforms, hash_samples=False)   # hashed as they are copied
     order = plan["episodes"]
     if plan["base"] is not None and not paths.journal.exists():
         resume = _open_append(paths, plan)
@@ -234,6 +235,9 @@ def _merge_locked(cfg: IngestConfig, paths: DatasetPaths, plan: Mapping[str, Any
         if plan["base"] is not None:
             cfg = replace(cfg, resume=True)        # an append's merge that was interrupted goes on
         resume = prepare_output(cfg, paths, order, merging=True)
+    inside = [d for d in docs if d["range"][0] < resume.start < d["range"][1]]
+    if inside:                                   # a part the resume starts inside: hashed whole, first
+        check_parts(cfg.out, plan, cfg.allow_mixed_platforms, hash_samples=True)
     run = DatasetWriter(cfg, paths, resume, on_shard)
     run.write_all(_part_stream(cfg.out, plan, docs, resume.start), resume.start, len(order), progress)
     summary = finish(run, t0, resume.warnings, resume.start if cfg.resume else None)

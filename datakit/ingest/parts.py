@@ -161,8 +161,10 @@ def committed_part(out: Path, plan: Mapping[str, Any], i: int) -> dict[str, Any]
 
 
 def check_parts(out: Path, plan: Mapping[str, Any], allow_mixed_platforms: bool = False,
-                hash_files: bool = True) -> list[dict[str, Any]]:
-    """Every part of the plan is committed, for this plan, tiling its episodes, its files intact.
+                hash_samples: bool = True) -> list[dict[str, Any]]:
+    """Every part of the plan is committed, for this plan, tiling its episodes, its files intact (sizes, and the
+    sha256 of the records files and, with ``hash_samples``, of the samples files: a merge hashes those as it
+    copies them, :func:`part_items` with ``verify``).
 
     Raises:
         InputNotFoundError: a part is not committed (named, with the command that runs it).
@@ -195,7 +197,7 @@ def check_parts(out: Path, plan: Mapping[str, Any], allow_mixed_platforms: bool 
             if path.stat().st_size != f["bytes"]:
                 raise IndexMismatchError(f"{where} holds {path.stat().st_size} bytes, committed {f['bytes']} "
                                          f"(tampered or damaged); remove the part's json and run it again")
-            if hash_files:
+            if hash_samples or kind != "samples":
                 with open(path, "rb") as fh:
                     if hashlib.file_digest(fh, "sha256").hexdigest() != f["sha256"]:
                         raise IndexMismatchError(f"{where}: sha256 differs from the commit (tampered or damaged); "
@@ -203,9 +205,14 @@ def check_parts(out: Path, plan: Mapping[str, Any], allow_mixed_platforms: bool 
     return docs
 
 
-def part_items(out: Path, doc: Mapping[str, Any], skip: int = 0) -> Iterator[PartItem]:
+def part_items(out: Path, doc: Mapping[str, Any], skip: int = 0, verify: bool = False) -> Iterator[PartItem]:
     """The episodes of a committed part, in order, from its ``skip``-th on: record, samples (views of the
-    mapped samples file, nothing copied) and their bytes as one buffer."""
+    mapped samples file, nothing copied) and their bytes as one buffer.
+
+    ``verify`` (with ``skip`` 0): hash the samples file as it is handed out and, after its last episode, raise
+    IndexMismatchError naming the part if it is not the committed sha256 (a merge copies and hashes in one pass;
+    it fails before its index is written).
+    """
     folder = parts_dir(out)
     samples_path = folder / doc["files"]["samples"]["name"]
     records_path = folder / doc["files"]["records"]["name"]
@@ -213,6 +220,7 @@ def part_items(out: Path, doc: Mapping[str, Any], skip: int = 0) -> Iterator[Par
     if doc["files"]["samples"]["bytes"]:
         with open(samples_path, "rb") as f:
             data = memoryview(mmap.mmap(f.fileno(), 0, flags=mmap.MAP_SHARED, prot=mmap.PROT_READ))
+    sha = hashlib.sha256() if verify and not skip else None
     with open(records_path, "rb") as f:
         for n, line in enumerate(f, 1):
             if n <= skip:
@@ -229,7 +237,13 @@ def part_items(out: Path, doc: Mapping[str, Any], skip: int = 0) -> Iterator[Par
             first, last = blobs[0][1], blobs[-1][1] + blobs[-1][2]
             samples = [EncodedSample(key, data[o:o + size], {k: (a, b) for k, (a, b) in members.items()})
                        for key, o, size, members in blobs]
+            if sha is not None:
+                sha.update(data[first:last])
             yield rec, samples, data[first:last]
+    if sha is not None and sha.hexdigest() != doc["files"]["samples"]["sha256"]:
+        raise IndexMismatchError(f"{part_file(out, doc['part'])}: its samples file {doc['files']['samples']['name']}: "
+                                 f"sha256 differs from the commit (tampered or damaged); remove the part's json and "
+                                 f"run it again, then --merge --resume")
 
 
 def own_part_files(out: Path, docs: Iterable[Mapping[str, Any]] = ()) -> list[Path]:

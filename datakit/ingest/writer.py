@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from bisect import bisect_right
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +28,7 @@ from datakit.ingest.records import write_episode_records
 from datakit.ingest.rolling import fits, full
 from datakit.ingest.splits import SPLITS
 from datakit.errors import StrictModeError
+from datakit.outputs import fsync_dir
 from datakit.safejson import write_json_atomic
 from datakit.schema import CAMERAS, DATASET_SCHEMA_VERSION
 from datakit.store.frames import Col, write_frames
@@ -84,12 +87,18 @@ class SplitShards:
         self.cursor = cursor               # samples of this split seen so far (written or skipped)
         self._writer: ShardWriter | None = None
         self._current = ""
+        self._number = len(self.shards)    # the next shard's number
+        # full shards close (fsync, sidecar, rename) in a thread of their own while the next one is written;
+        # they are journaled here, in order, as they finish (the merge of parts is bound by the disk otherwise)
+        self._closer = ThreadPoolExecutor(1, thread_name_prefix=f"datakit-close-{split}") if fsync else None
+        self._closing: deque[Future[list[ShardInfo]]] = deque()
 
     def add(self, samples: list[EncodedSample], episode: str,
             joined: memoryview | None = None) -> list[tuple[str, int]]:
         """Append an episode's samples; returns each one's (shard path relative to the dataset, position in
         the shard). The samples that go into one shard are written with one call; ``joined``
         is their blobs as one buffer when they came in one (EpisodeResult.joined)."""
+        self._drain(block=False)
         placed: list[tuple[str, int]] = []
         i, n = 0, len(samples)
         offsets = [0]
@@ -107,7 +116,8 @@ class SplitShards:
                 self.finish()
                 w = None
             if w is None:
-                path = self.paths.shard(self.split, len(self.shards))
+                path = self.paths.shard(self.split, self._number)
+                self._number += 1
                 self._current = path.relative_to(self.paths.root).as_posix()
                 self.on_open(self._current)          # journaled before its first byte exists
                 w = self._writer = ShardWriter(path, split=self.split, root=self.paths.root, fsync=self.fsync,
@@ -126,9 +136,23 @@ class SplitShards:
         return placed
 
     def finish(self) -> None:
-        """Close the open shard, if any."""
-        if self._writer is not None:
-            self.finished(self.detach().close())
+        """Close the open shard, if any (in the closing thread when there is one)."""
+        if self._writer is None:
+            return
+        writer = self.detach()
+        if self._closer is None:
+            self.finished(close_shards([writer], sync_dir=False)[0])
+        else:
+            self._closing.append(self._closer.submit(close_shards, [writer], sync_dir=False))
+
+    def _drain(self, block: bool) -> None:
+        """Journal the shards the closing thread finished, in order (all of them when ``block``)."""
+        while self._closing and (block or self._closing[0].done()):
+            self.finished(self._closing.popleft().result()[0])
+
+    def settle(self) -> None:
+        """Wait for every full shard being closed and journal it; raises what closing raised."""
+        self._drain(block=True)
 
     @property
     def writing(self) -> bool:
@@ -147,7 +171,13 @@ class SplitShards:
         self.on_done(info)
 
     def abandon(self) -> None:
-        """Drop the open shard unfinished (after a write error); raises nothing."""
+        """Drop the open shard unfinished (after a write error); raises nothing. Full shards being closed
+        finish (and are journaled) or fail (their ``.partial`` files stay, named by the journal for ``--resume``)."""
+        while self._closing:
+            try:
+                self.finished(self._closing.popleft().result()[0])
+            except Exception:  # noqa: BLE001 - the first error is the one reported
+                pass
         if self._writer is not None:
             writer, self._writer = self._writer, None
             try:
@@ -236,6 +266,8 @@ class DatasetWriter:
                 for w in self.writers.values():
                     w.abandon()
             else:   # every split's last shard at once: one wait for the disk (close_shards)
+                for w in self.writers.values():
+                    w.settle()
                 open_ = [w for w in self.writers.values() if w.writing]
                 for w, info in zip(open_, close_shards([w.detach() for w in open_])):
                     w.finished(info)
@@ -253,13 +285,15 @@ class DatasetWriter:
         """Start closing every split's last shard in a thread (their fsyncs wait for the disk while
         :meth:`finalise` writes the other files); the function returned waits for it,
         journals the shards and closes the journal, raising what closing raised."""
+        for w in self.writers.values():      # the full shards still closing come first in the journal
+            w.settle()
         splits = [w for w in self.writers.values() if w.writing]
         writers = [w.detach() for w in splits]
         outcome: dict[str, Any] = {}
 
         def close() -> None:
             try:
-                outcome["infos"] = close_shards(writers)
+                outcome["infos"] = close_shards(writers, sync_dir=False)
             except BaseException as e:  # noqa: BLE001 - re-raised by the caller's wait
                 outcome["error"] = e
         thread = threading.Thread(target=close, name="datakit-close-shards")
@@ -319,6 +353,8 @@ class DatasetWriter:
                  "frames_seen": seen, "frames_ingested": ingested, "frames_quarantined": quarantine.frames,
                  "episodes": {k: e.to_dict() for k, e in self.episodes.items()}, "splits": splits,
                  "shards": [s.to_dict() for s in shards]}
+        if self.cfg.fsync:       # the shards' renames, durable before the index that lists them
+            fsync_dir(paths.shards)
         write_json_atomic(paths.index, index, nan="refuse", fsync=self.cfg.fsync)   # last: its presence marks a complete dataset
         paths.journal.unlink()
         return index, quarantine.records

@@ -224,12 +224,14 @@ class ShardInfo:
                    offsets=d["offsets"])
 
 
-def close_shards(writers: Sequence["ShardWriter"]) -> list[ShardInfo]:
+def close_shards(writers: Sequence["ShardWriter"], sync_dir: bool = True) -> list[ShardInfo]:
     """Finish several shards at once, as :meth:`ShardWriter.close` does each: end blocks, fsync, sidecar, rename.
 
     The tars are fsynced concurrently (one thread each) and each directory once after the renames, so the
     end of a run with a train and a val shard waits for the disk once, not four times. Every tar
-    is durable before it is renamed; every sidecar is renamed before its tar.
+    is durable before it is renamed; every sidecar is renamed before its tar. ``sync_dir=False`` leaves the
+    directory's fsync to the caller (ingest does it once, before ``index.json``: a rename a crash lost is
+    a shard its journal's check finds missing, and writes again).
 
     Returns:
         The shards' index entries, in the order given.
@@ -266,8 +268,9 @@ def close_shards(writers: Sequence["ShardWriter"]) -> list[ShardInfo]:
         os.replace(side_tmp, side)     # sidecar first: a shard under its final name has one
         os.replace(w._tmp, w.path)
         infos.append(w._info(size))
-    for folder in dict.fromkeys(w.path.parent for w in writers):
-        fsync_dir(folder)
+    if sync_dir:
+        for folder in dict.fromkeys(w.path.parent for w in writers):
+            fsync_dir(folder)
     return infos
 
 

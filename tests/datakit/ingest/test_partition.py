@@ -382,3 +382,28 @@ def test_cli_plan_parts_merge_and_append(raw: Path, tmp_path: Path) -> None:
     assert r.exit_code == 0 and "ingested" in r.output, r.output
     r = runner.invoke(app, ["ingest", str(raw), "--part", "0/2"])
     assert r.exit_code == 2 and "--out DATASET is required" in r.output
+
+
+def test_with_fsync_full_shards_close_beside_the_writing_and_a_resume_still_matches(
+        raw: Path, one_shot: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from datakit.ingest import writer
+
+    out = tmp_path / "ds"
+    ingest(_cfg(raw, out, fsync=True))                    # full shards close in the closing thread
+    assert _files(out) == _files(one_shot)
+    real, calls = writer.DatasetWriter.write_record, {"n": 0}
+
+    def dying(self: Any, *a: Any, **kw: Any) -> None:
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt
+        real(self, *a, **kw)
+    monkeypatch.setattr(writer.DatasetWriter, "write_record", dying)
+    again = tmp_path / "again"
+    with pytest.raises(KeyboardInterrupt):
+        ingest(_cfg(raw, again, fsync=True))
+    monkeypatch.undo()
+    journal = (again / ".ingest-journal.jsonl").read_text()
+    assert '"kind": "shard"' in journal                    # shards closed by the thread were journaled
+    ingest(_cfg(raw, again, fsync=True, resume=True))
+    assert _files(again) == _files(one_shot)
