@@ -24,7 +24,7 @@ Every ratio is measured within one run, its two sides interleaved, ``--repeats``
 figure and ``spread`` has min and max (the machine is shared: ``load_avg_1min`` at start and end, CPU seconds
 beside wall times). The Ray figures run in a child process in a network namespace holding only loopback
 (``unshare -n``, as the tests do: Ray 2.60 binds its servers to the wildcard address); where that cannot be
-made they are left out, saying why. ``--quick`` (< 2 min): 6 episodes × 40 frames at 128 px, 2 repeats.
+made they are left out, saying why. ``--quick`` (< 2 min): 6 episodes × 40 frames at 128 px, 3 repeats.
 Usage: ``.venv/bin/python bench/scaleout.py [--quick] [--repeats N]``.
 """
 
@@ -184,6 +184,13 @@ def _cache_worker(args: tuple[dict, str, str, int, bool, Any, Any]) -> float:
     return time.perf_counter()
 
 
+def _cache_warm(cfg_dict: dict) -> None:
+    """A pool process's imports and first network load, before any clock starts."""
+    from pipelines.cache import load_frozen
+
+    load_frozen(cfg_dict["model"], cfg_dict["checkpoint"])
+
+
 def _claim_figure(dataset: Path, dpn: Path, work: Path, repeats: int) -> dict[str, Any]:
     from pipelines.cache.config import CacheConfig
 
@@ -192,6 +199,7 @@ def _claim_figure(dataset: Path, dpn: Path, work: Path, repeats: int) -> dict[st
     ctx = mp.get_context("spawn")
     ratios, spans = [], {"claim": [], "static": []}
     with ctx.Pool(2) as pool, ctx.Manager() as manager:
+        pool.map(_cache_warm, [cfg, cfg])
         for _ in range(repeats):
             got = {}
             for mode in ("static", "claim"):
@@ -364,7 +372,7 @@ def _data(work: Path, episodes: int, frames: int, size: int) -> tuple[Path, Path
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="< 2 min: 6 episodes × 40 frames at 128 px, 2 repeats")
+    ap.add_argument("--quick", action="store_true", help="< 2 min: 6 episodes × 40 frames at 128 px, 3 repeats")
     ap.add_argument("--episodes", type=int, default=12)
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--size", type=int, default=128)
@@ -377,7 +385,7 @@ def main() -> None:
         _ray_phase(Path(raw), Path(dataset), Path(dpn), Path(work), int(repeats), Path(out))
         return
     if args.quick:
-        args.episodes, args.frames, args.size, args.repeats = 6, 40, 128, 2
+        args.episodes, args.frames, args.size, args.repeats = 6, 40, 128, 3
     cv2.setNumThreads(1)
     t_start = time.perf_counter()
     load = [os.getloadavg()[0]]
