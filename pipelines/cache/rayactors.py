@@ -1,6 +1,6 @@
 """``cache-embeddings --engine ray``: a pool of Ray actors, each holding the frozen network on its device.
 
-The driver plans (which shards lack files for the key), hands one shard per task to whichever actor is free
+The driver (:func:`pipelines.cache.run.run_with_ray`) plans (which shards lack files for the key), hands one shard per task to whichever actor is free
 (the same claiming as torchrun ranks: :mod:`pipelines.cache.claims`), and — once every shard is on disk —
 writes the manifest and verifies, exactly as a local run does (the files are the same). Retries are finite
 (Ray Data's are infinite by default): a killed actor is restarted at most ``max_restarts`` times and its
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import time
-from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -21,7 +20,6 @@ from datakit.errors import DatakitError, WorkerCrashError
 from datakit.ingest.rayengine import ensure_ray
 from pipelines.cache.claims import local_claims
 from pipelines.cache.config import CacheConfig
-from pipelines.common.distributed import DistContext
 
 __all__ = ["RayCacheOptions", "run_on_ray"]
 
@@ -42,7 +40,7 @@ class _Embedder:
     """One actor: the frozen network loaded once, then one shard per call."""
 
     def __init__(self, cfg: dict[str, Any], weights: str, cache_dir: str, number: int, fault: str,
-                 fault_dir: str) -> None:
+                 fault_dir: str, compute_shards: Any) -> None:
         from datakit.errors import ConfigError
         from datakit.store.index import load_index
         from datakit.vectors.writer import VectorWriter
@@ -63,10 +61,9 @@ class _Embedder:
         self.net.module.to(self.device)
         self.split_of = {s["path"]: s["split"] for s in index["shards"]}
         self.number, self.fault, self.fault_dir = number, fault, fault_dir
+        self.compute_shards = compute_shards     # pipelines.cache.run.compute_shards, handed in by the run
 
     def compute(self, shard: str) -> int:
-        from pipelines.cache.run import compute_shards
-
         if self.fault == "crash":
             marker = Path(self.fault_dir) / f"actor-{self.number}"
             try:
@@ -76,64 +73,52 @@ class _Embedder:
                 pass
         if self.fault.startswith("slow:"):
             time.sleep(float(self.fault.split(":", 1)[1]))
-        return compute_shards(self.net, self.writer, [shard], self.split_of, self.cfg.batch_size,
-                              self.cfg.loader_workers, self.device)
+        return self.compute_shards(self.net, self.writer, [shard], self.split_of, self.cfg.batch_size,
+                                   self.cfg.loader_workers, self.device)
 
 
-def run_on_ray(cfg: CacheConfig, progress: Any = None, actors: int = 0,
-               options: RayCacheOptions = RayCacheOptions()) -> Any:
-    """Cache ``cfg.model``'s vectors with ``actors`` Ray actors (0: one per CPU of the cluster).
-
-    Returns:
-        The run's :class:`~pipelines.cache.run.CacheSummary` (the files equal a local run's).
+def run_on_ray(job: Any, cfg: CacheConfig, compute_shards: Any, actors: int = 0,
+               options: RayCacheOptions = RayCacheOptions()) -> tuple[int, int]:
+    """Compute the shards ``job`` planned (a :func:`pipelines.cache.run.caching_job`) with ``actors`` Ray actors
+    (0: one per CPU of the cluster); returns (samples computed, actors). The caller writes the manifest.
 
     Raises:
-        DatakitError: as a local run raises them (planning, the manifest, ``--verify``); an actor's datakit error
-            is final.
+        DatakitError: an actor's datakit error (final).
         WorkerCrashError: an actor died more often than its retries allow.
     """
-    from pipelines.cache.run import CacheSummary, caching_job
-
     ray = ensure_ray()
     from ray.exceptions import RayActorError, RayTaskError
 
-    t0 = time.perf_counter()
-    lock = ExitStack()
-    try:
-        job = caching_job(cfg, DistContext(), progress, lock)
-        todo = job.todo()
-        claims = local_claims(todo)
-        n = actors or max(int(ray.cluster_resources().get("CPU", 1)), 1)
-        remote = ray.remote(_Embedder).options(num_cpus=1, max_restarts=options.max_restarts,
-                                               max_task_retries=options.max_task_retries)
-        pool = [remote.remote(cfg.to_dict(), job.components["weights"], str(job.writer.cache_dir), i,
-                              options.faults.get(i, ""), options.fault_dir) for i in range(min(n, len(todo)))]
-        running: dict[Any, tuple[int, str]] = {}
-        for i, actor in enumerate(pool):
-            shard = claims.next()
-            if shard is not None:
-                running[actor.compute.remote(shard)] = (i, shard)
-        samples, done = 0, 0
-        job.report(0, len(todo), 0)
-        while running:
-            ready, _ = ray.wait(list(running), num_returns=1)
-            i, shard = running.pop(ready[0])
-            try:
-                got = ray.get(ready[0])
-            except RayTaskError as e:
-                cause = getattr(e, "cause", None)
-                raise cause if isinstance(cause, DatakitError) else e
-            except RayActorError as e:
-                raise WorkerCrashError(f"caching actor {i} died more than {options.max_restarts} times (at shard "
-                                       f"{shard}); rerun to continue: finished shards are kept") from e
-            samples += got
-            done += 1
-            job.report(done, len(todo), got)
-            nxt = claims.next()
-            if nxt is not None:
-                running[pool[i].compute.remote(nxt)] = (i, nxt)
-        summary: CacheSummary = job.finish(samples, time.perf_counter() - t0)
-        summary.processes = len(pool)
-        return summary
-    finally:
-        lock.close()
+    todo = job.todo()
+    claims = local_claims(todo)
+    n = actors or max(int(ray.cluster_resources().get("CPU", 1)), 1)
+    remote = ray.remote(_Embedder).options(num_cpus=1, max_restarts=options.max_restarts,
+                                           max_task_retries=options.max_task_retries)
+    pool = [remote.remote(cfg.to_dict(), job.components["weights"], str(job.writer.cache_dir), i,
+                          options.faults.get(i, ""), options.fault_dir, compute_shards)
+            for i in range(min(n, len(todo)))]
+    running: dict[Any, tuple[int, str]] = {}
+    for i, actor in enumerate(pool):
+        shard = claims.next()
+        if shard is not None:
+            running[actor.compute.remote(shard)] = (i, shard)
+    samples, done = 0, 0
+    job.report(0, len(todo), 0)
+    while running:
+        ready, _ = ray.wait(list(running), num_returns=1)
+        i, shard = running.pop(ready[0])
+        try:
+            got = ray.get(ready[0])
+        except RayTaskError as e:
+            cause = getattr(e, "cause", None)
+            raise cause if isinstance(cause, DatakitError) else e
+        except RayActorError as e:
+            raise WorkerCrashError(f"caching actor {i} died more than {options.max_restarts} times (at shard "
+                                   f"{shard}); rerun to continue: finished shards are kept") from e
+        samples += got
+        done += 1
+        job.report(done, len(todo), got)
+        nxt = claims.next()
+        if nxt is not None:
+            running[pool[i].compute.remote(nxt)] = (i, nxt)
+    return samples, len(pool)

@@ -48,7 +48,7 @@ from pipelines.common.distributed import (DistContext, all_gather_objects, barri
                                           shutdown)
 
 __all__ = ["CacheSummary", "run", "embed_batch", "loader_config", "compute_shards", "verify_cache", "Progress",
-           "caching_job"]
+           "caching_job", "run_with_ray"]
 
 #: ``progress(done=, total=, samples=)``: shards written so far of the ones to compute, samples computed.
 Progress = Callable[..., None]
@@ -456,8 +456,7 @@ def run(cfg: CacheConfig, progress: Progress | None = None) -> CacheSummary:
         CacheCorruptError: ``--verify`` found vectors that differ from their recomputation.
     """
     if cfg.engine == "ray":
-        from pipelines.cache.rayactors import run_on_ray
-        return run_on_ray(cfg, progress, cfg.actors)
+        return run_with_ray(cfg, progress)
     t0 = time.perf_counter()
     set_threads(_threads(cfg))
     ctx = init_distributed("cpu" if cfg.device == "cpu" else cfg.device)
@@ -486,6 +485,28 @@ def run(cfg: CacheConfig, progress: Progress | None = None) -> CacheSummary:
     finally:
         lock.close()
         shutdown(ctx)
+
+
+def run_with_ray(cfg: CacheConfig, progress: Progress | None = None, options: Any = None) -> CacheSummary:
+    """``--engine ray``: this process plans, a pool of Ray actors computes the shards
+    (:mod:`pipelines.cache.rayactors`), this process writes the manifest and verifies; the files are a local run's.
+
+    Args:
+        options: a :class:`~pipelines.cache.rayactors.RayCacheOptions` (retries, fault injection).
+    """
+    from pipelines.cache.rayactors import RayCacheOptions, run_on_ray
+
+    t0 = time.perf_counter()
+    lock = ExitStack()
+    try:
+        job = caching_job(cfg, DistContext(), progress, lock)
+        with _writing(job.writer):
+            samples, actors = run_on_ray(job, cfg, compute_shards, cfg.actors, options or RayCacheOptions())
+            summary = job.finish(samples, time.perf_counter() - t0)
+        summary.processes = actors
+        return summary
+    finally:
+        lock.close()
 
 
 def _writing(writer: VectorWriter) -> Any:

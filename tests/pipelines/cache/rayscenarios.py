@@ -22,7 +22,8 @@ def _same_vectors(a: Path, b: Path, components: dict) -> bool:
 def cache_scenarios(tmp: Path) -> dict[str, Any]:
     from datakit.store.index import load_index
     from pipelines.cache import CacheConfig, expected_components, load_frozen, run
-    from pipelines.cache.rayactors import RayCacheOptions, run_on_ray
+    from pipelines.cache.rayactors import RayCacheOptions
+    from pipelines.cache.run import run_with_ray
     from pipelines.train.dpn import TrainDPNConfig, run as run_dpn
     from tests.pipelines.conftest import apn_options, make_tiny_dataset
 
@@ -36,8 +37,8 @@ def cache_scenarios(tmp: Path) -> dict[str, Any]:
     components = expected_components(net, net.preprocess, "fp16", load_index(dataset))
     faults = tmp / "faults"
     faults.mkdir()
-    killed = run_on_ray(CacheConfig(out=str(tmp / "killed"), **base), actors=2,
-                        options=RayCacheOptions(faults={0: "crash"}, fault_dir=str(faults)))
+    killed = run_with_ray(CacheConfig(out=str(tmp / "killed"), actors=2, **base),
+                          options=RayCacheOptions(faults={0: "crash"}, fault_dir=str(faults)))
     return {"shards": local.shards, "ray": {"computed": on_ray.computed, "manifest": on_ray.manifest,
                                             "processes": on_ray.processes,
                                             "same": _same_vectors(tmp / "local", tmp / "ray", components)},
