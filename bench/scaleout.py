@@ -8,8 +8,8 @@ On synthetic data (``datakit synth``: ``--episodes`` × ``--frames`` at ``--size
 - ``speedup_2_parts``: single-worker ingest ÷ (2 parts in parallel processes + merge), against
   ``decode_speedup_2_processes`` (the machine's: one decode loop split over 2 processes vs 1), target ≥ 0.85 ×
   it;
-- ``ray_vs_workers``: wall of Ray with 2 CPUs, 6 parts + merge ÷ ``--workers 2`` (target ≤ 1.15; ``ray_init_s``
-  apart, not in it);
+- ``ray_vs_workers``: wall of Ray with 2 CPUs, 6 parts + merge ÷ ``--workers 2`` (target ≤ 1.15; ``ray_init_s``,
+  the workers' warm-up and a first untimed Ray ingest, ``ray_first_run_s``, apart, not in it);
 - ``straggler_makespan``: Ray, 16 parts, one part 5× slow (its first attempt sleeps 4× the median part), with
   speculation, ÷ the same with no slow part (target ≤ 1.3). The production floor of 2 min before a duplicate
   is lowered to 0.5 s here (``RayOptions.speculate_after_s``), or a quick run could not show it;
@@ -235,6 +235,9 @@ def _ray_phase(raw: Path, dataset: Path, dpn: Path, work: Path, repeats: int, ou
     t0 = time.perf_counter()
     ray.get([warm.remote() for _ in range(4)])
     result["ray_warmup_s"] = round(time.perf_counter() - t0, 2)
+    t0 = time.perf_counter()                              # one untimed Ray ingest: the workers' first tasks
+    ingest(_cfg(raw, _fresh(work / "ray"), engine="ray", parts=6))
+    result["ray_first_run_s"] = round(time.perf_counter() - t0, 2)
     ray_ratio, strag, cache_ratio = [], [], []
     faults = work / "faults"
     for r in range(repeats):
