@@ -39,6 +39,9 @@ class APNConfig:
     step_prior_m: float = 5.0  # each GRU step predicts Δw_i − (step_prior_m, 0): the network starts at "straight
     #                            ahead at the waypoints' spacing" instead of at the origin (0: the raw offset)
     speed_unit_mps: float = SPEED_SCALE_MPS  # the speed head's output is in this unit (its input's: measured / 10)
+    turn_weight: float = 1.0   # weight of the waypoint L1 of a target that turns (its far waypoint ≥ turn_lateral_m
+    #                            to a side): turns are a few % of the frames and where a policy leaves the road
+    turn_lateral_m: float = 1.5  # m, the far waypoint's lateral offset from which a target counts as a turn
 
     def __post_init__(self) -> None:
         for name in ("in_dim", "hidden", "num_branches", "num_waypoints"):
@@ -49,6 +52,8 @@ class APNConfig:
         check_non_negative("APNConfig", "speed_weight", self.speed_weight)
         check_non_negative("APNConfig", "stop_weight", self.stop_weight)
         check_non_negative("APNConfig", "step_prior_m", self.step_prior_m)
+        check_non_negative("APNConfig", "turn_weight", self.turn_weight)
+        check_non_negative("APNConfig", "turn_lateral_m", self.turn_lateral_m)
         if not self.speed_unit_mps > 0:
             raise ValueError(f"APNConfig: speed_unit_mps must be > 0, got {self.speed_unit_mps!r}")
 
@@ -67,14 +72,16 @@ class APNConfig:
 # ---- helpers -----------------------------------------------------------------------------------
 
 
-def waypoint_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
-    """Mean L1 error over the valid waypoints (both coordinates), m.
+def waypoint_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None,
+                weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean L1 error over the valid waypoints (both coordinates), m; with ``weight``, the weighted mean.
 
     Args:
         pred: (B, K, 2) predicted waypoints.
         target: (B, K, 2) target waypoints.
         valid: (B, K) bool, False where the target does not exist (e.g. the episode ends before 10 m);
             None = all valid.
+        weight: (B,) ≥ 0, each sample's weight (Σ w·|Δ| / Σ w over the valid coordinates); None = all 1.
 
     Returns:
         A scalar; 0 (still attached to the graph) when no waypoint is valid.
@@ -85,14 +92,21 @@ def waypoint_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | 
     if pred.shape != target.shape or pred.ndim != 3 or pred.shape[-1] != 2:
         raise ValueError(f"waypoint_l1: expected pred and target of equal shape (B, K, 2), got "
                          f"{tuple(pred.shape)} and {tuple(target.shape)}")
-    if valid is None:
+    if valid is None and weight is None:
         return (pred - target).abs().mean()
+    if valid is None:
+        valid = torch.ones(pred.shape[:2], dtype=torch.bool, device=pred.device)
     if tuple(valid.shape) != tuple(pred.shape[:2]):
         raise ValueError(f"waypoint_l1: expected valid of shape {tuple(pred.shape[:2])}, got {tuple(valid.shape)}")
     mask = valid.to(pred.dtype).unsqueeze(-1)  # (B, K, 1)
+    if weight is not None:
+        if tuple(weight.shape) != tuple(pred.shape[:1]):
+            raise ValueError(f"waypoint_l1: expected weight of shape {tuple(pred.shape[:1])}, got "
+                             f"{tuple(weight.shape)}")
+        mask = mask * weight.to(pred.dtype).view(-1, 1, 1)  # (B, K, 1)
     # masked targets may hold NaN placeholders: select, don't multiply, so NaN never reaches the sum
-    err = torch.where(mask.bool(), (pred - target).abs(), torch.zeros_like(pred))  # (B, K, 2)
-    return err.sum() / (mask.sum() * 2).clamp(min=1.0)
+    err = torch.where(valid.unsqueeze(-1), (pred - target).abs() * mask, torch.zeros_like(pred))  # (B, K, 2)
+    return err.sum() / (mask.sum() * 2).clamp(min=1e-6)  # 0 when nothing is valid
 
 
 def speed_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None,
@@ -301,6 +315,15 @@ class APN(nn.Module):
             out["speed"] = self._speed(x, speed, branch)[:, 0]  # (B,)
         return out
 
+    def _turn_weight(self, target: torch.Tensor) -> torch.Tensor | None:
+        """(B,) ``turn_weight`` where the far waypoint of ``target`` (B, K, 2) lies ≥ ``turn_lateral_m`` to a side,
+        else 1 (NaN placeholders count as straight); None when turns are not weighted."""
+        if self.cfg.turn_weight == 1.0:
+            return None
+        lateral = target[:, -1, 1].abs()                                          # (B,) m
+        turn = torch.nan_to_num(lateral, nan=0.0) >= self.cfg.turn_lateral_m
+        return torch.where(turn, self.cfg.turn_weight, 1.0).to(target.dtype)
+
     def loss(
         self,
         out: dict[str, torch.Tensor],
@@ -313,6 +336,8 @@ class APN(nn.Module):
         branch_valid: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Combine the heads by name: L1 on valid waypoints + ``speed_weight`` × L1 on valid speeds.
+
+        Waypoint targets that turn (the far waypoint ≥ ``turn_lateral_m`` to a side) weigh ``turn_weight``.
 
         With ``all_branches`` and the targets of every branch (``branch_waypoints``, ``branch_valid``,
         ``command``), the waypoint term of ``total`` is the L1 over every valid waypoint of every branch
@@ -336,7 +361,7 @@ class APN(nn.Module):
         Raises:
             ValueError: ``speed_head`` is on and ``speed`` is missing, or a shape disagrees.
         """
-        terms = {"waypoint": waypoint_l1(out["waypoints"], waypoints, valid)}
+        terms = {"waypoint": waypoint_l1(out["waypoints"], waypoints, valid, self._turn_weight(waypoints))}
         total = terms["waypoint"]
         if self.cfg.all_branches and branch_waypoints is not None and branch_valid is not None \
                 and command is not None:
@@ -347,9 +372,9 @@ class APN(nn.Module):
             target[rows, command] = waypoints
             mask[rows, command] = torch.ones_like(mask[:, 0]) if valid is None else valid.bool()
             pred = out["branch_waypoints"]                                       # (B, N, K, 2)
-            terms["branches"] = waypoint_l1(pred.reshape(b * n, *pred.shape[2:]),
-                                            target.reshape(b * n, *target.shape[2:]),
-                                            mask.reshape(b * n, mask.shape[2]))
+            flat = target.reshape(b * n, *target.shape[2:])                      # (B*N, K, 2)
+            terms["branches"] = waypoint_l1(pred.reshape(b * n, *pred.shape[2:]), flat,
+                                            mask.reshape(b * n, mask.shape[2]), self._turn_weight(flat))
             total = terms["branches"]
         if self.to_speed is not None:
             if speed is None:

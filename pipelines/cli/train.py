@@ -120,7 +120,8 @@ MPNConfigFile = config_option(lift=("train",), aliases={"model.latent_weight": "
 DPNConfigFile = config_option(lift=("train",))
 APNConfigFile = config_option(lift=("base", "train"), aliases={
     "brn.frames": "brn_frames", "brn.stem_channels": "brn_stem", "brn.widths": "brn_widths",
-    "apn.speed_head": "speed_head", "apn.speed_weight": "speed_weight", "combos": "combo", "merges": "merge",
+    "apn.speed_head": "speed_head", "apn.speed_weight": "speed_weight", "apn.turn_weight": "turn_weight",
+    "combos": "combo", "merges": "merge",
     "brn": "grid_brn"})
 
 
@@ -257,6 +258,9 @@ def train_apn(
     speed_head: Annotated[bool, typer.Option("--speed-head/--no-speed-head", help="Predict a target speed "
                                                                                    "too.")] = True,
     speed_weight: Annotated[float, typer.Option("--speed-weight", help="Weight of the speed L1 term.")] = 0.1,
+    turn_weight: Annotated[float, typer.Option("--turn-weight", help="Weight of the waypoint L1 of targets that "
+                                                                     "turn (far waypoint ≥ 1.5 m to a side; 1: "
+                                                                     "unweighted).")] = 1.0,
     grid: Annotated[bool, typer.Option("--grid", help="Train every combination × merge × seed, each run in "
                                                       "RUN/<combo>-<merge>-s<seed>/; writes RUN/grid.json.")]
     = False,
@@ -279,14 +283,15 @@ def train_apn(
 
     def base(combo_name: str, merge_name: str) -> Any:
         from datakit.errors import ConfigError
-        from models import APNConfig, BRNConfig
-        from pipelines.train.apn import TrainAPNConfig
+        from models import BRNConfig
+        from pipelines.train.apn import TrainAPNConfig, policy_apn
 
         try:
             brn = BRNConfig(frames=brn_frames, stem_channels=brn_stem, widths=_ints(brn_widths, "--brn-widths"))
-            apn = APNConfig(speed_head=speed_head, speed_weight=speed_weight)
+            apn = policy_apn(speed_head=speed_head, speed_input=speed_head, speed_weight=speed_weight,
+                             turn_weight=turn_weight)
         except ValueError as e:
-            raise ConfigError(f"--brn-*/--speed-weight: {e}") from e
+            raise ConfigError(f"--brn-*/--speed-weight/--turn-weight: {e}") from e
         default_brn = brn_stem == 64 and brn_widths == "256,512,1024,2048"
         paths = {k: str(v) if v else "" for k, v in dict(mpn=mpn, dpn=dpn, mpn_cache=mpn_cache, dpn_cache=dpn_cache,
                                                           init_brn=init_brn, freeze_brn=freeze_brn,

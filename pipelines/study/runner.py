@@ -252,8 +252,8 @@ class _Study:
         return run_dpn(TrainDPNConfig(train=train, heads=heads)).line() + note
 
     def grid(self, round_: int = 0) -> str:
-        from models import APNConfig, BRNConfig
-        from pipelines.train.apn import TrainAPNConfig
+        from models import BRNConfig
+        from pipelines.train.apn import TrainAPNConfig, policy_apn
         from pipelines.train.grid import GridConfig, run as run_grid
 
         p, out = self.p, self.grid_dir(round_)
@@ -263,7 +263,7 @@ class _Study:
         train = dataclasses.replace(train, resume=resume, overwrite=False)
         brn = BRNConfig(frames=p.brn_frames, stem_channels=16, widths=(32, 64, 128, 256)) if p.narrow_brn else None
         base = TrainAPNConfig(train=train, mpn=str(self.runs / "mpn"), dpn=str(self.runs / "dpn"), brn=brn,
-                              apn=APNConfig(speed_head=True, speed_input=True, stop_weight=5.0),
+                              apn=policy_apn(),
                               frame_skip=p.frame_skip, brn_frames=p.brn_frames)
         # a user's dataset (--dataset) is only read: the caches go under the study folder
         caches = str(self.root / "cache") if self.cfg.dataset else ""

@@ -46,7 +46,7 @@ from pipelines.policy import dataset_inputs
 from pipelines.train.config import TrainConfig
 from pipelines.train.loop import Stage, TrainSummary, train
 
-__all__ = ["TrainAPNConfig", "APNStage", "run", "IMAGES"]
+__all__ = ["TrainAPNConfig", "APNStage", "run", "policy_apn", "IMAGES"]
 
 IMAGES = "images"                   # the image window's key in the ensemble's input dict (models.ensemble)
 _OPTIONS = ("mpn", "dpn", "mpn_cache", "dpn_cache")
@@ -55,6 +55,14 @@ _OPTIONS = ("mpn", "dpn", "mpn_cache", "dpn_cache")
 def _uses(combo: str) -> dict[str, bool]:
     parts = combo.split("+")
     return {"mpn": "mpn" in parts, "dpn": "dpn" in parts}
+
+
+def policy_apn(**overrides: Any) -> APNConfig:
+    """The APN that train-apn, its command and the study train unless told otherwise: a speed head that reads the
+    measured speed (CILRS), stops weighted 5× in its L1 (turning targets unweighted: `turn_weight` 4 measured no
+    better in closed loop, docs/models.md)."""
+    return APNConfig(**{"speed_head": True, "speed_input": True, "stop_weight": 5.0,
+                        **overrides})
 
 
 @dataclass
@@ -77,7 +85,7 @@ class TrainAPNConfig:
     frame_skip: int = 0                # logged frames between the stacked frames; 0 → the MPN's with the MPN
     #                                    (one image window serves both in closed loop), else 1
     brn: BRNConfig | None = None       # the BRN; None → the paper's (BRNConfig(frames=brn_frames)), or the run's
-    apn: APNConfig | None = None       # the APN; None → a speed head reading the measured speed, stops weighted 5×
+    apn: APNConfig | None = None       # the APN; None → policy_apn()
     # resolved by the stage before the run directory is written (config.json holds them):
     model: EnsembleConfig | None = None               # the whole policy, the frozen networks' configs included
     sources: dict[str, Any] = field(default_factory=dict)   # runs, weight digests, caches and keys used
@@ -108,7 +116,7 @@ class TrainAPNConfig:
         except ValueError as e:
             raise ConfigError(f"train-apn: {e}") from e
         if self.apn is None:
-            self.apn = APNConfig(speed_head=True, speed_input=True, stop_weight=5.0)
+            self.apn = policy_apn()
         if self.brn is not None and self.brn.frames != self.brn_frames:
             raise ConfigError(f"--brn-frames {self.brn_frames}: the BRN config stacks {self.brn.frames} frame(s)")
 

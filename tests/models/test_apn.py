@@ -250,3 +250,32 @@ def test_the_speed_head_reads_the_measured_speed_and_weights_stops() -> None:
     pred, target = torch.tensor([1.0, 1.0]), torch.tensor([0.0, 2.0])      # a stop and a moving frame, |Δ| 1 each
     assert speed_l1(pred, target, stop_weight=5.0) == pytest.approx(1.0)   # weighted mean of equal errors
     assert speed_l1(torch.tensor([1.0, 2.0]), target, stop_weight=5.0) == pytest.approx(5 / 6)   # the stop dominates
+
+
+def test_waypoint_l1_weights_samples() -> None:
+    pred = torch.zeros(3, 2, 2)
+    target = torch.tensor([[[1.0, 0.0], [2.0, 0.0]], [[0.0, 3.0], [0.0, 3.0]], [[float("nan"), 0.0], [5.0, 5.0]]])
+    valid = torch.tensor([[True, True], [True, True], [False, True]])
+    weight = torch.tensor([1.0, 2.0, 0.5])
+    # Σ w·|Δ| / Σ w over the valid coordinates: (1·3 + 2·6 + 0.5·10) / (1·4 + 2·4 + 0.5·2)
+    assert waypoint_l1(pred, target, valid, weight).item() == pytest.approx(20.0 / 13.0)
+    assert torch.equal(waypoint_l1(pred, target, valid, torch.ones(3)), waypoint_l1(pred, target, valid))
+    with pytest.raises(ValueError, match="weight of shape"):
+        waypoint_l1(pred, target, valid, torch.ones(2))
+
+
+def test_turning_targets_weigh_turn_weight() -> None:
+    torch.manual_seed(0)
+    alpha, command = torch.randn(4, D), torch.tensor([0, 2, 3, 0])
+    straight = torch.tensor([[5.0, 0.0], [10.0, 0.2]])
+    turn = torch.tensor([[4.5, 1.0], [7.0, 5.0]])          # far waypoint 5 m to the left: a turn
+    target = torch.stack([straight, turn, straight, straight])
+    plain = APN(APNConfig(in_dim=D, fc_sizes=(48, 32), all_branches=False))
+    weighted = APN(APNConfig(in_dim=D, fc_sizes=(48, 32), all_branches=False, turn_weight=3.0))
+    weighted.load_state_dict(plain.state_dict())
+    out = plain(alpha, command)
+    err = (out["waypoints"] - target).abs().sum(dim=(1, 2)).detach()        # (B,) per-sample L1 sums
+    w = torch.tensor([1.0, 3.0, 1.0, 1.0])
+    expected = (w * err).sum() / (w.sum() * 4)
+    assert weighted.loss(out, target)["waypoint"].item() == pytest.approx(expected.item(), rel=1e-5)
+    assert torch.equal(plain.loss(out, target)["waypoint"], waypoint_l1(out["waypoints"], target))
