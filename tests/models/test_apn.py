@@ -111,9 +111,22 @@ def test_apn_overfits_one_batch() -> None:
         first = first if first is not None else losses["waypoint"].item()
     with torch.no_grad():
         out = apn(alpha, command)
-    assert first > 2.0
+    assert first > 1.0                       # the prior starts it straight ahead; the bends are left to learn
     assert float(waypoint_l1(out["waypoints"], target)) < 0.1  # m
     assert float((out["speed"] - speed).abs().mean()) < 0.2  # m/s
+
+
+def test_apn_starts_straight_ahead_at_the_waypoint_spacing() -> None:
+    torch.manual_seed(0)
+    alpha, command = torch.randn(64, D), torch.arange(64) % 4
+    with torch.no_grad():
+        prior = APN(APNConfig(in_dim=D, speed_head=True))(alpha, command)
+        raw = APN(APNConfig(in_dim=D, step_prior_m=0.0))(alpha, command)
+    ahead = torch.tensor([[5.0, 0.0], [10.0, 0.0]])
+    assert float((prior["waypoints"] - ahead).abs().mean()) < 1.0 < float((raw["waypoints"] - ahead).abs().mean())
+    assert torch.allclose(prior["deltas"].mean(dim=(0, 1)), torch.tensor([5.0, 0.0]), atol=1.0)
+    with pytest.raises(ValueError, match="speed_unit_mps must be > 0"):
+        APNConfig(speed_unit_mps=0.0)
 
 
 def test_waypoint_l1_ignores_invalid_targets_even_if_nan() -> None:
@@ -221,3 +234,19 @@ def test_every_branch_is_supervised_where_it_has_a_target() -> None:
     terms = only.loss(only(alpha.detach(), command), target, valid, command=command,
                       branch_waypoints=torch.zeros(3, 4, 2, 2), branch_valid=torch.ones(3, 4, 2, dtype=torch.bool))
     assert "branches" not in terms                                     # the paper's: the commanded branch only
+
+
+def test_the_speed_head_reads_the_measured_speed_and_weights_stops() -> None:
+    """CILRS: the head knows how fast the car goes; a stop costs ``stop_weight`` times a moving frame."""
+    torch.manual_seed(0)
+    apn = APN(APNConfig(in_dim=8, hidden=8, fc_sizes=(16,), speed_head=True, speed_input=True, stop_weight=5.0))
+    alpha, command = torch.randn(4, 8), torch.tensor([0, 1, 2, 3])
+    slow, fast = apn(alpha, command, torch.zeros(4))["speed"], apn(alpha, command, torch.full((4,), 8.0))["speed"]
+    assert not torch.allclose(slow, fast)                                  # the measured speed reaches the head
+    with pytest.raises(ValueError, match="speed_input=True, so the measured speed"):
+        apn(alpha, command)
+    single = apn.forward_branch(alpha[2:3], 2, torch.full((1,), 8.0))["speed"]
+    torch.testing.assert_close(single, fast[2:3], rtol=1e-5, atol=1e-6)
+    pred, target = torch.tensor([1.0, 1.0]), torch.tensor([0.0, 2.0])      # a stop and a moving frame, |Δ| 1 each
+    assert speed_l1(pred, target, stop_weight=5.0) == pytest.approx(1.0)   # weighted mean of equal errors
+    assert speed_l1(torch.tensor([1.0, 2.0]), target, stop_weight=5.0) == pytest.approx(5 / 6)   # the stop dominates
