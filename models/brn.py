@@ -113,6 +113,15 @@ class Bottleneck(nn.Module):
         return self.relu(out + identity)
 
 
+def _max_pool(pool: nn.MaxPool2d, x: torch.Tensor) -> torch.Tensor:
+    """``pool(x)``. Without gradients on a CPU it runs PyTorch's channels-last kernel, three times faster there
+    than the NCHW one on the stem's maps (the closed loop's forward), on the same values (a max is exact) and
+    back in NCHW, so the next convolution sees what it always saw."""
+    if torch.is_grad_enabled() or x.device.type != "cpu":
+        return pool(x)
+    return pool(x.contiguous(memory_format=torch.channels_last)).contiguous()  # (B, C, H, W) -> (B, C, H/2, W/2)
+
+
 # ---------------------------------------------------------------- network
 
 
@@ -163,7 +172,7 @@ class BRN(nn.Module):
         if x.dim() != 4 or x.shape[1] != cfg.in_channels:
             raise ValueError(f"BRN: input must have shape (B, {cfg.in_channels}, H, W) ({cfg.frames} frame(s) × "
                              f"{cfg.frame_channels} channel(s) stacked as channels), got {tuple(x.shape)}")
-        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))  # (B, 64, H/4, W/4)
+        x = _max_pool(self.maxpool, self.relu(self.bn1(self.conv1(x))))  # (B, 64, H/4, W/4)
         x = self.stages(x)  # (B, 2048, H/32, W/32)
         x = self.avgpool(x).flatten(1)  # (B, 2048, 1, 1) -> (B, 2048)
         return self.fc(x)  # (B, D)

@@ -11,7 +11,7 @@ from datakit.synth.events import ACTOR_TYPES, EVENT_KINDS, CollisionFilter, Even
 from datakit.synth.lanes import LaneGraph, Piece, lane_graph
 from datakit.synth.lights import LightTiming, TrafficLights
 from datakit.synth.render import (EVAL_WEATHER, EVAL_WEATHERS, TRAIN_WEATHERS, WEATHERS, CameraSpec, Renderer, Weather,
-                                  default_cameras, front_camera, weather_named)
+                                  default_cameras, front_camera, render_many, weather_named)
 from datakit.synth.route import Crossing, Route, random_route, route_through, trail
 from datakit.synth.scenario import EvalScenarioConfig, Scenario, eval_scenarios, is_terminal
 from datakit.synth.town import EVAL_TOWN_NAME, TAG, Town, build_eval_town, build_town, town_name
@@ -28,7 +28,7 @@ __all__ = [
     "LaneGraph", "Piece", "lane_graph",
     "LightTiming", "TrafficLights",
     "CameraSpec", "Renderer", "Weather", "WEATHERS", "TRAIN_WEATHERS", "EVAL_WEATHER", "EVAL_WEATHERS", "default_cameras",
-    "front_camera", "weather_named",
+    "front_camera", "render_many", "weather_named",
     "Crossing", "Route", "random_route", "route_through", "trail",
     "EvalScenarioConfig", "Scenario", "eval_scenarios", "is_terminal",
     "EVAL_TOWN_NAME", "TAG", "Town", "build_eval_town", "build_town", "town_name",

@@ -51,6 +51,8 @@ class TrafficLights:
         self.period = timing.period
         self.offset = {n: float(rng.uniform(0, self.period)) for n in town.junctions}
         self.fixed: dict[int, str] = {}
+        # the phase boundaries, computed once (state() runs for every vehicle, walker and camera each step)
+        self._half, self._green, self._yellow_end = self.period / 2, timing.green_s, timing.green_s + timing.yellow_s
 
     def fix(self, node: int, state: str | None) -> None:
         """Pin junction ``node`` to ``state`` ("red", "yellow", "green"), or release it with None."""
@@ -69,11 +71,12 @@ class TrafficLights:
         """State of the light facing traffic that enters ``node`` travelling in ``approach``."""
         if node in self.fixed:
             return self.fixed[node]
-        c = self.timing
-        phase = self._phase(node, approach, t)
-        if phase < c.green_s:
+        phase = (t + self.offset[node]) % self.period          # _phase, inlined
+        if approach % 2 == 1:
+            phase = (phase + self._half) % self.period
+        if phase < self._green:
             return "green"
-        if phase < c.green_s + c.yellow_s:
+        if phase < self._yellow_end:
             return "yellow"
         return "red"
 

@@ -39,6 +39,9 @@ class Pool:
         self.town, self.graph, self.pieces = traffic.town, traffic.graph, traffic.pieces
         self.reverse, self.reverse_at = traffic.reverse, traffic.reverse_at
         self._next_try = 0.0   # s, world time of the next placement attempt
+        self._last_exit: dict[int, float] = {}   # node → m, the route's last exit from a crossing of it
+        for c in self.route.crossings:
+            self._last_exit[c.node] = max(self._last_exit.get(c.node, -math.inf), c.s_exit)
 
     def place_initial(self, count: int, start_s: float) -> None:
         """Place up to ``count`` vehicles (as many as :func:`vehicle_capacity` allows; the pool tops up later)."""
@@ -112,8 +115,7 @@ class Pool:
                 return True
         if v.target >= 0:
             heading = any(self.pieces[pid].is_connector and self.pieces[pid].node == v.target for pid in v.plan[:3])
-            ahead = any(c.node == v.target and c.s_exit > ego.route_s for c in self.route.crossings)
-            return heading and ahead
+            return heading and self._last_exit.get(v.target, -math.inf) > ego.route_s   # a crossing there is ahead
         return False
 
     def _leads_ahead(self, ego: EgoState, within: float) -> int:

@@ -415,13 +415,17 @@ class Traffic:
                  peds: list[tuple[float, float]]) -> list[tuple[float, float]]:
         """The ego or a crossing pedestrian standing in the vehicle's path ahead, as IDM obstacles."""
         c, s, reach2 = math.cos(v.yaw), math.sin(v.yaw), (horizon + 5.0) ** 2
-
-        def near(x: float, y: float) -> bool:   # within reach and not behind
-            dx, dy = x - v.x, y - v.y
-            return dx * dx + dy * dy < reach2 and dx * c + dy * s > -4.0
-
-        ego_near = near(ego.x, ego.y) and self._by_plan(v, horizon, ego.x, ego.y, _CORRIDOR + 1.5)
-        close = [p for p in peds if near(*p) and self._by_plan(v, horizon, p[0], p[1], _CORRIDOR)]
+        x0, y0 = v.x, v.y
+        # within reach and not behind (inlined: this runs for every vehicle and step)
+        dx, dy = ego.x - x0, ego.y - y0
+        ego_near = (dx * dx + dy * dy < reach2 and dx * c + dy * s > -4.0
+                    and self._by_plan(v, horizon, ego.x, ego.y, _CORRIDOR + 1.5))
+        close = []
+        for p in peds:
+            dx, dy = p[0] - x0, p[1] - y0
+            if (dx * dx + dy * dy < reach2 and dx * c + dy * s > -4.0
+                    and self._by_plan(v, horizon, p[0], p[1], _CORRIDOR)):
+                close.append(p)
         if not ego_near and not close:
             return []
         piece = self.pieces[v.plan[0]]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 __all__ = ["Control", "VehicleParams", "VehicleState", "KinematicBicycle"]
 
@@ -96,8 +96,8 @@ class KinematicBicycle:
         cy, sy = math.cos(yaw), math.sin(yaw)
         accel_body = (ax_w * cy + ay_w * sy, -ax_w * sy + ay_w * cy)
         yaw_wrapped = math.atan2(math.sin(yaw), math.cos(yaw))
-        return replace(state, x=x, y=y, yaw=yaw_wrapped, speed=v, wheel_angle=delta, vx=vx, vy=vy,
-                       yaw_rate=(yaw - yaw0) / dt, accel_body=accel_body)
+        return VehicleState(x=x, y=y, yaw=yaw_wrapped, speed=v, wheel_angle=delta, vx=vx, vy=vy,
+                            yaw_rate=(yaw - yaw0) / dt, accel_body=accel_body)
 
     @staticmethod
     def at_rest(x: float, y: float, yaw: float, speed: float = 0.0) -> VehicleState:

@@ -172,11 +172,11 @@ class Pedestrians:
         if len(self) == 0:
             return
         walk = self.mode == _WALK
-        self.u[walk] += self.sign[walk] * self.speed[walk] * dt
+        np.add(self.u, self.sign * self.speed * dt, out=self.u, where=walk)
         for i in np.flatnonzero(walk & ((self.u <= 0.0) | (self.u >= self.length))).tolist():
             self._at_end(i)
         cross = self.mode == _CROSS
-        self.c[cross] += np.maximum(self.speed[cross], self.cfg.cross_speed) * dt
+        np.add(self.c, np.maximum(self.speed, self.cfg.cross_speed) * dt, out=self.c, where=cross)
         for i in np.flatnonzero(cross & (self.c >= self.width)).tolist():
             self._arrive(i)
         for i in np.flatnonzero(self.mode == _WAIT).tolist():
@@ -184,8 +184,9 @@ class Pedestrians:
                 self._start_crossing(i)
         if self.cfg.jaywalk_rate > 0:
             draws = self.rng.random(len(self))
-            mid = (self.mode == _WALK) & (self.u > 4.0) & (self.u < self.length - 4.0)
-            for i in np.flatnonzero(mid & (draws < self.cfg.jaywalk_rate * dt)).tolist():
+            for i in np.flatnonzero(draws < self.cfg.jaywalk_rate * dt).tolist():   # rare: then check the rest
+                if not (self.mode[i] == _WALK and 4.0 < self.u[i] < self.length[i] - 4.0):
+                    continue
                 if self._clear(self.ox[i] + self.dx[i] * self.u[i], self.oy[i] + self.dy[i] * self.u[i],
                                vehicles, self.cfg.jaywalk_gap_m, moving_only=False):
                     self._start_crossing(i)

@@ -116,12 +116,17 @@ class Observation:
             F.GNSS: {"lat": round(self.gnss[0], 10), "lon": round(self.gnss[1], 10), "alt": r6(self.gnss[2])},
             F.CONTROL: dict(zip(_CTRL, (r6(self.control.steer), r6(self.control.throttle), r6(self.control.brake)))),
             F.COMMAND: int(self.command),
-            F.ROUTE: [[r6(x), r6(y), 0.0] for x, y in self.route],
-            F.ROUTE_OPTIONS: {k: [[r6(x), r6(y), 0.0] for x, y in v] for k, v in self.route_options.items()},
+            F.ROUTE: _rounded_points(self.route),
+            F.ROUTE_OPTIONS: {k: _rounded_points(v) for k, v in self.route_options.items()},
             F.TRAFFIC_LIGHT: {"state": self.light_state, "affects_ego": bool(self.light_affects_ego)},
             F.LEAD_VEHICLE: {"distance": None if self.lead_distance is None else r6(self.lead_distance)},
             F.EVENTS: self.events.to_dict(),
         }
+
+
+def _rounded_points(xy: np.ndarray) -> list[list[float]]:
+    """World points (n, 2) as the record's [x, y, 0.0] lists, rounded as ``to_measurement`` rounds (6 digits)."""
+    return [[round(x, 6), round(y, 6), 0.0] for x, y in xy.tolist()]
 
 
 def _obb_overlap(a: tuple[float, float, float, float, float], b: tuple[float, float, float, float, float]) -> bool:
@@ -195,6 +200,9 @@ class World:
         self._junction_xy = town.nodes[town.junctions] if town.junctions else np.zeros((0, 2))
         self._junction_ids = list(town.junctions)
         self._footprint = _footprint_cells(self.params)
+        # 1σ of accelerometer x, y, z, gyroscope x, y, z, compass, GNSS x, y, altitude (the order of _observe)
+        self._noise_scales = np.array([cfg.accel_noise] * 3 + [cfg.gyro_noise] * 3
+                                      + [cfg.compass_noise, cfg.gnss_noise_m, cfg.gnss_noise_m, cfg.gnss_alt_noise_m])
         self.observation = self._observe(Events())
 
     # ---- public ---------------------------------------------------------------------------
@@ -306,7 +314,7 @@ class World:
         self.distance_m += math.hypot(self.ego.x - before.x, self.ego.y - before.y)
         self.route_s, self.route_lateral = self.route.locate(np.array([self.ego.x, self.ego.y]), hint=self.route_s)
         ego = self._ego_state()
-        vehicles = np.concatenate([self.traffic.positions(), [[ego.x, ego.y, ego.speed]]])
+        vehicles = np.array([(v.x, v.y, v.speed) for v in self.traffic.vehicles] + [(ego.x, ego.y, ego.speed)])
         self.walkers.step(dt, self.time + dt, self.lights, vehicles)
         _, peds_xy, peds_v = self.walkers.crossing()
         self.traffic.step(dt, self.time, ego, peds_xy, peds_v)
@@ -381,8 +389,9 @@ class World:
         dx, dy = self._footprint
         cells = np.stack([e.x + c * dx - s * dy, e.y + s * dx + c * dy], axis=-1)  # (n_lon, n_lat, 2) world m
         drivable = self.town.is_drivable(cells)
-        off_road = float(1.0 - drivable.mean()) > OFF_ROAD_AREA
-        touches_off_road = not bool(drivable.all())
+        on = int(np.count_nonzero(drivable))
+        off_road = float(1.0 - on / drivable.size) > OFF_ROAD_AREA     # 1 − drivable.mean(), the same number
+        touches_off_road = on < drivable.size
         in_junction = self.route.in_junction[self.route.index_at(self.route_s)]
         lane_invasion = (on_route and not in_junction
                          and abs(self.route_lateral) > LANE_WIDTH / 2 - p.width / 2 + 0.25)
@@ -427,15 +436,16 @@ class World:
         affects = visible and dist <= cfg.light_trigger_m
         _, gap = self.lead()
         ax, ay = e.accel_body
-        accel = (ax + rng.normal(0, cfg.accel_noise), ay + rng.normal(0, cfg.accel_noise),
-                 GRAVITY + rng.normal(0, cfg.accel_noise))
-        gyro = (rng.normal(0, cfg.gyro_noise), rng.normal(0, cfg.gyro_noise), e.yaw_rate + rng.normal(0, cfg.gyro_noise))
-        compass = (math.pi / 2 - e.yaw + rng.normal(0, cfg.compass_noise)) % (2 * math.pi)
-        gx, gy = e.x + rng.normal(0, cfg.gnss_noise_m), e.y + rng.normal(0, cfg.gnss_noise_m)
+        # the sensors' noise in one draw: the same numbers, in the same order, as one draw per reading
+        n = rng.normal(0.0, self._noise_scales).tolist()
+        accel = (ax + n[0], ay + n[1], GRAVITY + n[2])
+        gyro = (n[3], n[4], e.yaw_rate + n[5])
+        compass = (math.pi / 2 - e.yaw + n[6]) % (2 * math.pi)
+        gx, gy = e.x + n[7], e.y + n[8]
         lat0 = GEO_REFERENCE["lat"]
         lat = lat0 + math.degrees(gy / EARTH_RADIUS)
         lon = GEO_REFERENCE["lon"] + math.degrees(gx / (EARTH_RADIUS * math.cos(math.radians(lat0))))
-        alt = GEO_REFERENCE["alt"] + rng.normal(0, cfg.gnss_alt_noise_m)
+        alt = GEO_REFERENCE["alt"] + n[9]
         return Observation(
             frame=self.frame, timestamp=self.time, ego=e, control=Control(),
             command=self.route.command_at(self.route_s), route=self.route.waypoints(self.route_s),

@@ -33,7 +33,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping
 import numpy as np
 
 from datakit.outputs import remove_own
-from datakit.synth import Control, Renderer, Scenario, World, is_terminal, weather_named
+from datakit.synth import Control, Renderer, Scenario, World, is_terminal, render_many, weather_named
 from datakit.synth.render import CameraSpec
 from datakit.synth.scenario import town_by_name
 from datakit.synth.world import GEO_REFERENCE
@@ -295,8 +295,9 @@ def drive_routes(driver: Driver, jobs: Iterable[RouteJob], slots: int, rules: En
         if not active:                 # every slot free after taking jobs: the stream is exhausted
             return done
         slots_now = sorted(active)
-        images = {s: active[s].renderer.render(active[s].world)[FRONT] for s in slots_now
-                  if active[s].renderer is not None}
+        seeing = [s for s in slots_now if active[s].renderer is not None]   # rendered together: one paint
+        images = {s: frame[FRONT] for s, frame in
+                  zip(seeing, render_many([(active[s].renderer, active[s].world) for s in seeing]))}
         try:
             decisions = driver.act({s: active[s].world for s in slots_now}, images)
         except Exception as e:        # the batch as a whole failed: every route in it is an agent error

@@ -9,7 +9,7 @@ import pytest
 
 from datakit.errors import ConfigError
 from datakit.synth import Autopilot, Route, TrafficConfig, WalkerConfig, World, WorldConfig, lane_graph, trail
-from datakit.synth.render import _OBJECT_RANGE
+from datakit.synth.actors import OBJECT_RANGE
 from datakit.synth.pool import vehicle_capacity
 from datakit.synth.traffic import EGO_ID
 
@@ -40,7 +40,7 @@ def test_route_is_its_lane_pieces(town, long_route) -> None:
 
 def test_vehicles_appear_and_vanish_out_of_view(town, long_route) -> None:
     world = _busy(town, long_route)
-    assert world.cfg.traffic.spawn_min_m > _OBJECT_RANGE          # beyond what the renderer draws
+    assert world.cfg.traffic.spawn_min_m > OBJECT_RANGE          # beyond what the renderer draws
     known = {v.id: (v.x, v.y) for v in world.npcs}
     spawned = removed = 0
     pilot = Autopilot()
@@ -50,10 +50,10 @@ def test_vehicles_appear_and_vanish_out_of_view(town, long_route) -> None:
         now = {v.id: (v.x, v.y) for v in world.npcs}
         for vid in now.keys() - known.keys():
             spawned += 1
-            assert math.dist(now[vid], (world.ego.x, world.ego.y)) > _OBJECT_RANGE + 5.0
+            assert math.dist(now[vid], (world.ego.x, world.ego.y)) > OBJECT_RANGE + 5.0
         for vid in known.keys() - now.keys():
             removed += 1
-            assert math.dist(known[vid], ego_before) > _OBJECT_RANGE
+            assert math.dist(known[vid], ego_before) > OBJECT_RANGE
         known = now
     assert spawned >= 3 and removed >= 3
     assert world.infractions.collisions == 0
@@ -70,7 +70,7 @@ def test_an_empty_lane_ahead_gets_a_new_vehicle_out_of_view(town, long_route) ->
         world.step(Autopilot()(world))
     ahead = [v for v in tr.vehicles if (s := tr.route_s(v, world.route_s)) is not None and s > world.route_s]
     assert ahead and all(v.id >= first_new for v in ahead)
-    assert all(math.dist((v.x, v.y), (world.ego.x, world.ego.y)) > _OBJECT_RANGE for v in ahead)
+    assert all(math.dist((v.x, v.y), (world.ego.x, world.ego.y)) > OBJECT_RANGE for v in ahead)
     lo, hi = world.cfg.traffic.cruise_range
     assert all(v.cruise <= (lo + hi) / 2 for v in ahead)         # slower: the ego will catch up with it
     assert len(tr.vehicles) <= world.cfg.traffic.vehicles
