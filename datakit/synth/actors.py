@@ -74,16 +74,17 @@ def _in_view(cameras: tuple, world: World, xy: np.ndarray, radius: np.ndarray) -
 def _boxes(eye: Eye, world: World) -> _Boxes | None:
     """The actors one renderer draws around the world's ego, as boxes; None if none."""
     ego = world.ego
-    vs = [v for v in world.npcs if math.hypot(v.x - ego.x, v.y - ego.y) <= OBJECT_RANGE]
+    near = [(v, d) for v in world.npcs if (d := math.hypot(v.x - ego.x, v.y - ego.y)) <= OBJECT_RANGE]
+    vs = [v for v, _ in near]
     poses = world.pedestrian_poses()
     walkers = np.hypot(poses[:, 0] - ego.x, poses[:, 1] - ego.y) < OBJECT_RANGE * 0.6
     # one view test for everyone: vehicles within range, every pedestrian
     xy = np.concatenate([np.array([(v.x, v.y) for v in vs]).reshape(-1, 2), poses[:, :2]])
     seen = _in_view(eye.cameras, world, xy, np.concatenate([np.full(len(vs), 3.5), np.full(len(poses), 1.2)]))
     peds = np.nonzero(walkers & seen[len(vs):])[0]
-    vs = [v for v, ok in zip(vs, seen[: len(vs)].tolist()) if ok]
-    far = [v for v in vs if math.hypot(v.x - ego.x, v.y - ego.y) > eye.car_detail]
-    vs = [v for v in vs if math.hypot(v.x - ego.x, v.y - ego.y) <= eye.car_detail]
+    near = [vd for vd, ok in zip(near, seen[: len(vs)].tolist()) if ok]
+    far = [v for v, d in near if d > eye.car_detail]
+    vs = [v for v, d in near if d <= eye.car_detail]
     if not far and not vs and not len(peds):
         return None
     # far vehicles: one box each, the body's colour up to the roof

@@ -113,6 +113,7 @@ class Pedestrians:
         self.mode = np.zeros(n, np.int64)
         self.cx, self.cy, self.c = f(), f(), f()      # crossing: start point and metres done
         self._crossing: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None   # cache of crossing()
+        self._poses: np.ndarray | None = None     # cache of poses() (read-only): the world's contacts and the renderer
         lengths = np.array([s[4] for s in strips])
         for i in range(n):
             a, b, k, start, length = strips[int(rng.choice(len(strips), p=lengths / lengths.sum()))]
@@ -133,18 +134,20 @@ class Pedestrians:
 
     # ---- state ---------------------------------------------------------------------------
     def positions(self) -> np.ndarray:
-        """(P, 2) world x, y."""
-        walking = self.mode != _CROSS
-        x = np.where(walking, self.ox + self.dx * self.u, self.cx + self.nx * self.c)
-        y = np.where(walking, self.oy + self.dy * self.u, self.cy + self.ny * self.c)
-        return np.column_stack([x, y])
+        """(P, 2) world x, y (read-only: a view of :meth:`poses`)."""
+        return self.poses()[:, :2]
 
     def poses(self) -> np.ndarray:
-        """(P, 3) world x, y, yaw (the way each one faces)."""
-        xy = self.positions()
-        along = np.arctan2(self.dy, self.dx) + np.where(self.sign > 0, 0.0, np.pi)
-        across = np.arctan2(self.ny, self.nx)
-        return np.column_stack([xy, np.where(self.mode == _WALK, along, across)])
+        """(P, 3) world x, y, yaw (the way each one faces), computed once per step (read-only)."""
+        if self._poses is None:
+            walking = self.mode != _CROSS
+            x = np.where(walking, self.ox + self.dx * self.u, self.cx + self.nx * self.c)
+            y = np.where(walking, self.oy + self.dy * self.u, self.cy + self.ny * self.c)
+            along = np.arctan2(self.dy, self.dx) + np.where(self.sign > 0, 0.0, np.pi)
+            across = np.arctan2(self.ny, self.nx)
+            self._poses = np.column_stack([x, y, np.where(self.mode == _WALK, along, across)])
+            self._poses.setflags(write=False)
+        return self._poses
 
     def crossing(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pedestrians on the road now: (indices (K,), positions (K, 2) m, velocities (K, 2) m/s)."""
@@ -168,7 +171,7 @@ class Pedestrians:
             lights: the town's lights (crossings wait for the road's red).
             vehicles: (V, 3) x, y m and speed m/s of every vehicle, the ego included.
         """
-        self._crossing = None
+        self._crossing = self._poses = None
         if len(self) == 0:
             return
         walk = self.mode == _WALK

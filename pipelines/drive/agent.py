@@ -25,6 +25,9 @@ depend on which routes share its batch (same shapes → the same sums, row for r
 on K in the last bits (another batch size takes other kernels), which a closed loop can amplify. With
 ``precision="fp64"`` the network runs in float64 on the live rows and its outputs are rounded to float32,
 which makes them independent of K as well (about 2× the forward time, and little gain from batching).
+In float32 the forward replays a TorchScript trace of the network made at the first step
+(:class:`~pipelines.drive.traced.TracedForward`: the same kernels, checked equal to the eager forward, without
+Python's per-module cost).
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ from datakit.options import Choice, Int, Real, check_options
 from datakit.schema import F
 from models import PIDConfig, PIDController
 from models.pid import HOLD_MODES
+from pipelines.drive.traced import TracedForward
 from pipelines.policy import Policy
 
 __all__ = ["AgentConfig", "AgentInput", "AgentOutput", "Agent", "FrameHistory", "encode_jpeg", "PRECISIONS",
@@ -178,6 +182,8 @@ class Agent:
         self.policy, self.cfg, self.k = policy, cfg, slots
         self.dtype = torch.float64 if cfg.precision == "fp64" else torch.float32
         self.network = policy.network.to(self.dtype).eval()
+        # fp32 runs K rows every step, the shapes a trace needs (fp64 runs the live rows: eager)
+        self._call = TracedForward(self.network) if self.dtype == torch.float32 else self.network
         self._pid = PIDConfig(dt=cfg.dt, hold=cfg.hold)
         self._slots = [_Slot(policy, self._pid, cfg.steps_per_frame) for _ in range(slots)]
         t, s = policy.history, policy.size
@@ -305,8 +311,8 @@ class Agent:
         with torch.inference_mode():
             images = torch.from_numpy(frames).to(dev).to(self.dtype).div_(255.0)  # (B, T, 1, H, W) in [0, 1]
             ego_t = torch.from_numpy(ego).to(dev).to(self.dtype) if self.policy.uses_ego else None
-            out = self.network(images, ego_t, torch.from_numpy(command).to(dev),
-                               torch.from_numpy(speed_in).to(dev).to(self.dtype))
+            out = self._call(images, ego_t, torch.from_numpy(command).to(dev),
+                             torch.from_numpy(speed_in).to(dev).to(self.dtype))
             waypoints = out["waypoints"].to(torch.float32).cpu().to(torch.float64).numpy()     # (B, Kw, 2)
             speed = out.get("speed")
             speed = None if speed is None else speed.to(torch.float32).cpu().to(torch.float64).numpy()
