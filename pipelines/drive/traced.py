@@ -13,6 +13,8 @@ What a trace cannot replay it is not used for:
 - inputs of another shape, dtype or device than the traced ones (or ``ego`` given where it was None) run
   eagerly, since a trace bakes sizes in.
 
+The trace holds the weights as they are at the first call (the closed loop never changes them).
+
 The networks in ``models/`` branch on values only in their input checks (shapes, the command's range), which
 the trace evaluates once, at the first step; their forward paths are tensor operations throughout.
 """
@@ -20,7 +22,7 @@ the trace evaluates once, at the first step; their forward paths are tensor oper
 from __future__ import annotations
 
 import warnings
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch import nn
@@ -28,20 +30,12 @@ from torch import nn
 __all__ = ["TracedForward"]
 
 
-class _Call(nn.Module):
+def _call(network: nn.Module, with_ego: bool) -> Callable[..., dict[str, torch.Tensor]]:
     """The network called as the agent calls it, with tensors only (a trace takes no None): ``ego`` left out when
     the policy does not use it."""
-
-    def __init__(self, network: nn.Module, with_ego: bool) -> None:
-        super().__init__()
-        self.network, self.with_ego = network, with_ego
-
-    def forward(self, images: torch.Tensor, *rest: torch.Tensor) -> dict[str, torch.Tensor]:
-        if self.with_ego:
-            ego, command, speed = rest
-            return self.network(images, ego, command, speed)
-        command, speed = rest
-        return self.network(images, None, command, speed)
+    if with_ego:
+        return lambda images, ego, command, speed: network(images, ego, command, speed)
+    return lambda images, command, speed: network(images, None, command, speed)
 
 
 def _signature(args: tuple[torch.Tensor, ...]) -> tuple:
@@ -75,14 +69,23 @@ class TracedForward:
 
     def _make(self, args: tuple[torch.Tensor, ...], with_ego: bool, eager: dict[str, torch.Tensor]) -> Any:
         """The trace of the call on ``args`` if it gives ``eager`` to the bit, else False."""
+        params = list(self.network.parameters())
+        grads = [p.requires_grad for p in params]
         try:
+            # a function's trace holds the weights as constants, which must not require gradients (tracing the
+            # function is 4x quicker than tracing the module, whose every submodule becomes a ScriptModule)
+            for p in params:
+                p.requires_grad_(False)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")      # TracerWarning: the input checks become constants
-                trace = torch.jit.trace(_Call(self.network, with_ego), args, strict=False, check_trace=False)
+                trace = torch.jit.trace(_call(self.network, with_ego), args, strict=False, check_trace=False)
             with torch.jit.optimized_execution(False):
                 out = trace(*args)
         except Exception:                            # noqa: BLE001 - any network: the eager forward is always right
             return False
+        finally:
+            for p, g in zip(params, grads):
+                p.requires_grad_(g)
         same = (isinstance(out, dict) and out.keys() == eager.keys()
                 and all(torch.equal(out[k], v) for k, v in eager.items()))
         return trace if same else False
