@@ -19,7 +19,7 @@ With ``--baseline REF`` the commit ``REF`` is exported (``git archive``) and mea
 alternating with this tree ``--repeats`` times; ``speedup`` is the baseline's median CPU ms per route-step over
 this tree's, with the spread of the per-repeat ratios.
 
-    .venv/bin/python bench/closedloop.py --baseline 0b99407 --repeats 3     # about 5 min
+    .venv/bin/python bench/closedloop.py --baseline 4786354 --repeats 5     # about 5 min
     .venv/bin/python bench/closedloop.py --quick                            # this tree only, < 1 min
 """
 

@@ -123,7 +123,7 @@ class Town:
     building_xy: np.ndarray = field(init=False)  # (B, 2) building centres, for range queries
     static_boxes: np.ndarray = field(init=False)  # (S, 4) axis-aligned x0, y0, x1, y1 m of solid static objects
     _lanes: object = field(default=None, init=False, repr=False, compare=False)  # lanes.lane_graph's cache
-    _scenes: dict = field(default_factory=dict, init=False, repr=False, compare=False)  # render.py's static scenes
+    _scenes: dict = field(default_factory=dict, init=False, repr=False, compare=False)  # scenery.py: quads, half maps
 
     def __post_init__(self) -> None:
         self.building_xy = np.array([((b.x0 + b.x1) / 2, (b.y0 + b.y1) / 2) for b in self.buildings]).reshape(-1, 2)
