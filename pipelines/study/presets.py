@@ -39,10 +39,13 @@ class Preset:
     frame_skip: int                    # logged frames between window frames
     perception_epochs: int             # MPN and DPN epochs
     perception_steps: int              # cap on their optimiser steps (0: none)
+    dpn_steps: int                     # the DPN's own cap (0: perception_steps): a DPN step costs ~⅓ of an MPN's
     policy_epochs: int                 # train-apn epochs
     policy_steps: int                  # cap on their optimiser steps (0: none)
     batch_size: int                    # windows per step (perception); the policy uses 2×
     perception_lr: float               # MPN and DPN peak learning rate (authors: 1e-3)
+    mpn_lr: float                      # the MPN's own (0: perception_lr): a residual MPN's few steps beat copying
+    #                                    the last frame at 3e-4 and only tie it at 1e-3 (docs/study.md)
     policy_lr: float                   # train-apn peak learning rate (authors: 1e-4 over 100 epochs)
     narrow_brn: bool                   # a narrow BRN (stem 16, widths 32..256) instead of the paper's
     brn_frames: int                    # frames the BRN stacks, ≤ history (the paper: 3; the authors' code: 1)
@@ -76,7 +79,7 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
     Preset("micro", "the test suite: every stage for a few seconds each, numbers meaningless",
            episodes=3, frames=30, camera_px=32, towns=1, turn_bias=0.5, steer_noise=0.0, vehicles=2,
            lead_start=0.5, val_fraction=0.34, size=32, history=3, mpn_residual=True, frame_skip=1,
-           perception_epochs=1, perception_steps=2,
+           perception_epochs=1, perception_steps=2, dpn_steps=0, mpn_lr=0.0,
            policy_epochs=1, policy_steps=2, batch_size=8, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
            brn_frames=1, grid_brn="freeze",
            combos=("brn", "mpn+dpn+brn"), merges=("conv",), seeds=1, dagger_rounds=1, dagger_episodes=1,
@@ -85,7 +88,7 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
     Preset("tiny", "make demo: the whole pipeline on 2 CPU cores in ≤ 10 minutes; a smoke test of the method",
            episodes=16, frames=200, camera_px=64, towns=2, turn_bias=0.6, steer_noise=0.3, vehicles=4,
            lead_start=0.5, val_fraction=0.2, size=64, history=3, mpn_residual=True, frame_skip=2,
-           perception_epochs=3, perception_steps=100,
+           perception_epochs=3, perception_steps=100, dpn_steps=240, mpn_lr=3e-4,
            policy_epochs=12, policy_steps=0, batch_size=32, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
            brn_frames=1, grid_brn="freeze",
            combos=_ALL, merges=("conv",), seeds=1, dagger_rounds=2, dagger_episodes=8, dagger_epochs=8,
@@ -94,7 +97,7 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
     Preset("small", "a workstation evening: 128 px, three seeds, 10 routes of 0.65 km",
            episodes=60, frames=400, camera_px=128, towns=3, turn_bias=0.6, steer_noise=0.3, vehicles=6,
            lead_start=0.5, val_fraction=0.15, size=128, history=4, mpn_residual=True, frame_skip=2,
-           perception_epochs=20, perception_steps=0,
+           perception_epochs=20, perception_steps=0, dpn_steps=0, mpn_lr=0.0,
            policy_epochs=20, policy_steps=0, batch_size=64, perception_lr=1e-3, policy_lr=3e-4, narrow_brn=False,
            brn_frames=1, grid_brn="init",
            combos=_ALL, merges=("conv", "convex", "stack", "attention"), seeds=3, dagger_rounds=2,
@@ -103,7 +106,7 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
     Preset("paper", "the paper's protocol: 256 px, 100 epochs, 15 routes of 0.65 km, 20 + 20 actors (wants a GPU)",
            episodes=300, frames=1000, camera_px=256, towns=4, turn_bias=0.5, steer_noise=0.3, vehicles=6,
            lead_start=0.0, val_fraction=0.1, size=256, history=3, mpn_residual=False, frame_skip=4,
-           perception_epochs=100, perception_steps=0,
+           perception_epochs=100, perception_steps=0, dpn_steps=0, mpn_lr=0.0,
            policy_epochs=100, policy_steps=0, batch_size=64, perception_lr=1e-3, policy_lr=1e-4, narrow_brn=False,
            brn_frames=3, grid_brn="init",
            combos=_ALL, merges=("conv", "convex", "stack", "attention"), seeds=3, dagger_rounds=0, dagger_episodes=0,

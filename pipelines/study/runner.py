@@ -227,7 +227,7 @@ class _Study:
 
         p = self.p
         train = self.train_options(self.runs / "mpn", p.perception_epochs, p.perception_steps, p.batch_size,
-                                   p.perception_lr)
+                                   p.mpn_lr or p.perception_lr)
         from models import MPNConfig
         from models.encoder import EncoderConfig
 
@@ -247,8 +247,8 @@ class _Study:
             if dropped else ""
         if not heads:
             return "skipped: the dataset has no label for any DPN head" + note
-        train = self.train_options(self.runs / "dpn", p.perception_epochs, p.perception_steps, p.batch_size,
-                                   p.perception_lr)
+        train = self.train_options(self.runs / "dpn", p.perception_epochs, p.dpn_steps or p.perception_steps,
+                                   p.batch_size, p.perception_lr)
         return run_dpn(TrainDPNConfig(train=train, heads=heads)).line() + note
 
     def grid(self, round_: int = 0) -> str:
