@@ -92,13 +92,13 @@ from datakit.load.config import LoaderConfig  # noqa: E402
 from datakit.load.loader import Loader  # noqa: E402
 from datakit.load.preprocess import Preprocess  # noqa: E402
 from datakit.schema import CAMERAS, T  # noqa: E402
-from datakit.vectors.key import dataset_shards, hash_arrays, make_components, preprocess_component  # noqa: E402
 from datakit.store.index import load_index  # noqa: E402
 from datakit.store.shards import load_offsets  # noqa: E402
+from datakit.synth import SynthConfig, synthesize  # noqa: E402
 from datakit.vectors import VectorStore, open_cache  # noqa: E402
+from datakit.vectors.key import dataset_shards, hash_arrays, make_components, preprocess_component  # noqa: E402
 from datakit.vectors.store import MANIFEST_FILE  # noqa: E402
 from datakit.vectors.writer import VectorWriter  # noqa: E402
-from datakit.synth import SynthConfig, synthesize  # noqa: E402
 from pipelines.train.config import TrainConfig  # noqa: E402
 
 BATCH, HISTORY, SIZE, DIM = 64, 4, 128, 128
@@ -241,12 +241,9 @@ MPN_HISTORY = 4                    # the authors' window
 
 def _runs(ds: Path, size: int, work: Path) -> dict[str, Path]:
     """train-mpn, train-dpn and a BRN-only train-apn run at ``size``, one step each (only the shapes matter)."""
-    from pipelines.train.apn import TrainAPNConfig
-    from pipelines.train.apn import run as run_apn
-    from pipelines.train.dpn import TrainDPNConfig
-    from pipelines.train.dpn import run as run_dpn
-    from pipelines.train.mpn import TrainMPNConfig
-    from pipelines.train.mpn import run as run_mpn
+    from pipelines.train.apn import TrainAPNConfig, run as run_apn
+    from pipelines.train.dpn import TrainDPNConfig, run as run_dpn
+    from pipelines.train.mpn import TrainMPNConfig, run as run_mpn
 
     def opts(out: Path) -> TrainConfig:
         return TrainConfig(dataset=str(ds), out=str(out), size=size, max_steps=1, batch_size=4, workers=0,
@@ -299,8 +296,7 @@ def _decode_sps(net: Any, ds: Path) -> float:
 
 def cache_stage(ds: Path, runs: Mapping[str, Path], size: int, work: Path) -> dict[str, Any]:
     """cache-embeddings of each network over the dataset against its bare forward pass."""
-    from pipelines.cache import CacheConfig, load_frozen
-    from pipelines.cache import run as run_cache
+    from pipelines.cache import CacheConfig, load_frozen, run as run_cache
 
     out: dict[str, Any] = {}
     for model in ("mpn", "dpn", "brn"):
@@ -310,7 +306,7 @@ def cache_stage(ds: Path, runs: Mapping[str, Path], size: int, work: Path) -> di
         c0 = time.process_time()
         summary = run_cache(CacheConfig(dataset=str(ds), model=model, checkpoint=str(runs[model]), out=str(where),
                                         batch_size=STAGE_BATCH, threads=1, loader_workers=1, fsync=False),
-                            progress=lambda done, total, samples: stamps.append((time.perf_counter(), samples)))
+                            progress=lambda done, total, samples: stamps.append((time.perf_counter(), samples)))  # noqa: B023 - called inside run_cache
         cpu = time.process_time() - c0                  # this process: setup, forward, writing (not the decoder)
         stamps = [s for s in stamps if s[1] > 0]
         steady = (stamps[-1][1] - stamps[0][1]) / max(stamps[-1][0] - stamps[0][0], 1e-9) if len(stamps) > 2 else 0
@@ -453,17 +449,13 @@ def data_layer(ds: Path, repeats: int, seconds: float) -> dict[str, Any]:
 def verify_part(base: Path, episodes: int, repeats: int) -> dict[str, Any]:
     """The cost of re-hashing the caches train-apn opens, over one train-apn epoch (module docstring)."""
     from models import APNConfig, BRNConfig
-    from pipelines.cache import CacheConfig
-    from pipelines.cache import run as run_cache
+    from pipelines.cache import CacheConfig, run as run_cache
     from pipelines.cache.components import open_frozen_cache
     from pipelines.common.adapter import gray
     from pipelines.study.presets import preset
-    from pipelines.train.apn import TrainAPNConfig
-    from pipelines.train.apn import run as run_apn
-    from pipelines.train.dpn import TrainDPNConfig
-    from pipelines.train.dpn import run as run_dpn
-    from pipelines.train.mpn import TrainMPNConfig
-    from pipelines.train.mpn import run as run_mpn
+    from pipelines.train.apn import TrainAPNConfig, run as run_apn
+    from pipelines.train.dpn import TrainDPNConfig, run as run_dpn
+    from pipelines.train.mpn import TrainMPNConfig, run as run_mpn
 
     torch.set_num_threads(1)
     p = preset("tiny")

@@ -118,8 +118,8 @@ def _measure_drive(policy_dir: Path, out: Path) -> dict[str, Any]:
 
     from datakit.synth import EvalScenarioConfig, Observation, Renderer, World, eval_scenarios
     from datakit.synth.scenario import Scenario
-    from pipelines.drive.agent import Agent, AgentConfig
     from pipelines.drive import rollout
+    from pipelines.drive.agent import Agent, AgentConfig
     from pipelines.drive.rollout import PolicyDriver, RouteJob, drive_routes
     from pipelines.policy import load_policy
 

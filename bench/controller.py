@@ -20,11 +20,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from datakit.schema import ROAD_OPTION  # noqa: E402
-from datakit.synth import Control  # noqa: E402
-from datakit.synth.scenario import EvalScenarioConfig, eval_scenarios  # noqa: E402
-from models.pid import HOLD_MODES, PIDConfig, PIDController  # noqa: E402
-from pipelines.drive.rollout import EndMonitor, EndRules  # noqa: E402
+from datakit.schema import ROAD_OPTION
+from datakit.synth import Control
+from datakit.synth.scenario import EvalScenarioConfig, eval_scenarios
+from models.pid import HOLD_MODES, PIDConfig, PIDController
+from pipelines.drive.rollout import EndMonitor, EndRules
 
 
 def ideal_waypoints(world, ahead=(5.0, 10.0)) -> np.ndarray:
@@ -77,7 +77,8 @@ def main() -> None:
         for speed in map(float, a.speeds.split(",")):
             runs = [drive(sc, hold, speed, a.reach) for sc in scenarios]
             out["modes"][f"{hold}@{speed:g}"] = {
-                "goal": sum(r["end"] == "goal" for r in runs), "rc_mean_pct": round(100 * np.mean([r["completion"] for r in runs]), 1),
+                "goal": sum(r["end"] == "goal" for r in runs),
+                "rc_mean_pct": round(100 * np.mean([r["completion"] for r in runs]), 1),
                 "max_inside_right_m": round(max(r["right"] for r in runs), 3),
                 "mean_worst_inside_right_m": round(float(np.mean([r["right"] for r in runs])), 3),
                 "max_inside_left_m": round(max(r["left"] for r in runs), 3),

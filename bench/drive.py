@@ -50,9 +50,9 @@ from datakit.ingest import IngestConfig, ingest  # noqa: E402
 from datakit.synth import EvalScenarioConfig, SynthConfig, eval_scenarios, synthesize  # noqa: E402
 from datakit.synth.world import GEO_REFERENCE  # noqa: E402
 from pipelines.drive.agent import AgentConfig  # noqa: E402
+from pipelines.drive.rollout import EndRules, PolicyDriver, RouteJob, drive_routes  # noqa: E402
 from pipelines.drive.run import DriveConfig, run  # noqa: E402
 from pipelines.policy import load_policy  # noqa: E402
-from pipelines.drive.rollout import EndRules, PolicyDriver, RouteJob, drive_routes  # noqa: E402
 from tests.pipelines.policy.policies import make_policy_run  # noqa: E402
 
 PAPER_ROUTE_STEPS = 2340       # 650 m at 2.78 m/s, 10 Hz
@@ -116,7 +116,7 @@ def _profile(run_dir: Path, scenario_list: list[Any], steps: int, k: int = 8) ->
     worlds = [sc.world() for sc in scenario_list[:k]]
     renderers = [Renderer(town_by_name(sc.town), [front_camera_spec(policy.camera)], weather_named(sc.weather),
                           seg_camera=None) for sc in scenario_list[:k]]
-    for s, w in enumerate(worlds):
+    for s in range(len(worlds)):
         agent.reset(s, GEO_REFERENCE)
     parts = dict.fromkeys(("render", "jpeg_encode", "decode_preprocess", "ekf", "window", "forward", "pid",
                            "to_measurement", "world_step"), 0.0)

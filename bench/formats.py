@@ -38,9 +38,9 @@ import numpy as np
 _ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(_ROOT))
 
-from datakit.store.index import load_index  # noqa: E402
 from datakit.ingest import IngestConfig, ingest  # noqa: E402
 from datakit.media import decode_image, decode_seg  # noqa: E402
+from datakit.store.index import load_index  # noqa: E402
 from datakit.store.shards import ShardFile, load_offsets, read_shard  # noqa: E402
 from datakit.store.zarrstore import ZarrExportConfig, ZarrFrames, export_zarr  # noqa: E402
 from tests.datakit.formats.writers import CollectorSample, collector_record, write_collector_series  # noqa: E402
@@ -116,7 +116,8 @@ def _read_datakit(dataset: Path) -> int:
 
 
 def _read_datakit_random(dataset: Path) -> int:
-    entries = [(dataset / e["path"], s) for e in load_index(dataset)["shards"] for s in load_offsets(dataset / e["path"])]
+    entries = [(dataset / e["path"], s) for e in load_index(dataset)["shards"]
+               for s in load_offsets(dataset / e["path"])]
     random.Random(0).shuffle(entries)
     for shard, entry in entries:
         with ShardFile(shard, offsets=[entry]) as f:   # opened per sample, as random access would

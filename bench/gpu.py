@@ -34,17 +34,12 @@ sys.path.insert(0, str(ROOT))
 from datakit.ingest import IngestConfig, ingest  # noqa: E402
 from datakit.synth import SynthConfig, synthesize  # noqa: E402
 from models import APNConfig, BRNConfig  # noqa: E402
-from pipelines.cache import CacheConfig  # noqa: E402
-from pipelines.cache import run as run_cache  # noqa: E402
-from pipelines.drive.run import DriveConfig  # noqa: E402
-from pipelines.drive.run import run as run_drive  # noqa: E402
-from pipelines.train.apn import TrainAPNConfig  # noqa: E402
-from pipelines.train.apn import run as run_apn  # noqa: E402
+from pipelines.cache import CacheConfig, run as run_cache  # noqa: E402
+from pipelines.drive.run import DriveConfig, run as run_drive  # noqa: E402
+from pipelines.train.apn import TrainAPNConfig, run as run_apn  # noqa: E402
 from pipelines.train.config import TrainConfig  # noqa: E402
-from pipelines.train.dpn import TrainDPNConfig  # noqa: E402
-from pipelines.train.dpn import run as run_dpn  # noqa: E402
-from pipelines.train.mpn import TrainMPNConfig  # noqa: E402
-from pipelines.train.mpn import run as run_mpn  # noqa: E402
+from pipelines.train.dpn import TrainDPNConfig, run as run_dpn  # noqa: E402
+from pipelines.train.mpn import TrainMPNConfig, run as run_mpn  # noqa: E402
 
 
 def _measure(device: str, fn: Callable[[], Any]) -> tuple[Any, float | None, float]:
@@ -89,8 +84,8 @@ def main() -> int:
     raw, ds = root / "raw", root / "dataset"
     synthesize(SynthConfig(out=raw, episodes=4 if a.tiny else 16, frames=40 if a.tiny else 150, size=size, seed=0,
                            towns=2, workers=1 if a.tiny else max(1, min(8, os.cpu_count() or 1)), overwrite=True))
-    ingest(IngestConfig(raw=raw, out=ds, split_by="town", holdout="SynthTown02", workers=1 if a.tiny else min(8, os.cpu_count() or 1),
-                        overwrite=True, fsync=False))
+    ingest(IngestConfig(raw=raw, out=ds, split_by="town", holdout="SynthTown02",
+                        workers=1 if a.tiny else min(8, os.cpu_count() or 1), overwrite=True, fsync=False))
     doc["data_s"] = round(time.perf_counter() - t0, 1)
 
     def train(out: str, **kw: Any) -> TrainConfig:
@@ -104,7 +99,7 @@ def main() -> int:
     stages["train-dpn"] = {"samples_per_s": s.steady_samples_per_s, "peak_gpu_mib": peak, "seconds": wall}
     for model in ("mpn", "dpn"):
         s, peak, wall = _measure(device, lambda: run_cache(CacheConfig(
-            dataset=str(ds), model=model, checkpoint=str(root / model), which="latest", batch_size=batch * 2,
+            dataset=str(ds), model=model, checkpoint=str(root / model), which="latest", batch_size=batch * 2,  # noqa: B023 - run now
             loader_workers=workers, device=device, fsync=False)))
         stages[f"cache-embeddings {model}"] = {"samples_per_s": s.samples_per_s, "peak_gpu_mib": peak,
                                                "seconds": wall}

@@ -41,8 +41,8 @@ from typing import Any
 import cv2
 import numpy as np
 import pyarrow.parquet  # noqa: F401  (imported up front: import time is not ingest time)
-
 from _rss import peak_rss
+
 from datakit.ingest import IngestConfig, ingest
 from datakit.schema import EPISODE_FILE
 

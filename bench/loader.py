@@ -54,15 +54,15 @@ import cv2
 import numpy as np
 import psutil
 import torch
+from _rss import peak_rss
 from torch.utils.data import DataLoader, Dataset
 
-from _rss import peak_rss
-from datakit.store.index import load_index
 from datakit.ingest import IngestConfig, ingest
 from datakit.load.config import LoaderConfig
 from datakit.load.loader import Loader
 from datakit.load.preprocess import Preprocess
 from datakit.schema import CAMERAS, EPISODE_FILE, JSON_MEMBER, MEASUREMENTS_DIR, SEG_MEMBER, F, T
+from datakit.store.index import load_index
 from datakit.store.shards import load_offsets
 from datakit.synth import SynthConfig, synthesize
 

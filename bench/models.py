@@ -136,7 +136,8 @@ def bench_apn_speedup(batch: int, warmup: int, iters: int, budget: float) -> dic
     t_batched, c_batched, _ = _time(batched, warmup, max(iters, 5), budget)
     t_loop, c_loop, _ = _time(loop, warmup, iters, budget)
     return {"apn_batched_speedup": round(t_loop / t_batched, 1),
-            "apn_batched_speedup_cpu": round(c_loop / c_batched, 1), "apn_batch": batch, "apn_batched_ms": round(1e3 * t_batched, 2), "apn_loop_ms": round(1e3 * t_loop, 2)}
+            "apn_batched_speedup_cpu": round(c_loop / c_batched, 1), "apn_batch": batch,
+            "apn_batched_ms": round(1e3 * t_batched, 2), "apn_loop_ms": round(1e3 * t_loop, 2)}
 
 
 def main() -> None:

@@ -27,8 +27,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 from datakit.ingest import IngestConfig, ingest  # noqa: E402
 from datakit.synth import SynthConfig, synthesize  # noqa: E402
 from models import APNConfig, BRNConfig  # noqa: E402
-from pipelines.train.apn import TrainAPNConfig  # noqa: E402
-from pipelines.train.apn import run as run_apn  # noqa: E402
+from pipelines.train.apn import TrainAPNConfig, run as run_apn  # noqa: E402
 from pipelines.train.config import TrainConfig  # noqa: E402
 
 SIZE = 64

@@ -130,7 +130,7 @@ def _local_figures(raw: Path, work: Path, repeats: int) -> dict[str, Any]:
             runs["single_s"].append(wall)
             runs["single_cpu_s"].append(cpu)
             merge_s: list[float] = []
-            _, cpu = _timed(lambda: merge_s.append(_parts_sequential(raw, work / "parts4", 4)))
+            _, cpu = _timed(lambda: merge_s.append(_parts_sequential(raw, work / "parts4", 4)))  # noqa: B023 - run now
             runs["parts4_cpu_s"].append(cpu)
             runs["merge_s"].append(merge_s[0])
             runs["parallel2_s"].append(_timed(lambda: _parts_parallel(raw, work / "parts2", pool))[0])

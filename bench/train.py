@@ -5,9 +5,10 @@ stage (``pipelines.train.*.run``: loader with one worker, adapter, step, logging
 epoch as by default; validation time excluded) against a bare loop over batches already in memory
 (forward, loss, zero_grad, backward, step — nothing else). ``ratio_to_bare_loop`` = stage ÷ bare
 (target ≥ 0.9), both without their first step; ``cpu_ratio_to_bare_loop`` is the same with the CPU time
-of the training process (its loader worker runs beside it), which other jobs on the machine disturb less. Also: samples/s at 256 px, the checkpoint save time, and the speedup of a 2-process
-DDP run (``torchrun``-style launch through ``python -m torch.distributed.run``) over one process at
-the same per-process batch (bounded by the machine's 2 cores). Prints one JSON object.
+of the training process (its loader worker runs beside it), which other jobs on the machine disturb
+less. Also: samples/s at 256 px, the checkpoint save time, and the speedup of a 2-process DDP run
+(``torchrun``-style launch through ``python -m torch.distributed.run``) over one process at the same
+per-process batch (bounded by the machine's 2 cores). Prints one JSON object.
 
     .venv/bin/python bench/train.py            # all figures (~6 min on 2 cores)
     .venv/bin/python bench/train.py --quick    # 64 px, few steps, DDP speedup (< 1 min)
@@ -35,10 +36,8 @@ from datakit.load import Loader  # noqa: E402
 from datakit.synth import SynthConfig, synthesize  # noqa: E402
 from pipelines.common.device import seed_everything  # noqa: E402
 from pipelines.train.config import TrainConfig  # noqa: E402
-from pipelines.train.dpn import DPNStage, TrainDPNConfig  # noqa: E402
-from pipelines.train.dpn import run as run_dpn  # noqa: E402
-from pipelines.train.mpn import MPNStage, TrainMPNConfig  # noqa: E402
-from pipelines.train.mpn import run as run_mpn  # noqa: E402
+from pipelines.train.dpn import DPNStage, TrainDPNConfig, run as run_dpn  # noqa: E402
+from pipelines.train.mpn import MPNStage, TrainMPNConfig, run as run_mpn  # noqa: E402
 
 BATCH = 32
 ROOT = Path(__file__).resolve().parent.parent
@@ -109,7 +108,8 @@ def _ddp(dataset: Path, root: Path, steps: int) -> dict[str, Any]:
                    "pipelines.cli"])
         subprocess.run([*launch, *args, "--out", str(out)], check=True, cwd=ROOT, env=env, capture_output=True)
         rates[n] = json.loads((out / "summary.json").read_text())["steady_samples_per_s"]
-    return {"samples_per_s_1": rates[1], "samples_per_s_2": rates[2], "speedup_2_processes": round(rates[2] / rates[1], 3)}
+    return {"samples_per_s_1": rates[1], "samples_per_s_2": rates[2],
+            "speedup_2_processes": round(rates[2] / rates[1], 3)}
 
 
 def main() -> None:

@@ -30,7 +30,8 @@ class ImageHeader:
     height: int        # px
     channels: int      # after decoding (PNG palette → 3)
     bit_depth: int     # bits per sample (PNG IHDR; JPEG sample precision)
-    marker: int = field(default=0, compare=False)   # JPEG start-of-frame marker (0xC0 baseline, 0xC2 progressive, …); 0 for PNG
+    # JPEG start-of-frame marker (0xC0 baseline, 0xC2 progressive, …); 0 for PNG
+    marker: int = field(default=0, compare=False)
 
     @property
     def pixels(self) -> int:

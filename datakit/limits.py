@@ -22,7 +22,8 @@ from typing import Any, Mapping
 from datakit.errors import ConfigError
 from datakit.options import Int, check_options
 
-__all__ = ["Limits", "LimitExceeded", "DEFAULT_LIMITS", "read_bytes_limited", "MAX_FRAME", "MAX_EPISODE_ID", "MAX_ABS_NUMBER", "format_bytes"]
+__all__ = ["Limits", "LimitExceeded", "DEFAULT_LIMITS", "read_bytes_limited", "MAX_FRAME", "MAX_EPISODE_ID",
+           "MAX_ABS_NUMBER", "format_bytes"]
 
 # Largest frame index (and collector tick) a name or a record may carry: 8 digits, ~58 days at 20 Hz.
 # Together with MAX_EPISODE_ID it keeps the longest tar member name

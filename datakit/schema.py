@@ -125,7 +125,8 @@ class T:
     BRANCH_WAYPOINTS = "branch_waypoints"  # 4 × [[x, y] near, [x, y] far] m, ego frame: every APN branch (1.2)
     BRANCH_WAYPOINTS_VALID = "branch_waypoints_valid"  # 4 × [bool, bool]
     LEAD_CLASS = "lead_class"            # int 0..4, or absent when the source has no lead info
-    LIGHT = "light"                      # int: 0 red/yellow, 1 green or no light (the authors' code); absent when unknown
+    LIGHT = "light"                      # int: 0 red/yellow, 1 green or no light (the authors' code); absent
+                                         # when unknown
     BRANCH = "branch"                    # int 0..3 (BRANCHES)
     EGO_STATE = "ego_state"              # [px, py, vx, vy, cos(yaw), sin(yaw)] normalised EKF output
     SPEED = "speed"                      # m/s (copy of the measurement speed)

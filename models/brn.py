@@ -48,7 +48,8 @@ class BRNConfig:
         for w in self.widths:
             check_positive_int("BRNConfig", "widths", w)
             if w % self.expansion:
-                raise ValueError(f"BRNConfig.widths: every width must be divisible by expansion {self.expansion}, got {w}")
+                raise ValueError(f"BRNConfig.widths: every width must be divisible by expansion {self.expansion}, "
+                                 f"got {w}")
         if len(self.blocks) != len(self.widths):
             raise ValueError(
                 f"BRNConfig.blocks must have one count per stage ({len(self.widths)} widths), got {self.blocks}"

@@ -127,7 +127,8 @@ class DPN(nn.Module):
         enc = self.cfg.encoder
         expected = (enc.in_channels, *enc.image_hw)
         if image.dim() != 4 or tuple(image.shape[1:]) != expected:
-            raise ValueError(f"DPN: image must have shape (B, {', '.join(map(str, expected))}), got {tuple(image.shape)}")
+            raise ValueError(f"DPN: image must have shape (B, {', '.join(map(str, expected))}), "
+                             f"got {tuple(image.shape)}")
         delta = self.encoder(image)  # (B, D)
         return {
             "latent": delta,

@@ -54,7 +54,8 @@ class EncoderConfig:
             if getattr(self, name) is not None:
                 check_positive_int("EncoderConfig", name, getattr(self, name))
         if not self.channels or not all(isinstance(c, int) and c > 0 for c in self.channels):
-            raise ValueError(f"EncoderConfig.channels must be a non-empty tuple of positive ints, got {self.channels!r}")
+            raise ValueError(f"EncoderConfig.channels must be a non-empty tuple of positive ints, "
+                             f"got {self.channels!r}")
         h, w = self.image_hw
         side = min(h, w)
         if side < 2 * self.bottleneck_size:
@@ -67,7 +68,8 @@ class EncoderConfig:
         if n > len(self.channels):
             raise ValueError(
                 f"EncoderConfig.channels: a {h}×{w} px input needs {n} stages to reach {self.bottleneck_size} px "
-                f"but channels has only {len(self.channels)} widths {self.channels}; add widths or raise bottleneck_size"
+                f"but channels has only {len(self.channels)} widths {self.channels}; "
+                "add widths or raise bottleneck_size"
             )
         if h % 2**n or w % 2**n:
             raise ValueError(
@@ -173,7 +175,8 @@ class Encoder(nn.Module):
         """
         expected = (self.cfg.in_channels, *self.cfg.image_hw)
         if x.dim() != 4 or tuple(x.shape[1:]) != expected:
-            raise ValueError(f"Encoder: images must have shape (B, {', '.join(map(str, expected))}), got {tuple(x.shape)}")
+            raise ValueError(f"Encoder: images must have shape (B, {', '.join(map(str, expected))}), "
+                             f"got {tuple(x.shape)}")
         h = self.stages(x)  # (B, C_n, h, w)
         return self.to_latent(h).flatten(1)  # (B, D, 1, 1) -> (B, D)
 

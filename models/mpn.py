@@ -3,8 +3,9 @@
 Each of T frames is encoded to ℓ_i; ℓ_i concatenated with that frame's filtered ego state (the Kalman-filter
 output computed at ingest) passes a linear layer, a GRU and a linear layer that predict ℓ_{i+1|i}; the decoder
 reconstructs frame i+1 from it (with ``residual``: the decoder's output is the change from frame i, in logits, so
-an untrained model copies the last frame and training has to beat that). Loss: 1 − MS-SSIM between predicted and true next frames, plus an optional
-latent-consistency term. Trained offline, then frozen; `embed` gives the vectors the embedding cache stores.
+an untrained model copies the last frame and training has to beat that). Loss: 1 − MS-SSIM between predicted and
+true next frames, plus an optional latent-consistency term. Trained offline, then frozen; `embed` gives the vectors
+the embedding cache stores.
 
 MS-SSIM rule (pytorch-msssim needs enough resolution for its scales; see `msssim_settings`):
     s = min(H, W).
@@ -209,7 +210,8 @@ class MPN(nn.Module):
         """
         recon = out["recon_next"]
         if next_frames.shape != recon.shape:
-            raise ValueError(f"MPN.loss: next_frames must have shape {tuple(recon.shape)}, got {tuple(next_frames.shape)}")
+            raise ValueError(f"MPN.loss: next_frames must have shape {tuple(recon.shape)}, "
+                             f"got {tuple(next_frames.shape)}")
         x = recon.flatten(0, 1).float()  # (B*T, C, H, W)
         y = next_frames.flatten(0, 1).to(x.dtype)  # (B*T, C, H, W)
         if self.msssim_levels == 1:
@@ -227,7 +229,8 @@ class MPN(nn.Module):
         enc = self.cfg.encoder
         expected = (enc.in_channels, *enc.image_hw)
         if frames.dim() != 5 or tuple(frames.shape[2:]) != expected:
-            raise ValueError(f"MPN: frames must have shape (B, T, {', '.join(map(str, expected))}), got {tuple(frames.shape)}")
+            raise ValueError(f"MPN: frames must have shape (B, T, {', '.join(map(str, expected))}), "
+                             f"got {tuple(frames.shape)}")
         if ego.shape != (*frames.shape[:2], self.cfg.ego_dim):
             raise ValueError(
                 f"MPN: ego must have shape (B, T, {self.cfg.ego_dim}) = {(*frames.shape[:2], self.cfg.ego_dim)}, "

@@ -10,8 +10,8 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import cv2  # noqa: E402
-import torch  # noqa: E402
+import cv2
+import torch
 
 torch.set_num_threads(1)
 cv2.setNumThreads(1)
@@ -160,9 +160,9 @@ def s3_server(tmp_path_factory: pytest.TempPathFactory):
                 break
             except RuntimeError:
                 raise
-            except Exception:  # noqa: BLE001 - not up yet
+            except Exception as e:  # noqa: BLE001 - not up yet
                 if proc.poll() is not None or _time.monotonic() > deadline:
-                    raise RuntimeError(f"SeaweedFS did not start (exit {proc.poll()}); see {data / 'weed.log'}")
+                    raise RuntimeError(f"SeaweedFS did not start (exit {proc.poll()}); see {data / 'weed.log'}") from e
                 _time.sleep(0.5)
         yield server
     finally:

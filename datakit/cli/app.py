@@ -17,10 +17,19 @@ from typing import Annotated
 
 import typer
 
-from datakit.cli.common import (CameraOpt, CameraPresetOpt, ConventionOpt, FormatOpt, FrameDtOpt, JumpOpt, RotateOpt,
-                                XYFrameOpt, reader_options, run_command)
-from datakit.cli.options import (DatasetArg, JsonOpt, OverwriteOpt, ProgressOpt, input_dir, out_option,
-                                 workers_option)
+from datakit.cli.common import (
+    CameraOpt,
+    CameraPresetOpt,
+    ConventionOpt,
+    FormatOpt,
+    FrameDtOpt,
+    JumpOpt,
+    RotateOpt,
+    XYFrameOpt,
+    reader_options,
+    run_command,
+)
+from datakit.cli.options import DatasetArg, JsonOpt, OverwriteOpt, ProgressOpt, input_dir, out_option, workers_option
 from datakit.cli.progress import ProgressBar
 
 __all__ = ["app"]
@@ -107,7 +116,6 @@ def ingest(
     """Validate raw logs, quarantine bad frames, derive targets and write WebDataset shards + index."""
     from datakit.ingest import IngestConfig, ingest as run_ingest, parse_bytes
     from datakit.ingest.targets import TargetsConfig
-
     from datakit.store.publish import is_remote
 
     url = out if out is not None and is_remote(out) else None
@@ -264,7 +272,8 @@ def inspect(
     as_json: JsonOpt = False,
     progress: ProgressOpt = True,
 ) -> None:
-    """Show the detected format and why, episodes, frames, sensors present/missing and first problems; writes nothing."""
+    """Show the detected format and why, episodes, frames, sensors present/missing and first problems;
+    writes nothing."""
     from datakit.formats.detect import reader_config
     from datakit.ingest.inspect import InspectConfig, inspect_raw
 

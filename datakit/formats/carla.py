@@ -18,11 +18,12 @@ import numpy as np
 from datakit.formats.base import RawFrame
 from datakit.imagesize import declared_size
 from datakit.limits import DEFAULT_LIMITS
-from datakit.schema import CAMERAS, IMAGE_MEMBERS, F, ROAD_OPTION
+from datakit.schema import CAMERAS, IMAGE_MEMBERS, ROAD_OPTION, F
 
 __all__ = ["CARLA08_TO_ROAD_OPTION", "CONVENTIONS", "COLLECTOR_KEYS", "decide_convention", "command_of",
            "collector_to_native", "truthy", "rotate_image", "image_shape", "seg_list_png",
-           "estimate_geo_reference", "missing_of", "mount_from_carla", "mount_to_carla", "number_field", "brake_field", "flag_field",
+           "estimate_geo_reference", "missing_of", "mount_from_carla", "mount_to_carla", "number_field", "brake_field",
+           "flag_field",
            "signed_speed", "EARTH_R", "NOMINAL_CAMERA_YAW", "SPEED_NOISE_MPS"]
 
 EARTH_R = 6378137.0   # m, as in docs/raw-log-format.md
@@ -244,7 +245,8 @@ def collector_to_native(raw: dict[str, Any], frame: int, tick: int, tick_s: floa
         state = raw["traffic_light_state"]
         state = "none" if state in (-1, None, "-1", "none", "None") else str(state).lower()
         if state not in ("red", "yellow", "green", "none"):
-            p.append(f"{where}: traffic_light_state must be red, yellow, green or -1, got {raw['traffic_light_state']!r}")
+            p.append(f"{where}: traffic_light_state must be red, yellow, green or -1, "
+                     f"got {raw['traffic_light_state']!r}")
         else:
             affects = raw.get("affected_by_traffic_light", state != "none")
             if _flag_problem(affects):
@@ -257,7 +259,8 @@ def collector_to_native(raw: dict[str, Any], frame: int, tick: int, tick_s: floa
             m[F.LEAD_VEHICLE] = {"distance": None if d < 0 else d}
     if "collision" in raw:
         if _flag_problem(raw["collision"]):
-            p.append(f"{where}: collision must be a boolean, a number or a list of numbers, got {_shown(raw['collision'])}")
+            p.append(f"{where}: collision must be a boolean, a number or a list of numbers, "
+                     f"got {_shown(raw['collision'])}")
         else:
             m[F.EVENTS] = {"collision": truthy(raw["collision"])}
     imu = _vec(raw, "imu", 7, where, p)

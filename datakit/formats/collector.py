@@ -29,13 +29,29 @@ import numpy as np
 from datakit.errors import ConfigError, InputNotFoundError, NameCollisionError
 from datakit.formats.base import Detection, ImageRef, RawEpisode, RawFrame
 from datakit.formats.cameras import check_camera_options, resolve_cameras
-from datakit.formats.carla import (COLLECTOR_KEYS, CONVENTIONS, SPEED_NOISE_MPS, collector_to_native, command_value,
-                                   decide_convention, estimate_geo_reference, missing_of,
-                                   rotate_image, seg_list_png, truthy)
-from datakit.formats.jsondecode import (GZIP_MAGIC, JSONDecodeProblem, decode_jsonpickle, load_json_bytes,
-                                        loads_lenient)
-from datakit.formats.tarstream import (STREAM_ERRORS, GzipCursor, Window, is_gzip, iter_shard_samples,
-                                      open_maybe_gzip, printable)
+from datakit.formats.carla import (
+    COLLECTOR_KEYS,
+    CONVENTIONS,
+    SPEED_NOISE_MPS,
+    collector_to_native,
+    command_value,
+    decide_convention,
+    estimate_geo_reference,
+    missing_of,
+    rotate_image,
+    seg_list_png,
+    truthy,
+)
+from datakit.formats.jsondecode import GZIP_MAGIC, JSONDecodeProblem, decode_jsonpickle, load_json_bytes, loads_lenient
+from datakit.formats.tarstream import (
+    STREAM_ERRORS,
+    GzipCursor,
+    Window,
+    is_gzip,
+    iter_shard_samples,
+    open_maybe_gzip,
+    printable,
+)
 from datakit.imagesize import declared_size, pixels_problem
 from datakit.limits import DEFAULT_LIMITS, MAX_FRAME, LimitExceeded, Limits, read_bytes_limited
 from datakit.schema import CAMERAS, RAW_SCHEMA_VERSION, SEG_MEMBER
@@ -235,7 +251,8 @@ def _load_sample(shard: Path, key: str, members: dict[str, bytes], notes: list[s
             if isinstance(value, dict):
                 raw = value
             else:
-                problems.append(f"{shard.name}:{printable(key)}.json: expected a JSON object, got {type(value).__name__}")
+                problems.append(f"{shard.name}:{printable(key)}.json: expected a JSON object, "
+                                f"got {type(value).__name__}")
         except JSONDecodeProblem as e:
             problems.append(str(e))
     return _Sample(shard, key, int(m["tick"]) if m else None, raw, members, problems)
@@ -342,7 +359,8 @@ class CollectorReader:
             return Detection(NAME, False, f"{root} is not a directory")
         series = _find_series(root, self.limits)
         if not series:
-            return Detection(NAME, False, "no {Town}_{Weather}_{behavior}_{NNNNNN}.tar shard found (searched recursively)")
+            return Detection(NAME, False,
+                             "no {Town}_{Weather}_{behavior}_{NNNNNN}.tar shard found (searched recursively)")
         shards = [p for s in series for p in s.shards]
         gz = sum(1 for p in shards if is_gzip(p))
         # a .tar not named like a shard carries no town/weather/behaviour and is not read: say so
@@ -404,8 +422,9 @@ class CollectorReader:
             series = _find_series(root, self.limits)
             if not series:
                 raise InputNotFoundError(f"{root}: no collector shard {{Town}}_{{Weather}}_{{behavior}}_{{NNNNNN}}.tar")
-            key = (repr(self.config), repr(self.limits), tuple((str(p.resolve()), p.stat().st_size, p.stat().st_mtime_ns)
-                                            for s in series for p in [*s.shards, *_config_files(s)]))
+            key = (repr(self.config), repr(self.limits),
+                   tuple((str(p.resolve()), p.stat().st_size, p.stat().st_mtime_ns)
+                         for s in series for p in [*s.shards, *_config_files(s)]))
             if key not in _SHARED_PLANS:
                 _SHARED_PLANS.clear()     # one root at a time: bounded memory
                 _SHARED_PLANS[key] = {p.episode: p for s in series for p in self._plan_series(s)}
@@ -439,7 +458,8 @@ class CollectorReader:
             try:
                 window = self._open_span(shard, *item)
             except (*STREAM_ERRORS, ValueError) as e:
-                out.append(_Sample(shard, "unreadable-span", None, None, {}, [f"{shard.name}: cannot be re-read ({e})"]))
+                out.append(_Sample(shard, "unreadable-span", None, None, {},
+                                   [f"{shard.name}: cannot be re-read ({e})"]))
                 continue
             with window:
                 for key, members, _, error, notes in iter_shard_samples(window, shard.name, self.limits):

@@ -12,8 +12,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from datakit.errors import ConfigError, FormatDetectionError, InputNotFoundError
-from datakit.formats import READERS
-from datakit.formats import get_reader as _default_reader
+from datakit.formats import READERS, get_reader as _default_reader
 from datakit.formats.base import Detection, Reader
 from datakit.formats.collector import CollectorConfig
 from datakit.formats.native import is_native_majority, outlier_share
@@ -21,8 +20,8 @@ from datakit.formats.transfuser import TransfuserConfig
 from datakit.limits import Limits
 from datakit.schema import EPISODE_FILE
 
-__all__ = ["FORMATS", "AUTO", "ANY_FORMAT", "make_reader", "reader_config", "build_reader", "detect_format", "detect_all",
-           "outlier_share"]
+__all__ = ["FORMATS", "AUTO", "ANY_FORMAT", "make_reader", "reader_config", "build_reader", "detect_format",
+           "detect_all", "outlier_share"]
 
 AUTO = "auto"
 FORMATS: tuple[str, ...] = tuple(READERS)  # native, collector, transfuser (datakit.formats.READERS)
@@ -126,7 +125,8 @@ def detect_all(root: Path, configs: Mapping[str, Any] | None = None) -> list[tup
 
 
 def _has_episode_json(root: Path, native: Reader) -> bool:
-    return (root / EPISODE_FILE).exists() or any((root / ep / EPISODE_FILE).exists() for ep in native.list_episodes(root))
+    return (root / EPISODE_FILE).exists() or any((root / ep / EPISODE_FILE).exists()
+                                                  for ep in native.list_episodes(root))
 
 
 def _native_majority(root: Path, native: Reader) -> tuple[list[str], list[str], str] | None:

@@ -75,7 +75,8 @@ def iter_shard_samples(fileobj: BinaryIO, name: str, limits: Limits = DEFAULT_LI
                 fobj = tar.extractfile(info)
                 data = fobj.read() if fobj is not None else b""
                 if suffix in members:
-                    notes.append(f"{name}:{printable(info.name)}: member appears twice in the sample; the first is used")
+                    notes.append(f"{name}:{printable(info.name)}: member appears twice in the sample; "
+                                 "the first is used")
                     continue
                 members[suffix] = data
     except STREAM_ERRORS as e:

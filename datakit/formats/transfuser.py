@@ -31,7 +31,7 @@ from datakit.formats.carla import SPEED_NOISE_MPS, brake_field, flag_field, miss
 from datakit.formats.jsondecode import JSONDecodeProblem, load_json_bytes
 from datakit.imagesize import declared_size, pixels_problem
 from datakit.limits import DEFAULT_LIMITS, LimitExceeded, Limits, read_bytes_limited
-from datakit.schema import CAMERAS, EPISODE_FILE, MEASUREMENTS_DIR, F, RAW_SCHEMA_VERSION, ROAD_OPTION, SEG_MEMBER
+from datakit.schema import CAMERAS, EPISODE_FILE, MEASUREMENTS_DIR, RAW_SCHEMA_VERSION, ROAD_OPTION, SEG_MEMBER, F
 
 __all__ = ["TransfuserConfig", "TransfuserReader", "SENSOR_FOLDERS", "PRODUCER_KEYS", "to_native", "find_routes"]
 
@@ -344,7 +344,8 @@ class TransfuserReader:
                 unmapped.append(f"{d.name} (a second {member} folder; the first one found is used)")
             else:
                 sensors[member] = {n: f for f in sorted(d.iterdir())
-                                   if f.suffix.lower() in _IMAGE_EXT and (n := _stem(f.name)) is not None and f.is_file()}
+                                   if f.suffix.lower() in _IMAGE_EXT and (n := _stem(f.name)) is not None
+                                   and f.is_file()}
         return sensors, unmapped
 
     @staticmethod

@@ -8,13 +8,13 @@ from pathlib import Path
 from typing import Any
 
 from datakit.errors import ConfigError
-from datakit.options import PROCESSES, SEED, Flag, Int, Real, check_options
 from datakit.formats import READERS
 from datakit.formats.detect import AUTO, reader_config
 from datakit.ingest.splits import SPLIT_FIELDS
 from datakit.ingest.targets import TargetsConfig
 from datakit.ingest.validation import ValidationConfig
 from datakit.limits import Limits
+from datakit.options import PROCESSES, SEED, Flag, Int, Real, check_options
 
 __all__ = ["IngestConfig", "parse_bytes", "parse_part", "ENGINES"]
 

@@ -217,8 +217,9 @@ def process_episode(reader: Reader, root: Path, episode: str, validation: Valida
     except (DatakitError, OSError) as e:
         return _quarantined_episode(root, episode, where, {}, 0, [f"{episode}: cannot be read ({e})"])
     except Exception as e:  # noqa: BLE001 - no input may stop the run; the reason is recorded
-        return _quarantined_episode(root, episode, where, {}, 0, [f"{episode}: cannot be read ({type(e).__name__}: {e}); "
-                                                            f"this is a datakit bug: please report it"])
+        return _quarantined_episode(root, episode, where, {}, 0,
+                                    [f"{episode}: cannot be read ({type(e).__name__}: {e}); "
+                                     f"this is a datakit bug: please report it"])
     meta = safe_meta(ep.meta)
     try:
         return _process(Path(root), ep, episode, meta, validation, targets_cfg)
@@ -275,8 +276,9 @@ def _process(root: Path, ep: RawEpisode, episode: str, meta: dict[str, Any], val
             if record[1]:
                 document = _sample_json(key, episode, raw.frame, record[0], tgt)
             else:                      # a value JSON has no type for: the encoder says so, as it always did
-                document = _SAMPLE_JSON.encode({S.SCHEMA_VERSION: DATASET_SCHEMA_VERSION, S.KEY: key, S.EPISODE: episode,
-                                                S.FRAME: raw.frame, S.MEASUREMENT: m, S.TARGETS: tgt}).encode()
+                document = _SAMPLE_JSON.encode({S.SCHEMA_VERSION: DATASET_SCHEMA_VERSION, S.KEY: key,
+                                                S.EPISODE: episode, S.FRAME: raw.frame, S.MEASUREMENT: m,
+                                                S.TARGETS: tgt}).encode()
             members.append((JSON_MEMBER, document))
             sample = encode_sample(key, members)
         except ValueError as e:        # e.g. a target that came out non-finite: the frame, not the run

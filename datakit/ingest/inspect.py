@@ -14,10 +14,10 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from datakit.errors import DatakitError
-from datakit.options import Int, check_options
 from datakit.formats.base import NOT_READ_KEYS
 from datakit.formats.detect import AUTO, detect_format
 from datakit.ingest.validation import validate_episode
+from datakit.options import Int, check_options
 
 __all__ = ["InspectConfig", "InspectReport", "inspect_raw"]
 
@@ -75,8 +75,8 @@ class InspectReport:
         lines.append("  missing: " + (", ".join(f"{k} ({v}/{self.episodes_read} ep)" for k, v in self.missing.items())
                                       or "nothing"))
         if self.episodes_validated:
-            lines.append(f"  validated {self.episodes_validated} episode(s): {self.frames_ok:,}/{self.frames_validated:,} "
-                         "frames valid")
+            lines.append(f"  validated {self.episodes_validated} episode(s): "
+                         f"{self.frames_ok:,}/{self.frames_validated:,} frames valid")
         more = " (first shown)" if self.problems_total > len(self.problems) else ""
         lines.append(f"  problems: {self.problems_total:,}{more}")
         lines += [f"    {p}" for p in self.problems]
@@ -119,7 +119,8 @@ def inspect_raw(root: Path, cfg: InspectConfig | None = None, configs: Mapping[s
             problems.append(f"{episode}: cannot be read ({e})")
             continue
         except Exception as e:  # noqa: BLE001 - inspect reports what it cannot read and goes on
-            problems.append(f"{episode}: cannot be read ({type(e).__name__}: {e}); this is a datakit bug: please report it")
+            problems.append(f"{episode}: cannot be read ({type(e).__name__}: {e}); "
+                            "this is a datakit bug: please report it")
             continue
         report.episodes_read += 1
         report.frames += len(ep.frames)

@@ -5,9 +5,9 @@
 finished shard (``{"kind": "shard", "shard": <index entry>}``) and per finished episode
 (``{"kind": "episode", "episode", "split", "samples", "entry", "stats", "rows", "quarantine"}``),
 appended and flushed as the run goes. The ``open`` lines are what lets a later run prove which
-files in ``shards/`` are its own, whatever moment the previous one was killed at. A resume keeps the complete shards whose files are intact,
-restarts from the earliest episode not wholly inside them, and rewrites the journal with only what
-it keeps (``docs/dataset-format.md`` § Crash safety).
+files in ``shards/`` are its own, whatever moment the previous one was killed at. A resume keeps the
+complete shards whose files are intact, restarts from the earliest episode not wholly inside them,
+and rewrites the journal with only what it keeps (``docs/dataset-format.md`` § Crash safety).
 """
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping
 
-from datakit.store.index import DatasetPaths
 from datakit.errors import ConfigError
-from datakit.outputs import atomic_path
-from datakit.store.shards import PARTIAL_SUFFIX, ShardInfo, offsets_path
 from datakit.ingest.splits import SPLITS
+from datakit.outputs import atomic_path
+from datakit.store.index import DatasetPaths
+from datakit.store.shards import PARTIAL_SUFFIX, ShardInfo, offsets_path
 
 __all__ = ["Journal", "ResumePlan", "iter_journal", "journal_files", "shard_intact", "plan_resume",
            "restart_journal", "clean_shards_dir"]
@@ -203,7 +203,8 @@ def journal_files(paths: DatasetPaths) -> set[Path]:
             tar = paths.own_shard_file(rel)
             if tar is not None:
                 side = offsets_path(tar) if tar.name.endswith(".tar") else tar
-                out.update({tar, side, tar.with_name(tar.name + PARTIAL_SUFFIX), side.with_name(side.name + PARTIAL_SUFFIX)})
+                out.update({tar, side, tar.with_name(tar.name + PARTIAL_SUFFIX),
+                            side.with_name(side.name + PARTIAL_SUFFIX)})
     return out
 
 

@@ -34,8 +34,15 @@ from datakit.ingest.parts import check_parts, commit_part, committed_part, own_p
 from datakit.ingest.plan import PLAN_FILE, episode_bytes, load_plan, make_plan, parts_dir, write_plan
 from datakit.ingest.records import LIGHT_KEYS, dataset_records
 from datakit.ingest.splits import SPLITS, assign_splits, split_by_field
-from datakit.ingest.writer import (DatasetWriter, IngestSummary, Item, ProgressFn, episode_record, finish,
-                                   summary_from_index)
+from datakit.ingest.writer import (
+    DatasetWriter,
+    IngestSummary,
+    Item,
+    ProgressFn,
+    episode_record,
+    finish,
+    summary_from_index,
+)
 from datakit.outputs import atomic_path, fsync_dir, output_lock, write_failures
 from datakit.store.frames import Col
 from datakit.store.index import DatasetPaths, load_index
@@ -112,7 +119,10 @@ def _differences(a: Mapping[str, Any], b: Mapping[str, Any]) -> list[str]:
 
 
 def config_from_plan(plan: Mapping[str, Any], out: Path, **runtime: Any) -> IngestConfig:
-    """The IngestConfig a part or the merge runs with: the plan's options, ``runtime`` ones (workers, fsync, …) added."""
+    """The IngestConfig a part or the merge runs with.
+
+    The plan's options, with the ``runtime`` ones (workers, fsync, …) added.
+    """
     doc = dict(plan["config"])
     return IngestConfig(out=out, **{**doc, **runtime})
 

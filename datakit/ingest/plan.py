@@ -28,7 +28,7 @@ from datakit import __version__
 from datakit.errors import ConfigError, InputNotFoundError
 from datakit.limits import Limits
 from datakit.outputs import fsync_dir, temp_name
-from datakit.runfiles import Int, List, Map, Obj, Opt, Str, read_record, ANY
+from datakit.runfiles import ANY, Int, List, Map, Obj, Opt, Str, read_record
 
 __all__ = ["PARTS_DIR", "PLAN_FILE", "PLAN_FORMAT", "platform_fingerprint", "balanced_ranges", "episode_bytes",
            "make_plan", "write_plan", "load_plan", "canonical_digest", "create_exclusive", "parts_dir"]

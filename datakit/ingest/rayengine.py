@@ -36,7 +36,7 @@ __all__ = ["TRANSIENT", "RayOptions", "RayReport", "ensure_ray", "run_parts_on_r
 TRANSIENT: tuple[type[BaseException], ...] = (TimeoutError,)   # the one I/O error type a retry may cure
 
 
-@dataclass
+@dataclass(frozen=True)
 class RayOptions:
     """How parts run on Ray."""
 

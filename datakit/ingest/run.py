@@ -29,8 +29,17 @@ from typing import Callable
 
 from datakit.ingest.config import IngestConfig
 from datakit.ingest.output import create_output, prepare_output
-from datakit.ingest.partition import (PartSummary, PlanSummary, append, config_from_plan, episode_order, live_items,
-                                      merge, plan_ingest, run_part)
+from datakit.ingest.partition import (
+    PartSummary,
+    PlanSummary,
+    append,
+    config_from_plan,
+    episode_order,
+    live_items,
+    merge,
+    plan_ingest,
+    run_part,
+)
 from datakit.ingest.plan import PLAN_FILE, load_plan, parts_dir
 from datakit.ingest.splits import assign_splits
 from datakit.ingest.writer import DatasetWriter, IngestSummary, ProgressFn, finish, summary_from_index

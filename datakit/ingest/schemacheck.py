@@ -1,12 +1,13 @@
 """The compiled JSON-Schema checker: measurement and episode records against ``schemas/*.schema.json``.
 
 The checker is compiled from the schema file itself into closures (no jsonschema call per frame): a
-bare predicate (:func:`_compile_valid`, generated Python source) is the fast path every record takes, and only a record it
-rejects goes through the explaining checker (:func:`_compile`), which collects every problem as
-``"<field> <what was expected>, got <what was found>"``. Numbers must also be finite and within
-±``MAX_ABS_NUMBER`` (1e20) everywhere, including in fields the schema leaves open (JSON has no NaN,
-Python's json parser accepts it; a finite 1e308 would overflow statistics and the EKF).
-Unknown schema keywords are an error, so the schema files and the checker cannot drift apart.
+bare predicate (:func:`_compile_valid`, generated Python source) is the fast path every record
+takes, and only a record it rejects goes through the explaining checker (:func:`_compile`), which
+collects every problem as ``"<field> <what was expected>, got <what was found>"``. Numbers must also
+be finite and within ±``MAX_ABS_NUMBER`` (1e20) everywhere, including in fields the schema leaves
+open (JSON has no NaN, Python's json parser accepts it; a finite 1e308 would overflow statistics and
+the EKF). Unknown schema keywords are an error, so the schema files and the checker cannot drift
+apart.
 """
 
 from __future__ import annotations
@@ -79,7 +80,10 @@ def _number_problem(v: Any) -> str | None:
 
 
 def _all_finite(v: Any) -> bool:
-    """True when every number anywhere inside ``v`` is finite and within ±MAX_ABS_NUMBER (fields the schema leaves open)."""
+    """True when every number anywhere inside ``v`` is finite and within ±MAX_ABS_NUMBER.
+
+    For the fields the schema leaves open.
+    """
     t = type(v)
     if t is float or t is int:
         return _in_bound(v)

@@ -15,7 +15,7 @@ import numpy as np
 
 from datakit.errors import ConfigError, SchemaError
 from datakit.ingest.kalman import EKFConfig, filter_episode, pose_arrays
-from datakit.schema import BRANCH_OF_ROAD_OPTION, F, LEAD_BINS_M, NUM_LEAD_CLASSES, T
+from datakit.schema import BRANCH_OF_ROAD_OPTION, LEAD_BINS_M, NUM_LEAD_CLASSES, F, T
 
 __all__ = [
     "TargetsConfig",

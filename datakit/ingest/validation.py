@@ -31,7 +31,9 @@ import numpy as np
 
 from datakit.errors import ConfigError
 from datakit.formats.base import ImageRef, RawEpisode, RawFrame
+from datakit.ingest.schemacheck import check_episode_meta, check_measurement, format_value, is_json_type
 from datakit.limits import DEFAULT_LIMITS, LimitExceeded, Limits
+from datakit.media import check_image
 from datakit.schema import (
     CAMERAS,
     EPISODE_FILE,
@@ -39,8 +41,6 @@ from datakit.schema import (
     SEG_MEMBER,
     F,
 )
-from datakit.media import check_image
-from datakit.ingest.schemacheck import check_episode_meta, check_measurement, format_value, is_json_type
 
 __all__ = [
     "ValidationConfig",

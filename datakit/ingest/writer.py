@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import threading
 import time
+from bisect import bisect_right
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
-from bisect import bisect_right
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+from datakit.errors import StrictModeError
 from datakit.formats.base import NOT_READ_KEYS
 from datakit.ingest.config import IngestConfig
 from datakit.ingest.episode import EpisodeResult
@@ -27,7 +28,6 @@ from datakit.ingest.journal import Journal, ResumePlan, iter_journal, restart_jo
 from datakit.ingest.records import write_episode_records
 from datakit.ingest.rolling import fits, full
 from datakit.ingest.splits import SPLITS
-from datakit.errors import StrictModeError
 from datakit.outputs import fsync_dir
 from datakit.safejson import write_json_atomic
 from datakit.schema import CAMERAS, DATASET_SCHEMA_VERSION
@@ -355,7 +355,8 @@ class DatasetWriter:
                  "shards": [s.to_dict() for s in shards]}
         if self.cfg.fsync:       # the shards' renames, durable before the index that lists them
             fsync_dir(paths.shards)
-        write_json_atomic(paths.index, index, nan="refuse", fsync=self.cfg.fsync)   # last: its presence marks a complete dataset
+        # last: its presence marks a complete dataset
+        write_json_atomic(paths.index, index, nan="refuse", fsync=self.cfg.fsync)
         paths.journal.unlink()
         return index, quarantine.records
 

@@ -22,8 +22,20 @@ import torch
 
 from datakit.errors import LoaderError, MissingKeyError, SchemaError, ShardCorruptError
 from datakit.load.config import LoaderConfig
-from datakit.load.keys import (BRANCH_TARGETS, FRAME, INDEX, KEY, LIST_TARGETS, MEASUREMENT_PREFIX, N_BRANCHES,
-                               ROWS_N, SKIPPED, SLOT, TARGET_PREFIX, TARGETS)
+from datakit.load.keys import (
+    BRANCH_TARGETS,
+    FRAME,
+    INDEX,
+    KEY,
+    LIST_TARGETS,
+    MEASUREMENT_PREFIX,
+    N_BRANCHES,
+    ROWS_N,
+    SKIPPED,
+    SLOT,
+    TARGET_PREFIX,
+    TARGETS,
+)
 from datakit.load.order import num_batches
 from datakit.load.windows import WindowIndex
 from datakit.schema import JSON_MEMBER, SEG_MEMBER, S

@@ -10,10 +10,10 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from datakit.errors import ConfigError, refuse_unknown_options
-from datakit.options import BATCH, SEED, WORKERS, Choice, Flag, Int, Real, check_options
 from datakit.load.keys import TARGETS
 from datakit.load.order import UNEVEN, OrderConfig
 from datakit.load.preprocess import Preprocess
+from datakit.options import BATCH, SEED, WORKERS, Choice, Flag, Int, Real, check_options
 from datakit.schema import CAMERAS
 
 __all__ = ["LoaderConfig"]

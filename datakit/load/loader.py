@@ -25,8 +25,17 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from datakit.errors import ConfigError, DatakitError, LoaderError
-from datakit.load.batch import (BufferPool, FrameCache, Job, Members, Plan, attach_side, fill_batches, image_layout,
-                                target_shapes)
+from datakit.load.batch import (
+    BufferPool,
+    FrameCache,
+    Job,
+    Members,
+    Plan,
+    attach_side,
+    fill_batches,
+    image_layout,
+    target_shapes,
+)
 from datakit.load.config import LoaderConfig
 from datakit.load.keys import FRAME, INDEX, KEY, MEASUREMENT_PREFIX, ROWS_N, SKIPPED, SLOT, TARGET_PREFIX
 from datakit.load.order import epoch_order
@@ -286,7 +295,8 @@ class Loader:
 
     def _new_pool(self) -> BufferPool:
         slots = self.cfg.prefetch + 3 if self.cfg.workers else 3   # in flight + the two the caller may hold + spare
-        return BufferPool(self._images, self.cfg.batch_size, max(self.cfg.workers, 1), slots, shared=self.cfg.workers > 0)
+        return BufferPool(self._images, self.cfg.batch_size, max(self.cfg.workers, 1), slots,
+                          shared=self.cfg.workers > 0)
 
     def _dataloader(self, stream: _Stream, persistent: bool) -> DataLoader | None:
         cfg = self.cfg

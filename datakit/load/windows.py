@@ -292,7 +292,8 @@ def select_windows(windows: WindowIndex, position: int, shards: Sequence[str] = 
     return WindowSubset(windows, np.flatnonzero(keep))
 
 
-def member_offsets(source: DatasetSource, index: Mapping[str, Any], table: Any, names: Sequence[str]) -> dict[str, np.ndarray]:
+def member_offsets(source: DatasetSource, index: Mapping[str, Any], table: Any,
+                   names: Sequence[str]) -> dict[str, np.ndarray]:
     """Data offsets of the wanted members of every frame row, from the split's shard sidecars.
 
     Args:

@@ -1,4 +1,4 @@
-"""The processed dataset on disk: paths and index, shards, frames table, quarantine, stats, source, verify, show, zarr."""
+"""The processed dataset on disk: paths, index, shards, frames table, quarantine, stats, source, verify, show, zarr."""
 
 from datakit.store.index import DatasetPaths, EpisodeEntry, load_index
 from datakit.store.shards import ShardFile, read_shard, write_shard

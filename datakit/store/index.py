@@ -17,9 +17,6 @@ Layout (``docs/dataset-format.md``)::
 
 from __future__ import annotations
 
-
-from __future__ import annotations
-
 import re
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path

@@ -8,8 +8,8 @@ from pathlib import Path
 from typing import Any, Iterator, Mapping
 
 from datakit.errors import IndexMismatchError, InputNotFoundError
-from datakit.store.index import DatasetPaths
 from datakit.outputs import create_temp
+from datakit.store.index import DatasetPaths
 
 __all__ = ["Quarantine", "load_quarantine", "record_problem"]
 

@@ -489,12 +489,14 @@ def load_offsets(shard: Path) -> list[dict[str, Any]]:
         problem = _entry_problem(entry)
         if problem is not None:
             why = f"sample {i}: {problem}"
-            raise ShardCorruptError(f"{side}: malformed offsets sidecar ({why}); run `datakit verify`") from ValueError(why)
+            raise ShardCorruptError(f"{side}: malformed offsets sidecar ({why}); "
+                                    "run `datakit verify`") from ValueError(why)
     return samples
 
 
 def _entry_problem(entry: Any) -> str | None:
-    if not isinstance(entry, dict) or not isinstance(entry.get("key"), str) or not isinstance(entry.get("members"), dict):
+    if (not isinstance(entry, dict) or not isinstance(entry.get("key"), str)
+            or not isinstance(entry.get("members"), dict)):
         return "needs a string 'key' and an object 'members'"
     for suffix, where in entry["members"].items():
         if not (isinstance(where, list) and len(where) == 2 and all(type(v) is int and v >= 0 for v in where)):

@@ -31,17 +31,28 @@ import cv2
 import numpy as np
 import pyarrow.compute as pc
 
-from datakit.store.frames import Col, load_frames
-from datakit.store.index import load_index
 from datakit.errors import ConfigError, MissingKeyError, OutputNotWritableError, ShardCorruptError
 from datakit.formats.cameras import is_nominal, nominal_reason
-from datakit.schema import BRANCHES, CAMERAS, JSON_MEMBER, NUM_SEG_CLASSES, SEG_MEMBER, F, S, T, parse_sample_key
 from datakit.imagesize import declared_size, pixels_problem
 from datakit.limits import DEFAULT_LIMITS
 from datakit.media import check_image
 from datakit.outputs import write_atomic
+from datakit.schema import (
+    BRANCHES,
+    CAMERAS,
+    COMMAND_NAMES,
+    JSON_MEMBER,
+    LEAD_CLASS_NAMES,
+    NUM_SEG_CLASSES,
+    SEG_MEMBER,
+    F,
+    S,
+    T,
+    parse_sample_key,
+)
+from datakit.store.frames import Col, load_frames
+from datakit.store.index import load_index
 from datakit.store.shards import ShardFile
-from datakit.schema import COMMAND_NAMES, LEAD_CLASS_NAMES
 
 __all__ = ["CARLA_PALETTE", "DEFAULT_FRONT_CAMERA", "load_sample", "project_ground_points",
            "render_sample", "show_frame", "check_sample"]
@@ -97,7 +108,8 @@ def load_sample(dataset: Path | str, key: str) -> tuple[dict[str, bytes], dict[s
         try:
             sample = shard.samples[shard.position(key)]
         except KeyError:
-            raise ShardCorruptError(f"{entry['path']}: offsets sidecar lacks {key}; run `datakit verify {root}`") from None
+            raise ShardCorruptError(f"{entry['path']}: offsets sidecar lacks {key}; "
+                                    f"run `datakit verify {root}`") from None
         shard.check_headers(sample)       # the sidecar's offsets really point at this sample's members
         return shard.read_sample(key), index
 
@@ -182,7 +194,10 @@ def _tile(img: np.ndarray | None, name: str, w: int, h: int) -> np.ndarray:
         return tile
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-    tile = cv2.resize(img[..., :3], (w, h), interpolation=cv2.INTER_AREA) if img.shape[:2] != (h, w) else img[..., :3].copy()
+    if img.shape[:2] != (h, w):
+        tile = cv2.resize(img[..., :3], (w, h), interpolation=cv2.INTER_AREA)
+    else:
+        tile = img[..., :3].copy()
     _label(tile, name)
     return tile
 

@@ -21,16 +21,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterator
 
+from datakit.errors import ConfigError, DatakitError, ShardCorruptError
 from datakit.logs import logs_summary
+from datakit.media import check_image
+from datakit.options import PROCESSES
+from datakit.schema import CAMERAS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
 from datakit.store.frames import Col, load_frames
 from datakit.store.index import FRAMES_FILE, DatasetPaths, load_index
 from datakit.store.quarantine import load_quarantine
-from datakit.store.stats import load_stats
-from datakit.errors import ConfigError, DatakitError, ShardCorruptError
-from datakit.options import PROCESSES
-from datakit.schema import CAMERAS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
 from datakit.store.shards import OFFSETS_SUFFIX, PARTIAL_SUFFIX, load_offsets, offsets_path
-from datakit.media import check_image
+from datakit.store.stats import load_stats
 
 __all__ = ["VerifyProblem", "VerifyReport", "ShardCheck", "verify_dataset", "verify_shard", "check_structure"]
 
@@ -155,7 +155,8 @@ def _check_json(name: str, key: str, data: bytes, problems: list[str]) -> None:
         problems.append(f"{name}: JSON names key {doc.get('key')!r}, expected {key!r}")
 
 
-def _iter_samples(tar: tarfile.TarFile, problems: list[str]) -> Iterator[tuple[str, list[tuple[str, tarfile.TarInfo, bytes]]]]:
+def _iter_samples(tar: tarfile.TarFile,
+                  problems: list[str]) -> Iterator[tuple[str, list[tuple[str, tarfile.TarInfo, bytes]]]]:
     """Group consecutive members by key; yields (key, [(suffix, info, data), ...])."""
     key: str | None = None
     members: list[tuple[str, tarfile.TarInfo, bytes]] = []
@@ -463,7 +464,8 @@ def _check_strays(root: Path, entries: list[dict[str, Any]], report: VerifyRepor
         elif f.suffix == ".tar" and f.resolve() not in listed:
             report.problems.append(VerifyProblem(f.relative_to(root).as_posix(), "shard on disk is not listed "
                                                                                  "in index.json"))
-        elif f.name.endswith(OFFSETS_SUFFIX) and f.with_name(f.name.removesuffix(OFFSETS_SUFFIX) + ".tar").resolve() not in listed:
+        elif (f.name.endswith(OFFSETS_SUFFIX)
+              and f.with_name(f.name.removesuffix(OFFSETS_SUFFIX) + ".tar").resolve() not in listed):
             report.warnings.append(f"{f.relative_to(root).as_posix()}: offsets sidecar of no listed shard")
 
 
@@ -473,11 +475,12 @@ def check_structure(path: Path | str, index: dict[str, Any] | None = None,
                     hash_shards: bool = True) -> list[VerifyProblem]:
     """Cross-check ``index.json``, ``frames.parquet`` and the offsets sidecars without decoding anything.
 
-    What a reader that follows the sidecars (``datakit export-zarr``) must know before it starts,
-    so a lost shard entry or swapped offsets stop it instead of producing half a store: every shard is listed once, exists with its size (and sha256 when ``hash_shards``), its
-    sidecar lists its sample count with offsets inside the file and the tar header at each offset
-    naming that member; ``frames.parquet`` rows point at exactly the sidecars' keys; the counts of
-    the index, the parquet and the episodes agree; no ``.tar`` in ``shards/`` is unlisted.
+    What a reader that follows the sidecars (``datakit export-zarr``) must know before it starts, so a
+    lost shard entry or swapped offsets stop it instead of producing half a store: every shard is listed
+    once, exists with its size (and sha256 when ``hash_shards``), its sidecar lists its sample count
+    with offsets inside the file and the tar header at each offset naming that member;
+    ``frames.parquet`` rows point at exactly the sidecars' keys; the counts of the index, the parquet
+    and the episodes agree; no ``.tar`` in ``shards/`` is unlisted.
 
     Returns:
         The problems found (empty: consistent).

@@ -32,16 +32,23 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from datakit.logs import logs_summary
-from datakit.store.index import load_index, shard_entries
-from datakit.errors import (ConfigError, DatakitError, IndexMismatchError, InputNotFoundError, MissingKeyError,
-                            OutputNotWritableError, ShardCorruptError)
-from datakit.options import Flag, Int, Names, check_options
-from datakit.media import decode_image, decode_seg
-from datakit.outputs import check_apart
-from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
+from datakit.errors import (
+    ConfigError,
+    DatakitError,
+    IndexMismatchError,
+    InputNotFoundError,
+    MissingKeyError,
+    OutputNotWritableError,
+    ShardCorruptError,
+)
 from datakit.imagesize import declared_size, pixels_problem
 from datakit.limits import DEFAULT_LIMITS
+from datakit.logs import logs_summary
+from datakit.media import decode_image, decode_seg
+from datakit.options import Flag, Int, Names, check_options
+from datakit.outputs import check_apart
+from datakit.schema import DATASET_SCHEMA_VERSION, IMAGE_MEMBERS, JSON_MEMBER, SEG_MEMBER, S, parse_sample_key
+from datakit.store.index import load_index, shard_entries
 from datakit.store.shards import ShardFile
 from datakit.store.verify import check_structure
 
@@ -188,7 +195,8 @@ def _all_int(v: Any) -> bool:
 
 # ---- export -------------------------------------------------------------------------------
 
-def _iter_samples(root: Path, index: Mapping[str, Any], splits: tuple[str, ...]) -> Iterator[tuple[str, dict[str, bytes]]]:
+def _iter_samples(root: Path, index: Mapping[str, Any],
+                  splits: tuple[str, ...]) -> Iterator[tuple[str, dict[str, bytes]]]:
     for info in shard_entries(index):
         if splits and info.split not in splits:
             continue
@@ -335,7 +343,8 @@ def export_zarr(dataset: Path, out: Path, cfg: ZarrExportConfig | None = None,
     check_apart(out, {"the dataset": dataset})
     problems = check_structure(dataset, index)   # as verify does: a lost shard entry or swapped offsets stop here
     if problems:
-        shown = "; ".join(str(p) for p in problems[:3]) + (f" (and {len(problems) - 3} more)" if len(problems) > 3 else "")
+        more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+        shown = "; ".join(str(p) for p in problems[:3]) + more
         raise IndexMismatchError(f"{dataset}: index.json, frames.parquet and the offsets sidecars disagree, so "
                                  f"nothing was exported: {shown}; run `datakit verify {dataset}`")
     if out.exists() and not cfg.overwrite:

@@ -79,7 +79,8 @@ class Autopilot:
         obstacles += world.obstacles_ahead(max(30.0, 3.0 * v + 15.0))
         acc = cfg.max_accel * (1 - (v / max(v0, 0.1)) ** 4)
         for gap_m, v_lead in obstacles:
-            s_star = cfg.min_gap + v * cfg.headway + v * (v - v_lead) / (2 * math.sqrt(cfg.max_accel * cfg.comfort_decel))
+            s_star = (cfg.min_gap + v * cfg.headway
+                      + v * (v - v_lead) / (2 * math.sqrt(cfg.max_accel * cfg.comfort_decel)))
             acc -= cfg.max_accel * (max(s_star, 0.0) / max(gap_m, 0.05)) ** 2
         return acc
 

@@ -60,7 +60,8 @@ class CameraSpec:
     def to_dict(self) -> dict:
         """The ``cameras`` entry of episode.json."""
         return {"width": self.width, "height": self.height, "fov": self.fov,
-                "mount": {"x": self.x, "y": self.y, "z": self.z, "roll": self.roll, "pitch": self.pitch, "yaw": self.yaw}}
+                "mount": {"x": self.x, "y": self.y, "z": self.z,
+                          "roll": self.roll, "pitch": self.pitch, "yaw": self.yaw}}
 
 
 def front_camera(size: int) -> CameraSpec:

@@ -28,10 +28,10 @@ import numpy as np
 from datakit.errors import ConfigError
 from datakit.schema import CAMERAS
 from datakit.synth.events import WorldEvent
+from datakit.synth.pool import vehicle_capacity
 from datakit.synth.render import EVAL_WEATHER, Renderer, front_camera, weather_named
 from datakit.synth.route import Route, trail
 from datakit.synth.town import EVAL_TOWN_NAME, Town, build_eval_town, build_town, town_name
-from datakit.synth.pool import vehicle_capacity
 from datakit.synth.traffic import TrafficConfig
 from datakit.synth.vehicle import Control
 from datakit.synth.walkers import WalkerConfig, pedestrian_capacity

@@ -31,11 +31,11 @@ import cv2
 import numpy as np
 
 import datakit
-from datakit.logs import logs_summary
-from datakit.outputs import refuse_foreign
 from datakit.errors import ConfigError, OutputNotWritableError
+from datakit.logs import logs_summary
 from datakit.options import PROCESSES, SEED, Choice, Flag, Int, Real, check_options
-from datakit.schema import CAMERAS, EPISODE_FILE, F, MEASUREMENTS_DIR, RAW_SCHEMA_VERSION, SEG_MEMBER
+from datakit.outputs import refuse_foreign
+from datakit.schema import CAMERAS, EPISODE_FILE, MEASUREMENTS_DIR, RAW_SCHEMA_VERSION, SEG_MEMBER, F
 from datakit.synth.autopilot import Autopilot, AutopilotConfig, SteerNoise
 from datakit.synth.render import TRAIN_WEATHERS, Renderer, default_cameras
 from datakit.synth.route import random_route

@@ -1,4 +1,4 @@
-"""Cached vectors against their recomputation: the tolerance of each storage dtype, and the check ``--verify N`` makes."""
+"""Cached vectors against their recomputation: each storage dtype's tolerance and the check ``--verify N`` makes."""
 
 from __future__ import annotations
 

@@ -43,7 +43,7 @@ from datakit.runfiles import ANY, Enum, Int, List, Map, Obj, Opt, Spec, Str, che
 from datakit.safejson import JSONDecodeProblem, parse_json
 from datakit.vectors.key import VECTOR_DTYPES, base_key, cache_key, describe_changes
 
-__all__ = ["BoundVectors", 
+__all__ = ["BoundVectors",
     "CACHE_FORMAT_NAME",
     "CACHE_DIR",
     "MARKER_FILE",
@@ -164,7 +164,10 @@ def _as_bytes(keys: Sequence[str]) -> np.ndarray:
 
 @dataclass
 class _Gather:
-    """Where one batch's keys are: ``order`` groups them by file, ``rows`` in that order, ``(file, start, end)`` runs."""
+    """Where one batch's keys are.
+
+    ``order`` groups them by file, ``rows`` in that order, ``(file, start, end)`` runs.
+    """
 
     keys: list[str]
     order: np.ndarray
@@ -329,7 +332,7 @@ class VectorStore:
             _check_listed(path, f)
             by_shard.setdefault(f["shard"], {})[f["field"]] = f
         parts: list[np.ndarray] = []                 # each file's keys as bytes (not a list of str objects)
-        for number, shard in enumerate(m["components"]["shards"]):
+        for shard in m["components"]["shards"]:
             entry = by_shard.get(shard, {})
             lacking = [k or "keys" for k in (None, *self.fields) if k not in entry]
             if lacking:

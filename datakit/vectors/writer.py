@@ -34,12 +34,31 @@ from datakit.errors import CacheCorruptError, ConfigError, OutputNotWritableErro
 from datakit.outputs import LOCK_FILE, check_apart, create_temp, fsync_dir, refuse_foreign, remove_own, temporaries
 from datakit.runfiles import problems_of
 from datakit.safejson import write_json_atomic
-from datakit.vectors.key import (CACHE_FORMAT_VERSION, VECTOR_DTYPES, base_key, cache_key, canonical_json,
-                                    check_components, describe_changes)
 from datakit.store.shards import load_offsets
-from datakit.vectors.store import (CACHE_DIR, CACHE_FORMAT_NAME, FIELD_RE, KEYS_RECORD, MANIFEST,
-                                   MANIFEST_FILE, MARKER_FILE, NAME_RE, default_cache_dir, field_file, keys_file,
-                                   read_json, shard_stem)
+from datakit.vectors.key import (
+    CACHE_FORMAT_VERSION,
+    VECTOR_DTYPES,
+    base_key,
+    cache_key,
+    canonical_json,
+    check_components,
+    describe_changes,
+)
+from datakit.vectors.store import (
+    CACHE_DIR,
+    CACHE_FORMAT_NAME,
+    FIELD_RE,
+    KEYS_RECORD,
+    MANIFEST,
+    MANIFEST_FILE,
+    MARKER_FILE,
+    NAME_RE,
+    default_cache_dir,
+    field_file,
+    keys_file,
+    read_json,
+    shard_stem,
+)
 
 __all__ = ["assign_shards", "CachePlan", "ShardVectorWriter", "VectorWriter"]
 

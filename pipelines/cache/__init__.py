@@ -5,9 +5,18 @@
 finds, checks and opens the cache a reader needs.
 """
 
-from pipelines.cache.components import (FIELDS, MODELS, FrozenNetwork, cache_info, expected_components,
-                                        frozen_from_ensemble, load_frozen, open_frozen_cache, policy_window,
-                                        window_component)
+from pipelines.cache.components import (
+    FIELDS,
+    MODELS,
+    FrozenNetwork,
+    cache_info,
+    expected_components,
+    frozen_from_ensemble,
+    load_frozen,
+    open_frozen_cache,
+    policy_window,
+    window_component,
+)
 from pipelines.cache.config import CacheConfig
 from pipelines.cache.run import CacheSummary, compute_shards, embed_batch, loader_config, run, verify_cache
 

@@ -1,11 +1,11 @@
 """``cache-embeddings --engine ray``: a pool of Ray actors, each holding the frozen network on its device.
 
-The driver (:func:`pipelines.cache.run.run_with_ray`) plans (which shards lack files for the key), hands one shard per task to whichever actor is free
-(the same claiming as torchrun ranks: :mod:`pipelines.cache.claims`), and — once every shard is on disk —
-writes the manifest and verifies, exactly as a local run does (the files are the same). Retries are finite
-(Ray Data's are infinite by default): a killed actor is restarted at most ``max_restarts`` times and its
-shard retried at most ``max_task_retries`` times, so it loses only that shard's work; every finished shard is
-already on disk, written atomically by the actor that computed it.
+The driver (:func:`pipelines.cache.run.run_with_ray`) plans (which shards lack files for the key), hands one
+shard per task to whichever actor is free (the same claiming as torchrun ranks: :mod:`pipelines.cache.claims`),
+and — once every shard is on disk — writes the manifest and verifies, exactly as a local run does (the files are
+the same). Retries are finite (Ray Data's are infinite by default): a killed actor is restarted at most
+``max_restarts`` times and its shard retried at most ``max_task_retries`` times, so it loses only that shard's
+work; every finished shard is already on disk, written atomically by the actor that computed it.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from pipelines.cache.config import CacheConfig
 __all__ = ["RayCacheOptions", "run_on_ray"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class RayCacheOptions:
     """How the actors run."""
 
@@ -111,7 +111,9 @@ def run_on_ray(job: Any, cfg: CacheConfig, compute_shards: Any, actors: int = 0,
             got = ray.get(ready[0])
         except RayTaskError as e:
             cause = getattr(e, "cause", None)
-            raise cause if isinstance(cause, DatakitError) else e
+            if isinstance(cause, DatakitError):
+                raise cause from e             # the worker's own error, not Ray's wrapper of it
+            raise
         except RayActorError as e:
             raise WorkerCrashError(f"caching actor {i} died more than {options.max_restarts} times (at shard "
                                    f"{shard}); rerun to continue: finished shards are kept") from e

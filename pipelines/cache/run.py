@@ -28,10 +28,10 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import torch
 
-from datakit.logs import logs_summary
 from datakit import errors
 from datakit.errors import CacheCorruptError, ConfigError, DatakitError, InputNotFoundError, WorkerCrashError
 from datakit.load import KEY, TARGET_PREFIX, Loader, LoaderConfig
+from datakit.logs import logs_summary
 from datakit.outputs import check_apart, output_lock, write_failures
 from datakit.schema import T
 from datakit.store.frames import Col, load_frames
@@ -44,8 +44,14 @@ from pipelines.cache.components import FrozenNetwork, cache_info, expected_compo
 from pipelines.cache.config import CacheConfig
 from pipelines.common.adapter import FRONT, unit_images
 from pipelines.common.device import resolve_device, set_threads
-from pipelines.common.distributed import (DistContext, all_gather_objects, barrier, init_distributed, run_on_main,
-                                          shutdown)
+from pipelines.common.distributed import (
+    DistContext,
+    all_gather_objects,
+    barrier,
+    init_distributed,
+    run_on_main,
+    shutdown,
+)
 
 __all__ = ["CacheSummary", "run", "embed_batch", "loader_config", "compute_shards", "verify_cache", "Progress",
            "caching_job", "run_with_ray"]

@@ -13,8 +13,7 @@ import sys
 
 import typer
 
-from datakit.cli import app as data_app
-from datakit.cli import set_verbose
+from datakit.cli import app as data_app, set_verbose
 from datakit.cli.options import CONTEXT, EXIT_BUG
 from pipelines.cli.cache import app as cache_app
 from pipelines.cli.drive import app as drive_app

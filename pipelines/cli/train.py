@@ -78,8 +78,9 @@ CacheDirOpt = Annotated[Path | None, typer.Option("--cache-dir", help="Local mir
 SamplesOpt = Annotated[int, typer.Option("--samples", help="Fixed validation windows drawn in samples/*.png.")]
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its latest checkpoint.")]
 OverwriteRunOpt = Annotated[bool, typer.Option("--overwrite", help="Replace a previous datakit run in --out.")]
-TensorBoardOpt = Annotated[bool, typer.Option("--tensorboard", help="Also write TensorBoard event files beside "
-                                                                    "metrics.jsonl (pip install 'datakit[tensorboard]').")]
+TensorBoardOpt = Annotated[bool, typer.Option("--tensorboard",
+                                              help="Also write TensorBoard event files beside metrics.jsonl "
+                                                   "(pip install 'datakit[tensorboard]').")]
 
 
 def _train_config(p: Mapping[str, Any]) -> Any:

@@ -71,7 +71,10 @@ def mpn_loader_config(dataset: str, split: str, size: int, history: int = 4, fra
 
 
 def mpn_inputs(batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-    """``frames`` x_{t−T+1..t}, ``ego`` their filtered ego states, ``next_frames`` x_{t−T+2..t+1} (each frame's next)."""
+    """The MPN's inputs of a batch.
+
+    ``frames`` x_{t−T+1..t}, ``ego`` their filtered ego states, ``next_frames`` x_{t−T+2..t+1} (each frame's next).
+    """
     x = unit_images(batch[FRONT])                          # (B, T + 1, 1, H, W)
     ego = batch[_target(T.EGO_STATE)]                      # (B, T + 1, S)
     return {"frames": x[:, :-1], "ego": ego[:, :-1].to(torch.float32), "next_frames": x[:, 1:]}

@@ -183,7 +183,8 @@ def read_meta(step_dir: Path) -> dict[str, Any]:
         raise CheckpointError(f"{path}: missing — {step_dir} is not a complete checkpoint")
     doc = read_record(path, "checkpoint metadata", error=CheckpointError)
     if not isinstance(doc, dict) or doc.get("format") != CHECKPOINT_FORMAT or not isinstance(doc.get("files"), dict):
-        raise CheckpointError(f"{path}: not a datakit checkpoint (format {doc.get('format') if isinstance(doc, dict) else None!r})")
+        found = doc.get("format") if isinstance(doc, dict) else None
+        raise CheckpointError(f"{path}: not a datakit checkpoint (format {found!r})")
     return read_record(path, "checkpoint metadata", _META, error=CheckpointError)
 
 

@@ -36,8 +36,16 @@ from typing import Any, Iterable, Mapping
 
 from datakit.errors import CheckpointError, ConfigError, InputNotFoundError, OutputNotWritableError
 from datakit.limits import DEFAULT_LIMITS, LimitExceeded, read_bytes_limited
-from datakit.outputs import (LOCK_FILE, append_bytes, check_apart, is_link, output_lock, refuse_foreign,
-                             remove_own, write_atomic)
+from datakit.outputs import (
+    LOCK_FILE,
+    append_bytes,
+    check_apart,
+    is_link,
+    output_lock,
+    refuse_foreign,
+    remove_own,
+    write_atomic,
+)
 from datakit.runfiles import Enum, Int, List, Num, Obj, Opt, Str, check, read_lines, read_record
 from datakit.safejson import write_json_atomic
 from datakit.store.index import INDEX_FILE

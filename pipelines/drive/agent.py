@@ -17,8 +17,8 @@ Everything done to an observation is what training did to a logged frame (``docs
   first filtered state (training: the episode's);
 - **branch**: :func:`~datakit.ingest.targets.branch_of` of the command;
 - **control**: ``models.PIDController(PIDConfig(dt=control period, hold))``, holding the predicted waypoints in
-  the world by the EKF's pose until the car passes them (``hold="all"``, the authors'); the target speed is the APN's speed
-  head clamped to [0, ``max_speed``], or a fixed ``target_speed``.
+  the world by the EKF's pose until the car passes them (``hold="all"``, the authors'); the target speed is the
+  APN's speed head clamped to [0, ``max_speed``], or a fixed ``target_speed``.
 
 In float32 each forward runs on exactly K rows (slots without a route are zeros), so a route's numbers do not
 depend on which routes share its batch (same shapes → the same sums, row for row; measured). They do depend
@@ -63,7 +63,8 @@ class AgentConfig:
     """How the agent drives a policy."""
 
     dt: float                          # s, control period (the simulator's step; the PID's dt)
-    target_speed: float | None = None  # m/s, fixed target speed (the authors' code: 10 km/h ≈ 2.78); None → APN speed head
+    target_speed: float | None = None  # m/s, fixed target speed (the authors' code: 10 km/h ≈ 2.78); None → APN
+                                       # speed head
     max_speed: float = MAX_SPEED_MPS   # m/s, upper clamp of the speed head
     jpeg_quality: int = 90             # 1..100, JPEG quality the front camera is encoded at (as logged)
     precision: str = "fp32"            # fp32 | fp64 (results independent of the batch size K, ~2× slower)

@@ -33,9 +33,9 @@ import numpy as np
 
 from datakit.errors import ConfigError, InputNotFoundError, refuse_unknown_options
 from datakit.formats.carla import collector_to_native, mount_to_carla
-from datakit.runfiles import Obj, read_record
 from datakit.ingest.kalman import geodetic_to_local
-from datakit.schema import F, ROAD_OPTION
+from datakit.runfiles import Obj, read_record
+from datakit.schema import ROAD_OPTION, F
 from pipelines.drive.agent import MAX_SPEED_MPS, Agent, AgentConfig, AgentInput
 from pipelines.policy import FRONT, FrontCamera, Policy, load_policy
 

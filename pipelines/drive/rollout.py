@@ -39,10 +39,18 @@ from datakit.synth.scenario import town_by_name
 from datakit.synth.world import GEO_REFERENCE
 from pipelines.drive.agent import Agent, AgentConfig, AgentInput
 from pipelines.drive.baselines import Decision, Driver
-from pipelines.policy import FRONT, FrontCamera, Policy
 from pipelines.drive.record import VIDEO_FILE, VideoRecorder, overlay, write_topdown
-from pipelines.scoring.routelog import (EVENTS_FILE, ROUTE_FILE, TOPDOWN_FILE, Event, RouteRecord, parse_event,
-                                         write_events, write_route_record)
+from pipelines.policy import FRONT, FrontCamera, Policy
+from pipelines.scoring.routelog import (
+    EVENTS_FILE,
+    ROUTE_FILE,
+    TOPDOWN_FILE,
+    Event,
+    RouteRecord,
+    parse_event,
+    write_events,
+    write_route_record,
+)
 
 __all__ = ["EndRules", "EndMonitor", "RouteJob", "RouteResult", "RecordConfig", "PolicyDriver", "drive_routes",
            "ROUTE_FILES", "BLOCKED_MIN_PROGRESS_M", "front_camera_spec"]

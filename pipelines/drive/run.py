@@ -40,18 +40,25 @@ from datakit.logs import logs_summary
 from datakit.options import PROCESSES, SEED, Choice, Flag, Int, Real, check_options
 from datakit.outputs import LOCK_FILE, check_apart, is_link, output_lock, refuse_foreign, remove_own, write_failures
 from datakit.runfiles import NAME, Enum, Map, Obj, inside, read_record
-from datakit.synth import EVAL_TOWN_NAME, EVAL_WEATHER, EvalScenarioConfig, Scenario, eval_scenarios
 from datakit.safejson import write_json_atomic
+from datakit.synth import EVAL_TOWN_NAME, EVAL_WEATHER, EvalScenarioConfig, Scenario, eval_scenarios
 from models.pid import HOLD_MODES
 from pipelines.common.checkpoint import WHICH
 from pipelines.common.device import DEVICES
 from pipelines.drive.agent import MAX_SPEED_MPS, PRECISIONS, AgentConfig
 from pipelines.drive.baselines import BASELINES, Driver, make_baseline
-from pipelines.scoring.metrics import ResultsTable, aggregate, metrics_of_logs
-from pipelines.policy import Policy, load_policy
 from pipelines.drive.record import VIDEO_FORMATS
-from pipelines.drive.rollout import (ROUTE_FILES, EndRules, PolicyDriver, RecordConfig, RouteJob, RouteResult,
-                                        drive_routes)
+from pipelines.drive.rollout import (
+    ROUTE_FILES,
+    EndRules,
+    PolicyDriver,
+    RecordConfig,
+    RouteJob,
+    RouteResult,
+    drive_routes,
+)
+from pipelines.policy import Policy, load_policy
+from pipelines.scoring.metrics import ResultsTable, aggregate, metrics_of_logs
 from pipelines.scoring.routelog import PLAN_FILE, ROUTE_FILE, read_plan, read_route_logs
 
 __all__ = ["DriveConfig", "DriveSummary", "run", "DRIVE_FILE", "RESULTS_FILE", "DRIVE_FORMAT", "route_dir_name",
@@ -84,7 +91,8 @@ class DriveConfig:
     blocked_s: float = 60.0             # s without route progress that end a route as blocked
     stop_on_terminal: bool = True       # end at the first off-road / vehicle or static collision (the paper)
     end_on_route_deviation: bool = True # end when the ego leaves its route by > 4 m (the leaderboard)
-    target_speed: float | None = None   # m/s, fixed speed (the authors' code: 10 km/h = 2.78); None → the APN speed head
+    target_speed: float | None = None   # m/s, fixed speed (the authors' code: 10 km/h = 2.78); None → the APN
+                                        # speed head
     max_speed: float = MAX_SPEED_MPS    # m/s, clamp of the speed head
     hold: str = "all"                   # all | far | none: the PID aims at the predicted waypoints held in the
     #                                     world until passed (the authors'), or at this step's prediction
@@ -536,12 +544,12 @@ def _drive(cfg: DriveConfig, out: Path, policy: Policy, scenarios: Sequence[Scen
         (out / name).mkdir(exist_ok=True)
         t_driver, steps_before = time.perf_counter(), counts["steps"]
 
-        def on_done(r: RouteResult) -> None:
+        def on_done(r: RouteResult, name: str = name) -> None:      # name bound now, not at call time
             counts["done"] += 1
             if progress is not None:
                 progress(done=counts["done"], total=total, steps=counts["steps"], policy=name)
 
-        def on_steps(n: int) -> None:
+        def on_steps(n: int, name: str = name) -> None:
             counts["steps"] += n
             if progress is not None:
                 progress(done=counts["done"], total=total, steps=counts["steps"], policy=name)

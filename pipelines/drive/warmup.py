@@ -10,9 +10,10 @@ from __future__ import annotations
 import cv2
 import torch
 
-from datakit.synth import build_eval_town
-import pipelines.drive.rollout  # noqa: F401 - preloaded for the forked workers
+# both preloaded for the forked workers (one `pipelines` binding: the noqa goes on the last)
+import pipelines.drive.rollout
 import pipelines.drive.run  # noqa: F401
+from datakit.synth import build_eval_town
 
 # One thread before anything runs: a thread pool started here (OpenCV's, torch's OpenMP) would be inherited
 # half-alive by every fork and deadlock it on its first parallel call.

@@ -31,7 +31,8 @@ import torch
 from datakit.logs import logs_summary
 from pipelines.scoring.reference import EMBEDDING_SYMBOLS, HORIZONS, PAPER_ORDER, PAPER_TABLE_V, PATH_TYPES
 
-__all__ = ["ABLATION_FORMAT", "ablate_embeddings", "AblationTable", "summarise", "along_path", "plot_along_path", "AblateConfig", "AblateSummary", "run"]
+__all__ = ["ABLATION_FORMAT", "ablate_embeddings", "AblationTable", "summarise", "along_path", "plot_along_path",
+           "AblateConfig", "AblateSummary", "run"]
 
 ABLATION_FORMAT = "datakit-ablation"
 
@@ -222,7 +223,10 @@ class AblateConfig:
 
 @dataclass
 class AblateSummary:
-    """What ``datakit ablate`` computed: the document of ``RUN/ablation-<split>.json``; ``line()`` closes the command."""
+    """What ``datakit ablate`` computed: the document of ``RUN/ablation-<split>.json``.
+
+    ``line()`` closes the command.
+    """
 
     doc: dict[str, Any]
     path: Path
@@ -255,8 +259,8 @@ def run(cfg: AblateConfig, progress: Callable[[int, int], None] | None = None) -
     import time
 
     from datakit.errors import ConfigError
-    from datakit.safejson import jsonable, write_json_atomic
     from datakit.outputs import write_atomic
+    from datakit.safejson import jsonable, write_json_atomic
     from pipelines.evaluate.batches import policy_batches
     from pipelines.policy import load_policy
 

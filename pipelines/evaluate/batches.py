@@ -56,7 +56,8 @@ def policy_batches(policy: Policy, split: str, inputs: str = "images", batch_siz
     if inputs == "caches":
         index = load_index(Path(dataset))
         for model in net.frozen:
-            frozen = frozen_from_ensemble(net, stage_cfg, model, run=str(policy.run), which=policy.which, step=policy.step)
+            frozen = frozen_from_ensemble(net, stage_cfg, model, run=str(policy.run), which=policy.which,
+                                          step=policy.step)
             store, _ = open_frozen_cache(Path(dataset), model, policy.preprocess, stage_cfg.get("cache_dtype", "fp16"),
                                          index, net=frozen)
             side.update({f: store.side(f) for f in FIELDS[model]})

@@ -15,8 +15,8 @@ from typing import Any, Callable
 
 import torch
 
-from datakit.logs import logs_summary
 from datakit.errors import ConfigError
+from datakit.logs import logs_summary
 from datakit.options import BATCH, THREADS, WORKERS, Choice, Flag, check_options
 from datakit.safejson import jsonable, write_json_atomic
 from pipelines.common.checkpoint import WHICH
@@ -75,7 +75,8 @@ class EvaluateSummary:
         m = self.doc["metrics"]["all"]
         w10 = "—" if m["w10_l1"] is None else f"{m['w10_l1']:.3f} m"
         where = f" → {self.path}" if self.path is not None else ""
-        return f"evaluate: {m['n']:,} windows of {self.doc['split']}, w10 L1 {w10} in {self.doc['seconds']:.1f} s{where}"
+        return (f"evaluate: {m['n']:,} windows of {self.doc['split']}, w10 L1 {w10} "
+                f"in {self.doc['seconds']:.1f} s{where}")
 
 
 @logs_summary

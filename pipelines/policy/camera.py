@@ -5,8 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from datakit.formats.cameras import MOUNT_SOURCE, is_nominal, nominal_reason
 from datakit.errors import ConfigError
+from datakit.formats.cameras import MOUNT_SOURCE, is_nominal, nominal_reason
 from datakit.schema import CAMERAS
 
 __all__ = ["FRONT", "FrontCamera"]

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from datakit.logs import logs_summary
 from datakit.errors import ConfigError, InputNotFoundError, OutputNotWritableError
+from datakit.logs import logs_summary
 from datakit.outputs import is_link, refuse_foreign, write_atomic
 from pipelines.report.config import ReportConfig
 from pipelines.report.html import GENERATOR, external_references, json_script, page

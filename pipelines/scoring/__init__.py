@@ -7,18 +7,55 @@ Nothing here imports torch, so ``datakit report`` reads logs without it; the dri
 ``pipelines.drive``.
 """
 
-from pipelines.scoring.collisions import (MAX_AREA_OF_COLLISION_M, MAX_ID_TIME_S, MIN_AREA_OF_COLLISION_M,
-                                          dedup_collisions, time_order)
-from pipelines.scoring.metrics import (GROUP_FIELDS, IN_KEYS, GroupRow, RatioSummary, ResultsTable, RouteMetrics,
-                                       Summary, aggregate, format_ratio, format_summary, metrics_of_logs,
-                                       not_run_metrics, print_table, route_metrics)
+from pipelines.scoring.collisions import (
+    MAX_AREA_OF_COLLISION_M,
+    MAX_ID_TIME_S,
+    MIN_AREA_OF_COLLISION_M,
+    dedup_collisions,
+    time_order,
+)
+from pipelines.scoring.metrics import (
+    GROUP_FIELDS,
+    IN_KEYS,
+    GroupRow,
+    RatioSummary,
+    ResultsTable,
+    RouteMetrics,
+    Summary,
+    aggregate,
+    format_ratio,
+    format_summary,
+    metrics_of_logs,
+    not_run_metrics,
+    print_table,
+    route_metrics,
+)
 from pipelines.scoring.penalties import LEADERBOARD_2X, PenaltyTable
 from pipelines.scoring.reference import PAPER_RESULTS, PaperResult
-from pipelines.scoring.routelog import (ACTOR_TYPES, BASELINE_POLICIES, END_NOT_RUN, END_REASONS, EVENT_KINDS,
-                                        EVENTS_FILE, PLAN_FILE, ROUTE_FILE, TOPDOWN_FILE, Event, Plan, PlannedRun,
-                                        RouteLog, RouteRecord, find_route_dirs, read_events, read_plan,
-                                        read_route_dir, read_route_logs, read_route_record, write_events,
-                                        write_route_record)
+from pipelines.scoring.routelog import (
+    ACTOR_TYPES,
+    BASELINE_POLICIES,
+    END_NOT_RUN,
+    END_REASONS,
+    EVENT_KINDS,
+    EVENTS_FILE,
+    PLAN_FILE,
+    ROUTE_FILE,
+    TOPDOWN_FILE,
+    Event,
+    Plan,
+    PlannedRun,
+    RouteLog,
+    RouteRecord,
+    find_route_dirs,
+    read_events,
+    read_plan,
+    read_route_dir,
+    read_route_logs,
+    read_route_record,
+    write_events,
+    write_route_record,
+)
 
 __all__ = [
     "ACTOR_TYPES", "BASELINE_POLICIES", "END_NOT_RUN", "END_REASONS", "EVENT_KINDS", "EVENTS_FILE", "PLAN_FILE",

@@ -95,7 +95,8 @@ def route_metrics(record: RouteRecord, events: Iterable[Event], table: PenaltyTa
     km = record.driven_m / 1000.0
     n_in = sum(counts.get(k, 0) for k in IN_KEYS)
     in_per_km, note = (n_in / km, None) if km > 0 else (
-        None, f"nothing driven (driven_m = 0): IN/km undefined; its {n_in} infraction(s) still count in the pooled value")
+        None, f"nothing driven (driven_m = 0): IN/km undefined; its {n_in} infraction(s) still count "
+              "in the pooled value")
     return RouteMetrics(policy=record.policy, route=record.route, seed=record.seed, town=record.town,
                         weather=record.weather, end=record.end, rc_pct=rc, driven_km=km,
                         counts=dict(sorted(counts.items())), collisions_merged=len(dropped), in_count=n_in,

@@ -24,8 +24,15 @@ from datakit.outputs import write_atomic
 from datakit.runfiles import Obj, read_record
 from datakit.safejson import write_json_atomic
 from pipelines.common.finddirs import find_dirs_with
-from pipelines.scoring import BASELINE_POLICIES, PAPER_RESULTS, PLAN_FILE, aggregate, metrics_of_logs, read_plan
-from pipelines.scoring import read_route_logs
+from pipelines.scoring import (
+    BASELINE_POLICIES,
+    PAPER_RESULTS,
+    PLAN_FILE,
+    aggregate,
+    metrics_of_logs,
+    read_plan,
+    read_route_logs,
+)
 
 __all__ = ["RESULTS_FORMAT", "RESULTS_FILE", "cell_of", "write_results"]
 

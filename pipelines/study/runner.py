@@ -88,7 +88,7 @@ class StudyConfig:
         self.out, self.dataset = str(self.out), str(self.dataset or "")
         if not self.out:
             raise ConfigError("--out: give the study folder")
-        self.sizes                                         # validates preset and seeds
+        _ = self.sizes                                     # validates preset and seeds
         check_options(self, workers=PROCESSES, device=Choice(DEVICES), threads=THREADS, eval_seed=SEED)
         if self.dataset:
             check_apart(Path(self.out), {"the dataset": Path(self.dataset)})
@@ -390,8 +390,7 @@ class _Study:
                  **self.doc["stages"][f"dagger-{k}"].get("collected", {})} for k in range(1, self.rounds + 1)]
 
     def report(self) -> str:
-        from pipelines.report import ReportConfig
-        from pipelines.report import run as run_report
+        from pipelines.report import ReportConfig, run as run_report
 
         s = run_report(ReportConfig(root=self.root, out=self.root / "report.html", sample_frames=4))
         self.doc["report"] = str(s.out)

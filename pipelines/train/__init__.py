@@ -6,9 +6,9 @@
 
 from pipelines.train.apn import APNStage, TrainAPNConfig
 from pipelines.train.config import MUTABLE, OPTIMIZERS, SCHEDULES, TrainConfig
-from pipelines.train.loop import Stage, TrainSummary, train
 from pipelines.train.dpn import DPNStage, TrainDPNConfig
 from pipelines.train.grid import GridConfig, GridSummary
+from pipelines.train.loop import Stage, TrainSummary, train
 from pipelines.train.mpn import MPNStage, TrainMPNConfig
 
 __all__ = ["TrainConfig", "MUTABLE", "OPTIMIZERS", "SCHEDULES", "Stage", "TrainSummary", "train", "TrainMPNConfig",

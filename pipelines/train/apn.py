@@ -33,8 +33,8 @@ from torch import nn
 from datakit.errors import CheckpointError, ConfigError, refuse_unknown_options
 from datakit.load import LoaderConfig
 from datakit.options import Choice, Int, check_options
-from datakit.vectors.key import VECTOR_DTYPES
 from datakit.store.index import INDEX_FILE, load_index
+from datakit.vectors.key import VECTOR_DTYPES
 from datakit.vectors.store import VectorStore
 from models import COMBOS, MERGE_KINDS, APNConfig, BRNConfig, Ensemble, EnsembleConfig
 from pipelines.cache.components import FIELDS, FrozenNetwork, open_frozen_cache

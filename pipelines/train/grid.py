@@ -30,13 +30,12 @@ from datakit.logs import logs_summary
 from datakit.options import SEED, Choice, Flag, Names, check_options
 from datakit.outputs import LOCK_FILE, check_apart, output_lock, write_atomic
 from datakit.runfiles import NAME, Enum, Int, List, Obj, Opt, Str, inside, read_record
+from datakit.safejson import write_json_atomic
 from models import COMBOS, MERGE_KINDS
 from pipelines.cache.config import CacheConfig
 from pipelines.cache.run import run as run_cache
-from datakit.safejson import write_json_atomic
 from pipelines.common.rundir import SUMMARY, RunDir, config_differences, read_metrics
-from pipelines.train.apn import TrainAPNConfig, _uses
-from pipelines.train.apn import run as run_apn
+from pipelines.train.apn import TrainAPNConfig, _uses, run as run_apn
 
 __all__ = ["GRID_FORMAT", "GRID_FILE", "GRID_TABLE", "BRN_MODES", "GridConfig", "GridSummary", "PlannedRun",
            "plan_runs", "brn_run_name", "format_grid", "run", "read_grid", "SUMMARY", "GRID_RECORD"]

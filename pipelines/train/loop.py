@@ -26,18 +26,35 @@ from typing import Any, Callable, Iterator, Mapping
 import torch
 from torch import nn
 
-from datakit.logs import logs_summary
 from datakit.errors import CheckpointError, ConfigError, TrainingError
 from datakit.load import KEY, Loader, LoaderConfig
+from datakit.logs import logs_summary
 from datakit.outputs import remove_own
-from pipelines.common.checkpoint import (MODEL_FILE, TRAINER_FILE, load_model_state, load_payload, prune_checkpoints,
-                                         read_meta, read_pointer, remove_checkpoints_after, save_checkpoint,
-                                         write_pointer)
+from datakit.safejson import jsonable, write_json_atomic
+from pipelines.common.checkpoint import (
+    MODEL_FILE,
+    TRAINER_FILE,
+    load_model_state,
+    load_payload,
+    prune_checkpoints,
+    read_meta,
+    read_pointer,
+    remove_checkpoints_after,
+    save_checkpoint,
+    write_pointer,
+)
 from pipelines.common.curves import draw_curves
 from pipelines.common.device import autocast, resolve_device, rng_state, seed_everything, set_rng_state, set_threads
-from pipelines.common.distributed import (DistContext, all_gather_objects, all_reduce_sum, init_distributed,
-                                          run_on_main, shutdown, unwrap, wrap_model)
-from datakit.safejson import jsonable, write_json_atomic
+from pipelines.common.distributed import (
+    DistContext,
+    all_gather_objects,
+    all_reduce_sum,
+    init_distributed,
+    run_on_main,
+    shutdown,
+    unwrap,
+    wrap_model,
+)
 from pipelines.common.rundir import MetricsLog, RunDir, dataset_identity, prepare_run_dir
 from pipelines.train.config import MUTABLE, TrainConfig
 
@@ -124,7 +141,8 @@ class Stage:
     def val_end(self, acc: Mapping[str, torch.Tensor]) -> dict[str, Any]:
         """Metrics from the summed accumulators; must hold ``"total"`` (the validation loss)."""
         count = float(acc["loss.count"])
-        return {k[5:]: float(v) / max(count, 1.0) for k, v in acc.items() if k.startswith("loss.") and k != "loss.count"}
+        return {k[5:]: float(v) / max(count, 1.0) for k, v in acc.items()
+                if k.startswith("loss.") and k != "loss.count"}
 
     def artifacts(self, model: nn.Module, inputs: Mapping[str, torch.Tensor], run: RunDir, step: int) -> None:
         """Per-validation pictures from the first validation batch (rank 0; default: none)."""

@@ -324,8 +324,8 @@ def write_processed_dataset(root: Path, shard_samples: int = 3) -> Path:
     import pyarrow as pa  # lazy: only this writer needs pyarrow and the processed-dataset modules
     import pyarrow.parquet as pq
 
-    from datakit.store.frames import FRAME_COLUMNS
     from datakit.ingest.targets import compute_targets
+    from datakit.store.frames import FRAME_COLUMNS
 
     episodes = {"ep0": ("train", "Town01", "ClearNoon", 4), "ep1": ("train", "Town02", "WetSunset", 4),
                 "ep2": ("val", "Town01", "ClearNoon", 3)}

@@ -9,8 +9,7 @@ import zlib
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from datakit.imagesize import ImageHeader, declared_size, pixels_problem
 from datakit.media import check_image

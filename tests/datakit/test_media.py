@@ -10,8 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from datakit.imagesize import declared_size, pixels_problem
 from datakit.limits import DEFAULT_LIMITS
@@ -21,7 +20,8 @@ from datakit.schema import NUM_SEG_CLASSES, SEG_MEMBER
 SIZE = (256, 256)
 
 
-def reference_check(data: bytes, ext: str, member: str, size: tuple[int, int] | None) -> tuple[list[str], np.ndarray | None]:
+def reference_check(data: bytes, ext: str, member: str,
+                    size: tuple[int, int] | None) -> tuple[list[str], np.ndarray | None]:
     """The image check decoding every image in full with OpenCV, kept as the oracle."""
     if not data:
         return ["file is empty (0 bytes)"], None

@@ -6,8 +6,7 @@ import math
 from dataclasses import dataclass
 
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
+from hypothesis import given, strategies as st
 
 from datakit.errors import ConfigError
 from datakit.options import MAX_SEED, SEED, Choice, Flag, Int, Names, Real, check_options

@@ -7,12 +7,26 @@ import os
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from datakit.errors import CheckpointError, DatakitError, InputNotFoundError, RunFileError
-from datakit.runfiles import (NAME, Bool, Enum, Int, List, Map, Num, Obj, Opt, Str, check, inside, problems_of,
-                              read_lines, read_record)
+from datakit.runfiles import (
+    NAME,
+    Bool,
+    Enum,
+    Int,
+    List,
+    Map,
+    Num,
+    Obj,
+    Opt,
+    Str,
+    check,
+    inside,
+    problems_of,
+    read_lines,
+    read_record,
+)
 from tests.datakit.hostile import json_values
 
 SUMMARY = Obj({"steps": Int(0), "stopped": Str(), "best": Obj(optional={"val_loss": Opt(Num())})},

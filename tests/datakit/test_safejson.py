@@ -10,13 +10,20 @@ import zlib
 from pathlib import Path
 
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from datakit.errors import CacheCorruptError, ConfigError, InputNotFoundError
-from datakit.limits import Limits, LimitExceeded, read_bytes_limited
-from datakit.safejson import (JSONDecodeProblem, finite_json, inflate, parse_json, read_json, read_json_file,
-                              tree_problem, write_json_atomic)
+from datakit.limits import LimitExceeded, Limits, read_bytes_limited
+from datakit.safejson import (
+    JSONDecodeProblem,
+    finite_json,
+    inflate,
+    parse_json,
+    read_json,
+    read_json_file,
+    tree_problem,
+    write_json_atomic,
+)
 
 SMALL = Limits(max_json_bytes=4096, max_json_depth=8)
 WIDE = Limits(max_json_bytes=2**20, max_json_depth=8)
@@ -147,7 +154,8 @@ def test_write_then_read_round_trips_and_nan_is_null_or_refused(tmp_path: Path) 
     doc = {"a": [1, 2.5, "é"], "b": {"c": None}}
     data = write_json_atomic(tmp_path / "x.json", doc)
     assert (tmp_path / "x.json").read_bytes() == data and json.loads(data) == doc == read_json(tmp_path / "x.json", "x")
-    assert write_json_atomic(tmp_path / "c.json", doc, indent=None) == json.dumps(doc, separators=(",", ":")).encode() + b"\n"
+    compact = json.dumps(doc, separators=(",", ":")).encode() + b"\n"
+    assert write_json_atomic(tmp_path / "c.json", doc, indent=None) == compact
     write_json_atomic(tmp_path / "n.json", {"mean": float("nan")})
     assert read_json(tmp_path / "n.json", "n") == {"mean": None}                  # a mean over nothing
     with pytest.raises(ValueError, match=r"r\.json: not written, a value is NaN or infinite"):

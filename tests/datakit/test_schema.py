@@ -10,7 +10,10 @@ import numpy as np
 import pytest
 from referencing import Registry, Resource
 
+from datakit.ingest.schemacheck import check_measurement
+from datakit.ingest.targets import compute_targets
 from datakit.schema import (
+    BRANCHES,
     CAMERAS,
     DATASET_SCHEMA_VERSION,
     DATASET_SCHEMA_VERSIONS,
@@ -19,15 +22,12 @@ from datakit.schema import (
     RAW_SCHEMA_VERSION,
     RAW_SCHEMA_VERSIONS,
     ROAD_OPTION,
-    BRANCHES,
     F,
     T,
     load_json_schema,
     parse_sample_key,
     sample_key,
 )
-from datakit.ingest.schemacheck import check_measurement
-from datakit.ingest.targets import compute_targets
 from tests.datakit.factories import make_measurement, write_native_episode
 
 NAMES = ("episode", "measurement", "sample")
@@ -41,7 +41,8 @@ def test_schema_is_valid_draft_2020_12_with_id_and_version(name):
     assert schema["$id"] == f"https://datakit.dev/schemas/1.2/{name}.schema.json"
     version = DATASET_SCHEMA_VERSION if name == "sample" else RAW_SCHEMA_VERSION
     readable = DATASET_SCHEMA_VERSIONS if name == "sample" else RAW_SCHEMA_VERSIONS
-    assert version == "1.2" and schema["properties"]["schema_version"]["enum"] == list(readable) == ["1.0", "1.1", "1.2"]
+    assert version == "1.2"
+    assert schema["properties"]["schema_version"]["enum"] == list(readable) == ["1.0", "1.1", "1.2"]
 
 
 def test_measurement_fields_match_schema_constants():

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from models.apn import APN, APNConfig, speed_l1, waypoint_l1
 
@@ -227,8 +226,8 @@ def test_every_branch_is_supervised_where_it_has_a_target() -> None:
     assert torch.allclose(every["total"], expected) and torch.allclose(every["branches"], expected)
     alpha.requires_grad_(True)
     out = apn(alpha, torch.zeros(3, dtype=torch.long))
-    apn.loss(out, target, valid, command=torch.zeros(3, dtype=torch.long),
-             branch_waypoints=torch.ones(3, 4, 2, 2), branch_valid=torch.ones(3, 4, 2, dtype=torch.bool))["total"].backward()
+    apn.loss(out, target, valid, command=torch.zeros(3, dtype=torch.long), branch_waypoints=torch.ones(3, 4, 2, 2),
+             branch_valid=torch.ones(3, 4, 2, dtype=torch.bool))["total"].backward()
     assert all(apn.to_delta.weight.grad[b].abs().sum() > 0 for b in range(4))   # every branch learns
     only = APN(APNConfig(in_dim=8, hidden=8, fc_sizes=(16,), all_branches=False))
     terms = only.loss(only(alpha.detach(), command), target, valid, command=command,

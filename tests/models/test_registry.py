@@ -78,7 +78,8 @@ def test_summary_shapes(rows: list[dict]) -> None:
     assert by_name["encoder"]["inputs"] == {"image": ["B", 1, SIZE, SIZE]}
     assert by_name["encoder"]["outputs"] == {"latent": ["B", 128]}
     assert by_name["dpn"]["outputs"]["seg_logits"] == ["B", 23, SIZE, SIZE]
-    assert by_name["apn"]["outputs"] == {"waypoints": ["B", 2, 2], "deltas": ["B", 2, 2], "branch_waypoints": ["B", 4, 2, 2]}
+    assert by_name["apn"]["outputs"] == {"waypoints": ["B", 2, 2], "deltas": ["B", 2, 2],
+                                         "branch_waypoints": ["B", 4, 2, 2]}
     assert by_name["ensemble"]["outputs"]["embeddings"] == ["B", 4, 128]
     assert by_name["pid"]["outputs"] == {"steer": [], "throttle": [], "brake": []}
 

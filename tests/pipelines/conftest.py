@@ -82,12 +82,9 @@ def apn_options(dataset: Path, out: Path, **overrides: Any) -> "TrainConfig":
 
 @pytest.fixture(scope="session")
 def policy_sources(tiny_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> PolicySources:
-    from pipelines.cache import CacheConfig
-    from pipelines.cache import run as run_cache
-    from pipelines.train.dpn import TrainDPNConfig
-    from pipelines.train.dpn import run as run_dpn
-    from pipelines.train.mpn import TrainMPNConfig
-    from pipelines.train.mpn import run as run_mpn
+    from pipelines.cache import CacheConfig, run as run_cache
+    from pipelines.train.dpn import TrainDPNConfig, run as run_dpn
+    from pipelines.train.mpn import TrainMPNConfig, run as run_mpn
 
     root = tmp_path_factory.mktemp("policy")
     dataset = root / "dataset"
@@ -103,8 +100,7 @@ def policy_sources(tiny_dataset: Path, tmp_path_factory: pytest.TempPathFactory)
 @pytest.fixture(scope="session")
 def policy_run(policy_sources: PolicySources, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A train-apn run of MPN+DPN+BRN (conv merge), the caches of ``policy_sources``: 2 epochs of 9 steps."""
-    from pipelines.train.apn import TrainAPNConfig
-    from pipelines.train.apn import run as run_apn
+    from pipelines.train.apn import TrainAPNConfig, run as run_apn
 
     out = tmp_path_factory.mktemp("policy-run") / "run"
     run_apn(TrainAPNConfig(train=apn_options(policy_sources.dataset, out, epochs=2), combo="mpn+dpn+brn",
@@ -115,10 +111,8 @@ def policy_run(policy_sources: PolicySources, tmp_path_factory: pytest.TempPathF
 @pytest.fixture(scope="session")
 def brn_run(policy_sources: PolicySources, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A BRN-only train-apn run (the warm start / frozen BRN of later runs) and its fp16 cache."""
-    from pipelines.cache import CacheConfig
-    from pipelines.cache import run as run_cache
-    from pipelines.train.apn import TrainAPNConfig
-    from pipelines.train.apn import run as run_apn
+    from pipelines.cache import CacheConfig, run as run_cache
+    from pipelines.train.apn import TrainAPNConfig, run as run_apn
 
     out = tmp_path_factory.mktemp("brn-run") / "run"
     run_apn(TrainAPNConfig(train=apn_options(policy_sources.dataset, out, max_steps=4), combo="brn",

@@ -9,11 +9,11 @@ from typing import Any
 
 from datakit.errors import RunFileError
 from datakit.runfiles import Int, List, Map, Num, Obj, Opt, Str, read_record
-from pipelines.scoring.reference import EMBEDDING_SYMBOLS, HORIZONS, PAPER_ORDER, PAPER_TABLE_V
 from pipelines.report.config import ReportConfig
 from pipelines.report.figures import png_file
 from pipelines.report.html import Raw, heading, table
 from pipelines.report.section import Fragment, Section
+from pipelines.scoring.reference import EMBEDDING_SYMBOLS, HORIZONS, PAPER_ORDER, PAPER_TABLE_V
 
 __all__ = ["SECTION"]
 
@@ -50,7 +50,8 @@ def _render(paths: list[Path], cfg: ReportConfig) -> Fragment:
                          for p, order in doc.get("ranking", {}).items())
         parts.append(heading(3, f"{cfg.rel(path.parent)} ({doc['combo']}, {doc['merge']}), split {doc['split']}"))
         parts.append(table(head, rows, numeric=range(2, len(head)),
-                           caption=f"ranking — {rank or 'none'}; paper (the authors' code: CARLA Town01): η_t > ℓ_{{t+1}} > δ_t >> ℓ_t"))
+                           caption=f"ranking — {rank or 'none'}; "
+                                   "paper (the authors' code: CARLA Town01): η_t > ℓ_{t+1} > δ_t >> ℓ_t"))
         png = path.with_suffix(".png")
         if png.exists() or png.is_symlink():
             parts.append(png_file(png, "ablation along the path of a left and a right turn", cfg))

@@ -17,14 +17,25 @@ from pathlib import Path
 from typing import Any
 
 from datakit.errors import RouteLogError
-from pipelines.scoring import (LEADERBOARD_2X, PAPER_RESULTS, PLAN_FILE, TOPDOWN_FILE, RouteMetrics, aggregate,
-                                find_route_dirs, format_ratio, format_summary, metrics_of_logs, read_plan,
-                                read_route_logs)
-from pipelines.scoring.metrics import ResultsTable
 from pipelines.report.config import ReportConfig
 from pipelines.report.figures import MP4_BRAND, figure, figure_png, mp4_video, png_file, png_img
 from pipelines.report.html import Raw, details, esc, heading, note, table
 from pipelines.report.section import Fragment, Section, find_dirs_with
+from pipelines.scoring import (
+    LEADERBOARD_2X,
+    PAPER_RESULTS,
+    PLAN_FILE,
+    TOPDOWN_FILE,
+    RouteMetrics,
+    aggregate,
+    find_route_dirs,
+    format_ratio,
+    format_summary,
+    metrics_of_logs,
+    read_plan,
+    read_route_logs,
+)
+from pipelines.scoring.metrics import ResultsTable
 
 __all__ = ["SECTION", "ClosedLoopInputs", "MAX_VIDEOS", "MAX_VIDEO_BYTES", "VIDEO_NAME"]
 
@@ -63,7 +74,8 @@ def _results_table(results: ResultsTable, suffix: str = "") -> str:
     for r in results.rows:
         policy = esc(r.key["policy"]) + (Raw(" <em>(baseline)</em>") if r.baseline else "")
         ipk = r.in_per_km
-        per_run = "n/a" if ipk.mean is None else f"{ipk.mean:.2f}" + (f" ± {ipk.std:.2f}" if ipk.std is not None else "")
+        spread = f" ± {ipk.std:.2f}" if ipk.std is not None else ""
+        per_run = "n/a" if ipk.mean is None else f"{ipk.mean:.2f}" + spread
         if ipk.n_undefined:
             per_run += f" ({ipk.n_undefined} run(s) drove nothing)"
         rows.append((Raw(policy), r.n, f"{r.routes} × {r.seeds}", format_summary(r.rc_pct), format_ratio(ipk),

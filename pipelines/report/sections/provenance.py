@@ -16,10 +16,10 @@ from datakit.errors import DatakitError
 from datakit.limits import DEFAULT_LIMITS, LimitExceeded, read_bytes_limited
 from datakit.safejson import JSONDecodeProblem, parse_json
 from datakit.store.index import INDEX_FILE, load_index
-from pipelines.scoring import EVENTS_FILE, LEADERBOARD_2X, ROUTE_FILE, find_route_dirs
 from pipelines.report.config import ReportConfig
 from pipelines.report.html import Raw, heading, note, table
 from pipelines.report.section import Fragment, Section, find_dirs_with
+from pipelines.scoring import EVENTS_FILE, LEADERBOARD_2X, ROUTE_FILE, find_route_dirs
 
 __all__ = ["SECTION", "config_hash", "seeds_of", "source_revision"]
 
@@ -172,8 +172,9 @@ def _render(root: Path, cfg: ReportConfig) -> Fragment:
     if datasets:
         parts.append(heading(3, "datasets") + table(["dataset", "schema", "shards", "fingerprint (shard sha256s)"],
                                                     _rows(datasets, "path", "schema_version", "shards", "fingerprint")))
-    parts.append(heading(3, "cache keys") + (table(["manifest", "key", "sha256"], _rows(caches, "path", "key", "sha256"))
-                                             if caches else note("no embedding-cache manifest.json under DIR")))
+    parts.append(heading(3, "cache keys")
+                 + (table(["manifest", "key", "sha256"], _rows(caches, "path", "key", "sha256"))
+                    if caches else note("no embedding-cache manifest.json under DIR")))
     if routes:
         parts.append(heading(3, "closed loop") + table(
             ["route dirs", "digest of route.json + events.jsonl", "penalty table"],

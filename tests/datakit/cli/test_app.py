@@ -40,10 +40,13 @@ def test_inspect_of_deep_json_lists_the_problem(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("damage, command, message", [
-    (lambda d: (d / "index.json").write_text(json.dumps({**json.loads((d / "index.json").read_text()), "shards": "oops"})),
+    (lambda d: (d / "index.json").write_text(json.dumps({**json.loads((d / "index.json").read_text()),
+                                                         "shards": "oops"})),
      "stats", "index.json: shards must be a list of shard entries, got a string 'oops'"),
-    (lambda d: (d / "frames.parquet").write_bytes(b"PAR1xPAR1"), "stats", "frames.parquet: not a readable parquet file"),
-    (lambda d: (d / "index.json").write_text((d / "index.json").read_text().replace('"frames_seen": 12', '"frames_seen": NaN')),
+    (lambda d: (d / "frames.parquet").write_bytes(b"PAR1xPAR1"),
+     "stats", "frames.parquet: not a readable parquet file"),
+    (lambda d: (d / "index.json").write_text((d / "index.json").read_text()
+                                             .replace('"frames_seen": 12', '"frames_seen": NaN')),
      "verify", "index.json: frames_seen must be an integer >= 0, got a number nan"),
 ])
 def test_damaged_datasets_are_one_line(tmp_path: Path, damage, command: str, message: str) -> None:

@@ -9,8 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from datakit.errors import ConfigError
 from datakit.formats.cameras import MOUNT_SOURCE, NOMINAL, PRESETS, is_nominal, parse_camera, resolve_cameras
@@ -18,9 +17,16 @@ from datakit.formats.carla import mount_from_carla, mount_to_carla
 from datakit.formats.collector import CollectorConfig, CollectorReader
 from datakit.formats.transfuser import TransfuserConfig, TransfuserReader
 from datakit.schema import SEG_MEMBER
-from tests.datakit.formats.writers import (CollectorSample, collector_record, expert_drive, make_image,
-                                           rotate_stored, write_collector_series, write_lbc_route,
-                                           write_transfuser2022_route)
+from tests.datakit.formats.writers import (
+    CollectorSample,
+    collector_record,
+    expert_drive,
+    make_image,
+    rotate_stored,
+    write_collector_series,
+    write_lbc_route,
+    write_transfuser2022_route,
+)
 
 
 def _decode(data: bytes) -> np.ndarray:

@@ -13,10 +13,15 @@ import pytest
 from datakit.errors import ConfigError, InputNotFoundError
 from datakit.formats.carla import decide_convention
 from datakit.formats.collector import CollectorConfig, CollectorReader, parse_shard_name
-from datakit.schema import F, ROAD_OPTION, SEG_MEMBER
 from datakit.ingest.validation import check_episode_meta, check_measurement, validate_episode
-from tests.datakit.formats.writers import (CollectorSample, collector_record, make_image, rotate_stored,
-                                           write_collector_series)
+from datakit.schema import ROAD_OPTION, SEG_MEMBER, F
+from tests.datakit.formats.writers import (
+    CollectorSample,
+    collector_record,
+    make_image,
+    rotate_stored,
+    write_collector_series,
+)
 
 H = W = 16
 
@@ -43,7 +48,8 @@ def _drive(ticks: list[int], x0: float, *, direction: int = 4, collision_at: int
         img = make_image(H, W, tick)
         img = rotate_stored(img) if rolled else img
         if four_cameras:
-            images = {f"{c}.jpeg": _jpeg(make_image(H, W, tick + k)) for k, c in enumerate(("front", "left", "right", "back"))}
+            images = {f"{c}.jpeg": _jpeg(make_image(H, W, tick + k))
+                      for k, c in enumerate(("front", "left", "right", "back"))}
         else:
             images = {"jpeg": _jpeg(img)}
         out.append(CollectorSample(tick, rec, images))
@@ -101,7 +107,8 @@ def test_segmentation_records_each_rule(series_a: tuple[Path, list]) -> None:
     assert rules[3] == ["collision_reset"]
     assert eps[1].boundaries[0]["found"][0]["distance_m"] > 20
     assert eps[2].boundaries[0]["found"][0] == {"rule": "key_gap", "from": "sample000018", "to": "sample000027",
-                                                "expected_step": 3, "at": "Town01_ClearNoon_normal_000001.tar:sample000027"}
+                                                "expected_step": 3,
+                                                "at": "Town01_ClearNoon_normal_000001.tar:sample000027"}
     assert eps[-1].boundaries[-1] == {"side": "end", "rule": "series_end"}
     # jump threshold is an option: 200 m keeps e0 and e1 together
     assert len(list(CollectorReader(CollectorConfig(jump_m=200.0)).iter_episodes(root))) == 3
@@ -235,7 +242,8 @@ def test_read_episode_alone_equals_streamed(series_a: tuple[Path, list]) -> None
     streamed = list(CollectorReader().iter_episodes(root))
     alone = CollectorReader().read_episode(root, streamed[2].episode)          # fresh reader: plans, then reads
     assert [f.measurement for f in alone.frames] == [f.measurement for f in streamed[2].frames]
-    assert [f.images["rgb_front"].read() for f in alone.frames] == [f.images["rgb_front"].read() for f in streamed[2].frames]
+    assert ([f.images["rgb_front"].read() for f in alone.frames]
+            == [f.images["rgb_front"].read() for f in streamed[2].frames])
     with pytest.raises(InputNotFoundError, match="no collector episode 'nope_e0000'"):
         CollectorReader().read_episode(root, "nope_e0000")
 
@@ -285,7 +293,7 @@ def test_ingest_end_to_end_field_by_field(series_a: tuple[Path, list], tmp_path:
     samples = _dataset_samples(out)
     assert len(samples) == len(written) - 1
     by_tick = {s.tick: s for s in written}
-    for key, members in samples.items():
+    for members in samples.values():
         doc = json.loads(members["json"])
         m = doc["measurement"]
         s = by_tick[round(m[F.TIMESTAMP] / 0.1)]
@@ -308,8 +316,7 @@ def test_bad_configuration_quarantines_its_series(tmp_path: Path) -> None:
     assert validate_episode(ep).problems[0] == ep.problems[0]
 
 
-from hypothesis import given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
+from hypothesis import given, settings, strategies as st  # noqa: E402
 
 
 @settings(max_examples=40, deadline=None)
@@ -353,22 +360,22 @@ def test_cli_ingest_auto_detects_and_passes_reader_options(tmp_path: Path) -> No
     np.testing.assert_array_equal(seg, _seg(12))                                  # upright after the worker read it
     res = CliRunner().invoke(app, ["ingest", str(tmp_path / "raw"), "--out", str(tmp_path / "ds2"), "--no-progress",
                                    "--xy-frame", "carla"])
-    assert res.exit_code == 1 and "reader options for transfuser given, but the input is read as collector" in res.output
+    assert res.exit_code == 1
+    assert "reader options for transfuser given, but the input is read as collector" in res.output
 
 
 # ---- hostile input ------------------------------------------------------------
 
-import io                                                              # noqa: E402
-import json                                                            # noqa: E402
-import tarfile                                                         # noqa: E402
+import io  # noqa: E402
+import json  # noqa: E402
+import tarfile  # noqa: E402
 
-from hypothesis import HealthCheck, given, settings                    # noqa: E402
-from hypothesis import strategies as st                                # noqa: E402
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
 
-from datakit.errors import NameCollisionError                          # noqa: E402
-from datakit.limits import Limits                                      # noqa: E402
-from tests.datakit.formats.writers import encode_jsonpickle, write_collector_shard   # noqa: E402
-from tests.datakit.hostile import SMALL_LIMITS, json_values, only_problems           # noqa: E402
+from datakit.errors import NameCollisionError  # noqa: E402
+from datakit.limits import Limits  # noqa: E402
+from tests.datakit.formats.writers import encode_jsonpickle, write_collector_shard  # noqa: E402
+from tests.datakit.hostile import SMALL_LIMITS, json_values, only_problems  # noqa: E402
 
 _SHARD = "Town01_ClearNoon_normal_000000.tar"
 _COLLECTOR_KEYS = ["location", "moving_direction", "speed", "velocity", "steer", "throttle", "brake", "direction",
@@ -429,7 +436,8 @@ def _tar(members: list[tarfile.TarInfo | tuple[str, bytes]]) -> bytes:
 def _members(ticks: list[int]) -> list[tuple[str, bytes]]:
     out = []
     for t in ticks:
-        out += [(f"sample{t:06d}.jpeg", _jpeg(make_image(H, W, t))), (f"sample{t:06d}.json", json.dumps(_record(t)).encode())]
+        out += [(f"sample{t:06d}.jpeg", _jpeg(make_image(H, W, t))),
+                (f"sample{t:06d}.json", json.dumps(_record(t)).encode())]
     return out
 
 

@@ -12,7 +12,12 @@ from datakit.formats.detect import FORMATS, detect_format, make_reader
 from datakit.formats.native import NativeReader
 from datakit.formats.transfuser import TransfuserReader
 from tests.datakit.factories import write_native_episode
-from tests.datakit.formats.writers import CollectorSample, collector_record, write_collector_shard, write_transfuser_route
+from tests.datakit.formats.writers import (
+    CollectorSample,
+    collector_record,
+    write_collector_shard,
+    write_transfuser_route,
+)
 
 
 def _collector(root: Path) -> None:

@@ -9,8 +9,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
 from datakit.formats.jsondecode import JSONDecodeProblem, decode_jsonpickle, load_json_bytes, loads_lenient
@@ -57,7 +56,8 @@ def test_jsonpickle_base64_values() -> None:
 
 def test_non_strict_literals() -> None:
     value, relaxed = loads_lenient("{'a': NaN, 'b': -Infinity, 'c': [1, 2,], # note\n 'd': None}")
-    assert relaxed and math.isnan(value["a"]) and value["b"] == -math.inf and value["c"] == [1, 2] and value["d"] is None
+    assert relaxed and math.isnan(value["a"]) and value["b"] == -math.inf
+    assert value["c"] == [1, 2] and value["d"] is None
 
 
 @pytest.mark.parametrize("doc, message", [
@@ -101,7 +101,8 @@ def test_python_reprs_of_lbc_str_dict_under_numpy_1_and_2() -> None:
     ({"py/tuple": {"a": 1}}, "py/tuple must hold a list, got dict"),
     ({"py/object": "numpy.ndarray", "dtype": "float32", "values": "AAAA", "shape": [1.5]},
      "numpy.ndarray shape must be a list of integers >= 0, got list"),
-    ({"py/object": "numpy.ndarray", "dtype": "int8", "values": [1, 1000]}, "numpy.ndarray values do not fit dtype int8"),
+    ({"py/object": "numpy.ndarray", "dtype": "int8", "values": [1, 1000]},
+     "numpy.ndarray values do not fit dtype int8"),
     ({"py/object": "numpy.ndarray", "dtype": "float64", "values": "!!"}, "numpy.ndarray base64 values do not decode"),
     ({"py/object": 7}, "py/object must name a type, got 7"),
 ])

@@ -10,8 +10,8 @@ import pytest
 from datakit.errors import InputNotFoundError
 from datakit.formats.base import Reader
 from datakit.formats.native import NativeReader
-from datakit.schema import CAMERAS, SEG_MEMBER
 from datakit.ingest.validation import validate_episode
+from datakit.schema import CAMERAS, SEG_MEMBER
 from tests.datakit.factories import write_native_episode
 
 READER = NativeReader()
@@ -182,13 +182,12 @@ def test_missing_member_folder_is_listed(raw):
 
 # ---- hostile input: every failure of a frame is a problem record ---------------------
 
-import shutil                                                         # noqa: E402
+import shutil  # noqa: E402
 
-from hypothesis import HealthCheck, given, settings                   # noqa: E402
-from hypothesis import strategies as st                               # noqa: E402
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
 
-from datakit.formats.native import NativeReader as _Native            # noqa: E402
-from tests.datakit.hostile import SMALL_LIMITS, json_values, only_problems, set_path   # noqa: E402
+from datakit.formats.native import NativeReader as _Native  # noqa: E402
+from tests.datakit.hostile import SMALL_LIMITS, json_values, only_problems, set_path  # noqa: E402
 
 _FIELDS = [("frame",), ("timestamp",), ("location",), ("rotation", "yaw"), ("speed",), ("control", "brake"),
            ("control",), ("command",), ("route",), ("imu", "compass"), ("gnss",), ("traffic_light", "state"),

@@ -11,10 +11,15 @@ import pytest
 
 from datakit.errors import ConfigError, InputNotFoundError
 from datakit.formats.transfuser import TransfuserConfig, TransfuserReader
-from datakit.schema import F, SEG_MEMBER
 from datakit.ingest.validation import check_episode_meta, check_measurement, validate_episode
-from tests.datakit.formats.writers import (expert_drive, write_lbc_route, write_transfuser2021_route,
-                                           write_transfuser2022_route, write_transfuser_route)
+from datakit.schema import SEG_MEMBER, F
+from tests.datakit.formats.writers import (
+    expert_drive,
+    write_lbc_route,
+    write_transfuser2021_route,
+    write_transfuser2022_route,
+    write_transfuser_route,
+)
 
 
 def _decode(data: bytes) -> np.ndarray:
@@ -251,16 +256,15 @@ def test_wrong_kinds_are_problems_naming_the_field(tmp_path: Path, key: str, val
 
 # ---- hostile input ------------------------------------------------------------
 
-import gzip                                                            # noqa: E402
-import shutil                                                          # noqa: E402
+import gzip  # noqa: E402
+import shutil  # noqa: E402
 
-from hypothesis import HealthCheck, given, settings                    # noqa: E402
-from hypothesis import strategies as st                                # noqa: E402
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
 
-from datakit.errors import NameCollisionError                          # noqa: E402
-from datakit.limits import Limits                                      # noqa: E402
-from tests.datakit.hostile import SMALL_LIMITS, json_values, only_problems   # noqa: E402
-from tests.datakit.test_imagesize import png_bomb                      # noqa: E402
+from datakit.errors import NameCollisionError  # noqa: E402
+from datakit.limits import Limits  # noqa: E402
+from tests.datakit.hostile import SMALL_LIMITS, json_values, only_problems  # noqa: E402
+from tests.datakit.test_imagesize import png_bomb  # noqa: E402
 
 _KEYS = ["x", "y", "theta", "speed", "target_speed", "x_command", "y_command", "command", "steer", "throttle",
          "brake", "light_hazard", "waypoints", "junction", "vehicle_hazard", "weather", "unknown"]

@@ -312,7 +312,8 @@ def write_transfuser2022_route(route: Path, records: list[dict[str, Any]], *, si
         data.update({"waypoints": [list((x + k, y, 1.57)) for k in range(1, 5)], "junction": frame % 5 == 0,
                      "vehicle_hazard": [False] * 80, "light_hazard": bool(data["brake"]) and frame % 2 == 0,
                      "walker_hazard": [False] * 80, "stop_sign_hazard": False, "angle": 0.01 * frame,
-                     "ego_matrix": [[1.0, 0.0, 0.0, y], [0.0, 1.0, 0.0, -x], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]})
+                     "ego_matrix": [[1.0, 0.0, 0.0, y], [0.0, 1.0, 0.0, -x], [0.0, 0.0, 1.0, 0.0],
+                                    [0.0, 0.0, 0.0, 1.0]]})
         order = ["x", "y", "theta", "speed", "target_speed", "x_command", "y_command", "command", "waypoints",
                  "steer", "throttle", "brake", "junction", "vehicle_hazard", "light_hazard", "walker_hazard",
                  "stop_sign_hazard", "angle", "ego_matrix"]

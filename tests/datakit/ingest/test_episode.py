@@ -9,12 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from datakit.formats.native import NativeReader
-from datakit.ingest.episode import (DIGEST_PREFIX, _SAMPLE_JSON, _sample_json, _unspill, content_digest,
-                                    record_json)
+from datakit.ingest.episode import _SAMPLE_JSON, DIGEST_PREFIX, _sample_json, _unspill, content_digest, record_json
 from datakit.schema import DATASET_SCHEMA_VERSION, S
 from datakit.store.shards import encode_sample
 from tests.datakit.factories import make_measurement, write_native_episode
@@ -63,9 +61,10 @@ def test_the_digest_ignores_whitespace_but_not_key_order(tmp_path: Path):
 
 
 def test_a_spill_file_maps_back_to_the_same_samples(tmp_path: Path):
+    import os
+
     from datakit.ingest.episode import EpisodeResult
     from datakit.store.shards import write_all
-    import os
 
     samples = [encode_sample(f"e_{i:06d}", [("rgb_front.jpg", bytes([i]) * (700 * i + 1)), ("json", b"{}")])
                for i in range(5)]

@@ -8,11 +8,16 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from pipelines.cli import app
 from datakit.errors import ConfigError
 from datakit.ingest.inspect import InspectConfig, inspect_raw
+from pipelines.cli import app
 from tests.datakit.factories import corrupt_frame, write_native_episode
-from tests.datakit.formats.writers import CollectorSample, collector_record, write_collector_series, write_transfuser_route
+from tests.datakit.formats.writers import (
+    CollectorSample,
+    collector_record,
+    write_collector_series,
+    write_transfuser_route,
+)
 
 runner = CliRunner()
 

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from datakit.store.index import DatasetPaths
 from datakit.errors import ConfigError
 from datakit.ingest.journal import Journal, iter_journal, plan_resume, restart_journal, shard_intact
+from datakit.store.index import DatasetPaths
 from datakit.store.shards import write_shard
 
 

@@ -7,8 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from datakit.errors import ConfigError, SchemaError
 from datakit.ingest.kalman import EARTH_RADIUS_M, EKFConfig, filter_episode, geodetic_to_local, wrap_angle

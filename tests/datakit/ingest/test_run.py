@@ -14,8 +14,6 @@ import pytest
 import webdataset as wds
 from typer.testing import CliRunner
 
-from pipelines.cli import app
-from datakit.store.index import JOURNAL_FILE, load_index
 from datakit.errors import (
     ConfigError,
     InputNotFoundError,
@@ -24,9 +22,11 @@ from datakit.errors import (
     WorkerCrashError,
 )
 from datakit.ingest import IngestConfig, ingest, parse_bytes
-from datakit.schema import CAMERAS, DATASET_SCHEMA_VERSION, SEG_MEMBER, sample_key
-from datakit.store.shards import PARTIAL_SUFFIX, ShardFile
 from datakit.ingest.targets import TargetsConfig, compute_targets
+from datakit.schema import CAMERAS, DATASET_SCHEMA_VERSION, SEG_MEMBER, sample_key
+from datakit.store.index import JOURNAL_FILE, load_index
+from datakit.store.shards import PARTIAL_SUFFIX, ShardFile
+from pipelines.cli import app
 from tests.datakit.factories import CORRUPTIONS, corrupt_frame, write_native_episode
 
 SIZE = 16          # px
@@ -395,8 +395,8 @@ def test_cli_errors_are_one_line(raw: Path, tmp_path: Path, case: str, message: 
 # ---- the synthetic town ---------------------------------------------------------------------------
 
 def test_synth_round_trip_and_verify(tmp_path: Path) -> None:
-    from datakit.synth import SynthConfig, synthesize
     from datakit.store.verify import verify_dataset
+    from datakit.synth import SynthConfig, synthesize
 
     raw = tmp_path / "raw"
     synthesize(SynthConfig(out=raw, episodes=2, frames=8, size=64, seed=1))
@@ -613,5 +613,6 @@ def test_folder_names_that_are_not_utf8_or_too_long_are_quarantined_not_a_crash(
         shutil.copytree(raw / "ep_a", raw / name)
     summary = ingest(_cfg(raw, tmp_path / "ds", format="native"))
     assert summary.episodes_quarantined == 2 and summary.frames_seen == 6 * FRAMES
-    reasons = sorted(e["quarantined"][:30] for e in load_index(tmp_path / "ds")["episodes"].values() if e["quarantined"])
+    reasons = sorted(e["quarantined"][:30] for e in load_index(tmp_path / "ds")["episodes"].values()
+                     if e["quarantined"])
     assert reasons == ["bad\\udcff: episode id must be ", "x" * 30]

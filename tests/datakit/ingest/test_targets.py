@@ -7,13 +7,21 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from datakit.errors import ConfigError, SchemaError
+from datakit.ingest.targets import (
+    TargetsConfig,
+    branch_of,
+    branch_waypoints,
+    compute_targets,
+    future_waypoints,
+    lead_class_of,
+    light_of,
+    path_waypoints,
+    speed_ahead,
+)
 from datakit.schema import BRANCH_OF_ROAD_OPTION, ROAD_OPTION, F, T
-from datakit.ingest.targets import (TargetsConfig, branch_of, branch_waypoints, compute_targets, future_waypoints,
-                                    lead_class_of, light_of, path_waypoints, speed_ahead)
 
 DT = 0.1
 

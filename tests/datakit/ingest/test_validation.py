@@ -12,16 +12,21 @@ import cv2
 import jsonschema
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from datakit.errors import ConfigError
 from datakit.formats.base import ImageRef, RawEpisode, RawFrame
 from datakit.formats.native import NativeReader
-from datakit.schema import CAMERAS, F, LIGHT_STATES, ROAD_OPTION, SEG_MEMBER, load_json_schema
 from datakit.ingest.schemacheck import _checker
-from datakit.ingest.validation import ValidationConfig, check_episode_meta, check_measurement, iter_validate, validate_episode
+from datakit.ingest.validation import (
+    ValidationConfig,
+    check_episode_meta,
+    check_measurement,
+    iter_validate,
+    validate_episode,
+)
 from datakit.media import check_image
+from datakit.schema import CAMERAS, LIGHT_STATES, ROAD_OPTION, SEG_MEMBER, F, load_json_schema
 from tests.datakit.factories import (
     CORRUPTIONS,
     corrupt_frame,
@@ -302,8 +307,8 @@ def test_image_corruptions(data, ext, member, expected):
 def test_good_images_pass_and_return_the_array():
     problems, size, arr = check_image(_encode(SEG, "png"), "png", SEG_MEMBER, (32, 24))
     assert problems == [] and size == (32, 24) and np.array_equal(arr, SEG)
-    # a JPEG camera image is judged from its header and an entropy decode: no pixels come back
-    problems, size, arr = check_image(_encode(RGB, "jpg") + b"\x00\x00", "jpg", "rgb_front", (32, 24))  # zero padding ok
+    # a JPEG camera image is judged from its header and an entropy decode: no pixels come back (zero padding ok)
+    problems, size, arr = check_image(_encode(RGB, "jpg") + b"\x00\x00", "jpg", "rgb_front", (32, 24))
     assert problems == [] and size == (32, 24) and arr is None
 
 

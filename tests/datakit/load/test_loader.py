@@ -17,8 +17,8 @@ from datakit.errors import ConfigError, LoaderError, MissingKeyError, ShardCorru
 from datakit.ingest import IngestConfig, ingest
 from datakit.load.config import LoaderConfig
 from datakit.load.loader import Loader
-from datakit.load.side import ArraySideData
 from datakit.load.preprocess import Preprocess
+from datakit.load.side import ArraySideData
 from datakit.schema import CAMERAS, SEG_MEMBER, T
 from tests.datakit.factories import write_native_episode
 
@@ -324,7 +324,8 @@ def test_side_data_by_key(dataset):
     vectors = np.arange(len(keys) * 3, dtype=np.float32).reshape(-1, 3)
     side = ArraySideData(keys, vectors, name="mpn cache")
     batch = next(iter(Loader(_cfg(dataset, history=2), side={"mpn": side})))
-    frame_keys = [[f"{k.rsplit('_', 1)[0]}_{f:06d}" for f in fr] for k, fr in zip(batch["key"], batch["frame"].tolist())]
+    frame_keys = [[f"{k.rsplit('_', 1)[0]}_{f:06d}" for f in fr]
+                  for k, fr in zip(batch["key"], batch["frame"].tolist())]
     expected = np.stack([vectors[[keys.index(k) for k in row]] for row in frame_keys])
     assert batch["mpn"].shape == (8, 2, 3) and np.array_equal(batch["mpn"].numpy(), expected)
     partial = ArraySideData(keys[1:], vectors[1:], name="mpn cache")

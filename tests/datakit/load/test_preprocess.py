@@ -9,12 +9,11 @@ import sys
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from datakit.errors import ConfigError
-from datakit.load.preprocess import Preprocess
 from datakit.imagesize import declared_size
+from datakit.load.preprocess import Preprocess
 from datakit.media import decode_gray, decode_image, decode_seg, jpeg_reduction
 
 BASE = Preprocess(color="rgb", crop=(2, 3, 20, 24), resize=(16, 16), rotate=0.0, mean=(0.5, 0.4, 0.3),
@@ -152,7 +151,8 @@ def test_declared_size_reads_the_jpeg_frame_header(h, w, progressive, exif):
 
 
 @settings(max_examples=60, deadline=None)
-@given(src=st.tuples(st.integers(1, 2000), st.integers(1, 2000)), dst=st.tuples(st.integers(1, 600), st.integers(1, 600)))
+@given(src=st.tuples(st.integers(1, 2000), st.integers(1, 2000)),
+       dst=st.tuples(st.integers(1, 600), st.integers(1, 600)))
 def test_jpeg_reduction_keeps_two_pixels_per_output_pixel(src, dst):
     f = jpeg_reduction(src, dst)
     assert f in (1, 2, 4, 8)

@@ -7,16 +7,15 @@ from collections import Counter
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
-from datakit.store.index import load_index
 from datakit.errors import LoaderError
 from datakit.ingest import IngestConfig, ingest
 from datakit.load.config import LoaderConfig
 from datakit.load.loader import Loader
 from datakit.load.order import OrderConfig, epoch_order, num_batches, rank_windows
 from datakit.load.windows import FrameTable, WindowIndex, load_frame_table
+from datakit.store.index import load_index
 from tests.datakit.factories import corrupt_frame, write_native_episode
 from tests.datakit.load.test_loader import dataset  # noqa: F401  (session fixture: a tiny ingested dataset)
 

@@ -9,17 +9,16 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
-from datakit.store.frames import FRAME_COLUMNS, load_frames, write_frames
+from datakit.errors import IndexMismatchError, InputNotFoundError, SchemaError
+from datakit.ingest.splits import split_by_field, split_by_fraction
 from datakit.safejson import write_json_atomic
+from datakit.schema import T
+from datakit.store.frames import FRAME_COLUMNS, load_frames, write_frames
 from datakit.store.index import JOURNAL_FILE, DatasetPaths, load_index
 from datakit.store.quarantine import Quarantine, load_quarantine
 from datakit.store.stats import StatsAccumulator, sample_numeric_fields
-from datakit.errors import IndexMismatchError, InputNotFoundError, SchemaError
-from datakit.schema import T
-from datakit.ingest.splits import split_by_field, split_by_fraction
 
 _INDEX = {"schema_version": "1.0", "frames_seen": 0, "frames_ingested": 0, "frames_quarantined": 0,
           "episodes": {}, "splits": {}, "shards": []}

@@ -10,8 +10,7 @@ from pathlib import Path
 
 import pytest
 import webdataset as wds
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from datakit.errors import ShardCorruptError
 from datakit.store.shards import (
@@ -220,7 +219,8 @@ def _one_shard(tmp_path: Path) -> Path:
 
 
 @pytest.mark.parametrize("where, message", [
-    ([1e15, 1e12], "member 'json' must be \\[offset, size\\], two integers >= 0, got \\[1000000000000000.0, 1000000000000.0\\]"),
+    ([1e15, 1e12], "member 'json' must be \\[offset, size\\], two integers >= 0, "
+                   "got \\[1000000000000000.0, 1000000000000.0\\]"),
     ([-1, 5], "member 'json' must be \\[offset, size\\], two integers >= 0, got \\[-1, 5\\]"),
     ("oops", "member 'json' must be \\[offset, size\\], two integers >= 0, got 'oops'"),
 ])
@@ -248,7 +248,8 @@ def test_swapped_offsets_are_caught_by_the_tar_headers(tmp_path: Path) -> None:
     shard = _one_shard(tmp_path)
     side = offsets_path(shard)
     doc = json.loads(side.read_text())
-    doc["samples"][0]["members"], doc["samples"][1]["members"] = doc["samples"][1]["members"], doc["samples"][0]["members"]
+    first, second = doc["samples"][0], doc["samples"][1]
+    first["members"], second["members"] = second["members"], first["members"]
     side.write_text(json.dumps(doc))
     with ShardFile(shard) as f:
         f.check_headers(f.samples[2])                                       # untouched: fine

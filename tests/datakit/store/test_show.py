@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from pipelines.cli import app
 from datakit.errors import ConfigError, MissingKeyError, ShardCorruptError
 from datakit.schema import CAMERAS, SEG_MEMBER
 from datakit.store.show import (
@@ -21,6 +20,7 @@ from datakit.store.show import (
     render_sample,
     show_frame,
 )
+from pipelines.cli import app
 from tests.datakit.factories import (
     DATASET_FRONT_CAMERA as FRONT_CAMERA,
     DATASET_SIZE as SIZE,

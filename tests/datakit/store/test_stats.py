@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from pipelines.cli import app
 from datakit.errors import InputNotFoundError
 from datakit.store.stats import dataset_stats
+from pipelines.cli import app
 from tests.datakit.factories import write_processed_dataset
 
 

@@ -12,10 +12,10 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from pipelines.cli import app
 from datakit.errors import ConfigError, InputNotFoundError, ShardCorruptError
 from datakit.schema import JSON_MEMBER
 from datakit.store.verify import verify_dataset
+from pipelines.cli import app
 from tests.datakit.factories import write_native_root, write_processed_dataset
 
 

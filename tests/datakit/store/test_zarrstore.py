@@ -90,7 +90,7 @@ def test_every_value_round_trips(dataset: Path, store: Path) -> None:
                     continue
                 flag = cv2.IMREAD_UNCHANGED if member == "seg_front" else cv2.IMREAD_COLOR_RGB
                 np.testing.assert_array_equal(g[member][i], cv2.imdecode(np.frombuffer(data, np.uint8), flag))
-            for name, spec in g.attrs["fields"].items():
+            for name in g.attrs["fields"]:
                 stored, want = g[name][i], _leaf(doc, name)
                 if want is None:
                     assert np.all(np.isnan(stored)) if stored.dtype.kind == "f" else np.all(stored == -1)
@@ -134,12 +134,14 @@ def test_frames_work_in_a_torch_dataloader(store: Path) -> None:
 
 
 def test_flatten_ragged_and_absent() -> None:
-    docs = [{"measurement": {"route": [[0.0, 1.0, 0.0]], "lead_vehicle": {"distance": None}, "events": {"collision": True}}},
+    docs = [{"measurement": {"route": [[0.0, 1.0, 0.0]], "lead_vehicle": {"distance": None},
+                             "events": {"collision": True}}},
             {"measurement": {"route": [[0.0, 1.0, 0.0], [2.0, 3.0, 0.0]], "lead_vehicle": {"distance": 4.5}}}]
     arrays, info, skipped = flatten_numeric(docs)
     assert arrays["measurement.route"].shape == (2, 2, 3) and arrays["measurement.route.len"].tolist() == [1, 2]
     assert np.isnan(arrays["measurement.route"][0, 1]).all()
-    assert np.isnan(arrays["measurement.lead_vehicle.distance"][0]) and arrays["measurement.lead_vehicle.distance"][1] == 4.5
+    distance = arrays["measurement.lead_vehicle.distance"]
+    assert np.isnan(distance[0]) and distance[1] == 4.5
     assert arrays["measurement.events.collision"].tolist() == [1, -1]
     assert info["fields"]["measurement.events.collision"]["kind"] == "bool" and skipped == []
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.synth import NPC, Route, TrafficConfig, Town, WalkerConfig, World, WorldConfig, build_town, route_through
+from datakit.synth import NPC, Route, Town, TrafficConfig, WalkerConfig, World, WorldConfig, build_town, route_through
 
 
 @pytest.fixture(scope="session")

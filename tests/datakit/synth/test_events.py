@@ -9,8 +9,8 @@ import jsonschema
 import numpy as np
 import pytest
 
-from datakit.schema import load_json_schema
 from datakit.ingest.schemacheck import check_measurement
+from datakit.schema import load_json_schema
 from datakit.synth import NPC, CollisionFilter, Control, Events, Infractions, WorldEvent
 from datakit.synth.events import COLLISION_RADIUS_M, MAX_ID_TIME_S, MIN_COLLISION_SPEED
 from datakit.synth.walkers import PEDESTRIAN_ID_BASE

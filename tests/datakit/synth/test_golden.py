@@ -14,8 +14,7 @@ import hashlib
 import json
 import math
 
-from datakit.synth import (EvalScenarioConfig, Control, Renderer, TRAIN_WEATHERS, World, default_cameras,
-                           eval_scenarios)
+from datakit.synth import TRAIN_WEATHERS, Control, EvalScenarioConfig, Renderer, World, default_cameras, eval_scenarios
 
 FRAMES = 150
 # sha256 of every image (name, then the raw array bytes) and of every measurement record (sorted-key JSON)

@@ -9,9 +9,22 @@ import pytest
 
 from datakit.errors import ConfigError
 from datakit.schema import CAMERAS, SEG_MEMBER
-from datakit.synth import (EVAL_TOWN_NAME, EVAL_WEATHER, TRAIN_WEATHERS, Autopilot, EvalScenarioConfig, Scenario,
-                           SynthConfig, WorldEvent, build_eval_town, build_town, eval_scenarios, is_terminal,
-                           make_episode, town_name)
+from datakit.synth import (
+    EVAL_TOWN_NAME,
+    EVAL_WEATHER,
+    TRAIN_WEATHERS,
+    Autopilot,
+    EvalScenarioConfig,
+    Scenario,
+    SynthConfig,
+    WorldEvent,
+    build_eval_town,
+    build_town,
+    eval_scenarios,
+    is_terminal,
+    make_episode,
+    town_name,
+)
 from datakit.synth.scenario import drive
 
 SMALL = dict(routes=3, route_length_m=250.0, vehicles=12, pedestrians=12)   # reduced size: test time

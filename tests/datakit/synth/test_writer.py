@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from datakit.errors import ConfigError, OutputNotWritableError
-from datakit.schema import CAMERAS, F, NUM_SEG_CLASSES, ROAD_OPTION, SEG_MEMBER, load_json_schema
+from datakit.schema import CAMERAS, NUM_SEG_CLASSES, ROAD_OPTION, SEG_MEMBER, F, load_json_schema
 from datakit.synth import SynthConfig, episode_id, synthesize
 
 SIZE, FRAMES = 64, 30

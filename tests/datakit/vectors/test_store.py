@@ -16,16 +16,31 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
-from datakit.errors import (CacheCorruptError, ConfigError, InputNotFoundError, MissingKeyError,
-                            OutputNotWritableError, SchemaError, StaleCacheError)
-from datakit.vectors.key import (CACHE_FORMAT_VERSION, COMPONENTS, cache_key, canonical_json, dataset_shards,
-                                    describe_changes, hash_arrays, make_components, preprocess_component)
+from datakit.errors import (
+    CacheCorruptError,
+    ConfigError,
+    InputNotFoundError,
+    MissingKeyError,
+    OutputNotWritableError,
+    SchemaError,
+    StaleCacheError,
+)
 from datakit.store.index import load_index
 from datakit.store.shards import PARTIAL_SUFFIX, write_shard
 from datakit.vectors.compare import check_vectors, compare_vectors, tolerance
+from datakit.vectors.key import (
+    CACHE_FORMAT_VERSION,
+    COMPONENTS,
+    cache_key,
+    canonical_json,
+    dataset_shards,
+    describe_changes,
+    hash_arrays,
+    make_components,
+    preprocess_component,
+)
 from datakit.vectors.lookup import find_caches, open_cache
 from datakit.vectors.store import MANIFEST_FILE, VectorStore, default_cache_dir, read_manifest
 from datakit.vectors.writer import VectorWriter, assign_shards
@@ -497,7 +512,8 @@ def test_damaged_files_and_edited_manifest_are_refused(ds: Path) -> None:
     with pytest.raises(CacheCorruptError, match="is not the key of its own components.*manifest was edited"):
         read_manifest(writer.cache_dir)
     (writer.cache_dir / MANIFEST_FILE).write_text('{"format": "datakit-vect')
-    with pytest.raises(CacheCorruptError, match=r"manifest.json: not valid JSON .*\(the cache manifest\); truncated or edited"):
+    with pytest.raises(CacheCorruptError,
+                       match=r"manifest.json: not valid JSON .*\(the cache manifest\); truncated or edited"):
         read_manifest(writer.cache_dir)
     with pytest.raises(InputNotFoundError, match="no manifest, no such cache directory"):
         read_manifest(writer.cache_dir.parent / "absent")

@@ -42,5 +42,6 @@ def cache_scenarios(tmp: Path) -> dict[str, Any]:
     return {"shards": local.shards, "ray": {"computed": on_ray.computed, "manifest": on_ray.manifest,
                                             "processes": on_ray.processes,
                                             "same": _same_vectors(tmp / "local", tmp / "ray", components)},
-            "killed": {"computed": killed.computed, "manifest": killed.manifest, "marker": (faults / "actor-0").exists(),
+            "killed": {"computed": killed.computed, "manifest": killed.manifest,
+                       "marker": (faults / "actor-0").exists(),
                        "same": _same_vectors(tmp / "local", tmp / "killed", components)}}

@@ -13,11 +13,10 @@ import pytest
 import torch
 
 from datakit.errors import CheckpointError, InputNotFoundError, StaleCacheError
-from datakit.vectors.key import cache_key
 from datakit.store.index import load_index
+from datakit.vectors.key import cache_key
 from datakit.vectors.store import VectorStore, read_manifest
-from pipelines.cache import (expected_components, frozen_from_ensemble, load_frozen, open_frozen_cache,
-                             window_component)
+from pipelines.cache import expected_components, frozen_from_ensemble, load_frozen, open_frozen_cache, window_component
 from pipelines.common.adapter import gray
 from tests.pipelines.conftest import APN_SIZE, PolicySources
 

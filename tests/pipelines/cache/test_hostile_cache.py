@@ -12,16 +12,14 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 from typer.testing import CliRunner
 
 from datakit.errors import CacheCorruptError, ConfigError, DatakitError, OutputNotWritableError, RunLockedError
 from datakit.outputs import output_lock
 from datakit.vectors.store import MANIFEST_FILE, VectorStore
 from datakit.vectors.writer import VectorWriter
-from pipelines.cache import CacheConfig
-from pipelines.cache import run as run_cache
+from pipelines.cache import CacheConfig, run as run_cache
 from pipelines.cli import app
 from tests.datakit.hostile import json_values
 from tests.datakit.vectors.test_store import FIELDS, _cache, _components, _write_dataset
@@ -109,7 +107,8 @@ def test_vectors_that_are_not_the_cached_ones_are_refused_on_open(ds: Path, dama
     else:
         a.unlink()
         os.mkfifo(a)
-    message = "not a regular file" if damage == "fifo" else r"sha256 .* differs from manifest\.json .*delete it and rerun"
+    message = ("not a regular file" if damage == "fifo"
+               else r"sha256 .* differs from manifest\.json .*delete it and rerun")
     with pytest.raises(CacheCorruptError, match=message):
         VectorStore(writer.cache_dir, writer.components)
     if damage != "fifo":                              # the way out the message gives: delete, recompute

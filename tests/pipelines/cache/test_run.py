@@ -20,8 +20,8 @@ from typer.testing import CliRunner
 from datakit.ingest import IngestConfig, ingest
 from datakit.load import KEY, Loader
 from datakit.store.index import load_index
-from datakit.vectors import VectorStore, check_vectors, read_manifest
 from datakit.synth import SynthConfig, synthesize
+from datakit.vectors import VectorStore, check_vectors, read_manifest
 from pipelines.cache import CacheConfig, embed_batch, expected_components, load_frozen, loader_config, run
 from pipelines.cli import app
 from tests.pipelines.conftest import PolicySources

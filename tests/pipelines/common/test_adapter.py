@@ -8,10 +8,16 @@ import pytest
 import torch
 
 import models
-from datakit.load import IGNORE_INDEX as LOADER_IGNORE
-from datakit.load import Loader
-from pipelines.common.adapter import (FRONT, dpn_inputs, dpn_loader_config, mpn_inputs, mpn_loader_config,
-                                      policy_inputs, policy_loader_config)
+from datakit.load import IGNORE_INDEX as LOADER_IGNORE, Loader
+from pipelines.common.adapter import (
+    FRONT,
+    dpn_inputs,
+    dpn_loader_config,
+    mpn_inputs,
+    mpn_loader_config,
+    policy_inputs,
+    policy_loader_config,
+)
 from tests.pipelines.conftest import SIZE
 
 BATCH = 8

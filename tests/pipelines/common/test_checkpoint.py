@@ -12,10 +12,20 @@ import torch
 
 import models
 from datakit.errors import CheckpointError, InputNotFoundError
-from pipelines.common.checkpoint import (MODEL_FILE, TRAINER_FILE, load_network, load_payload, prune_checkpoints,
-                                         read_meta, read_pointer, save_checkpoint, tensor_digest, write_pointer)
-from pipelines.common.device import rng_state, set_rng_state
 from datakit.safejson import write_json_atomic
+from pipelines.common.checkpoint import (
+    MODEL_FILE,
+    TRAINER_FILE,
+    load_network,
+    load_payload,
+    prune_checkpoints,
+    read_meta,
+    read_pointer,
+    save_checkpoint,
+    tensor_digest,
+    write_pointer,
+)
+from pipelines.common.device import rng_state, set_rng_state
 from pipelines.common.rundir import RUN_FORMAT, RunDir
 
 SIZE = 32

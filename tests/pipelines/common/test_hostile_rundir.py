@@ -14,15 +14,14 @@ from typing import Any
 
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 from typer.testing import CliRunner
 
 import models
 from datakit.errors import CheckpointError, ConfigError, DatakitError, OutputNotWritableError, RunLockedError
 from datakit.outputs import output_lock
 from pipelines.cli import app
-from pipelines.common.checkpoint import (MODEL_FILE, load_network, read_pointer, save_checkpoint, write_pointer)
+from pipelines.common.checkpoint import MODEL_FILE, load_network, read_pointer, save_checkpoint, write_pointer
 from pipelines.common.curves import draw_curves
 from pipelines.common.rundir import MetricsLog, RunDir, prepare_run_dir, read_metrics
 from pipelines.policy import load_policy

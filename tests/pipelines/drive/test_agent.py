@@ -16,8 +16,8 @@ from datakit.store.show import load_sample
 from datakit.synth import SynthConfig, make_episode, synthesize
 from datakit.synth.world import GEO_REFERENCE
 from pipelines.drive.agent import Agent, AgentConfig, AgentInput, FrameHistory, encode_jpeg
-from pipelines.policy import load_policy
 from pipelines.drive.rollout import front_camera_spec
+from pipelines.policy import load_policy
 from tests.pipelines.policy.policies import make_policy_run
 
 FRAMES = 12

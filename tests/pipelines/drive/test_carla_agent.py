@@ -17,10 +17,9 @@ from datakit.synth.scenario import town_by_name
 from datakit.synth.world import EARTH_RADIUS, GEO_REFERENCE
 from pipelines.drive import carla_agent
 from pipelines.drive.agent import Agent, AgentConfig, AgentInput
-from pipelines.drive.carla_agent import (CarlaAgentConfig, CommandPlanner, DatakitAgent, camera_sensor,
-                                            get_entry_point)
-from pipelines.policy import FrontCamera
+from pipelines.drive.carla_agent import CarlaAgentConfig, CommandPlanner, DatakitAgent, camera_sensor, get_entry_point
 from pipelines.drive.rollout import front_camera_spec
+from pipelines.policy import FrontCamera
 
 
 def _gps(xy: np.ndarray) -> list[dict[str, float]]:

@@ -15,8 +15,14 @@ from typing import Any
 import pytest
 from typer.testing import CliRunner
 
-from datakit.errors import (ConfigError, DatakitError, OutputNotWritableError, RouteLogError, RunFileError,
-                            RunLockedError)
+from datakit.errors import (
+    ConfigError,
+    DatakitError,
+    OutputNotWritableError,
+    RouteLogError,
+    RunFileError,
+    RunLockedError,
+)
 from datakit.outputs import output_lock
 from pipelines.cli import app
 from pipelines.drive.run import DriveConfig, run

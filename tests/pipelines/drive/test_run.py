@@ -12,11 +12,11 @@ from typer.testing import CliRunner
 
 from datakit.synth import Control, EvalScenarioConfig, WorldEvent, eval_scenarios
 from pipelines.cli import app
-from pipelines.scoring import read_plan, read_route_logs
 from pipelines.drive.agent import Agent
 from pipelines.drive.baselines import AutopilotDriver, Decision, Driver
-from pipelines.drive.run import DriveConfig, run
 from pipelines.drive.rollout import EndMonitor, EndRules, RouteJob, drive_routes
+from pipelines.drive.run import DriveConfig, run
+from pipelines.scoring import read_plan, read_route_logs
 
 PNG = b"\x89PNG\r\n\x1a\n"
 # small routes with a little traffic, 60 steps at most: seconds, not minutes

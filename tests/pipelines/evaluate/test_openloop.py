@@ -36,4 +36,5 @@ def test_evaluate_from_images_equals_from_caches_and_writes_eval_json(policy_sou
     as_json = CliRunner().invoke(app, ["evaluate", str(policy_run), "-j", "0", "--json", "--inputs", "caches"])
     assert json.loads(as_json.stdout)["inputs"] == "caches"
     bad = CliRunner().invoke(app, ["evaluate", str(policy_sources.mpn)])
-    assert bad.exit_code == 1 and "a train-mpn run holding a trained mpn, not a policy: give a train-apn run" in bad.output
+    assert bad.exit_code == 1
+    assert "a train-mpn run holding a trained mpn, not a policy: give a train-apn run" in bad.output

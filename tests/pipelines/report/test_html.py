@@ -5,8 +5,7 @@ from __future__ import annotations
 import json
 import re
 
-from hypothesis import given
-from hypothesis import strategies as st
+from hypothesis import given, strategies as st
 
 from pipelines.report.figures import PNG_SIGNATURE, figure, figure_png, png_img
 from pipelines.report.html import Raw, esc, external_references, json_script, page, table

@@ -12,13 +12,13 @@ from typer.testing import CliRunner
 
 from datakit.errors import ConfigError, InputNotFoundError, OutputNotWritableError, RouteLogError
 from pipelines.cli import app
-from pipelines.scoring import LEADERBOARD_2X
 from pipelines.report import SECTIONS, ReportConfig, external_references, run
 from pipelines.report.figures import PNG_SIGNATURE, bgr_png
 from pipelines.report.sections.dataset import quarantine_reasons, sample_keys
 from pipelines.report.sections.provenance import config_hash, seeds_of
-from tests.pipelines.scoring.logs import route, write_route_dir
+from pipelines.scoring import LEADERBOARD_2X
 from tests.pipelines.report.conftest import HOSTILE
+from tests.pipelines.scoring.logs import route, write_route_dir
 
 
 def _data(text: str, name: str):
@@ -247,7 +247,8 @@ def test_a_dpn_trained_without_some_heads_says_which_and_why(tmp_path: Path) -> 
     (run_dir / "summary.json").write_text(json.dumps({"steps": 4, "epochs": 1, "stopped": "epochs", "seconds": 1.0,
                                                       "final": {"val": {"total": 1.0}}, "best": {"step": 4}}))
     (root / "study.json").write_text(json.dumps({"stages": {"train-dpn": {
-        "note": "train-dpn: 4 steps; heads left out: lead (no label in the dataset), light (no label in the dataset)"}}}))
+        "note": "train-dpn: 4 steps; heads left out: lead (no label in the dataset), "
+                "light (no label in the dataset)"}}}))
     out = tmp_path / "r.html"
     run(ReportConfig(root=root, out=out, n_boot=10))
     html = out.read_text()

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from hypothesis import given
-from hypothesis import strategies as st
+from hypothesis import given, strategies as st
 
 from pipelines.scoring import MAX_AREA_OF_COLLISION_M, MAX_ID_TIME_S, MIN_AREA_OF_COLLISION_M, dedup_collisions
 from pipelines.scoring.routelog import Event

@@ -10,8 +10,16 @@ import pytest
 from rich.console import Console
 
 from datakit.errors import ConfigError, RouteLogError
-from pipelines.scoring import (LEADERBOARD_2X, PenaltyTable, aggregate, metrics_of_logs, print_table, read_plan,
-                                read_route_logs, route_metrics)
+from pipelines.scoring import (
+    LEADERBOARD_2X,
+    PenaltyTable,
+    aggregate,
+    metrics_of_logs,
+    print_table,
+    read_plan,
+    read_route_logs,
+    route_metrics,
+)
 from pipelines.scoring.routelog import parse_event, parse_route_record
 from tests.pipelines.scoring.logs import event, route, write_evaluation, write_route_dir
 

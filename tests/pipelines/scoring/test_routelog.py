@@ -6,12 +6,21 @@ import json
 from pathlib import Path
 
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
+from hypothesis import given, strategies as st
 
 from datakit.errors import DatakitError, RouteLogError
-from pipelines.scoring import (Event, RouteRecord, find_route_dirs, read_events, read_plan, read_route_dir,
-                                read_route_logs, read_route_record, write_events, write_route_record)
+from pipelines.scoring import (
+    Event,
+    RouteRecord,
+    find_route_dirs,
+    read_events,
+    read_plan,
+    read_route_dir,
+    read_route_logs,
+    read_route_record,
+    write_events,
+    write_route_record,
+)
 from pipelines.scoring.routelog import parse_event
 from tests.pipelines.scoring.logs import event, route, write_route_dir
 
@@ -106,8 +115,8 @@ def test_missing_fields_and_files(tmp_path: Path) -> None:
 
 def test_record_and_events_must_agree(tmp_path: Path) -> None:
     d = write_route_dir(tmp_path, "r", route(end="collision", duration_s=10.0), [event(20.0, "lane_invasion")])
-    with pytest.raises(RouteLogError, match="end is 'collision' but events.jsonl has no collision event; 1 event\\(s\\) "
-                                            "after duration_s 10.0 s \\(first at t=20.0 s\\)"):
+    with pytest.raises(RouteLogError, match="end is 'collision' but events.jsonl has no collision event; "
+                                            "1 event\\(s\\) after duration_s 10.0 s \\(first at t=20.0 s\\)"):
         read_route_dir(d)
 
 
@@ -119,7 +128,8 @@ def test_find_and_read_every_route_dir(tmp_path: Path) -> None:
     assert find_route_dirs(tmp_path) == [tmp_path / "a" / "r0", tmp_path / "b" / "r1"]
     assert [g.record.route for g in read_route_logs(tmp_path)] == ["r0", "r1"]
     write_route_dir(tmp_path / "c", "again", route(route="r1"))
-    with pytest.raises(RouteLogError, match="both hold policy 'autopilot' route 'r1' seed 0: a run may be counted once"):
+    with pytest.raises(RouteLogError,
+                       match="both hold policy 'autopilot' route 'r1' seed 0: a run may be counted once"):
         read_route_logs(tmp_path)
 
 
@@ -127,8 +137,9 @@ def test_plan_validation(tmp_path: Path) -> None:
     path = tmp_path / "plan.json"
     path.write_text(json.dumps({"policies": [], "routes": [{"route": "r0"}, {"route": "r1", "seed": 0},
                                                           {"route": "r1", "seed": 0}]}))
-    with pytest.raises(RouteLogError, match="policies must be a non-empty list of strings, got \\[\\]; routes\\[0\\] "
-                                            "must hold route and an integer seed.*same \\(route, seed\\) more than once"):
+    with pytest.raises(RouteLogError, match="policies must be a non-empty list of strings, got \\[\\]; "
+                                            "routes\\[0\\] must hold route and an integer seed"
+                                            ".*same \\(route, seed\\) more than once"):
         read_plan(path)
     path.write_text(json.dumps({"policies": ["autopilot"], "routes": [{"route": 3, "seed": 1,
                                                                        "planned_length_m": 640.0}]}))

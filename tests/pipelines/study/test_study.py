@@ -11,8 +11,8 @@ from typer.testing import CliRunner
 from datakit.errors import ConfigError, DatakitError
 from pipelines.cli import app
 from pipelines.study import StudyConfig, run
-from pipelines.study.runner import stages
 from pipelines.study.presets import PRESETS
+from pipelines.study.runner import stages
 
 
 class _Killed(DatakitError):
@@ -53,7 +53,8 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
     with pytest.raises(_Killed):
         run(StudyConfig(out=str(out), preset="micro", workers=1, brn_frames=3))
     doc = json.loads((out / "study.json").read_text())
-    assert doc["stages"]["dagger-1"]["status"] == "running" and doc["stages"]["dagger-1"]["steps"] == ["collect", "ingest"]
+    dagger = doc["stages"]["dagger-1"]
+    assert dagger["status"] == "running" and dagger["steps"] == ["collect", "ingest"]
     collected = out / "raw" / "synth_s0_r1_e0000"
     round_time = collected.stat().st_mtime_ns
     episode = json.loads((collected / "episode.json").read_text())
@@ -103,7 +104,7 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
     assert "<details open><summary>runs/mpn (train-mpn)</summary>" in report          # curves shown open
     assert report.count('<video controls') >= 1 and 'src="data:video/mp4;base64,' in report   # the recorded policy
 
-    again = run(StudyConfig(out=str(out), preset="micro", workers=1, brn_frames=3))             # finished: nothing to do
+    again = run(StudyConfig(out=str(out), preset="micro", workers=1, brn_frames=3))   # finished: nothing to do
     assert again.skipped == list(micro)
     with pytest.raises(ConfigError, match="holds a study with other options \\(preset, sizes\\)"):
         run(StudyConfig(out=str(out), preset="tiny", brn_frames=3))

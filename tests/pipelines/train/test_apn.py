@@ -17,8 +17,7 @@ from pipelines.cli import app
 from pipelines.common.checkpoint import load_network, tensor_digest
 from pipelines.common.rundir import RunDir, read_metrics
 from pipelines.common.waypoint_metrics import GROUPS, METRICS
-from pipelines.train.apn import APNStage, TrainAPNConfig
-from pipelines.train.apn import run as run_apn
+from pipelines.train.apn import APNStage, TrainAPNConfig, run as run_apn
 from tests.pipelines.conftest import APN_SIZE, apn_options, tiny_apn, tiny_brn
 
 
@@ -39,7 +38,7 @@ def test_a_policy_run_is_self_contained_and_records_its_sources(policy_sources, 
     assert cfg["model"]["use_mpn"] and cfg["model"]["apn"]["speed_head"]
     name, ens, _ = load_network(policy_run)                     # the policy, from its run directory alone
     assert name == "ensemble" and ens.frozen == ("mpn", "dpn")
-    for model, run in (("mpn", src.mpn), ("dpn", src.dpn)):
+    for model in ("mpn", "dpn"):
         assert tensor_digest(getattr(ens, model).state_dict()) == sources[model]["weights"]
     val = [r for r in read_metrics(RunDir(policy_run).metrics) if r["split"] == "val"]
     assert [r["step"] for r in val] == [9, 18]

@@ -31,7 +31,8 @@ def _error(result) -> str:
 @pytest.fixture(scope="module")
 def cli_run(tiny_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("cli") / "run"
-    result = _invoke("train-mpn", tiny_dataset, "--out", out, "--epochs", "1", *[a for a in MPN if a != "--no-progress"])
+    result = _invoke("train-mpn", tiny_dataset, "--out", out, "--epochs", "1",
+                     *[a for a in MPN if a != "--no-progress"])
     assert result.exit_code == 0, result.output
     assert result.output.strip().splitlines()[-1].startswith("train-mpn: 9 steps (1 epochs, epochs) in ")
     assert "samples/s; val loss" in result.output and f"→ {out}" in result.output

@@ -23,8 +23,7 @@ from pipelines.common.checkpoint import load_network, tensor_digest
 from pipelines.common.device import seed_everything
 from pipelines.common.rundir import RunDir, read_metrics
 from pipelines.train.loop import train
-from pipelines.train.mpn import MPNStage
-from pipelines.train.mpn import run as run_mpn
+from pipelines.train.mpn import MPNStage, run as run_mpn
 from tests.pipelines.train.conftest import mpn_config
 
 WINDOWS = 66         # train windows of 3 frames in the tiny dataset: one batch per epoch per rank below

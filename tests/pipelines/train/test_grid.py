@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
+from datakit.errors import ConfigError
 from pipelines.common.rundir import RunDir, read_metrics
 from pipelines.train.apn import TrainAPNConfig
-from pipelines.train.grid import GRID_FILE, GRID_TABLE, GridConfig, plan_runs
-from pipelines.train.grid import run as run_grid
+from pipelines.train.grid import GRID_FILE, GRID_TABLE, GridConfig, plan_runs, run as run_grid
 from tests.pipelines.conftest import apn_options, tiny_apn, tiny_brn
 
 
@@ -64,7 +64,7 @@ def test_a_grid_trains_end_to_end_and_a_killed_one_resumes(policy_sources, tmp_p
     table = (out / GRID_TABLE).read_text().splitlines()
     assert len(table) == 2 + 3 and table[2].startswith("| brn-s7 | brn | — | 7 | done | 9 |")
     assert "cannot resume the grid with a changed config" in str(pytest.raises(
-        Exception, run_grid, GridConfig(base=cfg.base, combos=("brn",), merges=("conv",), seeds=(7,))).value)
+        ConfigError, run_grid, GridConfig(base=cfg.base, combos=("brn",), merges=("conv",), seeds=(7,))).value)
 
 
 @pytest.mark.parametrize("mode", ["freeze", "init"])

@@ -12,10 +12,9 @@ import torch
 from datakit.errors import TrainingError
 from pipelines.common.checkpoint import MODEL_FILE, load_network, load_payload, read_pointer, tensor_digest
 from pipelines.common.rundir import RunDir, read_metrics
-from pipelines.train.loop import train
 from pipelines.train.dpn import run as run_dpn
-from pipelines.train.mpn import MPNStage, TrainMPNConfig
-from pipelines.train.mpn import run as run_mpn
+from pipelines.train.loop import train
+from pipelines.train.mpn import MPNStage, TrainMPNConfig, run as run_mpn
 from tests.pipelines.train.conftest import dpn_config, mpn_config
 
 STEPS_PER_EPOCH = 9          # 3 train episodes × (24 − 3 + 1) windows of 3 frames, batches of 8
