@@ -64,7 +64,8 @@ class Preset:
     traffic: int                       # vehicles and pedestrians each (paper: 20 and 20)
     max_frames: int                    # cap on the steps of a route (0: the time budget alone)
     target_speed: float                # m/s, the table's protocol for policies and baselines (authors: 10 km/h)
-    speed_head: bool                   # also drive every policy at its speed head's speed (a second column)
+    speed_head_seeds: int              # evaluation seeds whose routes every policy also drives at its speed
+    #                                    head's speed (a second column; 0: none)
     ablate_windows: int                # validation windows ablated (0: all)
 
     def to_dict(self) -> dict[str, Any]:
@@ -84,16 +85,16 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
            brn_frames=1, grid_brn="freeze",
            combos=("brn", "mpn+dpn+brn"), merges=("conv",), seeds=1, dagger_rounds=1, dagger_episodes=1,
            dagger_epochs=1, routes=1, eval_seeds=1, route_length_m=120.0, traffic=2, max_frames=60,
-           target_speed=10.0 / 3.6, speed_head=True, ablate_windows=16),
+           target_speed=10.0 / 3.6, speed_head_seeds=1, ablate_windows=16),
     Preset("tiny", "make demo: the whole pipeline on 2 CPU cores in ≤ 10 minutes; a smoke test of the method",
            episodes=16, frames=200, camera_px=64, towns=2, turn_bias=0.6, steer_noise=0.3, vehicles=4,
            lead_start=0.5, val_fraction=0.2, size=64, history=3, mpn_residual=True, frame_skip=2,
            perception_epochs=3, perception_steps=100, dpn_steps=240, mpn_lr=3e-4,
            policy_epochs=12, policy_steps=0, batch_size=32, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
            brn_frames=1, grid_brn="freeze",
-           combos=_ALL, merges=("conv",), seeds=1, dagger_rounds=2, dagger_episodes=8, dagger_epochs=8,
+           combos=_ALL, merges=("conv",), seeds=1, dagger_rounds=2, dagger_episodes=8, dagger_epochs=6,
            routes=8, eval_seeds=2, route_length_m=250.0, traffic=8, max_frames=0, target_speed=10.0 / 3.6,
-           speed_head=True, ablate_windows=0),
+           speed_head_seeds=1, ablate_windows=0),
     Preset("small", "a workstation evening: 128 px, three seeds, 10 routes of 0.65 km",
            episodes=60, frames=400, camera_px=128, towns=3, turn_bias=0.6, steer_noise=0.3, vehicles=6,
            lead_start=0.5, val_fraction=0.15, size=128, history=4, mpn_residual=True, frame_skip=2,
@@ -102,7 +103,7 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
            brn_frames=1, grid_brn="init",
            combos=_ALL, merges=("conv", "convex", "stack", "attention"), seeds=3, dagger_rounds=2,
            dagger_episodes=30, dagger_epochs=10, routes=10, eval_seeds=2, route_length_m=650.0, traffic=20,
-           max_frames=0, target_speed=10.0 / 3.6, speed_head=True, ablate_windows=0),
+           max_frames=0, target_speed=10.0 / 3.6, speed_head_seeds=2, ablate_windows=0),
     Preset("paper", "the paper's protocol: 256 px, 100 epochs, 15 routes of 0.65 km, 20 + 20 actors (wants a GPU)",
            episodes=300, frames=1000, camera_px=256, towns=4, turn_bias=0.5, steer_noise=0.3, vehicles=6,
            lead_start=0.0, val_fraction=0.1, size=256, history=3, mpn_residual=False, frame_skip=4,
@@ -111,7 +112,7 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
            brn_frames=3, grid_brn="init",
            combos=_ALL, merges=("conv", "convex", "stack", "attention"), seeds=3, dagger_rounds=0, dagger_episodes=0,
            dagger_epochs=0, routes=15, eval_seeds=2, route_length_m=650.0, traffic=20, max_frames=0,
-           target_speed=10.0 / 3.6, speed_head=True, ablate_windows=0),
+           target_speed=10.0 / 3.6, speed_head_seeds=2, ablate_windows=0),
 )}
 
 

@@ -156,6 +156,12 @@ def _rounds(rounds: list[dict[str, Any]], closed: dict[str, Any] | None) -> list
     return out
 
 
+def _speed_runs(speed: dict[str, Any]) -> str:
+    """`` (N runs per cell)`` of the speed-head column, or ``""`` when it has none."""
+    counts = sorted({r["n"] for r in speed.values() if not r.get("baseline")})
+    return f" ({'/'.join(map(str, counts))} runs per cell)" if counts else ""
+
+
 def _fmt(v: Any, digits: int = 2) -> str:
     return "–" if v is None else f"{v:.{digits}f}"
 
@@ -168,7 +174,8 @@ def _markdown(doc: dict[str, Any]) -> str:
         kmh = doc["target_speed_mps"] * 3.6
         lines += [f"Closed loop at the protocol's fixed {kmh:.0f} km/h, policies and baselines (penalty table "
                   f"{cl['penalty_version']}; mean [95% bootstrap] over routes × evaluation seeds × training seeds); "
-                  f"the last columns drive the same policies at their speed head's speed:", "",
+                  f"the last columns drive the same policies at their speed head's speed"
+                  f"{_speed_runs(speed)}:", "",
                   "| cell | runs | RC % | IN/km | DS % | paper RC % | paper IN/km | RC % speed head "
                   "| red lights/km speed head |", "|---|---|---|---|---|---|---|---|---|"]
         for r in cl["rows"]:

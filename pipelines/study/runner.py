@@ -349,7 +349,7 @@ class _Study:
             weather = EVAL_WEATHERS[seed % len(EVAL_WEATHERS)].name      # each seed another held-out light
             jobs = [(run, run.name, p.target_speed, self.drive_dir) for run in finished]
             jobs += [(run, name, p.target_speed, self.drive_dir) for run, name in rounds]
-            if p.speed_head:
+            if seed < p.speed_head_seeds:
                 jobs += [(run, run.name, None, self.speed_dir) for run in finished]
             for run, name, speed, root in jobs:
                 out, first = str(root / f"s{seed}"), not folders        # the first drive records its videos
