@@ -89,7 +89,7 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
     Preset("tiny", "make demo: the whole pipeline on 2 CPU cores in ≤ 10 minutes; a smoke test of the method",
            episodes=16, frames=200, camera_px=64, towns=2, turn_bias=0.6, steer_noise=0.3, vehicles=4,
            lead_start=0.5, val_fraction=0.2, size=64, history=3, mpn_residual=True, frame_skip=2,
-           perception_epochs=3, perception_steps=100, dpn_steps=240, mpn_lr=3e-4,
+           perception_epochs=3, perception_steps=80, dpn_steps=240, mpn_lr=3e-4,
            policy_epochs=12, policy_steps=0, batch_size=32, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
            brn_frames=1, grid_brn="freeze",
            combos=_ALL, merges=("conv",), seeds=1, dagger_rounds=2, dagger_episodes=8, dagger_epochs=6,

@@ -351,13 +351,14 @@ class _Study:
             jobs += [(run, name, p.target_speed, self.drive_dir) for run, name in rounds]
             if seed < p.speed_head_seeds:
                 jobs += [(run, run.name, None, self.speed_dir) for run in finished]
+            # the speed-head folders drive the policies alone: the baselines keep their own speeds in both
             for run, name, speed, root in jobs:
                 out, first = str(root / f"s{seed}"), not folders        # the first drive records its videos
                 folders.setdefault(out, []).append(DriveConfig(
                     run=str(run), out=out, routes=p.routes, seed=self.cfg.eval_seed + seed, weather=weather,
                     route_length_m=p.route_length_m, vehicles=p.traffic, pedestrians=p.traffic,
                     max_frames=p.max_frames, workers=1, device=self.cfg.device, batch=min(p.routes, 8),
-                    record=first, baselines=True, name=name, target_speed=speed))
+                    record=first, baselines=root == self.drive_dir, name=name, target_speed=speed))
         _drive_folders(list(folders.values()), self.cfg.workers)
         n = sum(len(v) for v in folders.values())
         return (f"{n} drives of {p.routes} routes in {len(folders)} folders (policies at {p.target_speed:.2f} m/s "

@@ -86,7 +86,8 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
     assert set(cells[2:]) == {"brn", "mpn+dpn+brn · conv", "brn-s1337-r0"}          # and round 1's driver
     by_cell = {r["cell"]: r for r in results["closed_loop"]["rows"]}
     assert by_cell["mpn+dpn+brn · conv"]["paper"]["rc_pct"] == 98.85
-    assert [r["cell"] for r in results["closed_loop_speed_head"]["rows"]][2:] == ["brn", "mpn+dpn+brn · conv"]
+    # the speed-head column drives the policies alone (the baselines' speeds are the same in both protocols)
+    assert [r["cell"] for r in results["closed_loop_speed_head"]["rows"]] == ["brn", "mpn+dpn+brn · conv"]
     (dagger,) = results["dagger"]
     assert dagger["round"] == 1 and dagger["driver_name"] == "brn-s1337-r0" and dagger["driver_rc_pct"] is not None
     assert 0 <= dagger["policy_share"] <= 1 and dagger["takeovers_per_km"] >= 0
