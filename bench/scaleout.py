@@ -190,6 +190,21 @@ def _cache_warm(cfg_dict: dict) -> None:
     load_frozen(cfg_dict["model"], cfg_dict["checkpoint"])
 
 
+def _cache_create(cfg_dict: dict, cache_dir: Path) -> None:
+    """The cache directory and its marker, made here before the workers start (as the caching run's parent
+    does: two writers creating one cache at once would each find the other's half-written marker)."""
+    from datakit.store.index import load_index
+    from datakit.vectors import VectorWriter
+    from pipelines.cache import expected_components, load_frozen
+    from pipelines.cache.components import cache_info
+    from pipelines.cache.config import CacheConfig
+
+    cfg = CacheConfig.from_dict(cfg_dict)
+    net = load_frozen(cfg.model, cfg.checkpoint)
+    VectorWriter(Path(cfg.dataset), expected_components(net, net.preprocess, cfg.dtype, load_index(Path(cfg.dataset))),
+                 net.fields, name=cfg.model, cache_dir=cache_dir, info=cache_info(net), fsync=False)
+
+
 def _claim_figure(dataset: Path, dpn: Path, work: Path, repeats: int) -> dict[str, Any]:
     from pipelines.cache.config import CacheConfig
 
@@ -203,6 +218,7 @@ def _claim_figure(dataset: Path, dpn: Path, work: Path, repeats: int) -> dict[st
             got = {}
             for mode in ("static", "claim"):
                 cache = _fresh(work / f"cache-{mode}")
+                _cache_create(cfg, cache)
                 counter, lock = manager.Value("i", 0), manager.Lock()
                 t0 = time.perf_counter()
                 ends = pool.map(_cache_worker, [(cfg, str(cache), "", p, mode == "claim", counter, lock)

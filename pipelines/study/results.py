@@ -152,6 +152,7 @@ def _rounds(rounds: list[dict[str, Any]], closed: dict[str, Any] | None) -> list
         out.append({**r, "policy_share": r.get("policy_frames", 0) / frames if frames else None,
                     "takeovers_per_km": r.get("takeovers", 0) / km if km else None,
                     "driver_rc_pct": None if row is None else row["rc_pct"]["mean"],
+                    "driver_runs": None if row is None else row["n"],
                     "driver_in_per_km": None if row is None else row["in_per_km"].get("pooled")})
     return out
 
@@ -193,12 +194,13 @@ def _markdown(doc: dict[str, Any]) -> str:
     if doc.get("dagger"):
         lines += ["On-policy rounds (DAgger: the driver is the previous round's BRN-only policy; the autopilot labels "
                   "every frame and takes over when the car leaves its lane):", "",
-                  "| round | driver | episodes | policy share of frames | takeovers / km | driver RC % |",
-                  "|---|---|---|---|---|---|"]
+                  "| round | driver | episodes | policy share of frames | takeovers / km | driver RC % | driver runs |",
+                  "|---|---|---|---|---|---|---|"]
         for r in doc["dagger"]:
             share = "–" if r["policy_share"] is None else f"{100 * r['policy_share']:.0f} %"
             lines.append(f"| {r['round']} | {r['driver_name']} | {r.get('episodes', '–')} | {share} | "
-                         f"{_fmt(r['takeovers_per_km'], 1)} | {_fmt(r['driver_rc_pct'], 1)} |")
+                         f"{_fmt(r['takeovers_per_km'], 1)} | {_fmt(r['driver_rc_pct'], 1)} | "
+                         f"{r.get('driver_runs') or '–'} |")
         lines.append("")
     per = doc.get("perception") or {}
     if per:

@@ -17,7 +17,8 @@ commands a user would type, with the preset's sizes)::
                                              shards that changed); the grid again, its BRN warm-started
     evaluate   RUN/eval-val.json             open-loop metrics of every policy run (of the last grid)
     drive      STUDY/drive/s<seed>/          closed loop of every policy run and the baselines on the held-out
-                                             town's routes at the protocol's fixed speed, each round's driver too;
+                                             town's routes at the protocol's fixed speed (each round's driver on
+                                             the first evaluation seed's routes);
                STUDY/drive-speed/s<seed>/    the policies again at their speed head's speed (the second column);
                                              skipped with --dataset (it needs the CARLA agent)
     ablate     RUN/ablation-val.*            Table V of every MPN+DPN+BRN conv run
@@ -348,7 +349,8 @@ class _Study:
         for seed in range(p.eval_seeds):
             weather = EVAL_WEATHERS[seed % len(EVAL_WEATHERS)].name      # each seed another held-out light
             jobs = [(run, run.name, p.target_speed, self.drive_dir) for run in finished]
-            jobs += [(run, name, p.target_speed, self.drive_dir) for run, name in rounds]
+            if seed == 0:      # each round's driver: the first seed's routes (the on-policy table's RC)
+                jobs += [(run, name, p.target_speed, self.drive_dir) for run, name in rounds]
             if seed < p.speed_head_seeds:
                 jobs += [(run, run.name, None, self.speed_dir) for run in finished]
             # the speed-head folders drive the policies alone: the baselines keep their own speeds in both
@@ -408,6 +410,11 @@ class _Study:
                 write_failures(self.root, "the study", "rerun the same command: finished stages are kept"):
             return self._run()
 
+    def run_stage(self, stage: str) -> str:
+        """One stage by its method; its note."""
+        name, _, k = stage.partition("-")
+        return self.dagger(int(k)) if name == "dagger" else getattr(self, stage.replace("-", "_"))()
+
     def _run(self) -> StudySummary:
         t0 = time.perf_counter()
         self.open()
@@ -416,19 +423,54 @@ class _Study:
             state = self.doc["stages"][stage]
             if state["status"] == "done":
                 continue
+            beside = SIDE_BY_SIDE.get(stage)
+            if beside is not None and (self.cfg.workers < 2 or self.doc["stages"][beside]["status"] == "done"):
+                beside = None
             if self.progress is not None:
-                self.progress(stage=stage, index=i, stages=len(self.stages))
-            state.update(status="running", started=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+                self.progress(stage=stage + (f" + {beside}" if beside else ""), index=i, stages=len(self.stages))
+            started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+            for s in (stage, beside) if beside else (stage,):
+                self.doc["stages"][s].update(status="running", started=started)
             self.write()
-            s0 = time.perf_counter()
-            name, _, k = stage.partition("-")
             # an error leaves the stage "running": resumable
-            note = self.dagger(int(k)) if name == "dagger" else getattr(self, stage.replace("-", "_"))()
-            state.update(status="done", seconds=round(time.perf_counter() - s0, 1) + state.get("seconds", 0.0),
-                         note=note)
-            self.write()
+            if beside is None:
+                self._done(stage, *_timed(self.run_stage, stage))
+                continue
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn")) as pool:
+                other = pool.submit(_stage_in_process, self.cfg, beside)
+                try:
+                    self._done(stage, *_timed(self.run_stage, stage))
+                finally:                                # waits for it either way: one writer of the folder
+                    if other.exception() is None:
+                        self._done(beside, *other.result())
+                other.result()                          # its error stops the study as its own would
         return StudySummary(out=str(self.root), stages=self.doc["stages"], seconds=round(time.perf_counter() - t0, 1),
                             report=self.doc.get("report", ""), skipped=skipped)
+
+    def _done(self, stage: str, note: str, seconds: float) -> None:
+        state = self.doc["stages"][stage]
+        state.update(status="done", seconds=round(seconds, 1) + state.get("seconds", 0.0), note=note)
+        self.write()
+
+
+#: Stages that run beside the one named first, in a process of their own, when the study has ``workers`` ≥ 2:
+#: neither reads what the other writes (the MPN and the DPN each read only the dataset), and each is
+#: deterministic on its own, so the runs equal the ones made one after the other.
+SIDE_BY_SIDE: dict[str, str] = {"train-mpn": "train-dpn"}
+
+
+def _timed(fn: Callable[[str], str], stage: str) -> tuple[str, float]:
+    s0 = time.perf_counter()
+    return fn(stage), time.perf_counter() - s0
+
+
+def _stage_in_process(cfg: StudyConfig, stage: str) -> tuple[str, float]:
+    """A stage of a study run in another process (:data:`SIDE_BY_SIDE`); its note and seconds."""
+    study = _Study(cfg, None)
+    return _timed(study.run_stage, stage)
 
 
 @logs_summary

@@ -113,6 +113,27 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
         StudyConfig(out=str(out), preset="micro", brn_frames=4)
 
 
+def test_mpn_and_dpn_train_side_by_side_as_they_do_one_after_the_other(tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    import pipelines.study.runner as runner
+    from pipelines.common.checkpoint import load_network, tensor_digest
+
+    def stop(self, round_=0):
+        raise _Killed("stopped before the grid")
+    monkeypatch.setattr(runner._Study, "grid", stop)
+    digests = {}
+    for name, side in (("apart", {}), ("beside", dict(runner.SIDE_BY_SIDE))):
+        monkeypatch.setattr(runner, "SIDE_BY_SIDE", side)
+        out = tmp_path / name
+        with pytest.raises(_Killed):
+            run(StudyConfig(out=str(out), preset="micro", workers=2))
+        doc = json.loads((out / "study.json").read_text())
+        states = {s: doc["stages"][s] for s in ("train-mpn", "train-dpn")}
+        assert all(st["status"] == "done" and st["seconds"] > 0 and "train-" in st["note"] for st in states.values())
+        digests[name] = {net: tensor_digest(load_network(out / "runs" / net)[1].state_dict()) for net in ("mpn", "dpn")}
+    assert digests["beside"] == digests["apart"]
+
+
 def test_study_from_an_existing_dataset_skips_driving(tiny_dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "study"
     before = sorted(p.relative_to(tiny_dataset).as_posix() for p in tiny_dataset.rglob("*"))
