@@ -1,6 +1,7 @@
 """The grid section: the study's headline table — RC, IN/km and driving score with 95% intervals per
-combination × merge over routes × seeds, baselines first, the paper's numbers beside (a reference) — and the
-open-loop table per cell. Input: ``results.json`` of ``datakit study`` (``pipelines.study.results``), read checked
+combination × merge over routes × seeds, baselines first, the paper's numbers beside (a reference) — the
+on-policy rounds (policy share, takeovers per km, the driver's closed loop), perception against doing nothing,
+and the open-loop table per cell. Input: ``results.json`` of ``datakit study`` (``pipelines.study.results``), read checked
 (``datakit.runfiles``: every value the tables print has the type it is printed as)."""
 
 from __future__ import annotations
@@ -29,7 +30,15 @@ RESULTS = Obj({"format": Enum((RESULTS_FORMAT,)),
                                                                                     "in_per_km": _VALUE}))}))})),
                "open_loop": Map(Obj({"seeds": Obj(), "mean": Map(_VALUE)}))},
               {"runs": List(Obj({"name": Str(), "combo": Str(), "merge": Opt(Str()), "seed": Int(0),
-                                 "status": Str()}))})
+                                 "status": Str()})),
+               "dagger": List(Obj({"round": Int(0), "driver_name": Str()},
+                                  {"episodes": Int(0), "policy_share": _VALUE, "takeovers_per_km": _VALUE,
+                                   "driver_rc_pct": _VALUE, "driver_runs": Opt(Int(0)),
+                                   "driver_in_per_km": _VALUE})),
+               "perception": Obj(optional={
+                   "mpn": Obj(optional={"step": Opt(Int(0)), "pred_msssim": _VALUE, "copy_msssim": _VALUE}),
+                   "dpn": Obj(optional={"step": Opt(Int(0)), "lead_acc": _VALUE, "lead_majority": _VALUE,
+                                        "light_acc": _VALUE, "light_majority": _VALUE, "miou": _VALUE})})})
 
 
 def _detect(root: Path) -> Path | None:
@@ -70,6 +79,32 @@ def _render(path: Path, cfg: ReportConfig) -> Fragment:
                                    f"Paper: CARLA Town02 — a reference, not a comparable figure."))
     else:
         parts.append(note("no closed-loop results (a study from --dataset skips driving)"))
+    rounds = doc.get("dagger") or []
+    if rounds:
+        parts.append(table(
+            ["round", "driver", "episodes", "policy share of frames %", "takeovers / km", "driver RC %",
+             "driver IN/km", "driver runs"],
+            [(r["round"], r["driver_name"], r.get("episodes", "–"),
+              _f(None if r.get("policy_share") is None else 100 * r["policy_share"], 0),
+              _f(r.get("takeovers_per_km")), _f(r.get("driver_rc_pct")), _f(r.get("driver_in_per_km"), 2),
+              r.get("driver_runs") or "–") for r in rounds],
+            id="grid-dagger", numeric=(0, *range(2, 8)),
+            caption="on-policy rounds (DAgger): the previous round's BRN-only policy drives, the autopilot labels "
+                    "every frame and takes over when the car leaves its lane; the driver's closed loop beside"))
+    per = doc.get("perception") or {}
+    mpn, dpn = per.get("mpn") or {}, per.get("dpn") or {}
+    checks = [("MPN", mpn.get("step"), "next-frame MS-SSIM", mpn.get("pred_msssim"), "copy the last frame",
+               mpn.get("copy_msssim"))] if mpn else []
+    checks += [("DPN", dpn.get("step"), f"{h} accuracy", dpn.get(f"{h}_acc"), "majority class",
+                dpn.get(f"{h}_majority")) for h in ("lead", "light") if dpn.get(f"{h}_acc") is not None]
+    if checks:
+        parts.append(table(["network", "step", "metric", "ours", "baseline", "beats it"],
+                           [(n, "–" if st is None else st, m, _f(v, 3), f"{b} {_f(bv, 3)}",
+                             "–" if v is None or bv is None else ("yes" if v > bv else "no"))
+                            for n, st, m, v, b, bv in checks],
+                           id="grid-perception", numeric=(1, 3),
+                           caption="perception on the validation split at the checkpoint the policies freeze, "
+                                   "beside doing nothing"))
     ol = doc.get("open_loop") or {}
     metrics = ("w5_l1", "w10_l1", "w10_epe", "speed_mae")
     parts.append(table(["cell", "seeds", *metrics],
@@ -79,7 +114,8 @@ def _render(path: Path, cfg: ReportConfig) -> Fragment:
     status = [(r["name"], r["combo"], r["merge"] or "–", r["seed"], r["status"]) for r in doc.get("runs", [])]
     parts.append(table(["run", "combination", "merge", "seed", "status"], status, id="grid-runs",
                        caption="every planned run, whatever its status (nothing is selected)"))
-    return Fragment(html="".join(parts), data={"closed_loop": cl, "open_loop": ol, "runs": doc.get("runs")})
+    return Fragment(html="".join(parts), data={"closed_loop": cl, "open_loop": ol, "runs": doc.get("runs"),
+                                               "dagger": rounds, "perception": per})
 
 
 SECTION = Section(name="grid", title="Results: combination × merge", detect=_detect, render=_render)

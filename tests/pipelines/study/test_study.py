@@ -101,6 +101,8 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
     report = (out / "report.html").read_text()
     for section in ("dataset", "training", "grid", "closed-loop", "ablation", "provenance"):
         assert f'id="{section}"' in report
+    assert 'id="grid-dagger"' in report and "takeovers / km" in report and ">brn-s1337-r0<" in report
+    assert 'id="grid-perception"' in report and "copy the last frame" in report and "majority class" in report
     assert "http://" not in report and "https://" not in report
     assert "<details open><summary>runs/mpn (train-mpn)</summary>" in report          # curves shown open
     assert report.count('<video controls') >= 1 and 'src="data:video/mp4;base64,' in report   # the recorded policy
