@@ -1,8 +1,8 @@
 """The grid section: the study's headline table — RC, IN/km and driving score with 95% intervals per
 combination × merge over routes × seeds, baselines first, the paper's numbers beside (a reference) — the
 on-policy rounds (policy share, takeovers per km, the driver's closed loop), perception against doing nothing,
-and the open-loop table per cell. Input: ``results.json`` of ``datakit study`` (``pipelines.study.results``), read checked
-(``datakit.runfiles``: every value the tables print has the type it is printed as)."""
+and the open-loop table per cell. Input: ``results.json`` of ``datakit study`` (``pipelines.study.results``),
+read checked (``datakit.runfiles``: every value the tables print has the type it is printed as)."""
 
 from __future__ import annotations
 
