@@ -8,7 +8,9 @@ On synthetic data (``datakit synth``: ``--episodes`` × ``--frames`` at ``--size
 - ``speedup_2_parts``: single-worker ingest ÷ (2 parts in parallel processes + merge), against
   ``decode_speedup_2_processes`` (the machine's: one decode loop split over 2 processes vs 1), target ≥ 0.85 ×
   it;
-- ``ray_vs_workers``: wall of Ray with 2 CPUs, 6 parts + merge ÷ ``--workers 2`` (target ≤ 1.15; ``ray_init_s``,
+- ``ray_vs_workers``: wall of Ray with 2 CPUs, plan + 6 parts + merge ÷ ``--workers 2`` (target ≤ 1.15; each
+  repeat's phases in ``ray_phases``; before every timed Ray run its workers are warm — a worker Ray replaced
+  after a cancelled twin or an actor would otherwise start cold inside the next one; ``ray_init_s``,
   the workers' warm-up and a first untimed Ray ingest, ``ray_first_run_s``, apart, not in it);
 - ``straggler_makespan``: Ray, 16 parts, one part 5× slow (its first attempt sleeps 4× the median part), with
   speculation, ÷ the same with no slow part (target ≤ 1.3). The production floor of 2 min before a duplicate
@@ -235,6 +237,7 @@ def _claim_figure(dataset: Path, dpn: Path, work: Path, repeats: int) -> dict[st
 def _ray_phase(raw: Path, dataset: Path, dpn: Path, work: Path, repeats: int, out: Path) -> None:
     import ray
 
+    from datakit.ingest.partition import plan_ingest
     from datakit.ingest.rayengine import RayOptions, run_parts_on_ray
     from pipelines.cache import CacheConfig, run as run_cache
 
@@ -247,20 +250,30 @@ def _ray_phase(raw: Path, dataset: Path, dpn: Path, work: Path, repeats: int, ou
     def warm() -> None:                                   # the workers' imports, apart as ray.init is
         import datakit.ingest.partition  # noqa: F401
         import pipelines.cache.run  # noqa: F401
+    def rewarm() -> None:              # a worker Ray replaced (a cancelled twin, an actor) starts warm too
+        ray.get([warm.remote() for _ in range(4)])
     t0 = time.perf_counter()
-    ray.get([warm.remote() for _ in range(4)])
+    rewarm()
     result["ray_warmup_s"] = round(time.perf_counter() - t0, 2)
     t0 = time.perf_counter()                              # one untimed Ray ingest: the workers' first tasks
     ingest(_cfg(raw, _fresh(work / "ray"), engine="ray", parts=6))
     result["ray_first_run_s"] = round(time.perf_counter() - t0, 2)
-    ray_ratio, strag, cache_ratio = [], [], []
+    ray_ratio, strag, cache_ratio, phases = [], [], [], []
     faults = work / "faults"
-    for r in range(repeats):
+    for _ in range(repeats):
         w2 = _timed(lambda: ingest(_cfg(raw, _fresh(work / "w2"), workers=2)))[0]
-        on_ray = _timed(lambda: ingest(_cfg(raw, _fresh(work / "ray"), engine="ray", parts=6)))[0]
-        ray_ratio.append(on_ray / w2)
+        ray_out = _fresh(work / "ray")        # what ingest --engine ray --parts 6 does, each phase timed
+        rewarm()
+        plan_s = _timed(lambda d=ray_out: plan_ingest(_cfg(raw, d, plan=6)))[0]
+        parts_s = _timed(lambda d=ray_out: run_parts_on_ray(_cfg(raw, d)))[0]
+        merge_s = _timed(lambda d=ray_out: ingest(_cfg(raw, d, merge=True)))[0]
+        ray_ratio.append((plan_s + parts_s + merge_s) / w2)
+        phases.append({"workers2_s": round(w2, 2), "plan_s": round(plan_s, 2), "parts_s": round(parts_s, 2),
+                       "merge_s": round(merge_s, 2)})
+    for r in range(repeats):
         # stragglers: 16 parts, then the same with part 3 five times slower, with speculation
         ingest(_cfg(raw, _fresh(work / "even"), plan=16))
+        rewarm()
         t1 = time.perf_counter()
         report = run_parts_on_ray(_cfg(raw, work / "even"), RayOptions(poll_s=0.05))
         ingest(_cfg(raw, work / "even", merge=True))
@@ -269,6 +282,7 @@ def _ray_phase(raw: Path, dataset: Path, dpn: Path, work: Path, repeats: int, ou
         shutil.rmtree(faults, ignore_errors=True)
         faults.mkdir()
         ingest(_cfg(raw, _fresh(work / "slow"), plan=16))
+        rewarm()
         t1 = time.perf_counter()
         run_parts_on_ray(_cfg(raw, work / "slow"), RayOptions(poll_s=0.05, speculate_after_s=0.5, fault_dir=str(faults),
                                                               faults={3: f"slow:{4 * part_s:.3f}"}))
@@ -280,7 +294,7 @@ def _ray_phase(raw: Path, dataset: Path, dpn: Path, work: Path, repeats: int, ou
         actors = run_cache(CacheConfig(out=str(_fresh(work / f"c-ray-{r}")), engine="ray", actors=2, **base))
         cache_ratio.append(actors.samples_per_s / local.samples_per_s)
     ray.shutdown()
-    result.update({"ray_vs_workers": _median(ray_ratio), "straggler_makespan": _median(strag),
+    result.update({"ray_vs_workers": _median(ray_ratio), "ray_phases": phases, "straggler_makespan": _median(strag),
                    "ray_cache_ratio": _median(cache_ratio),
                    "spread": {"ray_vs_workers": _spread(ray_ratio), "straggler_makespan": _spread(strag),
                               "ray_cache_ratio": _spread(cache_ratio)}})
