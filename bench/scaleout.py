@@ -155,17 +155,10 @@ def _cache_worker(args: tuple[dict, str, str, int, bool, Any, Any]) -> float:
     """One caching process: its shards (claimed from ``counter``, or every 2nd), the slow one waiting as long
     again as each shard took; returns when it finished (perf_counter)."""
     cfg_dict, cache_dir, weights, part, claim, counter, lock = args
-    from datakit.store.index import load_index
-    from datakit.vectors import VectorWriter, assign_shards
-    from pipelines.cache import compute_shards, expected_components, load_frozen
-    from pipelines.cache.components import cache_info
-    from pipelines.cache.config import CacheConfig
+    from datakit.vectors import assign_shards
+    from pipelines.cache import compute_shards
 
-    cfg = CacheConfig.from_dict(cfg_dict)
-    net = load_frozen(cfg.model, cfg.checkpoint)
-    index = load_index(Path(cfg.dataset))
-    writer = VectorWriter(Path(cfg.dataset), expected_components(net, net.preprocess, cfg.dtype, index), net.fields,
-                          name=cfg.model, cache_dir=Path(cache_dir), info=cache_info(net), fsync=False)
+    cfg, net, index, writer = _cache_writer(cfg_dict, Path(cache_dir))
     split_of = {s["path"]: s["split"] for s in index["shards"]}
     todo = writer.plan().compute
     static = iter(assign_shards(todo, part, 2))
@@ -192,9 +185,10 @@ def _cache_warm(cfg_dict: dict) -> None:
     load_frozen(cfg_dict["model"], cfg_dict["checkpoint"])
 
 
-def _cache_create(cfg_dict: dict, cache_dir: Path) -> None:
-    """The cache directory and its marker, made here before the workers start (as the caching run's parent
-    does: two writers creating one cache at once would each find the other's half-written marker)."""
+def _cache_writer(cfg_dict: dict, cache_dir: Path) -> tuple[Any, Any, dict, Any]:
+    """``(config, frozen network, dataset index, VectorWriter)`` of a caching process. The first call makes the
+    cache directory and its marker: the benchmark makes it before the workers start, as the caching run's parent
+    does (two writers creating one cache at once would each find the other's half-written marker)."""
     from datakit.store.index import load_index
     from datakit.vectors import VectorWriter
     from pipelines.cache import expected_components, load_frozen
@@ -203,8 +197,10 @@ def _cache_create(cfg_dict: dict, cache_dir: Path) -> None:
 
     cfg = CacheConfig.from_dict(cfg_dict)
     net = load_frozen(cfg.model, cfg.checkpoint)
-    VectorWriter(Path(cfg.dataset), expected_components(net, net.preprocess, cfg.dtype, load_index(Path(cfg.dataset))),
-                 net.fields, name=cfg.model, cache_dir=cache_dir, info=cache_info(net), fsync=False)
+    index = load_index(Path(cfg.dataset))
+    writer = VectorWriter(Path(cfg.dataset), expected_components(net, net.preprocess, cfg.dtype, index), net.fields,
+                          name=cfg.model, cache_dir=cache_dir, info=cache_info(net), fsync=False)
+    return cfg, net, index, writer
 
 
 def _claim_figure(dataset: Path, dpn: Path, work: Path, repeats: int) -> dict[str, Any]:
@@ -220,7 +216,7 @@ def _claim_figure(dataset: Path, dpn: Path, work: Path, repeats: int) -> dict[st
             got = {}
             for mode in ("static", "claim"):
                 cache = _fresh(work / f"cache-{mode}")
-                _cache_create(cfg, cache)
+                _cache_writer(cfg, cache)                 # made here, before the workers start
                 counter, lock = manager.Value("i", 0), manager.Lock()
                 t0 = time.perf_counter()
                 ends = pool.map(_cache_worker, [(cfg, str(cache), "", p, mode == "claim", counter, lock)

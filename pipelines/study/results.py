@@ -136,6 +136,18 @@ def _perception(mpn: Path | None, dpn: Path | None) -> dict[str, Any]:
     return out
 
 
+def _checks(per: dict[str, Any]) -> list[dict[str, Any]]:
+    """The perception table's rows (results.md and the report print these): each network's metric beside what doing
+    nothing scores, and whether it beats it."""
+    mpn, dpn = per.get("mpn") or {}, per.get("dpn") or {}
+    rows = [("MPN", mpn, "next-frame MS-SSIM", "pred_msssim", "copy the last frame", "copy_msssim")] if mpn else []
+    rows += [("DPN", dpn, f"{h} accuracy", f"{h}_acc", "majority class", f"{h}_majority")
+             for h in ("lead", "light") if dpn.get(f"{h}_acc") is not None]
+    return [{"network": n, "step": d.get("step"), "metric": m, "ours": d.get(k), "baseline": b,
+             "baseline_value": d.get(bk), "beats": None if d.get(k) is None or d.get(bk) is None else d[k] > d[bk]}
+            for n, d, m, k, b, bk in rows]
+
+
 def _best(closed: dict[str, Any] | None, cells: set[str]) -> str | None:
     """The cell with the highest mean closed-loop RC (ties: the first in table order); None without a drive."""
     rows = [r for r in (closed or {}).get("rows", []) if r["cell"] in cells and r["rc_pct"]["mean"] is not None]
@@ -202,18 +214,12 @@ def _markdown(doc: dict[str, Any]) -> str:
                          f"{_fmt(r['takeovers_per_km'], 1)} | {_fmt(r['driver_rc_pct'], 1)} | "
                          f"{r.get('driver_runs') or '–'} |")
         lines.append("")
-    per = doc.get("perception") or {}
-    if per:
-        mpn, dpn = per.get("mpn") or {}, per.get("dpn") or {}
+    if doc.get("perception_checks"):
         lines += ["Perception (validation at the checkpoint the policies freeze, beside doing nothing):", "",
                   "| network | step | metric | ours | baseline |", "|---|---|---|---|---|"]
-        if mpn:
-            lines.append(f"| MPN | {mpn.get('step', '–')} | next-frame MS-SSIM | {_fmt(mpn.get('pred_msssim'), 3)} | "
-                         f"copy the last frame {_fmt(mpn.get('copy_msssim'), 3)} |")
-        for head in ("lead", "light"):
-            if dpn.get(f"{head}_acc") is not None:
-                lines.append(f"| DPN | {dpn.get('step', '–')} | {head} accuracy | {_fmt(dpn[f'{head}_acc'], 3)} | "
-                             f"majority class {_fmt(dpn.get(f'{head}_majority'), 3)} |")
+        for c in doc["perception_checks"]:
+            lines.append(f"| {c['network']} | {'–' if c['step'] is None else c['step']} | {c['metric']} | "
+                         f"{_fmt(c['ours'], 3)} | {c['baseline']} {_fmt(c['baseline_value'], 3)} |")
         lines.append("")
     lines += ["Open loop (validation split, mean over seeds; m, m/s):", "",
               "| cell | seeds | " + " | ".join(_OPEN_LOOP) + " |", "|---|---|" + "---|" * len(_OPEN_LOOP)]
@@ -248,12 +254,14 @@ def write_results(study: Path, policies: Path, drive: Path | None, speed_drive: 
     policy_cell = {r["name"]: cell_of(r) for r in runs}
     cells = {cell_of(r) for r in runs}
     closed = _closed_loop(drive, policy_cell)
+    perception = _perception(mpn, dpn)
     doc = {"format": RESULTS_FORMAT, "version": 2, "target_speed_mps": target_speed,
            "runs": [{k: r.get(k) for k in ("name", "combo", "merge", "seed", "status", "dir")} for r in runs],
            "cells": sorted(cells), "closed_loop": closed,
            "closed_loop_speed_head": _closed_loop(speed_drive, policy_cell),
-           "best": _best(closed, cells), "dagger": _rounds(rounds or [], closed), "perception": _perception(mpn, dpn),
-           "open_loop": _open_loop(runs, dirs), "ablation": _ablation(runs, dirs),
+           "best": _best(closed, cells), "dagger": _rounds(rounds or [], closed), "perception": perception,
+           "perception_checks": _checks(perception), "open_loop": _open_loop(runs, dirs),
+           "ablation": _ablation(runs, dirs),
            "paper": [r.to_dict() for r in PAPER_RESULTS]}
     write_json_atomic(study / RESULTS_FILE, doc)
     write_atomic(study / "results.md", _markdown(doc).encode())

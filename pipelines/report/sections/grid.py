@@ -35,10 +35,8 @@ RESULTS = Obj({"format": Enum((RESULTS_FORMAT,)),
                                   {"episodes": Int(0), "policy_share": _VALUE, "takeovers_per_km": _VALUE,
                                    "driver_rc_pct": _VALUE, "driver_runs": Opt(Int(0)),
                                    "driver_in_per_km": _VALUE})),
-               "perception": Obj(optional={
-                   "mpn": Obj(optional={"step": Opt(Int(0)), "pred_msssim": _VALUE, "copy_msssim": _VALUE}),
-                   "dpn": Obj(optional={"step": Opt(Int(0)), "lead_acc": _VALUE, "lead_majority": _VALUE,
-                                        "light_acc": _VALUE, "light_majority": _VALUE, "miou": _VALUE})})})
+               "perception_checks": List(Obj({"network": Str(), "step": Opt(Int(0)), "metric": Str(), "ours": _VALUE,
+                                              "baseline": Str(), "baseline_value": _VALUE, "beats": Opt(Bool())}))})
 
 
 def _detect(root: Path) -> Path | None:
@@ -91,17 +89,12 @@ def _render(path: Path, cfg: ReportConfig) -> Fragment:
             id="grid-dagger", numeric=(0, *range(2, 8)),
             caption="on-policy rounds (DAgger): the previous round's BRN-only policy drives, the autopilot labels "
                     "every frame and takes over when the car leaves its lane; the driver's closed loop beside"))
-    per = doc.get("perception") or {}
-    mpn, dpn = per.get("mpn") or {}, per.get("dpn") or {}
-    checks = [("MPN", mpn.get("step"), "next-frame MS-SSIM", mpn.get("pred_msssim"), "copy the last frame",
-               mpn.get("copy_msssim"))] if mpn else []
-    checks += [("DPN", dpn.get("step"), f"{h} accuracy", dpn.get(f"{h}_acc"), "majority class",
-                dpn.get(f"{h}_majority")) for h in ("lead", "light") if dpn.get(f"{h}_acc") is not None]
+    checks = doc.get("perception_checks") or []
     if checks:
         parts.append(table(["network", "step", "metric", "ours", "baseline", "beats it"],
-                           [(n, "–" if st is None else st, m, _f(v, 3), f"{b} {_f(bv, 3)}",
-                             "–" if v is None or bv is None else ("yes" if v > bv else "no"))
-                            for n, st, m, v, b, bv in checks],
+                           [(c["network"], "–" if c["step"] is None else c["step"], c["metric"], _f(c["ours"], 3),
+                             f"{c['baseline']} {_f(c['baseline_value'], 3)}",
+                             "–" if c["beats"] is None else ("yes" if c["beats"] else "no")) for c in checks],
                            id="grid-perception", numeric=(1, 3),
                            caption="perception on the validation split at the checkpoint the policies freeze, "
                                    "beside doing nothing"))
@@ -115,7 +108,7 @@ def _render(path: Path, cfg: ReportConfig) -> Fragment:
     parts.append(table(["run", "combination", "merge", "seed", "status"], status, id="grid-runs",
                        caption="every planned run, whatever its status (nothing is selected)"))
     return Fragment(html="".join(parts), data={"closed_loop": cl, "open_loop": ol, "runs": doc.get("runs"),
-                                               "dagger": rounds, "perception": per})
+                                               "dagger": rounds, "perception": checks})
 
 
 SECTION = Section(name="grid", title="Results: combination × merge", detect=_detect, render=_render)

@@ -127,8 +127,11 @@ def test_mpn_and_dpn_train_side_by_side_as_they_do_one_after_the_other(tmp_path:
     for name, side in (("apart", {}), ("beside", dict(runner.SIDE_BY_SIDE))):
         monkeypatch.setattr(runner, "SIDE_BY_SIDE", side)
         out = tmp_path / name
+        shown: list[str] = []
         with pytest.raises(_Killed):
-            run(StudyConfig(out=str(out), preset="micro", workers=2))
+            run(StudyConfig(out=str(out), preset="micro", workers=2),
+                progress=lambda stage, _shown=shown, **_: _shown.append(stage))
+        assert ("train-mpn + train-dpn" in shown) == (name == "beside")          # the pair ran together, or not
         doc = json.loads((out / "study.json").read_text())
         states = {s: doc["stages"][s] for s in ("train-mpn", "train-dpn")}
         assert all(st["status"] == "done" and st["seconds"] > 0 and "train-" in st["note"] for st in states.values())
