@@ -8,8 +8,9 @@ On synthetic data (``datakit synth``: ``--episodes`` × ``--frames`` at ``--size
 - ``speedup_2_parts``: single-worker ingest ÷ (2 parts in parallel processes + merge), against
   ``decode_speedup_2_processes`` (the machine's: one decode loop split over 2 processes vs 1), target ≥ 0.85 ×
   it;
-- ``ray_vs_workers``: wall of Ray with 2 CPUs, plan + 6 parts + merge ÷ ``--workers 2`` (target ≤ 1.15; each
-  repeat's phases in ``ray_phases``; before every timed Ray run its workers are warm — a worker Ray replaced
+- ``ray_vs_workers``: wall of ``ingest --engine ray --parts 6`` with 2 CPUs (plan, then the 6 parts with the
+  merge running beside them) ÷ ``--workers 2`` (target ≤ 1.15; ``ray_phases`` has each repeat's plan, parts and
+  merge run one after the other, timed apart); before every timed Ray run its workers are warm — a worker Ray replaced
   after a cancelled twin or an actor would otherwise start cold inside the next one; ``ray_init_s``,
   the workers' warm-up and a first untimed Ray ingest, ``ray_first_run_s``, apart, not in it);
 - ``straggler_makespan``: Ray, 16 parts, one part 5× slow (its first attempt sleeps 4× the median part), with
@@ -20,7 +21,10 @@ On synthetic data (``datakit synth``: ``--episodes`` × ``--frames`` at ``--size
   ``publish_mib_s`` the publish rate beside it;
 - ``cache_claim_makespan_ratio``: cache-embeddings makespan with claimed shards ÷ a static split, 2 worker
   processes, one of them 2× slow (it waits as long again as each shard took) (target ≤ 0.75);
-- ``ray_cache_ratio``: cache-embeddings samples/s with 2 Ray actors ÷ ``--workers 2`` (target ≥ 0.9).
+- ``ray_cache_ratio``: cache-embeddings samples/s with 2 Ray actors ÷ ``--workers 2``, each from its first
+  shard written to its last (a long run's rate; target ≥ 0.9); the start-up — processes or actors
+  starting, importing torch, loading the network — apart: ``cache_first_shard_s``, and the whole runs'
+  ratio, start-up included, ``ray_cache_whole_run_ratio`` (in a run of seconds the start-up is most of it).
 
 Every ratio is measured within one run, its two sides interleaved, ``--repeats`` times; the median is the
 figure and ``spread`` has min and max (the machine is shared: ``load_avg_1min`` at start and end, CPU seconds
@@ -254,18 +258,22 @@ def _ray_phase(raw: Path, dataset: Path, dpn: Path, work: Path, repeats: int, ou
     t0 = time.perf_counter()                              # one untimed Ray ingest: the workers' first tasks
     ingest(_cfg(raw, _fresh(work / "ray"), engine="ray", parts=6))
     result["ray_first_run_s"] = round(time.perf_counter() - t0, 2)
-    ray_ratio, strag, cache_ratio, phases = [], [], [], []
+    ray_ratio, strag, cache_ratio, cache_whole, phases = [], [], [], [], []
+    cache_start: dict[str, list[float]] = {"local": [], "ray": []}   # s to the first shard written
     faults = work / "faults"
     for _ in range(repeats):
         w2 = _timed(lambda: ingest(_cfg(raw, _fresh(work / "w2"), workers=2)))[0]
-        ray_out = _fresh(work / "ray")        # what ingest --engine ray --parts 6 does, each phase timed
+        rewarm()                              # ingest --engine ray --parts 6: the merge runs beside the parts
+        ray_s = _timed(lambda: ingest(_cfg(raw, _fresh(work / "ray"), engine="ray", parts=6)))[0]
+        ray_ratio.append(ray_s / w2)
+        ray_out = _fresh(work / "ray-phases")  # the same, one phase after the other, each timed (where time goes)
         rewarm()
         plan_s = _timed(lambda d=ray_out: plan_ingest(_cfg(raw, d, plan=6)))[0]
         parts_s = _timed(lambda d=ray_out: run_parts_on_ray(_cfg(raw, d)))[0]
         merge_s = _timed(lambda d=ray_out: ingest(_cfg(raw, d, merge=True)))[0]
-        ray_ratio.append((plan_s + parts_s + merge_s) / w2)
-        phases.append({"workers2_s": round(w2, 2), "plan_s": round(plan_s, 2), "parts_s": round(parts_s, 2),
-                       "merge_s": round(merge_s, 2)})
+        phases.append({"workers2_s": round(w2, 2), "ray_s": round(ray_s, 2), "plan_s": round(plan_s, 2),
+                       "parts_s": round(parts_s, 2), "merge_s": round(merge_s, 2),
+                       "one_after_the_other_s": round(plan_s + parts_s + merge_s, 2)})
     for r in range(repeats):
         # stragglers: 16 parts, then the same with part 3 five times slower, with speculation
         ingest(_cfg(raw, _fresh(work / "even"), plan=16))
@@ -286,15 +294,37 @@ def _ray_phase(raw: Path, dataset: Path, dpn: Path, work: Path, repeats: int, ou
         strag.append((time.perf_counter() - t1) / even)
         base = dict(dataset=str(dataset), model="dpn", checkpoint=str(dpn), fsync=False, loader_workers=0, threads=1,
                     batch_size=32)
-        local = run_cache(CacheConfig(out=str(_fresh(work / f"c-local-{r}")), workers=2, **base))
-        actors = run_cache(CacheConfig(out=str(_fresh(work / f"c-ray-{r}")), engine="ray", actors=2, **base))
-        cache_ratio.append(actors.samples_per_s / local.samples_per_s)
+        local, local_marks = _cache_run(run_cache, CacheConfig(out=str(_fresh(work / f"c-local-{r}")), workers=2,
+                                                               **base))
+        rewarm()
+        actors, ray_marks = _cache_run(run_cache, CacheConfig(out=str(_fresh(work / f"c-ray-{r}")), engine="ray",
+                                                              actors=2, **base))
+        cache_ratio.append(_steady(ray_marks) / _steady(local_marks))
+        cache_whole.append(actors.samples_per_s / local.samples_per_s)
+        cache_start["local"].append(round(local_marks[0][0], 2))
+        cache_start["ray"].append(round(ray_marks[0][0], 2))
     ray.shutdown()
     result.update({"ray_vs_workers": _median(ray_ratio), "ray_phases": phases, "straggler_makespan": _median(strag),
-                   "ray_cache_ratio": _median(cache_ratio),
+                   "ray_cache_ratio": _median(cache_ratio), "ray_cache_whole_run_ratio": _median(cache_whole),
+                   "cache_first_shard_s": cache_start,
                    "spread": {"ray_vs_workers": _spread(ray_ratio), "straggler_makespan": _spread(strag),
-                              "ray_cache_ratio": _spread(cache_ratio)}})
+                              "ray_cache_ratio": _spread(cache_ratio),
+                              "ray_cache_whole_run_ratio": _spread(cache_whole)}})
     out.write_text(json.dumps(result))
+
+
+def _cache_run(run_cache: Callable[..., Any], cfg: Any) -> tuple[Any, list[tuple[float, int]]]:
+    """A cache-embeddings run and its progress: (seconds since the start, samples so far) at each shard written."""
+    marks: list[tuple[float, int]] = []
+    t0 = time.perf_counter()
+    summary = run_cache(cfg, progress=lambda **k: marks.append((time.perf_counter() - t0, k["samples"])))
+    return summary, [m for m in marks if m[1] > 0]
+
+
+def _steady(marks: list[tuple[float, int]]) -> float:
+    """Samples/s from the first shard written to the last: the rate of a long run, its start-up left out."""
+    (t0, n0), (t1, n1) = marks[0], marks[-1]
+    return (n1 - n0) / max(t1 - t0, 1e-9)
 
 
 def _ray_figures(raw: Path, dataset: Path, dpn: Path, work: Path, repeats: int) -> dict[str, Any]:
@@ -393,7 +423,8 @@ def _data(work: Path, episodes: int, frames: int, size: int) -> tuple[Path, Path
     dataset = work / "dataset"
     ingest(_cfg(raw, dataset))
     dpn = work / "dpn"
-    run_dpn(TrainDPNConfig(train=TrainConfig(dataset=str(dataset), out=str(dpn), size=32, epochs=1, batch_size=8,
+    # at 64 px a shard takes ~0.1 s of network: tens of times a task's dispatch, as a real cache's shards do
+    run_dpn(TrainDPNConfig(train=TrainConfig(dataset=str(dataset), out=str(dpn), size=64, epochs=1, batch_size=8,
                                              workers=0, threads=1, max_steps=1, log_every=1), samples=0))
     return raw, dataset, dpn
 

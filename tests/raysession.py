@@ -44,7 +44,7 @@ def _files(out: Path) -> dict[str, str]:
 def _ingest_scenarios(tmp: Path) -> dict[str, Any]:
     from datakit.errors import DatakitError
     from datakit.ingest import IngestConfig, ingest
-    from datakit.ingest.rayengine import RayOptions, run_parts_on_ray
+    from datakit.ingest.rayengine import RayOptions, ingest_on_ray, run_parts_on_ray
     from tests.datakit.factories import corrupt_frame, write_native_episode
 
     raw = tmp / "raw"
@@ -64,6 +64,11 @@ def _ingest_scenarios(tmp: Path) -> dict[str, Any]:
 
     faults = tmp / "faults"
     faults.mkdir()
+    first_slow = tmp / "first-slow"               # the merge runs beside the parts and waits for part 0
+    ingest_on_ray(IngestConfig(raw=raw, out=first_slow, engine="ray", parts=3, **opts),
+                  options=RayOptions(faults={0: "slow:2"}, fault_dir=str(faults), poll_s=0.1))
+    out["first_slow"] = {"identical": _files(first_slow) == _files(one), "marker": (faults / "fault-0").exists()}
+
     crashed = tmp / "crashed"                     # a part whose worker dies: retried, the same bytes
     ingest(IngestConfig(raw=raw, out=crashed, plan=3, **opts))
     report = run_parts_on_ray(IngestConfig(raw=raw, out=crashed, **opts),

@@ -16,7 +16,7 @@ from datakit.safejson import JSONDecodeProblem, read_json_file
 from datakit.store.index import DatasetPaths
 from datakit.store.shards import PARTIAL_SUFFIX
 
-__all__ = ["owned_files", "create_output", "prepare_output"]
+__all__ = ["owned_files", "create_output", "prepare_output", "discard_output"]
 
 
 def owned_files(paths: DatasetPaths) -> set[Path] | None:
@@ -129,3 +129,14 @@ def _check_unchanged(cfg: IngestConfig, plan: ResumePlan) -> None:
         raise ConfigError(f"cannot resume {cfg.out}: the raw input of {len(changed)} episode(s) already written "
                           f"changed since the interrupted run ({shown}: content digest differs); "
                           f"rerun with --overwrite to ingest the input as it is now")
+
+
+def discard_output(paths: DatasetPaths) -> None:
+    """Remove what an unfinished run wrote in a folder it started empty (the journal marks it as ours; the
+    journal goes last): the folder is as before the run, and the same command starts clean."""
+    owned = owned_files(paths)
+    if owned is None:
+        return
+    present = [p for p in paths.present() if p in owned]
+    for p in sorted(present, key=lambda p: p == paths.journal):
+        p.unlink()

@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, replace
 from itertools import islice
@@ -29,8 +30,8 @@ from datakit.formats.detect import AUTO, build_reader, detect_format
 from datakit.ingest.config import IngestConfig
 from datakit.ingest.episode import episode_results
 from datakit.ingest.journal import ResumePlan
-from datakit.ingest.output import create_output, prepare_output
-from datakit.ingest.parts import check_parts, commit_part, committed_part, own_part_files, part_items
+from datakit.ingest.output import create_output, discard_output, prepare_output
+from datakit.ingest.parts import check_part, check_parts, commit_part, committed_part, own_part_files, part_items
 from datakit.ingest.plan import PLAN_FILE, episode_bytes, load_plan, make_plan, parts_dir, write_plan
 from datakit.ingest.records import LIGHT_KEYS, dataset_records
 from datakit.ingest.splits import SPLITS, assign_splits, split_by_field
@@ -49,7 +50,7 @@ from datakit.store.index import DatasetPaths, load_index
 from datakit.store.shards import ShardInfo
 
 __all__ = ["PlanSummary", "PartSummary", "episode_order", "live_items", "plan_ingest", "run_part", "merge",
-           "append", "config_from_plan"]
+           "merge_as_committed", "append", "config_from_plan"]
 
 
 @dataclass
@@ -193,14 +194,14 @@ def run_part(cfg: IngestConfig, plan: Mapping[str, Any] | None = None) -> PartSu
 
 # ---- merge ----------------------------------------------------------------------------------------
 
-def _part_stream(out: Path, plan: Mapping[str, Any], docs: list[dict[str, Any]], start: int) -> Iterator[Item]:
+def _part_stream(out: Path, plan: Mapping[str, Any], part: Callable[[int], dict[str, Any]],
+                 start: int) -> Iterator[Item]:
     """Stage: the episodes of every part from episode ``start`` on, in plan order, each part's samples hashed
-    as they are handed out (a part a resume starts inside was hashed whole first, by the merge)."""
-    for doc in docs:
-        a, b = doc["range"]
-        if b <= start:
-            continue
-        yield from part_items(out, doc, skip=max(0, start - a), verify=True)
+    as they are handed out; ``part(i)`` gives part i's checked commit (waiting for it while it runs)."""
+    for i, (a, b) in enumerate(plan["parts"]):
+        doc = part(i)                       # every part, also those before ``start``: all are committed after
+        if b > start:
+            yield from part_items(out, doc, skip=max(0, start - a), verify=True)
 
 
 def _remove_parts(out: Path) -> None:
@@ -214,8 +215,14 @@ def _remove_parts(out: Path) -> None:
 
 
 def merge(cfg: IngestConfig, progress: ProgressFn | None = None,
-          on_shard: Callable[[ShardInfo], None] | None = None) -> IngestSummary:
+          on_shard: Callable[[ShardInfo], None] | None = None,
+          arrivals: Callable[[int], None] | None = None) -> IngestSummary:
     """``--merge``: check every committed part of the plan, then write the dataset from them.
+
+    Args:
+        arrivals: for a merge that runs while the parts do (:func:`merge_as_committed`): ``arrivals(i)``
+            returns once part i is committed (raising when the parts failed), and each part is checked as it
+            arrives; without it every part is checked before anything is written.
 
     Raises:
         InputNotFoundError: no plan, or a part is not committed (named).
@@ -232,12 +239,14 @@ def merge(cfg: IngestConfig, progress: ProgressFn | None = None,
     create_output(cfg, paths)
     with output_lock(cfg.out, "ingest --merge"):
         with write_failures(cfg.out, "the dataset", "continue with --merge --resume"):
-            return _merge_locked(cfg, paths, plan, t0, progress, on_shard)
+            return _merge_locked(cfg, paths, plan, t0, progress, on_shard, arrivals)
 
 
 def _merge_locked(cfg: IngestConfig, paths: DatasetPaths, plan: Mapping[str, Any], t0: float,
-                  progress: ProgressFn | None, on_shard: Callable[[ShardInfo], None] | None) -> IngestSummary:
-    docs = check_parts(cfg.out, plan, cfg.allow_mixed_platforms, hash_samples=False)   # hashed as they are copied
+                  progress: ProgressFn | None, on_shard: Callable[[ShardInfo], None] | None,
+                  arrivals: Callable[[int], None] | None = None) -> IngestSummary:
+    mixed = cfg.allow_mixed_platforms
+    docs = [] if arrivals else check_parts(cfg.out, plan, mixed, hash_samples=False)   # hashed as copied
     order = plan["episodes"]
     if plan["base"] is not None and not paths.journal.exists():
         resume = _open_append(paths, plan)
@@ -245,14 +254,104 @@ def _merge_locked(cfg: IngestConfig, paths: DatasetPaths, plan: Mapping[str, Any
         if plan["base"] is not None:
             cfg = replace(cfg, resume=True)        # an append's merge that was interrupted goes on
         resume = prepare_output(cfg, paths, order, merging=True)
-    inside = [d for d in docs if d["range"][0] < resume.start < d["range"][1]]
-    if inside:                                   # a part the resume starts inside: hashed whole, first
-        check_parts(cfg.out, plan, cfg.allow_mixed_platforms, hash_samples=True)
+
+    def part(i: int) -> dict[str, Any]:
+        a, b = plan["parts"][i]
+        inside = a < resume.start < b              # a part the resume starts inside: hashed whole, first
+        if arrivals is None:
+            if inside:
+                check_part(cfg.out, plan, i, docs[0]["platform"], mixed, hash_samples=True)
+            return docs[i]
+        arrivals(i)
+        docs.append(check_part(cfg.out, plan, i, docs[0]["platform"] if docs else None, mixed, hash_samples=inside))
+        return docs[i]
+
     run = DatasetWriter(cfg, paths, resume, on_shard)
-    run.write_all(_part_stream(cfg.out, plan, docs, resume.start), resume.start, len(order), progress)
+    run.write_all(_part_stream(cfg.out, plan, part, resume.start), resume.start, len(order), progress)
     summary = finish(run, t0, resume.warnings, resume.start if cfg.resume else None)
     _remove_parts(cfg.out)
     return summary
+
+
+class _Arrivals:
+    """The parts an engine has reported committed; a merge waits here for the next one in plan order."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._committed: set[int] = set()
+        self._failed = False
+
+    def committed(self, i: int) -> None:
+        with self._cond:
+            self._committed.add(i)
+            self._cond.notify_all()
+
+    def fail(self) -> None:
+        with self._cond:
+            self._failed = True
+            self._cond.notify_all()
+
+    def wait(self, i: int) -> None:
+        with self._cond:
+            self._cond.wait_for(lambda: i in self._committed or self._failed)
+            if self._failed:
+                raise _PartsFailed(f"part {i}: the parts' run failed")
+
+
+class _PartsFailed(Exception):
+    """The merge stops: the run of the parts it waits for failed (that run raises the reason)."""
+
+
+RunParts = Callable[[Callable[[int], None], Callable[[], BaseException | None]], Any]
+
+
+def merge_as_committed(cfg: IngestConfig, run_parts: RunParts, progress: ProgressFn | None = None,
+                       on_shard: Callable[[ShardInfo], None] | None = None) -> tuple[IngestSummary, Any]:
+    """Run the plan's parts and merge them while they run: each part is merged as soon as it and every part
+    before it are committed (the merge copies part 0 while the others still encode), in a thread of this
+    process. The dataset is the one :func:`merge` writes after the parts, byte for byte.
+
+    Args:
+        run_parts: the engine, ``run_parts(committed, stop)``: runs every part, calls ``committed(i)`` when
+            part i is committed (once its duplicates are stopped), and raises ``stop()``'s exception as soon
+            as ``stop()`` returns one (the merge failed: the parts need not go on). What it returns is returned.
+
+    Returns:
+        The merge's summary and what ``run_parts`` returned.
+
+    Raises:
+        what ``run_parts`` raised (a part failed: a merge that began in an empty output is removed again, so
+        running the same command again starts clean; one that resumed keeps its journal), else what the merge
+        raised (its output stays, for ``--merge --resume``).
+    """
+    paths = DatasetPaths(cfg.out)
+    fresh = cfg.overwrite or not (paths.journal.exists() or paths.index.exists())
+    arrivals = _Arrivals()
+    result: dict[str, Any] = {}
+
+    def merging() -> None:
+        try:
+            result["summary"] = merge(replace(cfg, merge=True), progress, on_shard, arrivals.wait)
+        except BaseException as e:  # noqa: BLE001 - handed to the calling thread
+            result["error"] = e
+
+    thread = threading.Thread(target=merging, name="datakit-merge", daemon=True)
+    thread.start()
+    try:
+        report = run_parts(arrivals.committed, lambda: result.get("error"))
+    except BaseException as e:
+        arrivals.fail()
+        thread.join()
+        if e is result.get("error"):
+            raise
+        if fresh and "summary" not in result:
+            with output_lock(cfg.out, "ingest"):
+                discard_output(paths)
+        raise
+    thread.join()
+    if "error" in result:
+        raise result["error"]
+    return result["summary"], report
 
 
 # ---- append -----------------------------------------------------------------------------------------

@@ -35,7 +35,7 @@ from datakit.runfiles import ANY, Int, List, Map, Obj, Str, read_record
 from datakit.safejson import JSONDecodeProblem, parse_json
 from datakit.store.shards import EncodedSample, write_all
 
-__all__ = ["PART_FORMAT", "part_file", "commit_part", "committed_part", "check_parts", "part_items",
+__all__ = ["PART_FORMAT", "part_file", "commit_part", "committed_part", "check_parts", "check_part", "part_items",
            "PartItem", "own_part_files", "ATTEMPT_RE"]
 
 PART_FORMAT = "datakit-ingest-part"
@@ -162,47 +162,56 @@ def committed_part(out: Path, plan: Mapping[str, Any], i: int) -> dict[str, Any]
 
 def check_parts(out: Path, plan: Mapping[str, Any], allow_mixed_platforms: bool = False,
                 hash_samples: bool = True) -> list[dict[str, Any]]:
-    """Every part of the plan is committed, for this plan, tiling its episodes, its files intact (sizes, and the
-    sha256 of the records files and, with ``hash_samples``, of the samples files: a merge hashes those as it
-    copies them, :func:`part_items` with ``verify``).
+    """Every part of the plan is committed, for this plan, tiling its episodes, its files intact
+    (:func:`check_part` of each, against part 0's platform).
 
     Raises:
         InputNotFoundError: a part is not committed (named, with the command that runs it).
-        IndexMismatchError: a commit is damaged or of another plan, a data file is missing, of another size
-            or sha256 (tampered), or the parts' platforms differ without ``allow_mixed_platforms``.
+        IndexMismatchError: see :func:`check_part`.
     """
-    docs = []
+    docs: list[dict[str, Any]] = []
+    for i in range(len(plan["parts"])):
+        docs.append(check_part(out, plan, i, docs[0]["platform"] if docs else None, allow_mixed_platforms,
+                               hash_samples))
+    return docs
+
+
+def check_part(out: Path, plan: Mapping[str, Any], i: int, platform: Mapping[str, Any] | None = None,
+               allow_mixed_platforms: bool = False, hash_samples: bool = True) -> dict[str, Any]:
+    """Part ``i`` is committed, for this plan and its range, made on ``platform`` (part 0's; None: part 0
+    itself), its files intact: sizes, the sha256 of the records file and, with ``hash_samples``, of the
+    samples file (a merge hashes that as it copies it, :func:`part_items` with ``verify``).
+
+    Raises:
+        InputNotFoundError: the part is not committed (named, with the command that runs it).
+        IndexMismatchError: the commit is damaged or of another plan, a data file is missing, of another size
+            or sha256 (tampered), or the part's platform differs from part 0's without ``allow_mixed_platforms``.
+    """
     n = len(plan["parts"])
-    for i in range(n):
-        doc = committed_part(out, plan, i)
-        if doc is None:
-            raise InputNotFoundError(f"{part_file(out, i)}: part {i} of {n} is not committed; run "
-                                     f"`datakit ingest RAW --out {out} --part {i}/{n}` first")
-        docs.append(doc)
-    platforms = {json.dumps(d["platform"], sort_keys=True) for d in docs}
-    if len(platforms) > 1 and not allow_mixed_platforms:
-        first = docs[0]["platform"]
-        other = next(d for d in docs if d["platform"] != first)
-        raise IndexMismatchError(f"{part_file(out, other['part'])}: made on another platform than part 0 "
-                                 f"({canonical_digest(other['platform'])[:12]} vs {canonical_digest(first)[:12]}: "
+    doc = committed_part(out, plan, i)
+    if doc is None:
+        raise InputNotFoundError(f"{part_file(out, i)}: part {i} of {n} is not committed; run "
+                                 f"`datakit ingest RAW --out {out} --part {i}/{n}` first")
+    if platform is not None and doc["platform"] != platform and not allow_mixed_platforms:
+        raise IndexMismatchError(f"{part_file(out, i)}: made on another platform than part 0 "
+                                 f"({canonical_digest(doc['platform'])[:12]} vs {canonical_digest(platform)[:12]}: "
                                  f"numpy, its CPU kernels or libc differ), so the bytes may differ from a one-shot "
                                  f"ingest; pass --allow-mixed-platforms to merge anyway")
     folder = parts_dir(out)
-    for doc in docs:
-        for kind, f in doc["files"].items():
-            path = folder / f["name"]
-            where = f"{part_file(out, doc['part'])}: its {kind} file {f['name']}"
-            if path.is_symlink() or not path.is_file():
-                raise IndexMismatchError(f"{where} is missing; run part {doc['part']} again (remove its part.json)")
-            if path.stat().st_size != f["bytes"]:
-                raise IndexMismatchError(f"{where} holds {path.stat().st_size} bytes, committed {f['bytes']} "
-                                         f"(tampered or damaged); remove the part's json and run it again")
-            if hash_samples or kind != "samples":
-                with open(path, "rb") as fh:
-                    if hashlib.file_digest(fh, "sha256").hexdigest() != f["sha256"]:
-                        raise IndexMismatchError(f"{where}: sha256 differs from the commit (tampered or damaged); "
-                                                 f"remove the part's json and run it again")
-    return docs
+    for kind, f in doc["files"].items():
+        path = folder / f["name"]
+        where = f"{part_file(out, i)}: its {kind} file {f['name']}"
+        if path.is_symlink() or not path.is_file():
+            raise IndexMismatchError(f"{where} is missing; run part {i} again (remove its part.json)")
+        if path.stat().st_size != f["bytes"]:
+            raise IndexMismatchError(f"{where} holds {path.stat().st_size} bytes, committed {f['bytes']} "
+                                     f"(tampered or damaged); remove the part's json and run it again")
+        if hash_samples or kind != "samples":
+            with open(path, "rb") as fh:
+                if hashlib.file_digest(fh, "sha256").hexdigest() != f["sha256"]:
+                    raise IndexMismatchError(f"{where}: sha256 differs from the commit (tampered or damaged); "
+                                             f"remove the part's json and run it again")
+    return doc
 
 
 def part_items(out: Path, doc: Mapping[str, Any], skip: int = 0, verify: bool = False) -> Iterator[PartItem]:

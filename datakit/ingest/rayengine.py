@@ -26,7 +26,7 @@ from typing import Any, Callable, Mapping
 
 from datakit.errors import ConfigError, DatakitError, WorkerCrashError
 from datakit.ingest.config import IngestConfig
-from datakit.ingest.partition import merge, plan_ingest, run_part
+from datakit.ingest.partition import merge_as_committed, plan_ingest, run_part
 from datakit.ingest.plan import load_plan
 from datakit.ingest.writer import IngestSummary, ProgressFn
 from datakit.store.shards import ShardInfo
@@ -97,8 +97,15 @@ def _part_task(cfg: IngestConfig, i: int, n: int, fault: str, fault_dir: str) ->
     return {"committed": s.committed, "seconds": s.seconds}
 
 
-def run_parts_on_ray(cfg: IngestConfig, options: RayOptions = RayOptions()) -> RayReport:
+def run_parts_on_ray(cfg: IngestConfig, options: RayOptions = RayOptions(),
+                     committed: Callable[[int], None] | None = None,
+                     stop: Callable[[], BaseException | None] | None = None) -> RayReport:
     """Run every part of the plan in ``cfg.out`` as Ray tasks, speculating on stragglers.
+
+    Args:
+        committed: called with i once part i is committed and its duplicate, if any, cancelled (a merge
+            running beside the parts takes it then: :func:`~datakit.ingest.partition.merge_as_committed`).
+        stop: looked at every ``poll_s``: an exception it returns is raised (the running parts cancelled).
 
     Raises:
         DatakitError: a part failed on its input or output (final: never retried), as the part raised it.
@@ -114,7 +121,7 @@ def run_parts_on_ray(cfg: IngestConfig, options: RayOptions = RayOptions()) -> R
     running: dict[Any, tuple[int, float]] = {}            # ref → (part, launched at)
     attempts = {i: 0 for i in range(n)}
     done: dict[int, float] = {}                           # part → seconds its first finished attempt ran
-    committed = speculative = 0
+    fresh = speculative = 0
 
     def launch(i: int, fault: str = "") -> None:
         attempts[i] += 1
@@ -142,12 +149,18 @@ def run_parts_on_ray(cfg: IngestConfig, options: RayOptions = RayOptions()) -> R
                     raise WorkerCrashError(f"part {i} of {n}: its worker died {options.max_retries + 1} times "
                                            f"(killed, or out of memory); run it again: datakit ingest RAW --out "
                                            f"{cfg.out} --part {i}/{n}, then --merge") from e
-                if i not in done:
-                    done[i] = time.perf_counter() - started
-                    committed += bool(result["committed"])
+                if i in done:
+                    continue
+                done[i] = time.perf_counter() - started
+                fresh += bool(result["committed"])
                 for other, (j, _) in list(running.items()):   # the first commit won: its twin is not needed
                     if j == i:
                         ray.cancel(other, force=True)
+                if committed is not None:
+                    committed(i)
+            failed = stop() if stop is not None else None
+            if failed is not None:
+                raise failed
             if done:
                 median = statistics.median(done.values())
                 twins = {j for j, _ in running.values() if attempts[j] > 1}
@@ -161,14 +174,16 @@ def run_parts_on_ray(cfg: IngestConfig, options: RayOptions = RayOptions()) -> R
     finally:
         for ref in running:
             ray.cancel(ref, force=True)
-    return RayReport(parts=n, committed=committed, speculative=speculative, seconds=time.perf_counter() - t0,
+    return RayReport(parts=n, committed=fresh, speculative=speculative, seconds=time.perf_counter() - t0,
                      attempts=attempts)
 
 
 def ingest_on_ray(cfg: IngestConfig, progress: ProgressFn | None = None,
                   on_shard: Callable[[ShardInfo], None] | None = None,
                   options: RayOptions = RayOptions()) -> IngestSummary:
-    """Plan ``cfg.parts`` parts (default 4 per CPU of the cluster), run them on Ray, merge.
+    """Plan ``cfg.parts`` parts (default 4 per CPU of the cluster), run them on Ray and merge them as they
+    commit, in plan order (:func:`~datakit.ingest.partition.merge_as_committed`: the merge runs here, beside
+    the parts, as ``--workers``' writer runs beside its decoders).
 
     Returns:
         The merge's summary (the dataset equals a one-shot ingest of the same input byte for byte).
@@ -177,5 +192,6 @@ def ingest_on_ray(cfg: IngestConfig, progress: ProgressFn | None = None,
     n = cfg.parts or 4 * max(int(ray.cluster_resources().get("CPU", 1)), 1)
     local = replace(cfg, engine="local", parts=0)
     plan_ingest(replace(local, plan=n))
-    run_parts_on_ray(local, options)
-    return merge(replace(local, merge=True), progress, on_shard)
+    summary, _ = merge_as_committed(local, lambda committed, stop: run_parts_on_ray(local, options, committed, stop),
+                                    progress, on_shard)
+    return summary

@@ -5,14 +5,16 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import pytest
 
 from datakit.errors import ConfigError, IndexMismatchError, InputNotFoundError, RunLockedError
 from datakit.ingest import IngestConfig, ingest
 from datakit.ingest.config import parse_part
+from datakit.ingest.partition import merge_as_committed
 from datakit.ingest.parts import commit_part, part_file
 from datakit.ingest.plan import balanced_ranges, load_plan, parts_dir
 from datakit.outputs import output_lock
@@ -107,6 +109,96 @@ def test_a_part_with_workers_commits_the_same_bytes(raw: Path, one_shot: Path, t
     out = tmp_path / "ds"
     _plan_parts_merge(raw, out, 2, workers=2)
     assert _files(out) == _files(one_shot)
+
+
+def _journaled_episodes(out: Path) -> int:
+    journal = out / ".ingest-journal.jsonl"
+    return journal.read_text().count('"kind": "episode"') if journal.exists() else 0
+
+
+def _wait_for(what: Callable[[], bool], seconds: float = 30.0) -> bool:
+    end = time.monotonic() + seconds
+    while not what():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def test_merge_as_committed_merges_while_the_parts_run(raw: Path, one_shot: Path, tmp_path: Path) -> None:
+    out, n = tmp_path / "ds", 3
+    ingest(_cfg(raw, out, plan=n))
+    seen: dict[str, Any] = {}
+
+    def engine(committed: Callable[[int], None], stop: Callable[[], BaseException | None]) -> str:
+        for i in range(n):
+            if i == n - 1:       # the merge copies the first parts before the last one is committed
+                seen["overlap"] = _wait_for(lambda: _journaled_episodes(out) > 0)
+            ingest(_cfg(raw, out, part=(i, n)))
+            committed(i)
+        return "report"
+    summary, report = merge_as_committed(IngestConfig(raw=raw, out=out, **_runtime()), engine)
+    assert seen["overlap"] and report == "report" and summary.episodes == len(EXPERT + ROUND)
+    assert _files(out) == _files(one_shot) and not parts_dir(out).exists()
+
+
+def test_merge_as_committed_takes_parts_in_plan_order_whatever_order_they_commit(raw: Path, one_shot: Path,
+                                                                                 tmp_path: Path) -> None:
+    out, n = tmp_path / "ds", len(EXPERT + ROUND) + 2           # more parts than episodes: some are empty
+    ingest(_cfg(raw, out, plan=n))
+
+    def engine(committed: Callable[[int], None], stop: Callable[[], BaseException | None]) -> None:
+        for i in reversed(range(n)):
+            ingest(_cfg(raw, out, part=(i, n)))
+            committed(i)
+    merge_as_committed(IngestConfig(raw=raw, out=out, **_runtime()), engine)
+    assert _files(out) == _files(one_shot)
+
+
+def test_a_failed_part_stops_the_merge_and_leaves_the_output_as_before(raw: Path, one_shot: Path,
+                                                                       tmp_path: Path) -> None:
+    out, n = tmp_path / "ds", 3
+    ingest(_cfg(raw, out, plan=n))
+    before = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if ".parts" not in p.parts)
+
+    def failing(committed: Callable[[int], None], stop: Callable[[], BaseException | None]) -> None:
+        ingest(_cfg(raw, out, part=(0, n)))
+        committed(0)
+        assert _wait_for(lambda: _journaled_episodes(out) > 0)     # the merge has written part 0's episodes
+        raise ConfigError("part 1 of 3: the raw input is broken")
+    with pytest.raises(ConfigError, match="part 1 of 3: the raw input is broken"):
+        merge_as_committed(IngestConfig(raw=raw, out=out, **_runtime()), failing)
+    after = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if ".parts" not in p.parts)
+    assert after == before                                          # no journal, no shard: the same command again
+
+    def engine(committed: Callable[[int], None], stop: Callable[[], BaseException | None]) -> None:
+        for i in range(n):
+            ingest(_cfg(raw, out, part=(i, n)))                     # part 0: already committed, a no-op
+            committed(i)
+    merge_as_committed(IngestConfig(raw=raw, out=out, **_runtime()), engine)
+    assert _files(out) == _files(one_shot)
+
+
+def test_a_failed_merge_stops_the_parts(raw: Path, tmp_path: Path) -> None:
+    out, n = tmp_path / "ds", 3
+    ingest(_cfg(raw, out, plan=n))
+    ingest(_cfg(raw, out, part=(0, n)))
+    doc = json.loads(part_file(out, 0).read_text())
+    data = parts_dir(out) / doc["files"]["samples"]["name"]
+    blob = bytearray(data.read_bytes())
+    blob[100] ^= 1                                                 # found by the merge's hash as it copies
+    data.write_bytes(bytes(blob))
+    ran: list[int] = []
+
+    def engine(committed: Callable[[int], None], stop: Callable[[], BaseException | None]) -> None:
+        committed(0)
+        assert _wait_for(lambda: stop() is not None)
+        raise stop()                                                # type: ignore[misc]
+        ran.append(1)                                               # never: the engine stopped
+    with pytest.raises(IndexMismatchError, match=r"part-000000\.json: its samples file .*: sha256 differs"):
+        merge_as_committed(IngestConfig(raw=raw, out=out, **_runtime()), engine)
+    assert not ran and not (out / "index.json").exists()
+    assert (out / ".ingest-journal.jsonl").exists()                # the merge's own failure: kept for --resume
 
 
 def test_balanced_ranges_tile_in_order() -> None:

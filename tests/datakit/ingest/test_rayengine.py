@@ -18,6 +18,11 @@ def test_ray_engine_equals_a_one_shot_ingest(ray_session: dict) -> None:
     assert _ok(ray_session["ingest"])["identical"]
 
 
+def test_the_merge_beside_the_parts_waits_for_a_slow_first_part(ray_session: dict) -> None:
+    first_slow = _ok(ray_session["ingest"])["first_slow"]
+    assert first_slow["identical"] and first_slow["marker"]
+
+
 def test_a_crashed_worker_is_retried_and_the_bytes_are_the_same(ray_session: dict) -> None:
     crash = _ok(ray_session["ingest"])["crash"]
     assert crash["marker"] and crash["identical"] and crash["committed"] == 3
