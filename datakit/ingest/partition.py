@@ -246,7 +246,7 @@ def _merge_locked(cfg: IngestConfig, paths: DatasetPaths, plan: Mapping[str, Any
                   progress: ProgressFn | None, on_shard: Callable[[ShardInfo], None] | None,
                   arrivals: Callable[[int], None] | None = None) -> IngestSummary:
     mixed = cfg.allow_mixed_platforms
-    docs = [] if arrivals else check_parts(cfg.out, plan, mixed, hash_samples=False)   # hashed as copied
+    docs = [] if arrivals is not None else check_parts(cfg.out, plan, mixed, hash_samples=False)   # hashed as copied
     order = plan["episodes"]
     if plan["base"] is not None and not paths.journal.exists():
         resume = _open_append(paths, plan)

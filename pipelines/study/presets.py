@@ -2,8 +2,9 @@
 
 Every preset documents its image size, frames, epochs and routes (``docs/study.md`` lists them in a
 table). ``micro`` is what the test suite runs; ``tiny`` is ``make demo`` (the whole pipeline on 2 cores
-in at most 10 minutes); ``small`` is an evening on a workstation; ``paper`` is the paper's protocol
-(256 px, 100 epochs, 15 routes of 0.65 km with 20 vehicles and 20 pedestrians, 3 seeds) and wants a GPU.
+in at most 10 minutes); ``small`` ranks the cells over three seeds on 2 cores in at most 2 hours; ``paper``
+is the paper's protocol (256 px, 100 epochs, 15 routes of 0.65 km with 20 vehicles and 20 pedestrians,
+3 seeds) and wants a GPU.
 """
 
 from __future__ import annotations
@@ -95,15 +96,16 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
            combos=_ALL, merges=("conv",), seeds=1, dagger_rounds=2, dagger_episodes=8, dagger_epochs=6,
            routes=8, eval_seeds=2, route_length_m=250.0, traffic=8, max_frames=0, target_speed=10.0 / 3.6,
            speed_head_seeds=1, ablate_windows=0),
-    Preset("small", "a workstation evening: 128 px, three seeds, 10 routes of 0.65 km",
-           episodes=60, frames=400, camera_px=128, towns=3, turn_bias=0.6, steer_noise=0.3, vehicles=6,
-           lead_start=0.5, val_fraction=0.15, size=128, history=4, mpn_residual=True, frame_skip=2,
-           perception_epochs=20, perception_steps=0, dpn_steps=0, mpn_lr=0.0,
-           policy_epochs=20, policy_steps=0, batch_size=64, perception_lr=1e-3, policy_lr=3e-4, narrow_brn=False,
-           brn_frames=1, grid_brn="init",
-           combos=_ALL, merges=("conv", "convex", "stack", "attention"), seeds=3, dagger_rounds=2,
-           dagger_episodes=30, dagger_epochs=10, routes=10, eval_seeds=2, route_length_m=650.0, traffic=20,
-           max_frames=0, target_speed=10.0 / 3.6, speed_head_seeds=2, ablate_windows=0),
+    Preset("small", "the ranking on 2 CPU cores in ≤ 2 hours: tiny's networks on 2.5× the data, three seeds, "
+           "10 routes of 400 m × 2 evaluation seeds",
+           episodes=40, frames=200, camera_px=64, towns=3, turn_bias=0.6, steer_noise=0.3, vehicles=4,
+           lead_start=0.5, val_fraction=0.15, size=64, history=3, mpn_residual=True, frame_skip=2,
+           perception_epochs=3, perception_steps=200, dpn_steps=600, mpn_lr=3e-4,
+           policy_epochs=12, policy_steps=0, batch_size=32, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
+           brn_frames=1, grid_brn="freeze",
+           combos=_ALL, merges=("conv",), seeds=3, dagger_rounds=2, dagger_episodes=16, dagger_epochs=6,
+           routes=10, eval_seeds=2, route_length_m=400.0, traffic=12, max_frames=0, target_speed=10.0 / 3.6,
+           speed_head_seeds=1, ablate_windows=0),
     Preset("paper", "the paper's protocol: 256 px, 100 epochs, 15 routes of 0.65 km, 20 + 20 actors (wants a GPU)",
            episodes=300, frames=1000, camera_px=256, towns=4, turn_bias=0.5, steer_noise=0.3, vehicles=6,
            lead_start=0.0, val_fraction=0.1, size=256, history=3, mpn_residual=False, frame_skip=4,
