@@ -199,7 +199,7 @@ def _part_stream(out: Path, plan: Mapping[str, Any], part: Callable[[int], dict[
     """Stage: the episodes of every part from episode ``start`` on, in plan order, each part's samples hashed
     as they are handed out; ``part(i)`` gives part i's checked commit (waiting for it while it runs)."""
     for i, (a, b) in enumerate(plan["parts"]):
-        doc = part(i)                       # every part, also those before ``start``: all are committed after
+        doc = part(i)       # also those before ``start``: every part is committed before the merge removes them
         if b > start:
             yield from part_items(out, doc, skip=max(0, start - a), verify=True)
 

@@ -96,9 +96,9 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
            combos=_ALL, merges=("conv",), seeds=1, dagger_rounds=2, dagger_episodes=8, dagger_epochs=6,
            routes=8, eval_seeds=2, route_length_m=250.0, traffic=8, max_frames=0, target_speed=10.0 / 3.6,
            speed_head_seeds=1, ablate_windows=0),
-    Preset("small", "the ranking on 2 CPU cores in ≤ 2 hours: tiny's networks on 2.5× the data, three seeds, "
-           "10 routes of 400 m × 2 evaluation seeds",
-           episodes=40, frames=200, camera_px=64, towns=3, turn_bias=0.6, steer_noise=0.3, vehicles=4,
+    Preset("small", "the ranking on 2 CPU cores in ≤ 2 hours (51 min measured): tiny's networks on 4× the data, "
+           "three seeds, 10 routes of 400 m × 2 evaluation seeds",
+           episodes=64, frames=200, camera_px=64, towns=3, turn_bias=0.6, steer_noise=0.3, vehicles=4,
            lead_start=0.5, val_fraction=0.15, size=64, history=3, mpn_residual=True, frame_skip=2,
            perception_epochs=3, perception_steps=200, dpn_steps=600, mpn_lr=3e-4,
            policy_epochs=12, policy_steps=0, batch_size=32, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,

@@ -127,18 +127,20 @@ def test_any_json_value_round_trips_or_is_refused_for_its_shape(value: object) -
         assert "nests deeper" in str(e) or "beyond 64 bits" in str(e) or "more than 4300 digits" in str(e)
 
 
-_nested = st.recursive(st.one_of(st.integers(-2**70, 2**70), st.floats(allow_nan=False), st.text(max_size=4)),
-                       lambda inner: st.one_of(st.lists(inner, max_size=3), st.dictionaries(st.text(max_size=3), inner,
-                                                                                             max_size=3)),
+_tricky = st.text(alphabet='[]{}"\\,:0123456789.eE-\n\u00e9', max_size=8)    # what the text check must see through
+_nested = st.recursive(st.one_of(st.integers(-2**70, 2**70), st.floats(allow_nan=False), st.text(max_size=4), _tricky,
+                                 st.integers(10**17, 10**20), st.floats(1e-3, 1e-2)),
+                       lambda inner: st.one_of(st.lists(inner, max_size=3),
+                                               st.dictionaries(st.text(max_size=3) | _tricky, inner, max_size=3)),
                        max_leaves=40)
 
 
-@settings(max_examples=200, deadline=None)
-@given(_nested, st.integers(1, 12))
-def test_the_text_shortcut_never_hides_a_tree_problem(value, depth) -> None:
+@settings(max_examples=300, deadline=None)
+@given(_nested, st.integers(1, 12), st.booleans())
+def test_the_text_shortcut_never_hides_a_tree_problem(value, depth, ascii_only) -> None:
     from datakit.safejson import _plainly_within
 
-    text = json.dumps(value)
+    text = json.dumps(value, ensure_ascii=ascii_only)
     if _plainly_within(text, depth):
         assert tree_problem(value, depth) is None
     problem = tree_problem(value, depth)
@@ -194,3 +196,4 @@ def test_read_json_refuses_a_fifo_instead_of_hanging_and_names_a_missing_file(tm
         read_json(tmp_path / "gone.json", "the summary")
     with pytest.raises(CacheCorruptError, match="cannot read the summary"):
         read_json(tmp_path / "metrics.json", "the summary", error=CacheCorruptError)
+
