@@ -77,6 +77,17 @@ class Preset:
 
 _ALL = ("brn", "mpn+brn", "dpn+brn", "mpn+dpn+brn")
 
+# make demo; `small` is tiny's networks on more data, seeds and routes
+_TINY = Preset("tiny", "make demo: the whole pipeline on 2 CPU cores in ≤ 10 minutes; a smoke test of the method",
+        episodes=16, frames=200, camera_px=64, towns=2, turn_bias=0.6, steer_noise=0.3, vehicles=4,
+        lead_start=0.5, val_fraction=0.2, size=64, history=3, mpn_residual=True, frame_skip=2,
+        perception_epochs=3, perception_steps=80, dpn_steps=240, mpn_lr=3e-4,
+        policy_epochs=12, policy_steps=0, batch_size=32, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
+        brn_frames=1, grid_brn="freeze",
+        combos=_ALL, merges=("conv",), seeds=1, dagger_rounds=2, dagger_episodes=8, dagger_epochs=6,
+        routes=8, eval_seeds=2, route_length_m=250.0, traffic=8, max_frames=0, target_speed=10.0 / 3.6,
+        speed_head_seeds=1, ablate_windows=0)
+
 PRESETS: dict[str, Preset] = {p.name: p for p in (
     Preset("micro", "the test suite: every stage for a few seconds each, numbers meaningless",
            episodes=3, frames=30, camera_px=32, towns=1, turn_bias=0.5, steer_noise=0.0, vehicles=2,
@@ -87,25 +98,11 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
            combos=("brn", "mpn+dpn+brn"), merges=("conv",), seeds=1, dagger_rounds=1, dagger_episodes=1,
            dagger_epochs=1, routes=1, eval_seeds=1, route_length_m=120.0, traffic=2, max_frames=60,
            target_speed=10.0 / 3.6, speed_head_seeds=1, ablate_windows=16),
-    Preset("tiny", "make demo: the whole pipeline on 2 CPU cores in ≤ 10 minutes; a smoke test of the method",
-           episodes=16, frames=200, camera_px=64, towns=2, turn_bias=0.6, steer_noise=0.3, vehicles=4,
-           lead_start=0.5, val_fraction=0.2, size=64, history=3, mpn_residual=True, frame_skip=2,
-           perception_epochs=3, perception_steps=80, dpn_steps=240, mpn_lr=3e-4,
-           policy_epochs=12, policy_steps=0, batch_size=32, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
-           brn_frames=1, grid_brn="freeze",
-           combos=_ALL, merges=("conv",), seeds=1, dagger_rounds=2, dagger_episodes=8, dagger_epochs=6,
-           routes=8, eval_seeds=2, route_length_m=250.0, traffic=8, max_frames=0, target_speed=10.0 / 3.6,
-           speed_head_seeds=1, ablate_windows=0),
-    Preset("small", "the ranking on 2 CPU cores in ≤ 2 hours (51 min measured): tiny's networks on 4× the data, "
-           "three seeds, 10 routes of 400 m × 2 evaluation seeds",
-           episodes=64, frames=200, camera_px=64, towns=3, turn_bias=0.6, steer_noise=0.3, vehicles=4,
-           lead_start=0.5, val_fraction=0.15, size=64, history=3, mpn_residual=True, frame_skip=2,
-           perception_epochs=3, perception_steps=200, dpn_steps=600, mpn_lr=3e-4,
-           policy_epochs=12, policy_steps=0, batch_size=32, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
-           brn_frames=1, grid_brn="freeze",
-           combos=_ALL, merges=("conv",), seeds=3, dagger_rounds=2, dagger_episodes=16, dagger_epochs=6,
-           routes=10, eval_seeds=2, route_length_m=400.0, traffic=12, max_frames=0, target_speed=10.0 / 3.6,
-           speed_head_seeds=1, ablate_windows=0),
+    _TINY,
+    replace(_TINY, name="small", description="the ranking on 2 CPU cores in ≤ 2 hours (51 min measured): tiny's "
+            "networks on 4× the data, three seeds, 10 routes of 400 m × 2 evaluation seeds",
+            episodes=64, towns=3, val_fraction=0.15, perception_steps=200, dpn_steps=600, seeds=3,
+            dagger_episodes=16, routes=10, route_length_m=400.0, traffic=12),
     Preset("paper", "the paper's protocol: 256 px, 100 epochs, 15 routes of 0.65 km, 20 + 20 actors (wants a GPU)",
            episodes=300, frames=1000, camera_px=256, towns=4, turn_bias=0.5, steer_noise=0.3, vehicles=6,
            lead_start=0.0, val_fraction=0.1, size=256, history=3, mpn_residual=False, frame_skip=4,

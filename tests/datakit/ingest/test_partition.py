@@ -188,16 +188,16 @@ def test_a_failed_merge_stops_the_parts(raw: Path, tmp_path: Path) -> None:
     blob = bytearray(data.read_bytes())
     blob[100] ^= 1                                                 # found by the merge's hash as it copies
     data.write_bytes(bytes(blob))
-    ran: list[int] = []
+    told: list[BaseException | None] = []
 
     def engine(committed: Callable[[int], None], stop: Callable[[], BaseException | None]) -> None:
-        committed(0)
+        committed(0)                                                # parts 1 and 2 never come: stop() must say so
         assert _wait_for(lambda: stop() is not None)
-        raise stop()                                                # type: ignore[misc]
-        ran.append(1)                                               # never: the engine stopped
-    with pytest.raises(IndexMismatchError, match=r"part-000000\.json: its samples file .*: sha256 differs"):
+        told.append(stop())
+        raise told[0]                                               # type: ignore[misc]
+    with pytest.raises(IndexMismatchError, match=r"part-000000\.json: its samples file .*: sha256 differs") as e:
         merge_as_committed(IngestConfig(raw=raw, out=out, **_runtime()), engine)
-    assert not ran and not (out / "index.json").exists()
+    assert told == [e.value] and not (out / "index.json").exists()  # the engine was told the merge's own error
     assert (out / ".ingest-journal.jsonl").exists()                # the merge's own failure: kept for --resume
 
 
