@@ -4,7 +4,11 @@ For each aim mode (``PIDConfig.hold``: all | far | none) and speed, drives every
 no traffic and prints JSON: completion, and the largest lateral offset from the lane centre inside right and
 left turns (m; positive = inside the turn) and on straights — the error budget a learned policy has left.
 
-    python bench/controller.py [--routes 8] [--seeds 0,1] [--speeds 2.78,5.0]
+With ``--traffic N`` (vehicles and pedestrians each, as ``drive --vehicles/--pedestrians``) the same car drives
+among the evaluation traffic without ever braking — what a policy that steers perfectly completes under the
+fixed-speed protocol, whose routes also end in collisions it cannot avoid (``ends`` counts each route's end).
+
+    python bench/controller.py [--routes 8] [--seeds 0,1] [--speeds 2.78,5.0] [--traffic 0] [--length 250]
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import json
 import math
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -68,11 +73,16 @@ def main() -> None:
     ap.add_argument("--speeds", default="2.78,5.0")
     ap.add_argument("--reach", type=float, default=PIDConfig().reach_m)
     ap.add_argument("--modes", default=",".join(HOLD_MODES))
+    ap.add_argument("--traffic", type=int, default=0, help="vehicles and pedestrians each (drive's defaults: 8 in "
+                    "tiny, 12 in small)")
+    ap.add_argument("--length", type=float, default=250.0, help="route length, m (tiny 250, small 400)")
     a = ap.parse_args()
     t0 = time.perf_counter()
     scenarios = [sc for seed in map(int, a.seeds.split(",")) for sc in eval_scenarios(
-        EvalScenarioConfig(routes=a.routes, seed=seed, route_length_m=250.0, vehicles=0, pedestrians=0, size=32))]
-    out = {"routes": len(scenarios), "reach_m": a.reach, "modes": {}}
+        EvalScenarioConfig(routes=a.routes, seed=seed, route_length_m=a.length, vehicles=a.traffic,
+                           pedestrians=a.traffic, size=32))]
+    out = {"routes": len(scenarios), "reach_m": a.reach, "traffic": a.traffic, "route_length_m": a.length,
+           "modes": {}}
     for hold in a.modes.split(","):
         for speed in map(float, a.speeds.split(",")):
             runs = [drive(sc, hold, speed, a.reach) for sc in scenarios]
@@ -83,7 +93,8 @@ def main() -> None:
                 "mean_worst_inside_right_m": round(float(np.mean([r["right"] for r in runs])), 3),
                 "max_inside_left_m": round(max(r["left"] for r in runs), 3),
                 "max_straight_m": round(max(r["straight"] for r in runs), 3),
-                "infractions": sum(len(r["infractions"]) for r in runs)}
+                "infractions": sum(len(r["infractions"]) for r in runs),
+                "ends": dict(sorted(Counter(r["end"] for r in runs).items()))}
     out["seconds"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(out, indent=1))
 

@@ -266,7 +266,7 @@ def _merge_locked(cfg: IngestConfig, paths: DatasetPaths, plan: Mapping[str, Any
         docs.append(check_part(cfg.out, plan, i, docs[0]["platform"] if docs else None, mixed, hash_samples=inside))
         return docs[i]
 
-    run = DatasetWriter(cfg, paths, resume, on_shard)
+    run = DatasetWriter(cfg, paths, resume, on_shard, hash_in_thread=True)   # a serial phase: the other cores idle
     run.write_all(_part_stream(cfg.out, plan, part, resume.start), resume.start, len(order), progress)
     summary = finish(run, t0, resume.warnings, resume.start if cfg.resume else None)
     _remove_parts(cfg.out)

@@ -33,7 +33,7 @@ from datakit.ingest.plan import canonical_digest, create_exclusive, parts_dir, p
 from datakit.limits import Limits
 from datakit.runfiles import ANY, Int, List, Map, Obj, Str, read_record
 from datakit.safejson import JSONDecodeProblem, parse_json
-from datakit.store.shards import EncodedSample, write_all
+from datakit.store.shards import EncodedSample, ThreadHasher, write_all
 
 __all__ = ["PART_FORMAT", "part_file", "commit_part", "committed_part", "check_parts", "check_part", "part_items",
            "PartItem", "own_part_files", "ATTEMPT_RE"]
@@ -229,7 +229,20 @@ def part_items(out: Path, doc: Mapping[str, Any], skip: int = 0, verify: bool = 
     if doc["files"]["samples"]["bytes"]:
         with open(samples_path, "rb") as f:
             data = memoryview(mmap.mmap(f.fileno(), 0, flags=mmap.MAP_SHARED, prot=mmap.PROT_READ))
-    sha = hashlib.sha256() if verify and not skip else None
+    sha = ThreadHasher() if verify and not skip else None      # beside the copying: a merge is a serial phase
+    try:
+        yield from _part_episodes(records_path, data, skip, sha)
+    finally:
+        digest = sha.hexdigest() if sha is not None else None      # also drains the hashing thread on a failure
+    if digest is not None and digest != doc["files"]["samples"]["sha256"]:
+        raise IndexMismatchError(f"{part_file(out, doc['part'])}: its samples file {doc['files']['samples']['name']}: "
+                                 f"sha256 differs from the commit (tampered or damaged); remove the part's json and "
+                                 f"run it again, then --merge --resume")
+
+
+def _part_episodes(records_path: Path, data: memoryview | None, skip: int,
+                   sha: ThreadHasher | None) -> Iterator[PartItem]:
+    """:func:`part_items`'s episodes from the records file, their bytes queued to ``sha`` as handed out."""
     with open(records_path, "rb") as f:
         for n, line in enumerate(f, 1):
             if n <= skip:
@@ -247,12 +260,8 @@ def part_items(out: Path, doc: Mapping[str, Any], skip: int = 0, verify: bool = 
             samples = [EncodedSample(key, data[o:o + size], {k: (a, b) for k, (a, b) in members.items()})
                        for key, o, size, members in blobs]
             if sha is not None:
-                sha.update(data[first:last])
+                sha.update_all([data[first:last]])
             yield rec, samples, data[first:last]
-    if sha is not None and sha.hexdigest() != doc["files"]["samples"]["sha256"]:
-        raise IndexMismatchError(f"{part_file(out, doc['part'])}: its samples file {doc['files']['samples']['name']}: "
-                                 f"sha256 differs from the commit (tampered or damaged); remove the part's json and "
-                                 f"run it again, then --merge --resume")
 
 
 def own_part_files(out: Path, docs: Iterable[Mapping[str, Any]] = ()) -> list[Path]:

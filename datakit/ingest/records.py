@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 from datakit.errors import IndexMismatchError, InputNotFoundError
 from datakit.limits import Limits
@@ -25,20 +26,20 @@ from datakit.store.index import DatasetPaths
 from datakit.store.quarantine import load_quarantine
 from datakit.store.shards import BLOCK, EncodedSample, load_offsets
 
-__all__ = ["write_episode_records", "read_episode_records", "dataset_records", "LIGHT_KEYS"]
+__all__ = ["episode_records_writer", "read_episode_records", "dataset_records", "LIGHT_KEYS"]
 
 LIGHT_KEYS: tuple[str, ...] = ("episode", "split", "samples", "digest", "stats")   # one line of episodes.jsonl
 _LINE_LIMITS = Limits(max_json_bytes=64 * 2**20, max_json_depth=8)     # one episode's statistics state
 
 
-def write_episode_records(path: Path, records: Iterable[Mapping[str, Any]]) -> int:
-    """Write ``episodes.jsonl`` from journal episode records, in order, atomically; returns the lines written."""
-    n = 0
+@contextmanager
+def episode_records_writer(path: Path) -> Iterator[Callable[[Mapping[str, Any]], None]]:
+    """``episodes.jsonl``, written atomically: the function yielded adds one journal episode record's line (in
+    order, as the records stream by); the file appears when the block ends without an error."""
     with atomic_path(path, fsync=False) as tmp, open(tmp, "w", encoding="ascii") as f:
-        for rec in records:
+        def add(rec: Mapping[str, Any]) -> None:
             f.write(json.dumps({k: rec[k] for k in LIGHT_KEYS}, separators=(",", ":"), allow_nan=False) + "\n")
-            n += 1
-    return n
+        yield add
 
 
 def read_episode_records(root: Path) -> Iterator[dict[str, Any]]:

@@ -25,7 +25,7 @@ from datakit.formats.base import NOT_READ_KEYS
 from datakit.ingest.config import IngestConfig
 from datakit.ingest.episode import EpisodeResult
 from datakit.ingest.journal import Journal, ResumePlan, iter_journal, restart_journal
-from datakit.ingest.records import write_episode_records
+from datakit.ingest.records import episode_records_writer
 from datakit.ingest.rolling import fits, full
 from datakit.ingest.splits import SPLITS
 from datakit.outputs import fsync_dir
@@ -194,7 +194,9 @@ class DatasetWriter:
     """
 
     def __init__(self, cfg: IngestConfig, paths: DatasetPaths, plan: ResumePlan,
-                 on_shard: Callable[[ShardInfo], None] | None) -> None:
+                 on_shard: Callable[[ShardInfo], None] | None, hash_in_thread: bool | None = None) -> None:
+        """``hash_in_thread``: the shards' sha256 in threads beside the writes (None: with workers, whose main
+        process is the serial part of the run; a merge, serial too, passes True)."""
         self.cfg, self.paths, self.on_shard = cfg, paths, on_shard
         self.episodes: dict[str, EpisodeEntry] = {}
         self.stats = {"all": StatsAccumulator(), **{s: StatsAccumulator() for s in SPLITS}}
@@ -207,9 +209,10 @@ class DatasetWriter:
         self.journal = Journal(paths.journal)
         # with workers this process is the serial part of the run: its hashing may use another core;
         # with --workers 1 the whole run stays on one
+        threaded = cfg.workers > 1 if hash_in_thread is None else hash_in_thread
         self.writers = {s: SplitShards(paths, s, plan.shards[s], cursor[s], self.journal.open_shard,
                                         self._shard_done, cfg.shard_samples, cfg.shard_bytes, cfg.fsync,
-                                        hash_in_thread=cfg.workers > 1)
+                                        hash_in_thread=threaded)
                         for s in SPLITS}
         self.frames_seen = sum(e.frames_seen for e in self.episodes.values())
 
@@ -322,16 +325,16 @@ class DatasetWriter:
         """
         paths = self.paths
         try:
-            with Quarantine(paths.quarantine) as quarantine:    # streamed from the journal, episode order
+            # one pass over the journal, in episode order: quarantine records, episodes.jsonl, frame rows
+            with Quarantine(paths.quarantine) as quarantine, episode_records_writer(paths.episodes) as add_episode:
                 def frame_rows() -> Iterator[dict[str, Any]]:
                     for _, rec in iter_journal(paths.journal):
                         if rec.get("kind") == "episode":
                             for q in rec["quarantine"]:
                                 quarantine.add(q)
+                            add_episode(rec)
                             yield from rec["rows"]
                 ingested = write_frames(paths.frames, frame_rows())
-            write_episode_records(paths.episodes, (rec for _, rec in iter_journal(paths.journal)
-                                                   if rec.get("kind") == "episode"))
             write_json_atomic(paths.stats, {"schema_version": DATASET_SCHEMA_VERSION, **self.stats["all"].summary(),
                                      "splits": {s: self.stats[s].summary() for s in SPLITS}},
                               nan="refuse", fsync=self.cfg.fsync)

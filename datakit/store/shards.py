@@ -43,6 +43,8 @@ __all__ = [
     "write_all",
     "offsets_path",
     "ShardWriter",
+    "InlineHasher",
+    "ThreadHasher",
     "close_shards",
     "write_shard",
     "read_shard",
@@ -274,8 +276,8 @@ def close_shards(writers: Sequence["ShardWriter"], sync_dir: bool = True) -> lis
     return infos
 
 
-class _InlineHasher:
-    """The sha256 of a shard, computed as its bytes are written."""
+class InlineHasher:
+    """A sha256 computed as the bytes come (a shard's as it is written, a part's as a merge copies it)."""
 
     def __init__(self) -> None:
         self._sha = hashlib.sha256()
@@ -288,11 +290,11 @@ class _InlineHasher:
         return self._sha.hexdigest()
 
 
-class _Hasher(_InlineHasher):
-    """The sha256 of a shard, computed by a thread of its own from the chunks queued to it: hashlib
-    releases the GIL, so in the main process of a run with workers — the serial part of the run —
-    hashing an episode (≈ 9 ms for 9 MB) runs beside writing the next one and closing the shard
-   . :meth:`hexdigest` waits for the queue to drain."""
+class ThreadHasher(InlineHasher):
+    """A sha256 computed by a thread of its own from the chunks queued to it: hashlib releases the GIL, so
+    in the serial part of a run — the main process of a run with workers, a merge of parts — hashing an
+    episode (≈ 9 ms for 9 MB) runs beside writing the next one and closing the shard. :meth:`hexdigest`
+    waits for the queue to drain (the chunks must stay valid until then)."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -327,7 +329,7 @@ class ShardWriter:
     split: str = ""                   # recorded in ShardInfo
     root: Path | None = None          # make ShardInfo paths relative to this directory
     fsync: bool = True                # fsync the tar before renaming (crash safety)
-    hash_in_thread: bool = False      # compute the sha256 in a thread beside the writes (see _Hasher)
+    hash_in_thread: bool = False      # compute the sha256 in a thread beside the writes (see ThreadHasher)
     _file: Any = field(init=False, repr=False)
     _sha: Any = field(init=False, repr=False)
     _pos: int = field(init=False, default=0)
@@ -338,7 +340,7 @@ class ShardWriter:
         self.path = Path(self.path)
         self._tmp = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
         self._file = open(self._tmp, "wb", buffering=0)     # samples are large: written as they come (write_all)
-        self._sha = _Hasher() if self.hash_in_thread else _InlineHasher()
+        self._sha = ThreadHasher() if self.hash_in_thread else InlineHasher()
 
     @property
     def samples(self) -> int:

@@ -217,7 +217,7 @@ class Route:
 
 
 def random_route(town: Town, rng: np.random.Generator, length_m: float, command_lookahead: float = 15.0,
-                 turn_bias: float = 0.0) -> Route:
+                 turn_bias: float = 0.0, start: tuple[int, int] | None = None) -> Route:
     """Plan a route of at least ``length_m`` metres: a random walk over the road graph without U-turns.
 
     The walk starts on a random road and at each node picks among the exits other than going
@@ -231,12 +231,19 @@ def random_route(town: Town, rng: np.random.Generator, length_m: float, command_
         length_m: minimum route length, m.
         command_lookahead: see :class:`Route`.
         turn_bias: in [0, 1), see above.
+        start: (node, direction) of the first road instead of a random one (e.g. a road into a bend,
+            :meth:`Town.bend_approaches`); the walk then draws only its exits from ``rng``.
 
     Returns:
         The planned route.
     """
-    a = int(rng.integers(len(town.nodes)))
-    k = int(rng.choice(sorted(town.neighbors[a])))
+    if start is None:
+        a = int(rng.integers(len(town.nodes)))
+        k = int(rng.choice(sorted(town.neighbors[a])))
+    else:
+        a, k = start
+        if k not in town.neighbors[a]:
+            raise ValueError(f"node {a} of {town.name} has no road in direction {k}")
     nodes = [a, town.neighbors[a][k]]
     total = float(np.linalg.norm(town.nodes[nodes[1]] - town.nodes[a]))
     while total < length_m + 2 * JUNCTION_HALF:

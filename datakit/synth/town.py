@@ -141,6 +141,15 @@ class Town:
         """A node with three or more roads has a traffic light and a route command."""
         return len(self.neighbors[node]) >= 3
 
+    def is_bend(self, node: int) -> bool:
+        """A node with two roads that meet at a corner (not opposite each other): the road turns, LANEFOLLOW."""
+        dirs = sorted(self.neighbors[node])
+        return len(dirs) == 2 and dirs[1] - dirs[0] != 2
+
+    def bend_approaches(self) -> list[tuple[int, int]]:
+        """Every (node, direction) whose road leads into a bend, ascending: where a route starts to meet one."""
+        return [(a, k) for a in range(len(self.nodes)) for k, b in sorted(self.neighbors[a].items()) if self.is_bend(b)]
+
     @property
     def junctions(self) -> list[int]:
         """Indices of the junction nodes, ascending."""

@@ -79,6 +79,9 @@ class SynthConfig:
     lead_start: float = 0.0           # [0, 1]: share of episodes that start behind a slower vehicle 6-30 m ahead
     #                                   in the ego's lane (lead-distance labels: 20 s episodes rarely catch up
     #                                   with a lead placed out of view)
+    bend_start: float = 0.0           # [0, 1]: share of episodes whose route starts on a road into a bend (a
+    #                                   corner without a junction: LANEFOLLOW, rare on random routes, where
+    #                                   policies leave the road; docs/synth.md)
     overwrite: bool = False           # replace episode folders that already exist
     # on-policy data (DAgger): a trained policy drives, the autopilot labels every frame and takes over
     driver: str = ""                  # the driving policy's run (datakit train-apn); "" → the autopilot drives
@@ -95,7 +98,7 @@ class SynthConfig:
                       fps=Real(0, 1000, low_open=True), towns=Int(1, 1000), jpeg_quality=Int(1, 100),
                       image_format=Choice(("jpg", "png"), option="--format"), workers=PROCESSES,
                       steer_noise=Real(0, 2), turn_bias=Real(0, 1, high_open=True), vehicles=Int(0, 60),
-                      pedestrians=Int(0, 400), lead_start=Real(0, 1), overwrite=Flag(),
+                      pedestrians=Int(0, 400), lead_start=Real(0, 1), bend_start=Real(0, 1), overwrite=Flag(),
                       dagger_round=Int(0, 999, option="--round"),
                       takeover_m=Real(0, 4, low_open=True), takeover_s=Real(0, 30), driver_speed=Real(0, 15))
         if (self.dagger_round == 0) != (not self.driver):
@@ -183,7 +186,10 @@ def make_episode(cfg: SynthConfig, index: int) -> tuple[World, Autopilot, Render
     behavior = sorted(BEHAVIORS)[int(rng.integers(len(BEHAVIORS)))]
     pilot_cfg = BEHAVIORS[behavior]
     length = cfg.frames * cfg.dt * pilot_cfg.cruise_speed + 80.0
-    route = random_route(town, rng, length, turn_bias=cfg.turn_bias)
+    bend_rng = np.random.default_rng([cfg.seed, index, 3, cfg.dagger_round])   # its own stream, as the lead's
+    bends = town.bend_approaches() if cfg.bend_start and bend_rng.random() < cfg.bend_start else []
+    start = bends[int(bend_rng.integers(len(bends)))] if bends else None
+    route = random_route(town, rng, length, turn_bias=cfg.turn_bias, start=start)
     start_s = float(rng.uniform(1.0, 8.0))
     start_speed = float(rng.uniform(0.0, pilot_cfg.cruise_speed))
     world_cfg = WorldConfig(dt=cfg.dt, traffic=TrafficConfig(vehicles=cfg.vehicles),

@@ -50,6 +50,8 @@ def synth(
     pedestrians: Annotated[int, typer.Option(help="Pedestrians on the sidewalks.")] = 80,
     lead_start: Annotated[float, typer.Option(help="In [0, 1]: share of episodes that start behind a slower vehicle "
                                                    "6-30 m ahead in the ego lane (lead-distance labels).")] = 0.0,
+    bend_start: Annotated[float, typer.Option(help="In [0, 1]: share of episodes whose route starts on a road into a "
+                                                   "bend (a corner without a junction).")] = 0.0,
     driver: Annotated[Optional[Path], typer.Option(
         "--driver", help="On-policy data (DAgger): this train-apn run drives, the autopilot labels every frame and "
                          "takes over when the car leaves its lane.")] = None,
@@ -72,7 +74,8 @@ def synth(
     cfg = run_command(lambda: SynthConfig(
         out=out, episodes=episodes, frames=frames, size=size, seed=seed, fps=fps, towns=towns,
         jpeg_quality=jpeg_quality, image_format=image_format.value, steer_noise=steer_noise,
-        turn_bias=turn_bias, vehicles=vehicles, pedestrians=pedestrians, lead_start=lead_start, workers=workers,
+        turn_bias=turn_bias, vehicles=vehicles, pedestrians=pedestrians, lead_start=lead_start, bend_start=bend_start,
+        workers=workers,
         overwrite=overwrite,
         driver=str(driver) if driver else "", dagger_round=dagger_round if driver else 0, takeover_m=takeover_m,
         takeover_s=takeover_s, driver_speed=driver_speed, driver_hold=hold.value))

@@ -32,6 +32,7 @@ class Preset:
     steer_noise: float                 # 1/s steering perturbations (recovery data)
     vehicles: int                      # traffic around the ego while logging
     lead_start: float                  # share of episodes that start behind a slower lead 6-30 m ahead
+    bend_start: float                  # share of episodes whose route starts on a road into a bend
     val_fraction: float                # share of episodes held out for validation
     # networks and training
     size: int                          # px the networks read (gray, square)
@@ -80,7 +81,7 @@ _ALL = ("brn", "mpn+brn", "dpn+brn", "mpn+dpn+brn")
 # make demo; `small` is tiny's networks on more data, seeds and routes
 _TINY = Preset("tiny", "make demo: the whole pipeline on 2 CPU cores in ≤ 10 minutes; a smoke test of the method",
         episodes=16, frames=200, camera_px=64, towns=2, turn_bias=0.6, steer_noise=0.3, vehicles=4,
-        lead_start=0.5, val_fraction=0.2, size=64, history=3, mpn_residual=True, frame_skip=2,
+        lead_start=0.5, bend_start=0.0, val_fraction=0.2, size=64, history=3, mpn_residual=True, frame_skip=2,
         perception_epochs=3, perception_steps=80, dpn_steps=240, mpn_lr=3e-4,
         policy_epochs=12, policy_steps=0, batch_size=32, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
         brn_frames=1, grid_brn="freeze",
@@ -91,7 +92,7 @@ _TINY = Preset("tiny", "make demo: the whole pipeline on 2 CPU cores in ≤ 10 m
 PRESETS: dict[str, Preset] = {p.name: p for p in (
     Preset("micro", "the test suite: every stage for a few seconds each, numbers meaningless",
            episodes=3, frames=30, camera_px=32, towns=1, turn_bias=0.5, steer_noise=0.0, vehicles=2,
-           lead_start=0.5, val_fraction=0.34, size=32, history=3, mpn_residual=True, frame_skip=1,
+           lead_start=0.5, bend_start=0.0, val_fraction=0.34, size=32, history=3, mpn_residual=True, frame_skip=1,
            perception_epochs=1, perception_steps=2, dpn_steps=0, mpn_lr=0.0,
            policy_epochs=1, policy_steps=2, batch_size=8, perception_lr=1e-3, policy_lr=1e-3, narrow_brn=True,
            brn_frames=1, grid_brn="freeze",
@@ -105,7 +106,7 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
             dagger_episodes=16, routes=10, route_length_m=400.0, traffic=12),
     Preset("paper", "the paper's protocol: 256 px, 100 epochs, 15 routes of 0.65 km, 20 + 20 actors (wants a GPU)",
            episodes=300, frames=1000, camera_px=256, towns=4, turn_bias=0.5, steer_noise=0.3, vehicles=6,
-           lead_start=0.0, val_fraction=0.1, size=256, history=3, mpn_residual=False, frame_skip=4,
+           lead_start=0.0, bend_start=0.0, val_fraction=0.1, size=256, history=3, mpn_residual=False, frame_skip=4,
            perception_epochs=100, perception_steps=0, dpn_steps=0, mpn_lr=0.0,
            policy_epochs=100, policy_steps=0, batch_size=64, perception_lr=1e-3, policy_lr=1e-4, narrow_brn=False,
            brn_frames=3, grid_brn="init",

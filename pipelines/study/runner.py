@@ -206,7 +206,8 @@ class _Study:
         p, raw = self.p, self.root / "raw"
         s = synthesize(SynthConfig(out=raw, episodes=p.episodes, frames=p.frames, size=p.camera_px, seed=0,
                                    towns=p.towns, turn_bias=p.turn_bias, steer_noise=p.steer_noise,
-                                   vehicles=p.vehicles, lead_start=p.lead_start, workers=self.cfg.workers,
+                                   vehicles=p.vehicles, lead_start=p.lead_start, bend_start=p.bend_start,
+                                   workers=self.cfg.workers,
                                    overwrite=True))
         return s.line()
 
@@ -293,7 +294,8 @@ class _Study:
         if "collect" not in done:
             cfg = SynthConfig(out=self.root / "raw", episodes=p.dagger_episodes, frames=p.frames, size=p.camera_px,
                               seed=0, towns=p.towns, turn_bias=p.turn_bias, vehicles=p.vehicles,
-                              lead_start=p.lead_start, workers=self.cfg.workers, overwrite=True,
+                              lead_start=p.lead_start, bend_start=p.bend_start, workers=self.cfg.workers,
+                              overwrite=True,
                               driver=str(self.collector(round_)),
                               dagger_round=round_, driver_speed=p.target_speed)
             s = synthesize(cfg, driver=PolicyDriverFactory.for_config(cfg))

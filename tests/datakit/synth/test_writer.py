@@ -163,10 +163,40 @@ def test_turn_bias_gives_routes_more_turns(town) -> None:
     assert biased > plain + 0.15 and biased > 0.8
 
 
+def test_bend_start_puts_a_bend_first_and_leaves_the_other_episodes_as_they_were(tmp_path) -> None:
+    from datakit.synth.writer import make_episode
+
+    def routes(share: float) -> list[list[int]]:
+        cfg = SynthConfig(out=tmp_path, episodes=8, frames=50, size=16, towns=2, vehicles=2, bend_start=share)
+        return [make_episode(cfg, i)[0].route.nodes for i in range(8)]
+
+    plain, half, every = routes(0.0), routes(0.5), routes(1.0)
+    town = make_episode(SynthConfig(out=tmp_path, towns=2), 0)[0].town
+    assert all(town.is_bend(r[1]) for r in every[::2])              # layout 0's episodes: the first node a bend
+    assert sum(town.is_bend(r[1]) for r in plain[::2]) < len(plain[::2])
+    drawn = [np.random.default_rng([0, i, 3, 0]).random() < 0.5 for i in range(8)]   # the bend's own stream
+    assert 0 < sum(drawn) < 8
+    for i in range(8):
+        if drawn[i]:
+            assert half[i] == every[i]
+        else:
+            assert half[i] == plain[i]                               # the others keep their routes
+
+
+def test_town_bends_are_corners_without_a_junction(town) -> None:
+    bends = [n for n in range(len(town.nodes)) if town.is_bend(n)]
+    assert bends and not any(town.is_junction(n) for n in bends)
+    for n in bends:
+        a, b = sorted(town.neighbors[n])
+        assert (b - a) % 2 == 1                                      # the two roads meet at a right angle
+    assert {town.neighbors[a][k] for a, k in town.bend_approaches()} == set(bends)
+
+
 @pytest.mark.parametrize(("option", "value", "message"), [
     ("turn_bias", 1.0, "--turn-bias: expected a number in \\[0, 1\\), got 1.0"),
     ("vehicles", -1, "--vehicles: expected an integer in 0..60, got -1"),
     ("pedestrians", 1000, "--pedestrians: expected an integer in 0..400, got 1000"),
+    ("bend_start", 1.5, "--bend-start: expected a number in \\[0, 1\\], got 1.5"),
 ])
 def test_traffic_options_are_validated(tmp_path, option, value, message) -> None:
     with pytest.raises(ConfigError, match=message):
