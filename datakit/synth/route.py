@@ -17,9 +17,12 @@ from datakit.schema import COMMAND_NAMES, ROAD_OPTION
 from datakit.synth.lanes import PATH_STEP, lane_graph, turn_command
 from datakit.synth.town import JUNCTION_HALF, Town
 
-__all__ = ["Crossing", "Route", "random_route", "route_through", "trail", "PATH_STEP", "OPTIONS_REACH_M"]
+__all__ = ["Crossing", "Route", "random_route", "route_through", "trail", "PATH_STEP", "OPTIONS_REACH_M",
+           "PLACE_BEFORE_M", "PLACE_AFTER_M"]
 
 OPTIONS_REACH_M = 24.0     # m: a junction closer than this ahead gets the lane centre of each of its manoeuvres
+PLACE_BEFORE_M = 5.0       # m before a node's square that Route.place_at counts as that node's
+PLACE_AFTER_M = 10.0       # m after it
 
 
 @dataclass(frozen=True)
@@ -209,6 +212,20 @@ class Route:
             if c.s_entry <= s <= c.s_exit:
                 return c
         return None
+
+    def place_at(self, s: float) -> str:
+        """Where arc length ``s`` lies, for telling where a run ended: ``"left turn"``, ``"right turn"`` or
+        ``"straight over a junction"`` from ``PLACE_BEFORE_M`` before a junction square to ``PLACE_AFTER_M``
+        past it (a car that runs wide leaves the road after the turn), ``"bend"`` likewise around a corner
+        without a junction, else ``"road"``."""
+        near = [c for c in self.crossings if c.s_entry - PLACE_BEFORE_M <= s <= c.s_exit + PLACE_AFTER_M]
+        if not near:
+            return "road"
+        c = min(near, key=lambda c: 0.0 if c.s_entry <= s <= c.s_exit else min(abs(s - c.s_entry), abs(s - c.s_exit)))
+        if c.junction:
+            name = COMMAND_NAMES[c.command].lower()
+            return f"{name} turn" if name in ("left", "right") else "straight over a junction"
+        return "bend" if self.town.is_bend(c.node) else "road"
 
     def max_curvature(self, s0: float, s1: float) -> float:
         """Largest path curvature (1/m) on [s0, s1]."""

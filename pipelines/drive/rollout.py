@@ -252,7 +252,8 @@ def _finish(run: _Run, driver: Driver, end: str, failure: str | None, record: Re
                           failure=failure, extra={"frames": w.frame, "max_frames": run.monitor.max_frames,
                                                   "scenario": sc.index, "world_seed": sc.seed,
                                                   "route_length_m": sc.route_length_m,
-                                                  "route_completion": round(w.completion, 6)})
+                                                  "route_completion": round(w.completion, 6),
+                                                  "place": w.route.place_at(w.route_s)})
     write_route_record(run.tmp / ROUTE_FILE, record_)
     remove_own(job.out)                # an unfinished directory of an earlier pass (no route.json): replace it
     os.replace(run.tmp, job.out)

@@ -102,7 +102,7 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
     _TINY,
     replace(_TINY, name="small", description="the ranking on 2 CPU cores in ≤ 2 hours (51 min measured): tiny's "
             "networks on 4× the data, three seeds, 10 routes of 400 m × 2 evaluation seeds",
-            episodes=64, towns=3, val_fraction=0.15, perception_steps=200, dpn_steps=600, seeds=3,
+            episodes=96, towns=3, val_fraction=0.15, perception_steps=200, dpn_steps=600, seeds=3,
             dagger_episodes=16, routes=10, route_length_m=400.0, traffic=12),
     Preset("paper", "the paper's protocol: 256 px, 100 epochs, 15 routes of 0.65 km, 20 + 20 actors (wants a GPU)",
            episodes=300, frames=1000, camera_px=256, towns=4, turn_bias=0.5, steer_noise=0.3, vehicles=6,

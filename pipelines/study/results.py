@@ -16,6 +16,7 @@ RC, never an open-loop figure. ``STUDY/results.json`` and ``STUDY/results.md`` a
 from __future__ import annotations
 
 import dataclasses
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -92,13 +93,24 @@ def _closed_loop(drive: Path | None, policy_cell: dict[str, str]) -> dict[str, A
     folders = _plans(drive) if drive is not None else []
     if not folders:
         return None
-    runs = [m for d in folders for m in metrics_of_logs(read_route_logs(d), read_plan(d / PLAN_FILE))]
+    logs = [(d, read_route_logs(d)) for d in folders]
+    runs = [m for d, ls in logs for m in metrics_of_logs(ls, read_plan(d / PLAN_FILE))]
     by_cell = [dataclasses.replace(m, policy=policy_cell.get(m.policy, m.policy)) for m in runs]
     table = aggregate(by_cell, ("policy",))
+    places: dict[str, Counter[tuple[str, str]]] = {}
+    for _, ls in logs:
+        for log in ls:
+            rec = log.record
+            if rec.end != "goal":
+                cell = policy_cell.get(rec.policy, rec.policy)
+                places.setdefault(cell, Counter())[(rec.end, str(rec.extra.get("place", "not logged")))] += 1
     rows = []
     for row in table.to_dict()["rows"]:
         cell = row["key"]["policy"]
-        rows.append({"cell": cell, "baseline": cell in BASELINE_POLICIES, "paper": _paper(cell), **row})
+        where = {end: {place: n for (e, place), n in sorted(places.get(cell, Counter()).items()) if e == end}
+                 for end in sorted({e for e, _ in places.get(cell, Counter())})}
+        rows.append({"cell": cell, "baseline": cell in BASELINE_POLICIES, "paper": _paper(cell), **row,
+                     "ends_by_place": where})
     return {"penalty_version": table.penalty_version, "bootstrap": table.to_dict()["bootstrap"], "rows": rows,
             "folders": [str(d) for d in folders]}
 
@@ -200,6 +212,15 @@ def _markdown(doc: dict[str, Any]) -> str:
             lines.append(f"| {r['cell']} | {r['n']} | {_fmt(rc['mean'], 1)}{ci} | {_fmt(ipk.get('pooled'))} | "
                          f"{_fmt(ds['mean'], 1)} | {_fmt(paper.get('rc_pct'))} | {_fmt(paper.get('in_per_km'))} | "
                          f"{_fmt(sh['rc_pct']['mean'], 1) if sh else '–'} | {_fmt(_red_per_km(sh))} |")
+        lines += ["", "Where the runs that did not reach the goal ended (the route's place where the car stopped: a "
+                  "junction's manoeuvre from 5 m before its square to 10 m past it, a bend — a corner without a "
+                  "junction — likewise, else the road):", "", "| cell | end | runs by place |", "|---|---|---|"]
+        for r in cl["rows"]:
+            if r["cell"] not in doc["cells"] and not r["baseline"]:
+                continue
+            for end, where in r.get("ends_by_place", {}).items():
+                lines.append(f"| {r['cell']} | {end} | " + ", ".join(f"{p} {n}" for p, n in
+                                                                    sorted(where.items(), key=lambda x: -x[1])) + " |")
         lines += ["", f"Best cell by closed-loop RC: {doc['best'] or '–'}.",
                   "Paper: CARLA Town02, averages over 15 runs per model (the authors' code summarised the best 5) "
                   "— a reference, not a comparable figure.", ""]

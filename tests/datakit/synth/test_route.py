@@ -38,3 +38,20 @@ def test_the_measurement_logs_them(town) -> None:
     assert isinstance(rec[F.ROUTE_OPTIONS], dict)
     for path in rec[F.ROUTE_OPTIONS].values():
         assert all(len(p) == 3 for p in path)
+
+
+def test_place_at_names_the_manoeuvre_or_bend_around_each_node(town) -> None:
+    from datakit.synth.route import PLACE_AFTER_M, PLACE_BEFORE_M, random_route
+
+    right = turn_route(town, "right")
+    c = next(c for c in right.crossings if c.junction)
+    assert right.place_at((c.s_entry + c.s_exit) / 2) == "right turn"
+    assert right.place_at(c.s_entry - PLACE_BEFORE_M + 0.5) == "right turn"
+    assert right.place_at(c.s_exit + PLACE_AFTER_M - 0.5) == "right turn"
+    assert right.place_at(c.s_entry - PLACE_BEFORE_M - 0.5) == "road"
+    assert turn_route(town, "left").place_at(next(c for c in turn_route(town, "left").crossings
+                                                   if c.junction).s_entry) == "left turn"
+    (a, k) = town.bend_approaches()[0]
+    bend = random_route(town, np.random.default_rng(0), 200.0, start=(a, k))
+    b = bend.crossings[0]
+    assert not b.junction and town.is_bend(b.node) and bend.place_at(b.s_exit) == "bend"

@@ -21,7 +21,7 @@ from datakit.synth import Control, EvalScenarioConfig, World, eval_scenarios, fr
 from pipelines.drive.baselines import Decision, Driver
 from pipelines.drive.rollout import RouteJob, drive_routes
 
-PINNED = {"route_logs": "8b082cf1bb55391e62b2b83cffbd4f7665980f079a6f3ac55fb592f771f91ea8",
+PINNED = {"route_logs": "83b59a230b3be9c0212fae6b9f091fd1b2bfc87aff6a02490ef76b63821dbc44",   # + route.json place
           "images": "28582bb442bcfacec2d8eb1701d896605d10ff14102bfa95550e3b9e23b15eb8"}
 
 

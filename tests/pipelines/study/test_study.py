@@ -94,6 +94,13 @@ def test_micro_study_runs_every_stage_is_resumable_and_fixed(tmp_path: Path, mon
     assert results["best"] in ("brn", "mpn+dpn+brn · conv")
     markdown = (out / "results.md").read_text()
     assert "On-policy rounds" in markdown and "RC % speed head" in markdown
+    places = {"left turn", "right turn", "straight over a junction", "bend", "road"}
+    ended = {r["cell"]: r for r in results["closed_loop"]["rows"]}
+    for row in ended.values():                               # every run that missed the goal, placed on its route
+        assert sum(n for where in row["ends_by_place"].values() for n in where.values()) == \
+            row["n"] - row["ends"].get("goal", 0)
+        assert all(set(where) <= places for where in row["ends_by_place"].values())
+    assert "Where the runs that did not reach the goal ended" in markdown
     mpn_summary = json.loads((out / "runs" / "mpn" / "summary.json").read_text())   # the checkpoint frozen later
     assert results["perception"]["mpn"]["step"] == (mpn_summary["best"] or mpn_summary["final"])["step"]
     assert {"lead_acc", "lead_majority", "light_acc", "light_majority"} <= set(results["perception"]["dpn"])
