@@ -65,6 +65,8 @@ class RouteMetrics:
     penalty_version: str
     failure: str | None = None               # route.json failure text
     source: str | None = None                # the route directory, as read
+    place: str | None = None                 # route.json place: where on the route the run ended (the synthetic
+    #                                          town's drives; Route.place_at), None when the log has none
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form (all fields; counts sorted by key)."""
@@ -101,7 +103,8 @@ def route_metrics(record: RouteRecord, events: Iterable[Event], table: PenaltyTa
                         weather=record.weather, end=record.end, rc_pct=rc, driven_km=km,
                         counts=dict(sorted(counts.items())), collisions_merged=len(dropped), in_count=n_in,
                         in_per_km=in_per_km, in_per_km_note=note, penalty=penalty, ds_pct=rc * penalty,
-                        penalty_version=table.version, failure=record.failure, source=source)
+                        penalty_version=table.version, failure=record.failure, source=source,
+                        place=str(record.extra["place"]) if "place" in record.extra else None)
 
 
 def not_run_metrics(policy: str, route: str, seed: int, town: str = "?", weather: str = "?",

@@ -100,8 +100,8 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
            dagger_epochs=1, routes=1, eval_seeds=1, route_length_m=120.0, traffic=2, max_frames=60,
            target_speed=10.0 / 3.6, speed_head_seeds=1, ablate_windows=16),
     _TINY,
-    replace(_TINY, name="small", description="the ranking on 2 CPU cores in ≤ 2 hours (51 min measured): tiny's "
-            "networks on 4× the data, three seeds, 10 routes of 400 m × 2 evaluation seeds",
+    replace(_TINY, name="small", description="the ranking on 2 CPU cores in ≤ 2 hours (70 min measured): tiny's "
+            "networks on 6× the data, three seeds, 10 routes of 400 m × 2 evaluation seeds",
             episodes=96, towns=3, val_fraction=0.15, perception_steps=200, dpn_steps=600, seeds=3,
             dagger_episodes=16, routes=10, route_length_m=400.0, traffic=12),
     Preset("paper", "the paper's protocol: 256 px, 100 epochs, 15 routes of 0.65 km, 20 + 20 actors (wants a GPU)",

@@ -93,17 +93,13 @@ def _closed_loop(drive: Path | None, policy_cell: dict[str, str]) -> dict[str, A
     folders = _plans(drive) if drive is not None else []
     if not folders:
         return None
-    logs = [(d, read_route_logs(d)) for d in folders]
-    runs = [m for d, ls in logs for m in metrics_of_logs(ls, read_plan(d / PLAN_FILE))]
+    runs = [m for d in folders for m in metrics_of_logs(read_route_logs(d), read_plan(d / PLAN_FILE))]
     by_cell = [dataclasses.replace(m, policy=policy_cell.get(m.policy, m.policy)) for m in runs]
     table = aggregate(by_cell, ("policy",))
     places: dict[str, Counter[tuple[str, str]]] = {}
-    for _, ls in logs:
-        for log in ls:
-            rec = log.record
-            if rec.end != "goal":
-                cell = policy_cell.get(rec.policy, rec.policy)
-                places.setdefault(cell, Counter())[(rec.end, str(rec.extra.get("place", "not logged")))] += 1
+    for m in by_cell:
+        if m.end != "goal":
+            places.setdefault(m.policy, Counter())[(m.end, m.place or "not logged")] += 1
     rows = []
     for row in table.to_dict()["rows"]:
         cell = row["key"]["policy"]

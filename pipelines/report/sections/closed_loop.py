@@ -136,12 +136,14 @@ def _runs_table(runs: list[RouteMetrics], cfg: ReportConfig, suffix: str = "") -
     rows = []
     for m in runs:
         ipk = f"{m.in_per_km:.2f}" if m.in_per_km is not None else Raw(f"n/a: {esc(m.in_per_km_note)}")
-        rows.append((m.policy, m.route, m.seed, m.town, m.weather, m.end, m.failure or "", f"{m.rc_pct:.1f}",
+        rows.append((m.policy, m.route, m.seed, m.town, m.weather, m.end, m.place or "", m.failure or "",
+                     f"{m.rc_pct:.1f}",
                      f"{m.driven_km:.3f}", m.in_count, ipk, f"{m.penalty:.3f}", f"{m.ds_pct:.1f}",
                      ", ".join(f"{k} {v}" for k, v in m.counts.items()), m.collisions_merged, _topdown(m.source, cfg)))
-    return table(["policy", "route", "seed", "town", "weather", "end", "failure", "RC %", "km", "IN", "IN/km",
-                  "penalty", "DS %", "infractions", "merged", "top-down"], rows, id=f"closed-loop-routes{suffix}",
-                 numeric=[2, 7, 8, 9, 10, 11, 12, 14], caption="every run (nothing selected): how it ended")
+    return table(["policy", "route", "seed", "town", "weather", "end", "where", "failure", "RC %", "km", "IN",
+                  "IN/km", "penalty", "DS %", "infractions", "merged", "top-down"], rows,
+                 id=f"closed-loop-routes{suffix}", numeric=[2, 8, 9, 10, 11, 12, 13, 15],
+                 caption="every run (nothing selected): how and where on its route it ended")
 
 
 def _strip_figure(runs: list[RouteMetrics], policies: list[str]) -> str:
