@@ -75,8 +75,7 @@ def synth(
         out=out, episodes=episodes, frames=frames, size=size, seed=seed, fps=fps, towns=towns,
         jpeg_quality=jpeg_quality, image_format=image_format.value, steer_noise=steer_noise,
         turn_bias=turn_bias, vehicles=vehicles, pedestrians=pedestrians, lead_start=lead_start, bend_start=bend_start,
-        workers=workers,
-        overwrite=overwrite,
+        workers=workers, overwrite=overwrite,
         driver=str(driver) if driver else "", dagger_round=dagger_round if driver else 0, takeover_m=takeover_m,
         takeover_s=takeover_s, driver_speed=driver_speed, driver_hold=hold.value))
     factory = None

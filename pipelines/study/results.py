@@ -24,6 +24,7 @@ from datakit.errors import RunFileError
 from datakit.outputs import write_atomic
 from datakit.runfiles import Obj, read_record
 from datakit.safejson import write_json_atomic
+from datakit.synth.route import PLACE_AFTER_M, PLACE_BEFORE_M
 from pipelines.common.finddirs import find_dirs_with
 from pipelines.scoring import (
     BASELINE_POLICIES,
@@ -96,15 +97,14 @@ def _closed_loop(drive: Path | None, policy_cell: dict[str, str]) -> dict[str, A
     runs = [m for d in folders for m in metrics_of_logs(read_route_logs(d), read_plan(d / PLAN_FILE))]
     by_cell = [dataclasses.replace(m, policy=policy_cell.get(m.policy, m.policy)) for m in runs]
     table = aggregate(by_cell, ("policy",))
-    places: dict[str, Counter[tuple[str, str]]] = {}
+    places: dict[str, dict[str, Counter[str]]] = {}           # cell → end → place → runs (goal not counted)
     for m in by_cell:
         if m.end != "goal":
-            places.setdefault(m.policy, Counter())[(m.end, m.place or "not logged")] += 1
+            places.setdefault(m.policy, {}).setdefault(m.end, Counter())[m.place or "not logged"] += 1
     rows = []
     for row in table.to_dict()["rows"]:
         cell = row["key"]["policy"]
-        where = {end: {place: n for (e, place), n in sorted(places.get(cell, Counter()).items()) if e == end}
-                 for end in sorted({e for e, _ in places.get(cell, Counter())})}
+        where = {end: dict(sorted(c.items())) for end, c in sorted(places.get(cell, {}).items())}
         rows.append({"cell": cell, "baseline": cell in BASELINE_POLICIES, "paper": _paper(cell), **row,
                      "ends_by_place": where})
     return {"penalty_version": table.penalty_version, "bootstrap": table.to_dict()["bootstrap"], "rows": rows,
@@ -209,8 +209,9 @@ def _markdown(doc: dict[str, Any]) -> str:
                          f"{_fmt(ds['mean'], 1)} | {_fmt(paper.get('rc_pct'))} | {_fmt(paper.get('in_per_km'))} | "
                          f"{_fmt(sh['rc_pct']['mean'], 1) if sh else '–'} | {_fmt(_red_per_km(sh))} |")
         lines += ["", "Where the runs that did not reach the goal ended (the route's place where the car stopped: a "
-                  "junction's manoeuvre from 5 m before its square to 10 m past it, a bend — a corner without a "
-                  "junction — likewise, else the road):", "", "| cell | end | runs by place |", "|---|---|---|"]
+                  f"junction's manoeuvre from {PLACE_BEFORE_M:g} m before its square to {PLACE_AFTER_M:g} m past "
+                  "it, a bend — a corner without a junction — likewise, else the road):", "",
+                  "| cell | end | runs by place |", "|---|---|---|"]
         for r in cl["rows"]:
             if r["cell"] not in doc["cells"] and not r["baseline"]:
                 continue

@@ -207,8 +207,7 @@ class _Study:
         s = synthesize(SynthConfig(out=raw, episodes=p.episodes, frames=p.frames, size=p.camera_px, seed=0,
                                    towns=p.towns, turn_bias=p.turn_bias, steer_noise=p.steer_noise,
                                    vehicles=p.vehicles, lead_start=p.lead_start, bend_start=p.bend_start,
-                                   workers=self.cfg.workers,
-                                   overwrite=True))
+                                   workers=self.cfg.workers, overwrite=True))
         return s.line()
 
     def ingest(self) -> str:
@@ -295,8 +294,7 @@ class _Study:
             cfg = SynthConfig(out=self.root / "raw", episodes=p.dagger_episodes, frames=p.frames, size=p.camera_px,
                               seed=0, towns=p.towns, turn_bias=p.turn_bias, vehicles=p.vehicles,
                               lead_start=p.lead_start, bend_start=p.bend_start, workers=self.cfg.workers,
-                              overwrite=True,
-                              driver=str(self.collector(round_)),
+                              overwrite=True, driver=str(self.collector(round_)),
                               dagger_round=round_, driver_speed=p.target_speed)
             s = synthesize(cfg, driver=PolicyDriverFactory.for_config(cfg))
             frames = sum(e.frames for e in s.episodes)

@@ -164,6 +164,7 @@ def test_turn_bias_gives_routes_more_turns(town) -> None:
 
 
 def test_bend_start_puts_a_bend_first_and_leaves_the_other_episodes_as_they_were(tmp_path) -> None:
+    from datakit.synth import build_town
     from datakit.synth.writer import make_episode
 
     def routes(share: float) -> list[list[int]]:
@@ -171,9 +172,9 @@ def test_bend_start_puts_a_bend_first_and_leaves_the_other_episodes_as_they_were
         return [make_episode(cfg, i)[0].route.nodes for i in range(8)]
 
     plain, half, every = routes(0.0), routes(0.5), routes(1.0)
-    town = make_episode(SynthConfig(out=tmp_path, towns=2), 0)[0].town
-    assert all(town.is_bend(r[1]) for r in every[::2])              # layout 0's episodes: the first node a bend
-    assert sum(town.is_bend(r[1]) for r in plain[::2]) < len(plain[::2])
+    towns = [build_town(0), build_town(1)]                          # episode i drives in layout i % 2
+    assert all(towns[i % 2].is_bend(r[1]) for i, r in enumerate(every))   # the first node a bend, every one
+    assert not all(towns[i % 2].is_bend(r[1]) for i, r in enumerate(plain))
     drawn = [np.random.default_rng([0, i, 3, 0]).random() < 0.5 for i in range(8)]   # the bend's own stream
     assert 0 < sum(drawn) < 8
     for i in range(8):
